@@ -1,0 +1,3 @@
+from orchardmap.cli.app import main
+
+main()
