@@ -14,6 +14,10 @@ azimuth_deg float32 horizontal angle of the firing, degrees, [0, 360)
 time_s     float64 firing time, UTC seconds since 1970 (POSIX)
 frame      uint32  frame (revolution) index in the stream, 0-based
 return     uint8   1 = first (strongest) return, 2 = second return (dual-return mode)
+packet     uint32  0-based ordinal of the data packet (MSOP) in the input stream, counted
+                   whether or not that packet decoded: traces every point to its packet
+slot       uint16  position in the packet: block * 32 + channel (RoboSense), block * 32 +
+                   channel (Velodyne); with ``packet`` it keys per-return truth labels
 ========== ======= ==========================================================================
 """
 
@@ -31,6 +35,8 @@ POINT_DTYPE = np.dtype(
         ("time_s", "<f8"),
         ("frame", "<u4"),
         ("return", "u1"),
+        ("packet", "<u4"),
+        ("slot", "<u2"),
     ]
 )
 
