@@ -1,0 +1,288 @@
+"""RoboSense RS-LiDAR-16: packet constants, the slot geometry, packet encoders and the decoder.
+
+The packet layout, timing and geometry follow the manufacturer's driver rs_driver
+(``decoder_RS16.hpp``, ``block_iterator.hpp``) and the RS-LiDAR-16 user manual; see
+``docs/rs16-packet-format.md`` in the shared notes. The same functions serve the decoder and the
+simulator, so a simulated ray is cast along exactly the direction the decoder reconstructs.
+
+LiDAR frame (rs_driver convention): right-handed, z up the spin axis, azimuth 0 on +x, azimuth
+growing clockwise seen from above: ``x = d cosω cosα + RX cosα``, ``y = −d cosω sinα − RX sinα``,
+``z = d sinω`` (RX = 0.03825 m, the lens centre's offset from the spin axis).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from orchardmap.sensors import _robosense as _rs
+
+#: Length of an MSOP (point data) and DIFOP (device info) packet, bytes.
+PACKET_LEN = 1248
+MSOP_MAGIC = bytes([0x55, 0xAA, 0x05, 0x0A, 0x5A, 0xA5, 0x50, 0xA0])
+DIFOP_MAGIC = bytes([0xA5, 0xFF, 0x00, 0x5A, 0x11, 0x11, 0x55, 0x55])
+BLOCK_ID = bytes([0xFF, 0xEE])
+MSOP_TAIL = bytes([0x00, 0xFF])
+DIFOP_TAIL = bytes([0x0F, 0xF0])
+BLOCKS = 12
+CHANNELS = 32
+LASERS = 16
+HEADER_LEN = 42
+BLOCK_LEN = 100
+#: Model byte (header offset 30) of an RS-LiDAR-16.
+MODEL_RS16 = 0x01
+
+#: Duration of one firing sequence of all 16 lasers, seconds (user manual, appendix A).
+SEQUENCE_S = 55.5e-6
+#: Firing time of each of the 32 channels of a block from the block start, microseconds
+#: (single return: channels 16..31 are the next firing sequence; dual: use ``FIRING_US[c % 16]``).
+FIRING_US = np.round(
+    np.r_[2.8 * np.arange(16), 55.5 + 2.8 * np.arange(16)], 2
+).astype(np.float32)
+#: Nominal vertical angle of each laser, degrees (8 down, then 8 up).
+NOMINAL_VERTICAL_DEG = np.array(
+    [-15, -13, -11, -9, -7, -5, -3, -1, 15, 13, 11, 9, 7, 5, 3, 1], dtype=np.float64
+)
+#: Lens-centre offset from the spin axis, metres (RY is defined by the driver but unused for RS-16).
+RX_M = 0.03825
+#: Gap between consecutive block azimuths above which the driver assumes an FOV blind zone, 0.01°.
+AZ_DIFF_LIMIT_CDEG = 100
+
+_CHAN_AZIS_SINGLE = (FIRING_US / np.float32(SEQUENCE_S * 1e6 * 2)).astype(np.float32)
+_CHAN_AZIS_DUAL = (FIRING_US[np.arange(CHANNELS) % 16] / np.float32(SEQUENCE_S * 1e6)).astype(
+    np.float32
+)
+_CHAN_TS_SINGLE = FIRING_US.astype(np.float64) / 1e6
+_CHAN_TS_DUAL = FIRING_US[np.arange(CHANNELS) % 16].astype(np.float64) / 1e6
+
+RETURN_MODE_BYTES = {"dual": 0x00, "strongest": 0x01, "single": 0x01, "last": 0x02}
+
+
+def rps_of_rpm(rpm: int) -> int:
+    """Revolutions per second as the driver derives them: integer ``rpm // 60``, 0 → 10."""
+    rps = int(rpm) // 60
+    return rps if rps > 0 else 10
+
+
+def block_az_diff_cdeg(rpm: int = 600) -> int:
+    """Azimuth swept in one firing sequence, 0.01° (20 at 600 rpm)."""
+    return int(np.floor(ONE_ROUND * rps_of_rpm(rpm) * SEQUENCE_S + 0.5))
+
+
+ONE_ROUND = _rs.ONE_ROUND_CDEG
+
+
+def fov_blind_s(fov_cdeg=(0, ONE_ROUND), rpm: int = 600) -> float:
+    """Time the rotor spends in the FOV blind zone, seconds (0 for a full 360° FOV)."""
+    start, end = int(fov_cdeg[0]), int(fov_cdeg[1])
+    fov_range = (end - start) if start < end else (end + ONE_ROUND - start)
+    blind = (ONE_ROUND - fov_range) & 0xFFFF
+    return blind / (ONE_ROUND * rps_of_rpm(rpm))
+
+
+def slot_azimuth_time(
+    block_azimuth_cdeg, *, dual: bool, rpm: int = 600, fov_cdeg=(0, ONE_ROUND)
+) -> tuple[np.ndarray, np.ndarray]:
+    """Azimuth and time of every slot (block, channel) of RS-16 packets, exactly as rs_driver.
+
+    Parameters
+    ----------
+    block_azimuth_cdeg : array_like, shape (N, 12), integer
+        Block azimuths of N packets, 0.01°, 0..35999.
+    dual : bool
+        Dual-return layout (each block one firing sequence, channels 16..31 the second echo).
+    rpm : int
+        Motor speed from the DIFOP (sets the nominal azimuth step and the blind-zone time).
+    fov_cdeg : (start, end)
+        FOV from the DIFOP, 0.01°; only matters across a blind zone.
+
+    Returns
+    -------
+    azimuth_cdeg : ndarray, shape (N, 12, 32), int32
+        ``block_az + int(float32(az_diff) * CHAN_AZIS[c])``, truncated, not wrapped (may exceed
+        35999). ``az_diff`` is the step to the next block (+36000 when it wraps); for the last block,
+        and across gaps over 100 (0.01°), the nominal step (2 × 20 single, 20 dual at 600 rpm).
+    offset_s : ndarray, shape (N, 12, 32), float64
+        Seconds from the packet's header time (the first firing) to each firing: block offsets of
+        111 µs (single) / 55.5 µs (dual), the blind-zone time across a gap, plus the firing offset.
+    """
+    nominal = block_az_diff_cdeg(rpm)
+    if dual:
+        return _rs.interpolate_blocks(
+            block_azimuth_cdeg,
+            chan_azis=_CHAN_AZIS_DUAL,
+            chan_ts_s=_CHAN_TS_DUAL,
+            nominal_az_diff=nominal,
+            block_step_s=SEQUENCE_S,
+            blind_step_s=fov_blind_s(fov_cdeg, rpm),
+            az_diff_limit=AZ_DIFF_LIMIT_CDEG,
+        )
+    return _rs.interpolate_blocks(
+        block_azimuth_cdeg,
+        chan_azis=_CHAN_AZIS_SINGLE,
+        chan_ts_s=_CHAN_TS_SINGLE,
+        nominal_az_diff=2 * nominal,
+        block_step_s=2 * SEQUENCE_S,
+        blind_step_s=fov_blind_s(fov_cdeg, rpm),
+        az_diff_limit=AZ_DIFF_LIMIT_CDEG,
+    )
+
+
+def ring_of_laser(vertical_deg=NOMINAL_VERTICAL_DEG) -> np.ndarray:
+    """Ring of each laser, (16,) uint8: rank by vertical angle, 0 = lowest beam.
+
+    >>> ring_of_laser().tolist()
+    [0, 1, 2, 3, 4, 5, 6, 7, 15, 14, 13, 12, 11, 10, 9, 8]
+    """
+    return _rs.rank_ring(vertical_deg)
+
+
+def cartesian(range_m, vertical_deg, azimuth_cdeg, *, rx_m: float = RX_M):
+    """LiDAR-frame x, y, z (float32 metres) of returns, per rs_driver (§8, with the RX lens term).
+
+    Parameters
+    ----------
+    range_m : array_like, float
+        Measured distance, metres.
+    vertical_deg : array_like, float, broadcastable to ``range_m``
+        Vertical angle of the beam, degrees (full precision; trig in double, then float32).
+    azimuth_cdeg : array_like, integer, same shape as ``range_m``
+        Azimuth in 0.01° as from :func:`slot_azimuth_time` (any integer; trig table lookup).
+
+    Returns
+    -------
+    x, y, z : ndarray, float32
+
+    >>> x, y, z = cartesian(10.0, -15.0, 10020)
+    >>> print(f"{float(x):.5f} {float(y):.5f} {float(z):.5f}")
+    -1.71728 -9.54424 -2.58819
+    """
+    cv, sv = _rs.vertical_trig(vertical_deg)
+    return _rs.cartesian_rx(range_m, cv, sv, azimuth_cdeg, None, rx_m)
+
+
+def encode_msop(header_time_s, block_azimuth_cdeg, distance_raw, intensity, *, temperature_c=40.0):
+    """Build RS-16 MSOP packets.
+
+    Parameters
+    ----------
+    header_time_s : array_like, shape (N,)
+        UTC seconds of each packet's first firing (written as the YMD header time, µs resolution).
+    block_azimuth_cdeg : array_like, shape (N, 12), 0..35999
+    distance_raw : array_like, shape (N, 12, 32), uint16
+        Distance in units of the distance resolution (0.005 m by default); 0 = no return.
+    intensity : array_like, shape (N, 12, 32), uint8
+    temperature_c : float or (N,)
+        Header temperature, °C (resolution 0.0625).
+
+    Returns
+    -------
+    ndarray, shape (N, 1248), uint8
+    """
+    t = np.atleast_1d(np.asarray(header_time_s, np.float64))
+    n = t.shape[0]
+    az = np.asarray(block_azimuth_cdeg, np.int64).reshape(n, BLOCKS)
+    if np.any((az < 0) | (az >= ONE_ROUND)):
+        raise ValueError("block azimuths must be in 0..35999")
+    dist = np.asarray(distance_raw)
+    if np.any(dist < 0) or np.any(dist > 0xFFFF):
+        raise ValueError("distance_raw must fit in uint16")
+    dist = dist.astype(np.uint16).reshape(n, BLOCKS, CHANNELS)
+    inten = np.asarray(intensity).astype(np.uint8).reshape(n, BLOCKS, CHANNELS)
+    out = np.zeros((n, PACKET_LEN), np.uint8)
+    out[:, 0:8] = np.frombuffer(MSOP_MAGIC, np.uint8)
+    out[:, 20:30] = _rs.encode_ymd(t)
+    out[:, 30] = MODEL_RS16
+    b0, b1 = _rs.encode_temperature(np.broadcast_to(np.asarray(temperature_c, np.float64), (n,)))
+    out[:, 38] = b0
+    out[:, 39] = b1
+    blocks = out[:, HEADER_LEN : HEADER_LEN + BLOCKS * BLOCK_LEN].reshape(n, BLOCKS, BLOCK_LEN)
+    blocks[:, :, 0] = 0xFF
+    blocks[:, :, 1] = 0xEE
+    blocks[:, :, 2] = az >> 8
+    blocks[:, :, 3] = az & 0xFF
+    chans = blocks[:, :, 4:].reshape(n, BLOCKS, CHANNELS, 3)
+    chans[..., 0] = dist >> 8
+    chans[..., 1] = dist & 0xFF
+    chans[..., 2] = inten
+    out[:, 1246:1248] = np.frombuffer(MSOP_TAIL, np.uint8)
+    return out
+
+
+_FW_1CM = bytes([0x00, 0x55, 0xAA, 0x5A, 0x00])
+_FW_05CM = bytes([0x00, 0x00, 0x04, 0x11, 0x00])
+_FW_BOTTOM = bytes([0x08, 0x02, 0x09, 0x00, 0x00])
+
+
+def encode_difop(
+    *,
+    time_s: float,
+    rpm: int = 600,
+    return_mode: str = "single",
+    vertical_deg=None,
+    distance_resolution_m: float = 0.005,
+    fov_cdeg=(0, ONE_ROUND),
+    gprmc: str = "",
+    serial: bytes = b"\x00" * 6,
+) -> bytes:
+    """Build an RS-16 DIFOP packet (1248 bytes).
+
+    Parameters
+    ----------
+    time_s : float
+        UTC seconds written as the DIFOP's YMD time.
+    rpm : int
+        Motor speed.
+    return_mode : {"single", "strongest", "last", "dual"}
+        Byte 300: dual 0x00, strongest 0x01 ("single" is written as strongest), last 0x02.
+    vertical_deg : None or (16,) degrees
+        Calibrated vertical angles, stored as 3-byte unsigned 0.0001° with the sign implied by the
+        laser (0..7 down, 8..15 up). ``None`` writes the erased-flash pattern (all 0xFF) of a unit
+        whose angles were never flashed.
+    distance_resolution_m : {0.005, 0.01}
+        Chosen through the top-board firmware bytes 41..43 (the ROS driver's rule).
+    fov_cdeg : (start, end), 0.01°
+    gprmc : str
+        The ASCII $GPRMC copy (up to 86 characters).
+    serial : bytes
+        6-byte serial number.
+    """
+    if return_mode not in RETURN_MODE_BYTES:
+        raise ValueError(f"return_mode must be one of {sorted(RETURN_MODE_BYTES)}")
+    p = bytearray(PACKET_LEN)
+    p[0:8] = DIFOP_MAGIC
+    p[8:10] = int(rpm).to_bytes(2, "big")
+    p[10:14] = bytes([192, 168, 1, 200])
+    p[14:18] = bytes([192, 168, 1, 102])
+    p[18:24] = bytes([0x40, 0x2C, 0x76, 0x08, 0x4A, 0xCC])
+    p[24:26] = (6699).to_bytes(2, "big")
+    p[26:28] = (7788).to_bytes(2, "big")
+    p[32:34] = int(fov_cdeg[0]).to_bytes(2, "big")
+    p[34:36] = int(fov_cdeg[1]).to_bytes(2, "big")
+    if np.isclose(distance_resolution_m, 0.01):
+        p[40:45] = _FW_1CM
+    elif np.isclose(distance_resolution_m, 0.005):
+        p[40:45] = _FW_05CM
+    else:
+        raise ValueError("distance_resolution_m must be 0.005 or 0.01")
+    p[45:50] = _FW_BOTTOM
+    serial = bytes(serial)
+    if len(serial) != 6:
+        raise ValueError("serial must be 6 bytes")
+    p[292:298] = serial
+    p[300] = RETURN_MODE_BYTES[return_mode]
+    p[303:313] = _rs.encode_ymd([time_s])[0].tobytes()
+    g = gprmc.encode("ascii")[:86]
+    p[382 : 382 + len(g)] = g
+    if vertical_deg is None:
+        p[1165:1213] = b"\xff" * 48
+    else:
+        v = np.asarray(vertical_deg, np.float64).reshape(LASERS)
+        if np.any(v[:8] > 0) or np.any(v[8:] < 0):
+            raise ValueError("vertical angles: lasers 0..7 must point down (<= 0), 8..15 up (>= 0)")
+        raw = np.rint(np.abs(v) * 1e4).astype(np.int64)
+        if np.any(raw >= 1 << 24):
+            raise ValueError("vertical angle out of range")
+        for i, r in enumerate(raw):
+            p[1165 + 3 * i : 1168 + 3 * i] = int(r).to_bytes(3, "big")
+    p[1246:1248] = DIFOP_TAIL
+    return bytes(p)
