@@ -1,0 +1,706 @@
+"""Packet sources: every UDP datagram of a pcap, pcapng or ROS 2 bag, with its host capture time.
+
+:func:`iter_datagrams` is the one entry point. It detects the container from the file's first
+bytes (classic pcap in either byte order with microsecond or nanosecond stamps, pcapng, a ROS 2
+bag folder, ``.db3`` or ``.mcap``), walks the link layer (Ethernet with 802.1Q/802.1ad tags, Linux
+cooked SLL and SLL2, raw IP as DLT 101/12/14/228, BSD loopback DLT 0/108) and yields one
+:class:`Datagram` per IPv4/UDP packet. Everything else — ARP, IPv6, TCP, ICMP, IP fragments — is
+counted in :class:`ReadStats` as stray and skipped. :func:`classify` then sorts a datagram by
+length and magic bytes (and the NMEA port), so that a Velodyne position packet or another sensor's
+traffic is never handed to a LiDAR decoder.
+
+Why the classic-pcap and pcapng record walk is done here with :mod:`struct` rather than by
+``dpkt.pcap.UniversalReader``: dpkt returns float (or ``Decimal``) timestamps, which cannot hold a
+nanosecond UTC stamp exactly (a float64 near 1.7e9 s has a 238 ns step); it builds one Python
+object per record header, which alone would halve the throughput; it reads only the first
+interface of a pcapng file (its link type and time resolution are applied to every packet); and it
+raises ``NeedData`` on a truncated record without saying where. dpkt still parses the pcapng
+section and interface blocks here (``SectionHeaderBlock``, ``InterfaceDescriptionBlock`` and
+their options), and the tests check every payload and stamp against ``UniversalReader``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import struct
+import warnings
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import BinaryIO, NamedTuple
+
+from orchardmap.errors import PcapError, UnknownFormatError
+
+log = logging.getLogger(__name__)
+
+NMEA_PORT = 10110
+MSOP_PORT = 6699
+DIFOP_PORT = 7788
+VLP16_DATA_PORT = 2368
+VLP16_POSITION_PORT = 8308
+
+KINDS = ("rs16_msop", "helios_msop", "rs_difop", "vlp16_data", "vlp16_position", "nmea", "stray")
+LIDAR_DATA_KINDS = ("rs16_msop", "helios_msop", "vlp16_data")
+
+RS_PACKET_LEN = 1248
+VLP16_DATA_LEN = 1206
+VLP16_POSITION_LEN = 512
+RS16_MSOP_ID = bytes.fromhex("55aa050a5aa550a0")
+HELIOS_MSOP_ID = bytes.fromhex("55aa055a")
+RS_DIFOP_ID = bytes.fromhex("a5ff005a11115555")
+VLP_BLOCK_FLAG = b"\xff\xee"
+_NMEA_MAX_LEN = 1024
+
+# Link types (https://www.tcpdump.org/linktypes.html).
+LINKTYPE_NULL = 0
+LINKTYPE_ETHERNET = 1
+LINKTYPE_RAW_12 = 12
+LINKTYPE_RAW_14 = 14
+LINKTYPE_RAW = 101
+LINKTYPE_LOOP = 108
+LINKTYPE_LINUX_SLL = 113
+LINKTYPE_IPV4 = 228
+LINKTYPE_LINUX_SLL2 = 276
+SUPPORTED_LINKTYPES = {
+    LINKTYPE_NULL: "BSD loopback",
+    LINKTYPE_ETHERNET: "Ethernet",
+    LINKTYPE_RAW_12: "raw IP",
+    LINKTYPE_RAW_14: "raw IP",
+    LINKTYPE_RAW: "raw IP",
+    LINKTYPE_LOOP: "OpenBSD loopback",
+    LINKTYPE_LINUX_SLL: "Linux cooked (SLL)",
+    LINKTYPE_IPV4: "raw IPv4",
+    LINKTYPE_LINUX_SLL2: "Linux cooked v2 (SLL2)",
+}
+
+_PCAP_MAGICS = {
+    # magic as read little-endian -> (byte order, nanoseconds)
+    0xA1B2C3D4: ("<", False),
+    0xA1B23C4D: ("<", True),
+    0xD4C3B2A1: (">", False),
+    0x4D3CB2A1: (">", True),
+}
+_PCAPNG_SHB = 0x0A0D0D0A
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+_ETHERTYPE_IPV4 = 0x0800
+_ETHERTYPE_VLAN = (0x8100, 0x88A8, 0x9100)
+_CHUNK = 1 << 22
+# Larger than any real link-layer frame; a bigger caplen means the record walk lost its place.
+_MAX_CAPLEN = 1 << 18
+
+_U16 = struct.Struct("!H")
+_IP_FIXED = struct.Struct("!BxHxxHxB")  # ver/ihl, total length, flags/fragment, protocol
+_UDP = struct.Struct("!HHH")
+
+
+class Datagram(NamedTuple):
+    """One UDP datagram as captured.
+
+    Attributes
+    ----------
+    time_ns : int
+        Host capture time, UTC nanoseconds since 1970 (for a ROS bag: the packet's stamp).
+    src_ip, dst_ip : str
+        Dotted IPv4 addresses.
+    src_port, dst_port : int
+        UDP ports.
+    payload : bytes
+        The UDP payload (what the sensor sent).
+    """
+
+    time_ns: int
+    src_ip: str
+    dst_ip: str
+    src_port: int
+    dst_port: int
+    payload: bytes
+
+    @property
+    def time_s(self) -> float:
+        """Host capture time, UTC seconds (float; use ``time_ns`` where nanoseconds matter)."""
+        return self.time_ns * 1e-9
+
+
+@dataclass
+class ReadStats:
+    """Counts gathered while reading one input.
+
+    Attributes
+    ----------
+    container : str
+        ``pcap``, ``pcapng``, ``rosbag2`` (set by the reader).
+    link_types : Counter
+        Records per link-layer type name.
+    records : int
+        Link-layer records (or bag packets) read.
+    datagrams : int
+        IPv4/UDP datagrams yielded.
+    by_port : Counter
+        Datagrams per UDP destination port.
+    by_kind : Counter
+        Datagrams per :func:`classify` kind (filled by :func:`iter_classified`).
+    stray : Counter
+        Skipped traffic by reason (``arp``, ``ipv6``, ``tcp``, ``ip_fragment`` …) plus ``udp`` for
+        datagrams that no reader wants.
+    problems : Counter
+        Damage found, by name (``truncated``, ``snapped_record``, ``bad_ip_header`` …).
+    truncated_at : int or None
+        Byte offset of the first incomplete record of a truncated capture.
+    first_time_ns, last_time_ns : int or None
+        Host time span of the records read.
+    """
+
+    container: str = ""
+    link_types: Counter = field(default_factory=Counter)
+    records: int = 0
+    datagrams: int = 0
+    by_port: Counter = field(default_factory=Counter)
+    by_kind: Counter = field(default_factory=Counter)
+    stray: Counter = field(default_factory=Counter)
+    problems: Counter = field(default_factory=Counter)
+    truncated_at: int | None = None
+    first_time_ns: int | None = None
+    last_time_ns: int | None = None
+
+    @property
+    def stray_total(self) -> int:
+        """Records skipped as traffic no reader wants."""
+        return sum(self.stray.values())
+
+    def to_dict(self) -> dict:
+        """Plain JSON-able dict of every count."""
+        return {
+            "container": self.container,
+            "link_types": dict(self.link_types),
+            "records": self.records,
+            "datagrams": self.datagrams,
+            "by_port": {str(k): v for k, v in sorted(self.by_port.items())},
+            "by_kind": dict(self.by_kind),
+            "stray": dict(self.stray),
+            "problems": dict(self.problems),
+            "truncated_at": self.truncated_at,
+            "first_time_ns": self.first_time_ns,
+            "last_time_ns": self.last_time_ns,
+        }
+
+
+def classify(datagram: Datagram) -> str:
+    """Sort a datagram by payload length, magic bytes and port.
+
+    Returns one of ``rs16_msop``, ``helios_msop``, ``rs_difop``, ``vlp16_data``,
+    ``vlp16_position``, ``nmea``, ``stray``.
+
+    >>> classify(Datagram(0, "1.1.1.1", "2.2.2.2", 10110, 10110, b"$GPHDT,1.0,T*00\\r\\n"))
+    'nmea'
+    >>> classify(Datagram(0, "1.1.1.1", "2.2.2.2", 6699, 6699, b"\\x55\\xaa" + bytes(1246)))
+    'stray'
+    """
+    return classify_payload(datagram.payload, datagram.dst_port)
+
+
+def classify_payload(payload: bytes, dst_port: int) -> str:
+    """:func:`classify` on a bare payload and its UDP destination port."""
+    n = len(payload)
+    if n == RS_PACKET_LEN:
+        if payload.startswith(RS16_MSOP_ID):
+            return "rs16_msop"
+        if payload.startswith(HELIOS_MSOP_ID):
+            return "helios_msop"
+        if payload.startswith(RS_DIFOP_ID):
+            return "rs_difop"
+        return "stray"
+    if n == VLP16_DATA_LEN:
+        # Twelve 100-byte blocks, each opening with the flag 0xFFEE (little-endian on the wire).
+        if payload[0:2] == VLP_BLOCK_FLAG and payload[1100:1102] == VLP_BLOCK_FLAG:
+            return "vlp16_data"
+        return "stray"
+    if n == VLP16_POSITION_LEN and dst_port == VLP16_POSITION_PORT:
+        return "vlp16_position"
+    if 6 <= n <= _NMEA_MAX_LEN and payload[0] in b"$!" and payload.isascii():
+        return "nmea"
+    return "stray"
+
+
+def detect_container(path: str | os.PathLike[str]) -> str:
+    """The container of ``path``: ``pcap``, ``pcapng`` or ``rosbag2``.
+
+    Raises
+    ------
+    UnknownFormatError
+        The file is none of these (or cannot be opened).
+    """
+    p = Path(path)
+    if p.is_dir():
+        if (p / "metadata.yaml").is_file() or any(p.glob("*.db3")) or any(p.glob("*.mcap")):
+            return "rosbag2"
+        raise UnknownFormatError(f"{p}: a folder, but not a ROS 2 bag (no metadata.yaml, .db3 or .mcap)")
+    try:
+        with open(p, "rb") as f:
+            head = f.read(16)
+    except OSError as exc:
+        raise UnknownFormatError(f"{p}: cannot open ({exc.strerror or exc})") from exc
+    if len(head) >= 4:
+        magic = struct.unpack_from("<I", head)[0]
+        if magic in _PCAP_MAGICS:
+            return "pcap"
+        if magic == _PCAPNG_SHB:
+            return "pcapng"
+    if head.startswith(_SQLITE_MAGIC) or head.startswith(_MCAP_MAGIC):
+        return "rosbag2"
+    raise UnknownFormatError(f"{p}: not a pcap, pcapng or ROS 2 bag (first bytes {head[:8].hex()})")
+
+
+def iter_datagrams(path: str | os.PathLike[str], *, stats: ReadStats | None = None) -> Iterator[Datagram]:
+    """Every IPv4/UDP datagram of a capture, in file order.
+
+    Parameters
+    ----------
+    path : path
+        pcap (µs or ns, either byte order), pcapng, or a ROS 2 bag (folder, ``.db3`` or ``.mcap``).
+    stats : ReadStats, optional
+        Filled while iterating: records, datagrams per port, stray traffic, problems.
+
+    Yields
+    ------
+    Datagram
+        Host time in UTC nanoseconds, addresses, ports and payload.
+
+    Raises
+    ------
+    UnknownFormatError, PcapError, RosbagError
+        The input cannot be read at all. A truncated capture is not an error: every complete
+        record is yielded, then a :class:`UserWarning` names the byte offset where it ends.
+    """
+    stats = ReadStats() if stats is None else stats
+    kind = detect_container(path)
+    stats.container = kind
+    if kind == "rosbag2":
+        from orchardmap.io.rosbag import iter_bag_datagrams
+
+        yield from iter_bag_datagrams(path, stats=stats)
+        return
+    with open(path, "rb") as f:
+        if kind == "pcap":
+            yield from _iter_pcap(f, stats, str(path))
+        else:
+            yield from _iter_pcapng(f, stats, str(path))
+
+
+def iter_classified(
+    path: str | os.PathLike[str], *, stats: ReadStats | None = None
+) -> Iterator[tuple[str, Datagram]]:
+    """``(classify(d), d)`` for every datagram of :func:`iter_datagrams`, counted by kind."""
+    stats = ReadStats() if stats is None else stats
+    by_kind = stats.by_kind
+    for d in iter_datagrams(path, stats=stats):
+        kind = classify_payload(d.payload, d.dst_port)
+        by_kind[kind] += 1
+        if kind == "stray":
+            stats.stray["udp"] += 1
+        yield kind, d
+
+
+# --------------------------------------------------------------------------------------------
+# link layer -> IPv4 -> UDP
+
+
+def _link_offset(linktype: int) -> int | None:
+    """Fixed header length before the IP header, or None when the link type is unsupported."""
+    if linktype in (LINKTYPE_RAW, LINKTYPE_RAW_12, LINKTYPE_RAW_14, LINKTYPE_IPV4):
+        return 0
+    if linktype in (LINKTYPE_NULL, LINKTYPE_LOOP):
+        return 4
+    if linktype == LINKTYPE_ETHERNET:
+        return 14
+    if linktype == LINKTYPE_LINUX_SLL:
+        return 16
+    if linktype == LINKTYPE_LINUX_SLL2:
+        return 20
+    return None
+
+
+def _make_frame_parser(linktype: int, stats: ReadStats):
+    """A function ``(buf, start, end) -> (src_ip, dst_ip, src_port, dst_port, payload) | None``.
+
+    ``buf[start:end]`` is one captured link-layer frame. None means skipped (and counted).
+    """
+    stray = stats.stray
+    problems = stats.problems
+    u16 = _U16.unpack_from
+    ip_fixed = _IP_FIXED.unpack_from
+    udp = _UDP.unpack_from
+    ntoa = socket.inet_ntoa
+    ip_cache: dict[bytes, str] = {}
+
+    def addr(raw: bytes) -> str:
+        s = ip_cache.get(raw)
+        if s is None:
+            if len(ip_cache) > 4096:
+                ip_cache.clear()
+            s = ip_cache[raw] = ntoa(raw)
+        return s
+
+    def ip_udp(buf: bytes, o: int, end: int):
+        if end - o < 20:
+            if end - o >= 1 and buf[o] >> 4 == 6:
+                stray["ipv6"] += 1
+            else:
+                problems["short_ip_header"] += 1
+            return None
+        vihl, total_len, frag, proto = ip_fixed(buf, o)
+        if vihl >> 4 != 4:
+            if vihl >> 4 == 6:
+                stray["ipv6"] += 1
+            else:
+                problems["bad_ip_header"] += 1
+            return None
+        ihl = (vihl & 0x0F) * 4
+        if ihl < 20 or total_len < ihl:
+            problems["bad_ip_header"] += 1
+            return None
+        if frag & 0x3FFF:  # more-fragments flag or a fragment offset
+            stray["ip_fragment"] += 1
+            return None
+        if proto != 17:
+            stray["tcp" if proto == 6 else "icmp" if proto == 1 else "other_ip"] += 1
+            return None
+        ip_end = o + total_len
+        if ip_end > end:
+            # VLP-16 position packets claim an IP length of 1234 in a 554-byte frame; the UDP
+            # length is right, so trust it when it fits what was captured.
+            problems["ip_length_exceeds_frame"] += 1
+            ip_end = end
+        u = o + ihl
+        if ip_end - u < 8:
+            problems["bad_udp_header"] += 1
+            return None
+        sport, dport, ulen = udp(buf, u)
+        if ulen < 8 or u + ulen > ip_end:
+            problems["bad_udp_length"] += 1
+            return None
+        return addr(buf[o + 12 : o + 16]), addr(buf[o + 16 : o + 20]), sport, dport, buf[u + 8 : u + ulen]
+
+    if linktype == LINKTYPE_ETHERNET:
+
+        def parse(buf: bytes, start: int, end: int):
+            if end - start < 14:
+                problems["short_frame"] += 1
+                return None
+            o = start + 12
+            etype = u16(buf, o)[0]
+            if etype in _ETHERTYPE_VLAN:
+                # up to two stacked tags (802.1Q inside 802.1ad)
+                o += 4
+                if end - o < 2:
+                    problems["short_frame"] += 1
+                    return None
+                etype = u16(buf, o)[0]
+                if etype in _ETHERTYPE_VLAN:
+                    o += 4
+                    if end - o < 2:
+                        problems["short_frame"] += 1
+                        return None
+                    etype = u16(buf, o)[0]
+            if etype != _ETHERTYPE_IPV4:
+                stray["arp" if etype == 0x0806 else "ipv6" if etype == 0x86DD else "other_ethertype"] += 1
+                return None
+            return ip_udp(buf, o + 2, end)
+
+        return parse
+
+    if linktype in (LINKTYPE_LINUX_SLL, LINKTYPE_LINUX_SLL2):
+        proto_at = 14 if linktype == LINKTYPE_LINUX_SLL else 0
+        hdr = _link_offset(linktype)
+
+        def parse(buf: bytes, start: int, end: int):
+            if end - start < hdr:
+                problems["short_frame"] += 1
+                return None
+            etype = u16(buf, start + proto_at)[0]
+            if etype != _ETHERTYPE_IPV4:
+                stray["arp" if etype == 0x0806 else "ipv6" if etype == 0x86DD else "other_ethertype"] += 1
+                return None
+            return ip_udp(buf, start + hdr, end)
+
+        return parse
+
+    hdr = _link_offset(linktype)
+    if hdr is None:
+        return None
+
+    def parse(buf: bytes, start: int, end: int):
+        # raw IP and loopback: the IP version nibble tells v4 from v6 (the loopback AF word is in
+        # the capturing host's byte order, so it is not worth decoding)
+        if end - start < hdr:
+            problems["short_frame"] += 1
+            return None
+        return ip_udp(buf, start + hdr, end)
+
+    return parse
+
+
+# --------------------------------------------------------------------------------------------
+# classic pcap
+
+
+def _note_time(stats: ReadStats, first: int | None, last: int | None) -> None:
+    if first is not None and (stats.first_time_ns is None or first < stats.first_time_ns):
+        stats.first_time_ns = first
+    if last is not None and (stats.last_time_ns is None or last > stats.last_time_ns):
+        stats.last_time_ns = last
+
+
+def _truncated(stats: ReadStats, name: str, offset: int, missing: str) -> None:
+    stats.problems["truncated"] += 1
+    if stats.truncated_at is None:
+        stats.truncated_at = offset
+    warnings.warn(
+        f"{name}: capture truncated at byte offset {offset} ({missing}); "
+        f"every complete record before it was read",
+        stacklevel=3,
+    )
+
+
+def _iter_pcap(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
+    head = f.read(24)
+    if len(head) < 24:
+        raise PcapError(f"{name}: pcap global header is {len(head)} bytes, needs 24")
+    order, nano = _PCAP_MAGICS[struct.unpack_from("<I", head)[0]]
+    _vmaj, _vmin, _tz, _sig, _snaplen, linktype = struct.unpack_from(order + "HHiIII", head, 4)
+    # The upper 16 bits of the link-type word may carry FCS flags (pcap spec, "LinkType and
+    # additional information").
+    fcs_len = 0
+    if linktype & 0x04000000:
+        fcs_len = ((linktype >> 28) & 0x7) * 2
+    linktype &= 0xFFFF
+    parse = _make_frame_parser(linktype, stats)
+    if parse is None:
+        raise PcapError(f"{name}: unsupported pcap link type {linktype}")
+    lt_name = SUPPORTED_LINKTYPES[linktype]
+    frac_mult = 1 if nano else 1000
+    rec = struct.Struct(order + "IIII").unpack_from
+    giga = 1_000_000_000
+
+    buf = b""
+    pos = 0
+    base = 24  # file offset of buf[0]
+    records = datagrams = 0
+    first = last = None
+    by_port = stats.by_port
+    problems = stats.problems
+    try:
+        while True:
+            if len(buf) - pos < 16:
+                chunk = f.read(_CHUNK)
+                buf = buf[pos:] + chunk
+                base += pos
+                pos = 0
+                if len(buf) < 16:
+                    if buf:
+                        _truncated(stats, name, base, f"{len(buf)} bytes of a 16-byte record header")
+                    break
+            sec, frac, caplen, origlen = rec(buf, pos)
+            if caplen > _MAX_CAPLEN:
+                problems["corrupt_record"] += 1
+                _truncated(stats, name, base + pos, f"record header claims {caplen} bytes")
+                break
+            end = pos + 16 + caplen
+            if end > len(buf):
+                chunk = f.read(max(_CHUNK, end - len(buf)))
+                buf = buf[pos:] + chunk
+                base += pos
+                end -= pos
+                pos = 0
+                if end > len(buf):
+                    _truncated(stats, name, base, f"record of {caplen} bytes, {len(buf) - 16} present")
+                    break
+            records += 1
+            t = sec * giga + frac * frac_mult
+            if first is None:
+                first = t
+            last = t
+            if caplen < origlen:
+                problems["snapped_record"] += 1
+            r = parse(buf, pos + 16, end - fcs_len)
+            pos = end
+            if r is None:
+                continue
+            datagrams += 1
+            by_port[r[3]] += 1
+            yield Datagram(t, r[0], r[1], r[2], r[3], r[4])
+    finally:
+        stats.records += records
+        stats.datagrams += datagrams
+        stats.link_types[lt_name] += records
+        _note_time(stats, first, last)
+
+
+# --------------------------------------------------------------------------------------------
+# pcapng
+
+
+class _Interface(NamedTuple):
+    parse: object  # frame parser or None (unsupported link type)
+    link_name: str
+    ts_mul: int  # ns = ts * ts_mul // ts_div + ts_off_ns
+    ts_div: int
+    ts_off_ns: int
+    fcs_len: int
+
+
+def _pcapng_interface(block: bytes, little: bool, stats: ReadStats, name: str) -> _Interface:
+    import dpkt.pcapng as ng
+
+    try:
+        idb = ng.InterfaceDescriptionBlockLE(block) if little else ng.InterfaceDescriptionBlock(block)
+    except Exception as exc:  # dpkt raises NeedData/UnpackError/struct.error on damaged options
+        raise PcapError(f"{name}: damaged pcapng interface block ({exc})") from exc
+    mul, div, off = 1000, 1, 0  # default resolution: microseconds
+    fcs_len = 0
+    for opt in idb.opts:
+        if opt.code == ng.PCAPNG_OPT_IF_TSRESOL and len(opt.data) >= 1:
+            v = opt.data[0]
+            exp = v & 0x7F
+            if v & 0x80:  # negative power of two
+                mul, div = 1_000_000_000, 1 << exp
+            elif exp <= 9:
+                mul, div = 10 ** (9 - exp), 1
+            else:
+                mul, div = 1, 10 ** (exp - 9)
+        elif opt.code == ng.PCAPNG_OPT_IF_TSOFFSET and len(opt.data) >= 8:
+            off = struct.unpack("<q" if little else ">q", opt.data[:8])[0] * 1_000_000_000
+        elif opt.code == 13 and len(opt.data) >= 1:  # if_fcslen
+            fcs_len = opt.data[0]
+    parse = _make_frame_parser(idb.linktype, stats)
+    if parse is None:
+        stats.problems["unsupported_link_type"] += 1
+        log.warning("%s: pcapng interface with unsupported link type %d skipped", name, idb.linktype)
+    return _Interface(parse, SUPPORTED_LINKTYPES.get(idb.linktype, f"link type {idb.linktype}"),
+                      mul, div, off, fcs_len)
+
+
+def _iter_pcapng(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
+    import dpkt.pcapng as ng
+
+    offset = 0
+    little = True
+    ifaces: list[_Interface] = []
+    records = datagrams = 0
+    first = last = None
+    by_port = stats.by_port
+    problems = stats.problems
+    epb = struct.Struct("<IIIII")
+    spb = struct.Struct("<I")
+    opb = struct.Struct("<HHIII")
+    hdr8 = struct.Struct("<II")
+    read = f.read
+    try:
+        while True:
+            head = read(8)
+            if not head:
+                break
+            if len(head) < 8:
+                _truncated(stats, name, offset, f"{len(head)} bytes of a block header")
+                break
+            btype = struct.unpack_from("<I", head)[0]
+            if btype == _PCAPNG_SHB:
+                # a new section: its byte-order magic decides how everything after it is read
+                bom = read(4)
+                if len(bom) < 4:
+                    _truncated(stats, name, offset, "section header")
+                    break
+                little = bom == b"\x4d\x3c\x2b\x1a"
+                if not little and bom != b"\x1a\x2b\x3c\x4d":
+                    raise PcapError(f"{name}: bad pcapng byte-order magic at byte offset {offset}")
+                order = "<" if little else ">"
+                epb = struct.Struct(order + "IIIII")
+                spb = struct.Struct(order + "I")
+                opb = struct.Struct(order + "HHIII")
+                hdr8 = struct.Struct(order + "II")
+                blen = hdr8.unpack_from(head)[1]
+                if blen < 28 or blen % 4 or blen > _MAX_CAPLEN:
+                    raise PcapError(f"{name}: bad pcapng section header length {blen} at byte offset {offset}")
+                rest = read(blen - 12)
+                if len(rest) < blen - 12:
+                    _truncated(stats, name, offset, "section header")
+                    break
+                try:
+                    (ng.SectionHeaderBlockLE if little else ng.SectionHeaderBlock)(head + bom + rest)
+                except Exception as exc:
+                    raise PcapError(f"{name}: damaged pcapng section header ({exc})") from exc
+                ifaces = []
+                offset += blen
+                continue
+            if offset == 0:
+                raise PcapError(f"{name}: pcapng file does not open with a section header block")
+            btype, blen = hdr8.unpack_from(head)
+            if blen < 12 or blen % 4 or blen > _MAX_CAPLEN + 64:
+                problems["corrupt_record"] += 1
+                _truncated(stats, name, offset, f"block claims {blen} bytes")
+                break
+            body = read(blen - 8)
+            if len(body) < blen - 8:
+                _truncated(stats, name, offset, f"block of {blen} bytes, {len(body) + 8} present")
+                break
+            block_offset = offset
+            offset += blen
+            if btype == 6 or btype == 2:  # enhanced packet block, obsolete packet block
+                if len(body) < 24:
+                    problems["corrupt_block"] += 1
+                    continue
+                if btype == 6:
+                    iface_id, ts_hi, ts_lo, caplen, origlen = epb.unpack_from(body)
+                else:
+                    iface_id, _drops, ts_hi, ts_lo, caplen = opb.unpack_from(body)
+                    origlen = caplen
+                data_start = 20
+            elif btype == 3:  # simple packet block: first interface, no time stamp
+                if len(body) < 8:
+                    problems["corrupt_block"] += 1
+                    continue
+                iface_id, ts_hi, ts_lo = 0, 0, 0
+                origlen = spb.unpack_from(body)[0]
+                caplen = min(origlen, len(body) - 8)
+                data_start = 4
+                problems["no_timestamp"] += 1
+            elif btype == 1:  # interface description block
+                ifaces.append(_pcapng_interface(head + body, little, stats, name))
+                continue
+            else:
+                continue  # name resolution, statistics, custom and unknown blocks
+            if data_start + caplen > len(body) - 4:
+                problems["corrupt_block"] += 1
+                log.debug("%s: packet block at %d overruns its length", name, block_offset)
+                continue
+            if iface_id >= len(ifaces):
+                problems["unknown_interface"] += 1
+                continue
+            iface = ifaces[iface_id]
+            records += 1
+            stats.link_types[iface.link_name] += 1
+            t = (((ts_hi << 32) | ts_lo) * iface.ts_mul) // iface.ts_div + iface.ts_off_ns
+            if btype != 3:
+                if first is None or t < first:
+                    first = t
+                if last is None or t > last:
+                    last = t
+            if caplen < origlen:
+                problems["snapped_record"] += 1
+            if iface.parse is None:
+                stats.stray["unsupported_link_type"] += 1
+                continue
+            r = iface.parse(body, data_start, data_start + caplen - iface.fcs_len)
+            if r is None:
+                continue
+            datagrams += 1
+            by_port[r[3]] += 1
+            yield Datagram(t, r[0], r[1], r[2], r[3], r[4])
+    finally:
+        stats.records += records
+        stats.datagrams += datagrams
+        _note_time(stats, first, last)
