@@ -1,0 +1,573 @@
+"""Ground / non-ground split of one LiDAR frame by a RANSAC plane.
+
+Two methods, both in numpy and vectorised over hypotheses (a batch of candidate planes is
+drawn, fitted and scored at once):
+
+``"paper"``
+    The paper's call of Open3D's ``segment_plane`` reproduced literally: ``ransac_n`` points
+    per sample (50 as printed), least-squares plane through them (the cross product when
+    ``ransac_n == 3``), 10 000 iterations, 0.2 m threshold, best = most inliers, final inliers
+    from the best hypothesis and the returned plane refitted on them. With 50-point samples
+    almost no sample is all ground, so the fitted planes are pulled towards the canopy; this
+    mode exists to measure that.
+``"constrained"`` (default)
+    3-point samples; hypotheses whose normal is more than ``max_normal_angle_deg`` from the
+    ground normal expected from the mount (``expected_normal``, LiDAR frame) are rejected
+    before scoring; the first hypothesis is the previous frame's plane (``seed_plane``)
+    refitted on its own inliers; hypotheses are ranked on a fixed random subset of the frame
+    (``score_points``) and sampling stops as soon as the standard RANSAC bound for
+    ``confidence`` is met; the winner is refitted by least squares on its inliers of the whole
+    frame. An optional local pass (``local_cell_m``) follows uneven ground: per cell of a coarse
+    grid laid in the plane, a robust local ground height over the plane replaces zero.
+
+Everything is deterministic for a given ``seed`` (or ``rng``). Points are in the LiDAR frame,
+metres; a plane is ``(a, b, c, d)`` with ``a x + b y + c z + d = 0``, ``(a, b, c)`` a unit
+normal pointing up (towards ``expected_normal`` when given, else towards the sensor origin).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from orchardmap.errors import InputError
+
+__all__ = [
+    "GroundResult",
+    "GroundTracker",
+    "fit_plane_lstsq",
+    "plane_distance_m",
+    "segment_ground",
+]
+
+logger = logging.getLogger(__name__)
+
+METHODS = ("constrained", "paper")
+_BATCH_CONSTRAINED = 64
+# Hypotheses scored at once against every point: keeps the (batch, N) distance block near 32 MB.
+_SCORE_BLOCK_ELEMENTS = 1 << 22
+
+
+@dataclass(frozen=True)
+class GroundResult:
+    """The ground split of one frame.
+
+    Attributes
+    ----------
+    is_ground : ndarray of bool, shape (N,)
+        True for ground points (same order as the input points).
+    plane : ndarray of float64, shape (4,)
+        ``(a, b, c, d)``, unit normal pointing up, LiDAR frame, metres. NaN when no plane
+        could be fitted (fewer than 3 usable points).
+    inliers : int
+        Points within ``distance_threshold_m`` of ``plane``.
+    iterations : int
+        Hypotheses drawn (including the seed and the rejected ones).
+    method : str
+        ``"constrained"`` or ``"paper"``.
+    inlier_fraction : float
+        ``inliers / N`` over the finite input points.
+    normal_angle_deg : float
+        Angle between the plane normal and ``expected_normal`` (NaN when none was given).
+    seeded : bool
+        The seed plane was the winning hypothesis.
+    rejected : int
+        Hypotheses rejected by the normal constraint or as degenerate.
+    local_cells : int
+        Cells whose local ground height was used by the local pass (0 when off).
+    """
+
+    is_ground: np.ndarray
+    plane: np.ndarray
+    inliers: int
+    iterations: int
+    method: str
+    inlier_fraction: float
+    normal_angle_deg: float = math.nan
+    seeded: bool = False
+    rejected: int = 0
+    local_cells: int = 0
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """A plane was found."""
+        return bool(np.all(np.isfinite(self.plane)))
+
+
+def plane_distance_m(xyz: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """Signed distance of points from a plane, metres (positive on the normal's side).
+
+    Parameters
+    ----------
+    xyz : ndarray, shape (N, 3)
+        Points, metres.
+    plane : array_like, shape (4,)
+        ``(a, b, c, d)`` with a unit normal.
+
+    Returns
+    -------
+    ndarray of float64, shape (N,)
+
+    >>> plane_distance_m(np.array([[0.0, 0.0, 2.0]]), [0, 0, 1, 1.5]).tolist()
+    [3.5]
+    """
+    p = np.asarray(plane, dtype=np.float64)
+    return np.asarray(xyz, dtype=np.float64) @ p[:3] + p[3]
+
+
+def fit_plane_lstsq(xyz: np.ndarray) -> np.ndarray:
+    """Total-least-squares plane through points (normal = smallest principal axis).
+
+    Parameters
+    ----------
+    xyz : ndarray, shape (N, 3), N >= 3
+        Points, metres.
+
+    Returns
+    -------
+    ndarray of float64, shape (4,)
+        ``(a, b, c, d)`` with a unit normal of arbitrary sign; NaN if the points are collinear
+        or fewer than 3.
+
+    >>> p = fit_plane_lstsq(np.array([[0, 0, 1.0], [1, 0, 1], [0, 1, 1], [1, 1, 1]]))
+    >>> np.round(np.abs(p), 6).tolist()
+    [0.0, 0.0, 1.0, 1.0]
+    """
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if xyz.shape[0] < 3:
+        return np.full(4, np.nan)
+    c = xyz.mean(axis=0)
+    r = xyz - c
+    cov = r.T @ r
+    w, v = np.linalg.eigh(cov)
+    if w[1] <= 1e-12 * max(w[2], 1e-300):
+        return np.full(4, np.nan)
+    n = v[:, 0]
+    return np.array([n[0], n[1], n[2], -n @ c])
+
+
+def _planes_from_samples(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Planes through batched samples ``s`` (B, n, 3): unit normals (B, 3), offsets (B,).
+
+    Degenerate samples give a zero normal (and are rejected by the caller).
+    """
+    if s.shape[1] == 3:
+        n = np.cross(s[:, 1] - s[:, 0], s[:, 2] - s[:, 0])
+        c = s[:, 0]
+    else:
+        c = s.mean(axis=1)
+        r = s - c[:, None, :]
+        cov = np.einsum("bni,bnj->bij", r, r)
+        w, v = np.linalg.eigh(cov)
+        n = v[:, :, 0]
+        flat = w[:, 1] <= 1e-12 * np.maximum(w[:, 2], 1e-300)
+        n[flat] = 0.0
+    norm = np.linalg.norm(n, axis=1)
+    good = norm > 1e-12
+    n[good] /= norm[good, None]
+    n[~good] = 0.0
+    d = -np.einsum("bi,bi->b", n, c)
+    return n, d
+
+
+def _count_inliers(xyz32: np.ndarray, n: np.ndarray, d: np.ndarray, thr: float) -> np.ndarray:
+    """Inlier count of each hypothesis (B,) against points (N, 3) float32."""
+    nb = n.shape[0]
+    out = np.empty(nb, dtype=np.int64)
+    step = max(1, _SCORE_BLOCK_ELEMENTS // max(1, xyz32.shape[0]))
+    n32 = n.astype(np.float32)
+    d32 = d.astype(np.float32)
+    for s in range(0, nb, step):
+        dist = xyz32 @ n32[s : s + step].T
+        dist += d32[s : s + step]
+        np.abs(dist, out=dist)
+        out[s : s + step] = np.count_nonzero(dist < thr, axis=0)
+    return out
+
+
+def _orient_up(plane: np.ndarray, expected_normal: np.ndarray | None) -> np.ndarray:
+    if not np.all(np.isfinite(plane)):
+        return plane
+    flip = (plane[:3] @ expected_normal < 0) if expected_normal is not None else plane[3] < 0
+    return -plane if flip else plane
+
+
+def _normalise_expected(expected_normal) -> np.ndarray | None:
+    if expected_normal is None:
+        return None
+    e = np.asarray(expected_normal, dtype=np.float64).reshape(-1)
+    if e.shape != (3,) or not np.all(np.isfinite(e)) or np.linalg.norm(e) == 0:
+        raise InputError(f"expected_normal must be 3 finite numbers, not zero; got {expected_normal!r}")
+    return e / np.linalg.norm(e)
+
+
+def _check_seed_plane(seed_plane) -> np.ndarray | None:
+    if seed_plane is None:
+        return None
+    p = np.asarray(seed_plane, dtype=np.float64).reshape(-1)
+    if p.shape != (4,):
+        raise InputError(f"seed_plane must be (a, b, c, d); got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        return None
+    norm = np.linalg.norm(p[:3])
+    if norm == 0:
+        return None
+    return p / norm
+
+
+def _refit(xyz: np.ndarray, plane: np.ndarray, thr: float, rounds: int) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares refit on the inliers, ``rounds`` times; returns (plane, inlier mask)."""
+    mask = np.abs(plane_distance_m(xyz, plane)) < thr
+    for _ in range(rounds):
+        if np.count_nonzero(mask) < 3:
+            break
+        new = fit_plane_lstsq(xyz[mask])
+        if not np.all(np.isfinite(new)):
+            break
+        if new[:3] @ plane[:3] < 0:
+            new = -new
+        plane = new
+        mask = np.abs(plane_distance_m(xyz, plane)) < thr
+    return plane, mask
+
+
+def _local_pass(
+    xyz: np.ndarray, plane: np.ndarray, thr: float, cell_m: float, min_cell_points: int,
+    max_offset_m: float, quantile: float = 0.1,
+) -> tuple[np.ndarray, int]:
+    """Ground mask relative to a per-cell ground height over the plane.
+
+    In a grid of ``cell_m`` cells laid in the plane, the local ground height is a low
+    quantile of the residuals (height over the plane) of the cell's points within
+    ``max_offset_m`` of the plane: the lowest surface of a cell is its ground, whatever stands
+    on it, as long as it is near the plane (a cell that sees only crown stays on the plane). A
+    point is ground if it lies within ``thr`` of its cell's height. Cells with fewer than
+    ``min_cell_points`` candidates keep height 0.
+    """
+    h = plane_distance_m(xyz, plane)
+    n = plane[:3]
+    # Two in-plane axes: any vector not parallel to n, then the cross products.
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u_ax = np.cross(n, a)
+    u_ax /= np.linalg.norm(u_ax)
+    v_ax = np.cross(n, u_ax)
+    cu = np.floor(xyz @ u_ax / cell_m).astype(np.int64)
+    cv = np.floor(xyz @ v_ax / cell_m).astype(np.int64)
+    cu -= cu.min()
+    cv -= cv.min()
+    cell = cu * (cv.max() + 1) + cv
+    cand = np.abs(h) < max_offset_m
+    c_in = cell[cand]
+    h_in = h[cand]
+    order = np.lexsort((h_in, c_in))
+    c_sorted = c_in[order]
+    h_sorted = h_in[order]
+    cells, start, counts = np.unique(c_sorted, return_index=True, return_counts=True)
+    low = h_sorted[start + (quantile * (counts - 1)).astype(np.int64)]
+    good = counts >= min_cell_points
+    offset = np.zeros(int(cell.max()) + 1)
+    offset[cells[good]] = low[good]
+    return np.abs(h - offset[cell]) < thr, int(np.count_nonzero(good))
+
+
+def segment_ground(
+    xyz: np.ndarray,
+    *,
+    method: str = "constrained",
+    distance_threshold_m: float = 0.2,
+    ransac_n: int | None = None,
+    max_iterations: int | None = None,
+    expected_normal=None,
+    max_normal_angle_deg: float = 10.0,
+    seed_plane=None,
+    confidence: float = 0.999,
+    score_points: int = 4096,
+    refit_rounds: int = 2,
+    local_cell_m: float | None = None,
+    local_min_points: int = 10,
+    local_max_offset_m: float = 0.6,
+    seed: int | None = 0,
+    rng: np.random.Generator | None = None,
+) -> GroundResult:
+    """Split one frame into ground and non-ground points with a RANSAC plane.
+
+    Parameters
+    ----------
+    xyz : ndarray, shape (N, 3), float
+        Points of one frame, LiDAR frame, metres. Non-finite rows are never ground.
+    method : {"constrained", "paper"}
+        See the module docstring.
+    distance_threshold_m : float
+        Inlier distance from the plane, metres (the paper: 0.2).
+    ransac_n : int, optional
+        Points per sample, >= 3. Default 3 (constrained) or 50 (paper, as printed).
+    max_iterations : int, optional
+        Hypotheses at most. Default 1000 (constrained, which normally stops far earlier) or
+        10 000 (paper, all of them: Open3D's probability bound never triggers with 50-point
+        samples).
+    expected_normal : array_like, shape (3,), optional
+        Ground normal expected from the mount, LiDAR frame (up). ``constrained`` rejects
+        hypotheses further than ``max_normal_angle_deg`` from it; both methods orient the
+        returned normal towards it.
+    max_normal_angle_deg : float
+        Cone half-angle of the normal constraint, degrees.
+    seed_plane : array_like, shape (4,), optional
+        Previous frame's plane; ``constrained`` tries it (refitted on its inliers) first.
+    confidence : float
+        Stop once the probability of having drawn an all-inlier sample reaches this
+        (constrained only).
+    score_points : int
+        Points of the fixed random subset hypotheses are ranked on (constrained only); the
+        winner is refitted on the whole frame.
+    refit_rounds : int
+        Least-squares refits of the winner on its inliers (constrained).
+    local_cell_m : float, optional
+        Cell size of the local pass for uneven ground (constrained); off when None.
+    local_min_points : int
+        Candidate points a cell needs for its own local height.
+    local_max_offset_m : float
+        How far (metres, either side of the plane) the local ground may leave the plane.
+    seed : int, optional
+        Seed of the random generator when ``rng`` is not given.
+    rng : numpy.random.Generator, optional
+        Random generator to draw samples from (takes precedence over ``seed``).
+
+    Returns
+    -------
+    GroundResult
+
+    Raises
+    ------
+    InputError
+        Bad shapes or parameters.
+
+    >>> g = np.random.default_rng(1)
+    >>> pts = np.c_[g.uniform(-5, 5, (500, 2)), g.normal(-1.5, 0.02, 500)]
+    >>> res = segment_ground(pts, expected_normal=(0, 0, 1))
+    >>> int(res.is_ground.sum()), np.round(res.plane, 2)[2:].tolist()
+    (500, [1.0, 1.5])
+    """
+    if method not in METHODS:
+        raise InputError(f"unknown ground method {method!r}; use one of {', '.join(METHODS)}")
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise InputError(f"points must have shape (N, 3); got {xyz.shape}")
+    if not distance_threshold_m > 0:
+        raise InputError(f"distance_threshold_m must be > 0; got {distance_threshold_m}")
+    if ransac_n is None:
+        ransac_n = 50 if method == "paper" else 3
+    if ransac_n < 3:
+        raise InputError(f"ransac_n must be >= 3; got {ransac_n}")
+    if max_iterations is None:
+        max_iterations = 10_000 if method == "paper" else 1000
+    if max_iterations < 1:
+        raise InputError(f"max_iterations must be >= 1; got {max_iterations}")
+    if not 0 < confidence < 1:
+        raise InputError(f"confidence must be in (0, 1); got {confidence}")
+    if local_cell_m is not None and not local_cell_m > 0:
+        raise InputError(f"local_cell_m must be > 0; got {local_cell_m}")
+    expected = _normalise_expected(expected_normal)
+    seedp = _check_seed_plane(seed_plane)
+    if rng is None:
+        rng = np.random.default_rng(seed)
+    thr = float(distance_threshold_m)
+
+    n_all = xyz.shape[0]
+    finite = np.all(np.isfinite(xyz), axis=1)
+    idx_f = np.flatnonzero(finite)
+    pts = xyz[idx_f].astype(np.float64, copy=False)
+    nf = pts.shape[0]
+    is_ground = np.zeros(n_all, dtype=bool)
+    if nf < max(3, ransac_n):
+        return GroundResult(is_ground, np.full(4, np.nan), 0, 0, method, 0.0,
+                            stats={"points": nf, "reason": "too few points"})
+    if method == "paper":
+        return _paper(pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, rng)
+    return _constrained(
+        pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, max_normal_angle_deg,
+        seedp, confidence, score_points, refit_rounds, local_cell_m, local_min_points,
+        local_max_offset_m, rng,
+    )
+
+
+def _paper(pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, rng) -> GroundResult:
+    nf = pts.shape[0]
+    pts32 = pts.astype(np.float32)
+    best_count = -1
+    best_plane = np.full(4, np.nan)
+    rejected = 0
+    batch = max(1, min(max_iterations, 2_000_000 // (ransac_n * 3 * 8) or 1, 1024))
+    done = 0
+    while done < max_iterations:
+        b = min(batch, max_iterations - done)
+        sample = rng.integers(0, nf, size=(b, ransac_n))
+        n, d = _planes_from_samples(pts[sample])
+        good = np.any(n != 0, axis=1)
+        rejected += int(b - np.count_nonzero(good))
+        if np.any(good):
+            counts = _count_inliers(pts32, n[good], d[good], thr)
+            k = int(np.argmax(counts))
+            if counts[k] > best_count:
+                best_count = int(counts[k])
+                best_plane = np.r_[n[good][k], d[good][k]]
+        done += b
+    is_ground = np.zeros(n_all, dtype=bool)
+    if best_count < 0:
+        return GroundResult(is_ground, best_plane, 0, done, "paper", 0.0, rejected=rejected)
+    mask = np.abs(plane_distance_m(pts, best_plane)) < thr
+    plane = fit_plane_lstsq(pts[mask])
+    if not np.all(np.isfinite(plane)):
+        plane = best_plane
+    plane = _orient_up(plane, expected)
+    is_ground[idx_f[mask]] = True
+    inl = int(np.count_nonzero(mask))
+    return GroundResult(
+        is_ground, plane, inl, done, "paper", inl / nf,
+        normal_angle_deg=_angle_deg(plane, expected), rejected=rejected,
+    )
+
+
+def _angle_deg(plane: np.ndarray, expected: np.ndarray | None) -> float:
+    if expected is None or not np.all(np.isfinite(plane)):
+        return math.nan
+    return math.degrees(math.acos(min(1.0, abs(float(plane[:3] @ expected)))))
+
+
+def _constrained(
+    pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, max_angle_deg, seedp,
+    confidence, score_points, refit_rounds, local_cell_m, local_min_points, local_max_offset_m,
+    rng,
+) -> GroundResult:
+    nf = pts.shape[0]
+    if nf > score_points:
+        sub = pts[rng.choice(nf, size=score_points, replace=False)]
+    else:
+        sub = pts
+    sub32 = sub.astype(np.float32)
+    ns = sub.shape[0]
+    cos_max = math.cos(math.radians(max_angle_deg))
+    log1mc = math.log1p(-confidence)
+
+    best_count = -1
+    best_plane = np.full(4, np.nan)
+    seeded = False
+    iterations = 0
+    rejected = 0
+    needed = max_iterations
+
+    if seedp is not None:
+        iterations += 1
+        sp, smask = _refit(sub, seedp, thr, 1)
+        if expected is None or abs(sp[:3] @ expected) >= cos_max:
+            best_count = int(np.count_nonzero(smask))
+            best_plane = sp
+            seeded = True
+        else:
+            rejected += 1
+
+    def _bound(count: int) -> float:
+        w = count / ns
+        if w <= 0:
+            return math.inf
+        p_good = w**ransac_n
+        if p_good >= 1:
+            return 1
+        return log1mc / math.log1p(-p_good)
+
+    if best_count > 0:
+        needed = min(max_iterations, _bound(best_count))
+    while iterations < needed:
+        b = int(min(_BATCH_CONSTRAINED, max_iterations - iterations))
+        sample = rng.integers(0, nf, size=(b, ransac_n))
+        n, d = _planes_from_samples(pts[sample])
+        norm_ok = np.any(n != 0, axis=1)
+        if expected is not None:
+            cosang = np.abs(n @ expected)
+            norm_ok &= cosang >= cos_max
+        iterations += b
+        rejected += int(b - np.count_nonzero(norm_ok))
+        if np.any(norm_ok):
+            counts = _count_inliers(sub32, n[norm_ok], d[norm_ok], thr)
+            k = int(np.argmax(counts))
+            if counts[k] > best_count:
+                best_count = int(counts[k])
+                best_plane = np.r_[n[norm_ok][k], d[norm_ok][k]]
+                seeded = False
+                needed = min(max_iterations, _bound(best_count))
+
+    is_ground = np.zeros(n_all, dtype=bool)
+    if best_count < 0:
+        logger.debug("no plane hypothesis passed the normal constraint in %d draws", iterations)
+        return GroundResult(is_ground, best_plane, 0, iterations, "constrained", 0.0,
+                            rejected=rejected, stats={"reason": "no admissible plane"})
+    plane, mask = _refit(pts, best_plane, thr, refit_rounds)
+    plane = _orient_up(plane, expected)
+    local_cells = 0
+    if local_cell_m is not None:
+        mask, local_cells = _local_pass(pts, plane, thr, local_cell_m, local_min_points,
+                                          local_max_offset_m)
+    is_ground[idx_f[mask]] = True
+    inl = int(np.count_nonzero(np.abs(plane_distance_m(pts, plane)) < thr))
+    return GroundResult(
+        is_ground, plane, inl, iterations, "constrained", inl / nf,
+        normal_angle_deg=_angle_deg(plane, expected), seeded=seeded, rejected=rejected,
+        local_cells=local_cells,
+    )
+
+
+class GroundTracker:
+    """Frame-to-frame ground split: each frame is seeded with the previous frame's plane.
+
+    Parameters
+    ----------
+    expected_normal : array_like, shape (3,), optional
+        Ground normal expected from the mount, LiDAR frame.
+    seed : int
+        Base seed; frame ``k`` (0-based count of calls) draws from ``default_rng([seed, k])``,
+        so a run is reproducible and independent of earlier frames' draw counts.
+    min_inlier_fraction : float
+        A frame whose plane holds fewer inliers than this does not become the next seed.
+    **options
+        Passed to :func:`segment_ground` (``method``, ``distance_threshold_m`` …).
+
+    >>> g = np.random.default_rng(2)
+    >>> pts = np.c_[g.uniform(-5, 5, (300, 2)), g.normal(-1.5, 0.02, 300)]
+    >>> tr = GroundTracker(expected_normal=(0, 0, 1))
+    >>> [tr.segment(pts).seeded for _ in range(2)]
+    [False, True]
+    """
+
+    def __init__(self, expected_normal=None, *, seed: int = 0, min_inlier_fraction: float = 0.05,
+                 **options) -> None:
+        if "seed_plane" in options or "rng" in options:
+            raise InputError("GroundTracker sets seed_plane and rng itself")
+        self.expected_normal = _normalise_expected(expected_normal)
+        self.seed = int(seed)
+        self.min_inlier_fraction = float(min_inlier_fraction)
+        self.options = options
+        self.plane: np.ndarray | None = None
+        self.frames = 0
+        self.failed = 0
+
+    def reset(self) -> None:
+        """Forget the previous plane (e.g. after a gap in the data)."""
+        self.plane = None
+
+    def segment(self, xyz: np.ndarray) -> GroundResult:
+        """Ground split of the next frame (see :func:`segment_ground`)."""
+        rng = np.random.default_rng([self.seed, self.frames])
+        self.frames += 1
+        res = segment_ground(
+            xyz, expected_normal=self.expected_normal, seed_plane=self.plane, rng=rng,
+            **self.options,
+        )
+        if res.ok and res.inlier_fraction >= self.min_inlier_fraction:
+            self.plane = res.plane
+        else:
+            self.failed += 1
+            self.plane = None
+        return res
