@@ -1,0 +1,912 @@
+"""Accuracy of a map against field measurements: tree heights and the row angle (paper §2.3).
+
+Everything here works in the map's **row frame** (docs/architecture.md): ENU at the map's origin
+rotated about Up so +y runs along the rows; metres. Field sheets give tree bases either as
+WGS-84 ``lat, lon`` or directly as ``x, y`` in that frame.
+
+Two tree-height methods are computed side by side on the same trees:
+
+- **paper** (§2.3.1): all points (ground and canopy) within 0.5 m of the root, max − min z.
+- **improved**: the local ground is a robust plane fitted to the *ground* points within
+  ``ground_radius_m`` of the root and evaluated at the root (so slopes and grass tufts do not
+  bias it); the canopy top is the ``top_rank``-th highest canopy point inside the tree's own crown
+  footprint, a box ``crown_half_width_m`` across the row and, along the row, at most half the
+  spacing to each neighbour (so a taller neighbour's overhang counts only where it crosses the
+  midpoint between the trunks), capped at ``crown_half_length_m``.
+
+The metrics follow §2.3.2: RMSE, rRMSE = RMSE / mean(true), MAPE; plus bias (mean of estimate −
+true), R² (1 − SS_res/SS_tot against the 1:1 line) and n.
+
+The row-angle check follows Table 1: a straight line (total least squares) through the measured
+bases of each row, its bearing clockwise from north folded to [0°, 180°), their mean and sample
+SD, against the map's estimate.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from orchardmap.errors import InputError
+
+__all__ = [
+    "MapGeo",
+    "Trees",
+    "HeightParams",
+    "read_map_meta",
+    "read_map_voxels",
+    "map_geo",
+    "read_trees",
+    "iter_laz_row_frame",
+    "TreeHeightAccumulator",
+    "tree_heights",
+    "voxel_tree_heights",
+    "height_metrics",
+    "row_line_bearings",
+    "row_angle_check",
+    "path_distance_m",
+    "Evaluation",
+    "evaluate",
+]
+
+log = logging.getLogger(__name__)
+
+GROUND_CLASS = 2
+CANOPY_CLASS = 5
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+@dataclass(frozen=True)
+class MapGeo:
+    """Where a map lives: origin (WGS-84, ellipsoidal height), row bearing, voxel size."""
+
+    lat0_deg: float
+    lon0_deg: float
+    h0_m: float
+    row_angle_deg: float
+    voxel_m: float | None = None
+
+
+def read_map_meta(path: str | Path) -> dict:
+    """The ``orchardmap`` JSON metadata of a VoxelMap Parquet file.
+
+    Raises
+    ------
+    InputError
+        The file is missing, not Parquet, or has no ``orchardmap`` metadata.
+    """
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such map file")
+    try:
+        schema = pq.read_schema(path)
+    except Exception as exc:  # pyarrow raises several types for a bad file
+        raise InputError(f"{path}: not a Parquet voxel map ({exc})") from exc
+    raw = (schema.metadata or {}).get(b"orchardmap")
+    if raw is None:
+        raise InputError(f"{path}: Parquet file without orchardmap metadata (not a voxel map)")
+    try:
+        return json.loads(raw)
+    except ValueError as exc:
+        raise InputError(f"{path}: orchardmap metadata is not JSON ({exc})") from exc
+
+
+def read_map_voxels(path: str | Path) -> dict[str, np.ndarray]:
+    """The voxel columns of a VoxelMap file as numpy arrays (``i, j, k, count, z_min_m, …``)."""
+    import pyarrow.parquet as pq
+
+    read_map_meta(path)
+    table = pq.read_table(path)
+    need = {"i", "j", "k", "count"}
+    missing = need - set(table.column_names)
+    if missing:
+        raise InputError(f"{path}: voxel map lacks columns {sorted(missing)}")
+    return {name: table.column(name).to_numpy() for name in table.column_names}
+
+
+def map_geo(meta: dict) -> MapGeo:
+    """:class:`MapGeo` from a map's metadata dict."""
+    try:
+        origin = meta["origin"]
+        return MapGeo(
+            lat0_deg=float(origin["lat"]),
+            lon0_deg=float(origin["lon"]),
+            h0_m=float(origin["h"]),
+            row_angle_deg=float(meta["row_angle_deg"]),
+            voxel_m=float(meta["voxel_m"]) if meta.get("voxel_m") is not None else None,
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"map metadata lacks origin/row_angle_deg ({exc})") from exc
+
+
+@dataclass
+class Trees:
+    """Measured trees, one entry per tree (arrays of equal length).
+
+    ``x_m, y_m`` are the base in the row frame; ``e_m, n_m`` the same in ENU (metres).
+    """
+
+    tree_id: np.ndarray
+    row: np.ndarray
+    height_m: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    e_m: np.ndarray
+    n_m: np.ndarray
+    skipped: int = 0
+
+    def __len__(self) -> int:
+        return len(self.tree_id)
+
+
+def read_trees(path: str | Path, geo: MapGeo) -> Trees:
+    """Read a field sheet: ``tree_id,row,lat,lon,height_m`` or ``tree_id,row,x,y,height_m``.
+
+    ``x, y`` (also spelled ``x_m, y_m`` or ``x_row_m, y_row_m``) are metres in the map's row
+    frame. Rows with a non-numeric or non-positive height or position are skipped and counted
+    (``Trees.skipped``).
+
+    Raises
+    ------
+    InputError
+        The file is missing, unreadable as CSV, lacks the needed columns, or has no usable tree.
+    """
+    import pandas as pd
+
+    from orchardmap.geo.frames import enu2row, geodetic2enu, row2enu
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such trees file")
+    try:
+        df = pd.read_csv(path, dtype={"tree_id": str, "row": str})
+    except Exception as exc:
+        raise InputError(f"{path}: not a readable CSV ({exc})") from exc
+    df.columns = [str(c).strip().lower() for c in df.columns]
+    xcol = next((c for c in ("x", "x_m", "x_row_m") if c in df.columns), None)
+    ycol = next((c for c in ("y", "y_m", "y_row_m") if c in df.columns), None)
+    has_ll = {"lat", "lon"} <= set(df.columns)
+    if "height_m" not in df.columns or not (has_ll or (xcol and ycol)):
+        raise InputError(
+            f"{path}: need columns tree_id,row,height_m and lat,lon (or x,y in the map's row "
+            f"frame); found {list(df.columns)}"
+        )
+    if "tree_id" not in df.columns:
+        df["tree_id"] = [str(i) for i in range(len(df))]
+    if "row" not in df.columns:
+        df["row"] = "0"
+    height = pd.to_numeric(df["height_m"], errors="coerce").to_numpy(np.float64)
+    if has_ll:
+        lat = pd.to_numeric(df["lat"], errors="coerce").to_numpy(np.float64)
+        lon = pd.to_numeric(df["lon"], errors="coerce").to_numpy(np.float64)
+        ok = np.isfinite(lat) & np.isfinite(lon) & (np.abs(lat) <= 90) & (np.abs(lon) <= 180)
+        e, n, _ = geodetic2enu(
+            np.where(ok, lat, geo.lat0_deg), np.where(ok, lon, geo.lon0_deg), geo.h0_m,
+            geo.lat0_deg, geo.lon0_deg, geo.h0_m,
+        )
+        x, y, _ = enu2row(e, n, 0.0, geo.row_angle_deg)
+    else:
+        x = pd.to_numeric(df[xcol], errors="coerce").to_numpy(np.float64)
+        y = pd.to_numeric(df[ycol], errors="coerce").to_numpy(np.float64)
+        ok = np.isfinite(x) & np.isfinite(y)
+        e, n, _ = row2enu(np.where(ok, x, 0), np.where(ok, y, 0), 0.0, geo.row_angle_deg)
+    ok &= np.isfinite(height) & (height > 0)
+    skipped = int((~ok).sum())
+    if skipped:
+        log.warning("%s: skipped %d tree rows with a bad position or height", path, skipped)
+    if not ok.any():
+        raise InputError(f"{path}: no tree with a usable position and height")
+    return Trees(
+        tree_id=df["tree_id"].astype(str).to_numpy()[ok],
+        row=df["row"].astype(str).to_numpy()[ok],
+        height_m=height[ok],
+        x_m=np.asarray(x, np.float64)[ok],
+        y_m=np.asarray(y, np.float64)[ok],
+        e_m=np.asarray(e, np.float64)[ok],
+        n_m=np.asarray(n, np.float64)[ok],
+        skipped=skipped,
+    )
+
+
+def _utm_to_row_affine(epsg: int, geo: MapGeo, bounds_en: tuple[float, float, float, float]):
+    """Fit ``row = A · [E, N, h − h0, 1]`` to exact conversions over the data's extent.
+
+    Over an orchard (< a few km) UTM → ENU is affine to well under a millimetre horizontally;
+    the vertical gets the Earth-curvature drop ``d²/2R`` as a quadratic term. The fit is checked
+    against exact conversions and the function falls back to ``None`` if it is off by > 1 mm.
+    """
+    from orchardmap.geo.frames import geodetic2row, utm2geodetic
+
+    e0, n0, e1, n1 = bounds_en
+    pad = 10.0
+    ge, gn = np.meshgrid(np.linspace(e0 - pad, e1 + pad, 7), np.linspace(n0 - pad, n1 + pad, 7))
+    ge, gn = ge.ravel(), gn.ravel()
+    gh = np.tile([geo.h0_m - 20.0, geo.h0_m + 20.0], len(ge) // 2 + 1)[: len(ge)]
+    lat, lon = utm2geodetic(ge, gn, epsg)
+    x, y, z = geodetic2row(lat, lon, gh, geo.lat0_deg, geo.lon0_deg, geo.h0_m, geo.row_angle_deg)
+    ce, cn = (e0 + e1) / 2.0, (n0 + n1) / 2.0
+    de, dn, dh = ge - ce, gn - cn, gh - geo.h0_m
+    design = np.column_stack([de, dn, dh, np.ones_like(de), de * de, dn * dn, de * dn])
+    coef, *_ = np.linalg.lstsq(design, np.column_stack([x, y, z]), rcond=None)
+    resid = np.abs(design @ coef - np.column_stack([x, y, z])).max()
+    if not np.isfinite(resid) or resid > 1e-3:
+        return None
+    return ce, cn, coef
+
+
+@dataclass
+class _Chunk:
+    x_m: np.ndarray
+    y_m: np.ndarray
+    z_m: np.ndarray
+    ground: np.ndarray
+    pass_id: np.ndarray | None
+    gps_time: np.ndarray
+
+
+def iter_laz_row_frame(
+    path: str | Path, geo: MapGeo, *, chunk_points: int = 2_000_000
+) -> Iterator[_Chunk]:
+    """Stream a georeferenced LAS/LAZ cloud (UTM, per the architecture) into the row frame.
+
+    Yields chunks with ``x_m, y_m, z_m`` (float64 metres, row frame), ``ground`` (bool,
+    classification 2), ``pass_id`` (uint16 or ``None``) and ``gps_time``.
+
+    Raises
+    ------
+    InputError
+        The file is missing or not LAS/LAZ, or its CRS is not a WGS-84 UTM zone.
+    """
+    import laspy
+
+    from orchardmap.geo.frames import geodetic2row, utm2geodetic, utm_epsg
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such point-cloud file")
+    try:
+        reader = laspy.open(str(path))
+    except Exception as exc:
+        raise InputError(f"{path}: not a LAS/LAZ file ({exc})") from exc
+    with reader:
+        header = reader.header
+        epsg = None
+        try:
+            crs = header.parse_crs()
+            epsg = crs.to_epsg() if crs is not None else None
+        except Exception:  # a CRS VLR laspy/pyproj cannot parse: fall back to the origin's zone
+            epsg = None
+        if epsg is None:
+            epsg = utm_epsg(geo.lat0_deg, geo.lon0_deg)
+        if not (32601 <= epsg <= 32660 or 32701 <= epsg <= 32760):
+            raise InputError(f"{path}: CRS EPSG:{epsg} is not a WGS-84 UTM zone")
+        mins, maxs = header.mins, header.maxs
+        affine = _utm_to_row_affine(epsg, geo, (mins[0], mins[1], maxs[0], maxs[1]))
+        dims = set(header.point_format.dimension_names)
+        has_pass = "pass_id" in dims
+        for pts in reader.chunk_iterator(chunk_points):
+            e = np.asarray(pts.x, np.float64)
+            n = np.asarray(pts.y, np.float64)
+            h = np.asarray(pts.z, np.float64)
+            if affine is not None:
+                ce, cn, coef = affine
+                de, dn = e - ce, n - cn
+                design = np.column_stack(
+                    [de, dn, h - geo.h0_m, np.ones_like(de), de * de, dn * dn, de * dn]
+                )
+                xyz = design @ coef
+                x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+            else:
+                lat, lon = utm2geodetic(e, n, epsg)
+                x, y, z = geodetic2row(
+                    lat, lon, h, geo.lat0_deg, geo.lon0_deg, geo.h0_m, geo.row_angle_deg
+                )
+            cls = np.asarray(pts.classification)
+            yield _Chunk(
+                x_m=x,
+                y_m=y,
+                z_m=z,
+                ground=cls == GROUND_CLASS,
+                pass_id=np.asarray(pts["pass_id"]) if has_pass else None,
+                gps_time=np.asarray(pts.gps_time, np.float64),
+            )
+
+
+# --------------------------------------------------------------------------- tree heights
+
+
+@dataclass(frozen=True)
+class HeightParams:
+    """Parameters of both tree-height methods (metres)."""
+
+    paper_radius_m: float = 0.5
+    ground_radius_m: float = 1.5
+    crown_half_width_m: float = 1.0
+    crown_half_length_m: float = 1.0
+    top_rank: int = 3
+    top_buffer: int = 32
+    ground_buffer: int = 4096
+    ground_min_points: int = 10
+    seed: int = 0
+
+
+def _first_per_group(group: np.ndarray, key: np.ndarray, m: int) -> np.ndarray:
+    """Indices of the ``m`` entries with the smallest ``key`` in every ``group``."""
+    if group.size == 0:
+        return np.zeros(0, np.int64)
+    order = np.lexsort((key, group))
+    g = group[order]
+    starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+    rank = np.arange(g.size) - np.repeat(starts, np.diff(np.r_[starts, g.size]))
+    return order[rank < m]
+
+
+def _row_neighbour_gaps(trees: Trees) -> tuple[np.ndarray, np.ndarray]:
+    """Distance along the row (y) to the previous and next tree of the same row (inf at ends)."""
+    prev = np.full(len(trees), np.inf)
+    nxt = np.full(len(trees), np.inf)
+    order = np.lexsort((trees.y_m, trees.row))
+    r, y = trees.row[order], trees.y_m[order]
+    same = r[1:] == r[:-1]
+    d = np.diff(y)
+    nxt_sorted = np.where(same, d, np.inf)
+    nxt[order[:-1]] = nxt_sorted
+    prev[order[1:]] = nxt_sorted
+    return prev, nxt
+
+
+class TreeHeightAccumulator:
+    """Streaming per-tree state for both height methods; memory bounded by the tree count.
+
+    Feed chunks of row-frame points with :meth:`feed`, then read :meth:`result`.
+
+    Parameters
+    ----------
+    trees : Trees
+        The measured trees (bases in the row frame).
+    params : HeightParams
+        Method parameters.
+    n_passes : int, optional
+        If > 0, also keep a top buffer per (tree, pass) for per-pass heights (``pass_id`` must
+        then be given to :meth:`feed`; ids ≥ ``n_passes`` are ignored).
+    """
+
+    def __init__(self, trees: Trees, params: HeightParams = HeightParams(), n_passes: int = 0):
+        from scipy.spatial import cKDTree
+
+        self.trees = trees
+        self.p = params
+        self.n = len(trees)
+        self.n_passes = int(n_passes)
+        self._xy = np.column_stack([trees.x_m, trees.y_m])
+        self._kd = cKDTree(self._xy)
+        prev, nxt = _row_neighbour_gaps(trees)
+        self._lo = np.minimum(prev / 2.0, params.crown_half_length_m)
+        self._hi = np.minimum(nxt / 2.0, params.crown_half_length_m)
+        self.paper_max = np.full(self.n, -np.inf)
+        self.paper_min = np.full(self.n, np.inf)
+        self.paper_n = np.zeros(self.n, np.int64)
+        self.canopy_n = np.zeros(self.n, np.int64)
+        self.ground_n = np.zeros(self.n, np.int64)
+        self._top_tree = np.zeros(0, np.int64)
+        self._top_z = np.zeros(0)
+        self._pass_g = np.zeros(0, np.int64)
+        self._pass_z = np.zeros(0)
+        self._g_tree = np.zeros(0, np.int64)
+        self._g_key = np.zeros(0)
+        self._g_dxyz = np.zeros((0, 3))
+        self._rng = np.random.default_rng(params.seed)
+        self.points_in = 0
+
+    def feed(self, x_m, y_m, z_m, ground, pass_id=None) -> None:
+        """Add points (row frame, metres; ``ground`` bool per point; optional ``pass_id``)."""
+        x = np.asarray(x_m, np.float64)
+        y = np.asarray(y_m, np.float64)
+        z = np.asarray(z_m, np.float64)
+        ground = np.asarray(ground, bool)
+        self.points_in += x.size
+        if x.size == 0:
+            return
+        pts = np.column_stack([x, y])
+        reach = max(self.p.ground_radius_m, self.p.paper_radius_m,
+                    math.hypot(self.p.crown_half_width_m, self.p.crown_half_length_m))
+        near, _ = self._kd.query(pts, k=1, distance_upper_bound=reach)
+        keep = np.isfinite(near)
+        if not keep.any():
+            return
+        x, y, z, ground, pts = x[keep], y[keep], z[keep], ground[keep], pts[keep]
+        if pass_id is not None:
+            pass_id = np.asarray(pass_id)[keep]
+        k = min(self.n, 4)
+        dist, idx = self._kd.query(pts, k=k, distance_upper_bound=reach)
+        if k == 1:
+            dist, idx = dist[:, None], idx[:, None]
+        # paper: every point within the radius of a root, whatever its class
+        for col in range(k):
+            m = dist[:, col] <= self.p.paper_radius_m
+            if m.any():
+                t = idx[m, col]
+                np.maximum.at(self.paper_max, t, z[m])
+                np.minimum.at(self.paper_min, t, z[m])
+                self.paper_n += np.bincount(t, minlength=self.n)
+        # improved, ground: reservoir of ground points within ground_radius_m of each root
+        gt, gi = [], []
+        for col in range(k):
+            m = ground & (dist[:, col] <= self.p.ground_radius_m)
+            gt.append(idx[m, col])
+            gi.append(np.flatnonzero(m))
+        gt = np.concatenate(gt)
+        gi = np.concatenate(gi)
+        if gt.size:
+            self.ground_n += np.bincount(gt, minlength=self.n)
+            dxyz = np.column_stack([x[gi] - self._xy[gt, 0], y[gi] - self._xy[gt, 1], z[gi]])
+            self._g_tree = np.concatenate([self._g_tree, gt])
+            self._g_key = np.concatenate([self._g_key, self._rng.random(gt.size)])
+            self._g_dxyz = np.concatenate([self._g_dxyz, dxyz])
+            sel = _first_per_group(self._g_tree, self._g_key, self.p.ground_buffer)
+            self._g_tree, self._g_key, self._g_dxyz = (
+                self._g_tree[sel], self._g_key[sel], self._g_dxyz[sel])
+        # improved, canopy top: nearest root only, inside its crown footprint
+        t = idx[:, 0]
+        dx = x - self._xy[np.minimum(t, self.n - 1), 0]
+        dy = y - self._xy[np.minimum(t, self.n - 1), 1]
+        tc = np.minimum(t, self.n - 1)
+        m = (
+            ~ground
+            & (t < self.n)
+            & (np.abs(dx) <= self.p.crown_half_width_m)
+            & (dy >= -self._lo[tc])
+            & (dy <= self._hi[tc])
+        )
+        if m.any():
+            tt, zz = t[m], z[m]
+            self.canopy_n += np.bincount(tt, minlength=self.n)
+            self._top_tree = np.concatenate([self._top_tree, tt])
+            self._top_z = np.concatenate([self._top_z, zz])
+            sel = _first_per_group(self._top_tree, -self._top_z, self.p.top_buffer)
+            self._top_tree, self._top_z = self._top_tree[sel], self._top_z[sel]
+            if self.n_passes and pass_id is not None:
+                pid = pass_id[m].astype(np.int64)
+                ok = (pid >= 0) & (pid < self.n_passes)
+                g = tt[ok] * self.n_passes + pid[ok]
+                self._pass_g = np.concatenate([self._pass_g, g])
+                self._pass_z = np.concatenate([self._pass_z, zz[ok]])
+                sel = _first_per_group(self._pass_g, -self._pass_z, self.p.top_buffer)
+                self._pass_g, self._pass_z = self._pass_g[sel], self._pass_z[sel]
+
+    def _ground_at_roots(self) -> np.ndarray:
+        """Robust plane through each tree's ground reservoir, evaluated at the root (z, m)."""
+        out = np.full(self.n, np.nan)
+        order = np.argsort(self._g_tree, kind="stable")
+        tree = self._g_tree[order]
+        d = self._g_dxyz[order]
+        bounds = np.searchsorted(tree, np.arange(self.n + 1))
+        for t in range(self.n):  # one small fit per tree, not per point
+            a, b = bounds[t], bounds[t + 1]
+            if b - a < self.p.ground_min_points:
+                continue
+            out[t] = _robust_plane_at_origin(d[a:b, 0], d[a:b, 1], d[a:b, 2])
+        return out
+
+    def _ranked_top(self, group: np.ndarray, z: np.ndarray, n_groups: int) -> np.ndarray:
+        out = np.full(n_groups, np.nan)
+        if group.size == 0:
+            return out
+        order = np.lexsort((-z, group))
+        g, zs = group[order], z[order]
+        starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+        counts = np.diff(np.r_[starts, g.size])
+        pick = starts + np.minimum(self.p.top_rank, counts) - 1
+        out[g[starts]] = zs[pick]
+        return out
+
+    def result(self) -> dict[str, np.ndarray]:
+        """Per-tree arrays (metres, NaN where a method had too few points).
+
+        Keys: ``paper_m``, ``improved_m``, ``ground_z_m``, ``top_z_m``, ``paper_points``,
+        ``canopy_points``, ``ground_points``; with passes also ``pass_height_m`` of shape
+        (n_trees, n_passes).
+        """
+        paper = np.where(self.paper_n >= 2, self.paper_max - self.paper_min, np.nan)
+        ground = self._ground_at_roots()
+        top = self._ranked_top(self._top_tree, self._top_z, self.n)
+        out = {
+            "paper_m": paper,
+            "improved_m": top - ground,
+            "ground_z_m": ground,
+            "top_z_m": top,
+            "paper_points": self.paper_n.copy(),
+            "canopy_points": self.canopy_n.copy(),
+            "ground_points": self.ground_n.copy(),
+        }
+        if self.n_passes:
+            ptop = self._ranked_top(self._pass_g, self._pass_z, self.n * self.n_passes)
+            out["pass_height_m"] = ptop.reshape(self.n, self.n_passes) - ground[:, None]
+        return out
+
+
+def _robust_plane_at_origin(dx: np.ndarray, dy: np.ndarray, z: np.ndarray) -> float:
+    """Height at (0, 0) of a plane fitted to (dx, dy, z) by iteratively trimmed least squares.
+
+    Slopes get a small ridge so a one-sided or line-like footprint does not tip the plane.
+    """
+    keep = np.ones(z.size, bool)
+    ridge = 1e-2
+    est = float(np.median(z))
+    for _ in range(3):
+        a = np.column_stack([np.ones(keep.sum()), dx[keep], dy[keep]])
+        ata = a.T @ a + np.diag([0.0, ridge, ridge]) * keep.sum()
+        coef = np.linalg.solve(ata, a.T @ z[keep])
+        resid = z - (coef[0] + coef[1] * dx + coef[2] * dy)
+        mad = 1.4826 * np.median(np.abs(resid[keep])) + 1e-3
+        new_keep = np.abs(resid) <= 2.5 * mad
+        est = float(coef[0])
+        if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    return est
+
+
+def tree_heights(
+    trees: Trees,
+    x_m: np.ndarray,
+    y_m: np.ndarray,
+    z_m: np.ndarray,
+    ground: np.ndarray,
+    params: HeightParams = HeightParams(),
+) -> dict[str, np.ndarray]:
+    """Both height estimates for in-memory row-frame points; see :class:`TreeHeightAccumulator`.
+
+    Parameters
+    ----------
+    trees : Trees
+        Measured trees.
+    x_m, y_m, z_m : numpy.ndarray, shape (n,)
+        Points in the row frame, metres.
+    ground : numpy.ndarray of bool, shape (n,)
+        True for ground points.
+
+    Returns
+    -------
+    dict
+        Per-tree ``paper_m``, ``improved_m``, ``ground_z_m``, ``top_z_m`` (metres) and counts.
+    """
+    acc = TreeHeightAccumulator(trees, params)
+    acc.feed(x_m, y_m, z_m, ground)
+    return acc.result()
+
+
+def voxel_tree_heights(
+    voxels: dict[str, np.ndarray],
+    voxel_m: float,
+    trees: Trees,
+    ground_z_m: np.ndarray | None = None,
+    params: HeightParams = HeightParams(),
+) -> dict[str, np.ndarray]:
+    """Tree heights read from a voxel map alone (as a sprayer reading the map would).
+
+    Parameters
+    ----------
+    voxels : dict
+        Columns ``i, j, k`` (int, row-frame indices) and optionally ``z_min_m, z_max_m``.
+    voxel_m : float
+        Voxel edge, metres.
+    trees : Trees
+        Measured trees.
+    ground_z_m : numpy.ndarray, shape (n_trees,), optional
+        Local ground under each root (e.g. from :func:`tree_heights`); without it the lowest
+        occupied voxel of the footprint stands in (the map holds canopy only).
+
+    Returns
+    -------
+    dict
+        ``voxel_top_m``: top face of the highest voxel in the crown footprint minus the ground;
+        ``zmax_m``: highest ``z_max_m`` there minus the ground; ``paper_m``: over voxel columns
+        whose centre lies within ``paper_radius_m`` of the root, top face − bottom face (or
+        ``z_max_m`` − ``z_min_m``). All metres, NaN where no voxel is found.
+    """
+    s = float(voxel_m)
+    i = np.asarray(voxels["i"], np.int64)
+    j = np.asarray(voxels["j"], np.int64)
+    k = np.asarray(voxels["k"], np.int64)
+    cx, cy = (i + 0.5) * s, (j + 0.5) * s
+    top_face = (k + 1) * s
+    bottom_face = k * s
+    zmax = np.asarray(voxels.get("z_max_m", top_face), np.float64)
+    zmin = np.asarray(voxels.get("z_min_m", bottom_face), np.float64)
+    acc = TreeHeightAccumulator(trees, params)
+    n = acc.n
+    from scipy.spatial import cKDTree  # noqa: F401  (acc holds the tree index)
+
+    dist, t = acc._kd.query(np.column_stack([cx, cy]), k=1)
+    tc = np.minimum(t, n - 1)
+    dx = cx - acc._xy[tc, 0]
+    dy = cy - acc._xy[tc, 1]
+    # a voxel belongs to the footprint if its centre does, widened by half a voxel
+    half = s / 2.0
+    foot = (
+        (np.abs(dx) <= params.crown_half_width_m + half)
+        & (dy >= -acc._lo[tc] - half)
+        & (dy <= acc._hi[tc] + half)
+    )
+    near = dist <= max(params.paper_radius_m, half * math.sqrt(2))
+
+    def group_max(mask, val):
+        out = np.full(n, -np.inf)
+        np.maximum.at(out, tc[mask], val[mask])
+        return np.where(np.isfinite(out), out, np.nan)
+
+    def group_min(mask, val):
+        out = np.full(n, np.inf)
+        np.minimum.at(out, tc[mask], val[mask])
+        return np.where(np.isfinite(out), out, np.nan)
+
+    if ground_z_m is None:
+        ground = group_min(foot, zmin)
+    else:
+        ground = np.asarray(ground_z_m, np.float64)
+    return {
+        "voxel_top_m": group_max(foot, top_face) - ground,
+        "zmax_m": group_max(foot, zmax) - ground,
+        "paper_m": group_max(near, zmax) - group_min(near, zmin),
+    }
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def height_metrics(true_m, est_m) -> dict[str, float | int]:
+    """Paper §2.3.2 metrics of estimates against true heights; NaN estimates are left out.
+
+    Returns
+    -------
+    dict
+        ``rmse_m``, ``rrmse_pct`` (RMSE / mean true × 100), ``mape_pct``, ``bias_m`` (mean of
+        estimate − true), ``r2`` (1 − SS_res / SS_tot), ``n`` (trees scored), ``n_missing``.
+
+    >>> m = height_metrics([4.0, 3.0, 5.0], [4.3, 2.7, 5.0])
+    >>> round(m["rmse_m"], 6), round(m["mape_pct"], 4), m["n"]
+    (0.244949, 5.8333, 3)
+    """
+    y = np.asarray(true_m, np.float64)
+    yh = np.asarray(est_m, np.float64)
+    ok = np.isfinite(y) & np.isfinite(yh)
+    n = int(ok.sum())
+    out: dict[str, float | int] = {"n": n, "n_missing": int(y.size - n)}
+    if n == 0:
+        out.update(rmse_m=math.nan, rrmse_pct=math.nan, mape_pct=math.nan,
+                   bias_m=math.nan, r2=math.nan)
+        return out
+    y, yh = y[ok], yh[ok]
+    err = yh - y
+    rmse = float(np.sqrt(np.mean(err**2)))
+    ss_tot = float(np.sum((y - y.mean()) ** 2))
+    out.update(
+        rmse_m=rmse,
+        rrmse_pct=float(rmse / y.mean() * 100.0),
+        mape_pct=float(np.mean(np.abs(err / y)) * 100.0),
+        bias_m=float(err.mean()),
+        r2=float(1.0 - np.sum(err**2) / ss_tot) if ss_tot > 0 else math.nan,
+    )
+    return out
+
+
+# --------------------------------------------------------------------------- row angle
+
+
+def _fold_deg(a):
+    return np.mod(a, 180.0)
+
+
+def _angle_diff_deg(a: float, b: float) -> float:
+    """Smallest difference between two line bearings (mod 180°), degrees, ≥ 0."""
+    d = (a - b) % 180.0
+    return float(min(d, 180.0 - d))
+
+
+def row_line_bearings(e_m, n_m, row) -> dict[str, float]:
+    """Bearing of a total-least-squares line through each row's tree bases.
+
+    Parameters
+    ----------
+    e_m, n_m : array_like, shape (n,)
+        Tree bases, ENU metres.
+    row : array_like, shape (n,)
+        Row label per tree.
+
+    Returns
+    -------
+    dict
+        Row label → bearing in degrees clockwise from north, folded to [0, 180). Rows with
+        fewer than 2 distinct trees are left out.
+    """
+    e = np.asarray(e_m, np.float64)
+    n = np.asarray(n_m, np.float64)
+    row = np.asarray(row).astype(str)
+    out: dict[str, float] = {}
+    labels = sorted(set(row.tolist()), key=lambda s: (len(s), s))
+    for label in labels:  # one 2×2 eigen-problem per row
+        m = row == label
+        if m.sum() < 2:
+            continue
+        pe, pn = e[m] - e[m].mean(), n[m] - n[m].mean()
+        cov = np.array([[pe @ pe, pe @ pn], [pe @ pn, pn @ pn]])
+        w, v = np.linalg.eigh(cov)
+        if w[1] <= 0:
+            continue
+        de, dn = v[:, 1]
+        out[label] = float(_fold_deg(math.degrees(math.atan2(de, dn))))
+    return out
+
+
+def _circular_mean_sd_deg(bearings: np.ndarray) -> tuple[float, float]:
+    """Mean and sample SD of line bearings (mod 180°), taken around the circular mean."""
+    b = np.asarray(bearings, np.float64)
+    ang = np.deg2rad(2 * b)
+    mean = math.degrees(math.atan2(np.sin(ang).mean(), np.cos(ang).mean())) / 2.0 % 180.0
+    dev = (b - mean + 90.0) % 180.0 - 90.0
+    sd = float(np.std(dev, ddof=1)) if b.size > 1 else math.nan
+    return float((mean + dev.mean()) % 180.0), sd
+
+
+def row_angle_check(trees: Trees, estimated_deg: float) -> dict:
+    """Table 1 of the paper: per-row bearings from the measured trees against the map's angle.
+
+    Returns
+    -------
+    dict
+        ``per_row_deg`` {row: bearing}, ``from_trees_deg`` (mean), ``sd_deg`` (sample SD),
+        ``estimated_deg``, ``abs_error_deg`` (mod 180°), ``rows`` (count).
+    """
+    per_row = row_line_bearings(trees.e_m, trees.n_m, trees.row)
+    if not per_row:
+        return {"per_row_deg": {}, "from_trees_deg": math.nan, "sd_deg": math.nan,
+                "estimated_deg": float(estimated_deg), "abs_error_deg": math.nan, "rows": 0}
+    mean, sd = _circular_mean_sd_deg(np.array(list(per_row.values())))
+    return {
+        "per_row_deg": per_row,
+        "from_trees_deg": mean,
+        "sd_deg": sd,
+        "estimated_deg": float(estimated_deg),
+        "abs_error_deg": _angle_diff_deg(float(estimated_deg), mean),
+        "rows": len(per_row),
+    }
+
+
+# --------------------------------------------------------------------------- LiDAR path
+
+
+def path_distance_m(trees: Trees, path_x_m=None, path_y_m=None) -> np.ndarray:
+    """Horizontal distance (m) from each tree base to the nearest point of the LiDAR's path.
+
+    With no path given, the alley centre lines midway between neighbouring rows (and half a
+    row spacing outside the outer rows) stand in for it.
+    """
+    if path_x_m is not None and len(path_x_m):
+        from scipy.spatial import cKDTree
+
+        kd = cKDTree(np.column_stack([path_x_m, path_y_m]))
+        d, _ = kd.query(np.column_stack([trees.x_m, trees.y_m]))
+        return d
+    rows = sorted(set(trees.row.tolist()))
+    rx = np.sort([float(np.median(trees.x_m[trees.row == r])) for r in rows])
+    if rx.size < 2:
+        return np.full(len(trees), math.nan)
+    mids = (rx[1:] + rx[:-1]) / 2.0
+    sp = float(np.median(np.diff(rx)))
+    alleys = np.r_[rx[0] - sp / 2, mids, rx[-1] + sp / 2]
+    return np.abs(trees.x_m[:, None] - alleys[None, :]).min(axis=1)
+
+
+# --------------------------------------------------------------------------- one call
+
+
+@dataclass
+class Evaluation:
+    """Everything :func:`evaluate` found: metrics, per-tree table, row angle, inputs."""
+
+    metrics: dict
+    per_tree: dict[str, np.ndarray]
+    row_angle: dict
+    trees: Trees
+    geo: MapGeo
+    meta: dict
+    inputs: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        """The ``--json`` document: ``paper``, ``improved``, ``row_angle`` and more."""
+        out = dict(self.metrics)
+        out["row_angle"] = self.row_angle
+        out["trees"] = len(self.trees)
+        out["trees_skipped"] = self.trees.skipped
+        out["inputs"] = self.inputs
+        return _jsonable(out)
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return [_jsonable(v) for v in obj.tolist()]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def evaluate(
+    map_path: str | Path,
+    trees_path: str | Path,
+    points_path: str | Path | None = None,
+    *,
+    params: HeightParams = HeightParams(),
+    path_xy_m: tuple[np.ndarray, np.ndarray] | None = None,
+    progress=None,
+) -> Evaluation:
+    """Score a map against a field sheet (and its point cloud, when given).
+
+    Parameters
+    ----------
+    map_path : path
+        VoxelMap Parquet file (gives origin, row angle, voxels).
+    trees_path : path
+        Field sheet (see :func:`read_trees`).
+    points_path : path, optional
+        The build's georeferenced LAZ (``build --points``). Without it both methods run on the
+        voxel map alone (coarser: ground comes from the lowest canopy voxel).
+    path_xy_m : (x, y) arrays, optional
+        The LiDAR's path in the row frame, metres (for the distance in Fig. 13).
+    progress : callable, optional
+        Called with the number of points read after each chunk.
+
+    Returns
+    -------
+    Evaluation
+    """
+    meta = read_map_meta(map_path)
+    geo = map_geo(meta)
+    trees = read_trees(trees_path, geo)
+    voxels = read_map_voxels(map_path)
+    per_tree: dict[str, np.ndarray] = {"height_m": trees.height_m}
+    source = "voxels"
+    if points_path is not None:
+        acc = TreeHeightAccumulator(trees, params)
+        for chunk in iter_laz_row_frame(points_path, geo):
+            acc.feed(chunk.x_m, chunk.y_m, chunk.z_m, chunk.ground)
+            if progress is not None:
+                progress(chunk.x_m.size)
+        res = acc.result()
+        per_tree.update(res)
+        source = "points"
+        vox = voxel_tree_heights(voxels, geo.voxel_m or 0.25, trees, res["ground_z_m"], params)
+    else:
+        vox = voxel_tree_heights(voxels, geo.voxel_m or 0.25, trees, None, params)
+        per_tree["paper_m"] = vox["paper_m"]
+        per_tree["improved_m"] = vox["zmax_m"]
+    per_tree["voxel_top_m"] = vox["voxel_top_m"]
+    px, py = path_xy_m if path_xy_m is not None else (None, None)
+    per_tree["path_distance_m"] = path_distance_m(trees, px, py)
+    metrics = {
+        "paper": height_metrics(trees.height_m, per_tree["paper_m"]),
+        "improved": height_metrics(trees.height_m, per_tree["improved_m"]),
+        "voxel_top": height_metrics(trees.height_m, per_tree["voxel_top_m"]),
+        "height_source": source,
+    }
+    ra = row_angle_check(trees, geo.row_angle_deg)
+    inputs = {"map": str(map_path), "trees": str(trees_path),
+              "points": str(points_path) if points_path else None,
+              "voxel_m": geo.voxel_m, "params": params.__dict__}
+    return Evaluation(metrics, per_tree, ra, trees, geo, meta, inputs)

@@ -1,0 +1,176 @@
+"""Tree-height methods, metrics and the row-angle check (orchardmap.evaluate)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from orchardmap import evaluate as ev
+from orchardmap.errors import InputError
+
+from _synth_orchard import (
+    ORIGIN,
+    ROW_ANGLE_DEG,
+    make_orchard,
+    write_laz,
+    write_trees_csv,
+    write_voxel_map,
+)
+
+GEO = ev.MapGeo(ORIGIN["lat"], ORIGIN["lon"], ORIGIN["h"], ROW_ANGLE_DEG, 0.25)
+
+
+def _trees(t):
+    from orchardmap.geo.frames import row2enu
+
+    e, n, _ = row2enu(t["x"], t["y"], 0.0, ROW_ANGLE_DEG)
+    return ev.Trees(np.array(t["tree_id"]), np.array([str(r) for r in t["row"]]),
+                    np.asarray(t["height_m"]), np.asarray(t["x"]), np.asarray(t["y"]), e, n)
+
+
+def test_metrics_formulas_exact():
+    m = ev.height_metrics([4.0, 3.0, 5.0, 2.0], [4.3, 2.7, 5.0, np.nan])
+    err = np.array([0.3, -0.3, 0.0])
+    assert m["n"] == 3 and m["n_missing"] == 1
+    assert m["rmse_m"] == pytest.approx(math.sqrt(np.mean(err**2)), abs=1e-12)
+    assert m["rrmse_pct"] == pytest.approx(m["rmse_m"] / 4.0 * 100, abs=1e-12)
+    assert m["mape_pct"] == pytest.approx((0.3 / 4 + 0.3 / 3) / 3 * 100, abs=1e-12)
+    assert m["bias_m"] == pytest.approx(0.0, abs=1e-12)
+    assert m["r2"] == pytest.approx(1 - 0.18 / 2.0, abs=1e-12)
+    assert ev.height_metrics([1.0], [np.nan])["n"] == 0
+
+
+def test_row_angle_table1_of_the_paper():
+    """Lines through trees at the paper's six row bearings give Table 1's mean and SD."""
+    bearings = [12.90, 12.71, 12.60, 12.49, 13.03, 12.77]
+    rng = np.random.default_rng(1)
+    e, n, row = [], [], []
+    for r, b in enumerate(bearings):
+        s = np.arange(26) * 1.5
+        t = np.deg2rad(b)
+        off = r * 4.5
+        e.append(off * math.cos(t) + s * math.sin(t))
+        n.append(-off * math.sin(t) + s * math.cos(t))
+        row += [str(r + 1)] * s.size
+    e, n = np.concatenate(e), np.concatenate(n)
+    per_row = ev.row_line_bearings(e, n, row)
+    assert list(per_row) == ["1", "2", "3", "4", "5", "6"]
+    assert np.allclose(list(per_row.values()), bearings, atol=1e-9)
+    trees = ev.Trees(np.arange(e.size).astype(str), np.array(row), np.full(e.size, 3.0),
+                     e, n, e, n)
+    chk = ev.row_angle_check(trees, 12.50)
+    assert chk["from_trees_deg"] == pytest.approx(12.75, abs=0.001)
+    # Table 1 prints 0.198 from unrounded angles; the sample SD of the printed ones is 0.1965
+    # (the population SD would be 0.179)
+    assert chk["sd_deg"] == pytest.approx(0.198, abs=0.002)
+    assert chk["abs_error_deg"] == pytest.approx(0.25, abs=0.001)
+    # bearings wrap: a row at 179.9° and one at 0.1° average to 0°, not 90°
+    m, sd = ev._circular_mean_sd_deg(np.array([179.9, 0.1]))
+    assert min(m, 180 - m) == pytest.approx(0.0, abs=1e-9) and sd == pytest.approx(0.1414, abs=1e-3)
+    # and pick up RTK noise on the bases only as noise
+    pe = e + rng.normal(0, 0.02, e.size)
+    assert ev.row_angle_check(ev.Trees(trees.tree_id, trees.row, trees.height_m, pe, n, pe, n),
+                              12.5)["from_trees_deg"] == pytest.approx(12.75, abs=0.05)
+
+
+def test_improved_beats_paper_on_slope_and_overhang():
+    t, p = make_orchard(seed=3)
+    trees = _trees(t)
+    res = ev.tree_heights(trees, p["x"], p["y"], p["z"], p["ground"])
+    assert np.allclose(res["ground_z_m"], t["ground_z"], atol=0.03)
+    err_imp = res["improved_m"] - t["height_m"]
+    err_pap = res["paper_m"] - t["height_m"]
+    # the over-hung neighbour: the paper's max − min catches the branch
+    r1 = np.flatnonzero(np.asarray(t["row"]) == 1)
+    nb = r1[np.argmax(t["height_m"][r1][:-1])] + 1
+    assert err_pap[nb] > 0.3
+    others = np.delete(np.arange(len(trees)), nb)
+    assert np.abs(err_imp[others]).max() < 0.06
+    m_imp = ev.height_metrics(t["height_m"][others], res["improved_m"][others])
+    m_pap = ev.height_metrics(t["height_m"][others], res["paper_m"][others])
+    assert m_imp["rmse_m"] < 0.04 < m_pap["rmse_m"]  # slope biases max − min
+    # streaming in chunks gives the same answer as one call
+    acc = ev.TreeHeightAccumulator(trees)
+    for sl in np.array_split(np.arange(p["x"].size), 7):
+        acc.feed(p["x"][sl], p["y"][sl], p["z"][sl], p["ground"][sl])
+    r2 = acc.result()
+    assert np.allclose(r2["paper_m"], res["paper_m"])
+    assert np.allclose(r2["top_z_m"], res["top_z_m"])
+    assert np.allclose(r2["ground_z_m"], res["ground_z_m"], atol=0.01)
+
+
+def test_tree_without_points_is_nan_not_an_error():
+    t, p = make_orchard(seed=4, rows=1, per_row=3, overhang=False)
+    t["x"] = np.r_[t["x"], 50.0]
+    t["y"] = np.r_[t["y"], 50.0]
+    t["height_m"] = np.r_[t["height_m"], 3.0]
+    t["tree_id"] = t["tree_id"] + ["far"]
+    t["row"] = t["row"] + [9]
+    res = ev.tree_heights(_trees(t), p["x"], p["y"], p["z"], p["ground"])
+    assert np.isnan(res["improved_m"][-1]) and np.isnan(res["paper_m"][-1])
+    assert ev.height_metrics(t["height_m"], res["improved_m"])["n"] == 3
+
+
+def test_laz_round_trip_to_row_frame(tmp_path):
+    t, p = make_orchard(seed=5, rows=2, per_row=4)
+    path = write_laz(tmp_path / "cloud.laz", p)
+    chunks = list(ev.iter_laz_row_frame(path, GEO, chunk_points=20000))
+    assert len(chunks) > 1
+    x = np.concatenate([c.x_m for c in chunks])
+    y = np.concatenate([c.y_m for c in chunks])
+    z = np.concatenate([c.z_m for c in chunks])
+    g = np.concatenate([c.ground for c in chunks])
+    # LAS stores millimetres: the row-frame coordinates come back within 1 mm + rounding
+    assert np.abs(x - p["x"]).max() < 2e-3
+    assert np.abs(y - p["y"]).max() < 2e-3
+    assert np.abs(z - p["z"]).max() < 2e-3
+    assert np.array_equal(g, p["ground"])
+
+
+def test_evaluate_end_to_end_files(tmp_path):
+    t, p = make_orchard(seed=6)
+    canopy = ~p["ground"]
+    mp = write_voxel_map(tmp_path / "map.parquet", p["x"][canopy], p["y"][canopy], p["z"][canopy],
+                         0.25)
+    tc = write_trees_csv(tmp_path / "trees.csv", t)
+    laz = write_laz(tmp_path / "cloud.laz", p)
+    res = ev.evaluate(mp, tc, laz)
+    s = res.summary()
+    assert s["paper"]["n"] == s["improved"]["n"] == len(t["tree_id"])
+    assert s["improved"]["rmse_m"] < 0.15
+    # lat/lon written to 1e-9° (0.1 mm) over 10.5 m rows: a few 1e-4° of rounding
+    assert s["row_angle"]["from_trees_deg"] == pytest.approx(ROW_ANGLE_DEG, abs=1e-3)
+    assert s["row_angle"]["abs_error_deg"] < 1e-3
+    # trees given as x/y in the row frame give the same answer
+    txy = write_trees_csv(tmp_path / "trees_xy.csv", t, latlon=False)
+    s2 = ev.evaluate(mp, txy, laz).summary()
+    assert s2["improved"]["rmse_m"] == pytest.approx(s["improved"]["rmse_m"], abs=1e-3)
+    # without the cloud, the voxel map alone still gives estimates
+    s3 = ev.evaluate(mp, tc).summary()
+    assert s3["height_source"] == "voxels" and s3["improved"]["n"] == len(t["tree_id"])
+
+
+def test_bad_inputs_raise_input_error(tmp_path):
+    t, p = make_orchard(seed=7, rows=1, per_row=3, overhang=False)
+    mp = write_voxel_map(tmp_path / "map.parquet", p["x"], p["y"], p["z"], 0.25)
+    with pytest.raises(InputError):
+        ev.evaluate(tmp_path / "nope.parquet", tmp_path / "t.csv")
+    (tmp_path / "bad.parquet").write_bytes(b"not parquet")
+    with pytest.raises(InputError):
+        ev.read_map_meta(tmp_path / "bad.parquet")
+    (tmp_path / "t.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(InputError):
+        ev.evaluate(mp, tmp_path / "t.csv")
+    (tmp_path / "t2.csv").write_text("tree_id,row,lat,lon,height_m\n1,1,x,y,3\n2,1,40.18,116.97,-1\n")
+    with pytest.raises(InputError):
+        ev.evaluate(mp, tmp_path / "t2.csv")
+    # one good row among bad ones: skipped and counted
+    (tmp_path / "t3.csv").write_text(
+        "tree_id,row,lat,lon,height_m\n1,1,x,y,3\n2,1,40.18,116.97,3.5\n")
+    trees = ev.read_trees(tmp_path / "t3.csv", GEO)
+    assert len(trees) == 1 and trees.skipped == 1
+    (tmp_path / "c.laz").write_bytes(b"LASF-but-not-really")
+    with pytest.raises(InputError):
+        list(ev.iter_laz_row_frame(tmp_path / "c.laz", GEO))
