@@ -1,0 +1,687 @@
+"""Sparse voxel map in the row frame: streaming accumulator, the map file, lookups.
+
+Grid: fixed, anchored at the ENU origin of the map, in the row frame (metres):
+``(i, j, k) = floor(p_row / voxel_m)``; voxel ``(i, j, k)`` spans
+``[i, i + 1) * voxel_m`` in x_row and likewise in y and z. Maps with the same origin and row
+angle line up voxel for voxel.
+
+:class:`VoxelAccumulator` takes points chunk by chunk (a frame at a time) and keeps per
+occupied voxel: point count, intensity sum, distinct frames and passes that saw it, and the
+lowest / highest point. Memory grows with the number of occupied voxels, not with points:
+each chunk is reduced to its distinct voxels (keys packed into one int64 and sorted), and the
+reduced chunks are merged into sorted key arrays once they add up to as many entries as the
+map holds (so each entry is merged O(log) times).
+
+:class:`VoxelMap` is the finished map; :meth:`VoxelMap.save` writes one Parquet file with the
+columns and the ``orchardmap`` JSON metadata of ``docs/architecture.md``, readable with plain
+pyarrow or pandas.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from orchardmap import __version__
+from orchardmap.errors import InputError
+
+__all__ = [
+    "KEY_LIMIT",
+    "VoxelAccumulator",
+    "VoxelMap",
+    "map_info",
+    "pack_keys",
+    "unpack_keys",
+    "voxel_indices",
+]
+
+logger = logging.getLogger(__name__)
+
+_BITS = 21
+_OFF = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+KEY_LIMIT = _OFF
+"""Voxel indices must lie in ``[-KEY_LIMIT, KEY_LIMIT)`` (±1 048 576 voxels per axis)."""
+
+_MERGE_MIN = 1 << 16
+_META_FIELDS = {"origin", "row_angle_deg", "frame_definitions", "config", "version",
+                "input_sha256", "build_summary", "extra"}
+
+COLUMNS = {
+    "i": "int32",
+    "j": "int32",
+    "k": "int32",
+    "count": "uint32",
+    "mean_intensity": "float32",
+    "frames": "uint32",
+    "passes": "uint16",
+    "z_min_m": "float32",
+    "z_max_m": "float32",
+}
+"""The map file's columns and their types (``docs/architecture.md``)."""
+
+
+def pack_keys(i, j, k) -> np.ndarray:
+    """Pack voxel indices into one int64 key whose order is the lexicographic (i, j, k) order.
+
+    Parameters
+    ----------
+    i, j, k : array_like of int
+        Voxel indices, each in ``[-KEY_LIMIT, KEY_LIMIT)``.
+
+    Returns
+    -------
+    ndarray of int64
+
+    >>> unpack_keys(pack_keys([-3, 0], [2, 5], [1, -1]))[0].tolist()
+    [-3, 0]
+    """
+    i = np.asarray(i, dtype=np.int64)
+    j = np.asarray(j, dtype=np.int64)
+    k = np.asarray(k, dtype=np.int64)
+    return ((i + _OFF) << (2 * _BITS)) | ((j + _OFF) << _BITS) | (k + _OFF)
+
+
+def unpack_keys(keys) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse of :func:`pack_keys`: ``(i, j, k)`` as int32 arrays."""
+    keys = np.asarray(keys, dtype=np.int64)
+    i = ((keys >> (2 * _BITS)) & _MASK) - _OFF
+    j = ((keys >> _BITS) & _MASK) - _OFF
+    k = (keys & _MASK) - _OFF
+    return i.astype(np.int32), j.astype(np.int32), k.astype(np.int32)
+
+
+def voxel_indices(xyz_row: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Voxel indices ``floor(p_row / voxel_m)`` of points, int64 array (N, 3).
+
+    >>> voxel_indices(np.array([[0.1, -0.1, 0.25]]), 0.25).tolist()
+    [[0, -1, 1]]
+    """
+    return np.floor(np.asarray(xyz_row, dtype=np.float64) / voxel_m).astype(np.int64)
+
+
+def _keys_of(x, y, z, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Keys of points and a mask of those inside the key range (others get key -1)."""
+    inv = 1.0 / voxel_m
+    fi = np.floor(np.asarray(x, dtype=np.float64) * inv)
+    fj = np.floor(np.asarray(y, dtype=np.float64) * inv)
+    fk = np.floor(np.asarray(z, dtype=np.float64) * inv)
+    lim = float(_OFF)
+    ok = (
+        (fi >= -lim) & (fi < lim) & (fj >= -lim) & (fj < lim) & (fk >= -lim) & (fk < lim)
+    )  # NaN compares False, so non-finite points are out too
+    fi = np.where(ok, fi, 0.0)
+    fj = np.where(ok, fj, 0.0)
+    fk = np.where(ok, fk, 0.0)
+    keys = pack_keys(fi.astype(np.int64), fj.astype(np.int64), fk.astype(np.int64))
+    keys[~ok] = -1
+    return keys, ok
+
+
+def _segment_starts(sorted_keys: np.ndarray) -> np.ndarray:
+    if sorted_keys.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
+
+
+class VoxelAccumulator:
+    """Streaming voxel statistics of row-frame points.
+
+    Parameters
+    ----------
+    voxel_m : float
+        Voxel edge, metres (> 0).
+
+    Notes
+    -----
+    Distinct frames and passes are counted by remembering, per voxel, the last frame / pass
+    that saw it: a frame may be added in several chunks, but the chunks of one frame must
+    follow each other (frames in stream order), and likewise for passes. A frame id that
+    comes back after other frames is counted again (and warned about once).
+
+    >>> acc = VoxelAccumulator(0.5)
+    >>> acc.add(np.array([[0.1, 0.1, 0.1], [0.2, 0.3, 0.4], [1.1, 0, 0]]), [10, 20, 30], 0, 0)
+    3
+    >>> acc.add(np.array([[0.3, 0.2, 0.1]]), [30], 1, 0)
+    1
+    >>> m = acc.finish(min_points=1)
+    >>> m.count.tolist(), m.frames.tolist(), m.mean_intensity.tolist()
+    ([3, 1], [2, 1], [20.0, 30.0])
+    """
+
+    def __init__(self, voxel_m: float) -> None:
+        voxel_m = float(voxel_m)
+        if not (voxel_m > 0 and math.isfinite(voxel_m)):
+            raise InputError(f"voxel_m must be a positive number; got {voxel_m}")
+        self.voxel_m = voxel_m
+        self._keys = np.zeros(0, np.int64)
+        self._count = np.zeros(0, np.uint32)
+        self._isum = np.zeros(0, np.float64)
+        self._zmin = np.zeros(0, np.float32)
+        self._zmax = np.zeros(0, np.float32)
+        self._frames = np.zeros(0, np.uint32)
+        self._passes = np.zeros(0, np.uint32)
+        self._last_frame = np.zeros(0, np.int64)
+        self._last_pass = np.zeros(0, np.int64)
+        self._pending: list[tuple[np.ndarray, ...]] = []
+        self._pending_n = 0
+        self._seen_frames_max = -1
+        self._current_frame: int | None = None
+        self._warned_order = False
+        self.stats = {"points_in": 0, "points_added": 0, "skipped_nonfinite": 0,
+                      "skipped_out_of_range": 0, "chunks": 0, "merges": 0}
+
+    # ------------------------------------------------------------------ input
+    def add(self, xyz_row, intensity=None, frame_id: int = 0, pass_id: int = 0) -> int:
+        """Add a chunk of points seen by one frame of one pass.
+
+        Parameters
+        ----------
+        xyz_row : ndarray, shape (N, 3), float
+            Points in the row frame, metres.
+        intensity : array_like, shape (N,), optional
+            Intensity per point (sensor units); zeros when None.
+        frame_id : int
+            Frame (revolution) the points come from.
+        pass_id : int
+            Pass (one drive along an alley) the points come from.
+
+        Returns
+        -------
+        int
+            Points added (non-finite ones and those beyond the key range are skipped and
+            counted in :attr:`stats`).
+        """
+        xyz = np.asarray(xyz_row)
+        if xyz.ndim != 2 or xyz.shape[1] != 3:
+            raise InputError(f"points must have shape (N, 3); got {xyz.shape}")
+        n = xyz.shape[0]
+        if intensity is None:
+            inten = np.zeros(n, np.float64)
+        else:
+            inten = np.asarray(intensity, dtype=np.float64).reshape(-1)
+            if inten.shape[0] != n:
+                raise InputError(f"intensity has {inten.shape[0]} values for {n} points")
+        frame_id = int(frame_id)
+        pass_id = int(pass_id)
+        self._check_order(frame_id)
+        self.stats["points_in"] += n
+        if n == 0:
+            return 0
+        keys, ok = _keys_of(xyz[:, 0], xyz[:, 1], xyz[:, 2], self.voxel_m)
+        z = xyz[:, 2]
+        if not ok.all():
+            finite = np.isfinite(xyz).all(axis=1)
+            self.stats["skipped_nonfinite"] += int(np.count_nonzero(~finite))
+            self.stats["skipped_out_of_range"] += int(np.count_nonzero(finite & ~ok))
+            keys, z, inten = keys[ok], z[ok], inten[ok]
+        m = keys.shape[0]
+        if m == 0:
+            return 0
+        order = np.argsort(keys)
+        ks = keys[order]
+        starts = _segment_starts(ks)
+        zs = z[order].astype(np.float32)
+        counts = np.diff(np.r_[starts, m]).astype(np.uint32)
+        isum = np.add.reduceat(inten[order], starts)
+        zmin = np.minimum.reduceat(zs, starts)
+        zmax = np.maximum.reduceat(zs, starts)
+        u = ks[starts]
+        self._pending.append((u, counts, isum, zmin, zmax, frame_id, pass_id))
+        self._pending_n += u.shape[0]
+        self.stats["points_added"] += m
+        self.stats["chunks"] += 1
+        if self._pending_n >= max(_MERGE_MIN, self._keys.shape[0]):
+            self._merge()
+        return m
+
+    def _check_order(self, frame_id: int) -> None:
+        if frame_id != self._current_frame:
+            if frame_id <= self._seen_frames_max and not self._warned_order:
+                warnings.warn(
+                    f"frame {frame_id} added again after frame {self._current_frame}: "
+                    "distinct-frame counts may count it twice", stacklevel=3,
+                )
+                self._warned_order = True
+            self._current_frame = frame_id
+            self._seen_frames_max = max(self._seen_frames_max, frame_id)
+
+    def _merge(self) -> None:
+        if not self._pending:
+            return
+        self.stats["merges"] += 1
+        pend = self._pending
+        sizes = np.array([p[0].shape[0] for p in pend])
+        n0 = self._keys.shape[0]
+        keys = np.concatenate([self._keys] + [p[0] for p in pend])
+        count = np.concatenate([self._count] + [p[1] for p in pend])
+        isum = np.concatenate([self._isum] + [p[2] for p in pend])
+        zmin = np.concatenate([self._zmin] + [p[3] for p in pend])
+        zmax = np.concatenate([self._zmax] + [p[4] for p in pend])
+        fid = np.concatenate([self._last_frame, np.repeat([p[5] for p in pend], sizes)])
+        pid = np.concatenate([self._last_pass, np.repeat([p[6] for p in pend], sizes)])
+        is_old = np.zeros(keys.shape[0], bool)
+        is_old[:n0] = True
+        # Stable: within a voxel, entries stay in arrival order (old state first); the input is
+        # a concatenation of sorted runs, which the stable sort (timsort) merges cheaply.
+        order = np.argsort(keys, kind="stable")
+        keys = keys[order]
+        starts = _segment_starts(keys)
+        ends = np.r_[starts[1:], keys.shape[0]] - 1
+        fid = fid[order]
+        pid = pid[order]
+        is_old = is_old[order]
+        first = np.zeros(keys.shape[0], bool)
+        first[starts] = True
+        prev_f = np.r_[-1, fid[:-1]]
+        prev_p = np.r_[-1, pid[:-1]]
+        old_frames = np.zeros(keys.shape[0], np.uint32)
+        old_passes = np.zeros(keys.shape[0], np.uint32)
+        old_pos = np.flatnonzero(is_old)
+        old_frames[old_pos] = self._frames[order[old_pos]]
+        old_passes[old_pos] = self._passes[order[old_pos]]
+        new_f = (~is_old & (first | (fid != prev_f))).astype(np.uint32)
+        new_p = (~is_old & (first | (pid != prev_p))).astype(np.uint32)
+        self._frames = np.add.reduceat(old_frames + new_f, starts).astype(np.uint32)
+        self._passes = np.add.reduceat(old_passes + new_p, starts).astype(np.uint32)
+        self._count = np.add.reduceat(count[order].astype(np.uint64), starts).astype(np.uint32)
+        self._isum = np.add.reduceat(isum[order], starts)
+        self._zmin = np.minimum.reduceat(zmin[order], starts)
+        self._zmax = np.maximum.reduceat(zmax[order], starts)
+        self._last_frame = fid[ends]
+        self._last_pass = pid[ends]
+        self._keys = keys[starts]
+        self._pending = []
+        self._pending_n = 0
+
+    # ------------------------------------------------------------------ output
+    def __len__(self) -> int:
+        self._merge()
+        return int(self._keys.shape[0])
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held by the per-voxel arrays (after merging what is pending)."""
+        self._merge()
+        return sum(a.nbytes for a in (self._keys, self._count, self._isum, self._zmin,
+                                      self._zmax, self._frames, self._passes,
+                                      self._last_frame, self._last_pass))
+
+    def finish(self, min_points: int = 5, **metadata) -> VoxelMap:
+        """The map of voxels holding at least ``min_points`` points.
+
+        Parameters
+        ----------
+        min_points : int
+            Voxels with fewer points are dropped (the paper: 5).
+        **metadata
+            :class:`VoxelMap` metadata fields (``origin``, ``row_angle_deg``,
+            ``frame_definitions``, ``config``, ``input_sha256``, ``build_summary``).
+
+        Returns
+        -------
+        VoxelMap
+        """
+        if int(min_points) < 0:
+            raise InputError(f"min_points must be >= 0; got {min_points}")
+        if "frames" in metadata:
+            metadata["frame_definitions"] = metadata.pop("frames")
+        unknown = set(metadata) - _META_FIELDS
+        if unknown:
+            raise InputError(f"unknown voxel map metadata {sorted(unknown)}; "
+                             f"use {', '.join(sorted(_META_FIELDS))}")
+        self._merge()
+        keep = self._count >= int(min_points)
+        i, j, k = unpack_keys(self._keys[keep])
+        cnt = self._count[keep]
+        mean_i = (self._isum[keep] / np.maximum(cnt, 1)).astype(np.float32)
+        passes = np.minimum(self._passes[keep], np.iinfo(np.uint16).max).astype(np.uint16)
+        summary = dict(metadata.pop("build_summary", None) or {})
+        stats = dict(self.stats, voxels_total=int(self._keys.shape[0]),
+                     voxels_kept=int(np.count_nonzero(keep)), min_points=int(min_points))
+        return VoxelMap(
+            voxel_m=self.voxel_m, i=i, j=j, k=k, count=cnt, mean_intensity=mean_i,
+            frames=self._frames[keep].copy(), passes=passes,
+            z_min_m=self._zmin[keep].copy(), z_max_m=self._zmax[keep].copy(),
+            build_summary=summary, voxel_stats=stats, **metadata,
+        )
+
+
+@dataclass
+class VoxelMap:
+    """A finished voxel map: one row per occupied voxel, sorted by (i, j, k), plus metadata.
+
+    Attributes
+    ----------
+    voxel_m : float
+        Voxel edge, metres.
+    i, j, k : ndarray of int32, shape (M,)
+        Voxel indices in the row frame.
+    count : ndarray of uint32, shape (M,)
+        Points in the voxel.
+    mean_intensity : ndarray of float32, shape (M,)
+    frames : ndarray of uint32, shape (M,)
+        Distinct frames that saw the voxel.
+    passes : ndarray of uint16, shape (M,)
+        Distinct passes that saw the voxel.
+    z_min_m, z_max_m : ndarray of float32, shape (M,)
+        Lowest / highest point in the voxel, row frame (= ENU up), metres.
+    origin : dict
+        ``{"lat": deg, "lon": deg, "h": m}`` (WGS-84, ellipsoidal), or None.
+    row_angle_deg : float
+        Row bearing, degrees clockwise from north.
+    frame_definitions : dict
+        The frame conventions (saved as the metadata key ``frames``).
+    config, build_summary, voxel_stats, extra : dict
+        Build configuration, the build's summary, the accumulator's counts, other metadata.
+    version, input_sha256 : str
+    """
+
+    voxel_m: float
+    i: np.ndarray
+    j: np.ndarray
+    k: np.ndarray
+    count: np.ndarray
+    mean_intensity: np.ndarray
+    frames: np.ndarray
+    passes: np.ndarray
+    z_min_m: np.ndarray
+    z_max_m: np.ndarray
+    origin: dict | None = None
+    row_angle_deg: float = 0.0
+    frame_definitions: dict = field(default_factory=dict)
+    config: dict = field(default_factory=dict)
+    version: str = __version__
+    input_sha256: str | None = None
+    build_summary: dict = field(default_factory=dict)
+    voxel_stats: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.voxel_m = float(self.voxel_m)
+        if not (self.voxel_m > 0 and math.isfinite(self.voxel_m)):
+            raise InputError(f"voxel_m must be a positive number; got {self.voxel_m}")
+        for name, dtype in COLUMNS.items():
+            setattr(self, name, np.ascontiguousarray(getattr(self, name), dtype=dtype))
+        n = self.i.shape[0]
+        for name in COLUMNS:
+            if getattr(self, name).shape != (n,):
+                raise InputError(f"voxel column {name!r} has shape {getattr(self, name).shape}, "
+                                 f"expected ({n},)")
+        if self.origin is not None:
+            try:
+                self.origin = {key: float(self.origin[key]) for key in ("lat", "lon", "h")}
+            except (KeyError, TypeError, ValueError) as exc:
+                raise InputError(f"origin must have lat, lon, h; got {self.origin!r}") from exc
+        self.row_angle_deg = float(self.row_angle_deg)
+        self._keys = pack_keys(self.i, self.j, self.k)
+        if n > 1 and not np.all(self._keys[1:] > self._keys[:-1]):
+            order = np.argsort(self._keys, kind="stable")
+            ks = self._keys[order]
+            if np.any(ks[1:] == ks[:-1]):
+                raise InputError("voxel map holds the same voxel twice")
+            for name in COLUMNS:
+                setattr(self, name, getattr(self, name)[order])
+            self._keys = ks
+
+    # ------------------------------------------------------------------ basics
+    def __len__(self) -> int:
+        return int(self.i.shape[0])
+
+    def occupied_voxels(self) -> np.ndarray:
+        """Voxel indices (M, 3) int32, sorted by (i, j, k)."""
+        return np.stack([self.i, self.j, self.k], axis=1)
+
+    def centres(self) -> np.ndarray:
+        """Voxel centres (M, 3) float64, row frame, metres."""
+        return (self.occupied_voxels().astype(np.float64) + 0.5) * self.voxel_m
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Row-frame box ``(lo, hi)`` (each (3,) float64, metres) spanned by the voxels' faces.
+
+        Raises
+        ------
+        InputError
+            The map is empty.
+        """
+        if len(self) == 0:
+            raise InputError("empty voxel map has no bounds")
+        ijk = self.occupied_voxels()
+        return ijk.min(axis=0) * self.voxel_m, (ijk.max(axis=0) + 1.0) * self.voxel_m
+
+    # ------------------------------------------------------------------ lookups
+    def index_at(self, x_row, y_row, z_row) -> np.ndarray:
+        """Row of the voxel holding each point, or -1 where no voxel is occupied.
+
+        Parameters
+        ----------
+        x_row, y_row, z_row : array_like
+            Row-frame coordinates, metres (broadcast together).
+
+        Returns
+        -------
+        ndarray of int64, the broadcast shape
+        """
+        x, y, z = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64)
+                                        for a in (x_row, y_row, z_row)))
+        keys, ok = _keys_of(x.ravel(), y.ravel(), z.ravel(), self.voxel_m)
+        pos = np.searchsorted(self._keys, keys)
+        pos_c = np.minimum(pos, max(len(self) - 1, 0))
+        hit = ok & (pos < len(self))
+        if len(self):
+            hit &= self._keys[pos_c] == keys
+        return np.where(hit, pos_c, -1).reshape(x.shape)
+
+    def lookup(self, x_row, y_row, z_row, column: str = "count", fill=0) -> np.ndarray:
+        """Value of ``column`` at row-frame points; ``fill`` where no voxel is occupied."""
+        if column not in COLUMNS:
+            raise InputError(f"unknown voxel column {column!r}; one of {', '.join(COLUMNS)}")
+        idx = self.index_at(x_row, y_row, z_row)
+        values = getattr(self, column)
+        out = values[np.maximum(idx, 0)] if len(self) else np.zeros(idx.shape, values.dtype)
+        return np.where(idx >= 0, out, np.asarray(fill).astype(values.dtype))
+
+    def count_at(self, x_row, y_row, z_row) -> np.ndarray:
+        """Point count of the voxel at each row-frame point (0 where empty), uint32.
+
+        >>> m = VoxelMap(0.5, [0], [1], [2], [7], [0.0], [1], [1], [1.1], [1.4])
+        >>> m.count_at([0.1, 0.1], [0.7, 0.7], [1.2, 2.0]).tolist()
+        [7, 0]
+        """
+        return self.lookup(x_row, y_row, z_row, "count", 0)
+
+    def occupied(self, x_row, y_row, z_row) -> np.ndarray:
+        """True where the row-frame point falls in an occupied voxel."""
+        return self.index_at(x_row, y_row, z_row) >= 0
+
+    def _row_from_geodetic(self, lat_deg, lon_deg, h_m):
+        if self.origin is None:
+            raise InputError("voxel map has no origin; cannot look up by lat/lon")
+        from orchardmap.geo.frames import geodetic2row
+
+        o = self.origin
+        return geodetic2row(lat_deg, lon_deg, h_m, o["lat"], o["lon"], o["h"], self.row_angle_deg)
+
+    def count_at_geodetic(self, lat_deg, lon_deg, h_m) -> np.ndarray:
+        """Point count at WGS-84 positions (degrees, degrees, ellipsoidal metres)."""
+        return self.count_at(*self._row_from_geodetic(lat_deg, lon_deg, h_m))
+
+    def occupied_geodetic(self, lat_deg, lon_deg, h_m) -> np.ndarray:
+        """True where the WGS-84 position falls in an occupied voxel."""
+        return self.occupied(*self._row_from_geodetic(lat_deg, lon_deg, h_m))
+
+    def geodetic2row(self, lat_deg, lon_deg, h_m):
+        """WGS-84 → this map's row frame, metres ``(x_row, y_row, z_row)``."""
+        return self._row_from_geodetic(lat_deg, lon_deg, h_m)
+
+    # ------------------------------------------------------------------ file
+    def metadata(self) -> dict:
+        """The ``orchardmap`` JSON metadata of the map file."""
+        meta = dict(self.extra)
+        meta.update(
+            voxel_m=self.voxel_m,
+            origin=self.origin,
+            row_angle_deg=self.row_angle_deg,
+            frames=self.frame_definitions,
+            config=self.config,
+            version=self.version,
+            input_sha256=self.input_sha256,
+            build_summary=self.build_summary,
+            voxel_stats=self.voxel_stats,
+            voxels=len(self),
+        )
+        return meta
+
+    def to_arrow(self):
+        """The map as a ``pyarrow.Table`` with the file's schema metadata."""
+        import pyarrow as pa
+
+        table = pa.table({name: getattr(self, name) for name in COLUMNS})
+        meta = json.dumps(self.metadata(), default=_json_default, allow_nan=True)
+        return table.replace_schema_metadata({"orchardmap": meta})
+
+    def to_pandas(self):
+        """The voxel columns as a ``pandas.DataFrame``."""
+        return self.to_arrow().to_pandas()
+
+    def save(self, path) -> Path:
+        """Write the map to one Parquet file (zstd); returns the path."""
+        import pyarrow.parquet as pq
+
+        path = Path(path)
+        try:
+            pq.write_table(self.to_arrow(), path, compression="zstd")
+        except OSError as exc:
+            raise InputError(f"{path}: cannot write voxel map ({exc})") from exc
+        return path
+
+    @classmethod
+    def load(cls, path) -> VoxelMap:
+        """Read a map file written by :meth:`save`.
+
+        Raises
+        ------
+        InputError
+            Missing file, not Parquet, no ``orchardmap`` metadata, or columns missing.
+        """
+        import pyarrow.parquet as pq
+
+        path = Path(path)
+        meta = _read_meta(path)
+        try:
+            table = pq.read_table(path)
+        except Exception as exc:  # pyarrow raises several types for a damaged file
+            raise InputError(f"{path}: cannot read voxel map ({exc})") from exc
+        missing = [c for c in COLUMNS if c not in table.column_names]
+        if missing:
+            raise InputError(f"{path}: voxel map lacks columns {missing}")
+        cols = {c: table.column(c).to_numpy() for c in COLUMNS}
+        if "voxel_m" not in meta:
+            raise InputError(f"{path}: voxel map metadata lacks voxel_m")
+        known = {"voxel_m", "origin", "row_angle_deg", "frames", "config", "version",
+                 "input_sha256", "build_summary", "voxel_stats", "voxels"}
+        return cls(
+            voxel_m=meta["voxel_m"], origin=meta.get("origin"),
+            row_angle_deg=meta.get("row_angle_deg") or 0.0,
+            frame_definitions=meta.get("frames") or {}, config=meta.get("config") or {},
+            version=meta.get("version") or "", input_sha256=meta.get("input_sha256"),
+            build_summary=meta.get("build_summary") or {},
+            voxel_stats=meta.get("voxel_stats") or {},
+            extra={k: v for k, v in meta.items() if k not in known},
+            **cols,
+        )
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _read_meta(path: Path) -> dict:
+    import pyarrow.parquet as pq
+
+    if not path.is_file():
+        raise InputError(f"{path}: no such map file")
+    try:
+        schema = pq.read_schema(path)
+    except Exception as exc:  # pyarrow raises several types for a bad file
+        raise InputError(f"{path}: not a Parquet voxel map ({exc})") from exc
+    raw = (schema.metadata or {}).get(b"orchardmap")
+    if raw is None:
+        raise InputError(f"{path}: Parquet file without orchardmap metadata (not a voxel map)")
+    try:
+        meta = json.loads(raw)
+    except ValueError as exc:
+        raise InputError(f"{path}: orchardmap metadata is not JSON ({exc})") from exc
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: orchardmap metadata is not a JSON object")
+    return meta
+
+
+def map_info(path) -> dict:
+    """Summary of a map file for ``orchardmap info map.parquet --json``.
+
+    Reads the metadata and the index columns only.
+
+    Returns
+    -------
+    dict
+        ``path``, ``voxel_m``, ``row_angle_deg``, ``origin`` (``lat``, ``lon``, ``h``),
+        ``voxels``, ``points`` (sum of counts), ``bounds`` (row frame, metres:
+        ``x_min_m`` … ``z_max_m``; plus ``lat_min`` … ``lon_max`` of the horizontal box
+        when the map has an origin), ``version``, ``input_sha256``, ``config`` and
+        ``build_summary``.
+    """
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    meta = _read_meta(path)
+    try:
+        table = pq.read_table(path, columns=["i", "j", "k", "count"])
+    except Exception as exc:
+        raise InputError(f"{path}: cannot read voxel map columns ({exc})") from exc
+    voxel_m = float(meta.get("voxel_m") or 0.0)
+    info = {
+        "path": str(path),
+        "voxel_m": voxel_m,
+        "row_angle_deg": meta.get("row_angle_deg"),
+        "origin": meta.get("origin"),
+        "voxels": table.num_rows,
+        "points": int(np.sum(table.column("count").to_numpy(), dtype=np.int64)),
+        "bounds": None,
+        "version": meta.get("version"),
+        "input_sha256": meta.get("input_sha256"),
+        "frames": meta.get("frames"),
+        "config": meta.get("config"),
+        "build_summary": meta.get("build_summary"),
+        "voxel_stats": meta.get("voxel_stats"),
+    }
+    if table.num_rows and voxel_m > 0:
+        ijk = np.stack([table.column(c).to_numpy().astype(np.int64) for c in "ijk"], axis=1)
+        lo = ijk.min(axis=0) * voxel_m
+        hi = (ijk.max(axis=0) + 1.0) * voxel_m
+        b = {f"{ax}_{w}_m": float(v) for w, vals in (("min", lo), ("max", hi))
+             for ax, v in zip("xyz", vals)}
+        origin = meta.get("origin")
+        if origin:
+            from orchardmap.geo.frames import row2geodetic
+
+            xs = np.array([lo[0], hi[0], hi[0], lo[0]])
+            ys = np.array([lo[1], lo[1], hi[1], hi[1]])
+            lat, lon, _ = row2geodetic(xs, ys, np.zeros(4), origin["lat"], origin["lon"],
+                                       origin["h"], meta.get("row_angle_deg") or 0.0)
+            b.update(lat_min=float(lat.min()), lat_max=float(lat.max()),
+                     lon_min=float(lon.min()), lon_max=float(lon.max()))
+        info["bounds"] = b
+    return info
