@@ -1,0 +1,181 @@
+"""Georeferencing: LiDAR-frame points at their own firing times → the row frame.
+
+For a point fired at time ``t``::
+
+    p_row = Rz(θ) · (R_v(t) · (R_mount · p_lidar + lever_arm_m) + a(t))
+
+with ``R_mount`` and ``lever_arm_m`` the extrinsic (docs/architecture.md), ``R_v(t) =
+R_yaw(ψ(t)) · Rx(pitch(t)) · Ry(roll(t))`` and ``a(t)`` the main antenna's ENU position from the
+trajectory, θ the row bearing. The pose is evaluated on a grid of knots (``knot_dt_s`` apart)
+across the frame and the combined affine transform ``p_row = M(t) p_lidar + b(t)`` is
+interpolated linearly between knots: every point gets the pose of its own time (motion
+compensation) at the cost of one 3×3 transform per point. The pose between GNSS epochs is
+itself linear in time, so the knots add no error beyond the rotation-matrix chord
+(< 1e-6 relative at 10 ms).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from orchardmap.geo.frames import rot_z, vehicle_to_enu_rotation
+
+__all__ = ["knot_times", "knot_transforms", "apply_transforms", "georeference_points"]
+
+AttitudeFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def knot_times(time_s: np.ndarray, knot_dt_s: float = 0.01) -> np.ndarray:
+    """Knot times covering ``[min(time_s), max(time_s)]`` at most ``knot_dt_s`` apart, shape (K,)."""
+    t0, t1 = float(np.min(time_s)), float(np.max(time_s))
+    k = max(1, int(np.ceil((t1 - t0) / knot_dt_s)))
+    return t0 + (t1 - t0) * np.arange(k + 1) / k
+
+
+def knot_transforms(
+    knots_s: np.ndarray,
+    traj,
+    *,
+    mount_rotation: np.ndarray,
+    lever_arm_m,
+    row_angle_deg: float,
+    attitude: AttitudeFn | None = None,
+):
+    """Affine LiDAR → row-frame transforms at the knots.
+
+    Parameters
+    ----------
+    knots_s : ndarray, shape (K,)
+        Times, UTC seconds.
+    traj : orchardmap.geo.trajectory.Trajectory
+    mount_rotation : ndarray, shape (3, 3)
+        ``R_mount``.
+    lever_arm_m : array_like, shape (3,)
+        LiDAR origin in the vehicle frame, metres.
+    row_angle_deg : float
+        Row bearing θ, degrees clockwise from north.
+    attitude : callable, optional
+        ``attitude(times) -> (pitch_deg, roll_deg)`` of the vehicle; level when omitted.
+
+    Returns
+    -------
+    m : ndarray, shape (K, 3, 3)
+    b : ndarray, shape (K, 3)
+        ``p_row = m[k] @ p_lidar + b[k]`` at knot ``k``, metres.
+    valid : ndarray of bool, shape (K,)
+        Position and heading were both covered by the track at the knot.
+    """
+    pos, okp = traj.position(knots_s)
+    hd, okh = traj.heading(knots_s)
+    if attitude is None:
+        pitch = roll = np.zeros_like(knots_s)
+    else:
+        pitch, roll = attitude(knots_s)
+    valid = okp & okh
+    hd = np.where(valid, hd, 0.0)
+    pos = np.where(valid[:, None], pos, 0.0)
+    rv = vehicle_to_enu_rotation(hd, pitch, roll)
+    rrow = rot_z(row_angle_deg)
+    m = rrow @ rv @ np.asarray(mount_rotation, dtype=np.float64)
+    enu = rv @ np.asarray(lever_arm_m, dtype=np.float64) + pos
+    b = enu @ rrow.T
+    return m, b, valid
+
+
+def apply_transforms(xyz: np.ndarray, time_s: np.ndarray, knots_s: np.ndarray, m: np.ndarray,
+                     b: np.ndarray) -> np.ndarray:
+    """Apply knot transforms, linearly interpolated in time, to every point.
+
+    Parameters
+    ----------
+    xyz : ndarray, shape (N, 3)
+        LiDAR-frame points, metres.
+    time_s : ndarray, shape (N,)
+        Their firing times, inside ``[knots_s[0], knots_s[-1]]``.
+    knots_s, m, b
+        From :func:`knot_times` / :func:`knot_transforms`.
+
+    Returns
+    -------
+    ndarray of float64, shape (N, 3)
+        Row-frame metres.
+    """
+    n = xyz.shape[0]
+    out = np.empty((n, 3), dtype=np.float64)
+    if n == 0:
+        return out
+    nk = knots_s.size
+    if nk == 1:
+        return np.asarray(xyz, np.float64) @ m[0].T + b[0]
+    dt = (knots_s[-1] - knots_s[0]) / (nk - 1)
+    if dt <= 0:
+        return np.asarray(xyz, np.float64) @ m[0].T + b[0]
+    u = (np.asarray(time_s, np.float64) - knots_s[0]) / dt
+    k = np.clip(u.astype(np.int64), 0, nk - 2)
+    f = (u - k)[:, None]
+    x = np.asarray(xyz, np.float64)
+    dm = m[1:] - m[:-1]
+    db = b[1:] - b[:-1]
+    if n > 1 and np.all(k[1:] >= k[:-1]):
+        # time-ordered frame: one matrix product per knot interval, no per-point gather
+        edges = np.searchsorted(k, np.arange(nk), side="left")
+        for j in np.flatnonzero(edges[1:] > edges[:-1]):  # loop over knot intervals (≤ ~10)
+            s = slice(edges[j], edges[j + 1])
+            xs = x[s]
+            out[s] = xs @ m[j].T + b[j] + f[s] * (xs @ dm[j].T + db[j])
+        return out
+    mm = m[k] + f[:, :, None] * dm[k]
+    return np.einsum("nij,nj->ni", mm, x) + b[k] + f * db[k]
+
+
+def georeference_points(
+    xyz: np.ndarray,
+    time_s: np.ndarray,
+    traj,
+    *,
+    mount_rotation: np.ndarray,
+    lever_arm_m,
+    row_angle_deg: float,
+    attitude: AttitudeFn | None = None,
+    knot_dt_s: float = 0.01,
+):
+    """Row-frame coordinates of LiDAR points, each at the pose of its own time.
+
+    Parameters
+    ----------
+    xyz : ndarray, shape (N, 3)
+        LiDAR-frame points, metres.
+    time_s : ndarray, shape (N,)
+        Firing times, UTC seconds.
+    traj : orchardmap.geo.trajectory.Trajectory
+    mount_rotation, lever_arm_m, row_angle_deg, attitude
+        See :func:`knot_transforms`.
+    knot_dt_s : float
+        Knot spacing, seconds.
+
+    Returns
+    -------
+    xyz_row : ndarray of float64, shape (N, 3)
+        Row-frame metres (NaN where not covered).
+    valid : ndarray of bool, shape (N,)
+        The pose at the point's time was covered by the track (both neighbouring knots).
+    """
+    n = xyz.shape[0]
+    if n == 0:
+        return np.empty((0, 3)), np.zeros(0, bool)
+    knots = knot_times(time_s, knot_dt_s)
+    m, b, kvalid = knot_transforms(knots, traj, mount_rotation=mount_rotation,
+                                   lever_arm_m=lever_arm_m, row_angle_deg=row_angle_deg,
+                                   attitude=attitude)
+    out = apply_transforms(xyz, time_s, knots, m, b)
+    if kvalid.all():
+        return out, np.ones(n, bool)
+    nk = knots.size
+    dt = (knots[-1] - knots[0]) / max(nk - 1, 1)
+    u = (np.asarray(time_s, np.float64) - knots[0]) / dt if dt > 0 else np.zeros(n)
+    k = np.clip(u.astype(np.int64), 0, max(nk - 2, 0))
+    valid = kvalid[k] & kvalid[np.minimum(k + 1, nk - 1)]
+    out[~valid] = np.nan
+    return out, valid

@@ -1,0 +1,64 @@
+"""Row bearing from the heading histogram, refined below the bin width."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from orchardmap.errors import InputError
+from orchardmap.geo.rowangle import axial_difference_deg, row_angle_from_headings
+
+
+def _headings(theta, n=4000, noise=0.3, seed=0):
+    rng = np.random.default_rng(seed)
+    both = np.where(rng.random(n) < 0.5, theta, theta + 180.0)
+    return (both + rng.normal(0, noise, n)) % 360.0
+
+
+@pytest.mark.parametrize("theta", [12.75, 0.1, 179.9, 90.0, 47.33])
+def test_refined_estimate_beats_bin_width(theta):
+    h = _headings(theta)
+    # headland turns: headings spread over all directions
+    turns = np.random.default_rng(1).uniform(0, 360, 400)
+    est = row_angle_from_headings(np.r_[h, turns], bin_deg=0.5)
+    assert abs(axial_difference_deg(est.row_angle_deg, theta)) < 0.03
+    assert 0 <= est.row_angle_deg < 180
+    # the peak bin alone is only good to half a bin
+    assert abs(axial_difference_deg(est.peak_bin_deg, theta)) <= 0.5
+    assert est.samples == 4400
+    assert est.samples_used >= 3900
+    assert est.spread_deg == pytest.approx(0.3, rel=0.15)
+
+
+def test_coarse_bins_still_refine():
+    est = row_angle_from_headings(_headings(12.75, noise=0.5), bin_deg=2.0,
+                                  refine_halfwidth_deg=4.0)
+    assert abs(est.row_angle_deg - 12.75) < 0.05
+
+
+def test_paper_case_peak_bin_is_off_by_a_quarter_degree():
+    # the paper's histogram gave 12.50° for a 12.75° row (0.25° bins): the refinement does not
+    h = _headings(12.75, noise=0.2)
+    est = row_angle_from_headings(h, bin_deg=0.25)
+    assert abs(est.row_angle_deg - 12.75) < 0.02
+
+
+def test_weights_and_nans():
+    h = np.r_[_headings(30.0, n=1000), [np.nan] * 10]
+    w = np.r_[np.ones(1000), np.ones(10)]
+    est = row_angle_from_headings(h, weights=w)
+    assert est.samples == 1000
+    assert abs(est.row_angle_deg - 30.0) < 0.05
+
+
+def test_no_samples_is_an_input_error():
+    with pytest.raises(InputError):
+        row_angle_from_headings([np.nan, np.nan])
+    with pytest.raises(InputError):
+        row_angle_from_headings([])
+
+
+def test_axial_difference():
+    assert axial_difference_deg(179.0, 1.0) == pytest.approx(-2.0)
+    assert axial_difference_deg(1.0, 179.0) == pytest.approx(2.0)
+    assert axial_difference_deg(190.0, 10.0) == pytest.approx(0.0)
