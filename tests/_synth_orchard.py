@@ -56,19 +56,19 @@ def make_orchard(seed=0, rows=3, per_row=8, spacing_m=1.5, row_spacing_m=4.5, sl
         zs += [cz, trunk_z]
         gs += [np.zeros(cz.size, bool), np.zeros(300, bool)]
     if overhang:
-        # tallest tree of row 1 sends a branch over its next neighbour, past the midpoint
+        # the tallest tree of row 1 reaches over its next neighbour with a porous ellipsoidal
+        # branch floating just above the neighbour's top, centred 0.5 m off its axis
         r1 = np.flatnonzero(tx == 0)
         tall = r1[np.argmax(th[r1][:-1])]
         nb = tall + 1
-        y_from, y_to = ty[tall], ty[nb] - 0.3
-        by = rng.uniform(y_from, y_to, 400)
-        frac = (by - y_from) / (y_to - y_from)
         top_nb = ground_z(tx[nb], ty[nb]) + th[nb]
-        bz = (ground_z(tx[tall], ty[tall]) + th[tall] - 0.3) * (1 - frac) + (top_nb + 0.5) * frac
-        xs.append(np.full(400, tx[tall]) + rng.normal(0, 0.03, 400))
-        ys.append(by)
-        zs.append(bz)
-        gs.append(np.zeros(400, bool))
+        ax_, ay_, az_ = 0.25, 0.4, 0.15
+        u = rng.uniform(-1, 1, (3000, 3))
+        u = u[(u**2).sum(axis=1) <= 1][:600]
+        xs.append(tx[nb] + ax_ * u[:, 0])
+        ys.append(ty[nb] - 0.5 + ay_ * u[:, 1])
+        zs.append(top_nb + 0.05 + az_ + az_ * u[:, 2])
+        gs.append(np.zeros(len(u), bool))
     pts = {
         "x": np.concatenate(xs),
         "y": np.concatenate(ys),

@@ -88,6 +88,8 @@ def test_improved_beats_paper_on_slope_and_overhang():
     assert err_pap[nb] > 0.3
     others = np.delete(np.arange(len(trees)), nb)
     assert np.abs(err_imp[others]).max() < 0.06
+    assert abs(err_imp[nb]) < 0.06 and res["overhang_points_dropped"][nb] > 0
+    assert (res["overhang_points_dropped"][others] == 0).all()
     m_imp = ev.height_metrics(t["height_m"][others], res["improved_m"][others])
     m_pap = ev.height_metrics(t["height_m"][others], res["paper_m"][others])
     assert m_imp["rmse_m"] < 0.04 < m_pap["rmse_m"]  # slope biases max − min

@@ -9,10 +9,13 @@ Two tree-height methods are computed side by side on the same trees:
 - **paper** (§2.3.1): all points (ground and canopy) within 0.5 m of the root, max − min z.
 - **improved**: the local ground is a robust plane fitted to the *ground* points within
   ``ground_radius_m`` of the root and evaluated at the root (so slopes and grass tufts do not
-  bias it); the canopy top is the ``top_rank``-th highest canopy point inside the tree's own crown
-  footprint, a box ``crown_half_width_m`` across the row and, along the row, at most half the
-  spacing to each neighbour (so a taller neighbour's overhang counts only where it crosses the
-  midpoint between the trunks), capped at ``crown_half_length_m``.
+  bias it); the canopy top is the ``top_rank``-th highest canopy point within ``core_radius_m``
+  of the trunk axis (a spindle's apex sits over its trunk), after splitting off a cluster that
+  floats above a vertical gap with its centroid off to one side (a taller neighbour's branch).
+  Only if the core holds too few points does the whole crown footprint count: a box
+  ``crown_half_width_m`` across the row and, along the row, at most half the spacing to each
+  neighbour (capped at ``crown_half_length_m``), so a neighbour's branch counts at most where it
+  crosses the midpoint between the trunks.
 
 The metrics follow §2.3.2: RMSE, rRMSE = RMSE / mean(true), MAPE; plus bias (mean of estimate −
 true), R² (1 − SS_res/SS_tot against the 1:1 line) and n.
@@ -335,6 +338,10 @@ class HeightParams:
     crown_half_length_m: float = 1.0
     top_rank: int = 3
     top_buffer: int = 32
+    core_radius_m: float = 0.3
+    core_buffer: int = 1024
+    overhang_gap_m: float = 0.04
+    overhang_offset_m: float = 0.12
     ground_buffer: int = 4096
     ground_min_points: int = 10
     seed: int = 0
@@ -400,6 +407,8 @@ class TreeHeightAccumulator:
         self.ground_n = np.zeros(self.n, np.int64)
         self._top_tree = np.zeros(0, np.int64)
         self._top_z = np.zeros(0)
+        self._core_tree = np.zeros(0, np.int64)
+        self._core_zr = np.zeros((0, 3))
         self._pass_g = np.zeros(0, np.int64)
         self._pass_z = np.zeros(0)
         self._g_tree = np.zeros(0, np.int64)
@@ -475,6 +484,13 @@ class TreeHeightAccumulator:
             self._top_z = np.concatenate([self._top_z, zz])
             sel = _first_per_group(self._top_tree, -self._top_z, self.p.top_buffer)
             self._top_tree, self._top_z = self._top_tree[sel], self._top_z[sel]
+            r = np.hypot(dx[m], dy[m])
+            c = r <= self.p.core_radius_m
+            if c.any():
+                self._core_tree = np.concatenate([self._core_tree, tt[c]])
+                self._core_zr = np.concatenate([self._core_zr, np.column_stack([zz[c], dx[m][c], dy[m][c]])])
+                sel = _first_per_group(self._core_tree, -self._core_zr[:, 0], self.p.core_buffer)
+                self._core_tree, self._core_zr = self._core_tree[sel], self._core_zr[sel]
             if self.n_passes and pass_id is not None:
                 pid = pass_id[m].astype(np.int64)
                 ok = (pid >= 0) & (pid < self.n_passes)
@@ -498,6 +514,44 @@ class TreeHeightAccumulator:
             out[t] = _robust_plane_at_origin(d[a:b, 0], d[a:b, 1], d[a:b, 2])
         return out
 
+    def _core_top(self) -> tuple[np.ndarray, np.ndarray]:
+        """Crown top over the trunk axis, with a neighbour's branch above it split off.
+
+        Among the highest canopy points within ``core_radius_m`` of the root (sorted by z), a
+        vertical gap wider than ``overhang_gap_m`` with the centroid of the points above it more
+        than ``overhang_offset_m`` off the axis (to one side) and the highest points below it
+        on the axis marks a branch from a neighbour over this tree's own apex (which sits on
+        the axis): the points above the topmost such gap are dropped. Returns the top z and
+        the number of points dropped per tree.
+        """
+        top = np.full(self.n, np.nan)
+        dropped = np.zeros(self.n, np.int64)
+        order = np.lexsort((-self._core_zr[:, 0], self._core_tree))
+        tree = self._core_tree[order]
+        zr = self._core_zr[order]
+        bounds = np.searchsorted(tree, np.arange(self.n + 1))
+        k = self.p.top_rank
+        for t in range(self.n):  # one short sorted list per tree
+            a, b = bounds[t], bounds[t + 1]
+            if b - a < k:
+                continue
+            z, dx, dy = zr[a:b, 0], zr[a:b, 1], zr[a:b, 2]
+            gaps = z[:-1] - z[1:]
+            cut = 0
+            for g in np.flatnonzero(gaps > self.p.overhang_gap_m):
+                above = g + 1
+                below = slice(above, above + 2 * k)
+                if b - a - above < k:
+                    break
+                off_above = math.hypot(dx[:above].mean(), dy[:above].mean())
+                off_below = math.hypot(dx[below].mean(), dy[below].mean())
+                if off_above > self.p.overhang_offset_m and off_below < self.p.overhang_offset_m:
+                    cut = above
+                    break
+            dropped[t] = cut
+            top[t] = z[cut + k - 1]
+        return top, dropped
+
     def _ranked_top(self, group: np.ndarray, z: np.ndarray, n_groups: int) -> np.ndarray:
         out = np.full(n_groups, np.nan)
         if group.size == 0:
@@ -519,7 +573,9 @@ class TreeHeightAccumulator:
         """
         paper = np.where(self.paper_n >= 2, self.paper_max - self.paper_min, np.nan)
         ground = self._ground_at_roots()
-        top = self._ranked_top(self._top_tree, self._top_z, self.n)
+        foot_top = self._ranked_top(self._top_tree, self._top_z, self.n)
+        core_top, dropped = self._core_top()
+        top = np.where(np.isfinite(core_top), core_top, foot_top)
         out = {
             "paper_m": paper,
             "improved_m": top - ground,
@@ -528,6 +584,8 @@ class TreeHeightAccumulator:
             "paper_points": self.paper_n.copy(),
             "canopy_points": self.canopy_n.copy(),
             "ground_points": self.ground_n.copy(),
+            "footprint_top_z_m": foot_top,
+            "overhang_points_dropped": dropped,
         }
         if self.n_passes:
             ptop = self._ranked_top(self._pass_g, self._pass_z, self.n * self.n_passes)
