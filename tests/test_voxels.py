@@ -62,7 +62,7 @@ def test_statistics_match_pandas(monkeypatch, merge_min):
     ref = _reference(chunks, 0.25)
     assert len(m) == len(ref)
     if merge_min == 257:
-        assert acc.stats["merges"] > 10
+        assert acc.stats["merges"] > 3
     got = m.to_pandas()
     for c in ("i", "j", "k", "count", "frames", "passes"):
         np.testing.assert_array_equal(got[c].to_numpy(), ref[c].to_numpy(), err_msg=c)

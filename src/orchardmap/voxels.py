@@ -9,8 +9,8 @@ angle line up voxel for voxel.
 occupied voxel: point count, intensity sum, distinct frames and passes that saw it, and the
 lowest / highest point. Memory grows with the number of occupied voxels, not with points:
 each chunk is reduced to its distinct voxels (keys packed into one int64 and sorted), and the
-reduced chunks are merged into sorted key arrays once they add up to as many entries as the
-map holds (so each entry is merged O(log) times).
+reduced chunks are merged into sorted key arrays once they add up to twice as many entries as
+the map holds (so each entry is merged O(log) times).
 
 :class:`VoxelMap` is the finished map; :meth:`VoxelMap.save` writes one Parquet file with the
 columns and the ``orchardmap`` JSON metadata of ``docs/architecture.md``, readable with plain
@@ -226,18 +226,27 @@ class VoxelAccumulator:
             return 0
         order = np.argsort(keys)
         ks = keys[order]
-        starts = _segment_starts(ks)
-        zs = z[order].astype(np.float32)
-        counts = np.diff(np.r_[starts, m]).astype(np.uint32)
-        isum = np.add.reduceat(inten[order], starts)
-        zmin = np.minimum.reduceat(zs, starts)
-        zmax = np.maximum.reduceat(zs, starts)
+        new = np.empty(m, bool)
+        new[0] = True
+        np.not_equal(ks[1:], ks[:-1], out=new[1:])
+        starts = np.flatnonzero(new)
+        nu = starts.shape[0]
+        # reduceat is slow per segment; bincount and ufunc.at on group numbers are not.
+        grp = np.empty(m, np.intp)
+        grp[order] = np.cumsum(new) - 1
+        counts = np.bincount(grp, minlength=nu).astype(np.uint32)
+        isum = np.bincount(grp, weights=inten, minlength=nu)
+        z32 = z.astype(np.float32)
+        zmin = np.full(nu, np.inf, np.float32)
+        zmax = np.full(nu, -np.inf, np.float32)
+        np.minimum.at(zmin, grp, z32)
+        np.maximum.at(zmax, grp, z32)
         u = ks[starts]
         self._pending.append((u, counts, isum, zmin, zmax, frame_id, pass_id))
         self._pending_n += u.shape[0]
         self.stats["points_added"] += m
         self.stats["chunks"] += 1
-        if self._pending_n >= max(_MERGE_MIN, self._keys.shape[0]):
+        if self._pending_n >= max(_MERGE_MIN, 2 * self._keys.shape[0]):
             self._merge()
         return m
 
@@ -258,44 +267,49 @@ class VoxelAccumulator:
         self.stats["merges"] += 1
         pend = self._pending
         sizes = np.array([p[0].shape[0] for p in pend])
-        n0 = self._keys.shape[0]
+        n_new = int(sizes.sum())
         keys = np.concatenate([self._keys] + [p[0] for p in pend])
-        count = np.concatenate([self._count] + [p[1] for p in pend])
-        isum = np.concatenate([self._isum] + [p[2] for p in pend])
-        zmin = np.concatenate([self._zmin] + [p[3] for p in pend])
-        zmax = np.concatenate([self._zmax] + [p[4] for p in pend])
-        fid = np.concatenate([self._last_frame, np.repeat([p[5] for p in pend], sizes)])
-        pid = np.concatenate([self._last_pass, np.repeat([p[6] for p in pend], sizes)])
-        is_old = np.zeros(keys.shape[0], bool)
-        is_old[:n0] = True
-        # Stable: within a voxel, entries stay in arrival order (old state first); the input is
-        # a concatenation of sorted runs, which the stable sort (timsort) merges cheaply.
+        # Stable: within a voxel, entries stay in arrival order with the old state first; the
+        # input is a concatenation of sorted runs, which the stable sort (timsort) merges fast.
         order = np.argsort(keys, kind="stable")
         keys = keys[order]
-        starts = _segment_starts(keys)
-        ends = np.r_[starts[1:], keys.shape[0]] - 1
-        fid = fid[order]
-        pid = pid[order]
-        is_old = is_old[order]
-        first = np.zeros(keys.shape[0], bool)
-        first[starts] = True
-        prev_f = np.r_[-1, fid[:-1]]
-        prev_p = np.r_[-1, pid[:-1]]
-        old_frames = np.zeros(keys.shape[0], np.uint32)
-        old_passes = np.zeros(keys.shape[0], np.uint32)
-        old_pos = np.flatnonzero(is_old)
-        old_frames[old_pos] = self._frames[order[old_pos]]
-        old_passes[old_pos] = self._passes[order[old_pos]]
-        new_f = (~is_old & (first | (fid != prev_f))).astype(np.uint32)
-        new_p = (~is_old & (first | (pid != prev_p))).astype(np.uint32)
-        self._frames = np.add.reduceat(old_frames + new_f, starts).astype(np.uint32)
-        self._passes = np.add.reduceat(old_passes + new_p, starts).astype(np.uint32)
-        self._count = np.add.reduceat(count[order].astype(np.uint64), starts).astype(np.uint32)
-        self._isum = np.add.reduceat(isum[order], starts)
-        self._zmin = np.minimum.reduceat(zmin[order], starts)
-        self._zmax = np.maximum.reduceat(zmax[order], starts)
-        self._last_frame = fid[ends]
-        self._last_pass = pid[ends]
+        n = keys.shape[0]
+        first = np.empty(n, bool)
+        first[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=first[1:])
+        starts = np.flatnonzero(first)
+        ends = np.r_[starts[1:], n] - 1
+
+        def sums(values: np.ndarray) -> np.ndarray:
+            cs = np.cumsum(values, dtype=np.int64 if values.dtype.kind in "biu" else np.float64)
+            return np.diff(np.r_[0, cs[ends]]) if cs.dtype.kind == "i" else np.diff(
+                np.r_[0.0, cs[ends]])
+
+        def distinct(last_old: np.ndarray, ids: list[int], seen_old: np.ndarray) -> tuple:
+            # Old entries lead their group and bring their count; a new entry adds one unless
+            # the entry before it in the group has the same id.
+            last = np.concatenate([last_old, np.repeat(ids, sizes)])[order]
+            contrib = np.concatenate([seen_old, np.ones(n_new, np.uint32)])[order]
+            dup = np.zeros(n, bool)
+            np.equal(last[1:], last[:-1], out=dup[1:])
+            dup &= ~first
+            contrib[dup] = 0
+            return sums(contrib).astype(np.uint32), last[ends]
+
+        self._frames, self._last_frame = distinct(self._last_frame, [p[5] for p in pend],
+                                                  self._frames)
+        self._passes, self._last_pass = distinct(self._last_pass, [p[6] for p in pend],
+                                                 self._passes)
+        count = np.concatenate([self._count] + [p[1] for p in pend])[order]
+        self._count = sums(count).astype(np.uint32)
+        self._isum = sums(np.concatenate([self._isum] + [p[2] for p in pend])[order])
+        gs = np.cumsum(first) - 1
+        zmin = np.concatenate([self._zmin] + [p[3] for p in pend])[order]
+        zmax = np.concatenate([self._zmax] + [p[4] for p in pend])[order]
+        self._zmin = np.full(starts.shape[0], np.inf, np.float32)
+        self._zmax = np.full(starts.shape[0], -np.inf, np.float32)
+        np.minimum.at(self._zmin, gs, zmin)
+        np.maximum.at(self._zmax, gs, zmax)
         self._keys = keys[starts]
         self._pending = []
         self._pending_n = 0
