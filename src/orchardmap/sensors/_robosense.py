@@ -19,6 +19,16 @@ SIN_TABLE = np.sin(_DEG).astype(np.float32)
 del _DEG
 
 
+#: Offset of the extended tables: index = azimuth_cdeg + TRIG_OFFSET covers −9000..44999 as the
+#: driver's tables do (unwrapped interpolated azimuths plus horizontal offsets stay inside).
+TRIG_OFFSET = 9000
+_EXT = np.arange(-TRIG_OFFSET, 45000) % ONE_ROUND_CDEG
+COS_TABLE_EXT = COS_TABLE[_EXT]
+SIN_TABLE_EXT = SIN_TABLE[_EXT]
+AZ_DEG_TABLE_EXT = (_EXT.astype(np.float32) * np.float32(0.01)).astype(np.float32)
+del _EXT
+
+
 def table_trig(azimuth_cdeg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """float32 ``(cos, sin)`` of integer azimuths in 0.01°, any value (wrapped for the lookup)."""
     idx = np.asarray(azimuth_cdeg)
@@ -64,18 +74,45 @@ def interpolate_blocks(
     az = np.asarray(block_azimuth_cdeg).astype(np.int32, copy=False)
     if az.ndim != 2:
         raise ValueError("block_azimuth_cdeg must have shape (N, blocks)")
-    diff = np.diff(az, axis=1)
-    diff = np.where(diff < 0, diff + ONE_ROUND_CDEG, diff)
-    gap = diff > az_diff_limit
-    diff = np.where(gap, nominal_az_diff, diff)
-    step = np.where(gap, blind_step_s, block_step_s)
-    n = az.shape[0]
-    diffs = np.concatenate([diff, np.full((n, 1), nominal_az_diff, np.int32)], axis=1)
-    block_ts = np.concatenate([np.zeros((n, 1)), np.cumsum(step, axis=1)], axis=1)
+    diffs, block_ts = block_steps(
+        az,
+        nominal_az_diff=nominal_az_diff,
+        block_step_s=block_step_s,
+        blind_step_s=blind_step_s,
+        az_diff_limit=az_diff_limit,
+    )
     frac = (diffs.astype(np.float32)[:, :, None] * np.asarray(chan_azis, np.float32)).astype(np.int32)
     azimuth = az[:, :, None] + frac
     offset = block_ts[:, :, None] + np.asarray(chan_ts_s, np.float64)
     return azimuth, offset
+
+
+def block_steps(
+    az: np.ndarray,
+    *,
+    nominal_az_diff: int,
+    block_step_s: float,
+    blind_step_s: float,
+    az_diff_limit: int = 100,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Azimuth step (N, B) int32 and time offset (N, B) float64 of every block of N packets.
+
+    The step is to the next block (+36000 when the azimuth wraps); the last block, and any gap
+    larger than ``az_diff_limit``, take ``nominal_az_diff``; the time advances by
+    ``block_step_s`` per block, or ``blind_step_s`` across a gap (rs_driver block iterators).
+    """
+    diff = np.diff(az, axis=1)
+    diff += np.where(diff < 0, ONE_ROUND_CDEG, 0).astype(diff.dtype)
+    gap = diff > az_diff_limit
+    diff[gap] = nominal_az_diff
+    step = np.where(gap, blind_step_s, block_step_s)
+    n = az.shape[0]
+    diffs = np.empty(az.shape, np.int32)
+    diffs[:, :-1] = diff
+    diffs[:, -1] = nominal_az_diff
+    block_ts = np.zeros(az.shape, np.float64)
+    np.cumsum(step, axis=1, out=block_ts[:, 1:])
+    return diffs, block_ts
 
 
 def cartesian_rx(
@@ -151,15 +188,27 @@ def decode_ymd_s(fields: np.ndarray) -> np.ndarray:
     day = f[:, 2]
     ok = (month >= 1) & (month <= 12) & (day >= 1) & (day <= 31) & (f[:, 3] < 24) & (f[:, 4] < 60)
     ok &= f[:, 5] < 61
-    m = np.where(ok, month, 1)
-    d = np.where(ok, day, 1)
-    months = ((year - 1970) * 12 + (m - 1)).astype("datetime64[M]")
-    days = months.astype("datetime64[D]").astype(np.int64) + (d - 1)
+    days = days_from_civil(year, np.where(ok, month, 1), np.where(ok, day, 1))
     sec = days * 86400 + f[:, 3] * 3600 + f[:, 4] * 60 + f[:, 5]
     ms = (f[:, 6] << 8) | f[:, 7]
     us = (f[:, 8] << 8) | f[:, 9]
     out = sec.astype(np.float64) + (ms * 1000 + us) * 1e-6
     return np.where(ok, out, np.nan)
+
+
+def days_from_civil(year, month, day) -> np.ndarray:
+    """Days since 1970-01-01 of proleptic Gregorian dates (integer arrays; H. Hinnant's formula).
+
+    >>> int(days_from_civil(np.array([2021]), np.array([10]), np.array([1]))[0])
+    18901
+    """
+    y = np.asarray(year, np.int64) - (np.asarray(month) <= 2)
+    era = np.floor_divide(y, 400)
+    yoe = y - era * 400
+    mp = (np.asarray(month, np.int64) + 9) % 12
+    doy = (153 * mp + 2) // 5 + np.asarray(day, np.int64) - 1
+    doe = yoe * 365 + yoe // 4 - yoe // 100 + doy
+    return era * 146097 + doe - 719468
 
 
 def encode_ymd(time_s) -> np.ndarray:
@@ -189,3 +238,540 @@ def encode_ymd(time_s) -> np.ndarray:
     out[:, 8] = us >> 8
     out[:, 9] = us & 0xFF
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Streaming decoder shared by the RoboSense mechanical models
+# --------------------------------------------------------------------------------------------
+
+import logging  # noqa: E402
+import warnings  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from typing import Callable  # noqa: E402
+
+from orchardmap.points import POINT_DTYPE  # noqa: E402
+
+log = logging.getLogger(__name__)
+_VOID = np.dtype((np.void, POINT_DTYPE.itemsize))
+
+PACKET_LEN = 1248
+DIFOP_MAGIC = bytes([0xA5, 0xFF, 0x00, 0x5A, 0x11, 0x11, 0x55, 0x55])
+HEADER_LEN = 42
+BLOCKS = 12
+CHANNELS = 32
+
+
+def _median(a: np.ndarray) -> float:
+    """Median of a small 1-D array (``np.median`` carries a large fixed overhead)."""
+    s = np.sort(a)
+    k = s.shape[0]
+    return float(s[k // 2]) if k % 2 else float(0.5 * (s[k // 2 - 1] + s[k // 2]))
+
+
+def be16(p: bytes, off: int) -> int:
+    return (p[off] << 8) | p[off + 1]
+
+
+@dataclass(frozen=True)
+class MechModel:
+    """Constants that distinguish one RoboSense mechanical model's packets from another's."""
+
+    name: str
+    msop_magic: bytes
+    header_time_s: Callable[[np.ndarray], np.ndarray]  # (N, 10) uint8 -> (N,) UTC seconds
+    firing_us: np.ndarray  # (32,) float32, from the block start
+    block_us: np.float32  # one firing sequence (rs_driver ``blk_ts``)
+    rx_m: float
+    resolution_m: float
+    min_range_m: float
+    max_range_m: float
+    echo_modes: dict  # DIFOP return-mode byte -> "dual" | "strongest" | "last" | "nearest"
+    parse_difop: Callable[[bytes], dict]
+    nominal_vertical_deg: np.ndarray  # (16,)
+    single_blocks_are_sequence_pairs: bool  # RS-16 single return: block = 2 sequences
+    dual_blocks_in_pairs: bool  # Helios dual return: block pairs = the two echoes
+    lasers: int = 16
+
+
+def block_seconds(block_us) -> float:
+    """Block duration as the driver keeps it: float32 µs / 1e6, widened to double."""
+    return float(np.float32(np.float32(block_us) / np.float32(1e6)))
+
+
+def load_angle_csv(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a driver angle file (one ``vert_deg,horiz_deg`` line per laser).
+
+    Returns the angles as the driver stores them: integer 0.01°, truncated from float32
+    (``static_cast<int32_t>(float * 100)``), as (vertical_cdeg, horizontal_cdeg) int32 arrays.
+    """
+    from orchardmap.errors import InputError
+
+    vert, horiz = [], []
+    try:
+        with open(path, encoding="utf-8") as fh:
+            for line in fh:
+                line = line.strip()
+                if not line:
+                    continue
+                parts = line.split(",")
+                vert.append(float(parts[0]))
+                horiz.append(float(parts[1]) if len(parts) > 1 and parts[1].strip() else 0.0)
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read angle file {path}: {exc}") from exc
+    v = (np.asarray(vert, np.float32) * np.float32(100)).astype(np.int32)
+    h = (np.asarray(horiz, np.float32) * np.float32(100)).astype(np.int32)
+    return v, h
+
+
+@dataclass
+class _Geometry:
+    vertical_deg: np.ndarray  # (lasers,)
+    horizontal_cdeg: np.ndarray  # (lasers,) int32
+    source: str
+    cos_v: np.ndarray = field(init=False)
+    sin_v: np.ndarray = field(init=False)
+    ring: np.ndarray = field(init=False)
+
+    def __post_init__(self):
+        self.vertical_deg = np.asarray(self.vertical_deg, np.float64)
+        self.horizontal_cdeg = np.asarray(self.horizontal_cdeg, np.int32)
+        self.cos_v, self.sin_v = vertical_trig(self.vertical_deg)
+        v = self.vertical_deg
+        # ring = number of lasers with a smaller vertical angle (driver's genUserChan)
+        self.ring = (v[None, :] < v[:, None]).sum(axis=1).astype(np.uint8)
+
+
+class RoboSenseDecoder:
+    """Streaming decoder for RoboSense mechanical LiDARs: packets in, frames out.
+
+    See :func:`orchardmap.sensors.rs16.Rs16Decoder` for the options; this class holds the
+    machinery common to every model (batching, DIFOP handling, frame split, time source).
+    """
+
+    def __init__(
+        self,
+        model: MechModel,
+        *,
+        time_source: str = "auto",
+        min_range_m: float | None = None,
+        max_range_m: float | None = None,
+        split_azimuth_deg: float = 0.0,
+        return_mode: str = "auto",
+        distance_resolution_m: float | None = None,
+        vertical_deg=None,
+        horizontal_deg=None,
+        calibration_csv=None,
+        batch_packets: int = 128,
+        wait_for_difop_packets: int = 2000,
+        clock_tolerance_s: float = 1.0,
+    ):
+        from orchardmap.errors import ConfigError
+
+        if time_source not in ("auto", "lidar", "host"):
+            raise ConfigError("time_source must be 'auto', 'lidar' or 'host'")
+        if return_mode not in ("auto", "single", "dual"):
+            raise ConfigError("return_mode must be 'auto', 'single' or 'dual'")
+        self.model = model
+        self.time_source = time_source
+        self.min_range_m = float(model.min_range_m if min_range_m is None else min_range_m)
+        self.max_range_m = float(model.max_range_m if max_range_m is None else max_range_m)
+        if not (0 <= self.min_range_m <= self.max_range_m):
+            raise ConfigError("need 0 <= min_range_m <= max_range_m")
+        if not (0.0 <= float(split_azimuth_deg) < 360.0):
+            raise ConfigError("split_azimuth_deg must be in [0, 360)")
+        self._split_cdeg = int(float(split_azimuth_deg) * 100)
+        self._prev_block_az = self._split_cdeg
+        self._user_return_mode = return_mode
+        self._user_resolution = distance_resolution_m
+        self._clock_tol = float(clock_tolerance_s)
+        self._batch = max(1, int(batch_packets))
+        self._wait = max(self._batch, int(wait_for_difop_packets))
+        self._cap = self._wait
+        self._buf = np.empty((self._cap, PACKET_LEN), np.uint8)
+        self._host = np.empty(self._cap, np.float64)
+        self._ord = np.empty(self._cap, np.int64)
+        self._n = 0
+        self._packets = 0
+        self._frame = 0
+        self._pending: list[np.ndarray] = []
+        self._chosen_time: str | None = None if time_source == "auto" else time_source
+        self._offsets: list[float] = []
+        self._warned_nominal = False
+        self.stats = {
+            "packets": 0,
+            "difop": 0,
+            "decoded": 0,
+            "bad_length": 0,
+            "bad_magic": 0,
+            "bad_block_id": 0,
+            "bad_azimuth": 0,
+            "bad_time": 0,
+            "bad_difop": 0,
+            "points": 0,
+            "frames": 0,
+        }
+        self._difop: dict | None = None
+        self._rpm = 600
+        self._fov = (0, 36000)
+        self._echo = "single" if return_mode == "auto" else return_mode
+        self._echo_name = "unknown"
+        self._resolution = float(
+            model.resolution_m if distance_resolution_m is None else distance_resolution_m
+        )
+        self._temperature = float("nan")
+        self._geometry: _Geometry | None = None
+        self._user_geometry = False
+        if calibration_csv is not None:
+            v_cdeg, h_cdeg = load_angle_csv(calibration_csv)
+            if v_cdeg.shape[0] < model.lasers:
+                raise ConfigError(f"angle file has {v_cdeg.shape[0]} lines, need {model.lasers}")
+            self._geometry = _Geometry(
+                v_cdeg[: model.lasers] / 100.0, h_cdeg[: model.lasers], "file"
+            )
+            self._user_geometry = True
+        elif vertical_deg is not None:
+            v = np.asarray(vertical_deg, np.float64).reshape(-1)
+            if v.shape[0] != model.lasers:
+                raise ConfigError(f"vertical_deg needs {model.lasers} values")
+            h = (
+                np.zeros(model.lasers, np.int32)
+                if horizontal_deg is None
+                else np.rint(np.asarray(horizontal_deg, np.float64) * 100).astype(np.int32)
+            )
+            self._geometry = _Geometry(v, h, "user")
+            self._user_geometry = True
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def info(self) -> dict:
+        """What the stream says about the sensor (rpm, return mode, DIFOP, calibration …)."""
+        offs = np.asarray(self._offsets)
+        d = self._difop or {}
+        return {
+            "sensor": self.model.name,
+            "difop_present": self._difop is not None,
+            "rpm": self._rpm,
+            "return_mode": self._echo_name if self._difop is not None else self._echo,
+            "dual": self._echo == "dual",
+            "fov_cdeg": tuple(self._fov),
+            "distance_resolution_m": self._resolution,
+            "calibration_source": None if self._geometry is None else self._geometry.source,
+            "vertical_deg": None if self._geometry is None else self._geometry.vertical_deg.tolist(),
+            "time_source": self._chosen_time,
+            "lidar_minus_host_s": float(np.median(offs)) if offs.size else None,
+            "temperature_c": self._temperature,
+            "gprmc": d.get("gprmc"),
+            "serial": d.get("serial"),
+            "difop_time_s": d.get("time_s"),
+            "range_window_m": (self.min_range_m, self.max_range_m),
+        }
+
+    def feed(self, time_s, payload) -> list[np.ndarray]:
+        """Feed one UDP payload (MSOP or DIFOP) with its host capture time (UTC s, or None).
+
+        Returns the frames this packet completed (usually none), each a POINT_DTYPE array.
+        """
+        n = len(payload)
+        if n >= 8 and bytes(payload[:8]) == DIFOP_MAGIC:
+            return self._feed_difop(payload)
+        ordinal = self._packets
+        self._packets += 1
+        self.stats["packets"] += 1
+        if n != PACKET_LEN:
+            self.stats["bad_length"] += 1
+            return []
+        i = self._n
+        self._buf[i] = np.frombuffer(payload, np.uint8)
+        self._host[i] = np.nan if time_s is None else float(time_s)
+        self._ord[i] = ordinal
+        self._n = i + 1
+        if self._n >= self._batch and self._ready() or self._n >= self._cap:
+            return self._decode_pending()
+        return []
+
+    def finish(self) -> list[np.ndarray]:
+        """Decode what is buffered and flush the last, unfinished frame."""
+        frames = self._decode_pending() if self._n else []
+        if self._pending:
+            frames.append(self._close_frame())
+        return frames
+
+    # ------------------------------------------------------------------ internals
+    def _ready(self) -> bool:
+        return self._geometry is not None or self._difop is not None
+
+    def _feed_difop(self, payload) -> list[np.ndarray]:
+        self.stats["difop"] += 1
+        try:
+            d = self.model.parse_difop(bytes(payload))
+        except ValueError:
+            self.stats["bad_difop"] += 1
+            return []
+        frames: list[np.ndarray] = []
+        first = self._difop is None
+        new_echo = self._echo_of(d) if self._user_return_mode == "auto" else self._echo
+        changed = (
+            new_echo != self._echo
+            or d["rpm"] != self._rpm
+            or tuple(d["fov_cdeg"]) != tuple(self._fov)
+            or (self._user_resolution is None and d.get("distance_resolution_m") not in (None, self._resolution))
+        )
+        if self._n and changed and not first:
+            # packets received before the change decode with the parameters they were sent under
+            frames = self._decode_pending()
+        self._difop = d
+        self._rpm = int(d["rpm"])
+        self._fov = tuple(d["fov_cdeg"])
+        self._echo = new_echo
+        self._echo_name = d["return_mode"]
+        if self._user_resolution is None and d.get("distance_resolution_m") is not None:
+            self._resolution = float(d["distance_resolution_m"])
+        if not self._user_geometry and (self._geometry is None or self._geometry.source != "difop"):
+            if d.get("vertical_deg") is not None:
+                self._geometry = _Geometry(d["vertical_deg"], d["horizontal_cdeg"], "difop")
+            elif self._geometry is None:
+                self._use_nominal("the DIFOP holds no valid vertical-angle calibration")
+        return frames
+
+    def _echo_of(self, d: dict) -> str:
+        return "dual" if d["return_mode"] == "dual" else "single"
+
+    def _use_nominal(self, why: str) -> None:
+        self._geometry = _Geometry(
+            self.model.nominal_vertical_deg, np.zeros(self.model.lasers, np.int32), "nominal"
+        )
+        if not self._warned_nominal:
+            self._warned_nominal = True
+            warnings.warn(
+                f"{self.model.name}: {why}; using the nominal vertical-angle table",
+                UserWarning,
+                stacklevel=3,
+            )
+
+    def _raw_window(self) -> tuple[int, int] | None:
+        """Raw-distance bounds [lo, hi] equivalent to the float32 range test of the driver."""
+        key = (self._resolution, self.min_range_m, self.max_range_m)
+        if getattr(self, "_window_key", None) != key:
+            r = np.arange(65536, dtype=np.uint32).astype(np.float32) * np.float32(self._resolution)
+            ok = np.flatnonzero(
+                (r >= np.float32(self.min_range_m)) & (r <= np.float32(self.max_range_m))
+            )
+            ok = ok[ok > 0]  # raw 0 is "no return" whatever the window
+            self._window = (int(ok[0]), int(ok[-1])) if ok.size else None
+            self._window_key = key
+        return self._window
+
+    def _chan_tables(self, g: "_Geometry", azis) -> dict:
+        key = id(g)
+        if getattr(self, "_chan_key", None) != key:
+            laser = np.arange(CHANNELS) % self.model.lasers
+            self._chan = {
+                "cos_v": g.cos_v[laser],
+                "sin_v": g.sin_v[laser],
+                "ring": g.ring[laser],
+                "horiz": g.horizontal_cdeg[laser].astype(np.int64),
+                "has_horiz": bool(g.horizontal_cdeg.any()),
+                "ret_dual": (1 + (np.arange(CHANNELS) >> 4)).astype(np.uint8),
+            }
+            self._chan_key = key
+        return self._chan
+
+    def _slot_tables(self):
+        m = self.model
+        rps = int(self._rpm) // 60 or 10
+        blk_s = block_seconds(m.block_us)
+        az_diff = int(np.floor(ONE_ROUND_CDEG * rps * blk_s + 0.5))
+        start, end = int(self._fov[0]), int(self._fov[1])
+        fov_range = (end - start) if start < end else (end + ONE_ROUND_CDEG - start)
+        blind_s = ((ONE_ROUND_CDEG - fov_range) & 0xFFFF) / (ONE_ROUND_CDEG * rps)
+        chan = np.arange(CHANNELS)
+        if self._echo == "dual":
+            f = m.firing_us[chan % 16]
+            azis = (f / np.float32(m.block_us)).astype(np.float32)
+            return azis, f.astype(np.float64) / 1e6, az_diff, blk_s, blind_s
+        azis = (m.firing_us / (np.float32(m.block_us) * np.float32(2))).astype(np.float32)
+        ts = m.firing_us.astype(np.float64) / 1e6
+        if m.single_blocks_are_sequence_pairs:
+            return azis, ts, 2 * az_diff, 2 * blk_s, blind_s
+        return azis, ts, az_diff, blk_s, blind_s
+
+    def _decode_pending(self) -> list[np.ndarray]:
+        n = self._n
+        self._n = 0
+        if n == 0:
+            return []
+        if self._geometry is None:
+            self._use_nominal("no DIFOP packet in the input")
+        raw = self._buf[:n]
+        host = self._host[:n]
+        ordinal = self._ord[:n]
+        m = self.model
+        mlen = len(m.msop_magic)
+        good = (raw[:, :mlen] == np.frombuffer(m.msop_magic, np.uint8)).all(axis=1)
+        self.stats["bad_magic"] += int(n - good.sum())
+        blocks = raw[:, HEADER_LEN : HEADER_LEN + BLOCKS * 100].reshape(n, BLOCKS, 100)
+        bid = ((blocks[:, :, 0] == 0xFF) & (blocks[:, :, 1] == 0xEE)).all(axis=1)
+        self.stats["bad_block_id"] += int((good & ~bid).sum())
+        good &= bid
+        az = (blocks[:, :, 2].astype(np.int32) << 8) | blocks[:, :, 3]
+        az_ok = (az < ONE_ROUND_CDEG).all(axis=1)
+        self.stats["bad_azimuth"] += int((good & ~az_ok).sum())
+        good &= az_ok
+        if not good.all():
+            raw, host, ordinal, az, blocks = raw[good], host[good], ordinal[good], az[good], blocks[good]
+        p = raw.shape[0]
+        if p == 0:
+            return []
+        self.stats["decoded"] += p
+        self._temperature = float(decode_temperature_c(raw[-1, 38], raw[-1, 39]))
+        pkt_ts = self._packet_times(raw, host)
+        ok = np.isfinite(pkt_ts)
+        if not ok.all():
+            bad = int((~ok).sum())
+            self.stats["bad_time"] += bad
+            self.stats["decoded"] -= bad
+            raw, ordinal, az, blocks, pkt_ts = raw[ok], ordinal[ok], az[ok], blocks[ok], pkt_ts[ok]
+            if raw.shape[0] == 0:
+                return []
+        p = raw.shape[0]
+        if raw.base is not None or not raw.flags.c_contiguous:
+            raw = np.ascontiguousarray(raw)
+        # strided views straight into the packet bytes (big-endian fields)
+        dist_raw = np.ndarray(
+            (p, BLOCKS, CHANNELS), ">u2", raw.data, HEADER_LEN + 4, (PACKET_LEN, 100, 3)
+        ).astype(np.uint16)
+        inten = np.ndarray(
+            (p, BLOCKS, CHANNELS), "u1", raw.data, HEADER_LEN + 6, (PACKET_LEN, 100, 3)
+        )
+        window = self._raw_window()
+        if window is None:
+            keep = np.zeros(dist_raw.shape, bool)
+        else:
+            lo, hi = window
+            keep = (dist_raw - np.uint16(lo)) <= np.uint16(hi - lo)
+        azis, chan_ts, nominal, step_s, blind_s = self._slot_tables()
+        dual_pairs = self._echo == "dual" and m.dual_blocks_in_pairs
+        if dual_pairs:
+            diffs, block_ts = block_steps(
+                az[:, 0::2], nominal_az_diff=nominal, block_step_s=step_s, blind_step_s=blind_s
+            )
+            diffs = np.repeat(diffs, 2, axis=1)
+            block_ts = np.repeat(block_ts, 2, axis=1)
+        else:
+            diffs, block_ts = block_steps(
+                az, nominal_az_diff=nominal, block_step_s=step_s, blind_step_s=blind_s
+            )
+        slot_az = az[:, :, None] + (diffs.astype(np.float32)[:, :, None] * azis).astype(np.int32)
+        block_time = (pkt_ts[:, None] + block_ts).reshape(-1)
+        # frame of every block: a new frame starts at the block whose azimuth crosses the split
+        flat_az = az.reshape(-1)
+        prev = np.empty_like(flat_az)
+        prev[0] = self._prev_block_az
+        prev[1:] = flat_az[:-1]
+        prev = np.where(flat_az < prev, prev - ONE_ROUND_CDEG, prev)
+        cross = (prev < self._split_cdeg) & (self._split_cdeg <= flat_az)
+        self._prev_block_az = int(flat_az[-1])
+        block_frame = (self._frame + np.cumsum(cross)).astype(np.uint32)
+        block_packet = np.repeat(ordinal.astype(np.uint32), BLOCKS)
+        block_slot = np.tile(np.arange(0, BLOCKS * CHANNELS, CHANNELS, dtype=np.uint16), p)
+
+        idx = np.flatnonzero(keep)
+        blk = idx >> 5
+        ch = idx & 31
+        g = self._geometry
+        t = self._chan_tables(g, azis)
+        a0 = slot_az.reshape(-1)[idx]
+        d = dist_raw.reshape(-1)[idx].astype(np.float32)
+        d *= np.float32(self._resolution)
+        lut = a0 + TRIG_OFFSET
+        if t["has_horiz"]:
+            lut_final = lut + t["horiz"][ch]
+        else:
+            lut_final = lut
+        ca = COS_TABLE_EXT[lut_final]
+        sa = SIN_TABLE_EXT[lut_final]
+        dc = d * t["cos_v"][ch]
+        rx = np.float32(m.rx_m)
+        if t["has_horiz"]:
+            ca0 = COS_TABLE_EXT[lut]
+            sa0 = SIN_TABLE_EXT[lut]
+        else:
+            ca0, sa0 = ca, sa
+        x = dc * ca
+        x += rx * ca0
+        y = dc * sa
+        y += rx * sa0
+        np.negative(y, out=y)
+        z = d * t["sin_v"][ch]
+        n_pts = idx.shape[0]
+        out = np.empty(n_pts, POINT_DTYPE)
+        out["x"] = x
+        out["y"] = y
+        out["z"] = z
+        out["range_m"] = d
+        out["intensity"] = inten.reshape(-1)[idx]
+        out["ring"] = t["ring"][ch]
+        out["azimuth_deg"] = AZ_DEG_TABLE_EXT[lut_final]
+        tt = block_time[blk]
+        tt += chan_ts[ch]
+        out["time_s"] = tt
+        fr = block_frame[blk]
+        out["frame"] = fr
+        if self._echo == "dual":
+            out["return"] = (1 + ((blk % BLOCKS) & 1)) if dual_pairs else t["ret_dual"][ch]
+        else:
+            out["return"] = 1
+        out["packet"] = block_packet[blk]
+        out["slot"] = block_slot[blk] + ch.astype(np.uint16)
+        self.stats["points"] += n_pts
+        return self._emit(out, fr, int(block_frame[-1]))
+
+    def _packet_times(self, raw, host):
+        """Choose the clock (once) and return per-packet times of the first firing."""
+        lidar = self.model.header_time_s(raw[:, 20:30])
+        m = self.model
+        step = block_seconds(m.block_us) * (
+            2 if (m.single_blocks_are_sequence_pairs and self._echo != "dual") else 1
+        )
+        span = BLOCKS * step if not (self._echo == "dual" and m.dual_blocks_in_pairs) else BLOCKS // 2 * step
+        host_first = host - span
+        both = np.isfinite(lidar) & np.isfinite(host)
+        if both.any():
+            off = _median(lidar[both] - host_first[both])
+            if len(self._offsets) < 4096:
+                self._offsets.append(off)
+        if self._chosen_time is None:
+            if not both.any():
+                self._chosen_time = "lidar" if np.isfinite(lidar).any() else "host"
+            else:
+                far = abs(self._offsets[0]) > self._clock_tol
+                self._chosen_time = "host" if far else "lidar"
+                if far:
+                    log.info(
+                        "%s: lidar clock is %.3f s from the host clock; using host time",
+                        m.name, self._offsets[0],
+                    )
+        return lidar if self._chosen_time == "lidar" else host_first
+
+    def _emit(self, pts: np.ndarray, fr: np.ndarray, last_frame: int) -> list[np.ndarray]:
+        frames: list[np.ndarray] = []
+        start = 0
+        while self._frame < last_frame:
+            end = int(np.searchsorted(fr, self._frame, side="right"))
+            self._pending.append(pts[start:end])
+            frames.append(self._close_frame())
+            start = end
+        self._pending.append(pts[start:])
+        return frames
+
+    def _close_frame(self) -> np.ndarray:
+        parts = [p for p in self._pending if p.shape[0]]
+        if len(parts) > 1:
+            # through a void view: a plain memcpy (structured concatenation goes field by field)
+            frame = np.concatenate([q.view(_VOID) for q in parts]).view(POINT_DTYPE)
+        else:
+            frame = parts[0] if parts else np.empty(0, POINT_DTYPE)
+        self._pending = []
+        self._frame += 1
+        self.stats["frames"] += 1
+        return frame

@@ -286,3 +286,145 @@ def encode_difop(
             p[1165 + 3 * i : 1168 + 3 * i] = int(r).to_bytes(3, "big")
     p[1246:1248] = DIFOP_TAIL
     return bytes(p)
+
+
+# --------------------------------------------------------------------------------------------
+# Decoding
+# --------------------------------------------------------------------------------------------
+
+_RES_1CM_FIRMWARE = {b"\x00\x00\x00", b"\xff\xff\xff", b"\x55\xaa\x5a", b"\xe9\x01\x00"}
+_ECHO_NAMES = {0x00: "dual", 0x01: "strongest", 0x02: "last"}
+
+
+def distance_resolution_of_firmware(top_firmware: bytes) -> float:
+    """Distance LSB in metres from the DIFOP top-board firmware bytes 40..44 (ROS driver rule).
+
+    >>> distance_resolution_of_firmware(bytes([0, 0x55, 0xAA, 0x5A, 0]))
+    0.01
+    >>> distance_resolution_of_firmware(bytes([0, 0, 4, 0x11, 0]))
+    0.005
+    """
+    return 0.01 if bytes(top_firmware[1:4]) in _RES_1CM_FIRMWARE else 0.005
+
+
+def parse_difop(payload: bytes) -> dict:
+    """Parse an RS-16 DIFOP packet.
+
+    Returns
+    -------
+    dict
+        ``rpm``; ``fov_cdeg`` (start, end); ``return_mode`` ("dual", "strongest", "last" or
+        "single" for any other byte) and ``return_mode_byte``; ``distance_resolution_m`` (from
+        the firmware bytes); ``flashed`` (the ROS driver's check: bytes 1165..1168 not all
+        0x00/0xFF); ``vertical_deg`` ((16,) degrees at 0.0001°, or None when not flashed or
+        implausible); ``horizontal_cdeg`` (zeros: RS-16 has no horizontal offsets);
+        ``time_s`` (UTC, NaN if invalid); ``gprmc`` (str); ``serial`` (hex str);
+        ``top_firmware``/``bottom_firmware`` (hex str); ``lidar_ip``; ``msop_port``; ``difop_port``.
+
+    Raises
+    ------
+    orchardmap.errors.DecodeError
+        Wrong length or magic.
+    """
+    from orchardmap.errors import DecodeError
+
+    p = bytes(payload)
+    if len(p) != PACKET_LEN:
+        raise DecodeError(f"DIFOP packet has {len(p)} bytes, expected {PACKET_LEN}")
+    if p[:8] != DIFOP_MAGIC:
+        raise DecodeError("not a RoboSense DIFOP packet (magic bytes differ)")
+    region = np.frombuffer(p, np.uint8, 48, 1165).astype(np.int64)
+    flashed = not all(b in (0x00, 0xFF) for b in p[1165:1169])
+    vertical = None
+    if flashed:
+        raw = (region[0::3] << 16) | (region[1::3] << 8) | region[2::3]
+        v = raw * 1e-4
+        v[:8] *= -1.0
+        if np.all(np.abs(v) <= 90.0):
+            vertical = v
+    rm = p[300]
+    return {
+        "rpm": _rs.be16(p, 8),
+        "fov_cdeg": (_rs.be16(p, 32), _rs.be16(p, 34)),
+        "return_mode": _ECHO_NAMES.get(rm, "single"),
+        "return_mode_byte": rm,
+        "distance_resolution_m": distance_resolution_of_firmware(p[40:45]),
+        "flashed": flashed,
+        "vertical_deg": vertical,
+        "horizontal_cdeg": np.zeros(LASERS, np.int32),
+        "time_s": float(_rs.decode_ymd_s(np.frombuffer(p, np.uint8, 10, 303)[None, :])[0]),
+        "gprmc": p[382:468].split(b"\x00", 1)[0].decode("ascii", "replace").strip(),
+        "serial": p[292:298].hex(),
+        "top_firmware": p[40:45].hex(),
+        "bottom_firmware": p[45:50].hex(),
+        "lidar_ip": ".".join(str(b) for b in p[10:14]),
+        "msop_port": _rs.be16(p, 24),
+        "difop_port": _rs.be16(p, 26),
+    }
+
+
+def header_time_s(fields: np.ndarray) -> np.ndarray:
+    """UTC seconds of RS-16 MSOP headers from their (N, 10) YMD fields (read as UTC, timegm)."""
+    return _rs.decode_ymd_s(fields)
+
+
+def header_temperature_c(packet: np.ndarray) -> np.ndarray:
+    """Header temperature in °C of (N, 1248) MSOP packets (resolution 0.0625 °C)."""
+    pk = np.atleast_2d(packet)
+    return _rs.decode_temperature_c(pk[:, 38], pk[:, 39])
+
+
+MODEL = _rs.MechModel(
+    name="rs16",
+    msop_magic=MSOP_MAGIC,
+    header_time_s=header_time_s,
+    firing_us=FIRING_US,
+    block_us=np.float32(55.5),
+    rx_m=RX_M,
+    resolution_m=0.005,
+    min_range_m=0.4,
+    max_range_m=230.0,
+    echo_modes=_ECHO_NAMES,
+    parse_difop=parse_difop,
+    nominal_vertical_deg=NOMINAL_VERTICAL_DEG,
+    single_blocks_are_sequence_pairs=True,
+    dual_blocks_in_pairs=False,
+)
+
+
+class Rs16Decoder(_rs.RoboSenseDecoder):
+    """Streaming RS-LiDAR-16 decoder: ``feed(time_s, payload) -> frames``, ``finish()``.
+
+    Parameters
+    ----------
+    time_source : {"auto", "lidar", "host"}
+        Point times from the MSOP header clock (UTC, PPS/GPRMC-synchronised units), or from the
+        host capture time minus the packet's span (the first firing). ``auto`` (default) uses the
+        lidar clock unless its median offset from the host clock over the first batch exceeds
+        ``clock_tolerance_s`` (1 s). ``info["lidar_minus_host_s"]`` reports the median offset.
+    min_range_m, max_range_m : float
+        Range window (default 0.4–230 m, rs_driver's current RS-16 constants); raw 0 = no return.
+    split_azimuth_deg : float
+        A new frame starts at the first block whose azimuth crosses this angle (default 0).
+    return_mode : {"auto", "single", "dual"}
+        ``auto`` follows the DIFOP return-mode byte (single until a DIFOP is seen).
+    distance_resolution_m : float, optional
+        Override the DIFOP firmware rule (0.005 m without DIFOP).
+    vertical_deg : (16,) float, optional
+        Override the vertical-angle calibration (else DIFOP; else nominal with a warning).
+    calibration_csv : path, optional
+        rs_driver angle file (``vert,horiz`` degrees per line, truncated to 0.01° as the driver).
+    batch_packets : int
+        Packets decoded together (numpy batch); memory stays O(batch).
+    wait_for_difop_packets : int
+        Packets held back while waiting for the first DIFOP (sent once a second) before
+        falling back to the nominal angles.
+
+    Points are dense (no NaN placeholders), in packet, block, channel order. Fields ``packet``
+    (0-based ordinal of every non-DIFOP datagram fed) and ``slot`` (block*32 + channel) trace
+    each point to its packet. Packets with a wrong length, magic, block id or an azimuth over
+    35999 are skipped and counted in ``stats``.
+    """
+
+    def __init__(self, **options):
+        super().__init__(MODEL, **options)
