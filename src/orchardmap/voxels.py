@@ -108,18 +108,23 @@ def voxel_indices(xyz_row: np.ndarray, voxel_m: float) -> np.ndarray:
 
 def _keys_of(x, y, z, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Keys of points and a mask of those inside the key range (others get key -1)."""
-    inv = 1.0 / voxel_m
-    fi = np.floor(np.asarray(x, dtype=np.float64) * inv)
-    fj = np.floor(np.asarray(y, dtype=np.float64) * inv)
-    fk = np.floor(np.asarray(z, dtype=np.float64) * inv)
+    f = np.empty((3, np.shape(x)[0]), np.float64)
+    np.multiply(x, 1.0 / voxel_m, out=f[0])
+    np.multiply(y, 1.0 / voxel_m, out=f[1])
+    np.multiply(z, 1.0 / voxel_m, out=f[2])
+    np.floor(f, out=f)
     lim = float(_OFF)
-    ok = (
-        (fi >= -lim) & (fi < lim) & (fj >= -lim) & (fj < lim) & (fk >= -lim) & (fk < lim)
-    )  # NaN compares False, so non-finite points are out too
-    fi = np.where(ok, fi, 0.0)
-    fj = np.where(ok, fj, 0.0)
-    fk = np.where(ok, fk, 0.0)
-    keys = pack_keys(fi.astype(np.int64), fj.astype(np.int64), fk.astype(np.int64))
+    lo, hi = f.min(), f.max()
+    if lo >= -lim and hi < lim:  # fast path: every point finite and in range
+        ok = None
+    else:  # NaN compares False, so non-finite points are out too
+        ok = np.all((f >= -lim) & (f < lim), axis=0)
+        f[:, ~ok] = 0.0
+    f += _OFF
+    q = f.astype(np.int64)
+    keys = (q[0] << (2 * _BITS)) | (q[1] << _BITS) | q[2]
+    if ok is None:
+        return keys, np.ones(keys.shape[0], bool)
     keys[~ok] = -1
     return keys, ok
 
