@@ -1,0 +1,91 @@
+"""``orchardmap decode``: LiDAR packets to a point file (Parquet, CSV or LAS/LAZ), frame by frame."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+HELP = """Decode the LiDAR packets of a recording into a point file, frame by frame.
+
+Examples:
+
+  orchardmap decode drive.pcap -o points.parquet
+
+  orchardmap decode drive.pcap -o first10.laz --frames 0:10
+
+  orchardmap decode velodyne.pcap -o cloud.csv --sensor vlp16 --time-source host
+
+Every point column is written (x y z range_m intensity ring azimuth_deg time_s frame return packet slot; LiDAR frame, metres, UTC seconds). The format follows the suffix: .parquet, .csv, .las or .laz (LAS 1.4 point format 6; the non-LAS columns as extra dimensions). --frames A:B keeps frames A to B-1 (0-based; A: or :B open-ended, N alone one frame).
+"""
+
+
+def register(app: typer.Typer) -> None:
+    app.command("decode", help=HELP)(decode)
+
+
+def parse_frames(text: str | None) -> tuple[int, int | None]:
+    """``"A:B"`` → ``(A, B)`` (B None = to the end); ``"N"`` → ``(N, N + 1)``.
+
+    >>> parse_frames("2:5"), parse_frames(":3"), parse_frames("4:"), parse_frames("7")
+    ((2, 5), (0, 3), (4, None), (7, 8))
+    """
+    from orchardmap.errors import InputError
+
+    if text is None or text.strip() in ("", ":"):
+        return 0, None
+    try:
+        if ":" not in text:
+            n = int(text)
+            if n < 0:
+                raise ValueError
+            return n, n + 1
+        a, b = text.split(":", 1)
+        start = int(a) if a.strip() else 0
+        stop = int(b) if b.strip() else None
+    except ValueError:
+        raise InputError(f"--frames must look like A:B, A:, :B or N (non-negative integers), got {text!r}") from None
+    if start < 0 or (stop is not None and stop < start):
+        raise InputError(f"--frames {text!r}: need 0 <= A <= B")
+    return start, stop
+
+
+def decode(
+    scan: Path = typer.Argument(..., help="pcap, pcapng or ROS 2 bag with LiDAR packets."),
+    output: Path = typer.Option(..., "--output", "-o", help="points.parquet | .csv | .las | .laz"),
+    frames: str = typer.Option(None, "--frames", help="A:B — frames A to B-1 (0-based)."),
+    sensor: str = typer.Option("auto", "--sensor", help="auto | rs16 | helios16p | vlp16"),
+    time_source: str = typer.Option(None, "--time-source", help="auto | lidar | host (point times)."),
+) -> None:
+    from orchardmap.cli.info import cli_errors, estimated_packets, progress_bar
+
+    with cli_errors():
+        from orchardmap.io.pointfile import PointWriter, point_format
+        from orchardmap.io.scan import open_scan
+
+        point_format(output)  # refuse a bad suffix before reading anything
+        start, stop = parse_frames(frames)
+        options = {} if time_source is None else {"time_source": time_source}
+        sc = open_scan(scan, sensor=sensor, **options)
+        n_frames = n_points = 0
+        index = 0
+        writer = PointWriter(output)
+        try:
+            with progress_bar("decoding", estimated_packets(scan)) as update:
+                it = sc.iter_frames()
+                try:
+                    for frame in it:
+                        if index >= start and (stop is None or index < stop):
+                            writer.write(frame)
+                            n_frames += 1
+                            n_points += len(frame)
+                        index += 1
+                        if index % 8 == 0 and sc.read_stats is not None:
+                            update(sum(sc.read_stats.by_kind.values()))
+                        if stop is not None and index >= stop:
+                            break
+                finally:
+                    it.close()
+        finally:
+            writer.close()
+        typer.echo(f"wrote {n_points:,} points of {n_frames:,} frames to {output}", err=True)
