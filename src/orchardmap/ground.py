@@ -284,7 +284,7 @@ def segment_ground(
     expected_normal=None,
     max_normal_angle_deg: float = 10.0,
     seed_plane=None,
-    confidence: float = 0.999,
+    confidence: float | None = None,
     score_points: int = 4096,
     refit_rounds: int = 2,
     local_cell_m: float | None = None,
@@ -317,9 +317,10 @@ def segment_ground(
         Cone half-angle of the normal constraint, degrees.
     seed_plane : array_like, shape (4,), optional
         Previous frame's plane; ``constrained`` tries it (refitted on its inliers) first.
-    confidence : float
-        Stop once the probability of having drawn an all-inlier sample reaches this
-        (constrained only).
+    confidence : float, optional
+        Stop once the probability of having drawn an all-inlier sample reaches this. Default
+        0.999 (constrained) or Open3D's 0.99999999 (paper; with 50-point samples the bound
+        stays far above 10 000, so all iterations run, as in the paper).
     score_points : int
         Points of the fixed random subset hypotheses are ranked on (constrained only); the
         winner is refitted on the whole frame.
@@ -366,6 +367,8 @@ def segment_ground(
         max_iterations = 10_000 if method == "paper" else 1000
     if max_iterations < 1:
         raise InputError(f"max_iterations must be >= 1; got {max_iterations}")
+    if confidence is None:
+        confidence = 0.99999999 if method == "paper" else 0.999
     if not 0 < confidence < 1:
         raise InputError(f"confidence must be in (0, 1); got {confidence}")
     if local_cell_m is not None and not local_cell_m > 0:
@@ -386,7 +389,8 @@ def segment_ground(
         return GroundResult(is_ground, np.full(4, np.nan), 0, 0, method, 0.0,
                             stats={"points": nf, "reason": "too few points"})
     if method == "paper":
-        return _paper(pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, rng)
+        return _paper(pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, confidence,
+                      rng)
     return _constrained(
         pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, max_normal_angle_deg,
         seedp, confidence, score_points, refit_rounds, local_cell_m, local_min_points,
@@ -394,16 +398,30 @@ def segment_ground(
     )
 
 
-def _paper(pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, rng) -> GroundResult:
+def _ransac_bound(w: float, ransac_n: int, confidence: float) -> float:
+    """Draws needed to see one all-inlier sample with probability ``confidence``."""
+    if w <= 0:
+        return math.inf
+    p_good = w**ransac_n
+    if p_good >= 1:
+        return 1.0
+    if p_good < 1e-300:
+        return math.inf
+    return math.log1p(-confidence) / math.log1p(-p_good)
+
+
+def _paper(pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, confidence,
+           rng) -> GroundResult:
     nf = pts.shape[0]
     pts32 = pts.astype(np.float32)
     best_count = -1
     best_plane = np.full(4, np.nan)
     rejected = 0
-    batch = max(1, min(max_iterations, 2_000_000 // (ransac_n * 3 * 8) or 1, 1024))
+    batch = min(max_iterations, 256)
     done = 0
-    while done < max_iterations:
-        b = min(batch, max_iterations - done)
+    needed = max_iterations
+    while done < needed:
+        b = min(batch, needed - done)
         sample = rng.integers(0, nf, size=(b, ransac_n))
         n, d = _planes_from_samples(pts[sample])
         good = np.any(n != 0, axis=1)
@@ -414,6 +432,9 @@ def _paper(pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, rng) -> G
             if counts[k] > best_count:
                 best_count = int(counts[k])
                 best_plane = np.r_[n[good][k], d[good][k]]
+                # Open3D's early exit, checked per batch instead of per draw.
+                needed = int(min(max_iterations, math.ceil(
+                    _ransac_bound(best_count / nf, ransac_n, confidence))))
         done += b
     is_ground = np.zeros(n_all, dtype=bool)
     if best_count < 0:
@@ -450,7 +471,6 @@ def _constrained(
     sub32 = sub.astype(np.float32)
     ns = sub.shape[0]
     cos_max = math.cos(math.radians(max_angle_deg))
-    log1mc = math.log1p(-confidence)
 
     best_count = -1
     best_plane = np.full(4, np.nan)
@@ -470,13 +490,7 @@ def _constrained(
             rejected += 1
 
     def _bound(count: int) -> float:
-        w = count / ns
-        if w <= 0:
-            return math.inf
-        p_good = w**ransac_n
-        if p_good >= 1:
-            return 1
-        return log1mc / math.log1p(-p_good)
+        return _ransac_bound(count / ns, ransac_n, confidence)
 
     if best_count > 0:
         needed = min(max_iterations, _bound(best_count))
