@@ -14,7 +14,7 @@ ROW_ANGLE_DEG = 12.75
 
 
 def make_orchard(seed=0, rows=3, per_row=8, spacing_m=1.5, row_spacing_m=4.5, slope=(0.04, 0.06),
-                 overhang=True):
+                 overhang=True, missing=()):
     """Return (trees dict, points dict) in the row frame, metres."""
     rng = np.random.default_rng(seed)
     tx, ty, th, trow, tid = [], [], [], [], []
@@ -36,7 +36,11 @@ def make_orchard(seed=0, rows=3, per_row=8, spacing_m=1.5, row_spacing_m=4.5, sl
     gy = rng.uniform(-1.5, (per_row - 1) * spacing_m + 1.5, 60000)
     gz = ground_z(gx, gy) + np.abs(rng.normal(0, 0.015, gx.size))
     xs.append(gx), ys.append(gy), zs.append(gz), gs.append(np.ones(gx.size, bool))
-    for x0, y0, h in zip(tx, ty, th):
+    present = np.ones(tx.size, bool)
+    present[list(missing)] = False
+    for x0, y0, h, here in zip(tx, ty, th, present):
+        if not here:
+            continue
         base = ground_z(x0, y0)
         a = 0.5 * h * 0.7  # vertical semi-axis of the crown
         rad = 0.6
@@ -76,7 +80,7 @@ def make_orchard(seed=0, rows=3, per_row=8, spacing_m=1.5, row_spacing_m=4.5, sl
         "ground": np.concatenate(gs),
     }
     trees = {"tree_id": tid, "row": trow, "x": tx, "y": ty, "height_m": th,
-             "ground_z": ground_z(tx, ty)}
+             "ground_z": ground_z(tx, ty), "present": present, "crown_half_length_m": 0.6}
     return trees, pts
 
 

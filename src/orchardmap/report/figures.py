@@ -1,0 +1,258 @@
+"""The paper's figures (Figs. 8–11, 13) as PNG files, drawn headless with matplotlib's Agg.
+
+Every function takes plain arrays (row frame, metres, unless named otherwise), writes one PNG and
+returns its path. None of them opens a window or prints.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "heading_histogram",
+    "opposite_passes",
+    "voxel_views",
+    "height_scatter",
+    "error_vs_distance",
+]
+
+RED = "#d62728"
+BLUE = "#1f77b4"
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    _plt().close(fig)
+    return path
+
+
+def heading_histogram(
+    heading_deg: np.ndarray, chosen_deg: float, path: str | Path, bin_deg: float = 0.25
+) -> Path:
+    """Fig. 8: histogram of the receiver's headings with the row angle chosen from its peak.
+
+    Parameters
+    ----------
+    heading_deg : numpy.ndarray, shape (n,)
+        Headings, degrees clockwise from north (the samples the row angle was taken from).
+    chosen_deg : float
+        The map's row angle (bearing folded to [0, 180)).
+    path : path
+        Output PNG.
+    bin_deg : float
+        Histogram bin width, degrees (the paper's histogram is in whole degrees or finer).
+    """
+    plt = _plt()
+    h = np.mod(np.asarray(heading_deg, np.float64), 360.0)
+    h = h[np.isfinite(h)]
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 3.8), gridspec_kw={"width_ratios": [3, 2]})
+    a0.hist(h, bins=np.arange(0, 360 + 1, 1.0), color="0.35")
+    for c in (chosen_deg % 180.0, chosen_deg % 180.0 + 180.0):
+        a0.axvline(c, color=RED, lw=1.2, ls="--")
+    a0.set_xlim(0, 360)
+    a0.set_xlabel("heading (° clockwise from north)")
+    a0.set_ylabel("GNSS epochs")
+    a0.set_title("Headings, 1° bins (both driving directions)")
+    folded = np.mod(h, 180.0)
+    c = chosen_deg % 180.0
+    d = (folded - c + 90.0) % 180.0 - 90.0
+    win = 3.0
+    near = d[np.abs(d) <= win] + c
+    a1.hist(near, bins=np.arange(c - win, c + win + bin_deg, bin_deg), color="0.35")
+    a1.axvline(c, color=RED, lw=1.5, label=f"row angle {c:.2f}°")
+    a1.set_xlabel("heading mod 180 (°)")
+    a1.set_title(f"Folded, {bin_deg:g}° bins around the peak")
+    a1.legend(loc="upper right", fontsize=8)
+    fig.suptitle("Fig. 8 — histogram of heading angles", fontsize=11)
+    return _save(fig, path)
+
+
+def opposite_passes(
+    x_m: np.ndarray,
+    y_m: np.ndarray,
+    z_m: np.ndarray,
+    side: np.ndarray,
+    path: str | Path,
+    row_x_m: float | None = None,
+    max_points: int = 60000,
+    labels: tuple[str, str] = ("pass A", "pass B"),
+    seed: int = 0,
+) -> Path:
+    """Fig. 9: the points of one row from two opposite passes, in red and blue.
+
+    Parameters
+    ----------
+    x_m, y_m, z_m : numpy.ndarray, shape (n,)
+        Canopy points of the row, row frame, metres.
+    side : numpy.ndarray of bool, shape (n,)
+        True for the first pass, False for the second.
+    row_x_m : float, optional
+        The row's centre line (x), drawn in the top view.
+    """
+    plt = _plt()
+    rng = np.random.default_rng(seed)
+    side = np.asarray(side, bool)
+    idx = np.arange(len(x_m))
+    if idx.size > max_points:
+        idx = rng.choice(idx, max_points, replace=False)
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [3, 1]})
+    for flag, col, lab in ((True, RED, labels[0]), (False, BLUE, labels[1])):
+        m = idx[side[idx] == flag]
+        a0.scatter(y_m[m], z_m[m], s=0.4, c=col, alpha=0.5, lw=0, label=lab, rasterized=True)
+        a1.scatter(x_m[m], z_m[m], s=0.4, c=col, alpha=0.5, lw=0, rasterized=True)
+    a0.set_xlabel("along the row, y (m)")
+    a0.set_ylabel("z (m)")
+    a0.set_title("side view")
+    a0.set_aspect("equal", adjustable="datalim")
+    leg = a0.legend(loc="upper right", markerscale=15, fontsize=8)
+    for lh in leg.legend_handles:
+        lh.set_alpha(1)
+    if row_x_m is not None:
+        a1.axvline(row_x_m, color="0.5", lw=0.8, ls=":")
+    a1.set_xlabel("across the row, x (m)")
+    a1.set_title("cross-section")
+    a1.set_aspect("equal", adjustable="datalim")
+    fig.suptitle("Fig. 9 — one row scanned from both sides (opposite passes)", fontsize=11)
+    return _save(fig, path)
+
+
+def _grid_image(u, v, w, s):
+    """Sum of ``w`` on a regular grid of cell ``s`` indexed by integer ``u, v`` → (img, extent)."""
+    u0, v0 = u.min(), v.min()
+    img = np.zeros((v.max() - v0 + 1, u.max() - u0 + 1))
+    np.add.at(img, (v - v0, u - u0), w)
+    extent = (u0 * s, (u.max() + 1) * s, v0 * s, (v.max() + 1) * s)
+    return img, extent
+
+
+def voxel_views(
+    maps: list[tuple[float, dict]],
+    path: str | Path,
+    y_range_m: tuple[float, float] | None = None,
+    x_range_m: tuple[float, float] | None = None,
+) -> Path:
+    """Fig. 10: voxel maps at several sizes, coloured by point count, side and top views.
+
+    Parameters
+    ----------
+    maps : list of (voxel_m, voxels)
+        ``voxels`` has integer columns ``i, j, k`` and ``count`` (row frame).
+    y_range_m, x_range_m : (float, float), optional
+        Window to draw (row frame, metres); default the first map's extent. A side view sums
+        counts across x within ``x_range_m`` (one row when it spans one row).
+    """
+    plt = _plt()
+    from matplotlib.colors import LogNorm
+
+    fig, axes = plt.subplots(len(maps), 2, figsize=(13, 2.9 * len(maps)), squeeze=False,
+                             gridspec_kw={"width_ratios": [3, 2]})
+    for r, (s, vox) in enumerate(maps):
+        i = np.asarray(vox["i"], np.int64)
+        j = np.asarray(vox["j"], np.int64)
+        k = np.asarray(vox["k"], np.int64)
+        c = np.asarray(vox["count"], np.float64)
+        cx, cy = (i + 0.5) * s, (j + 0.5) * s
+        m = np.ones(i.size, bool)
+        if x_range_m is not None:
+            m &= (cx >= x_range_m[0]) & (cx <= x_range_m[1])
+        if y_range_m is not None:
+            m &= (cy >= y_range_m[0]) & (cy <= y_range_m[1])
+        ax_side, ax_top = axes[r]
+        if not m.any():
+            ax_side.text(0.5, 0.5, "no voxels in the window", ha="center", transform=ax_side.transAxes)
+            continue
+        img, ext = _grid_image(j[m], k[m], c[m], s)
+        im = ax_side.imshow(np.ma.masked_equal(img, 0), origin="lower", extent=ext,
+                            cmap="viridis", norm=LogNorm(vmin=max(1, img[img > 0].min()),
+                                                         vmax=img.max()),
+                            interpolation="nearest", aspect="equal")
+        ax_side.set_ylabel(f"{s:g} m\nz (m)")
+        ax_side.set_xlabel("along the row, y (m)")
+        fig.colorbar(im, ax=ax_side, fraction=0.025, pad=0.01, label="points")
+        img, ext = _grid_image(i[m], j[m], c[m], s)
+        im = ax_top.imshow(np.ma.masked_equal(img, 0).T, origin="lower",
+                           extent=(ext[2], ext[3], ext[0], ext[1]), cmap="viridis",
+                           norm=LogNorm(vmin=max(1, img[img > 0].min()), vmax=img.max()),
+                           interpolation="nearest", aspect="equal")
+        ax_top.set_xlabel("along the row, y (m)")
+        ax_top.set_ylabel("across, x (m)")
+        fig.colorbar(im, ax=ax_top, fraction=0.025, pad=0.01, label="points")
+        if r == 0:
+            ax_side.set_title("side view (counts summed across the row)")
+            ax_top.set_title("top view (counts summed over height)")
+    fig.suptitle("Fig. 10 — voxel prescription maps by voxel size, coloured by point count",
+                 fontsize=11)
+    return _save(fig, path)
+
+
+def height_scatter(
+    true_m: np.ndarray, paper_m: np.ndarray, improved_m: np.ndarray, path: str | Path,
+    metrics: dict | None = None,
+) -> Path:
+    """Fig. 11: measured against estimated tree height, both methods, with the 1:1 line."""
+    plt = _plt()
+    t = np.asarray(true_m, np.float64)
+    fig, ax = plt.subplots(figsize=(5.4, 5.2))
+    allv = np.concatenate([t, np.asarray(paper_m), np.asarray(improved_m)])
+    allv = allv[np.isfinite(allv)]
+    lo, hi = float(allv.min()) - 0.2, float(allv.max()) + 0.2
+    ax.plot([lo, hi], [lo, hi], color="0.3", lw=1, label="1:1")
+    for est, col, mk, name in ((paper_m, RED, "o", "paper"), (improved_m, BLUE, "^", "improved")):
+        lab = name
+        if metrics and name in metrics and metrics[name].get("rmse_m") is not None:
+            mm = metrics[name]
+            lab = f"{name}: RMSE {mm['rmse_m']:.3f} m, MAPE {mm['mape_pct']:.2f} %"
+        ax.scatter(t, est, s=16, c=col, marker=mk, alpha=0.75, label=lab)
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(lo, hi)
+    ax.set_aspect("equal")
+    ax.set_xlabel("measured height (m)")
+    ax.set_ylabel("height from the point cloud (m)")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("Fig. 11 — measured vs estimated tree height", fontsize=11)
+    return _save(fig, path)
+
+
+def error_vs_distance(
+    distance_m: np.ndarray,
+    err_paper_m: np.ndarray,
+    err_improved_m: np.ndarray,
+    path: str | Path,
+    xlabel: str = "distance from the LiDAR's path (m)",
+) -> Path:
+    """Fig. 13: tree-height error against distance from the LiDAR's path, both methods.
+
+    A least-squares line per method shows how the error grows with distance (the paper's
+    roll-induced effect).
+    """
+    plt = _plt()
+    d = np.asarray(distance_m, np.float64)
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for err, col, mk, name in ((err_paper_m, RED, "o", "paper"),
+                               (err_improved_m, BLUE, "^", "improved")):
+        e = np.asarray(err, np.float64)
+        ok = np.isfinite(d) & np.isfinite(e)
+        ax.scatter(d[ok], e[ok], s=12, c=col, marker=mk, alpha=0.6, label=name)
+        if ok.sum() >= 3 and np.ptp(d[ok]) > 0.5:
+            b, a = np.polyfit(d[ok], e[ok], 1)
+            xs = np.linspace(d[ok].min(), d[ok].max(), 10)
+            ax.plot(xs, a + b * xs, color=col, lw=1.2, label=f"{name}: {b * 100:+.1f} cm/m")
+    ax.axhline(0, color="0.3", lw=0.8)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("estimated − measured height (m)")
+    ax.legend(fontsize=8)
+    ax.set_title("Fig. 13 — height error vs detection distance", fontsize=11)
+    return _save(fig, path)
