@@ -154,7 +154,10 @@ def _time_of_day(text: str) -> float:
         raise NmeaError(f"malformed time {text!r}")
     hour = int(text[0:2])
     minute = int(text[2:4])
-    second = float(text[4:]) if len(text) > 7 else float(text[4:6])
+    fraction = text[7:]
+    if fraction and not fraction.isdigit():
+        raise NmeaError(f"malformed time {text!r}")
+    second = int(text[4:6]) + (int(fraction) / 10 ** len(fraction) if fraction else 0.0)
     if hour > 23 or minute > 59 or second >= 61.0:
         raise NmeaError(f"time out of range {text!r}")
     return hour * 3600 + minute * 60 + second
@@ -473,10 +476,72 @@ def parse_sentence(line: str | bytes) -> Sentence:
     2.77
     """
     body, text = _split(line)
+    return _decode(body, text)
+
+
+def _decode(body: str, text: str) -> Sentence:
     talker, kind, fields = _address(body.split(","))
     decoder = _DECODERS.get(kind)
-    values = decoder(fields) if decoder is not None else {}
+    if decoder is None:
+        return Sentence(talker, kind, fields, {}, text)
+    try:
+        values = decoder(fields)
+    except NmeaError:
+        raise
+    except (ValueError, IndexError, OverflowError) as exc:  # any other malformed field
+        raise NmeaError(f"{kind}: {exc}") from None
     return Sentence(talker, kind, fields, values, text)
+
+
+_HEX = np.full(256, -1, dtype=np.int16)
+for _i, _c in enumerate(b"0123456789ABCDEF"):
+    _HEX[_c] = _i
+for _i, _c in enumerate(b"abcdef"):
+    _HEX[_c] = 10 + _i
+
+
+def _verify_block(lines: list[bytes]) -> np.ndarray:
+    """Framing and checksum of many stripped lines at once.
+
+    Returns an int8 array: 0 good, 1 bad checksum, 2 malformed (no ``$``/``!``, no ``*hh``,
+    non-ASCII, too short or too long).
+    """
+    n = len(lines)
+    status = np.full(n, 2, dtype=np.int8)
+    if n == 0:
+        return status
+    lengths = np.fromiter(map(len, lines), dtype=np.int64, count=n)
+    stars = np.fromiter((line.rfind(b"*") for line in lines), dtype=np.int64, count=n)
+    ascii_ok = np.fromiter(map(bytes.isascii, lines), dtype=bool, count=n)
+    joined = np.frombuffer(b"".join(lines), dtype=np.uint8)
+    offsets = np.zeros(n, dtype=np.int64)
+    np.cumsum(lengths[:-1], out=offsets[1:])
+    framed = ascii_ok & (lengths >= 4) & (lengths <= MAX_SENTENCE_CHARS) & (stars >= 2) & (lengths - stars == 3)
+    idx = np.flatnonzero(framed)
+    if len(idx) == 0:
+        return status
+    first = joined[offsets[idx]]
+    start_ok = (first == ord("$")) | (first == ord("!"))
+    idx = idx[start_ok]
+    if len(idx) == 0:
+        return status
+    hi = _HEX[joined[offsets[idx] + stars[idx] + 1]]
+    lo = _HEX[joined[offsets[idx] + stars[idx] + 2]]
+    hex_ok = (hi >= 0) & (lo >= 0)
+    idx, hi, lo = idx[hex_ok], hi[hex_ok], lo[hex_ok]
+    if len(idx) == 0:
+        return status
+    body_start = offsets[idx] + 1
+    body_end = offsets[idx] + stars[idx]
+    bounds = np.empty(2 * len(idx), dtype=np.int64)
+    bounds[0::2] = body_start
+    bounds[1::2] = body_end
+    # reduceat over [start, end) pairs; a trailing index equal to len(joined) is not allowed
+    padded = np.concatenate([joined, np.zeros(1, dtype=np.uint8)])
+    xor = np.bitwise_xor.reduceat(padded, bounds)[0::2]
+    xor = np.where(body_end > body_start, xor, 0)
+    status[idx] = np.where(xor == (hi * 16 + lo), 0, 1)
+    return status
 
 
 # --------------------------------------------------------------------------------------------
@@ -713,6 +778,11 @@ class GnssTrack:
         return self.select(keep)
 
 
+#: Sentences of one receiver output burst arrive within this time of each other (host clock)
+#: when the epoch interval is not known yet.
+_BURST_S = 0.05
+
+
 def _wrap_day(dt: float) -> float:
     return (dt + _HALF_DAY_S) % _DAY_S - _HALF_DAY_S
 
@@ -726,7 +796,8 @@ class TrackBuilder:
     ``max_interp_gap_s``. Sentences without a time (HDT, THS, VTG) belong to the receiver's
     output cycle, which starts with GGA: they go to the latest epoch (as gpsd reports them),
     or, when host capture times show they arrived in the next output burst (more than half an
-    epoch interval after the latest GGA), to the next epoch. One of each kind per epoch is
+    epoch interval, or 50 ms before the interval is known, after the latest GGA), to the next
+    epoch. One of each kind per epoch is
     kept; those before the first epoch are counted as ``unattached``.
 
     Heading per epoch, first available of: an attitude sentence at the epoch's time (TRA,
@@ -802,7 +873,7 @@ class TrackBuilder:
         # cycle-attached (timeless) values: kind -> {epoch index: value}
         self._slots: dict[str, dict[int, tuple[float, ...]]] = {"HDT": {}, "THS": {}, "VTG": {}}
         self._slot_last: dict[str, int] = {}
-        self._pending: dict[str, tuple[float, ...]] = {}
+        self._pending: dict[str, tuple[tuple[float, ...], float]] = {}
         # timed samples (t_rel, values…)
         self._att: list[tuple[float, float, float, float]] = []
         self._b035: list[tuple[float, float]] = []
@@ -851,6 +922,16 @@ class TrackBuilder:
                 self._bad("invalid_fields" if _looks_framed(line) else "malformed", str(exc))
                 continue
             self._add(sentence, host_time_s)
+
+    def _feed_verified(self, text: str, host_time_s: float | None) -> None:
+        """A line whose framing and checksum were already verified (see _verify_block)."""
+        star = text.rfind("*")
+        try:
+            sentence = _decode(text[1:star], text)
+        except NmeaError as exc:
+            self._bad("invalid_fields", str(exc))
+            return
+        self._add(sentence, host_time_s)
 
     def feed_many(self, sentences: Iterable[bytes | str | Sentence], host_times_s: Iterable[float | None] | None = None) -> None:
         """Feed several sentences (optionally with one host time each)."""
@@ -954,26 +1035,31 @@ class TrackBuilder:
         if not math.isnan(host):
             self._host_days.append((trel, host))
         if self._pending:
-            for kind, value in self._pending.items():
+            for kind, (value, sent) in self._pending.items():
+                if index == 0 and (math.isnan(host) or host - sent > _BURST_S):
+                    self.stats["unattached"] += 1  # the tail of a cycle before the log began
+                    continue
                 self._slots[kind][index] = value
                 self._slot_last[kind] = index
             self._pending.clear()
 
     def _slot(self, kind: str, value: tuple[float, ...], host_time_s: float | None) -> None:
         current = len(self._trel) - 1
-        if current < 0:
-            self.stats["unattached"] += 1
-            return
         if host_time_s is not None:
+            if current < 0:
+                self._pending[kind] = (value, host_time_s)
+                return
             epoch_host = self._host[current]
             if not math.isnan(epoch_host):
-                interval = self._trel[current] - self._trel[current - 1] if current > 0 else 1.0
-                if not interval > 0:
-                    interval = 1.0
-                if host_time_s - epoch_host > 0.5 * interval:
+                interval = self._trel[current] - self._trel[current - 1] if current > 0 else 0.0
+                limit = 0.5 * interval if interval > 0 else _BURST_S
+                if host_time_s - epoch_host > limit:
                     # arrived in the next output burst, before that burst's GGA
-                    self._pending[kind] = value
+                    self._pending[kind] = (value, host_time_s)
                     return
+        elif current < 0:
+            self.stats["unattached"] += 1
+            return
         if self._slot_last.get(kind) == current:
             self.stats["repeated_in_epoch"] += 1  # keep the first of the epoch
             return
@@ -1347,8 +1433,29 @@ def read_nmea_log(
     """
     builder = TrackBuilder(date=date, geoid_sep_m=geoid_sep_m, max_interp_gap_s=max_interp_gap_s)
     line_stats: dict[str, int] = {}
+    block: list[bytes] = []
+    hosts: list[float | None] = []
     for sentence, host in iter_log_lines(path, line_stats):
-        builder.feed(sentence, host)
+        block.append(sentence)
+        hosts.append(host)
+        if len(block) >= _BLOCK_LINES:
+            _feed_block(builder, block, hosts)
+            block, hosts = [], []
+    _feed_block(builder, block, hosts)
     track = builder.finish()
     track.stats.update(line_stats)
     return track
+
+
+_BLOCK_LINES = 8192
+
+
+def _feed_block(builder: TrackBuilder, lines: list[bytes], hosts: list[float | None]) -> None:
+    status = _verify_block(lines)
+    for line, host, code in zip(lines, hosts, status.tolist(), strict=True):
+        if code == 0:
+            builder._feed_verified(line.decode("ascii"), host)
+        elif code == 1:
+            builder.stats["bad_checksum"] += 1
+        else:
+            builder._bad("malformed", f"not a complete sentence: {line[:40]!r}")
