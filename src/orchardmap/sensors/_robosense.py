@@ -250,9 +250,9 @@ from dataclasses import dataclass, field  # noqa: E402
 from typing import Callable  # noqa: E402
 
 from orchardmap.points import POINT_DTYPE  # noqa: E402
+from orchardmap.sensors._stream import FrameAssembler  # noqa: E402
 
 log = logging.getLogger(__name__)
-_VOID = np.dtype((np.void, POINT_DTYPE.itemsize))
 
 PACKET_LEN = 1248
 DIFOP_MAGIC = bytes([0xA5, 0xFF, 0x00, 0x5A, 0x11, 0x11, 0x55, 0x55])
@@ -379,8 +379,7 @@ class RoboSenseDecoder:
             raise ConfigError("need 0 <= min_range_m <= max_range_m")
         if not (0.0 <= float(split_azimuth_deg) < 360.0):
             raise ConfigError("split_azimuth_deg must be in [0, 360)")
-        self._split_cdeg = int(float(split_azimuth_deg) * 100)
-        self._prev_block_az = self._split_cdeg
+        self._frames = FrameAssembler(int(float(split_azimuth_deg) * 100))
         self._user_return_mode = return_mode
         self._user_resolution = distance_resolution_m
         self._clock_tol = float(clock_tolerance_s)
@@ -392,8 +391,6 @@ class RoboSenseDecoder:
         self._ord = np.empty(self._cap, np.int64)
         self._n = 0
         self._packets = 0
-        self._frame = 0
-        self._pending: list[np.ndarray] = []
         self._chosen_time: str | None = None if time_source == "auto" else time_source
         self._offsets: list[float] = []
         self._warned_nominal = False
@@ -492,8 +489,8 @@ class RoboSenseDecoder:
     def finish(self) -> list[np.ndarray]:
         """Decode what is buffered and flush the last, unfinished frame."""
         frames = self._decode_pending() if self._n else []
-        if self._pending:
-            frames.append(self._close_frame())
+        frames += self._frames.flush()
+        self.stats["frames"] = self._frames.frames_out
         return frames
 
     # ------------------------------------------------------------------ internals
@@ -663,15 +660,7 @@ class RoboSenseDecoder:
             )
         slot_az = az[:, :, None] + (diffs.astype(np.float32)[:, :, None] * azis).astype(np.int32)
         block_time = (pkt_ts[:, None] + block_ts).reshape(-1)
-        # frame of every block: a new frame starts at the block whose azimuth crosses the split
-        flat_az = az.reshape(-1)
-        prev = np.empty_like(flat_az)
-        prev[0] = self._prev_block_az
-        prev[1:] = flat_az[:-1]
-        prev = np.where(flat_az < prev, prev - ONE_ROUND_CDEG, prev)
-        cross = (prev < self._split_cdeg) & (self._split_cdeg <= flat_az)
-        self._prev_block_az = int(flat_az[-1])
-        block_frame = (self._frame + np.cumsum(cross)).astype(np.uint32)
+        block_frame = self._frames.block_frames(az)
         block_packet = np.repeat(ordinal.astype(np.uint32), BLOCKS)
         block_slot = np.tile(np.arange(0, BLOCKS * CHANNELS, CHANNELS, dtype=np.uint16), p)
 
@@ -724,7 +713,9 @@ class RoboSenseDecoder:
         out["packet"] = block_packet[blk]
         out["slot"] = block_slot[blk] + ch.astype(np.uint16)
         self.stats["points"] += n_pts
-        return self._emit(out, fr, int(block_frame[-1]))
+        frames = self._frames.emit(out, fr, int(block_frame[-1]))
+        self.stats["frames"] = self._frames.frames_out
+        return frames
 
     def _packet_times(self, raw, host):
         """Choose the clock (once) and return per-packet times of the first firing."""
@@ -752,26 +743,3 @@ class RoboSenseDecoder:
                         m.name, self._offsets[0],
                     )
         return lidar if self._chosen_time == "lidar" else host_first
-
-    def _emit(self, pts: np.ndarray, fr: np.ndarray, last_frame: int) -> list[np.ndarray]:
-        frames: list[np.ndarray] = []
-        start = 0
-        while self._frame < last_frame:
-            end = int(np.searchsorted(fr, self._frame, side="right"))
-            self._pending.append(pts[start:end])
-            frames.append(self._close_frame())
-            start = end
-        self._pending.append(pts[start:])
-        return frames
-
-    def _close_frame(self) -> np.ndarray:
-        parts = [p for p in self._pending if p.shape[0]]
-        if len(parts) > 1:
-            # through a void view: a plain memcpy (structured concatenation goes field by field)
-            frame = np.concatenate([q.view(_VOID) for q in parts]).view(POINT_DTYPE)
-        else:
-            frame = parts[0] if parts else np.empty(0, POINT_DTYPE)
-        self._pending = []
-        self._frame += 1
-        self.stats["frames"] += 1
-        return frame

@@ -1,0 +1,303 @@
+"""Velodyne VLP-16 (Puck): data-packet layout and a streaming decoder.
+
+A data packet is 1206 bytes, little-endian: 12 blocks of 100 bytes (flag ``FF EE``, azimuth u16 in
+0.01°, 32 × (distance u16 in 2 mm, reflectivity u8)), a u32 timestamp in µs past the top of the
+hour (the first firing of the packet), a return-mode byte (0x37 strongest, 0x38 last, 0x39 dual)
+and a product-id byte (0x22 for a VLP-16 — early firmware reported 0x21, so the decoder never
+trusts it). Each block holds two firing sequences of the 16 lasers (channels 0–15 and 16–31);
+in dual return, block pairs carry the last (even block) and strongest (odd block) echo of the
+same firings.
+
+Geometry, timing and azimuth interpolation follow the ``velodyne_decoder`` package (the
+reference the tests check every point against): per-packet mean rotation rate from the first
+to the last block, firing times 2.304 µs apart and sequences 55.296 µs apart (VLP-16 manual),
+``azimuth = lround(block_az + rate · dt) mod 36000`` per firing, vertical angles −15…+15° in
+the interleaved VLP-16 order, no per-laser offsets. Points are in the sensor's own frame as
+``velodyne_decoder`` gives them: ``x = d cosω cosα``, ``y = −d cosω sinα``,
+``z = d sinω + Δz`` (Δz the laser's vertical offset, ±11.2 mm at most)
+(x at azimuth 0, azimuth clockwise seen from above, z up the spin axis) — the same axes as the
+RoboSense decoders, without a lens offset. ``return`` is 1 for the strongest (or only) echo and
+2 for the last echo of a dual-return pair.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from orchardmap.errors import ConfigError
+from orchardmap.points import POINT_DTYPE
+from orchardmap.sensors import _robosense as _rs
+from orchardmap.sensors._stream import FrameAssembler, resolve_hour_s
+
+log = logging.getLogger(__name__)
+
+PACKET_LEN = 1206
+BLOCKS = 12
+CHANNELS = 32
+LASERS = 16
+BLOCK_FLAG = bytes([0xFF, 0xEE])
+RETURN_STRONGEST = 0x37
+RETURN_LAST = 0x38
+RETURN_DUAL = 0x39
+PRODUCT_VLP16 = 0x22
+DISTANCE_RESOLUTION_M = 0.002
+FIRING_S = 2.304e-6
+SEQUENCE_S = 55.296e-6
+#: Vertical angle of each laser id, degrees (interleaved: −15, +1, −13, +3, …).
+VERTICAL_DEG = np.array([-15, 1, -13, 3, -11, 5, -9, 7, -7, 9, -5, 11, -3, 13, -1, 15], np.float64)
+
+#: Vertical offset of each laser's origin along z, metres (VLP-16 manual's per-laser offsets,
+#: values as in velodyne_decoder's default VLP-16 calibration).
+VERTICAL_OFFSET_M = np.array(
+    [0.0112297507, -0.000731541775, 0.00967568625, -0.00219641021,
+     0.00814647879, -0.00366664981, 0.00663789222, -0.00514590088,
+     0.00514590088, -0.00663789222, 0.00366664981, -0.00814647879,
+     0.00219641021, -0.00967568625, 0.000731541775, -0.0112297507],
+    dtype=np.float32,
+)  # fmt: skip
+
+# the azimuth table as velodyne_decoder builds it: float32 angle (0.01f * i * (pi / 180.f))
+_RAD = (np.float32(0.01) * np.arange(36000, dtype=np.float32)) * np.float32(np.pi / 180.0)
+_COS = np.cos(_RAD.astype(np.float64)).astype(np.float32)
+_SIN = np.sin(_RAD.astype(np.float64)).astype(np.float32)
+_AZ_DEG = (np.arange(36000, dtype=np.float32) * np.float32(0.01)).astype(np.float32)
+del _RAD
+
+
+def timing_offsets_s() -> np.ndarray:
+    """(12, 32) float32 seconds from the packet time to each firing (single-return layout)."""
+    i = np.arange(BLOCKS)[:, None]
+    j = np.arange(CHANNELS)[None, :]
+    return (SEQUENCE_S * (2 * i + j // LASERS) + FIRING_S * (j % LASERS)).astype(np.float32)
+
+
+_TIMING = timing_offsets_s()
+
+
+def ring_of_laser(vertical_deg=VERTICAL_DEG) -> np.ndarray:
+    """Ring (rank by vertical angle, 0 = lowest) of each laser id.
+
+    >>> ring_of_laser().tolist()
+    [0, 8, 1, 9, 2, 10, 3, 11, 4, 12, 5, 13, 6, 14, 7, 15]
+    """
+    v = np.asarray(vertical_deg, np.float64)
+    return (v[None, :] < v[:, None]).sum(axis=1).astype(np.uint8)
+
+
+def encode_packet(toh_us, block_azimuth_cdeg, distance_raw, intensity, *, return_mode=RETURN_STRONGEST,
+                  product_id=PRODUCT_VLP16) -> np.ndarray:
+    """Build VLP-16 data packets: (N,) µs past the hour, (N, 12) azimuths, (N, 12, 32) raw
+    distances (2 mm) and reflectivities → (N, 1206) uint8."""
+    toh = np.atleast_1d(np.asarray(toh_us, np.int64))
+    n = toh.shape[0]
+    az = np.asarray(block_azimuth_cdeg, np.int64).reshape(n, BLOCKS)
+    d = np.asarray(distance_raw, np.int64).reshape(n, BLOCKS, CHANNELS)
+    r = np.asarray(intensity, np.int64).reshape(n, BLOCKS, CHANNELS)
+    out = np.zeros((n, PACKET_LEN), np.uint8)
+    blocks = out[:, : BLOCKS * 100].reshape(n, BLOCKS, 100)
+    blocks[:, :, 0] = 0xFF
+    blocks[:, :, 1] = 0xEE
+    blocks[:, :, 2] = az & 0xFF
+    blocks[:, :, 3] = az >> 8
+    ch = blocks[:, :, 4:].reshape(n, BLOCKS, CHANNELS, 3)
+    ch[..., 0] = d & 0xFF
+    ch[..., 1] = d >> 8
+    ch[..., 2] = r
+    for k in range(4):
+        out[:, 1200 + k] = (toh >> (8 * k)) & 0xFF
+    out[:, 1204] = return_mode
+    out[:, 1205] = product_id
+    return out
+
+
+class Vlp16Decoder:
+    """Streaming VLP-16 decoder: ``feed(time_s, payload) -> frames``, ``finish()``, ``stats``, ``info``.
+
+    Parameters
+    ----------
+    time_source : {"auto", "lidar", "host"}
+        ``lidar``: the packet's µs-past-the-hour stamp, placed in the hour nearest the host
+        capture time (GPS/PPS-synchronised units); ``host``: host capture time minus the packet's
+        span. ``auto`` uses the lidar stamp unless it is more than ``clock_tolerance_s`` from
+        the host clock (median over the first batch).
+    min_range_m, max_range_m : float
+        Range window (default 0.1–200 m, velodyne_decoder's defaults).
+    split_azimuth_deg : float
+        Frame split azimuth (default 0).
+    batch_packets : int
+        Packets decoded together.
+    """
+
+    def __init__(self, *, time_source: str = "auto", min_range_m: float = 0.1,
+                 max_range_m: float = 200.0, split_azimuth_deg: float = 0.0,
+                 batch_packets: int = 128, clock_tolerance_s: float = 1.0):
+        if time_source not in ("auto", "lidar", "host"):
+            raise ConfigError("time_source must be 'auto', 'lidar' or 'host'")
+        if not (0 <= min_range_m <= max_range_m):
+            raise ConfigError("need 0 <= min_range_m <= max_range_m")
+        if not (0.0 <= float(split_azimuth_deg) < 360.0):
+            raise ConfigError("split_azimuth_deg must be in [0, 360)")
+        self.min_range_m = float(min_range_m)
+        self.max_range_m = float(max_range_m)
+        self.time_source = time_source
+        self._chosen = None if time_source == "auto" else time_source
+        self._tol = float(clock_tolerance_s)
+        self._batch = max(1, int(batch_packets))
+        self._buf = np.empty((self._batch, PACKET_LEN), np.uint8)
+        self._host = np.empty(self._batch, np.float64)
+        self._ord = np.empty(self._batch, np.int64)
+        self._n = 0
+        self._packets = 0
+        self._frames = FrameAssembler(int(float(split_azimuth_deg) * 100))
+        self._offsets: list[float] = []
+        self._modes: dict[int, int] = {}
+        self._products: dict[int, int] = {}
+        laser = np.arange(CHANNELS) % LASERS
+        rad = np.radians(VERTICAL_DEG).astype(np.float32).astype(np.float64)
+        self._cos_v = np.cos(rad).astype(np.float32)[laser]
+        self._sin_v = np.sin(rad).astype(np.float32)[laser]
+        self._z_off = VERTICAL_OFFSET_M[laser]
+        self._ring = ring_of_laser()[laser]
+        r = np.arange(65536, dtype=np.float32) * np.float32(DISTANCE_RESOLUTION_M)
+        ok = np.flatnonzero((r >= np.float32(min_range_m)) & (r <= np.float32(max_range_m)))
+        ok = ok[ok > 0]
+        self._window = (int(ok[0]), int(ok[-1])) if ok.size else None
+        self.stats = {"packets": 0, "decoded": 0, "bad_length": 0, "bad_block_id": 0,
+                      "bad_azimuth": 0, "points": 0, "frames": 0}
+
+    @property
+    def info(self) -> dict:
+        offs = np.asarray(self._offsets)
+        mode = max(self._modes, key=self._modes.get) if self._modes else None
+        prod = max(self._products, key=self._products.get) if self._products else None
+        return {
+            "sensor": "vlp16",
+            "difop_present": None,
+            "rpm": None,
+            "return_mode": {RETURN_STRONGEST: "strongest", RETURN_LAST: "last",
+                            RETURN_DUAL: "dual"}.get(mode, None if mode is None else f"0x{mode:02x}"),
+            "dual": mode == RETURN_DUAL,
+            "product_id": prod,
+            "calibration_source": "nominal (velodyne_decoder VLP-16 table)",
+            "time_source": self._chosen,
+            "lidar_minus_host_s": float(np.median(offs)) if offs.size else None,
+            "range_window_m": (self.min_range_m, self.max_range_m),
+        }
+
+    def feed(self, time_s, payload) -> list[np.ndarray]:
+        """Feed one UDP payload with its host time (UTC s or None); returns completed frames."""
+        ordinal = self._packets
+        self._packets += 1
+        self.stats["packets"] += 1
+        if len(payload) != PACKET_LEN:
+            self.stats["bad_length"] += 1
+            return []
+        i = self._n
+        self._buf[i] = np.frombuffer(payload, np.uint8)
+        self._host[i] = np.nan if time_s is None else float(time_s)
+        self._ord[i] = ordinal
+        self._n = i + 1
+        if self._n >= self._batch:
+            return self._decode()
+        return []
+
+    def finish(self) -> list[np.ndarray]:
+        frames = self._decode() if self._n else []
+        frames += self._frames.flush()
+        self.stats["frames"] = self._frames.frames_out
+        return frames
+
+    def _decode(self) -> list[np.ndarray]:
+        n = self._n
+        self._n = 0
+        raw = self._buf[:n]
+        host = self._host[:n]
+        ordinal = self._ord[:n]
+        blocks = raw[:, : BLOCKS * 100].reshape(n, BLOCKS, 100)
+        good = ((blocks[:, :, 0] == 0xFF) & (blocks[:, :, 1] == 0xEE)).all(axis=1)
+        self.stats["bad_block_id"] += int((~good).sum())
+        az = blocks[:, :, 2].astype(np.int32) | (blocks[:, :, 3].astype(np.int32) << 8)
+        az_ok = (az < 36000).all(axis=1)
+        self.stats["bad_azimuth"] += int((good & ~az_ok).sum())
+        good &= az_ok
+        if not good.all():
+            raw, host, ordinal, az = raw[good], host[good], ordinal[good], az[good]
+            raw = np.ascontiguousarray(raw)
+        p = raw.shape[0]
+        if p == 0:
+            return []
+        self.stats["decoded"] += p
+        mode = raw[:, 1204]
+        for v, c in zip(*np.unique(mode, return_counts=True)):
+            self._modes[int(v)] = self._modes.get(int(v), 0) + int(c)
+        for v, c in zip(*np.unique(raw[:, 1205], return_counts=True)):
+            self._products[int(v)] = self._products.get(int(v), 0) + int(c)
+        dual = mode == RETURN_DUAL  # (p,)
+
+        toh = np.ndarray((p,), "<u4", raw.data, 1200, (PACKET_LEN,)).astype(np.float64) * 1e-6
+        lidar = resolve_hour_s(toh, host)
+        span = np.where(dual, 6, 12) * 2 * SEQUENCE_S
+        host_first = host - span
+        both = np.isfinite(host)
+        if both.any():
+            off = _rs._median(lidar[both] - host_first[both])
+            if len(self._offsets) < 4096:
+                self._offsets.append(off)
+            if self._chosen is None:
+                self._chosen = "host" if abs(self._offsets[0]) > self._tol else "lidar"
+        elif self._chosen is None:
+            self._chosen = "lidar"
+        pkt_t = lidar if self._chosen == "lidar" else host_first
+        ok = np.isfinite(pkt_t)
+        if not ok.all():  # host time asked for but missing: fall back to the lidar stamp
+            pkt_t = np.where(ok, pkt_t, lidar)
+
+        dist_raw = np.ndarray((p, BLOCKS, CHANNELS), "<u2", raw.data, 4, (PACKET_LEN, 100, 3)).astype(np.uint16)
+        inten = np.ndarray((p, BLOCKS, CHANNELS), "u1", raw.data, 6, (PACKET_LEN, 100, 3))
+        if self._window is None:
+            keep = np.zeros(dist_raw.shape, bool)
+        else:
+            lo, hi = self._window
+            keep = (dist_raw - np.uint16(lo)) <= np.uint16(hi - lo)
+
+        # per-packet mean rotation rate, block 0 to block 11 (velodyne_decoder)
+        az_diff = (az[:, -1] - az[:, 0] + 36000) % 36000
+        dur = np.where(dual, _TIMING[5, 0] - _TIMING[0, 0], _TIMING[11, 0] - _TIMING[0, 0]).astype(np.float32)
+        rate = az_diff.astype(np.float32) / dur  # (p,) float32, 0.01° per second
+        tb = np.where(dual[:, None], np.arange(BLOCKS) // 2, np.arange(BLOCKS))  # timing row per block
+        timing = _TIMING[tb]  # (p, 12, 32) float32
+        dt = timing - timing[:, :, :1]
+        a = az.astype(np.float32)[:, :, None] + rate[:, None, None] * dt + np.float32(36000)
+        slot_az = (np.floor(a + np.float32(0.5)).astype(np.int32)) % 36000
+        block_frame = self._frames.block_frames(az)
+
+        idx = np.flatnonzero(keep)
+        blk = idx >> 5
+        ch = idx & 31
+        a_pt = slot_az.reshape(-1)[idx]
+        d = dist_raw.reshape(-1)[idx].astype(np.float32) * np.float32(DISTANCE_RESOLUTION_M)
+        dc = d * self._cos_v[ch]
+        out = np.empty(idx.shape[0], POINT_DTYPE)
+        out["x"] = dc * _COS[a_pt]
+        out["y"] = -(dc * _SIN[a_pt])
+        z = d * self._sin_v[ch]
+        z += self._z_off[ch]
+        out["z"] = z
+        out["range_m"] = d
+        out["intensity"] = inten.reshape(-1)[idx]
+        out["ring"] = self._ring[ch]
+        out["azimuth_deg"] = _AZ_DEG[a_pt]
+        pk = blk // BLOCKS
+        out["time_s"] = pkt_t[pk] + timing.reshape(-1)[idx].astype(np.float64)
+        fr = block_frame[blk]
+        out["frame"] = fr
+        b_in_pkt = blk - pk * BLOCKS
+        out["return"] = np.where(dual[pk] & ((b_in_pkt & 1) == 0), 2, 1)
+        out["packet"] = ordinal[pk]
+        out["slot"] = (b_in_pkt * CHANNELS + ch).astype(np.uint16)
+        self.stats["points"] += idx.shape[0]
+        frames = self._frames.emit(out, fr, int(block_frame[-1]))
+        self.stats["frames"] = self._frames.frames_out
+        return frames
