@@ -229,3 +229,51 @@ def test_empty_map(tmp_path):
     back = VoxelMap.load(m.save(tmp_path / "e.parquet"))
     assert len(back) == 0
     assert map_info(tmp_path / "e.parquet")["bounds"] is None
+
+
+def test_rays_exact_along_axis():
+    acc = VoxelAccumulator(1.0)
+    origin = np.array([0.5, 0.5, 0.5])
+    hits = np.array([[5.5, 0.5, 0.5], [2.5, 0.5, 0.5]])
+    n = acc.add_rays(origin, hits)
+    assert n == 5 + 2  # voxels 0..4 for the first ray, 0..1 for the second
+    acc.add(np.repeat([[2.5, 0.5, 0.5]], 3, axis=0), None, 0, 0)
+    acc.add(np.array([[0.5, 0.5, 0.5]]), None, 0, 0)
+    m = acc.finish(min_points=1)
+    assert m.occupied_voxels().tolist() == [[0, 0, 0], [2, 0, 0]]
+    assert m.rays_through.tolist() == [2, 1]
+    np.testing.assert_allclose(m.density(), [1 / 3, 3 / 4])
+    assert m.lookup(2.2, 0.1, 0.9, column="rays_through") == 1
+
+
+def test_rays_traversal_matches_dense_walk():
+    g = np.random.default_rng(5)
+    origin = np.array([0.13, 0.27, 1.5])
+    hits = origin + g.normal(0, 1, (40, 3)) * g.uniform(1, 8, (40, 1))
+    acc = VoxelAccumulator(0.25)
+    acc.add_rays(origin, hits, max_crossings=100)  # several blocks
+    ijk, cnt = acc.ray_counts()
+    got = dict(zip(pack_keys(*ijk.T).tolist(), cnt.tolist()))
+    # reference: per ray, every voxel a 0.1 mm-step walk touches, minus the hit's own voxel
+    ref: dict[int, int] = {}
+    for h in hits:
+        length = np.linalg.norm(h - origin)
+        t = np.arange(0, length, 1e-4)
+        p = origin + (h - origin) / length * t[:, None]
+        keys = set(pack_keys(*np.floor(p / 0.25).astype(np.int64).T).tolist())
+        keys.discard(int(pack_keys(*np.floor(h / 0.25).astype(np.int64))))
+        for k in keys:
+            ref[k] = ref.get(k, 0) + 1
+    assert got == ref
+
+
+def test_rays_saved_and_loaded(tmp_path):
+    acc = VoxelAccumulator(0.5)
+    acc.add_rays(np.zeros(3), np.array([[3.0, 0.1, 0.1]] * 4))
+    acc.add(np.array([[1.1, 0.1, 0.1]] * 5), None, 0, 0)
+    m = acc.finish()
+    back = VoxelMap.load(m.save(tmp_path / "r.parquet"))
+    assert back.rays_through.tolist() == [4]
+    assert "rays_through" in pq.read_schema(tmp_path / "r.parquet").names
+    with pytest.raises(InputError):
+        acc.add_rays(np.zeros(2), np.zeros((2, 3)))

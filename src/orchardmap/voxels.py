@@ -176,11 +176,17 @@ class VoxelAccumulator:
         self._last_pass = np.zeros(0, np.int64)
         self._pending: list[tuple[np.ndarray, ...]] = []
         self._pending_n = 0
+        self._ray_keys = np.zeros(0, np.int64)
+        self._ray_count = np.zeros(0, np.uint32)
+        self._ray_pending: list[tuple[np.ndarray, np.ndarray]] = []
+        self._ray_pending_n = 0
+        self._rays_seen = False
         self._seen_frames_max = -1
         self._current_frame: int | None = None
         self._warned_order = False
         self.stats = {"points_in": 0, "points_added": 0, "skipped_nonfinite": 0,
-                      "skipped_out_of_range": 0, "chunks": 0, "merges": 0}
+                      "skipped_out_of_range": 0, "chunks": 0, "merges": 0, "rays": 0,
+                      "ray_samples": 0, "rays_skipped": 0}
 
     # ------------------------------------------------------------------ input
     def add(self, xyz_row, intensity=None, frame_id: int = 0, pass_id: int = 0) -> int:
@@ -255,6 +261,133 @@ class VoxelAccumulator:
             self._merge()
         return m
 
+    def add_rays(self, origin_row, xyz_row, *, max_crossings: int = 1 << 21) -> int:
+        """Count the voxels each ray passes through before it stops (free-space traversal).
+
+        A ray runs straight from the sensor at ``origin_row`` to its return at ``xyz_row``;
+        every voxel it crosses before the return's own voxel gets one pass-through. The
+        traversal is exact (the voxel-boundary crossings of all rays are computed at once and
+        sorted along each ray, as in Amanatides & Woo's walk). With the hits of :meth:`add`,
+        this gives a density ``hits / (hits + pass-throughs)`` per voxel that does not depend
+        on how long the vehicle stayed near it.
+
+        Parameters
+        ----------
+        origin_row : array_like, shape (3,) or (N, 3)
+            Sensor position (the LiDAR origin) in the row frame, metres.
+        xyz_row : ndarray, shape (N, 3)
+            Returns of the rays in the row frame, metres (every return of the frame, ground
+            included: a ray that passed a crown and stopped on the ground counts for the crown).
+        max_crossings : int
+            Boundary crossings handled at once (bounds the memory of one call).
+
+        Returns
+        -------
+        int
+            Pass-throughs counted.
+        """
+        xyz = np.asarray(xyz_row, dtype=np.float64)
+        if xyz.ndim != 2 or xyz.shape[1] != 3:
+            raise InputError(f"points must have shape (N, 3); got {xyz.shape}")
+        org = np.asarray(origin_row, dtype=np.float64)
+        if org.shape == (3,):
+            org = np.broadcast_to(org, xyz.shape)
+        if org.shape != xyz.shape:
+            raise InputError(f"origin_row must have shape (3,) or {xyz.shape}; got {org.shape}")
+        self._rays_seen = True
+        v = self.voxel_m
+        lim = float(_OFF)
+        i0 = np.floor(org / v)
+        i1 = np.floor(xyz / v)
+        ok = np.all((i0 >= -lim) & (i0 < lim) & (i1 >= -lim) & (i1 < lim), axis=1)
+        self.stats["rays_skipped"] += int(np.count_nonzero(~ok))
+        if not ok.all():
+            xyz, org, i0, i1 = xyz[ok], org[ok], i0[ok], i1[ok]
+        n = xyz.shape[0]
+        self.stats["rays"] += n
+        if n == 0:
+            return 0
+        d = xyz - org
+        i0 = i0.astype(np.int64)
+        i1 = i1.astype(np.int64)
+        n_ax = np.abs(i1 - i0)  # boundary crossings per axis, (N, 3)
+        n_ray = n_ax.sum(axis=1)
+        ends = np.cumsum(n_ray)
+        total = 0
+        lo = 0
+        while lo < n:
+            base = ends[lo - 1] if lo else 0
+            hi = max(int(np.searchsorted(ends, base + max_crossings, side="right")), lo + 1)
+            if ends[hi - 1] > base:
+                total += self._traverse(org[lo:hi], d[lo:hi], i0[lo:hi], n_ax[lo:hi],
+                                        pack_keys(*i1[lo:hi].T))
+            lo = hi
+        self.stats["ray_samples"] += total
+        if self._ray_pending_n >= max(_MERGE_MIN, 2 * self._ray_keys.shape[0]):
+            self._merge_rays()
+        return total
+
+    def _traverse(self, org, d, i0, n_ax, hit_keys) -> int:
+        """Pass-through keys of a block of rays (parameters as prepared by :meth:`add_rays`)."""
+        v = self.voxel_m
+        nr = org.shape[0]
+        rays, ts = [], []
+        for a in range(3):
+            na = n_ax[:, a]
+            m = int(na.sum())
+            if m == 0:
+                continue
+            ray = np.repeat(np.arange(nr), na)
+            s = np.arange(m) - np.repeat(np.cumsum(na) - na, na)
+            pos = d[ray, a] > 0
+            # boundary index: i0 + 1 + s going up, i0 - s going down
+            b = np.where(pos, i0[ray, a] + 1 + s, i0[ray, a] - s) * v
+            rays.append(ray)
+            ts.append((b - org[ray, a]) / d[ray, a])  # fraction of the ray, in (0, 1]
+        ray = np.concatenate(rays)
+        t = np.clip(np.concatenate(ts), 0.0, 1.0)
+        order = np.argsort(ray + t * 0.999999, kind="stable")
+        ray = ray[order]
+        t = t[order]
+        new_ray = np.r_[True, ray[1:] != ray[:-1]]
+        t_prev = np.where(new_ray, 0.0, np.r_[0.0, t[:-1]])
+        # the segment before each crossing lies in one voxel: its midpoint names it
+        mid = 0.5 * (t_prev + t)
+        p = org[ray] + d[ray] * mid[:, None]
+        keys, kok = _keys_of(p[:, 0], p[:, 1], p[:, 2], v)
+        keep = kok & (keys != hit_keys[ray])
+        keep[1:] &= ~((keys[1:] == keys[:-1]) & ~new_ray[1:])
+        keys = keys[keep]
+        if keys.size == 0:
+            return 0
+        u, c = np.unique(keys, return_counts=True)
+        self._ray_pending.append((u, c.astype(np.uint32)))
+        self._ray_pending_n += u.shape[0]
+        return int(keys.size)
+
+    def ray_counts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every voxel rays passed through so far: indices (R, 3) int32 and counts (R,) uint32."""
+        self._merge_rays()
+        return np.stack(unpack_keys(self._ray_keys), axis=1), self._ray_count.copy()
+
+    def _merge_rays(self) -> None:
+        if not self._ray_pending:
+            return
+        keys = np.concatenate([self._ray_keys] + [p[0] for p in self._ray_pending])
+        cnt = np.concatenate([self._ray_count] + [p[1] for p in self._ray_pending])
+        order = np.argsort(keys, kind="stable")
+        keys = keys[order]
+        first = np.empty(keys.shape[0], bool)
+        first[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=first[1:])
+        starts = np.flatnonzero(first)
+        ends = np.r_[starts[1:], keys.shape[0]] - 1
+        cs = np.cumsum(cnt[order], dtype=np.int64)
+        self._ray_count = np.diff(np.r_[0, cs[ends]]).astype(np.uint32)
+        self._ray_keys = keys[starts]
+        self._ray_pending = []
+        self._ray_pending_n = 0
+
     def _check_order(self, frame_id: int) -> None:
         if frame_id != self._current_frame:
             if frame_id <= self._seen_frames_max and not self._warned_order:
@@ -328,9 +461,11 @@ class VoxelAccumulator:
     def memory_bytes(self) -> int:
         """Bytes held by the per-voxel arrays (after merging what is pending)."""
         self._merge()
+        self._merge_rays()
         return sum(a.nbytes for a in (self._keys, self._count, self._isum, self._zmin,
                                       self._zmax, self._frames, self._passes,
-                                      self._last_frame, self._last_pass))
+                                      self._last_frame, self._last_pass, self._ray_keys,
+                                      self._ray_count))
 
     def finish(self, min_points: int = 5, **metadata) -> VoxelMap:
         """The map of voxels holding at least ``min_points`` points.
@@ -361,14 +496,24 @@ class VoxelAccumulator:
         cnt = self._count[keep]
         mean_i = (self._isum[keep] / np.maximum(cnt, 1)).astype(np.float32)
         passes = np.minimum(self._passes[keep], np.iinfo(np.uint16).max).astype(np.uint16)
+        rays_through = None
+        if self._rays_seen:
+            self._merge_rays()
+            kk = self._keys[keep]
+            pos = np.minimum(np.searchsorted(self._ray_keys, kk), max(len(self._ray_keys) - 1, 0))
+            rays_through = np.zeros(kk.shape[0], np.uint32)
+            if len(self._ray_keys):
+                found = self._ray_keys[pos] == kk
+                rays_through[found] = self._ray_count[pos[found]]
         summary = dict(metadata.pop("build_summary", None) or {})
         stats = dict(self.stats, voxels_total=int(self._keys.shape[0]),
+                     ray_voxels=int(self._ray_keys.shape[0]),
                      voxels_kept=int(np.count_nonzero(keep)), min_points=int(min_points))
         return VoxelMap(
             voxel_m=self.voxel_m, i=i, j=j, k=k, count=cnt, mean_intensity=mean_i,
             frames=self._frames[keep].copy(), passes=passes,
             z_min_m=self._zmin[keep].copy(), z_max_m=self._zmax[keep].copy(),
-            build_summary=summary, voxel_stats=stats, **metadata,
+            rays_through=rays_through, build_summary=summary, voxel_stats=stats, **metadata,
         )
 
 
@@ -391,6 +536,9 @@ class VoxelMap:
         Distinct passes that saw the voxel.
     z_min_m, z_max_m : ndarray of float32, shape (M,)
         Lowest / highest point in the voxel, row frame (= ENU up), metres.
+    rays_through : ndarray of uint32, shape (M,), optional
+        Rays that passed through the voxel without stopping in it (when the build counted
+        them, :meth:`VoxelAccumulator.add_rays`); saved as the extra column ``rays_through``.
     origin : dict
         ``{"lat": deg, "lon": deg, "h": m}`` (WGS-84, ellipsoidal), or None.
     row_angle_deg : float
@@ -412,6 +560,7 @@ class VoxelMap:
     passes: np.ndarray
     z_min_m: np.ndarray
     z_max_m: np.ndarray
+    rays_through: np.ndarray | None = None
     origin: dict | None = None
     row_angle_deg: float = 0.0
     frame_definitions: dict = field(default_factory=dict)
@@ -428,8 +577,10 @@ class VoxelMap:
             raise InputError(f"voxel_m must be a positive number; got {self.voxel_m}")
         for name, dtype in COLUMNS.items():
             setattr(self, name, np.ascontiguousarray(getattr(self, name), dtype=dtype))
+        if self.rays_through is not None:
+            self.rays_through = np.ascontiguousarray(self.rays_through, dtype=np.uint32)
         n = self.i.shape[0]
-        for name in COLUMNS:
+        for name in self._columns():
             if getattr(self, name).shape != (n,):
                 raise InputError(f"voxel column {name!r} has shape {getattr(self, name).shape}, "
                                  f"expected ({n},)")
@@ -445,9 +596,12 @@ class VoxelMap:
             ks = self._keys[order]
             if np.any(ks[1:] == ks[:-1]):
                 raise InputError("voxel map holds the same voxel twice")
-            for name in COLUMNS:
+            for name in self._columns():
                 setattr(self, name, getattr(self, name)[order])
             self._keys = ks
+
+    def _columns(self) -> list[str]:
+        return list(COLUMNS) + (["rays_through"] if self.rays_through is not None else [])
 
     # ------------------------------------------------------------------ basics
     def __len__(self) -> int:
@@ -497,10 +651,22 @@ class VoxelMap:
             hit &= self._keys[pos_c] == keys
         return np.where(hit, pos_c, -1).reshape(x.shape)
 
+    def density(self) -> np.ndarray:
+        """Hits per ray that reached the voxel, ``count / (count + rays_through)``, (M,) float64.
+
+        Independent of driving speed, unlike ``count``. NaN for every voxel when the map was
+        built without ray counts.
+        """
+        c = self.count.astype(np.float64)
+        if self.rays_through is None:
+            return np.full(c.shape, np.nan)
+        return c / np.maximum(c + self.rays_through, 1.0)
+
     def lookup(self, x_row, y_row, z_row, column: str = "count", fill=0) -> np.ndarray:
         """Value of ``column`` at row-frame points; ``fill`` where no voxel is occupied."""
-        if column not in COLUMNS:
-            raise InputError(f"unknown voxel column {column!r}; one of {', '.join(COLUMNS)}")
+        if column not in self._columns():
+            raise InputError(f"unknown voxel column {column!r}; one of "
+                             f"{', '.join(self._columns())}")
         idx = self.index_at(x_row, y_row, z_row)
         values = getattr(self, column)
         out = values[np.maximum(idx, 0)] if len(self) else np.zeros(idx.shape, values.dtype)
@@ -561,7 +727,7 @@ class VoxelMap:
         """The map as a ``pyarrow.Table`` with the file's schema metadata."""
         import pyarrow as pa
 
-        table = pa.table({name: getattr(self, name) for name in COLUMNS})
+        table = pa.table({name: getattr(self, name) for name in self._columns()})
         meta = json.dumps(self.metadata(), default=_json_default, allow_nan=True)
         return table.replace_schema_metadata({"orchardmap": meta})
 
@@ -601,6 +767,8 @@ class VoxelMap:
         if missing:
             raise InputError(f"{path}: voxel map lacks columns {missing}")
         cols = {c: table.column(c).to_numpy() for c in COLUMNS}
+        if "rays_through" in table.column_names:
+            cols["rays_through"] = table.column("rays_through").to_numpy()
         if "voxel_m" not in meta:
             raise InputError(f"{path}: voxel map metadata lacks voxel_m")
         known = {"voxel_m", "origin", "row_angle_deg", "frames", "config", "version",
