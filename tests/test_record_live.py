@@ -1,0 +1,408 @@
+"""The recorder as a process, fed by the replayer over loopback: completeness, SIGKILL, pty
+replug, full disk, bursts, the LiDAR address filter, bad NMEA and file rotation."""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchardmap.io.packets import ReadStats, classify, iter_datagrams
+from orchardmap.io.pcapwrite import NMEA_PORT
+from orchardmap.record._testdrive import msop_packets, write_test_drive
+from orchardmap.record.replay import NmeaPty, replay
+
+pytestmark = pytest.mark.skipif(
+    not sys.platform.startswith("linux"), reason="loopback + pty tests need Linux"
+)
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory, request) -> Path:
+    """A few seconds of drive: the simulator's when it exists, else the synthetic RS-16 stream."""
+    try:
+        sim = request.getfixturevalue("sim_small")
+    except pytest.FixtureLookupError:
+        sim = None
+    if sim is not None:
+        pcap = Path(sim) / "scan.pcap" if Path(sim).is_dir() else Path(sim)
+        if pcap.exists():
+            return _clip(pcap, tmp_path_factory.mktemp("drive") / "drive.pcap", seconds=4.0)
+    path = tmp_path_factory.mktemp("drive") / "drive.pcap"
+    write_test_drive(path, 4.0)
+    return path
+
+
+def _clip(src: Path, dst: Path, seconds: float) -> Path:
+    from orchardmap.io.pcapwrite import PcapWriter
+
+    with PcapWriter(dst) as w:
+        t0 = None
+        for d in iter_datagrams(src):
+            t0 = d.time_ns if t0 is None else t0
+            if d.time_ns - t0 > seconds * 1e9:
+                break
+            w.write_udp(
+                d.time_ns,
+                d.payload,
+                src_ip=d.src_ip,
+                dst_ip=d.dst_ip,
+                src_port=d.src_port,
+                dst_port=d.dst_port,
+            )
+    return dst
+
+
+def by_kind(path, stats=None) -> dict[str, list]:
+    out: dict[str, list] = {"rs16_msop": [], "rs_difop": [], "nmea": []}
+    for d in iter_datagrams(path, stats=stats):
+        out.setdefault(classify(d), []).append(d)
+    return out
+
+
+def free_udp_ports(n: int) -> list[int]:
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+class RecorderProcess:
+    """``orchardmap record`` in a subprocess, with its stderr collected line by line."""
+
+    def __init__(self, out: Path, *args: str, fsize_limit: int | None = None) -> None:
+        self.out = out
+        self.summary_path = out.with_suffix(".summary.json")
+        cmd = [
+            sys.executable,
+            "-m",
+            "orchardmap",
+            "record",
+            "-o",
+            str(out),
+            "--bind",
+            "127.0.0.1",
+            "--summary-json",
+            str(self.summary_path),
+            "--status-every",
+            "1",
+            *args,
+        ]
+
+        def limit():
+            if fsize_limit is not None:
+                resource.setrlimit(resource.RLIMIT_FSIZE, (fsize_limit, fsize_limit))
+
+        self.proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=limit
+        )
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line.rstrip("\n"))
+
+    @property
+    def stderr(self) -> str:
+        return "\n".join(self.lines)
+
+    def wait_for(self, text: str, timeout: float = 20.0) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if any(text in line for line in self.lines):
+                return
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        self.kill()
+        raise AssertionError(f"recorder never printed {text!r}; stderr:\n{self.stderr}")
+
+    def terminate(self, timeout: float = 20.0) -> int:
+        self.proc.send_signal(signal.SIGTERM)
+        return self.wait(timeout)
+
+    def wait(self, timeout: float = 20.0) -> int:
+        rc = self.proc.wait(timeout)
+        self._reader.join(5)
+        return rc
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def summary(self) -> dict:
+        return json.loads(self.summary_path.read_text())
+
+
+@pytest.fixture
+def recorders():
+    started: list[RecorderProcess] = []
+    yield started
+    for r in started:
+        r.kill()
+
+
+def test_real_pace_drive_through_pty_is_recorded_byte_for_byte(tmp_path, drive, recorders):
+    msop, difop = free_udp_ports(2)
+    with NmeaPty(tmp_path / "gnss0") as pty:
+        rec = RecorderProcess(
+            tmp_path / "rec.pcap",
+            "--msop-port",
+            str(msop),
+            "--difop-port",
+            str(difop),
+            "--gnss",
+            pty.path,
+        )
+        recorders.append(rec)
+        rec.wait_for("GNSS link")
+        t_start = time.time_ns()
+        stats = replay(drive, msop_port=msop, difop_port=difop, nmea_pty=pty)
+        t_end = time.time_ns()
+        time.sleep(0.3)
+        assert rec.terminate() == 0, rec.stderr
+    src = by_kind(drive)
+    read = ReadStats()
+    got = by_kind(rec.out, read)
+    assert sum(read.problems.values()) == 0
+    assert stats.send_errors == 0 and stats.nmea_dropped == 0
+    for kind in ("rs16_msop", "rs_difop", "nmea"):
+        assert len(src[kind]) > 0
+        assert [d.payload for d in got[kind]] == [d.payload for d in src[kind]], kind
+    lidar = got["rs16_msop"]
+    assert {(d.src_ip, d.dst_ip, d.dst_port) for d in lidar} == {("127.0.0.1", "127.0.0.1", msop)}
+    assert {(d.src_port, d.dst_port) for d in got["nmea"]} == {(NMEA_PORT, NMEA_PORT)}
+    t = np.array([d.time_ns for d in lidar])
+    assert t_start <= t[0] and t[-1] <= t_end
+    # Recorded at the real pace: host receive times keep the sensor's packet spacing.
+    src_span = src["rs16_msop"][-1].time_ns - src["rs16_msop"][0].time_ns
+    assert abs((t[-1] - t[0]) - src_span) < 0.05 * src_span
+    assert np.all(np.diff(t) >= 0)
+    s = rec.summary()
+    assert s["msop_packets"] == len(src["rs16_msop"]) and s["lidar_lost_estimate"] == 0
+    assert s["kernel_drops"] == 0 and s["nmea_bad"] == 0
+    assert s["nmea_sentences"] == len(src["nmea"]) and s["stop_reason"] == "SIGTERM"
+    assert "LiDAR" in rec.stderr and "pkt/s" in rec.stderr
+
+
+def test_sigkill_mid_drive_leaves_a_file_readable_up_to_the_last_flush(tmp_path, drive, recorders):
+    msop, difop = free_udp_ports(2)
+    rec = RecorderProcess(
+        tmp_path / "rec.pcap", "--msop-port", str(msop), "--difop-port", str(difop)
+    )
+    recorders.append(rec)
+    rec.wait_for("recording to")
+    killed_at = {}
+
+    def kill_later():
+        time.sleep(2.2)
+        killed_at["ns"] = time.time_ns()
+        rec.proc.kill()
+
+    killer = threading.Thread(target=kill_later)
+    killer.start()
+    replay(drive, msop_port=msop, difop_port=difop)
+    killer.join()
+    rec.wait()
+    read = ReadStats()
+    got = by_kind(rec.out, read)
+    src = [d.payload for d in by_kind(drive)["rs16_msop"]]
+    lidar = got["rs16_msop"]
+    assert 0 < len(lidar) < len(src)
+    assert [d.payload for d in lidar] == src[: len(lidar)]
+    # Flushed (and fsynced) every 0.5 s: what arrived more than a second before the kill is on disk.
+    assert lidar[-1].time_ns >= killed_at["ns"] - 1_000_000_000
+    assert read.problems.get("truncated", 0) <= 1
+
+
+def test_pty_unplugged_and_replugged_mid_drive(tmp_path, drive, recorders):
+    msop, difop = free_udp_ports(2)
+    with NmeaPty(tmp_path / "gnss0") as pty:
+        rec = RecorderProcess(
+            tmp_path / "rec.pcap",
+            "--msop-port",
+            str(msop),
+            "--difop-port",
+            str(difop),
+            "--gnss",
+            pty.path,
+        )
+        recorders.append(rec)
+        rec.wait_for("GNSS link")
+        times = {}
+
+        def replug():
+            time.sleep(1.2)
+            times["out"] = time.time_ns()
+            pty.unplug()
+            time.sleep(1.0)
+            pty.plug()
+            times["in"] = time.time_ns()
+
+        t = threading.Thread(target=replug)
+        t.start()
+        stats = replay(drive, msop_port=msop, difop_port=difop, nmea_pty=pty)
+        t.join()
+        time.sleep(0.3)
+        assert rec.terminate() == 0, rec.stderr
+    got = by_kind(rec.out)
+    src = by_kind(drive)
+    assert [d.payload for d in got["rs16_msop"]] == [d.payload for d in src["rs16_msop"]]
+    nmea = got["nmea"]
+    src_nmea = [d.payload for d in src["nmea"]]
+    pos = [src_nmea.index(d.payload) for d in nmea]
+    assert pos == sorted(pos)  # a subsequence, in order
+    assert any(d.time_ns < times["out"] for d in nmea)
+    assert any(d.time_ns > times["in"] for d in nmea)  # recording went on after the replug
+    assert stats.nmea_dropped > 0  # sentences sent while unplugged
+    s = rec.summary()
+    assert s["gnss_reopens"] >= 1
+    gaps = [b - a for a, b in s["gnss_gaps"]]
+    assert any(0.8 <= g <= 3.0 for g in gaps), gaps
+    assert "back after" in rec.stderr and "lost" in rec.stderr
+
+
+def test_full_disk_stops_writing_and_keeps_the_file_readable(tmp_path, drive, recorders):
+    msop, difop = free_udp_ports(2)
+    limit = 300_000
+    rec = RecorderProcess(
+        tmp_path / "rec.pcap",
+        "--msop-port",
+        str(msop),
+        "--difop-port",
+        str(difop),
+        fsize_limit=limit,
+    )
+    recorders.append(rec)
+    rec.wait_for("recording to")
+    replay(drive, msop_port=msop, difop_port=difop, speed=4.0)
+    rc = rec.wait(20)
+    assert rc == 1, rec.stderr
+    assert "disk full" in rec.stderr
+    size = rec.out.stat().st_size
+    assert 0 < size <= limit
+    read = ReadStats()
+    got = by_kind(rec.out, read)
+    assert sum(read.problems.values()) == 0 and read.truncated_at is None  # ends on a whole record
+    src = [d.payload for d in by_kind(drive)["rs16_msop"]]
+    lidar = [d.payload for d in got["rs16_msop"]]
+    assert len(lidar) > 100 and lidar == src[: len(lidar)]
+    s = rec.summary()
+    assert s["disk_full"] and s["bytes_written"] == size and s["stop_reason"] == "disk full"
+
+
+def test_burst_and_lidar_ip_filter(tmp_path, recorders):
+    (msop,) = free_udp_ports(1)
+    rec = RecorderProcess(
+        tmp_path / "rec.pcap",
+        "--msop-port",
+        str(msop),
+        "--difop-port",
+        "0",
+        "--lidar-ip",
+        "127.0.0.2",
+    )
+    recorders.append(rec)
+    rec.wait_for("recording to")
+    _, pkts = msop_packets(2000)
+    lidar = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    lidar.bind(("127.0.0.2", 0))
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other.bind(("127.0.0.1", 0))
+    for i, p in enumerate(pkts):  # as fast as Python sends: a burst far above the sensor's rate
+        lidar.sendto(p.tobytes(), ("127.0.0.1", msop))
+        if i % 20 == 0:
+            other.sendto(b"\x00" * 100, ("127.0.0.1", msop))
+    lidar.close()
+    other.close()
+    time.sleep(1.0)
+    assert rec.terminate() == 0, rec.stderr
+    got = by_kind(rec.out)
+    assert [d.payload for d in got["rs16_msop"]] == [p.tobytes() for p in pkts]
+    assert {d.src_ip for d in got["rs16_msop"]} == {"127.0.0.2"}
+    assert sum(len(v) for k, v in got.items() if k != "rs16_msop") == 0
+    s = rec.summary()
+    assert s["filtered_packets"] == 100 and s["kernel_drops"] == 0 and s["lidar_lost_estimate"] == 0
+
+
+def test_bad_nmea_over_udp_is_counted_and_recording_goes_on(tmp_path, recorders):
+    msop, gnss = free_udp_ports(2)
+    rec = RecorderProcess(
+        tmp_path / "rec.pcap",
+        "--msop-port",
+        str(msop),
+        "--difop-port",
+        "0",
+        "--gnss",
+        f"udp://127.0.0.1:{gnss}",
+    )
+    recorders.append(rec)
+    rec.wait_for("recording to")
+    good = [b"$GNHDT,244.28,T*13", b"$GNTHS,244.65,A*18"]
+    datagrams = [
+        good[0] + b"\r\n",
+        b"\xb5\x62\x01\x07\x00\x00garbage",  # binary (UBX-like) noise
+        b"$GNHDT,244.28,T*14\r\n",  # bad checksum: kept as received, counted bad
+        good[1],  # no CR LF
+        good[0] + b"\r\n" + good[1] + b"\r\n",  # two sentences in one datagram
+    ]
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for d in datagrams:
+        s.sendto(d, ("127.0.0.1", gnss))
+        time.sleep(0.02)
+    s.close()
+    time.sleep(0.8)
+    assert rec.terminate() == 0, rec.stderr
+    got = [d.payload for d in by_kind(rec.out)["nmea"]]
+    assert got == [
+        good[0] + b"\r\n",
+        b"$GNHDT,244.28,T*14\r\n",
+        good[1] + b"\r\n",
+        good[0] + b"\r\n",
+        good[1] + b"\r\n",
+    ]
+    summ = rec.summary()
+    assert summ["nmea_sentences"] == 5 and summ["nmea_bad"] == 1 and summ["nmea_skipped_bytes"] > 0
+
+
+def test_rotation_splits_the_drive_into_whole_files(tmp_path, drive, recorders):
+    msop, difop = free_udp_ports(2)
+    rec = RecorderProcess(
+        tmp_path / "rec.pcap",
+        "--msop-port",
+        str(msop),
+        "--difop-port",
+        str(difop),
+        "--rotate-mb",
+        "0.8",
+    )
+    recorders.append(rec)
+    rec.wait_for("recording to")
+    replay(drive, msop_port=msop, difop_port=difop, speed=4.0)
+    time.sleep(0.5)
+    assert rec.terminate() == 0, rec.stderr
+    files = rec.summary()["files"]
+    assert len(files) >= 3 and files[0] == str(rec.out) and files[1].endswith("rec-0001.pcap")
+    payloads = []
+    for f in files:
+        read = ReadStats()
+        payloads += [d.payload for d in by_kind(f, read)["rs16_msop"]]
+        assert sum(read.problems.values()) == 0
+        assert os.path.getsize(f) <= 0.8e6
+    assert payloads == [d.payload for d in by_kind(drive)["rs16_msop"]]

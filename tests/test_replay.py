@@ -1,0 +1,165 @@
+"""The replayer: pace, completeness, NMEA to UDP and to a pty, the CLI's pty announcement."""
+
+from __future__ import annotations
+
+import os
+import select
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from orchardmap.errors import InputError
+from orchardmap.io.packets import classify, iter_datagrams
+from orchardmap.record._testdrive import write_test_drive
+from orchardmap.record.replay import NmeaPty, replay
+
+pytestmark = pytest.mark.skipif(
+    not sys.platform.startswith("linux"), reason="pty + loopback tests need Linux"
+)
+
+
+@pytest.fixture(scope="module")
+def short_drive(tmp_path_factory):
+    path = tmp_path_factory.mktemp("replay") / "drive.pcap"
+    write_test_drive(path, 1.5)
+    return path
+
+
+def _listen():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 * 1024 * 1024)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(0.5)
+    return s
+
+
+def _collect(sock, out):
+    while True:
+        try:
+            data = sock.recv(65535)
+        except (TimeoutError, OSError):
+            return
+        out.append((time.perf_counter(), data))
+
+
+def test_replay_keeps_the_recorded_pace_and_every_datagram(short_drive):
+    lidar, nmea = _listen(), _listen()
+    got_l, got_n = [], []
+    threads = [
+        threading.Thread(target=_collect, args=(lidar, got_l)),
+        threading.Thread(target=_collect, args=(nmea, got_n)),
+    ]
+    for t in threads:
+        t.start()
+    src = list(iter_datagrams(short_drive))
+    t0 = time.perf_counter()
+    stats = replay(
+        short_drive,
+        msop_port=lidar.getsockname()[1],
+        difop_port=lidar.getsockname()[1],
+        nmea_udp_port=nmea.getsockname()[1],
+        speed=2.0,
+    )
+    wall = time.perf_counter() - t0
+    for t in threads:
+        t.join()
+    lidar.close()
+    nmea.close()
+    span_s = (src[-1].time_ns - src[0].time_ns) * 1e-9
+    assert wall == pytest.approx(span_s / 2.0, rel=0.15)
+    assert [d for _, d in got_l] == [
+        d.payload for d in src if classify(d) in ("rs16_msop", "rs_difop")
+    ]
+    assert [d for _, d in got_n] == [d.payload for d in src if classify(d) == "nmea"]
+    assert (
+        stats.lidar_sent == len(got_l) and stats.nmea_sent == len(got_n) and stats.send_errors == 0
+    )
+    # Pace inside the stream too: the middle packet arrives half-way.
+    mid = got_l[len(got_l) // 2][0] - got_l[0][0]
+    assert mid == pytest.approx(wall / 2, abs=0.1)
+
+
+def test_replay_as_fast_as_possible_and_bad_speed(short_drive):
+    sink = _listen()
+    t0 = time.perf_counter()
+    stats = replay(
+        short_drive, msop_port=sink.getsockname()[1], difop_port=sink.getsockname()[1], speed=0
+    )
+    assert time.perf_counter() - t0 < 1.0 and stats.lidar_sent > 1000
+    sink.close()
+    with pytest.raises(InputError):
+        replay(short_drive, speed=-1)
+
+
+def test_pty_passes_sentences_untouched_and_unplug_is_seen_by_the_reader(tmp_path):
+    link = tmp_path / "gnss"
+    with NmeaPty(link) as pty:
+        assert os.path.realpath(link) == pty.slave_path
+        fd = os.open(pty.path, os.O_RDONLY | os.O_NOCTTY)
+        assert pty.write(b"$GNHDT,1.0,T*2C\r\n")
+        select.select([fd], [], [], 1.0)
+        assert os.read(fd, 100) == b"$GNHDT,1.0,T*2C\r\n"  # raw mode: CR LF unchanged
+        old = pty.slave_path
+        pty.unplug()
+        assert not pty.write(b"$GNHDT,2.0,T*2F\r\n") and pty.dropped == 1
+        try:  # the device is gone: end of file or an I/O error, never more data
+            assert os.read(fd, 100) == b""
+        except OSError:
+            pass
+        os.close(fd)
+        pty.plug()
+        assert os.path.realpath(link) == pty.slave_path and os.path.exists(pty.slave_path)
+        assert pty.written == 1 and old  # a new device; the link follows it
+    assert not link.exists()
+
+
+def test_cli_prints_the_pty_path_first(short_drive):
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "orchardmap",
+            "replay",
+            str(short_drive),
+            "--nmea-pty",
+            "--speed",
+            "0",
+            "--wait",
+            "1.0",
+            "--msop-port",
+            "9",
+            "--difop-port",
+            "9",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    first = proc.stdout.readline().strip()
+    assert first.startswith("nmea-pty: /dev/")
+    fd = os.open(first.split(": ", 1)[1], os.O_RDONLY | os.O_NOCTTY)
+    chunks: list[bytes] = []
+
+    def read():
+        while True:
+            try:
+                chunk = os.read(fd, 65536)
+            except OSError:
+                return
+            if not chunk:
+                return
+            chunks.append(chunk)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    out, err = proc.communicate(timeout=30)
+    reader.join(5)
+    os.close(fd)
+    data = b"".join(chunks)
+    assert proc.returncode == 0, err
+    assert data.count(b"\r\n") >= 30 and data.startswith(b"$GNGGA")
+    assert "sent" in err and "NMEA sentences" in err
