@@ -1,0 +1,383 @@
+"""Vectorised ray casting through the orchard: ground height field, porous crowns, trunks, weeds.
+
+All rays of a batch are cast at once (no Python loop per ray):
+
+1. **Ground**: the first crossing of the grass surface, bracketed between the two planes that bound
+   the height field, found by a coarse scan of the bracket and refined by regula falsi (Illinois)
+   to < 0.1 mm.
+2. **Broad phase**: for each tree row (a handful), the ray's chord through the row's slab
+   ``|x − x_row| ≤ slot_half_width_m`` before the ground and below the tallest top gives the range
+   of tree slots it can reach; ray–slot pairs are expanded with ``np.repeat``.
+3. **Narrow phase**: analytic ray–ellipsoid (crowns, branches, weeds, cut at the crown base) and
+   ray–cylinder (trunks) intersections per pair.
+4. **Porosity**: a beam inside a porous primitive stops after an exponential free path of rate
+   μ (Beer–Lambert). Overlapping media are independent exponential clocks, so the first stop over
+   all primitives and the ground is the return. With ``sub_beams=2`` two independent halves of
+   the footprint are traced (dual return).
+
+Rays are given in the row frame (metres); the distance ``t`` is along the unit direction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from orchardmap.simulate.orchard import (
+    LABEL_CANOPY,
+    LABEL_GROUND,
+    LABEL_NONE,
+    LABEL_TRUNK,
+    LABEL_WEED,
+    Orchard,
+)
+
+#: Rays are cast no farther than this, metres.
+MAX_RANGE_M = 200.0
+
+
+@dataclass
+class CastResult:
+    """First stop of every ray and sub-beam.
+
+    Attributes
+    ----------
+    t : (N, S) float64
+        Distance along the ray to the stop, metres (``inf``: no hit within :data:`MAX_RANGE_M`).
+    label : (N, S) uint8
+        0 none, 1 ground, 2 trunk, 3 canopy, 4 weed.
+    owner : (N, S) int64
+        Slot of the tree a trunk/canopy return belongs to (a branch: the tree it grows from),
+        -1 otherwise.
+    cos_incidence : (N, S) float64
+        |cos| of the angle between the beam and the surface normal (random for leaves).
+    """
+
+    t: np.ndarray
+    label: np.ndarray
+    owner: np.ndarray
+    cos_incidence: np.ndarray
+
+
+def intersect_ground(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
+                     *, scan_samples: int = 2, max_iterations: int = 40,
+                     tolerance_m: float = 2e-5) -> np.ndarray:
+    """Distance to the grass surface along each ray, (N,) metres (inf when it is not reached).
+
+    Parameters
+    ----------
+    origin, direction : (N, 3) float64
+        Ray origins and unit directions, row frame.
+    """
+    g = orchard.ground
+    bound = g.wave_bound_m + g.grass_m + 1e-6
+    ox, oy, oz = origin[:, 0], origin[:, 1], origin[:, 2]
+    dx, dy, dz = direction[:, 0], direction[:, 1], direction[:, 2]
+    # Mean plane z = sx x + sy y - offset + grass_m; the surface stays within +-bound of the
+    # plane z = sx x + sy y - offset.
+    den = dz - g.sx * dx - g.sy * dy
+    h0 = oz - (g.sx * ox + g.sy * oy - g.offset)
+    n = origin.shape[0]
+    t = np.full(n, np.inf)
+    hit = den < -1e-9
+    idx = np.flatnonzero(hit)
+    if idx.size == 0:
+        return t
+    d = den[idx]
+    t_a = np.maximum((h0[idx] - bound) / -d, 0.0)
+    t_b = (h0[idx] + bound) / -d
+    keep = t_a < MAX_RANGE_M
+    idx, t_a, t_b = idx[keep], t_a[keep], np.minimum(t_b[keep], MAX_RANGE_M * 1.5)
+    o = origin[idx]
+    v = direction[idx]
+
+    def f(tt):
+        p = o + tt[:, None] * v
+        return p[:, 2] - g.surface(p[:, 0], p[:, 1])
+
+    lo = t_a.copy()
+    f_lo = f(lo)
+    hi = t_b.copy()
+    f_hi = f(hi)
+    # Coarse scan from the near end: the first sample below the surface closes the bracket.
+    found = np.zeros(idx.size, bool)
+    for k in range(1, scan_samples + 1):
+        tk = t_a + (t_b - t_a) * (k / (scan_samples + 1))
+        fk = f(tk)
+        close = ~found & (fk <= 0)
+        hi[close] = tk[close]
+        f_hi[close] = fk[close]
+        found |= close
+        adv = ~found
+        lo[adv] = tk[adv]
+        f_lo[adv] = fk[adv]
+    valid = (f_lo >= 0) & (f_hi <= 0)
+    root = np.full(idx.size, np.inf)
+    act = np.flatnonzero(valid)
+    for it in range(max_iterations):
+        if act.size == 0:
+            break
+        oa, va = o[act], v[act]
+        lo_a, hi_a, flo, fhi = lo[act], hi[act], f_lo[act], f_hi[act]
+        # Regula falsi, then a Newton step from it when it stays inside the bracket.
+        denom = flo - fhi
+        tm = np.where(denom > 0, lo_a + (hi_a - lo_a) * flo / np.where(denom > 0, denom, 1.0),
+                      0.5 * (lo_a + hi_a))
+        pm = oa + tm[:, None] * va
+        fm = pm[:, 2] - g.surface(pm[:, 0], pm[:, 1])
+        gx, gy = g.surface_gradient(pm[:, 0], pm[:, 1])
+        dfdt = va[:, 2] - gx * va[:, 0] - gy * va[:, 1]
+        below = fm <= 0
+        hi_a = np.where(below, tm, hi_a)
+        fhi = np.where(below, fm, fhi)
+        lo_a = np.where(below, lo_a, tm)
+        flo = np.where(below, flo, fm)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tn = tm - fm / dfdt
+        inside = (tn > lo_a) & (tn < hi_a)
+        tn = np.where(inside, tn, 0.5 * (lo_a + hi_a))
+        pn = oa + tn[:, None] * va
+        fn = pn[:, 2] - g.surface(pn[:, 0], pn[:, 1])
+        below = fn <= 0
+        hi_a = np.where(below, tn, hi_a)
+        fhi = np.where(below, fn, fhi)
+        lo_a = np.where(below, lo_a, tn)
+        flo = np.where(below, flo, fn)
+        done = (np.abs(fn) < tolerance_m) | (hi_a - lo_a < tolerance_m)
+        root[act[done]] = tn[done]
+        keep = ~done
+        act = act[keep]
+        lo[act], hi[act], f_lo[act], f_hi[act] = lo_a[keep], hi_a[keep], flo[keep], fhi[keep]
+    if act.size:  # not converged: the bracket's midpoint
+        root[act] = 0.5 * (lo[act] + hi[act])
+    root = np.where(valid & (root <= MAX_RANGE_M), root, np.inf)
+    t[idx] = root
+    return t
+
+
+def _ellipsoid(o, v, cx, cy, cz, ax, ay, az):
+    """Entry/exit distance of rays (o, v) through axis-aligned ellipsoids; NaN when missed."""
+    px = (o[:, 0] - cx) / ax
+    py = (o[:, 1] - cy) / ay
+    pz = (o[:, 2] - cz) / az
+    qx = v[:, 0] / ax
+    qy = v[:, 1] / ay
+    qz = v[:, 2] / az
+    a = qx * qx + qy * qy + qz * qz
+    b = px * qx + py * qy + pz * qz
+    c = px * px + py * py + pz * pz - 1.0
+    disc = b * b - a * c
+    with np.errstate(invalid="ignore"):
+        s = np.sqrt(disc)
+    t0 = (-b - s) / a
+    t1 = (-b + s) / a
+    return t0, t1
+
+
+def _porous_stop(t0, t1, mu, e):
+    """Stop distance in a porous medium entered at t0 (>= 0) and left at t1; inf if passed."""
+    t0 = np.maximum(t0, 0.0)[:, None]
+    ts = t0 + e / mu[:, None]
+    with np.errstate(invalid="ignore"):
+        ok = ts < t1[:, None]
+    return np.where(ok, ts, np.inf)
+
+
+def _candidates(orchard: Orchard, origin, direction, t_far):
+    """Ray–slot pairs: (ray index, slot index), grouped by ray."""
+    p = orchard.params
+    w = orchard.slot_half_width_m
+    hl = orchard.slot_half_length_m
+    ox, oy = origin[:, 0], origin[:, 1]
+    dx, dy = direction[:, 0], direction[:, 1]
+    rays, slots = [], []
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_dx = 1.0 / dx
+        for i in range(p.rows):
+            xr = i * p.row_spacing_m
+            ta = (xr - w - ox) * inv_dx
+            tb = (xr + w - ox) * inv_dx
+            t_lo = np.fmax(np.fmin(ta, tb), 0.0)
+            t_hi = np.fmin(np.fmax(ta, tb), t_far)
+            inside = np.abs(ox - xr) <= w
+            t_lo = np.where(inside & (dx == 0), 0.0, t_lo)
+            t_hi = np.where(inside & (dx == 0), t_far, t_hi)
+            sel = np.flatnonzero(t_lo < t_hi)
+            if sel.size == 0:
+                continue
+            y_lo = oy[sel] + t_lo[sel] * dy[sel]
+            y_hi = oy[sel] + t_hi[sel] * dy[sel]
+            y_min = np.minimum(y_lo, y_hi)
+            y_max = np.maximum(y_lo, y_hi)
+            j_lo = np.maximum(np.ceil((y_min - hl) / p.plant_spacing_m), 0).astype(np.int64)
+            j_hi = np.minimum(np.floor((y_max + hl) / p.plant_spacing_m),
+                              p.trees_per_row - 1).astype(np.int64)
+            count = np.maximum(j_hi - j_lo + 1, 0)
+            total = int(count.sum())
+            if total == 0:
+                continue
+            r = np.repeat(sel, count)
+            start = np.repeat(np.cumsum(count) - count, count)
+            j = np.repeat(j_lo, count) + (np.arange(total) - start)
+            rays.append(r)
+            slots.append(i * p.trees_per_row + j)
+    if not rays:
+        e = np.zeros(0, np.int64)
+        return e, e
+    return np.concatenate(rays), np.concatenate(slots)
+
+
+def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
+              rng: np.random.Generator, *, sub_beams: int = 1) -> CastResult:
+    """Cast rays through the orchard; see the module docstring for the method.
+
+    Parameters
+    ----------
+    origin, direction : (N, 3) float64
+        Ray origins and unit directions, row frame, metres.
+    rng : numpy.random.Generator
+        Draws free paths in porous media and leaf orientations.
+    sub_beams : int
+        Independent halves of the beam footprint (1 single return, 2 dual return).
+
+    Returns
+    -------
+    CastResult
+    """
+    n = origin.shape[0]
+    s_count = int(sub_beams)
+    t_ground = intersect_ground(orchard, origin, direction)
+    best_t = np.repeat(t_ground[:, None], s_count, axis=1)
+    label = np.where(np.isfinite(best_t), LABEL_GROUND, LABEL_NONE).astype(np.uint8)
+    owner = np.full((n, s_count), -1, np.int64)
+    cos_inc = np.zeros((n, s_count))
+
+    # Ground incidence from the surface normal.
+    gi = np.flatnonzero(np.isfinite(t_ground))
+    if gi.size:
+        hp = origin[gi] + t_ground[gi, None] * direction[gi]
+        gx, gy = orchard.ground.surface_gradient(hp[:, 0], hp[:, 1])
+        nz = 1.0 / np.sqrt(1.0 + gx * gx + gy * gy)
+        c = np.abs((-gx * direction[gi, 0] - gy * direction[gi, 1] + direction[gi, 2]) * nz)
+        cos_inc[gi] = c[:, None]
+
+    # Far limit for the broad phase: the ground (or max range) and the tallest top.
+    dz = direction[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_top = np.where(dz > 0, (orchard.z_top_m - origin[:, 2]) / dz, np.inf)
+    t_far = np.minimum(np.minimum(t_ground, t_top), MAX_RANGE_M)
+    ray, slot = _candidates(orchard, origin, direction, t_far)
+    if ray.size == 0:
+        return CastResult(best_t, label, owner, cos_inc)
+    o = origin[ray]
+    v = direction[ray]
+    hits = []  # (pair indices, stop t (P, S), label, owner, cos)
+
+    def add(sel, ts, lab, own, cos):
+        finite = np.isfinite(ts).any(axis=1)
+        if finite.any():
+            hits.append((ray[sel][finite], ts[finite], lab, own[finite], cos[finite]))
+
+    # Crowns (cut at the crown base).
+    sel = np.flatnonzero(orchard.present[slot])
+    if sel.size:
+        s = slot[sel]
+        t0, t1 = _ellipsoid(o[sel], v[sel], orchard.crown_cx[s], orchard.crown_cy[s],
+                            orchard.crown_cz[s], orchard.crown_ax[s], orchard.crown_ay[s],
+                            orchard.crown_az[s])
+        zc = orchard.crown_zcut[s]
+        vz = v[sel, 2]
+        oz = o[sel, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tc = (zc - oz) / vz
+        # z >= zcut on t > tc when rising, t < tc when falling.
+        t0 = np.where(vz > 0, np.fmax(t0, tc), t0)
+        t1 = np.where(vz < 0, np.fmin(t1, tc), t1)
+        t1 = np.where((vz == 0) & (oz < zc), -np.inf, t1)
+        t1 = np.minimum(t1, t_far[ray[sel]])
+        with np.errstate(invalid="ignore"):
+            ok = (t1 > np.maximum(t0, 0.0))
+        k = np.flatnonzero(ok)
+        if k.size:
+            e = rng.standard_exponential((k.size, s_count))
+            ts = _porous_stop(t0[k], t1[k], orchard.crown_mu[s[k]], e)
+            cos = rng.uniform(0.2, 1.0, (k.size, s_count))
+            own = np.repeat(s[k, None], s_count, axis=1)
+            add(sel[k], ts, LABEL_CANOPY, own, cos)
+
+    # Trunks: solid vertical cylinders from below the soil to into the crown.
+    if sel.size:
+        s = slot[sel]
+        px = o[sel, 0] - orchard.base_x[s]
+        py = o[sel, 1] - orchard.base_y[s]
+        qx, qy = v[sel, 0], v[sel, 1]
+        a = qx * qx + qy * qy
+        b = px * qx + py * qy
+        c = px * px + py * py - orchard.trunk_r[s] ** 2
+        disc = b * b - a * c
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tin = (-b - np.sqrt(disc)) / a
+            zin = o[sel, 2] + tin * v[sel, 2]
+            ok = (disc > 0) & (tin > 0) & (zin <= orchard.trunk_ztop[s]) & \
+                 (zin >= orchard.base_z[s] - 0.2)
+        k = np.flatnonzero(ok)
+        if k.size:
+            ts = np.repeat(tin[k, None], s_count, axis=1)
+            hx = px[k] + tin[k] * qx[k]
+            hy = py[k] + tin[k] * qy[k]
+            rr = np.hypot(hx, hy)
+            cos = np.abs(hx * qx[k] + hy * qy[k]) / np.maximum(rr, 1e-9)
+            cos = np.repeat(cos[:, None], s_count, axis=1)
+            own = np.repeat(s[k, None], s_count, axis=1)
+            add(sel[k], ts, LABEL_TRUNK, own, cos)
+
+    # Branches over neighbours (owned by the taller tree).
+    selb = np.flatnonzero(orchard.branch[slot])
+    if selb.size:
+        s = slot[selb]
+        t0, t1 = _ellipsoid(o[selb], v[selb], orchard.branch_cx[s], orchard.branch_cy[s],
+                            orchard.branch_cz[s], orchard.branch_ax[s], orchard.branch_ay[s],
+                            orchard.branch_az[s])
+        t1 = np.minimum(t1, t_far[ray[selb]])
+        with np.errstate(invalid="ignore"):
+            ok = t1 > np.maximum(t0, 0.0)
+        k = np.flatnonzero(ok)
+        if k.size:
+            e = rng.standard_exponential((k.size, s_count))
+            ts = _porous_stop(t0[k], t1[k], orchard.branch_mu[s[k]], e)
+            cos = rng.uniform(0.2, 1.0, (k.size, s_count))
+            own = np.repeat(orchard.branch_owner[s[k], None], s_count, axis=1)
+            add(selb[k], ts, LABEL_CANOPY, own, cos)
+
+    # Weeds: porous domes on the ground.
+    for m in range(orchard.weed.shape[1]):
+        selw = np.flatnonzero(orchard.weed[slot, m])
+        if selw.size == 0:
+            continue
+        s = slot[selw]
+        a_ = orchard.weed_a[s, m]
+        t0, t1 = _ellipsoid(o[selw], v[selw], orchard.weed_cx[s, m], orchard.weed_cy[s, m],
+                            orchard.weed_cz[s, m], a_, a_, orchard.weed_h[s, m])
+        t1 = np.minimum(t1, t_far[ray[selw]])
+        with np.errstate(invalid="ignore"):
+            ok = t1 > np.maximum(t0, 0.0)
+        k = np.flatnonzero(ok)
+        if k.size:
+            e = rng.standard_exponential((k.size, s_count))
+            mu = np.full(k.size, orchard.params.weed_extinction_per_m)
+            ts = _porous_stop(t0[k], t1[k], mu, e)
+            cos = rng.uniform(0.2, 1.0, (k.size, s_count))
+            own = np.full((k.size, s_count), -1, np.int64)
+            add(selw[k], ts, LABEL_WEED, own, cos)
+
+    for r, ts, _lab, _own, _cos in hits:
+        for j in range(s_count):
+            np.minimum.at(best_t[:, j], r, ts[:, j])
+    for r, ts, lab, own, cos in hits:
+        won = (ts == best_t[r]) & np.isfinite(ts)
+        rr, jj = np.nonzero(won)
+        label[r[rr], jj] = lab
+        owner[r[rr], jj] = own[rr, jj]
+        cos_inc[r[rr], jj] = cos[rr, jj]
+    return CastResult(best_t, label, owner, cos_inc)
