@@ -51,7 +51,7 @@ class DecodeConfig(_Stage):
     """LiDAR decoding and clocks."""
 
     sensor: Literal["auto", "rs16", "helios16p", "vlp16"] = "auto"
-    time_source: Literal["auto", "packet", "host"] = Field(
+    time_source: Literal["auto", "lidar", "host"] = Field(
         "auto",
         description="LiDAR point times: the packet header clock, the host capture clock, or "
         "auto (the packet clock unless it is far from the GNSS clock and host time is known)",

@@ -194,14 +194,17 @@ class Trajectory:
             hidx, ht = hidx[k], ht[k]
             hdeg = np.unwrap(hd[hidx] - heading_offset_deg, period=360.0)
         else:
-            # no dual-antenna heading: course over ground from successive positions
+            # no dual-antenna heading: the course over ground (RMC/VTG, else from positions)
             heading_source = "course"
             logger.warning("no heading in the GNSS track; using the course over ground")
-            d = np.diff(enu[:, :2], axis=0)
-            moving = np.hypot(d[:, 0], d[:, 1]) > 0.02
-            mid = 0.5 * (t[1:] + t[:-1])
-            ht = mid[moving]
-            hdeg = np.unwrap(np.rad2deg(np.arctan2(d[moving, 0], d[moving, 1])), period=360.0)
+            cog = _col(track, "course_deg", n)[idx]
+            sog = _col(track, "speed_m_s", n)[idx]
+            der = _course_from_positions(t, enu, max_gap_s)
+            use = np.isfinite(cog) & np.isfinite(sog) & (sog >= 0.3)
+            cog = np.where(use, cog, der)
+            ok = np.isfinite(cog)
+            ht = t[ok]
+            hdeg = np.unwrap(cog[ok] - heading_offset_deg, period=360.0)
         stats["heading_epochs"] = int(ht.size)
 
         def _opt(name):
@@ -308,6 +311,18 @@ class Trajectory:
         span = hi - lo
         slope = np.where(span > 0.5 * window_m, np.rad2deg(np.arctan2(ub - ua, np.maximum(span, 1e-9))), 0.0)
         return np.where(ok, slope, 0.0)
+
+
+def _course_from_positions(t: np.ndarray, enu: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """Course over ground from positions ±0.5 s apart, degrees; NaN below 0.3 m/s."""
+    if t.size < 2:
+        return np.full(t.size, np.nan)
+    a, oka = interp_gapped(np.maximum(t - 0.5, t[0]), t, enu[:, :2], max_gap_s)
+    b, okb = interp_gapped(np.minimum(t + 0.5, t[-1]), t, enu[:, :2], max_gap_s)
+    dt = np.minimum(t + 0.5, t[-1]) - np.maximum(t - 0.5, t[0])
+    d = b - a
+    fast = oka & okb & (np.hypot(d[:, 0], d[:, 1]) >= 0.3 * np.maximum(dt, 1e-9))
+    return np.where(fast, np.rad2deg(np.arctan2(d[:, 0], d[:, 1])) % 360.0, np.nan)
 
 
 def _speed_from_positions(t: np.ndarray, enu: np.ndarray, max_gap_s: float) -> np.ndarray:

@@ -1,0 +1,729 @@
+"""The build pipeline: a drive → georeferenced voxel map(s), streamed frame by frame.
+
+Steps (issue 4, paper §2.2): range filter → per-frame ground split (seeded from the previous
+frame) → pose for every point at its own time from the RTK track (+ attitude from the ground
+plane or the receiver) → ENU at a fixed origin, rotated to the row frame (row bearing from the
+heading histogram) → steady driving only → voxel accumulators (one per voxel size, sharing all
+the work before) → map files, optionally the classified point cloud (LAZ, UTM).
+
+Memory stays flat: the GNSS track (small) is read first, then frames stream through; the
+voxel accumulators grow with occupied voxels, the self-check samplers are bounded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchardmap import __version__
+from orchardmap.attitude import AttitudeSmoother, attitude_from_plane, expected_ground_normal_lidar
+from orchardmap.config import BuildConfig
+from orchardmap.errors import InputError, NoFixError, TimeRangeError
+from orchardmap.geo.frames import frame_definitions, mount_rotation
+from orchardmap.geo.rowangle import RowAngle, axial_difference_deg, row_angle_from_headings
+from orchardmap.geo.trajectory import Passes, Trajectory, find_passes
+from orchardmap.georef import georeference_points
+
+__all__ = ["BuildResult", "run_build", "map_path_for", "BottomKSampler", "two_pass_agreement",
+           "input_sha256", "make_trajectory", "prepare_geometry"]
+
+logger = logging.getLogger(__name__)
+
+#: reasons a frame is skipped (summary keys)
+SKIP_REASONS = ("outside_gnss_time", "fix_gap", "turn", "unsteady_speed", "empty")
+
+
+def map_path_for(base: str | Path, voxel_m: float, several: bool) -> Path:
+    """Output path of the map of one voxel size: ``map.parquet`` or ``map_0.25.parquet``."""
+    base = Path(base)
+    if not several:
+        return base
+    return base.with_name(f"{base.stem}_{voxel_m:.2f}{base.suffix or '.parquet'}")
+
+
+def input_sha256(path: str | Path) -> str:
+    """SHA-256 of a file, or of a folder's files (sorted by relative name)."""
+    p = Path(path)
+    h = hashlib.sha256()
+    files = [p] if p.is_file() else sorted(x for x in p.rglob("*") if x.is_file())
+    for f in files:
+        if p.is_dir():
+            h.update(str(f.relative_to(p)).encode())
+        with f.open("rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+class BottomKSampler:
+    """A uniform random sample of at most ``k`` points from a stream (bottom-k random keys).
+
+    >>> s = BottomKSampler(100, seed=1)
+    >>> for _ in range(10):
+    ...     s.add(np.zeros((50, 3)))
+    >>> s.points().shape, s.seen
+    ((100, 3), 500)
+    """
+
+    def __init__(self, k: int, seed: int = 0) -> None:
+        self.k = int(k)
+        self.rng = np.random.default_rng(seed)
+        self._keys: list[np.ndarray] = []
+        self._pts: list[np.ndarray] = []
+        self._n = 0
+        self.threshold = 1.0
+        self.seen = 0
+
+    def add(self, xyz: np.ndarray) -> None:
+        n = xyz.shape[0]
+        self.seen += n
+        if n == 0:
+            return
+        keys = self.rng.random(n)
+        sel = keys < self.threshold
+        if not sel.any():
+            return
+        self._keys.append(keys[sel])
+        self._pts.append(np.asarray(xyz[sel], np.float32))
+        self._n += int(sel.sum())
+        if self._n > 2 * self.k:
+            self._shrink()
+
+    def _shrink(self) -> None:
+        keys = np.concatenate(self._keys)
+        pts = np.concatenate(self._pts)
+        if keys.size > self.k:
+            part = np.argpartition(keys, self.k)[: self.k]
+            self.threshold = float(keys[np.argpartition(keys, self.k)[self.k]])
+            keys, pts = keys[part], pts[part]
+        self._keys, self._pts, self._n = [keys], [pts], keys.size
+
+    def points(self) -> np.ndarray:
+        """The sample, shape (≤ k, 3), in random order."""
+        if not self._pts:
+            return np.zeros((0, 3), np.float32)
+        self._shrink()
+        order = np.argsort(self._keys[0])
+        return self._pts[0][order]
+
+
+def two_pass_agreement(a: np.ndarray, b: np.ndarray, *, query_points: int = 20000,
+                       max_distance_m: float = 0.25) -> dict:
+    """Agreement of canopy points seen by passes in opposite directions.
+
+    Median nearest-neighbour distance (scipy cKDTree) from a subsample of ``a`` to ``b``, over
+    the query points that have a neighbour within ``max_distance_m`` (the canopy both
+    directions saw). The same statistic from ``a``'s query points to the rest of ``a`` (same
+    density, same direction) is the sampling floor; the mean neighbour offset shows a
+    systematic shift (lever arm, heading offset, clock offset).
+    """
+    from scipy.spatial import cKDTree
+
+    out: dict[str, Any] = {"points_a": int(len(a)), "points_b": int(len(b))}
+    if len(a) < 100 or len(b) < 100:
+        out["median_nn_m"] = None
+        return out
+    nq = min(query_points, len(a) // 4)
+    q, rest = a[:nq].astype(np.float64), a[nq:].astype(np.float64)
+    # subsample the opposite direction to the density of the same-direction reference
+    bb = b[: len(rest)].astype(np.float64)
+    tb = cKDTree(bb)
+    d, i = tb.query(q, distance_upper_bound=max_distance_m)
+    ok = np.isfinite(d)
+    ta = cKDTree(rest)
+    d0, _ = ta.query(q, distance_upper_bound=max_distance_m)
+    ok0 = np.isfinite(d0)
+    out.update(
+        median_nn_m=round(float(np.median(d[ok])), 4) if ok.any() else None,
+        same_direction_median_nn_m=round(float(np.median(d0[ok0])), 4) if ok0.any() else None,
+        overlap_fraction=round(float(ok.mean()), 4),
+        query_points=int(nq),
+    )
+    if ok.any():
+        off = bb[i[ok]] - q[ok]
+        out["mean_offset_row_m"] = [round(float(v), 4) for v in off.mean(axis=0)]
+    return out
+
+
+@dataclass
+class Geometry:
+    """Everything fixed before the frames stream: trajectory, row angle, passes, mount."""
+
+    traj: Trajectory
+    row: RowAngle
+    passes: Passes
+    r_mount: np.ndarray
+    lever_arm_m: np.ndarray
+    expected_normal: np.ndarray
+
+
+def make_trajectory(track, cfg: BuildConfig) -> Trajectory:
+    """The trajectory of the usable (RTK-fixed) epochs; raises :class:`NoFixError` if none."""
+    if track is None or len(getattr(track, "time_s", ())) == 0:
+        raise NoFixError("no GNSS epochs: the input holds no NMEA; give the log with --nmea")
+    g = cfg.georef
+    origin = None if g.origin is None else (g.origin.lat, g.origin.lon, g.origin.h)
+    return Trajectory.from_track(
+        track, fix_qualities=tuple(g.fix_qualities), max_gap_s=g.max_gap_s,
+        heading_offset_deg=cfg.mount.heading_offset_deg, origin=origin,
+        origin_round_deg=g.origin_round_deg, origin_round_m=g.origin_round_m,
+    )
+
+
+def prepare_geometry(track_or_traj, cfg: BuildConfig) -> Geometry:
+    """Trajectory, row angle and passes from a GNSS track (see :func:`run_build`)."""
+    traj = track_or_traj if isinstance(track_or_traj, Trajectory) else make_trajectory(
+        track_or_traj, cfg)
+    ra = cfg.row_angle
+    if ra.row_angle_deg is not None:
+        row = RowAngle(float(ra.row_angle_deg) % 180.0, float("nan"), 0, 0, float("nan"),
+                       float("nan"), method="given")
+    else:
+        hd = traj.heading_at_epochs()
+        moving = np.isfinite(traj.speed_m_s) & (traj.speed_m_s >= ra.min_speed_m_s)
+        try:
+            row = row_angle_from_headings(hd[moving], bin_deg=ra.bin_deg,
+                                          refine_halfwidth_deg=ra.refine_halfwidth_deg)
+        except InputError as exc:
+            raise InputError(f"{exc}; give the row bearing with --row-angle") from None
+    st = cfg.steady
+    passes = find_passes(traj, row.row_angle_deg, max_heading_dev_deg=st.max_heading_dev_deg,
+                         min_pass_s=st.min_pass_s, min_speed_m_s=st.min_speed_m_s,
+                         speed_band=st.speed_band, steady_enabled=st.enabled)
+    m = cfg.mount
+    r = mount_rotation(m.roll_deg, m.pitch_deg, m.yaw_deg)
+    return Geometry(traj, row, passes, r, np.asarray(m.lever_arm_m, np.float64),
+                    expected_ground_normal_lidar(r))
+
+
+@dataclass
+class BuildResult:
+    """What :func:`run_build` made: one map per voxel size and the summary."""
+
+    maps: dict[float, Any]
+    summary: dict
+    paths: dict[float, Path] = field(default_factory=dict)
+
+
+@dataclass
+class _Pending:
+    seq: int
+    frame_no: int
+    pts: np.ndarray          # range-kept points (POINT_DTYPE)
+    time_s: np.ndarray       # corrected times
+    is_ground: np.ndarray
+    height_m: np.ndarray     # signed height above the frame's ground plane
+    pass_id: np.ndarray
+    keep: np.ndarray         # steady (or steadiness off)
+    t_mid: float
+
+
+class _CloudWriter:
+    """Georeferenced classified LAZ/LAS (docs/architecture.md point-cloud contract)."""
+
+    def __init__(self, path: Path, origin, row_angle_deg: float) -> None:
+        import laspy
+        from pyproj import CRS, Transformer
+
+        from orchardmap.geo.frames import utm_epsg
+
+        self.path = Path(path)
+        lat0, lon0, h0 = origin
+        self.epsg = utm_epsg(lat0, lon0)
+        zone = self.epsg % 100
+        south = " +south" if self.epsg // 100 == 327 else ""
+        # ENU at the origin → ECEF → geodetic → UTM, one PROJ pipeline (exact, in C)
+        self._tf = Transformer.from_pipeline(
+            f"+proj=pipeline +step +inv +proj=topocentric +ellps=WGS84 +lat_0={lat0!r} "
+            f"+lon_0={lon0!r} +h_0={h0!r} +step +inv +proj=cart +ellps=WGS84 "
+            f"+step +proj=utm +zone={zone}{south} +ellps=WGS84"
+        )
+        th = np.deg2rad(row_angle_deg)
+        self._c, self._s = np.cos(th), np.sin(th)
+        e0, n0 = self._tf.transform(0.0, 0.0, 0.0)[:2]
+        hdr = laspy.LasHeader(point_format=6, version="1.4")
+        hdr.offsets = np.array([np.floor(e0 / 1000) * 1000, np.floor(n0 / 1000) * 1000,
+                                np.floor(h0)])
+        hdr.scales = np.array([0.001, 0.001, 0.001])
+        hdr.add_crs(CRS.from_epsg(self.epsg))
+        hdr.add_extra_dims([
+            laspy.ExtraBytesParams(name="pass_id", type=np.uint16),
+            laspy.ExtraBytesParams(name="frame", type=np.uint32),
+            laspy.ExtraBytesParams(name="ring", type=np.uint8),
+            laspy.ExtraBytesParams(name="range_m", type=np.float32),
+        ])
+        self._hdr = hdr
+        self._w = laspy.open(str(self.path), mode="w", header=hdr,
+                             do_compress=self.path.suffix.lower() == ".laz")
+        self.points = 0
+
+    def write(self, xyz_row, pts, time_s, is_ground, pass_id) -> None:
+        import laspy
+
+        from orchardmap.io.pointfile import utc2gps_adjusted
+
+        n = xyz_row.shape[0]
+        if n == 0:
+            return
+        x, y = xyz_row[:, 0], xyz_row[:, 1]
+        e = x * self._c + y * self._s
+        nn = -x * self._s + y * self._c
+        ue, un, uh = self._tf.transform(e, nn, xyz_row[:, 2])
+        rec = laspy.ScaleAwarePointRecord.zeros(n, header=self._hdr)
+        rec.x, rec.y, rec.z = ue, un, uh
+        rec.intensity = pts["intensity"].astype(np.uint16) * 257
+        rec.return_number = np.clip(pts["return"], 1, 15)
+        rec.number_of_returns = np.clip(pts["return"], 1, 15)
+        rec.classification = np.where(is_ground, 2, 5).astype(np.uint8)
+        rec.gps_time = utc2gps_adjusted(time_s)
+        rec.pass_id = pass_id
+        rec.frame = pts["frame"]
+        rec.ring = pts["ring"]
+        rec.range_m = pts["range_m"]
+        self._w.write_points(rec)
+        self.points += n
+
+    def close(self) -> None:
+        self._w.close()
+
+
+def run_build(
+    scan_path: str | os.PathLike[str],
+    *,
+    config: BuildConfig | None = None,
+    nmea_path: str | os.PathLike[str] | None = None,
+    map_paths: dict[float, Path] | None = None,
+    points_path: str | os.PathLike[str] | None = None,
+    truth_dir: str | os.PathLike[str] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    max_frames: int | None = None,
+    two_pass_sample: int = 200_000,
+) -> BuildResult:
+    """Build voxel map(s) from a drive.
+
+    Parameters
+    ----------
+    scan_path : path
+        Recording (pcap, pcapng, ROS 2 bag) with the LiDAR packets (and usually the NMEA).
+    config : BuildConfig, optional
+        Every stage's settings (defaults when omitted). ``config.voxels.voxel_m`` lists the
+        voxel sizes: each gets its own map, all sharing the decode and georeferencing.
+    nmea_path : path, optional
+        A separate NMEA log.
+    map_paths : dict, optional
+        ``{voxel_m: path}`` to save each map to; maps are only returned when omitted.
+    points_path : path, optional
+        Also write the georeferenced, classified cloud (LAS 1.4 / LAZ, UTM of the origin).
+    truth_dir : path, optional
+        A simulated drive's folder: adds ground-split, row-angle and tree-position accuracy.
+    progress : callable, optional
+        Called as ``progress(frames_done, lidar_bytes_or_0)`` after every frame.
+    max_frames : int, optional
+        Stop after this many decoded frames (tests, previews).
+
+    Returns
+    -------
+    BuildResult
+
+    Raises
+    ------
+    NoFixError
+        No GNSS epochs, or none with an accepted (RTK-fixed) fix.
+    TimeRangeError
+        The LiDAR frames and the GNSS track do not overlap in time (both ranges named).
+    InputError
+        Unreadable input.
+    """
+    from orchardmap.ground import GroundTracker
+    from orchardmap.io.scan import open_scan
+    from orchardmap.voxels import VoxelAccumulator
+
+    cfg = config or BuildConfig()
+    t_start = time.perf_counter()
+    cpu_start = time.process_time()
+    dec_opts: dict[str, Any] = {}
+    if cfg.decode.time_source != "auto":
+        dec_opts["time_source"] = cfg.decode.time_source
+    scan = open_scan(scan_path, nmea_path=nmea_path, sensor=cfg.decode.sensor, **dec_opts)
+    track = scan.read_track()
+    traj0 = make_trajectory(track, cfg)
+    frames_iter = iter(scan.iter_frames())
+    first = next(frames_iter, None)
+    if first is not None and first.shape[0]:
+        t_first = float(first["time_s"].min()) + float(cfg.decode.lidar_time_offset_s)
+        lo0, hi0 = traj0.time_range_s
+        host_mode = scan.decoder is not None and scan.decoder.info.get("time_source") == "host"
+        hst = np.asarray(getattr(track, "host_time_s", np.full(len(track.time_s), np.nan)), float)
+        okh0 = np.isfinite(hst) & np.isfinite(track.time_s)
+        if host_mode and okh0.any():
+            t_first += float(np.median(np.asarray(track.time_s)[okh0] - hst[okh0]))
+        if t_first > hi0 + traj0.max_gap_s:
+            raise TimeRangeError(
+                f"LiDAR and GNSS do not overlap in time: LiDAR from {_fmt_time(t_first)}, "
+                f"GNSS (usable epochs) {_fmt_range([lo0, hi0])}"
+            )
+    geo = prepare_geometry(traj0, cfg)
+    traj, passes = geo.traj, geo.passes
+    row_angle = geo.row.row_angle_deg
+
+    # GNSS − host clock, from NMEA sentences captured with host times
+    host = np.asarray(getattr(track, "host_time_s", np.full(len(track.time_s), np.nan)), float)
+    okh = np.isfinite(host) & np.isfinite(track.time_s)
+    gnss_minus_host = float(np.median(np.asarray(track.time_s)[okh] - host[okh])) if okh.any() else None
+
+    tracker = GroundTracker(expected_normal=geo.expected_normal, **cfg.ground.tracker_kwargs())
+    accs = {float(v): VoxelAccumulator(float(v)) for v in cfg.voxels.voxel_m}
+    att_cfg = cfg.attitude
+    use_receiver = att_cfg.source == "receiver" or (att_cfg.source == "auto" and traj.has_attitude)
+    use_ground = att_cfg.source == "ground" or (att_cfg.source == "auto" and not traj.has_attitude)
+    smoother = AttitudeSmoother(att_cfg.smoothing_frames, att_cfg.max_tilt_deg)
+
+    truth = None
+    gscore = tcent = None
+    if truth_dir is not None:
+        from orchardmap.geo.frames import geodetic2row
+        from orchardmap.truth import GroundScore, TreeCentroids, load_truth
+
+        truth = load_truth(truth_dir)
+        gscore = GroundScore()
+        if truth.lat_deg.size:
+            tx, ty, _ = geodetic2row(truth.lat_deg, truth.lon_deg, np.full(truth.lat_deg.size,
+                                     traj.origin[2]), *traj.origin, row_angle)
+            tcent = TreeCentroids(tx, ty)
+    writer = _CloudWriter(Path(points_path), traj.origin, row_angle) if points_path else None
+    samplers = {1: BottomKSampler(two_pass_sample, seed=1), -1: BottomKSampler(two_pass_sample,
+                                                                                 seed=2)}
+    rmin, rmax = cfg.range_filter.min_m, cfg.range_filter.max_m
+    t_lo, t_hi = traj.time_range_s
+    skipped: Counter[str] = Counter()
+    pts_drop: Counter[str] = Counter()
+    counts = Counter()
+    lidar_range = [np.inf, -np.inf]
+    att_log: list[tuple[float, float]] = []
+    ground_stats = {"frames": 0, "failed": 0, "inlier_fraction_sum": 0.0, "seconds": 0.0,
+                    "iterations_sum": 0}
+    time_offset = float(cfg.decode.lidar_time_offset_s)
+    clock: dict[str, Any] = {"gnss_minus_host_s": gnss_minus_host,
+                             "lidar_time_offset_s": time_offset}
+    clock_checked = False
+    pending: deque[_Pending] = deque()
+    released: dict[int, tuple[float, float, float]] = {}
+    seq = 0
+    decoded = 0
+
+    def attitude_fn_for(p: _Pending):
+        if use_receiver:
+            return traj.receiver_attitude
+        if not use_ground:
+            return None
+        keys = [s for s in (p.seq - 1, p.seq, p.seq + 1) if s in released]
+        tt = np.array([released[s][0] for s in keys])
+        pp = np.array([released[s][1] for s in keys])
+        rr = np.array([released[s][2] for s in keys])
+
+        def fn(times):
+            pitch = np.interp(times, tt, pp)
+            roll = np.interp(times, tt, rr)
+            if att_cfg.terrain_pitch_from_track:
+                pitch = pitch + traj.along_track_slope_deg(times, att_cfg.terrain_window_m)
+            return pitch, roll
+
+        return fn
+
+    def process(p: _Pending) -> None:
+        xyz = np.column_stack([p.pts["x"], p.pts["y"], p.pts["z"]])
+        fn = attitude_fn_for(p)
+        xyz_row, valid = georeference_points(
+            xyz, p.time_s, traj, mount_rotation=geo.r_mount, lever_arm_m=geo.lever_arm_m,
+            row_angle_deg=row_angle, attitude=fn,
+        )
+        if fn is not None and use_ground:
+            a = fn(np.array([p.t_mid]))
+            att_log.append((float(a[0][0]), float(a[1][0])))
+        counts["points_fix_gap"] += int(np.count_nonzero(~valid))
+        keep = valid & p.keep
+        pts_drop["fix_gap"] += int(np.count_nonzero(~valid))
+        pts_drop["not_steady"] += int(np.count_nonzero(valid & ~p.keep))
+        canopy = keep & ~p.is_ground
+        counts["points_kept"] += int(np.count_nonzero(keep))
+        counts["points_ground"] += int(np.count_nonzero(keep & p.is_ground))
+        counts["points_canopy"] += int(np.count_nonzero(canopy))
+        if not keep.any():
+            return
+        counts["frames_used"] += 1
+        pid = p.pass_id
+        cidx = np.flatnonzero(canopy)
+        if cidx.size:
+            cp = pid[cidx]
+            # one chunk per pass present in the frame (normally one)
+            for v in np.unique(cp):
+                sel = cidx[cp == v]
+                for acc in accs.values():
+                    acc.add(xyz_row[sel], p.pts["intensity"][sel], p.frame_no, int(v))
+            if passes.count:
+                d = passes.direction[np.maximum(cp.astype(np.int64) - 1, 0)]
+                for s in (1, -1):
+                    samplers[s].add(xyz_row[cidx[d == s]])
+        if writer is not None:
+            k = np.flatnonzero(keep)
+            writer.write(xyz_row[k], p.pts[k], p.time_s[k], p.is_ground[k], pid[k])
+        if truth is not None and tcent is not None:
+            lab = truth.point_labels(p.pts["packet"], p.pts["slot"])
+            band = keep & (p.height_m > 0.25) & (p.height_m < 0.55)
+            if truth.labels is not None:
+                band &= lab == 2
+            else:
+                band &= ~p.is_ground
+            tcent.add(xyz_row[band, :2])
+
+    def release_ready(final: bool = False) -> None:
+        while pending:
+            p = pending[0]
+            if not final and use_ground and (p.seq + 1) not in released:
+                break
+            pending.popleft()
+            process(p)
+            for s in [s for s in released if s < p.seq - 1]:
+                del released[s]
+
+    def flush_attitude() -> None:
+        for t, pi, ro in smoother.flush():
+            released[_seq_of_time.pop(t)] = (t, pi, ro)
+        release_ready(final=True)
+        smoother.reset()
+        released.clear()
+
+    _seq_of_time: dict[float, int] = {}
+    last_seq_time = None
+
+    import itertools
+
+    for frame in itertools.chain([] if first is None else [first], frames_iter):
+        decoded += 1
+        if max_frames is not None and decoded > max_frames:
+            break
+        n0 = frame.shape[0]
+        counts["points_in"] += n0
+        if n0 == 0:
+            skipped["empty"] += 1
+            if progress:
+                progress(decoded, 0)
+            continue
+        if not clock_checked and scan.decoder is not None:
+            clock_checked = True
+            info = scan.decoder.info
+            clock["time_source"] = info.get("time_source")
+            lmh = info.get("lidar_minus_host_s")
+            clock["lidar_minus_host_s"] = lmh
+            if info.get("time_source") == "host" and gnss_minus_host is not None:
+                # host capture times on the GNSS clock
+                time_offset += gnss_minus_host
+                clock["host_time_corrected_by_s"] = gnss_minus_host
+            if lmh is not None and gnss_minus_host is not None:
+                lmg = lmh - gnss_minus_host
+                clock["lidar_minus_gnss_s"] = round(lmg, 6)
+                if abs(lmg) > cfg.decode.max_clock_offset_s and info.get("time_source") != "host":
+                    clock["problem"] = (f"LiDAR clock is {lmg:+.3f} s from the GNSS clock; "
+                                        "use --time-source host (or decode.lidar_time_offset_s)")
+                    logger.warning(clock["problem"])
+        t = frame["time_s"].astype(np.float64) + time_offset
+        lidar_range[0] = min(lidar_range[0], float(t.min()))
+        lidar_range[1] = max(lidar_range[1], float(t.max()))
+        rng_ok = (frame["range_m"] >= rmin) & (frame["range_m"] <= rmax)
+        counts["points_in_range"] += int(np.count_nonzero(rng_ok))
+        pts_drop["range"] += int(n0 - np.count_nonzero(rng_ok))
+        tf0, tf1 = float(t.min()), float(t.max())
+        reason = None
+        if tf1 < t_lo or tf0 > t_hi:
+            reason = "outside_gnss_time"
+        elif not traj.covered(np.array([tf0, 0.5 * (tf0 + tf1), tf1])).all():
+            reason = "fix_gap"
+        pid = keep = None
+        if reason is None:
+            pid, steady = passes.label(t)
+            keep = steady if cfg.steady.enabled else np.ones(n0, bool)
+            if not keep.any():
+                reason = "turn" if not (pid > 0).any() else "unsteady_speed"
+        if reason is None and not rng_ok.any():
+            reason = "empty"
+        if reason is not None:
+            skipped[reason] += 1
+            pts_drop[reason] += int(np.count_nonzero(rng_ok))
+            if last_seq_time is not None:
+                flush_attitude()
+                last_seq_time = None
+            tracker.reset()
+            if progress:
+                progress(decoded, 0)
+            continue
+        pts = frame[rng_ok]
+        tk = t[rng_ok]
+        xyz = np.column_stack([pts["x"], pts["y"], pts["z"]])
+        g0 = time.perf_counter()
+        res = tracker.segment(xyz)
+        ground_stats["seconds"] += time.perf_counter() - g0
+        ground_stats["frames"] += 1
+        ground_stats["iterations_sum"] += int(res.iterations)
+        is_ground = np.asarray(res.is_ground, bool)
+        if res.ok:
+            ground_stats["inlier_fraction_sum"] += float(res.inlier_fraction)
+            pl = np.asarray(res.plane, np.float64)
+            height = (xyz.astype(np.float64) @ pl[:3] + pl[3])
+        else:
+            ground_stats["failed"] += 1
+            height = np.full(xyz.shape[0], np.nan)
+        if gscore is not None:
+            gscore.add(is_ground, truth.point_labels(pts["packet"], pts["slot"]))
+        t_mid = float(0.5 * (tk.min() + tk.max()))
+        p = _Pending(seq, int(frame["frame"][0]), pts, tk, is_ground, height, pid[rng_ok],
+                     keep[rng_ok], t_mid)
+        pending.append(p)
+        if use_ground:
+            pitch, roll = attitude_from_plane(res.plane, geo.r_mount) if res.ok else (np.nan, np.nan)
+            _seq_of_time[t_mid] = seq
+            for tt, pi, ro in smoother.push(t_mid, pitch, roll):
+                released[_seq_of_time.pop(tt)] = (tt, pi, ro)
+            last_seq_time = t_mid
+        seq += 1
+        release_ready()
+        if progress:
+            progress(decoded, 0)
+    if use_ground:
+        for tt, pi, ro in smoother.flush():
+            released[_seq_of_time.pop(tt)] = (tt, pi, ro)
+    release_ready(final=True)
+    if writer is not None:
+        writer.close()
+
+    frames_used = counts["frames_used"]
+    if frames_used == 0:
+        if skipped["outside_gnss_time"] and skipped["outside_gnss_time"] == sum(skipped.values()):
+            raise TimeRangeError(
+                f"LiDAR and GNSS do not overlap in time: LiDAR {_fmt_range(lidar_range)}, "
+                f"GNSS (usable epochs) {_fmt_range([t_lo, t_hi])}"
+                + (f"; {clock['problem']}" if "problem" in clock else "")
+            )
+        if decoded == 0:
+            raise InputError(f"{scan_path}: no LiDAR frames decoded")
+    elapsed = time.perf_counter() - t_start
+    cpu = time.process_time() - cpu_start
+    drive_s = max(lidar_range[1] - lidar_range[0], 0.0) if np.isfinite(lidar_range[0]) else 0.0
+
+    two_pass = two_pass_agreement(samplers[1].points(), samplers[-1].points())
+    summary: dict[str, Any] = {
+        "version": __version__,
+        "input": str(scan_path),
+        "nmea": None if nmea_path is None else str(nmea_path),
+        "frames": {
+            "decoded": decoded if max_frames is None else min(decoded, max_frames),
+            "used": frames_used,
+            "skipped": {k: int(skipped.get(k, 0)) for k in SKIP_REASONS},
+        },
+        "points": {
+            "in": int(counts["points_in"]),
+            "in_range": int(counts["points_in_range"]),
+            "kept": int(counts["points_kept"]),
+            "ground": int(counts["points_ground"]),
+            "canopy": int(counts["points_canopy"]),
+            "dropped": {k: int(v) for k, v in sorted(pts_drop.items())},
+        },
+        "row_angle": geo.row.to_dict(),
+        "row_angle_deg": row_angle,
+        "origin": {"lat": traj.origin[0], "lon": traj.origin[1], "h": traj.origin[2]},
+        "passes": passes.summary(),
+        "gnss": dict(traj.stats, heading_source=traj.heading_source),
+        "lidar_time_range_s": [float(x) for x in lidar_range] if np.isfinite(lidar_range[0]) else None,
+        "clock": clock,
+        "attitude": _attitude_summary(att_log, use_receiver, use_ground, smoother),
+        "ground": {
+            "method": cfg.ground.method,
+            "frames": ground_stats["frames"],
+            "failed": ground_stats["failed"],
+            "mean_inlier_fraction": round(ground_stats["inlier_fraction_sum"]
+                                          / max(ground_stats["frames"], 1), 4),
+            "mean_iterations": round(ground_stats["iterations_sum"] / max(ground_stats["frames"], 1), 1),
+            "ms_per_frame": round(1000 * ground_stats["seconds"] / max(ground_stats["frames"], 1), 3),
+        },
+        "self_checks": {"two_pass": two_pass},
+        "time": {
+            "seconds": round(elapsed, 3),
+            "cpu_seconds": round(cpu, 3),
+            "drive_seconds": round(drive_s, 3),
+            "real_time_factor": round(drive_s / elapsed, 2) if elapsed > 0 else None,
+            "points_per_s": round(counts["points_in"] / elapsed) if elapsed > 0 else None,
+        },
+    }
+    if scan.decoder is not None:
+        summary["decoder"] = {k: v for k, v in scan.decoder.info.items() if k != "vertical_deg"}
+        summary["decoder_stats"] = dict(scan.decoder.stats)
+    if truth is not None:
+        acc_t: dict[str, Any] = {"ground": gscore.result()}
+        if truth.row_angle_deg is not None:
+            acc_t["row_angle_error_deg"] = round(float(axial_difference_deg(row_angle,
+                                                                            truth.row_angle_deg)), 5)
+            acc_t["row_angle_true_deg"] = truth.row_angle_deg
+        if tcent is not None:
+            acc_t["tree_position"] = tcent.result()
+        summary["truth"] = acc_t
+
+    sha = input_sha256(scan_path)
+    maps = {}
+    paths = {}
+    for v, acc in accs.items():
+        vm = acc.finish(
+            min_points=cfg.voxels.min_points,
+            origin=summary["origin"],
+            row_angle_deg=row_angle,
+            frame_definitions=frame_definitions(),
+            config=cfg.to_json_dict(),
+            input_sha256=sha,
+            build_summary=summary,
+        )
+        maps[v] = vm
+        if map_paths and v in map_paths:
+            paths[v] = vm.save(map_paths[v])
+    summary["voxels"] = {f"{v:.2f}": {"voxels": int(len(m)), "voxel_m": v,
+                                      "path": str(paths.get(v)) if v in paths else None}
+                         for v, m in maps.items()}
+    if writer is not None:
+        summary["points_file"] = {"path": str(writer.path), "points": writer.points,
+                                  "epsg": writer.epsg}
+    return BuildResult(maps, summary, paths)
+
+
+def _fmt_time(t: float) -> str:
+    from datetime import datetime, timezone
+
+    return datetime.fromtimestamp(t, timezone.utc).isoformat(timespec="milliseconds") + " UTC"
+
+
+def _fmt_range(r) -> str:
+    from datetime import datetime, timezone
+
+    if not np.isfinite(r[0]):
+        return "(none)"
+    a = datetime.fromtimestamp(r[0], timezone.utc).isoformat(timespec="milliseconds")
+    b = datetime.fromtimestamp(r[1], timezone.utc).isoformat(timespec="milliseconds")
+    return f"{a} – {b} UTC"
+
+
+def _attitude_summary(log, use_receiver, use_ground, smoother) -> dict:
+    src = "receiver" if use_receiver else ("ground" if use_ground else "none")
+    out: dict[str, Any] = {"source": src}
+    if log:
+        a = np.asarray(log)
+        out.update(pitch_mean_deg=round(float(a[:, 0].mean()), 3),
+                   pitch_std_deg=round(float(a[:, 0].std()), 3),
+                   roll_mean_deg=round(float(a[:, 1].mean()), 3),
+                   roll_std_deg=round(float(a[:, 1].std()), 3),
+                   untrusted_frames=int(smoother.untrusted))
+    return out

@@ -1,0 +1,131 @@
+"""``orchardmap build``: a drive → georeferenced 3D voxel prescription map(s)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+HELP = """Build the voxel prescription map from a drive (LiDAR + RTK).
+
+Examples:
+
+  orchardmap build drive.pcap -o map.parquet
+
+  orchardmap build lidar.pcapng --nmea receiver.nmea --voxel 0.1 --voxel 0.25 --voxel 0.5 -o map.parquet
+
+  orchardmap build sim/scan.pcap --truth sim --points cloud.laz --json > summary.json
+
+  orchardmap build drive.pcap --config build.toml --row-angle 12.75 --attitude none
+
+Range filter 0.2-20 m, per-frame ground split, every point at the pose of its own time from the
+RTK track (RTK-fixed epochs only unless --accept-float), attitude from the ground plane (or the
+receiver's pitch/roll), ENU at a fixed origin rotated to the row bearing (heading histogram),
+steady driving only, voxels of each --voxel size (one map file each: map_0.10.parquet ...).
+Settings: defaults < --config FILE (TOML/YAML/JSON, one table per stage) < flags; the resolved
+configuration is stored in every map.
+"""
+
+
+def register(app: typer.Typer) -> None:
+    app.command("build", help=HELP)(build)
+
+
+def _origin(text: str | None):
+    if text is None:
+        return None
+    from orchardmap.errors import InputError
+
+    try:
+        parts = [float(x) for x in text.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (2, 3):
+        raise InputError(f"--origin must be LAT,LON[,H]; got {text!r}")
+    return {"lat": parts[0], "lon": parts[1], "h": parts[2] if len(parts) == 3 else 0.0}
+
+
+def build(
+    scan: Path = typer.Argument(..., help="Recording: pcap, pcapng or ROS 2 bag."),
+    nmea: Path = typer.Option(None, "--nmea", help="A separate NMEA log."),
+    config: Path = typer.Option(None, "--config", help="TOML/YAML/JSON settings file."),
+    voxel: list[float] = typer.Option(None, "--voxel", help="Voxel size, m (repeatable)."),
+    min_points: int = typer.Option(None, "--min-points", help="Drop voxels with fewer points (5)."),
+    output: Path = typer.Option(Path("map.parquet"), "-o", "--output", help="Map file."),
+    points: Path = typer.Option(None, "--points", help="Also write the classified cloud (.laz/.las)."),
+    truth: Path = typer.Option(None, "--truth", help="Simulated drive folder: add accuracy."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    row_angle: float = typer.Option(None, "--row-angle", help="Row bearing, degrees (else estimated)."),
+    origin: str = typer.Option(None, "--origin", help="ENU origin LAT,LON[,H] (else first fix)."),
+    attitude: str = typer.Option(None, "--attitude", help="auto | ground | receiver | none"),
+    time_source: str = typer.Option(None, "--time-source", help="LiDAR times: auto | lidar | host"),
+    lidar_time_offset: float = typer.Option(None, "--lidar-time-offset", help="Add to LiDAR times, s."),
+    accept_float: bool = typer.Option(False, "--accept-float", help="Also use RTK-float epochs."),
+    no_steady: bool = typer.Option(False, "--no-steady", help="Keep turns and speed changes."),
+    ground_method: str = typer.Option(None, "--ground-method", help="constrained | paper"),
+    max_frames: int = typer.Option(None, "--max-frames", help="Stop after this many frames."),
+) -> None:
+    from orchardmap.cli.info import cli_errors, estimated_packets, progress_bar
+
+    with cli_errors():
+        from orchardmap.build import map_path_for, run_build
+        from orchardmap.config import load_config
+
+        overrides = {
+            "voxels": {"voxel_m": list(voxel) if voxel else None, "min_points": min_points},
+            "row_angle": {"row_angle_deg": row_angle},
+            "georef": {"origin": _origin(origin), "fix_qualities": [4, 5] if accept_float else None},
+            "attitude": {"source": attitude},
+            "decode": {"time_source": time_source, "lidar_time_offset_s": lidar_time_offset},
+            "steady": {"enabled": False if no_steady else None},
+            "ground": {"method": ground_method},
+        }
+        cfg = load_config(config, overrides)
+        sizes = [float(v) for v in cfg.voxels.voxel_m]
+        paths = {v: map_path_for(output, v, len(sizes) > 1) for v in sizes}
+        for p in paths.values():
+            p.parent.mkdir(parents=True, exist_ok=True)
+        frames_est = max(1, estimated_packets(scan) // 76)
+        with progress_bar("building", frames_est) as update:
+            res = run_build(scan, config=cfg, nmea_path=nmea, map_paths=paths,
+                            points_path=points, truth_dir=truth,
+                            progress=lambda n, _b: update(n), max_frames=max_frames)
+        s = res.summary
+        if as_json:
+            typer.echo(json.dumps(s, indent=2, default=str))
+            return
+        _print(s)
+
+
+def _print(s: dict) -> None:
+    fr, pt = s["frames"], s["points"]
+    skipped = ", ".join(f"{k} {v}" for k, v in fr["skipped"].items() if v) or "none"
+    typer.echo(f"frames: {fr['used']} used of {fr['decoded']} (skipped: {skipped})")
+    typer.echo(f"points: {pt['in']} in, {pt['kept']} kept ({pt['canopy']} canopy, "
+               f"{pt['ground']} ground)")
+    o = s["origin"]
+    typer.echo(f"origin: {o['lat']:.7f}, {o['lon']:.7f}, {o['h']:.2f} m; "
+               f"row angle {s['row_angle_deg']:.3f} deg ({s['row_angle']['method']})")
+    typer.echo(f"passes: {s['passes']['passes']}; attitude: {s['attitude']['source']}")
+    tp = s["self_checks"]["two_pass"]
+    if tp.get("median_nn_m") is not None:
+        typer.echo(f"two-pass agreement: {100 * tp['median_nn_m']:.1f} cm median NN "
+                   f"(same-direction floor {100 * tp['same_direction_median_nn_m']:.1f} cm)")
+    for size, v in s["voxels"].items():
+        typer.echo(f"map {size} m: {v['voxels']} voxels -> {v['path']}")
+    if "truth" in s:
+        t = s["truth"]
+        g = t["ground"]
+        typer.echo(f"truth: ground F1 {g['f1']:.4f} (P {g['precision']:.4f}, R {g['recall']:.4f})")
+        if "row_angle_error_deg" in t:
+            typer.echo(f"truth: row-angle error {t['row_angle_error_deg']:+.4f} deg")
+        tp = t.get("tree_position", {})
+        if tp.get("trees_measured"):
+            typer.echo(f"truth: tree position median {100 * tp['median_m']:.1f} cm, "
+                       f"p90 {100 * tp['p90_m']:.1f} cm over {tp['trees_measured']} trees")
+    tm = s["time"]
+    typer.echo(f"time: {tm['seconds']:.1f} s for {tm['drive_seconds']:.1f} s of drive "
+               f"({tm['real_time_factor']}x real time)")
+    if s["clock"].get("problem"):
+        typer.secho(f"warning: {s['clock']['problem']}", fg=typer.colors.YELLOW, err=True)

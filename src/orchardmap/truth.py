@@ -1,0 +1,218 @@
+"""Accuracy of a build against a simulated drive's truth (``orchardmap simulate OUTDIR``).
+
+The drive folder holds ``labels.npy`` (uint8, ``(n_msop_packets, 384)``: 0 none, 1 ground,
+2 trunk, 3 canopy, 4 weed; a point's label is ``labels[point["packet"], point["slot"]]``),
+``trees.csv`` (``tree_id,row,lat,lon,height_m``: trunk base positions) and ``truth.json``
+(the row bearing and the rest of the simulation's parameters).
+
+Measured while the build streams (memory stays flat):
+
+- ground split precision / recall / F1, ground = label 1 against everything else labelled;
+- row-angle error (estimate minus truth, axial, degrees);
+- tree position: per tree, the horizontal centroid of the points at trunk height that the
+  build put within ``radius_m`` of the true trunk, against the true trunk position.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from orchardmap.errors import InputError
+
+__all__ = ["Truth", "load_truth", "GroundScore", "TreeCentroids"]
+
+logger = logging.getLogger(__name__)
+
+GROUND, TRUNK, CANOPY, WEED = 1, 2, 3, 4
+
+
+@dataclass
+class Truth:
+    """A simulated drive's truth.
+
+    Attributes
+    ----------
+    labels : ndarray of uint8, shape (packets, 384)
+        Memory-mapped per-return labels.
+    tree_id : ndarray of str
+    lat_deg, lon_deg : ndarray, shape (T,)
+        True trunk base positions.
+    height_m : ndarray, shape (T,)
+    row_angle_deg : float or None
+        True row bearing, degrees.
+    meta : dict
+        The whole ``truth.json``.
+    """
+
+    labels: np.ndarray | None
+    tree_id: np.ndarray
+    lat_deg: np.ndarray
+    lon_deg: np.ndarray
+    height_m: np.ndarray
+    row_angle_deg: float | None
+    meta: dict
+
+    def point_labels(self, packet: np.ndarray, slot: np.ndarray) -> np.ndarray:
+        """Truth label of each point (0 where the packet/slot is outside the label array)."""
+        if self.labels is None:
+            return np.zeros(packet.shape, np.uint8)
+        p = packet.astype(np.int64)
+        s = slot.astype(np.int64)
+        ok = (p >= 0) & (p < self.labels.shape[0]) & (s >= 0) & (s < self.labels.shape[1])
+        out = np.zeros(p.shape, np.uint8)
+        out[ok] = self.labels[p[ok], s[ok]]
+        return out
+
+
+def _find_row_angle(meta: dict) -> float | None:
+    for key in ("row_angle_deg", "row_bearing_deg"):
+        if key in meta:
+            return float(meta[key])
+    for v in meta.values():
+        if isinstance(v, dict):
+            r = _find_row_angle(v)
+            if r is not None:
+                return r
+    return None
+
+
+def load_truth(folder: str | Path) -> Truth:
+    """Read a simulated drive's truth folder.
+
+    Raises
+    ------
+    InputError
+        The folder or its ``truth.json`` is missing or unreadable.
+    """
+    d = Path(folder)
+    if not d.is_dir():
+        raise InputError(f"--truth {d}: not a folder")
+    tj = d / "truth.json"
+    if not tj.is_file():
+        raise InputError(f"--truth {d}: no truth.json (is it a simulated drive folder?)")
+    try:
+        meta = json.loads(tj.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{tj}: {exc}") from exc
+    labels = None
+    lp = d / "labels.npy"
+    if lp.is_file():
+        labels = np.load(lp, mmap_mode="r")
+        if labels.ndim != 2:
+            raise InputError(f"{lp}: expected a 2-D label array, got shape {labels.shape}")
+    ids, lat, lon, h = [], [], [], []
+    tp = d / "trees.csv"
+    if tp.is_file():
+        with tp.open(newline="", encoding="utf-8") as f:
+            for row in csv.DictReader(f):
+                try:
+                    ids.append(row["tree_id"])
+                    lat.append(float(row["lat"]))
+                    lon.append(float(row["lon"]))
+                    h.append(float(row.get("height_m") or "nan"))
+                except (KeyError, ValueError) as exc:
+                    raise InputError(f"{tp}: bad row {row!r}") from exc
+    return Truth(labels, np.asarray(ids), np.asarray(lat), np.asarray(lon), np.asarray(h),
+                 _find_row_angle(meta), meta)
+
+
+class GroundScore:
+    """Streaming confusion counts of a ground split against truth labels."""
+
+    def __init__(self) -> None:
+        self.tp = self.fp = self.fn = self.tn = 0
+        self.unlabelled = 0
+        self.weed_as_ground = 0
+        self.weeds = 0
+
+    def add(self, is_ground: np.ndarray, labels: np.ndarray) -> None:
+        """Add one frame: predicted ground flags and truth labels (same order)."""
+        lab = labels != 0
+        self.unlabelled += int(np.count_nonzero(~lab))
+        g = is_ground[lab]
+        t = labels[lab] == GROUND
+        self.tp += int(np.count_nonzero(g & t))
+        self.fp += int(np.count_nonzero(g & ~t))
+        self.fn += int(np.count_nonzero(~g & t))
+        self.tn += int(np.count_nonzero(~g & ~t))
+        w = labels[lab] == WEED
+        self.weeds += int(np.count_nonzero(w))
+        self.weed_as_ground += int(np.count_nonzero(g & w))
+
+    def result(self) -> dict:
+        p = self.tp / max(self.tp + self.fp, 1)
+        r = self.tp / max(self.tp + self.fn, 1)
+        f1 = 2 * p * r / max(p + r, 1e-12)
+        return {"precision": round(p, 5), "recall": round(r, 5), "f1": round(f1, 5),
+                "tp": self.tp, "fp": self.fp, "fn": self.fn, "tn": self.tn,
+                "unlabelled_points": self.unlabelled, "weed_points": self.weeds,
+                "weed_as_ground": self.weed_as_ground}
+
+
+class TreeCentroids:
+    """Streaming per-tree horizontal centroid of trunk-height points near each true trunk.
+
+    Parameters
+    ----------
+    x_row, y_row : ndarray, shape (T,)
+        True trunk positions in the build's row frame, metres.
+    radius_m : float
+        Points within this horizontal distance of a true trunk count for it.
+    """
+
+    def __init__(self, x_row: np.ndarray, y_row: np.ndarray, radius_m: float = 0.4) -> None:
+        from scipy.spatial import cKDTree
+
+        self.xy = np.column_stack([x_row, y_row])
+        self.radius_m = float(radius_m)
+        self._tree = cKDTree(self.xy) if len(self.xy) else None
+        n = len(self.xy)
+        self.sx = np.zeros(n)
+        self.sy = np.zeros(n)
+        self.n = np.zeros(n, np.int64)
+
+    def add(self, xy_row: np.ndarray) -> None:
+        """Add trunk-height points (row frame, (N, 2) metres)."""
+        if self._tree is None or xy_row.shape[0] == 0:
+            return
+        d, idx = self._tree.query(xy_row, distance_upper_bound=self.radius_m)
+        ok = np.isfinite(d)
+        idx = idx[ok]
+        m = len(self.xy)
+        self.sx += np.bincount(idx, weights=xy_row[ok, 0], minlength=m)
+        self.sy += np.bincount(idx, weights=xy_row[ok, 1], minlength=m)
+        self.n += np.bincount(idx, minlength=m)
+
+    def errors_m(self, min_points: int = 20) -> np.ndarray:
+        """Horizontal error per tree with at least ``min_points`` points (NaN otherwise)."""
+        ok = self.n >= min_points
+        cx = np.where(ok, self.sx / np.maximum(self.n, 1), np.nan)
+        cy = np.where(ok, self.sy / np.maximum(self.n, 1), np.nan)
+        return np.hypot(cx - self.xy[:, 0], cy - self.xy[:, 1])
+
+    def result(self, min_points: int = 20) -> dict:
+        e = self.errors_m(min_points)
+        good = np.isfinite(e)
+        if not np.any(good):
+            return {"trees": int(len(self.xy)), "trees_measured": 0}
+        eg = e[good]
+        ok = self.n >= min_points
+        dx = (self.sx / np.maximum(self.n, 1) - self.xy[:, 0])[ok]
+        dy = (self.sy / np.maximum(self.n, 1) - self.xy[:, 1])[ok]
+        return {
+            "trees": int(len(self.xy)),
+            "trees_measured": int(good.sum()),
+            "median_m": round(float(np.median(eg)), 4),
+            "mean_m": round(float(np.mean(eg)), 4),
+            "p90_m": round(float(np.percentile(eg, 90)), 4),
+            "max_m": round(float(np.max(eg)), 4),
+            "mean_dx_row_m": round(float(np.mean(dx)), 4),
+            "mean_dy_row_m": round(float(np.mean(dy)), 4),
+            "points_per_tree_median": int(np.median(self.n[ok])),
+        }
