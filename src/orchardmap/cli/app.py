@@ -30,7 +30,13 @@ app = typer.Typer(
 )
 
 # Each entry: module in orchardmap.cli that defines ``register(app)``.
-COMMAND_MODULES: list[str] = []
+COMMAND_MODULES: list[str] = [
+    "record",
+    "replay",
+    "info",
+    "decode",
+    "build",
+]
 
 
 def _version(value: bool) -> None:
