@@ -24,7 +24,7 @@ from orchardmap.io.nmea import (
     read_nmea_log,
 )
 
-T0 = dt.datetime(2023, 8, 3, 11, 2, 46, tzinfo=dt.timezone.utc).timestamp()  # 1691060566
+T0 = dt.datetime(2023, 8, 3, 11, 2, 46, tzinfo=dt.UTC).timestamp()  # 1691060566
 
 
 def _frame(body: str) -> str:
@@ -35,25 +35,36 @@ def _frame(body: str) -> str:
 
 
 def test_gga_exact_values():
-    s = parse_sentence("$GPGGA,003832.000,4404.1271062,N,12118.8438377,W,5,14,0.8,1127.630,M,-20.300,M,1.000,0000*74\r\n")
+    s = parse_sentence(
+        "$GPGGA,003832.000,4404.1271062,N,12118.8438377,W,5,14,0.8,1127.630,M,-20.300,M,1.000,0000*74\r\n"
+    )
     assert (s.talker, s.kind, s.known) == ("GP", "GGA", True)
     v = s.values
     assert v["time_of_day_s"] == 38 * 60 + 32.0
     assert v["lat_deg"] == pytest.approx(44 + 4.1271062 / 60, abs=1e-13)
     assert v["lon_deg"] == pytest.approx(-(121 + 18.8438377 / 60), abs=1e-13)
     assert (v["fix_quality"], v["satellites"], v["hdop"]) == (5, 14, 0.8)
-    assert (v["alt_msl_m"], v["geoid_sep_m"], v["age_s"], v["station_id"]) == (1127.63, -20.3, 1.0, 0)
+    assert (v["alt_msl_m"], v["geoid_sep_m"], v["age_s"], v["station_id"]) == (
+        1127.63,
+        -20.3,
+        1.0,
+        0,
+    )
 
 
 def test_gga_empty_fields_are_nan_not_errors():
     v = parse_sentence("$GPGGA,,,,,,0,,,,M,,M,,*66").values
-    assert math.isnan(v["time_of_day_s"]) and math.isnan(v["lat_deg"]) and math.isnan(v["alt_msl_m"])
+    assert (
+        math.isnan(v["time_of_day_s"]) and math.isnan(v["lat_deg"]) and math.isnan(v["alt_msl_m"])
+    )
     assert v["fix_quality"] == 0 and v["satellites"] == -1
 
 
 @pytest.mark.parametrize("talker", ["GP", "GN", "GL", "GA", "BD", "GB", "GQ", "GI"])
 def test_any_talker(talker):
-    s = parse_sentence(_frame(f"{talker}GGA,120000.00,4807.0380000,S,01131.0000000,E,4,12,0.7,545.4,M,46.9,M,,"))
+    s = parse_sentence(
+        _frame(f"{talker}GGA,120000.00,4807.0380000,S,01131.0000000,E,4,12,0.7,545.4,M,46.9,M,,")
+    )
     assert s.talker == talker and s.kind == "GGA"
     assert s.values["lat_deg"] == pytest.approx(-(48 + 7.038 / 60), abs=1e-13)
     s = parse_sentence(_frame(f"{talker}HDT,1.5,T"))
@@ -61,10 +72,14 @@ def test_any_talker(talker):
 
 
 def test_rmc_vtg_zda_exact_values():
-    v = parse_sentence("$GNRMC,003832.000,A,4404.1271062,N,12118.8438377,W,000.0,171.0,290322,,,F,V*10").values
+    v = parse_sentence(
+        "$GNRMC,003832.000,A,4404.1271062,N,12118.8438377,W,000.0,171.0,290322,,,F,V*10"
+    ).values
     assert v["valid"] and v["course_deg"] == 171.0 and v["speed_m_s"] == 0.0 and v["mode"] == "F"
     assert v["day"] == (dt.date(2022, 3, 29) - dt.date(1970, 1, 1)).days
-    v = parse_sentence("$GPRMC,204133.00,A,4205.735585,N,08802.039368,W,8.904,41.865,190214,,,D*75").values
+    v = parse_sentence(
+        "$GPRMC,204133.00,A,4205.735585,N,08802.039368,W,8.904,41.865,190214,,,D*75"
+    ).values
     assert v["speed_m_s"] == pytest.approx(8.904 * 1852 / 3600, abs=1e-12)
     assert v["day"] == (dt.date(2014, 2, 19) - dt.date(1970, 1, 1)).days
     v = parse_sentence("$GPVTG,330.63,T,345.26,M,0.00,N,0.00,K,A*20").values
@@ -86,12 +101,21 @@ def test_heading_sentences_exact_values():
     assert (tra["heading_deg"], tra["pitch_deg"], tra["roll_deg"]) == (84.46, -0.19, 0.0)
     assert (tra["quality"], tra["satellites"], tra["age_s"], tra["station_id"]) == (4, 19, 1.0, 4)
     assert tra["time_of_day_s"] == 8 * 3600 + 36 * 60 + 24.0
-    assert math.isnan(parse_sentence(_frame("GPTRA,083624.00,84.46,-0.19,0.00,0,0,,")).values["heading_deg"])
+    assert math.isnan(
+        parse_sentence(_frame("GPTRA,083624.00,84.46,-0.19,0.00,0,0,,")).values["heading_deg"]
+    )
 
-    ashr = parse_sentence("$PASHR,204132.040,010.99,T,+00.41,-00.75,-00.84,0.151,0.088,0.569,1,0*0D")
+    ashr = parse_sentence(
+        "$PASHR,204132.040,010.99,T,+00.41,-00.75,-00.84,0.151,0.088,0.569,1,0*0D"
+    )
     assert (ashr.talker, ashr.kind) == ("P", "PASHR")
     v = ashr.values
-    assert (v["heading_deg"], v["roll_deg"], v["pitch_deg"], v["heave_m"]) == (10.99, 0.41, -0.75, -0.84)
+    assert (v["heading_deg"], v["roll_deg"], v["pitch_deg"], v["heave_m"]) == (
+        10.99,
+        0.41,
+        -0.75,
+        -0.84,
+    )
     assert (v["roll_std_deg"], v["pitch_std_deg"], v["heading_std_deg"]) == (0.151, 0.088, 0.569)
     assert v["time_of_day_s"] == pytest.approx(20 * 3600 + 41 * 60 + 32.04)
     # Ashtech's PASHR,<subtype> sentences are not attitude
@@ -100,27 +124,65 @@ def test_heading_sentences_exact_values():
 
     v = parse_sentence("$PSTI,036,003832.000,290322,244.28,2.77,0.00,R*5D").values
     assert (v["heading_deg"], v["pitch_deg"], v["roll_deg"], v["mode"]) == (244.28, 2.77, 0.0, "R")
-    v = parse_sentence("$PSTI,035,003832.000,290322,A,R,-0.815,-0.393,0.044,0.906,244.28,,,,,*17").values
-    assert (v["baseline_e_m"], v["baseline_n_m"], v["baseline_u_m"], v["baseline_m"]) == (-0.815, -0.393, 0.044, 0.906)
+    v = parse_sentence(
+        "$PSTI,035,003832.000,290322,A,R,-0.815,-0.393,0.044,0.906,244.28,,,,,*17"
+    ).values
+    assert (v["baseline_e_m"], v["baseline_n_m"], v["baseline_u_m"], v["baseline_m"]) == (
+        -0.815,
+        -0.393,
+        0.044,
+        0.906,
+    )
     assert v["heading_deg"] == 244.28
     # the baseline vector and its bearing agree (east/north → clockwise from north)
     assert math.degrees(math.atan2(-0.815, -0.393)) % 360 == pytest.approx(244.28, abs=0.05)
     v = parse_sentence(
         "$PSTI,030,003832.000,A,4404.1271062,N,12118.8438377,W,1127.630,-0.00,-0.01,0.02,290322,O,1.000,1.100*32"
     ).values
-    assert v["valid"] and v["alt_msl_m"] == 1127.63 and v["vel_n_m_s"] == -0.01 and v["rtk_ratio"] == 1.1
+    assert (
+        v["valid"]
+        and v["alt_msl_m"] == 1127.63
+        and v["vel_n_m_s"] == -0.01
+        and v["rtk_ratio"] == 1.1
+    )
 
     avr = parse_sentence(_frame("PTNL,AVR,181059.6,+149.4688,Yaw,+0.0134,Tilt,,,60.191,3,2.5,6"))
     assert (avr.talker, avr.kind) == ("P", "PTNL,AVR")
     v = avr.values
-    assert (v["heading_deg"], v["pitch_deg"], v["range_m"], v["quality"], v["satellites"]) == (149.4688, 0.0134, 60.191, 3, 6)
-    assert math.isnan(v["roll_deg"]) and v["time_of_day_s"] == pytest.approx(18 * 3600 + 10 * 60 + 59.6)
+    assert (v["heading_deg"], v["pitch_deg"], v["range_m"], v["quality"], v["satellites"]) == (
+        149.4688,
+        0.0134,
+        60.191,
+        3,
+        6,
+    )
+    assert math.isnan(v["roll_deg"]) and v["time_of_day_s"] == pytest.approx(
+        18 * 3600 + 10 * 60 + 59.6
+    )
     # Trimble prints yaw as −180…+180; heading is 0…360
-    assert parse_sentence(_frame("PTNL,AVR,181059.6,-30.0,Yaw,,Tilt,+2.0,Roll,1.0,3,2.5,6")).values["heading_deg"] == 330.0
+    assert (
+        parse_sentence(_frame("PTNL,AVR,181059.6,-30.0,Yaw,,Tilt,+2.0,Roll,1.0,3,2.5,6")).values[
+            "heading_deg"
+        ]
+        == 330.0
+    )
 
 
 def test_known_kinds_all_decoded():
-    assert set(KNOWN_KINDS) == {"GGA", "RMC", "VTG", "ZDA", "HDT", "THS", "TRA", "PASHR", "PSTI,030", "PSTI,035", "PSTI,036", "PTNL,AVR"}
+    assert set(KNOWN_KINDS) == {
+        "GGA",
+        "RMC",
+        "VTG",
+        "ZDA",
+        "HDT",
+        "THS",
+        "TRA",
+        "PASHR",
+        "PSTI,030",
+        "PSTI,035",
+        "PSTI,036",
+        "PTNL,AVR",
+    }
     s = parse_sentence("$GNGSA,A,3,05,12,25,29,,,,,,,,,1.7,0.8,1.6,1*32")
     assert s.kind == "GSA" and not s.known and s.values == {}
 
@@ -131,18 +193,31 @@ def test_checksum_and_framing_errors():
     with pytest.raises(NmeaChecksumError):
         parse_sentence("$GNHDT,244.29,T*13")
     assert parse_sentence("$GNHDT,244.65,T*1a").values["heading_deg"] == 244.65  # lower-case hex
-    for bad in ["GNHDT,244.28,T*13", "$GNHDT,244.28,T", "$GNHDT,244.28,T*1", "$GNHDT,244.28,T*XY",
-                "", "$", "$*00", b"$GN\xffHDT*00", "$GNHDT,24é.28,T*13", 12345]:
+    for bad in [
+        "GNHDT,244.28,T*13",
+        "$GNHDT,244.28,T",
+        "$GNHDT,244.28,T*1",
+        "$GNHDT,244.28,T*XY",
+        "",
+        "$",
+        "$*00",
+        b"$GN\xffHDT*00",
+        "$GNHDT,24é.28,T*13",
+        12345,
+    ]:
         with pytest.raises(NmeaError):
             parse_sentence(bad)  # type: ignore[arg-type]
     # good checksum, bad content of a decoded kind
-    for body in ["GPGGA,256100.00,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,",
-                 "GPGGA,120000.00,4867.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,",
-                 "GPGGA,120000.00,4807.038,X,01131.000,E,1,08,0.9,545.4,M,46.9,M,,",
-                 "GPGGA,120000.00,4807.038,N,01131.000,E,1,08,abc,545.4,M,46.9,M,,",
-                 "GPGGA,120000.00,4807.038,N,01131.000,E,1,08,nan,545.4,M,46.9,M,,",
-                 "GPRMC,120000.00,A,4807.038,N,01131.000,E,0.1,0.0,320123,,,A",
-                 "GPHDT", "PSTI,036,1200"]:
+    for body in [
+        "GPGGA,256100.00,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,",
+        "GPGGA,120000.00,4867.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,",
+        "GPGGA,120000.00,4807.038,X,01131.000,E,1,08,0.9,545.4,M,46.9,M,,",
+        "GPGGA,120000.00,4807.038,N,01131.000,E,1,08,abc,545.4,M,46.9,M,,",
+        "GPGGA,120000.00,4807.038,N,01131.000,E,1,08,nan,545.4,M,46.9,M,,",
+        "GPRMC,120000.00,A,4807.038,N,01131.000,E,0.1,0.0,320123,,,A",
+        "GPHDT",
+        "PSTI,036,1200",
+    ]:
         with pytest.raises(NmeaError):
             parse_sentence(_frame(body))
 
@@ -154,7 +229,11 @@ def _sample_stream() -> bytes:
     out = []
     for k in range(50):
         t = T0 + 0.1 * k
-        out += [w.gga(t, 48.1 + k * 1e-6, 11.2, 500.0, 47.0, 4, 20, 0.6), w.hdt(10.0 + k), w.rmc(t, 48.1, 11.2, 1.0, 10.0)]
+        out += [
+            w.gga(t, 48.1 + k * 1e-6, 11.2, 500.0, 47.0, 4, 20, 0.6),
+            w.hdt(10.0 + k),
+            w.rmc(t, 48.1, 11.2, 1.0, 10.0),
+        ]
     return "".join(out).encode()
 
 
@@ -179,7 +258,15 @@ def test_stream_parser_any_chunking_gives_the_same_sentences():
 def test_stream_parser_resyncs_on_garbage_and_counts():
     good = w.hdt(1.0).encode()
     bad_ck = b"$GNHDT,2.00,T*00\r\n"
-    data = b"\xb5b\x01\x07\x00\x00" + good + b"$GNGGA,12" + good + bad_ck + b"noise\n" + w.hdt(3.0).strip().encode()
+    data = (
+        b"\xb5b\x01\x07\x00\x00"
+        + good
+        + b"$GNGGA,12"
+        + good
+        + bad_ck
+        + b"noise\n"
+        + w.hdt(3.0).strip().encode()
+    )
     p = NmeaStreamParser()
     out = p.feed(data)
     assert out == [good.strip(), good.strip()]
@@ -196,7 +283,13 @@ def test_stream_parser_resyncs_on_garbage_and_counts():
 # ---- track building ---------------------------------------------------------------------------
 
 
-def _drive(n: int = 20, t0: float = T0, dt_s: float = 0.1, date_kind: str = "rmc", heading: str = "hdt_after"):
+def _drive(
+    n: int = 20,
+    t0: float = T0,
+    dt_s: float = 0.1,
+    date_kind: str = "rmc",
+    heading: str = "hdt_after",
+):
     lines = []
     for k in range(n):
         t = t0 + dt_s * k
@@ -267,8 +360,14 @@ def test_attitude_with_time_and_interpolation_across_north():
     assert tr.heading_deg[2] == pytest.approx(2.5, abs=1e-6)
     assert tr.heading_deg[3] == pytest.approx(5.0, abs=1e-6)
     assert tr.heading_deg[4] == pytest.approx(7.5, abs=1e-6)
-    assert (tr.roll_deg[2], tr.pitch_deg[2]) == (pytest.approx(0.45, abs=1e-6), pytest.approx(-0.45, abs=1e-6))
-    assert (tr.roll_deg[3], tr.pitch_deg[3]) == (pytest.approx(0.7, abs=1e-9), pytest.approx(-0.7, abs=1e-9))
+    assert (tr.roll_deg[2], tr.pitch_deg[2]) == (
+        pytest.approx(0.45, abs=1e-6),
+        pytest.approx(-0.45, abs=1e-6),
+    )
+    assert (tr.roll_deg[3], tr.pitch_deg[3]) == (
+        pytest.approx(0.7, abs=1e-9),
+        pytest.approx(-0.7, abs=1e-9),
+    )
     assert tr.stats["heading_sources"]["attitude_at_epoch"] == 2
     assert tr.stats["heading_sources"]["attitude_interpolated"] == 2
     assert tr.stats["heading_sources"]["attitude_sentences"] == {"PASHR": 12}
@@ -286,7 +385,7 @@ def test_tra_and_psti_attach_to_their_epoch():
 
 
 def test_midnight_rollover_date_from_rmc_before_midnight():
-    t0 = dt.datetime(2023, 8, 3, 23, 59, 59, tzinfo=dt.timezone.utc).timestamp()
+    t0 = dt.datetime(2023, 8, 3, 23, 59, 59, tzinfo=dt.UTC).timestamp()
     b = TrackBuilder()
     b.feed(w.rmc(t0, 48.0, 11.0, 1.0, 0.0))  # the only date: 2023-08-03
     for k in range(20):
@@ -297,7 +396,7 @@ def test_midnight_rollover_date_from_rmc_before_midnight():
 
 
 def test_midnight_rollover_date_after_midnight_and_given_date():
-    t0 = dt.datetime(2023, 12, 31, 23, 59, 59, tzinfo=dt.timezone.utc).timestamp()
+    t0 = dt.datetime(2023, 12, 31, 23, 59, 59, tzinfo=dt.UTC).timestamp()
     lines = [w.gga(t0 + 0.5 * k, 48.0, 11.0, 500.0, 47.0, 4, 20, 0.6) for k in range(6)]
     b = TrackBuilder()
     for line in lines:
@@ -380,9 +479,11 @@ def test_geoid_fallback_and_pandas():
         lambda t: f"{t:.6f}\t",
         lambda t: f"{t:.3f},",
         lambda t: f"{int(t * 1000)} ",
-        lambda t: dt.datetime.fromtimestamp(t, dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z ",
-        lambda t: dt.datetime.fromtimestamp(t, dt.timezone.utc).isoformat() + "\t",
-        lambda t: "[" + dt.datetime.fromtimestamp(t, dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f") + "] ",
+        lambda t: dt.datetime.fromtimestamp(t, dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z ",
+        lambda t: dt.datetime.fromtimestamp(t, dt.UTC).isoformat() + "\t",
+        lambda t: (
+            "[" + dt.datetime.fromtimestamp(t, dt.UTC).strftime("%Y-%m-%d %H:%M:%S.%f") + "] "
+        ),
     ],
 )
 def test_log_with_host_timestamps(tmp_path, fmt):
@@ -400,7 +501,11 @@ def test_log_with_host_timestamps(tmp_path, fmt):
     np.testing.assert_allclose(tr.time_s, T0 + 0.1 * np.arange(10), atol=1e-6)
     np.testing.assert_allclose(tr.host_time_s, T0 + 0.1 * np.arange(10) + 0.25, atol=1e-3)
     np.testing.assert_allclose(tr.heading_deg, 5.0 * np.arange(10))
-    assert tr.stats["comment_lines"] == 1 and tr.stats["json_lines"] == 1 and tr.stats["garbage_lines"] == 1
+    assert (
+        tr.stats["comment_lines"] == 1
+        and tr.stats["json_lines"] == 1
+        and tr.stats["garbage_lines"] == 1
+    )
     assert tr.stats["bad_host_time"] == 0
 
 
@@ -409,8 +514,10 @@ def test_log_missing_file_and_mixed_bad_lines(tmp_path):
         read_nmea_log(tmp_path / "absent.nmea")
     path = tmp_path / "bad.nmea"
     path.write_bytes(
-        w.zda(T0).encode() + w.gga(T0, 48.0, 11.0, 500.0, 47.0, 4, 20, 0.6).encode()
-        + b"$GNHDT,244.28,T*14\r\n$GNHDT,24\xff.28,T*13\r\n$GN*\r\nXYZ $GNHDT,1.00,T*1A\r\n\x00\x01\x02\r\n"
+        w.zda(T0).encode()
+        + w.gga(T0, 48.0, 11.0, 500.0, 47.0, 4, 20, 0.6).encode()
+        + b"$GNHDT,244.28,T*14\r\n$GNHDT,24\xff.28,T*13\r\n$GN*\r\n"
+        + b"XYZ $GNHDT,1.00,T*1A\r\n\x00\x01\x02\r\n"
     )
     tr = read_nmea_log(path)
     assert len(tr) == 1 and tr.stats["bad_checksum"] == 1 and tr.stats["malformed"] == 2
@@ -419,17 +526,41 @@ def test_log_missing_file_and_mixed_bad_lines(tmp_path):
     assert sum(1 for _ in iter_log_lines(path)) == 6
 
 
-def test_block_reader_equals_sentence_by_sentence_feed(real_data):
-    for path in sorted((real_data / "nmea-gpsd").glob("*.log")):
+def test_block_reader_equals_sentence_by_sentence_parse(real_data, tmp_path):
+    """The block path (numpy checksums) and parse_sentence (Python checksum) agree."""
+    corrupted = tmp_path / "corrupted.log"
+    rng = random.Random(7)
+    lines = (real_data / "nmea-gpsd" / "skytraq-PX1172RH_DS.log").read_bytes().splitlines()
+    for i in rng.sample(range(len(lines)), 40):
+        if lines[i]:
+            j = rng.randrange(len(lines[i]))
+            lines[i] = lines[i][:j] + bytes([rng.randrange(32, 127)]) + lines[i][j + 1 :]
+    corrupted.write_bytes(b"\n".join(lines))
+    for path in [*sorted((real_data / "nmea-gpsd").glob("*.log")), corrupted]:
         fast = read_nmea_log(path)
         b = TrackBuilder()
+        bad = {"bad_checksum": 0, "other": 0}
         for line, host in iter_log_lines(path):
-            b.feed(line, host)
+            try:
+                sentence = parse_sentence(line)
+            except NmeaChecksumError:
+                bad["bad_checksum"] += 1
+                continue
+            except NmeaError:
+                bad["other"] += 1
+                continue
+            b.feed(sentence, host)
         slow = b.finish()
         for name in TRACK_COLUMNS:
-            np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=f"{path.name} {name}")
-        for key in ("sentences", "bad_checksum", "malformed", "unknown", "fix_quality", "heading_sources"):
+            np.testing.assert_array_equal(
+                getattr(fast, name), getattr(slow, name), err_msg=f"{path.name} {name}"
+            )
+        for key in ("sentences", "unknown", "fix_quality", "heading_sources"):
             assert fast.stats[key] == slow.stats[key]
+        assert fast.stats["bad_checksum"] == bad["bad_checksum"]
+        assert fast.stats["malformed"] + fast.stats["invalid_fields"] == bad["other"]
+        if path == corrupted:
+            assert bad["bad_checksum"] > 10
 
 
 # ---- property-based: garbage and round trips --------------------------------------------------
@@ -469,7 +600,9 @@ def test_mutated_valid_sentences_with_fixed_checksum(body, data):
     chars = list(body)
     for _ in range(data.draw(st.integers(1, 4))):
         i = data.draw(st.integers(0, len(chars) - 1))
-        chars[i] = data.draw(st.sampled_from(list("0123456789.,-+ENSWAVRT*$e ") + ["", "99", "\x7f"]))
+        chars[i] = data.draw(
+            st.sampled_from(list("0123456789.,-+ENSWAVRT*$e ") + ["", "99", "\x7f"])
+        )
     mutated = "".join(chars).replace("*", "").replace("$", "")
     try:
         s = parse_sentence(_frame(mutated))
@@ -522,13 +655,19 @@ def test_garbage_into_stream_and_builder_never_raises(chunks, seed):
     quality=st.sampled_from([0, 1, 2, 4, 5, 6]),
     talker=st.sampled_from(["GP", "GN", "GL", "GA", "BD", "GB", "GQ"]),
 )
-def test_writer_parser_round_trip(t, lat, lon, alt, sep, heading, pitch, roll, speed, quality, talker):
+def test_writer_parser_round_trip(
+    t, lat, lon, alt, sep, heading, pitch, roll, speed, quality, talker
+):
     tod = round(t, 2) % 86400
-    g = parse_sentence(w.gga(t, lat, lon, alt, sep, quality, 12, 0.9, 1.5, 17, talker=talker)).values
+    g = parse_sentence(
+        w.gga(t, lat, lon, alt, sep, quality, 12, 0.9, 1.5, 17, talker=talker)
+    ).values
     assert g["time_of_day_s"] == pytest.approx(tod, abs=1e-6)
     assert g["lat_deg"] == pytest.approx(lat, abs=1e-9)  # 1e-8 arc-minute digits
     assert g["lon_deg"] == pytest.approx(lon, abs=1e-9)
-    assert g["alt_msl_m"] == pytest.approx(alt, abs=5e-4) and g["geoid_sep_m"] == pytest.approx(sep, abs=5e-4)
+    assert g["alt_msl_m"] == pytest.approx(alt, abs=5e-4) and g["geoid_sep_m"] == pytest.approx(
+        sep, abs=5e-4
+    )
     assert (g["fix_quality"], g["satellites"], g["station_id"]) == (quality, 12, 17)
     r = parse_sentence(w.rmc(t, lat, lon, speed, heading, talker=talker)).values
     day = int(round(t, 2) // 86400)
@@ -542,10 +681,16 @@ def test_writer_parser_round_trip(t, lat, lon, alt, sep, heading, pitch, roll, s
         h = parse_sentence(sentence).values["heading_deg"]
         assert abs((h - heading + 180) % 360 - 180) <= 0.005 + 1e-9
     a = parse_sentence(w.tra(t, heading, pitch, roll, 4, 12, 1.0, 3)).values
-    assert a["pitch_deg"] == pytest.approx(pitch, abs=0.005 + 1e-9) and a["roll_deg"] == pytest.approx(roll, abs=0.005 + 1e-9)
+    assert a["pitch_deg"] == pytest.approx(pitch, abs=0.005 + 1e-9) and a[
+        "roll_deg"
+    ] == pytest.approx(roll, abs=0.005 + 1e-9)
     a = parse_sentence(w.pashr(t, heading, roll, pitch)).values
-    assert a["pitch_deg"] == pytest.approx(pitch, abs=0.005 + 1e-9) and a["roll_deg"] == pytest.approx(roll, abs=0.005 + 1e-9)
+    assert a["pitch_deg"] == pytest.approx(pitch, abs=0.005 + 1e-9) and a[
+        "roll_deg"
+    ] == pytest.approx(roll, abs=0.005 + 1e-9)
     a = parse_sentence(w.psti036(t, heading, pitch, roll)).values
-    assert a["day"] == int(round(t, 3) // 86400) and a["pitch_deg"] == pytest.approx(pitch, abs=0.005 + 1e-9)
+    assert a["day"] == int(round(t, 3) // 86400) and a["pitch_deg"] == pytest.approx(
+        pitch, abs=0.005 + 1e-9
+    )
     a = parse_sentence(w.ptnl_avr(t, heading, pitch, None, 1.2, 3, 1.5, 12)).values
     assert abs((a["heading_deg"] - heading + 180) % 360 - 180) <= 0.00005 + 1e-9

@@ -68,7 +68,10 @@ def test_positions_and_heights_match_gpsd(case):
     name, track, tpv, _ = case
     # epochs where gpsd reports a 3D position (it drops GGAs with fewer than 3 satellites and
     # first OxTS GGA, for which its cycle detector emits no TPV)
-    assert len(tpv) == {"skytraq-PX1172RH_DS.log": 9, "hemi.log": 6, "rst39.log": 39, "nmea-rtk.log": 122}[name]
+    assert (
+        len(tpv)
+        == {"skytraq-PX1172RH_DS.log": 9, "hemi.log": 6, "rst39.log": 39, "nmea-rtk.log": 122}[name]
+    )
     for t, obj in tpv.items():
         i = _row(track, t, name)
         assert abs(track.lat_deg[i] - obj["lat"]) <= 0.5e-9 + 1e-12, (name, t)
@@ -99,7 +102,12 @@ def test_every_gpsd_fix_is_an_epoch_and_counts_are_known(case):
     name, track, tpv, _ = case
     # gpsd drops GGA positions with fewer than 3 satellites (the Hemisphere GGAs with "00");
     # the track keeps every epoch that has a time.
-    expected_epochs = {"skytraq-PX1172RH_DS.log": 9, "hemi.log": 21, "rst39.log": 40, "nmea-rtk.log": 122}
+    expected_epochs = {
+        "skytraq-PX1172RH_DS.log": 9,
+        "hemi.log": 21,
+        "rst39.log": 40,
+        "nmea-rtk.log": 122,
+    }
     assert len(track) == expected_epochs[name]
     assert track.stats["bad_checksum"] == 0
     assert track.stats["malformed"] == 0 and track.stats["invalid_fields"] == 0

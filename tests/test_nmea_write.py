@@ -34,15 +34,33 @@ def test_sentence_framing_and_reserved_characters():
 
 def test_real_receiver_lines_reproduced_exactly():
     # From the SkyTraq PX1172RH and OxTS logs of the gpsd regression suite.
-    assert w.gga(1648514312.0, 44 + 4.1271062 / 60, -(121 + 18.8438377 / 60), 1127.63, -20.3, 5, 14,
-                 0.8, 1.0, 0, talker="GP", time_decimals=3, minute_decimals=7) == (
-        "$GPGGA,003832.000,4404.1271062,N,12118.8438377,W,5,14,0.8,1127.630,M,-20.300,M,1.000,0000*74\r\n")
+    assert w.gga(
+        1648514312.0,
+        44 + 4.1271062 / 60,
+        -(121 + 18.8438377 / 60),
+        1127.63,
+        -20.3,
+        5,
+        14,
+        0.8,
+        1.0,
+        0,
+        talker="GP",
+        time_decimals=3,
+        minute_decimals=7,
+    ) == (
+        "$GPGGA,003832.000,4404.1271062,N,12118.8438377,W,5,14,0.8,1127.630,M,-20.300,M,1.000,0000*74\r\n"
+    )
     assert w.zda(1648514312.0, time_decimals=3) == "$GNZDA,003832.000,29,03,2022,00,00*48\r\n"
     assert w.ths(244.28) == "$GNTHS,244.28,A*11\r\n"
     assert w.hdt(244.65) == "$GNHDT,244.65,T*1A\r\n"
-    assert w.psti036(1648514313.0, 244.65, 1.48, 0.0) == "$PSTI,036,003833.000,290322,244.65,1.48,0.00,R*5A\r\n"
+    assert (
+        w.psti036(1648514313.0, 244.65, 1.48, 0.0)
+        == "$PSTI,036,003833.000,290322,244.65,1.48,0.00,R*5A\r\n"
+    )
     assert w.pashr(1392842492.04, 10.99, 0.41, -0.75, -0.84, 0.151, 0.088, 0.569, 1, 0) == (
-        "$PASHR,204132.040,010.99,T,+00.41,-00.75,-00.84,0.151,0.088,0.569,1,0*0D\r\n")
+        "$PASHR,204132.040,010.99,T,+00.41,-00.75,-00.84,0.151,0.088,0.569,1,0*0D\r\n"
+    )
 
 
 def test_rounding_never_gives_sixty():
@@ -50,7 +68,7 @@ def test_rounding_never_gives_sixty():
     lat, ns = w.format_lat(10.99999999999999, 8)
     assert (lat, ns) == ("1100.00000000", "N")
     assert w.format_time(86399.996, 2) == "000000.00"
-    assert w.zda(86399.996) .startswith("$GNZDA,000000.00,02,01,1970")
+    assert w.zda(86399.996).startswith("$GNZDA,000000.00,02,01,1970")
     assert w.hdt(359.999) == w.hdt(0.0)
     assert w.format_lon(180.0, 2) == ("18000.00", "W")  # wrapped to -180
     assert w.format_lat(-0.0000000001, 4) == ("0000.0000", "S")
@@ -58,7 +76,7 @@ def test_rounding_never_gives_sixty():
 
 def test_units_speed_course_and_precision():
     s = w.vtg(90.0, 10.0)
-    fields = s[1:s.index("*")].split(",")
+    fields = s[1 : s.index("*")].split(",")
     assert float(fields[5]) == pytest.approx(10.0 * 3600 / 1852, abs=1e-3)
     assert float(fields[7]) == pytest.approx(36.0)
     lat, _ = w.format_lat(48.123456789)

@@ -150,44 +150,39 @@ def _time_of_day(text: str) -> float:
     """``hhmmss[.sss]`` → seconds since 00:00 UTC; NaN when empty."""
     if not text:
         return NAN
-    if len(text) < 6 or not text[:6].isdigit() or (len(text) > 6 and text[6] != "."):
+    if len(text) < 6 or not text[:6].isdigit():
         raise NmeaError(f"malformed time {text!r}")
+    try:
+        second = float(text[4:])
+    except ValueError:
+        raise NmeaError(f"malformed time {text!r}") from None
     hour = int(text[0:2])
     minute = int(text[2:4])
-    fraction = text[7:]
-    if fraction and not fraction.isdigit():
-        raise NmeaError(f"malformed time {text!r}")
-    second = int(text[4:6]) + (int(fraction) / 10 ** len(fraction) if fraction else 0.0)
-    if hour > 23 or minute > 59 or second >= 61.0:
+    if hour > 23 or minute > 59 or not 0.0 <= second < 61.0:
         raise NmeaError(f"time out of range {text!r}")
     return hour * 3600 + minute * 60 + second
 
 
 def _angle(text: str, hemisphere: str, positive: str, negative: str, max_deg: float) -> float:
-    """``[d]ddmm.mmmm`` + hemisphere → signed degrees (gpsd's integer-minutes method)."""
+    """``[d]ddmm.mmmm`` + hemisphere → signed degrees."""
     if not text or not hemisphere:
         return NAN
-    dot = text.find(".")
-    whole = text if dot < 0 else text[:dot]
-    if not whole.isdigit() or len(whole) < 3:
-        raise NmeaError(f"malformed coordinate {text!r}")
-    fraction = text[dot:] if dot >= 0 else ""
-    if fraction and not (len(fraction) == 1 or fraction[1:].isdigit()):
-        raise NmeaError(f"malformed coordinate {text!r}")
-    minutes = int(whole)
-    degrees = minutes // 100
-    minutes -= degrees * 40  # ddmm → total whole minutes
-    full_minutes = minutes + (float(fraction) if len(fraction) > 1 else 0.0)
-    if int(whole[-2:]) >= 60:
-        raise NmeaError(f"minutes out of range in {text!r}")
-    value = full_minutes * (1.0 / 60.0)
-    if value > max_deg:
+    try:
+        value = float(text)
+    except ValueError:
+        raise NmeaError(f"malformed coordinate {text!r}") from None
+    if not 0.0 <= value <= max_deg * 100.0:  # also rejects nan / inf
         raise NmeaError(f"coordinate out of range {text!r}")
+    degrees = value // 100.0
+    minutes = value - degrees * 100.0  # exact: both terms have the same magnitude
+    if minutes >= 60.0:
+        raise NmeaError(f"minutes out of range in {text!r}")
+    result = degrees + minutes * (1.0 / 60.0)
     if hemisphere == negative:
-        return -value
+        return -result
     if hemisphere != positive:
         raise NmeaError(f"bad hemisphere {hemisphere!r}")
-    return value
+    return result
 
 
 def _ddmmyy(text: str) -> int | None:
@@ -516,7 +511,13 @@ def _verify_block(lines: list[bytes]) -> np.ndarray:
     joined = np.frombuffer(b"".join(lines), dtype=np.uint8)
     offsets = np.zeros(n, dtype=np.int64)
     np.cumsum(lengths[:-1], out=offsets[1:])
-    framed = ascii_ok & (lengths >= 4) & (lengths <= MAX_SENTENCE_CHARS) & (stars >= 2) & (lengths - stars == 3)
+    framed = (
+        ascii_ok
+        & (lengths >= 4)
+        & (lengths <= MAX_SENTENCE_CHARS)
+        & (stars >= 2)
+        & (lengths - stars == 3)
+    )
     idx = np.flatnonzero(framed)
     if len(idx) == 0:
         return status
@@ -764,7 +765,9 @@ class GnssTrack:
 
     def select(self, mask: np.ndarray) -> GnssTrack:
         """Rows where ``mask`` (bool or index array) holds; stats are kept as they were."""
-        return GnssTrack(**{name: getattr(self, name)[mask] for name in TRACK_COLUMNS}, stats=self.stats)
+        return GnssTrack(
+            **{name: getattr(self, name)[mask] for name in TRACK_COLUMNS}, stats=self.stats
+        )
 
     def monotonic(self) -> GnssTrack:
         """Rows whose time is later than every earlier row (drops backward jumps), for
@@ -859,6 +862,10 @@ class TrackBuilder:
             "repeated_in_epoch": 0,
         }
         self._malformed_examples: list[str] = []
+        self._kind_counts: dict[str, int] = self.stats["sentences"]
+        self._talker_counts: dict[str, int] = self.stats["talkers"]
+        self._buf: list[bytes] = []
+        self._buf_hosts: list[float | None] = []
         # per-epoch columns
         self._trel: list[float] = []
         self._tod: list[float] = []
@@ -888,7 +895,9 @@ class TrackBuilder:
 
     # ---- input -----------------------------------------------------------------------------
 
-    def feed(self, sentence_bytes: bytes | str | Sentence, host_time_s: float | None = None) -> None:
+    def feed(
+        self, sentence_bytes: bytes | str | Sentence, host_time_s: float | None = None
+    ) -> None:
         """Add one sentence (or a datagram / line block holding several).
 
         Parameters
@@ -900,28 +909,47 @@ class TrackBuilder:
             Host capture time (UTC POSIX seconds) of this sentence.
         """
         if isinstance(sentence_bytes, Sentence):
+            self._flush()
             self._add(sentence_bytes, host_time_s)
             return
-        if isinstance(sentence_bytes, (bytes, bytearray, memoryview)):
+        if isinstance(sentence_bytes, bytes):
+            data = sentence_bytes
+        elif isinstance(sentence_bytes, (bytearray, memoryview)):
             data = bytes(sentence_bytes)
-            lines = data.splitlines() if (b"\n" in data or b"\r" in data.rstrip(b"\r\n")) else [data]
         elif isinstance(sentence_bytes, str):
-            lines = sentence_bytes.splitlines() if "\n" in sentence_bytes else [sentence_bytes]
+            data = sentence_bytes.encode("utf-8", "replace")  # non-ASCII fails verification
         else:
             self._bad("malformed", f"not bytes or str: {type(sentence_bytes).__name__}")
             return
-        for line in lines:
-            if not line.strip():
-                continue
-            try:
-                sentence = parse_sentence(line)
-            except NmeaChecksumError:
-                self.stats["bad_checksum"] += 1
-                continue
-            except NmeaError as exc:
-                self._bad("invalid_fields" if _looks_framed(line) else "malformed", str(exc))
-                continue
-            self._add(sentence, host_time_s)
+        data = data.strip()
+        if not data:
+            return
+        buf = self._buf
+        hosts = self._buf_hosts
+        if b"\n" in data or b"\r" in data:
+            for line in data.splitlines():
+                line = line.strip()
+                if line:
+                    buf.append(line)
+                    hosts.append(host_time_s)
+        else:
+            buf.append(data)
+            hosts.append(host_time_s)
+        if len(buf) >= _BLOCK_LINES:
+            self._flush()
+
+    def _feed_lines(self, lines: list[bytes], hosts: list[float | None]) -> None:
+        """Stripped lines and their host times, verified and decoded as one block."""
+        self._flush()
+        _feed_block(self, lines, hosts)
+
+    def _flush(self) -> None:
+        # Sentences are buffered and verified in blocks (numpy checksums); nothing depends on
+        # them before finish(), so the deferral is invisible.
+        if self._buf:
+            lines, hosts = self._buf, self._buf_hosts
+            self._buf, self._buf_hosts = [], []
+            _feed_block(self, lines, hosts)
 
     def _feed_verified(self, text: str, host_time_s: float | None) -> None:
         """A line whose framing and checksum were already verified (see _verify_block)."""
@@ -933,7 +961,11 @@ class TrackBuilder:
             return
         self._add(sentence, host_time_s)
 
-    def feed_many(self, sentences: Iterable[bytes | str | Sentence], host_times_s: Iterable[float | None] | None = None) -> None:
+    def feed_many(
+        self,
+        sentences: Iterable[bytes | str | Sentence],
+        host_times_s: Iterable[float | None] | None = None,
+    ) -> None:
         """Feed several sentences (optionally with one host time each)."""
         if host_times_s is None:
             for s in sentences:
@@ -947,12 +979,6 @@ class TrackBuilder:
         if len(self._malformed_examples) < 5:
             self._malformed_examples.append(message)
 
-    def _count(self, sentence: Sentence) -> None:
-        counts = self.stats["sentences"]
-        counts[sentence.kind] = counts.get(sentence.kind, 0) + 1
-        talkers = self.stats["talkers"]
-        talkers[sentence.talker] = talkers.get(sentence.talker, 0) + 1
-
     def _trel_of(self, tod: float) -> float:
         if self._ref is None:
             return tod
@@ -960,8 +986,11 @@ class TrackBuilder:
         return ref_trel + _wrap_day(tod - ref_tod)
 
     def _add(self, s: Sentence, host_time_s: float | None) -> None:
-        self._count(s)
         kind = s.kind
+        counts = self._kind_counts
+        counts[kind] = counts.get(kind, 0) + 1
+        talkers = self._talker_counts
+        talkers[s.talker] = talkers.get(s.talker, 0) + 1
         v = s.values
         if kind not in _DECODERS:
             self.stats["unknown"] += 1
@@ -1000,7 +1029,9 @@ class TrackBuilder:
             elif kind == "PSTI,030":
                 if v["valid"] and not math.isnan(v["vel_e_m_s"]):
                     ve, vn = v["vel_e_m_s"], v["vel_n_m_s"]
-                    self._p030.append((trel, math.hypot(ve, vn), math.degrees(math.atan2(ve, vn)) % 360.0))
+                    self._p030.append(
+                        (trel, math.hypot(ve, vn), math.degrees(math.atan2(ve, vn)) % 360.0)
+                    )
 
     def _add_gga(self, v: dict[str, Any], host_time_s: float | None) -> None:
         tod = v["time_of_day_s"]
@@ -1070,6 +1101,7 @@ class TrackBuilder:
 
     def finish(self) -> GnssTrack:
         """Build the track from everything fed so far (the builder can keep being fed)."""
+        self._flush()
         n = len(self._trel)
         trel = np.asarray(self._trel, dtype=np.float64)
         stats = dict(self.stats)
@@ -1124,7 +1156,7 @@ class TrackBuilder:
         return track
 
     def _day_base(self, trel: np.ndarray) -> tuple[np.ndarray | float, str]:
-        """Seconds to add to t_rel (per epoch) to get UTC POSIX time, and where the date came from."""
+        """Seconds to add to t_rel (per epoch) for UTC POSIX time, and where the date came from."""
         n = len(trel)
         if self._anchors:
             a_epochs = np.array([a[0] for a in self._anchors], dtype=np.int64)
@@ -1152,7 +1184,9 @@ class TrackBuilder:
             )
         return 0.0, "none"
 
-    def _attitude(self, trel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
+    def _attitude(
+        self, trel: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
         n = len(trel)
         heading = np.full(n, np.nan)
         pitch = np.full(n, np.nan)
@@ -1194,8 +1228,18 @@ class TrackBuilder:
             fill = ~exact_mask
             pitch[fill] = interp_p[fill]
             roll[fill] = interp_r[fill]
-        names = {1: "attitude_at_epoch", 2: "HDT", 3: "THS", 4: "PSTI,035", 5: "attitude_interpolated"}
-        counts = {names[c]: int(k) for c, k in zip(*np.unique(source, return_counts=True), strict=True) if c}
+        names = {
+            1: "attitude_at_epoch",
+            2: "HDT",
+            3: "THS",
+            4: "PSTI,035",
+            5: "attitude_interpolated",
+        }
+        counts = {
+            names[c]: int(k)
+            for c, k in zip(*np.unique(source, return_counts=True), strict=True)
+            if c
+        }
         if self._att_sources:
             counts["attitude_sentences"] = dict(self._att_sources)
         return heading, pitch, roll, counts
@@ -1235,12 +1279,6 @@ class TrackBuilder:
         return speed, course
 
 
-def _looks_framed(line: str | bytes) -> bool:
-    text = line if isinstance(line, str) else bytes(line).decode("latin-1")
-    text = text.strip()
-    return len(text) > 4 and text[0] in "$!" and text[-3:-2] == "*"
-
-
 _MATCH_TOL_S = 1.5e-3
 
 
@@ -1256,7 +1294,9 @@ def _exact_match(t_samples: np.ndarray, t_epochs: np.ndarray) -> tuple[np.ndarra
     return best, ok
 
 
-def _interp(t: np.ndarray, v: np.ndarray, at: np.ndarray, max_gap_s: float, circular: bool = False) -> np.ndarray:
+def _interp(
+    t: np.ndarray, v: np.ndarray, at: np.ndarray, max_gap_s: float, circular: bool = False
+) -> np.ndarray:
     """Linear interpolation of samples (t, v) at times ``at``; NaN outside, across gaps longer
     than ``max_gap_s`` or next to NaN samples. ``circular`` interpolates degrees on the circle."""
     good = ~np.isnan(v)
@@ -1314,7 +1354,8 @@ def _time_stats(time_s: np.ndarray, gap_factor: float) -> dict[str, Any]:
         out["time_gaps"] = int(len(gap_idx))
         out["time_gap_max_s"] = float(dt[gap_idx].max()) if len(gap_idx) else 0.0
         out["gaps"] = [
-            {"after_time_s": float(time_s[i]), "gap_s": float(dt[i])} for i in gap_idx[np.argsort(-dt[gap_idx])][:10]
+            {"after_time_s": float(time_s[i]), "gap_s": float(dt[i])}
+            for i in gap_idx[np.argsort(-dt[gap_idx])][:10]
         ]
     out["duration_s"] = float(np.nanmax(time_s) - np.nanmin(time_s))
     return out
@@ -1347,11 +1388,13 @@ def _host_time(prefix: str) -> float | None:
     except ValueError:
         return None
     if stamp.tzinfo is None:
-        stamp = stamp.replace(tzinfo=_dt.timezone.utc)
+        stamp = stamp.replace(tzinfo=_dt.UTC)
     return stamp.timestamp()
 
 
-def iter_log_lines(path: str | os.PathLike[str], stats: dict[str, int] | None = None) -> Iterator[tuple[bytes, float | None]]:
+def iter_log_lines(
+    path: str | os.PathLike[str], stats: dict[str, int] | None = None
+) -> Iterator[tuple[bytes, float | None]]:
     """Stream the sentences of an NMEA log: ``(sentence bytes, host time or None)``.
 
     Accepts plain sentence logs, and lines with a host timestamp before the sentence
@@ -1439,9 +1482,9 @@ def read_nmea_log(
         block.append(sentence)
         hosts.append(host)
         if len(block) >= _BLOCK_LINES:
-            _feed_block(builder, block, hosts)
+            builder._feed_lines(block, hosts)
             block, hosts = [], []
-    _feed_block(builder, block, hosts)
+    builder._feed_lines(block, hosts)
     track = builder.finish()
     track.stats.update(line_stats)
     return track

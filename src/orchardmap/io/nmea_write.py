@@ -60,7 +60,8 @@ def checksum(body: str | bytes) -> str:
     str
         Two upper-case hexadecimal digits.
 
-    >>> checksum("GPGGA,003832.000,4404.1271062,N,12118.8438377,W,5,14,0.8,1127.630,M,-20.300,M,1.000,0000")
+    >>> checksum("GPGGA,003832.000,4404.1271062,N,12118.8438377,W,5,14,0.8,1127.630,M,"
+    ...          "-20.300,M,1.000,0000")
     '74'
     """
     data = body.encode("ascii") if isinstance(body, str) else bytes(body)
@@ -146,7 +147,9 @@ def _civil_from_days(day: int) -> tuple[int, int, int]:
     return date.year, date.month, date.day
 
 
-def _format_angle(value_deg: float, degree_digits: int, hemispheres: str, decimals: int) -> tuple[str, str]:
+def _format_angle(
+    value_deg: float, degree_digits: int, hemispheres: str, decimals: int
+) -> tuple[str, str]:
     hemisphere = hemispheres[0] if value_deg >= 0 else hemispheres[1]
     scale = 10**decimals
     ticks = round(abs(value_deg) * 60 * scale)  # in 10^-decimals arc-minutes
@@ -341,7 +344,14 @@ def zda(time_s: float, *, talker: str = "GN", time_decimals: int = 2) -> str:
     """
     day, *_ = _split_time(time_s, time_decimals)
     year, month, mday = _civil_from_days(day)
-    fields = [format_time(time_s, time_decimals), f"{mday:02d}", f"{month:02d}", f"{year:04d}", "00", "00"]
+    fields = [
+        format_time(time_s, time_decimals),
+        f"{mday:02d}",
+        f"{month:02d}",
+        f"{year:04d}",
+        "00",
+        "00",
+    ]
     return sentence(talker, "ZDA", fields)
 
 
@@ -354,7 +364,9 @@ def hdt(heading_deg: float, *, talker: str = "GN", decimals: int = 2) -> str:
     return sentence(talker, "HDT", [_heading(heading_deg, decimals), "T"])
 
 
-def ths(heading_deg: float | None, mode: str = "A", *, talker: str = "GN", decimals: int = 2) -> str:
+def ths(
+    heading_deg: float | None, mode: str = "A", *, talker: str = "GN", decimals: int = 2
+) -> str:
     """THS: true heading and its mode (A autonomous, E estimated, M manual, S simulator, V invalid).
 
     >>> ths(244.65)
