@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from orchardmap.errors import InputError, UnknownFormatError
+from orchardmap.errors import InputError, MissingDependencyError, UnknownFormatError
 from orchardmap.io.packets import (
     LIDAR_DATA_KINDS,
     Datagram,
@@ -206,8 +206,7 @@ class Scan:
         InputError
             The input holds no packets of the (chosen) LiDAR.
         """
-        from orchardmap.sensors import make_decoder
-
+        make_decoder = _make_decoder_function()
         stats = ReadStats() if stats is None else stats
         select = self._lidar_selector(stats)
         decoder = None
@@ -335,6 +334,14 @@ class Scan:
         return _jsonable(out)
 
 
+def _make_decoder_function():
+    try:
+        from orchardmap.sensors import make_decoder
+    except ImportError as exc:
+        raise MissingDependencyError(f"the LiDAR decoders cannot be loaded ({exc})") from exc
+    return make_decoder
+
+
 def _size(p: Path) -> int:
     if p.is_dir():
         return sum(f.stat().st_size for f in p.iterdir() if f.is_file())
@@ -439,9 +446,7 @@ class _LidarTally:
         if self.decode:
             if self.decoder is None and self.decoder_error is None:
                 try:
-                    from orchardmap.sensors import make_decoder
-
-                    self.decoder = make_decoder(KIND_TO_SENSOR[kind], **self.decoder_options)
+                    self.decoder = _make_decoder_function()(KIND_TO_SENSOR[kind], **self.decoder_options)
                 except Exception as exc:  # a decoder that is missing or refuses its options
                     self.decoder_error = f"{type(exc).__name__}: {exc}"
                     log.warning("no decoder for %s: %s", kind, exc)
