@@ -694,3 +694,12 @@ def test_writer_parser_round_trip(
     )
     a = parse_sentence(w.ptnl_avr(t, heading, pitch, None, 1.2, 3, 1.5, 12)).values
     assert abs((a["heading_deg"] - heading + 180) % 360 - 180) <= 0.00005 + 1e-9
+
+
+def test_invalid_rmc_date_is_not_used():
+    b = TrackBuilder()
+    b.feed(_frame("GPRMC,120000.00,V,,,,,,,060180,,,N"))  # placeholder date before a fix
+    b.feed(w.gga(T0, 48.0, 11.0, 500.0, 47.0, 1, 5, 2.0))
+    b.feed(w.zda(T0))
+    tr = b.finish()
+    assert tr.time_s[0] == pytest.approx(T0, abs=1e-6)

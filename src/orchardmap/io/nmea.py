@@ -907,6 +907,11 @@ class TrackBuilder:
             taken one by one. Bad sentences are counted in ``stats`` and skipped, never raised.
         host_time_s : float, optional
             Host capture time (UTC POSIX seconds) of this sentence.
+
+        Notes
+        -----
+        Sentences are buffered and verified in blocks; ``stats`` is complete after
+        :meth:`finish`.
         """
         if isinstance(sentence_bytes, Sentence):
             self._flush()
@@ -1012,6 +1017,8 @@ class TrackBuilder:
                 return
             trel = self._trel_of(tod)
             day = v.get("day")
+            if kind == "RMC" and not v["valid"]:
+                day = None  # receivers print placeholder dates (060180 …) before a fix
             if day is not None:
                 self._anchors.append((len(self._trel), trel, int(day)))
                 if self._ref is None:  # a date sentence before any GGA sets the time reference
