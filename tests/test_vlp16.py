@@ -1,0 +1,102 @@
+"""VLP-16: every point of the real capture against the velodyne-decoder package."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from orchardmap.sensors import detect_sensor, iter_frames, make_decoder, vlp16
+
+PCAP = "vlp16-rust-lidar-utils/velodyne_vlp16.pcap"
+
+
+@pytest.fixture(scope="module")
+def capture(real_data):
+    import dpkt
+
+    out = []
+    with open(real_data / PCAP, "rb") as fh:
+        for ts, buf in dpkt.pcap.Reader(fh):
+            udp = dpkt.ethernet.Ethernet(buf).data.data
+            out.append((ts, udp.dport, bytes(udp.data)))
+    return out
+
+
+def reference_cloud(data_packets):
+    vd = pytest.importorskip("velodyne_decoder")
+    # the unit reports product id 0x21 (HDL-32E); velodyne-decoder refuses that for a VLP-16,
+    # so the reference gets the same packets with the id byte set to 0x22
+    pv = vd.PacketVector()
+    for ts, p in data_packets:
+        pv.append(vd.VelodynePacket(ts, p[:1205] + bytes([vlp16.PRODUCT_VLP16])))
+    stamp, cloud = vd.ScanDecoder(vd.Config(model=vd.Model.VLP16)).decode(pv)
+    return stamp, cloud
+
+
+def test_every_point_matches_velodyne_decoder(capture):
+    data = [(ts, p) for ts, port, p in capture if port == 2368 and len(p) == 1206]
+    assert len(data) == 84 and all(p[1205] == 0x21 for _, p in data)
+    stamp, ref = reference_cloud(data)
+    dec = make_decoder("vlp16", time_source="lidar")
+    frames = []
+    for ts, p in data:
+        frames += dec.feed(ts, p)
+    frames += dec.finish()
+    f = np.concatenate(frames)
+    assert len(f) == len(ref) == 19579
+    assert np.abs(f["x"] - ref[:, 0]).max() < 2e-5
+    assert np.abs(f["y"] - ref[:, 1]).max() < 2e-5
+    assert np.abs(f["z"] - ref[:, 2]).max() < 2e-5
+    assert (f["intensity"] == ref[:, 3]).all()
+    assert (f["ring"] == ref[:, 6]).all()
+    t_ref = float(stamp.device) + ref[:, 4].astype(np.float64)
+    assert np.abs(f["time_s"] - t_ref).max() < 2e-6
+    assert (f["return"] == 1).all() and dec.info["return_mode"] == "strongest"
+    assert dec.info["product_id"] == 0x21 and dec.stats["decoded"] == 84
+    assert (f["packet"] == np.sort(f["packet"])).all()
+
+
+def test_iter_frames_skips_position_packets(real_data, capture):
+    assert sum(1 for _, port, _ in capture if port == 8308) == 16
+    frames = list(iter_frames(real_data / PCAP))
+    assert sum(len(f) for f in frames) == 19579
+    assert [int(f["frame"][0]) for f in frames] == list(range(len(frames)))
+    assert detect_sensor(capture[0][2]) in ("vlp16", None)
+
+
+def test_dual_return_layout_and_hour_resolution():
+    n = 4
+    az = (np.arange(n * 6).repeat(2) * 40).reshape(n, 12) % 36000  # block pairs share azimuth
+    dist = np.full((n, 12, 32), 5000)
+    dist[:, 0::2] = 4000  # last echo (even blocks) nearer than the strongest
+    pk = vlp16.encode_packet(3_000_000_000 + 1000 * np.arange(n), az, dist, np.ones((n, 12, 32)),
+                             return_mode=vlp16.RETURN_DUAL)
+    dec = vlp16.Vlp16Decoder(time_source="lidar")
+    host = 1_700_000_000.0 - (1_700_000_000 % 3600) + 3599.0  # 59:59 into the hour
+    frames = []
+    for i, p in enumerate(pk):
+        frames += dec.feed(host + 1e-3 * i, p.tobytes())
+    f = np.concatenate(frames + dec.finish())
+    assert set(f["return"].tolist()) == {1, 2}
+    assert np.allclose(f["range_m"][f["return"] == 2], 8.0) and np.allclose(f["range_m"][f["return"] == 1], 10.0)
+    # 3000 s past the hour is nearer to 3599 s of the same hour than to the next one
+    base = host - 3599.0
+    assert f["time_s"].min() == pytest.approx(base + 3000.0, abs=1e-6)
+    # block pairs fire together: same time for both echoes
+    one, two = f[f["return"] == 1], f[f["return"] == 2]
+    assert np.allclose(np.sort(one["time_s"]), np.sort(two["time_s"]))
+    assert dec.info["dual"]
+
+
+def test_ring_and_bad_packets():
+    assert vlp16.ring_of_laser().tolist() == [0, 8, 1, 9, 2, 10, 3, 11, 4, 12, 5, 13, 6, 14, 7, 15]
+    pk = vlp16.encode_packet([0, 1327], np.arange(24).reshape(2, 12) * 40, np.full((2, 12, 32), 1000),
+                             np.ones((2, 12, 32)))
+    bad = bytearray(pk[1].tobytes())
+    bad[500] = 0  # a block flag
+    dec = vlp16.Vlp16Decoder()
+    for p in (pk[0].tobytes(), bytes(bad), b"\x00" * 10):
+        dec.feed(1.0, p)
+    f = np.concatenate(dec.finish())
+    assert dec.stats["packets"] == 3 and dec.stats["bad_block_id"] == 1 and dec.stats["bad_length"] == 1
+    assert len(f) == 384 and (f["packet"] == 0).all()
