@@ -703,3 +703,30 @@ def test_invalid_rmc_date_is_not_used():
     b.feed(w.zda(T0))
     tr = b.finish()
     assert tr.time_s[0] == pytest.approx(T0, abs=1e-6)
+
+
+def _tag(body: str) -> str:
+    return f"\\{body}*{w.checksum(body)}\\"
+
+
+def test_nmea4_tag_blocks_give_host_time(tmp_path):
+    rows = [
+        _tag(f"c:{int(T0) + 5 + k},s:GP01") + w.gga(T0 + k, 48.0, 11.0, 5.0, 47.0, 4, 9, 1.0)
+        for k in range(3)
+    ]
+    rows.append(_tag("c:1691060570123") + w.hdt(12.5))  # milliseconds
+    rows.append("\\c:123*00\\" + w.hdt(99.0))  # bad tag checksum: sentence kept, time not
+    rows.append("\\c:123,unterminated" + w.hdt(99.0))
+    path = tmp_path / "tagged.nmea"
+    path.write_text("".join(rows))
+    tr = read_nmea_log(path)
+    assert tr.stats["date_source"] == "host" and tr.stats["garbage_lines"] == 1
+    np.testing.assert_allclose(tr.host_time_s, T0 + 5 + np.arange(3) - (T0 % 1), atol=1e-6)
+    np.testing.assert_allclose(tr.time_s, T0 + np.arange(3), atol=1e-6)
+    assert tr.heading_deg[2] == 12.5
+    b = TrackBuilder()
+    for row in rows:
+        b.feed(row.encode())
+    tr2 = b.finish()
+    np.testing.assert_array_equal(tr2.host_time_s, tr.host_time_s)
+    assert tr2.stats["malformed"] == 1

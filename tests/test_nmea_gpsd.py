@@ -72,6 +72,7 @@ def test_positions_and_heights_match_gpsd(case):
         len(tpv)
         == {"skytraq-PX1172RH_DS.log": 9, "hemi.log": 6, "rst39.log": 39, "nmea-rtk.log": 122}[name]
     )
+    n_motion = 0
     for t, obj in tpv.items():
         i = _row(track, t, name)
         assert abs(track.lat_deg[i] - obj["lat"]) <= 0.5e-9 + 1e-12, (name, t)
@@ -80,8 +81,14 @@ def test_positions_and_heights_match_gpsd(case):
         # where gpsd supplied the geoid separation itself it prints it to 1e-3 m only
         tol = 0.5e-3 + 0.5e-4 if name in GPSD_GEOID_SEP_M else 0.5e-4
         assert abs(track.height_m[i] - obj["altHAE"]) <= tol + 1e-9, (name, t)
-        if "track" in obj and np.isfinite(track.course_deg[i]):
+        if "track" in obj:  # course and speed from RMC / VTG (without them gpsd derives its own)
             assert abs(track.course_deg[i] - obj["track"]) <= 0.5e-4 + 1e-9, (name, t)
+            assert abs(track.speed_m_s[i] - obj["speed"]) <= 0.5e-3 + 1e-9, (name, t)
+            n_motion += 1
+    assert (
+        n_motion
+        == {"skytraq-PX1172RH_DS.log": 9, "hemi.log": 6, "rst39.log": 3, "nmea-rtk.log": 122}[name]
+    )
 
 
 def test_headings_match_gpsd(case):

@@ -934,9 +934,17 @@ class TrackBuilder:
         if b"\n" in data or b"\r" in data:
             for line in data.splitlines():
                 line = line.strip()
-                if line:
+                if line[:1] == b"\\":
+                    line, tag_host = _tag_block(line)
+                    buf.append(line)
+                    hosts.append(tag_host if host_time_s is None else host_time_s)
+                elif line:
                     buf.append(line)
                     hosts.append(host_time_s)
+        elif data[:1] == b"\\":
+            line, tag_host = _tag_block(data)
+            buf.append(line)
+            hosts.append(tag_host if host_time_s is None else host_time_s)
         else:
             buf.append(data)
             hosts.append(host_time_s)
@@ -1405,7 +1413,8 @@ def iter_log_lines(
     """Stream the sentences of an NMEA log: ``(sentence bytes, host time or None)``.
 
     Accepts plain sentence logs, and lines with a host timestamp before the sentence
-    (``1690000000.123 $GPGGA…``, ``2023-08-03T11:02:46.123Z,$GPGGA…``, tab separated …).
+    (``1690000000.123 $GPGGA…``, ``2023-08-03T11:02:46.123Z,$GPGGA…``, tab separated …) and
+    NMEA 4.x tag blocks (``\\c:1690000000*hh\\$GPGGA…``, their ``c:`` time as host time).
     gpsd-style ``#`` comment lines and JSON lines are skipped and counted in ``stats``
     (``comment_lines``, ``json_lines``, ``garbage_lines``, ``lines``).
     """
@@ -1432,6 +1441,13 @@ def iter_log_lines(
             if first in (b"$", b"!"):
                 yield line, None
                 continue
+            if first == b"\\":
+                sentence, host = _tag_block(line)
+                if sentence:
+                    yield sentence, host
+                else:
+                    counters["garbage_lines"] += 1
+                continue
             start = _first_start(line)
             if start < 0:
                 counters["garbage_lines"] += 1
@@ -1440,6 +1456,31 @@ def iter_log_lines(
             if host is None:
                 counters["bad_host_time"] += 1
             yield line[start:], host
+
+
+def _tag_block(line: bytes) -> tuple[bytes, float | None]:
+    """Split an NMEA 4.x tag block off a line: ``\\c:1690000000,s:GP01*hh\\$GPGGA…``.
+
+    Returns the sentence (empty when the tag block is not closed) and the tag block's UNIX time
+    ``c:`` (seconds or milliseconds) when its own checksum holds, else None.
+    """
+    end = line.find(b"\\", 1)
+    if end < 0:
+        return b"", None
+    tag = line[1:end]
+    sentence = line[end + 1 :].strip()
+    star = tag.rfind(b"*")
+    if star < 0 or len(tag) - star != 3:
+        return sentence, None
+    try:
+        if _xor(tag[:star]) != int(tag[star + 1 :], 16):
+            return sentence, None
+    except ValueError:
+        return sentence, None
+    for item in tag[:star].split(b","):
+        if item[:2] == b"c:":
+            return sentence, _host_time(item[2:].decode("latin-1"))
+    return sentence, None
 
 
 def _first_start(line: bytes) -> int:
