@@ -69,7 +69,24 @@ KNOWN_TYPES = PACKET_TYPES + NMEA_TYPES
 
 
 def typestore(extra: dict | None = None):
-    """A rosbags typestore (ROS 2 Humble) with the packet and NMEA message types registered."""
+    """A rosbags typestore (ROS 2 Humble) with the packet and NMEA message types registered.
+
+    ``extra`` (parsed definitions embedded in a bag) replaces ours for the same names. Stores
+    are cached: rosbags compiles a (de)serializer per type and store on first use.
+    """
+    key = tuple(sorted((k, repr(v)) for k, v in (extra or {}).items()))
+    cached = _STORES.get(key)
+    if cached is None:
+        if len(_STORES) > 16:
+            _STORES.clear()
+        cached = _STORES[key] = _new_typestore(extra)
+    return cached
+
+
+_STORES: dict = {}
+
+
+def _new_typestore(extra: dict | None):
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS2_HUMBLE)
