@@ -237,3 +237,51 @@ def test_nan_rows_never_ground(frame):
     res = segment_ground(x, expected_normal=UP_LIDAR, seed=0)
     assert not res.is_ground[::10].any()
     assert res.is_ground.sum() > 0
+
+
+@pytest.fixture(scope="module")
+def sim_frames(request):
+    """Decoded, range-filtered frames of the simulated small drive with their truth labels."""
+    from pathlib import Path
+
+    try:
+        sim = request.getfixturevalue("sim_small")
+    except pytest.FixtureLookupError:
+        pytest.skip("sim_small fixture not available")
+    folder = Path(getattr(sim, "outdir", sim))
+    from orchardmap.sensors import iter_frames
+
+    labels = np.load(folder / "labels.npy")
+    out = []
+    for k, fr in enumerate(iter_frames(folder / "scan.pcap")):
+        r = fr["range_m"]
+        fr = fr[(r >= 0.2) & (r <= 20.0)]
+        if k % 4 or len(fr) < 1000:
+            continue
+        out.append((np.c_[fr["x"], fr["y"], fr["z"]].astype(np.float64),
+                    labels[fr["packet"], fr["slot"]]))
+    return out
+
+
+def test_simulated_drive_f1(sim_frames):
+    from orchardmap.geo.frames import mount_rotation
+
+    up = mount_rotation(-45.0, 0.0, 0.0).T @ np.array([0.0, 0.0, 1.0])
+    tr = GroundTracker(up, seed=0)
+    tp = fp = fn = 0
+    for xyz, lab in sim_frames:
+        valid = lab != 0
+        pred = tr.segment(xyz).is_ground[valid]
+        truth = lab[valid] == 1
+        tp += np.count_nonzero(pred & truth)
+        fp += np.count_nonzero(pred & ~truth)
+        fn += np.count_nonzero(~pred & truth)
+    # measured on the small preset: 0.994 (weeds and trunk feet within 0.2 m are the misses)
+    assert 2 * tp / (2 * tp + fp + fn) > 0.98
+    # the paper's 50-point samples: essentially never all ground; 3-point ones often are
+    g = np.random.default_rng(0)
+    pure50 = np.mean([np.all(lab[g.integers(0, len(lab), (500, 50))] == 1, axis=1).mean()
+                      for _, lab in sim_frames])
+    pure3 = np.mean([np.all(lab[g.integers(0, len(lab), (500, 3))] == 1, axis=1).mean()
+                     for _, lab in sim_frames])
+    assert pure50 < 1e-3 and pure3 > 0.15
