@@ -74,6 +74,13 @@ def timing_offsets_s() -> np.ndarray:
 
 
 _TIMING = timing_offsets_s()
+# timing row of each block: block i (single return) or block pair i // 2 (dual return)
+_ROWS = {False: np.arange(BLOCKS), True: np.arange(BLOCKS) // 2}
+#: per-mode (12, 32) tables: float32 offset from the block's first firing (as velodyne_decoder
+#: subtracts its float32 table) and float64 seconds from the packet time
+_DT = {k: (_TIMING[r] - _TIMING[r][:, :1]).astype(np.float32) for k, r in _ROWS.items()}
+_T = {k: _TIMING[r].astype(np.float64).reshape(-1) for k, r in _ROWS.items()}
+_DUR = {False: np.float32(_TIMING[11, 0] - _TIMING[0, 0]), True: np.float32(_TIMING[5, 0] - _TIMING[0, 0])}
 
 
 def ring_of_laser(vertical_deg=VERTICAL_DEG) -> np.ndarray:
@@ -230,10 +237,11 @@ class Vlp16Decoder:
             return []
         self.stats["decoded"] += p
         mode = raw[:, 1204]
-        for v, c in zip(*np.unique(mode, return_counts=True)):
-            self._modes[int(v)] = self._modes.get(int(v), 0) + int(c)
-        for v, c in zip(*np.unique(raw[:, 1205], return_counts=True)):
-            self._products[int(v)] = self._products.get(int(v), 0) + int(c)
+        for v in np.flatnonzero(np.bincount(mode, minlength=256)):
+            self._modes[int(v)] = self._modes.get(int(v), 0) + int((mode == v).sum())
+        prod = raw[:, 1205]
+        for v in np.flatnonzero(np.bincount(prod, minlength=256)):
+            self._products[int(v)] = self._products.get(int(v), 0) + int((prod == v).sum())
         dual = mode == RETURN_DUAL  # (p,)
 
         toh = np.ndarray((p,), "<u4", raw.data, 1200, (PACKET_LEN,)).astype(np.float64) * 1e-6
@@ -254,7 +262,9 @@ class Vlp16Decoder:
         if not ok.all():  # host time asked for but missing: fall back to the lidar stamp
             pkt_t = np.where(ok, pkt_t, lidar)
 
-        dist_raw = np.ndarray((p, BLOCKS, CHANNELS), "<u2", raw.data, 4, (PACKET_LEN, 100, 3)).astype(np.uint16)
+        dist_raw = np.ndarray(
+            (p, BLOCKS, CHANNELS), "<u2", raw.data, 4, (PACKET_LEN, 100, 3)
+        ).astype(np.uint16)
         inten = np.ndarray((p, BLOCKS, CHANNELS), "u1", raw.data, 6, (PACKET_LEN, 100, 3))
         if self._window is None:
             keep = np.zeros(dist_raw.shape, bool)
@@ -262,26 +272,38 @@ class Vlp16Decoder:
             lo, hi = self._window
             keep = (dist_raw - np.uint16(lo)) <= np.uint16(hi - lo)
 
-        # per-packet mean rotation rate, block 0 to block 11 (velodyne_decoder)
+        # per-packet mean rotation rate, block 0 to block 11 (velodyne_decoder), float32
         az_diff = (az[:, -1] - az[:, 0] + 36000) % 36000
-        dur = np.where(dual, _TIMING[5, 0] - _TIMING[0, 0], _TIMING[11, 0] - _TIMING[0, 0]).astype(np.float32)
-        rate = az_diff.astype(np.float32) / dur  # (p,) float32, 0.01° per second
-        tb = np.where(dual[:, None], np.arange(BLOCKS) // 2, np.arange(BLOCKS))  # timing row per block
-        timing = _TIMING[tb]  # (p, 12, 32) float32
-        dt = timing - timing[:, :, :1]
-        a = az.astype(np.float32)[:, :, None] + rate[:, None, None] * dt + np.float32(36000)
-        slot_az = (np.floor(a + np.float32(0.5)).astype(np.int32)) % 36000
+        mixed = bool(dual.any()) and not bool(dual.all())
+        d0 = bool(dual[0])
+        if mixed:
+            dur = np.where(dual, _DUR[True], _DUR[False]).astype(np.float32)
+            dt = np.where(dual[:, None, None], _DT[True], _DT[False])
+        else:
+            dur = _DUR[d0]
+            dt = _DT[d0]
+        rate = az_diff.astype(np.float32) / dur
+        a = az.astype(np.float32)[:, :, None] + rate[:, None, None] * dt
+        a += np.float32(36000 + 0.5)  # lround of a positive value: floor(x + 0.5), exact here
+        slot_az = a.astype(np.int32)
+        slot_az -= 36000
+        slot_az[slot_az >= 36000] -= 36000
         block_frame = self._frames.block_frames(az)
 
         idx = np.flatnonzero(keep)
         blk = idx >> 5
         ch = idx & 31
+        pk = blk // BLOCKS
+        slot = idx - pk * (BLOCKS * CHANNELS)
         a_pt = slot_az.reshape(-1)[idx]
-        d = dist_raw.reshape(-1)[idx].astype(np.float32) * np.float32(DISTANCE_RESOLUTION_M)
+        d = dist_raw.reshape(-1)[idx].astype(np.float32)
+        d *= np.float32(DISTANCE_RESOLUTION_M)
         dc = d * self._cos_v[ch]
         out = np.empty(idx.shape[0], POINT_DTYPE)
         out["x"] = dc * _COS[a_pt]
-        out["y"] = -(dc * _SIN[a_pt])
+        y = dc * _SIN[a_pt]
+        np.negative(y, out=y)
+        out["y"] = y
         z = d * self._sin_v[ch]
         z += self._z_off[ch]
         out["z"] = z
@@ -289,14 +311,20 @@ class Vlp16Decoder:
         out["intensity"] = inten.reshape(-1)[idx]
         out["ring"] = self._ring[ch]
         out["azimuth_deg"] = _AZ_DEG[a_pt]
-        pk = blk // BLOCKS
-        out["time_s"] = pkt_t[pk] + timing.reshape(-1)[idx].astype(np.float64)
+        tt = pkt_t[pk]
+        if mixed:
+            tt += np.where(dual[pk], _T[True][slot], _T[False][slot])
+        else:
+            tt += _T[d0][slot]
+        out["time_s"] = tt
         fr = block_frame[blk]
         out["frame"] = fr
-        b_in_pkt = blk - pk * BLOCKS
-        out["return"] = np.where(dual[pk] & ((b_in_pkt & 1) == 0), 2, 1)
+        if dual.any():
+            out["return"] = np.where(dual[pk] & ((slot & 32) == 0), 2, 1)  # even block: last echo
+        else:
+            out["return"] = 1
         out["packet"] = ordinal[pk]
-        out["slot"] = (b_in_pkt * CHANNELS + ch).astype(np.uint16)
+        out["slot"] = slot
         self.stats["points"] += idx.shape[0]
         frames = self._frames.emit(out, fr, int(block_frame[-1]))
         self.stats["frames"] = self._frames.frames_out

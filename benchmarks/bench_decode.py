@@ -1,0 +1,122 @@
+"""LiDAR decode throughput on one core: RS-16 points/s against the 20 M points/s target (the
+sensor itself makes 288,288 points/s), and VLP-16 against the velodyne-decoder package (C++) on
+the same packets in the same run (the real capture's 84 packets, repeated)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+TARGET_PTS_S = 20e6
+RS16_RATE_PTS_S = 288_288
+N_RS16 = 6000
+VLP_REPEAT = 40
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+
+
+def _best(fn, repeat: int = 5):
+    best, out = float("inf"), None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def _rs16_packets():
+    from orchardmap.sensors import rs16
+
+    rng = np.random.default_rng(1)
+    az = (np.arange(N_RS16 * 12) * 40 % 36000).reshape(N_RS16, 12)
+    t = 1.7e9 + np.arange(N_RS16) * 12 * 111e-6
+    dist = rng.integers(100, 8000, (N_RS16, 12, 32))
+    dist[rng.random(dist.shape) < 0.2] = 0  # sky: no return
+    pk = rs16.encode_msop(t, az, dist, rng.integers(0, 256, dist.shape))
+    difop = rs16.encode_difop(time_s=t[0], vertical_deg=rs16.NOMINAL_VERTICAL_DEG)
+    return t, [p.tobytes() for p in pk], difop
+
+
+def _decode(sensor, t, payloads, first=None, **options):
+    from orchardmap.sensors import make_decoder
+
+    dec = make_decoder(sensor, **options)
+    n = 0
+    if first is not None:
+        dec.feed(t[0], first)
+    for ti, p in zip(t, payloads, strict=True):
+        for f in dec.feed(ti, p):
+            n += len(f)
+    for f in dec.finish():
+        n += len(f)
+    return n
+
+
+def _vlp_packets():
+    import dpkt
+
+    with open(REAL / "vlp16-rust-lidar-utils" / "velodyne_vlp16.pcap", "rb") as fh:
+        pk = [(ts, bytes(dpkt.ethernet.Ethernet(b).data.data.data)) for ts, b in dpkt.pcap.Reader(fh)]
+    pk = [(ts, p) for ts, p in pk if len(p) == 1206]
+    span = pk[-1][0] - pk[0][0] + 1.3e-3
+    t = [ts + k * span for k in range(VLP_REPEAT) for ts, _ in pk]
+    return t, [p for _ in range(VLP_REPEAT) for _, p in pk]
+
+
+def rows() -> list[dict]:
+    out: list[dict] = []
+    t, payloads, difop = _rs16_packets()
+    sec, n = _best(lambda: _decode("rs16", t, payloads, difop, time_source="lidar"))
+    rs = n / sec
+    out.append({"figure": "RS-16 decode, single return (points/s, one core)", "value": rs,
+                "unit": "points/s", "reference": "20 M points/s target", "ratio": rs / TARGET_PTS_S})
+    out.append({"figure": "RS-16 decode vs the sensor's own rate", "value": rs, "unit": "points/s",
+                "reference": "288,288 points/s (RS-16 single return)", "ratio": rs / RS16_RATE_PTS_S})
+
+    vt, vp = _vlp_packets()
+    sec, n_ours = _best(lambda: _decode("vlp16", vt, vp, time_source="host"))
+    ours = n_ours / sec
+    try:
+        import velodyne_decoder as vd
+    except ImportError:
+        out.append({"figure": "VLP-16 decode (points/s)", "value": ours, "unit": "points/s",
+                    "reference": "velodyne-decoder not installed", "ratio": ""})
+        return out
+    fixed = [p[:1205] + bytes([0x22]) for p in vp]  # the unit's wrong product id, see tests
+
+    def vd_stream():
+        dec = vd.StreamDecoder(vd.Config(model=vd.Model.VLP16))
+        k = 0
+        for ti, p in zip(vt, fixed, strict=True):
+            r = dec.decode(ti, p)
+            if r is not None:
+                k += len(r[1])
+        r = dec.finish()
+        return k + (len(r[1]) if r is not None else 0)
+
+    sec_vd, n_vd = _best(vd_stream)
+    ref = n_vd / sec_vd
+    out.append({"figure": "VLP-16 decode, streaming (points/s)", "value": ours, "unit": "points/s",
+                "reference": f"velodyne-decoder StreamDecoder {ref:,.0f} points/s", "ratio": ours / ref})
+
+    pv = vd.PacketVector()
+    for ti, p in zip(vt, fixed, strict=True):
+        pv.append(vd.VelodynePacket(ti, p))
+
+    def vd_scan():
+        return len(vd.ScanDecoder(vd.Config(model=vd.Model.VLP16)).decode(pv)[1])
+
+    sec_scan, n_scan = _best(vd_scan)
+    ref2 = n_scan / sec_scan
+    out.append({"figure": "VLP-16 decode vs velodyne-decoder batch (points/s)", "value": ours,
+                "unit": "points/s", "reference": f"velodyne-decoder ScanDecoder {ref2:,.0f} points/s",
+                "ratio": ours / ref2})
+    out.append({"figure": "VLP-16 decode vs the 20 M points/s target", "value": ours, "unit": "points/s",
+                "reference": "20 M points/s", "ratio": ours / TARGET_PTS_S})
+    return out
+
+
+if __name__ == "__main__":
+    for r in rows():
+        print(r)
