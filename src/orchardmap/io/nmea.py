@@ -31,6 +31,7 @@ import logging
 import math
 import os
 import warnings
+from array import array
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -867,29 +868,29 @@ class TrackBuilder:
         self._buf: list[bytes] = []
         self._buf_hosts: list[float | None] = []
         # per-epoch columns
-        self._trel: list[float] = []
-        self._tod: list[float] = []
-        self._lat: list[float] = []
-        self._lon: list[float] = []
-        self._alt: list[float] = []
-        self._sep: list[float] = []
-        self._fix: list[int] = []
-        self._sats: list[int] = []
-        self._hdop: list[float] = []
-        self._host: list[float] = []
+        # per-epoch columns (compact typed arrays: a long drive stays small)
+        self._trel = array("d")  # seconds: time of day + whole days since the first epoch
+        self._lat = array("d")
+        self._lon = array("d")
+        self._alt = array("d")
+        self._sep = array("d")
+        self._fix = array("b")
+        self._sats = array("h")
+        self._hdop = array("d")
+        self._host = array("d")
         # cycle-attached (timeless) values: kind -> {epoch index: value}
         self._slots: dict[str, dict[int, tuple[float, ...]]] = {"HDT": {}, "THS": {}, "VTG": {}}
         self._slot_last: dict[str, int] = {}
         self._pending: dict[str, tuple[tuple[float, ...], float]] = {}
-        # timed samples (t_rel, values…)
-        self._att: list[tuple[float, float, float, float]] = []
-        self._b035: list[tuple[float, float]] = []
-        self._rmc: list[tuple[float, float, float]] = []
-        self._p030: list[tuple[float, float, float]] = []
+        # timed samples, flat rows: (t_rel, heading, pitch, roll), (t_rel, heading),
+        # (t_rel, speed, course), (t_rel, speed, course)
+        self._att = array("d")
+        self._b035 = array("d")
+        self._rmc = array("d")
+        self._p030 = array("d")
         self._att_sources: dict[str, int] = {}
         # date anchors: (epochs so far, t_rel, day number)
         self._anchors: list[tuple[int, float, int]] = []
-        self._host_days: list[tuple[float, float]] = []  # (t_rel, host_time_s) of GGA epochs
         self._ref: tuple[float, float] | None = None  # (time of day, t_rel) of the last GGA
         self._rollovers = 0
 
@@ -1033,20 +1034,19 @@ class TrackBuilder:
                     self._ref = (tod, trel)
             if kind == "RMC":
                 if v["valid"]:
-                    self._rmc.append((trel, v["speed_m_s"], v["course_deg"]))
+                    self._rmc.extend((trel, v["speed_m_s"], v["course_deg"]))
             elif kind in ("TRA", "PASHR", "PSTI,036", "PTNL,AVR"):
                 if not math.isnan(v["heading_deg"]) or not math.isnan(v["pitch_deg"]):
-                    self._att.append((trel, v["heading_deg"], v["pitch_deg"], v["roll_deg"]))
+                    self._att.extend((trel, v["heading_deg"], v["pitch_deg"], v["roll_deg"]))
                     self._att_sources[kind] = self._att_sources.get(kind, 0) + 1
             elif kind == "PSTI,035":
                 if not math.isnan(v["heading_deg"]):
-                    self._b035.append((trel, v["heading_deg"]))
+                    self._b035.extend((trel, v["heading_deg"]))
             elif kind == "PSTI,030":
                 if v["valid"] and not math.isnan(v["vel_e_m_s"]):
                     ve, vn = v["vel_e_m_s"], v["vel_n_m_s"]
-                    self._p030.append(
-                        (trel, math.hypot(ve, vn), math.degrees(math.atan2(ve, vn)) % 360.0)
-                    )
+                    course = math.degrees(math.atan2(ve, vn)) % 360.0
+                    self._p030.extend((trel, math.hypot(ve, vn), course))
 
     def _add_gga(self, v: dict[str, Any], host_time_s: float | None) -> None:
         tod = v["time_of_day_s"]
@@ -1066,7 +1066,6 @@ class TrackBuilder:
         self._ref = (tod, trel)
         index = len(self._trel)
         self._trel.append(trel)
-        self._tod.append(tod)
         self._lat.append(v["lat_deg"])
         self._lon.append(v["lon_deg"])
         self._alt.append(v["alt_msl_m"])
@@ -1078,8 +1077,6 @@ class TrackBuilder:
         self._hdop.append(v["hdop"])
         host = NAN if host_time_s is None else float(host_time_s)
         self._host.append(host)
-        if not math.isnan(host):
-            self._host_days.append((trel, host))
         if self._pending:
             for kind, (value, sent) in self._pending.items():
                 if index == 0 and (math.isnan(host) or host - sent > _BURST_S):
@@ -1118,7 +1115,7 @@ class TrackBuilder:
         """Build the track from everything fed so far (the builder can keep being fed)."""
         self._flush()
         n = len(self._trel)
-        trel = np.asarray(self._trel, dtype=np.float64)
+        trel = np.array(self._trel, dtype=np.float64)
         stats = dict(self.stats)
         stats["sentences"] = dict(self.stats["sentences"])
         stats["talkers"] = dict(self.stats["talkers"])
@@ -1131,8 +1128,8 @@ class TrackBuilder:
         stats["date_source"] = date_source
         time_s = trel + base_s
 
-        alt = np.asarray(self._alt, dtype=np.float64)
-        sep = np.asarray(self._sep, dtype=np.float64)
+        alt = np.array(self._alt, dtype=np.float64)
+        sep = np.array(self._sep, dtype=np.float64)
         missing_sep = np.isnan(sep) & ~np.isnan(alt)
         stats["geoid_sep_missing"] = int(missing_sep.sum())
         if self._geoid_sep_m is not None:
@@ -1141,7 +1138,7 @@ class TrackBuilder:
         heading, pitch, roll, sources = self._attitude(trel)
         speed, course = self._motion(trel)
 
-        fix = np.asarray(self._fix, dtype=np.int8)
+        fix = np.array(self._fix, dtype=np.int8)
         values, counts = np.unique(fix, return_counts=True)
         stats["fix_quality"] = {int(q): int(c) for q, c in zip(values, counts, strict=True)}
         n_heading = int(np.count_nonzero(~np.isnan(heading)))
@@ -1153,19 +1150,19 @@ class TrackBuilder:
 
         track = GnssTrack(
             time_s=time_s,
-            lat_deg=np.asarray(self._lat, dtype=np.float64),
-            lon_deg=np.asarray(self._lon, dtype=np.float64),
+            lat_deg=np.array(self._lat, dtype=np.float64),
+            lon_deg=np.array(self._lon, dtype=np.float64),
             height_m=alt + sep,
             alt_msl_m=alt,
             fix_quality=fix,
-            satellites=np.asarray(self._sats, dtype=np.int16),
-            hdop=np.asarray(self._hdop, dtype=np.float32),
+            satellites=np.array(self._sats, dtype=np.int16),
+            hdop=np.array(self._hdop, dtype=np.float32),
             heading_deg=heading,
             pitch_deg=pitch,
             roll_deg=roll,
             speed_m_s=speed,
             course_deg=course,
-            host_time_s=np.asarray(self._host, dtype=np.float64),
+            host_time_s=np.array(self._host, dtype=np.float64),
             stats=stats,
         )
         return track
@@ -1185,9 +1182,10 @@ class TrackBuilder:
             idx = np.searchsorted(a_epochs, np.arange(n), side="right") - 1
             idx = np.clip(idx, 0, len(a_epochs) - 1)
             return a_base_days[idx] * _DAY_S, "receiver"
-        if self._host_days:
-            h = np.array(self._host_days, dtype=np.float64)
-            days = np.round((h[:, 1] - h[:, 0]) / _DAY_S)
+        host = np.array(self._host, dtype=np.float64)
+        has_host = ~np.isnan(host)
+        if np.any(has_host):
+            days = np.round((host[has_host] - trel[has_host]) / _DAY_S)
             return float(np.median(days)) * _DAY_S, "host"
         if self._given_day is not None:
             return float(self._given_day) * _DAY_S, "given"
@@ -1210,7 +1208,7 @@ class TrackBuilder:
         exact_mask = np.zeros(n, dtype=bool)
         interp_h = interp_p = interp_r = None
         if self._att and n:
-            att = np.array(self._att, dtype=np.float64)
+            att = np.array(self._att, dtype=np.float64).reshape(-1, 4)
             att = att[np.argsort(att[:, 0], kind="stable")]
             ex_idx, ex_ok = _exact_match(att[:, 0], trel)
             exact_mask = ex_ok
@@ -1230,7 +1228,7 @@ class TrackBuilder:
                 heading[idx[take]] = val[take] % 360.0
                 source[idx[take]] = code
         if self._b035 and n:
-            b = np.array(self._b035, dtype=np.float64)
+            b = np.array(self._b035, dtype=np.float64).reshape(-1, 2)
             b = b[np.argsort(b[:, 0], kind="stable")]
             bi, bok = _exact_match(b[:, 0], trel)
             take = bok & np.isnan(heading)
@@ -1278,7 +1276,7 @@ class TrackBuilder:
             take_c = np.isnan(course[idx]) & ~np.isnan(val[:, 1])
             course[idx[take_c]] = val[take_c, 1]
         if self._p030 and n:
-            p = np.array(self._p030, dtype=np.float64)
+            p = np.array(self._p030, dtype=np.float64).reshape(-1, 3)
             p = p[np.argsort(p[:, 0], kind="stable")]
             i, ok = _exact_match(p[:, 0], trel)
             take = ok & np.isnan(speed)
