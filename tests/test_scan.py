@@ -96,6 +96,8 @@ def test_summary_of_recording(recording):
     assert lid["host_gaps"] == 1 and lid["host_gap_max_s"] == pytest.approx(GAP_S + PKT_S, abs=1e-6)
     # 1500 packets × 480 cdeg: the first-block azimuth wraps 19 times
     assert lid["revolutions_from_headers"] == 20
+    # 480 cdeg per 1.332 ms packet = 600.6 rpm (the gap left out)
+    assert lid["rpm_from_headers"] == pytest.approx(480 / 36000 / PKT_S * 60, rel=1e-6)
     nm = s["nmea"]
     assert nm["source"] == "capture" and nm["epochs"] == 26
     assert nm["sentences"] == {"GGA": 26, "RMC": 26, "HDT": 25}
@@ -154,6 +156,7 @@ def test_real_summaries(real_data):
     s = open_scan(real_data / "vlp16-rust-lidar-utils/velodyne_vlp16.pcap").summary(decode=False)
     lid = s["lidar"]
     assert lid["sensor"] == "vlp16" and lid["data_packets"] == 84 and lid["return_mode"] == "strongest"
+    assert lid["rpm_from_headers"] == pytest.approx(600, abs=5)  # README: a VLP-16 at 600 rpm
     # TOH 332.917037 s past the hour against host 2217.383637 s past it: nearest hour gives +1715.53 s
     assert lid["lidar_minus_host_s"] == pytest.approx(1715.533, abs=0.001)
     probs = {p["problem"]: p["count"] for p in s["problems"]}
@@ -233,3 +236,25 @@ def test_empty_point_files(tmp_path):
         assert len(read_points(path)) == 0
     with pytest.raises(InputError):
         write_points([], tmp_path / "x.txt")
+
+
+def test_frames_of_recording(recording):
+    scan = open_scan(recording["pcap"])
+    frames = list(scan.iter_frames())
+    assert sum(len(f) for f in frames) == N_PKT * 384  # every slot returns at 10 m
+    assert scan.decoder.info["difop_present"] is True
+    np.testing.assert_allclose(np.concatenate(frames)["range_m"], 10.0, atol=1e-6)
+    s = scan.summary()
+    assert s["lidar"]["frames"] == len(frames) and s["lidar"]["points"] == N_PKT * 384
+    assert s["lidar"]["rpm"] == 600 and s["lidar"]["decoded"] is True
+
+
+def test_real_bag_and_pcap_give_the_same_frames(real_data):
+    a = list(open_scan(real_data / "robosense-helios16p-nebula/rosbag2_2023_08_03-11_02_46").iter_frames())
+    b = list(open_scan(real_data / "robosense-helios16p-nebula/helios_from_nebula_bag.DERIVED.pcap").iter_frames())
+    # the frame sizes of nebula's four reference PCDs (README)
+    assert [len(f) for f in a[:4]] == [15258, 15795, 15786, 15708]
+    assert [len(f) for f in a] == [len(f) for f in b]
+    for fa, fb in zip(a, b):
+        for name in ("x", "y", "z", "intensity", "ring", "azimuth_deg", "packet", "slot"):
+            np.testing.assert_array_equal(fa[name], fb[name])

@@ -405,6 +405,9 @@ class _LidarTally:
         self.first_az: list[int] = []
         self.wraps = 0
         self.prev_az: int | None = None
+        self.prev_t_for_rate: int | None = None
+        self.az_advance_cdeg = 0
+        self.az_time_ns = 0
         self.vlp_modes: Counter = Counter()
         self.kind: str | None = None
 
@@ -438,9 +441,19 @@ class _LidarTally:
         # revolutions from the first block's azimuth wrapping
         p = d.payload
         az = (p[44] << 8 | p[45]) if kind != "vlp16_data" else (p[2] | p[3] << 8)
-        if self.prev_az is not None and az + 18000 < self.prev_az:
-            self.wraps += 1
+        if self.prev_az is not None:
+            step = az - self.prev_az
+            if step < -18000:
+                self.wraps += 1
+                step += 36000
+            # unwrapped advance while the stream is continuous, for the rotation rate
+            if 0 <= step < 9000 and self.prev_t_for_rate is not None:
+                dt = d.time_ns - self.prev_t_for_rate
+                if 0 < dt <= LIDAR_GAP_S * 1e9:
+                    self.az_advance_cdeg += step
+                    self.az_time_ns += dt
         self.prev_az = az
+        self.prev_t_for_rate = d.time_ns
         if kind == "vlp16_data":
             self.vlp_modes[p[1204]] += 1
         if self.decode:
@@ -482,6 +495,8 @@ class _LidarTally:
             "difop_packets": self.difop,
             "difop_present": self.difop > 0 if kind in ("rs16_msop", "helios_msop") else None,
             "revolutions_from_headers": self.wraps + (1 if self.data else 0),
+            "rpm_from_headers": (self.az_advance_cdeg / 36000.0) / (self.az_time_ns * 1e-9) * 60.0
+            if self.az_time_ns > 0 else None,
             "host_gaps": self.gaps,
             "host_gap_max_s": self.gap_max_s,
             "host_time_backwards": self.backwards,
@@ -509,6 +524,9 @@ class _LidarTally:
                 for key in ("rpm", "return_mode", "difop_present"):
                     if info.get(key) is not None:
                         out[key] = info[key]
+        if out.get("rpm") is None and out["rpm_from_headers"] is not None:
+            # no DIFOP (VLP-16, RSView recordings): the rate the azimuths advance at
+            out["rpm"] = round(out["rpm_from_headers"])
         return out
 
 
