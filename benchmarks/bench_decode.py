@@ -57,7 +57,9 @@ def _vlp_packets():
     import dpkt
 
     with open(REAL / "vlp16-rust-lidar-utils" / "velodyne_vlp16.pcap", "rb") as fh:
-        pk = [(ts, bytes(dpkt.ethernet.Ethernet(b).data.data.data)) for ts, b in dpkt.pcap.Reader(fh)]
+        pk = [
+            (ts, bytes(dpkt.ethernet.Ethernet(b).data.data.data)) for ts, b in dpkt.pcap.Reader(fh)
+        ]
     pk = [(ts, p) for ts, p in pk if len(p) == 1206]
     span = pk[-1][0] - pk[0][0] + 1.3e-3
     t = [ts + k * span for k in range(VLP_REPEAT) for ts, _ in pk]
@@ -69,10 +71,24 @@ def rows() -> list[dict]:
     t, payloads, difop = _rs16_packets()
     sec, n = _best(lambda: _decode("rs16", t, payloads, difop, time_source="lidar"))
     rs = n / sec
-    out.append({"figure": "RS-16 decode, single return (points/s, one core)", "value": rs,
-                "unit": "points/s", "reference": "20 M points/s target", "ratio": rs / TARGET_PTS_S})
-    out.append({"figure": "RS-16 decode vs the sensor's own rate", "value": rs, "unit": "points/s",
-                "reference": "288,288 points/s (RS-16 single return)", "ratio": rs / RS16_RATE_PTS_S})
+    out.append(
+        {
+            "figure": "RS-16 decode, single return (points/s, one core)",
+            "value": rs,
+            "unit": "points/s",
+            "reference": "20 M points/s target",
+            "ratio": rs / TARGET_PTS_S,
+        }
+    )
+    out.append(
+        {
+            "figure": "RS-16 decode vs the sensor's own rate",
+            "value": rs,
+            "unit": "points/s",
+            "reference": "288,288 points/s (RS-16 single return)",
+            "ratio": rs / RS16_RATE_PTS_S,
+        }
+    )
 
     vt, vp = _vlp_packets()
     sec, n_ours = _best(lambda: _decode("vlp16", vt, vp, time_source="host"))
@@ -80,8 +96,15 @@ def rows() -> list[dict]:
     try:
         import velodyne_decoder as vd
     except ImportError:
-        out.append({"figure": "VLP-16 decode (points/s)", "value": ours, "unit": "points/s",
-                    "reference": "velodyne-decoder not installed", "ratio": ""})
+        out.append(
+            {
+                "figure": "VLP-16 decode (points/s)",
+                "value": ours,
+                "unit": "points/s",
+                "reference": "velodyne-decoder not installed",
+                "ratio": "",
+            }
+        )
         return out
     fixed = [p[:1205] + bytes([0x22]) for p in vp]  # the unit's wrong product id, see tests
 
@@ -97,8 +120,15 @@ def rows() -> list[dict]:
 
     sec_vd, n_vd = _best(vd_stream)
     ref = n_vd / sec_vd
-    out.append({"figure": "VLP-16 decode, streaming (points/s)", "value": ours, "unit": "points/s",
-                "reference": f"velodyne-decoder StreamDecoder {ref:,.0f} points/s", "ratio": ours / ref})
+    out.append(
+        {
+            "figure": "VLP-16 decode, streaming (points/s)",
+            "value": ours,
+            "unit": "points/s",
+            "reference": f"velodyne-decoder StreamDecoder {ref:,.0f} points/s",
+            "ratio": ours / ref,
+        }
+    )
 
     pv = vd.PacketVector()
     for ti, p in zip(vt, fixed, strict=True):
@@ -109,11 +139,24 @@ def rows() -> list[dict]:
 
     sec_scan, n_scan = _best(vd_scan)
     ref2 = n_scan / sec_scan
-    out.append({"figure": "VLP-16 decode vs velodyne-decoder batch (points/s)", "value": ours,
-                "unit": "points/s", "reference": f"velodyne-decoder ScanDecoder {ref2:,.0f} points/s",
-                "ratio": ours / ref2})
-    out.append({"figure": "VLP-16 decode vs the 20 M points/s target", "value": ours, "unit": "points/s",
-                "reference": "20 M points/s", "ratio": ours / TARGET_PTS_S})
+    out.append(
+        {
+            "figure": "VLP-16 decode vs velodyne-decoder batch (points/s)",
+            "value": ours,
+            "unit": "points/s",
+            "reference": f"velodyne-decoder ScanDecoder {ref2:,.0f} points/s",
+            "ratio": ours / ref2,
+        }
+    )
+    out.append(
+        {
+            "figure": "VLP-16 decode vs the 20 M points/s target",
+            "value": ours,
+            "unit": "points/s",
+            "reference": "20 M points/s",
+            "ratio": ours / TARGET_PTS_S,
+        }
+    )
     return out
 
 

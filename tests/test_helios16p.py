@@ -64,14 +64,19 @@ def test_header_difop_and_clock(real_data):
     import dpkt
 
     with open(real_data / FOLDER / PCAP, "rb") as fh:
-        pk = [(ts, bytes(dpkt.ethernet.Ethernet(buf).data.data.data)) for ts, buf in dpkt.pcap.Reader(fh)]
+        pk = [
+            (ts, bytes(dpkt.ethernet.Ethernet(buf).data.data.data))
+            for ts, buf in dpkt.pcap.Reader(fh)
+        ]
     msop = [p for _, p in pk if detect_sensor(p) == "helios16p"]
     difop = [p for _, p in pk if p[:8] == helios16p.DIFOP_MAGIC]
     assert len(msop) == 750 and len(difop) == 1
     first = np.frombuffer(msop[0], np.uint8)[None, 20:30]
     assert helios16p.header_time_s(first)[0] == pytest.approx(1483724884.201573, abs=1e-6)
     info = helios16p.parse_difop(difop[0])
-    assert info["rpm"] == 600 and info["return_mode"] == "strongest" and info["fov_cdeg"] == (0, 36000)
+    assert (
+        info["rpm"] == 600 and info["return_mode"] == "strongest" and info["fov_cdeg"] == (0, 36000)
+    )
     assert info["vertical_deg"][:3].tolist() == [14.94, 13.03, 10.92]
     assert info["horizontal_cdeg"][:2].tolist() == [-405, 361]
     assert info["serial"] == "2410bac9d50b"

@@ -18,8 +18,26 @@ from orchardmap.sensors import detect_sensor, make_decoder, rs16
 
 T0 = 1_700_000_000.25  # 2023-11-14 22:13:20.25 UTC
 # A real unit's calibration (ROS driver's rs_lidar_16 angle.csv), degrees.
-ROS_ANGLES = np.array([-14.9994, -12.9766, -10.9894, -8.9750, -6.9734, -4.9900, -2.9946, -0.9918,
-                       14.9860, 12.9630, 10.9756, 8.9960, 6.9945, 5.0113, 2.9803, 1.0133])
+ROS_ANGLES = np.array(
+    [
+        -14.9994,
+        -12.9766,
+        -10.9894,
+        -8.9750,
+        -6.9734,
+        -4.9900,
+        -2.9946,
+        -0.9918,
+        14.9860,
+        12.9630,
+        10.9756,
+        8.9960,
+        6.9945,
+        5.0113,
+        2.9803,
+        1.0133,
+    ]
+)
 
 
 def packets(n, *, az_step=40, az0=0, seed=0, dual=False, t0=T0):
@@ -37,12 +55,14 @@ def packets(n, *, az_step=40, az0=0, seed=0, dual=False, t0=T0):
 
 def decode_all(dec, t, payloads, host_dt=0.0015):
     frames = []
-    for ti, p in zip(t, payloads):
+    for ti, p in zip(t, payloads, strict=True):
         frames += dec.feed(None if ti is None else ti + host_dt, p)
     return frames + dec.finish()
 
 
-def reference_points(t, az, dist, inten, vertical_deg, *, dual=False, res=0.005, rmin=0.4, rmax=230):
+def reference_points(
+    t, az, dist, inten, vertical_deg, *, dual=False, res=0.005, rmin=0.4, rmax=230
+):
     """Scalar re-implementation of the §12 recipe (math module, one point at a time)."""
     firing = [2.8 * i for i in range(16)] + [55.5 + 2.8 * i for i in range(16)]
     out = []
@@ -70,13 +90,26 @@ def reference_points(t, az, dist, inten, vertical_deg, *, dual=False, res=0.005,
                 y = -d * math.cos(w) * math.sin(a) - 0.03825 * math.sin(a)
                 z = d * math.sin(w)
                 tt = t[k] + ts + (firing[laser] if dual else firing[c]) * 1e-6
-                out.append((x, y, z, d, int(inten[k, b, c]), alpha % 36000 / 100.0, tt, k, b * 32 + c,
-                            1 + (c >= 16 if dual else 0)))
+                out.append(
+                    (
+                        x,
+                        y,
+                        z,
+                        d,
+                        int(inten[k, b, c]),
+                        alpha % 36000 / 100.0,
+                        tt,
+                        k,
+                        b * 32 + c,
+                        1 + (c >= 16 if dual else 0),
+                    )
+                )
             ts += step
     return np.array(out)
 
 
 # ---------------------------------------------------------------------------- geometry
+
 
 def test_worked_example_section_8():
     az = (9960 + 40 * np.arange(12))[None, :]  # block 1 at 10000, block 2 at 10040
@@ -84,7 +117,9 @@ def test_worked_example_section_8():
     assert a[0, 1, 16] == 10020
     assert off[0, 1, 16] == pytest.approx(166.5e-6, abs=1e-12)
     x, y, z = rs16.cartesian(2000 * 0.005, -15.0, a[0, 1, 16])
-    assert (float(x), float(y), float(z)) == pytest.approx((-1.717281, -9.544245, -2.588190), abs=2e-6)
+    assert (float(x), float(y), float(z)) == pytest.approx(
+        (-1.717281, -9.544245, -2.588190), abs=2e-6
+    )
     assert rs16.ring_of_laser(rs16.NOMINAL_VERTICAL_DEG)[0] == 0
 
     # the same point through packets: DIFOP raw 150000 for laser 0, distance raw 2000
@@ -137,17 +172,40 @@ def test_slot_azimuth_time_wrap_and_fov_blind():
 
 
 def test_ring_of_laser_ranks_by_angle():
-    assert rs16.ring_of_laser(ROS_ANGLES).tolist() == [0, 1, 2, 3, 4, 5, 6, 7, 15, 14, 13, 12, 11, 10, 9, 8]
+    assert rs16.ring_of_laser(ROS_ANGLES).tolist() == [
+        0,
+        1,
+        2,
+        3,
+        4,
+        5,
+        6,
+        7,
+        15,
+        14,
+        13,
+        12,
+        11,
+        10,
+        9,
+        8,
+    ]
     assert sorted(rs16.ring_of_laser(-rs16.NOMINAL_VERTICAL_DEG).tolist()) == list(range(16))
 
 
 # ---------------------------------------------------------------------------- header fields
 
+
 def test_temperature_vector_and_round_trip():
     assert float(_rs.decode_temperature_c(0x18, 0x01)) == 2.1875  # rs_driver decoder_rs32_test
     temps = np.array([-40.0, -2.1875, 0.0, 2.1875, 40.0, 85.4375])
-    pk = rs16.encode_msop(np.full(6, T0), np.zeros((6, 12)), np.zeros((6, 12, 32)), np.zeros((6, 12, 32)),
-                          temperature_c=temps)
+    pk = rs16.encode_msop(
+        np.full(6, T0),
+        np.zeros((6, 12)),
+        np.zeros((6, 12, 32)),
+        np.zeros((6, 12, 32)),
+        temperature_c=temps,
+    )
     assert rs16.header_temperature_c(pk).tolist() == temps.tolist()
 
 
@@ -189,11 +247,19 @@ def test_encode_msop_layout():
 
 # ---------------------------------------------------------------------------- DIFOP
 
+
 def test_difop_round_trip():
     gprmc = "$GPRMC,221320.00,A,3150.7814,N,11711.9302,E,0.0,0.0,141123,,,A*6B"
-    p = rs16.encode_difop(time_s=T0, rpm=1200, return_mode="dual", vertical_deg=ROS_ANGLES,
-                          distance_resolution_m=0.01, fov_cdeg=(1000, 35000), gprmc=gprmc,
-                          serial=bytes.fromhex("0a1b2c3d4e5f"))
+    p = rs16.encode_difop(
+        time_s=T0,
+        rpm=1200,
+        return_mode="dual",
+        vertical_deg=ROS_ANGLES,
+        distance_resolution_m=0.01,
+        fov_cdeg=(1000, 35000),
+        gprmc=gprmc,
+        serial=bytes.fromhex("0a1b2c3d4e5f"),
+    )
     assert len(p) == 1248 and p[:8] == rs16.DIFOP_MAGIC and p[-2:] == b"\x0f\xf0"
     d = rs16.parse_difop(p)
     assert d["rpm"] == 1200 and d["fov_cdeg"] == (1000, 35000)
@@ -204,7 +270,9 @@ def test_difop_round_trip():
     assert d["time_s"] == pytest.approx(T0, abs=1e-6)
     assert rs16.parse_difop(rs16.encode_difop(time_s=T0))["distance_resolution_m"] == 0.005
     for mode, name in (("strongest", "strongest"), ("last", "last"), ("single", "strongest")):
-        assert rs16.parse_difop(rs16.encode_difop(time_s=T0, return_mode=mode))["return_mode"] == name
+        assert (
+            rs16.parse_difop(rs16.encode_difop(time_s=T0, return_mode=mode))["return_mode"] == name
+        )
     with pytest.raises(DecodeError):
         rs16.parse_difop(p[:-1])
     with pytest.raises(ValueError):
@@ -217,8 +285,13 @@ def test_difop_unflashed_and_resolution_rules():
     zeros = bytearray(rs16.encode_difop(time_s=T0, vertical_deg=ROS_ANGLES))
     zeros[1165:1213] = bytes(48)
     assert rs16.parse_difop(bytes(zeros))["vertical_deg"] is None
-    for fw, res in ((b"\x00\x00\x00", 0.01), (b"\xff\xff\xff", 0.01), (b"\x55\xaa\x5a", 0.01),
-                    (b"\xe9\x01\x00", 0.01), (b"\x01\x02\x03", 0.005)):
+    for fw, res in (
+        (b"\x00\x00\x00", 0.01),
+        (b"\xff\xff\xff", 0.01),
+        (b"\x55\xaa\x5a", 0.01),
+        (b"\xe9\x01\x00", 0.01),
+        (b"\x01\x02\x03", 0.005),
+    ):
         assert rs16.distance_resolution_of_firmware(b"\x00" + fw + b"\x00") == res
 
 
@@ -247,13 +320,21 @@ def test_unflashed_difop_warns_and_uses_nominal():
 
 # ---------------------------------------------------------------------------- decoding
 
+
 @pytest.mark.parametrize("dual", [False, True])
 def test_round_trip_against_scalar_reference(dual):
     t, az, dist, inten = packets(60, dual=dual, az0=34000, seed=int(dual))
     pk = rs16.encode_msop(t, az, dist, inten)
     dec = make_decoder("rs16", time_source="lidar", batch_packets=16)
-    assert dec.feed(T0, rs16.encode_difop(time_s=T0, vertical_deg=ROS_ANGLES,
-                                          return_mode="dual" if dual else "strongest")) == []
+    assert (
+        dec.feed(
+            T0,
+            rs16.encode_difop(
+                time_s=T0, vertical_deg=ROS_ANGLES, return_mode="dual" if dual else "strongest"
+            ),
+        )
+        == []
+    )
     frames = decode_all(dec, t, [p.tobytes() for p in pk])
     f = np.concatenate(frames)
     ref = reference_points(t, az, dist, inten, ROS_ANGLES, dual=dual)
@@ -286,7 +367,7 @@ def test_frames_split_at_zero_and_last_frame_flushed():
     pk = rs16.encode_msop(t, az, dist, inten)
     dec = make_decoder("rs16", vertical_deg=ROS_ANGLES, time_source="lidar", batch_packets=8)
     out = []
-    for ti, p in zip(t, pk):
+    for ti, p in zip(t, pk, strict=True):
         out += dec.feed(ti, p.tobytes())
     assert [len(f) for f in out] == [450 * 32, 900 * 32]  # half revolution, then a full one
     last = dec.finish()  # the unfinished third frame, which the manufacturer's driver drops
@@ -314,14 +395,26 @@ def test_bad_packets_skipped_and_counted():
     pk = rs16.encode_msop(t, az, dist, inten)
     payloads = [p.tobytes() for p in pk]
     payloads[2] = payloads[2][:-10]  # truncated
-    b = bytearray(payloads[4]); b[0] ^= 0xFF; payloads[4] = bytes(b)  # magic  # noqa: E702
-    b = bytearray(payloads[6]); b[42 + 300] = 0x00; payloads[6] = bytes(b)  # block id  # noqa: E702
-    b = bytearray(payloads[8]); b[44:46] = (36000).to_bytes(2, "big"); payloads[8] = bytes(b)  # noqa: E702
+    b = bytearray(payloads[4])
+    b[0] ^= 0xFF
+    payloads[4] = bytes(b)  # magic  # noqa: E702
+    b = bytearray(payloads[6])
+    b[42 + 300] = 0x00
+    payloads[6] = bytes(b)  # block id  # noqa: E702
+    b = bytearray(payloads[8])
+    b[44:46] = (36000).to_bytes(2, "big")
+    payloads[8] = bytes(b)  # noqa: E702
     dec = make_decoder("rs16", vertical_deg=ROS_ANGLES, time_source="lidar")
     f = np.concatenate(decode_all(dec, t, payloads))
     s = dec.stats
-    assert (s["packets"], s["decoded"], s["bad_length"], s["bad_magic"], s["bad_block_id"],
-            s["bad_azimuth"]) == (12, 8, 1, 1, 1, 1)
+    assert (
+        s["packets"],
+        s["decoded"],
+        s["bad_length"],
+        s["bad_magic"],
+        s["bad_block_id"],
+        s["bad_azimuth"],
+    ) == (12, 8, 1, 1, 1, 1)
     assert sorted(set(f["packet"].tolist())) == [0, 1, 3, 5, 7, 9, 10, 11]
     # the good packets decode exactly as if alone
     ref = reference_points(t, az, dist, inten, ROS_ANGLES)
@@ -377,10 +470,10 @@ def test_difop_mid_stream_changes_return_mode():
     dec = make_decoder("rs16", time_source="lidar", vertical_deg=ROS_ANGLES, batch_packets=4)
     dec.feed(T0, rs16.encode_difop(time_s=T0, return_mode="strongest"))
     frames = []
-    for ti, p in zip(t1, rs16.encode_msop(t1, az1, d1, i1)):
+    for ti, p in zip(t1, rs16.encode_msop(t1, az1, d1, i1), strict=True):
         frames += dec.feed(ti, p.tobytes())
     frames += dec.feed(t1[-1], rs16.encode_difop(time_s=T0, return_mode="dual"))
-    for ti, p in zip(t2, rs16.encode_msop(t2, az2, d2, i2)):
+    for ti, p in zip(t2, rs16.encode_msop(t2, az2, d2, i2), strict=True):
         frames += dec.feed(ti, p.tobytes())
     f = np.concatenate(frames + dec.finish())
     first = f[f["packet"] < 10]
@@ -395,7 +488,7 @@ def test_memory_stays_flat():
     pk = [p.tobytes() for p in rs16.encode_msop(t, az, dist, inten)]
     dec = make_decoder("rs16", vertical_deg=ROS_ANGLES, batch_packets=32)
     for _ in range(20):
-        for ti, p in zip(t, pk):
+        for ti, p in zip(t, pk, strict=True):
             dec.feed(ti, p)
         assert dec._n < 32 and sum(len(q) for q in dec._frames.pending) < 2 * 900 * 32
 
@@ -410,11 +503,15 @@ def test_make_decoder_errors():
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.binary(min_size=0, max_size=1300), min_size=1, max_size=12), st.integers(0, 2**32 - 1))
+@given(
+    st.lists(st.binary(min_size=0, max_size=1300), min_size=1, max_size=12),
+    st.integers(0, 2**32 - 1),
+)
 def test_arbitrary_bytes_never_raise(chunks, seed):
     rng = np.random.default_rng(seed)
-    good = rs16.encode_msop([T0], np.arange(12)[None, :] * 40, rng.integers(0, 9000, (1, 12, 32)),
-                            np.ones((1, 12, 32)))[0].tobytes()
+    good = rs16.encode_msop(
+        [T0], np.arange(12)[None, :] * 40, rng.integers(0, 9000, (1, 12, 32)), np.ones((1, 12, 32))
+    )[0].tobytes()
     dec = make_decoder("rs16", vertical_deg=ROS_ANGLES, batch_packets=3)
     frames = []
     with warnings.catch_warnings():

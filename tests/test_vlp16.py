@@ -69,8 +69,13 @@ def test_dual_return_layout_and_hour_resolution():
     az = (np.arange(n * 6).repeat(2) * 40).reshape(n, 12) % 36000  # block pairs share azimuth
     dist = np.full((n, 12, 32), 5000)
     dist[:, 0::2] = 4000  # last echo (even blocks) nearer than the strongest
-    pk = vlp16.encode_packet(3_000_000_000 + 1000 * np.arange(n), az, dist, np.ones((n, 12, 32)),
-                             return_mode=vlp16.RETURN_DUAL)
+    pk = vlp16.encode_packet(
+        3_000_000_000 + 1000 * np.arange(n),
+        az,
+        dist,
+        np.ones((n, 12, 32)),
+        return_mode=vlp16.RETURN_DUAL,
+    )
     dec = vlp16.Vlp16Decoder(time_source="lidar")
     host = 1_700_000_000.0 - (1_700_000_000 % 3600) + 3599.0  # 59:59 into the hour
     frames = []
@@ -78,7 +83,9 @@ def test_dual_return_layout_and_hour_resolution():
         frames += dec.feed(host + 1e-3 * i, p.tobytes())
     f = np.concatenate(frames + dec.finish())
     assert set(f["return"].tolist()) == {1, 2}
-    assert np.allclose(f["range_m"][f["return"] == 2], 8.0) and np.allclose(f["range_m"][f["return"] == 1], 10.0)
+    assert np.allclose(f["range_m"][f["return"] == 2], 8.0) and np.allclose(
+        f["range_m"][f["return"] == 1], 10.0
+    )
     # 3000 s past the hour is nearer to 3599 s of the same hour than to the next one
     base = host - 3599.0
     assert f["time_s"].min() == pytest.approx(base + 3000.0, abs=1e-6)
@@ -90,13 +97,21 @@ def test_dual_return_layout_and_hour_resolution():
 
 def test_ring_and_bad_packets():
     assert vlp16.ring_of_laser().tolist() == [0, 8, 1, 9, 2, 10, 3, 11, 4, 12, 5, 13, 6, 14, 7, 15]
-    pk = vlp16.encode_packet([0, 1327], np.arange(24).reshape(2, 12) * 40, np.full((2, 12, 32), 1000),
-                             np.ones((2, 12, 32)))
+    pk = vlp16.encode_packet(
+        [0, 1327],
+        np.arange(24).reshape(2, 12) * 40,
+        np.full((2, 12, 32), 1000),
+        np.ones((2, 12, 32)),
+    )
     bad = bytearray(pk[1].tobytes())
     bad[500] = 0  # a block flag
     dec = vlp16.Vlp16Decoder()
     for p in (pk[0].tobytes(), bytes(bad), b"\x00" * 10):
         dec.feed(1.0, p)
     f = np.concatenate(dec.finish())
-    assert dec.stats["packets"] == 3 and dec.stats["bad_block_id"] == 1 and dec.stats["bad_length"] == 1
+    assert (
+        dec.stats["packets"] == 3
+        and dec.stats["bad_block_id"] == 1
+        and dec.stats["bad_length"] == 1
+    )
     assert len(f) == 384 and (f["packet"] == 0).all()

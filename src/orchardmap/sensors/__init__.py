@@ -72,7 +72,9 @@ def detect_sensor(payload: bytes) -> str | None:
     return None
 
 
-def iter_frames(path: str | os.PathLike[str], sensor: str = "auto", **options) -> Iterator[np.ndarray]:
+def iter_frames(
+    path: str | os.PathLike[str], sensor: str = "auto", **options
+) -> Iterator[np.ndarray]:
     """Stream decoded frames from a pcap / pcapng / ROS 2 bag.
 
     Datagrams come from :func:`orchardmap.io.packets.iter_datagrams`; the sensor is the first

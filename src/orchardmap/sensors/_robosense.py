@@ -13,7 +13,8 @@ import numpy as np
 ONE_ROUND_CDEG = 36000
 
 _DEG = np.arange(ONE_ROUND_CDEG, dtype=np.float64) * (np.pi / 18000.0)
-#: float32 cos/sin of every whole 0.01° azimuth, as the driver's trig table (index = azimuth mod 36000).
+#: float32 cos/sin of every whole 0.01° azimuth, as the driver's trig table
+#: (index = azimuth mod 36000).
 COS_TABLE = np.cos(_DEG).astype(np.float32)
 SIN_TABLE = np.sin(_DEG).astype(np.float32)
 del _DEG
@@ -81,7 +82,9 @@ def interpolate_blocks(
         blind_step_s=blind_step_s,
         az_diff_limit=az_diff_limit,
     )
-    frac = (diffs.astype(np.float32)[:, :, None] * np.asarray(chan_azis, np.float32)).astype(np.int32)
+    frac = (diffs.astype(np.float32)[:, :, None] * np.asarray(chan_azis, np.float32)).astype(
+        np.int32
+    )
     azimuth = az[:, :, None] + frac
     offset = block_ts[:, :, None] + np.asarray(chan_ts_s, np.float64)
     return azimuth, offset
@@ -106,7 +109,6 @@ def block_steps(
     gap = diff > az_diff_limit
     diff[gap] = nominal_az_diff
     step = np.where(gap, blind_step_s, block_step_s)
-    n = az.shape[0]
     diffs = np.empty(az.shape, np.int32)
     diffs[:, :-1] = diff
     diffs[:, -1] = nominal_az_diff
@@ -126,7 +128,8 @@ def cartesian_rx(
     """x, y, z (float32, LiDAR frame) with the driver's lens-centre term.
 
     ``x = d cosω cosα + RX cosα₀``, ``y = −d cosω sinα − RX sinα₀``, ``z = d sinω`` where α is the
-    final azimuth and α₀ the azimuth before the per-laser horizontal correction (the same for RS-16).
+    final azimuth and α₀ the azimuth before the per-laser horizontal correction (the same for
+    RS-16).
     ``cos_vert``/``sin_vert`` broadcast against ``range_m``.
     """
     d = np.asarray(range_m, np.float32)
@@ -246,8 +249,8 @@ def encode_ymd(time_s) -> np.ndarray:
 
 import logging  # noqa: E402
 import warnings  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
-from typing import Callable  # noqa: E402
 
 from orchardmap.points import POINT_DTYPE  # noqa: E402
 from orchardmap.sensors._stream import FrameAssembler  # noqa: E402
@@ -453,7 +456,9 @@ class RoboSenseDecoder:
             "fov_cdeg": tuple(self._fov),
             "distance_resolution_m": self._resolution,
             "calibration_source": None if self._geometry is None else self._geometry.source,
-            "vertical_deg": None if self._geometry is None else self._geometry.vertical_deg.tolist(),
+            "vertical_deg": None
+            if self._geometry is None
+            else self._geometry.vertical_deg.tolist(),
             "time_source": self._chosen_time,
             "lidar_minus_host_s": float(np.median(offs)) if offs.size else None,
             "temperature_c": self._temperature,
@@ -511,7 +516,10 @@ class RoboSenseDecoder:
             new_echo != self._echo
             or d["rpm"] != self._rpm
             or tuple(d["fov_cdeg"]) != tuple(self._fov)
-            or (self._user_resolution is None and d.get("distance_resolution_m") not in (None, self._resolution))
+            or (
+                self._user_resolution is None
+                and d.get("distance_resolution_m") not in (None, self._resolution)
+            )
         )
         if self._n and changed and not first:
             # packets received before the change decode with the parameters they were sent under
@@ -558,7 +566,7 @@ class RoboSenseDecoder:
             self._window_key = key
         return self._window
 
-    def _chan_tables(self, g: "_Geometry", azis) -> dict:
+    def _chan_tables(self, g: _Geometry, azis) -> dict:
         key = id(g)
         if getattr(self, "_chan_key", None) != key:
             laser = np.arange(CHANNELS) % self.model.lasers
@@ -615,7 +623,13 @@ class RoboSenseDecoder:
         self.stats["bad_azimuth"] += int((good & ~az_ok).sum())
         good &= az_ok
         if not good.all():
-            raw, host, ordinal, az, blocks = raw[good], host[good], ordinal[good], az[good], blocks[good]
+            raw, host, ordinal, az, blocks = (
+                raw[good],
+                host[good],
+                ordinal[good],
+                az[good],
+                blocks[good],
+            )
         p = raw.shape[0]
         if p == 0:
             return []
@@ -724,7 +738,11 @@ class RoboSenseDecoder:
         step = block_seconds(m.block_us) * (
             2 if (m.single_blocks_are_sequence_pairs and self._echo != "dual") else 1
         )
-        span = BLOCKS * step if not (self._echo == "dual" and m.dual_blocks_in_pairs) else BLOCKS // 2 * step
+        span = (
+            BLOCKS * step
+            if not (self._echo == "dual" and m.dual_blocks_in_pairs)
+            else BLOCKS // 2 * step
+        )
         host_first = host - span
         both = np.isfinite(lidar) & np.isfinite(host)
         if both.any():
@@ -740,6 +758,7 @@ class RoboSenseDecoder:
                 if far:
                     log.info(
                         "%s: lidar clock is %.3f s from the host clock; using host time",
-                        m.name, self._offsets[0],
+                        m.name,
+                        self._offsets[0],
                     )
         return lidar if self._chosen_time == "lidar" else host_first

@@ -48,7 +48,9 @@ class FrameAssembler:
         self.prev_az = int(az[-1])
         return (self.frame + np.cumsum(cross)).astype(np.uint32)
 
-    def emit(self, points: np.ndarray, point_frame: np.ndarray, last_frame: int) -> list[np.ndarray]:
+    def emit(
+        self, points: np.ndarray, point_frame: np.ndarray, last_frame: int
+    ) -> list[np.ndarray]:
         """Add a batch of points (frame indices non-decreasing); return the frames it completed."""
         frames: list[np.ndarray] = []
         start = 0

@@ -35,9 +35,7 @@ MODEL_RS16 = 0x01
 SEQUENCE_S = 55.5e-6
 #: Firing time of each of the 32 channels of a block from the block start, microseconds
 #: (single return: channels 16..31 are the next firing sequence; dual: use ``FIRING_US[c % 16]``).
-FIRING_US = np.round(
-    np.r_[2.8 * np.arange(16), 55.5 + 2.8 * np.arange(16)], 2
-).astype(np.float32)
+FIRING_US = np.round(np.r_[2.8 * np.arange(16), 55.5 + 2.8 * np.arange(16)], 2).astype(np.float32)
 #: Nominal vertical angle of each laser, degrees (8 down, then 8 up).
 NOMINAL_VERTICAL_DEG = np.array(
     [-15, -13, -11, -9, -7, -5, -3, -1, 15, 13, 11, 9, 7, 5, 3, 1], dtype=np.float64
@@ -99,7 +97,8 @@ def slot_azimuth_time(
     -------
     azimuth_cdeg : ndarray, shape (N, 12, 32), int32
         ``block_az + int(float32(az_diff) * CHAN_AZIS[c])``, truncated, not wrapped (may exceed
-        35999). ``az_diff`` is the step to the next block (+36000 when it wraps); for the last block,
+        35999). ``az_diff`` is the step to the next block (+36000 when it wraps); for the last
+        block,
         and across gaps over 100 (0.01°), the nominal step (2 × 20 single, 20 dual at 600 rpm).
     offset_s : ndarray, shape (N, 12, 32), float64
         Seconds from the packet's header time (the first firing) to each firing: block offsets of

@@ -80,7 +80,10 @@ _ROWS = {False: np.arange(BLOCKS), True: np.arange(BLOCKS) // 2}
 #: subtracts its float32 table) and float64 seconds from the packet time
 _DT = {k: (_TIMING[r] - _TIMING[r][:, :1]).astype(np.float32) for k, r in _ROWS.items()}
 _T = {k: _TIMING[r].astype(np.float64).reshape(-1) for k, r in _ROWS.items()}
-_DUR = {False: np.float32(_TIMING[11, 0] - _TIMING[0, 0]), True: np.float32(_TIMING[5, 0] - _TIMING[0, 0])}
+_DUR = {
+    False: np.float32(_TIMING[11, 0] - _TIMING[0, 0]),
+    True: np.float32(_TIMING[5, 0] - _TIMING[0, 0]),
+}
 
 
 def ring_of_laser(vertical_deg=VERTICAL_DEG) -> np.ndarray:
@@ -93,8 +96,15 @@ def ring_of_laser(vertical_deg=VERTICAL_DEG) -> np.ndarray:
     return (v[None, :] < v[:, None]).sum(axis=1).astype(np.uint8)
 
 
-def encode_packet(toh_us, block_azimuth_cdeg, distance_raw, intensity, *, return_mode=RETURN_STRONGEST,
-                  product_id=PRODUCT_VLP16) -> np.ndarray:
+def encode_packet(
+    toh_us,
+    block_azimuth_cdeg,
+    distance_raw,
+    intensity,
+    *,
+    return_mode=RETURN_STRONGEST,
+    product_id=PRODUCT_VLP16,
+) -> np.ndarray:
     """Build VLP-16 data packets: (N,) µs past the hour, (N, 12) azimuths, (N, 12, 32) raw
     distances (2 mm) and reflectivities → (N, 1206) uint8."""
     toh = np.atleast_1d(np.asarray(toh_us, np.int64))
@@ -120,7 +130,8 @@ def encode_packet(toh_us, block_azimuth_cdeg, distance_raw, intensity, *, return
 
 
 class Vlp16Decoder:
-    """Streaming VLP-16 decoder: ``feed(time_s, payload) -> frames``, ``finish()``, ``stats``, ``info``.
+    """Streaming VLP-16 decoder: ``feed(time_s, payload) -> frames``, ``finish()``, ``stats``,
+    ``info``.
 
     Parameters
     ----------
@@ -137,9 +148,16 @@ class Vlp16Decoder:
         Packets decoded together.
     """
 
-    def __init__(self, *, time_source: str = "auto", min_range_m: float = 0.1,
-                 max_range_m: float = 200.0, split_azimuth_deg: float = 0.0,
-                 batch_packets: int = 128, clock_tolerance_s: float = 1.0):
+    def __init__(
+        self,
+        *,
+        time_source: str = "auto",
+        min_range_m: float = 0.1,
+        max_range_m: float = 200.0,
+        split_azimuth_deg: float = 0.0,
+        batch_packets: int = 128,
+        clock_tolerance_s: float = 1.0,
+    ):
         if time_source not in ("auto", "lidar", "host"):
             raise ConfigError("time_source must be 'auto', 'lidar' or 'host'")
         if not (0 <= min_range_m <= max_range_m):
@@ -171,8 +189,15 @@ class Vlp16Decoder:
         ok = np.flatnonzero((r >= np.float32(min_range_m)) & (r <= np.float32(max_range_m)))
         ok = ok[ok > 0]
         self._window = (int(ok[0]), int(ok[-1])) if ok.size else None
-        self.stats = {"packets": 0, "decoded": 0, "bad_length": 0, "bad_block_id": 0,
-                      "bad_azimuth": 0, "points": 0, "frames": 0}
+        self.stats = {
+            "packets": 0,
+            "decoded": 0,
+            "bad_length": 0,
+            "bad_block_id": 0,
+            "bad_azimuth": 0,
+            "points": 0,
+            "frames": 0,
+        }
 
     @property
     def info(self) -> dict:
@@ -183,8 +208,11 @@ class Vlp16Decoder:
             "sensor": "vlp16",
             "difop_present": None,
             "rpm": None,
-            "return_mode": {RETURN_STRONGEST: "strongest", RETURN_LAST: "last",
-                            RETURN_DUAL: "dual"}.get(mode, None if mode is None else f"0x{mode:02x}"),
+            "return_mode": {
+                RETURN_STRONGEST: "strongest",
+                RETURN_LAST: "last",
+                RETURN_DUAL: "dual",
+            }.get(mode, None if mode is None else f"0x{mode:02x}"),
             "dual": mode == RETURN_DUAL,
             "product_id": prod,
             "calibration_source": "nominal (velodyne_decoder VLP-16 table)",
