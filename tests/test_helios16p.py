@@ -89,3 +89,46 @@ def test_header_difop_and_clock(real_data):
     assert dec.info["time_source"] == "host"
     assert dec.info["lidar_minus_host_s"] == pytest.approx(1483724884.2 - 1691031766.68, abs=1.0)
     assert dec.stats["decoded"] == 750 and dec.stats["difop"] == 1 and n == dec.stats["points"]
+
+
+def helios_packets(t, az, dist, inten):
+    from orchardmap.sensors import rs16
+
+    pk = rs16.encode_msop(t, az, dist, inten)
+    pk[:, 0:4] = np.frombuffer(helios16p.MSOP_MAGIC, np.uint8)
+    pk[:, 4:8] = 0
+    for i, ti in enumerate(t):
+        sec, us = int(ti), round((ti - int(ti)) * 1e6)
+        pk[i, 20:26] = np.frombuffer(sec.to_bytes(6, "big"), np.uint8)
+        pk[i, 26:30] = np.frombuffer(us.to_bytes(4, "big"), np.uint8)
+    return pk
+
+
+def test_dual_return_block_pairs():
+    """nebula's dual iterator: block pairs share azimuth step and time; even block = 1st echo."""
+    n = 6
+    rng = np.random.default_rng(7)
+    az = (np.arange(n * 6).repeat(2) * 20 % 36000).reshape(n, 12)
+    t = 1.6e9 + np.arange(n) * 6 * 55.56e-6
+    dist = rng.integers(100, 20000, (n, 12, 32))
+    pk = helios_packets(t, az, dist, rng.integers(0, 256, (n, 12, 32)))
+    vert = np.linspace(-15, 15, 16)
+    dec = make_decoder("helios16p", return_mode="dual", vertical_deg=vert, time_source="lidar")
+    frames = []
+    for ti, p in zip(t, pk, strict=True):
+        frames += dec.feed(ti, p.tobytes())
+    f = np.concatenate(frames + dec.finish())
+    assert len(f) == n * 384
+    blk = f["slot"] // 32
+    ch = f["slot"] % 32
+    assert (f["return"] == 1 + (blk % 2)).all()
+    firing = helios16p.FIRING_US[ch % 16].astype(np.float64)
+    pair_step = np.float32(np.float32(55.56) / np.float32(1e6))
+    want_t = t[f["packet"]] + (blk // 2) * float(pair_step) + firing * 1e-6
+    assert np.abs(f["time_s"] - want_t).max() < 1e-6
+    frac = (np.float32(20) * (firing.astype(np.float32) / np.float32(55.56))).astype(np.int32)
+    want_az = az[f["packet"], blk] + frac
+    assert (np.rint(f["azimuth_deg"] * 100).astype(int) == want_az % 36000).all()
+    assert (
+        f["range_m"] == (dist[f["packet"], blk, ch] * np.float32(0.0025)).astype(np.float32)
+    ).all()

@@ -605,8 +605,6 @@ class RoboSenseDecoder:
         self._n = 0
         if n == 0:
             return []
-        if self._geometry is None:
-            self._use_nominal("no DIFOP packet in the input")
         raw = self._buf[:n]
         host = self._host[:n]
         ordinal = self._ord[:n]
@@ -634,6 +632,8 @@ class RoboSenseDecoder:
         if p == 0:
             return []
         self.stats["decoded"] += p
+        if self._geometry is None:
+            self._use_nominal("no DIFOP packet in the input")
         self._temperature = float(decode_temperature_c(raw[-1, 38], raw[-1, 39]))
         pkt_ts = self._packet_times(raw, host)
         ok = np.isfinite(pkt_ts)
