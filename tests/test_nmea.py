@@ -730,3 +730,70 @@ def test_nmea4_tag_blocks_give_host_time(tmp_path):
     tr2 = b.finish()
     np.testing.assert_array_equal(tr2.host_time_s, tr.host_time_s)
     assert tr2.stats["malformed"] == 1
+
+
+_KINDS = [
+    "gga",
+    "gga_empty",
+    "rmc",
+    "rmc_v",
+    "vtg",
+    "zda",
+    "hdt",
+    "hdt_empty",
+    "ths",
+    "tra",
+    "pashr",
+    "psti036",
+    "avr",
+]
+
+
+def _any_sentence(kind: str, t: float, x: float) -> str:
+    return {
+        "gga": lambda: w.gga(t, 48.0 + x, 11.0, 500.0, 47.0, 4, 20, 0.6),
+        "gga_empty": lambda: _frame(f"GNGGA,{w.format_time(t)},,,,,0,00,99.9,,,,,,"),
+        "rmc": lambda: w.rmc(t, 48.0, 11.0, abs(x) * 10, (x * 1000) % 360),
+        "rmc_v": lambda: _frame(f"GNRMC,{w.format_time(t)},V,,,,,,,010180,,,N"),
+        "vtg": lambda: w.vtg((x * 1000) % 360, abs(x)),
+        "zda": lambda: w.zda(t),
+        "hdt": lambda: w.hdt((x * 1000) % 360),
+        "hdt_empty": lambda: "$GPHDT,,T*1B",
+        "ths": lambda: w.ths((x * 1000) % 360, "A" if x > 0 else "V"),
+        "tra": lambda: w.tra(t, (x * 1000) % 360, x, -x, 4 if x > 0 else 0, 10, 1.0, 1),
+        "pashr": lambda: w.pashr(t, (x * 1000) % 360, x, -x),
+        "psti036": lambda: w.psti036(t, (x * 1000) % 360, x, -x, "R" if x > 0 else "N"),
+        "avr": lambda: w.ptnl_avr(t, (x * 1000) % 360 - 180, x, None, 1.0, 3, 1.5, 10),
+    }[kind]()
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from(_KINDS),
+            st.floats(1.6e9, 1.6e9 + 2 * 86400),
+            st.floats(-1.0, 1.0),
+            st.one_of(st.none(), st.floats(1.6e9, 1.6e9 + 3 * 86400)),
+        ),
+        max_size=60,
+    ),
+    st.sampled_from([None, "2020-09-13"]),
+)
+def test_any_sequence_of_valid_sentences_builds_a_consistent_track(items, date):
+    b = TrackBuilder(date=date)
+    n_gga = 0
+    for kind, t, x, host in items:
+        b.feed(_any_sentence(kind, t, x), host_time_s=host)
+        n_gga += kind in ("gga", "gga_empty")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = b.finish()
+    n = len(tr)
+    assert n <= n_gga and n == n_gga - tr.stats["duplicate_epochs"]
+    for name in TRACK_COLUMNS:
+        assert getattr(tr, name).shape == (n,)
+    finite = np.isfinite(tr.heading_deg)
+    assert np.all((tr.heading_deg[finite] >= 0) & (tr.heading_deg[finite] < 360))
+    assert np.isfinite(tr.time_s).all()
+    assert sum(tr.stats["fix_quality"].values()) == n
