@@ -797,3 +797,21 @@ def test_any_sequence_of_valid_sentences_builds_a_consistent_track(items, date):
     assert np.all((tr.heading_deg[finite] >= 0) & (tr.heading_deg[finite] < 360))
     assert np.isfinite(tr.time_s).all()
     assert sum(tr.stats["fix_quality"].values()) == n
+
+
+def test_gzip_log_and_cut_off_gzip(tmp_path):
+    import gzip
+
+    data = "".join(_drive(n=50)).encode()
+    path = tmp_path / "drive.nmea.gz"
+    path.write_bytes(gzip.compress(data))
+    assert len(read_nmea_log(path)) == 50
+    cut = tmp_path / "cut.nmea.gz"
+    cut.write_bytes(gzip.compress(data)[: len(gzip.compress(data)) // 2])
+    with pytest.warns(UserWarning, match="cut off"):
+        tr = read_nmea_log(cut)
+    assert 0 < len(tr) < 50
+    bad = tmp_path / "bad.nmea.gz"
+    bad.write_bytes(b"not gzip at all")
+    with pytest.warns(UserWarning, match="damaged"):
+        assert len(read_nmea_log(bad, date="2023-08-03")) == 0

@@ -27,10 +27,12 @@ and garbage bytes are skipped and counted in ``stats``.
 from __future__ import annotations
 
 import datetime as _dt
+import gzip
 import logging
 import math
 import os
 import warnings
+import zlib
 from array import array
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -1420,11 +1422,14 @@ def iter_log_lines(
     for key in ("lines", "comment_lines", "json_lines", "garbage_lines", "bad_host_time"):
         counters.setdefault(key, 0)
     try:
-        handle = open(path, "rb")  # noqa: SIM115 - closed below
+        if os.fspath(path).endswith(".gz"):
+            handle = gzip.open(path, "rb")
+        else:
+            handle = open(path, "rb")  # noqa: SIM115 - closed below
     except OSError as exc:
         raise InputError(f"cannot open NMEA log {os.fspath(path)!r}: {exc.strerror}") from exc
     with handle:
-        for raw in handle:
+        for raw in _lines_until_damage(handle, path):
             counters["lines"] += 1
             line = raw.strip()
             if not line:
@@ -1454,6 +1459,17 @@ def iter_log_lines(
             if host is None:
                 counters["bad_host_time"] += 1
             yield line[start:], host
+
+
+def _lines_until_damage(handle, path) -> Iterator[bytes]:  # noqa: ANN001 - file object
+    """Lines of a (possibly gzip) file; a damaged or cut-off gzip stream ends with a warning."""
+    try:
+        yield from handle
+    except (EOFError, OSError, zlib.error) as exc:
+        warnings.warn(
+            f"{os.fspath(path)}: NMEA log damaged or cut off ({exc}); read up to there",
+            stacklevel=4,
+        )
 
 
 def _tag_block(line: bytes) -> tuple[bytes, float | None]:
@@ -1503,9 +1519,9 @@ def read_nmea_log(
     Parameters
     ----------
     path : path-like
-        Plain sentences, one a line, optionally each with a host timestamp before it (POSIX
-        seconds or ISO-8601, space / tab / comma separated). ``#`` comment and JSON lines
-        (gpsd logs) are skipped.
+        Plain sentences (``.gz`` compressed or not), one a line, optionally each with a host
+        timestamp before it (POSIX seconds or ISO-8601, space / tab / comma separated) or an
+        NMEA 4.x tag block. ``#`` comment and JSON lines (gpsd logs) are skipped.
     date, geoid_sep_m, max_interp_gap_s
         As for :class:`TrackBuilder`.
 
