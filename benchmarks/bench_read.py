@@ -12,18 +12,34 @@ N_PACKETS = 40_000
 TARGET_PER_S = 200_000
 
 
+def _msop_packets(n: int):
+    import numpy as np
+
+    from orchardmap.sensors import rs16
+
+    rng = np.random.default_rng(0)
+    az = (np.arange(n * 12).reshape(n, 12) * 40) % 36000
+    dist = rng.integers(200, 6000, (n, 12, 32))
+    return rs16.encode_msop(1.7e9 + np.arange(n) * 0.001332, az, dist, rng.integers(0, 255, (n, 12, 32)))
+
+
 def _make_pcap(path: Path) -> int:
     from orchardmap.io.pcapwrite import PcapWriter
 
-    msop = bytes.fromhex("55aa050a5aa550a0") + bytes(1240)
+    packets = _msop_packets(N_PACKETS)
     nmea = b"$GNHDT,244.17,T*1C\r\n"
     t = 1_700_000_000_000_000_000
+    from orchardmap.sensors import rs16
+
+    difop = rs16.encode_difop(time_s=1.7e9, vertical_deg=rs16.NOMINAL_VERTICAL_DEG)
     with PcapWriter(path) as w:
         for i in range(N_PACKETS):
-            if i % 75 == 0:
+            if i % 750 == 0:
+                w.write_lidar(t, difop, port=7788)
+            elif i % 75 == 1:
                 w.write_nmea(t, nmea)
             else:
-                w.write_lidar(t, msop)
+                w.write_lidar(t, packets[i].tobytes())
             t += 1_332_000
     return N_PACKETS
 
@@ -70,7 +86,29 @@ def rows() -> list[dict]:
         t_ours = _best(ours)
         t_cls = _best(ours_classified)
         t_ref = _best(ref, repeat=1)
+
+        from orchardmap.io.scan import open_scan
+        from orchardmap.sensors import make_decoder
+
+        scan = open_scan(path)
+        t_sum = _best(lambda: scan.summary(decode=False), repeat=2)
+        payloads = [(d.time_s, d.payload) for k, d in iter_classified(path) if k in ("rs16_msop", "rs_difop")]
+
+        def decoder_only():
+            dec = make_decoder("rs16", time_source="host")
+            pts = 0
+            for t, p in payloads:
+                pts += sum(len(f) for f in dec.feed(t, p))
+            return pts + sum(len(f) for f in dec.finish())
+
+        def read_and_decode():
+            return sum(len(f) for f in open_scan(path, time_source="host").iter_frames())
+
+        n_points = decoder_only()
+        t_dec = _best(decoder_only, repeat=2)
+        t_all = _best(read_and_decode, repeat=2)
     ours_rate, cls_rate, ref_rate = n / t_ours, n / t_cls, n / t_ref
+    reader_share = max(0.0, (t_all - t_dec) / t_all)
     return [
         {"figure": "read pcap: datagrams/s (iter_datagrams)", "value": ours_rate, "unit": "1/s",
          "reference": f"dpkt UniversalReader + Ethernet parse {ref_rate:,.0f}/s", "ratio": ours_rate / ref_rate},
@@ -78,6 +116,13 @@ def rows() -> list[dict]:
          "reference": f"target {TARGET_PER_S:,}/s", "ratio": ours_rate / TARGET_PER_S},
         {"figure": "read + classify: datagrams/s (iter_classified)", "value": cls_rate, "unit": "1/s",
          "reference": f"target {TARGET_PER_S:,}/s", "ratio": cls_rate / TARGET_PER_S},
+        {"figure": "info --quick pass: datagrams/s (Scan.summary, no decoding)", "value": n / t_sum,
+         "unit": "1/s", "reference": f"target {TARGET_PER_S:,}/s", "ratio": n / t_sum / TARGET_PER_S},
+        {"figure": "open_scan().iter_frames: RS-16 points/s (read + decode)", "value": n_points / t_all,
+         "unit": "1/s", "reference": f"decoder alone on the same payloads {n_points / t_dec:,.0f}/s",
+         "ratio": t_dec / t_all},
+        {"figure": "reader share of read + decode time", "value": reader_share, "unit": "fraction",
+         "reference": "decoder time on pre-read payloads", "ratio": reader_share},
     ]
 
 

@@ -96,6 +96,9 @@ _MAX_CAPLEN = 1 << 18
 _U16 = struct.Struct("!H")
 _IP_FIXED = struct.Struct("!BxHxxHxB")  # ver/ihl, total length, flags/fragment, protocol
 _UDP = struct.Struct("!HHH")
+# Ethernet II + 20-byte IPv4 + UDP: ethertype, ver/ihl, total length, flags/fragment, protocol,
+# source and destination address as one 64-bit word, ports, UDP length.
+_ETH_IPV4_UDP = struct.Struct("!12xHBxH2xHxB2xQHHH")
 
 
 class Datagram(NamedTuple):
@@ -386,8 +389,22 @@ def _make_frame_parser(linktype: int, stats: ReadStats):
         return addr(buf[o + 12 : o + 16]), addr(buf[o + 16 : o + 20]), sport, dport, buf[u + 8 : u + ulen]
 
     if linktype == LINKTYPE_ETHERNET:
+        fast = _ETH_IPV4_UDP.unpack_from
+        pair_cache: dict[int, tuple[str, str]] = {}
 
         def parse(buf: bytes, start: int, end: int):
+            # Fast path: untagged Ethernet, IPv4 without options, unfragmented UDP — one unpack.
+            if end - start >= 42:
+                etype, vihl, total_len, frag, proto, addrs, sport, dport, ulen = fast(buf, start)
+                if (etype == 0x0800 and vihl == 0x45 and proto == 17 and not frag & 0x3FFF
+                        and 8 <= ulen <= total_len - 20 and start + 14 + total_len <= end):
+                    pair = pair_cache.get(addrs)
+                    if pair is None:
+                        if len(pair_cache) > 4096:
+                            pair_cache.clear()
+                        raw = addrs.to_bytes(8, "big")
+                        pair = pair_cache[addrs] = (ntoa(raw[:4]), ntoa(raw[4:]))
+                    return pair[0], pair[1], sport, dport, buf[start + 42 : start + 34 + ulen]
             if end - start < 14:
                 problems["short_frame"] += 1
                 return None
