@@ -815,3 +815,18 @@ def test_gzip_log_and_cut_off_gzip(tmp_path):
     bad.write_bytes(b"not gzip at all")
     with pytest.warns(UserWarning, match="damaged"):
         assert len(read_nmea_log(bad, date="2023-08-03")) == 0
+
+
+def test_stream_parser_without_verification_and_feed_many():
+    p = NmeaStreamParser(verify=False)
+    data = b"$GNHDT,244.28,T*14\r\n!AIVDM,1,1,,A,13aEOK?P00PD2wVMdLDRhgvL289?,0*26\r\n"
+    assert p.feed(data) == [
+        b"$GNHDT,244.28,T*14",
+        b"!AIVDM,1,1,,A,13aEOK?P00PD2wVMdLDRhgvL289?,0*26",
+    ]
+    b = TrackBuilder()
+    lines = _drive(n=5)
+    b.feed_many(lines, [T0 + 0.1 * (k // 3) for k in range(len(lines))])
+    tr = b.finish()
+    assert len(tr) == 5 and tr.stats["date_source"] == "receiver"
+    np.testing.assert_allclose(tr.host_time_s, T0 + 0.1 * np.arange(5))
