@@ -319,19 +319,24 @@ class VoxelAccumulator:
             base = ends[lo - 1] if lo else 0
             hi = max(int(np.searchsorted(ends, base + max_crossings, side="right")), lo + 1)
             if ends[hi - 1] > base:
-                total += self._traverse(org[lo:hi], d[lo:hi], i0[lo:hi], n_ax[lo:hi],
-                                        pack_keys(*i1[lo:hi].T))
+                total += self._traverse(org[lo:hi], d[lo:hi], i0[lo:hi], n_ax[lo:hi])
             lo = hi
         self.stats["ray_samples"] += total
         if self._ray_pending_n >= max(_MERGE_MIN, 2 * self._ray_keys.shape[0]):
             self._merge_rays()
         return total
 
-    def _traverse(self, org, d, i0, n_ax, hit_keys) -> int:
-        """Pass-through keys of a block of rays (parameters as prepared by :meth:`add_rays`)."""
+    def _traverse(self, org, d, i0, n_ax) -> int:
+        """Pass-through keys of a block of rays (parameters as prepared by :meth:`add_rays`).
+
+        Each boundary crossing moves the ray into the next voxel along one axis, i.e. adds
+        ``±stride`` to the packed key; sorted by their place along the ray, the running sum of
+        those steps names the voxel before every crossing, which is the voxel passed through.
+        """
         v = self.voxel_m
         nr = org.shape[0]
-        rays, ts = [], []
+        strides = (1 << (2 * _BITS), 1 << _BITS, 1)
+        rays, ts, steps = [], [], []
         for a in range(3):
             na = n_ax[:, a]
             m = int(na.sum())
@@ -339,27 +344,28 @@ class VoxelAccumulator:
                 continue
             ray = np.repeat(np.arange(nr), na)
             s = np.arange(m) - np.repeat(np.cumsum(na) - na, na)
-            pos = d[ray, a] > 0
+            da = d[ray, a]
+            pos = da > 0
             # boundary index: i0 + 1 + s going up, i0 - s going down
             b = np.where(pos, i0[ray, a] + 1 + s, i0[ray, a] - s) * v
             rays.append(ray)
-            ts.append((b - org[ray, a]) / d[ray, a])  # fraction of the ray, in (0, 1]
+            ts.append((b - org[ray, a]) / da)  # fraction of the ray, in (0, 1]
+            steps.append(np.where(pos, strides[a], -strides[a]))
         ray = np.concatenate(rays)
         t = np.clip(np.concatenate(ts), 0.0, 1.0)
-        order = np.argsort(ray + t * 0.999999, kind="stable")
+        order = np.argsort(ray + t * 0.999999)
         ray = ray[order]
-        t = t[order]
-        new_ray = np.r_[True, ray[1:] != ray[:-1]]
-        t_prev = np.where(new_ray, 0.0, np.r_[0.0, t[:-1]])
-        # the segment before each crossing lies in one voxel: its midpoint names it
-        mid = 0.5 * (t_prev + t)
-        p = org[ray] + d[ray] * mid[:, None]
-        keys, kok = _keys_of(p[:, 0], p[:, 1], p[:, 2], v)
-        keep = kok & (keys != hit_keys[ray])
-        keep[1:] &= ~((keys[1:] == keys[:-1]) & ~new_ray[1:])
-        keys = keys[keep]
-        if keys.size == 0:
-            return 0
+        step = np.concatenate(steps)[order]
+        csum = np.cumsum(step)
+        new_ray = np.empty(ray.shape[0], bool)
+        new_ray[0] = True
+        np.not_equal(ray[1:], ray[:-1], out=new_ray[1:])
+        first = np.flatnonzero(new_ray)
+        # steps taken before this crossing within its ray
+        before = csum - step
+        before -= np.repeat(before[first], np.diff(np.r_[first, ray.shape[0]]))
+        key0 = pack_keys(*i0.T)
+        keys = key0[ray] + before
         u, c = np.unique(keys, return_counts=True)
         self._ray_pending.append((u, c.astype(np.uint32)))
         self._ray_pending_n += u.shape[0]
