@@ -90,6 +90,23 @@ def rows() -> list[dict]:
     out.append({"figure": "three sizes (0.1/0.25/0.5 m) fed the same points, points/s",
                 "value": n / dt3, "unit": "points/s",
                 "reference": "sum of the three single-size runs", "ratio": sum(best.values()) / dt3})
+    # free-space traversal: rays from the sensor (1.5 m up, moving with the frames) to the points
+    ray_frames = frames[:20]
+    acc = VoxelAccumulator(0.25)
+    t = time.perf_counter()
+    for f, (xyz, _) in enumerate(ray_frames):
+        acc.add_rays(np.array([0.0, 0.1 * f - 3.0, 1.5]), xyz)
+    acc.finish()
+    dt = time.perf_counter() - t
+    n_rays = len(ray_frames) * PER_FRAME
+    out.append({"figure": "ray traversal 0.25 m (exact, add_rays), rays/s",
+                "value": n_rays / dt, "unit": "rays/s",
+                "reference": f"hits at 0.25 m in this run {n / best[0.25]:,.0f}/s "
+                             "(OctoMap anchor: 0.2-1.3 M points/s)",
+                "ratio": (n_rays / dt) / (n / best[0.25])})
+    out.append({"figure": "ray traversal 0.25 m, voxel crossings per ray",
+                "value": acc.stats["ray_samples"] / n_rays, "unit": "voxels", "reference": "",
+                "ratio": ""})
     return out
 
 
