@@ -258,3 +258,23 @@ def test_real_bag_and_pcap_give_the_same_frames(real_data):
     for fa, fb in zip(a, b):
         for name in ("x", "y", "z", "intensity", "ring", "azimuth_deg", "packet", "slot"):
             np.testing.assert_array_equal(fa[name], fb[name])
+
+
+def test_damaged_packet_keeps_packet_ordinals(tmp_path):
+    path = tmp_path / "damaged.pcap"
+    pk = _msop_packets(200, T0_S)
+    pk[100, 0:4] = 0  # magic destroyed: classified stray, but it is packet 100 of the stream
+    with PcapWriter(path) as w:
+        for i, p in enumerate(pk):
+            w.write_lidar(int((T0_S + i * PKT_S) * 1e9), p.tobytes())
+    with pytest.warns(UserWarning, match="no DIFOP"):
+        pts = np.concatenate(list(open_scan(path).iter_frames()))
+    packets = np.unique(pts["packet"])
+    assert packets.tolist() == [i for i in range(200) if i != 100]
+    with pytest.warns(UserWarning, match="no DIFOP"):
+        s = open_scan(path).summary()
+    assert s["lidar"]["damaged_data_packets"] == 1 and s["lidar"]["data_packets"] == 199
+    probs = {p["problem"]: p["count"] for p in s["problems"]}
+    assert "stray traffic: udp" not in probs and probs["LiDAR bad magic"] == 1
+    quick = {p["problem"]: p["count"] for p in open_scan(path).summary(decode=False)["problems"]}
+    assert quick["damaged LiDAR data packets"] == 1

@@ -46,6 +46,7 @@ ROBOSENSE = ("rs16", "helios16p")
 # A pause in the LiDAR stream longer than this (a whole revolution at 10 Hz) counts as a gap.
 LIDAR_GAP_S = 0.1
 _CLOCK_SAMPLES = 4096
+_DATA_LENGTHS = (1248, 1206)
 _NMEA_SNIFF = 1 << 16
 
 
@@ -179,6 +180,15 @@ class Scan:
                 elif src != state["source"]:
                     stray["other_lidar"] += 1
                     return None
+                return "data"
+            if kind == "stray" and state["source"] is not None and len(d.payload) in _DATA_LENGTHS \
+                    and (d.src_ip, d.dst_port) == state["source"]:
+                # A damaged data packet of the chosen stream still goes to the decoder, which
+                # skips and counts it, so that ``packet`` stays the ordinal of every data packet.
+                stray["udp"] -= 1
+                if not stray["udp"]:
+                    del stray["udp"]
+                stats.problems["damaged_lidar_packet"] += 1
                 return "data"
             if kind == "rs_difop" and state["kind"] in (None, "rs16_msop", "helios_msop"):
                 src = state["source"][0] if state["source"] else None
@@ -410,6 +420,7 @@ class _LidarTally:
         self.az_time_ns = 0
         self.vlp_modes: Counter = Counter()
         self.kind: str | None = None
+        self.damaged = 0
 
     def add(self, kind: str, role: str, d: Datagram) -> None:
         if role == "difop":
@@ -419,6 +430,11 @@ class _LidarTally:
                     self.held.append(d)
                 else:
                     self._feed(d)
+            return
+        if kind == "stray":  # a damaged packet of the stream: only the decoder sees it
+            self.damaged += 1
+            if self.decode and self.decoder is not None:
+                self._feed(d)
             return
         self.kind = kind
         self.data += 1
@@ -492,6 +508,7 @@ class _LidarTally:
             "sensor": KIND_TO_SENSOR.get(kind) if kind else None,
             "source": None if state.get("source") is None else f"{state['source'][0]} -> port {state['source'][1]}",
             "data_packets": self.data,
+            "damaged_data_packets": self.damaged,
             "difop_packets": self.difop,
             "difop_present": self.difop > 0 if kind in ("rs16_msop", "helios_msop") else None,
             "revolutions_from_headers": self.wraps + (1 if self.data else 0),
@@ -576,6 +593,9 @@ def _problems(stats: ReadStats, lidar: _LidarTally, track, summary: dict) -> lis
     for key in ("bad_ip_header", "short_ip_header", "bad_udp_header", "bad_udp_length", "short_frame",
                 "unknown_interface", "unsupported_link_type", "bad_message", "bad_message_definition"):
         add(key.replace("_", " "), p.get(key, 0))
+    if not summary["lidar"].get("decoder_stats"):  # else the decoder's own counts say it
+        add("damaged LiDAR data packets", p.get("damaged_lidar_packet", 0),
+            "right length and port, wrong magic: skipped by the decoder")
     add("IP length larger than the frame", p.get("ip_length_exceeds_frame", 0),
         "UDP length trusted (VLP-16 position packets do this)")
     add("packets without timestamp", p.get("no_timestamp", 0), "pcapng simple packet blocks")
