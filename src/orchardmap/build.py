@@ -29,11 +29,16 @@ from orchardmap.attitude import AttitudeSmoother, attitude_from_plane, expected_
 from orchardmap.config import BuildConfig
 from orchardmap.errors import InputError, NoFixError, TimeRangeError
 from orchardmap.geo.frames import frame_definitions, mount_rotation
-from orchardmap.geo.rowangle import RowAngle, axial_difference_deg, row_angle_from_headings
+from orchardmap.geo.rowangle import (
+    RowAngle,
+    axial_difference_deg,
+    row_angle_from_headings,
+    row_angle_from_passes,
+)
 from orchardmap.geo.trajectory import Passes, Trajectory, find_passes
 from orchardmap.georef import georeference_points
 
-__all__ = ["BuildResult", "run_build", "map_path_for", "BottomKSampler", "two_pass_agreement",
+__all__ = ["BuildResult", "run_build", "map_path_for", "BottomKSampler", "TileSampler", "two_pass_agreement",
            "input_sha256", "make_trajectory", "prepare_geometry"]
 
 logger = logging.getLogger(__name__)
@@ -116,15 +121,86 @@ class BottomKSampler:
         return self._pts[0][order]
 
 
+class TileSampler:
+    """All points of a random subset of ``tile_m`` × ``tile_m`` columns, at most ~``k`` points.
+
+    A tile is kept when a hash of its index falls below a threshold that is lowered (dropping
+    tiles) whenever the kept points exceed ``2 k``: the kept tiles keep their full point
+    density, so nearest-neighbour distances inside them are not inflated by subsampling, and
+    two samplers with the same ``tile_m`` and ``salt`` keep the same tiles.
+    """
+
+    def __init__(self, k: int, tile_m: float = 1.0, salt: int = 0x9E3779B97F4A7C15) -> None:
+        self.k = int(k)
+        self.tile_m = float(tile_m)
+        self.salt = np.uint64(salt & 0xFFFFFFFFFFFFFFFF)
+        self.threshold = 1.0
+        self._pts: list[np.ndarray] = []
+        self._h: list[np.ndarray] = []
+        self._n = 0
+        self.seen = 0
+
+    def _hash(self, xy: np.ndarray) -> np.ndarray:
+        ij = np.floor(xy / self.tile_m).astype(np.int64)
+        with np.errstate(over="ignore"):
+            h = (ij[:, 0].astype(np.uint64) * np.uint64(0x9E3779B185EBCA87)) ^ (
+                ij[:, 1].astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F)) ^ self.salt
+            h ^= h >> np.uint64(31)
+            h *= np.uint64(0xBF58476D1CE4E5B9)
+            h ^= h >> np.uint64(29)
+        return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+
+    def add(self, xyz: np.ndarray) -> None:
+        n = xyz.shape[0]
+        self.seen += n
+        if n == 0:
+            return
+        h = self._hash(xyz[:, :2])
+        sel = h < self.threshold
+        if sel.any():
+            self._pts.append(np.asarray(xyz[sel], np.float32))
+            self._h.append(h[sel])
+            self._n += int(sel.sum())
+            if self._n > 2 * self.k:
+                self.shrink(self.k)
+
+    def shrink(self, k: int) -> None:
+        """Lower the threshold until at most about ``k`` points are kept."""
+        if not self._pts:
+            return
+        h = np.concatenate(self._h)
+        pts = np.concatenate(self._pts)
+        if h.size > k:
+            u, cnt = np.unique(h, return_counts=True)
+            cum = np.cumsum(cnt)
+            j = int(np.searchsorted(cum, k, side="right"))
+            self.threshold = float(u[j]) if j < u.size else self.threshold
+            keep = h < self.threshold
+            h, pts = h[keep], pts[keep]
+        self._pts, self._h, self._n = [pts], [h], h.size
+
+    def points(self) -> np.ndarray:
+        if not self._pts:
+            return np.zeros((0, 3), np.float32)
+        self.shrink(self.k)
+        return self._pts[0]
+
+    def tiles_below(self, threshold: float, xyz: np.ndarray) -> np.ndarray:
+        """Mask of the points whose tile is below ``threshold`` (to align two samplers)."""
+        return self._hash(xyz[:, :2]) < threshold
+
+
 def two_pass_agreement(a: np.ndarray, b: np.ndarray, *, query_points: int = 20000,
-                       max_distance_m: float = 0.25) -> dict:
+                       max_distance_m: float = 0.25, voxel_m: float = 0.25,
+                       min_each: int = 10, seed: int = 0) -> dict:
     """Agreement of canopy points seen by passes in opposite directions.
 
-    Median nearest-neighbour distance (scipy cKDTree) from a subsample of ``a`` to ``b``, over
-    the query points that have a neighbour within ``max_distance_m`` (the canopy both
-    directions saw). The same statistic from ``a``'s query points to the rest of ``a`` (same
-    density, same direction) is the sampling floor; the mean neighbour offset shows a
-    systematic shift (lever arm, heading offset, clock offset).
+    ``a`` and ``b`` are full-density points of the same tiles (:class:`TileSampler`). The
+    comparison is restricted to the canopy both directions saw well: voxels (``voxel_m``)
+    holding at least ``min_each`` points of each. From a random subset of ``a``'s points there,
+    the median nearest-neighbour distance (scipy cKDTree) to ``b`` is the agreement; the same
+    statistic against ``a`` itself with the query point left out is the sampling floor; the
+    mean neighbour offset shows a systematic shift (lever arm, heading offset, clock offset).
     """
     from scipy.spatial import cKDTree
 
@@ -132,24 +208,38 @@ def two_pass_agreement(a: np.ndarray, b: np.ndarray, *, query_points: int = 2000
     if len(a) < 100 or len(b) < 100:
         out["median_nn_m"] = None
         return out
-    nq = min(query_points, len(a) // 4)
-    q, rest = a[:nq].astype(np.float64), a[nq:].astype(np.float64)
-    # subsample the opposite direction to the density of the same-direction reference
-    bb = b[: len(rest)].astype(np.float64)
-    tb = cKDTree(bb)
-    d, i = tb.query(q, distance_upper_bound=max_distance_m)
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    k3 = np.floor(np.concatenate([a, b]) / voxel_m).astype(np.int64)
+    k3 -= k3.min(axis=0)
+    span = k3.max(axis=0) + 1
+    packed = (k3[:, 0] * span[1] + k3[:, 1]) * span[2] + k3[:, 2]
+    _, inv = np.unique(packed, return_inverse=True)
+    inv = inv.reshape(-1)
+    ca = np.bincount(inv[: len(a)], minlength=inv.max() + 1)
+    cb = np.bincount(inv[len(a):], minlength=inv.max() + 1)
+    both = (ca >= min_each) & (cb >= min_each)
+    ia = np.flatnonzero(both[inv[: len(a)]])
+    out["shared_voxels"] = int(both.sum())
+    out["shared_fraction_a"] = round(float(ia.size / len(a)), 4)
+    if ia.size < 50:
+        out["median_nn_m"] = None
+        return out
+    rng = np.random.default_rng(seed)
+    qi = rng.choice(ia, size=min(query_points, ia.size), replace=False)
+    q = a[qi]
+    d, i = cKDTree(b).query(q, distance_upper_bound=max_distance_m)
     ok = np.isfinite(d)
-    ta = cKDTree(rest)
-    d0, _ = ta.query(q, distance_upper_bound=max_distance_m)
+    d0, _ = cKDTree(a).query(q, k=2, distance_upper_bound=max_distance_m)
+    d0 = d0[:, 1]
     ok0 = np.isfinite(d0)
     out.update(
         median_nn_m=round(float(np.median(d[ok])), 4) if ok.any() else None,
         same_direction_median_nn_m=round(float(np.median(d0[ok0])), 4) if ok0.any() else None,
-        overlap_fraction=round(float(ok.mean()), 4),
-        query_points=int(nq),
+        query_points=int(q.shape[0]),
     )
     if ok.any():
-        off = bb[i[ok]] - q[ok]
+        off = b[i[ok]] - q[ok]
         out["mean_offset_row_m"] = [round(float(v), 4) for v in off.mean(axis=0)]
     return out
 
@@ -164,6 +254,7 @@ class Geometry:
     r_mount: np.ndarray
     lever_arm_m: np.ndarray
     expected_normal: np.ndarray
+    row_alternative: RowAngle | None = None
 
 
 def make_trajectory(track, cfg: BuildConfig) -> Trajectory:
@@ -196,13 +287,30 @@ def prepare_geometry(track_or_traj, cfg: BuildConfig) -> Geometry:
         except InputError as exc:
             raise InputError(f"{exc}; give the row bearing with --row-angle") from None
     st = cfg.steady
-    passes = find_passes(traj, row.row_angle_deg, max_heading_dev_deg=st.max_heading_dev_deg,
-                         min_pass_s=st.min_pass_s, min_speed_m_s=st.min_speed_m_s,
-                         speed_band=st.speed_band, steady_enabled=st.enabled)
+
+    def _passes(angle):
+        return find_passes(traj, angle, max_heading_dev_deg=st.max_heading_dev_deg,
+                           min_pass_s=st.min_pass_s, min_speed_m_s=st.min_speed_m_s,
+                           speed_band=st.speed_band, steady_enabled=st.enabled)
+
+    passes = _passes(row.row_angle_deg)
+    alt = None
+    if ra.row_angle_deg is None and passes.count:
+        # straight driving only: headings within 2° of the first estimate (no turn entries)
+        dev = np.abs(axial_difference_deg(traj.heading_at_epochs(), row.row_angle_deg))
+        sel = passes.pass_id * (passes.steady & (dev <= 2.0))
+        try:
+            alt = row_angle_from_passes(traj.enu_m, sel)
+        except InputError:
+            alt = None
+        if alt is not None and ra.method == "passes":
+            row, alt = alt, row
+            passes = _passes(row.row_angle_deg)
+    row_alt = alt
     m = cfg.mount
     r = mount_rotation(m.roll_deg, m.pitch_deg, m.yaw_deg)
     return Geometry(traj, row, passes, r, np.asarray(m.lever_arm_m, np.float64),
-                    expected_ground_normal_lidar(r))
+                    expected_ground_normal_lidar(r), row_alt)
 
 
 @dataclass
@@ -400,8 +508,7 @@ def run_build(
                                      traj.origin[2]), *traj.origin, row_angle)
             tcent = TreeCentroids(tx, ty)
     writer = _CloudWriter(Path(points_path), traj.origin, row_angle) if points_path else None
-    samplers = {1: BottomKSampler(two_pass_sample, seed=1), -1: BottomKSampler(two_pass_sample,
-                                                                                 seed=2)}
+    samplers = {1: TileSampler(two_pass_sample), -1: TileSampler(two_pass_sample)}
     rmin, rmax = cfg.range_filter.min_m, cfg.range_filter.max_m
     t_lo, t_hi = traj.time_range_s
     skipped: Counter[str] = Counter()
@@ -440,6 +547,7 @@ def run_build(
         return fn
 
     def process(p: _Pending) -> None:
+        c0 = time.process_time()
         xyz = np.column_stack([p.pts["x"], p.pts["y"], p.pts["z"]])
         fn = attitude_fn_for(p)
         xyz_row, valid = georeference_points(
@@ -449,7 +557,8 @@ def run_build(
         if fn is not None and use_ground:
             a = fn(np.array([p.t_mid]))
             att_log.append((float(a[0][0]), float(a[1][0])))
-        counts["points_fix_gap"] += int(np.count_nonzero(~valid))
+        c1 = time.process_time()
+        stage["georef"] += c1 - c0
         keep = valid & p.keep
         pts_drop["fix_gap"] += int(np.count_nonzero(~valid))
         pts_drop["not_steady"] += int(np.count_nonzero(valid & ~p.keep))
@@ -469,20 +578,24 @@ def run_build(
                 sel = cidx[cp == v]
                 for acc in accs.values():
                     acc.add(xyz_row[sel], p.pts["intensity"][sel], p.frame_no, int(v))
+            c2 = time.process_time()
+            stage["voxels"] += c2 - c1
             if passes.count:
                 d = passes.direction[np.maximum(cp.astype(np.int64) - 1, 0)]
                 for s in (1, -1):
                     samplers[s].add(xyz_row[cidx[d == s]])
+            stage["self_checks"] += time.process_time() - c2
         if writer is not None:
+            c3 = time.process_time()
             k = np.flatnonzero(keep)
             writer.write(xyz_row[k], p.pts[k], p.time_s[k], p.is_ground[k], pid[k])
+            stage["points_file"] += time.process_time() - c3
         if truth is not None and tcent is not None:
-            lab = truth.point_labels(p.pts["packet"], p.pts["slot"])
-            band = keep & (p.height_m > 0.25) & (p.height_m < 0.55)
             if truth.labels is not None:
-                band &= lab == 2
+                # the points truly on a trunk: where the build put them vs the true trunk axis
+                band = keep & (truth.point_labels(p.pts["packet"], p.pts["slot"]) == 2)
             else:
-                band &= ~p.is_ground
+                band = keep & ~p.is_ground & (p.height_m > 0.25) & (p.height_m < 0.55)
             tcent.add(xyz_row[band, :2])
 
     def release_ready(final: bool = False) -> None:
@@ -503,11 +616,18 @@ def run_build(
         released.clear()
 
     _seq_of_time: dict[float, int] = {}
+    stage: Counter[str] = Counter()
     last_seq_time = None
 
     import itertools
 
-    for frame in itertools.chain([] if first is None else [first], frames_iter):
+    chained = itertools.chain([] if first is None else [first], frames_iter)
+    while True:
+        d0 = time.process_time()
+        frame = next(chained, None)
+        stage["decode"] += time.process_time() - d0
+        if frame is None:
+            break
         decoded += 1
         if max_frames is not None and decoded > max_frames:
             break
@@ -568,9 +688,10 @@ def run_build(
         pts = frame[rng_ok]
         tk = t[rng_ok]
         xyz = np.column_stack([pts["x"], pts["y"], pts["z"]])
-        g0 = time.perf_counter()
+        g0 = time.process_time()
         res = tracker.segment(xyz)
-        ground_stats["seconds"] += time.perf_counter() - g0
+        ground_stats["seconds"] += time.process_time() - g0
+        stage["ground"] += time.process_time() - g0
         ground_stats["frames"] += 1
         ground_stats["iterations_sum"] += int(res.iterations)
         is_ground = np.asarray(res.is_ground, bool)
@@ -618,7 +739,14 @@ def run_build(
     cpu = time.process_time() - cpu_start
     drive_s = max(lidar_range[1] - lidar_range[0], 0.0) if np.isfinite(lidar_range[0]) else 0.0
 
-    two_pass = two_pass_agreement(samplers[1].points(), samplers[-1].points())
+    pa, pb = samplers[1].points(), samplers[-1].points()
+    # the same tiles on both sides: cut both to the lower of the two thresholds
+    thr = min(samplers[1].threshold, samplers[-1].threshold)
+    pa = pa[samplers[1].tiles_below(thr, pa)]
+    pb = pb[samplers[-1].tiles_below(thr, pb)]
+    c4 = time.process_time()
+    two_pass = two_pass_agreement(pa, pb)
+    stage["self_checks"] += time.process_time() - c4
     summary: dict[str, Any] = {
         "version": __version__,
         "input": str(scan_path),
@@ -636,7 +764,8 @@ def run_build(
             "canopy": int(counts["points_canopy"]),
             "dropped": {k: int(v) for k, v in sorted(pts_drop.items())},
         },
-        "row_angle": geo.row.to_dict(),
+        "row_angle": dict(geo.row.to_dict(), alternative=None if geo.row_alternative is None
+                          else geo.row_alternative.to_dict()),
         "row_angle_deg": row_angle,
         "origin": {"lat": traj.origin[0], "lon": traj.origin[1], "h": traj.origin[2]},
         "passes": passes.summary(),
@@ -659,7 +788,9 @@ def run_build(
             "cpu_seconds": round(cpu, 3),
             "drive_seconds": round(drive_s, 3),
             "real_time_factor": round(drive_s / elapsed, 2) if elapsed > 0 else None,
+            "real_time_factor_cpu": round(drive_s / cpu, 2) if cpu > 0 else None,
             "points_per_s": round(counts["points_in"] / elapsed) if elapsed > 0 else None,
+            "stages_cpu_s": {k: round(v, 3) for k, v in sorted(stage.items())},
         },
     }
     if scan.decoder is not None:
@@ -671,6 +802,10 @@ def run_build(
             acc_t["row_angle_error_deg"] = round(float(axial_difference_deg(row_angle,
                                                                             truth.row_angle_deg)), 5)
             acc_t["row_angle_true_deg"] = truth.row_angle_deg
+            if geo.row_alternative is not None:
+                acc_t["row_angle_alternative_error_deg"] = round(float(axial_difference_deg(
+                    geo.row_alternative.row_angle_deg, truth.row_angle_deg)), 5)
+                acc_t["row_angle_alternative_method"] = geo.row_alternative.method
         if tcent is not None:
             acc_t["tree_position"] = tcent.result()
         summary["truth"] = acc_t

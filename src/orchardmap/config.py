@@ -175,6 +175,11 @@ class RowAngleConfig(_Stage):
     """Row bearing from the heading histogram (paper §2.2.1)."""
 
     row_angle_deg: float | None = Field(None, description="Given row bearing; skips estimation")
+    method: Literal["histogram", "passes"] = Field(
+        "histogram",
+        description="histogram: axial mean of the headings near the histogram peak (paper, "
+        "refined); passes: the common direction of the driven passes (total least squares)",
+    )
     bin_deg: float = Field(0.5, gt=0, le=10)
     refine_halfwidth_deg: float = Field(
         3.0, gt=0, description="Samples within this of the peak are averaged (axial mean)"

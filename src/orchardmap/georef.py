@@ -103,31 +103,39 @@ def apply_transforms(xyz: np.ndarray, time_s: np.ndarray, knots_s: np.ndarray, m
         Row-frame metres.
     """
     n = xyz.shape[0]
-    out = np.empty((n, 3), dtype=np.float64)
     if n == 0:
-        return out
+        return np.empty((0, 3), dtype=np.float64)
     nk = knots_s.size
-    if nk == 1:
-        return np.asarray(xyz, np.float64) @ m[0].T + b[0]
+    x = np.asarray(xyz)
+    if nk == 1 or knots_s[-1] <= knots_s[0]:
+        return x.astype(np.float64) @ m[0].T + b[0]
+    t = np.asarray(time_s, np.float64)
     dt = (knots_s[-1] - knots_s[0]) / (nk - 1)
-    if dt <= 0:
-        return np.asarray(xyz, np.float64) @ m[0].T + b[0]
-    u = (np.asarray(time_s, np.float64) - knots_s[0]) / dt
+    u = (t - knots_s[0]) / dt
     k = np.clip(u.astype(np.int64), 0, nk - 2)
-    f = (u - k)[:, None]
-    x = np.asarray(xyz, np.float64)
-    dm = m[1:] - m[:-1]
-    db = b[1:] - b[:-1]
-    if n > 1 and np.all(k[1:] >= k[:-1]):
-        # time-ordered frame: one matrix product per knot interval, no per-point gather
+    f = u - k
+    ordered = n < 2 or bool(np.all(k[1:] >= k[:-1]))
+    # p = [x, f x, 1, f] @ [Mᵀ; dMᵀ; b; db] within knot interval j, f its fraction
+    big = np.empty((n, 8), dtype=np.float64)
+    big[:, 0:3] = x
+    np.multiply(big[:, 0:3], f[:, None], out=big[:, 3:6])
+    big[:, 6] = 1.0
+    big[:, 7] = f
+    w = np.empty((nk - 1, 8, 3))
+    w[:, 0:3] = np.transpose(m[:-1], (0, 2, 1))
+    w[:, 3:6] = np.transpose(m[1:] - m[:-1], (0, 2, 1))
+    w[:, 6] = b[:-1]
+    w[:, 7] = b[1:] - b[:-1]
+    if ordered:
+        # time-ordered frame: the knot intervals are slices; no per-point gather
         edges = np.searchsorted(k, np.arange(nk), side="left")
-        for j in np.flatnonzero(edges[1:] > edges[:-1]):  # loop over knot intervals (≤ ~10)
-            s = slice(edges[j], edges[j + 1])
-            xs = x[s]
-            out[s] = xs @ m[j].T + b[j] + f[s] * (xs @ dm[j].T + db[j])
+        out = np.empty((n, 3), dtype=np.float64)
+        for j in range(nk - 1):  # one product per knot interval (~10 per frame)
+            a, e = edges[j], edges[j + 1]
+            if e > a:
+                np.matmul(big[a:e], w[j], out=out[a:e])
         return out
-    mm = m[k] + f[:, :, None] * dm[k]
-    return np.einsum("nij,nj->ni", mm, x) + b[k] + f * db[k]
+    return np.einsum("ni,nij->nj", big, w[k])
 
 
 def georeference_points(

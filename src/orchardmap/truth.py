@@ -108,7 +108,15 @@ def load_truth(folder: str | Path) -> Truth:
             raise InputError(f"{lp}: expected a 2-D label array, got shape {labels.shape}")
     ids, lat, lon, h = [], [], [], []
     tp = d / "trees.csv"
-    if tp.is_file():
+    if isinstance(meta.get("trees"), list) and meta["trees"]:
+        # the simulator's true trunk positions (trees.csv carries the field crew's noise)
+        for t in meta["trees"]:
+            if t.get("present", True) and "lat" in t and "lon" in t:
+                ids.append(str(t.get("tree_id", len(ids) + 1)))
+                lat.append(float(t["lat"]))
+                lon.append(float(t["lon"]))
+                h.append(float(t.get("height_m") or "nan"))
+    elif tp.is_file():
         with tp.open(newline="", encoding="utf-8") as f:
             for row in csv.DictReader(f):
                 try:
@@ -156,7 +164,13 @@ class GroundScore:
 
 
 class TreeCentroids:
-    """Streaming per-tree horizontal centroid of trunk-height points near each true trunk.
+    """Streaming per-tree trunk position from the points the build put near each true trunk.
+
+    Two estimates per tree, both from running sums (memory per tree is constant): the
+    horizontal centroid of the points, and the centre of a least-squares circle (Kåsa fit) through
+    them, which removes the bias of a trunk seen from one side only (the centroid of a half
+    cylinder sits ~0.8 radius towards the viewer). Sums are taken relative to the true position
+    for numerical range only.
 
     Parameters
     ----------
@@ -166,53 +180,85 @@ class TreeCentroids:
         Points within this horizontal distance of a true trunk count for it.
     """
 
+    _N_SUMS = 8  # x, y, xx, yy, xy, xz, yz, z  (z = x² + y²)
+
     def __init__(self, x_row: np.ndarray, y_row: np.ndarray, radius_m: float = 0.4) -> None:
         from scipy.spatial import cKDTree
 
         self.xy = np.column_stack([x_row, y_row])
         self.radius_m = float(radius_m)
         self._tree = cKDTree(self.xy) if len(self.xy) else None
-        n = len(self.xy)
-        self.sx = np.zeros(n)
-        self.sy = np.zeros(n)
-        self.n = np.zeros(n, np.int64)
+        self.sums = np.zeros((len(self.xy), self._N_SUMS))
+        self.n = np.zeros(len(self.xy), np.int64)
 
     def add(self, xy_row: np.ndarray) -> None:
-        """Add trunk-height points (row frame, (N, 2) metres)."""
+        """Add points at trunk height (row frame, (N, 2) metres)."""
         if self._tree is None or xy_row.shape[0] == 0:
             return
         d, idx = self._tree.query(xy_row, distance_upper_bound=self.radius_m)
         ok = np.isfinite(d)
         idx = idx[ok]
+        loc = xy_row[ok] - self.xy[idx]
+        x, y = loc[:, 0], loc[:, 1]
+        z = x * x + y * y
         m = len(self.xy)
-        self.sx += np.bincount(idx, weights=xy_row[ok, 0], minlength=m)
-        self.sy += np.bincount(idx, weights=xy_row[ok, 1], minlength=m)
+        for c, v in enumerate((x, y, x * x, y * y, x * y, x * z, y * z, z)):
+            self.sums[:, c] += np.bincount(idx, weights=v, minlength=m)
         self.n += np.bincount(idx, minlength=m)
 
-    def errors_m(self, min_points: int = 20) -> np.ndarray:
-        """Horizontal error per tree with at least ``min_points`` points (NaN otherwise)."""
-        ok = self.n >= min_points
-        cx = np.where(ok, self.sx / np.maximum(self.n, 1), np.nan)
-        cy = np.where(ok, self.sy / np.maximum(self.n, 1), np.nan)
-        return np.hypot(cx - self.xy[:, 0], cy - self.xy[:, 1])
+    def estimates(self, min_points: int = 20):
+        """``(centroid (T, 2), circle_centre (T, 2))`` offsets from the truth, metres (NaN
+        where too few points or the circle fit is degenerate)."""
+        n = np.maximum(self.n, 1)[:, None]
+        sx, sy, sxx, syy, sxy, sxz, syz, sz = self.sums.T
+        cen = np.column_stack([sx, sy]) / n
+        circ = np.full_like(cen, np.nan)
+        for t in np.flatnonzero(self.n >= min_points):  # one 3×3 solve per tree
+            a = np.array([[sxx[t], sxy[t], sx[t]], [sxy[t], syy[t], sy[t]],
+                          [sx[t], sy[t], self.n[t]]])
+            rhs = -np.array([sxz[t], syz[t], sz[t]])
+            try:
+                dd, ee, ff = np.linalg.solve(a, rhs)
+            except np.linalg.LinAlgError:
+                continue
+            cx, cy = -dd / 2, -ee / 2
+            r2 = cx * cx + cy * cy - ff
+            if r2 > 0 and 0.01 < np.sqrt(r2) < 0.5 and np.hypot(cx, cy) < self.radius_m:
+                circ[t] = (cx, cy)
+        few = self.n < min_points
+        cen[few] = np.nan
+        return cen, circ
 
-    def result(self, min_points: int = 20) -> dict:
-        e = self.errors_m(min_points)
-        good = np.isfinite(e)
-        if not np.any(good):
-            return {"trees": int(len(self.xy)), "trees_measured": 0}
-        eg = e[good]
-        ok = self.n >= min_points
-        dx = (self.sx / np.maximum(self.n, 1) - self.xy[:, 0])[ok]
-        dy = (self.sy / np.maximum(self.n, 1) - self.xy[:, 1])[ok]
+    def errors_m(self, min_points: int = 20) -> np.ndarray:
+        """Horizontal error of the circle centre per tree (centroid where the fit fails)."""
+        cen, circ = self.estimates(min_points)
+        best = np.where(np.isfinite(circ), circ, cen)
+        return np.hypot(best[:, 0], best[:, 1])
+
+    @staticmethod
+    def _stats(off: np.ndarray) -> dict:
+        e = np.hypot(off[:, 0], off[:, 1])
+        g = np.isfinite(e)
+        if not g.any():
+            return {"trees_measured": 0}
+        eg = e[g]
         return {
-            "trees": int(len(self.xy)),
-            "trees_measured": int(good.sum()),
+            "trees_measured": int(g.sum()),
             "median_m": round(float(np.median(eg)), 4),
             "mean_m": round(float(np.mean(eg)), 4),
             "p90_m": round(float(np.percentile(eg, 90)), 4),
             "max_m": round(float(np.max(eg)), 4),
-            "mean_dx_row_m": round(float(np.mean(dx)), 4),
-            "mean_dy_row_m": round(float(np.mean(dy)), 4),
-            "points_per_tree_median": int(np.median(self.n[ok])),
+            "mean_dx_row_m": round(float(np.mean(off[g, 0])), 4),
+            "mean_dy_row_m": round(float(np.mean(off[g, 1])), 4),
         }
+
+    def result(self, min_points: int = 20) -> dict:
+        cen, circ = self.estimates(min_points)
+        best = np.where(np.isfinite(circ), circ, cen)
+        out = {"trees": int(len(self.xy)), "method": "trunk circle fit (centroid where it fails)"}
+        out.update(self._stats(best))
+        out["centroid"] = self._stats(cen)
+        ok = self.n >= min_points
+        if ok.any():
+            out["points_per_tree_median"] = int(np.median(self.n[ok]))
+        return out

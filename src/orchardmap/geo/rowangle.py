@@ -15,7 +15,7 @@ import numpy as np
 
 from orchardmap.errors import InputError
 
-__all__ = ["RowAngle", "row_angle_from_headings", "axial_difference_deg"]
+__all__ = ["RowAngle", "row_angle_from_headings", "row_angle_from_passes", "axial_difference_deg"]
 
 
 @dataclass(frozen=True)
@@ -122,4 +122,56 @@ def row_angle_from_headings(
         samples_used=used,
         spread_deg=spread,
         stderr_deg=spread / np.sqrt(max(used, 1)),
+    )
+
+
+def row_angle_from_passes(enu_m, pass_id, *, min_points: int = 20) -> RowAngle:
+    """Row bearing from the driven lines: one direction shared by every pass (total least squares).
+
+    Each pass's positions are centred on their mean; the principal axis of the pooled scatter
+    is the common direction. The autosteer's wobble and the heading sensor's noise and bias do
+    not enter; the RTK positions' centimetre noise over tens of metres of pass does, negligibly.
+
+    Parameters
+    ----------
+    enu_m : ndarray, shape (M, 2) or (M, 3)
+        Antenna positions, ENU metres.
+    pass_id : ndarray, shape (M,)
+        Pass of each position (0 = none).
+    min_points : int
+        Passes with fewer positions are left out.
+
+    Raises
+    ------
+    InputError
+        No pass with enough positions.
+    """
+    xy = np.asarray(enu_m, dtype=np.float64)[:, :2]
+    pid = np.asarray(pass_id)
+    s = np.zeros((2, 2))
+    used = 0
+    lengths = []
+    for p in np.unique(pid[pid > 0]):  # one iteration per pass
+        q = xy[pid == p]
+        if q.shape[0] < min_points:
+            continue
+        c = q - q.mean(axis=0)
+        s += c.T @ c
+        used += q.shape[0]
+        lengths.append(float(np.ptp(c @ np.linalg.eigh(c.T @ c)[1][:, -1])))
+    if used == 0:
+        raise InputError("no pass long enough to fit the row direction")
+    w, v = np.linalg.eigh(s)
+    d = v[:, -1]
+    est = float(np.rad2deg(np.arctan2(d[0], d[1]))) % 180.0
+    # spread across the rows vs along them, as an angle: the fit's own uncertainty
+    spread = float(np.rad2deg(np.sqrt(max(w[0], 0.0) / max(w[1], 1e-12))))
+    return RowAngle(
+        row_angle_deg=est,
+        peak_bin_deg=float("nan"),
+        samples=int(used),
+        samples_used=len(lengths),
+        spread_deg=spread,
+        stderr_deg=spread / np.sqrt(max(used, 1)),
+        method="passes",
     )
