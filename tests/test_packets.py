@@ -312,3 +312,22 @@ def test_bad_files_raise_project_errors(tmp_path):
         list(iter_datagrams(write(tmp_path, "short.pcap", struct.pack("<I", 0xA1B2C3D4) + b"\x00" * 4)))
     with pytest.raises(OrchardmapError):
         list(iter_datagrams(write(tmp_path, "ng.pcapng", b"\x0a\x0d\x0d\x0a" + b"\xff" * 40)))
+
+
+def test_memory_stays_flat(tmp_path, monkeypatch):
+    import tracemalloc
+
+    import orchardmap.io.packets as packets
+
+    monkeypatch.setattr(packets, "_CHUNK", 1 << 16)
+    path = tmp_path / "big.pcap"
+    with PcapWriter(path) as w:
+        for i in range(6000):
+            w.write_lidar(T0 + i * 1_332_000, MSOP)
+    assert path.stat().st_size > 7_000_000
+    tracemalloc.start()
+    n = sum(1 for _ in iter_datagrams(path))
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert n == 6000
+    assert peak < 1_000_000  # a few 64 KiB chunks, not the 7.9 MB file
