@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from orchardmap import evaluate as ev
+from orchardmap.errors import InputError  # noqa: F401
 from orchardmap import voxel_study as vs
 from orchardmap.report import figures, html
 
@@ -153,3 +154,21 @@ def test_report_opens_in_headless_chromium(orchard, tmp_path):
     # the 3D scatter is drawn: many pixels neither white nor background grey
     coloured = (px.std(axis=2) > 0.08).mean()
     assert coloured > 0.005, coloured
+
+
+def test_gaps_from_simulator_truth_layout():
+    def tree(row, y, present, ay=0.6):
+        t = {"tree_id": 1, "row": row, "present": present, "x_row": 0.0, "y_row": y}
+        t["crown"] = ({"centre_row": [0.0, y, 2.0], "semi_axes_m": [0.6, ay, 2.0]}
+                      if present else None)
+        return t
+
+    truth = {"trees": [tree(1, 0.0, True), tree(1, 1.5, True), tree(1, 3.0, False),
+                       tree(1, 4.5, True), tree(1, 6.0, True, ay=0.9)],
+             "branches": [{"centre_row": [0.0, 0.8, 4.0], "semi_axes_m": [0.25, 0.4, 0.15]}]}
+    g = vs.gaps_from_truth(truth)
+    # 0-1.5 bridged by a branch, 1.5-4.5 is the missing tree, 4.5-6.0 crowns touch (0.6 + 0.9)
+    assert list(g.kind) == ["missing"]
+    assert g.y_m[0] == 3.0 and g.width_m[0] == pytest.approx(3.0 - 1.2)
+    with pytest.raises(InputError):
+        vs.gaps_from_truth({"trees": [{"row": 1}]})

@@ -303,12 +303,13 @@ def iter_laz_row_frame(
             h = np.asarray(pts.z, np.float64)
             if affine is not None:
                 ce, cn, coef = affine
-                de, dn = e - ce, n - cn
-                design = np.column_stack(
-                    [de, dn, h - geo.h0_m, np.ones_like(de), de * de, dn * dn, de * dn]
+                de, dn, dh = e - ce, n - cn, h - geo.h0_m
+                de2, dn2, dedn = de * de, dn * dn, de * dn
+                x, y, z = (
+                    coef[0, c] * de + coef[1, c] * dn + coef[2, c] * dh + coef[3, c]
+                    + coef[4, c] * de2 + coef[5, c] * dn2 + coef[6, c] * dedn
+                    for c in range(3)
                 )
-                xyz = design @ coef
-                x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
             else:
                 lat, lon = utm2geodetic(e, n, epsg)
                 x, y, z = geodetic2row(
@@ -358,6 +359,35 @@ def _first_per_group(group: np.ndarray, key: np.ndarray, m: int) -> np.ndarray:
     return order[rank < m]
 
 
+class _BestPerGroup:
+    """The ``m`` entries with the smallest key in each of ``n_groups`` groups, fed in chunks.
+
+    A per-group admission threshold (the ``m``-th key once a group is full) drops most of a new
+    chunk before the merge, so the cost stays near one comparison per point.
+    """
+
+    def __init__(self, n_groups: int, m: int, width: int):
+        self.n_groups, self.m = n_groups, m
+        self.group = np.zeros(0, np.int64)
+        self.key = np.zeros(0)
+        self.payload = np.zeros((0, width))
+        self._thresh = np.full(n_groups, np.inf)
+
+    def add(self, group: np.ndarray, key: np.ndarray, payload: np.ndarray) -> None:
+        ok = key < self._thresh[group]
+        if not ok.any():
+            return
+        self.group = np.concatenate([self.group, group[ok]])
+        self.key = np.concatenate([self.key, key[ok]])
+        self.payload = np.concatenate([self.payload, payload[ok]])
+        sel = _first_per_group(self.group, self.key, self.m)
+        self.group, self.key, self.payload = self.group[sel], self.key[sel], self.payload[sel]
+        cnt = np.bincount(self.group, minlength=self.n_groups)
+        worst = np.full(self.n_groups, -np.inf)
+        np.maximum.at(worst, self.group, self.key)
+        self._thresh = np.where(cnt >= self.m, worst, np.inf)
+
+
 def _row_neighbour_gaps(trees: Trees) -> tuple[np.ndarray, np.ndarray]:
     """Distance along the row (y) to the previous and next tree of the same row (inf at ends)."""
     prev = np.full(len(trees), np.inf)
@@ -397,6 +427,22 @@ class TreeHeightAccumulator:
         self.n_passes = int(n_passes)
         self._xy = np.column_stack([trees.x_m, trees.y_m])
         self._kd = cKDTree(self._xy)
+        self._reach = max(params.ground_radius_m, params.paper_radius_m,
+                          math.hypot(params.crown_half_width_m, params.crown_half_length_m))
+        # candidate trees per 0.25 m cell: every tree within reach of any point of the cell
+        self._cell = 0.25
+        self._g0 = self._xy.min(axis=0) - self._reach
+        g1 = self._xy.max(axis=0) + self._reach
+        self._gshape = np.ceil((g1 - self._g0) / self._cell).astype(np.int64) + 1
+        gi, gj = np.meshgrid(np.arange(self._gshape[0]), np.arange(self._gshape[1]),
+                             indexing="ij")
+        centres = self._g0 + (np.column_stack([gi.ravel(), gj.ravel()]) + 0.5) * self._cell
+        self._k = min(self.n, 6)
+        d, cand = self._kd.query(centres, k=self._k,
+                                 distance_upper_bound=self._reach + self._cell * 0.7072)
+        if self._k == 1:
+            d, cand = d[:, None], cand[:, None]
+        self._cand = np.where(np.isfinite(d), cand, self.n)
         prev, nxt = _row_neighbour_gaps(trees)
         self._lo = np.minimum(prev / 2.0, params.crown_half_length_m)
         self._hi = np.minimum(nxt / 2.0, params.crown_half_length_m)
@@ -405,15 +451,10 @@ class TreeHeightAccumulator:
         self.paper_n = np.zeros(self.n, np.int64)
         self.canopy_n = np.zeros(self.n, np.int64)
         self.ground_n = np.zeros(self.n, np.int64)
-        self._top_tree = np.zeros(0, np.int64)
-        self._top_z = np.zeros(0)
-        self._core_tree = np.zeros(0, np.int64)
-        self._core_zr = np.zeros((0, 3))
-        self._pass_g = np.zeros(0, np.int64)
-        self._pass_z = np.zeros(0)
-        self._g_tree = np.zeros(0, np.int64)
-        self._g_key = np.zeros(0)
-        self._g_dxyz = np.zeros((0, 3))
+        self._top = _BestPerGroup(self.n, params.top_buffer, 1)
+        self._core = _BestPerGroup(self.n, params.core_buffer, 3)
+        self._pass = _BestPerGroup(self.n * max(self.n_passes, 1), params.top_buffer, 1)
+        self._ground = _BestPerGroup(self.n, params.ground_buffer, 3)
         self._rng = np.random.default_rng(params.seed)
         self.points_in = 0
 
@@ -426,20 +467,27 @@ class TreeHeightAccumulator:
         self.points_in += x.size
         if x.size == 0:
             return
-        pts = np.column_stack([x, y])
-        reach = max(self.p.ground_radius_m, self.p.paper_radius_m,
-                    math.hypot(self.p.crown_half_width_m, self.p.crown_half_length_m))
-        near, _ = self._kd.query(pts, k=1, distance_upper_bound=reach)
-        keep = np.isfinite(near)
+        ci = np.floor((x - self._g0[0]) / self._cell).astype(np.int64)
+        cj = np.floor((y - self._g0[1]) / self._cell).astype(np.int64)
+        keep = (ci >= 0) & (ci < self._gshape[0]) & (cj >= 0) & (cj < self._gshape[1])
         if not keep.any():
             return
-        x, y, z, ground, pts = x[keep], y[keep], z[keep], ground[keep], pts[keep]
+        cand = self._cand[ci[keep] * self._gshape[1] + cj[keep]]
+        has = cand[:, 0] < self.n
+        keep[keep] = has
+        cand = cand[has]
+        if not keep.any():
+            return
+        x, y, z, ground = x[keep], y[keep], z[keep], ground[keep]
         if pass_id is not None:
             pass_id = np.asarray(pass_id)[keep]
-        k = min(self.n, 4)
-        dist, idx = self._kd.query(pts, k=k, distance_upper_bound=reach)
-        if k == 1:
-            dist, idx = dist[:, None], idx[:, None]
+        k = self._k
+        xy_pad = np.vstack([self._xy, [np.inf, np.inf]])
+        dist = np.hypot(x[:, None] - xy_pad[cand, 0], y[:, None] - xy_pad[cand, 1])
+        dist[~np.isfinite(dist)] = np.inf
+        idx = cand
+        nearest = np.argmin(dist, axis=1)
+        t_near = idx[np.arange(idx.shape[0]), nearest]
         # paper: every point within the radius of a root, whatever its class
         for col in range(k):
             m = dist[:, col] <= self.p.paper_radius_m
@@ -459,53 +507,35 @@ class TreeHeightAccumulator:
         if gt.size:
             self.ground_n += np.bincount(gt, minlength=self.n)
             dxyz = np.column_stack([x[gi] - self._xy[gt, 0], y[gi] - self._xy[gt, 1], z[gi]])
-            self._g_tree = np.concatenate([self._g_tree, gt])
-            self._g_key = np.concatenate([self._g_key, self._rng.random(gt.size)])
-            self._g_dxyz = np.concatenate([self._g_dxyz, dxyz])
-            sel = _first_per_group(self._g_tree, self._g_key, self.p.ground_buffer)
-            self._g_tree, self._g_key, self._g_dxyz = (
-                self._g_tree[sel], self._g_key[sel], self._g_dxyz[sel])
+            self._ground.add(gt, self._rng.random(gt.size), dxyz)
         # improved, canopy top: nearest root only, inside its crown footprint
-        t = idx[:, 0]
-        dx = x - self._xy[np.minimum(t, self.n - 1), 0]
-        dy = y - self._xy[np.minimum(t, self.n - 1), 1]
-        tc = np.minimum(t, self.n - 1)
+        t = t_near
+        dx = x - self._xy[t, 0]
+        dy = y - self._xy[t, 1]
         m = (
             ~ground
-            & (t < self.n)
             & (np.abs(dx) <= self.p.crown_half_width_m)
-            & (dy >= -self._lo[tc])
-            & (dy <= self._hi[tc])
+            & (dy >= -self._lo[t])
+            & (dy <= self._hi[t])
         )
         if m.any():
-            tt, zz = t[m], z[m]
+            tt, zz, dxm, dym = t[m], z[m], dx[m], dy[m]
             self.canopy_n += np.bincount(tt, minlength=self.n)
-            self._top_tree = np.concatenate([self._top_tree, tt])
-            self._top_z = np.concatenate([self._top_z, zz])
-            sel = _first_per_group(self._top_tree, -self._top_z, self.p.top_buffer)
-            self._top_tree, self._top_z = self._top_tree[sel], self._top_z[sel]
-            r = np.hypot(dx[m], dy[m])
-            c = r <= self.p.core_radius_m
+            self._top.add(tt, -zz, zz[:, None])
+            c = np.hypot(dxm, dym) <= self.p.core_radius_m
             if c.any():
-                self._core_tree = np.concatenate([self._core_tree, tt[c]])
-                self._core_zr = np.concatenate([self._core_zr, np.column_stack([zz[c], dx[m][c], dy[m][c]])])
-                sel = _first_per_group(self._core_tree, -self._core_zr[:, 0], self.p.core_buffer)
-                self._core_tree, self._core_zr = self._core_tree[sel], self._core_zr[sel]
+                self._core.add(tt[c], -zz[c], np.column_stack([zz[c], dxm[c], dym[c]]))
             if self.n_passes and pass_id is not None:
                 pid = pass_id[m].astype(np.int64)
                 ok = (pid >= 0) & (pid < self.n_passes)
-                g = tt[ok] * self.n_passes + pid[ok]
-                self._pass_g = np.concatenate([self._pass_g, g])
-                self._pass_z = np.concatenate([self._pass_z, zz[ok]])
-                sel = _first_per_group(self._pass_g, -self._pass_z, self.p.top_buffer)
-                self._pass_g, self._pass_z = self._pass_g[sel], self._pass_z[sel]
+                self._pass.add(tt[ok] * self.n_passes + pid[ok], -zz[ok], zz[ok, None])
 
     def _ground_at_roots(self) -> np.ndarray:
         """Robust plane through each tree's ground reservoir, evaluated at the root (z, m)."""
         out = np.full(self.n, np.nan)
-        order = np.argsort(self._g_tree, kind="stable")
-        tree = self._g_tree[order]
-        d = self._g_dxyz[order]
+        order = np.argsort(self._ground.group, kind="stable")
+        tree = self._ground.group[order]
+        d = self._ground.payload[order]
         bounds = np.searchsorted(tree, np.arange(self.n + 1))
         for t in range(self.n):  # one small fit per tree, not per point
             a, b = bounds[t], bounds[t + 1]
@@ -526,9 +556,9 @@ class TreeHeightAccumulator:
         """
         top = np.full(self.n, np.nan)
         dropped = np.zeros(self.n, np.int64)
-        order = np.lexsort((-self._core_zr[:, 0], self._core_tree))
-        tree = self._core_tree[order]
-        zr = self._core_zr[order]
+        order = np.lexsort((self._core.key, self._core.group))
+        tree = self._core.group[order]
+        zr = self._core.payload[order]
         bounds = np.searchsorted(tree, np.arange(self.n + 1))
         k = self.p.top_rank
         for t in range(self.n):  # one short sorted list per tree
@@ -573,7 +603,7 @@ class TreeHeightAccumulator:
         """
         paper = np.where(self.paper_n >= 2, self.paper_max - self.paper_min, np.nan)
         ground = self._ground_at_roots()
-        foot_top = self._ranked_top(self._top_tree, self._top_z, self.n)
+        foot_top = self._ranked_top(self._top.group, self._top.payload[:, 0], self.n)
         core_top, dropped = self._core_top()
         top = np.where(np.isfinite(core_top), core_top, foot_top)
         out = {
@@ -588,7 +618,8 @@ class TreeHeightAccumulator:
             "overhang_points_dropped": dropped,
         }
         if self.n_passes:
-            ptop = self._ranked_top(self._pass_g, self._pass_z, self.n * self.n_passes)
+            ptop = self._ranked_top(self._pass.group, self._pass.payload[:, 0],
+                                    self.n * self.n_passes)
             out["pass_height_m"] = ptop.reshape(self.n, self.n_passes) - ground[:, None]
         return out
 
@@ -912,6 +943,8 @@ def evaluate(
     *,
     params: HeightParams = HeightParams(),
     path_xy_m: tuple[np.ndarray, np.ndarray] | None = None,
+    n_passes: int = 0,
+    on_chunk=None,
     progress=None,
 ) -> Evaluation:
     """Score a map against a field sheet (and its point cloud, when given).
@@ -927,6 +960,12 @@ def evaluate(
         voxel map alone (coarser: ground comes from the lowest canopy voxel).
     path_xy_m : (x, y) arrays, optional
         The LiDAR's path in the row frame, metres (for the distance in Fig. 13).
+    n_passes : int
+        If > 0, also estimate each tree's height from each pass's points alone
+        (``per_tree["pass_height_m"]``, shape (n_trees, n_passes); pass ids ≥ n_passes ignored).
+    on_chunk : callable, optional
+        Called with every point chunk read from ``points_path`` (to collect figure samples in
+        the same pass).
     progress : callable, optional
         Called with the number of points read after each chunk.
 
@@ -941,9 +980,11 @@ def evaluate(
     per_tree: dict[str, np.ndarray] = {"height_m": trees.height_m}
     source = "voxels"
     if points_path is not None:
-        acc = TreeHeightAccumulator(trees, params)
+        acc = TreeHeightAccumulator(trees, params, n_passes=n_passes)
         for chunk in iter_laz_row_frame(points_path, geo):
-            acc.feed(chunk.x_m, chunk.y_m, chunk.z_m, chunk.ground)
+            acc.feed(chunk.x_m, chunk.y_m, chunk.z_m, chunk.ground, chunk.pass_id)
+            if on_chunk is not None:
+                on_chunk(chunk)
             if progress is not None:
                 progress(chunk.x_m.size)
         res = acc.result()

@@ -83,12 +83,16 @@ def true_gaps(
                 np.concatenate(kinds).astype(str))
 
 
-def gaps_from_truth(truth: dict) -> Gaps:
-    """:class:`Gaps` from a simulator ``truth.json`` (its tree list in the row frame).
+def gaps_from_truth(truth: dict, geo=None, min_width_m: float = 0.05) -> Gaps:
+    """:class:`Gaps` from a simulator ``truth.json`` (``orchardmap simulate``).
 
-    Accepts a ``trees`` list of records (or a dict of columns) with ``row``, ``x_m``/``x``,
-    ``y_m``/``y``, ``present`` (or ``missing``) and a crown extent along the row
-    (``crown_ay_m``, ``crown_half_length_m``, or ``crown_radius_m`` × ``crown_along_row_factor``).
+    Uses its ``trees`` list (every slot: ``row``, ``x_row``, ``y_row``, ``present`` and, for a
+    tree, ``crown.centre_row`` and ``crown.semi_axes_m``); an inter-crown gap that one of the
+    ``branches`` spans is no gap and is left out.
+
+    Inter-crown gaps narrower than ``min_width_m`` (crowns that all but touch) are left out.
+    The truth's row frame is its own (``origin``, ``row_angle_deg``); with ``geo`` (a
+    :class:`~orchardmap.evaluate.MapGeo`) the gap centres are taken into the map's row frame.
 
     Raises
     ------
@@ -96,37 +100,41 @@ def gaps_from_truth(truth: dict) -> Gaps:
         The truth lacks a usable tree list.
     """
     trees = truth.get("trees")
-    if trees is None:
-        raise InputError("truth.json has no 'trees'")
-    if isinstance(trees, list):
-        keys = set().union(*(t.keys() for t in trees)) if trees else set()
-        cols = {k: [t.get(k) for t in trees] for k in keys}
-    else:
-        cols = dict(trees)
+    if not isinstance(trees, list) or not trees:
+        raise InputError("truth.json has no 'trees' list")
+    try:
+        row = np.array([int(t["row"]) for t in trees])
+        present = np.array([bool(t.get("present", True)) for t in trees])
+        x = np.array([float((t.get("crown") or {}).get("centre_row", [t["x_row"]])[0])
+                      for t in trees])
+        y = np.array([float(((t.get("crown") or {}).get("centre_row") or [0, t["y_row"]])[1])
+                      for t in trees])
+        hl = np.array([float(((t.get("crown") or {}).get("semi_axes_m") or [0, 0.0])[1])
+                       for t in trees])
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise InputError(f"truth.json trees lack row/x_row/y_row/crown ({exc})") from exc
+    gaps = true_gaps(row, x, y, present, hl, min_width_m=min_width_m)
+    br = truth.get("branches") or []
+    if br and len(gaps):
+        c = np.array([b["centre_row"] for b in br], np.float64)
+        a = np.array([b["semi_axes_m"] for b in br], np.float64)
+        inside = ((np.abs(gaps.x_m[:, None] - c[None, :, 0]) <= a[None, :, 0])
+                  & (np.abs(gaps.y_m[:, None] - c[None, :, 1]) <= a[None, :, 1])).any(axis=1)
+        keep = ~(inside & (gaps.kind == "between"))
+        gaps = Gaps(gaps.x_m[keep], gaps.y_m[keep], gaps.width_m[keep], gaps.kind[keep])
+    if geo is not None and len(gaps):
+        from orchardmap.geo.frames import geodetic2row, row2geodetic
 
-    def pick(*names, default=None):
-        for nm in names:
-            if nm in cols and cols[nm] is not None:
-                return np.asarray(cols[nm])
-        if default is not None:
-            return default
-        raise InputError(f"truth.json trees lack any of {names}")
-
-    x = pick("crown_cx_m", "crown_cx", "x_m", "x", "base_x_m", "base_x").astype(np.float64)
-    y = pick("crown_cy_m", "crown_cy", "y_m", "y", "base_y_m", "base_y").astype(np.float64)
-    row = pick("row")
-    if "present" in cols:
-        present = np.asarray(cols["present"], bool)
-    elif "missing" in cols:
-        present = ~np.asarray(cols["missing"], bool)
-    else:
-        present = np.ones(x.size, bool)
-    factor = float((truth.get("orchard") or {}).get("crown_along_row_factor", 1.0))
-    hl = pick("crown_ay_m", "crown_ay", "crown_half_length_m",
-              default=pick("crown_radius_m", "crown_ax_m", "crown_ax",
-                           default=np.full(x.size, 0.7)).astype(np.float64) * factor)
-    hl = np.where(np.isfinite(hl.astype(np.float64)), hl.astype(np.float64), 0.0)
-    return true_gaps(row, x, y, present, hl)
+        try:
+            o = truth["origin"]
+            lat, lon, h = row2geodetic(gaps.x_m, gaps.y_m, 0.0, float(o["lat"]), float(o["lon"]),
+                                       float(o["h"]), float(truth["row_angle_deg"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"truth.json lacks origin/row_angle_deg ({exc})") from exc
+        x, y, _ = geodetic2row(lat, lon, h, geo.lat0_deg, geo.lon0_deg, geo.h0_m,
+                               geo.row_angle_deg)
+        gaps = Gaps(np.asarray(x), np.asarray(y), gaps.width_m, gaps.kind)
+    return gaps
 
 
 def gap_columns_empty(

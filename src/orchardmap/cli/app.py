@@ -36,6 +36,8 @@ COMMAND_MODULES: list[str] = [
     "info",
     "decode",
     "build",
+    "evaluate",
+    "demo",
 ]
 
 

@@ -34,7 +34,7 @@ def _plt():
 def _save(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    fig.savefig(path, dpi=100, bbox_inches="tight")
     _plt().close(fig)
     return path
 
@@ -59,13 +59,17 @@ def heading_histogram(
     h = np.mod(np.asarray(heading_deg, np.float64), 360.0)
     h = h[np.isfinite(h)]
     fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 3.8), gridspec_kw={"width_ratios": [3, 2]})
-    a0.hist(h, bins=np.arange(0, 360 + 1, 1.0), color="0.35")
+    cnt, edges = np.histogram(h, bins=np.arange(0, 360 + 2, 2.0))
+    a0.bar(edges[:-1], cnt, width=2.0, align="edge", color="0.25", zorder=2)
+    top = max(int(cnt.max()), 1)
     for c in (chosen_deg % 180.0, chosen_deg % 180.0 + 180.0):
-        a0.axvline(c, color=RED, lw=1.2, ls="--")
+        a0.plot([c], [top * 1.06], marker="v", color=RED, ms=8, zorder=3)
+    a0.set_ylim(0, top * 1.15)
     a0.set_xlim(0, 360)
+    a0.set_xticks(np.arange(0, 361, 45))
     a0.set_xlabel("heading (° clockwise from north)")
     a0.set_ylabel("GNSS epochs")
-    a0.set_title("Headings, 1° bins (both driving directions)")
+    a0.set_title("Headings, 2° bins (▼ the row angle and its opposite)")
     folded = np.mod(h, 180.0)
     c = chosen_deg % 180.0
     d = (folded - c + 90.0) % 180.0 - 90.0
@@ -138,6 +142,16 @@ def _grid_image(u, v, w, s):
     return img, extent
 
 
+def _colorbar(fig, im, ax):
+    from matplotlib.ticker import LogLocator, NullFormatter, NullLocator
+
+    cb = fig.colorbar(im, ax=ax, fraction=0.025, pad=0.01, label="points")
+    cb.ax.yaxis.set_major_locator(LogLocator(numticks=4))
+    cb.ax.yaxis.set_minor_locator(NullLocator())
+    cb.ax.yaxis.set_minor_formatter(NullFormatter())
+    return cb
+
+
 def voxel_views(
     maps: list[tuple[float, dict]],
     path: str | Path,
@@ -181,7 +195,7 @@ def voxel_views(
                             interpolation="nearest", aspect="equal")
         ax_side.set_ylabel(f"{s:g} m\nz (m)")
         ax_side.set_xlabel("along the row, y (m)")
-        fig.colorbar(im, ax=ax_side, fraction=0.025, pad=0.01, label="points")
+        _colorbar(fig, im, ax_side)
         img, ext = _grid_image(i[m], j[m], c[m], s)
         im = ax_top.imshow(np.ma.masked_equal(img, 0).T, origin="lower",
                            extent=(ext[2], ext[3], ext[0], ext[1]), cmap="viridis",
@@ -189,7 +203,7 @@ def voxel_views(
                            interpolation="nearest", aspect="equal")
         ax_top.set_xlabel("along the row, y (m)")
         ax_top.set_ylabel("across, x (m)")
-        fig.colorbar(im, ax=ax_top, fraction=0.025, pad=0.01, label="points")
+        _colorbar(fig, im, ax_top)
         if r == 0:
             ax_side.set_title("side view (counts summed across the row)")
             ax_top.set_title("top view (counts summed over height)")
@@ -232,27 +246,45 @@ def error_vs_distance(
     err_improved_m: np.ndarray,
     path: str | Path,
     xlabel: str = "distance from the LiDAR's path (m)",
+    pass_distance_m: np.ndarray | None = None,
+    pass_err_m: np.ndarray | None = None,
 ) -> Path:
     """Fig. 13: tree-height error against distance from the LiDAR's path, both methods.
 
-    A least-squares line per method shows how the error grows with distance (the paper's
-    roll-induced effect).
+    Left: one point per tree (all passes), against the nearest path. Right, when given: one point
+    per (tree, pass), the improved height from that pass's points alone against that pass's
+    distance (trees in the rows behind are seen from farther away, where a roll error lifts or
+    drops the canopy most). A least-squares line per series shows the trend.
     """
     plt = _plt()
-    d = np.asarray(distance_m, np.float64)
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    for err, col, mk, name in ((err_paper_m, RED, "o", "paper"),
-                               (err_improved_m, BLUE, "^", "improved")):
-        e = np.asarray(err, np.float64)
+    two = pass_distance_m is not None and len(pass_distance_m) > 0
+    fig, axes = plt.subplots(1, 2 if two else 1, figsize=(12 if two else 6.5, 4.2),
+                             squeeze=False)
+
+    def series(ax, d, e, col, mk, name):
+        d = np.asarray(d, np.float64)
+        e = np.asarray(e, np.float64)
         ok = np.isfinite(d) & np.isfinite(e)
         ax.scatter(d[ok], e[ok], s=12, c=col, marker=mk, alpha=0.6, label=name)
         if ok.sum() >= 3 and np.ptp(d[ok]) > 0.5:
             b, a = np.polyfit(d[ok], e[ok], 1)
             xs = np.linspace(d[ok].min(), d[ok].max(), 10)
             ax.plot(xs, a + b * xs, color=col, lw=1.2, label=f"{name}: {b * 100:+.1f} cm/m")
+
+    ax = axes[0, 0]
+    series(ax, distance_m, err_paper_m, RED, "o", "paper")
+    series(ax, distance_m, err_improved_m, BLUE, "^", "improved")
+    ax.set_title("per tree, nearest path")
+    if two:
+        ax2 = axes[0, 1]
+        series(ax2, pass_distance_m, pass_err_m, BLUE, ".", "improved, one pass")
+        ax2.set_title("per tree and pass")
+        ax2.set_xlabel("distance from that pass's path (m)")
+        ax2.axhline(0, color="0.3", lw=0.8)
+        ax2.legend(fontsize=8)
     ax.axhline(0, color="0.3", lw=0.8)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("estimated − measured height (m)")
     ax.legend(fontsize=8)
-    ax.set_title("Fig. 13 — height error vs detection distance", fontsize=11)
+    fig.suptitle("Fig. 13 — height error vs detection distance", fontsize=11)
     return _save(fig, path)

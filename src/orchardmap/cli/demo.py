@@ -1,0 +1,97 @@
+"""``orchardmap demo``: the whole pipeline on a simulated drive, in one command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+HELP = """Simulate a small orchard drive, build its voxel maps at 0.1, 0.25 and 0.5 m, score them against the simulated field sheet, and write the HTML report.
+
+Examples:
+
+  orchardmap demo
+
+  orchardmap demo out/demo
+
+  orchardmap demo out/paper --preset paper --seed 2 --json
+"""
+
+
+def register(app: typer.Typer) -> None:
+    app.command("demo", help=HELP)(demo)
+
+
+def demo(
+    outdir: Path = typer.Argument(Path("out/demo"), help="Output folder."),
+    preset: str = typer.Option("small", "--preset", help="small | paper | bumpy | slope"),
+    seed: int = typer.Option(0, "--seed", help="Simulator seed."),
+    attitude: str = typer.Option(None, "--attitude", help="Build attitude: auto | ground | "
+                                 "receiver | none"),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    from orchardmap.cli.info import cli_errors
+
+    with cli_errors():
+        import contextlib
+
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        from orchardmap.demo import run_demo
+
+        err = Console(stderr=True)
+        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[n]}"),
+                      TimeElapsedColumn(), console=err, transient=True,
+                      disable=not err.is_terminal) as prog, contextlib.ExitStack():
+            tasks: dict[str, int] = {}
+
+            def step(name):
+                tasks[name] = prog.add_task(name, total=None, n="")
+
+                def update(done, total):
+                    prog.update(tasks[name], completed=done, total=total or None,
+                                n=f"{done:,}")
+                return update
+
+            out = run_demo(outdir, preset=preset, seed=seed, attitude=attitude, step=step)
+        s = out["summary"]
+        if as_json:
+            typer.echo(json.dumps(s, indent=2, default=str))
+            return
+        _print(s, out.get("report"))
+
+
+def _print(s: dict, report) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    def f(v, nd=3):
+        return "–" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+
+    con = Console()
+    t = Table(title="tree height vs the simulated field sheet")
+    for c in ("method", "n", "RMSE m", "rRMSE %", "MAPE %", "bias m"):
+        t.add_column(c, justify="right")
+    for k in ("paper", "improved"):
+        m = s[k]
+        t.add_row(k, f(m["n"]), f(m["rmse_m"]), f(m["rrmse_pct"], 2), f(m["mape_pct"], 2),
+                  f(m["bias_m"]))
+    con.print(t)
+    v = Table(title="voxel size")
+    for c in ("voxel m", "voxels", "file kB", "height RMSE m", "gaps empty", "missing empty"):
+        v.add_column(c, justify="right")
+    for r in s.get("voxel_study", []):
+        v.add_row(f(r["voxel_m"], 2), f(r["voxels"]), f(r["file_bytes"] / 1000, 1),
+                  f(r["height_rmse_m"]),
+                  f"{f(r['gaps_empty'])}/{f(r['gaps_total'])}",
+                  f"{f(r['missing_trees_empty'])}/{f(r['missing_trees_total'])}")
+    con.print(v)
+    ra = s["row_angle"]
+    con.print(f"row angle: map {f(ra['estimated_deg'])}°, from trees {f(ra['from_trees_deg'])}°, "
+              f"error {f(ra['abs_error_deg'])}°")
+    tm = s["timing_s"]
+    con.print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in tm.items()))
+    if report:
+        con.print(f"report: {report}")

@@ -1,0 +1,77 @@
+"""``orchardmap evaluate``: a map's accuracy against field measurements, with the report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+HELP = """Score a voxel map against measured trees: tree height (the paper's method and an improved one) and the row angle (Table 1); optionally the figures and an HTML report.
+
+Examples:
+
+  orchardmap evaluate map_0.25.parquet --trees trees.csv --points cloud.laz -o report/
+
+  orchardmap evaluate map_0.25.parquet --trees trees.csv --json
+
+  orchardmap evaluate map_0.25.parquet --trees trees.csv --points cloud.laz --scan drive.pcap --study-map map_0.10.parquet --study-map map_0.50.parquet -o report/
+
+trees.csv: tree_id,row,lat,lon,height_m (tree base by RTK, height by tower ruler), or tree_id,row,x,y,height_m with x/y in the map's row frame. Without --points both methods run on the voxel map alone (ground from the lowest canopy voxel: coarser).
+"""
+
+
+def register(app: typer.Typer) -> None:
+    app.command("evaluate", help=HELP)(evaluate_cmd)
+
+
+def evaluate_cmd(
+    map_path: Path = typer.Argument(..., metavar="MAP", help="Voxel map (.parquet) from build."),
+    trees: Path = typer.Option(..., "--trees", help="Field sheet CSV."),
+    points: Path = typer.Option(None, "--points", help="The build's point cloud (LAZ)."),
+    scan: Path = typer.Option(None, "--scan", help="The drive (for the heading histogram and "
+                              "the LiDAR's path)."),
+    truth: Path = typer.Option(None, "--truth", help="Simulated drive folder (true gaps)."),
+    study_map: list[Path] = typer.Option(None, "--study-map", help="Map at another voxel size "
+                                         "for the voxel-size study (repeatable)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON."),
+    outdir: Path = typer.Option(None, "-o", "--output", help="Write report.html and figures here."),
+) -> None:
+    from orchardmap.cli.info import cli_errors
+
+    with cli_errors():
+        from orchardmap.report.make import evaluate_and_report
+
+        maps = [{"path": map_path}] + [{"path": p} for p in (study_map or [])]
+        out = evaluate_and_report(map_path, trees, points_path=points, scan_path=scan,
+                                  truth_dir=truth, maps=maps, outdir=outdir)
+        s = out["summary"]
+        if as_json:
+            typer.echo(json.dumps(s, indent=2))
+            return
+        _print_summary(s)
+
+
+def _print_summary(s: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    t = Table(title="tree height")
+    for c in ("method", "n", "RMSE m", "rRMSE %", "MAPE %", "bias m", "R²"):
+        t.add_column(c, justify="right")
+
+    def f(v, nd=3):
+        return "–" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+
+    for k in ("paper", "improved", "voxel_top"):
+        m = s.get(k) or {}
+        t.add_row(k, f(m.get("n")), f(m.get("rmse_m")), f(m.get("rrmse_pct"), 2),
+                  f(m.get("mape_pct"), 2), f(m.get("bias_m")), f(m.get("r2")))
+    con.print(t)
+    ra = s.get("row_angle") or {}
+    con.print(f"row angle: map {f(ra.get('estimated_deg'))}°, from trees "
+              f"{f(ra.get('from_trees_deg'))}° (SD {f(ra.get('sd_deg'))}°, "
+              f"{ra.get('rows')} rows), error {f(ra.get('abs_error_deg'))}°")
+    if s.get("report"):
+        con.print(f"report: {s['report']}")

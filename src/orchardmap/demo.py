@@ -1,0 +1,111 @@
+"""The one-command demo: simulate a small drive, build maps at 0.1/0.25/0.5 m, evaluate, report.
+
+Everything runs in this process on the simulator's ``small`` preset (or another preset), so the
+whole pipeline — RS-16 packets and NMEA in a pcap, decoding, georeferencing, ground split, voxels,
+tree heights and the report — is exercised end to end.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+__all__ = ["VOXEL_SIZES_M", "run_demo"]
+
+log = logging.getLogger(__name__)
+
+VOXEL_SIZES_M = (0.1, 0.25, 0.5)
+
+
+def run_demo(
+    outdir: str | Path = "out/demo",
+    *,
+    preset: str = "small",
+    seed: int = 0,
+    attitude: str | None = None,
+    report: bool = True,
+    sim_dir: str | Path | None = None,
+    step: Callable[[str], Callable[[int, int], None]] | None = None,
+) -> dict:
+    """Simulate → build (three voxel sizes, one pass) → evaluate → report.
+
+    Parameters
+    ----------
+    outdir : path
+        Output folder: ``sim/`` (the drive), ``build/`` (maps, cloud), ``report/``.
+    preset, seed : str, int
+        Simulator preset and seed.
+    attitude : str, optional
+        Build attitude source (``auto``, ``ground``, ``receiver``, ``none``); default the build's.
+    report : bool
+        Draw the figures and the HTML report.
+    sim_dir : path, optional
+        Use this existing simulated drive instead of simulating one.
+    step : callable, optional
+        ``step(name)`` returns a ``progress(done, total)`` callback for that step (progress bars).
+
+    Returns
+    -------
+    dict
+        ``summary`` (the evaluation JSON plus ``timing_s``), ``report`` path (if drawn),
+        ``paths`` (sim, maps, cloud).
+    """
+    from orchardmap.build import map_path_for, run_build
+    from orchardmap.config import load_config
+    from orchardmap.report.make import evaluate_and_report
+    from orchardmap.simulate.drive import simulate_drive
+    from orchardmap.simulate.presets import preset as sim_preset
+
+    def progress(name):
+        return step(name) if step is not None else None
+
+    out = Path(outdir)
+    build_dir = out / "build"
+    timing: dict[str, float] = {}
+    t0 = time.perf_counter()
+    if sim_dir is None:
+        sim_dir = out / "sim"
+        cfg = sim_preset(preset)
+        cfg.seed = seed
+        simulate_drive(sim_dir, cfg, progress=progress("simulate"))
+        timing["simulate"] = time.perf_counter() - t0
+    sim_dir = Path(sim_dir)
+
+    t1 = time.perf_counter()
+    overrides: dict = {"voxels": {"voxel_m": list(VOXEL_SIZES_M)}}
+    if attitude is not None:
+        overrides["attitude"] = {"source": attitude}
+    bcfg = load_config(None, overrides)
+    build_dir.mkdir(parents=True, exist_ok=True)
+    paths = {v: map_path_for(build_dir / "map.parquet", v, True) for v in VOXEL_SIZES_M}
+    cloud = build_dir / "cloud.laz"
+    bprog = progress("build")
+    res = run_build(sim_dir / "scan.pcap", config=bcfg, map_paths=paths, points_path=cloud,
+                    truth_dir=sim_dir,
+                    progress=(lambda n, _b: bprog(n, 0)) if bprog is not None else None)
+    timing["build"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    eprog = progress("evaluate")
+    done = [0]
+
+    def on_points(n):
+        done[0] += n
+        if eprog is not None:
+            eprog(done[0], 0)
+
+    maps = [{"path": paths[v], "build_s": round(timing["build"], 2), "build_shared": True}
+            for v in VOXEL_SIZES_M]
+    ev = evaluate_and_report(paths[0.25], sim_dir / "trees.csv", points_path=cloud,
+                             scan_path=sim_dir / "scan.pcap", truth_dir=sim_dir, maps=maps,
+                             outdir=out / "report" if report else None, progress=on_points)
+    timing["evaluate_and_report"] = time.perf_counter() - t2
+    timing["total"] = time.perf_counter() - t0
+    summary = ev["summary"]
+    summary["timing_s"] = {k: round(v, 2) for k, v in timing.items()}
+    summary["build"] = {k: res.summary.get(k) for k in ("row_angle_deg", "passes", "attitude",
+                                                        "truth", "time")}
+    return {"summary": summary, "report": ev.get("report"),
+            "paths": {"sim": sim_dir, "maps": paths, "cloud": cloud}}

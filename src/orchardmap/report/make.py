@@ -1,0 +1,367 @@
+"""From an evaluation to the figures and the HTML report, in one call.
+
+:class:`FigureSampler` rides along the evaluation's single pass over the point cloud (its
+``on_chunk``) and keeps, with bounded memory, what the figures need: a random sample of one
+row's canopy points with their pass, and each pass's time span. :func:`make_report` draws
+Figs. 8–11 and 13 and writes ``report.html``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["FigureSampler", "pass_paths_x", "pass_directions", "make_report"]
+
+log = logging.getLogger(__name__)
+
+
+class FigureSampler:
+    """Collect, while the cloud streams, a bounded sample of one row and per-pass time spans.
+
+    Parameters
+    ----------
+    row_x_m : float
+        Row centre line (row-frame x, m) whose points Fig. 9 shows.
+    half_width_m : float
+        Points within this distance across the row are kept.
+    max_points : int
+        Reservoir size (random sample, deterministic for a seed).
+    max_passes : int
+        Pass ids at or above this are ignored.
+    """
+
+    def __init__(self, row_x_m: float, half_width_m: float = 1.5, max_points: int = 150_000,
+                 max_passes: int = 256, seed: int = 0):
+        self.row_x_m = float(row_x_m)
+        self.half_width_m = half_width_m
+        self.max_points = max_points
+        self.max_passes = max_passes
+        self._rng = np.random.default_rng(seed)
+        self._key = np.zeros(0)
+        self._pts = np.zeros((0, 4))
+        self.t_min = np.full(max_passes, np.inf)
+        self.t_max = np.full(max_passes, -np.inf)
+        self.count = np.zeros(max_passes, np.int64)
+
+    def __call__(self, chunk) -> None:
+        pid = chunk.pass_id
+        if pid is None:
+            pid = np.zeros(chunk.x_m.size, np.int64)
+        pid = np.asarray(pid, np.int64)
+        ok = pid < self.max_passes
+        np.minimum.at(self.t_min, pid[ok], chunk.gps_time[ok])
+        np.maximum.at(self.t_max, pid[ok], chunk.gps_time[ok])
+        m = ok & ~chunk.ground & (np.abs(chunk.x_m - self.row_x_m) <= self.half_width_m)
+        self.count += np.bincount(pid[m], minlength=self.max_passes)
+        if not m.any():
+            return
+        key = self._rng.random(m.sum())
+        pts = np.column_stack([chunk.x_m[m], chunk.y_m[m], chunk.z_m[m], pid[m]])
+        self._key = np.concatenate([self._key, key])
+        self._pts = np.concatenate([self._pts, pts])
+        if self._key.size > self.max_points:
+            keep = np.argpartition(self._key, self.max_points)[: self.max_points]
+            self._key, self._pts = self._key[keep], self._pts[keep]
+
+    @property
+    def points(self) -> np.ndarray:
+        """Sampled canopy points of the row: columns x, y, z (row frame, m), pass id."""
+        return self._pts
+
+    def pass_times_utc(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each pass's (start, end) in UTC seconds (NaN for passes not seen)."""
+        from orchardmap.io.pointfile import utc2gps_adjusted
+
+        seen = np.isfinite(self.t_min)
+        t0 = np.where(seen, self.t_min, np.nan)
+        t1 = np.where(seen, self.t_max, np.nan)
+        if not seen.any():
+            return t0, t1
+        # gps_time is adjusted standard GPS time; take the GPS−UTC offset at the data's epoch
+        guess = float(np.nanmin(t0)) + 1e9 + 315964800.0 - 18.0
+        offset = float(utc2gps_adjusted(np.array([guess]))[0]) - guess
+        return t0 - offset, t1 - offset
+
+
+def pass_paths_x(track, geo, t0_utc: np.ndarray, t1_utc: np.ndarray) -> np.ndarray:
+    """Row-frame x (m) of the antenna's path during each pass (median over the pass's span)."""
+    from orchardmap.geo.frames import geodetic2row
+
+    out = np.full(t0_utc.shape, np.nan)
+    if track is None or len(track) == 0:
+        return out
+    x, _, _ = geodetic2row(track.lat_deg, track.lon_deg, track.height_m, geo.lat0_deg,
+                           geo.lon0_deg, geo.h0_m, geo.row_angle_deg)
+    t = np.asarray(track.time_s, np.float64)
+    for p in np.flatnonzero(np.isfinite(t0_utc)):  # one slice per pass
+        m = (t >= t0_utc[p]) & (t <= t1_utc[p]) & np.isfinite(x)
+        if m.any():
+            out[p] = float(np.median(x[m]))
+    return out
+
+
+def _headings(track) -> np.ndarray:
+    """Headings of moving, RTK-fixed epochs (the samples a row angle is taken from)."""
+    if track is None or len(track) == 0:
+        return np.zeros(0)
+    h = np.asarray(track.heading_deg, np.float64)
+    ok = np.isfinite(h)
+    q = np.asarray(track.fix_quality)
+    if np.any(q == 4):
+        ok &= q == 4
+    v = np.asarray(track.speed_m_s, np.float64)
+    if np.isfinite(v).any():
+        ok &= np.nan_to_num(v, nan=1.0) > 0.3
+    return h[ok]
+
+
+def pass_directions(track, geo, t0_utc: np.ndarray, t1_utc: np.ndarray) -> np.ndarray:
+    """+1 where a pass drove along +y of the row frame, −1 against it, 0 unknown."""
+    from orchardmap.geo.frames import geodetic2row
+
+    out = np.zeros(t0_utc.shape, np.int64)
+    if track is None or len(track) == 0:
+        return out
+    _, y, _ = geodetic2row(track.lat_deg, track.lon_deg, track.height_m, geo.lat0_deg,
+                           geo.lon0_deg, geo.h0_m, geo.row_angle_deg)
+    t = np.asarray(track.time_s, np.float64)
+    ok = np.isfinite(y) & np.isfinite(t)
+    t, y = t[ok], y[ok]
+    if t.size < 2:
+        return out
+    seen = np.isfinite(t0_utc)
+    y0 = np.interp(np.where(seen, t0_utc, t[0]), t, y)
+    y1 = np.interp(np.where(seen, t1_utc, t[0]), t, y)
+    return np.where(seen, np.sign(y1 - y0), 0).astype(np.int64)
+
+
+def _opposite_pair(counts: np.ndarray, direction: np.ndarray) -> tuple[int, int] | None:
+    """The pass with the most points in the row for each driving direction (or the top two)."""
+    counts = np.asarray(counts)
+    fwd = np.flatnonzero((direction > 0) & (counts > 0))
+    back = np.flatnonzero((direction < 0) & (counts > 0))
+    if fwd.size and back.size:
+        return int(fwd[np.argmax(counts[fwd])]), int(back[np.argmax(counts[back])])
+    order = np.argsort(-counts)
+    if counts[order[1]] == 0:
+        return None
+    return int(order[0]), int(order[1])
+
+
+def make_report(
+    outdir: str | Path,
+    evaluation,
+    *,
+    maps: list[dict] | None = None,
+    sampler: FigureSampler | None = None,
+    track=None,
+    study: list[dict] | None = None,
+    config: dict | None = None,
+    info: dict | None = None,
+    gaps=None,
+    title: str = "orchardmap accuracy report",
+) -> dict:
+    """Draw the figures and write ``report.html`` into ``outdir``.
+
+    Parameters
+    ----------
+    outdir : path
+        Output folder (created).
+    evaluation : orchardmap.evaluate.Evaluation
+        Result of :func:`orchardmap.evaluate.evaluate`.
+    maps : list of dict, optional
+        ``{"path", "voxel_m"}`` per voxel size (Fig. 10, the 3D view); default the evaluated map.
+    sampler : FigureSampler, optional
+        Filled during the evaluation (Fig. 9, pass times for Fig. 13).
+    track : GnssTrack, optional
+        The drive's GNSS track (Fig. 8, the LiDAR path for Fig. 13).
+    study : list of dict, optional
+        :func:`orchardmap.voxel_study.voxel_study` rows.
+
+    Returns
+    -------
+    dict
+        ``report`` (path of the HTML) and ``figures`` (caption → PNG path).
+    """
+    from orchardmap.evaluate import read_map_meta, read_map_voxels
+    from orchardmap.report import figures as F
+    from orchardmap.report.html import write_report
+
+    out = Path(outdir)
+    figdir = out / "figures"
+    figdir.mkdir(parents=True, exist_ok=True)
+    ev = evaluation
+    geo = ev.geo
+    trees = ev.trees
+    pt = ev.per_tree
+    summary = ev.summary()
+    figs: dict[str, Path] = {}
+    notes: list[str] = []
+
+    heads = _headings(track)
+    if heads.size:
+        figs["Fig. 8 — heading histogram; the dashed/solid red line is the map's row angle"] = (
+            F.heading_histogram(heads, geo.row_angle_deg, figdir / "fig08_heading_histogram.png"))
+    else:
+        notes.append("Fig. 8 left out: no GNSS track given (pass the drive to draw it).")
+
+    pair = None
+    if sampler is not None and sampler.points.size:
+        t0, t1 = sampler.pass_times_utc()
+        pair = _opposite_pair(sampler.count, pass_directions(track, geo, t0, t1))
+    if pair is not None:
+        pts = sampler.points
+        m = np.isin(pts[:, 3].astype(np.int64), pair)
+        figs[f"Fig. 9 — row at x = {sampler.row_x_m:.1f} m from passes {pair[0]} (red) and "
+             f"{pair[1]} (blue), driven in opposite directions"] = F.opposite_passes(
+            pts[m, 0], pts[m, 1], pts[m, 2], pts[m, 3].astype(np.int64) == pair[0],
+            figdir / "fig09_opposite_passes.png", row_x_m=sampler.row_x_m,
+            labels=(f"pass {pair[0]}", f"pass {pair[1]}"))
+    else:
+        notes.append("Fig. 9 left out: no point cloud with two passes over one row.")
+
+    maps = maps or [{"path": ev.inputs["map"], "voxel_m": geo.voxel_m}]
+    loaded = []
+    for mp in maps:
+        meta = read_map_meta(mp["path"])
+        loaded.append((float(meta["voxel_m"]), read_map_voxels(mp["path"])))
+    loaded.sort(key=lambda t: t[0])
+    rows = sorted(set(trees.row.tolist()))
+    row_x = {r: float(np.median(trees.x_m[trees.row == r])) for r in rows}
+    mid_row = rows[len(rows) // 2]
+    rx = row_x[mid_row]
+    ys = trees.y_m[trees.row == mid_row]
+    y0 = float(ys.min()) - 1.0
+    y_win = (y0, min(float(ys.max()) + 1.0, y0 + 20.0))
+    if gaps is not None and len(gaps):
+        # centre the window on a missing tree of that row if there is one, as in Fig. 10e
+        gm = (gaps.kind == "missing") & (np.abs(gaps.x_m - rx) < 1.0)
+        if gm.any():
+            gy = float(gaps.y_m[gm][0])
+            y_win = (gy - 8.0, gy + 8.0)
+    figs[f"Fig. 10 — voxel maps of row {mid_row} at {', '.join(f'{s:g}' for s, _ in loaded)} m, "
+         "coloured by point count"] = F.voxel_views(
+        loaded, figdir / "fig10_voxel_maps.png", y_range_m=y_win, x_range_m=(rx - 1.5, rx + 1.5))
+
+    figs["Fig. 11 — measured vs estimated tree height, both methods, 1:1 line"] = (
+        F.height_scatter(trees.height_m, pt["paper_m"], pt["improved_m"],
+                         figdir / "fig11_height_scatter.png", summary))
+
+    pass_d = pass_e = None
+    if "pass_height_m" in pt and sampler is not None and track is not None:
+        t0, t1 = sampler.pass_times_utc()
+        px = pass_paths_x(track, geo, t0, t1)[: pt["pass_height_m"].shape[1]]
+        d = np.abs(trees.x_m[:, None] - px[None, :])
+        e = pt["pass_height_m"][:, : px.size] - trees.height_m[:, None]
+        ok = np.isfinite(d) & np.isfinite(e)
+        pass_d, pass_e = d[ok], e[ok]
+    figs["Fig. 13 — tree-height error vs distance from the LiDAR's path"] = F.error_vs_distance(
+        pt["path_distance_m"], pt["paper_m"] - trees.height_m, pt["improved_m"] - trees.height_m,
+        figdir / "fig13_error_vs_distance.png", pass_distance_m=pass_d, pass_err_m=pass_e)
+
+    s3d, v3d = next(((s, v) for s, v in loaded if math.isclose(s, 0.25)), loaded[len(loaded) // 2])
+    path = write_report(out / "report.html", summary=summary,
+                        per_tree={"tree_id": trees.tree_id, "row": trees.row, **{
+                            k: v for k, v in pt.items() if np.ndim(v) == 1}},
+                        figures=figs, voxel_study=study, config=config, info=info,
+                        voxels_3d=(s3d, v3d), title=title, notes=notes)
+    return {"report": path, "figures": figs}
+
+
+def evaluate_and_report(
+    map_path: str | Path,
+    trees_path: str | Path,
+    *,
+    points_path: str | Path | None = None,
+    scan_path: str | Path | None = None,
+    truth_dir: str | Path | None = None,
+    maps: list[dict] | None = None,
+    outdir: str | Path | None = None,
+    params=None,
+    progress=None,
+) -> dict:
+    """Evaluate a map, run the voxel-size study, and (with ``outdir``) draw the report.
+
+    Parameters
+    ----------
+    map_path : path
+        The map to score (its origin and row angle define the frame).
+    trees_path : path
+        Field sheet.
+    points_path : path, optional
+        The build's LAZ (ground and canopy classified).
+    scan_path : path, optional
+        The drive itself, for its GNSS track (Fig. 8; the LiDAR's path for Fig. 13).
+    truth_dir : path, optional
+        A simulated drive's folder: its ``truth.json`` gives the true gaps for the study.
+    maps : list of dict, optional
+        ``{"path", "build_s"}`` per voxel size for the study and Fig. 10 (default: ``map_path``).
+    outdir : path, optional
+        Where ``report.html`` and ``figures/`` go; no report without it.
+
+    Returns
+    -------
+    dict
+        ``evaluation`` (:class:`~orchardmap.evaluate.Evaluation`), ``summary`` (JSON-able,
+        with ``voxel_study``), and with ``outdir`` also ``report`` and ``figures``.
+    """
+    import json as _json
+
+    from orchardmap.errors import InputError
+    from orchardmap.evaluate import HeightParams, evaluate, map_geo, read_map_meta, read_trees
+    from orchardmap.voxel_study import gaps_from_truth, voxel_study
+
+    params = params or HeightParams()
+    geo = map_geo(read_map_meta(map_path))
+    track = None
+    if scan_path is not None:
+        from orchardmap.io.scan import open_scan
+
+        track = open_scan(scan_path).read_track()
+    path_xy = None
+    if track is not None and len(track):
+        from orchardmap.geo.frames import geodetic2row
+
+        x, y, _ = geodetic2row(track.lat_deg, track.lon_deg, track.height_m, geo.lat0_deg,
+                               geo.lon0_deg, geo.h0_m, geo.row_angle_deg)
+        ok = np.isfinite(x) & np.isfinite(y)
+        path_xy = (x[ok], y[ok])
+    trees = read_trees(trees_path, geo)
+    rows = sorted(set(trees.row.tolist()))
+    mid = rows[len(rows) // 2]
+    sampler = FigureSampler(float(np.median(trees.x_m[trees.row == mid])))
+    res = evaluate(map_path, trees_path, points_path, params=params, path_xy_m=path_xy,
+                   n_passes=128 if points_path is not None else 0,
+                   on_chunk=sampler if points_path is not None else None, progress=progress)
+    gaps = None
+    if truth_dir is not None:
+        tj = Path(truth_dir) / "truth.json"
+        if tj.is_file():
+            try:
+                gaps = gaps_from_truth(_json.loads(tj.read_text()), geo)
+            except (ValueError, KeyError, TypeError, InputError) as exc:
+                log.warning("%s: no gaps read (%s)", tj, exc)
+    maps = maps or [{"path": map_path}]
+    ground = res.per_tree.get("ground_z_m")
+    study = voxel_study(maps, res.trees, ground if ground is not None else
+                        np.full(len(res.trees), np.nan), gaps)
+    summary = res.summary()
+    summary["voxel_study"] = study
+    out = {"evaluation": res, "summary": summary}
+    if outdir is not None:
+        from orchardmap.voxels import map_info
+
+        try:
+            info = map_info(map_path)
+        except Exception as exc:  # info is decoration; never fail the report for it
+            info = {"error": str(exc)}
+        rep = make_report(outdir, res, maps=maps, sampler=sampler if points_path else None,
+                          track=track, study=study, config=res.meta.get("config"), info=info,
+                          gaps=gaps)
+        out.update(rep)
+        summary["report"] = str(rep["report"])
+    return out
