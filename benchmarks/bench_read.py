@@ -20,7 +20,9 @@ def _msop_packets(n: int):
     rng = np.random.default_rng(0)
     az = (np.arange(n * 12).reshape(n, 12) * 40) % 36000
     dist = rng.integers(200, 6000, (n, 12, 32))
-    return rs16.encode_msop(1.7e9 + np.arange(n) * 0.001332, az, dist, rng.integers(0, 255, (n, 12, 32)))
+    return rs16.encode_msop(
+        1.7e9 + np.arange(n) * 0.001332, az, dist, rng.integers(0, 255, (n, 12, 32))
+    )
 
 
 def _make_pcap(path: Path) -> int:
@@ -92,7 +94,11 @@ def rows() -> list[dict]:
 
         scan = open_scan(path)
         t_sum = _best(lambda: scan.summary(decode=False), repeat=2)
-        payloads = [(d.time_s, d.payload) for k, d in iter_classified(path) if k in ("rs16_msop", "rs_difop")]
+        payloads = [
+            (d.time_s, d.payload)
+            for k, d in iter_classified(path)
+            if k in ("rs16_msop", "rs_difop")
+        ]
 
         def decoder_only():
             dec = make_decoder("rs16", time_source="host")
@@ -110,19 +116,48 @@ def rows() -> list[dict]:
     ours_rate, cls_rate, ref_rate = n / t_ours, n / t_cls, n / t_ref
     reader_share = max(0.0, (t_all - t_dec) / t_all)
     return [
-        {"figure": "read pcap: datagrams/s (iter_datagrams)", "value": ours_rate, "unit": "1/s",
-         "reference": f"dpkt UniversalReader + Ethernet parse {ref_rate:,.0f}/s", "ratio": ours_rate / ref_rate},
-        {"figure": "read pcap: datagrams/s vs target", "value": ours_rate, "unit": "1/s",
-         "reference": f"target {TARGET_PER_S:,}/s", "ratio": ours_rate / TARGET_PER_S},
-        {"figure": "read + classify: datagrams/s (iter_classified)", "value": cls_rate, "unit": "1/s",
-         "reference": f"target {TARGET_PER_S:,}/s", "ratio": cls_rate / TARGET_PER_S},
-        {"figure": "info --quick pass: datagrams/s (Scan.summary, no decoding)", "value": n / t_sum,
-         "unit": "1/s", "reference": f"target {TARGET_PER_S:,}/s", "ratio": n / t_sum / TARGET_PER_S},
-        {"figure": "open_scan().iter_frames: RS-16 points/s (read + decode)", "value": n_points / t_all,
-         "unit": "1/s", "reference": f"decoder alone on the same payloads {n_points / t_dec:,.0f}/s",
-         "ratio": t_dec / t_all},
-        {"figure": "reader share of read + decode time", "value": reader_share, "unit": "fraction",
-         "reference": "decoder time on pre-read payloads", "ratio": reader_share},
+        {
+            "figure": "read pcap: datagrams/s (iter_datagrams)",
+            "value": ours_rate,
+            "unit": "1/s",
+            "reference": f"dpkt UniversalReader + Ethernet parse {ref_rate:,.0f}/s",
+            "ratio": ours_rate / ref_rate,
+        },
+        {
+            "figure": "read pcap: datagrams/s vs target",
+            "value": ours_rate,
+            "unit": "1/s",
+            "reference": f"target {TARGET_PER_S:,}/s",
+            "ratio": ours_rate / TARGET_PER_S,
+        },
+        {
+            "figure": "read + classify: datagrams/s (iter_classified)",
+            "value": cls_rate,
+            "unit": "1/s",
+            "reference": f"target {TARGET_PER_S:,}/s",
+            "ratio": cls_rate / TARGET_PER_S,
+        },
+        {
+            "figure": "info --quick pass: datagrams/s (Scan.summary, no decoding)",
+            "value": n / t_sum,
+            "unit": "1/s",
+            "reference": f"target {TARGET_PER_S:,}/s",
+            "ratio": n / t_sum / TARGET_PER_S,
+        },
+        {
+            "figure": "open_scan().iter_frames: RS-16 points/s (read + decode)",
+            "value": n_points / t_all,
+            "unit": "1/s",
+            "reference": f"decoder alone on the same payloads {n_points / t_dec:,.0f}/s",
+            "ratio": t_dec / t_all,
+        },
+        {
+            "figure": "reader share of read + decode time",
+            "value": reader_share,
+            "unit": "fraction",
+            "reference": "decoder time on pre-read payloads",
+            "ratio": reader_share,
+        },
     ]
 
 

@@ -9,8 +9,8 @@ import pytest
 from typer.testing import CliRunner
 
 from orchardmap.cli.app import app
-from orchardmap.io.pointfile import read_points
 from orchardmap.io.pcapwrite import PcapWriter
+from orchardmap.io.pointfile import read_points
 from orchardmap.points import POINT_DTYPE
 
 runner = CliRunner()
@@ -61,7 +61,14 @@ def test_info_table_nmea_log(real_data):
 
 
 def test_info_pcap_with_separate_log(real_data, tmp_path):
-    r = _run("info", real_data / HELIOS_PCAP, "--nmea", real_data / "nmea-gpsd/hemi.log", "--json", "--quick")
+    r = _run(
+        "info",
+        real_data / HELIOS_PCAP,
+        "--nmea",
+        real_data / "nmea-gpsd/hemi.log",
+        "--json",
+        "--quick",
+    )
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
     assert s["lidar"]["sensor"] == "helios16p" and s["lidar"]["difop_present"] is True
@@ -80,8 +87,9 @@ def test_info_voxel_map(tmp_path):
     vx = pytest.importorskip("orchardmap.voxels")
     acc = vx.VoxelAccumulator(0.25)
     acc.add(np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [1.1, 0.0, 0.0]]), [10, 20, 30], 0, 0)
-    path = acc.finish(min_points=1, origin={"lat": 48.0, "lon": 11.0, "h": 500.0}, row_angle_deg=12.75).save(
-        tmp_path / "map.parquet")
+    path = acc.finish(
+        min_points=1, origin={"lat": 48.0, "lon": 11.0, "h": 500.0}, row_angle_deg=12.75
+    ).save(tmp_path / "map.parquet")
     r = _run("info", path, "--json")
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
@@ -90,14 +98,18 @@ def test_info_voxel_map(tmp_path):
     assert r.exit_code == 0 and "Voxel map" in r.stdout
 
 
-@pytest.mark.parametrize("args", [
-    ["info", "/nonexistent/drive.pcap"],
-    ["decode", "/nonexistent/drive.pcap", "-o", "x.parquet"],
-    ["decode", "{vlp}", "-o", "{tmp}/x.txt"],
-    ["decode", "{vlp}", "-o", "{tmp}/x.parquet", "--frames", "5:2"],
-    ["decode", "{vlp}", "-o", "{tmp}/x.parquet", "--sensor", "hdl64"],
-    ["info", "{junk}"],
-], ids=["info-missing", "decode-missing", "bad-suffix", "bad-frames", "bad-sensor", "junk"])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["info", "/nonexistent/drive.pcap"],
+        ["decode", "/nonexistent/drive.pcap", "-o", "x.parquet"],
+        ["decode", "{vlp}", "-o", "{tmp}/x.txt"],
+        ["decode", "{vlp}", "-o", "{tmp}/x.parquet", "--frames", "5:2"],
+        ["decode", "{vlp}", "-o", "{tmp}/x.parquet", "--sensor", "hdl64"],
+        ["info", "{junk}"],
+    ],
+    ids=["info-missing", "decode-missing", "bad-suffix", "bad-frames", "bad-sensor", "junk"],
+)
 def test_bad_input_is_one_error_line(real_data, tmp_path, args):
     junk = tmp_path / "junk.pcap"
     junk.write_bytes(b"\xd4\xc3\xb2\xa1" + bytes(8))

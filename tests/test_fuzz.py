@@ -43,14 +43,19 @@ def _recording_bytes() -> bytes:
     path = _TMP / "base.pcap"
     n = 12
     az = (np.arange(n * 12).reshape(n, 12) * 40) % 36000
-    pk = rs16.encode_msop(1.7e9 + np.arange(n) * 0.001332, az, np.full((n, 12, 32), 2000),
-                          np.full((n, 12, 32), 9))
+    pk = rs16.encode_msop(
+        1.7e9 + np.arange(n) * 0.001332, az, np.full((n, 12, 32), 2000), np.full((n, 12, 32), 9)
+    )
     with PcapWriter(path) as w:
-        w.write_lidar(T0, rs16.encode_difop(time_s=1.7e9, vertical_deg=rs16.NOMINAL_VERTICAL_DEG), port=7788)
+        w.write_lidar(
+            T0, rs16.encode_difop(time_s=1.7e9, vertical_deg=rs16.NOMINAL_VERTICAL_DEG), port=7788
+        )
         for i, p in enumerate(pk):
             w.write_lidar(T0 + i * 1_332_000, p.tobytes())
             if i % 4 == 0:
-                w.write_nmea(T0 + i * 1_332_000 + 7, nw.gga(1.7e9 + i * 0.1, 48.0, 11.0, 500, 47, 4, 20, 0.6))
+                w.write_nmea(
+                    T0 + i * 1_332_000 + 7, nw.gga(1.7e9 + i * 0.1, 48.0, 11.0, 500, 47, 4, 20, 0.6)
+                )
                 w.write_nmea(T0 + i * 1_332_000 + 8, nw.hdt(10.0 + i))
     return path.read_bytes()
 
@@ -63,24 +68,39 @@ def _pcapng_bytes() -> bytes:
         body += b"\x00" * (-len(body) % 4)
         return struct.pack("<II", btype, 12 + len(body)) + body + struct.pack("<I", 12 + len(body))
 
-    out = [block(0x0A0D0D0A, struct.pack("<IHHq", 0x1A2B3C4D, 1, 0, -1)),
-           block(1, struct.pack("<HHI", 1, 0, 65535) + struct.pack("<HH", 9, 1) + b"\x09\x00\x00\x00" + b"\x00" * 4)]
+    out = [
+        block(0x0A0D0D0A, struct.pack("<IHHq", 0x1A2B3C4D, 1, 0, -1)),
+        block(
+            1,
+            struct.pack("<HHI", 1, 0, 65535)
+            + struct.pack("<HH", 9, 1)
+            + b"\x09\x00\x00\x00"
+            + b"\x00" * 4,
+        ),
+    ]
     off = 24
     while off < len(BASE_PCAP):
         sec, frac, caplen, _ = struct.unpack_from("<IIII", BASE_PCAP, off)
         frame = BASE_PCAP[off + 16 : off + 16 + caplen]
         ts = sec * 1_000_000_000 + frac
-        out.append(block(6, struct.pack("<IIIII", 0, ts >> 32, ts & 0xFFFFFFFF, caplen, caplen) + frame))
+        out.append(
+            block(6, struct.pack("<IIIII", 0, ts >> 32, ts & 0xFFFFFFFF, caplen, caplen) + frame)
+        )
         off += 16 + caplen
     return b"".join(out)
 
 
 BASE_PCAPNG = _pcapng_bytes()
 BASE_NMEA = (
-    "# gpsd comment\n{\"class\":\"VERSION\"}\n"
-    + "".join(f"{1.7e9 + i:.3f} " + nw.gga(1.7e9 + i, 48.0, 11.0, 500, 47, 4, 20, 0.6)
-              + nw.rmc(1.7e9 + i, 48.0, 11.0, 1.0, 90.0) + nw.hdt(5.0 * i) + nw.tra(1.7e9 + i, 5.0 * i, 1.0, -1.0, 4, 20, 1.0, 0)
-              for i in range(6))
+    '# gpsd comment\n{"class":"VERSION"}\n'
+    + "".join(
+        f"{1.7e9 + i:.3f} "
+        + nw.gga(1.7e9 + i, 48.0, 11.0, 500, 47, 4, 20, 0.6)
+        + nw.rmc(1.7e9 + i, 48.0, 11.0, 1.0, 90.0)
+        + nw.hdt(5.0 * i)
+        + nw.tra(1.7e9 + i, 5.0 * i, 1.0, -1.0, 4, 20, 1.0, 0)
+        for i in range(6)
+    )
 ).encode()
 
 
@@ -139,8 +159,12 @@ def test_mutated_pcap(data):
 
 
 @settings(max_examples=60, **SETTINGS)
-@given(st.sampled_from([b"\xd4\xc3\xb2\xa1", b"\xa1\xb2\xc3\xd4", b"\x4d\x3c\xb2\xa1", b"\xa1\xb2\x3c\x4d"]),
-       st.binary(max_size=600))
+@given(
+    st.sampled_from(
+        [b"\xd4\xc3\xb2\xa1", b"\xa1\xb2\xc3\xd4", b"\x4d\x3c\xb2\xa1", b"\xa1\xb2\x3c\x4d"]
+    ),
+    st.binary(max_size=600),
+)
 def test_arbitrary_bytes_after_pcap_magic(magic, data):
     _consume(_write("a.pcap", magic + data))
 
@@ -180,16 +204,30 @@ def _tiny_bag(raw_messages) -> Path:
     bag = Path(tempfile.mkdtemp(dir=_TMP)) / "bag"
     store = typestore()
     with Writer(bag, version=9) as w:
-        conns = {t: w.add_connection(f"/t{i}", t, typestore=store) for i, t in enumerate(
-            ["robosense_msgs/msg/RobosenseScan", "rslidar_msg/msg/RslidarPacket", "nmea_msgs/msg/Sentence",
-             "velodyne_msgs/msg/VelodyneScan", "rslidar_msgs/msg/RslidarScan"])}
+        conns = {
+            t: w.add_connection(f"/t{i}", t, typestore=store)
+            for i, t in enumerate(
+                [
+                    "robosense_msgs/msg/RobosenseScan",
+                    "rslidar_msg/msg/RslidarPacket",
+                    "nmea_msgs/msg/Sentence",
+                    "velodyne_msgs/msg/VelodyneScan",
+                    "rslidar_msgs/msg/RslidarScan",
+                ]
+            )
+        }
         for k, (msgtype, raw) in enumerate(raw_messages):
             w.write(conns[msgtype], T0 + k, raw)
     return bag
 
 
-_MSGTYPES = ["robosense_msgs/msg/RobosenseScan", "rslidar_msg/msg/RslidarPacket", "nmea_msgs/msg/Sentence",
-             "velodyne_msgs/msg/VelodyneScan", "rslidar_msgs/msg/RslidarScan"]
+_MSGTYPES = [
+    "robosense_msgs/msg/RobosenseScan",
+    "rslidar_msg/msg/RslidarPacket",
+    "nmea_msgs/msg/Sentence",
+    "velodyne_msgs/msg/VelodyneScan",
+    "rslidar_msgs/msg/RslidarScan",
+]
 
 
 @settings(max_examples=25, **SETTINGS)
@@ -214,8 +252,19 @@ def _nebula_sample() -> bytes:
     buf = np.zeros(1500, np.uint8)
     buf[:8] = np.frombuffer(bytes.fromhex("55aa055a00000000"), np.uint8)
     msg = T["robosense_msgs/msg/RobosenseScan"](
-        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=2), frame_id="r"),
-        packets=[pk(stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=2), is_difop=0, data=buf, size=1248)] * 2)
+        header=T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=2), frame_id="r"
+        ),
+        packets=[
+            pk(
+                stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=2),
+                is_difop=0,
+                data=buf,
+                size=1248,
+            )
+        ]
+        * 2,
+    )
     return bytes(store.serialize_cdr(msg, "robosense_msgs/msg/RobosenseScan"))
 
 
@@ -279,9 +328,20 @@ _VLP = b"".join(b"\xff\xee" + bytes([i]) * 98 for i in range(12)) + b"\x00\x00\x
 
 
 @settings(max_examples=60, **SETTINGS)
-@given(st.lists(st.one_of(st.binary(max_size=1300), mutated(_PACKETS[0]), mutated(_PACKETS[3]), mutated(_VLP),
-                          st.sampled_from(_PACKETS + [_VLP])), min_size=1, max_size=12),
-       st.floats(allow_nan=True, allow_infinity=True))
+@given(
+    st.lists(
+        st.one_of(
+            st.binary(max_size=1300),
+            mutated(_PACKETS[0]),
+            mutated(_PACKETS[3]),
+            mutated(_VLP),
+            st.sampled_from(_PACKETS + [_VLP]),
+        ),
+        min_size=1,
+        max_size=12,
+    ),
+    st.floats(allow_nan=True, allow_infinity=True),
+)
 def test_decoders_feed_anything(packets, t):
     from orchardmap.points import POINT_DTYPE
 
@@ -308,11 +368,19 @@ runner = CliRunner()
 
 
 @settings(max_examples=25, **SETTINGS)
-@given(st.one_of(mutated(BASE_PCAP), mutated(BASE_PCAPNG), mutated(BASE_NMEA), st.binary(max_size=200)),
-       st.sampled_from(["info", "decode"]))
+@given(
+    st.one_of(
+        mutated(BASE_PCAP), mutated(BASE_PCAPNG), mutated(BASE_NMEA), st.binary(max_size=200)
+    ),
+    st.sampled_from(["info", "decode"]),
+)
 def test_cli_never_shows_a_traceback(data, command):
     path = _write("cli.pcap", data)
-    args = ["info", str(path), "--json"] if command == "info" else ["decode", str(path), "-o", str(_TMP / "o.parquet")]
+    args = (
+        ["info", str(path), "--json"]
+        if command == "info"
+        else ["decode", str(path), "-o", str(_TMP / "o.parquet")]
+    )
     r = runner.invoke(app, args)
     assert r.exit_code in (0, 1), r.output
     assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)

@@ -33,15 +33,31 @@ VLP_POS = bytes(512)
 NMEA = b"$GNHDT,244.17,T*1C\r\n"
 
 
-def ip_udp(payload: bytes, sport: int, dport: int, src="192.168.1.200", dst="192.168.1.102") -> bytes:
+def ip_udp(
+    payload: bytes, sport: int, dport: int, src="192.168.1.200", dst="192.168.1.102"
+) -> bytes:
     """An IPv4/UDP packet (no link header)."""
     return udp_frame(payload, src_ip=src, dst_ip=dst, src_port=sport, dst_port=dport)[14:]
 
 
 def ipv4_other(proto: int, body: bytes = b"\x00" * 20, frag: int = 0x4000) -> bytes:
     tot = 20 + len(body)
-    return struct.pack("!BBHHHBBH4s4s", 0x45, 0, tot, 1, frag, 64, proto, 0,
-                       bytes([10, 0, 0, 1]), bytes([10, 0, 0, 2])) + body
+    return (
+        struct.pack(
+            "!BBHHHBBH4s4s",
+            0x45,
+            0,
+            tot,
+            1,
+            frag,
+            64,
+            proto,
+            0,
+            bytes([10, 0, 0, 1]),
+            bytes([10, 0, 0, 2]),
+        )
+        + body
+    )
 
 
 def ethernet(ip: bytes, ethertype: int = 0x0800, vlan: int = 0) -> bytes:
@@ -56,7 +72,10 @@ def link_wrap(linktype: int, ip: bytes) -> bytes:
     if linktype == 113:  # SLL: type, arphrd, addr len, addr[8], protocol
         return struct.pack("!HHH8sH", 0, 1, 6, b"\x40\xec\xfa\x00\x00\x01\x00\x00", 0x0800) + ip
     if linktype == 276:  # SLL2: protocol, reserved, ifindex, arphrd, pkttype, addr len, addr[8]
-        return struct.pack("!HHIHBB8s", 0x0800, 0, 2, 1, 0, 6, b"\x40\xec\xfa\x00\x00\x01\x00\x00") + ip
+        return (
+            struct.pack("!HHIHBB8s", 0x0800, 0, 2, 1, 0, 6, b"\x40\xec\xfa\x00\x00\x01\x00\x00")
+            + ip
+        )
     if linktype in (0, 108):  # loopback: AF_INET as a 4-byte word
         return struct.pack("<I" if linktype == 0 else "!I", 2) + ip
     return ip  # raw IP
@@ -85,11 +104,18 @@ def pcapng_file(order: str, interfaces, packets) -> bytes:
     for linktype, tsresol in interfaces:
         opts = b""
         if tsresol is not None:
-            opts = struct.pack(order + "HH", 9, 1) + bytes([tsresol, 0, 0, 0]) + struct.pack(order + "HH", 0, 0)
+            opts = (
+                struct.pack(order + "HH", 9, 1)
+                + bytes([tsresol, 0, 0, 0])
+                + struct.pack(order + "HH", 0, 0)
+            )
         out.append(pcapng_block(order, 1, struct.pack(order + "HHI", linktype, 0, 65535) + opts))
     out.append(pcapng_block(order, 4, b"\x00" * 8))  # a name-resolution block, to be skipped
     for iface, ts, frame in packets:
-        body = struct.pack(order + "IIIII", iface, ts >> 32, ts & 0xFFFFFFFF, len(frame), len(frame)) + frame
+        body = (
+            struct.pack(order + "IIIII", iface, ts >> 32, ts & 0xFFFFFFFF, len(frame), len(frame))
+            + frame
+        )
         out.append(pcapng_block(order, 6, body))
     return b"".join(out)
 
@@ -113,16 +139,37 @@ def test_recording_layout_kinds_times_and_stray(tmp_path):
         w.write_frame(T0 + 4, ethernet(ipv4_other(6)))  # TCP
         w.write_frame(T0 + 5, ethernet(b"\x60" + b"\x00" * 39, ethertype=0x86DD))  # IPv6
         w.write_frame(T0 + 6, ethernet(ipv4_other(17, b"\x00" * 16, frag=0x2000)))  # first fragment
-        w.write_udp(T0 + 7, VLP_POS, src_ip="192.168.1.201", dst_ip="255.255.255.255",
-                    src_port=8308, dst_port=8308)
-        w.write_udp(T0 + 8, b"hello", src_ip="10.0.0.9", dst_ip="10.0.0.1", src_port=5353, dst_port=5353)
+        w.write_udp(
+            T0 + 7,
+            VLP_POS,
+            src_ip="192.168.1.201",
+            dst_ip="255.255.255.255",
+            src_port=8308,
+            dst_port=8308,
+        )
+        w.write_udp(
+            T0 + 8, b"hello", src_ip="10.0.0.9", dst_ip="10.0.0.1", src_port=5353, dst_port=5353
+        )
         w.write_lidar(T0 + 9, HELIOS)
-        w.write_udp(T0 + 10, VLP, src_ip="192.168.1.201", dst_ip="255.255.255.255",
-                    src_port=2368, dst_port=2368)
+        w.write_udp(
+            T0 + 10,
+            VLP,
+            src_ip="192.168.1.201",
+            dst_ip="255.255.255.255",
+            src_port=2368,
+            dst_port=2368,
+        )
     stats = ReadStats()
     got = list(iter_classified(path, stats=stats))
-    assert [k for k, _ in got] == ["rs_difop", "rs16_msop", "nmea", "vlp16_position", "stray",
-                                   "helios_msop", "vlp16_data"]
+    assert [k for k, _ in got] == [
+        "rs_difop",
+        "rs16_msop",
+        "nmea",
+        "vlp16_position",
+        "stray",
+        "helios_msop",
+        "vlp16_data",
+    ]
     assert [d.time_ns for _, d in got] == [T0, T0 + 1, T0 + 2, T0 + 7, T0 + 8, T0 + 9, T0 + 10]
     d = got[1][1]
     assert d == Datagram(T0 + 1, "192.168.1.200", "192.168.1.102", 6699, 6699, MSOP)
@@ -144,7 +191,10 @@ LINKTYPES = [1, 113, 276, 101, 12, 14, 228, 0, 108]
 def test_classic_pcap_variants(tmp_path, linktype, order, nano):
     payloads = [MSOP, DIFOP, NMEA, VLP]
     times = [T0 + i * 1_332_000 for i in range(4)]
-    recs = [(t, link_wrap(linktype, ip_udp(p, 6699 + i, 6699 + i))) for i, (t, p) in enumerate(zip(times, payloads))]
+    recs = [
+        (t, link_wrap(linktype, ip_udp(p, 6699 + i, 6699 + i)))
+        for i, (t, p) in enumerate(zip(times, payloads, strict=True))
+    ]
     path = write(tmp_path, "v.pcap", classic_pcap(recs, order=order, nano=nano, linktype=linktype))
     assert detect_container(path) == "pcap"
     got = list(iter_datagrams(path))
@@ -155,13 +205,16 @@ def test_classic_pcap_variants(tmp_path, linktype, order, nano):
 
 
 def test_ethernet_vlan_tags(tmp_path):
-    recs = [(T0, ethernet(ip_udp(MSOP, 6699, 6699), vlan=1)), (T0 + 5, ethernet(ip_udp(NMEA, 10110, 10110), vlan=2))]
+    recs = [
+        (T0, ethernet(ip_udp(MSOP, 6699, 6699), vlan=1)),
+        (T0 + 5, ethernet(ip_udp(NMEA, 10110, 10110), vlan=2)),
+    ]
     got = list(iter_datagrams(write(tmp_path, "vlan.pcap", classic_pcap(recs))))
     assert [(d.payload, d.time_ns) for d in got] == [(MSOP, T0), (NMEA, T0 + 5)]
 
 
 def test_pcap_fcs_flag_strips_trailing_checksum(tmp_path):
-    # link-type word with the FCS-present bit and a 4-byte FCS (pcap spec: F bit, FCS length 2 words)
+    # link-type word with the FCS-present bit and a 4-byte FCS (pcap spec: F bit, 2 FCS words)
     lt = 1 | 0x04000000 | (2 << 28)
     recs = [(T0, ethernet(ip_udp(NMEA, 10110, 10110)) + b"\xde\xad\xbe\xef")]
     got = list(iter_datagrams(write(tmp_path, "fcs.pcap", classic_pcap(recs, linktype=lt))))
@@ -174,15 +227,22 @@ def test_pcapng_two_interfaces_both_byte_orders(tmp_path):
         data = pcapng_file(
             order,
             [(1, 9), (276, None), (101, 0x80 | 20)],  # ns, default µs, 2^-20 s
-            [(0, T0, ethernet(ip1)), (1, (T0 + 5000) // 1000, link_wrap(276, ip2)),
-             (2, (T0 // 1_000_000_000) << 20 | 1 << 19, ip1)],
+            [
+                (0, T0, ethernet(ip1)),
+                (1, (T0 + 5000) // 1000, link_wrap(276, ip2)),
+                (2, (T0 // 1_000_000_000) << 20 | 1 << 19, ip1),
+            ],
         )
         path = write(tmp_path, f"x{order == '<'}.pcapng", data)
         assert detect_container(path) == "pcapng"
         stats = ReadStats()
         got = list(iter_datagrams(path, stats=stats))
         assert [d.payload for d in got] == [MSOP, NMEA, MSOP]
-        assert [d.time_ns for d in got] == [T0, T0 + 5000 - 789, T0 // 1_000_000_000 * 1_000_000_000 + 500_000_000]
+        assert [d.time_ns for d in got] == [
+            T0,
+            T0 + 5000 - 789,
+            T0 // 1_000_000_000 * 1_000_000_000 + 500_000_000,
+        ]
         assert stats.records == 3 and stats.container == "pcapng"
         assert stats.link_types == {"Ethernet": 1, "Linux cooked v2 (SLL2)": 1, "raw IP": 1}
 
@@ -201,7 +261,10 @@ def test_pcapng_written_by_dpkt(tmp_path):
 
 @pytest.mark.parametrize(
     "name",
-    ["vlp16-rust-lidar-utils/velodyne_vlp16.pcap", "robosense-helios16p-nebula/helios_from_nebula_bag.DERIVED.pcap"],
+    [
+        "vlp16-rust-lidar-utils/velodyne_vlp16.pcap",
+        "robosense-helios16p-nebula/helios_from_nebula_bag.DERIVED.pcap",
+    ],
     ids=["vlp16", "helios"],
 )
 def test_real_captures_agree_with_dpkt(real_data, name):
@@ -219,13 +282,24 @@ def test_real_captures_agree_with_dpkt(real_data, name):
 
 def test_real_counts(real_data):
     stats = ReadStats()
-    kinds = [k for k, _ in iter_classified(real_data / "vlp16-rust-lidar-utils/velodyne_vlp16.pcap", stats=stats)]
+    kinds = [
+        k
+        for k, _ in iter_classified(
+            real_data / "vlp16-rust-lidar-utils/velodyne_vlp16.pcap", stats=stats
+        )
+    ]
     assert kinds.count("vlp16_data") == 84 and kinds.count("vlp16_position") == 16
     assert stats.by_port == {2368: 84, 8308: 16}
     # VLP-16 position packets claim an IP length of 1234 in a 554-byte frame
     assert stats.problems == {"ip_length_exceeds_frame": 16}
     stats = ReadStats()
-    kinds = [k for k, _ in iter_classified(real_data / "robosense-helios16p-nebula/helios_from_nebula_bag.DERIVED.pcap", stats=stats)]
+    kinds = [
+        k
+        for k, _ in iter_classified(
+            real_data / "robosense-helios16p-nebula/helios_from_nebula_bag.DERIVED.pcap",
+            stats=stats,
+        )
+    ]
     assert stats.by_kind == {"helios_msop": 750, "rs_difop": 1}
     assert (stats.last_time_ns - stats.first_time_ns) == 1691031767180811000 - 1691031766681512000
 
@@ -238,7 +312,9 @@ def _record_offsets(data: bytes) -> list[int]:
     return offs
 
 
-@pytest.mark.parametrize("cut_into", [0, 7, 16, 500], ids=["at_record", "in_header", "after_header", "in_payload"])
+@pytest.mark.parametrize(
+    "cut_into", [0, 7, 16, 500], ids=["at_record", "in_header", "after_header", "in_payload"]
+)
 def test_truncated_pcap_keeps_every_complete_packet(tmp_path, cut_into):
     payloads = [MSOP, NMEA, DIFOP, MSOP]
     data = classic_pcap([(T0 + i, ethernet(ip_udp(p, 6699, 6699))) for i, p in enumerate(payloads)])
@@ -258,7 +334,11 @@ def test_truncated_pcap_keeps_every_complete_packet(tmp_path, cut_into):
 
 
 def test_truncated_pcapng(tmp_path):
-    data = pcapng_file("<", [(1, 9)], [(0, T0 + i, ethernet(ip_udp(p, 6699, 6699))) for i, p in enumerate([MSOP, NMEA])])
+    data = pcapng_file(
+        "<",
+        [(1, 9)],
+        [(0, T0 + i, ethernet(ip_udp(p, 6699, 6699))) for i, p in enumerate([MSOP, NMEA])],
+    )
     last_len = struct.unpack_from("<I", data, len(data) - 4)[0]
     start = len(data) - last_len
     path = write(tmp_path, "cut.pcapng", data[:-10])
@@ -269,7 +349,11 @@ def test_truncated_pcapng(tmp_path):
 
 
 def test_corrupt_record_length_stops_with_warning(tmp_path):
-    data = bytearray(classic_pcap([(T0, ethernet(ip_udp(MSOP, 6699, 6699))), (T0 + 1, ethernet(ip_udp(NMEA, 1, 2)))]))
+    data = bytearray(
+        classic_pcap(
+            [(T0, ethernet(ip_udp(MSOP, 6699, 6699))), (T0 + 1, ethernet(ip_udp(NMEA, 1, 2)))]
+        )
+    )
     second = _record_offsets(bytes(data))[1]
     data[second + 8 : second + 12] = struct.pack("<I", 0x7FFFFFFF)
     stats = ReadStats()
@@ -282,12 +366,22 @@ def test_damaged_ip_and_udp_headers_are_counted(tmp_path):
     good = ip_udp(NMEA, 10110, 10110)
     bad_udp_len = bytearray(good)
     bad_udp_len[24:26] = struct.pack("!H", 5000)
-    recs = [(T0, ethernet(b"\x45\x00")), (T0 + 1, ethernet(bytes(bad_udp_len))),
-            (T0 + 2, ethernet(b"\x75" + good[1:])), (T0 + 3, b"\x00" * 6), (T0 + 4, ethernet(good))]
+    recs = [
+        (T0, ethernet(b"\x45\x00")),
+        (T0 + 1, ethernet(bytes(bad_udp_len))),
+        (T0 + 2, ethernet(b"\x75" + good[1:])),
+        (T0 + 3, b"\x00" * 6),
+        (T0 + 4, ethernet(good)),
+    ]
     stats = ReadStats()
     got = list(iter_datagrams(write(tmp_path, "d.pcap", classic_pcap(recs)), stats=stats))
     assert [d.payload for d in got] == [NMEA]
-    assert stats.problems == {"short_ip_header": 1, "bad_udp_length": 1, "bad_ip_header": 1, "short_frame": 1}
+    assert stats.problems == {
+        "short_ip_header": 1,
+        "bad_udp_length": 1,
+        "bad_ip_header": 1,
+        "short_frame": 1,
+    }
 
 
 def test_classify_rules():
@@ -309,7 +403,11 @@ def test_bad_files_raise_project_errors(tmp_path):
     with pytest.raises(PcapError, match="link type 147"):
         list(iter_datagrams(write(tmp_path, "lt.pcap", classic_pcap([], linktype=147))))
     with pytest.raises(PcapError, match="global header"):
-        list(iter_datagrams(write(tmp_path, "short.pcap", struct.pack("<I", 0xA1B2C3D4) + b"\x00" * 4)))
+        list(
+            iter_datagrams(
+                write(tmp_path, "short.pcap", struct.pack("<I", 0xA1B2C3D4) + b"\x00" * 4)
+            )
+        )
     with pytest.raises(OrchardmapError):
         list(iter_datagrams(write(tmp_path, "ng.pcapng", b"\x0a\x0d\x0d\x0a" + b"\xff" * 40)))
 

@@ -30,7 +30,7 @@ def test_real_bag_matches_derived_pcap(real_data):
     assert [d.payload for d in bag] == [d.payload for d in pcap]
     assert [d.dst_port for d in bag] == [d.dst_port for d in pcap]
     # the pcap holds the packet stamps rounded to microseconds
-    assert max(abs(a.time_ns - b.time_ns) for a, b in zip(bag, pcap)) <= 500
+    assert max(abs(a.time_ns - b.time_ns) for a, b in zip(bag, pcap, strict=True)) <= 500
     assert bag[0].time_ns == 1691031766681512355
 
 
@@ -42,7 +42,9 @@ def test_real_bag_file_and_folder_agree(real_data):
     kinds = [k for k, _ in iter_classified(db3, stats=stats)]
     assert kinds.count("helios_msop") == 750 and kinds.count("rs_difop") == 1
     assert stats.container == "rosbag2" and stats.by_port == {6699: 750, 7788: 1}
-    assert list_topics(folder) == {"/robosense_packets": {"type": "robosense_msgs/msg/RobosenseScan", "messages": 5}}
+    assert list_topics(folder) == {
+        "/robosense_packets": {"type": "robosense_msgs/msg/RobosenseScan", "messages": 5}
+    }
 
 
 def test_bare_db3_without_metadata(real_data, tmp_path):
@@ -64,9 +66,15 @@ def _write_bag(path, storage):
         return Time(sec=t // 1_000_000_000, nanosec=t % 1_000_000_000)
 
     with Writer(path, version=9, storage_plugin=storage) as w:
-        c_rs = w.add_connection("/rslidar_packets", "rslidar_msg/msg/RslidarPacket", typestore=store)
-        c_scan = w.add_connection("/robosense_packets", "robosense_msgs/msg/RobosenseScan", typestore=store)
-        c_vlp = w.add_connection("/velodyne_packets", "velodyne_msgs/msg/VelodyneScan", typestore=store)
+        c_rs = w.add_connection(
+            "/rslidar_packets", "rslidar_msg/msg/RslidarPacket", typestore=store
+        )
+        c_scan = w.add_connection(
+            "/robosense_packets", "robosense_msgs/msg/RobosenseScan", typestore=store
+        )
+        c_vlp = w.add_connection(
+            "/velodyne_packets", "velodyne_msgs/msg/VelodyneScan", typestore=store
+        )
         c_nmea = w.add_connection("/nmea_sentence", "nmea_msgs/msg/Sentence", typestore=store)
         c_other = w.add_connection("/chatter", "std_msgs/msg/String", typestore=store)
 
@@ -76,36 +84,82 @@ def _write_bag(path, storage):
         for i, data in enumerate([DIFOP, MSOP]):
             t = T0 + i * 1000
             msg = T["rslidar_msg/msg/RslidarPacket"](
-                header=Header(stamp=stamp(t), frame_id="rslidar"), is_difop=int(data == DIFOP),
-                is_frame_begin=0, data=np.frombuffer(data, np.uint8))
+                header=Header(stamp=stamp(t), frame_id="rslidar"),
+                is_difop=int(data == DIFOP),
+                is_frame_begin=0,
+                data=np.frombuffer(data, np.uint8),
+            )
             put(c_rs, t + 7, msg)
-        put(c_nmea, T0 + 2000, T["nmea_msgs/msg/Sentence"](header=Header(stamp=stamp(T0 + 1999), frame_id="gnss"), sentence=GGA))
+        put(
+            c_nmea,
+            T0 + 2000,
+            T["nmea_msgs/msg/Sentence"](
+                header=Header(stamp=stamp(T0 + 1999), frame_id="gnss"), sentence=GGA
+            ),
+        )
         put(c_other, T0 + 2500, T["std_msgs/msg/String"](data="hello"))
         pk = T["robosense_msgs/msg/RobosensePacket"]
         buf = np.zeros(1500, np.uint8)
         buf[:1248] = np.frombuffer(MSOP, np.uint8)
-        packets = [pk(stamp=stamp(T0 + 3000 + j), is_difop=0, data=buf, size=1248) for j in range(3)]
-        put(c_scan, T0 + 3100, T["robosense_msgs/msg/RobosenseScan"](header=Header(stamp=stamp(T0 + 3000), frame_id="x"), packets=packets))
+        packets = [
+            pk(stamp=stamp(T0 + 3000 + j), is_difop=0, data=buf, size=1248) for j in range(3)
+        ]
+        put(
+            c_scan,
+            T0 + 3100,
+            T["robosense_msgs/msg/RobosenseScan"](
+                header=Header(stamp=stamp(T0 + 3000), frame_id="x"), packets=packets
+            ),
+        )
         vp = T["velodyne_msgs/msg/VelodynePacket"]
-        put(c_vlp, T0 + 4100, T["velodyne_msgs/msg/VelodyneScan"](
-            header=Header(stamp=stamp(T0 + 4000), frame_id="v"),
-            packets=[vp(stamp=stamp(T0 + 4000), data=np.frombuffer(VLP, np.uint8))]))
+        put(
+            c_vlp,
+            T0 + 4100,
+            T["velodyne_msgs/msg/VelodyneScan"](
+                header=Header(stamp=stamp(T0 + 4000), frame_id="v"),
+                packets=[vp(stamp=stamp(T0 + 4000), data=np.frombuffer(VLP, np.uint8))],
+            ),
+        )
         # a zero stamp falls back to the bag's receive time
-        put(c_nmea, T0 + 5000, T["nmea_msgs/msg/Sentence"](header=Header(stamp=stamp(0), frame_id="gnss"), sentence=GGA + "\r\n"))
+        put(
+            c_nmea,
+            T0 + 5000,
+            T["nmea_msgs/msg/Sentence"](
+                header=Header(stamp=stamp(0), frame_id="gnss"), sentence=GGA + "\r\n"
+            ),
+        )
         # damaged CDR on a known topic: skipped and counted
         w.write(c_rs, T0 + 6000, b"\x00\x01\x00\x00\x05")
 
 
-@pytest.mark.parametrize("storage", [StoragePlugin.SQLITE3, StoragePlugin.MCAP], ids=["sqlite3", "mcap"])
+@pytest.mark.parametrize(
+    "storage", [StoragePlugin.SQLITE3, StoragePlugin.MCAP], ids=["sqlite3", "mcap"]
+)
 def test_written_bag_every_message_type(tmp_path, storage):
     bag = tmp_path / "bag"
     _write_bag(bag, storage)
     stats = ReadStats()
     got = list(iter_classified(bag, stats=stats))
-    assert [k for k, _ in got] == ["rs_difop", "rs16_msop", "nmea", "rs16_msop", "rs16_msop", "rs16_msop",
-                                   "vlp16_data", "nmea"]
-    assert [d.time_ns for _, d in got] == [T0, T0 + 1000, T0 + 1999, T0 + 3000, T0 + 3001, T0 + 3002,
-                                          T0 + 4000, T0 + 5000]
+    assert [k for k, _ in got] == [
+        "rs_difop",
+        "rs16_msop",
+        "nmea",
+        "rs16_msop",
+        "rs16_msop",
+        "rs16_msop",
+        "vlp16_data",
+        "nmea",
+    ]
+    assert [d.time_ns for _, d in got] == [
+        T0,
+        T0 + 1000,
+        T0 + 1999,
+        T0 + 3000,
+        T0 + 3001,
+        T0 + 3002,
+        T0 + 4000,
+        T0 + 5000,
+    ]
     assert [d.dst_port for _, d in got] == [7788, 6699, 10110, 6699, 6699, 6699, 2368, 10110]
     assert got[1][1].payload == MSOP and got[3][1].payload == MSOP and got[6][1].payload == VLP
     assert got[2][1].payload == (GGA + "\r\n").encode() == got[7][1].payload

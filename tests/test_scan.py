@@ -41,8 +41,11 @@ def _nmea_epochs():
     out = []
     for i in range(26):
         t = T0_S + 0.1 * i
-        ss = [nw.gga(t, LAT + i * 1e-6, LON, 500.0, 47.0, 4 if i else 5, 20, 0.6),
-              nw.rmc(t, LAT + i * 1e-6, LON, 1.0, 0.0), nw.hdt(12.5 + i)]
+        ss = [
+            nw.gga(t, LAT + i * 1e-6, LON, 500.0, 47.0, 4 if i else 5, 20, 0.6),
+            nw.rmc(t, LAT + i * 1e-6, LON, 1.0, 0.0),
+            nw.hdt(12.5 + i),
+        ]
         if i == 3:
             ss[2] = ss[2][:-4] + "00\r\n"
         out.append((int(round((t + 0.01) * 1e9)), ss))
@@ -59,7 +62,7 @@ def recording(tmp_path_factory):
     pk = _msop_packets(N_PKT, 0.0, host / 1e9 + CLOCK_OFFSET_S)
     epochs = _nmea_epochs()
     difop = rs16.encode_difop(time_s=T0_S, rpm=600, vertical_deg=rs16.NOMINAL_VERTICAL_DEG)
-    events = [(int(h), "msop", p.tobytes()) for h, p in zip(host, pk)]
+    events = [(int(h), "msop", p.tobytes()) for h, p in zip(host, pk, strict=True)]
     events += [(int(T0_S * 1e9) + k * 1_000_000_000, "difop", difop) for k in range(3)]
     events += [(h, "nmea", s) for h, ss in epochs for s in ss]
     events += [(int((T0_S + 0.5) * 1e9), "stray", b"hello")]
@@ -148,16 +151,22 @@ def test_truncated_recording_summary(recording, tmp_path):
 
 
 def test_real_summaries(real_data):
-    s = open_scan(real_data / "robosense-helios16p-nebula/rosbag2_2023_08_03-11_02_46").summary(decode=False)
+    s = open_scan(real_data / "robosense-helios16p-nebula/rosbag2_2023_08_03-11_02_46").summary(
+        decode=False
+    )
     lid = s["lidar"]
     assert lid["sensor"] == "helios16p" and lid["data_packets"] == 750 and lid["difop_packets"] == 1
     # header clock 2017-01-06 (1483724884.201573) against host stamps 2023-08-03 (README)
-    assert lid["lidar_minus_host_s"] == pytest.approx(1483724884.201573 - 1691031766.681512, abs=0.01)
+    assert lid["lidar_minus_host_s"] == pytest.approx(
+        1483724884.201573 - 1691031766.681512, abs=0.01
+    )
     s = open_scan(real_data / "vlp16-rust-lidar-utils/velodyne_vlp16.pcap").summary(decode=False)
     lid = s["lidar"]
-    assert lid["sensor"] == "vlp16" and lid["data_packets"] == 84 and lid["return_mode"] == "strongest"
+    assert (
+        lid["sensor"] == "vlp16" and lid["data_packets"] == 84 and lid["return_mode"] == "strongest"
+    )
     assert lid["rpm_from_headers"] == pytest.approx(600, abs=5)  # README: a VLP-16 at 600 rpm
-    # TOH 332.917037 s past the hour against host 2217.383637 s past it: nearest hour gives +1715.53 s
+    # TOH 332.917037 s past the hour, host 2217.383637 s past it: the nearest hour gives +1715.53 s
     assert lid["lidar_minus_host_s"] == pytest.approx(1715.533, abs=0.001)
     probs = {p["problem"]: p["count"] for p in s["problems"]}
     assert probs["stray traffic: vlp16_position"] == 16
@@ -169,7 +178,9 @@ def test_second_lidar_is_stray(tmp_path):
     with PcapWriter(path) as w:
         for i, p in enumerate(pk):
             w.write_lidar(int((T0_S + i * PKT_S) * 1e9), p.tobytes())
-            w.write_lidar(int((T0_S + i * PKT_S) * 1e9) + 1, p.tobytes(), src_ip="192.168.1.210", port=6698)
+            w.write_lidar(
+                int((T0_S + i * PKT_S) * 1e9) + 1, p.tobytes(), src_ip="192.168.1.210", port=6698
+            )
     s = open_scan(path).summary(decode=False)
     assert s["lidar"]["data_packets"] == 10
     assert {p["problem"]: p["count"] for p in s["problems"]}["stray traffic: other_lidar"] == 10
@@ -193,7 +204,13 @@ def _points(n, seed=0):
     p = np.zeros(n, POINT_DTYPE)
     for name in ("x", "y", "z", "range_m", "azimuth_deg"):
         p[name] = rng.uniform(-100, 100, n)
-    for name, hi in (("intensity", 255), ("ring", 15), ("frame", 10_000), ("packet", 1 << 30), ("slot", 383)):
+    for name, hi in (
+        ("intensity", 255),
+        ("ring", 15),
+        ("frame", 10_000),
+        ("packet", 1 << 30),
+        ("slot", 383),
+    ):
         p[name] = rng.integers(0, hi + 1, n)
     p["return"] = rng.integers(1, 3, n)
     p["time_s"] = T0_S + rng.uniform(0, 3600, n)
@@ -222,8 +239,15 @@ def test_laz_is_real_las14(tmp_path):
     write_points([p], path)
     las = laspy.read(path)
     assert las.header.version.minor == 4 and las.header.point_format.id == 6
-    assert set(las.point_format.extra_dimension_names) == {"range_m", "ring", "azimuth_deg", "time_s",
-                                                           "frame", "packet", "slot"}
+    assert set(las.point_format.extra_dimension_names) == {
+        "range_m",
+        "ring",
+        "azimuth_deg",
+        "time_s",
+        "frame",
+        "packet",
+        "slot",
+    }
     np.testing.assert_allclose(las.gps_time, p["time_s"] - 315964800 + 18 - 1e9)
     # 2017-01-01 leap second: 17 s before, 18 s after
     assert utc2gps_adjusted(np.array([1483228799.0]))[0] == 1483228799.0 - 315964800 + 17 - 1e9
@@ -250,12 +274,20 @@ def test_frames_of_recording(recording):
 
 
 def test_real_bag_and_pcap_give_the_same_frames(real_data):
-    a = list(open_scan(real_data / "robosense-helios16p-nebula/rosbag2_2023_08_03-11_02_46").iter_frames())
-    b = list(open_scan(real_data / "robosense-helios16p-nebula/helios_from_nebula_bag.DERIVED.pcap").iter_frames())
+    a = list(
+        open_scan(
+            real_data / "robosense-helios16p-nebula/rosbag2_2023_08_03-11_02_46"
+        ).iter_frames()
+    )
+    b = list(
+        open_scan(
+            real_data / "robosense-helios16p-nebula/helios_from_nebula_bag.DERIVED.pcap"
+        ).iter_frames()
+    )
     # the frame sizes of nebula's four reference PCDs (README)
     assert [len(f) for f in a[:4]] == [15258, 15795, 15786, 15708]
     assert [len(f) for f in a] == [len(f) for f in b]
-    for fa, fb in zip(a, b):
+    for fa, fb in zip(a, b, strict=True):
         for name in ("x", "y", "z", "intensity", "ring", "azimuth_deg", "packet", "slot"):
             np.testing.assert_array_equal(fa[name], fb[name])
 

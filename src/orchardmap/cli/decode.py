@@ -1,4 +1,4 @@
-"""``orchardmap decode``: LiDAR packets to a point file (Parquet, CSV or LAS/LAZ), frame by frame."""
+"""``orchardmap decode``: LiDAR packets to a point file (Parquet, CSV, LAS/LAZ), frame by frame."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ Examples:
   orchardmap decode velodyne.pcap -o cloud.csv --sensor vlp16 --time-source host
 
 Every point column is written (x y z range_m intensity ring azimuth_deg time_s frame return packet slot; LiDAR frame, metres, UTC seconds). The format follows the suffix: .parquet, .csv, .las or .laz (LAS 1.4 point format 6; the non-LAS columns as extra dimensions). --frames A:B keeps frames A to B-1 (0-based; A: or :B open-ended, N alone one frame).
-"""
+"""  # noqa: E501 - one line per paragraph: rich reflows the help
 
 
 def register(app: typer.Typer) -> None:
@@ -44,7 +44,9 @@ def parse_frames(text: str | None) -> tuple[int, int | None]:
         start = int(a) if a.strip() else 0
         stop = int(b) if b.strip() else None
     except ValueError:
-        raise InputError(f"--frames must look like A:B, A:, :B or N (non-negative integers), got {text!r}") from None
+        raise InputError(
+            f"--frames must look like A:B, A:, :B or N (non-negative integers), got {text!r}"
+        ) from None
     if start < 0 or (stop is not None and stop < start):
         raise InputError(f"--frames {text!r}: need 0 <= A <= B")
     return start, stop
@@ -55,7 +57,9 @@ def decode(
     output: Path = typer.Option(..., "--output", "-o", help="points.parquet | .csv | .las | .laz"),
     frames: str = typer.Option(None, "--frames", help="A:B — frames A to B-1 (0-based)."),
     sensor: str = typer.Option("auto", "--sensor", help="auto | rs16 | helios16p | vlp16"),
-    time_source: str = typer.Option(None, "--time-source", help="auto | lidar | host (point times)."),
+    time_source: str = typer.Option(
+        None, "--time-source", help="auto | lidar | host (point times)."
+    ),
 ) -> None:
     from orchardmap.cli.info import cli_errors, estimated_packets, progress_bar
 

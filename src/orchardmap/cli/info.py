@@ -1,4 +1,4 @@
-"""``orchardmap info``: what is in a recording, an NMEA log or a voxel map, and what is wrong with it.
+"""``orchardmap info``: what a recording, an NMEA log or a voxel map holds, and what is wrong.
 
 Also holds the small helpers the ``decode`` command shares (error display, progress bar).
 """
@@ -28,7 +28,7 @@ Examples:
   orchardmap info map.parquet
 
 Any input: pcap / pcapng, a ROS 2 bag (folder, .db3, .mcap), an NMEA log, or a voxel map (.parquet). Shows the sensors found, packets per port, duration, return mode, rpm, DIFOP, frames, NMEA sentences by type, fix-quality counts, whether heading is available, the LiDAR clock against the host clock, and every problem (bad checksums, truncation, time gaps, stray traffic) with a count. --quick reads packet headers only (no LiDAR decoding).
-"""
+"""  # noqa: E501 - one line per paragraph: rich reflows the help
 
 # Rough bytes per LiDAR packet in a capture (record header + Ethernet/IP/UDP + 1248-byte
 # payload); sizes the progress bar only.
@@ -40,11 +40,17 @@ def register(app: typer.Typer) -> None:
 
 
 def info(
-    file: Path = typer.Argument(..., help="pcap, pcapng, ROS 2 bag, NMEA log or voxel map (.parquet)."),
+    file: Path = typer.Argument(
+        ..., help="pcap, pcapng, ROS 2 bag, NMEA log or voxel map (.parquet)."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the whole summary as JSON."),
-    nmea: Path = typer.Option(None, "--nmea", help="A separate NMEA log recorded beside the LiDAR."),
+    nmea: Path = typer.Option(
+        None, "--nmea", help="A separate NMEA log recorded beside the LiDAR."
+    ),
     sensor: str = typer.Option("auto", "--sensor", help="auto | rs16 | helios16p | vlp16"),
-    quick: bool = typer.Option(False, "--quick", help="Read packet headers only; do not decode frames."),
+    quick: bool = typer.Option(
+        False, "--quick", help="Read packet headers only; do not decode frames."
+    ),
 ) -> None:
     with cli_errors():
         from orchardmap.io.scan import detect_input, open_scan
@@ -110,11 +116,20 @@ def _print_summary(s: dict) -> None:
     con = Console(highlight=False)
     lid = s.get("lidar", {})
     nm = s.get("nmea", {})
-    con.print(_kv_table("Input", [
-        ("file", s["input"]), ("kind", s["input_kind"]), ("bytes", s["bytes"]),
-        ("records", s["records"]), ("datagrams", s["datagrams"]), ("duration s", s["duration_s"]),
-        ("sensors found", ", ".join(s["sensors_found"]) or "none"),
-    ]))
+    con.print(
+        _kv_table(
+            "Input",
+            [
+                ("file", s["input"]),
+                ("kind", s["input_kind"]),
+                ("bytes", s["bytes"]),
+                ("records", s["records"]),
+                ("datagrams", s["datagrams"]),
+                ("duration s", s["duration_s"]),
+                ("sensors found", ", ".join(s["sensors_found"]) or "none"),
+            ],
+        )
+    )
     if s["ports"]:
         t = Table(title="Datagrams", title_justify="left", title_style="bold")
         t.add_column("port", justify="right")
@@ -127,25 +142,36 @@ def _print_summary(s: dict) -> None:
         con.print(t)
     if lid.get("data_packets"):
         rows = [
-            ("sensor", lid.get("sensor")), ("stream", lid.get("source")),
+            ("sensor", lid.get("sensor")),
+            ("stream", lid.get("source")),
             ("data packets", lid.get("data_packets")),
-            ("DIFOP present", lid.get("difop_present")), ("DIFOP packets", lid.get("difop_packets")),
-            ("return mode", lid.get("return_mode")), ("rpm", lid.get("rpm")),
+            ("DIFOP present", lid.get("difop_present")),
+            ("DIFOP packets", lid.get("difop_packets")),
+            ("return mode", lid.get("return_mode")),
+            ("rpm", lid.get("rpm")),
             ("frames", lid.get("frames", f"~{lid.get('revolutions_from_headers')} (headers)")),
-            ("points", lid.get("points")), ("points by return", lid.get("points_by_return")),
+            ("points", lid.get("points")),
+            ("points by return", lid.get("points_by_return")),
             ("LiDAR − host clock s", lid.get("lidar_minus_host_s")),
         ]
         con.print(_kv_table("LiDAR", rows))
     if nm.get("epochs") or nm.get("sentences"):
-        con.print(_kv_table("GNSS (NMEA)", [
-            ("source", nm.get("source")), ("epochs", nm.get("epochs")),
-            ("sentences", nm.get("sentences")), ("fix quality", nm.get("fix_quality")),
-            ("heading available", nm.get("heading_available")),
-            ("heading epochs", nm.get("heading_epochs")),
-            ("pitch/roll available", nm.get("pitch_roll_available")),
-            ("date from", nm.get("date_source")),
-            ("GNSS − host clock s", nm.get("gnss_minus_host_s")),
-        ]))
+        con.print(
+            _kv_table(
+                "GNSS (NMEA)",
+                [
+                    ("source", nm.get("source")),
+                    ("epochs", nm.get("epochs")),
+                    ("sentences", nm.get("sentences")),
+                    ("fix quality", nm.get("fix_quality")),
+                    ("heading available", nm.get("heading_available")),
+                    ("heading epochs", nm.get("heading_epochs")),
+                    ("pitch/roll available", nm.get("pitch_roll_available")),
+                    ("date from", nm.get("date_source")),
+                    ("GNSS − host clock s", nm.get("gnss_minus_host_s")),
+                ],
+            )
+        )
     probs = s.get("problems", [])
     if probs:
         t = Table(title="Problems", title_justify="left", title_style="bold red")
@@ -162,8 +188,20 @@ def _print_summary(s: dict) -> None:
 def _print_map(m: dict) -> None:
     from rich.console import Console
 
-    rows = [(k, m.get(k)) for k in ("path", "voxel_m", "row_angle_deg", "origin", "voxels", "points",
-                                    "bounds", "version", "input_sha256")]
+    rows = [
+        (k, m.get(k))
+        for k in (
+            "path",
+            "voxel_m",
+            "row_angle_deg",
+            "origin",
+            "voxels",
+            "points",
+            "bounds",
+            "version",
+            "input_sha256",
+        )
+    ]
     Console(highlight=False).print(_kv_table("Voxel map", rows))
 
 
@@ -196,7 +234,9 @@ def _show_warnings(caught: list) -> None:
 def estimated_packets(path: Path) -> int:
     """A guess of the datagram count from the input's size (progress bar only)."""
     try:
-        size = sum(f.stat().st_size for f in path.iterdir()) if path.is_dir() else path.stat().st_size
+        size = (
+            sum(f.stat().st_size for f in path.iterdir()) if path.is_dir() else path.stat().st_size
+        )
     except OSError:
         return 1
     return max(1, size // BYTES_PER_PACKET)
@@ -212,9 +252,15 @@ def progress_bar(description: str, total: int):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     console = Console(stderr=True)
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), console=console, transient=True,
-                  disable=not console.is_terminal) as prog:
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+        disable=not console.is_terminal,
+    ) as prog:
         task = prog.add_task(description, total=total)
 
         def update(n: int) -> None:

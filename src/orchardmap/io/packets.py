@@ -241,7 +241,9 @@ def detect_container(path: str | os.PathLike[str]) -> str:
     if p.is_dir():
         if (p / "metadata.yaml").is_file() or any(p.glob("*.db3")) or any(p.glob("*.mcap")):
             return "rosbag2"
-        raise UnknownFormatError(f"{p}: a folder, but not a ROS 2 bag (no metadata.yaml, .db3 or .mcap)")
+        raise UnknownFormatError(
+            f"{p}: a folder, but not a ROS 2 bag (no metadata.yaml, .db3 or .mcap)"
+        )
     try:
         with open(p, "rb") as f:
             head = f.read(16)
@@ -258,7 +260,9 @@ def detect_container(path: str | os.PathLike[str]) -> str:
     raise UnknownFormatError(f"{p}: not a pcap, pcapng or ROS 2 bag (first bytes {head[:8].hex()})")
 
 
-def iter_datagrams(path: str | os.PathLike[str], *, stats: ReadStats | None = None) -> Iterator[Datagram]:
+def iter_datagrams(
+    path: str | os.PathLike[str], *, stats: ReadStats | None = None
+) -> Iterator[Datagram]:
     """Every IPv4/UDP datagram of a capture, in file order.
 
     Parameters
@@ -386,7 +390,13 @@ def _make_frame_parser(linktype: int, stats: ReadStats):
         if ulen < 8 or u + ulen > ip_end:
             problems["bad_udp_length"] += 1
             return None
-        return addr(buf[o + 12 : o + 16]), addr(buf[o + 16 : o + 20]), sport, dport, buf[u + 8 : u + ulen]
+        return (
+            addr(buf[o + 12 : o + 16]),
+            addr(buf[o + 16 : o + 20]),
+            sport,
+            dport,
+            buf[u + 8 : u + ulen],
+        )
 
     if linktype == LINKTYPE_ETHERNET:
         fast = _ETH_IPV4_UDP.unpack_from
@@ -396,8 +406,14 @@ def _make_frame_parser(linktype: int, stats: ReadStats):
             # Fast path: untagged Ethernet, IPv4 without options, unfragmented UDP — one unpack.
             if end - start >= 42:
                 etype, vihl, total_len, frag, proto, addrs, sport, dport, ulen = fast(buf, start)
-                if (etype == 0x0800 and vihl == 0x45 and proto == 17 and not frag & 0x3FFF
-                        and 8 <= ulen <= total_len - 20 and start + 14 + total_len <= end):
+                if (
+                    etype == 0x0800
+                    and vihl == 0x45
+                    and proto == 17
+                    and not frag & 0x3FFF
+                    and 8 <= ulen <= total_len - 20
+                    and start + 14 + total_len <= end
+                ):
                     pair = pair_cache.get(addrs)
                     if pair is None:
                         if len(pair_cache) > 4096:
@@ -424,7 +440,9 @@ def _make_frame_parser(linktype: int, stats: ReadStats):
                         return None
                     etype = u16(buf, o)[0]
             if etype != _ETHERTYPE_IPV4:
-                stray["arp" if etype == 0x0806 else "ipv6" if etype == 0x86DD else "other_ethertype"] += 1
+                stray[
+                    "arp" if etype == 0x0806 else "ipv6" if etype == 0x86DD else "other_ethertype"
+                ] += 1
                 return None
             return ip_udp(buf, o + 2, end)
 
@@ -440,7 +458,9 @@ def _make_frame_parser(linktype: int, stats: ReadStats):
                 return None
             etype = u16(buf, start + proto_at)[0]
             if etype != _ETHERTYPE_IPV4:
-                stray["arp" if etype == 0x0806 else "ipv6" if etype == 0x86DD else "other_ethertype"] += 1
+                stray[
+                    "arp" if etype == 0x0806 else "ipv6" if etype == 0x86DD else "other_ethertype"
+                ] += 1
                 return None
             return ip_udp(buf, start + hdr, end)
 
@@ -519,7 +539,9 @@ def _iter_pcap(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
                 pos = 0
                 if len(buf) < 16:
                     if buf:
-                        _truncated(stats, name, base, f"{len(buf)} bytes of a 16-byte record header")
+                        _truncated(
+                            stats, name, base, f"{len(buf)} bytes of a 16-byte record header"
+                        )
                     break
             sec, frac, caplen, origlen = rec(buf, pos)
             if caplen > _MAX_CAPLEN:
@@ -534,7 +556,9 @@ def _iter_pcap(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
                 end -= pos
                 pos = 0
                 if end > len(buf):
-                    _truncated(stats, name, base, f"record of {caplen} bytes, {len(buf) - 16} present")
+                    _truncated(
+                        stats, name, base, f"record of {caplen} bytes, {len(buf) - 16} present"
+                    )
                     break
             records += 1
             t = sec * giga + frac * frac_mult
@@ -574,7 +598,9 @@ def _pcapng_interface(block: bytes, little: bool, stats: ReadStats, name: str) -
     import dpkt.pcapng as ng
 
     try:
-        idb = ng.InterfaceDescriptionBlockLE(block) if little else ng.InterfaceDescriptionBlock(block)
+        idb = (
+            ng.InterfaceDescriptionBlockLE(block) if little else ng.InterfaceDescriptionBlock(block)
+        )
     except Exception as exc:  # dpkt raises NeedData/UnpackError/struct.error on damaged options
         raise PcapError(f"{name}: damaged pcapng interface block ({exc})") from exc
     mul, div, off = 1000, 1, 0  # default resolution: microseconds
@@ -596,9 +622,17 @@ def _pcapng_interface(block: bytes, little: bool, stats: ReadStats, name: str) -
     parse = _make_frame_parser(idb.linktype, stats)
     if parse is None:
         stats.problems["unsupported_link_type"] += 1
-        log.warning("%s: pcapng interface with unsupported link type %d skipped", name, idb.linktype)
-    return _Interface(parse, SUPPORTED_LINKTYPES.get(idb.linktype, f"link type {idb.linktype}"),
-                      mul, div, off, fcs_len)
+        log.warning(
+            "%s: pcapng interface with unsupported link type %d skipped", name, idb.linktype
+        )
+    return _Interface(
+        parse,
+        SUPPORTED_LINKTYPES.get(idb.linktype, f"link type {idb.linktype}"),
+        mul,
+        div,
+        off,
+        fcs_len,
+    )
 
 
 def _iter_pcapng(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
@@ -641,13 +675,17 @@ def _iter_pcapng(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]
                 hdr8 = struct.Struct(order + "II")
                 blen = hdr8.unpack_from(head)[1]
                 if blen < 28 or blen % 4 or blen > _MAX_CAPLEN:
-                    raise PcapError(f"{name}: bad pcapng section header length {blen} at byte offset {offset}")
+                    raise PcapError(
+                        f"{name}: bad pcapng section header length {blen} at byte offset {offset}"
+                    )
                 rest = read(blen - 12)
                 if len(rest) < blen - 12:
                     _truncated(stats, name, offset, "section header")
                     break
                 try:
-                    (ng.SectionHeaderBlockLE if little else ng.SectionHeaderBlock)(head + bom + rest)
+                    (ng.SectionHeaderBlockLE if little else ng.SectionHeaderBlock)(
+                        head + bom + rest
+                    )
                 except Exception as exc:
                     raise PcapError(f"{name}: damaged pcapng section header ({exc})") from exc
                 ifaces = []

@@ -29,7 +29,9 @@ LAS_EXTRA = ("range_m", "ring", "azimuth_deg", "time_s", "frame", "packet", "slo
 _ROW_GROUP = 1 << 20
 
 # GPS − UTC in seconds from each date on (IERS Bulletin C); GPS time began 1980-01-06.
-_LEAP_UTC_S = np.array([915148800, 1136073600, 1230768000, 1341100800, 1435708800, 1483228800], np.float64)
+_LEAP_UTC_S = np.array(
+    [915148800, 1136073600, 1230768000, 1341100800, 1435708800, 1483228800], np.float64
+)
 _LEAP_GPS_MINUS_UTC = np.array([13, 14, 15, 16, 17, 18], np.float64)
 GPS_EPOCH_UTC_S = 315964800.0
 
@@ -93,12 +95,16 @@ class PointWriter:
             header.scales = np.array([LAS_SCALE_M] * 3)
             header.offsets = np.zeros(3)
             header.add_extra_dims(
-                [laspy.ExtraBytesParams(name=n, type=POINT_DTYPE[n].newbyteorder("=")) for n in LAS_EXTRA]
+                [
+                    laspy.ExtraBytesParams(name=n, type=POINT_DTYPE[n].newbyteorder("="))
+                    for n in LAS_EXTRA
+                ]
             )
             header.generating_software = "orchardmap decode"
             self._header = header
-            self._writer = laspy.open(self.path, mode="w", header=header,
-                                      do_compress=self.format == "laz")
+            self._writer = laspy.open(
+                self.path, mode="w", header=header, do_compress=self.format == "laz"
+            )
 
     def write(self, points: np.ndarray) -> None:
         """Append one array of POINT_DTYPE points (e.g. one frame)."""
@@ -219,8 +225,13 @@ def read_points(path: str | os.PathLike[str]) -> np.ndarray:
 
         las = laspy.read(p)
         cols = {n: np.asarray(las[n]) for n in LAS_EXTRA}
-        cols.update(x=np.asarray(las.x), y=np.asarray(las.y), z=np.asarray(las.z),
-                    intensity=np.asarray(las.intensity), **{"return": np.asarray(las.return_number)})
+        cols.update(
+            x=np.asarray(las.x),
+            y=np.asarray(las.y),
+            z=np.asarray(las.z),
+            intensity=np.asarray(las.intensity),
+            **{"return": np.asarray(las.return_number)},
+        )
         return _from_columns(cols)
     except InputError:
         raise

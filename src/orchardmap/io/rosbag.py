@@ -53,9 +53,13 @@ MESSAGE_DEFINITIONS: dict[str, str] = {
         "std_msgs/Header header\nuint8 is_difop\nuint8 is_frame_begin\nuint8[] data\n"
     ),
     "rslidar_msgs/msg/RslidarPacket": "builtin_interfaces/Time stamp\nuint8[1248] data\n",
-    "rslidar_msgs/msg/RslidarScan": "std_msgs/Header header\nrslidar_msgs/RslidarPacket[] packets\n",
+    "rslidar_msgs/msg/RslidarScan": (
+        "std_msgs/Header header\nrslidar_msgs/RslidarPacket[] packets\n"
+    ),
     "velodyne_msgs/msg/VelodynePacket": "builtin_interfaces/Time stamp\nuint8[1206] data\n",
-    "velodyne_msgs/msg/VelodyneScan": "std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets\n",
+    "velodyne_msgs/msg/VelodyneScan": (
+        "std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets\n"
+    ),
     "nmea_msgs/msg/Sentence": "std_msgs/Header header\nstring sentence\n",
 }
 PACKET_TYPES = (
@@ -128,15 +132,22 @@ def _message_datagrams(msgtype: str, msg, bag_time_ns: int) -> Iterator[Datagram
             yield _rs_datagram(_stamp_ns(pkt.stamp, bag_time_ns), _bytes(pkt.data))
     elif msgtype == "velodyne_msgs/msg/VelodyneScan":
         for pkt in msg.packets:
-            yield Datagram(_stamp_ns(pkt.stamp, bag_time_ns), LIDAR_IP, "255.255.255.255",
-                           VLP16_DATA_PORT, VLP16_DATA_PORT, _bytes(pkt.data))
+            yield Datagram(
+                _stamp_ns(pkt.stamp, bag_time_ns),
+                LIDAR_IP,
+                "255.255.255.255",
+                VLP16_DATA_PORT,
+                VLP16_DATA_PORT,
+                _bytes(pkt.data),
+            )
     elif msgtype == "nmea_msgs/msg/Sentence":
         text = msg.sentence
         data = text.encode("ascii", "replace") if isinstance(text, str) else bytes(text)
         if not data.endswith(b"\r\n"):
             data = data.rstrip(b"\r\n") + b"\r\n"
-        yield Datagram(_stamp_ns(msg.header.stamp, bag_time_ns), GNSS_IP, HOST_IP, NMEA_PORT,
-                       NMEA_PORT, data)
+        yield Datagram(
+            _stamp_ns(msg.header.stamp, bag_time_ns), GNSS_IP, HOST_IP, NMEA_PORT, NMEA_PORT, data
+        )
 
 
 def _bag_folder(path: Path) -> Path | None:
@@ -234,17 +245,23 @@ def _iter_raw(path: Path, stats: ReadStats) -> Iterator[tuple[str, str, int, byt
         return
     # A bare sqlite3 storage file: read its tables directly (their layout is stable since Foxy).
     if path.suffix == ".mcap":
-        raise RosbagError(f"{path}: an .mcap file needs its bag folder (with metadata.yaml) beside it")
+        raise RosbagError(
+            f"{path}: an .mcap file needs its bag folder (with metadata.yaml) beside it"
+        )
     store = typestore()
     try:
         con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
     except sqlite3.Error as exc:
         raise RosbagError(f"{path}: cannot open ROS 2 sqlite bag ({exc})") from exc
     try:
-        topics = {int(i): (str(n), str(t)) for i, n, t in con.execute("SELECT id, name, type FROM topics")}
+        topics = {
+            int(i): (str(n), str(t)) for i, n, t in con.execute("SELECT id, name, type FROM topics")
+        }
         for tid, (name, msgtype) in topics.items():
             if msgtype not in KNOWN_TYPES:
-                (count,) = con.execute("SELECT COUNT(*) FROM messages WHERE topic_id=?", (tid,)).fetchone()
+                (count,) = con.execute(
+                    "SELECT COUNT(*) FROM messages WHERE topic_id=?", (tid,)
+                ).fetchone()
                 stats.stray[f"topic {name} ({msgtype})"] += int(count)
         ids = [i for i, (_, t) in topics.items() if t in KNOWN_TYPES]
         if not ids:
@@ -252,7 +269,9 @@ def _iter_raw(path: Path, stats: ReadStats) -> Iterator[tuple[str, str, int, byt
         q = ",".join("?" * len(ids))
         cur = con.execute(
             f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({q}) "
-            "ORDER BY timestamp, id", ids)
+            "ORDER BY timestamp, id",
+            ids,
+        )
         for tid, t, raw in cur:
             name, msgtype = topics[int(tid)]
             yield name, msgtype, int(t), bytes(raw), store
@@ -262,7 +281,9 @@ def _iter_raw(path: Path, stats: ReadStats) -> Iterator[tuple[str, str, int, byt
         con.close()
 
 
-def iter_bag_datagrams(path: str | os.PathLike[str], *, stats: ReadStats | None = None) -> Iterator[Datagram]:
+def iter_bag_datagrams(
+    path: str | os.PathLike[str], *, stats: ReadStats | None = None
+) -> Iterator[Datagram]:
     """Every LiDAR packet and NMEA sentence of a ROS 2 bag, as datagrams, in bag order.
 
     Parameters

@@ -82,8 +82,10 @@ def _looks_like_nmea(p: Path) -> bool:
     text = sum(1 for b in head[:4096] if 32 <= b < 127 or b in (9, 10, 13))
     if text < 0.95 * min(len(head), 4096):
         return False
-    return any(line.lstrip()[:1] in (b"$", b"!") or b",$" in line or b" $" in line or b"\t$" in line
-               for line in head.splitlines()[:400])
+    return any(
+        line.lstrip()[:1] in (b"$", b"!") or b",$" in line or b" $" in line or b"\t$" in line
+        for line in head.splitlines()[:400]
+    )
 
 
 def open_scan(
@@ -136,8 +138,14 @@ def open_scan(
 class Scan:
     """A recording opened by :func:`open_scan` (see there); reading happens in the methods."""
 
-    def __init__(self, path: Path, input_kind: str, nmea_path: Path | None, sensor: str,
-                 decoder_options: dict) -> None:
+    def __init__(
+        self,
+        path: Path,
+        input_kind: str,
+        nmea_path: Path | None,
+        sensor: str,
+        decoder_options: dict,
+    ) -> None:
         self.path = path
         self.input_kind = input_kind
         self.nmea_path = nmea_path
@@ -164,7 +172,11 @@ class Scan:
 
     def _lidar_selector(self, stats: ReadStats) -> Callable[[str, Datagram], str | None]:
         """A filter: ``(kind, datagram) -> "data" | "difop" | None`` for the chosen LiDAR stream."""
-        state: dict[str, Any] = {"kind": SENSOR_TO_KIND.get(self.sensor), "source": None, "difop_src": None}
+        state: dict[str, Any] = {
+            "kind": SENSOR_TO_KIND.get(self.sensor),
+            "source": None,
+            "difop_src": None,
+        }
         stray = stats.stray
 
         def select(kind: str, d: Datagram) -> str | None:
@@ -181,8 +193,12 @@ class Scan:
                     stray["other_lidar"] += 1
                     return None
                 return "data"
-            if kind == "stray" and state["source"] is not None and len(d.payload) in _DATA_LENGTHS \
-                    and (d.src_ip, d.dst_port) == state["source"]:
+            if (
+                kind == "stray"
+                and state["source"] is not None
+                and len(d.payload) in _DATA_LENGTHS
+                and (d.src_ip, d.dst_port) == state["source"]
+            ):
                 # A damaged data packet of the chosen stream still goes to the decoder, which
                 # skips and counts it, so that ``packet`` stays the ordinal of every data packet.
                 stray["udp"] -= 1
@@ -271,7 +287,9 @@ class Scan:
 
     # ---- summary --------------------------------------------------------------------------
 
-    def summary(self, *, decode: bool = True, progress: Callable[[int], None] | None = None) -> dict:
+    def summary(
+        self, *, decode: bool = True, progress: Callable[[int], None] | None = None
+    ) -> dict:
         """Everything ``orchardmap info`` shows, from one pass over the input.
 
         Parameters
@@ -327,13 +345,20 @@ class Scan:
             "bytes": _size(self.path),
             "records": stats.records,
             "datagrams": stats.datagrams,
-            "host_time_start_s": None if stats.first_time_ns is None else stats.first_time_ns * 1e-9,
+            "host_time_start_s": None
+            if stats.first_time_ns is None
+            else stats.first_time_ns * 1e-9,
             "host_time_end_s": None if stats.last_time_ns is None else stats.last_time_ns * 1e-9,
-            "duration_s": (None if stats.first_time_ns is None
-                           else (stats.last_time_ns - stats.first_time_ns) * 1e-9),
+            "duration_s": (
+                None
+                if stats.first_time_ns is None
+                else (stats.last_time_ns - stats.first_time_ns) * 1e-9
+            ),
             "ports": {str(k): v for k, v in sorted(stats.by_port.items())},
             "kinds": dict(stats.by_kind),
-            "sensors_found": sorted({KIND_TO_SENSOR[k] for k in stats.by_kind if k in KIND_TO_SENSOR}),
+            "sensors_found": sorted(
+                {KIND_TO_SENSOR[k] for k in stats.by_kind if k in KIND_TO_SENSOR}
+            ),
             "lidar": lidar.report(select.state),  # type: ignore[attr-defined]
             "nmea": _nmea_report(track, nmea_source),
         }
@@ -475,7 +500,9 @@ class _LidarTally:
         if self.decode:
             if self.decoder is None and self.decoder_error is None:
                 try:
-                    self.decoder = _make_decoder_function()(KIND_TO_SENSOR[kind], **self.decoder_options)
+                    self.decoder = _make_decoder_function()(
+                        KIND_TO_SENSOR[kind], **self.decoder_options
+                    )
                 except Exception as exc:  # a decoder that is missing or refuses its options
                     self.decoder_error = f"{type(exc).__name__}: {exc}"
                     log.warning("no decoder for %s: %s", kind, exc)
@@ -495,7 +522,7 @@ class _LidarTally:
             self.points += len(f)
             if len(f):
                 r, c = np.unique(f["return"], return_counts=True)
-                for a, b in zip(r.tolist(), c.tolist()):
+                for a, b in zip(r.tolist(), c.tolist(), strict=True):
                     self.returns[int(a)] += int(b)
 
     def finish(self) -> None:
@@ -506,14 +533,17 @@ class _LidarTally:
         kind = self.kind or state.get("kind")
         out: dict[str, Any] = {
             "sensor": KIND_TO_SENSOR.get(kind) if kind else None,
-            "source": None if state.get("source") is None else f"{state['source'][0]} -> port {state['source'][1]}",
+            "source": None
+            if state.get("source") is None
+            else f"{state['source'][0]} -> port {state['source'][1]}",
             "data_packets": self.data,
             "damaged_data_packets": self.damaged,
             "difop_packets": self.difop,
             "difop_present": self.difop > 0 if kind in ("rs16_msop", "helios_msop") else None,
             "revolutions_from_headers": self.wraps + (1 if self.data else 0),
             "rpm_from_headers": (self.az_advance_cdeg / 36000.0) / (self.az_time_ns * 1e-9) * 60.0
-            if self.az_time_ns > 0 else None,
+            if self.az_time_ns > 0
+            else None,
             "host_gaps": self.gaps,
             "host_gap_max_s": self.gap_max_s,
             "host_time_backwards": self.backwards,
@@ -526,7 +556,9 @@ class _LidarTally:
             out["lidar_minus_host_s"] = None
         if kind == "vlp16_data" and self.vlp_modes:
             mode = self.vlp_modes.most_common(1)[0][0]
-            out["return_mode"] = {0x37: "strongest", 0x38: "last", 0x39: "dual"}.get(mode, f"0x{mode:02x}")
+            out["return_mode"] = {0x37: "strongest", 0x38: "last", 0x39: "dual"}.get(
+                mode, f"0x{mode:02x}"
+            )
         if self.decode:
             out["decoded"] = self.decoder is not None
             if self.decoder_error:
@@ -572,7 +604,9 @@ def _nmea_report(track, source: str | None) -> dict:
         out["time_end_s"] = float(track.time_s[-1])
         host = track.host_time_s
         ok = np.isfinite(host)
-        out["gnss_minus_host_s"] = float(np.median(track.time_s[ok] - host[ok])) if ok.any() else None
+        out["gnss_minus_host_s"] = (
+            float(np.median(track.time_s[ok] - host[ok])) if ok.any() else None
+        )
     out["stats"] = st
     return out
 
@@ -585,25 +619,55 @@ def _problems(stats: ReadStats, lidar: _LidarTally, track, summary: dict) -> lis
             probs.append({"problem": name, "count": int(count), "detail": detail})
 
     p = stats.problems
-    add("truncated capture", p.get("truncated", 0),
-        f"incomplete record at byte offset {stats.truncated_at}" if stats.truncated_at is not None else "")
-    add("corrupt record header", p.get("corrupt_record", 0) + p.get("corrupt_block", 0),
-        "record walk stopped there")
+    add(
+        "truncated capture",
+        p.get("truncated", 0),
+        f"incomplete record at byte offset {stats.truncated_at}"
+        if stats.truncated_at is not None
+        else "",
+    )
+    add(
+        "corrupt record header",
+        p.get("corrupt_record", 0) + p.get("corrupt_block", 0),
+        "record walk stopped there",
+    )
     add("records cut short (snap length)", p.get("snapped_record", 0))
-    for key in ("bad_ip_header", "short_ip_header", "bad_udp_header", "bad_udp_length", "short_frame",
-                "unknown_interface", "unsupported_link_type", "bad_message", "bad_message_definition"):
+    for key in (
+        "bad_ip_header",
+        "short_ip_header",
+        "bad_udp_header",
+        "bad_udp_length",
+        "short_frame",
+        "unknown_interface",
+        "unsupported_link_type",
+        "bad_message",
+        "bad_message_definition",
+    ):
         add(key.replace("_", " "), p.get(key, 0))
     if not summary["lidar"].get("decoder_stats"):  # else the decoder's own counts say it
-        add("damaged LiDAR data packets", p.get("damaged_lidar_packet", 0),
-            "right length and port, wrong magic: skipped by the decoder")
-    add("IP length larger than the frame", p.get("ip_length_exceeds_frame", 0),
-        "UDP length trusted (VLP-16 position packets do this)")
+        add(
+            "damaged LiDAR data packets",
+            p.get("damaged_lidar_packet", 0),
+            "right length and port, wrong magic: skipped by the decoder",
+        )
+    add(
+        "IP length larger than the frame",
+        p.get("ip_length_exceeds_frame", 0),
+        "UDP length trusted (VLP-16 position packets do this)",
+    )
     add("packets without timestamp", p.get("no_timestamp", 0), "pcapng simple packet blocks")
     for reason, n in sorted(stats.stray.items()):
-        detail = {"udp": "UDP datagrams of no known sensor", "other_lidar": "packets of a second LiDAR stream",
-                  "ip_fragment": "IP fragments are not reassembled"}.get(reason, "ignored")
+        detail = {
+            "udp": "UDP datagrams of no known sensor",
+            "other_lidar": "packets of a second LiDAR stream",
+            "ip_fragment": "IP fragments are not reassembled",
+        }.get(reason, "ignored")
         add(f"stray traffic: {reason}", n, detail)
-    add("stray traffic: vlp16_position", stats.by_kind.get("vlp16_position", 0), "Velodyne position packets ignored")
+    add(
+        "stray traffic: vlp16_position",
+        stats.by_kind.get("vlp16_position", 0),
+        "Velodyne position packets ignored",
+    )
     add("LiDAR host-time gaps", lidar.gaps, f"longest {lidar.gap_max_s:.3f} s (> {LIDAR_GAP_S} s)")
     add("LiDAR host time going backwards", lidar.backwards)
     if lidar.data:
@@ -615,7 +679,11 @@ def _problems(stats: ReadStats, lidar: _LidarTally, track, summary: dict) -> lis
             add("no DIFOP packet", 1, "nominal vertical angles used")
         for key, n in (summary["lidar"].get("decoder_stats") or {}).items():
             if key.startswith("bad_") or key.startswith("skipped"):
-                add(f"LiDAR {key.replace('_', ' ')}", n if isinstance(n, int) else 0, "packets skipped by the decoder")
+                add(
+                    f"LiDAR {key.replace('_', ' ')}",
+                    n if isinstance(n, int) else 0,
+                    "packets skipped by the decoder",
+                )
         if lidar.decoder_error:
             add("LiDAR decoder unavailable", 1, lidar.decoder_error)
     st = track.stats
@@ -624,7 +692,11 @@ def _problems(stats: ReadStats, lidar: _LidarTally, track, summary: dict) -> lis
     add("NMEA invalid fields", st.get("invalid_fields", 0))
     add("NMEA GGA without time", st.get("gga_without_time", 0))
     add("NMEA duplicate epochs", st.get("duplicate_epochs", 0))
-    add("GNSS time gaps", st.get("time_gaps", 0), f"longest {float(st.get('time_gap_max_s') or 0):.3f} s")
+    add(
+        "GNSS time gaps",
+        st.get("time_gaps", 0),
+        f"longest {float(st.get('time_gap_max_s') or 0):.3f} s",
+    )
     add("GNSS time going backwards", st.get("time_backwards", 0))
     add("NMEA garbage lines", st.get("garbage_lines", 0))
     fq = st.get("fix_quality", {}) or {}
