@@ -16,3 +16,14 @@ def real_data() -> Path:
     if not REAL_DATA.is_dir():
         pytest.skip(f"real recordings not found at {REAL_DATA}")
     return REAL_DATA
+
+
+@pytest.fixture(scope="session")
+def sim_small(tmp_path_factory) -> Path:
+    """OUTDIR of one simulated ``small`` drive (seed 0): scan.pcap, labels.npy, trees.csv,
+    truth.json, poses.npy. Run once per test session."""
+    from orchardmap.simulate import preset, simulate_drive
+
+    out = tmp_path_factory.mktemp("sim_small")
+    simulate_drive(out, preset("small"))
+    return out

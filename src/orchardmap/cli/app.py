@@ -36,6 +36,7 @@ COMMAND_MODULES: list[str] = [
     "info",
     "decode",
     "build",
+    "simulate",
     "evaluate",
     "demo",
 ]

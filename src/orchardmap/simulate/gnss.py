@@ -49,12 +49,15 @@ class GnssParams:
 
 def _gauss_markov(rng, n, dt, tau, sigma, dims):
     """First-order Gauss–Markov series (n, dims), stationary with standard deviation sigma."""
-    from scipy.signal import lfilter
-
     phi = np.exp(-dt / tau)
     w = rng.normal(0.0, 1.0, (n, dims)) * (sigma * np.sqrt(1 - phi * phi))
-    w[0] = rng.normal(0.0, sigma, dims)
-    return lfilter([1.0], [1.0, -phi], w, axis=0)
+    out = np.empty((n, dims))
+    x = rng.normal(0.0, sigma, dims)
+    for i in range(n):  # one step per GNSS epoch (10 Hz)
+        if i:
+            x = phi * x + w[i]
+        out[i] = x
+    return out
 
 
 @dataclass

@@ -76,8 +76,8 @@ class LidarParams:
         return np.sign(v) * np.rint(np.abs(v) * 1e4) / 1e4
 
     def difop_vertical_deg(self):
-        """What the DIFOP carries: the calibrated table, or the unflashed pattern (None)."""
-        return self.vertical_deg() if self.calibration == "calibrated" else None
+        """What the DIFOP carries: the table in use (calibrated or nominal)."""
+        return self.vertical_deg()
 
 
 def block_azimuths(block_time_s: np.ndarray, t0_s: float, lp: LidarParams) -> np.ndarray:
@@ -119,7 +119,7 @@ class PacketBatch:
     payload: np.ndarray       # (P, 1248) uint8
     labels: np.ndarray        # (P, 384) uint8
     owner: np.ndarray         # (P, 384) int32: slot of the tree (-1 none)
-    truth_range_m: np.ndarray  # (P, 384) float32: noise-free range of the return (NaN none)
+    truth_range_m: np.ndarray  # (P, 384) float64: noise-free range of the return (NaN none)
 
 
 def simulate_packets(k: np.ndarray, t0_us: int, lp: LidarParams, orchard, grid, mount,
@@ -136,7 +136,7 @@ def simulate_packets(k: np.ndarray, t0_us: int, lp: LidarParams, orchard, grid, 
     noise : bool
         False: no ranging noise and no drop-outs (for checking the geometry).
     """
-    from orchardmap.simulate.vehicle import lidar_pose
+    from orchardmap.simulate.vehicle import lidar_rays_to_row
 
     t_us, az, az_slot, fire_s = packet_geometry(k, t0_us, lp)
     p = t_us.shape[0]
@@ -146,9 +146,7 @@ def simulate_packets(k: np.ndarray, t0_us: int, lp: LidarParams, orchard, grid, 
     fire_c = fire_s[:, :, :chans].reshape(-1)
     lasers = np.tile(np.arange(chans) % 16, p * 12)
     o_l, u_l = lidar_rays(az_c, lasers, vert)
-    pos, rot = lidar_pose(grid, mount, fire_c)
-    origin = pos + np.einsum("nij,nj->ni", rot, o_l)
-    direction = np.einsum("nij,nj->ni", rot, u_l)
+    origin, direction = lidar_rays_to_row(grid, mount, fire_c, o_l, u_l)
     sub = 2 if lp.dual else 1
     res = cast_rays(orchard, origin, direction, rng, sub_beams=sub)
 
@@ -178,7 +176,9 @@ def simulate_packets(k: np.ndarray, t0_us: int, lp: LidarParams, orchard, grid, 
     if lp.dual:
         # Two echoes per firing: merge when too close, the stronger one first.
         a_ok, b_ok = ok[:, 0], ok[:, 1]
-        close = a_ok & b_ok & (np.abs(measured[:, 0] - measured[:, 1]) < lp.echo_separation_m)
+        with np.errstate(invalid="ignore"):
+            sep = np.abs(measured[:, 0] - measured[:, 1])
+        close = a_ok & b_ok & (sep < lp.echo_separation_m)
         # A merged echo keeps the nearer (first) stop with the combined strength.
         first_is_a = np.where(close, t[:, 0] <= t[:, 1], inten[:, 0] >= inten[:, 1])
         first_is_a = np.where(a_ok & ~b_ok, True, np.where(b_ok & ~a_ok, False, first_is_a))
@@ -213,7 +213,7 @@ def simulate_packets(k: np.ndarray, t0_us: int, lp: LidarParams, orchard, grid, 
     host_ns = (t_us + span_us) * 1000 + np.rint((lp.host_latency_s + jitter) * 1e9).astype(np.int64)
     return PacketBatch(header_us=t_us, host_ns=host_ns, payload=payload,
                        labels=per_slot(label), owner=per_slot(owner).astype(np.int32),
-                       truth_range_m=per_slot(truth).astype(np.float32))
+                       truth_range_m=per_slot(truth))
 
 
 __all__ = [

@@ -66,7 +66,7 @@ class OrchardParams:
     weed_strip_half_width_m: float = 1.0
     slope_x: float = 0.0
     slope_y: float = 0.0
-    ground_waves: int = 4
+    ground_waves: int = 3
     ground_amplitude_m: float = 0.04
     ground_wavelength_m: tuple[float, float] = (4.0, 15.0)
     bump_waves: int = 0
@@ -120,7 +120,23 @@ class Ground:
 
     def surface(self, x, y):
         """Top of the grass (what a ground return hits), metres."""
-        return self.soil(x, y) + self.grass(x, y)
+        x = np.asarray(x, np.float64)
+        y = np.asarray(y, np.float64)
+        z = self.sx * x + self.sy * y + (self.grass_m - self.offset)
+        tmp = np.empty_like(z)
+        for a, kx, ky, ph in self._all_waves():
+            np.multiply(x, kx, out=tmp)
+            tmp += ky * y
+            tmp += ph
+            np.sin(tmp, out=tmp)
+            tmp *= a
+            z += tmp
+        return z
+
+    def _all_waves(self):
+        return [*zip(self.amp, self.kx, self.ky, self.phase, strict=True),
+                *zip(self.grass_amp, self.grass_kx, self.grass_ky, self.grass_phase,
+                     strict=True)]
 
     def surface_gradient(self, x, y):
         """(dz/dx, dz/dy) of :meth:`surface`."""
@@ -128,13 +144,15 @@ class Ground:
         y = np.asarray(y, np.float64)
         gx = np.full(np.broadcast(x, y).shape, self.sx)
         gy = np.full_like(gx, self.sy)
-        for a, kx, ky, ph in [
-            *zip(self.amp, self.kx, self.ky, self.phase, strict=True),
-            *zip(self.grass_amp, self.grass_kx, self.grass_ky, self.grass_phase, strict=True),
-        ]:
-            c = a * np.cos(kx * x + ky * y + ph)
-            gx = gx + kx * c
-            gy = gy + ky * c
+        tmp = np.empty_like(gx)
+        for a, kx, ky, ph in self._all_waves():
+            np.multiply(x, kx, out=tmp)
+            tmp += ky * y
+            tmp += ph
+            np.cos(tmp, out=tmp)
+            tmp *= a
+            gx += kx * tmp
+            gy += ky * tmp
         return gx, gy
 
     def to_dict(self) -> dict:
@@ -167,7 +185,7 @@ def make_ground(params: OrchardParams, rng: np.random.Generator) -> Ground:
                               params.ground_wavelength_m)
     a2, kx2, ky2, p2 = _waves(rng, params.bump_waves, params.bump_amplitude_m,
                               params.bump_wavelength_m)
-    ga, gkx, gky, gp = _waves(rng, 2, params.grass_amplitude_m, params.grass_wavelength_m)
+    ga, gkx, gky, gp = _waves(rng, 1, params.grass_amplitude_m, params.grass_wavelength_m)
     amp = np.r_[a1, a2]
     phase = np.r_[p1, p2]
     offset = float(np.sum(amp * np.sin(phase)))

@@ -46,8 +46,8 @@ class SimConfig:
 def _small() -> SimConfig:
     cfg = SimConfig(preset="small")
     cfg.orchard = OrchardParams(rows=3, trees_per_row=4)
-    cfg.vehicle = VehicleParams(alleys=(0, 1), headland_m=1.0, standstill_start_s=0.6,
-                                standstill_end_s=0.3, turn_speed_m_s=0.8, accel_m_s2=0.6,
+    cfg.vehicle = VehicleParams(alleys=(0, 1), headland_m=0.8, standstill_start_s=0.6,
+                                standstill_end_s=0.3, turn_speed_m_s=1.0, accel_m_s2=0.6,
                                 decel_m_s2=0.8)
     return cfg
 

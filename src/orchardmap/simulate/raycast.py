@@ -61,9 +61,13 @@ class CastResult:
 
 
 def intersect_ground(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
-                     *, scan_samples: int = 2, max_iterations: int = 40,
-                     tolerance_m: float = 2e-5) -> np.ndarray:
+                     *, max_iterations: int = 40, tolerance_m: float = 2e-5) -> np.ndarray:
     """Distance to the grass surface along each ray, (N,) metres (inf when it is not reached).
+
+    The surface lies between two planes; the ray's chord between them brackets the hit. Rays
+    whose chord spans more than a quarter of the shortest wavelength are first scanned so that
+    the bracket holds the *first* crossing. Then safeguarded Newton (bisection whenever a step
+    leaves the bracket) to ``tolerance_m`` in height.
 
     Parameters
     ----------
@@ -71,87 +75,75 @@ def intersect_ground(orchard: Orchard, origin: np.ndarray, direction: np.ndarray
         Ray origins and unit directions, row frame.
     """
     g = orchard.ground
-    bound = g.wave_bound_m + g.grass_m + 1e-6
     ox, oy, oz = origin[:, 0], origin[:, 1], origin[:, 2]
     dx, dy, dz = direction[:, 0], direction[:, 1], direction[:, 2]
-    # Mean plane z = sx x + sy y - offset + grass_m; the surface stays within +-bound of the
-    # plane z = sx x + sy y - offset.
+    # The surface is plane + grass_m + waves, plane = sx x + sy y - offset, |waves| <= wb.
+    wb = g.wave_bound_m
     den = dz - g.sx * dx - g.sy * dy
-    h0 = oz - (g.sx * ox + g.sy * oy - g.offset)
+    h0 = oz - (g.sx * ox + g.sy * oy - g.offset) - g.grass_m
     n = origin.shape[0]
     t = np.full(n, np.inf)
-    hit = den < -1e-9
-    idx = np.flatnonzero(hit)
+    idx = np.flatnonzero(den < -1e-9)
     if idx.size == 0:
         return t
-    d = den[idx]
-    t_a = np.maximum((h0[idx] - bound) / -d, 0.0)
-    t_b = (h0[idx] + bound) / -d
-    keep = t_a < MAX_RANGE_M
-    idx, t_a, t_b = idx[keep], t_a[keep], np.minimum(t_b[keep], MAX_RANGE_M * 1.5)
-    o = origin[idx]
-    v = direction[idx]
+    d = -den[idx]
+    lo = np.maximum((h0[idx] - wb - 1e-6) / d, 0.0)
+    hi = (h0[idx] + wb + 1e-6) / d
+    keep = lo < MAX_RANGE_M
+    idx, lo, hi, d = idx[keep], lo[keep], np.minimum(hi[keep], 1.5 * MAX_RANGE_M), d[keep]
+    ox, oy, oz = ox[idx], oy[idx], oz[idx]
+    dx, dy, dz = dx[idx], dy[idx], dz[idx]
+    guess = np.clip(h0[idx] / d, lo, hi)
 
-    def f(tt):
-        p = o + tt[:, None] * v
-        return p[:, 2] - g.surface(p[:, 0], p[:, 1])
+    k = np.concatenate([g.kx, g.grass_kx, g.ky, g.grass_ky])
+    if k.size:
+        kmax = float(np.max(np.hypot(np.r_[g.kx, g.grass_kx], np.r_[g.ky, g.grass_ky])))
+        lam_min = 2 * np.pi / kmax
+        horiz = (hi - lo) * np.hypot(dx, dy)
+        long_ = np.flatnonzero(horiz > lam_min / 4)
+        if long_.size:
+            samples = 24
+            a, b = lo[long_], hi[long_]
+            found = np.zeros(long_.size, bool)
+            new_lo, new_hi = a.copy(), b.copy()
+            for j in range(1, samples + 1):
+                tk = a + (b - a) * (j / (samples + 1))
+                fk = (oz[long_] + tk * dz[long_]
+                      - g.surface(ox[long_] + tk * dx[long_], oy[long_] + tk * dy[long_]))
+                close = ~found & (fk <= 0)
+                new_hi[close] = tk[close]
+                found |= close
+                new_lo[~found] = tk[~found]
+            lo[long_], hi[long_] = new_lo, new_hi
+            guess[long_] = 0.5 * (new_lo + new_hi)
 
-    lo = t_a.copy()
-    f_lo = f(lo)
-    hi = t_b.copy()
-    f_hi = f(hi)
-    # Coarse scan from the near end: the first sample below the surface closes the bracket.
-    found = np.zeros(idx.size, bool)
-    for k in range(1, scan_samples + 1):
-        tk = t_a + (t_b - t_a) * (k / (scan_samples + 1))
-        fk = f(tk)
-        close = ~found & (fk <= 0)
-        hi[close] = tk[close]
-        f_hi[close] = fk[close]
-        found |= close
-        adv = ~found
-        lo[adv] = tk[adv]
-        f_lo[adv] = fk[adv]
-    valid = (f_lo >= 0) & (f_hi <= 0)
     root = np.full(idx.size, np.inf)
-    act = np.flatnonzero(valid)
-    for it in range(max_iterations):
+    act = np.arange(idx.size)
+    tt = guess
+    for _ in range(max_iterations):
         if act.size == 0:
             break
-        oa, va = o[act], v[act]
-        lo_a, hi_a, flo, fhi = lo[act], hi[act], f_lo[act], f_hi[act]
-        # Regula falsi, then a Newton step from it when it stays inside the bracket.
-        denom = flo - fhi
-        tm = np.where(denom > 0, lo_a + (hi_a - lo_a) * flo / np.where(denom > 0, denom, 1.0),
-                      0.5 * (lo_a + hi_a))
-        pm = oa + tm[:, None] * va
-        fm = pm[:, 2] - g.surface(pm[:, 0], pm[:, 1])
-        gx, gy = g.surface_gradient(pm[:, 0], pm[:, 1])
-        dfdt = va[:, 2] - gx * va[:, 0] - gy * va[:, 1]
-        below = fm <= 0
-        hi_a = np.where(below, tm, hi_a)
-        fhi = np.where(below, fm, fhi)
-        lo_a = np.where(below, lo_a, tm)
-        flo = np.where(below, flo, fm)
+        xa = ox[act] + tt * dx[act]
+        ya = oy[act] + tt * dy[act]
+        fa = oz[act] + tt * dz[act] - g.surface(xa, ya)
+        done = np.abs(fa) < tolerance_m
+        root[act[done]] = tt[done]
+        gx, gy = g.surface_gradient(xa, ya)
+        dfdt = dz[act] - gx * dx[act] - gy * dy[act]
+        below = fa <= 0
+        la = np.where(below, lo[act], tt)
+        ha = np.where(below, tt, hi[act])
         with np.errstate(divide="ignore", invalid="ignore"):
-            tn = tm - fm / dfdt
-        inside = (tn > lo_a) & (tn < hi_a)
-        tn = np.where(inside, tn, 0.5 * (lo_a + hi_a))
-        pn = oa + tn[:, None] * va
-        fn = pn[:, 2] - g.surface(pn[:, 0], pn[:, 1])
-        below = fn <= 0
-        hi_a = np.where(below, tn, hi_a)
-        fhi = np.where(below, fn, fhi)
-        lo_a = np.where(below, lo_a, tn)
-        flo = np.where(below, flo, fn)
-        done = (np.abs(fn) < tolerance_m) | (hi_a - lo_a < tolerance_m)
-        root[act[done]] = tn[done]
-        keep = ~done
+            tn = tt - fa / dfdt
+        tn = np.where((tn > la) & (tn < ha), tn, 0.5 * (la + ha))
+        keep = ~done & (ha - la > 1e-7)
+        root[act[~done & ~keep]] = tt[~done & ~keep]
         act = act[keep]
-        lo[act], hi[act], f_lo[act], f_hi[act] = lo_a[keep], hi_a[keep], flo[keep], fhi[keep]
+        lo[act], hi[act] = la[keep], ha[keep]
+        tt = tn[keep]
     if act.size:  # not converged: the bracket's midpoint
         root[act] = 0.5 * (lo[act] + hi[act])
-    root = np.where(valid & (root <= MAX_RANGE_M), root, np.inf)
+    root = np.where(root <= MAX_RANGE_M, root, np.inf)
     t[idx] = root
     return t
 

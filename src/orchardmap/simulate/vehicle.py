@@ -235,6 +235,38 @@ def make_pose_grid(orchard, vp: VehicleParams, start_time_s: float, rng: np.rand
                     speed_m_s=speed, alley=al)
 
 
+def rotate_vehicle_to_row(v, heading_row, pitch, roll):
+    """Apply ``R_yaw(ψ)·Rx(pitch)·Ry(roll)`` to vectors v (N, 3) with per-row angles (N,)."""
+    cr, sr = np.cos(roll), np.sin(roll)
+    x = cr * v[:, 0] + sr * v[:, 2]
+    z = -sr * v[:, 0] + cr * v[:, 2]
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    y = cp * v[:, 1] - sp * z
+    z = sp * v[:, 1] + cp * z
+    ch, sh = np.cos(heading_row), np.sin(heading_row)
+    return np.stack([ch * x + sh * y, -sh * x + ch * y, z], axis=-1)
+
+
+def lidar_rays_to_row(grid: PoseGrid, mount: Mount, t: np.ndarray, origin_l: np.ndarray,
+                      direction_l: np.ndarray):
+    """Ray origins and directions from the LiDAR frame to the row frame at firing times ``t``.
+
+    Parameters
+    ----------
+    origin_l, direction_l : (N, 3)
+        Points and directions in the LiDAR frame.
+    """
+    q = grid.interp(t)
+    rm = mount.rotation()
+    lever = np.asarray(mount.lever_arm_m, float)
+    pv = origin_l @ rm.T + lever
+    dv = direction_l @ rm.T
+    ant = np.stack([q["x"], q["y"], q["z"]], axis=-1)
+    origin = ant + rotate_vehicle_to_row(pv, q["heading_row"], q["pitch"], q["roll"])
+    direction = rotate_vehicle_to_row(dv, q["heading_row"], q["pitch"], q["roll"])
+    return origin, direction
+
+
 def lidar_pose(grid: PoseGrid, mount: Mount, t: np.ndarray):
     """LiDAR origin (N, 3) and LiDAR → row-frame rotation (N, 3, 3) at times ``t``."""
     q = grid.interp(t)
