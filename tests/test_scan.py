@@ -156,6 +156,9 @@ def test_real_summaries(real_data):
     )
     lid = s["lidar"]
     assert lid["sensor"] == "helios16p" and lid["data_packets"] == 750 and lid["difop_packets"] == 1
+    assert s["topics"] == {
+        "/robosense_packets": {"type": "robosense_msgs/msg/RobosenseScan", "messages": 5}
+    }
     # header clock 2017-01-06 (1483724884.201573) against host stamps 2023-08-03 (README)
     assert lid["lidar_minus_host_s"] == pytest.approx(
         1483724884.201573 - 1691031766.681512, abs=0.01

@@ -103,7 +103,7 @@ def _kv_table(title: str, rows: list[tuple[str, object]]):
 
     t = Table(title=title, show_header=False, title_justify="left", title_style="bold")
     t.add_column("what", style="cyan")
-    t.add_column("value")
+    t.add_column("value", overflow="fold")
     for k, v in rows:
         t.add_row(k, _fmt(v))
     return t
@@ -130,6 +130,14 @@ def _print_summary(s: dict) -> None:
             ],
         )
     )
+    if s.get("topics"):
+        t = Table(title="Bag topics", title_justify="left", title_style="bold")
+        t.add_column("topic")
+        t.add_column("type")
+        t.add_column("messages", justify="right")
+        for name, topic in s["topics"].items():
+            t.add_row(name, topic["type"], _fmt(topic["messages"]))
+        con.print(t)
     if s["ports"]:
         t = Table(title="Datagrams", title_justify="left", title_style="bold")
         t.add_column("port", justify="right")

@@ -28,7 +28,12 @@ from typing import Any
 
 import numpy as np
 
-from orchardmap.errors import InputError, MissingDependencyError, UnknownFormatError
+from orchardmap.errors import (
+    InputError,
+    MissingDependencyError,
+    OrchardmapError,
+    UnknownFormatError,
+)
 from orchardmap.io.packets import (
     LIDAR_DATA_KINDS,
     Datagram,
@@ -362,6 +367,15 @@ class Scan:
             "lidar": lidar.report(select.state),  # type: ignore[attr-defined]
             "nmea": _nmea_report(track, nmea_source),
         }
+        if self.input_kind == "rosbag2":
+            from orchardmap.io.rosbag import list_topics
+
+            try:
+                out["topics"] = list_topics(self.path)
+            except OrchardmapError as exc:  # the messages were read; only the index failed
+                out["topics"] = None
+                stats.problems["unreadable_topic_list"] += 1
+                log.warning("%s: %s", self.path, exc)
         if out["duration_s"] is None and len(track):
             out["duration_s"] = float(track.time_s[-1] - track.time_s[0])
         out["problems"] = _problems(stats, lidar, track, out)
