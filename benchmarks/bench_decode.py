@@ -1,6 +1,7 @@
 """LiDAR decode throughput on one core: RS-16 points/s against the 20 M points/s target (the
 sensor itself makes 288,288 points/s), and VLP-16 against the velodyne-decoder package (C++) on
-the same packets in the same run (the real capture's 84 packets, repeated)."""
+the same packets in the same run (the real capture's 84 packets, repeated). Times are process CPU
+seconds, best of five."""
 
 from __future__ import annotations
 
@@ -17,11 +18,13 @@ REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
 def _best(fn, repeat: int = 5):
+    # CPU time of this process (best of several runs): on a shared machine wall time measures
+    # the other jobs as much as the decoder; both sides here are single-threaded
     best, out = float("inf"), None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best, out
 
 

@@ -490,7 +490,7 @@ def test_memory_stays_flat():
     for _ in range(20):
         for ti, p in zip(t, pk, strict=True):
             dec.feed(ti, p)
-        assert dec._n < 32 and sum(len(q) for q in dec._frames.pending) < 2 * 900 * 32
+        assert dec._n < 32 and dec._frames.pending_points < 2 * 900 * 32
 
 
 def test_make_decoder_errors():

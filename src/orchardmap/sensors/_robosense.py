@@ -252,7 +252,6 @@ import warnings  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 
-from orchardmap.points import POINT_DTYPE  # noqa: E402
 from orchardmap.sensors._stream import FrameAssembler  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -390,14 +389,15 @@ class RoboSenseDecoder:
         self._wait = max(self._batch, int(wait_for_difop_packets))
         self._cap = self._wait
         self._buf = np.empty((self._cap, PACKET_LEN), np.uint8)
-        self._host = np.empty(self._cap, np.float64)
-        self._ord = np.empty(self._cap, np.int64)
+        self._mv = memoryview(self._buf).cast("B")
+        self._host: list = []
+        self._ord: list[int] = []
         self._n = 0
         self._packets = 0
         self._chosen_time: str | None = None if time_source == "auto" else time_source
         self._offsets: list[float] = []
         self._warned_nominal = False
-        self.stats = {
+        self._counts = {
             "packets": 0,
             "difop": 0,
             "decoded": 0,
@@ -474,28 +474,35 @@ class RoboSenseDecoder:
         Returns the frames this packet completed (usually none), each a POINT_DTYPE array.
         """
         n = len(payload)
-        if n >= 8 and bytes(payload[:8]) == DIFOP_MAGIC:
+        if n == PACKET_LEN and payload[0] == 0xA5 and bytes(payload[:8]) == DIFOP_MAGIC:
             return self._feed_difop(payload)
         ordinal = self._packets
-        self._packets += 1
-        self.stats["packets"] += 1
+        self._packets = ordinal + 1
         if n != PACKET_LEN:
-            self.stats["bad_length"] += 1
+            self._counts["bad_length"] += 1
             return []
         i = self._n
-        self._buf[i] = np.frombuffer(payload, np.uint8)
-        self._host[i] = np.nan if time_s is None else float(time_s)
-        self._ord[i] = ordinal
+        self._mv[i * PACKET_LEN : (i + 1) * PACKET_LEN] = payload
+        self._host.append(time_s)
+        self._ord.append(ordinal)
         self._n = i + 1
         if self._n >= self._batch and self._ready() or self._n >= self._cap:
             return self._decode_pending()
         return []
 
+    @property
+    def stats(self) -> dict:
+        """Counts: packets (non-DIFOP datagrams fed), decoded, bad_* (skipped), difop, points,
+        frames."""
+        out = dict(self._counts)
+        out["packets"] = self._packets
+        out["frames"] = self._frames.frames_out
+        return out
+
     def finish(self) -> list[np.ndarray]:
         """Decode what is buffered and flush the last, unfinished frame."""
         frames = self._decode_pending() if self._n else []
         frames += self._frames.flush()
-        self.stats["frames"] = self._frames.frames_out
         return frames
 
     # ------------------------------------------------------------------ internals
@@ -503,11 +510,11 @@ class RoboSenseDecoder:
         return self._geometry is not None or self._difop is not None
 
     def _feed_difop(self, payload) -> list[np.ndarray]:
-        self.stats["difop"] += 1
+        self._counts["difop"] += 1
         try:
             d = self.model.parse_difop(bytes(payload))
         except ValueError:
-            self.stats["bad_difop"] += 1
+            self._counts["bad_difop"] += 1
             return []
         frames: list[np.ndarray] = []
         first = self._difop is None
@@ -566,6 +573,14 @@ class RoboSenseDecoder:
             self._window_key = key
         return self._window
 
+    def _frac_table(self, azis: np.ndarray, max_diff: int) -> np.ndarray:
+        key = (azis.tobytes(), max_diff)
+        if getattr(self, "_frac_key", None) != key:
+            d = np.arange(max_diff + 1, dtype=np.float32)[:, None]
+            self._frac = (d * azis[None, :]).astype(np.int32)
+            self._frac_key = key
+        return self._frac
+
     def _chan_tables(self, g: _Geometry, azis) -> dict:
         key = id(g)
         if getattr(self, "_chan_key", None) != key:
@@ -606,19 +621,21 @@ class RoboSenseDecoder:
         if n == 0:
             return []
         raw = self._buf[:n]
-        host = self._host[:n]
-        ordinal = self._ord[:n]
+        host = np.array([np.nan if h is None else h for h in self._host], np.float64)
+        ordinal = np.array(self._ord, np.int64)
+        self._host.clear()
+        self._ord.clear()
         m = self.model
         mlen = len(m.msop_magic)
         good = (raw[:, :mlen] == np.frombuffer(m.msop_magic, np.uint8)).all(axis=1)
-        self.stats["bad_magic"] += int(n - good.sum())
+        self._counts["bad_magic"] += int(n - good.sum())
         blocks = raw[:, HEADER_LEN : HEADER_LEN + BLOCKS * 100].reshape(n, BLOCKS, 100)
         bid = ((blocks[:, :, 0] == 0xFF) & (blocks[:, :, 1] == 0xEE)).all(axis=1)
-        self.stats["bad_block_id"] += int((good & ~bid).sum())
+        self._counts["bad_block_id"] += int((good & ~bid).sum())
         good &= bid
         az = (blocks[:, :, 2].astype(np.int32) << 8) | blocks[:, :, 3]
         az_ok = (az < ONE_ROUND_CDEG).all(axis=1)
-        self.stats["bad_azimuth"] += int((good & ~az_ok).sum())
+        self._counts["bad_azimuth"] += int((good & ~az_ok).sum())
         good &= az_ok
         if not good.all():
             raw, host, ordinal, az, blocks = (
@@ -631,7 +648,7 @@ class RoboSenseDecoder:
         p = raw.shape[0]
         if p == 0:
             return []
-        self.stats["decoded"] += p
+        self._counts["decoded"] += p
         if self._geometry is None:
             self._use_nominal("no DIFOP packet in the input")
         self._temperature = float(decode_temperature_c(raw[-1, 38], raw[-1, 39]))
@@ -639,8 +656,8 @@ class RoboSenseDecoder:
         ok = np.isfinite(pkt_ts)
         if not ok.all():
             bad = int((~ok).sum())
-            self.stats["bad_time"] += bad
-            self.stats["decoded"] -= bad
+            self._counts["bad_time"] += bad
+            self._counts["decoded"] -= bad
             raw, ordinal, az, blocks, pkt_ts = raw[ok], ordinal[ok], az[ok], blocks[ok], pkt_ts[ok]
             if raw.shape[0] == 0:
                 return []
@@ -672,7 +689,10 @@ class RoboSenseDecoder:
             diffs, block_ts = block_steps(
                 az, nominal_az_diff=nominal, block_step_s=step_s, blind_step_s=blind_s
             )
-        slot_az = az[:, :, None] + (diffs.astype(np.float32)[:, :, None] * azis).astype(np.int32)
+        # int(float32(diff) * CHAN_AZIS[c]) looked up per block: diffs are 0..100 or the nominal
+        frac = self._frac_table(azis, max(100, nominal))
+        slot_az = frac[diffs]
+        slot_az += az[:, :, None]
         block_time = (pkt_ts[:, None] + block_ts).reshape(-1)
         block_frame = self._frames.block_frames(az)
         block_packet = np.repeat(ordinal.astype(np.uint32), BLOCKS)
@@ -686,18 +706,20 @@ class RoboSenseDecoder:
         a0 = slot_az.reshape(-1)[idx]
         d = dist_raw.reshape(-1)[idx].astype(np.float32)
         d *= np.float32(self._resolution)
-        lut = a0 + TRIG_OFFSET
+        lut = a0.astype(np.intp)
+        lut += TRIG_OFFSET
         if t["has_horiz"]:
             lut_final = lut + t["horiz"][ch]
         else:
             lut_final = lut
-        ca = COS_TABLE_EXT[lut_final]
-        sa = SIN_TABLE_EXT[lut_final]
-        dc = d * t["cos_v"][ch]
+        take = np.take
+        ca = take(COS_TABLE_EXT, lut_final)
+        sa = take(SIN_TABLE_EXT, lut_final)
+        dc = d * take(t["cos_v"], ch)
         rx = np.float32(m.rx_m)
         if t["has_horiz"]:
-            ca0 = COS_TABLE_EXT[lut]
-            sa0 = SIN_TABLE_EXT[lut]
+            ca0 = take(COS_TABLE_EXT, lut)
+            sa0 = take(SIN_TABLE_EXT, lut)
         else:
             ca0, sa0 = ca, sa
         x = dc * ca
@@ -705,30 +727,34 @@ class RoboSenseDecoder:
         y = dc * sa
         y += rx * sa0
         np.negative(y, out=y)
-        z = d * t["sin_v"][ch]
-        n_pts = idx.shape[0]
-        out = np.empty(n_pts, POINT_DTYPE)
-        out["x"] = x
-        out["y"] = y
-        out["z"] = z
-        out["range_m"] = d
-        out["intensity"] = inten.reshape(-1)[idx]
-        out["ring"] = t["ring"][ch]
-        out["azimuth_deg"] = AZ_DEG_TABLE_EXT[lut_final]
-        tt = block_time[blk]
-        tt += chan_ts[ch]
-        out["time_s"] = tt
-        fr = block_frame[blk]
-        out["frame"] = fr
-        if self._echo == "dual":
-            out["return"] = (1 + ((blk % BLOCKS) & 1)) if dual_pairs else t["ret_dual"][ch]
+        z = d * take(t["sin_v"], ch)
+        tt = take(block_time, blk)
+        tt += take(chan_ts, ch)
+        fr = take(block_frame, blk)
+        if self._echo != "dual":
+            ret = 1
+        elif dual_pairs:
+            ret = (1 + ((blk % BLOCKS) & 1)).astype(np.uint8)
         else:
-            out["return"] = 1
-        out["packet"] = block_packet[blk]
-        out["slot"] = block_slot[blk] + ch.astype(np.uint16)
-        self.stats["points"] += n_pts
-        frames = self._frames.emit(out, fr, int(block_frame[-1]))
-        self.stats["frames"] = self._frames.frames_out
+            ret = take(t["ret_dual"], ch)
+        slot = take(block_slot, blk)
+        slot += ch.astype(np.uint16)
+        cols = {
+            "x": x,
+            "y": y,
+            "z": z,
+            "range_m": d,
+            "intensity": take(inten.reshape(-1), idx),
+            "ring": take(t["ring"], ch),
+            "azimuth_deg": take(AZ_DEG_TABLE_EXT, lut_final),
+            "time_s": tt,
+            "frame": fr,
+            "return": ret,
+            "packet": take(block_packet, blk),
+            "slot": slot,
+        }
+        self._counts["points"] += idx.shape[0]
+        frames = self._frames.emit_columns(cols, fr, int(block_frame[-1]))
         return frames
 
     def _packet_times(self, raw, host):

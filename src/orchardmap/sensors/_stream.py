@@ -32,7 +32,9 @@ class FrameAssembler:
         self.split_cdeg = int(split_cdeg)
         self.prev_az = int(split_cdeg)
         self.frame = 0
-        self.pending: list[np.ndarray] = []
+        self._buf: np.ndarray | None = None
+        self._fill = 0
+        self._cap_hint = 32768
         self.frames_out = 0
 
     def block_frames(self, block_az: np.ndarray) -> np.ndarray:
@@ -48,33 +50,72 @@ class FrameAssembler:
         self.prev_az = int(az[-1])
         return (self.frame + np.cumsum(cross)).astype(np.uint32)
 
-    def emit(
-        self, points: np.ndarray, point_frame: np.ndarray, last_frame: int
-    ) -> list[np.ndarray]:
+    def emit(self, points: np.ndarray, point_frame: np.ndarray, last_frame: int) -> list:
         """Add a batch of points (frame indices non-decreasing); return the frames it completed."""
+        cols = {name: points[name] for name in POINT_DTYPE.names}
+        return self.emit_columns(cols, point_frame, last_frame)
+
+    def emit_columns(self, cols: dict, point_frame: np.ndarray, last_frame: int) -> list:
+        """Like :meth:`emit` from columns (field name -> array of the batch's length, or scalar).
+
+        The fields are written straight into the open frame's buffer, so a point is written once
+        whichever batch its frame started in.
+        """
         frames: list[np.ndarray] = []
+        n = point_frame.shape[0]
         start = 0
-        while self.frame < last_frame:
-            end = int(np.searchsorted(point_frame, self.frame, side="right"))
-            self.pending.append(points[start:end])
+        while True:
+            if self.frame >= last_frame:
+                end = n
+            else:
+                end = int(np.searchsorted(point_frame, self.frame, side="right"))
+            if end > start:
+                self._append(cols, start, end)
+            if self.frame >= last_frame:
+                return frames
             frames.append(self.close())
             start = end
-        self.pending.append(points[start:])
-        return frames
+
+    def _append(self, cols: dict, a: int, b: int) -> None:
+        k = b - a
+        need = self._fill + k
+        if self._buf is None or need > self._buf.shape[0]:
+            old = 0 if self._buf is None else self._buf.shape[0]
+            buf = np.empty(max(need, self._cap_hint, 2 * old), POINT_DTYPE)
+            if self._fill:
+                buf[: self._fill] = self._buf[: self._fill]
+            self._buf = buf
+        seg = self._buf[self._fill : need]
+        for name, v in cols.items():
+            seg[name] = v[a:b] if isinstance(v, np.ndarray) else v
+        self._fill = need
 
     def close(self) -> np.ndarray:
-        frame = concat_points(self.pending)
-        self.pending = []
+        n = self._fill
+        if self._buf is None or n == 0:
+            frame = np.empty(0, POINT_DTYPE)
+        elif n * 4 < self._buf.shape[0] * 3:
+            frame = self._buf[:n].copy()  # a mostly empty buffer: do not hand out the slack
+        else:
+            frame = self._buf[:n]
+        if n:
+            self._cap_hint = max(1024, int(n * 1.15))
+        self._buf = None
+        self._fill = 0
         self.frame += 1
         self.frames_out += 1
         return frame
 
     def flush(self) -> list[np.ndarray]:
         """The last, unfinished frame (if it holds any point)."""
-        if any(p.shape[0] for p in self.pending):
+        if self._fill:
             return [self.close()]
-        self.pending = []
         return []
+
+    @property
+    def pending_points(self) -> int:
+        """Points of the open (unfinished) frame."""
+        return self._fill
 
 
 def resolve_hour_s(seconds_past_hour: np.ndarray, host_s: np.ndarray) -> np.ndarray:

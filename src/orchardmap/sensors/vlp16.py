@@ -27,7 +27,6 @@ import logging
 import numpy as np
 
 from orchardmap.errors import ConfigError
-from orchardmap.points import POINT_DTYPE
 from orchardmap.sensors import _robosense as _rs
 from orchardmap.sensors._stream import FrameAssembler, resolve_hour_s
 
@@ -63,6 +62,8 @@ _RAD = (np.float32(0.01) * np.arange(36000, dtype=np.float32)) * np.float32(np.p
 _COS = np.cos(_RAD.astype(np.float64)).astype(np.float32)
 _SIN = np.sin(_RAD.astype(np.float64)).astype(np.float32)
 _AZ_DEG = (np.arange(36000, dtype=np.float32) * np.float32(0.01)).astype(np.float32)
+_WRAP = np.arange(3 * 36000 + 1) % 36000  # lround(az + rate*dt) + 36000 < 108000
+_COS_X, _SIN_X, _AZ_DEG_X = _COS[_WRAP], _SIN[_WRAP], _AZ_DEG[_WRAP]
 del _RAD
 
 
@@ -171,8 +172,9 @@ class Vlp16Decoder:
         self._tol = float(clock_tolerance_s)
         self._batch = max(1, int(batch_packets))
         self._buf = np.empty((self._batch, PACKET_LEN), np.uint8)
-        self._host = np.empty(self._batch, np.float64)
-        self._ord = np.empty(self._batch, np.int64)
+        self._mv = memoryview(self._buf).cast("B")
+        self._host: list = []
+        self._ord: list[int] = []
         self._n = 0
         self._packets = 0
         self._frames = FrameAssembler(int(float(split_azimuth_deg) * 100))
@@ -189,7 +191,7 @@ class Vlp16Decoder:
         ok = np.flatnonzero((r >= np.float32(min_range_m)) & (r <= np.float32(max_range_m)))
         ok = ok[ok > 0]
         self._window = (int(ok[0]), int(ok[-1])) if ok.size else None
-        self.stats = {
+        self._counts = {
             "packets": 0,
             "decoded": 0,
             "bad_length": 0,
@@ -224,38 +226,46 @@ class Vlp16Decoder:
     def feed(self, time_s, payload) -> list[np.ndarray]:
         """Feed one UDP payload with its host time (UTC s or None); returns completed frames."""
         ordinal = self._packets
-        self._packets += 1
-        self.stats["packets"] += 1
+        self._packets = ordinal + 1
         if len(payload) != PACKET_LEN:
-            self.stats["bad_length"] += 1
+            self._counts["bad_length"] += 1
             return []
         i = self._n
-        self._buf[i] = np.frombuffer(payload, np.uint8)
-        self._host[i] = np.nan if time_s is None else float(time_s)
-        self._ord[i] = ordinal
+        self._mv[i * PACKET_LEN : (i + 1) * PACKET_LEN] = payload
+        self._host.append(time_s)
+        self._ord.append(ordinal)
         self._n = i + 1
         if self._n >= self._batch:
             return self._decode()
         return []
 
+    @property
+    def stats(self) -> dict:
+        """Counts: packets fed, decoded, bad_* (skipped), points, frames."""
+        out = dict(self._counts)
+        out["packets"] = self._packets
+        out["frames"] = self._frames.frames_out
+        return out
+
     def finish(self) -> list[np.ndarray]:
         frames = self._decode() if self._n else []
         frames += self._frames.flush()
-        self.stats["frames"] = self._frames.frames_out
         return frames
 
     def _decode(self) -> list[np.ndarray]:
         n = self._n
         self._n = 0
         raw = self._buf[:n]
-        host = self._host[:n]
-        ordinal = self._ord[:n]
+        host = np.array([np.nan if h is None else h for h in self._host], np.float64)
+        ordinal = np.array(self._ord, np.int64)
+        self._host.clear()
+        self._ord.clear()
         blocks = raw[:, : BLOCKS * 100].reshape(n, BLOCKS, 100)
         good = ((blocks[:, :, 0] == 0xFF) & (blocks[:, :, 1] == 0xEE)).all(axis=1)
-        self.stats["bad_block_id"] += int((~good).sum())
+        self._counts["bad_block_id"] += int((~good).sum())
         az = blocks[:, :, 2].astype(np.int32) | (blocks[:, :, 3].astype(np.int32) << 8)
         az_ok = (az < 36000).all(axis=1)
-        self.stats["bad_azimuth"] += int((good & ~az_ok).sum())
+        self._counts["bad_azimuth"] += int((good & ~az_ok).sum())
         good &= az_ok
         if not good.all():
             raw, host, ordinal, az = raw[good], host[good], ordinal[good], az[good]
@@ -263,7 +273,7 @@ class Vlp16Decoder:
         p = raw.shape[0]
         if p == 0:
             return []
-        self.stats["decoded"] += p
+        self._counts["decoded"] += p
         mode = raw[:, 1204]
         for v in np.flatnonzero(np.bincount(mode, minlength=256)):
             self._modes[int(v)] = self._modes.get(int(v), 0) + int((mode == v).sum())
@@ -311,11 +321,13 @@ class Vlp16Decoder:
             dur = _DUR[d0]
             dt = _DT[d0]
         rate = az_diff.astype(np.float32) / dur
+        # lround(block_az + rate * dt + 36000) in float32 as velodyne_decoder; the tables are
+        # indexed by that value (36000..72000) directly, so no wrap is needed
         a = az.astype(np.float32)[:, :, None] + rate[:, None, None] * dt
-        a += np.float32(36000 + 0.5)  # lround of a positive value: floor(x + 0.5), exact here
-        slot_az = a.astype(np.int32)
-        slot_az -= 36000
-        slot_az[slot_az >= 36000] -= 36000
+        a += np.float32(36000)
+        a64 = a.astype(np.float64)
+        a64 += 0.5
+        slot_az = a64.astype(np.int32)
         block_frame = self._frames.block_frames(az)
 
         idx = np.flatnonzero(keep)
@@ -323,37 +335,40 @@ class Vlp16Decoder:
         ch = idx & 31
         pk = blk // BLOCKS
         slot = idx - pk * (BLOCKS * CHANNELS)
-        a_pt = slot_az.reshape(-1)[idx]
-        d = dist_raw.reshape(-1)[idx].astype(np.float32)
+        take = np.take
+        a_pt = take(slot_az.reshape(-1), idx).astype(np.intp)
+        d = take(dist_raw.reshape(-1), idx).astype(np.float32)
         d *= np.float32(DISTANCE_RESOLUTION_M)
-        dc = d * self._cos_v[ch]
-        out = np.empty(idx.shape[0], POINT_DTYPE)
-        out["x"] = dc * _COS[a_pt]
-        y = dc * _SIN[a_pt]
+        dc = d * take(self._cos_v, ch)
+        x = dc * take(_COS_X, a_pt)
+        y = dc * take(_SIN_X, a_pt)
         np.negative(y, out=y)
-        out["y"] = y
-        z = d * self._sin_v[ch]
-        z += self._z_off[ch]
-        out["z"] = z
-        out["range_m"] = d
-        out["intensity"] = inten.reshape(-1)[idx]
-        out["ring"] = self._ring[ch]
-        out["azimuth_deg"] = _AZ_DEG[a_pt]
-        tt = pkt_t[pk]
+        z = d * take(self._sin_v, ch)
+        z += take(self._z_off, ch)
+        tt = take(pkt_t, pk)
         if mixed:
-            tt += np.where(dual[pk], _T[True][slot], _T[False][slot])
+            tt += np.where(take(dual, pk), take(_T[True], slot), take(_T[False], slot))
         else:
-            tt += _T[d0][slot]
-        out["time_s"] = tt
-        fr = block_frame[blk]
-        out["frame"] = fr
-        if dual.any():
-            out["return"] = np.where(dual[pk] & ((slot & 32) == 0), 2, 1)  # even block: last echo
+            tt += take(_T[d0], slot)
+        fr = take(block_frame, blk)
+        if dual.any():  # even block of a pair: the last echo
+            ret = np.where(take(dual, pk) & ((slot & 32) == 0), 2, 1).astype(np.uint8)
         else:
-            out["return"] = 1
-        out["packet"] = ordinal[pk]
-        out["slot"] = slot
-        self.stats["points"] += idx.shape[0]
-        frames = self._frames.emit(out, fr, int(block_frame[-1]))
-        self.stats["frames"] = self._frames.frames_out
+            ret = 1
+        cols = {
+            "x": x,
+            "y": y,
+            "z": z,
+            "range_m": d,
+            "intensity": take(inten.reshape(-1), idx),
+            "ring": take(self._ring, ch),
+            "azimuth_deg": take(_AZ_DEG_X, a_pt),
+            "time_s": tt,
+            "frame": fr,
+            "return": ret,
+            "packet": take(ordinal, pk),
+            "slot": slot,
+        }
+        self._counts["points"] += idx.shape[0]
+        frames = self._frames.emit_columns(cols, fr, int(block_frame[-1]))
         return frames
