@@ -171,8 +171,8 @@ def voxel_views(
     plt = _plt()
     from matplotlib.colors import LogNorm
 
-    fig, axes = plt.subplots(len(maps), 2, figsize=(13, 2.9 * len(maps)), squeeze=False,
-                             gridspec_kw={"width_ratios": [3, 2]})
+    fig, axes = plt.subplots(len(maps), 2, figsize=(14, 3.0 * len(maps)), squeeze=False,
+                             gridspec_kw={"width_ratios": [3, 2]}, layout="constrained")
     for r, (s, vox) in enumerate(maps):
         i = np.asarray(vox["i"], np.int64)
         j = np.asarray(vox["j"], np.int64)
@@ -193,7 +193,7 @@ def voxel_views(
                             cmap="viridis", norm=LogNorm(vmin=max(1, img[img > 0].min()),
                                                          vmax=img.max()),
                             interpolation="nearest", aspect="equal")
-        ax_side.set_ylabel(f"{s:g} m\nz (m)")
+        ax_side.set_ylabel(f"voxel {s:g} m\nz (m)")
         ax_side.set_xlabel("along the row, y (m)")
         _colorbar(fig, im, ax_side)
         img, ext = _grid_image(i[m], j[m], c[m], s)

@@ -233,16 +233,18 @@ def make_report(
     rows = sorted(set(trees.row.tolist()))
     row_x = {r: float(np.median(trees.x_m[trees.row == r])) for r in rows}
     mid_row = rows[len(rows) // 2]
+    if gaps is not None and len(gaps) and (gaps.kind == "missing").any():
+        # show the row of a missing tree, centred on it, as in the paper's Fig. 10e
+        gx, gy = float(gaps.x_m[gaps.kind == "missing"][0]), float(gaps.y_m[gaps.kind == "missing"][0])
+        mid_row = min(rows, key=lambda r: abs(row_x[r] - gx))
+    else:
+        gy = None
     rx = row_x[mid_row]
     ys = trees.y_m[trees.row == mid_row]
     y0 = float(ys.min()) - 1.0
-    y_win = (y0, min(float(ys.max()) + 1.0, y0 + 20.0))
-    if gaps is not None and len(gaps):
-        # centre the window on a missing tree of that row if there is one, as in Fig. 10e
-        gm = (gaps.kind == "missing") & (np.abs(gaps.x_m - rx) < 1.0)
-        if gm.any():
-            gy = float(gaps.y_m[gm][0])
-            y_win = (gy - 8.0, gy + 8.0)
+    y_win = (y0, min(float(ys.max()) + 1.0, y0 + 16.0))
+    if gy is not None and abs(row_x[mid_row] - gx) < 1.5:
+        y_win = (max(gy - 8.0, y0), min(gy + 8.0, float(ys.max()) + 1.0))
     figs[f"Fig. 10 — voxel maps of row {mid_row} at {', '.join(f'{s:g}' for s, _ in loaded)} m, "
          "coloured by point count"] = F.voxel_views(
         loaded, figdir / "fig10_voxel_maps.png", y_range_m=y_win, x_range_m=(rx - 1.5, rx + 1.5))
