@@ -116,3 +116,134 @@ def test_cli_errors_are_one_line(real_data, tmp_path):
     assert "Traceback" not in r.output
     r = CliRunner().invoke(app, ["build", str(tmp_path / "nope.pcap")])
     assert r.exit_code == 1 and "error:" in r.output
+
+
+# --------------------------------------------------------------------------- the whole build
+
+
+@pytest.fixture(scope="module")
+def built(sim_small, tmp_path_factory):
+    out = tmp_path_factory.mktemp("build")
+    cfg = load_config(overrides={"voxels": {"voxel_m": [0.1, 0.25], "min_points": 1}})
+    paths = {v: map_path_for(out / "map.parquet", v, True) for v in (0.1, 0.25)}
+    res = run_build(sim_small / "scan.pcap", config=cfg, map_paths=paths,
+                    points_path=out / "cloud.laz", truth_dir=sim_small)
+    return res, out, sim_small
+
+
+def test_summary_accounts_for_every_frame_and_point(built):
+    res, _, _ = built
+    s = res.summary
+    fr, pt = s["frames"], s["points"]
+    assert fr["used"] > 50
+    assert fr["used"] + sum(fr["skipped"].values()) == fr["decoded"]
+    assert fr["skipped"]["turn"] > 0  # the headland turn between the two alleys
+    assert pt["in"] == pt["kept"] + sum(pt["dropped"].values())
+    assert pt["kept"] == pt["ground"] + pt["canopy"]
+    assert s["passes"]["passes"] == 2 and s["passes"]["direction"] == [1, -1]
+    assert s["clock"]["time_source"] == "lidar"
+    json.dumps(s)  # plain JSON
+
+
+def test_accuracy_against_truth_small(built):
+    t = built[0].summary["truth"]
+    assert t["ground"]["f1"] >= 0.97
+    # two 8 m alleys only: the autosteer wobble is not averaged out (paper preset: see note)
+    assert abs(t["row_angle_error_deg"]) < 0.2
+    assert t["tree_position"]["trees_measured"] >= 8
+    assert t["tree_position"]["median_m"] < 0.06
+    tp = built[0].summary["self_checks"]["two_pass"]
+    assert tp["median_nn_m"] < 0.05
+    assert max(abs(v) for v in tp["mean_offset_row_m"]) < 0.02
+
+
+def test_maps_share_the_work_and_carry_the_contract_metadata(built):
+    import pyarrow.parquet as pq
+
+    from orchardmap.build import input_sha256
+    from orchardmap.voxels import VoxelMap
+
+    res, out, sim = built
+    canopy = res.summary["points"]["canopy"]
+    for v in (0.1, 0.25):
+        path = out / f"map_{v:.2f}.parquet"
+        tbl = pq.read_table(path)
+        assert set(tbl.column_names) >= {"i", "j", "k", "count", "mean_intensity", "frames",
+                                         "passes", "z_min_m", "z_max_m"}
+        meta = json.loads(tbl.schema.metadata[b"orchardmap"])
+        assert meta["voxel_m"] == v
+        assert set(meta["origin"]) == {"lat", "lon", "h"}
+        assert meta["row_angle_deg"] == pytest.approx(res.summary["row_angle_deg"])
+        assert meta["input_sha256"] == input_sha256(sim / "scan.pcap")
+        assert meta["config"]["range_filter"]["max_m"] == 20.0
+        assert "row" in meta["frames"] and "build_summary" in meta
+        # min_points 1: every canopy point is in exactly one voxel of each map
+        assert int(tbl["count"].to_numpy().sum()) == canopy
+        assert tbl["passes"].to_numpy().max() == 2
+        m = VoxelMap.load(path)
+        assert len(m) == tbl.num_rows
+    assert pq.read_table(out / "map_0.10.parquet").num_rows > pq.read_table(
+        out / "map_0.25.parquet").num_rows
+
+
+def test_points_file_is_utm_and_matches_the_map(built):
+    import laspy
+    from pyproj import Transformer
+
+    from orchardmap.geo.frames import geodetic2row
+
+    res, out, _ = built
+    las = laspy.read(out / "cloud.laz")
+    s = res.summary
+    assert las.header.version.minor == 4 and las.header.point_format.id == 6
+    assert las.header.parse_crs().to_epsg() == 32650
+    assert len(las.points) == s["points"]["kept"]
+    cls = np.asarray(las.classification)
+    assert set(np.unique(cls)) == {2, 5}
+    assert int((cls == 5).sum()) == s["points"]["canopy"]
+    assert {"pass_id", "frame", "ring", "range_m"} <= set(las.point_format.extra_dimension_names)
+    # back to the row frame independently (pyproj inverse UTM, pymap3d ENU): the canopy points
+    # fall in the 0.25 m map's voxels with its counts
+    can = cls == 5
+    lon, lat = Transformer.from_crs(32650, 4326, always_xy=True).transform(
+        np.asarray(las.x)[can], np.asarray(las.y)[can])
+    o = s["origin"]
+    x, y, z = geodetic2row(lat, lon, np.asarray(las.z)[can], o["lat"], o["lon"], o["h"],
+                           s["row_angle_deg"])
+    m = res.maps[0.25]
+    cnt = m.count_at(x, y, z)
+    assert np.mean(cnt > 0) > 0.995  # the mm LAS grid moves a few points over a voxel face
+
+
+def test_fix_gap_frames_are_skipped_and_counted(sim_small, tmp_path):
+    from orchardmap.io.nmea_write import checksum
+    from orchardmap.io.scan import open_scan
+
+    lines = [d.payload.decode().strip() for k, d in open_scan(sim_small / "scan.pcap")
+             .iter_classified() if k == "nmea"]
+    gga = [i for i, ln in enumerate(lines) if ln[3:6] == "GGA"]
+    lost = set(gga[60:90])  # 3 s of the first pass without RTK
+    out = []
+    for i, ln in enumerate(lines):
+        if i in lost:
+            f = ln[1:ln.index("*")].split(",")
+            f[6] = "1"
+            body = ",".join(f)
+            ln = f"${body}*{checksum(body)}"
+        out.append(ln)
+    log = tmp_path / "gnss.nmea"
+    log.write_text("\n".join(out) + "\n")
+    res = run_build(sim_small / "scan.pcap", nmea_path=log, max_frames=120)
+    s = res.summary
+    assert s["frames"]["skipped"]["fix_gap"] >= 25
+    assert s["gnss"]["fix_gaps"] == 1
+    assert s["points"]["dropped"]["fix_gap"] > 0
+
+
+def test_lidar_clock_off_is_detected(sim_small):
+    cfg = load_config(overrides={"decode": {"lidar_time_offset_s": 2.0},
+                                 "row_angle": {"row_angle_deg": 12.75}})
+    res = run_build(sim_small / "scan.pcap", config=cfg, max_frames=40)
+    c = res.summary["clock"]
+    assert c["lidar_minus_gnss_s"] == pytest.approx(2.0, abs=0.05)
+    assert "host" in c["problem"]

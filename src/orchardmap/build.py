@@ -649,7 +649,7 @@ def run_build(
                 time_offset += gnss_minus_host
                 clock["host_time_corrected_by_s"] = gnss_minus_host
             if lmh is not None and gnss_minus_host is not None:
-                lmg = lmh - gnss_minus_host
+                lmg = lmh + time_offset - gnss_minus_host
                 clock["lidar_minus_gnss_s"] = round(lmg, 6)
                 if abs(lmg) > cfg.decode.max_clock_offset_s and info.get("time_source") != "host":
                     clock["problem"] = (f"LiDAR clock is {lmg:+.3f} s from the GNSS clock; "
