@@ -1,4 +1,4 @@
-"""Packet-reader throughput: datagrams per second from a recording-layout pcap, against dpkt's
+"""Packet-reader throughput: datagrams per CPU second from a recording-layout pcap, against dpkt's
 UniversalReader + Ethernet/IP/UDP parse on the same file in the same run, and the 200 k/s target
 (an RS-16 sends ~750 packets/s, so 200 k/s is ~270x real time)."""
 
@@ -47,11 +47,12 @@ def _make_pcap(path: Path) -> int:
 
 
 def _best(fn, repeat: int = 3) -> float:
+    """Best CPU time of ``repeat`` runs: on a shared machine wall time measures the neighbours."""
     best = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best
 
 
