@@ -236,15 +236,26 @@ def make_pose_grid(orchard, vp: VehicleParams, start_time_s: float, rng: np.rand
 
 
 def rotate_vehicle_to_row(v, heading_row, pitch, roll):
-    """Apply ``R_yaw(ψ)·Rx(pitch)·Ry(roll)`` to vectors v (N, 3) with per-row angles (N,)."""
+    """Apply ``R_yaw(ψ)·Rx(pitch)·Ry(roll)`` to vectors v (3 arrays of shape (N,)), per-row angles.
+
+    Returns the rotated x, y, z components.
+    """
+    vx, vy, vz = v
     cr, sr = np.cos(roll), np.sin(roll)
-    x = cr * v[:, 0] + sr * v[:, 2]
-    z = -sr * v[:, 0] + cr * v[:, 2]
+    x = cr * vx + sr * vz
+    z = cr * vz - sr * vx
     cp, sp = np.cos(pitch), np.sin(pitch)
-    y = cp * v[:, 1] - sp * z
-    z = sp * v[:, 1] + cp * z
+    y = cp * vy - sp * z
+    z = sp * vy + cp * z
     ch, sh = np.cos(heading_row), np.sin(heading_row)
-    return np.stack([ch * x + sh * y, -sh * x + ch * y, z], axis=-1)
+    return ch * x + sh * y, ch * y - sh * x, z
+
+
+def _rotate_const(m, v):
+    """A constant 3x3 matrix times vectors given as 3 component arrays (no BLAS threads)."""
+    x, y, z = v
+    return (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z, m[1, 0] * x + m[1, 1] * y + m[1, 2] * z,
+            m[2, 0] * x + m[2, 1] * y + m[2, 2] * z)
 
 
 def lidar_rays_to_row(grid: PoseGrid, mount: Mount, t: np.ndarray, origin_l: np.ndarray,
@@ -255,15 +266,26 @@ def lidar_rays_to_row(grid: PoseGrid, mount: Mount, t: np.ndarray, origin_l: np.
     ----------
     origin_l, direction_l : (N, 3)
         Points and directions in the LiDAR frame.
+
+    Returns
+    -------
+    origin, direction : (N, 3) float64, row frame
     """
     q = grid.interp(t)
     rm = mount.rotation()
     lever = np.asarray(mount.lever_arm_m, float)
-    pv = origin_l @ rm.T + lever
-    dv = direction_l @ rm.T
-    ant = np.stack([q["x"], q["y"], q["z"]], axis=-1)
-    origin = ant + rotate_vehicle_to_row(pv, q["heading_row"], q["pitch"], q["roll"])
-    direction = rotate_vehicle_to_row(dv, q["heading_row"], q["pitch"], q["roll"])
+    px, py, pz = _rotate_const(rm, (origin_l[:, 0], origin_l[:, 1], origin_l[:, 2]))
+    pv = (px + lever[0], py + lever[1], pz + lever[2])
+    dv = _rotate_const(rm, (direction_l[:, 0], direction_l[:, 1], direction_l[:, 2]))
+    h, pi, ro = q["heading_row"], q["pitch"], q["roll"]
+    ox, oy, oz = rotate_vehicle_to_row(pv, h, pi, ro)
+    dx, dy, dz = rotate_vehicle_to_row(dv, h, pi, ro)
+    origin = np.empty((t.shape[0], 3))
+    origin[:, 0] = ox + q["x"]
+    origin[:, 1] = oy + q["y"]
+    origin[:, 2] = oz + q["z"]
+    direction = np.empty((t.shape[0], 3))
+    direction[:, 0], direction[:, 1], direction[:, 2] = dx, dy, dz
     return origin, direction
 
 
