@@ -8,10 +8,11 @@ Two tree-height methods are computed side by side on the same trees:
 
 - **paper** (§2.3.1): all points (ground and canopy) within 0.5 m of the root, max − min z.
 - **improved**: the local ground is a robust plane fitted to the *ground* points within
-  ``ground_radius_m`` of the root and evaluated at the root (so slopes and grass tufts do not
-  bias it); the canopy top is the ``top_rank``-th highest canopy point within ``core_radius_m``
-  of the trunk axis (a spindle's apex sits over its trunk), after splitting off a cluster that
-  floats above a vertical gap with its centroid off to one side (a taller neighbour's branch).
+  ``ground_radius_m`` of the root, evaluated at the root and lowered to the lower quartile of its
+  inliers (slopes, weeds and the grass the returns come from do not lift it); the canopy top
+  is the ``top_rank``-th highest canopy point within ``core_radius_m`` of the trunk axis (a
+  spindle's apex sits over its trunk), after splitting off a cluster that floats above a
+  vertical gap with its centroid off to one side (a taller neighbour's branch).
   Only if the core holds too few points does the whole crown footprint count: a box
   ``crown_half_width_m`` across the row and, along the row, at most half the spacing to each
   neighbour (capped at ``crown_half_length_m``), so a neighbour's branch counts at most where it
@@ -624,26 +625,31 @@ class TreeHeightAccumulator:
         return out
 
 
-def _robust_plane_at_origin(dx: np.ndarray, dy: np.ndarray, z: np.ndarray) -> float:
-    """Height at (0, 0) of a plane fitted to (dx, dy, z) by iteratively trimmed least squares.
+def _robust_plane_at_origin(dx: np.ndarray, dy: np.ndarray, z: np.ndarray,
+                            lower_quantile: float = 0.25) -> float:
+    """Soil height at (0, 0) from ground returns: a trimmed least-squares plane, lowered to the
+    ``lower_quantile`` of its inlier residuals.
 
+    Ground returns come off the top of grass and low weeds, while a tower ruler stands on the
+    soil; trimming drops weeds and stray points, and the lower quartile of what remains (rather
+    than the mean) comes closest to the soil without chasing the ranging noise's low tail.
     Slopes get a small ridge so a one-sided or line-like footprint does not tip the plane.
     """
     keep = np.ones(z.size, bool)
     ridge = 1e-2
-    est = float(np.median(z))
-    for _ in range(3):
+    coef = np.array([float(np.median(z)), 0.0, 0.0])
+    resid = z - coef[0]
+    for _ in range(4):
         a = np.column_stack([np.ones(keep.sum()), dx[keep], dy[keep]])
         ata = a.T @ a + np.diag([0.0, ridge, ridge]) * keep.sum()
         coef = np.linalg.solve(ata, a.T @ z[keep])
         resid = z - (coef[0] + coef[1] * dx + coef[2] * dy)
         mad = 1.4826 * np.median(np.abs(resid[keep])) + 1e-3
         new_keep = np.abs(resid) <= 2.5 * mad
-        est = float(coef[0])
         if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
             break
         keep = new_keep
-    return est
+    return float(coef[0] + np.quantile(resid[keep], lower_quantile))
 
 
 def tree_heights(
