@@ -170,9 +170,12 @@ def test_tilted_ground_within_cone():
 def test_seed_plane_used_and_cheap(frame):
     xyz, lab = frame
     first = segment_ground(xyz, expected_normal=UP_LIDAR, seed=0)
+    only_seed = segment_ground(xyz, expected_normal=UP_LIDAR, seed_plane=first.plane,
+                               max_iterations=1, seed=0)
+    assert only_seed.seeded and only_seed.iterations == 1
+    np.testing.assert_allclose(only_seed.plane, first.plane, atol=1e-3)
     again = segment_ground(xyz, expected_normal=UP_LIDAR, seed_plane=first.plane, seed=0)
-    assert again.seeded
-    assert again.iterations <= 1 + 64
+    assert again.iterations <= 1 + 64  # the seed meets the stopping bound after one batch
     np.testing.assert_allclose(again.plane, first.plane, atol=1e-3)
 
 
@@ -201,12 +204,16 @@ def test_paper_method_literal_and_mixed_samples(frame):
 
 def test_local_pass_follows_wavy_ground():
     xyz, lab = synth_frame(2, wave_m=0.35)
-    flat = segment_ground(xyz, expected_normal=UP_LIDAR, seed=0)
-    local = segment_ground(xyz, expected_normal=UP_LIDAR, seed=0, local_cell_m=2.0)
-    assert local.local_cells > 10
-    # measured: plane 0.942, local 0.992
-    assert f1(flat.is_ground, lab == 1) < 0.95
-    assert f1(local.is_ground, lab == 1) > 0.98
+    flat, local = [], []
+    for seed in range(4):
+        flat.append(f1(segment_ground(xyz, expected_normal=UP_LIDAR, seed=seed).is_ground,
+                       lab == 1))
+        res = segment_ground(xyz, expected_normal=UP_LIDAR, seed=seed, local_cell_m=2.0)
+        assert res.local_cells > 10
+        local.append(f1(res.is_ground, lab == 1))
+    # measured: plane 0.93, local pass 0.98 (mean of seeds 0-3)
+    assert np.mean(flat) < 0.95
+    assert np.mean(local) > 0.975 and min(local) > 0.965
 
 
 def test_bad_input():

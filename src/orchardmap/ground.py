@@ -322,10 +322,11 @@ def segment_ground(
         0.999 (constrained) or Open3D's 0.99999999 (paper; with 50-point samples the bound
         stays far above 10 000, so all iterations run, as in the paper).
     score_points : int
-        Points of the fixed random subset hypotheses are ranked on (constrained only); the
-        winner is refitted on the whole frame.
+        Points of the random subset (drawn once per frame) that samples are drawn from,
+        hypotheses are ranked on and the winner is refitted on (constrained only); the final
+        inlier test covers the whole frame.
     refit_rounds : int
-        Least-squares refits of the winner on its inliers (constrained).
+        Least-squares refits of the winner on its inliers in the subset (constrained).
     local_cell_m : float, optional
         Cell size of the local pass for uneven ground (constrained); off when None.
     local_min_points : int
@@ -380,9 +381,12 @@ def segment_ground(
     thr = float(distance_threshold_m)
 
     n_all = xyz.shape[0]
-    finite = np.all(np.isfinite(xyz), axis=1)
-    idx_f = np.flatnonzero(finite)
-    pts = xyz[idx_f].astype(np.float64, copy=False)
+    if np.isfinite(xyz.sum(dtype=np.float64)):  # fast path: no NaN or inf anywhere
+        idx_f = np.arange(n_all)
+        pts = xyz.astype(np.float64, copy=False)
+    else:
+        idx_f = np.flatnonzero(np.all(np.isfinite(xyz), axis=1))
+        pts = xyz[idx_f].astype(np.float64, copy=False)
     nf = pts.shape[0]
     is_ground = np.zeros(n_all, dtype=bool)
     if nf < max(3, ransac_n):
@@ -465,7 +469,8 @@ def _constrained(
 ) -> GroundResult:
     nf = pts.shape[0]
     if nf > score_points:
-        sub = pts[rng.choice(nf, size=score_points, replace=False)]
+        # with replacement: a repeated point now and then changes nothing and is faster
+        sub = pts[rng.integers(0, nf, size=score_points)]
     else:
         sub = pts
     sub32 = sub.astype(np.float32)
@@ -496,8 +501,8 @@ def _constrained(
         needed = min(max_iterations, _bound(best_count))
     while iterations < needed:
         b = int(min(_BATCH_CONSTRAINED, max_iterations - iterations))
-        sample = rng.integers(0, nf, size=(b, ransac_n))
-        n, d = _planes_from_samples(pts[sample])
+        sample = rng.integers(0, ns, size=(b, ransac_n))
+        n, d = _planes_from_samples(sub[sample])
         norm_ok = np.any(n != 0, axis=1)
         if expected is not None:
             cosang = np.abs(n @ expected)
@@ -518,14 +523,19 @@ def _constrained(
         logger.debug("no plane hypothesis passed the normal constraint in %d draws", iterations)
         return GroundResult(is_ground, best_plane, 0, iterations, "constrained", 0.0,
                             rejected=rejected, stats={"reason": "no admissible plane"})
-    plane, mask = _refit(pts, best_plane, thr, refit_rounds)
+    # The first refits run on the scoring subset; the last one, on the whole frame, pins the
+    # plane where the ground is uneven and many planes hold about as many inliers.
+    plane, _ = _refit(sub, best_plane, thr, max(refit_rounds - 1, 0))
+    if refit_rounds > 0:
+        plane, _ = _refit(pts, plane, thr, 1)
     plane = _orient_up(plane, expected)
+    mask = np.abs(plane_distance_m(pts, plane)) < thr
+    inl = int(np.count_nonzero(mask))
     local_cells = 0
     if local_cell_m is not None:
         mask, local_cells = _local_pass(pts, plane, thr, local_cell_m, local_min_points,
                                           local_max_offset_m)
     is_ground[idx_f[mask]] = True
-    inl = int(np.count_nonzero(np.abs(plane_distance_m(pts, plane)) < thr))
     return GroundResult(
         is_ground, plane, inl, iterations, "constrained", inl / nf,
         normal_angle_deg=_angle_deg(plane, expected), seeded=seeded, rejected=rejected,
