@@ -266,8 +266,9 @@ def test_pty_unplugged_and_replugged_mid_drive(tmp_path, drive, recorders):
     assert [d.payload for d in got["rs16_msop"]] == [d.payload for d in src["rs16_msop"]]
     nmea = got["nmea"]
     src_nmea = [d.payload for d in src["nmea"]]
-    pos = [src_nmea.index(d.payload) for d in nmea]
-    assert pos == sorted(pos)  # a subsequence, in order
+    it = iter(src_nmea)
+    assert all(any(d.payload == x for x in it) for d in nmea)  # a subsequence, in order
+    assert len(src_nmea) - len(nmea) <= stats.nmea_dropped + 6  # lost: the unplugged second
     assert any(d.time_ns < times["out"] for d in nmea)
     assert any(d.time_ns > times["in"] for d in nmea)  # recording went on after the replug
     assert stats.nmea_dropped > 0  # sentences sent while unplugged

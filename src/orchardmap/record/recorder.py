@@ -5,11 +5,13 @@ Threads
 * one receive thread per UDP socket (MSOP, DIFOP): a large ``SO_RCVBUF``, ``recvmsg_into`` on a
   preallocated buffer, then as many more datagrams as are already queued in the kernel
   (``MSG_DONTWAIT``) before the batch is handed on, which is as close to ``recvmmsg`` as Python
-  gets. On Linux the kernel's receive timestamp (``SO_TIMESTAMPNS``), the datagram's destination
+  gets. With kernel timestamps the thread then sleeps 10 ms, letting the next datagrams gather
+  in the socket buffer instead of waking up for each (the stamps stay exact). On Linux the kernel's receive timestamp (``SO_TIMESTAMPNS``), the datagram's destination
   address (``IP_PKTINFO``) and the socket's drop counter (``SO_RXQ_OVFL``) come with every
   datagram as ancillary data; elsewhere the host time is ``time.time_ns()`` right after receive.
 * one :class:`~orchardmap.record.gnss_link.GnssLink` thread for the receiver (serial, UDP, TCP).
-* one writer thread: takes batches from a bounded queue, writes them with
+* one writer thread: takes batches from a bounded queue (polled every 20 ms, so no wake-up per
+  datagram), writes them with
   :class:`~orchardmap.io.pcapwrite.PcapWriter` and flushes + fsyncs at least every
   ``flush_interval_s`` (0.5 s by default), so a power cut or SIGKILL loses at most that much.
 
@@ -28,7 +30,6 @@ import bisect
 import errno
 import logging
 import os
-import queue
 import select
 import shutil
 import socket
@@ -52,6 +53,8 @@ from orchardmap.io.pcapwrite import (
 )
 from orchardmap.record.gnss_link import GnssLink, GnssSpec
 from orchardmap.record.status import GnssState, LidarLossEstimator, StatusSnapshot
+from orchardmap.sensors.rs16 import MSOP_MAGIC as _MSOP_MAGIC
+from orchardmap.sensors.rs16 import PACKET_LEN as _MSOP_LEN
 
 __all__ = ["Recorder", "RecordSummary", "DiskFullError", "WholeRecordFile", "rotated_path"]
 
@@ -62,11 +65,16 @@ _DISK_FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, getattr(errno, "EDQUOT", errno.E
 # Linux socket options the socket module does not export (asm-generic/socket.h, in.h).
 _LINUX = sys.platform.startswith("linux")
 _SO_TIMESTAMPNS = 35
+_SO_RCVBUFFORCE = 33 if _LINUX else socket.SO_RCVBUF
 _SO_RXQ_OVFL = 40
 _IP_PKTINFO = 8
 _TIMESPEC = struct.Struct("@qq")
 _U32 = struct.Struct("@I")
 _PKTINFO = struct.Struct("@i4s4s")
+# How long a receive thread with kernel timestamps lets datagrams gather before it drains the
+# socket, and how often the writer looks for new batches, seconds.
+_RX_COALESCE_S = 0.01
+_WRITER_PERIOD_S = 0.02
 # pcap record header + Ethernet + IPv4 + UDP headers around every payload.
 _RECORD_OVERHEAD = 16 + 14 + 20 + 8
 
@@ -221,7 +229,7 @@ class _UdpReceiver(threading.Thread):
         self,
         kind: str,
         sock: socket.socket,
-        out: queue.Queue,
+        out: _BatchQueue,
         stop: threading.Event,
         *,
         lidar_ip: str | None,
@@ -268,7 +276,7 @@ class _UdpReceiver(threading.Thread):
             if not poller.poll(200):
                 continue
             batch = []
-            while len(batch) < self.batch_max:
+            while True:
                 try:
                     n, ancdata, _flags, addr = sock.recvmsg_into(bufs, anc, dontwait)
                 except BlockingIOError:
@@ -296,10 +304,21 @@ class _UdpReceiver(threading.Thread):
                     self.filtered += 1
                     continue
                 batch.append((t_ns, addr[0], addr[1], dst, port, view[:n].tobytes()))
+                if len(batch) >= self.batch_max:
+                    self._hand_over(batch)
+                    batch = []
             if batch:
-                self.received += len(batch)
-                self.last_rx_ns = batch[-1][0]
-                _put(self.out, (self.kind, batch), stop)
+                self._hand_over(batch)
+            if self.kernel_timestamps:
+                # The kernel stamps each datagram as it arrives, so waking up for every one
+                # would only cost CPU: let a few milliseconds of traffic gather in the socket
+                # buffer (megabytes; far more than a few ms at any LiDAR rate) and take it at once.
+                time.sleep(_RX_COALESCE_S)
+
+    def _hand_over(self, batch: list) -> None:
+        self.received += len(batch)
+        self.last_rx_ns = batch[-1][0]
+        self.out.put((self.kind, batch), self.stop_event)
 
 
 def _try_setsockopt(sock: socket.socket, level: int, opt: int) -> bool:
@@ -310,16 +329,37 @@ def _try_setsockopt(sock: socket.socket, level: int, opt: int) -> bool:
         return False
 
 
-def _put(q: queue.Queue, item, stop: threading.Event) -> None:
-    # Block (never drop what was received): a stalled writer makes the kernel buffer fill, and any
-    # loss then shows up in the kernel's drop counter.
-    while True:
-        try:
-            q.put(item, timeout=0.2)
-            return
-        except queue.Full:
+class _BatchQueue:
+    """Bounded FIFO of batches between the receive threads and the writer.
+
+    A plain ``deque`` (appends and pops are atomic) polled by the writer every few milliseconds:
+    no condition variable, so no wake-up per datagram. When full, :meth:`put` waits (it never
+    drops what was received): a stalled writer makes the kernel buffer fill, and any loss then
+    shows up in the kernel's drop counter.
+    """
+
+    def __init__(self, max_batches: int) -> None:
+        self._items: deque = deque()
+        self.max_batches = max_batches
+        self.waits = 0
+
+    def put(self, item, stop: threading.Event) -> None:
+        while len(self._items) >= self.max_batches:
             if stop.is_set():
                 return
+            self.waits += 1
+            time.sleep(0.001)
+        self._items.append(item)
+
+    def pop(self):
+        """The oldest batch, or None."""
+        try:
+            return self._items.popleft()
+        except IndexError:
+            return None
+
+    def __len__(self) -> int:
+        return len(self._items)
 
 
 class Recorder:
@@ -343,7 +383,9 @@ class Recorder:
     flush_interval_s : float
         Longest time a received packet waits in memory before it is written and fsynced.
     rcvbuf_bytes : int
-        Requested ``SO_RCVBUF`` (the kernel caps it at ``net.core.rmem_max``).
+        Requested receive buffer per socket (64 MiB: over a second of datagrams at 20,000/s,
+        to ride out the process being descheduled). Without ``CAP_NET_ADMIN`` the kernel caps it
+        at ``net.core.rmem_max``; raise that with ``sysctl -w net.core.rmem_max=67108864``.
     """
 
     def __init__(
@@ -357,7 +399,7 @@ class Recorder:
         gnss: GnssSpec | None = None,
         rotate_mb: float | None = None,
         flush_interval_s: float = 0.5,
-        rcvbuf_bytes: int = 32 * 1024 * 1024,
+        rcvbuf_bytes: int = 64 * 1024 * 1024,
         queue_batches: int = 20000,
     ) -> None:
         if rotate_mb is not None and rotate_mb <= 0:
@@ -374,7 +416,7 @@ class Recorder:
         self.flush_interval_s = flush_interval_s
         self.rcvbuf_bytes = rcvbuf_bytes
         self.rcvbuf_granted = 0
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_batches)
+        self._queue = _BatchQueue(queue_batches)
         self._stop_rx = threading.Event()
         self._stop_writer = threading.Event()
         self._writer_done = threading.Event()
@@ -386,6 +428,7 @@ class Recorder:
         self.files: list[Path] = []
         self._closed_bytes = 0
         self.loss = LidarLossEstimator()
+        self._loss_pending: list[bytes] = []
         self.gnss_state = GnssState()
         self.msop_packets = 0
         self.difop_packets = 0
@@ -452,7 +495,11 @@ class Recorder:
     def _open_socket(self, port: int) -> socket.socket:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.rcvbuf_bytes)
+            # SO_RCVBUFFORCE (root / CAP_NET_ADMIN) may exceed net.core.rmem_max; else the cap applies.
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, self.rcvbuf_bytes)
+            except OSError:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.rcvbuf_bytes)
             self.rcvbuf_granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
             sock.bind((self.bind_ip, port))
         except OSError as exc:
@@ -497,7 +544,7 @@ class Recorder:
 
     # -- callbacks from the receive threads ------------------------------------------------
     def _on_sentence(self, time_ns: int, src_ip: str, line: bytes) -> None:
-        _put(self._queue, ("nmea", [(time_ns, src_ip, line)]), self._stop_writer)
+        self._queue.put(("nmea", [(time_ns, src_ip, line)]), self._stop_writer)
 
     def _event(self, level: str, message: str) -> None:
         getattr(log, level if level in ("info", "warning", "error") else "info")(message)
@@ -517,17 +564,20 @@ class Recorder:
         last_flush = time.monotonic()
         try:
             while True:
-                try:
-                    kind, batch = q.get(timeout=0.1)
-                except queue.Empty:
-                    if self._stop_writer.is_set():
-                        break
-                else:
-                    self._write_batch(kind, batch)
-                now = time.monotonic()
-                if now - last_flush >= self.flush_interval_s:
+                stopping = self._stop_writer.is_set()  # read before draining: nothing is left behind
+                item = q.pop()
+                while item is not None:
+                    self._write_batch(*item)
+                    if time.monotonic() - last_flush >= self.flush_interval_s:
+                        self._flush()
+                        last_flush = time.monotonic()
+                    item = q.pop()
+                if stopping:
+                    break
+                if time.monotonic() - last_flush >= self.flush_interval_s:
                     self._flush()
-                    last_flush = now
+                    last_flush = time.monotonic()
+                time.sleep(_WRITER_PERIOD_S)
             self._flush()
             self._close_file()
         except DiskFullError as exc:
@@ -549,11 +599,9 @@ class Recorder:
     def _drain_discard(self) -> None:
         # After a disk-full stop the receive threads may still hand over batches; take them so
         # they never block, until the recorder is stopped.
-        while not (self._stop_rx.is_set() and self._queue.empty()):
-            try:
-                self._queue.get(timeout=0.1)
-            except queue.Empty:
-                continue
+        while not (self._stop_rx.is_set() and len(self._queue) == 0):
+            if self._queue.pop() is None:
+                time.sleep(0.05)
 
     def _write_batch(self, kind: str, batch: list) -> None:
         pcap = self._pcap
@@ -590,12 +638,22 @@ class Recorder:
                 dst_mac=HOST_MAC,
             )
         if kind == "msop":
-            before = self.loss.other
-            self.loss.feed([item[5] for item in batch])
-            self.msop_packets += len(batch) - (self.loss.other - before)
-            self.other_packets += self.loss.other - before
+            payloads = [item[5] for item in batch]
+            msop = sum(1 for p in payloads if len(p) == _MSOP_LEN and p[:8] == _MSOP_MAGIC)
+            self.msop_packets += msop
+            self.other_packets += len(batch) - msop
+            # The loss estimate runs in numpy; a call per datagram would cost more than the
+            # datagram, so payloads are gathered and estimated in chunks (at least every flush).
+            self._loss_pending += payloads
+            if len(self._loss_pending) >= 512:
+                self._estimate_loss()
         else:
             self.difop_packets += len(batch)
+
+    def _estimate_loss(self) -> None:
+        if self._loss_pending:
+            self.loss.feed(self._loss_pending)
+            self._loss_pending = []
 
     def _full_after(self, pcap: PcapWriter, payload_len: int) -> bool:
         """Would one more record of ``payload_len`` take the file past ``rotate_bytes``?"""
@@ -604,6 +662,7 @@ class Recorder:
         return pcap.bytes_written + _RECORD_OVERHEAD + payload_len > self.rotate_bytes
 
     def _flush(self) -> None:
+        self._estimate_loss()
         if self._file is not None and not self._file.closed:
             self._pcap.flush()
 
@@ -679,7 +738,7 @@ class Recorder:
             total_bytes=self._closed_bytes + current,
             files=len(self.files),
             free_bytes=self._free_bytes(),
-            queued=self._queue.qsize(),
+            queued=len(self._queue),
             disk_full=self.disk_full,
         )
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import errno
 import logging
 import os
+import select
 import socket
 import threading
 import time
@@ -33,8 +34,8 @@ class NmeaPty:
     """A pseudo-terminal that plays the receiver's serial port.
 
     The slave side (``/dev/pts/N``) is set to raw mode so CR LF pass untouched; the master side
-    is non-blocking, so a recorder that is not reading never stalls the replay (sentences that
-    do not fit are dropped and counted). With ``link`` a symlink at that path follows the
+    is non-blocking, so a recorder that is not reading never stalls the replay (a sentence that
+    does not fit within 50 ms is dropped and counted). With ``link`` a symlink at that path follows the
     current slave, as udev's ``/dev/serial/by-id/…`` names follow a USB adapter: :meth:`unplug`
     closes the terminal (the reader sees the device vanish), :meth:`plug` opens a new one and
     points the link at it.
@@ -91,23 +92,30 @@ class NmeaPty:
                     os.close(fd)
             self._master = self._slave = -1
 
-    def write(self, data: bytes) -> bool:
-        """Write one sentence; False (and counted in ``dropped``) if unplugged or the buffer is full."""
+    def write(self, data: bytes, *, timeout_s: float = 0.05) -> bool:
+        """Write one sentence; False (and counted in ``dropped``) if unplugged or still full after
+        ``timeout_s`` (a reader that is not reading must not stall the LiDAR stream)."""
         with self._lock:
             if self._master < 0:
                 self.dropped += 1
                 return False
-            try:
-                n = os.write(self._master, data)
-            except BlockingIOError:
-                self.dropped += 1
-                return False
-            except OSError as exc:
-                if exc.errno in (errno.EIO, errno.EAGAIN):
-                    self.dropped += 1
-                    return False
-                raise
-            if n < len(data):  # the rest of a cut sentence would glue onto the next one
+            view = memoryview(data)
+            deadline = time.monotonic() + timeout_s
+            while view:
+                try:
+                    view = view[os.write(self._master, view) :]
+                    continue
+                except BlockingIOError:
+                    pass
+                except OSError as exc:
+                    if exc.errno != errno.EIO:
+                        raise
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0 or not select.select([], [self._master], [], left)[1]:
+                    break
+            if view:
+                # Nothing of it, or a cut sentence the reader's parser will drop.
                 self.dropped += 1
                 return False
             self.written += 1
