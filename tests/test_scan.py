@@ -313,3 +313,24 @@ def test_damaged_packet_keeps_packet_ordinals(tmp_path):
     assert "stray traffic: udp" not in probs and probs["LiDAR bad magic"] == 1
     quick = {p["problem"]: p["count"] for p in open_scan(path).summary(decode=False)["problems"]}
     assert quick["damaged LiDAR data packets"] == 1
+
+
+def test_nmea_log_variants_are_recognised(real_data, tmp_path):
+    import gzip
+
+    src = (real_data / "nmea-gpsd/hemi.log").read_bytes()
+    gz = tmp_path / "hemi.log.gz"
+    gz.write_bytes(gzip.compress(src))
+    assert detect_input(gz) == "nmea"
+    plain = open_scan(real_data / "nmea-gpsd/hemi.log").summary()["nmea"]
+    packed = open_scan(gz).summary()["nmea"]
+    assert packed["sentences"] == plain["sentences"] and packed["epochs"] == plain["epochs"] > 0
+    tagged = tmp_path / "tagged.nmea"
+    tagged.write_text(
+        "\\c:1690000000*45\\" + nw.gga(1690000000.0, 48.0, 11.0, 500.0, 47.0, 4, 20, 0.6)
+    )
+    assert detect_input(tagged) == "nmea"
+    ros1 = tmp_path / "old.bag"
+    ros1.write_bytes(b"#ROSBAG V2.0\n" + bytes(64))
+    with pytest.raises(UnknownFormatError, match="ROS 1 bag"):
+        open_scan(ros1)

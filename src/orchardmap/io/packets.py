@@ -257,6 +257,10 @@ def detect_container(path: str | os.PathLike[str]) -> str:
             return "pcapng"
     if head.startswith(_SQLITE_MAGIC) or head.startswith(_MCAP_MAGIC):
         return "rosbag2"
+    if head.startswith(b"#ROSBAG V2.0"):
+        raise UnknownFormatError(
+            f"{p}: a ROS 1 bag; convert it to ROS 2 first (rosbags-convert --src {p.name} --dst DIR)"
+        )
     raise UnknownFormatError(f"{p}: not a pcap, pcapng or ROS 2 bag (first bytes {head[:8].hex()})")
 
 

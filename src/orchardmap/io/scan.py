@@ -68,8 +68,8 @@ def detect_input(path: str | os.PathLike[str]) -> str:
         return "voxelmap"
     try:
         return detect_container(p)
-    except UnknownFormatError:
-        if not p.is_file():
+    except UnknownFormatError as exc:
+        if not p.is_file() or "ROS 1 bag" in str(exc):
             raise
     if _looks_like_nmea(p):
         return "nmea"
@@ -77,18 +77,27 @@ def detect_input(path: str | os.PathLike[str]) -> str:
 
 
 def _looks_like_nmea(p: Path) -> bool:
+    """Mostly printable text with sentence starts (after an optional host time or tag block)."""
     try:
-        with open(p, "rb") as f:
-            head = f.read(_NMEA_SNIFF)
-    except OSError:
+        if p.suffix.lower() == ".gz":
+            import gzip
+
+            with gzip.open(p, "rb") as f:
+                head = f.read(_NMEA_SNIFF)
+        else:
+            with open(p, "rb") as f:
+                head = f.read(_NMEA_SNIFF)
+    except (OSError, EOFError, ValueError):  # gzip raises BadGzipFile (an OSError) or EOFError
         return False
     if not head:
         return False
-    text = sum(1 for b in head[:4096] if 32 <= b < 127 or b in (9, 10, 13))
-    if text < 0.95 * min(len(head), 4096):
+    sample = head[:4096]
+    text = sum(1 for b in sample if 32 <= b < 127 or b in (9, 10, 13))
+    if text < 0.95 * len(sample):
         return False
+    starts = (b",$", b" $", b"\t$", b"\\$", b",!", b" !")
     return any(
-        line.lstrip()[:1] in (b"$", b"!") or b",$" in line or b" $" in line or b"\t$" in line
+        line.lstrip()[:1] in (b"$", b"!") or any(s in line for s in starts)
         for line in head.splitlines()[:400]
     )
 
