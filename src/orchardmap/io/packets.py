@@ -259,7 +259,8 @@ def detect_container(path: str | os.PathLike[str]) -> str:
         return "rosbag2"
     if head.startswith(b"#ROSBAG V2.0"):
         raise UnknownFormatError(
-            f"{p}: a ROS 1 bag; convert it to ROS 2 first (rosbags-convert --src {p.name} --dst DIR)"
+            f"{p}: a ROS 1 bag; convert it to ROS 2 first "
+            f"(rosbags-convert --src {p.name} --dst DIR)"
         )
     raise UnknownFormatError(f"{p}: not a pcap, pcapng or ROS 2 bag (first bytes {head[:8].hex()})")
 
