@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from orchardmap.sensors import detect_sensor, iter_frames, make_decoder, vlp16
 
@@ -115,3 +117,25 @@ def test_ring_and_bad_packets():
         and dec.stats["bad_length"] == 1
     )
     assert len(f) == 384 and (f["packet"] == 0).all()
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.lists(st.binary(min_size=0, max_size=1300), min_size=1, max_size=10), st.integers(0, 1205)
+)
+def test_arbitrary_bytes_never_raise(chunks, pos):
+    good = vlp16.encode_packet(
+        [5_000_000], np.arange(12)[None, :] * 40, np.full((1, 12, 32), 3000), np.ones((1, 12, 32))
+    )[0].tobytes()
+    dec = vlp16.Vlp16Decoder(batch_packets=4)
+    frames = []
+    for c in chunks:
+        if len(c) > 3 and c[0] % 2:  # corrupt a real packet in place
+            b = bytearray(good)
+            b[pos] = c[1]
+            c = bytes(b)
+        frames += dec.feed(1.7e9, c)
+        frames += dec.feed(None, good)
+    frames += dec.finish()
+    assert sum(len(f) for f in frames) == dec.stats["points"]
+    assert dec.stats["packets"] == 2 * len(chunks)
