@@ -528,3 +528,38 @@ def test_arbitrary_bytes_never_raise(chunks, seed):
         frames += dec.finish()
     assert sum(len(f) for f in frames) == dec.stats["points"]
     assert dec.stats["packets"] >= len(chunks)
+
+
+@pytest.mark.parametrize("dual", [False, True])
+def test_decoder_reconstructs_exactly_the_shared_slot_geometry(dual):
+    """The simulator casts rays along slot_azimuth_time + cartesian: the decoder must agree bit
+    for bit, with jittered azimuth steps, a wrap, FOV-gap jumps and a non-default rpm."""
+    rng = np.random.default_rng(11)
+    n = 40
+    step = rng.integers(15, 45, n * 12)
+    step[rng.random(n * 12) < 0.02] = 700  # gaps larger than 100: nominal step, blind time
+    az = (30000 + np.cumsum(step)).reshape(n, 12) % 36000
+    t = T0 + np.arange(n) * 1.4e-3
+    dist = rng.integers(0, 40000, (n, 12, 32))
+    pk = rs16.encode_msop(t, az, dist, rng.integers(0, 256, (n, 12, 32)))
+    fov = (0, 30000)
+    difop = rs16.encode_difop(
+        time_s=T0,
+        rpm=1200,
+        fov_cdeg=fov,
+        vertical_deg=ROS_ANGLES,
+        return_mode="dual" if dual else "last",
+    )
+    dec = make_decoder("rs16", time_source="lidar", batch_packets=7)
+    dec.feed(T0, difop)
+    f = np.concatenate(decode_all(dec, t, [p.tobytes() for p in pk]))
+    a, off = rs16.slot_azimuth_time(az, dual=dual, rpm=1200, fov_cdeg=fov)
+    k, s = f["packet"].astype(np.int64), f["slot"].astype(np.int64)
+    a_pt = a[k, s // 32, s % 32]
+    assert (
+        np.rint(f["azimuth_deg"].astype(np.float64) * 100).astype(np.int64) == a_pt % 36000
+    ).all()
+    assert np.abs(f["time_s"] - (t[k] + off[k, s // 32, s % 32])).max() < 1e-6
+    x, y, z = rs16.cartesian(f["range_m"], ROS_ANGLES[s % 16], a_pt)
+    assert (x == f["x"]).all() and (y == f["y"]).all() and (z == f["z"]).all()
+    assert dec.info["rpm"] == 1200 and dec.info["fov_cdeg"] == fov
