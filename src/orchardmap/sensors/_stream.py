@@ -94,10 +94,11 @@ class FrameAssembler:
         n = self._fill
         if self._buf is None or n == 0:
             frame = np.empty(0, POINT_DTYPE)
-        elif n * 4 < self._buf.shape[0] * 3:
-            frame = self._buf[:n].copy()  # a mostly empty buffer: do not hand out the slack
         else:
-            frame = self._buf[:n]
+            # give the slack back (realloc shrinks in place): the frame owns exactly its points
+            frame = self._buf
+            if n < frame.shape[0]:
+                frame.resize(n, refcheck=False)
         if n:
             self._cap_hint = max(1024, int(n * 1.15))
         self._buf = None
