@@ -30,7 +30,7 @@ def make_orchard(seed=0, rows=3, per_row=8, spacing_m=1.5, row_spacing_m=4.5, sl
     def ground_z(x, y):
         return slope[0] * x + slope[1] * y
 
-    xs, ys, zs, gs, ps = [], [], [], [], []
+    xs, ys, zs, gs = [], [], [], []
     # ground with a little grass noise
     gx = rng.uniform(-2.5, (rows - 1) * row_spacing_m + 2.5, 60000)
     gy = rng.uniform(-1.5, (per_row - 1) * spacing_m + 1.5, 60000)
@@ -38,7 +38,7 @@ def make_orchard(seed=0, rows=3, per_row=8, spacing_m=1.5, row_spacing_m=4.5, sl
     xs.append(gx), ys.append(gy), zs.append(gz), gs.append(np.ones(gx.size, bool))
     present = np.ones(tx.size, bool)
     present[list(missing)] = False
-    for x0, y0, h, here in zip(tx, ty, th, present):
+    for x0, y0, h, here in zip(tx, ty, th, present, strict=True):
         if not here:
             continue
         base = ground_z(x0, y0)

@@ -6,10 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
-from orchardmap import evaluate as ev
-from orchardmap.errors import InputError
-
 from _synth_orchard import (
     ORIGIN,
     ROW_ANGLE_DEG,
@@ -18,6 +14,9 @@ from _synth_orchard import (
     write_trees_csv,
     write_voxel_map,
 )
+
+from orchardmap import evaluate as ev
+from orchardmap.errors import InputError
 
 GEO = ev.MapGeo(ORIGIN["lat"], ORIGIN["lon"], ORIGIN["h"], ROW_ANGLE_DEG, 0.25)
 
@@ -165,7 +164,8 @@ def test_bad_inputs_raise_input_error(tmp_path):
     (tmp_path / "t.csv").write_text("a,b\n1,2\n")
     with pytest.raises(InputError):
         ev.evaluate(mp, tmp_path / "t.csv")
-    (tmp_path / "t2.csv").write_text("tree_id,row,lat,lon,height_m\n1,1,x,y,3\n2,1,40.18,116.97,-1\n")
+    (tmp_path / "t2.csv").write_text(
+        "tree_id,row,lat,lon,height_m\n1,1,x,y,3\n2,1,40.18,116.97,-1\n")
     with pytest.raises(InputError):
         ev.evaluate(mp, tmp_path / "t2.csv")
     # one good row among bad ones: skipped and counted

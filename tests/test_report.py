@@ -6,17 +6,15 @@ import io
 import os
 import re
 import shutil
-import subprocess
 
 import numpy as np
 import pytest
+from _synth_orchard import make_orchard, write_laz, write_trees_csv, write_voxel_map
 
 from orchardmap import evaluate as ev
-from orchardmap.errors import InputError  # noqa: F401
 from orchardmap import voxel_study as vs
+from orchardmap.errors import InputError
 from orchardmap.report import figures, html
-
-from _synth_orchard import make_orchard, write_laz, write_trees_csv, write_voxel_map
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",

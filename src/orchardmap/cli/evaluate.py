@@ -37,19 +37,38 @@ def evaluate_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON."),
     outdir: Path = typer.Option(None, "-o", "--output", help="Write report.html and figures here."),
 ) -> None:
-    from orchardmap.cli.info import cli_errors
+    from orchardmap.cli.info import cli_errors, progress_bar
 
     with cli_errors():
         from orchardmap.report.make import evaluate_and_report
 
         maps = [{"path": map_path}] + [{"path": p} for p in (study_map or [])]
-        out = evaluate_and_report(map_path, trees, points_path=points, scan_path=scan,
-                                  truth_dir=truth, maps=maps, outdir=outdir)
+        total = _laz_points(points) if points is not None else 0
+        done = [0]
+        with progress_bar("reading points", max(total, 1)) as update:
+
+            def progress(n: int) -> None:
+                done[0] += n
+                update(done[0])
+
+            out = evaluate_and_report(map_path, trees, points_path=points, scan_path=scan,
+                                      truth_dir=truth, maps=maps, outdir=outdir,
+                                      progress=progress)
         s = out["summary"]
         if as_json:
             typer.echo(json.dumps(s, indent=2))
             return
         _print_summary(s)
+
+
+def _laz_points(path: Path) -> int:
+    try:
+        import laspy
+
+        with laspy.open(str(path)) as r:
+            return int(r.header.point_count)
+    except Exception:  # the evaluation itself reports a bad file properly
+        return 0
 
 
 def _print_summary(s: dict) -> None:

@@ -186,7 +186,8 @@ def voxel_views(
             m &= (cy >= y_range_m[0]) & (cy <= y_range_m[1])
         ax_side, ax_top = axes[r]
         if not m.any():
-            ax_side.text(0.5, 0.5, "no voxels in the window", ha="center", transform=ax_side.transAxes)
+            ax_side.text(0.5, 0.5, "no voxels in the window", ha="center",
+                         transform=ax_side.transAxes)
             continue
         img, ext = _grid_image(j[m], k[m], c[m], s)
         im = ax_side.imshow(np.ma.masked_equal(img, 0), origin="lower", extent=ext,

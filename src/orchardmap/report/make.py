@@ -235,7 +235,8 @@ def make_report(
     mid_row = rows[len(rows) // 2]
     if gaps is not None and len(gaps) and (gaps.kind == "missing").any():
         # show the row of a missing tree, centred on it, as in the paper's Fig. 10e
-        gx, gy = float(gaps.x_m[gaps.kind == "missing"][0]), float(gaps.y_m[gaps.kind == "missing"][0])
+        miss = gaps.kind == "missing"
+        gx, gy = float(gaps.x_m[miss][0]), float(gaps.y_m[miss][0])
         mid_row = min(rows, key=lambda r: abs(row_x[r] - gx))
     else:
         gy = None
