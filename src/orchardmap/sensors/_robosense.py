@@ -451,6 +451,7 @@ class RoboSenseDecoder:
             "sensor": self.model.name,
             "difop_present": self._difop is not None,
             "rpm": self._rpm,
+            "rpm_assumed": self._difop is None,
             "return_mode": self._echo_name if self._difop is not None else self._echo,
             "dual": self._echo == "dual",
             "fov_cdeg": tuple(self._fov),

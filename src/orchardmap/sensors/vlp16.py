@@ -327,7 +327,7 @@ class Vlp16Decoder:
         a += np.float32(36000)
         a64 = a.astype(np.float64)
         a64 += 0.5
-        slot_az = a64.astype(np.int32)
+        slot_az = a64.astype(np.intp)
         block_frame = self._frames.block_frames(az)
 
         idx = np.flatnonzero(keep)
@@ -336,7 +336,7 @@ class Vlp16Decoder:
         pk = blk // BLOCKS
         slot = idx - pk * (BLOCKS * CHANNELS)
         take = np.take
-        a_pt = take(slot_az.reshape(-1), idx).astype(np.intp)
+        a_pt = take(slot_az.reshape(-1), idx)
         d = take(dist_raw.reshape(-1), idx).astype(np.float32)
         d *= np.float32(DISTANCE_RESOLUTION_M)
         dc = d * take(self._cos_v, ch)
