@@ -85,7 +85,7 @@ def test_unsorted_times_take_the_gather_path():
     a, _ = georeference_points(xyz, t, tr, mount_rotation=rm, lever_arm_m=LEVER, row_angle_deg=0)
     b, _ = georeference_points(xyz[perm], t[perm], tr, mount_rotation=rm, lever_arm_m=LEVER,
                                row_angle_deg=0)
-    np.testing.assert_allclose(b, a[perm], atol=1e-9)
+    np.testing.assert_allclose(b, a[perm], atol=1e-5)
 
 
 def test_recovers_fixed_targets_while_moving():

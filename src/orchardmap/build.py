@@ -457,7 +457,7 @@ def run_build(
 
     cfg = config or BuildConfig()
     t_start = time.perf_counter()
-    cpu_start = time.process_time()
+    cpu_start = _cpu_s()
     dec_opts: dict[str, Any] = {}
     if cfg.decode.time_source != "auto":
         dec_opts["time_source"] = cfg.decode.time_source
@@ -547,7 +547,7 @@ def run_build(
         return fn
 
     def process(p: _Pending) -> None:
-        c0 = time.process_time()
+        c0 = time.thread_time()
         xyz = np.column_stack([p.pts["x"], p.pts["y"], p.pts["z"]])
         fn = attitude_fn_for(p)
         xyz_row, valid = georeference_points(
@@ -557,7 +557,7 @@ def run_build(
         if fn is not None and use_ground:
             a = fn(np.array([p.t_mid]))
             att_log.append((float(a[0][0]), float(a[1][0])))
-        c1 = time.process_time()
+        c1 = time.thread_time()
         stage["georef"] += c1 - c0
         keep = valid & p.keep
         pts_drop["fix_gap"] += int(np.count_nonzero(~valid))
@@ -578,18 +578,18 @@ def run_build(
                 sel = cidx[cp == v]
                 for acc in accs.values():
                     acc.add(xyz_row[sel], p.pts["intensity"][sel], p.frame_no, int(v))
-            c2 = time.process_time()
+            c2 = time.thread_time()
             stage["voxels"] += c2 - c1
             if passes.count:
                 d = passes.direction[np.maximum(cp.astype(np.int64) - 1, 0)]
                 for s in (1, -1):
                     samplers[s].add(xyz_row[cidx[d == s]])
-            stage["self_checks"] += time.process_time() - c2
+            stage["self_checks"] += time.thread_time() - c2
         if writer is not None:
-            c3 = time.process_time()
+            c3 = time.thread_time()
             k = np.flatnonzero(keep)
             writer.write(xyz_row[k], p.pts[k], p.time_s[k], p.is_ground[k], pid[k])
-            stage["points_file"] += time.process_time() - c3
+            stage["points_file"] += time.thread_time() - c3
         if truth is not None and tcent is not None:
             if truth.labels is not None:
                 # the points truly on a trunk: where the build put them vs the true trunk axis
@@ -623,9 +623,9 @@ def run_build(
 
     chained = itertools.chain([] if first is None else [first], frames_iter)
     while True:
-        d0 = time.process_time()
+        d0 = time.thread_time()
         frame = next(chained, None)
-        stage["decode"] += time.process_time() - d0
+        stage["decode"] += time.thread_time() - d0
         if frame is None:
             break
         decoded += 1
@@ -688,10 +688,10 @@ def run_build(
         pts = frame[rng_ok]
         tk = t[rng_ok]
         xyz = np.column_stack([pts["x"], pts["y"], pts["z"]])
-        g0 = time.process_time()
+        g0 = time.thread_time()
         res = tracker.segment(xyz)
-        ground_stats["seconds"] += time.process_time() - g0
-        stage["ground"] += time.process_time() - g0
+        ground_stats["seconds"] += time.thread_time() - g0
+        stage["ground"] += time.thread_time() - g0
         ground_stats["frames"] += 1
         ground_stats["iterations_sum"] += int(res.iterations)
         is_ground = np.asarray(res.is_ground, bool)
@@ -736,7 +736,7 @@ def run_build(
         if decoded == 0:
             raise InputError(f"{scan_path}: no LiDAR frames decoded")
     elapsed = time.perf_counter() - t_start
-    cpu = time.process_time() - cpu_start
+    cpu = _cpu_s() - cpu_start
     drive_s = max(lidar_range[1] - lidar_range[0], 0.0) if np.isfinite(lidar_range[0]) else 0.0
 
     pa, pb = samplers[1].points(), samplers[-1].points()
@@ -744,9 +744,9 @@ def run_build(
     thr = min(samplers[1].threshold, samplers[-1].threshold)
     pa = pa[samplers[1].tiles_below(thr, pa)]
     pb = pb[samplers[-1].tiles_below(thr, pb)]
-    c4 = time.process_time()
+    c4 = time.thread_time()
     two_pass = two_pass_agreement(pa, pb)
-    stage["self_checks"] += time.process_time() - c4
+    stage["self_checks"] += time.thread_time() - c4
     summary: dict[str, Any] = {
         "version": __version__,
         "input": str(scan_path),
@@ -833,6 +833,14 @@ def run_build(
         summary["points_file"] = {"path": str(writer.path), "points": writer.points,
                                   "epsg": writer.epsg}
     return BuildResult(maps, summary, paths)
+
+
+def _cpu_s() -> float:
+    """CPU seconds of the whole process (all threads), user + system."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def _fmt_time(t: float) -> str:

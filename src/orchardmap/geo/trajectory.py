@@ -387,6 +387,20 @@ class Passes:
         m = self.time_s.size
         if m < 2:
             return np.zeros(t.shape, np.uint16), np.zeros(t.shape, bool)
+        if t.size > 64:
+            # a frame spans a few epochs: when they all agree, the answer is one value
+            lo, hi = float(t.min()), float(t.max())
+            a = max(int(np.searchsorted(self.time_s, lo, side="right")) - 1, 0)
+            b = min(int(np.searchsorted(self.time_s, hi, side="left")), m - 1)
+            if lo >= self.time_s[0] and hi <= self.time_s[-1] and b >= a:
+                seg = slice(a, b + 1)
+                pid_seg = self.pass_id[seg]
+                st_seg = self.steady[seg]
+                gaps_ok = b == a or bool(np.all(np.diff(self.time_s[seg]) <= self.max_gap_s))
+                if gaps_ok and np.all(pid_seg == pid_seg[0]) and np.all(st_seg == st_seg[0]):
+                    p0 = pid_seg[0]
+                    return (np.full(t.shape, p0, np.uint16),
+                            np.full(t.shape, bool(st_seg[0]) and p0 > 0, bool))
         i1 = np.clip(np.searchsorted(self.time_s, t, side="right"), 1, m - 1)
         i0 = i1 - 1
         inside = (t >= self.time_s[0]) & (t <= self.time_s[-1])
