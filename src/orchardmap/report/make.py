@@ -204,7 +204,7 @@ def make_report(
 
     heads = _headings(track)
     if heads.size:
-        figs["Fig. 8 — heading histogram; the dashed/solid red line is the map's row angle"] = (
+        figs["Fig. 8 — heading histogram of moving RTK-fixed epochs; red: the map's row angle"] = (
             F.heading_histogram(heads, geo.row_angle_deg, figdir / "fig08_heading_histogram.png"))
     else:
         notes.append("Fig. 8 left out: no GNSS track given (pass the drive to draw it).")
