@@ -80,6 +80,28 @@ def free_udp_ports(n: int) -> list[int]:
     return ports
 
 
+def _check_with_dpkt(path: Path, n: int) -> None:
+    """An independent reader (dpkt, as Wireshark would) sees n valid Ethernet/IPv4/UDP frames."""
+    import dpkt
+
+    with open(path, "rb") as f:
+        reader = dpkt.pcap.Reader(f)
+        assert reader.datalink() == dpkt.pcap.DLT_EN10MB
+        k = 0
+        for _ts, frame in reader:
+            eth = dpkt.ethernet.Ethernet(frame)
+            ip = eth.data
+            assert isinstance(ip, dpkt.ip.IP) and isinstance(ip.data, dpkt.udp.UDP)
+            raw = bytes(ip)[: ip.hl * 4]
+            words = sum(int.from_bytes(raw[i : i + 2], "big") for i in range(0, len(raw), 2))
+            while words >> 16:
+                words = (words & 0xFFFF) + (words >> 16)
+            assert words == 0xFFFF  # IPv4 header checksum holds
+            assert ip.len == len(bytes(ip)) and ip.data.ulen == 8 + len(ip.data.data)
+            k += 1
+    assert k == n
+
+
 class RecorderProcess:
     """``orchardmap record`` in a subprocess, with its stderr collected line by line."""
 
@@ -194,6 +216,7 @@ def test_real_pace_drive_through_pty_is_recorded_byte_for_byte(tmp_path, drive, 
     src_span = src["rs16_msop"][-1].time_ns - src["rs16_msop"][0].time_ns
     assert abs((t[-1] - t[0]) - src_span) < 0.05 * src_span
     assert np.all(np.diff(t) >= 0)
+    _check_with_dpkt(rec.out, len(lidar) + len(got["rs_difop"]) + len(got["nmea"]))
     s = rec.summary()
     assert s["msop_packets"] == len(src["rs16_msop"]) and s["lidar_lost_estimate"] == 0
     assert s["kernel_drops"] == 0 and s["nmea_bad"] == 0
@@ -321,7 +344,8 @@ def test_burst_and_lidar_ip_filter(tmp_path, recorders):
     )
     recorders.append(rec)
     rec.wait_for("recording to")
-    _, pkts = msop_packets(2000)
+    _, pkts = msop_packets(2007)
+    pkts = np.delete(pkts, [500, 1200, 1201, 1202, 1203, 1204, 1205], axis=0)  # 7 "lost" on the wire
     lidar = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     lidar.bind(("127.0.0.2", 0))
     other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -339,7 +363,8 @@ def test_burst_and_lidar_ip_filter(tmp_path, recorders):
     assert {d.src_ip for d in got["rs16_msop"]} == {"127.0.0.2"}
     assert sum(len(v) for k, v in got.items() if k != "rs16_msop") == 0
     s = rec.summary()
-    assert s["filtered_packets"] == 100 and s["kernel_drops"] == 0 and s["lidar_lost_estimate"] == 0
+    assert s["filtered_packets"] == 100 and s["kernel_drops"] == 0
+    assert s["lidar_lost_estimate"] == 7  # the status line's loss estimate finds the gaps
 
 
 def test_bad_nmea_over_udp_is_counted_and_recording_goes_on(tmp_path, recorders):
@@ -407,3 +432,33 @@ def test_rotation_splits_the_drive_into_whole_files(tmp_path, drive, recorders):
         assert sum(read.problems.values()) == 0
         assert os.path.getsize(f) <= 0.8e6
     assert payloads == [d.payload for d in by_kind(drive)["rs16_msop"]]
+
+
+def test_status_on_a_terminal_and_warnings_for_silence(tmp_path):
+    """On a TTY the status is a live line; with no LiDAR and a silent receiver it warns."""
+    import pty as _pty
+
+    msop, gnss = free_udp_ports(2)
+    master, slave = _pty.openpty()
+    cmd = [sys.executable, "-m", "orchardmap", "record", "-o", str(tmp_path / "t.pcap"), "--bind", "127.0.0.1",
+           "--msop-port", str(msop), "--difop-port", "0", "--gnss", f"udp://127.0.0.1:{gnss}",
+           "--duration", "2.5"]
+    env = dict(os.environ, COLUMNS="200", TERM="xterm")
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=slave, env=env)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            chunk = os.read(master, 65536)
+        except OSError:
+            break
+        if not chunk:
+            break
+        chunks.append(chunk)
+    assert proc.wait(20) == 0
+    os.close(master)
+    text = b"".join(chunks).decode("utf-8", "replace")
+    assert "\x1b[" in text  # drawn with terminal control sequences (rich Live)
+    assert "LiDAR 0 pkt/s" in text and "free" in text
+    assert "LiDAR silent" in text and "receiver silent" in text
+    assert "recorded" in text and "stop: duration reached" in text
