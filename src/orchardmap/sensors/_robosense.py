@@ -26,6 +26,7 @@ TRIG_OFFSET = 9000
 _EXT = np.arange(-TRIG_OFFSET, 45000) % ONE_ROUND_CDEG
 COS_TABLE_EXT = COS_TABLE[_EXT]
 SIN_TABLE_EXT = SIN_TABLE[_EXT]
+NEG_SIN_TABLE_EXT = -SIN_TABLE_EXT  # y = -d cosω sinα: the sign folded into the table
 AZ_DEG_TABLE_EXT = (_EXT.astype(np.float32) * np.float32(0.01)).astype(np.float32)
 del _EXT
 
@@ -715,19 +716,18 @@ class RoboSenseDecoder:
             lut_final = lut
         take = np.take
         ca = take(COS_TABLE_EXT, lut_final)
-        sa = take(SIN_TABLE_EXT, lut_final)
+        nsa = take(NEG_SIN_TABLE_EXT, lut_final)
         dc = d * take(t["cos_v"], ch)
         rx = np.float32(m.rx_m)
         if t["has_horiz"]:
             ca0 = take(COS_TABLE_EXT, lut)
-            sa0 = take(SIN_TABLE_EXT, lut)
+            nsa0 = take(NEG_SIN_TABLE_EXT, lut)
         else:
-            ca0, sa0 = ca, sa
+            ca0, nsa0 = ca, nsa
         x = dc * ca
         x += rx * ca0
-        y = dc * sa
-        y += rx * sa0
-        np.negative(y, out=y)
+        y = dc * nsa
+        y += rx * nsa0
         z = d * take(t["sin_v"], ch)
         tt = take(block_time, blk)
         tt += take(chan_ts, ch)

@@ -63,7 +63,7 @@ _COS = np.cos(_RAD.astype(np.float64)).astype(np.float32)
 _SIN = np.sin(_RAD.astype(np.float64)).astype(np.float32)
 _AZ_DEG = (np.arange(36000, dtype=np.float32) * np.float32(0.01)).astype(np.float32)
 _WRAP = np.arange(3 * 36000 + 1) % 36000  # lround(az + rate*dt) + 36000 < 108000
-_COS_X, _SIN_X, _AZ_DEG_X = _COS[_WRAP], _SIN[_WRAP], _AZ_DEG[_WRAP]
+_COS_X, _NEG_SIN_X, _AZ_DEG_X = _COS[_WRAP], -_SIN[_WRAP], _AZ_DEG[_WRAP]
 del _RAD
 
 
@@ -341,8 +341,7 @@ class Vlp16Decoder:
         d *= np.float32(DISTANCE_RESOLUTION_M)
         dc = d * take(self._cos_v, ch)
         x = dc * take(_COS_X, a_pt)
-        y = dc * take(_SIN_X, a_pt)
-        np.negative(y, out=y)
+        y = dc * take(_NEG_SIN_X, a_pt)
         z = d * take(self._sin_v, ch)
         z += take(self._z_off, ch)
         tt = take(pkt_t, pk)
