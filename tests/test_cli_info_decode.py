@@ -162,3 +162,16 @@ def test_decode_all_frames_matches_library(real_data, tmp_path, decoders):
 def test_decode_wrong_sensor_is_an_error(real_data, tmp_path, decoders):
     r = _run("decode", real_data / VLP_PCAP, "-o", tmp_path / "x.parquet", "--sensor", "rs16")
     assert r.exit_code == 1 and "no rs16 data packets" in r.output
+
+
+def test_failed_decode_leaves_no_file_and_keeps_the_old_one(real_data, tmp_path, decoders):
+    out = tmp_path / "pts.parquet"
+    assert _run("decode", real_data / VLP_PCAP, "-o", out).exit_code == 0
+    good = out.read_bytes()
+    r = _run("decode", real_data / VLP_PCAP, "-o", out, "--time-source", "bogus")
+    assert r.exit_code == 1 and "time_source" in r.output
+    assert out.read_bytes() == good
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pts.parquet"]
+    r = _run("decode", real_data / VLP_PCAP, "-o", tmp_path / "new.laz", "--sensor", "rs16")
+    assert r.exit_code == 1 and not (tmp_path / "new.laz").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pts.parquet"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 from pathlib import Path
 
 import typer
@@ -64,16 +66,23 @@ def decode(
     from orchardmap.cli.info import cli_errors, estimated_packets, progress_bar
 
     with cli_errors():
+        from orchardmap.errors import InputError
         from orchardmap.io.pointfile import PointWriter, point_format
         from orchardmap.io.scan import open_scan
 
         point_format(output)  # refuse a bad suffix before reading anything
+        if not output.parent.is_dir():
+            raise InputError(f"{output.parent}: no such folder for the output")
         start, stop = parse_frames(frames)
         options = {} if time_source is None else {"time_source": time_source}
         sc = open_scan(scan, sensor=sensor, **options)
         n_frames = n_points = 0
         index = 0
-        writer = PointWriter(output)
+        # Written under a temporary name and moved into place at the end, so that a failed run
+        # never leaves a half-written file (or replaces a good one).
+        partial = output.with_name(f".{output.stem}.partial{output.suffix}")
+        writer = PointWriter(partial)
+        done = False
         try:
             with progress_bar("decoding", estimated_packets(scan)) as update:
                 it = sc.iter_frames()
@@ -90,6 +99,12 @@ def decode(
                             break
                 finally:
                     it.close()
-        finally:
             writer.close()
+            os.replace(partial, output)
+            done = True
+        finally:
+            if not done:
+                with contextlib.suppress(Exception):
+                    writer.close()
+                partial.unlink(missing_ok=True)
         typer.echo(f"wrote {n_points:,} points of {n_frames:,} frames to {output}", err=True)
