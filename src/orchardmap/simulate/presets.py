@@ -58,7 +58,7 @@ def _paper() -> SimConfig:
 
 def _bumpy() -> SimConfig:
     cfg = SimConfig(preset="bumpy")
-    cfg.orchard = OrchardParams(bump_waves=6, bump_amplitude_m=0.09,
+    cfg.orchard = OrchardParams(bump_waves=6, bump_amplitude_m=0.06,
                                 bump_wavelength_m=(1.0, 3.0))
     cfg.gnss = GnssParams(heading_sentence="hdt")
     return cfg

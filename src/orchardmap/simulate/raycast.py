@@ -65,8 +65,9 @@ def intersect_ground(orchard: Orchard, origin: np.ndarray, direction: np.ndarray
     """Distance to the grass surface along each ray, (N,) metres (inf when it is not reached).
 
     The surface lies between two planes; the ray's chord between them brackets the hit. Rays
-    whose chord spans more than a quarter of the shortest wavelength are first scanned so that
-    the bracket holds the *first* crossing. Then safeguarded Newton (bisection whenever a step
+    that can cross the surface more than once (shallower than its steepest slope) and whose
+    chord spans more than a quarter of the shortest wavelength are first scanned so that the
+    bracket holds the *first* crossing. Then safeguarded Newton (bisection whenever a step
     leaves the bracket) to ``tolerance_m`` in height.
 
     Parameters
@@ -99,8 +100,13 @@ def intersect_ground(orchard: Orchard, origin: np.ndarray, direction: np.ndarray
     if k.size:
         kmax = float(np.max(np.hypot(np.r_[g.kx, g.grass_kx], np.r_[g.ky, g.grass_ky])))
         lam_min = 2 * np.pi / kmax
-        horiz = (hi - lo) * np.hypot(dx, dy)
-        long_ = np.flatnonzero(horiz > lam_min / 4)
+        # Along the ray, f(t) = z - surface is monotone (a single crossing) when the ray
+        # descends faster than the steepest the waves can rise: |den| > sum|A k| |d_h|.
+        steep = float(np.sum(np.abs(np.r_[g.amp, g.grass_amp])
+                             * np.hypot(np.r_[g.kx, g.grass_kx], np.r_[g.ky, g.grass_ky])))
+        dh = np.hypot(dx, dy)
+        horiz = (hi - lo) * dh
+        long_ = np.flatnonzero((horiz > lam_min / 4) & (d <= steep * dh))
         if long_.size:
             samples = 24
             a, b = lo[long_], hi[long_]
@@ -177,13 +183,15 @@ def _porous_stop(t0, t1, mu, e):
 
 
 def _candidates(orchard: Orchard, origin, direction, t_far):
-    """Ray–slot pairs: (ray index, slot index), grouped by ray."""
+    """Ray–slot pairs: ray index, slot index, and the lowest and highest z of the ray's chord
+    through the row's slab (for culling by height)."""
     p = orchard.params
     w = orchard.slot_half_width_m
     hl = orchard.slot_half_length_m
     ox, oy = origin[:, 0], origin[:, 1]
     dx, dy = direction[:, 0], direction[:, 1]
-    rays, slots = [], []
+    oz, dz = origin[:, 2], direction[:, 2]
+    rays, slots, zlo, zhi = [], [], [], []
     with np.errstate(divide="ignore", invalid="ignore"):
         inv_dx = 1.0 / dx
         for i in range(p.rows):
@@ -212,12 +220,16 @@ def _candidates(orchard: Orchard, origin, direction, t_far):
             r = np.repeat(sel, count)
             start = np.repeat(np.cumsum(count) - count, count)
             j = np.repeat(j_lo, count) + (np.arange(total) - start)
+            za = oz[sel] + t_lo[sel] * dz[sel]
+            zb = oz[sel] + t_hi[sel] * dz[sel]
             rays.append(r)
             slots.append(i * p.trees_per_row + j)
+            zlo.append(np.repeat(np.minimum(za, zb), count))
+            zhi.append(np.repeat(np.maximum(za, zb), count))
     if not rays:
         e = np.zeros(0, np.int64)
-        return e, e
-    return np.concatenate(rays), np.concatenate(slots)
+        return e, e, np.zeros(0), np.zeros(0)
+    return np.concatenate(rays), np.concatenate(slots), np.concatenate(zlo), np.concatenate(zhi)
 
 
 def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
@@ -259,7 +271,7 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
     with np.errstate(divide="ignore", invalid="ignore"):
         t_top = np.where(dz > 0, (orchard.z_top_m - origin[:, 2]) / dz, np.inf)
     t_far = np.minimum(np.minimum(t_ground, t_top), MAX_RANGE_M)
-    ray, slot = _candidates(orchard, origin, direction, t_far)
+    ray, slot, zlo, zhi = _candidates(orchard, origin, direction, t_far)
     if ray.size == 0:
         return CastResult(best_t, label, owner, cos_inc)
     o = origin[ray]
@@ -271,8 +283,10 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
         if finite.any():
             hits.append((ray[sel][finite], ts[finite], lab, own[finite], cos[finite]))
 
-    # Crowns (cut at the crown base).
-    sel = np.flatnonzero(orchard.present[slot])
+    # Crowns (cut at the crown base), culled by the chord's height range.
+    top = orchard.base_z + orchard.height_m
+    sel = np.flatnonzero(orchard.present[slot] & (zhi >= orchard.crown_zcut[slot])
+                         & (zlo <= top[slot]))
     if sel.size:
         s = slot[sel]
         t0, t1 = _ellipsoid(o[sel], v[sel], orchard.crown_cx[s], orchard.crown_cy[s],
@@ -299,6 +313,7 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
             add(sel[k], ts, LABEL_CANOPY, own, cos)
 
     # Trunks: solid vertical cylinders from below the soil to into the crown.
+    sel = np.flatnonzero(orchard.present[slot] & (zlo <= orchard.trunk_ztop[slot]))
     if sel.size:
         s = slot[sel]
         px = o[sel, 0] - orchard.base_x[s]
@@ -325,7 +340,9 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
             add(sel[k], ts, LABEL_TRUNK, own, cos)
 
     # Branches over neighbours (owned by the taller tree).
-    selb = np.flatnonzero(orchard.branch[slot])
+    selb = np.flatnonzero(orchard.branch[slot]
+                          & (zhi >= (orchard.branch_cz - orchard.branch_az)[slot])
+                          & (zlo <= (orchard.branch_cz + orchard.branch_az)[slot]))
     if selb.size:
         s = slot[selb]
         t0, t1 = _ellipsoid(o[selb], v[selb], orchard.branch_cx[s], orchard.branch_cy[s],
@@ -343,8 +360,9 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
             add(selb[k], ts, LABEL_CANOPY, own, cos)
 
     # Weeds: porous domes on the ground.
+    low = zlo <= (orchard.weed_cz + orchard.weed_h).max(axis=1)[slot]
     for m in range(orchard.weed.shape[1]):
-        selw = np.flatnonzero(orchard.weed[slot, m])
+        selw = np.flatnonzero(orchard.weed[slot, m] & low)
         if selw.size == 0:
             continue
         s = slot[selw]
