@@ -93,6 +93,28 @@ def rows() -> list[dict]:
         }
     )
 
+    import tempfile
+
+    from orchardmap.io.pcapwrite import PcapWriter
+    from orchardmap.sensors import iter_frames
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "rs16.pcap"
+        with PcapWriter(path) as w:
+            w.write_lidar(int(t[0] * 1e9), difop, port=7788)
+            for ti, p in zip(t, payloads, strict=True):
+                w.write_lidar(int(ti * 1e9), p)
+        sec, n = _best(lambda: sum(len(f) for f in iter_frames(path, time_source="lidar")), 3)
+    out.append(
+        {
+            "figure": "RS-16 pcap read + decode, iter_frames (points/s)",
+            "value": n / sec,
+            "unit": "points/s",
+            "reference": "20 M points/s target",
+            "ratio": n / sec / TARGET_PTS_S,
+        }
+    )
+
     vt, vp = _vlp_packets()
     sec, n_ours = _best(lambda: _decode("vlp16", vt, vp, time_source="host"))
     ours = n_ours / sec
