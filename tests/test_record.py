@@ -147,6 +147,8 @@ def test_status_warnings_for_silence_and_a_lost_link():
     )
     assert status_warnings(ok) == []
     assert "disk full" in status_warnings(StatusSnapshot(disk_full=True, lidar_silent_s=0))[0]
+    low = StatusSnapshot(elapsed_s=10, lidar_silent_s=0.0, free_bytes=123_000_000)
+    assert status_warnings(low) == ["disk nearly full: 123.0 MB left"]
 
 
 @pytest.mark.parametrize("bad", ["udp://host", "tcp://:2101", "udp://:99999", "ftp://a:1", ""])

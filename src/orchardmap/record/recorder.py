@@ -66,6 +66,8 @@ _DISK_FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, getattr(errno, "EDQUOT", errno.E
 _LINUX = sys.platform.startswith("linux")
 _SO_TIMESTAMPNS = 35
 _SO_RCVBUFFORCE = 33 if _LINUX else socket.SO_RCVBUF
+# Below this a few hundred ms of stall at the RS-16 dual-return rate overflows the socket.
+_MIN_GOOD_RCVBUF = 4 * 1024 * 1024
 _SO_RXQ_OVFL = 40
 _IP_PKTINFO = 8
 _TIMESPEC = struct.Struct("@qq")
@@ -491,6 +493,13 @@ class Recorder:
             f"recording to {self.output} (receive buffer {self.rcvbuf_granted} bytes, "
             f"host time from {ts})",
         )
+        if self._receivers and self.rcvbuf_granted < _MIN_GOOD_RCVBUF:
+            self._event(
+                "warning",
+                f"UDP receive buffer is only {self.rcvbuf_granted} bytes (net.core.rmem_max); a "
+                "stall of the recorder loses packets sooner. Run as root or raise it: "
+                "sysctl -w net.core.rmem_max=67108864",
+            )
 
     def _open_socket(self, port: int) -> socket.socket:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -191,8 +191,13 @@ class StatusSnapshot:
     disk_full: bool = False
 
 
-def status_warnings(snap: StatusSnapshot, *, silence_s: float = 1.0) -> list[str]:
+def status_warnings(
+    snap: StatusSnapshot, *, silence_s: float = 1.0, low_disk_bytes: int = 500_000_000
+) -> list[str]:
     """Warnings the operator must see now (empty when all is well).
+
+    Silence of the LiDAR or the receiver for over ``silence_s``, a lost GNSS link, a fix below
+    RTK fixed, less than ``low_disk_bytes`` free, a full disk.
 
     >>> s = StatusSnapshot(elapsed_s=5, lidar_silent_s=0.1, gnss_enabled=True, gnss_connected=True,
     ...                    gnss_silent_s=2.5, fix_quality=5)
@@ -202,6 +207,8 @@ def status_warnings(snap: StatusSnapshot, *, silence_s: float = 1.0) -> list[str
     out = []
     if snap.disk_full:
         out.append("disk full: recording stopped, file kept readable")
+    elif 0 <= snap.free_bytes < low_disk_bytes:
+        out.append(f"disk nearly full: {_size(snap.free_bytes)} left")
     if snap.elapsed_s > silence_s and snap.lidar_silent_s > silence_s:
         out.append(
             "LiDAR silent"
