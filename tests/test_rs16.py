@@ -563,3 +563,25 @@ def test_decoder_reconstructs_exactly_the_shared_slot_geometry(dual):
     x, y, z = rs16.cartesian(f["range_m"], ROS_ANGLES[s % 16], a_pt)
     assert (x == f["x"]).all() and (y == f["y"]).all() and (z == f["z"]).all()
     assert dec.info["rpm"] == 1200 and dec.info["fov_cdeg"] == fov
+
+
+def test_late_difop_replaces_the_nominal_fallback():
+    t, az, dist, inten = packets(40)
+    pk = [p.tobytes() for p in rs16.encode_msop(t, az, dist, inten)]
+    dec = make_decoder("rs16", time_source="lidar", batch_packets=8, wait_for_difop_packets=16)
+    frames = []
+    with pytest.warns(UserWarning, match="nominal"):
+        for ti, p in zip(t[:20], pk[:20], strict=True):
+            frames += dec.feed(ti, p)
+    assert dec.info["calibration_source"] == "nominal"
+    frames += dec.feed(t[20], rs16.encode_difop(time_s=T0, vertical_deg=ROS_ANGLES))
+    for ti, p in zip(t[20:], pk[20:], strict=True):
+        frames += dec.feed(ti, p)
+    f = np.concatenate(frames + dec.finish())
+    assert dec.info["calibration_source"] == "difop"
+    nominal = reference_points(t, az, dist, inten, rs16.NOMINAL_VERTICAL_DEG)
+    calibrated = reference_points(t, az, dist, inten, ROS_ANGLES)
+    early = f["packet"] < 16  # decoded before the DIFOP arrived
+    assert np.abs(f["z"][early] - nominal[nominal[:, 7] < 16, 2]).max() < 2e-5
+    late = f["packet"] >= 20
+    assert np.abs(f["z"][late] - calibrated[calibrated[:, 7] >= 20, 2]).max() < 2e-5

@@ -584,8 +584,7 @@ class RoboSenseDecoder:
         return self._frac
 
     def _chan_tables(self, g: _Geometry, azis) -> dict:
-        key = id(g)
-        if getattr(self, "_chan_key", None) != key:
+        if getattr(self, "_chan_geom", None) is not g:  # holds g, so identity cannot be reused
             laser = np.arange(CHANNELS) % self.model.lasers
             self._chan = {
                 "cos_v": g.cos_v[laser],
@@ -595,7 +594,7 @@ class RoboSenseDecoder:
                 "has_horiz": bool(g.horizontal_cdeg.any()),
                 "ret_dual": (1 + (np.arange(CHANNELS) >> 4)).astype(np.uint8),
             }
-            self._chan_key = key
+            self._chan_geom = g
         return self._chan
 
     def _slot_tables(self):
