@@ -308,9 +308,10 @@ def _tiny():
     cfg.orchard.rows = 2
     cfg.orchard.trees_per_row = 3
     cfg.vehicle.alleys = (0,)
-    cfg.vehicle.headland_m = 0.3
-    cfg.vehicle.speed_m_s = 1.5
-    cfg.chunk_packets = 500
+    cfg.vehicle.headland_m = 0.2
+    cfg.vehicle.speed_m_s = 2.0
+    cfg.vehicle.standstill_start_s = 0.3
+    cfg.chunk_packets = 400
     return cfg
 
 
@@ -326,15 +327,25 @@ def test_same_seed_same_bytes_any_workers(tmp_path):
     assert all(da[k] != dc[k] for k in ("scan.pcap", "labels.npy", "trees.csv", "truth.json"))
 
 
-def test_cli_small_matches_fixture_byte_for_byte(sim_small, tmp_path):
+def test_cli_writes_what_the_api_writes(tmp_path):
     from typer.testing import CliRunner
 
     from orchardmap.cli.app import app
 
-    res = CliRunner().invoke(app, ["simulate", str(tmp_path / "s"), "--preset", "small", "--json"])
+    args = ["--preset", "small", "--rows", "1", "--trees-per-row", "2", "--seed", "3",
+            "--return", "dual", "--heading", "tra"]
+    res = CliRunner().invoke(app, ["simulate", str(tmp_path / "cli"), *args, "--json"])
     assert res.exit_code == 0, res.output
-    assert json.loads(res.stdout)["msop_packets"] > 10000
-    assert _digest(tmp_path / "s") == _digest(sim_small)
+    info = json.loads(res.stdout)
+    assert info["msop_packets"] > 1000 and info["file_bytes"]["scan.pcap"] > 1e6
+    cfg = preset("small")
+    cfg.seed = 3
+    cfg.orchard.rows, cfg.orchard.trees_per_row = 1, 2
+    cfg.vehicle.alleys = (0,)
+    cfg.lidar.return_mode = "dual"
+    cfg.gnss.heading_sentence = "tra"
+    simulate_drive(tmp_path / "api", cfg)
+    assert _digest(tmp_path / "cli") == _digest(tmp_path / "api")
 
 
 @pytest.mark.parametrize("args", [["--preset", "nope"], ["--speed", "0"], ["--rows", "0"],
