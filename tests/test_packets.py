@@ -429,3 +429,46 @@ def test_memory_stays_flat(tmp_path, monkeypatch):
     tracemalloc.stop()
     assert n == 6000
     assert peak < 1_000_000  # a few 64 KiB chunks, not the 7.9 MB file
+
+
+def test_damaged_record_mid_file_is_skipped_and_reading_goes_on(tmp_path):
+    payloads = [MSOP, NMEA, DIFOP, NMEA, MSOP]
+    data = bytearray(
+        classic_pcap([(T0 + i, ethernet(ip_udp(p, 6699, 6699))) for i, p in enumerate(payloads)])
+    )
+    offs = _record_offsets(bytes(data))
+    data[offs[1] + 8 : offs[1] + 12] = struct.pack("<I", 0x7FFFFFFF)
+    stats = ReadStats()
+    with pytest.warns(
+        UserWarning, match=f"byte offset {offs[1]}; skipped {offs[2] - offs[1]} bytes"
+    ):
+        got = list(iter_datagrams(write(tmp_path, "mid.pcap", bytes(data)), stats=stats))
+    assert [d.payload for d in got] == [MSOP, DIFOP, NMEA, MSOP]
+    assert [d.time_ns for d in got] == [T0, T0 + 2, T0 + 3, T0 + 4]
+    assert stats.problems["resync"] == 1 and stats.problems["skipped_bytes"] == offs[2] - offs[1]
+    assert stats.truncated_at is None
+
+
+@pytest.mark.parametrize("where", ["length", "trailer"])
+def test_damaged_pcapng_block_is_skipped(tmp_path, where):
+    payloads = [MSOP, NMEA, DIFOP, MSOP]
+    frames = [(0, T0 + i, ethernet(ip_udp(p, 6699, 6699))) for i, p in enumerate(payloads)]
+    data = bytearray(pcapng_file("<", [(1, 9)], frames))
+    # find the second packet block (type 6) and damage it
+    off, seen = 0, 0
+    while True:
+        btype, blen = struct.unpack_from("<II", data, off)
+        if btype == 6:
+            seen += 1
+            if seen == 2:
+                break
+        off += blen
+    if where == "length":
+        data[off + 4 : off + 8] = struct.pack("<I", 0xFFFFFFF0)
+    else:
+        data[off + blen - 4 : off + blen] = struct.pack("<I", blen + 4)
+    stats = ReadStats()
+    with pytest.warns(UserWarning, match=f"byte offset {off}; skipped {blen} bytes"):
+        got = list(iter_datagrams(write(tmp_path, "mid.pcapng", bytes(data)), stats=stats))
+    assert [d.payload for d in got] == [MSOP, DIFOP, MSOP]
+    assert stats.problems["resync"] == 1

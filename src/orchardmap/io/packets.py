@@ -508,6 +508,93 @@ def _truncated(stats: ReadStats, name: str, offset: int, missing: str) -> None:
     )
 
 
+_RESYNC_WINDOW = 1 << 20
+_RESYNC_LIMIT = 64 << 20
+
+
+def _skipped(stats: ReadStats, name: str, bad: int, good: int) -> None:
+    stats.problems["resync"] += 1
+    stats.problems["skipped_bytes"] += good - bad
+    warnings.warn(
+        f"{name}: damaged record at byte offset {bad}; skipped {good - bad} bytes to the next "
+        f"good record at byte offset {good}",
+        stacklevel=3,
+    )
+
+
+def _resync_pcap(f: BinaryIO, start: int, rec, nano: bool, last_sec: int | None) -> int | None:
+    """File offset of the next place where two record headers in a row look right, or None."""
+    frac_max = 1_000_000_000 if nano else 1_000_000
+
+    def plausible(sec: int, frac: int, caplen: int, origlen: int) -> bool:
+        return (
+            caplen <= _MAX_CAPLEN
+            and caplen <= origlen <= 4 * _MAX_CAPLEN
+            and frac < frac_max
+            and (last_sec is None or abs(sec - last_sec) < 7 * 86400)
+        )
+
+    offset = start
+    while offset - start < _RESYNC_LIMIT:
+        f.seek(offset)
+        window = f.read(_RESYNC_WINDOW + _MAX_CAPLEN + 32)
+        at_eof = len(window) < _RESYNC_WINDOW + _MAX_CAPLEN + 32
+        for i in range(min(_RESYNC_WINDOW, max(0, len(window) - 15))):
+            h = rec(window, i)
+            if not plausible(*h):
+                continue
+            nxt = i + 16 + h[2]
+            if at_eof and nxt == len(window):
+                return offset + i
+            if nxt + 16 <= len(window) and plausible(*rec(window, nxt)):
+                return offset + i
+        if at_eof:
+            return None
+        offset += _RESYNC_WINDOW
+    return None
+
+
+_PCAPNG_BLOCK_TYPES = {1, 2, 3, 4, 5, 6, 9, 10, _PCAPNG_SHB, 0x00000BAD, 0x40000BAD}
+
+
+def _resync_pcapng(f: BinaryIO, start: int, order: str) -> int | None:
+    """File offset of the next block whose type is known and whose two lengths agree."""
+    hdr = struct.Struct(order + "II").unpack_from
+    u32 = struct.Struct(order + "I").unpack_from
+    offset = start - (start % 4)  # blocks are 32-bit aligned
+    if offset < start:
+        offset += 4
+    while offset - start < _RESYNC_LIMIT:
+        f.seek(offset)
+        window = f.read(_RESYNC_WINDOW + _MAX_CAPLEN + 128)
+        at_eof = len(window) < _RESYNC_WINDOW + _MAX_CAPLEN + 128
+        for i in range(0, min(_RESYNC_WINDOW, max(0, len(window) - 11)), 4):
+            btype, blen = hdr(window, i)
+            if (
+                btype in _PCAPNG_BLOCK_TYPES
+                and 12 <= blen <= _MAX_CAPLEN + 64
+                and not blen % 4
+                and i + blen <= len(window)
+                and u32(window, i + blen - 4)[0] == blen
+                and btype != _PCAPNG_SHB  # a new section is found by its own magic below
+            ):
+                return offset + i
+            if (
+                btype == _PCAPNG_SHB
+                and i + 12 <= len(window)
+                and window[i + 8 : i + 12]
+                in (
+                    b"\x4d\x3c\x2b\x1a",
+                    b"\x1a\x2b\x3c\x4d",
+                )
+            ):
+                return offset + i
+        if at_eof:
+            return None
+        offset += _RESYNC_WINDOW
+    return None
+
+
 def _iter_pcap(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
     head = f.read(24)
     if len(head) < 24:
@@ -550,9 +637,17 @@ def _iter_pcap(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
                     break
             sec, frac, caplen, origlen = rec(buf, pos)
             if caplen > _MAX_CAPLEN:
+                # The record walk lost its place: find the next run of good record headers.
                 problems["corrupt_record"] += 1
-                _truncated(stats, name, base + pos, f"record header claims {caplen} bytes")
-                break
+                bad = base + pos
+                good = _resync_pcap(f, bad + 1, rec, nano, None if last is None else last // giga)
+                if good is None:
+                    _truncated(stats, name, bad, f"record header claims {caplen} bytes")
+                    break
+                _skipped(stats, name, bad, good)
+                f.seek(good)
+                buf, pos, base = b"", 0, good
+                continue
             end = pos + 16 + caplen
             if end > len(buf):
                 chunk = f.read(max(_CHUNK, end - len(buf)))
@@ -699,14 +794,27 @@ def _iter_pcapng(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]
             if offset == 0:
                 raise PcapError(f"{name}: pcapng file does not open with a section header block")
             btype, blen = hdr8.unpack_from(head)
-            if blen < 12 or blen % 4 or blen > _MAX_CAPLEN + 64:
+            body = b""
+            damaged = blen < 12 or blen % 4 or blen > _MAX_CAPLEN + 64
+            if not damaged:
+                body = read(blen - 8)
+                if len(body) < blen - 8:
+                    _truncated(
+                        stats, name, offset, f"block of {blen} bytes, {len(body) + 8} present"
+                    )
+                    break
+                # every block repeats its length at its end
+                damaged = spb.unpack_from(body, len(body) - 4)[0] != blen
+            if damaged:
                 problems["corrupt_record"] += 1
-                _truncated(stats, name, offset, f"block claims {blen} bytes")
-                break
-            body = read(blen - 8)
-            if len(body) < blen - 8:
-                _truncated(stats, name, offset, f"block of {blen} bytes, {len(body) + 8} present")
-                break
+                good = _resync_pcapng(f, offset + 1, "<" if little else ">")
+                if good is None:
+                    _truncated(stats, name, offset, f"damaged block claiming {blen} bytes")
+                    break
+                _skipped(stats, name, offset, good)
+                f.seek(good)
+                offset = good
+                continue
             block_offset = offset
             offset += blen
             if btype == 6 or btype == 2:  # enhanced packet block, obsolete packet block

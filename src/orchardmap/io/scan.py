@@ -650,9 +650,14 @@ def _problems(stats: ReadStats, lidar: _LidarTally, track, summary: dict) -> lis
         else "",
     )
     add(
-        "corrupt record header",
-        p.get("corrupt_record", 0) + p.get("corrupt_block", 0),
-        "record walk stopped there",
+        "corrupt packet blocks",
+        p.get("corrupt_block", 0),
+        "pcapng blocks that overrun their length",
+    )
+    add(
+        "damaged records skipped",
+        p.get("resync", 0),
+        f"{p.get('skipped_bytes', 0)} bytes skipped to the next good record",
     )
     add("records cut short (snap length)", p.get("snapped_record", 0))
     for key in (
