@@ -148,7 +148,13 @@ class VoxelAccumulator:
     Distinct frames and passes are counted by remembering, per voxel, the last frame / pass
     that saw it: a frame may be added in several chunks, but the chunks of one frame must
     follow each other (frames in stream order), and likewise for passes. A frame id that
-    comes back after other frames is counted again (and warned about once).
+    comes back after other frames is counted again (and warned about once); a pass id that
+    comes back to a voxel after another pass saw it (only possible in the one frame where
+    two passes meet) is counted again too.
+
+    Memory: about 52 bytes per occupied voxel, plus the reduced chunks not merged yet (at
+    most twice the map), plus 12 bytes per voxel any ray crossed when :meth:`add_rays` is
+    used (free space included, so that is the large part).
 
     >>> acc = VoxelAccumulator(0.5)
     >>> acc.add(np.array([[0.1, 0.1, 0.1], [0.2, 0.3, 0.4], [1.1, 0, 0]]), [10, 20, 30], 0, 0)
