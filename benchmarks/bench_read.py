@@ -46,6 +46,29 @@ def _make_pcap(path: Path) -> int:
     return N_PACKETS
 
 
+def _to_pcapng(src: Path, dst: Path) -> None:
+    """The same frames as a nanosecond pcapng (one interface), as Wireshark writes them."""
+    import struct
+
+    def block(btype: int, body: bytes) -> bytes:
+        body += b"\x00" * (-len(body) % 4)
+        return struct.pack("<II", btype, 12 + len(body)) + body + struct.pack("<I", 12 + len(body))
+
+    data = src.read_bytes()
+    out = [
+        block(0x0A0D0D0A, struct.pack("<IHHq", 0x1A2B3C4D, 1, 0, -1)),
+        block(1, struct.pack("<HHI", 1, 0, 65535) + struct.pack("<HH", 9, 1) + b"\x09" + bytes(7)),
+    ]
+    off = 24
+    while off < len(data):
+        sec, frac, caplen, _ = struct.unpack_from("<IIII", data, off)
+        ts = sec * 1_000_000_000 + frac
+        body = struct.pack("<IIIII", 0, ts >> 32, ts & 0xFFFFFFFF, caplen, caplen)
+        out.append(block(6, body + data[off + 16 : off + 16 + caplen]))
+        off += 16 + caplen
+    dst.write_bytes(b"".join(out))
+
+
 def _best(fn, repeat: int = 3) -> float:
     """Best CPU time of ``repeat`` runs: on a shared machine wall time measures the neighbours."""
     best = float("inf")
@@ -87,6 +110,9 @@ def rows() -> list[dict]:
             assert k == n
 
         t_ours = _best(ours)
+        ng = Path(tmp) / "bench.pcapng"
+        _to_pcapng(path, ng)
+        t_ng = _best(lambda: sum(1 for _ in iter_datagrams(ng)))
         t_cls = _best(ours_classified)
         t_ref = _best(ref, repeat=1)
 
@@ -130,6 +156,13 @@ def rows() -> list[dict]:
             "unit": "1/s",
             "reference": f"target {TARGET_PER_S:,}/s",
             "ratio": ours_rate / TARGET_PER_S,
+        },
+        {
+            "figure": "read pcapng: datagrams/s (iter_datagrams)",
+            "value": n / t_ng,
+            "unit": "1/s",
+            "reference": f"target {TARGET_PER_S:,}/s",
+            "ratio": n / t_ng / TARGET_PER_S,
         },
         {
             "figure": "read + classify: datagrams/s (iter_classified)",
