@@ -359,3 +359,16 @@ def test_cli_bad_input(tmp_path, args):
     res = CliRunner().invoke(app, ["simulate", str(tmp_path / "x"), *args])
     assert res.exit_code == 1
     assert "error:" in res.output
+
+
+def test_vectorised_frames_equal_pcapwrite_frames():
+    from orchardmap.io.pcapwrite import HOST_IP, LIDAR_IP, udp_frame
+    from orchardmap.simulate.drive import _with_ip_id, lidar_frames
+
+    rng = np.random.default_rng(0)
+    payload = rng.integers(0, 256, (5, 1248), dtype=np.uint8)
+    frames = lidar_frames(payload, np.zeros(5, np.int64))
+    for i, ip_id in enumerate([1, 2, 0x7FFF, 0xFFFE, 0xFFFF]):
+        ref = udp_frame(payload[i].tobytes(), src_ip=LIDAR_IP, dst_ip=HOST_IP, src_port=6699,
+                        dst_port=6699, ip_id=ip_id)
+        assert _with_ip_id(frames[i].copy(), ip_id) == ref

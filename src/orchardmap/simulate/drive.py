@@ -34,7 +34,14 @@ from pathlib import Path
 import numpy as np
 
 from orchardmap.errors import InputError
-from orchardmap.io.pcapwrite import DIFOP_PORT, MSOP_PORT, PcapWriter
+from orchardmap.io.pcapwrite import (
+    DIFOP_PORT,
+    HOST_IP,
+    LIDAR_IP,
+    MSOP_PORT,
+    PcapWriter,
+    udp_frame,
+)
 from orchardmap.sensors import rs16
 from orchardmap.simulate import gnss as _gnss
 from orchardmap.simulate.frames import enu2geodetic, row2enu
@@ -95,6 +102,53 @@ def build_scene(cfg: SimConfig) -> Scene:
 
 
 _WORKER_SCENE: Scene | None = None
+
+
+def lidar_frames(payload: np.ndarray, ip_id: np.ndarray, port: int = MSOP_PORT) -> np.ndarray:
+    """Ethernet/IPv4/UDP frames for LiDAR datagrams, vectorised; equal to
+    :func:`orchardmap.io.pcapwrite.udp_frame` with the sensor's addresses.
+
+    Parameters
+    ----------
+    payload : (P, L) uint8
+        Datagram payloads of equal length.
+    ip_id : (P,) int
+        IPv4 identification of each datagram (the sensor's counter).
+    """
+    p, length = payload.shape
+    template = np.frombuffer(udp_frame(bytes(length), src_ip=LIDAR_IP, dst_ip=HOST_IP,
+                                       src_port=port, dst_port=port, ip_id=0), np.uint8)
+    frames = np.empty((p, template.size), np.uint8)
+    frames[:] = template
+    frames[:, 42:] = payload
+    ids = np.asarray(ip_id, np.int64) & 0xFFFF
+    frames[:, 18] = ids >> 8
+    frames[:, 19] = ids & 0xFF
+    # IPv4 header checksum over the 20 header bytes with the checksum field zeroed.
+    hdr = template[14:34].astype(np.int64)
+    words = hdr[0::2] * 256 + hdr[1::2]
+    base = int(words.sum() - words[5] - words[2])  # without checksum and id
+    total = base + ids
+    total = (total & 0xFFFF) + (total >> 16)
+    total = (total & 0xFFFF) + (total >> 16)
+    csum = ~total & 0xFFFF
+    frames[:, 24] = csum >> 8
+    frames[:, 25] = csum & 0xFF
+    return frames
+
+
+def _with_ip_id(frame: np.ndarray, ip_id: int) -> bytes:
+    """Frame bytes with the IPv4 id set and the header checksum updated (RFC 1624); ``frame``
+    was built with id 0."""
+    old = int(frame[24]) << 8 | int(frame[25])
+    total = (~old & 0xFFFF) + ip_id
+    total = (total & 0xFFFF) + (total >> 16)
+    csum = ~total & 0xFFFF
+    frame[18] = ip_id >> 8
+    frame[19] = ip_id & 0xFF
+    frame[24] = csum >> 8
+    frame[25] = csum & 0xFF
+    return frame.tobytes()
 
 
 def _chunk(scene: Scene, c: int):
@@ -172,36 +226,43 @@ def simulate_drive(outdir: str | os.PathLike, cfg: SimConfig, *, workers: int = 
     si = 0
     last_ns = 0
     done = 0
+    lidar_id = 0
+
+    def write_side(w, rec):
+        nonlocal last_ns, lidar_id
+        ts, port, data = rec
+        ts = max(ts, last_ns + 1)
+        if port == 10110:
+            w.write_nmea(ts, data)
+        else:
+            lidar_id = (lidar_id + 1) & 0xFFFF
+            w.write_frame(ts, udp_frame(data, src_ip=LIDAR_IP, dst_ip=HOST_IP, src_port=port,
+                                        dst_port=port, ip_id=lidar_id))
+        last_ns = ts
+
     try:
         with PcapWriter(out / "scan.pcap") as w:
             for c, (host_ns, payload, lab) in enumerate(results):
                 k0 = c * cfg.chunk_packets
                 labels[k0:k0 + lab.shape[0]] = lab
                 counts += np.bincount(lab.ravel(), minlength=5)[:5]
+                # The sensor numbers every datagram it sends (MSOP and DIFOP alike), so the
+                # IPv4 id is set as the packets are interleaved with the DIFOPs.
+                frames = lidar_frames(payload, np.zeros(payload.shape[0], np.int64))
                 for i in range(payload.shape[0]):  # one pcap record per packet
                     t = max(int(host_ns[i]), last_ns + 1)
                     while si < len(side) and side[si][0] <= t:
-                        ts, port, data = side[si]
-                        ts = max(ts, last_ns + 1)
-                        if port == 10110:
-                            w.write_nmea(ts, data)
-                        else:
-                            w.write_lidar(ts, data, port=port)
-                        last_ns = ts
+                        write_side(w, side[si])
                         si += 1
                     t = max(t, last_ns + 1)
-                    w.write_lidar(t, payload[i].tobytes(), port=MSOP_PORT)
+                    lidar_id = (lidar_id + 1) & 0xFFFF
+                    w.write_frame(t, _with_ip_id(frames[i], lidar_id))
                     last_ns = t
                 done += payload.shape[0]
                 if progress is not None:
                     progress(done, n)
-            for ts, port, data in side[si:]:
-                ts = max(ts, last_ns + 1)
-                if port == 10110:
-                    w.write_nmea(ts, data)
-                else:
-                    w.write_lidar(ts, data, port=port)
-                last_ns = ts
+            for rec in side[si:]:
+                write_side(w, rec)
     finally:
         if pool is not None:
             pool.close()
