@@ -183,6 +183,14 @@ def gap_columns_empty(
     return ctop <= ground + min_height_m
 
 
+def _build_seconds(meta: dict) -> float | None:
+    """The build's wall time from a map's metadata (shared by every size built in one run)."""
+    try:
+        return float(meta["build_summary"]["time"]["seconds"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def voxel_study(
     maps: list[dict],
     trees,
@@ -194,7 +202,8 @@ def voxel_study(
     Parameters
     ----------
     maps : list of dict
-        Each with ``path`` (the VoxelMap file) and optionally ``build_s`` (seconds).
+        Each with ``path`` (the VoxelMap file) and optionally ``build_s`` (seconds; default the
+        build time in the map's metadata — one run builds every size, so they share it).
     trees : orchardmap.evaluate.Trees
         The measured trees.
     ground_z_m : numpy.ndarray, shape (n_trees,)
@@ -232,7 +241,7 @@ def voxel_study(
             "voxel_m": s,
             "voxels": int(len(vox["i"])),
             "file_bytes": int(path.stat().st_size),
-            "build_s": m.get("build_s"),
+            "build_s": m.get("build_s", _build_seconds(meta)),
             "height_rmse_m": hm["rmse_m"],
             "height_mape_pct": hm["mape_pct"],
             "height_bias_m": hm["bias_m"],
