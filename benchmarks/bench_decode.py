@@ -115,6 +115,27 @@ def rows() -> list[dict]:
         }
     )
 
+    # memory stays flat: peak allocations while decoding 1x and 4x the packets
+    import tracemalloc
+
+    def peak_mb(reps: int) -> float:
+        tracemalloc.start()
+        _decode("rs16", list(t) * reps, payloads * reps, difop, time_source="host")
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        return peak / 1e6
+
+    p1, p4 = peak_mb(1), peak_mb(4)
+    out.append(
+        {
+            "figure": f"RS-16 decode peak memory, {4 * N_RS16} packets (MB)",
+            "value": p4,
+            "unit": "MB",
+            "reference": f"{N_RS16} packets: {p1:.1f} MB",
+            "ratio": p4 / p1,
+        }
+    )
+
     vt, vp = _vlp_packets()
     sec, n_ours = _best(lambda: _decode("vlp16", vt, vp, time_source="host"))
     ours = n_ours / sec
