@@ -180,6 +180,10 @@ def test_recording_layout_kinds_times_and_stray(tmp_path):
     assert stats.by_port == {7788: 1, 6699: 2, 10110: 1, 8308: 1, 5353: 1, 2368: 1}
     assert stats.first_time_ns == T0 and stats.last_time_ns == T0 + 10
     assert stats.problems == {} and stats.truncated_at is None
+    # plain iter_datagrams counts the same kinds
+    plain = ReadStats()
+    assert len(list(iter_datagrams(path, stats=plain))) == 7
+    assert plain.by_kind == stats.by_kind and plain.stray == stats.stray
 
 
 LINKTYPES = [1, 113, 276, 101, 12, 14, 228, 0, 108]

@@ -275,7 +275,8 @@ def iter_datagrams(
     path : path
         pcap (µs or ns, either byte order), pcapng, or a ROS 2 bag (folder, ``.db3`` or ``.mcap``).
     stats : ReadStats, optional
-        Filled while iterating: records, datagrams per port, stray traffic, problems.
+        Filled while iterating: records, datagrams per port and per :func:`classify` kind, stray
+        traffic, problems.
 
     Yields
     ------
@@ -288,7 +289,26 @@ def iter_datagrams(
         The input cannot be read at all. A truncated capture is not an error: every complete
         record is yielded, then a :class:`UserWarning` names the byte offset where it ends.
     """
+    for _kind, d in iter_classified(path, stats=stats):
+        yield d
+
+
+def iter_classified(
+    path: str | os.PathLike[str], *, stats: ReadStats | None = None
+) -> Iterator[tuple[str, Datagram]]:
+    """``(classify(d), d)`` for every datagram of :func:`iter_datagrams` (same arguments)."""
     stats = ReadStats() if stats is None else stats
+    by_kind = stats.by_kind
+    stray = stats.stray
+    for d in _iter_raw(path, stats):
+        kind = classify_payload(d.payload, d.dst_port)
+        by_kind[kind] += 1
+        if kind == "stray":
+            stray["udp"] += 1
+        yield kind, d
+
+
+def _iter_raw(path: str | os.PathLike[str], stats: ReadStats) -> Iterator[Datagram]:
     kind = detect_container(path)
     stats.container = kind
     if kind == "rosbag2":
@@ -301,20 +321,6 @@ def iter_datagrams(
             yield from _iter_pcap(f, stats, str(path))
         else:
             yield from _iter_pcapng(f, stats, str(path))
-
-
-def iter_classified(
-    path: str | os.PathLike[str], *, stats: ReadStats | None = None
-) -> Iterator[tuple[str, Datagram]]:
-    """``(classify(d), d)`` for every datagram of :func:`iter_datagrams`, counted by kind."""
-    stats = ReadStats() if stats is None else stats
-    by_kind = stats.by_kind
-    for d in iter_datagrams(path, stats=stats):
-        kind = classify_payload(d.payload, d.dst_port)
-        by_kind[kind] += 1
-        if kind == "stray":
-            stats.stray["udp"] += 1
-        yield kind, d
 
 
 # --------------------------------------------------------------------------------------------
