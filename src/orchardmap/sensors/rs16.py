@@ -423,6 +423,23 @@ class Rs16Decoder(_rs.RoboSenseDecoder):
     (0-based ordinal of every non-DIFOP datagram fed) and ``slot`` (block*32 + channel) trace
     each point to its packet. Packets with a wrong length, magic, block id or an azimuth over
     35999 are skipped and counted in ``stats``.
+
+    ``stats``: ``packets``, ``decoded``, ``bad_length``, ``bad_magic``, ``bad_block_id``,
+    ``bad_azimuth``, ``bad_time``, ``difop``, ``bad_difop``, ``points``, ``frames``.
+    ``info``: ``sensor``, ``difop_present``, ``rpm`` (``rpm_assumed`` without DIFOP),
+    ``return_mode``, ``dual``, ``fov_cdeg``, ``distance_resolution_m``, ``calibration_source``
+    (difop | file | user | nominal), ``vertical_deg``, ``time_source``, ``lidar_minus_host_s``,
+    ``temperature_c`` (last header), ``gprmc``, ``serial``, ``difop_time_s``, ``range_window_m``.
+
+    Examples
+    --------
+    >>> dec = Rs16Decoder(vertical_deg=NOMINAL_VERTICAL_DEG, time_source="lidar")
+    >>> az = (np.arange(24) * 40 % 36000).reshape(2, 12)
+    >>> dist, inten = np.full((2, 12, 32), 2000), np.ones((2, 12, 32))
+    >>> pk = encode_msop([1.7e9, 1.7e9 + 1.332e-3], az, dist, inten)
+    >>> frames = [f for p in pk for f in dec.feed(None, p.tobytes())] + dec.finish()
+    >>> [len(f) for f in frames], float(frames[0]["range_m"][0])
+    ([768], 10.0)
     """
 
     def __init__(self, **options):
