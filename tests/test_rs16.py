@@ -585,3 +585,14 @@ def test_late_difop_replaces_the_nominal_fallback():
     assert np.abs(f["z"][early] - nominal[nominal[:, 7] < 16, 2]).max() < 2e-5
     late = f["packet"] >= 20
     assert np.abs(f["z"][late] - calibrated[calibrated[:, 7] >= 20, 2]).max() < 2e-5
+
+
+def test_host_time_missing_falls_back_to_the_lidar_clock():
+    t, az, dist, inten = packets(4)
+    pk = rs16.encode_msop(t, az, dist, inten)
+    dec = make_decoder("rs16", vertical_deg=ROS_ANGLES, time_source="host")
+    for p in pk:
+        dec.feed(None, p.tobytes())
+    f = np.concatenate(dec.finish())
+    assert dec.stats["decoded"] == 4 and dec.stats["bad_time"] == 0
+    assert f["time_s"].min() == pytest.approx(t[0], abs=1e-3)

@@ -787,4 +787,7 @@ class RoboSenseDecoder:
                         m.name,
                         self._offsets[0],
                     )
-        return lidar if self._chosen_time == "lidar" else host_first
+        if self._chosen_time == "lidar":
+            return lidar
+        # host time asked for but missing on a packet (fed with None): its lidar stamp instead
+        return np.where(np.isfinite(host_first), host_first, lidar)
