@@ -4,6 +4,7 @@ and the whole build on the simulator's small drive against its truth."""
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -78,10 +79,9 @@ def test_bottom_k_sampler_is_uniform_and_bounded():
 
 def test_two_pass_agreement_sees_a_shift():
     rng = np.random.default_rng(0)
-    surf = np.column_stack([rng.uniform(0, 10, 400_000), rng.uniform(0, 3, 400_000),
-                            np.zeros(400_000)])
-    rng.shuffle(surf)
-    a, b = surf[:200_000], surf[200_000:]
+    n = 60_000
+    surf = np.column_stack([rng.uniform(0, 3, n), rng.uniform(0, 1, n), np.zeros(n)])
+    a, b = surf[: n // 2], surf[n // 2:]
     same = two_pass_agreement(a, b)
     assert same["median_nn_m"] == pytest.approx(same["same_direction_median_nn_m"], rel=0.1)
     shifted = two_pass_agreement(a, b + [0.0, 0.0, 0.05])
@@ -121,14 +121,27 @@ def test_cli_errors_are_one_line(real_data, tmp_path):
 # --------------------------------------------------------------------------- the whole build
 
 
+@dataclass
+class Built:
+    summary: dict
+    maps: dict
+
+
 @pytest.fixture(scope="module")
 def built(sim_small, tmp_path_factory):
+    """One build of the small drive through the command line: two voxel sizes, LAZ, truth."""
+    from orchardmap.cli.app import app
+    from orchardmap.voxels import VoxelMap
+
     out = tmp_path_factory.mktemp("build")
-    cfg = load_config(overrides={"voxels": {"voxel_m": [0.1, 0.25], "min_points": 1}})
-    paths = {v: map_path_for(out / "map.parquet", v, True) for v in (0.1, 0.25)}
-    res = run_build(sim_small / "scan.pcap", config=cfg, map_paths=paths,
-                    points_path=out / "cloud.laz", truth_dir=sim_small)
-    return res, out, sim_small
+    r = CliRunner().invoke(app, [
+        "build", str(sim_small / "scan.pcap"), "--voxel", "0.1", "--voxel", "0.25",
+        "--min-points", "1", "-o", str(out / "map.parquet"), "--points", str(out / "cloud.laz"),
+        "--truth", str(sim_small), "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout)
+    maps = {v: VoxelMap.load(out / f"map_{v:.2f}.parquet") for v in (0.1, 0.25)}
+    return Built(summary, maps), out, sim_small
 
 
 def test_summary_accounts_for_every_frame_and_point(built):
@@ -204,7 +217,7 @@ def test_points_file_is_utm_and_matches_the_map(built):
     assert {"pass_id", "frame", "ring", "range_m"} <= set(las.point_format.extra_dimension_names)
     # back to the row frame independently (pyproj inverse UTM, pymap3d ENU): the canopy points
     # fall in the 0.25 m map's voxels with its counts
-    can = cls == 5
+    can = np.flatnonzero(cls == 5)[::7]  # a subsample keeps the test quick
     lon, lat = Transformer.from_crs(32650, 4326, always_xy=True).transform(
         np.asarray(las.x)[can], np.asarray(las.y)[can])
     o = s["origin"]

@@ -164,7 +164,7 @@ class AttitudeConfig(_Stage):
         15.0, gt=0, description="Per-frame estimates tilted more than this are not trusted"
     )
     terrain_pitch_from_track: bool = Field(
-        True,
+        False,
         description="Add the along-track slope from the RTK heights to the ground-plane pitch "
         "(the ground plane only sees the tilt relative to the terrain)",
     )
