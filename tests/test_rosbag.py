@@ -166,6 +166,15 @@ def test_written_bag_every_message_type(tmp_path, storage):
     assert stats.stray == {"topic /chatter (std_msgs/msg/String)": 1}
     assert stats.problems == {"bad_message": 1}
     assert stats.first_time_ns == T0 and stats.last_time_ns == T0 + 5000
+    # one source address per LiDAR topic, so that two sensors stay two streams
+    assert [d.src_ip for _, d in got] == ["192.168.1.200"] * 2 + ["192.168.1.201"] + [
+        "192.168.1.211"
+    ] * 3 + ["192.168.1.212", "192.168.1.201"]
+    from orchardmap.io.scan import open_scan
+
+    s = open_scan(bag).summary(decode=False)
+    assert s["lidar"]["data_packets"] == 1 and s["lidar"]["difop_packets"] == 1
+    assert {p["problem"]: p["count"] for p in s["problems"]}["stray traffic: other_lidar"] == 4
 
 
 def test_bag_errors(tmp_path):

@@ -108,33 +108,35 @@ def _stamp_ns(stamp, fallback_ns: int) -> int:
     return t if t > 0 else fallback_ns
 
 
-def _rs_datagram(t: int, data: bytes) -> Datagram:
+def _rs_datagram(t: int, data: bytes, src_ip: str) -> Datagram:
     port = DIFOP_PORT if data.startswith(RS_DIFOP_ID) else MSOP_PORT
-    return Datagram(t, LIDAR_IP, HOST_IP, port, port, data)
+    return Datagram(t, src_ip, HOST_IP, port, port, data)
 
 
 def _bytes(arr) -> bytes:
     return arr.tobytes() if isinstance(arr, np.ndarray) else bytes(arr)
 
 
-def _message_datagrams(msgtype: str, msg, bag_time_ns: int) -> Iterator[Datagram]:
+def _message_datagrams(
+    msgtype: str, msg, bag_time_ns: int, src_ip: str = LIDAR_IP
+) -> Iterator[Datagram]:
     if msgtype == "robosense_msgs/msg/RobosenseScan":
         for pkt in msg.packets:
             data = _bytes(pkt.data)
             size = int(pkt.size)
             if 0 < size <= len(data):
                 data = data[:size]
-            yield _rs_datagram(_stamp_ns(pkt.stamp, bag_time_ns), data)
+            yield _rs_datagram(_stamp_ns(pkt.stamp, bag_time_ns), data, src_ip)
     elif msgtype == "rslidar_msg/msg/RslidarPacket":
-        yield _rs_datagram(_stamp_ns(msg.header.stamp, bag_time_ns), _bytes(msg.data))
+        yield _rs_datagram(_stamp_ns(msg.header.stamp, bag_time_ns), _bytes(msg.data), src_ip)
     elif msgtype == "rslidar_msgs/msg/RslidarScan":
         for pkt in msg.packets:
-            yield _rs_datagram(_stamp_ns(pkt.stamp, bag_time_ns), _bytes(pkt.data))
+            yield _rs_datagram(_stamp_ns(pkt.stamp, bag_time_ns), _bytes(pkt.data), src_ip)
     elif msgtype == "velodyne_msgs/msg/VelodyneScan":
         for pkt in msg.packets:
             yield Datagram(
                 _stamp_ns(pkt.stamp, bag_time_ns),
-                LIDAR_IP,
+                src_ip,
                 "255.255.255.255",
                 VLP16_DATA_PORT,
                 VLP16_DATA_PORT,
@@ -305,11 +307,18 @@ def iter_bag_datagrams(
     records = datagrams = 0
     first = last = None
     by_port = stats.by_port
+    lidar_ips: dict[str, str] = {}
     try:
-        for _topic, msgtype, bag_t, raw, store in _iter_raw(p, stats):
+        for topic, msgtype, bag_t, raw, store in _iter_raw(p, stats):
+            src_ip = lidar_ips.get(topic, LIDAR_IP)
+            if topic not in lidar_ips and msgtype in PACKET_TYPES:
+                # Each LiDAR topic gets its own source address (192.168.1.200, then .211, .212 …)
+                # so that two sensors in one bag stay two streams, as on the network.
+                n = len(lidar_ips)
+                src_ip = lidar_ips[topic] = LIDAR_IP if n == 0 else f"192.168.1.{210 + n % 40}"
             try:
                 msg = store.deserialize_cdr(raw, msgtype)
-                out = list(_message_datagrams(msgtype, msg, bag_t))
+                out = list(_message_datagrams(msgtype, msg, bag_t, src_ip))
             except Exception as exc:  # rosbags' SerdeError, struct/index errors on damaged CDR
                 stats.problems["bad_message"] += 1
                 log.debug("%s: undecodable %s message at %d: %s", p, msgtype, bag_t, exc)
