@@ -16,6 +16,8 @@ does not carry its own, as the sqlite bags of ROS 2 Humble and older do not):
 Every packet becomes a :class:`~orchardmap.io.packets.Datagram` as if it had been captured in the
 recording layout: RoboSense MSOP to port 6699, DIFOP to 7788, Velodyne data to 2368, NMEA to
 10110, with the packet's own stamp as ``time_ns`` (the bag's receive time when the stamp is zero).
+The first LiDAR topic's packets come from 192.168.1.200, each further LiDAR topic's from an
+address of its own (192.168.1.211, .212 …), NMEA from 192.168.1.201.
 """
 
 from __future__ import annotations
