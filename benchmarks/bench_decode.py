@@ -137,63 +137,60 @@ def rows() -> list[dict]:
     )
 
     vt, vp = _vlp_packets()
-    sec, n_ours = _best(lambda: _decode("vlp16", vt, vp, time_source="host"))
-    ours = n_ours / sec
+    runs = {"ours": lambda: _decode("vlp16", vt, vp, time_source="host")}
     try:
         import velodyne_decoder as vd
     except ImportError:
+        vd = None
+    if vd is not None:
+        fixed = [p[:1205] + bytes([0x22]) for p in vp]  # the unit's wrong product id, see tests
+        pv = vd.PacketVector()
+        for ti, p in zip(vt, fixed, strict=True):
+            pv.append(vd.VelodynePacket(ti, p))
+
+        def vd_stream():
+            dec = vd.StreamDecoder(vd.Config(model=vd.Model.VLP16))
+            k = 0
+            for ti, p in zip(vt, fixed, strict=True):
+                r = dec.decode(ti, p)
+                if r is not None:
+                    k += len(r[1])
+            r = dec.finish()
+            return k + (len(r[1]) if r is not None else 0)
+
+        def vd_scan():
+            return len(vd.ScanDecoder(vd.Config(model=vd.Model.VLP16)).decode(pv)[1])
+
+        runs["stream"] = vd_stream
+        runs["scan"] = vd_scan
+    # interleaved, best of seven each, so that all of them see the same machine load
+    best = dict.fromkeys(runs, float("inf"))
+    count = {}
+    for _ in range(7):
+        for key, fn in runs.items():
+            sec, count[key] = _best(fn, 1)
+            best[key] = min(best[key], sec)
+    ours = count["ours"] / best["ours"]
+    if vd is None:
+        ref_stream = ref_scan = None
+    else:
+        ref_stream = count["stream"] / best["stream"]
+        ref_scan = count["scan"] / best["scan"]
+    for figure, ref, name in (
+        ("VLP-16 decode, streaming (points/s)", ref_stream, "StreamDecoder"),
+        ("VLP-16 decode vs velodyne-decoder batch (points/s)", ref_scan, "ScanDecoder"),
+    ):
         out.append(
             {
-                "figure": "VLP-16 decode (points/s)",
+                "figure": figure,
                 "value": ours,
                 "unit": "points/s",
-                "reference": "velodyne-decoder not installed",
-                "ratio": "",
+                "reference": "velodyne-decoder not installed"
+                if ref is None
+                else f"velodyne-decoder {name} {ref:,.0f} points/s",
+                "ratio": "" if ref is None else ours / ref,
             }
         )
-        return out
-    fixed = [p[:1205] + bytes([0x22]) for p in vp]  # the unit's wrong product id, see tests
-
-    def vd_stream():
-        dec = vd.StreamDecoder(vd.Config(model=vd.Model.VLP16))
-        k = 0
-        for ti, p in zip(vt, fixed, strict=True):
-            r = dec.decode(ti, p)
-            if r is not None:
-                k += len(r[1])
-        r = dec.finish()
-        return k + (len(r[1]) if r is not None else 0)
-
-    sec_vd, n_vd = _best(vd_stream)
-    ref = n_vd / sec_vd
-    out.append(
-        {
-            "figure": "VLP-16 decode, streaming (points/s)",
-            "value": ours,
-            "unit": "points/s",
-            "reference": f"velodyne-decoder StreamDecoder {ref:,.0f} points/s",
-            "ratio": ours / ref,
-        }
-    )
-
-    pv = vd.PacketVector()
-    for ti, p in zip(vt, fixed, strict=True):
-        pv.append(vd.VelodynePacket(ti, p))
-
-    def vd_scan():
-        return len(vd.ScanDecoder(vd.Config(model=vd.Model.VLP16)).decode(pv)[1])
-
-    sec_scan, n_scan = _best(vd_scan)
-    ref2 = n_scan / sec_scan
-    out.append(
-        {
-            "figure": "VLP-16 decode vs velodyne-decoder batch (points/s)",
-            "value": ours,
-            "unit": "points/s",
-            "reference": f"velodyne-decoder ScanDecoder {ref2:,.0f} points/s",
-            "ratio": ours / ref2,
-        }
-    )
     out.append(
         {
             "figure": "VLP-16 decode vs the 20 M points/s target",
