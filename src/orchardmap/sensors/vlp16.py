@@ -321,22 +321,27 @@ class Vlp16Decoder:
             dur = _DUR[d0]
             dt = _DT[d0]
         rate = az_diff.astype(np.float32) / dur
-        # lround(block_az + rate * dt + 36000) in float32 as velodyne_decoder; the tables are
-        # indexed by that value (36000..72000) directly, so no wrap is needed
-        a = az.astype(np.float32)[:, :, None] + rate[:, None, None] * dt
-        a += np.float32(36000)
-        a64 = a.astype(np.float64)
-        a64 += 0.5
-        slot_az = a64.astype(np.intp)
         block_frame = self._frames.block_frames(az)
 
         idx = np.flatnonzero(keep)
         blk = idx >> 5
         ch = idx & 31
-        pk = blk // BLOCKS
-        slot = idx - pk * (BLOCKS * CHANNELS)
         take = np.take
-        a_pt = take(slot_az.reshape(-1), idx)
+        pk = take(np.repeat(np.arange(p), BLOCKS), blk)
+        slot = take(np.tile(np.arange(0, BLOCKS * CHANNELS, CHANNELS), p), blk)
+        slot += ch
+        # lround(block_az + rate * dt + 36000) in float32 as velodyne_decoder, per point; the
+        # tables are indexed by that value (36000..108000) directly, so no wrap is needed
+        a = take(az.astype(np.float32).reshape(-1), blk)
+        a += (
+            take(rate, pk) * take(dt.reshape(-1), slot)
+            if not mixed
+            else (take(rate, pk) * take(dt.reshape(-1), idx))
+        )
+        a += np.float32(36000)
+        a64 = a.astype(np.float64)
+        a64 += 0.5
+        a_pt = a64.astype(np.intp)
         d = take(dist_raw.reshape(-1), idx).astype(np.float32)
         d *= np.float32(DISTANCE_RESOLUTION_M)
         dc = d * take(self._cos_v, ch)
