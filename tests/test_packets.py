@@ -476,3 +476,17 @@ def test_damaged_pcapng_block_is_skipped(tmp_path, where):
         got = list(iter_datagrams(write(tmp_path, "mid.pcapng", bytes(data)), stats=stats))
     assert [d.payload for d in got] == [MSOP, DIFOP, MSOP]
     assert stats.problems["resync"] == 1
+
+
+def test_damaged_length_pointing_past_the_end_is_not_mistaken_for_truncation(tmp_path):
+    payloads = [MSOP, NMEA, DIFOP, NMEA]
+    data = bytearray(
+        classic_pcap([(T0 + i, ethernet(ip_udp(p, 6699, 6699))) for i, p in enumerate(payloads)])
+    )
+    offs = _record_offsets(bytes(data))
+    data[offs[1] + 8 : offs[1] + 12] = struct.pack("<I", 200_000)  # plausible, but past the end
+    stats = ReadStats()
+    with pytest.warns(UserWarning, match=f"byte offset {offs[1]}; skipped"):
+        got = list(iter_datagrams(write(tmp_path, "len.pcap", bytes(data)), stats=stats))
+    assert [d.payload for d in got] == [MSOP, DIFOP, NMEA]
+    assert stats.truncated_at is None and stats.problems["resync"] == 1

@@ -662,10 +662,21 @@ def _iter_pcap(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
                 end -= pos
                 pos = 0
                 if end > len(buf):
-                    _truncated(
-                        stats, name, base, f"record of {caplen} bytes, {len(buf) - 16} present"
+                    # Either the capture was cut off here, or this header is damaged and good
+                    # records follow: only a run of good headers after it tells which.
+                    good = _resync_pcap(
+                        f, base + 1, rec, nano, None if last is None else last // giga
                     )
-                    break
+                    if good is None:
+                        _truncated(
+                            stats, name, base, f"record of {caplen} bytes, {len(buf) - 16} present"
+                        )
+                        break
+                    problems["corrupt_record"] += 1
+                    _skipped(stats, name, base, good)
+                    f.seek(good)
+                    buf, pos, base = b"", 0, good
+                    continue
             records += 1
             t = sec * giga + frac * frac_mult
             if first is None:
