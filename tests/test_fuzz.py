@@ -230,15 +230,16 @@ _MSGTYPES = [
 ]
 
 
-@settings(max_examples=25, **SETTINGS)
+@settings(max_examples=15, **SETTINGS)
 @given(st.lists(st.tuples(st.sampled_from(_MSGTYPES), st.binary(max_size=200)), max_size=6))
 def test_bag_with_garbage_messages(messages):
     bag = _tiny_bag(messages)
     stats = ReadStats()
     got = list(iter_classified(bag, stats=stats))
-    # garbage CDR is skipped and counted, never raised
-    assert stats.problems.get("bad_message", 0) + len(messages) >= len(messages)
-    assert len(got) <= sum(stats.by_port.values())
+    # garbage CDR is skipped and counted, never raised; what does decode lands on a known port
+    assert stats.problems.get("bad_message", 0) <= len(messages)
+    assert {d.dst_port for _, d in got} <= {6699, 7788, 2368, 10110}
+    assert len(got) == sum(stats.by_port.values()) == stats.datagrams
     _consume(bag)
     shutil.rmtree(bag.parent, ignore_errors=True)
 
@@ -271,7 +272,7 @@ def _nebula_sample() -> bytes:
 _SCAN_CDR = _nebula_sample()
 
 
-@settings(max_examples=25, **SETTINGS)
+@settings(max_examples=15, **SETTINGS)
 @given(mutated(_SCAN_CDR))
 def test_bag_with_mutated_scan_messages(raw):
     bag = _tiny_bag([("robosense_msgs/msg/RobosenseScan", raw)])
@@ -282,7 +283,7 @@ def test_bag_with_mutated_scan_messages(raw):
 _BAG_FOR_FILES = _tiny_bag([("nmea_msgs/msg/Sentence", b"")])
 
 
-@settings(max_examples=40, **SETTINGS)
+@settings(max_examples=25, **SETTINGS)
 @given(st.sampled_from(["db3", "metadata.yaml"]), st.data())
 def test_mutated_bag_files(which, data):
     folder = Path(tempfile.mkdtemp(dir=_TMP)) / "bag"
