@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from orchardmap.io.packets import ReadStats, classify, iter_datagrams
@@ -27,6 +28,9 @@ pytestmark = pytest.mark.skipif(
 )
 
 
+_FROM_SIMULATOR: list[bool] = []
+
+
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory, request) -> Path:
     """A few seconds of drive: the simulator's when it exists, else the synthetic RS-16 stream."""
@@ -37,9 +41,10 @@ def drive(tmp_path_factory, request) -> Path:
     if sim is not None:
         pcap = Path(sim) / "scan.pcap" if Path(sim).is_dir() else Path(sim)
         if pcap.exists():
-            return _clip(pcap, tmp_path_factory.mktemp("drive") / "drive.pcap", seconds=4.0)
+            _FROM_SIMULATOR.append(True)
+            return _clip(pcap, tmp_path_factory.mktemp("drive") / "drive.pcap", seconds=3.2)
     path = tmp_path_factory.mktemp("drive") / "drive.pcap"
-    write_test_drive(path, 4.0)
+    write_test_drive(path, 3.2)
     return path
 
 
@@ -222,6 +227,37 @@ def test_real_pace_drive_through_pty_is_recorded_byte_for_byte(tmp_path, drive, 
     assert s["kernel_drops"] == 0 and s["nmea_bad"] == 0
     assert s["nmea_sentences"] == len(src["nmea"]) and s["stop_reason"] == "SIGTERM"
     assert "LiDAR" in rec.stderr and "pkt/s" in rec.stderr
+    # The file opens in `orchardmap build` as it is, and (on the LiDAR's own clock, since the
+    # host times are those of the replay) gives the very map of the drive it re-recorded.
+    maps = []
+    for name, path in (("src", drive), ("rec", rec.out)):
+        out = tmp_path / f"{name}.parquet"
+        run = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "orchardmap",
+                "build",
+                str(path),
+                "--time-source",
+                "lidar",
+                "-o",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert run.returncode == 0, run.stderr
+        maps.append(
+            pq.read_table(out, columns=["i", "j", "k", "count"])
+            .to_pandas()
+            .sort_values(["i", "j", "k"])
+            .reset_index(drop=True)
+        )
+    assert maps[0].equals(maps[1])
+    if _FROM_SIMULATOR:  # the synthetic stream has no scene; the simulated orchard has one
+        assert len(maps[0]) > 500
 
 
 def test_sigkill_mid_drive_leaves_a_file_readable_up_to_the_last_flush(tmp_path, drive, recorders):
@@ -345,7 +381,9 @@ def test_burst_and_lidar_ip_filter(tmp_path, recorders):
     recorders.append(rec)
     rec.wait_for("recording to")
     _, pkts = msop_packets(2007)
-    pkts = np.delete(pkts, [500, 1200, 1201, 1202, 1203, 1204, 1205], axis=0)  # 7 "lost" on the wire
+    pkts = np.delete(
+        pkts, [500, 1200, 1201, 1202, 1203, 1204, 1205], axis=0
+    )  # 7 "lost" on the wire
     lidar = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     lidar.bind(("127.0.0.2", 0))
     other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -440,11 +478,28 @@ def test_status_on_a_terminal_and_warnings_for_silence(tmp_path):
 
     msop, gnss = free_udp_ports(2)
     master, slave = _pty.openpty()
-    cmd = [sys.executable, "-m", "orchardmap", "record", "-o", str(tmp_path / "t.pcap"), "--bind", "127.0.0.1",
-           "--msop-port", str(msop), "--difop-port", "0", "--gnss", f"udp://127.0.0.1:{gnss}",
-           "--duration", "2.5"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "orchardmap",
+        "record",
+        "-o",
+        str(tmp_path / "t.pcap"),
+        "--bind",
+        "127.0.0.1",
+        "--msop-port",
+        str(msop),
+        "--difop-port",
+        "0",
+        "--gnss",
+        f"udp://127.0.0.1:{gnss}",
+        "--duration",
+        "2.5",
+    ]
     env = dict(os.environ, COLUMNS="200", TERM="xterm")
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=slave, env=env)
+    proc = subprocess.Popen(
+        cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=slave, env=env
+    )
     os.close(slave)
     chunks = []
     while True:

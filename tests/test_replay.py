@@ -101,8 +101,10 @@ def test_pty_passes_sentences_untouched_and_unplug_is_seen_by_the_reader(tmp_pat
         assert os.path.realpath(link) == pty.slave_path
         fd = os.open(pty.path, os.O_RDONLY | os.O_NOCTTY)
         assert pty.write(b"$GNHDT,1.0,T*2C\r\n")
+        assert not pty.drain(0.1) and pty.unread() == 17  # nobody has read it yet
         select.select([fd], [], [], 1.0)
         assert os.read(fd, 100) == b"$GNHDT,1.0,T*2C\r\n"  # raw mode: CR LF unchanged
+        assert pty.unread() == 0 and pty.drain(0.05)
         old = pty.slave_path
         pty.unplug()
         assert not pty.write(b"$GNHDT,2.0,T*2F\r\n") and pty.dropped == 1

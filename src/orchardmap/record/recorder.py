@@ -573,7 +573,9 @@ class Recorder:
         last_flush = time.monotonic()
         try:
             while True:
-                stopping = self._stop_writer.is_set()  # read before draining: nothing is left behind
+                stopping = (
+                    self._stop_writer.is_set()
+                )  # read before draining: nothing is left behind
                 item = q.pop()
                 while item is not None:
                     self._write_batch(*item)

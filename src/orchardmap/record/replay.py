@@ -8,10 +8,13 @@ or as UDP datagrams. The recording is streamed, so a drive of any length replays
 from __future__ import annotations
 
 import errno
+import fcntl
 import logging
 import os
 import select
 import socket
+import sys
+import termios
 import threading
 import time
 import tty
@@ -121,7 +124,35 @@ class NmeaPty:
             self.written += 1
             return True
 
-    def close(self) -> None:
+    def unread(self) -> int:
+        """Bytes written that the reader has not taken yet (-1 if unknown)."""
+        with self._lock:
+            if self._slave < 0:
+                return 0
+            try:
+                buf = fcntl.ioctl(self._slave, termios.FIONREAD, b"\0\0\0\0")
+            except OSError:
+                return -1
+            return int.from_bytes(buf, sys.byteorder)
+
+    def drain(self, timeout_s: float = 1.0) -> bool:
+        """Wait until the reader has taken everything written (closing the terminal earlier
+        would throw the rest away); True if it did within ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        # Written bytes pass the kernel's flip buffer before the slave counts them as readable:
+        # only an empty queue seen twice, some milliseconds apart, means the reader has them all.
+        empty_seen = 0
+        while empty_seen < 2:
+            time.sleep(0.02)
+            empty_seen = empty_seen + 1 if self.unread() <= 0 else 0
+            if empty_seen < 2 and time.monotonic() >= deadline:
+                return False
+        return True
+
+    def close(self, drain_s: float = 1.0) -> None:
+        """Give the reader up to ``drain_s`` to take what is buffered, then close."""
+        if self.plugged and drain_s > 0:
+            self.drain(drain_s)
         self.unplug()
         if self.link is not None and self.link.is_symlink():
             self.link.unlink()
