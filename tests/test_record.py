@@ -236,3 +236,13 @@ def test_recorder_in_process_records_and_stops_cleanly(tmp_path):
     assert [d.payload for d in iter_datagrams(tmp_path / "in.pcap")] == [p.tobytes() for p in pkts]
     assert summary.bytes_written == (tmp_path / "in.pcap").stat().st_size
     assert threading.active_count() < 10
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"msop_port": 70000}, {"msop_port": 0}, {"difop_port": -1}, {"lidar_ip": "192.168.1"},
+     {"bind_ip": "localhost:6699"}, {"rotate_mb": 0}, {"flush_interval_s": 2.0}],
+)
+def test_recorder_rejects_bad_arguments(tmp_path, kwargs):
+    with pytest.raises(InputError):
+        Recorder(tmp_path / "x.pcap", **kwargs)

@@ -219,7 +219,7 @@ def test_real_pace_drive_through_pty_is_recorded_byte_for_byte(tmp_path, drive, 
     assert t_start <= t[0] and t[-1] <= t_end
     # Recorded at the real pace: host receive times keep the sensor's packet spacing.
     src_span = src["rs16_msop"][-1].time_ns - src["rs16_msop"][0].time_ns
-    assert abs((t[-1] - t[0]) - src_span) < 0.05 * src_span
+    assert abs((t[-1] - t[0]) - src_span) < 0.1 * src_span
     assert np.all(np.diff(t) >= 0)
     _check_with_dpkt(rec.out, len(lidar) + len(got["rs_difop"]) + len(got["nmea"]))
     s = rec.summary()

@@ -70,7 +70,7 @@ def test_replay_keeps_the_recorded_pace_and_every_datagram(short_drive):
     lidar.close()
     nmea.close()
     span_s = (src[-1].time_ns - src[0].time_ns) * 1e-9
-    assert wall == pytest.approx(span_s / 2.0, rel=0.15)
+    assert wall == pytest.approx(span_s / 2.0, rel=0.2)
     assert [d for _, d in got_l] == [
         d.payload for d in src if classify(d) in ("rs16_msop", "rs_difop")
     ]

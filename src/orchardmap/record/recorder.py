@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import bisect
 import errno
+import ipaddress
 import logging
 import os
 import select
@@ -41,7 +42,7 @@ from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from orchardmap.errors import RecorderError
+from orchardmap.errors import InputError, RecorderError
 from orchardmap.io.pcapwrite import (
     GNSS_IP,
     GNSS_MAC,
@@ -405,9 +406,18 @@ class Recorder:
         queue_batches: int = 20000,
     ) -> None:
         if rotate_mb is not None and rotate_mb <= 0:
-            raise RecorderError(f"--rotate-mb must be positive, got {rotate_mb}")
+            raise InputError(f"--rotate-mb must be positive, got {rotate_mb}")
+        for name, port in (("--msop-port", msop_port), ("--difop-port", difop_port)):
+            if not 0 <= int(port) <= 65535 or (name == "--msop-port" and port == 0):
+                raise InputError(f"{name} must be a UDP port (1..65535), got {port}")
+        for name, addr in (("--lidar-ip", lidar_ip), ("--bind", bind_ip)):
+            if addr:
+                try:
+                    ipaddress.IPv4Address(addr)
+                except ValueError as exc:
+                    raise InputError(f"{name} must be an IPv4 address, got {addr!r}") from exc
         if not 0 < flush_interval_s <= 1.0:
-            raise RecorderError("flush_interval_s must be within (0, 1] s")
+            raise InputError("flush_interval_s must be within (0, 1] s")
         self.output = Path(output)
         self.msop_port = msop_port
         self.difop_port = difop_port
