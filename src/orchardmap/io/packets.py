@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO, NamedTuple
 
+import numpy as np
+
 from orchardmap.errors import PcapError, UnknownFormatError
 
 log = logging.getLogger(__name__)
@@ -528,9 +530,12 @@ def _skipped(stats: ReadStats, name: str, bad: int, good: int) -> None:
     )
 
 
-def _resync_pcap(f: BinaryIO, start: int, rec, nano: bool, last_sec: int | None) -> int | None:
+def _resync_pcap(
+    f: BinaryIO, start: int, order: str, nano: bool, last_sec: int | None
+) -> int | None:
     """File offset of the next place where two record headers in a row look right, or None."""
     frac_max = 1_000_000_000 if nano else 1_000_000
+    rec = struct.Struct(order + "IIII").unpack_from
 
     def plausible(sec: int, frac: int, caplen: int, origlen: int) -> bool:
         return (
@@ -545,10 +550,9 @@ def _resync_pcap(f: BinaryIO, start: int, rec, nano: bool, last_sec: int | None)
         f.seek(offset)
         window = f.read(_RESYNC_WINDOW + _MAX_CAPLEN + 32)
         at_eof = len(window) < _RESYNC_WINDOW + _MAX_CAPLEN + 32
-        for i in range(min(_RESYNC_WINDOW, max(0, len(window) - 15))):
+        limit = min(_RESYNC_WINDOW, max(0, len(window) - 15))
+        for i in _header_candidates(window, limit, order, frac_max, last_sec).tolist():
             h = rec(window, i)
-            if not plausible(*h):
-                continue
             nxt = i + 16 + h[2]
             if at_eof and nxt == len(window):
                 return offset + i
@@ -558,6 +562,28 @@ def _resync_pcap(f: BinaryIO, start: int, rec, nano: bool, last_sec: int | None)
             return None
         offset += _RESYNC_WINDOW
     return None
+
+
+def _header_candidates(
+    window: bytes, limit: int, order: str, frac_max: int, last_sec: int | None
+) -> np.ndarray:
+    """Sorted offsets below ``limit`` whose 16 bytes could be a pcap record header (vectorised
+    over the four byte alignments of 32-bit words)."""
+    found = []
+    for a in range(4):
+        m = (len(window) - a) // 4
+        if m < 4:
+            continue
+        w = np.frombuffer(window, np.dtype(order + "u4"), count=m, offset=a).astype(np.int64)
+        sec, frac, cap, orig = w[:-3], w[1:-2], w[2:-1], w[3:]
+        ok = (cap <= _MAX_CAPLEN) & (cap <= orig) & (orig <= 4 * _MAX_CAPLEN) & (frac < frac_max)
+        if last_sec is not None:
+            ok &= np.abs(sec - last_sec) < 7 * 86400
+        idx = a + 4 * np.flatnonzero(ok)
+        found.append(idx[idx < limit])
+    if not found:
+        return np.zeros(0, np.int64)
+    return np.sort(np.concatenate(found))
 
 
 _PCAPNG_BLOCK_TYPES = {1, 2, 3, 4, 5, 6, 9, 10, _PCAPNG_SHB, 0x00000BAD, 0x40000BAD}
@@ -646,7 +672,7 @@ def _iter_pcap(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
                 # The record walk lost its place: find the next run of good record headers.
                 problems["corrupt_record"] += 1
                 bad = base + pos
-                good = _resync_pcap(f, bad + 1, rec, nano, None if last is None else last // giga)
+                good = _resync_pcap(f, bad + 1, order, nano, None if last is None else last // giga)
                 if good is None:
                     _truncated(stats, name, bad, f"record header claims {caplen} bytes")
                     break
@@ -665,7 +691,7 @@ def _iter_pcap(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
                     # Either the capture was cut off here, or this header is damaged and good
                     # records follow: only a run of good headers after it tells which.
                     good = _resync_pcap(
-                        f, base + 1, rec, nano, None if last is None else last // giga
+                        f, base + 1, order, nano, None if last is None else last // giga
                     )
                     if good is None:
                         _truncated(
