@@ -99,12 +99,20 @@ def packet_geometry(k: np.ndarray, t0_us: int, lp: LidarParams):
     return t_us, az, az_slot, fire_s
 
 
+_AZ = np.radians(np.arange(36000) * 0.01)
+_COS_AZ, _SIN_AZ = np.cos(_AZ), np.sin(_AZ)
+del _AZ
+
+
 def lidar_rays(az_slot: np.ndarray, lasers: np.ndarray, vertical_deg: np.ndarray):
-    """Beam origins (lens centre) and unit directions in the LiDAR frame, (N, 3) each."""
-    a = np.radians(az_slot.astype(np.float64) * 0.01)
-    w = np.radians(vertical_deg[lasers])
-    ca, sa = np.cos(a), np.sin(a)
-    cw, sw = np.cos(w), np.sin(w)
+    """Beam origins (lens centre) and unit directions in the LiDAR frame, (N, 3) each.
+
+    Azimuths are integer 0.01° (any value; taken modulo 360°), trig in double precision.
+    """
+    idx = np.mod(az_slot, 36000)
+    ca, sa = _COS_AZ[idx], _SIN_AZ[idx]
+    w = np.radians(vertical_deg)
+    cw, sw = np.cos(w)[lasers], np.sin(w)[lasers]
     origin = np.stack([rs16.RX_M * ca, -rs16.RX_M * sa, np.zeros_like(ca)], axis=-1)
     direction = np.stack([cw * ca, -cw * sa, sw], axis=-1)
     return origin, direction

@@ -96,9 +96,22 @@ class PoseGrid:
     alley: np.ndarray         # pass number (0, 1, ...) or -1 in a turn / at rest
 
     def interp(self, t: np.ndarray) -> dict[str, np.ndarray]:
-        """Pose columns at times ``t`` (UTC seconds), linear interpolation."""
-        return {k: np.interp(t, self.time_s, getattr(self, k))
-                for k in ("x", "y", "z", "heading_row", "pitch", "roll")}
+        """Pose columns at times ``t`` (UTC seconds), linear interpolation (clamped at the ends).
+
+        The grid is regular, so the interval is found by division, not by search.
+        """
+        t = np.asarray(t, np.float64)
+        n = self.time_s.shape[0]
+        dt = (self.time_s[-1] - self.time_s[0]) / (n - 1)
+        u = (t - self.time_s[0]) / dt
+        i = np.clip(np.floor(u).astype(np.int64), 0, n - 2)
+        w = np.clip(u - i, 0.0, 1.0)
+        out = {}
+        for k in ("x", "y", "z", "heading_row", "pitch", "roll"):
+            col = getattr(self, k)
+            a = col[i]
+            out[k] = a + (col[i + 1] - a) * w
+        return out
 
 
 def vehicle_rotation(heading_row, pitch, roll):
