@@ -146,6 +146,9 @@ def write_report(
         if m:
             rows.append([name, m.get("n"), m.get("rmse_m"), m.get("rrmse_pct"),
                          m.get("mape_pct"), m.get("bias_m"), m.get("r2")])
+    for key, m in (summary.get("vs_true_heights") or {}).items():
+        rows.append([f"{key}, against the simulator's true heights", m.get("n"), m.get("rmse_m"),
+                     m.get("rrmse_pct"), m.get("mape_pct"), m.get("bias_m"), m.get("r2")])
     rows.append(["paper's own result (20 pear trees)", 20, 0.42, 10.86, 8.16, None, None])
     parts.append(_table(["method", "n", "RMSE (m)", "rRMSE (%)", "MAPE (%)", "bias (m)", "R²"],
                         rows))

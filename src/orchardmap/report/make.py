@@ -275,6 +275,18 @@ def make_report(
     return {"report": path, "figures": figs}
 
 
+def _against_true_heights(truth: dict, res) -> dict | None:
+    """Both methods against the simulator's true heights (the field sheet adds ruler noise)."""
+    from orchardmap.evaluate import height_metrics
+
+    true = {str(t.get("tree_id")): t.get("height_m") for t in truth.get("trees", [])}
+    h = np.array([np.nan if true.get(str(i)) is None else float(true[str(i)])
+                  for i in res.trees.tree_id])
+    if not np.isfinite(h).any():
+        return None
+    return {m: height_metrics(h, res.per_tree[f"{m}_m"]) for m in ("paper", "improved")}
+
+
 def evaluate_and_report(
     map_path: str | Path,
     trees_path: str | Path,
@@ -341,11 +353,14 @@ def evaluate_and_report(
                    n_passes=128 if points_path is not None else 0,
                    on_chunk=sampler if points_path is not None else None, progress=progress)
     gaps = None
+    vs_truth = None
     if truth_dir is not None:
         tj = Path(truth_dir) / "truth.json"
         if tj.is_file():
             try:
-                gaps = gaps_from_truth(_json.loads(tj.read_text()), geo)
+                truth = _json.loads(tj.read_text())
+                gaps = gaps_from_truth(truth, geo)
+                vs_truth = _against_true_heights(truth, res)
             except (ValueError, KeyError, TypeError, InputError) as exc:
                 log.warning("%s: no gaps read (%s)", tj, exc)
     maps = maps or [{"path": map_path}]
@@ -354,6 +369,8 @@ def evaluate_and_report(
                         np.full(len(res.trees), np.nan), gaps)
     summary = res.summary()
     summary["voxel_study"] = study
+    if vs_truth is not None:
+        summary["vs_true_heights"] = vs_truth
     out = {"evaluation": res, "summary": summary}
     if outdir is not None:
         from orchardmap.voxels import map_info
