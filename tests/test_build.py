@@ -215,6 +215,10 @@ def test_points_file_is_utm_and_matches_the_map(built):
     assert set(np.unique(cls)) == {2, 5}
     assert int((cls == 5).sum()) == s["points"]["canopy"]
     assert {"pass_id", "frame", "ring", "range_m"} <= set(las.point_format.extra_dimension_names)
+    vlr = [v for v in las.header.vlrs if v.user_id == "orchardmap"][0]
+    meta = json.loads(vlr.record_data)
+    assert meta["row_angle_deg"] == pytest.approx(s["row_angle_deg"])
+    assert meta["config"]["mount"]["roll_deg"] == -45.0
     # back to the row frame independently (pyproj inverse UTM, pymap3d ENU): the canopy points
     # fall in the 0.25 m map's voxels with its counts
     can = np.flatnonzero(cls == 5)[::7]  # a subsample keeps the test quick

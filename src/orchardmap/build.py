@@ -338,7 +338,7 @@ class _Pending:
 class _CloudWriter:
     """Georeferenced classified LAZ/LAS (docs/architecture.md point-cloud contract)."""
 
-    def __init__(self, path: Path, origin, row_angle_deg: float) -> None:
+    def __init__(self, path: Path, origin, row_angle_deg: float, config: dict | None = None) -> None:
         import laspy
         from pyproj import CRS, Transformer
 
@@ -369,6 +369,13 @@ class _CloudWriter:
             laspy.ExtraBytesParams(name="ring", type=np.uint8),
             laspy.ExtraBytesParams(name="range_m", type=np.float32),
         ])
+        meta = {"origin": {"lat": lat0, "lon": lon0, "h": h0}, "row_angle_deg": row_angle_deg,
+                "frames": frame_definitions(), "config": config or {}, "version": __version__}
+        import json
+
+        hdr.vlrs.append(laspy.VLR(user_id="orchardmap", record_id=1,
+                                  description="build metadata (JSON)",
+                                  record_data=json.dumps(meta).encode()))
         self._hdr = hdr
         self._w = laspy.open(str(self.path), mode="w", header=hdr,
                              do_compress=self.path.suffix.lower() == ".laz")
@@ -507,7 +514,8 @@ def run_build(
             tx, ty, _ = geodetic2row(truth.lat_deg, truth.lon_deg, np.full(truth.lat_deg.size,
                                      traj.origin[2]), *traj.origin, row_angle)
             tcent = TreeCentroids(tx, ty)
-    writer = _CloudWriter(Path(points_path), traj.origin, row_angle) if points_path else None
+    writer = (_CloudWriter(Path(points_path), traj.origin, row_angle, cfg.to_json_dict())
+              if points_path else None)
     samplers = {1: TileSampler(two_pass_sample), -1: TileSampler(two_pass_sample)}
     rmin, rmax = cfg.range_filter.min_m, cfg.range_filter.max_m
     t_lo, t_hi = traj.time_range_s
