@@ -587,6 +587,7 @@ def _header_candidates(
 
 
 _PCAPNG_BLOCK_TYPES = {1, 2, 3, 4, 5, 6, 9, 10, _PCAPNG_SHB, 0x00000BAD, 0x40000BAD}
+_PCAPNG_BLOCK_TYPE_LIST = np.array(sorted(_PCAPNG_BLOCK_TYPES), np.int64)
 
 
 def _resync_pcapng(f: BinaryIO, start: int, order: str) -> int | None:
@@ -600,26 +601,22 @@ def _resync_pcapng(f: BinaryIO, start: int, order: str) -> int | None:
         f.seek(offset)
         window = f.read(_RESYNC_WINDOW + _MAX_CAPLEN + 128)
         at_eof = len(window) < _RESYNC_WINDOW + _MAX_CAPLEN + 128
-        for i in range(0, min(_RESYNC_WINDOW, max(0, len(window) - 11)), 4):
-            btype, blen = hdr(window, i)
-            if (
-                btype in _PCAPNG_BLOCK_TYPES
-                and 12 <= blen <= _MAX_CAPLEN + 64
-                and not blen % 4
-                and i + blen <= len(window)
-                and u32(window, i + blen - 4)[0] == blen
-                and btype != _PCAPNG_SHB  # a new section is found by its own magic below
-            ):
-                return offset + i
-            if (
-                btype == _PCAPNG_SHB
-                and i + 12 <= len(window)
-                and window[i + 8 : i + 12]
-                in (
-                    b"\x4d\x3c\x2b\x1a",
-                    b"\x1a\x2b\x3c\x4d",
-                )
-            ):
+        limit = min(_RESYNC_WINDOW, max(0, len(window) - 11))
+        w = np.frombuffer(window, np.dtype(order + "u4"), count=len(window) // 4).astype(np.int64)
+        btype, blen = w[:-1], w[1:]
+        ok = np.isin(btype, _PCAPNG_BLOCK_TYPE_LIST) & (
+            (btype == _PCAPNG_SHB) | ((blen >= 12) & (blen <= _MAX_CAPLEN + 64) & (blen % 4 == 0))
+        )
+        for k in np.flatnonzero(ok).tolist():
+            i = 4 * k
+            if i >= limit:
+                break
+            bt, bl = hdr(window, i)
+            if bt == _PCAPNG_SHB:
+                # a new section is recognised by its byte-order magic
+                if window[i + 8 : i + 12] in (b"\x4d\x3c\x2b\x1a", b"\x1a\x2b\x3c\x4d"):
+                    return offset + i
+            elif i + bl <= len(window) and u32(window, i + bl - 4)[0] == bl:
                 return offset + i
         if at_eof:
             return None
