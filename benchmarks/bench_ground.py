@@ -105,8 +105,8 @@ def rows() -> list[dict]:
         t = time.perf_counter()
         res = [(segment_ground(x, method="paper", ransac_n=n, seed=k).is_ground, lab)
                for k, (x, lab) in enumerate(sub)]
-        results[f"ours paper-literal ransac_n={n}"] = (_f1(res), (time.perf_counter() - t) / len(sub),
-                                                      len(sub))
+        dt = (time.perf_counter() - t) / len(sub)
+        results[f"ours paper-literal ransac_n={n}"] = (_f1(res), dt, len(sub))
     try:
         import open3d as o3d
     except ImportError:  # the [bench] extra is optional
@@ -138,11 +138,11 @@ def rows() -> list[dict]:
         out.append({"figure": f"ground time per frame, {name}", "value": dt * 1e3, "unit": "ms",
                     "reference": f"{ref_name}: {ref[1] * 1e3:.1f} ms" if ref else "",
                     "ratio": dt / ref[1] if ref else ""})
+    share = np.mean(np.concatenate([lab for _, lab in frames]) == 1)
     for n in (50, 3):
         out.append({"figure": f"random {n}-point samples that are all ground", "value":
                     _pure_fraction(frames, n), "unit": "fraction",
-                    "reference": f"ground share {np.mean(np.concatenate([lab for _, lab in frames]) == 1):.3f}",
-                    "ratio": ""})
+                    "reference": f"ground share {share:.3f}", "ratio": ""})
     return out
 
 

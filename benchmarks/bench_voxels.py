@@ -89,7 +89,8 @@ def rows() -> list[dict]:
     dt3 = time.perf_counter() - t
     out.append({"figure": "three sizes (0.1/0.25/0.5 m) fed the same points, points/s",
                 "value": n / dt3, "unit": "points/s",
-                "reference": "sum of the three single-size runs", "ratio": sum(best.values()) / dt3})
+                "reference": "sum of the three single-size runs",
+                "ratio": sum(best.values()) / dt3})
     # free-space traversal: rays from the sensor (1.5 m up, moving with the frames) to the points
     ray_frames = frames[:20]
     acc = VoxelAccumulator(0.25)

@@ -185,7 +185,7 @@ def test_tracker_reproducible_and_seeded():
     for _ in range(2):
         tr = GroundTracker(UP_LIDAR, seed=11)
         runs.append([tr.segment(f) for f in frames])
-    for a, b in zip(*runs):
+    for a, b in zip(*runs, strict=True):
         np.testing.assert_array_equal(a.is_ground, b.is_ground)
     assert [r.seeded for r in runs[0]][1:] == [True, True]
 

@@ -253,7 +253,7 @@ def test_rays_traversal_matches_dense_walk():
     acc = VoxelAccumulator(0.25)
     acc.add_rays(origin, hits, max_crossings=100)  # several blocks
     ijk, cnt = acc.ray_counts()
-    got = dict(zip(pack_keys(*ijk.T).tolist(), cnt.tolist()))
+    got = dict(zip(pack_keys(*ijk.T).tolist(), cnt.tolist(), strict=True))
     # reference: per ray, every voxel a 0.1 mm-step walk touches, minus the hit's own voxel
     ref: dict[int, int] = {}
     for h in hits:

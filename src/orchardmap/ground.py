@@ -201,7 +201,8 @@ def _normalise_expected(expected_normal) -> np.ndarray | None:
         return None
     e = np.asarray(expected_normal, dtype=np.float64).reshape(-1)
     if e.shape != (3,) or not np.all(np.isfinite(e)) or np.linalg.norm(e) == 0:
-        raise InputError(f"expected_normal must be 3 finite numbers, not zero; got {expected_normal!r}")
+        raise InputError(
+            f"expected_normal must be 3 finite numbers, not zero; got {expected_normal!r}")
     return e / np.linalg.norm(e)
 
 
@@ -219,7 +220,9 @@ def _check_seed_plane(seed_plane) -> np.ndarray | None:
     return p / norm
 
 
-def _refit(xyz: np.ndarray, plane: np.ndarray, thr: float, rounds: int) -> tuple[np.ndarray, np.ndarray]:
+def _refit(
+    xyz: np.ndarray, plane: np.ndarray, thr: float, rounds: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares refit on the inliers, ``rounds`` times; returns (plane, inlier mask)."""
     mask = np.abs(plane_distance_m(xyz, plane)) < thr
     for _ in range(rounds):

@@ -871,7 +871,7 @@ def map_info(path) -> dict:
         lo = ijk.min(axis=0) * voxel_m
         hi = (ijk.max(axis=0) + 1.0) * voxel_m
         b = {f"{ax}_{w}_m": float(v) for w, vals in (("min", lo), ("max", hi))
-             for ax, v in zip("xyz", vals)}
+             for ax, v in zip("xyz", vals, strict=True)}
         origin = meta.get("origin")
         if origin:
             from orchardmap.geo.frames import row2geodetic
