@@ -154,18 +154,22 @@ def intersect_ground(orchard: Orchard, origin: np.ndarray, direction: np.ndarray
     return t
 
 
-def _ellipsoid(o, v, cx, cy, cz, ax, ay, az):
-    """Entry/exit distance of rays (o, v) through axis-aligned ellipsoids; NaN when missed."""
-    px = (o[:, 0] - cx) / ax
-    py = (o[:, 1] - cy) / ay
-    pz = (o[:, 2] - cz) / az
-    qx = v[:, 0] / ax
-    qy = v[:, 1] / ay
-    qz = v[:, 2] / az
+def _ellipsoid(c, cx, cy, cz, ax, ay, az):
+    """Entry/exit distance of rays through axis-aligned ellipsoids; NaN when missed.
+
+    ``c`` holds the rays as components ``(ox, oy, oz, dx, dy, dz)``.
+    """
+    ox, oy, oz, dx, dy, dz = c
+    px = (ox - cx) / ax
+    py = (oy - cy) / ay
+    pz = (oz - cz) / az
+    qx = dx / ax
+    qy = dy / ay
+    qz = dz / az
     a = qx * qx + qy * qy + qz * qz
     b = px * qx + py * qy + pz * qz
-    c = px * px + py * py + pz * pz - 1.0
-    disc = b * b - a * c
+    cc = px * px + py * py + pz * pz - 1.0
+    disc = b * b - a * cc
     with np.errstate(invalid="ignore"):
         s = np.sqrt(disc)
     t0 = (-b - s) / a
@@ -182,54 +186,54 @@ def _porous_stop(t0, t1, mu, e):
     return np.where(ok, ts, np.inf)
 
 
+def _expand(lo, hi):
+    """For integer ranges [lo, hi] per item: (item index, value) of every member."""
+    count = np.maximum(hi - lo + 1, 0)
+    total = int(count.sum())
+    item = np.repeat(np.arange(lo.shape[0]), count)
+    start = np.repeat(np.cumsum(count) - count, count)
+    return item, np.repeat(lo, count) + (np.arange(total) - start)
+
+
 def _candidates(orchard: Orchard, origin, direction, t_far):
     """Ray–slot pairs: ray index, slot index, and the lowest and highest z of the ray's chord
     through the row's slab (for culling by height)."""
     p = orchard.params
     w = orchard.slot_half_width_m
     hl = orchard.slot_half_length_m
-    ox, oy = origin[:, 0], origin[:, 1]
-    dx, dy = direction[:, 0], direction[:, 1]
-    oz, dz = origin[:, 2], direction[:, 2]
-    rays, slots, zlo, zhi = [], [], [], []
+    ox, oy, oz = origin[:, 0], origin[:, 1], origin[:, 2]
+    dx, dy, dz = direction[:, 0], direction[:, 1], direction[:, 2]
+    # Rows the ray's chord [0, t_far] can reach.
+    reach = np.flatnonzero(np.isfinite(t_far))
+    x_end = ox[reach] + t_far[reach] * dx[reach]
+    x_min = np.minimum(ox[reach], x_end)
+    x_max = np.maximum(ox[reach], x_end)
+    i_lo = np.maximum(np.ceil((x_min - w) / p.row_spacing_m), 0).astype(np.int64)
+    i_hi = np.minimum(np.floor((x_max + w) / p.row_spacing_m), p.rows - 1).astype(np.int64)
+    item, row = _expand(i_lo, i_hi)
+    r = reach[item]
+    xr = row * p.row_spacing_m
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv_dx = 1.0 / dx
-        for i in range(p.rows):
-            xr = i * p.row_spacing_m
-            ta = (xr - w - ox) * inv_dx
-            tb = (xr + w - ox) * inv_dx
-            t_lo = np.fmax(np.fmin(ta, tb), 0.0)
-            t_hi = np.fmin(np.fmax(ta, tb), t_far)
-            inside = np.abs(ox - xr) <= w
-            t_lo = np.where(inside & (dx == 0), 0.0, t_lo)
-            t_hi = np.where(inside & (dx == 0), t_far, t_hi)
-            sel = np.flatnonzero(t_lo < t_hi)
-            if sel.size == 0:
-                continue
-            y_lo = oy[sel] + t_lo[sel] * dy[sel]
-            y_hi = oy[sel] + t_hi[sel] * dy[sel]
-            y_min = np.minimum(y_lo, y_hi)
-            y_max = np.maximum(y_lo, y_hi)
-            j_lo = np.maximum(np.ceil((y_min - hl) / p.plant_spacing_m), 0).astype(np.int64)
-            j_hi = np.minimum(np.floor((y_max + hl) / p.plant_spacing_m),
-                              p.trees_per_row - 1).astype(np.int64)
-            count = np.maximum(j_hi - j_lo + 1, 0)
-            total = int(count.sum())
-            if total == 0:
-                continue
-            r = np.repeat(sel, count)
-            start = np.repeat(np.cumsum(count) - count, count)
-            j = np.repeat(j_lo, count) + (np.arange(total) - start)
-            za = oz[sel] + t_lo[sel] * dz[sel]
-            zb = oz[sel] + t_hi[sel] * dz[sel]
-            rays.append(r)
-            slots.append(i * p.trees_per_row + j)
-            zlo.append(np.repeat(np.minimum(za, zb), count))
-            zhi.append(np.repeat(np.maximum(za, zb), count))
-    if not rays:
-        e = np.zeros(0, np.int64)
-        return e, e, np.zeros(0), np.zeros(0)
-    return np.concatenate(rays), np.concatenate(slots), np.concatenate(zlo), np.concatenate(zhi)
+        inv = 1.0 / dx[r]
+        ta = (xr - w - ox[r]) * inv
+        tb = (xr + w - ox[r]) * inv
+        t_lo = np.fmax(np.fmin(ta, tb), 0.0)
+        t_hi = np.fmin(np.fmax(ta, tb), t_far[r])
+    parallel = dx[r] == 0  # inside the slab all along (the row range says so)
+    t_lo = np.where(parallel, 0.0, t_lo)
+    t_hi = np.where(parallel, t_far[r], t_hi)
+    keep = np.flatnonzero(t_lo < t_hi)
+    r, row, t_lo, t_hi = r[keep], row[keep], t_lo[keep], t_hi[keep]
+    y_lo = oy[r] + t_lo * dy[r]
+    y_hi = oy[r] + t_hi * dy[r]
+    j_lo = np.maximum(np.ceil((np.minimum(y_lo, y_hi) - hl) / p.plant_spacing_m), 0)
+    j_hi = np.minimum(np.floor((np.maximum(y_lo, y_hi) + hl) / p.plant_spacing_m),
+                      p.trees_per_row - 1)
+    item, j = _expand(j_lo.astype(np.int64), j_hi.astype(np.int64))
+    za = oz[r] + t_lo * dz[r]
+    zb = oz[r] + t_hi * dz[r]
+    return (r[item], row[item] * p.trees_per_row + j, np.minimum(za, zb)[item],
+            np.maximum(za, zb)[item])
 
 
 def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
@@ -274,8 +278,12 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
     ray, slot, zlo, zhi = _candidates(orchard, origin, direction, t_far)
     if ray.size == 0:
         return CastResult(best_t, label, owner, cos_inc)
-    o = origin[ray]
-    v = direction[ray]
+    comps = [np.ascontiguousarray(a) for a in (*origin.T, *direction.T)]
+
+    def rays_of(sel):
+        r = ray[sel]
+        return tuple(a[r] for a in comps)
+
     hits = []  # (pair indices, stop t (P, S), label, owner, cos)
 
     def add(sel, ts, lab, own, cos):
@@ -289,12 +297,13 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
                          & (zlo <= top[slot]))
     if sel.size:
         s = slot[sel]
-        t0, t1 = _ellipsoid(o[sel], v[sel], orchard.crown_cx[s], orchard.crown_cy[s],
+        c = rays_of(sel)
+        t0, t1 = _ellipsoid(c, orchard.crown_cx[s], orchard.crown_cy[s],
                             orchard.crown_cz[s], orchard.crown_ax[s], orchard.crown_ay[s],
                             orchard.crown_az[s])
         zc = orchard.crown_zcut[s]
-        vz = v[sel, 2]
-        oz = o[sel, 2]
+        vz = c[5]
+        oz = c[2]
         with np.errstate(divide="ignore", invalid="ignore"):
             tc = (zc - oz) / vz
         # z >= zcut on t > tc when rising, t < tc when falling.
@@ -316,16 +325,17 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
     sel = np.flatnonzero(orchard.present[slot] & (zlo <= orchard.trunk_ztop[slot]))
     if sel.size:
         s = slot[sel]
-        px = o[sel, 0] - orchard.base_x[s]
-        py = o[sel, 1] - orchard.base_y[s]
-        qx, qy = v[sel, 0], v[sel, 1]
+        c = rays_of(sel)
+        px = c[0] - orchard.base_x[s]
+        py = c[1] - orchard.base_y[s]
+        qx, qy = c[3], c[4]
         a = qx * qx + qy * qy
         b = px * qx + py * qy
-        c = px * px + py * py - orchard.trunk_r[s] ** 2
-        disc = b * b - a * c
+        cc = px * px + py * py - orchard.trunk_r[s] ** 2
+        disc = b * b - a * cc
         with np.errstate(invalid="ignore", divide="ignore"):
             tin = (-b - np.sqrt(disc)) / a
-            zin = o[sel, 2] + tin * v[sel, 2]
+            zin = c[2] + tin * c[5]
             ok = (disc > 0) & (tin > 0) & (zin <= orchard.trunk_ztop[s]) & \
                  (zin >= orchard.base_z[s] - 0.2)
         k = np.flatnonzero(ok)
@@ -345,7 +355,7 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
                           & (zlo <= (orchard.branch_cz + orchard.branch_az)[slot]))
     if selb.size:
         s = slot[selb]
-        t0, t1 = _ellipsoid(o[selb], v[selb], orchard.branch_cx[s], orchard.branch_cy[s],
+        t0, t1 = _ellipsoid(rays_of(selb), orchard.branch_cx[s], orchard.branch_cy[s],
                             orchard.branch_cz[s], orchard.branch_ax[s], orchard.branch_ay[s],
                             orchard.branch_az[s])
         t1 = np.minimum(t1, t_far[ray[selb]])
@@ -367,7 +377,7 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
             continue
         s = slot[selw]
         a_ = orchard.weed_a[s, m]
-        t0, t1 = _ellipsoid(o[selw], v[selw], orchard.weed_cx[s, m], orchard.weed_cy[s, m],
+        t0, t1 = _ellipsoid(rays_of(selw), orchard.weed_cx[s, m], orchard.weed_cy[s, m],
                             orchard.weed_cz[s, m], a_, a_, orchard.weed_h[s, m])
         t1 = np.minimum(t1, t_far[ray[selw]])
         with np.errstate(invalid="ignore"):
