@@ -1,8 +1,9 @@
 """Ground split: F1 against the simulator's labels and time per frame, ours vs Open3D.
 
-Frames: a simulated ``paper``-preset drive (``ORCHARDMAP_BENCH_SIM`` = an existing simulate
-output folder to reuse one, else the ``small`` preset is simulated into a temporary folder),
-decoded by our RS-16 decoder, range filter 0.2-20 m. Truth: label 1 (ground, grass included)
+Frames: a simulated drive, decoded by our RS-16 decoder, range filter 0.2-20 m:
+``ORCHARDMAP_BENCH_SIM`` = an existing ``orchardmap simulate`` output folder to reuse, else
+the preset ``ORCHARDMAP_BENCH_PRESET`` (default ``small``; ``paper`` takes minutes) is simulated
+into a temporary folder. Truth: label 1 (ground, grass included)
 is ground; trunk, canopy and weed are not ("strict"). The paper's threshold keeps low weeds with
 the ground, so F1 with weeds counted as ground is given too.
 
@@ -53,9 +54,10 @@ def _frames() -> tuple[str, list]:
     from orchardmap.simulate.drive import simulate_drive
     from orchardmap.simulate.presets import preset
 
+    name = os.environ.get("ORCHARDMAP_BENCH_PRESET", "small")
     with tempfile.TemporaryDirectory() as tmp:
-        simulate_drive(tmp, preset("small"))
-        return "small preset", _load_frames(Path(tmp))
+        simulate_drive(tmp, preset(name))
+        return f"{name} preset", _load_frames(Path(tmp))
 
 
 def _f1(pairs) -> dict:
