@@ -7,6 +7,7 @@ traceback.
 
 from __future__ import annotations
 
+import gzip
 import shutil
 import struct
 import tempfile
@@ -156,6 +157,12 @@ def _write(name: str, data: bytes) -> Path:
 @given(mutated(BASE_PCAP))
 def test_mutated_pcap(data):
     _consume(_write("m.pcap", data))
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(mutated(gzip.compress(BASE_PCAP, mtime=0)))
+def test_mutated_gzip_pcap(data):
+    _consume(_write("m.pcap.gz", data))
 
 
 @settings(max_examples=60, **SETTINGS)

@@ -490,3 +490,38 @@ def test_damaged_length_pointing_past_the_end_is_not_mistaken_for_truncation(tmp
         got = list(iter_datagrams(write(tmp_path, "len.pcap", bytes(data)), stats=stats))
     assert [d.payload for d in got] == [MSOP, DIFOP, NMEA]
     assert stats.truncated_at is None and stats.problems["resync"] == 1
+
+
+def test_gzip_compressed_captures(tmp_path):
+    import gzip
+
+    payloads = [MSOP, NMEA, DIFOP, NMEA]
+    raw = classic_pcap([(T0 + i, ethernet(ip_udp(p, 6699, 6699))) for i, p in enumerate(payloads)])
+    path = write(tmp_path, "rec.pcap.gz", gzip.compress(raw))
+    assert detect_container(path) == "pcap"
+    stats = ReadStats()
+    assert [d.payload for d in iter_datagrams(path, stats=stats)] == payloads
+    assert stats.container == "pcap.gz"
+    ng = pcapng_file("<", [(1, 9)], [(0, T0, ethernet(ip_udp(MSOP, 6699, 6699)))])
+    assert [
+        d.payload for d in iter_datagrams(write(tmp_path, "x.pcapng.gz", gzip.compress(ng)))
+    ] == [MSOP]
+    # a cut-off gzip stream: every record decompressed before the cut is kept, with warnings
+    big = classic_pcap(
+        [
+            (T0 + i, ethernet(ip_udp(MSOP[:-8] + i.to_bytes(8, "big"), 6699, 6699)))
+            for i in range(3000)
+        ]
+    )
+    packed = gzip.compress(big)
+    cut = write(tmp_path, "cut.pcap.gz", packed[: len(packed) // 2])
+    stats = ReadStats()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        got = list(iter_datagrams(cut, stats=stats))
+    assert 1000 < len(got) < 3000
+    assert [int.from_bytes(d.payload[-8:], "big") for d in got] == list(range(len(got)))
+    assert stats.problems["gzip_damaged"] == 1
+    assert any("gzip stream damaged" in str(w.message) for w in caught)
+    with pytest.raises(UnknownFormatError, match="gzip"):
+        detect_container(write(tmp_path, "text.gz", gzip.compress(b"hello")))

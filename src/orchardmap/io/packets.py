@@ -21,11 +21,13 @@ their options), and the tests check every payload and stamp against ``UniversalR
 
 from __future__ import annotations
 
+import gzip
 import logging
 import os
 import socket
 import struct
 import warnings
+import zlib
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -86,6 +88,7 @@ _PCAP_MAGICS = {
     0x4D3CB2A1: (">", True),
 }
 _PCAPNG_SHB = 0x0A0D0D0A
+_GZIP_MAGIC = b"\x1f\x8b"
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -251,6 +254,17 @@ def detect_container(path: str | os.PathLike[str]) -> str:
             head = f.read(16)
     except OSError as exc:
         raise UnknownFormatError(f"{p}: cannot open ({exc.strerror or exc})") from exc
+    if head.startswith(_GZIP_MAGIC):
+        # a compressed capture (tcpdump -w - | gzip, Wireshark's .pcap.gz / .pcapng.gz)
+        with _SafeGzip(p) as g:
+            inner = g.read(16)
+        if len(inner) >= 4:
+            magic = struct.unpack_from("<I", inner)[0]
+            if magic in _PCAP_MAGICS:
+                return "pcap"
+            if magic == _PCAPNG_SHB:
+                return "pcapng"
+        raise UnknownFormatError(f"{p}: gzip file that holds no pcap or pcapng")
     if len(head) >= 4:
         magic = struct.unpack_from("<I", head)[0]
         if magic in _PCAP_MAGICS:
@@ -265,6 +279,49 @@ def detect_container(path: str | os.PathLike[str]) -> str:
             f"(rosbags-convert --src {p.name} --dst DIR)"
         )
     raise UnknownFormatError(f"{p}: not a pcap, pcapng or ROS 2 bag (first bytes {head[:8].hex()})")
+
+
+class _SafeGzip:
+    """A gzip file whose reads stop (with ``error`` set) at damage instead of raising, so that
+    everything decompressed before a cut-off or corrupt stream is kept."""
+
+    _PIECE = 1 << 18
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self._f = gzip.open(path, "rb")
+        self.error: str | None = None
+
+    def read(self, n: int = -1) -> bytes:
+        if self.error is not None:
+            return b""
+        out = []
+        left = n if n >= 0 else 1 << 62
+        while left > 0:
+            try:
+                piece = self._f.read(min(left, self._PIECE))
+            except (EOFError, OSError, zlib.error) as exc:
+                self.error = f"gzip stream damaged ({exc})"
+                break
+            if not piece:
+                break
+            out.append(piece)
+            left -= len(piece)
+        return b"".join(out)
+
+    def seek(self, offset: int) -> None:
+        try:
+            self._f.seek(offset)
+        except (EOFError, OSError, zlib.error) as exc:
+            self.error = f"gzip stream damaged ({exc})"
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self) -> _SafeGzip:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def iter_datagrams(
@@ -318,11 +375,22 @@ def _iter_raw(path: str | os.PathLike[str], stats: ReadStats) -> Iterator[Datagr
 
         yield from iter_bag_datagrams(path, stats=stats)
         return
-    with open(path, "rb") as f:
-        if kind == "pcap":
-            yield from _iter_pcap(f, stats, str(path))
-        else:
-            yield from _iter_pcapng(f, stats, str(path))
+    with open(path, "rb") as raw:
+        gz = raw.read(2) == _GZIP_MAGIC
+        raw.seek(0)
+        f = _SafeGzip(path) if gz else raw
+        with f:
+            if gz:
+                stats.container += ".gz"
+            if kind == "pcap":
+                yield from _iter_pcap(f, stats, str(path))
+            else:
+                yield from _iter_pcapng(f, stats, str(path))
+            if gz and f.error:
+                stats.problems["gzip_damaged"] += 1
+                warnings.warn(
+                    f"{path}: {f.error}; every record before the damage was read", stacklevel=2
+                )
 
 
 # --------------------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ import calendar
 import logging
 import os
 import struct
+import zlib
 from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -87,7 +88,7 @@ def _looks_like_nmea(p: Path) -> bool:
         else:
             with open(p, "rb") as f:
                 head = f.read(_NMEA_SNIFF)
-    except (OSError, EOFError, ValueError):  # gzip raises BadGzipFile (an OSError) or EOFError
+    except (OSError, EOFError, ValueError, zlib.error):  # gzip: BadGzipFile, EOFError, zlib
         return False
     if not head:
         return False
