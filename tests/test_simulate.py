@@ -133,8 +133,9 @@ def test_labels_consistent_with_geometry(small_scene):
     assert m.sum() > 5000
     s = own[m]
     assert np.all(o_.present[s])
-    q = (((x[m] - o_.crown_cx[s]) / o_.crown_ax[s]) ** 2 + ((y[m] - o_.crown_cy[s]) / o_.crown_ay[s])
-         ** 2 + ((z[m] - o_.crown_cz[s]) / o_.crown_az[s]) ** 2)
+    q = (((x[m] - o_.crown_cx[s]) / o_.crown_ax[s]) ** 2
+         + ((y[m] - o_.crown_cy[s]) / o_.crown_ay[s]) ** 2
+         + ((z[m] - o_.crown_cz[s]) / o_.crown_az[s]) ** 2)
     in_crown = (q <= 1 + 1e-9) & (z[m] >= o_.crown_zcut[s] - 1e-9)
     # Points outside their tree's crown must be in a branch it owns.
     out = np.flatnonzero(~in_crown)
@@ -247,10 +248,14 @@ def test_truth_trees_and_field_measurements(sim_small):
         assert abs(float(r["height_m"]) - t["height_m"]) < 0.25  # tower ruler, ~5 cm
         assert 3.0 <= t["height_m"] <= 4.5
     # Trees stand on the row lines at the given bearing.
-    x, y, _ = enu2row(np.array([t["e"] for t in trees]), np.array([t["n"] for t in trees]), 0, 12.75)
+    e = np.array([t["e"] for t in trees])
+    n = np.array([t["n"] for t in trees])
+    x, y, _ = enu2row(e, n, 0, 12.75)
     p = truth["orchard"]
-    assert np.abs(x - (np.array([t["row"] for t in trees]) - 1) * p["row_spacing_m"]).max() < 0.2
-    assert np.abs(y - (np.array([t["index"] for t in trees]) - 1) * p["plant_spacing_m"]).max() < 0.2
+    row = np.array([t["row"] for t in trees]) - 1
+    index = np.array([t["index"] for t in trees]) - 1
+    assert np.abs(x - row * p["row_spacing_m"]).max() < 0.2
+    assert np.abs(y - index * p["plant_spacing_m"]).max() < 0.2
     assert len(truth["trajectory"]["time_s"]) >= 10 * truth["duration_s"] - 1
 
 
@@ -281,7 +286,8 @@ def test_every_tree_top_is_hit(sim_small):
     lab = labels[pts["packet"], pts["slot"]]
     assert np.count_nonzero(lab == 0) == 0
     canopy = pts[lab == LABEL_CANOPY]
-    enu = lidar_to_enu(np.stack([canopy["x"], canopy["y"], canopy["z"]], 1), canopy["time_s"], truth)
+    xyz = np.stack([canopy["x"], canopy["y"], canopy["z"]], 1)
+    enu = lidar_to_enu(xyz, canopy["time_s"], truth)
     for t in truth["trees"]:
         if not t["present"]:
             continue
@@ -317,7 +323,7 @@ def _tiny():
 
 def test_same_seed_same_bytes_any_workers(tmp_path):
     a = simulate_drive(tmp_path / "a", _tiny())
-    b = simulate_drive(tmp_path / "b", _tiny(), workers=2)
+    simulate_drive(tmp_path / "b", _tiny(), workers=2)
     assert a.n_msop > 1000
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
     cfg = _tiny()

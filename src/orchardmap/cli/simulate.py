@@ -31,7 +31,7 @@ def register(app: typer.Typer) -> None:
 
 
 def simulate(
-    outdir: Path = typer.Argument(..., help="Output folder (created)."),
+    outdir: Path = typer.Argument(..., help="Output folder (created)."),  # noqa: B008
     preset: str = typer.Option("small", "--preset", help="small | paper | bumpy | slope"),
     seed: int = typer.Option(0, "--seed", help="Random seed."),
     row_angle: float = typer.Option(None, "--row-angle", help="Row bearing, degrees from north."),
@@ -94,15 +94,22 @@ def simulate(
             cfg.gnss.heading_sentence = heading
         if calibration is not None:
             if calibration not in ("calibrated", "nominal"):
-                raise ConfigError(f"--calibration must be calibrated or nominal, got {calibration!r}")
+                raise ConfigError(
+                    f"--calibration must be calibrated or nominal, got {calibration!r}")
             cfg.lidar.calibration = calibration
         if fix_dropouts:
             cfg.gnss.fix_spans = [(6.0, 10.0, 5), (12.0, 13.5, 0)]
         if workers < 1:
             raise ConfigError(f"--workers must be at least 1, got {workers}")
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-        from rich.progress import TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         console = Console(stderr=True)
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),

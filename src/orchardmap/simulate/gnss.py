@@ -184,7 +184,7 @@ def nmea_records(ep: GnssEpochs, origin: tuple[float, float, float], gp: GnssPar
 def _ddmmyy(t: float) -> str:
     import datetime as dt
 
-    d = dt.datetime.fromtimestamp(t, tz=dt.timezone.utc)
+    d = dt.datetime.fromtimestamp(t, tz=dt.UTC)
     return d.strftime("%d%m%y")
 
 
