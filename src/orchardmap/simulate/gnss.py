@@ -41,7 +41,7 @@ class GnssParams:
     sigma_pitch_deg: float = 0.3
     heading_sentence: str = "hdt"          # "hdt" or "tra"
     geoid_sep_m: float = -9.0
-    latency_s: float = 0.018
+    latency_s: float = 0.010
     baud: int = 115200
     #: Spans (start_s, end_s, quality) relative to the first epoch; quality 5 float, 0 lost.
     fix_spans: list = field(default_factory=list)

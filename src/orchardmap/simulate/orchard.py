@@ -155,6 +155,28 @@ class Ground:
             gy += ky * tmp
         return gx, gy
 
+    def surface_and_gradient(self, x, y):
+        """:meth:`surface` and :meth:`surface_gradient` in one pass (shared wave phases)."""
+        x = np.asarray(x, np.float64)
+        y = np.asarray(y, np.float64)
+        z = self.sx * x + self.sy * y + (self.grass_m - self.offset)
+        gx = np.full(z.shape, self.sx)
+        gy = np.full(z.shape, self.sy)
+        arg = np.empty_like(z)
+        tmp = np.empty_like(z)
+        for a, kx, ky, ph in self._all_waves():
+            np.multiply(x, kx, out=arg)
+            arg += ky * y
+            arg += ph
+            np.sin(arg, out=tmp)
+            tmp *= a
+            z += tmp
+            np.cos(arg, out=tmp)
+            tmp *= a
+            gx += kx * tmp
+            gy += ky * tmp
+        return z, gx, gy
+
     def to_dict(self) -> dict:
         return {
             "model": "z = sx*x + sy*y + sum(amp*sin(kx*x + ky*y + phase)) - offset (row frame, m)",

@@ -131,10 +131,10 @@ def intersect_ground(orchard: Orchard, origin: np.ndarray, direction: np.ndarray
             break
         xa = ox[act] + tt * dx[act]
         ya = oy[act] + tt * dy[act]
-        fa = oz[act] + tt * dz[act] - g.surface(xa, ya)
+        za, gx, gy = g.surface_and_gradient(xa, ya)
+        fa = oz[act] + tt * dz[act] - za
         done = np.abs(fa) < tolerance_m
         root[act[done]] = tt[done]
-        gx, gy = g.surface_gradient(xa, ya)
         dfdt = dz[act] - gx * dx[act] - gy * dy[act]
         below = fa <= 0
         la = np.where(below, lo[act], tt)
