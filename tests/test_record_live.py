@@ -209,6 +209,8 @@ def test_real_pace_drive_through_pty_is_recorded_byte_for_byte(tmp_path, drive, 
     got = by_kind(rec.out, read)
     assert sum(read.problems.values()) == 0
     assert stats.send_errors == 0 and stats.nmea_dropped == 0
+    every = np.array([d.time_ns for d in iter_datagrams(rec.out)])
+    assert np.all(np.diff(every) >= 0)  # LiDAR, DIFOP and NMEA merged in time order
     for kind in ("rs16_msop", "rs_difop", "nmea"):
         assert len(src[kind]) > 0
         assert [d.payload for d in got[kind]] == [d.payload for d in src[kind]], kind

@@ -11,7 +11,8 @@ Threads
   datagram as ancillary data; elsewhere the host time is ``time.time_ns()`` right after receive.
 * one :class:`~orchardmap.record.gnss_link.GnssLink` thread for the receiver (serial, UDP, TCP).
 * one writer thread: takes batches from a bounded queue (polled every 20 ms, so no wake-up per
-  datagram), writes them with
+  datagram), holds them 60 ms to merge the sockets' streams in receive-time order (each stream
+  keeps its arrival order), writes them with
   :class:`~orchardmap.io.pcapwrite.PcapWriter` and flushes + fsyncs at least every
   ``flush_interval_s`` (0.5 s by default), so a power cut or SIGKILL loses at most that much.
 
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import bisect
 import errno
+import heapq
 import ipaddress
 import logging
 import os
@@ -78,6 +80,8 @@ _PKTINFO = struct.Struct("@i4s4s")
 # socket, and how often the writer looks for new batches, seconds.
 _RX_COALESCE_S = 0.01
 _WRITER_PERIOD_S = 0.02
+# How long the writer holds records to merge the streams of different sockets in time order, ns.
+_REORDER_NS = 60_000_000
 # pcap record header + Ethernet + IPv4 + UDP headers around every payload.
 _RECORD_OVERHEAD = 16 + 14 + 20 + 8
 
@@ -332,6 +336,10 @@ def _try_setsockopt(sock: socket.socket, level: int, opt: int) -> bool:
         return False
 
 
+def _by_time(entry: tuple) -> int:
+    return entry[0]
+
+
 class _BatchQueue:
     """Bounded FIFO of batches between the receive threads and the writer.
 
@@ -441,6 +449,7 @@ class Recorder:
         self._closed_bytes = 0
         self.loss = LidarLossEstimator()
         self._loss_pending: list[bytes] = []
+        self._pending_records = 0
         self.gnss_state = GnssState()
         self.msop_packets = 0
         self.difop_packets = 0
@@ -581,23 +590,46 @@ class Recorder:
     def _writer_loop(self) -> None:
         q = self._queue
         last_flush = time.monotonic()
+        # Records wait per stream until the wall clock is _REORDER_NS past their receive stamp;
+        # the released prefixes of all streams are merged by stamp, so datagrams of different
+        # sockets reach the file in time order. A stream is only ever cut into prefixes, so it
+        # keeps its own arrival order whatever its stamps say, and a record held over a second
+        # (by the monotonic clock: a wall clock stepped back) goes out regardless.
+        pending: dict[str, deque] = {}
         try:
             while True:
-                stopping = (
-                    self._stop_writer.is_set()
-                )  # read before draining: nothing is left behind
+                stopping = self._stop_writer.is_set()  # read before draining: nothing left behind
+                mono = time.monotonic()
                 item = q.pop()
                 while item is not None:
-                    self._write_batch(*item)
-                    if time.monotonic() - last_flush >= self.flush_interval_s:
-                        self._flush()
-                        last_flush = time.monotonic()
+                    kind, batch = item
+                    stream = pending.setdefault(kind, deque())
+                    stream.extend((mono, rec[0], kind, rec) for rec in batch)
+                    self._pending_records += len(batch)
                     item = q.pop()
-                if stopping:
-                    break
+                wall_limit = time.time_ns() - _REORDER_NS
+                mono_limit = mono - 1.0
+                released = []
+                for stream in pending.values():
+                    out = []
+                    while stream and (stopping or stream[0][1] <= wall_limit or stream[0][0] <= mono_limit):
+                        _h, t, kind, rec = stream.popleft()
+                        out.append((t, kind, rec))
+                    if out:
+                        released.append(out)
+                if released:
+                    entries = (
+                        released[0]
+                        if len(released) == 1
+                        else list(heapq.merge(*released, key=_by_time))
+                    )
+                    self._pending_records -= len(entries)
+                    self._write_entries(entries)
                 if time.monotonic() - last_flush >= self.flush_interval_s:
                     self._flush()
                     last_flush = time.monotonic()
+                if stopping:
+                    break
                 time.sleep(_WRITER_PERIOD_S)
             self._flush()
             self._close_file()
@@ -624,12 +656,16 @@ class Recorder:
             if self._queue.pop() is None:
                 time.sleep(0.05)
 
-    def _write_batch(self, kind: str, batch: list) -> None:
+    def _write_entries(self, entries: list[tuple]) -> None:
+        """Write ``(time_ns, kind, record)`` entries in order; count them per kind."""
         pcap = self._pcap
-        if kind == "nmea":
-            for time_ns, src_ip, line in batch:
+        limit = self.rotate_bytes
+        msop = other = difop = 0
+        for _t, kind, rec in entries:
+            if kind == "nmea":
+                time_ns, src_ip, line = rec
                 self.gnss_state.feed(time_ns, line)
-                if self._full_after(pcap, len(line)):
+                if limit is not None and self._full_after(pcap, len(line)):
                     self._rotate()
                     pcap = self._pcap
                 pcap.write_udp(
@@ -642,9 +678,8 @@ class Recorder:
                     src_mac=GNSS_MAC,
                     dst_mac=HOST_MAC,
                 )
-            return
-        limit = self.rotate_bytes
-        for time_ns, src_ip, src_port, dst_ip, dst_port, payload in batch:
+                continue
+            time_ns, src_ip, src_port, dst_ip, dst_port, payload = rec
             if limit is not None and self._full_after(pcap, len(payload)):
                 self._rotate()
                 pcap = self._pcap
@@ -658,18 +693,21 @@ class Recorder:
                 src_mac=LIDAR_MAC,
                 dst_mac=HOST_MAC,
             )
-        if kind == "msop":
-            payloads = [item[5] for item in batch]
-            msop = sum(1 for p in payloads if len(p) == _MSOP_LEN and p[:8] == _MSOP_MAGIC)
-            self.msop_packets += msop
-            self.other_packets += len(batch) - msop
-            # The loss estimate runs in numpy; a call per datagram would cost more than the
-            # datagram, so payloads are gathered and estimated in chunks (at least every flush).
-            self._loss_pending += payloads
-            if len(self._loss_pending) >= 512:
-                self._estimate_loss()
-        else:
-            self.difop_packets += len(batch)
+            if kind == "msop":
+                if len(payload) == _MSOP_LEN and payload[:8] == _MSOP_MAGIC:
+                    msop += 1
+                else:
+                    other += 1
+                self._loss_pending.append(payload)
+            else:
+                difop += 1
+        self.msop_packets += msop
+        self.other_packets += other
+        self.difop_packets += difop
+        # The loss estimate runs in numpy; a call per datagram would cost more than the datagram,
+        # so payloads are gathered and estimated in chunks (at least at every flush).
+        if len(self._loss_pending) >= 512:
+            self._estimate_loss()
 
     def _estimate_loss(self) -> None:
         if self._loss_pending:
@@ -759,7 +797,7 @@ class Recorder:
             total_bytes=self._closed_bytes + current,
             files=len(self.files),
             free_bytes=self._free_bytes(),
-            queued=len(self._queue),
+            queued=len(self._queue) + self._pending_records,
             disk_full=self.disk_full,
         )
 
