@@ -175,3 +175,20 @@ def test_failed_decode_leaves_no_file_and_keeps_the_old_one(real_data, tmp_path,
     r = _run("decode", real_data / VLP_PCAP, "-o", tmp_path / "new.laz", "--sensor", "rs16")
     assert r.exit_code == 1 and not (tmp_path / "new.laz").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["pts.parquet"]
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".laz"])
+def test_info_on_a_decoded_point_file(real_data, tmp_path, decoders, suffix):
+    out = tmp_path / f"pts{suffix}"
+    assert _run("decode", real_data / VLP_PCAP, "-o", out).exit_code == 0
+    r = _run("info", out, "--json")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["points"] == len(read_points(out)) > 0
+    if suffix == ".laz":
+        assert s["las_version"] == "1.4" and "time_s" in s["extra_dimensions"]
+    else:
+        assert s["point_dtype_columns"] is True and s["frame_count"] == 2
+    assert _run("info", out).exit_code == 0
+    r = _run("decode", out, "-o", tmp_path / "again.csv")
+    assert r.exit_code == 1 and "point file, not a recording" in r.output

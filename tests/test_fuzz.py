@@ -375,15 +375,16 @@ def test_decoders_feed_anything(packets, t):
 runner = CliRunner()
 
 
-@settings(max_examples=25, **SETTINGS)
+@settings(max_examples=50, **SETTINGS)
 @given(
     st.one_of(
         mutated(BASE_PCAP), mutated(BASE_PCAPNG), mutated(BASE_NMEA), st.binary(max_size=200)
     ),
     st.sampled_from(["info", "decode"]),
+    st.sampled_from([".pcap", ".pcapng", ".nmea", ".parquet", ".laz", ".csv", ""]),
 )
-def test_cli_never_shows_a_traceback(data, command):
-    path = _write("cli.pcap", data)
+def test_cli_never_shows_a_traceback(data, command, suffix):
+    path = _write("cli" + suffix, data)
     args = (
         ["info", str(path), "--json"]
         if command == "info"

@@ -27,7 +27,7 @@ Examples:
 
   orchardmap info map.parquet
 
-Any input: pcap / pcapng, a ROS 2 bag (folder, .db3, .mcap), an NMEA log, or a voxel map (.parquet). Shows the sensors found, packets per port, duration, return mode, rpm, DIFOP, frames, NMEA sentences by type, fix-quality counts, whether heading is available, the LiDAR clock against the host clock, and every problem (bad checksums, truncation, time gaps, stray traffic) with a count. --quick reads packet headers only (no LiDAR decoding).
+Any input: pcap / pcapng (also .gz), a ROS 2 bag (folder, .db3, .mcap), an NMEA log, a voxel map (.parquet) or a point file (.parquet, .csv, .las, .laz). Shows the sensors found, packets per port, duration, return mode, rpm, DIFOP, frames, NMEA sentences by type, fix-quality counts, whether heading is available, the LiDAR clock against the host clock, and every problem (bad checksums, truncation, time gaps, stray traffic) with a count. --quick reads packet headers only (no LiDAR decoding).
 """  # noqa: E501 - one line per paragraph: rich reflows the help
 
 # Rough bytes per LiDAR packet in a capture (record header + Ethernet/IP/UDP + 1248-byte
@@ -41,7 +41,7 @@ def register(app: typer.Typer) -> None:
 
 def info(
     file: Path = typer.Argument(
-        ..., help="pcap, pcapng, ROS 2 bag, NMEA log or voxel map (.parquet)."
+        ..., help="pcap, pcapng, ROS 2 bag, NMEA log, voxel map or point file."
     ),
     as_json: bool = typer.Option(False, "--json", help="Print the whole summary as JSON."),
     nmea: Path = typer.Option(
@@ -57,7 +57,8 @@ def info(
 
         if not file.exists():
             raise _input_error(f"{file}: no such file or folder")
-        if detect_input(file) == "voxelmap":
+        kind = detect_input(file)
+        if kind == "voxelmap":
             from orchardmap.voxels import map_info
 
             summary = map_info(file)
@@ -65,6 +66,15 @@ def info(
                 typer.echo(json.dumps(summary, indent=2, default=str))
             else:
                 _print_map(summary)
+            return
+        if kind == "points":
+            from orchardmap.io.pointfile import point_file_info
+
+            summary = point_file_info(file)
+            if as_json:
+                typer.echo(json.dumps(summary, indent=2, default=str))
+            else:
+                _print_points(summary)
             return
         scan = open_scan(file, nmea_path=nmea, sensor=sensor)
         with progress_bar("reading", estimated_packets(file)) as update:
@@ -93,6 +103,8 @@ def _fmt(v) -> str:
         return f"{v:,.6g}"
     if isinstance(v, int):
         return f"{v:,}"
+    if isinstance(v, list) and all(isinstance(x, float) for x in v):
+        return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
     if isinstance(v, dict):
         return ", ".join(f"{k}: {_fmt(x)}" for k, x in v.items()) or "—"
     return str(v)
@@ -191,6 +203,13 @@ def _print_summary(s: dict) -> None:
         con.print(t)
     else:
         con.print("[green]no problems found[/green]")
+
+
+def _print_points(m: dict) -> None:
+    from rich.console import Console
+
+    rows = [(k.replace("_", " "), v) for k, v in m.items() if k != "columns"]
+    Console(highlight=False).print(_kv_table("Point file", rows))
 
 
 def _print_map(m: dict) -> None:

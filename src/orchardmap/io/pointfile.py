@@ -248,3 +248,97 @@ def _from_columns(cols: dict) -> np.ndarray:
     for name in POINT_DTYPE.names:
         out[name] = cols[name]
     return out
+
+
+def point_file_info(path: str | os.PathLike[str]) -> dict:
+    """Summary of a point file for ``orchardmap info``: points, columns, bounds, frames, time.
+
+    Works for the files :class:`PointWriter` writes and for other LAS/LAZ files (such as the
+    georeferenced cloud of ``orchardmap build``), reading headers and column statistics only
+    where the format allows.
+
+    Raises
+    ------
+    InputError
+        Unknown suffix, missing or unreadable file.
+    """
+    fmt = point_format(path)
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such file")
+    try:
+        if fmt in ("las", "laz"):
+            return _las_info(p, fmt)
+        if fmt == "parquet":
+            import pyarrow.parquet as pq
+
+            table = pq.read_table(p)
+        else:
+            import pyarrow.csv as pc
+
+            table = pc.read_csv(p)
+    except InputError:
+        raise
+    except Exception as exc:  # pyarrow / laspy raise their own types on damaged files
+        raise InputError(f"{p}: cannot read points ({exc})") from exc
+    return _columns_info(p, fmt, table)
+
+
+def _range(values: np.ndarray) -> list | None:
+    if values.size == 0:
+        return None
+    lo, hi = values.min(), values.max()
+    return [lo.item(), hi.item()]
+
+
+def _columns_info(p: Path, fmt: str, table) -> dict:
+    cols = {n: table.column(n).to_numpy() for n in table.column_names if n in POINT_DTYPE.names}
+    out: dict = {
+        "path": str(p),
+        "format": fmt,
+        "points": table.num_rows,
+        "columns": list(table.column_names),
+        "point_dtype_columns": all(n in table.column_names for n in POINT_DTYPE.names),
+    }
+    for name, key in (
+        ("x", "x_m"),
+        ("y", "y_m"),
+        ("z", "z_m"),
+        ("range_m", "range_m"),
+        ("frame", "frames"),
+        ("time_s", "time_s"),
+        ("ring", "rings"),
+    ):
+        if name in cols:
+            out[key] = _range(np.asarray(cols[name]))
+    if "frame" in cols and len(cols["frame"]):
+        out["frame_count"] = int(np.unique(cols["frame"]).size)
+    if "return" in cols and len(cols["return"]):
+        r, c = np.unique(cols["return"], return_counts=True)
+        out["points_by_return"] = {str(int(a)): int(b) for a, b in zip(r, c, strict=True)}
+    return out
+
+
+def _las_info(p: Path, fmt: str) -> dict:
+    import laspy
+
+    with laspy.open(p) as f:
+        h = f.header
+        try:
+            crs = h.parse_crs()
+        except Exception:  # a damaged or unknown CRS record is reported as absent
+            crs = None
+        extra = list(h.point_format.extra_dimension_names)
+        return {
+            "path": str(p),
+            "format": fmt,
+            "points": int(h.point_count),
+            "las_version": f"{h.version.major}.{h.version.minor}",
+            "point_format": int(h.point_format.id),
+            "crs": None if crs is None else crs.to_string(),
+            "mins": [float(v) for v in h.mins],
+            "maxs": [float(v) for v in h.maxs],
+            "scales": [float(v) for v in h.scales],
+            "extra_dimensions": extra,
+            "generating_software": h.generating_software,
+        }

@@ -57,7 +57,9 @@ _NMEA_SNIFF = 1 << 16
 
 
 def detect_input(path: str | os.PathLike[str]) -> str:
-    """What ``path`` is: ``pcap``, ``pcapng``, ``rosbag2``, ``nmea`` (a text log) or ``voxelmap``.
+    """What ``path`` is: ``pcap``, ``pcapng``, ``rosbag2``, ``nmea`` (a text log), ``voxelmap``
+    (Parquet with orchardmap map metadata) or ``points`` (a point file: Parquet, LAS/LAZ, or a
+    CSV whose header names x, y, z).
 
     Raises
     ------
@@ -65,8 +67,13 @@ def detect_input(path: str | os.PathLike[str]) -> str:
         None of these.
     """
     p = Path(path)
-    if p.suffix.lower() == ".parquet" and p.is_file():
-        return "voxelmap"
+    suffix = p.suffix.lower()
+    if suffix == ".parquet" and p.is_file():
+        return "voxelmap" if _has_map_metadata(p) else "points"
+    if suffix in (".las", ".laz") and p.is_file():
+        return "points"
+    if suffix == ".csv" and p.is_file() and _csv_has_xyz(p):
+        return "points"
     try:
         return detect_container(p)
     except UnknownFormatError as exc:
@@ -75,6 +82,25 @@ def detect_input(path: str | os.PathLike[str]) -> str:
     if _looks_like_nmea(p):
         return "nmea"
     raise UnknownFormatError(f"{p}: not a pcap, pcapng, ROS 2 bag or NMEA log")
+
+
+def _has_map_metadata(p: Path) -> bool:
+    import pyarrow.parquet as pq
+
+    try:
+        return b"orchardmap" in (pq.read_schema(p).metadata or {})
+    except Exception:  # not readable as Parquet: let the map reader report it
+        return True
+
+
+def _csv_has_xyz(p: Path) -> bool:
+    try:
+        with open(p, "rb") as f:
+            head = f.readline(4096).decode("ascii", "replace")
+    except OSError:
+        return False
+    names = {c.strip().strip('"') for c in head.split(",")}
+    return {"x", "y", "z"} <= names
 
 
 def _looks_like_nmea(p: Path) -> bool:
@@ -140,8 +166,10 @@ def open_scan(
     if not p.exists():
         raise InputError(f"{p}: no such file or folder")
     kind = detect_input(p)
-    if kind == "voxelmap":
-        raise InputError(f"{p}: a voxel map, not a recording")
+    if kind in ("voxelmap", "points"):
+        raise InputError(
+            f"{p}: a {'voxel map' if kind == 'voxelmap' else 'point file'}, not a recording"
+        )
     n = None
     if nmea_path is not None:
         n = Path(nmea_path)
