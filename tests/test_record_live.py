@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from orchardmap.io import nmea_write
 from orchardmap.io.packets import ReadStats, classify, iter_datagrams
 from orchardmap.io.pcapwrite import NMEA_PORT
 from orchardmap.record._testdrive import msop_packets, write_test_drive
@@ -329,7 +330,8 @@ def test_pty_unplugged_and_replugged_mid_drive(tmp_path, drive, recorders):
     src_nmea = [d.payload for d in src["nmea"]]
     it = iter(src_nmea)
     assert all(any(d.payload == x for x in it) for d in nmea)  # a subsequence, in order
-    assert len(src_nmea) - len(nmea) <= stats.nmea_dropped + 6  # lost: the unplugged second
+    # Lost: what was sent while unplugged, plus up to half a second of reopening the port.
+    assert len(src_nmea) - len(nmea) <= stats.nmea_dropped + 15
     assert any(d.time_ns < times["out"] for d in nmea)
     assert any(d.time_ns > times["in"] for d in nmea)  # recording went on after the replug
     assert stats.nmea_dropped > 0  # sentences sent while unplugged
@@ -420,6 +422,7 @@ def test_bad_nmea_over_udp_is_counted_and_recording_goes_on(tmp_path, recorders)
     )
     recorders.append(rec)
     rec.wait_for("recording to")
+    float_fix = nmea_write.gga(1.75e9, 39.9, 116.3, 50.0, -8.0, 5, 17, 0.8).encode()
     good = [b"$GNHDT,244.28,T*13", b"$GNTHS,244.65,A*18"]
     datagrams = [
         good[0] + b"\r\n",
@@ -427,13 +430,14 @@ def test_bad_nmea_over_udp_is_counted_and_recording_goes_on(tmp_path, recorders)
         b"$GNHDT,244.28,T*14\r\n",  # bad checksum: kept as received, counted bad
         good[1],  # no CR LF
         good[0] + b"\r\n" + good[1] + b"\r\n",  # two sentences in one datagram
+        float_fix,
     ]
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     for d in datagrams:
         s.sendto(d, ("127.0.0.1", gnss))
         time.sleep(0.02)
     s.close()
-    time.sleep(0.8)
+    time.sleep(1.3)  # a status line (one a second off a terminal) shows the last state
     assert rec.terminate() == 0, rec.stderr
     got = [d.payload for d in by_kind(rec.out)["nmea"]]
     assert got == [
@@ -442,9 +446,12 @@ def test_bad_nmea_over_udp_is_counted_and_recording_goes_on(tmp_path, recorders)
         good[1] + b"\r\n",
         good[0] + b"\r\n",
         good[1] + b"\r\n",
+        float_fix,
     ]
     summ = rec.summary()
-    assert summ["nmea_sentences"] == 5 and summ["nmea_bad"] == 1 and summ["nmea_skipped_bytes"] > 0
+    assert summ["nmea_sentences"] == 6 and summ["nmea_bad"] == 1 and summ["nmea_skipped_bytes"] > 0
+    assert "fix RTK float (below RTK fixed)" in rec.stderr
+    assert "hdg 244.7°" in rec.stderr and "sats 17" in rec.stderr
 
 
 def test_rotation_splits_the_drive_into_whole_files(tmp_path, drive, recorders):

@@ -24,7 +24,13 @@ LiDAR datagrams are kept as captured (real source address and ports), NMEA sente
 datagrams to port 10110, each stamped with its host receive time in nanoseconds. The file is
 flushed and fsynced every 0.5 s, so a power cut loses at most the last second. Ctrl-C or SIGTERM
 stops cleanly and prints a summary. A full disk stops the writing and leaves the file readable
-up to its last whole packet (exit code 1).
+up to its last whole packet (exit code 1). A serial receiver that is unplugged is reopened as
+soon as it is back (the gap is reported); point --gnss at a stable name such as
+/dev/serial/by-id/… so the replugged device is found again.
+
+On the vehicle: run as root (or with CAP_NET_ADMIN), or raise net.core.rmem_max
+(sysctl -w net.core.rmem_max=67108864), so the 64 MiB receive buffers ride out stalls; the
+serial port needs the user in the dialout group.
 """
 
 

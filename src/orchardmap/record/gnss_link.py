@@ -208,7 +208,8 @@ class GnssLink(threading.Thread):
             import serial
 
             try:
-                return serial.Serial(self.spec.path, self.spec.baud, timeout=0.2)
+                # exclusive: a second recorder (or gpsd) on the same port would steal bytes.
+                return serial.Serial(self.spec.path, self.spec.baud, timeout=0.2, exclusive=True)
             except (serial.SerialException, ValueError) as exc:
                 raise OSError(str(exc)) from exc
         if kind == "udp":
