@@ -7,7 +7,8 @@ temporary folder (24 s of drive, so the "5-minute" run is the whole, shorter dri
 Each build runs in a fresh subprocess (``run_build`` on the first 1 and 5 minutes of frames,
 ``--max-frames``), so peak RSS (``ru_maxrss``) is that build's alone. Throughput is drive
 seconds over the build's CPU seconds (one core; the machine may be shared, so wall time is
-reported beside it). Per-stage CPU seconds come from the build summary.
+reported beside it). Per-stage shares of the wall time come from the build summary (CPU-time
+clocks are too slow on this kind of sandbox to read per frame).
 Run: ``python benchmarks/run.py build``.
 """
 
@@ -79,9 +80,9 @@ def rows() -> list[dict]:
                     "value": round(drive / t["seconds"], 2), "unit": "x",
                     "reference": TARGET_X_REAL_TIME,
                     "ratio": round(drive / t["seconds"] / TARGET_X_REAL_TIME, 3)})
-        for stage, sec in t.get("stages_cpu_s", {}).items():
-            out.append({"figure": f"  {stage} CPU share, {label}", "value": round(sec / cpu, 3),
-                        "unit": "of CPU", "reference": "", "ratio": ""})
+        for stage, sec in t.get("stages_s", {}).items():
+            out.append({"figure": f"  {stage} share of wall time, {label}", "value": round(sec / t["seconds"], 3),
+                        "unit": "of wall", "reference": "", "ratio": ""})
     m1 = one["maxrss_kb"] / 1024
     m5 = five["maxrss_kb"] / 1024
     out.append({"figure": "build peak RSS, 1 min", "value": round(m1, 1), "unit": "MB",

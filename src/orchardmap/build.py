@@ -333,6 +333,7 @@ class _Pending:
     pass_id: np.ndarray
     keep: np.ndarray         # steady (or steadiness off)
     t_mid: float
+    xyz: np.ndarray          # (N, 3) LiDAR-frame metres of ``pts``
 
 
 class _CloudWriter:
@@ -523,7 +524,7 @@ def run_build(
     pts_drop: Counter[str] = Counter()
     counts = Counter()
     lidar_range = [np.inf, -np.inf]
-    att_log: list[tuple[float, float]] = []
+    att_log = np.zeros(5)  # n, Σpitch, Σpitch², Σroll, Σroll² (flat memory)
     ground_stats = {"frames": 0, "failed": 0, "inlier_fraction_sum": 0.0, "seconds": 0.0,
                     "iterations_sum": 0}
     time_offset = float(cfg.decode.lidar_time_offset_s)
@@ -555,8 +556,8 @@ def run_build(
         return fn
 
     def process(p: _Pending) -> None:
-        c0 = time.thread_time()
-        xyz = np.column_stack([p.pts["x"], p.pts["y"], p.pts["z"]])
+        c0 = time.perf_counter()
+        xyz = p.xyz
         fn = attitude_fn_for(p)
         xyz_row, valid = georeference_points(
             xyz, p.time_s, traj, mount_rotation=geo.r_mount, lever_arm_m=geo.lever_arm_m,
@@ -564,8 +565,9 @@ def run_build(
         )
         if fn is not None and use_ground:
             a = fn(np.array([p.t_mid]))
-            att_log.append((float(a[0][0]), float(a[1][0])))
-        c1 = time.thread_time()
+            pa, ro = float(a[0][0]), float(a[1][0])
+            att_log[:] += (1.0, pa, pa * pa, ro, ro * ro)
+        c1 = time.perf_counter()
         stage["georef"] += c1 - c0
         keep = valid & p.keep
         pts_drop["fix_gap"] += int(np.count_nonzero(~valid))
@@ -586,18 +588,18 @@ def run_build(
                 sel = cidx[cp == v]
                 for acc in accs.values():
                     acc.add(xyz_row[sel], p.pts["intensity"][sel], p.frame_no, int(v))
-            c2 = time.thread_time()
+            c2 = time.perf_counter()
             stage["voxels"] += c2 - c1
             if passes.count:
                 d = passes.direction[np.maximum(cp.astype(np.int64) - 1, 0)]
                 for s in (1, -1):
                     samplers[s].add(xyz_row[cidx[d == s]])
-            stage["self_checks"] += time.thread_time() - c2
+            stage["self_checks"] += time.perf_counter() - c2
         if writer is not None:
-            c3 = time.thread_time()
+            c3 = time.perf_counter()
             k = np.flatnonzero(keep)
             writer.write(xyz_row[k], p.pts[k], p.time_s[k], p.is_ground[k], pid[k])
-            stage["points_file"] += time.thread_time() - c3
+            stage["points_file"] += time.perf_counter() - c3
         if truth is not None and tcent is not None:
             if truth.labels is not None:
                 # the points truly on a trunk: where the build put them vs the true trunk axis
@@ -631,9 +633,9 @@ def run_build(
 
     chained = itertools.chain([] if first is None else [first], frames_iter)
     while True:
-        d0 = time.thread_time()
+        d0 = time.perf_counter()
         frame = next(chained, None)
-        stage["decode"] += time.thread_time() - d0
+        stage["decode"] += time.perf_counter() - d0
         if frame is None:
             break
         decoded += 1
@@ -696,10 +698,10 @@ def run_build(
         pts = frame[rng_ok]
         tk = t[rng_ok]
         xyz = np.column_stack([pts["x"], pts["y"], pts["z"]])
-        g0 = time.thread_time()
+        g0 = time.perf_counter()
         res = tracker.segment(xyz)
-        ground_stats["seconds"] += time.thread_time() - g0
-        stage["ground"] += time.thread_time() - g0
+        ground_stats["seconds"] += time.perf_counter() - g0
+        stage["ground"] += time.perf_counter() - g0
         ground_stats["frames"] += 1
         ground_stats["iterations_sum"] += int(res.iterations)
         is_ground = np.asarray(res.is_ground, bool)
@@ -714,7 +716,7 @@ def run_build(
             gscore.add(is_ground, truth.point_labels(pts["packet"], pts["slot"]))
         t_mid = float(0.5 * (tk.min() + tk.max()))
         p = _Pending(seq, int(frame["frame"][0]), pts, tk, is_ground, height, pid[rng_ok],
-                     keep[rng_ok], t_mid)
+                     keep[rng_ok], t_mid, xyz)
         pending.append(p)
         if use_ground:
             pitch, roll = attitude_from_plane(res.plane, geo.r_mount) if res.ok else (np.nan, np.nan)
@@ -752,9 +754,9 @@ def run_build(
     thr = min(samplers[1].threshold, samplers[-1].threshold)
     pa = pa[samplers[1].tiles_below(thr, pa)]
     pb = pb[samplers[-1].tiles_below(thr, pb)]
-    c4 = time.thread_time()
+    c4 = time.perf_counter()
     two_pass = two_pass_agreement(pa, pb)
-    stage["self_checks"] += time.thread_time() - c4
+    stage["self_checks"] += time.perf_counter() - c4
     summary: dict[str, Any] = {
         "version": __version__,
         "input": str(scan_path),
@@ -798,7 +800,7 @@ def run_build(
             "real_time_factor": round(drive_s / elapsed, 2) if elapsed > 0 else None,
             "real_time_factor_cpu": round(drive_s / cpu, 2) if cpu > 0 else None,
             "points_per_s": round(counts["points_in"] / elapsed) if elapsed > 0 else None,
-            "stages_cpu_s": {k: round(v, 3) for k, v in sorted(stage.items())},
+            "stages_s": {k: round(v, 3) for k, v in sorted(stage.items())},
         },
     }
     if scan.decoder is not None:
@@ -870,11 +872,12 @@ def _fmt_range(r) -> str:
 def _attitude_summary(log, use_receiver, use_ground, smoother) -> dict:
     src = "receiver" if use_receiver else ("ground" if use_ground else "none")
     out: dict[str, Any] = {"source": src}
-    if log:
-        a = np.asarray(log)
-        out.update(pitch_mean_deg=round(float(a[:, 0].mean()), 3),
-                   pitch_std_deg=round(float(a[:, 0].std()), 3),
-                   roll_mean_deg=round(float(a[:, 1].mean()), 3),
-                   roll_std_deg=round(float(a[:, 1].std()), 3),
+    n = log[0]
+    if n > 0:
+        pm, rm = log[1] / n, log[3] / n
+        out.update(pitch_mean_deg=round(float(pm), 3),
+                   pitch_std_deg=round(float(np.sqrt(max(log[2] / n - pm * pm, 0.0))), 3),
+                   roll_mean_deg=round(float(rm), 3),
+                   roll_std_deg=round(float(np.sqrt(max(log[4] / n - rm * rm, 0.0))), 3),
                    untrusted_frames=int(smoother.untrusted))
     return out
