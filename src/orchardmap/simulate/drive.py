@@ -60,6 +60,27 @@ POSE_DTYPE = np.dtype([
 ])
 
 
+#: What the simulator models, and how (written into truth.json).
+EFFECTS = [
+    "crowns: high-spindle ellipsoids cut at the crown base (0.6-0.9 m), widest at 30 % of the "
+    "crown, porous: Beer-Lambert free path with extinction 1.6-3.0 /m per tree",
+    "trunks: solid vertical cylinders, radius 5-8 cm; planting error 4 cm; a few missing trees",
+    "branches of taller trees (> 0.35 m taller) over shorter neighbours, above the neighbour's top",
+    "ground: plane (slope preset) + smooth waves (bumpy: short steep waves) + a 4 cm grass layer; "
+    "weed domes (porous) in the strip under the rows",
+    "vehicle: middle of each alley, alternating direction, semicircular headland turns, "
+    "accelerate/brake at row ends, +-2 cm autosteer wobble; roll/pitch from the ground under "
+    "four wheels; 45 deg mount with lever arm",
+    "RS-16: 600 rpm encoder azimuths, rs_driver slot azimuths/times, DIFOP vertical table, "
+    "lens offset RX, Gaussian ranging noise, 0.5 cm wire resolution, intensity from "
+    "reflectivity and incidence, link-budget drop-outs, dual return from two footprint halves",
+    "clock: header = UTC (PPS); host capture 0.12 ms + jitter after the packet's last firing",
+    "RTK: 10 Hz, Gauss-Markov position (1.2 cm h, 2.5 cm v per axis) and heading (0.12 deg) "
+    "errors plus white noise, main antenna position, main->slave heading, optional "
+    "float/lost spans; NMEA a few ms after the epoch over a 115200 baud line",
+]
+
+
 @dataclass
 class Scene:
     """Everything the packets are simulated from (picklable, shared with worker processes)."""
@@ -402,8 +423,10 @@ def _write_truth(path: Path, scene: Scene, ep, poses: np.ndarray, summary: Drive
         "trees": trees,
         "branches": branches,
         "weeds": int(o.weed.sum()),
+        "effects": EFFECTS,
         "labels": {"file": "labels.npy", "shape": [summary.n_msop, 384],
                    "values": {str(k): v for k, v in LABEL_NAMES.items()},
+                   "note": "grass on the soil is ground (1); weed domes 0.15-0.5 m are weed (4)",
                    "counts": summary.label_counts},
         "poses": {"file": "poses.npy", "rate_hz": 1.0 / float(scene.grid.time_s[1]
                                                             - scene.grid.time_s[0]),
