@@ -3,11 +3,12 @@
 All rays of a batch are cast at once (no Python loop per ray):
 
 1. **Ground**: the first crossing of the grass surface, bracketed between the two planes that bound
-   the height field, found by a coarse scan of the bracket and refined by regula falsi (Illinois)
-   to < 0.1 mm.
-2. **Broad phase**: for each tree row (a handful), the ray's chord through the row's slab
-   ``|x − x_row| ≤ slot_half_width_m`` before the ground and below the tallest top gives the range
-   of tree slots it can reach; ray–slot pairs are expanded with ``np.repeat``.
+   the height field (a coarse scan first where the ray is shallow enough to cross twice), then
+   safeguarded Newton to 0.02 mm in height.
+2. **Broad phase**: the rows the ray's chord (up to the ground or above the tallest top) can
+   reach, then per ray–row the chord through the row's slab ``|x − x_row| ≤ slot_half_width_m``
+   gives the tree slots it passes near and its height range there; ray–slot pairs are expanded
+   with ``np.repeat`` and culled by height per primitive.
 3. **Narrow phase**: analytic ray–ellipsoid (crowns, branches, weeds, cut at the crown base) and
    ray–cylinder (trunks) intersections per pair.
 4. **Porosity**: a beam inside a porous primitive stops after an exponential free path of rate
