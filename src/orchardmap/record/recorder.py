@@ -113,6 +113,8 @@ class WholeRecordFile:
         except OSError as exc:
             raise RecorderError(f"cannot create {self.path}: {exc.strerror or exc}") from exc
         self._fsync = fsync
+        if fsync:
+            _fsync_dir(self.path.parent)
         self._pending = bytearray()
         self._bounds: list[int] = []
         #: Bytes in the file, always a whole number of records.
@@ -185,6 +187,20 @@ class WholeRecordFile:
         finally:
             self.closed = True
             os.close(self._fd)
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a new file's directory entry durable too (else a power cut can lose the whole file)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def rotated_path(path: str | os.PathLike[str], index: int) -> Path:
