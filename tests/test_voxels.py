@@ -277,3 +277,28 @@ def test_rays_saved_and_loaded(tmp_path):
     assert "rays_through" in pq.read_schema(tmp_path / "r.parquet").names
     with pytest.raises(InputError):
         acc.add_rays(np.zeros(2), np.zeros((2, 3)))
+
+
+def test_real_frame_voxels_match_pandas_and_rays(real_data):
+    """nebula's decoded RoboSense frame (real returns): voxel stats equal a pandas group-by."""
+    pcd = real_data / "robosense-helios16p-nebula" / "1691031766880833506.pcd"
+    data = np.loadtxt(pcd, skiprows=11, usecols=(0, 1, 2, 3))
+    xyz, inten = data[:, :3], data[:, 3]
+    assert xyz.shape == (15795, 3)
+    acc = VoxelAccumulator(0.1)
+    h = len(xyz) // 2
+    acc.add(xyz[:h], inten[:h], 0, 0)
+    acc.add(xyz[h:], inten[h:], 0, 0)
+    acc.add_rays(np.zeros(3), xyz)
+    m = acc.finish(min_points=1)
+    ref = _reference([(xyz, inten, 0, 0)], 0.1)
+    got = m.to_pandas()
+    for c in ("i", "j", "k", "count", "frames"):
+        np.testing.assert_array_equal(got[c].to_numpy(), ref[c].to_numpy(), err_msg=c)
+    np.testing.assert_allclose(got["mean_intensity"], ref["mean_intensity"], rtol=1e-6)
+    np.testing.assert_array_equal(got["z_max_m"], ref["z_max_m"])
+    # every ray starts at the sensor: its voxel is crossed by every ray that leaves it
+    ijk, cnt = acc.ray_counts()
+    origin_row = np.flatnonzero((ijk == 0).all(axis=1))
+    n_out = int(np.count_nonzero((np.floor(xyz / 0.1) != 0).any(axis=1)))
+    assert cnt[origin_row].tolist() == [n_out]
