@@ -62,3 +62,24 @@ def test_axial_difference():
     assert axial_difference_deg(179.0, 1.0) == pytest.approx(-2.0)
     assert axial_difference_deg(1.0, 179.0) == pytest.approx(2.0)
     assert axial_difference_deg(190.0, 10.0) == pytest.approx(0.0)
+
+
+def test_row_angle_from_passes_ignores_heading_bias_and_wobble():
+    from orchardmap.geo.rowangle import row_angle_from_passes
+
+    theta = np.deg2rad(12.75)
+    along = np.array([np.sin(theta), np.cos(theta)])
+    across = np.array([np.cos(theta), -np.sin(theta)])
+    rng = np.random.default_rng(4)
+    pts, pid = [], []
+    for p in range(4):
+        s = np.linspace(0, 40, 400)
+        wobble = 0.02 * np.sin(2 * np.pi * s / 15 + p)  # autosteer cross-track error
+        xy = s[:, None] * along + (p * 4.5 + wobble)[:, None] * across
+        pts.append(xy + rng.normal(0, 0.01, xy.shape))
+        pid.append(np.full(400, p + 1))
+    est = row_angle_from_passes(np.vstack(pts), np.concatenate(pid))
+    assert abs(est.row_angle_deg - 12.75) < 0.02
+    assert est.method == "passes" and est.samples_used == 4
+    with pytest.raises(InputError):
+        row_angle_from_passes(np.zeros((5, 2)), np.zeros(5))
