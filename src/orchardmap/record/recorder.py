@@ -14,7 +14,8 @@ Threads
   datagram), holds them 60 ms to merge the sockets' streams in receive-time order (each stream
   keeps its arrival order), writes them with
   :class:`~orchardmap.io.pcapwrite.PcapWriter` and flushes + fsyncs at least every
-  ``flush_interval_s`` (0.5 s by default), so a power cut or SIGKILL loses at most that much.
+  ``flush_interval_s`` (0.5 s by default), so a power cut or SIGKILL loses at most the last
+  ~0.6 s (flush interval + reorder window + receive coalescing): under a second.
 
 Durability
 ----------
@@ -307,8 +308,10 @@ class _UdpReceiver(threading.Thread):
                 except OSError as exc:
                     if exc.errno in (errno.EINTR, errno.ECONNREFUSED):
                         continue
+                    if str(exc) != self.error:  # once per kind of error, not once per poll
+                        log.warning("%s socket error: %s", self.kind, exc)
                     self.error = str(exc)
-                    log.warning("%s socket error: %s", self.kind, exc)
+                    time.sleep(0.05)
                     break
                 t_ns = 0
                 dst = default_dst
