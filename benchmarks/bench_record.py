@@ -46,9 +46,25 @@ class _Recorder:
         self.out = tmp / f"bench-{time.monotonic_ns()}.pcap"
         self.summary = self.out.with_suffix(".json")
         self.port = _free_port()
-        cmd = [sys.executable, "-m", "orchardmap", "record", "-o", str(self.out), "--bind", "127.0.0.1",
-               "--msop-port", str(self.port), "--difop-port", "0", "--summary-json", str(self.summary),
-               "--status-every", "3600", *args]
+        cmd = [
+            sys.executable,
+            "-m",
+            "orchardmap",
+            "record",
+            "-o",
+            str(self.out),
+            "--bind",
+            "127.0.0.1",
+            "--msop-port",
+            str(self.port),
+            "--difop-port",
+            "0",
+            "--summary-json",
+            str(self.summary),
+            "--status-every",
+            "3600",
+            *args,
+        ]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 30
         while not self.out.exists():
@@ -67,8 +83,9 @@ class _Recorder:
         return summary
 
 
-def _send_at(sock: socket.socket, addr, packets: list[bytes], rate: float, seconds: float,
-             extra=None) -> int:
+def _send_at(
+    sock: socket.socket, addr, packets: list[bytes], rate: float, seconds: float, extra=None
+) -> int:
     """Send ``rate`` packets/s (cycling through ``packets``) for ``seconds``; returns the count."""
     n = int(rate * seconds)
     chunk = max(1, int(rate / 1000))
@@ -102,8 +119,10 @@ def _loss_free_rate(tmp: Path, packets: list[bytes]) -> tuple[float, float, list
         sock.close()
         s = rec.stop()
         ok = s["msop_packets"] == sent and s["kernel_drops"] == 0
-        notes.append(f"{rate}/s (sent {achieved:.0f}/s): recorded {s['msop_packets']}/{sent}, "
-                     f"kernel drops {s['kernel_drops']}, CPU {100 * cpu:.0f} %")
+        notes.append(
+            f"{rate}/s (sent {achieved:.0f}/s): recorded {s['msop_packets']}/{sent}, "
+            f"kernel drops {s['kernel_drops']}, CPU {100 * cpu:.0f} %"
+        )
         if not ok:
             break
         if achieved > best:
@@ -131,8 +150,11 @@ def _cpu_at_rs16_rate(tmp: Path, seconds: float = 10.0) -> float:
     def extra(elapsed: float) -> None:
         while state["nmea"] < elapsed * 10:
             t = 1.75e9 + state["nmea"] / 10
-            for s in (nmea_write.gga(t, 39.9, 116.3, 50, -8, 4, 21, 0.7), nmea_write.rmc(t, 39.9, 116.3, 1, 35),
-                      nmea_write.hdt(35.0)):
+            for s in (
+                nmea_write.gga(t, 39.9, 116.3, 50, -8, 4, 21, 0.7),
+                nmea_write.rmc(t, 39.9, 116.3, 1, 35),
+                nmea_write.hdt(35.0),
+            ):
                 sock.sendto(s.encode(), ("127.0.0.1", nmea_port))
             state["nmea"] += 1
         while state["difop"] < elapsed:
@@ -159,14 +181,27 @@ def rows() -> list[dict]:
     for note in notes:
         print(f"  bench_record: {note}", file=sys.stderr)
     return [
-        {"figure": "record: sustained loss-free rate, loopback (MSOP packets/s, 3 s steps)",
-         "value": round(best), "unit": "packets/s", "reference": f"target {TARGET_PPS}",
-         "ratio": round(best / TARGET_PPS, 2)},
-        {"figure": "record: recorder CPU at that rate", "value": round(100 * cpu_best, 1),
-         "unit": "% of one core", "reference": "one core = 100", "ratio": round(cpu_best, 3)},
-        {"figure": "record: recorder CPU at the RS-16 rate (750.75 pkt/s + 30 NMEA/s)",
-         "value": round(100 * cpu_rs16, 1), "unit": "% of one core", "reference": "one core = 100",
-         "ratio": round(cpu_rs16, 3)},
+        {
+            "figure": "record: sustained loss-free rate, loopback (MSOP packets/s, 3 s steps)",
+            "value": round(best),
+            "unit": "packets/s",
+            "reference": f"target {TARGET_PPS}",
+            "ratio": round(best / TARGET_PPS, 2),
+        },
+        {
+            "figure": "record: recorder CPU at that rate",
+            "value": round(100 * cpu_best, 1),
+            "unit": "% of one core",
+            "reference": "one core = 100",
+            "ratio": round(cpu_best, 3),
+        },
+        {
+            "figure": "record: recorder CPU at the RS-16 rate (750.75 pkt/s + 30 NMEA/s)",
+            "value": round(100 * cpu_rs16, 1),
+            "unit": "% of one core",
+            "reference": "one core = 100",
+            "ratio": round(cpu_rs16, 3),
+        },
     ]
 
 

@@ -240,8 +240,15 @@ def test_recorder_in_process_records_and_stops_cleanly(tmp_path):
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"msop_port": 70000}, {"msop_port": 0}, {"difop_port": -1}, {"lidar_ip": "192.168.1"},
-     {"bind_ip": "localhost:6699"}, {"rotate_mb": 0}, {"flush_interval_s": 2.0}],
+    [
+        {"msop_port": 70000},
+        {"msop_port": 0},
+        {"difop_port": -1},
+        {"lidar_ip": "192.168.1"},
+        {"bind_ip": "localhost:6699"},
+        {"rotate_mb": 0},
+        {"flush_interval_s": 2.0},
+    ],
 )
 def test_recorder_rejects_bad_arguments(tmp_path, kwargs):
     with pytest.raises(InputError):

@@ -1,12 +1,13 @@
-"""The GNSS receiver's NMEA stream, live: serial port, ``udp://[HOST]:PORT`` or ``tcp://HOST:PORT``.
+"""The GNSS receiver's NMEA stream, live: serial, ``udp://[HOST]:PORT`` or ``tcp://HOST:PORT``.
 
 A :class:`GnssLink` is one receive thread. It reads bytes as they arrive, cuts them into
 sentences (:class:`~orchardmap.io.nmea.NmeaStreamParser`, checksums not enforced here: a
 sentence with a bad checksum is recorded as received and counted by the status), stamps each
-with the host time at which its last byte was read (``time.time_ns()``, UTC nanoseconds) and hands ``(time_ns, src_ip, sentence)`` to a callback.
-A serial device that disappears (USB adapter unplugged, pty closed) or a TCP server that drops
-the connection is reopened every ``retry_s`` until it comes back; each outage is reported once
-when it starts and once, with its length, when the link is back.
+with the host time at which its last byte was read (``time.time_ns()``, UTC nanoseconds) and
+hands ``(time_ns, src_ip, sentence)`` to a callback. A serial device that disappears (USB
+adapter unplugged, pty closed) or a TCP server that drops the connection is reopened every
+``retry_s`` until it comes back; each outage is reported once when it starts and once, with its
+length, when the link is back.
 
 Bytes that are not part of a sentence (binary RTCM/UBX interleaved on the port, line noise, the
 head of a sentence cut by a replug) are skipped and counted; a sentence is never split into two
@@ -152,7 +153,7 @@ class GnssLink(threading.Thread):
         self._stop_event.set()
 
     def check_openable(self) -> None:
-        """Raise :class:`RecorderError` if the source cannot be opened now (for a clear start-up error)."""
+        """Raise :class:`RecorderError` if the source cannot be opened now (a clear start error)."""
         try:
             handle = self._open()
         except OSError as exc:

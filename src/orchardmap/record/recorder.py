@@ -2,20 +2,20 @@
 
 Threads
 -------
-* one receive thread per UDP socket (MSOP, DIFOP): a large ``SO_RCVBUF``, ``recvmsg_into`` on a
-  preallocated buffer, then as many more datagrams as are already queued in the kernel
+* one receive thread per UDP socket (MSOP, DIFOP): a large receive buffer, ``recvmsg_into`` on
+  a preallocated buffer, then as many more datagrams as are already queued in the kernel
   (``MSG_DONTWAIT``) before the batch is handed on, which is as close to ``recvmmsg`` as Python
-  gets. With kernel timestamps the thread then sleeps 10 ms, letting the next datagrams gather
-  in the socket buffer instead of waking up for each (the stamps stay exact). On Linux the kernel's receive timestamp (``SO_TIMESTAMPNS``), the datagram's destination
+  gets. On Linux the kernel's receive timestamp (``SO_TIMESTAMPNS``), the datagram's destination
   address (``IP_PKTINFO``) and the socket's drop counter (``SO_RXQ_OVFL``) come with every
-  datagram as ancillary data; elsewhere the host time is ``time.time_ns()`` right after receive.
+  datagram as ancillary data, and the thread then sleeps 10 ms, letting the next datagrams gather
+  in the socket buffer instead of waking up for each (the stamps stay exact); elsewhere the host
+  time is ``time.time_ns()`` right after each receive.
 * one :class:`~orchardmap.record.gnss_link.GnssLink` thread for the receiver (serial, UDP, TCP).
 * one writer thread: takes batches from a bounded queue (polled every 20 ms, so no wake-up per
   datagram), holds them 60 ms to merge the sockets' streams in receive-time order (each stream
-  keeps its arrival order), writes them with
-  :class:`~orchardmap.io.pcapwrite.PcapWriter` and flushes + fsyncs at least every
-  ``flush_interval_s`` (0.5 s by default), so a power cut or SIGKILL loses at most the last
-  ~0.6 s (flush interval + reorder window + receive coalescing): under a second.
+  keeps its arrival order), writes them with :class:`~orchardmap.io.pcapwrite.PcapWriter` and
+  flushes + fsyncs at least every ``flush_interval_s`` (0.5 s by default), so a power cut or
+  SIGKILL loses at most the last ~0.6 s (flush interval + reorder window + receive coalescing).
 
 Durability
 ----------
@@ -247,7 +247,10 @@ class RecordSummary:
 
 
 class _UdpReceiver(threading.Thread):
-    """Receive thread for one UDP port; hands batches ``(kind, [(t_ns, src, sport, dst, dport, payload)])``."""
+    """Receive thread for one UDP port.
+
+    Hands on batches ``(kind, [(time_ns, src_ip, src_port, dst_ip, dst_port, payload), …])``.
+    """
 
     def __init__(
         self,
@@ -542,7 +545,7 @@ class Recorder:
     def _open_socket(self, port: int) -> socket.socket:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            # SO_RCVBUFFORCE (root / CAP_NET_ADMIN) may exceed net.core.rmem_max; else the cap applies.
+            # SO_RCVBUFFORCE (root / CAP_NET_ADMIN) may exceed net.core.rmem_max; else it caps.
             try:
                 sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, self.rcvbuf_bytes)
             except OSError:
@@ -571,7 +574,7 @@ class Recorder:
         return self._writer_done.is_set()
 
     def stop(self, reason: str = "stopped") -> RecordSummary:
-        """Stop receiving, write and fsync everything received, close the file; return the summary."""
+        """Stop receiving, write and fsync all that was received, close the file; summarise."""
         if self._started:
             if self._gnss is not None:
                 self._gnss.stop()
@@ -631,7 +634,9 @@ class Recorder:
                 released = []
                 for stream in pending.values():
                     out = []
-                    while stream and (stopping or stream[0][1] <= wall_limit or stream[0][0] <= mono_limit):
+                    while stream and (
+                        stopping or stream[0][1] <= wall_limit or stream[0][0] <= mono_limit
+                    ):
                         _h, t, kind, rec = stream.popleft()
                         out.append((t, kind, rec))
                     if out:

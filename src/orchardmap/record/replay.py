@@ -38,10 +38,10 @@ class NmeaPty:
 
     The slave side (``/dev/pts/N``) is set to raw mode so CR LF pass untouched; the master side
     is non-blocking, so a recorder that is not reading never stalls the replay (a sentence that
-    does not fit within 50 ms is dropped and counted). With ``link`` a symlink at that path follows the
-    current slave, as udev's ``/dev/serial/by-id/…`` names follow a USB adapter: :meth:`unplug`
-    closes the terminal (the reader sees the device vanish), :meth:`plug` opens a new one and
-    points the link at it.
+    does not fit within 50 ms is dropped and counted). With ``link`` a symlink at that path
+    follows the current slave, as udev's ``/dev/serial/by-id/…`` names follow a USB adapter:
+    :meth:`unplug` closes the terminal (the reader sees the device vanish), :meth:`plug` opens a
+    new one and points the link at it.
 
     Parameters
     ----------
@@ -88,7 +88,7 @@ class NmeaPty:
                 os.replace(tmp, self.link)
 
     def unplug(self) -> None:
-        """Close the terminal: a reader of the slave gets an I/O error, as with a pulled USB cable."""
+        """Close the terminal: its reader gets an I/O error or EOF, as with a pulled USB cable."""
         with self._lock:
             for fd in (self._master, self._slave):
                 if fd >= 0:
@@ -204,7 +204,8 @@ def replay(
     Parameters
     ----------
     path : path
-        A recording (pcap / pcapng / ROS 2 bag; anything :func:`~orchardmap.io.packets.iter_datagrams` reads).
+        A recording: pcap / pcapng / ROS 2 bag, anything
+        :func:`~orchardmap.io.packets.iter_datagrams` reads.
     to_ip : str
         Where the LiDAR datagrams go.
     msop_port, difop_port : int, optional
