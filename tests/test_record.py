@@ -69,6 +69,7 @@ def test_disk_full_truncates_back_to_the_last_whole_record(tmp_path, monkeypatch
         w.write_lidar(99, pkts[0].tobytes())
     record = 16 + 14 + 20 + 8 + 1248
     assert path.stat().st_size == good_size + 5 * record == f.committed
+    assert f.records_lost == 25
     read = ReadStats()
     got = [d.payload for d in iter_datagrams(path, stats=read)]
     assert got == [p.tobytes() for p in pkts[:15]]

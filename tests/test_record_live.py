@@ -369,6 +369,9 @@ def test_full_disk_stops_writing_and_keeps_the_file_readable(tmp_path, drive, re
     assert len(lidar) > 100 and lidar == src[: len(lidar)]
     s = rec.summary()
     assert s["disk_full"] and s["bytes_written"] == size and s["stop_reason"] == "disk full"
+    # Every packet received is either in the file or counted as not written.
+    written = len(lidar) + len(got["rs_difop"])
+    assert s["msop_packets"] + s["difop_packets"] == written + s["records_not_written"]
 
 
 def test_burst_and_lidar_ip_filter(tmp_path, recorders):

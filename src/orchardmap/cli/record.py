@@ -158,7 +158,7 @@ def _line(err, live, text: str) -> None:
 def _print_summary(s) -> None:
     lines = [
         f"recorded {s.duration_s:.1f} s to {', '.join(s.files)} ({s.bytes_written / 1e6:.1f} MB); stop: {s.stop_reason}",
-        f"  LiDAR: {s.lidar_packets} packets ({s.msop_packets} MSOP, {s.difop_packets} DIFOP"
+        f"  LiDAR: {s.lidar_packets} packets received ({s.msop_packets} MSOP, {s.difop_packets} DIFOP"
         + (f", {s.other_lidar_packets} other" if s.other_lidar_packets else "")
         + f"), est. lost {s.lidar_lost_estimate}, kernel drops {s.kernel_drops}"
         + (f", filtered {s.filtered_packets}" if s.filtered_packets else ""),
@@ -171,6 +171,8 @@ def _print_summary(s) -> None:
         lines.append(
             f"  GNSS gap: {b - a:.1f} s from {time.strftime('%H:%M:%S', time.gmtime(a))} UTC{open_end}"
         )
+    if s.records_not_written:
+        lines.append(f"  {s.records_not_written} received records could not be written (disk full)")
     if s.error:
         lines.append(f"  {s.error}")
     print("\n".join(lines), file=sys.stderr)

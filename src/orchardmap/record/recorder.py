@@ -122,6 +122,8 @@ class WholeRecordFile:
         self.committed = 0
         self.closed = False
         self.failed = False
+        #: Records that were received but could not be written (disk full).
+        self.records_lost = 0
 
     @property
     def pending(self) -> int:
@@ -172,12 +174,13 @@ class WholeRecordFile:
         except OSError:
             log.warning("could not truncate %s back to %d bytes", self.path, size)
         lost = len(self._pending) - keep
+        self.records_lost = len(self._bounds) - i
         self.committed = size
         self._pending.clear()
         self._bounds.clear()
         raise DiskFullError(
             f"{self.path}: {exc.strerror or 'disk full'}; file kept readable at {size} bytes "
-            f"(last whole record), {lost} bytes of pending records not written"
+            f"(last whole record); {self.records_lost} received records ({lost} bytes) not written"
         ) from exc
 
     def close(self) -> None:
@@ -238,6 +241,7 @@ class RecordSummary:
     gnss_reopens: int = 0
     gnss_down_at_end: bool = False
     disk_full: bool = False
+    records_not_written: int = 0
     stop_reason: str = ""
     error: str = ""
     timestamps: str = ""
@@ -849,6 +853,7 @@ class Recorder:
             gnss_reopens=max(0, gnss.stats.opens - 1) if gnss else 0,
             gnss_down_at_end=bool(gnss and gnss.stats.down_at_end),
             disk_full=self.disk_full,
+            records_not_written=f.records_lost if f is not None else 0,
             stop_reason="disk full" if self.disk_full else reason,
             error=self.error,
             timestamps="kernel (SO_TIMESTAMPNS)"
