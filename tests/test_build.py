@@ -264,3 +264,15 @@ def test_lidar_clock_off_is_detected(sim_small):
     c = res.summary["clock"]
     assert c["lidar_minus_gnss_s"] == pytest.approx(2.0, abs=0.05)
     assert "host" in c["problem"]
+
+
+def test_host_time_option_puts_host_times_on_the_gnss_clock(sim_small):
+    cfg = load_config(overrides={"decode": {"time_source": "host"},
+                                 "row_angle": {"row_angle_deg": 12.75}})
+    res = run_build(sim_small / "scan.pcap", config=cfg, max_frames=60)
+    c = res.summary["clock"]
+    assert c["time_source"] == "host"
+    # the simulated host stamps NMEA a few ms after its epoch: the correction is that small
+    assert c["host_time_corrected_by_s"] == pytest.approx(c["gnss_minus_host_s"])
+    assert abs(c["host_time_corrected_by_s"]) < 0.1
+    assert res.summary["frames"]["used"] > 0
