@@ -60,9 +60,14 @@ def _expected_lidar_xyz(scene, k, b):
     return o + d_q[:, None] * u, o + t[:, None] * u, fire_s.reshape(-1)
 
 
-def test_decoded_points_are_the_simulated_returns(small_scene):
+@pytest.mark.parametrize("calibration", ["calibrated", "nominal"])
+def test_decoded_points_are_the_simulated_returns(small_scene, calibration):
     """Noise-free: decoded xyz within 1 mm of the simulated return (range on the wire grid)
     and within resolution/2 + 1 mm of the true surface hit; same time, same slot."""
+    if calibration != small_scene.cfg.lidar.calibration:
+        cfg = preset("small")
+        cfg.lidar.calibration = calibration
+        small_scene = build_scene(cfg)
     k, b = _batch(small_scene)
     pts = _decode(b.payload, b.header_us * 1e-6, small_scene.cfg.lidar)
     flat = b.labels.reshape(-1)
