@@ -108,11 +108,13 @@ def test_dual_return_decodes_both_echoes():
     assert np.linalg.norm(xyz - exp_q[idx], axis=1).max() < 1e-3
 
 
-def test_labels_consistent_with_geometry(small_scene):
+@pytest.mark.parametrize("name, k0", [("small", 2500), ("bumpy", 60000), ("slope", 150000)],
+                         ids=["small", "bumpy", "slope"])
+def test_labels_consistent_with_geometry(small_scene, name, k0):
     """Every noise-free return lies on/in the primitive its label names."""
-    scene = small_scene
+    scene = small_scene if name == "small" else build_scene(preset(name))
     o_ = scene.orchard
-    k, b = _batch(scene, k0=2500, n=200, seed=3)
+    k, b = _batch(scene, k0=k0, n=200, seed=3)
     lp = scene.cfg.lidar
     _, _, az_slot, fire_s = packet_geometry(k, scene.t0_us, lp)
     lasers = np.tile(np.arange(32) % 16, k.size * 12)
