@@ -115,33 +115,32 @@ def apply_transforms(xyz: np.ndarray, time_s: np.ndarray, knots_s: np.ndarray, m
     k = np.clip(u.astype(np.int64), 0, nk - 2)
     f = u - k
     ordered = n < 2 or bool(np.all(k[1:] >= k[:-1]))
-    # p = [x, f x, 1, f] @ [Mᵀ; dMᵀ; b; db] within knot interval j, f its fraction
-    # float32 products: the knots' translation is subtracted first (b0), so values stay small;
-    # 1e-7 relative over a frame's < 50 m is under 0.01 mm
+    # p = [Mᵀ; dMᵀ; b; db]ᵀ · [x; f x; 1; f] within knot interval j, f its fraction there.
+    # float32, points along columns (contiguous rows): the knots' first translation b0 is
+    # taken out first, so values stay small (1e-7 relative over < 50 m is under 0.01 mm)
     b0 = b[0].copy()
-    big = np.empty((n, 8), dtype=np.float32)
-    big[:, 0:3] = x
-    np.multiply(big[:, 0:3], f[:, None], out=big[:, 3:6])
-    big[:, 6] = 1.0
-    big[:, 7] = f
-    w = np.empty((nk - 1, 8, 3), dtype=np.float32)
-    w[:, 0:3] = np.transpose(m[:-1], (0, 2, 1))
-    w[:, 3:6] = np.transpose(m[1:] - m[:-1], (0, 2, 1))
-    w[:, 6] = b[:-1] - b0
-    w[:, 7] = b[1:] - b[:-1]
+    f32 = f.astype(np.float32)
+    big = np.empty((8, n), dtype=np.float32)
+    big[0:3] = x.T
+    np.multiply(big[0:3], f32, out=big[3:6])
+    big[6] = 1.0
+    big[7] = f32
+    w = np.empty((nk - 1, 3, 8), dtype=np.float32)
+    w[:, :, 0:3] = m[:-1]
+    w[:, :, 3:6] = m[1:] - m[:-1]
+    w[:, :, 6] = b[:-1] - b0
+    w[:, :, 7] = b[1:] - b[:-1]
     if ordered:
         # time-ordered frame: the knot intervals are slices; no per-point gather
         edges = np.searchsorted(k, np.arange(nk), side="left")
-        out32 = np.empty((n, 3), dtype=np.float32)
+        out3 = np.empty((3, n), dtype=np.float32)
         for j in range(nk - 1):  # one product per knot interval (~10 per frame)
             a, e = edges[j], edges[j + 1]
             if e > a:
-                np.matmul(big[a:e], w[j], out=out32[a:e])
+                np.matmul(w[j], big[:, a:e], out=out3[:, a:e])
     else:
-        out32 = np.einsum("ni,nij->nj", big, w[k])
-    out = out32.astype(np.float64)
-    out += b0
-    return out
+        out3 = np.einsum("nij,jn->in", w[k], big)
+    return np.add(out3.T, b0)
 
 
 def georeference_points(
