@@ -254,3 +254,32 @@ def test_recorder_in_process_records_and_stops_cleanly(tmp_path):
 def test_recorder_rejects_bad_arguments(tmp_path, kwargs):
     with pytest.raises(InputError):
         Recorder(tmp_path / "x.pcap", **kwargs)
+
+
+def test_fast_frames_are_byte_identical_to_the_layout_writer():
+    from orchardmap.io.pcapwrite import GNSS_MAC, HOST_MAC, LIDAR_MAC, udp_frame
+    from orchardmap.record.recorder import _FrameBuilder
+
+    rng = np.random.default_rng(1)
+    fb = _FrameBuilder()
+    addrs = ["192.168.1.200", "255.255.255.255", "0.0.0.0", "10.255.0.1", "127.0.0.1"]
+    for k in range(3000):
+        src, dst = (addrs[i] for i in rng.integers(0, len(addrs), 2))
+        n = int(rng.choice([0, 1, 17, 1248, 1206, 65507]))
+        payload = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        sport, dport = (int(p) for p in rng.integers(0, 65536, 2))
+        macs = (LIDAR_MAC, HOST_MAC) if k % 2 else (GNSS_MAC, HOST_MAC)
+        ip_id = int(rng.integers(0, 70000))
+        expect = udp_frame(
+            payload,
+            src_ip=src,
+            dst_ip=dst,
+            src_port=sport,
+            dst_port=dport,
+            src_mac=macs[0],
+            dst_mac=macs[1],
+            ip_id=ip_id,
+        )
+        assert fb.frame(payload, src, dst, sport, dport, macs[0], macs[1], ip_id) == expect
+    with pytest.raises(ValueError):
+        fb.frame(bytes(65508), "1.1.1.1", "2.2.2.2", 1, 2, LIDAR_MAC, HOST_MAC, 0)

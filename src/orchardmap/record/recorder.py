@@ -366,6 +366,73 @@ def _by_time(entry: tuple) -> int:
     return entry[0]
 
 
+class _FrameBuilder:
+    """Ethernet/IPv4/UDP frames byte-identical to :func:`~orchardmap.io.pcapwrite.udp_frame`,
+    several times faster: per address pair, the Ethernet header, packed addresses and the
+    constant part of the IPv4 checksum are computed once; per datagram only the lengths, the IP
+    identification and the checksum change.
+
+    >>> from orchardmap.io.pcapwrite import udp_frame
+    >>> fb = _FrameBuilder()
+    >>> f = fb.frame(b"hi", "10.0.0.1", "10.0.0.2", 1, 2, LIDAR_MAC, HOST_MAC, 7)
+    >>> f == udp_frame(b"hi", src_ip="10.0.0.1", dst_ip="10.0.0.2", src_port=1, dst_port=2, ip_id=7)
+    True
+    """
+
+    _IP = struct.Struct("!BBHHHBBH4s4sHHHH")
+
+    def __init__(self) -> None:
+        self._cache: dict[tuple, tuple[bytes, bytes, bytes, int]] = {}
+
+    def frame(
+        self,
+        payload: bytes,
+        src_ip: str,
+        dst_ip: str,
+        src_port: int,
+        dst_port: int,
+        src_mac: bytes,
+        dst_mac: bytes,
+        ip_id: int,
+    ) -> bytes:
+        key = (src_ip, dst_ip, src_mac, dst_mac)
+        hit = self._cache.get(key)
+        if hit is None:
+            src = ipaddress.IPv4Address(src_ip).packed
+            dst = ipaddress.IPv4Address(dst_ip).packed
+            # Constant 16-bit words of the header: version/IHL/TOS, flags, TTL/protocol, addresses.
+            const = 0x4500 + 0x4000 + (64 << 8 | 17) + sum(struct.unpack("!4H", src + dst))
+            hit = (dst_mac + src_mac + b"\x08\x00", src, dst, const)
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[key] = hit
+        eth, src, dst, const = hit
+        n = len(payload)
+        if n > 0xFFFF - 28:
+            raise ValueError(f"UDP payload of {n} bytes does not fit one IPv4 datagram")
+        ip_id &= 0xFFFF
+        total = const + 28 + n + ip_id
+        while total >> 16:
+            total = (total & 0xFFFF) + (total >> 16)
+        header = self._IP.pack(
+            0x45,
+            0,
+            28 + n,
+            ip_id,
+            0x4000,
+            64,
+            17,
+            ~total & 0xFFFF,
+            src,
+            dst,
+            src_port,
+            dst_port,
+            8 + n,
+            0,
+        )
+        return eth + header + payload
+
+
 class _BatchQueue:
     """Bounded FIFO of batches between the receive threads and the writer.
 
@@ -476,6 +543,8 @@ class Recorder:
         self.loss = LidarLossEstimator()
         self._loss_pending: list[bytes] = []
         self._pending_records = 0
+        self._frames = _FrameBuilder()
+        self._ip_id = 0
         self.gnss_state = GnssState()
         self.msop_packets = 0
         self.difop_packets = 0
@@ -687,6 +756,7 @@ class Recorder:
     def _write_entries(self, entries: list[tuple]) -> None:
         """Write ``(time_ns, kind, record)`` entries in order; count them per kind."""
         pcap = self._pcap
+        frame = self._frames.frame
         limit = self.rotate_bytes
         msop = other = difop = 0
         for _t, kind, rec in entries:
@@ -696,30 +766,31 @@ class Recorder:
                 if limit is not None and self._full_after(pcap, len(line)):
                     self._rotate()
                     pcap = self._pcap
-                pcap.write_udp(
+                self._ip_id += 1
+                pcap.write_frame(
                     time_ns,
-                    line,
-                    src_ip=src_ip or GNSS_IP,
-                    dst_ip=HOST_IP,
-                    src_port=NMEA_PORT,
-                    dst_port=NMEA_PORT,
-                    src_mac=GNSS_MAC,
-                    dst_mac=HOST_MAC,
+                    frame(
+                        line,
+                        src_ip or GNSS_IP,
+                        HOST_IP,
+                        NMEA_PORT,
+                        NMEA_PORT,
+                        GNSS_MAC,
+                        HOST_MAC,
+                        self._ip_id,
+                    ),
                 )
                 continue
             time_ns, src_ip, src_port, dst_ip, dst_port, payload = rec
             if limit is not None and self._full_after(pcap, len(payload)):
                 self._rotate()
                 pcap = self._pcap
-            pcap.write_udp(
+            self._ip_id += 1
+            pcap.write_frame(
                 time_ns,
-                payload,
-                src_ip=src_ip,
-                dst_ip=dst_ip,
-                src_port=src_port,
-                dst_port=dst_port,
-                src_mac=LIDAR_MAC,
-                dst_mac=HOST_MAC,
+                frame(
+                    payload, src_ip, dst_ip, src_port, dst_port, LIDAR_MAC, HOST_MAC, self._ip_id
+                ),
             )
             if kind == "msop":
                 if len(payload) == _MSOP_LEN and payload[:8] == _MSOP_MAGIC:
