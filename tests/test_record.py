@@ -283,3 +283,38 @@ def test_fast_frames_are_byte_identical_to_the_layout_writer():
         assert fb.frame(payload, src, dst, sport, dport, macs[0], macs[1], ip_id) == expect
     with pytest.raises(ValueError):
         fb.frame(bytes(65508), "1.1.1.1", "2.2.2.2", 1, 2, LIDAR_MAC, HOST_MAC, 0)
+
+
+def test_recorder_never_clobbers_an_earlier_drive(tmp_path):
+    out = tmp_path / "drive.pcap"
+    out.write_bytes(b"yesterday")
+    with pytest.raises(RecorderError, match="exists"):
+        Recorder(out, msop_port=_free_port(), difop_port=0, bind_ip="127.0.0.1").start()
+    assert out.read_bytes() == b"yesterday"
+    (tmp_path / "b-0001.pcap").write_bytes(b"keep")
+    port = _free_port()
+    # 2 kB files: every 1248-byte packet starts a new one.
+    rec = Recorder(
+        tmp_path / "b.pcap", msop_port=port, difop_port=0, bind_ip="127.0.0.1", rotate_mb=0.002
+    )
+    rec.start()
+    _, pkts = msop_packets(2)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for p in pkts:
+        s.sendto(p.tobytes(), ("127.0.0.1", port))
+    s.close()
+    deadline = time.monotonic() + 5
+    while rec.msop_packets < 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    files = rec.stop().files
+    assert files == [str(tmp_path / "b.pcap"), str(tmp_path / "b-0002.pcap")]
+    assert (tmp_path / "b-0001.pcap").read_bytes() == b"keep"
+    assert [d.payload for f in files for d in iter_datagrams(f)] == [p.tobytes() for p in pkts]
+
+
+def _free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port

@@ -59,6 +59,7 @@ def record(
         10.0, help="Seconds between status lines when stderr is not a terminal."
     ),
     summary_json: str = typer.Option(None, help="Also write the summary to this JSON file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
 ) -> None:
     import logging
 
@@ -83,6 +84,7 @@ def record(
         lidar_ip=lidar_ip,
         gnss=spec,
         rotate_mb=rotate_mb,
+        overwrite=overwrite,
     )
     err = Console(stderr=True, highlight=False)
     stop = threading.Event()

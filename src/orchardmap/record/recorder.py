@@ -486,6 +486,9 @@ class Recorder:
         (10⁶ bytes; a file holds at least one record).
     flush_interval_s : float
         Longest time a received packet waits in memory before it is written and fsynced.
+    overwrite : bool
+        Replace an existing ``output`` (else :class:`RecorderError`); rotated files never
+        replace existing ones unless this is set.
     rcvbuf_bytes : int
         Requested receive buffer per socket (64 MiB: over a second of datagrams at 20,000/s,
         to ride out the process being descheduled). Without ``CAP_NET_ADMIN`` the kernel caps it
@@ -505,6 +508,7 @@ class Recorder:
         flush_interval_s: float = 0.5,
         rcvbuf_bytes: int = 64 * 1024 * 1024,
         queue_batches: int = 20000,
+        overwrite: bool = False,
     ) -> None:
         if rotate_mb is not None and rotate_mb <= 0:
             raise InputError(f"--rotate-mb must be positive, got {rotate_mb}")
@@ -520,6 +524,7 @@ class Recorder:
         if not 0 < flush_interval_s <= 1.0:
             raise InputError("flush_interval_s must be within (0, 1] s")
         self.output = Path(output)
+        self.overwrite = overwrite
         self.msop_port = msop_port
         self.difop_port = difop_port
         self.bind_ip = bind_ip
@@ -634,6 +639,11 @@ class Recorder:
 
     def _open_file(self, index: int) -> None:
         path = rotated_path(self.output, index)
+        if index == 0 and path.exists() and not self.overwrite:
+            raise RecorderError(f"{path} exists; choose another name or pass --overwrite")
+        while index and path.exists() and not self.overwrite:  # never clobber an earlier drive
+            index += 1
+            path = rotated_path(self.output, index)
         self._file = WholeRecordFile(path)
         self._pcap = PcapWriter(self._file)
         self.files.append(path)
