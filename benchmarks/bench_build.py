@@ -33,6 +33,7 @@ s = res.summary
 print(json.dumps({"time": s["time"], "points_in": s["points"]["in"],
                   "frames": s["frames"]["decoded"],
                   "voxels": {k: v["voxels"] for k, v in s["voxels"].items()},
+                  "acc_bytes": sum(v["accumulator_bytes"] for v in s["voxels"].values()),
                   "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
 """
 
@@ -89,4 +90,12 @@ def rows() -> list[dict]:
                 "reference": "", "ratio": ""})
     out.append({"figure": "build peak RSS, 5 min vs 1 min (flat = 1)", "value": round(m5, 1),
                 "unit": "MB", "reference": round(m1, 1), "ratio": round(m5 / m1, 3)})
+    # what may grow: the map itself (occupied voxels of the area driven), not the points
+    g_rss = m5 - m1
+    g_acc = (five["acc_bytes"] - one["acc_bytes"]) / 2**20
+    out.append({"figure": "  RSS growth 1 -> 5 min vs voxel map growth (area driven)",
+                "value": round(g_rss, 1), "unit": "MB", "reference": round(g_acc, 1),
+                "ratio": round(g_rss / g_acc, 2) if g_acc > 0 else ""})
+    out.append({"figure": "  voxels 1 min / 5 min", "value": str(one["voxels"]),
+                "unit": "", "reference": str(five["voxels"]), "ratio": ""})
     return out

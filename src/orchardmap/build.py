@@ -821,6 +821,7 @@ def run_build(
         summary["truth"] = acc_t
 
     sha = input_sha256(scan_path)
+    acc_bytes = {v: int(acc.memory_bytes()) for v, acc in accs.items()}
     maps = {}
     paths = {}
     for v, acc in accs.items():
@@ -837,6 +838,7 @@ def run_build(
         if map_paths and v in map_paths:
             paths[v] = vm.save(map_paths[v])
     summary["voxels"] = {f"{v:.2f}": {"voxels": int(len(m)), "voxel_m": v,
+                                      "accumulator_bytes": acc_bytes[v],
                                       "path": str(paths.get(v)) if v in paths else None}
                          for v, m in maps.items()}
     if writer is not None:
