@@ -821,7 +821,10 @@ def run_build(
         summary["truth"] = acc_t
 
     sha = input_sha256(scan_path)
-    acc_bytes = {v: int(acc.memory_bytes()) for v, acc in accs.items()}
+    acc_bytes = {}
+    for v, acc in accs.items():
+        mb = getattr(acc, "memory_bytes", 0)
+        acc_bytes[v] = int(mb() if callable(mb) else mb)
     maps = {}
     paths = {}
     for v, acc in accs.items():
