@@ -109,18 +109,23 @@ def intersect_ground(orchard: Orchard, origin: np.ndarray, direction: np.ndarray
         horiz = (hi - lo) * dh
         long_ = np.flatnonzero((horiz > lam_min / 4) & (d <= steep * dh))
         if long_.size:
-            samples = 24
+            # Samples a quarter of the shortest wavelength apart (at most 32); each ray stops
+            # scanning at its first sample below the surface.
+            n_samples = np.clip(np.ceil(horiz[long_] / (lam_min / 4)), 2, 32).astype(np.int64)
             a, b = lo[long_], hi[long_]
-            found = np.zeros(long_.size, bool)
             new_lo, new_hi = a.copy(), b.copy()
-            for j in range(1, samples + 1):
-                tk = a + (b - a) * (j / (samples + 1))
-                fk = (oz[long_] + tk * dz[long_]
-                      - g.surface(ox[long_] + tk * dx[long_], oy[long_] + tk * dy[long_]))
-                close = ~found & (fk <= 0)
-                new_hi[close] = tk[close]
-                found |= close
-                new_lo[~found] = tk[~found]
+            act = np.arange(long_.size)
+            for j in range(1, int(n_samples.max()) + 1):
+                act = act[j <= n_samples[act]]
+                if act.size == 0:
+                    break
+                r = long_[act]
+                tk = a[act] + (b[act] - a[act]) * (j / (n_samples[act] + 1))
+                fk = oz[r] + tk * dz[r] - g.surface(ox[r] + tk * dx[r], oy[r] + tk * dy[r])
+                close = fk <= 0
+                new_hi[act[close]] = tk[close]
+                new_lo[act[~close]] = tk[~close]
+                act = act[~close]
             lo[long_], hi[long_] = new_lo, new_hi
             guess[long_] = 0.5 * (new_lo + new_hi)
 
