@@ -455,6 +455,7 @@ class TreeHeightAccumulator:
         self._top = _BestPerGroup(self.n, params.top_buffer, 1)
         self._core = _BestPerGroup(self.n, params.core_buffer, 3)
         self._pass = _BestPerGroup(self.n * max(self.n_passes, 1), params.top_buffer, 1)
+        self._pass_n = np.zeros(self.n * max(self.n_passes, 1), np.int64)
         self._ground = _BestPerGroup(self.n, params.ground_buffer, 3)
         self._rng = np.random.default_rng(params.seed)
         self.points_in = 0
@@ -527,9 +528,12 @@ class TreeHeightAccumulator:
             if c.any():
                 self._core.add(tt[c], -zz[c], np.column_stack([zz[c], dxm[c], dym[c]]))
             if self.n_passes and pass_id is not None:
+                # per pass: the crown core only, with how many core points the pass saw
                 pid = pass_id[m].astype(np.int64)
-                ok = (pid >= 0) & (pid < self.n_passes)
-                self._pass.add(tt[ok] * self.n_passes + pid[ok], -zz[ok], zz[ok, None])
+                ok = c & (pid >= 0) & (pid < self.n_passes)
+                g = tt[ok] * self.n_passes + pid[ok]
+                self._pass_n += np.bincount(g, minlength=self._pass_n.size)
+                self._pass.add(g, -zz[ok], zz[ok, None])
 
     def _ground_at_roots(self) -> np.ndarray:
         """Robust plane through each tree's ground reservoir, evaluated at the root (z, m)."""
@@ -599,7 +603,8 @@ class TreeHeightAccumulator:
         """Per-tree arrays (metres, NaN where a method had too few points).
 
         Keys: ``paper_m``, ``improved_m``, ``ground_z_m``, ``top_z_m``, ``paper_points``,
-        ``canopy_points``, ``ground_points``; with passes also ``pass_height_m`` of shape
+        ``canopy_points``, ``ground_points``; with passes also ``pass_height_m`` (the crown
+        core's top from that pass's points alone) and ``pass_core_points``, both of shape
         (n_trees, n_passes).
         """
         paper = np.where(self.paper_n >= 2, self.paper_max - self.paper_min, np.nan)
@@ -622,6 +627,7 @@ class TreeHeightAccumulator:
             ptop = self._ranked_top(self._pass.group, self._pass.payload[:, 0],
                                     self.n * self.n_passes)
             out["pass_height_m"] = ptop.reshape(self.n, self.n_passes) - ground[:, None]
+            out["pass_core_points"] = self._pass_n.reshape(self.n, self.n_passes)
         return out
 
 

@@ -18,6 +18,9 @@ __all__ = ["FigureSampler", "pass_paths_x", "pass_directions", "make_report"]
 
 log = logging.getLogger(__name__)
 
+#: Fig. 13 per-pass panel: (tree, pass) pairs with fewer crown-core points are left out.
+MIN_PASS_CORE_POINTS = 50
+
 
 class FigureSampler:
     """Collect, while the cloud streams, a bounded sample of one row and per-pass time spans.
@@ -260,7 +263,10 @@ def make_report(
         px = pass_paths_x(track, geo, t0, t1)[: pt["pass_height_m"].shape[1]]
         d = np.abs(trees.x_m[:, None] - px[None, :])
         e = pt["pass_height_m"][:, : px.size] - trees.height_m[:, None]
-        ok = np.isfinite(d) & np.isfinite(e)
+        # a pass that saw only a few points of the crown core (far rows, occluded) says
+        # nothing about its top
+        seen = pt["pass_core_points"][:, : px.size] >= MIN_PASS_CORE_POINTS
+        ok = np.isfinite(d) & np.isfinite(e) & seen
         pass_d, pass_e = d[ok], e[ok]
     figs["Fig. 13 — tree-height error vs distance from the LiDAR's path"] = F.error_vs_distance(
         pt["path_distance_m"], pt["paper_m"] - trees.height_m, pt["improved_m"] - trees.height_m,
