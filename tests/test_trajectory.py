@@ -178,3 +178,25 @@ def test_speed_change_is_not_steady():
     assert ps.count == 1
     _, steady = ps.label(trk.time_s[[100, 250, 450]])
     assert steady.tolist() == [True, False, True]
+
+
+def test_terrain_plane_from_the_path_gives_cross_slope():
+    trk = serpentine(n_pass=4)
+    e, n, _ = geodetic2enu(trk.lat_deg, trk.lon_deg, trk.height_m, LAT0, LON0, H0)
+    ge, gn = 0.05, -0.02
+    lat, lon, h = enu2geodetic(e, n, ge * e + gn * n, LAT0, LON0, H0)
+    trk.lat_deg, trk.lon_deg, trk.height_m = lat, lon, h
+    tr = Trajectory.from_track(trk, origin=(LAT0, LON0, H0))
+    g = tr.terrain_gradient()
+    assert g == pytest.approx((ge, gn), abs=2e-4)
+    t = trk.time_s[[50]]
+    psi = np.deg2rad(tr.heading(t)[0][0])
+    pitch, roll = tr.terrain_attitude_deg(t)
+    fwd = ge * np.sin(psi) + gn * np.cos(psi)
+    right = ge * np.cos(psi) - gn * np.sin(psi)
+    assert pitch[0] == pytest.approx(np.rad2deg(np.arctan(fwd)), abs=0.02)
+    # right side lower (right < 0) is positive roll
+    assert roll[0] == pytest.approx(-np.rad2deg(np.arctan(right)), abs=0.02)
+    # one straight pass cannot see the slope across it: no gradient claimed
+    one = Trajectory.from_track(serpentine(n_pass=1, turn_s=0.1), origin=(LAT0, LON0, H0))
+    assert one.terrain_gradient() == (0.0, 0.0)

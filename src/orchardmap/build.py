@@ -500,7 +500,14 @@ def run_build(
     accs = {float(v): VoxelAccumulator(float(v)) for v in cfg.voxels.voxel_m}
     att_cfg = cfg.attitude
     use_receiver = att_cfg.source == "receiver" or (att_cfg.source == "auto" and traj.has_attitude)
-    use_ground = att_cfg.source == "ground" or (att_cfg.source == "auto" and not traj.has_attitude)
+    # a dual-antenna receiver measures pitch along its baseline, not roll: a roll column of
+    # zeros (TRA/PASHR "not measured") is not a measurement
+    receiver_pitch = traj.pitch_time_s.size > 0 and bool(np.any(traj.pitch_deg != 0))
+    receiver_roll = traj.roll_time_s.size > 0 and bool(np.any(traj.roll_deg != 0))
+    use_ground = att_cfg.source == "ground" or (
+        att_cfg.source == "auto" and not (receiver_pitch and receiver_roll))
+    if use_receiver and not (receiver_pitch or receiver_roll):
+        use_receiver = False
     smoother = AttitudeSmoother(att_cfg.smoothing_frames, att_cfg.max_tilt_deg)
 
     truth = None
@@ -537,7 +544,7 @@ def run_build(
     decoded = 0
 
     def attitude_fn_for(p: _Pending):
-        if use_receiver:
+        if use_receiver and (not use_ground or (receiver_pitch and receiver_roll)):
             return traj.receiver_attitude
         if not use_ground:
             return None
@@ -549,8 +556,15 @@ def run_build(
         def fn(times):
             pitch = np.interp(times, tt, pp)
             roll = np.interp(times, tt, rr)
-            if att_cfg.terrain_pitch_from_track:
-                pitch = pitch + traj.along_track_slope_deg(times, att_cfg.terrain_window_m)
+            if att_cfg.terrain_from_track:
+                tp, tr_ = traj.terrain_attitude_deg(times)
+                pitch = pitch + tp
+                roll = roll + tr_
+            if use_receiver:
+                # the receiver's pitch where it sends one; its roll only when it measures it
+                rp, rr_ = traj.receiver_attitude(times)
+                pitch = rp if receiver_pitch else pitch
+                roll = rr_ if receiver_roll else roll
             return pitch, roll
 
         return fn
@@ -782,7 +796,9 @@ def run_build(
         "gnss": dict(traj.stats, heading_source=traj.heading_source),
         "lidar_time_range_s": [float(x) for x in lidar_range] if np.isfinite(lidar_range[0]) else None,
         "clock": clock,
-        "attitude": _attitude_summary(att_log, use_receiver, use_ground, smoother),
+        "attitude": dict(_attitude_summary(att_log, use_receiver, use_ground, smoother),
+                         receiver_pitch=receiver_pitch, receiver_roll=receiver_roll,
+                         terrain_gradient=[round(g, 5) for g in traj.terrain_gradient()]),
         "ground": {
             "method": cfg.ground.method,
             "frames": ground_stats["frames"],
@@ -875,7 +891,8 @@ def _fmt_range(r) -> str:
 
 
 def _attitude_summary(log, use_receiver, use_ground, smoother) -> dict:
-    src = "receiver" if use_receiver else ("ground" if use_ground else "none")
+    src = ("receiver pitch, ground-plane roll" if use_receiver and use_ground else
+           "receiver" if use_receiver else ("ground" if use_ground else "none"))
     out: dict[str, Any] = {"source": src}
     n = log[0]
     if n > 0:

@@ -163,10 +163,10 @@ class AttitudeConfig(_Stage):
     max_tilt_deg: float = Field(
         15.0, gt=0, description="Per-frame estimates tilted more than this are not trusted"
     )
-    terrain_pitch_from_track: bool = Field(
-        False,
-        description="Add the along-track slope from the RTK heights to the ground-plane pitch "
-        "(the ground plane only sees the tilt relative to the terrain)",
+    terrain_from_track: bool = Field(
+        True,
+        description="Add the terrain's tilt under the vehicle, from a plane through the RTK "
+        "path, to the ground-plane attitude (which only sees the tilt relative to the terrain)",
     )
     terrain_window_m: float = Field(3.0, gt=0)
 

@@ -293,6 +293,35 @@ class Trajectory:
         """Vehicle heading at the position epochs, degrees [0, 360) (NaN where not covered)."""
         return self.heading(self.time_s)[0]
 
+    def terrain_gradient(self) -> tuple[float, float]:
+        """Least-squares plane through the antenna path: ``(dz/de, dz/dn)``, metres per metre.
+
+        The antenna rides at a fixed height over the ground, so the plane through its path is
+        parallel to the terrain's mean plane; with passes side by side it sees the cross slope
+        that no dual-antenna receiver and no ground plane under the vehicle can.
+        """
+        if self.time_s.size < 10:
+            return 0.0, 0.0
+        e, n, u = self.enu_m.T
+        a = np.column_stack([e - e.mean(), n - n.mean(), np.ones_like(e)])
+        sol, *_ = np.linalg.lstsq(a, u, rcond=None)
+        # a single straight line cannot fix the slope across it: no cross slope then
+        sv = np.linalg.svd(a[:, :2], compute_uv=False)
+        if sv[-1] < 1e-3 * sv[0] * np.sqrt(e.size) or sv[-1] / np.sqrt(e.size) < 0.5:
+            return 0.0, 0.0
+        return float(sol[0]), float(sol[1])
+
+    def terrain_attitude_deg(self, time_s):
+        """Pitch and roll (degrees) of a vehicle following the terrain plane of
+        :meth:`terrain_gradient` at its heading at ``time_s``."""
+        ge, gn = getattr(self, "_grad", None) or self.terrain_gradient()
+        self._grad = (ge, gn)
+        hd, ok = self.heading(time_s)
+        psi = np.deg2rad(np.where(ok, hd, 0.0))
+        fwd = ge * np.sin(psi) + gn * np.cos(psi)
+        right = ge * np.cos(psi) - gn * np.sin(psi)
+        return np.rad2deg(np.arctan(fwd)), -np.rad2deg(np.arctan(right))
+
     def along_track_slope_deg(self, time_s, window_m: float = 3.0) -> np.ndarray:
         """Slope of the antenna's path in the direction of travel, degrees (+ climbing).
 
