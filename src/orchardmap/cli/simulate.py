@@ -6,24 +6,23 @@ from pathlib import Path
 
 import typer
 
-HELP = """Simulate an orchard drive: the pcap a real drive makes, with known truth.
-
-Examples:
-
-  orchardmap simulate out/sim --preset small
-
-  orchardmap simulate out/paper --preset paper --seed 7 --workers 2
-
-  orchardmap simulate out/dual --preset small --return dual --row-angle 30 --lat 52.1 --lon 5.2
-
-Writes OUTDIR/scan.pcap (RS-16 MSOP on 6699, DIFOP on 7788 once a second, NMEA GGA/HDT|TRA/RMC/
-VTG/ZDA at 10 Hz on 10110), labels.npy (per-return truth: 0 none, 1 ground, 2 trunk, 3 canopy,
-4 weed; shape packets x 384), trees.csv (tree_id,row,lat,lon,height_m as a field crew measures
-them), truth.json (origin, row angle, trees, branches, mount, trajectory at 10 Hz) and poses.npy
-(the true pose grid, 200 Hz). Presets: small (3 rows x 4 trees, two passes, the demo), paper
-(6 rows x 25 trees, every alley), bumpy (uneven alleys: roll/pitch not in the NMEA), slope
-(8 % across, 4 % along the rows; TRA with pitch). The same seed gives the same bytes.
-"""
+HELP = (
+    "Simulate an orchard drive: the pcap a real drive makes, with known truth.\n\n"
+    "Examples:\n\n"
+    "  orchardmap simulate out/sim --preset small\n\n"
+    "  orchardmap simulate out/paper --preset paper --seed 7 --workers 2\n\n"
+    "  orchardmap simulate out/dual --preset small --return dual --row-angle 30 --lat 52.1"
+    " --lon 5.2\n\n"
+    "Writes OUTDIR/scan.pcap (RS-16 MSOP on 6699, DIFOP on 7788 once a second, NMEA GGA, HDT or"
+    " TRA, RMC, VTG at 10 Hz and ZDA at 1 Hz on 10110), labels.npy (per-return truth: 0 none,"
+    " 1 ground, 2 trunk, 3 canopy, 4 weed; shape packets x 384), trees.csv"
+    " (tree_id,row,lat,lon,height_m as a field crew measures them), truth.json (origin, row"
+    " angle, trees, branches, mount, trajectory at 10 Hz) and poses.npy (the true pose grid,"
+    " 200 Hz).\n\n"
+    "Presets: small (3 rows x 4 trees, two passes, the demo), paper (6 rows x 25 trees, every"
+    " alley), bumpy (uneven alleys: roll/pitch not in the NMEA), slope (8 % across, 4 % along"
+    " the rows; TRA with pitch). The same seed gives the same bytes."
+)
 
 
 def register(app: typer.Typer) -> None:
