@@ -92,6 +92,10 @@ def test_improved_beats_paper_on_slope_and_overhang():
     m_imp = ev.height_metrics(t["height_m"][others], res["improved_m"][others])
     m_pap = ev.height_metrics(t["height_m"][others], res["paper_m"][others])
     assert m_imp["rmse_m"] < 0.04 < m_pap["rmse_m"]  # slope biases max − min
+    # a branch with more points than the core buffer holds is still split off (histogram)
+    small = ev.tree_heights(trees, p["x"], p["y"], p["z"], p["ground"],
+                            ev.HeightParams(core_buffer=16))
+    assert abs(small["improved_m"][nb] - t["height_m"][nb]) < 0.06
     # streaming in chunks gives the same answer as one call
     acc = ev.TreeHeightAccumulator(trees)
     for sl in np.array_split(np.arange(p["x"].size), 7):

@@ -454,6 +454,14 @@ class TreeHeightAccumulator:
         self.ground_n = np.zeros(self.n, np.int64)
         self._top = _BestPerGroup(self.n, params.top_buffer, 1)
         self._core = _BestPerGroup(self.n, params.core_buffer, 3)
+        # z histogram of every tree's crown-core points (count and dx, dy sums per bin): finds a
+        # neighbour's branch even when it holds more points than the core buffer
+        self._hbin = 0.02
+        self._hz0 = -25.0
+        self._hnb = 4000
+        self._hn = np.zeros(self.n * self._hnb)
+        self._hdx = np.zeros(self.n * self._hnb)
+        self._hdy = np.zeros(self.n * self._hnb)
         self._pass = _BestPerGroup(self.n * max(self.n_passes, 1), params.top_buffer, 1)
         self._pass_n = np.zeros(self.n * max(self.n_passes, 1), np.int64)
         self._ground = _BestPerGroup(self.n, params.ground_buffer, 3)
@@ -527,6 +535,13 @@ class TreeHeightAccumulator:
             c = np.hypot(dxm, dym) <= self.p.core_radius_m
             if c.any():
                 self._core.add(tt[c], -zz[c], np.column_stack([zz[c], dxm[c], dym[c]]))
+                hb = np.floor((zz[c] - self._hz0) / self._hbin).astype(np.int64)
+                okb = (hb >= 0) & (hb < self._hnb)
+                hg = tt[c][okb] * self._hnb + hb[okb]
+                size = self._hn.size
+                self._hn += np.bincount(hg, minlength=size)
+                self._hdx += np.bincount(hg, weights=dxm[c][okb], minlength=size)
+                self._hdy += np.bincount(hg, weights=dym[c][okb], minlength=size)
             if self.n_passes and pass_id is not None:
                 # per pass: the crown core only, with how many core points the pass saw
                 pid = pass_id[m].astype(np.int64)
@@ -552,9 +567,9 @@ class TreeHeightAccumulator:
     def _core_top(self) -> tuple[np.ndarray, np.ndarray]:
         """Crown top over the trunk axis, with a neighbour's branch above it split off.
 
-        Among the highest canopy points within ``core_radius_m`` of the root (sorted by z), a
-        vertical gap wider than ``overhang_gap_m`` with the centroid of the points above it more
-        than ``overhang_offset_m`` off the axis (to one side) and the highest points below it
+        In the z histogram (2 cm bins) of the canopy points within ``core_radius_m`` of the
+        root, a vertical gap wider than ``overhang_gap_m`` with the centroid of everything above
+        it more than ``overhang_offset_m`` off the axis (to one side) and the top 10 cm below it
         on the axis marks a branch from a neighbour over this tree's own apex (which sits on
         the axis): the points above the topmost such gap are dropped. Returns the top z and
         the number of points dropped per tree.
@@ -563,28 +578,49 @@ class TreeHeightAccumulator:
         dropped = np.zeros(self.n, np.int64)
         order = np.lexsort((self._core.key, self._core.group))
         tree = self._core.group[order]
-        zr = self._core.payload[order]
+        zbuf = self._core.payload[order, 0]
         bounds = np.searchsorted(tree, np.arange(self.n + 1))
         k = self.p.top_rank
-        for t in range(self.n):  # one short sorted list per tree
-            a, b = bounds[t], bounds[t + 1]
-            if b - a < k:
+        nb, w = self._hnb, self._hbin
+        gap_bins = max(1, int(round(self.p.overhang_gap_m / w)))
+        look = max(1, int(round(0.1 / w)))  # the top 10 cm below a gap
+        hn = self._hn.reshape(self.n, nb)
+        hdx = self._hdx.reshape(self.n, nb)
+        hdy = self._hdy.reshape(self.n, nb)
+        for t in range(self.n):  # one histogram per tree
+            zs = zbuf[bounds[t]:bounds[t + 1]]  # highest first
+            if zs.size < k:
                 continue
-            z, dx, dy = zr[a:b, 0], zr[a:b, 1], zr[a:b, 2]
-            gaps = z[:-1] - z[1:]
-            cut = 0
-            for g in np.flatnonzero(gaps > self.p.overhang_gap_m):
-                above = g + 1
-                below = slice(above, above + 2 * k)
-                if b - a - above < k:
-                    break
-                off_above = math.hypot(dx[:above].mean(), dy[:above].mean())
-                off_below = math.hypot(dx[below].mean(), dy[below].mean())
-                if off_above > self.p.overhang_offset_m and off_below < self.p.overhang_offset_m:
-                    cut = above
-                    break
-            dropped[t] = cut
-            top[t] = z[cut + k - 1]
+            occ = np.flatnonzero(hn[t] >= 2)[::-1]  # occupied bins, top down
+            cut_bin = None
+            if occ.size > 1:
+                steps = occ[:-1] - occ[1:]
+                for g in np.flatnonzero(steps > gap_bins):
+                    lo_top = occ[g + 1]  # highest occupied bin below the gap
+                    if (occ[0] - lo_top) * w > 1.5:
+                        break
+                    above = slice(occ[g], nb)
+                    below = slice(max(lo_top - look + 1, 0), lo_top + 1)
+                    na, nbl = hn[t, above].sum(), hn[t, below].sum()
+                    if na <= 0 or nbl <= 0 or hn[t, : lo_top + 1].sum() < k:
+                        continue
+                    off_a = math.hypot(hdx[t, above].sum() / na, hdy[t, above].sum() / na)
+                    off_b = math.hypot(hdx[t, below].sum() / nbl, hdy[t, below].sum() / nbl)
+                    if off_a > self.p.overhang_offset_m and off_b < self.p.overhang_offset_m:
+                        cut_bin = lo_top + 1
+                        break
+            if cut_bin is None:
+                top[t] = zs[k - 1]
+                continue
+            z_cut = self._hz0 + cut_bin * w
+            below_cut = zs[zs < z_cut]
+            dropped[t] = int(hn[t, cut_bin:].sum())
+            if below_cut.size >= k:
+                top[t] = below_cut[k - 1]
+            else:  # the buffer holds only the branch: read the top from the histogram
+                cum = np.cumsum(hn[t, :cut_bin][::-1])
+                j = int(np.searchsorted(cum, k))
+                top[t] = self._hz0 + (cut_bin - j) * w - w / 2
         return top, dropped
 
     def _ranked_top(self, group: np.ndarray, z: np.ndarray, n_groups: int) -> np.ndarray:
