@@ -39,8 +39,12 @@ print(json.dumps({"time": s["time"], "points_in": s["points"]["in"],
 
 
 def _run(scan: Path, frames: int) -> dict:
-    out = subprocess.run([sys.executable, "-c", _CHILD, str(scan), str(frames)],
-                         check=True, capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(scan), str(frames)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -69,33 +73,83 @@ def rows() -> list[dict]:
         t = r["time"]
         drive = t["drive_seconds"]
         cpu = t["cpu_seconds"]
-        out.append({"figure": f"build x real time, one core (CPU), {label} of {name} "
-                              f"({drive:.0f} s drive)",
-                    "value": round(drive / cpu, 2), "unit": "x",
-                    "reference": TARGET_X_REAL_TIME, "ratio": round(drive / cpu / TARGET_X_REAL_TIME, 3)})
-        out.append({"figure": f"build raw points/s, one core (CPU), {label}",
-                    "value": round(r["points_in"] / cpu), "unit": "points/s",
-                    "reference": TARGET_POINTS_PER_S,
-                    "ratio": round(r["points_in"] / cpu / TARGET_POINTS_PER_S, 3)})
-        out.append({"figure": f"build x real time, wall clock (shared machine), {label}",
-                    "value": round(drive / t["seconds"], 2), "unit": "x",
-                    "reference": TARGET_X_REAL_TIME,
-                    "ratio": round(drive / t["seconds"] / TARGET_X_REAL_TIME, 3)})
+        out.append(
+            {
+                "figure": f"build x real time, one core (CPU), {label} of {name} "
+                f"({drive:.0f} s drive)",
+                "value": round(drive / cpu, 2),
+                "unit": "x",
+                "reference": TARGET_X_REAL_TIME,
+                "ratio": round(drive / cpu / TARGET_X_REAL_TIME, 3),
+            }
+        )
+        out.append(
+            {
+                "figure": f"build raw points/s, one core (CPU), {label}",
+                "value": round(r["points_in"] / cpu),
+                "unit": "points/s",
+                "reference": TARGET_POINTS_PER_S,
+                "ratio": round(r["points_in"] / cpu / TARGET_POINTS_PER_S, 3),
+            }
+        )
+        out.append(
+            {
+                "figure": f"build x real time, wall clock (shared machine), {label}",
+                "value": round(drive / t["seconds"], 2),
+                "unit": "x",
+                "reference": TARGET_X_REAL_TIME,
+                "ratio": round(drive / t["seconds"] / TARGET_X_REAL_TIME, 3),
+            }
+        )
         for stage, sec in t.get("stages_s", {}).items():
-            out.append({"figure": f"  {stage} share of wall time, {label}", "value": round(sec / t["seconds"], 3),
-                        "unit": "of wall", "reference": "", "ratio": ""})
+            out.append(
+                {
+                    "figure": f"  {stage} share of wall time, {label}",
+                    "value": round(sec / t["seconds"], 3),
+                    "unit": "of wall",
+                    "reference": "",
+                    "ratio": "",
+                }
+            )
     m1 = one["maxrss_kb"] / 1024
     m5 = five["maxrss_kb"] / 1024
-    out.append({"figure": "build peak RSS, 1 min", "value": round(m1, 1), "unit": "MB",
-                "reference": "", "ratio": ""})
-    out.append({"figure": "build peak RSS, 5 min vs 1 min (flat = 1)", "value": round(m5, 1),
-                "unit": "MB", "reference": round(m1, 1), "ratio": round(m5 / m1, 3)})
+    out.append(
+        {
+            "figure": "build peak RSS, 1 min",
+            "value": round(m1, 1),
+            "unit": "MB",
+            "reference": "",
+            "ratio": "",
+        }
+    )
+    out.append(
+        {
+            "figure": "build peak RSS, 5 min vs 1 min (flat = 1)",
+            "value": round(m5, 1),
+            "unit": "MB",
+            "reference": round(m1, 1),
+            "ratio": round(m5 / m1, 3),
+        }
+    )
     # what may grow: the map itself (occupied voxels of the area driven), not the points
     g_rss = m5 - m1
     g_acc = (five["acc_bytes"] - one["acc_bytes"]) / 2**20
-    out.append({"figure": "  RSS growth 1 -> 5 min vs voxel map growth (area driven)",
-                "value": round(g_rss, 1), "unit": "MB", "reference": round(g_acc, 1),
-                "ratio": round(g_rss / g_acc, 2) if g_acc > 0 else ""})
-    out.append({"figure": "  voxels 1 min / 5 min", "value": str(one["voxels"]),
-                "unit": "", "reference": str(five["voxels"]), "ratio": ""})
+    out.append(
+        {
+            "figure": "  RSS growth 1 -> 5 min vs voxel map growth (area driven)",
+            "value": round(g_rss, 1),
+            "unit": "MB",
+            "reference": round(g_acc, 1),
+            "ratio": round(g_rss / g_acc, 2) if g_acc > 0 else "",
+        }
+    )
+    out.append(
+        {
+            "figure": "  voxels 1 min / 5 min",
+            "value": str(one["voxels"]),
+            "unit": "",
+            "reference": str(five["voxels"]),
+            "ratio": "",
+        }
+    )
     return out

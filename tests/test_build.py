@@ -81,7 +81,7 @@ def test_two_pass_agreement_sees_a_shift():
     rng = np.random.default_rng(0)
     n = 60_000
     surf = np.column_stack([rng.uniform(0, 3, n), rng.uniform(0, 1, n), np.zeros(n)])
-    a, b = surf[: n // 2], surf[n // 2:]
+    a, b = surf[: n // 2], surf[n // 2 :]
     same = two_pass_agreement(a, b)
     assert same["median_nn_m"] == pytest.approx(same["same_direction_median_nn_m"], rel=0.1)
     shifted = two_pass_agreement(a, b + [0.0, 0.0, 0.05])
@@ -97,9 +97,10 @@ def test_lidar_and_gnss_not_overlapping_names_both_ranges(real_data):
         run_build(real_data / HELIOS, nmea_path=real_data / "nmea-gpsd/nmea-rtk.log")
 
 
-@pytest.mark.parametrize("log,seen", [("hemi.log", "GPS: 21"),
-                                      ("skytraq-PX1172RH_DS.log", "RTK float: 9"),
-                                      ("rst39.log", "DGPS")])
+@pytest.mark.parametrize(
+    "log,seen",
+    [("hemi.log", "GPS: 21"), ("skytraq-PX1172RH_DS.log", "RTK float: 9"), ("rst39.log", "DGPS")],
+)
 def test_no_rtk_fix_is_a_clear_error(real_data, log, seen):
     with pytest.raises(NoFixError, match=seen):
         run_build(real_data / HELIOS, nmea_path=real_data / "nmea-gpsd" / log)
@@ -108,9 +109,17 @@ def test_no_rtk_fix_is_a_clear_error(real_data, log, seen):
 def test_cli_errors_are_one_line(real_data, tmp_path):
     from orchardmap.cli.app import app
 
-    r = CliRunner().invoke(app, ["build", str(real_data / HELIOS), "--nmea",
-                                 str(real_data / "nmea-gpsd/hemi.log"), "-o",
-                                 str(tmp_path / "m.parquet")])
+    r = CliRunner().invoke(
+        app,
+        [
+            "build",
+            str(real_data / HELIOS),
+            "--nmea",
+            str(real_data / "nmea-gpsd/hemi.log"),
+            "-o",
+            str(tmp_path / "m.parquet"),
+        ],
+    )
     assert r.exit_code == 1
     assert "error: no GNSS epoch with an accepted fix" in r.output
     assert "Traceback" not in r.output
@@ -134,10 +143,26 @@ def built(sim_small, tmp_path_factory):
     from orchardmap.voxels import VoxelMap
 
     out = tmp_path_factory.mktemp("build")
-    r = CliRunner().invoke(app, [
-        "build", str(sim_small / "scan.pcap"), "--voxel", "0.1", "--voxel", "0.25",
-        "--min-points", "1", "-o", str(out / "map.parquet"), "--points", str(out / "cloud.laz"),
-        "--truth", str(sim_small), "--json"])
+    r = CliRunner().invoke(
+        app,
+        [
+            "build",
+            str(sim_small / "scan.pcap"),
+            "--voxel",
+            "0.1",
+            "--voxel",
+            "0.25",
+            "--min-points",
+            "1",
+            "-o",
+            str(out / "map.parquet"),
+            "--points",
+            str(out / "cloud.laz"),
+            "--truth",
+            str(sim_small),
+            "--json",
+        ],
+    )
     assert r.exit_code == 0, r.output
     summary = json.loads(r.stdout)
     maps = {v: VoxelMap.load(out / f"map_{v:.2f}.parquet") for v in (0.1, 0.25)}
@@ -181,8 +206,17 @@ def test_maps_share_the_work_and_carry_the_contract_metadata(built):
     for v in (0.1, 0.25):
         path = out / f"map_{v:.2f}.parquet"
         tbl = pq.read_table(path)
-        assert set(tbl.column_names) >= {"i", "j", "k", "count", "mean_intensity", "frames",
-                                         "passes", "z_min_m", "z_max_m"}
+        assert set(tbl.column_names) >= {
+            "i",
+            "j",
+            "k",
+            "count",
+            "mean_intensity",
+            "frames",
+            "passes",
+            "z_min_m",
+            "z_max_m",
+        }
         meta = json.loads(tbl.schema.metadata[b"orchardmap"])
         assert meta["voxel_m"] == v
         assert set(meta["origin"]) == {"lat", "lon", "h"}
@@ -195,8 +229,10 @@ def test_maps_share_the_work_and_carry_the_contract_metadata(built):
         assert tbl["passes"].to_numpy().max() == 2
         m = VoxelMap.load(path)
         assert len(m) == tbl.num_rows
-    assert pq.read_table(out / "map_0.10.parquet").num_rows > pq.read_table(
-        out / "map_0.25.parquet").num_rows
+    assert (
+        pq.read_table(out / "map_0.10.parquet").num_rows
+        > pq.read_table(out / "map_0.25.parquet").num_rows
+    )
 
 
 def test_points_file_is_utm_and_matches_the_map(built):
@@ -223,10 +259,12 @@ def test_points_file_is_utm_and_matches_the_map(built):
     # fall in the 0.25 m map's voxels with its counts
     can = np.flatnonzero(cls == 5)[::7]  # a subsample keeps the test quick
     lon, lat = Transformer.from_crs(32650, 4326, always_xy=True).transform(
-        np.asarray(las.x)[can], np.asarray(las.y)[can])
+        np.asarray(las.x)[can], np.asarray(las.y)[can]
+    )
     o = s["origin"]
-    x, y, z = geodetic2row(lat, lon, np.asarray(las.z)[can], o["lat"], o["lon"], o["h"],
-                           s["row_angle_deg"])
+    x, y, z = geodetic2row(
+        lat, lon, np.asarray(las.z)[can], o["lat"], o["lon"], o["h"], s["row_angle_deg"]
+    )
     m = res.maps[0.25]
     cnt = m.count_at(x, y, z)
     assert np.mean(cnt > 0) > 0.995  # the mm LAS grid moves a few points over a voxel face
@@ -236,14 +274,17 @@ def test_fix_gap_frames_are_skipped_and_counted(sim_small, tmp_path):
     from orchardmap.io.nmea_write import checksum
     from orchardmap.io.scan import open_scan
 
-    lines = [d.payload.decode().strip() for k, d in open_scan(sim_small / "scan.pcap")
-             .iter_classified() if k == "nmea"]
+    lines = [
+        d.payload.decode().strip()
+        for k, d in open_scan(sim_small / "scan.pcap").iter_classified()
+        if k == "nmea"
+    ]
     gga = [i for i, ln in enumerate(lines) if ln[3:6] == "GGA"]
     lost = set(gga[60:90])  # 3 s of the first pass without RTK
     out = []
     for i, ln in enumerate(lines):
         if i in lost:
-            f = ln[1:ln.index("*")].split(",")
+            f = ln[1 : ln.index("*")].split(",")
             f[6] = "1"
             body = ",".join(f)
             ln = f"${body}*{checksum(body)}"
@@ -258,8 +299,9 @@ def test_fix_gap_frames_are_skipped_and_counted(sim_small, tmp_path):
 
 
 def test_lidar_clock_off_is_detected(sim_small):
-    cfg = load_config(overrides={"decode": {"lidar_time_offset_s": 2.0},
-                                 "row_angle": {"row_angle_deg": 12.75}})
+    cfg = load_config(
+        overrides={"decode": {"lidar_time_offset_s": 2.0}, "row_angle": {"row_angle_deg": 12.75}}
+    )
     res = run_build(sim_small / "scan.pcap", config=cfg, max_frames=40)
     c = res.summary["clock"]
     assert c["lidar_minus_gnss_s"] == pytest.approx(2.0, abs=0.05)
@@ -267,8 +309,9 @@ def test_lidar_clock_off_is_detected(sim_small):
 
 
 def test_host_time_option_puts_host_times_on_the_gnss_clock(sim_small):
-    cfg = load_config(overrides={"decode": {"time_source": "host"},
-                                 "row_angle": {"row_angle_deg": 12.75}})
+    cfg = load_config(
+        overrides={"decode": {"time_source": "host"}, "row_angle": {"row_angle_deg": 12.75}}
+    )
     res = run_build(sim_small / "scan.pcap", config=cfg, max_frames=60)
     c = res.summary["clock"]
     assert c["time_source"] == "host"

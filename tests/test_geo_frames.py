@@ -81,9 +81,7 @@ def test_row_frame_definition_and_round_trip():
     back = F.row2enu(*F.enu2row(*pts, theta), theta)
     np.testing.assert_allclose(np.stack(back), pts, atol=1e-9)
     # enu2row agrees with rot_z(theta)
-    np.testing.assert_allclose(
-        np.stack(F.enu2row(*pts, theta)), F.rot_z(theta) @ pts, atol=1e-9
-    )
+    np.testing.assert_allclose(np.stack(F.enu2row(*pts, theta)), F.rot_z(theta) @ pts, atol=1e-9)
 
 
 def test_geodetic_row_round_trip():
@@ -148,8 +146,9 @@ def test_vehicle_to_enu_conventions():
     fwd = np.array([[0.0, 1.0, 0.0]])
     right = np.array([[1.0, 0.0, 0.0]])
     # heading 90°: forward is east
-    np.testing.assert_allclose(F.vehicle_to_enu(fwd, 90.0, 0.0, 0.0, [0, 0, 0])[0], [1, 0, 0],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        F.vehicle_to_enu(fwd, 90.0, 0.0, 0.0, [0, 0, 0])[0], [1, 0, 0], atol=1e-12
+    )
     # heading 30°: forward ↦ (sin 30, cos 30, 0)
     np.testing.assert_allclose(
         F.vehicle_to_enu(fwd, 30.0, 0.0, 0.0, [0, 0, 0])[0],
@@ -168,9 +167,7 @@ def test_vehicle_to_enu_conventions():
     got = F.vehicle_to_enu(p, psi, th, ph, ant)
     r = F.vehicle_to_enu_rotation(psi, th, ph)
     np.testing.assert_allclose(got, np.einsum("nij,nj->ni", r, p) + ant, atol=1e-12)
-    np.testing.assert_allclose(
-        r[7], F.rot_z(-psi[7]) @ F.rot_x(th[7]) @ F.rot_y(ph[7]), atol=1e-12
-    )
+    np.testing.assert_allclose(r[7], F.rot_z(-psi[7]) @ F.rot_x(th[7]) @ F.rot_y(ph[7]), atol=1e-12)
 
 
 def test_frame_definitions_cover_every_frame():

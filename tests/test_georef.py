@@ -40,8 +40,14 @@ def curving_track(seconds=3.0, rate_hz=10.0):
     lat, lon, h = enu2geodetic(e, n, u, LAT0, LON0, H0)
     m = t.size
     return SimpleNamespace(
-        time_s=t, lat_deg=lat, lon_deg=lon, height_m=h, fix_quality=np.full(m, 4.0),
-        heading_deg=heading, pitch_deg=2.0 * np.sin(s), roll_deg=-1.5 * np.cos(s),
+        time_s=t,
+        lat_deg=lat,
+        lon_deg=lon,
+        height_m=h,
+        fix_quality=np.full(m, 4.0),
+        heading_deg=heading,
+        pitch_deg=2.0 * np.sin(s),
+        roll_deg=-1.5 * np.cos(s),
         speed_m_s=np.full(m, 1.2),
     )
 
@@ -63,8 +69,9 @@ def test_matches_independent_per_point_transform():
     def att(times):
         return tr.receiver_attitude(times)
 
-    got, ok = georeference_points(xyz, t, tr, mount_rotation=rm, lever_arm_m=LEVER,
-                                  row_angle_deg=theta, attitude=att)
+    got, ok = georeference_points(
+        xyz, t, tr, mount_rotation=rm, lever_arm_m=LEVER, row_angle_deg=theta, attitude=att
+    )
     assert ok.all()
     # independent: interpolate the pose at every point, then the documented chain
     pos, _ = tr.position(t)
@@ -83,8 +90,9 @@ def test_unsorted_times_take_the_gather_path():
     xyz, t = _frame(n=2000)
     perm = np.random.default_rng(5).permutation(t.size)
     a, _ = georeference_points(xyz, t, tr, mount_rotation=rm, lever_arm_m=LEVER, row_angle_deg=0)
-    b, _ = georeference_points(xyz[perm], t[perm], tr, mount_rotation=rm, lever_arm_m=LEVER,
-                               row_angle_deg=0)
+    b, _ = georeference_points(
+        xyz[perm], t[perm], tr, mount_rotation=rm, lever_arm_m=LEVER, row_angle_deg=0
+    )
     np.testing.assert_allclose(b, a[perm], atol=1e-5)
 
 
@@ -103,13 +111,27 @@ def test_recovers_fixed_targets_while_moving():
     rv = vehicle_to_enu_rotation(hd, p, r)
     veh = np.einsum("nji,nj->ni", rv, targets - pos)  # R_vᵀ (P − a)
     lid = (veh - LEVER) @ rm  # R_mountᵀ (v − lever)
-    got, ok = georeference_points(lid, t, tr, mount_rotation=rm, lever_arm_m=LEVER,
-                                  row_angle_deg=0.0, attitude=tr.receiver_attitude)
+    got, ok = georeference_points(
+        lid,
+        t,
+        tr,
+        mount_rotation=rm,
+        lever_arm_m=LEVER,
+        row_angle_deg=0.0,
+        attitude=tr.receiver_attitude,
+    )
     assert ok.all()
     assert np.max(np.abs(got - targets)) < 1e-4
     # with one pose for the whole frame (no motion compensation) the error is the 0.1 s of travel
-    one, _ = georeference_points(lid, np.full(n, t[0]), tr, mount_rotation=rm, lever_arm_m=LEVER,
-                                 row_angle_deg=0.0, attitude=tr.receiver_attitude)
+    one, _ = georeference_points(
+        lid,
+        np.full(n, t[0]),
+        tr,
+        mount_rotation=rm,
+        lever_arm_m=LEVER,
+        row_angle_deg=0.0,
+        attitude=tr.receiver_attitude,
+    )
     assert np.max(np.linalg.norm(one - targets, axis=1)) > 0.1
 
 
@@ -117,13 +139,23 @@ def test_gap_points_invalid():
     trk = curving_track()
     keep = np.ones(trk.time_s.size, bool)
     keep[8:15] = False
-    for k in ("time_s", "lat_deg", "lon_deg", "height_m", "fix_quality", "heading_deg",
-              "pitch_deg", "roll_deg", "speed_m_s"):
+    for k in (
+        "time_s",
+        "lat_deg",
+        "lon_deg",
+        "height_m",
+        "fix_quality",
+        "heading_deg",
+        "pitch_deg",
+        "roll_deg",
+        "speed_m_s",
+    ):
         setattr(trk, k, getattr(trk, k)[keep])
     tr = Trajectory.from_track(trk, origin=(LAT0, LON0, H0), max_gap_s=0.5)
     xyz, t = _frame(n=1000, t_start=T0 + 0.9, span=0.2)  # epochs 0.8–1.4 s missing
-    got, ok = georeference_points(xyz, t, tr, mount_rotation=mount_rotation(), lever_arm_m=LEVER,
-                                  row_angle_deg=0.0)
+    got, ok = georeference_points(
+        xyz, t, tr, mount_rotation=mount_rotation(), lever_arm_m=LEVER, row_angle_deg=0.0
+    )
     assert not ok.any()
     assert np.isnan(got).all()
 
@@ -138,6 +170,7 @@ def test_attitude_from_ground_plane_inverts_the_tilt(pitch, roll):
     assert p == pytest.approx(pitch, abs=1e-9)
     assert r == pytest.approx(roll, abs=1e-9)
     # and the plane of a level vehicle is the expected normal
-    np.testing.assert_allclose(expected_ground_normal_lidar(rm), [0, -np.sqrt(0.5), np.sqrt(0.5)],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        expected_ground_normal_lidar(rm), [0, -np.sqrt(0.5), np.sqrt(0.5)], atol=1e-12
+    )
     assert np.isnan(attitude_from_plane([np.nan] * 4, rm)[0])

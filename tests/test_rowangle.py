@@ -31,8 +31,9 @@ def test_refined_estimate_beats_bin_width(theta):
 
 
 def test_coarse_bins_still_refine():
-    est = row_angle_from_headings(_headings(12.75, noise=0.5), bin_deg=2.0,
-                                  refine_halfwidth_deg=4.0)
+    est = row_angle_from_headings(
+        _headings(12.75, noise=0.5), bin_deg=2.0, refine_halfwidth_deg=4.0
+    )
     assert abs(est.row_angle_deg - 12.75) < 0.05
 
 

@@ -15,8 +15,9 @@ LAT0, LON0, H0 = 40.1, 116.3, 45.0
 T0 = 1_700_000_000.0
 
 
-def serpentine(theta=12.75, n_pass=4, length_m=40.0, speed=1.0, spacing=4.5, rate_hz=10.0,
-               turn_s=8.0):
+def serpentine(
+    theta=12.75, n_pass=4, length_m=40.0, speed=1.0, spacing=4.5, rate_hz=10.0, turn_s=8.0
+):
     """Epochs of a drive up and down alleys along bearing theta, with U-turns at the ends."""
     t_list, e_list, n_list, h_list = [], [], [], []
     th = np.deg2rad(theta)
@@ -57,10 +58,19 @@ def serpentine(theta=12.75, n_pass=4, length_m=40.0, speed=1.0, spacing=4.5, rat
     lat, lon, h = enu2geodetic(e, n, np.zeros_like(e), LAT0, LON0, H0)
     m = time.size
     return SimpleNamespace(
-        time_s=time, lat_deg=lat, lon_deg=lon, height_m=h, alt_msl_m=h,
-        fix_quality=np.full(m, 4.0), satellites=np.full(m, 20.0), hdop=np.full(m, 0.7),
-        heading_deg=heading, pitch_deg=np.full(m, np.nan), roll_deg=np.full(m, np.nan),
-        speed_m_s=np.full(m, np.nan), course_deg=np.full(m, np.nan),
+        time_s=time,
+        lat_deg=lat,
+        lon_deg=lon,
+        height_m=h,
+        alt_msl_m=h,
+        fix_quality=np.full(m, 4.0),
+        satellites=np.full(m, 20.0),
+        hdop=np.full(m, 0.7),
+        heading_deg=heading,
+        pitch_deg=np.full(m, np.nan),
+        roll_deg=np.full(m, np.nan),
+        speed_m_s=np.full(m, np.nan),
+        course_deg=np.full(m, np.nan),
         host_time_s=np.full(m, np.nan),
     )
 
@@ -101,8 +111,11 @@ def test_from_track_positions_and_origin():
 def test_heading_interpolates_across_north():
     m = 4
     trk = SimpleNamespace(
-        time_s=T0 + np.arange(m) * 0.1, lat_deg=np.full(m, LAT0), lon_deg=np.full(m, LON0),
-        height_m=np.full(m, H0), fix_quality=np.full(m, 4.0),
+        time_s=T0 + np.arange(m) * 0.1,
+        lat_deg=np.full(m, LAT0),
+        lon_deg=np.full(m, LON0),
+        height_m=np.full(m, H0),
+        fix_quality=np.full(m, 4.0),
         heading_deg=np.array([358.0, 2.0, 6.0, 354.0]),
     )
     tr = Trajectory.from_track(trk, heading_offset_deg=1.0)

@@ -109,10 +109,16 @@ class AttitudeSmoother:
         """Frames held back before a smoothed value is released."""
         return self.half
 
-    def push(self, time_s: float, pitch_deg: float, roll_deg: float) -> list[tuple[float, float, float]]:
+    def push(
+        self, time_s: float, pitch_deg: float, roll_deg: float
+    ) -> list[tuple[float, float, float]]:
         """Add a frame's estimate; returns the ``(time_s, pitch_deg, roll_deg)`` released."""
-        ok = np.isfinite(pitch_deg) and np.isfinite(roll_deg) and abs(pitch_deg) <= self.max_tilt_deg \
+        ok = (
+            np.isfinite(pitch_deg)
+            and np.isfinite(roll_deg)
+            and abs(pitch_deg) <= self.max_tilt_deg
             and abs(roll_deg) <= self.max_tilt_deg
+        )
         if not ok:
             self.untrusted += 1
             pitch_deg, roll_deg = float("nan"), float("nan")

@@ -19,6 +19,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import UTC
 from pathlib import Path
 from typing import Any
 
@@ -38,8 +39,17 @@ from orchardmap.geo.rowangle import (
 from orchardmap.geo.trajectory import Passes, Trajectory, find_passes
 from orchardmap.georef import georeference_points
 
-__all__ = ["BuildResult", "run_build", "map_path_for", "BottomKSampler", "TileSampler", "two_pass_agreement",
-           "input_sha256", "make_trajectory", "prepare_geometry"]
+__all__ = [
+    "BuildResult",
+    "run_build",
+    "map_path_for",
+    "BottomKSampler",
+    "TileSampler",
+    "two_pass_agreement",
+    "input_sha256",
+    "make_trajectory",
+    "prepare_geometry",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -143,8 +153,11 @@ class TileSampler:
     def _hash(self, xy: np.ndarray) -> np.ndarray:
         ij = np.floor(xy / self.tile_m).astype(np.int64)
         with np.errstate(over="ignore"):
-            h = (ij[:, 0].astype(np.uint64) * np.uint64(0x9E3779B185EBCA87)) ^ (
-                ij[:, 1].astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F)) ^ self.salt
+            h = (
+                (ij[:, 0].astype(np.uint64) * np.uint64(0x9E3779B185EBCA87))
+                ^ (ij[:, 1].astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F))
+                ^ self.salt
+            )
             h ^= h >> np.uint64(31)
             h *= np.uint64(0xBF58476D1CE4E5B9)
             h ^= h >> np.uint64(29)
@@ -190,9 +203,16 @@ class TileSampler:
         return self._hash(xyz[:, :2]) < threshold
 
 
-def two_pass_agreement(a: np.ndarray, b: np.ndarray, *, query_points: int = 20000,
-                       max_distance_m: float = 0.25, voxel_m: float = 0.25,
-                       min_each: int = 10, seed: int = 0) -> dict:
+def two_pass_agreement(
+    a: np.ndarray,
+    b: np.ndarray,
+    *,
+    query_points: int = 20000,
+    max_distance_m: float = 0.25,
+    voxel_m: float = 0.25,
+    min_each: int = 10,
+    seed: int = 0,
+) -> dict:
     """Agreement of canopy points seen by passes in opposite directions.
 
     ``a`` and ``b`` are full-density points of the same tiles (:class:`TileSampler`). The
@@ -217,7 +237,7 @@ def two_pass_agreement(a: np.ndarray, b: np.ndarray, *, query_points: int = 2000
     _, inv = np.unique(packed, return_inverse=True)
     inv = inv.reshape(-1)
     ca = np.bincount(inv[: len(a)], minlength=inv.max() + 1)
-    cb = np.bincount(inv[len(a):], minlength=inv.max() + 1)
+    cb = np.bincount(inv[len(a) :], minlength=inv.max() + 1)
     both = (ca >= min_each) & (cb >= min_each)
     ia = np.flatnonzero(both[inv[: len(a)]])
     out["shared_voxels"] = int(both.sum())
@@ -264,34 +284,55 @@ def make_trajectory(track, cfg: BuildConfig) -> Trajectory:
     g = cfg.georef
     origin = None if g.origin is None else (g.origin.lat, g.origin.lon, g.origin.h)
     return Trajectory.from_track(
-        track, fix_qualities=tuple(g.fix_qualities), max_gap_s=g.max_gap_s,
-        heading_offset_deg=cfg.mount.heading_offset_deg, origin=origin,
-        origin_round_deg=g.origin_round_deg, origin_round_m=g.origin_round_m,
+        track,
+        fix_qualities=tuple(g.fix_qualities),
+        max_gap_s=g.max_gap_s,
+        heading_offset_deg=cfg.mount.heading_offset_deg,
+        origin=origin,
+        origin_round_deg=g.origin_round_deg,
+        origin_round_m=g.origin_round_m,
     )
 
 
 def prepare_geometry(track_or_traj, cfg: BuildConfig) -> Geometry:
     """Trajectory, row angle and passes from a GNSS track (see :func:`run_build`)."""
-    traj = track_or_traj if isinstance(track_or_traj, Trajectory) else make_trajectory(
-        track_or_traj, cfg)
+    traj = (
+        track_or_traj
+        if isinstance(track_or_traj, Trajectory)
+        else make_trajectory(track_or_traj, cfg)
+    )
     ra = cfg.row_angle
     if ra.row_angle_deg is not None:
-        row = RowAngle(float(ra.row_angle_deg) % 180.0, float("nan"), 0, 0, float("nan"),
-                       float("nan"), method="given")
+        row = RowAngle(
+            float(ra.row_angle_deg) % 180.0,
+            float("nan"),
+            0,
+            0,
+            float("nan"),
+            float("nan"),
+            method="given",
+        )
     else:
         hd = traj.heading_at_epochs()
         moving = np.isfinite(traj.speed_m_s) & (traj.speed_m_s >= ra.min_speed_m_s)
         try:
-            row = row_angle_from_headings(hd[moving], bin_deg=ra.bin_deg,
-                                          refine_halfwidth_deg=ra.refine_halfwidth_deg)
+            row = row_angle_from_headings(
+                hd[moving], bin_deg=ra.bin_deg, refine_halfwidth_deg=ra.refine_halfwidth_deg
+            )
         except InputError as exc:
             raise InputError(f"{exc}; give the row bearing with --row-angle") from None
     st = cfg.steady
 
     def _passes(angle):
-        return find_passes(traj, angle, max_heading_dev_deg=st.max_heading_dev_deg,
-                           min_pass_s=st.min_pass_s, min_speed_m_s=st.min_speed_m_s,
-                           speed_band=st.speed_band, steady_enabled=st.enabled)
+        return find_passes(
+            traj,
+            angle,
+            max_heading_dev_deg=st.max_heading_dev_deg,
+            min_pass_s=st.min_pass_s,
+            min_speed_m_s=st.min_speed_m_s,
+            speed_band=st.speed_band,
+            steady_enabled=st.enabled,
+        )
 
     passes = _passes(row.row_angle_deg)
     alt = None
@@ -309,8 +350,15 @@ def prepare_geometry(track_or_traj, cfg: BuildConfig) -> Geometry:
     row_alt = alt
     m = cfg.mount
     r = mount_rotation(m.roll_deg, m.pitch_deg, m.yaw_deg)
-    return Geometry(traj, row, passes, r, np.asarray(m.lever_arm_m, np.float64),
-                    expected_ground_normal_lidar(r), row_alt)
+    return Geometry(
+        traj,
+        row,
+        passes,
+        r,
+        np.asarray(m.lever_arm_m, np.float64),
+        expected_ground_normal_lidar(r),
+        row_alt,
+    )
 
 
 @dataclass
@@ -326,20 +374,22 @@ class BuildResult:
 class _Pending:
     seq: int
     frame_no: int
-    pts: np.ndarray          # range-kept points (POINT_DTYPE)
-    time_s: np.ndarray       # corrected times
+    pts: np.ndarray  # range-kept points (POINT_DTYPE)
+    time_s: np.ndarray  # corrected times
     is_ground: np.ndarray
-    height_m: np.ndarray     # signed height above the frame's ground plane
+    height_m: np.ndarray  # signed height above the frame's ground plane
     pass_id: np.ndarray
-    keep: np.ndarray         # steady (or steadiness off)
+    keep: np.ndarray  # steady (or steadiness off)
     t_mid: float
-    xyz: np.ndarray          # (N, 3) LiDAR-frame metres of ``pts``
+    xyz: np.ndarray  # (N, 3) LiDAR-frame metres of ``pts``
 
 
 class _CloudWriter:
     """Georeferenced classified LAZ/LAS (docs/architecture.md point-cloud contract)."""
 
-    def __init__(self, path: Path, origin, row_angle_deg: float, config: dict | None = None) -> None:
+    def __init__(
+        self, path: Path, origin, row_angle_deg: float, config: dict | None = None
+    ) -> None:
         import laspy
         from pyproj import CRS, Transformer
 
@@ -360,26 +410,40 @@ class _CloudWriter:
         self._c, self._s = np.cos(th), np.sin(th)
         e0, n0 = self._tf.transform(0.0, 0.0, 0.0)[:2]
         hdr = laspy.LasHeader(point_format=6, version="1.4")
-        hdr.offsets = np.array([np.floor(e0 / 1000) * 1000, np.floor(n0 / 1000) * 1000,
-                                np.floor(h0)])
+        hdr.offsets = np.array(
+            [np.floor(e0 / 1000) * 1000, np.floor(n0 / 1000) * 1000, np.floor(h0)]
+        )
         hdr.scales = np.array([0.001, 0.001, 0.001])
         hdr.add_crs(CRS.from_epsg(self.epsg))
-        hdr.add_extra_dims([
-            laspy.ExtraBytesParams(name="pass_id", type=np.uint16),
-            laspy.ExtraBytesParams(name="frame", type=np.uint32),
-            laspy.ExtraBytesParams(name="ring", type=np.uint8),
-            laspy.ExtraBytesParams(name="range_m", type=np.float32),
-        ])
-        meta = {"origin": {"lat": lat0, "lon": lon0, "h": h0}, "row_angle_deg": row_angle_deg,
-                "frames": frame_definitions(), "config": config or {}, "version": __version__}
+        hdr.add_extra_dims(
+            [
+                laspy.ExtraBytesParams(name="pass_id", type=np.uint16),
+                laspy.ExtraBytesParams(name="frame", type=np.uint32),
+                laspy.ExtraBytesParams(name="ring", type=np.uint8),
+                laspy.ExtraBytesParams(name="range_m", type=np.float32),
+            ]
+        )
+        meta = {
+            "origin": {"lat": lat0, "lon": lon0, "h": h0},
+            "row_angle_deg": row_angle_deg,
+            "frames": frame_definitions(),
+            "config": config or {},
+            "version": __version__,
+        }
         import json
 
-        hdr.vlrs.append(laspy.VLR(user_id="orchardmap", record_id=1,
-                                  description="build metadata (JSON)",
-                                  record_data=json.dumps(meta).encode()))
+        hdr.vlrs.append(
+            laspy.VLR(
+                user_id="orchardmap",
+                record_id=1,
+                description="build metadata (JSON)",
+                record_data=json.dumps(meta).encode(),
+            )
+        )
         self._hdr = hdr
-        self._w = laspy.open(str(self.path), mode="w", header=hdr,
-                             do_compress=self.path.suffix.lower() == ".laz")
+        self._w = laspy.open(
+            str(self.path), mode="w", header=hdr, do_compress=self.path.suffix.lower() == ".laz"
+        )
         self.points = 0
 
     def write(self, xyz_row, pts, time_s, is_ground, pass_id) -> None:
@@ -494,7 +558,9 @@ def run_build(
     # GNSS − host clock, from NMEA sentences captured with host times
     host = np.asarray(getattr(track, "host_time_s", np.full(len(track.time_s), np.nan)), float)
     okh = np.isfinite(host) & np.isfinite(track.time_s)
-    gnss_minus_host = float(np.median(np.asarray(track.time_s)[okh] - host[okh])) if okh.any() else None
+    gnss_minus_host = (
+        float(np.median(np.asarray(track.time_s)[okh] - host[okh])) if okh.any() else None
+    )
 
     tracker = GroundTracker(expected_normal=geo.expected_normal, **cfg.ground.tracker_kwargs())
     accs = {float(v): VoxelAccumulator(float(v)) for v in cfg.voxels.voxel_m}
@@ -505,7 +571,8 @@ def run_build(
     receiver_pitch = traj.pitch_time_s.size > 0 and bool(np.any(traj.pitch_deg != 0))
     receiver_roll = traj.roll_time_s.size > 0 and bool(np.any(traj.roll_deg != 0))
     use_ground = att_cfg.source == "ground" or (
-        att_cfg.source == "auto" and not (receiver_pitch and receiver_roll))
+        att_cfg.source == "auto" and not (receiver_pitch and receiver_roll)
+    )
     if use_receiver and not (receiver_pitch or receiver_roll):
         use_receiver = False
     smoother = AttitudeSmoother(att_cfg.smoothing_frames, att_cfg.max_tilt_deg)
@@ -519,11 +586,19 @@ def run_build(
         truth = load_truth(truth_dir)
         gscore = GroundScore()
         if truth.lat_deg.size:
-            tx, ty, _ = geodetic2row(truth.lat_deg, truth.lon_deg, np.full(truth.lat_deg.size,
-                                     traj.origin[2]), *traj.origin, row_angle)
+            tx, ty, _ = geodetic2row(
+                truth.lat_deg,
+                truth.lon_deg,
+                np.full(truth.lat_deg.size, traj.origin[2]),
+                *traj.origin,
+                row_angle,
+            )
             tcent = TreeCentroids(tx, ty)
-    writer = (_CloudWriter(Path(points_path), traj.origin, row_angle, cfg.to_json_dict())
-              if points_path else None)
+    writer = (
+        _CloudWriter(Path(points_path), traj.origin, row_angle, cfg.to_json_dict())
+        if points_path
+        else None
+    )
     samplers = {1: TileSampler(two_pass_sample), -1: TileSampler(two_pass_sample)}
     rmin, rmax = cfg.range_filter.min_m, cfg.range_filter.max_m
     t_lo, t_hi = traj.time_range_s
@@ -532,11 +607,18 @@ def run_build(
     counts = Counter()
     lidar_range = [np.inf, -np.inf]
     att_log = np.zeros(5)  # n, Σpitch, Σpitch², Σroll, Σroll² (flat memory)
-    ground_stats = {"frames": 0, "failed": 0, "inlier_fraction_sum": 0.0, "seconds": 0.0,
-                    "iterations_sum": 0}
+    ground_stats = {
+        "frames": 0,
+        "failed": 0,
+        "inlier_fraction_sum": 0.0,
+        "seconds": 0.0,
+        "iterations_sum": 0,
+    }
     time_offset = float(cfg.decode.lidar_time_offset_s)
-    clock: dict[str, Any] = {"gnss_minus_host_s": gnss_minus_host,
-                             "lidar_time_offset_s": time_offset}
+    clock: dict[str, Any] = {
+        "gnss_minus_host_s": gnss_minus_host,
+        "lidar_time_offset_s": time_offset,
+    }
     clock_checked = False
     pending: deque[_Pending] = deque()
     released: dict[int, tuple[float, float, float]] = {}
@@ -574,8 +656,13 @@ def run_build(
         xyz = p.xyz
         fn = attitude_fn_for(p)
         xyz_row, valid = georeference_points(
-            xyz, p.time_s, traj, mount_rotation=geo.r_mount, lever_arm_m=geo.lever_arm_m,
-            row_angle_deg=row_angle, attitude=fn,
+            xyz,
+            p.time_s,
+            traj,
+            mount_rotation=geo.r_mount,
+            lever_arm_m=geo.lever_arm_m,
+            row_angle_deg=row_angle,
+            attitude=fn,
         )
         if fn is not None and use_ground:
             a = fn(np.array([p.t_mid]))
@@ -676,8 +763,10 @@ def run_build(
                 lmg = lmh + time_offset - gnss_minus_host
                 clock["lidar_minus_gnss_s"] = round(lmg, 6)
                 if abs(lmg) > cfg.decode.max_clock_offset_s and info.get("time_source") != "host":
-                    clock["problem"] = (f"LiDAR clock is {lmg:+.3f} s from the GNSS clock; "
-                                        "use --time-source host (or decode.lidar_time_offset_s)")
+                    clock["problem"] = (
+                        f"LiDAR clock is {lmg:+.3f} s from the GNSS clock; "
+                        "use --time-source host (or decode.lidar_time_offset_s)"
+                    )
                     logger.warning(clock["problem"])
         t = frame["time_s"].astype(np.float64) + time_offset
         lidar_range[0] = min(lidar_range[0], float(t.min()))
@@ -722,18 +811,30 @@ def run_build(
         if res.ok:
             ground_stats["inlier_fraction_sum"] += float(res.inlier_fraction)
             pl = np.asarray(res.plane, np.float64)
-            height = (xyz.astype(np.float64) @ pl[:3] + pl[3])
+            height = xyz.astype(np.float64) @ pl[:3] + pl[3]
         else:
             ground_stats["failed"] += 1
             height = np.full(xyz.shape[0], np.nan)
         if gscore is not None:
             gscore.add(is_ground, truth.point_labels(pts["packet"], pts["slot"]))
         t_mid = float(0.5 * (tk.min() + tk.max()))
-        p = _Pending(seq, int(frame["frame"][0]), pts, tk, is_ground, height, pid[rng_ok],
-                     keep[rng_ok], t_mid, xyz)
+        p = _Pending(
+            seq,
+            int(frame["frame"][0]),
+            pts,
+            tk,
+            is_ground,
+            height,
+            pid[rng_ok],
+            keep[rng_ok],
+            t_mid,
+            xyz,
+        )
         pending.append(p)
         if use_ground:
-            pitch, roll = attitude_from_plane(res.plane, geo.r_mount) if res.ok else (np.nan, np.nan)
+            pitch, roll = (
+                attitude_from_plane(res.plane, geo.r_mount) if res.ok else (np.nan, np.nan)
+            )
             _seq_of_time[t_mid] = seq
             for tt, pi, ro in smoother.push(t_mid, pitch, roll):
                 released[_seq_of_time.pop(tt)] = (tt, pi, ro)
@@ -788,25 +889,37 @@ def run_build(
             "canopy": int(counts["points_canopy"]),
             "dropped": {k: int(v) for k, v in sorted(pts_drop.items())},
         },
-        "row_angle": dict(geo.row.to_dict(), alternative=None if geo.row_alternative is None
-                          else geo.row_alternative.to_dict()),
+        "row_angle": dict(
+            geo.row.to_dict(),
+            alternative=None if geo.row_alternative is None else geo.row_alternative.to_dict(),
+        ),
         "row_angle_deg": row_angle,
         "origin": {"lat": traj.origin[0], "lon": traj.origin[1], "h": traj.origin[2]},
         "passes": passes.summary(),
         "gnss": dict(traj.stats, heading_source=traj.heading_source),
-        "lidar_time_range_s": [float(x) for x in lidar_range] if np.isfinite(lidar_range[0]) else None,
+        "lidar_time_range_s": [float(x) for x in lidar_range]
+        if np.isfinite(lidar_range[0])
+        else None,
         "clock": clock,
-        "attitude": dict(_attitude_summary(att_log, use_receiver, use_ground, smoother),
-                         receiver_pitch=receiver_pitch, receiver_roll=receiver_roll,
-                         terrain_gradient=[round(g, 5) for g in traj.terrain_gradient()]),
+        "attitude": dict(
+            _attitude_summary(att_log, use_receiver, use_ground, smoother),
+            receiver_pitch=receiver_pitch,
+            receiver_roll=receiver_roll,
+            terrain_gradient=[round(g, 5) for g in traj.terrain_gradient()],
+        ),
         "ground": {
             "method": cfg.ground.method,
             "frames": ground_stats["frames"],
             "failed": ground_stats["failed"],
-            "mean_inlier_fraction": round(ground_stats["inlier_fraction_sum"]
-                                          / max(ground_stats["frames"], 1), 4),
-            "mean_iterations": round(ground_stats["iterations_sum"] / max(ground_stats["frames"], 1), 1),
-            "ms_per_frame": round(1000 * ground_stats["seconds"] / max(ground_stats["frames"], 1), 3),
+            "mean_inlier_fraction": round(
+                ground_stats["inlier_fraction_sum"] / max(ground_stats["frames"], 1), 4
+            ),
+            "mean_iterations": round(
+                ground_stats["iterations_sum"] / max(ground_stats["frames"], 1), 1
+            ),
+            "ms_per_frame": round(
+                1000 * ground_stats["seconds"] / max(ground_stats["frames"], 1), 3
+            ),
         },
         "self_checks": {"two_pass": two_pass},
         "time": {
@@ -825,12 +938,17 @@ def run_build(
     if truth is not None:
         acc_t: dict[str, Any] = {"ground": gscore.result()}
         if truth.row_angle_deg is not None:
-            acc_t["row_angle_error_deg"] = round(float(axial_difference_deg(row_angle,
-                                                                            truth.row_angle_deg)), 5)
+            acc_t["row_angle_error_deg"] = round(
+                float(axial_difference_deg(row_angle, truth.row_angle_deg)), 5
+            )
             acc_t["row_angle_true_deg"] = truth.row_angle_deg
             if geo.row_alternative is not None:
-                acc_t["row_angle_alternative_error_deg"] = round(float(axial_difference_deg(
-                    geo.row_alternative.row_angle_deg, truth.row_angle_deg)), 5)
+                acc_t["row_angle_alternative_error_deg"] = round(
+                    float(
+                        axial_difference_deg(geo.row_alternative.row_angle_deg, truth.row_angle_deg)
+                    ),
+                    5,
+                )
                 acc_t["row_angle_alternative_method"] = geo.row_alternative.method
         if tcent is not None:
             acc_t["tree_position"] = tcent.result()
@@ -856,13 +974,21 @@ def run_build(
         maps[v] = vm
         if map_paths and v in map_paths:
             paths[v] = vm.save(map_paths[v])
-    summary["voxels"] = {f"{v:.2f}": {"voxels": int(len(m)), "voxel_m": v,
-                                      "accumulator_bytes": acc_bytes[v],
-                                      "path": str(paths.get(v)) if v in paths else None}
-                         for v, m in maps.items()}
+    summary["voxels"] = {
+        f"{v:.2f}": {
+            "voxels": int(len(m)),
+            "voxel_m": v,
+            "accumulator_bytes": acc_bytes[v],
+            "path": str(paths.get(v)) if v in paths else None,
+        }
+        for v, m in maps.items()
+    }
     if writer is not None:
-        summary["points_file"] = {"path": str(writer.path), "points": writer.points,
-                                  "epsg": writer.epsg}
+        summary["points_file"] = {
+            "path": str(writer.path),
+            "points": writer.points,
+            "epsg": writer.epsg,
+        }
     return BuildResult(maps, summary, paths)
 
 
@@ -875,31 +1001,38 @@ def _cpu_s() -> float:
 
 
 def _fmt_time(t: float) -> str:
-    from datetime import datetime, timezone
+    from datetime import datetime
 
-    return datetime.fromtimestamp(t, timezone.utc).isoformat(timespec="milliseconds") + " UTC"
+    return datetime.fromtimestamp(t, UTC).isoformat(timespec="milliseconds") + " UTC"
 
 
 def _fmt_range(r) -> str:
-    from datetime import datetime, timezone
+    from datetime import datetime
 
     if not np.isfinite(r[0]):
         return "(none)"
-    a = datetime.fromtimestamp(r[0], timezone.utc).isoformat(timespec="milliseconds")
-    b = datetime.fromtimestamp(r[1], timezone.utc).isoformat(timespec="milliseconds")
+    a = datetime.fromtimestamp(r[0], UTC).isoformat(timespec="milliseconds")
+    b = datetime.fromtimestamp(r[1], UTC).isoformat(timespec="milliseconds")
     return f"{a} – {b} UTC"
 
 
 def _attitude_summary(log, use_receiver, use_ground, smoother) -> dict:
-    src = ("receiver pitch, ground-plane roll" if use_receiver and use_ground else
-           "receiver" if use_receiver else ("ground" if use_ground else "none"))
+    src = (
+        "receiver pitch, ground-plane roll"
+        if use_receiver and use_ground
+        else "receiver"
+        if use_receiver
+        else ("ground" if use_ground else "none")
+    )
     out: dict[str, Any] = {"source": src}
     n = log[0]
     if n > 0:
         pm, rm = log[1] / n, log[3] / n
-        out.update(pitch_mean_deg=round(float(pm), 3),
-                   pitch_std_deg=round(float(np.sqrt(max(log[2] / n - pm * pm, 0.0))), 3),
-                   roll_mean_deg=round(float(rm), 3),
-                   roll_std_deg=round(float(np.sqrt(max(log[4] / n - rm * rm, 0.0))), 3),
-                   untrusted_frames=int(smoother.untrusted))
+        out.update(
+            pitch_mean_deg=round(float(pm), 3),
+            pitch_std_deg=round(float(np.sqrt(max(log[2] / n - pm * pm, 0.0))), 3),
+            roll_mean_deg=round(float(rm), 3),
+            roll_std_deg=round(float(np.sqrt(max(log[4] / n - rm * rm, 0.0))), 3),
+            untrusted_frames=int(smoother.untrusted),
+        )
     return out

@@ -288,7 +288,9 @@ def _message(exc: ValidationError) -> str:
     return "invalid configuration: " + "; ".join(parts)
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> BuildConfig:
+def load_config(
+    path: str | Path | None = None, overrides: dict[str, Any] | None = None
+) -> BuildConfig:
     """Defaults < file < overrides.
 
     Parameters

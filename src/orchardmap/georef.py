@@ -84,8 +84,9 @@ def knot_transforms(
     return m, b, valid
 
 
-def apply_transforms(xyz: np.ndarray, time_s: np.ndarray, knots_s: np.ndarray, m: np.ndarray,
-                     b: np.ndarray) -> np.ndarray:
+def apply_transforms(
+    xyz: np.ndarray, time_s: np.ndarray, knots_s: np.ndarray, m: np.ndarray, b: np.ndarray
+) -> np.ndarray:
     """Apply knot transforms, linearly interpolated in time, to every point.
 
     Parameters
@@ -179,9 +180,14 @@ def georeference_points(
     if n == 0:
         return np.empty((0, 3)), np.zeros(0, bool)
     knots = knot_times(time_s, knot_dt_s)
-    m, b, kvalid = knot_transforms(knots, traj, mount_rotation=mount_rotation,
-                                   lever_arm_m=lever_arm_m, row_angle_deg=row_angle_deg,
-                                   attitude=attitude)
+    m, b, kvalid = knot_transforms(
+        knots,
+        traj,
+        mount_rotation=mount_rotation,
+        lever_arm_m=lever_arm_m,
+        row_angle_deg=row_angle_deg,
+        attitude=attitude,
+    )
     out = apply_transforms(xyz, time_s, knots, m, b)
     if kvalid.all():
         return out, np.ones(n, bool)

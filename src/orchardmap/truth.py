@@ -126,8 +126,15 @@ def load_truth(folder: str | Path) -> Truth:
                     h.append(float(row.get("height_m") or "nan"))
                 except (KeyError, ValueError) as exc:
                     raise InputError(f"{tp}: bad row {row!r}") from exc
-    return Truth(labels, np.asarray(ids), np.asarray(lat), np.asarray(lon), np.asarray(h),
-                 _find_row_angle(meta), meta)
+    return Truth(
+        labels,
+        np.asarray(ids),
+        np.asarray(lat),
+        np.asarray(lon),
+        np.asarray(h),
+        _find_row_angle(meta),
+        meta,
+    )
 
 
 class GroundScore:
@@ -157,10 +164,18 @@ class GroundScore:
         p = self.tp / max(self.tp + self.fp, 1)
         r = self.tp / max(self.tp + self.fn, 1)
         f1 = 2 * p * r / max(p + r, 1e-12)
-        return {"precision": round(p, 5), "recall": round(r, 5), "f1": round(f1, 5),
-                "tp": self.tp, "fp": self.fp, "fn": self.fn, "tn": self.tn,
-                "unlabelled_points": self.unlabelled, "weed_points": self.weeds,
-                "weed_as_ground": self.weed_as_ground}
+        return {
+            "precision": round(p, 5),
+            "recall": round(r, 5),
+            "f1": round(f1, 5),
+            "tp": self.tp,
+            "fp": self.fp,
+            "fn": self.fn,
+            "tn": self.tn,
+            "unlabelled_points": self.unlabelled,
+            "weed_points": self.weeds,
+            "weed_as_ground": self.weed_as_ground,
+        }
 
 
 class TreeCentroids:
@@ -214,8 +229,9 @@ class TreeCentroids:
         cen = np.column_stack([sx, sy]) / n
         circ = np.full_like(cen, np.nan)
         for t in np.flatnonzero(self.n >= min_points):  # one 3×3 solve per tree
-            a = np.array([[sxx[t], sxy[t], sx[t]], [sxy[t], syy[t], sy[t]],
-                          [sx[t], sy[t], self.n[t]]])
+            a = np.array(
+                [[sxx[t], sxy[t], sx[t]], [sxy[t], syy[t], sy[t]], [sx[t], sy[t], self.n[t]]]
+            )
             rhs = -np.array([sxz[t], syz[t], sz[t]])
             try:
                 dd, ee, ff = np.linalg.solve(a, rhs)

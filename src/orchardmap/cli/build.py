@@ -53,14 +53,20 @@ def build(
     voxel: list[float] = typer.Option(None, "--voxel", help="Voxel size, m (repeatable)."),
     min_points: int = typer.Option(None, "--min-points", help="Drop voxels with fewer points (5)."),
     output: Path = typer.Option(Path("map.parquet"), "-o", "--output", help="Map file."),
-    points: Path = typer.Option(None, "--points", help="Also write the classified cloud (.laz/.las)."),
+    points: Path = typer.Option(
+        None, "--points", help="Also write the classified cloud (.laz/.las)."
+    ),
     truth: Path = typer.Option(None, "--truth", help="Simulated drive folder: add accuracy."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
-    row_angle: float = typer.Option(None, "--row-angle", help="Row bearing, degrees (else estimated)."),
+    row_angle: float = typer.Option(
+        None, "--row-angle", help="Row bearing, degrees (else estimated)."
+    ),
     origin: str = typer.Option(None, "--origin", help="ENU origin LAT,LON[,H] (else first fix)."),
     attitude: str = typer.Option(None, "--attitude", help="auto | ground | receiver | none"),
     time_source: str = typer.Option(None, "--time-source", help="LiDAR times: auto | lidar | host"),
-    lidar_time_offset: float = typer.Option(None, "--lidar-time-offset", help="Add to LiDAR times, s."),
+    lidar_time_offset: float = typer.Option(
+        None, "--lidar-time-offset", help="Add to LiDAR times, s."
+    ),
     accept_float: bool = typer.Option(False, "--accept-float", help="Also use RTK-float epochs."),
     no_steady: bool = typer.Option(False, "--no-steady", help="Keep turns and speed changes."),
     ground_method: str = typer.Option(None, "--ground-method", help="constrained | paper"),
@@ -75,7 +81,10 @@ def build(
         overrides = {
             "voxels": {"voxel_m": list(voxel) if voxel else None, "min_points": min_points},
             "row_angle": {"row_angle_deg": row_angle},
-            "georef": {"origin": _origin(origin), "fix_qualities": [4, 5] if accept_float else None},
+            "georef": {
+                "origin": _origin(origin),
+                "fix_qualities": [4, 5] if accept_float else None,
+            },
             "attitude": {"source": attitude},
             "decode": {"time_source": time_source, "lidar_time_offset_s": lidar_time_offset},
             "steady": {"enabled": False if no_steady else None},
@@ -88,9 +97,16 @@ def build(
             p.parent.mkdir(parents=True, exist_ok=True)
         frames_est = max(1, estimated_packets(scan) // 76)
         with progress_bar("building", frames_est) as update:
-            res = run_build(scan, config=cfg, nmea_path=nmea, map_paths=paths,
-                            points_path=points, truth_dir=truth,
-                            progress=lambda n, _b: update(n), max_frames=max_frames)
+            res = run_build(
+                scan,
+                config=cfg,
+                nmea_path=nmea,
+                map_paths=paths,
+                points_path=points,
+                truth_dir=truth,
+                progress=lambda n, _b: update(n),
+                max_frames=max_frames,
+            )
         s = res.summary
         if as_json:
             typer.echo(json.dumps(s, indent=2, default=str))
@@ -102,16 +118,21 @@ def _print(s: dict) -> None:
     fr, pt = s["frames"], s["points"]
     skipped = ", ".join(f"{k} {v}" for k, v in fr["skipped"].items() if v) or "none"
     typer.echo(f"frames: {fr['used']} used of {fr['decoded']} (skipped: {skipped})")
-    typer.echo(f"points: {pt['in']} in, {pt['kept']} kept ({pt['canopy']} canopy, "
-               f"{pt['ground']} ground)")
+    typer.echo(
+        f"points: {pt['in']} in, {pt['kept']} kept ({pt['canopy']} canopy, {pt['ground']} ground)"
+    )
     o = s["origin"]
-    typer.echo(f"origin: {o['lat']:.7f}, {o['lon']:.7f}, {o['h']:.2f} m; "
-               f"row angle {s['row_angle_deg']:.3f} deg ({s['row_angle']['method']})")
+    typer.echo(
+        f"origin: {o['lat']:.7f}, {o['lon']:.7f}, {o['h']:.2f} m; "
+        f"row angle {s['row_angle_deg']:.3f} deg ({s['row_angle']['method']})"
+    )
     typer.echo(f"passes: {s['passes']['passes']}; attitude: {s['attitude']['source']}")
     tp = s["self_checks"]["two_pass"]
     if tp.get("median_nn_m") is not None:
-        typer.echo(f"two-pass agreement: {100 * tp['median_nn_m']:.1f} cm median NN "
-                   f"(same-direction floor {100 * tp['same_direction_median_nn_m']:.1f} cm)")
+        typer.echo(
+            f"two-pass agreement: {100 * tp['median_nn_m']:.1f} cm median NN "
+            f"(same-direction floor {100 * tp['same_direction_median_nn_m']:.1f} cm)"
+        )
     for size, v in s["voxels"].items():
         typer.echo(f"map {size} m: {v['voxels']} voxels -> {v['path']}")
     if "truth" in s:
@@ -122,10 +143,14 @@ def _print(s: dict) -> None:
             typer.echo(f"truth: row-angle error {t['row_angle_error_deg']:+.4f} deg")
         tp = t.get("tree_position", {})
         if tp.get("trees_measured"):
-            typer.echo(f"truth: tree position median {100 * tp['median_m']:.1f} cm, "
-                       f"p90 {100 * tp['p90_m']:.1f} cm over {tp['trees_measured']} trees")
+            typer.echo(
+                f"truth: tree position median {100 * tp['median_m']:.1f} cm, "
+                f"p90 {100 * tp['p90_m']:.1f} cm over {tp['trees_measured']} trees"
+            )
     tm = s["time"]
-    typer.echo(f"time: {tm['seconds']:.1f} s for {tm['drive_seconds']:.1f} s of drive "
-               f"({tm['real_time_factor']}x real time)")
+    typer.echo(
+        f"time: {tm['seconds']:.1f} s for {tm['drive_seconds']:.1f} s of drive "
+        f"({tm['real_time_factor']}x real time)"
+    )
     if s["clock"].get("problem"):
         typer.secho(f"warning: {s['clock']['problem']}", fg=typer.colors.YELLOW, err=True)

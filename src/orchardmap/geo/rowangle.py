@@ -95,8 +95,9 @@ def row_angle_from_headings(
         raise InputError("no moving RTK-fixed heading samples to estimate the row angle from")
     nbins = max(1, int(round(180.0 / bin_deg)))
     width = 180.0 / nbins
-    counts = np.bincount(np.minimum((h / width).astype(np.int64), nbins - 1), weights=w,
-                         minlength=nbins)
+    counts = np.bincount(
+        np.minimum((h / width).astype(np.int64), nbins - 1), weights=w, minlength=nbins
+    )
     # smooth circularly over three bins so a peak split across a bin edge is still found
     smooth = counts + 0.5 * (np.roll(counts, 1) + np.roll(counts, -1))
     peak = (int(np.argmax(smooth)) + 0.5) * width

@@ -20,8 +20,17 @@ __all__ = ["Trajectory", "Passes", "find_passes", "interp_gapped", "default_orig
 
 logger = logging.getLogger(__name__)
 
-FIX_NAMES = {0: "invalid", 1: "GPS", 2: "DGPS", 3: "PPS", 4: "RTK fixed", 5: "RTK float",
-             6: "dead reckoning", 7: "manual", 8: "simulation"}
+FIX_NAMES = {
+    0: "invalid",
+    1: "GPS",
+    2: "DGPS",
+    3: "PPS",
+    4: "RTK fixed",
+    5: "RTK float",
+    6: "dead reckoning",
+    7: "manual",
+    8: "simulation",
+}
 
 
 def interp_gapped(t_query, t_knots, values, max_gap_s: float):
@@ -57,7 +66,9 @@ def interp_gapped(t_query, t_knots, values, max_gap_s: float):
     i1 = np.clip(np.searchsorted(t_knots, t, side="right"), 1, m - 1)
     i0 = i1 - 1
     t0, t1 = t_knots[i0], t_knots[i1]
-    valid = (t >= t_knots[0]) & (t <= t_knots[-1]) & ((t1 - t0 <= max_gap_s) | (t == t0) | (t == t1))
+    valid = (
+        (t >= t_knots[0]) & (t <= t_knots[-1]) & ((t1 - t0 <= max_gap_s) | (t == t0) | (t == t1))
+    )
     f = (t - t0) / (t1 - t0)
     if values.ndim == 1:
         out = values[i0] + f * (values[i1] - values[i0])
@@ -68,8 +79,9 @@ def interp_gapped(t_query, t_knots, values, max_gap_s: float):
     return out, valid
 
 
-def default_origin(lat_deg: float, lon_deg: float, h_m: float, round_deg: float = 1e-5,
-                   round_m: float = 1.0) -> tuple[float, float, float]:
+def default_origin(
+    lat_deg: float, lon_deg: float, h_m: float, round_deg: float = 1e-5, round_m: float = 1.0
+) -> tuple[float, float, float]:
     """A position rounded to a tidy origin (1e-5° ≈ 1 m, 1 m of height by default).
 
     >>> default_origin(40.123456789, 116.987654321, 45.67)
@@ -152,12 +164,20 @@ class Trajectory:
         """
         t_all = np.asarray(track.time_s, dtype=np.float64)
         n = t_all.size
-        lat, lon, h = _col(track, "lat_deg", n), _col(track, "lon_deg", n), _col(track, "height_m", n)
+        lat, lon, h = (
+            _col(track, "lat_deg", n),
+            _col(track, "lon_deg", n),
+            _col(track, "height_m", n),
+        )
         fixq = _col(track, "fix_quality", n)
         accepted = np.isin(fixq, np.asarray(list(fix_qualities), dtype=np.float64))
-        pos_ok = accepted & np.isfinite(t_all) & np.isfinite(lat) & np.isfinite(lon) & np.isfinite(h)
-        seen = {int(q): int(c) for q, c in zip(*np.unique(fixq[np.isfinite(fixq)],
-                                                          return_counts=True), strict=True)}
+        pos_ok = (
+            accepted & np.isfinite(t_all) & np.isfinite(lat) & np.isfinite(lon) & np.isfinite(h)
+        )
+        seen = {
+            int(q): int(c)
+            for q, c in zip(*np.unique(fixq[np.isfinite(fixq)], return_counts=True), strict=True)
+        }
         stats = {
             "epochs": int(n),
             "epochs_with_position": int(np.count_nonzero(np.isfinite(lat) & np.isfinite(fixq))),
@@ -177,8 +197,9 @@ class Trajectory:
         keep = np.r_[True, np.diff(t) > 0]
         idx, t = idx[keep], t[keep]
         if origin is None:
-            origin = default_origin(lat[idx[0]], lon[idx[0]], h[idx[0]], origin_round_deg,
-                                    origin_round_m)
+            origin = default_origin(
+                lat[idx[0]], lon[idx[0]], h[idx[0]], origin_round_deg, origin_round_m
+            )
         e, nn, u = geodetic2enu(lat[idx], lon[idx], h[idx], *origin)
         enu = np.column_stack([e, nn, u])
 
@@ -338,7 +359,9 @@ class Trajectory:
         lo = np.clip(s - half, d[0], d[-1])
         hi = np.clip(s + half, d[0], d[-1])
         span = hi - lo
-        slope = np.where(span > 0.5 * window_m, np.rad2deg(np.arctan2(ub - ua, np.maximum(span, 1e-9))), 0.0)
+        slope = np.where(
+            span > 0.5 * window_m, np.rad2deg(np.arctan2(ub - ua, np.maximum(span, 1e-9))), 0.0
+        )
         return np.where(ok, slope, 0.0)
 
 
@@ -428,8 +451,10 @@ class Passes:
                 gaps_ok = b == a or bool(np.all(np.diff(self.time_s[seg]) <= self.max_gap_s))
                 if gaps_ok and np.all(pid_seg == pid_seg[0]) and np.all(st_seg == st_seg[0]):
                     p0 = pid_seg[0]
-                    return (np.full(t.shape, p0, np.uint16),
-                            np.full(t.shape, bool(st_seg[0]) and p0 > 0, bool))
+                    return (
+                        np.full(t.shape, p0, np.uint16),
+                        np.full(t.shape, bool(st_seg[0]) and p0 > 0, bool),
+                    )
         i1 = np.clip(np.searchsorted(self.time_s, t, side="right"), 1, m - 1)
         i0 = i1 - 1
         inside = (t >= self.time_s[0]) & (t <= self.time_s[-1])
@@ -445,8 +470,9 @@ class Passes:
             "passes": self.count,
             "direction": [int(d) for d in self.direction],
             "speed_m_s": [round(float(s), 3) for s in self.speed_m_s],
-            "duration_s": [round(float(b - a), 2) for a, b in zip(self.start_s, self.end_s,
-                                                                   strict=True)],
+            "duration_s": [
+                round(float(b - a), 2) for a, b in zip(self.start_s, self.end_s, strict=True)
+            ],
         }
 
 
