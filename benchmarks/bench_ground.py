@@ -8,14 +8,16 @@ is ground; trunk, canopy and weed are not ("strict"). The paper's threshold keep
 the ground, so F1 with weeds counted as ground is given too.
 
 Compared on the same frames (``ORCHARDMAP_BENCH_GROUND_FRAMES`` frames spread over the drive,
-default 12, for the slow paper-parameter runs; ours runs on all of them):
+default 20, for the slow paper-parameter runs; ours runs on all of them):
 
 - Open3D ``segment_plane`` with the paper's parameters (ransac_n 50, 10 000 iterations, 0.2 m),
   and with ransac_n 3;
 - ours, ``method="paper"`` (the same algorithm in numpy, batched) with 50 and 3;
 - ours, ``method="constrained"`` (default), frame to frame with :class:`GroundTracker`.
 
-Also measured: the fraction of random 50- and 3-point samples that are all ground.
+Also measured: the fraction of random 50- and 3-point samples that are all ground, and per
+method the fraction of frames whose own F1 is below 0.9 (the paper's parameters either find
+the ground or a plane tilted into the crowns, so few frames make a noisy mean).
 Run: ``python benchmarks/run.py ground``.
 """
 
@@ -60,9 +62,17 @@ def _frames() -> tuple[str, list]:
         return f"{name} preset", _load_frames(Path(tmp))
 
 
+def _f1_of(tp: int, fp: int, fn: int) -> float:
+    return 2 * tp / max(1, 2 * tp + fp + fn)
+
+
 def _f1(pairs) -> dict:
-    """F1 over all points of all frames, strict and with weeds as ground."""
+    """F1 over all points of all frames (strict, weeds as ground) and failed frames.
+
+    A frame fails when its own strict F1 is below 0.9 (a plane through the canopy).
+    """
     out = {}
+    failed = 0
     for name, truth_fn in (("strict", lambda lab: lab == 1),
                            ("weeds as ground", lambda lab: (lab == 1) | (lab == 4))):
         tp = fp = fn = 0
@@ -70,10 +80,13 @@ def _f1(pairs) -> dict:
             valid = lab != 0
             t = truth_fn(lab)[valid]
             p = pred[valid]
-            tp += np.count_nonzero(p & t)
-            fp += np.count_nonzero(p & ~t)
-            fn += np.count_nonzero(~p & t)
-        out[name] = 2 * tp / max(1, 2 * tp + fp + fn)
+            a, b, c = (np.count_nonzero(p & t), np.count_nonzero(p & ~t),
+                       np.count_nonzero(~p & t))
+            tp, fp, fn = tp + a, fp + b, fn + c
+            if name == "strict" and _f1_of(a, b, c) < 0.9:
+                failed += 1
+        out[name] = _f1_of(tp, fp, fn)
+    out["failed"] = failed / max(1, len(pairs))
     return out
 
 
@@ -88,7 +101,7 @@ def _pure_fraction(frames, n: int, draws: int = 20000, seed: int = 0) -> float:
 
 def rows() -> list[dict]:
     source, frames = _frames()
-    n_sub = int(os.environ.get("ORCHARDMAP_BENCH_GROUND_FRAMES", "12"))
+    n_sub = int(os.environ.get("ORCHARDMAP_BENCH_GROUND_FRAMES", "20"))
     sub = [frames[i] for i in np.linspace(0, len(frames) - 1, min(n_sub, len(frames))).astype(int)]
     up = mount_rotation(-45.0, 0.0, 0.0).T @ np.array([0.0, 0.0, 1.0])
     results: dict[str, tuple[dict, float, int]] = {}
@@ -137,6 +150,8 @@ def rows() -> list[dict]:
                     "ratio": f1["strict"] / ref[0]["strict"] if ref else f1["strict"] / 0.97})
         out.append({"figure": f"ground F1 weeds as ground, {name}", "value": round(
             f1["weeds as ground"], 4), "unit": "F1", "reference": "", "ratio": ""})
+        out.append({"figure": f"frames with F1 < 0.9, {name}", "value": round(f1["failed"], 3),
+                    "unit": "fraction", "reference": "", "ratio": ""})
         out.append({"figure": f"ground time per frame, {name}", "value": dt * 1e3, "unit": "ms",
                     "reference": f"{ref_name}: {ref[1] * 1e3:.1f} ms" if ref else "",
                     "ratio": dt / ref[1] if ref else ""})
