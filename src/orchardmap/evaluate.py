@@ -342,8 +342,10 @@ class HeightParams:
     top_buffer: int = 32
     core_radius_m: float = 0.3
     core_buffer: int = 1024
-    overhang_gap_m: float = 0.04
+    overhang_gap_m: float = 0.02
     overhang_offset_m: float = 0.12
+    overhang_density: float = 0.05
+    overhang_min_points: int = 20
     ground_buffer: int = 4096
     ground_min_points: int = 10
     seed: int = 0
@@ -568,9 +570,10 @@ class TreeHeightAccumulator:
         """Crown top over the trunk axis, with a neighbour's branch above it split off.
 
         In the z histogram (2 cm bins) of the canopy points within ``core_radius_m`` of the
-        root, a vertical gap wider than ``overhang_gap_m`` with the centroid of everything above
-        it more than ``overhang_offset_m`` off the axis (to one side) and the top 10 cm below it
-        on the axis marks a branch from a neighbour over this tree's own apex (which sits on
+        root, a vertical gap of at least ``overhang_gap_m`` (bins under ``overhang_density`` of
+        the densest one count as empty), with at least ``overhang_min_points`` above it whose
+        centroid lies more than ``overhang_offset_m`` from that of the top 10 cm below it and
+        farther off the axis, marks a branch from a neighbour floating over this tree's apex (on
         the axis): the points above the topmost such gap are dropped. Returns the top z and
         the number of points dropped per tree.
         """
@@ -591,7 +594,10 @@ class TreeHeightAccumulator:
             zs = zbuf[bounds[t]:bounds[t + 1]]  # highest first
             if zs.size < k:
                 continue
-            occ = np.flatnonzero(hn[t] >= 2)[::-1]  # occupied bins, top down
+            # a bin counts as occupied above a few % of the densest bin: the thin layer of
+            # noise between a floating branch and the apex below it does not bridge the gap
+            thr = max(2.0, self.p.overhang_density * float(hn[t].max()))
+            occ = np.flatnonzero(hn[t] >= thr)[::-1]  # occupied bins, top down
             cut_bin = None
             if occ.size > 1:
                 steps = occ[:-1] - occ[1:]
@@ -602,11 +608,13 @@ class TreeHeightAccumulator:
                     above = slice(occ[g], nb)
                     below = slice(max(lo_top - look + 1, 0), lo_top + 1)
                     na, nbl = hn[t, above].sum(), hn[t, below].sum()
-                    if na <= 0 or nbl <= 0 or hn[t, : lo_top + 1].sum() < k:
+                    if (na < self.p.overhang_min_points or nbl <= 0
+                            or hn[t, : lo_top + 1].sum() < k):
                         continue
-                    off_a = math.hypot(hdx[t, above].sum() / na, hdy[t, above].sum() / na)
-                    off_b = math.hypot(hdx[t, below].sum() / nbl, hdy[t, below].sum() / nbl)
-                    if off_a > self.p.overhang_offset_m and off_b < self.p.overhang_offset_m:
+                    ca = (hdx[t, above].sum() / na, hdy[t, above].sum() / na)
+                    cb = (hdx[t, below].sum() / nbl, hdy[t, below].sum() / nbl)
+                    apart = math.hypot(ca[0] - cb[0], ca[1] - cb[1])
+                    if apart > self.p.overhang_offset_m and math.hypot(*ca) > math.hypot(*cb):
                         cut_bin = lo_top + 1
                         break
             if cut_bin is None:
