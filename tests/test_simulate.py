@@ -362,8 +362,11 @@ def test_cli_writes_what_the_api_writes(tmp_path):
 
 
 @pytest.mark.parametrize("args", [["--preset", "nope"], ["--speed", "0"], ["--rows", "0"],
-                                  ["--return", "triple"], ["--lat", "95"]],
-                         ids=["preset", "speed", "rows", "return", "lat"])
+                                  ["--return", "triple"], ["--lat", "95"], ["--lat", "nan"],
+                                  ["--lon", "inf"], ["--row-angle", "nan"],
+                                  ["--row-angle", "inf"], ["--speed", "nan"]],
+                         ids=["preset", "speed", "rows", "return", "lat", "lat-nan", "lon-inf",
+                              "row-angle-nan", "row-angle-inf", "speed-nan"])
 def test_cli_bad_input(tmp_path, args):
     from typer.testing import CliRunner
 
@@ -371,7 +374,9 @@ def test_cli_bad_input(tmp_path, args):
 
     res = CliRunner().invoke(app, ["simulate", str(tmp_path / "x"), *args])
     assert res.exit_code == 1
-    assert "error:" in res.output
+    assert "error:" in res.output and "Traceback" not in res.output
+    # The message names the option that was wrong.
+    assert args[0] in res.output or args[0] == "--preset"
 
 
 def test_vectorised_frames_equal_pcapwrite_frames():

@@ -51,6 +51,7 @@ def simulate(
 
     with cli_errors():
         import json
+        import math
 
         from orchardmap.errors import ConfigError
         from orchardmap.simulate import preset as make_preset
@@ -59,6 +60,8 @@ def simulate(
         cfg = make_preset(preset)
         cfg.seed = seed
         if row_angle is not None:
+            if not math.isfinite(row_angle):
+                raise ConfigError(f"--row-angle must be a finite bearing, got {row_angle}")
             cfg.row_angle_deg = row_angle
         if lat is not None:
             if not -89.0 <= lat <= 89.0:
