@@ -165,3 +165,34 @@ def test_cli_prints_the_pty_path_first(short_drive):
     assert proc.returncode == 0, err
     assert data.count(b"\r\n") >= 30 and data.startswith(b"$GNGGA")
     assert "sent" in err and "NMEA sentences" in err
+
+
+@pytest.mark.parametrize(
+    "args",
+    [["--msop-port", "70000"], ["--difop-port", "0"], ["--nmea-udp", "65536"], ["--speed", "-1"]],
+    ids=["msop-port", "difop-port", "nmea-udp", "speed"],
+)
+def test_cli_bad_options_are_errors_not_tracebacks(short_drive, args):
+    from typer.testing import CliRunner
+
+    from orchardmap.cli.app import app
+
+    res = CliRunner().invoke(app, ["replay", str(short_drive), "--speed", "0", *args])
+    assert res.exit_code == 1, res.output
+    assert "error:" in res.output and args[0] in res.output
+    assert "Traceback" not in res.output
+
+
+def test_cli_truncated_recording_warns_in_the_project_format(short_drive, tmp_path):
+    from typer.testing import CliRunner
+
+    from orchardmap.cli.app import app
+
+    cut = tmp_path / "cut.pcap"
+    data = short_drive.read_bytes()
+    cut.write_bytes(data[: len(data) // 3 + 7])
+    res = CliRunner().invoke(app, ["replay", str(cut), "--speed", "0", "--msop-port", "9",
+                                   "--difop-port", "9"])
+    assert res.exit_code == 0, res.output
+    assert "warning: " in res.output and "truncated at byte offset" in res.output
+    assert "UserWarning" not in res.output

@@ -16,10 +16,13 @@ Examples:
 
   orchardmap replay drive.pcap --to 127.0.0.1 --msop-port 6699 --speed 2 --nmea-udp 10110
 
-  orchardmap replay drive.pcap --nmea-pty --pty-link /tmp/gnss0   # then: orchardmap record --gnss /tmp/gnss0
+  orchardmap replay drive.pcap --nmea-pty --pty-link /tmp/gnss0
 
-With --nmea-pty the slave path of the pseudo-terminal is printed on stdout first (one line,
-``nmea-pty: /dev/pts/N``), so a recorder can open it as the receiver's serial port.
+  orchardmap record -o again.pcap --gnss /tmp/gnss0   (in a second terminal)
+
+With --nmea-pty the slave path of the pseudo-terminal is printed on
+stdout first (one line, "nmea-pty: /dev/pts/N"), so a recorder can open
+it as the receiver's serial port.
 """
 
 
@@ -48,6 +51,13 @@ def replay_cmd(
     ),
     wait: float = typer.Option(0.0, help="Seconds to wait after opening the pty before sending."),
 ) -> None:
+    from orchardmap.cli.info import cli_errors
+
+    with cli_errors():
+        _replay(recording, speed, to, msop_port, difop_port, nmea_pty, pty_link, nmea_udp, wait)
+
+
+def _replay(recording, speed, to, msop_port, difop_port, nmea_pty, pty_link, nmea_udp, wait):
     from orchardmap.errors import InputError
     from orchardmap.record.replay import NmeaPty, replay
 

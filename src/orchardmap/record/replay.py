@@ -228,6 +228,10 @@ def replay(
     """
     if speed < 0:
         raise InputError(f"--speed must be ≥ 0, got {speed}")
+    for flag, port in (("--msop-port", msop_port), ("--difop-port", difop_port),
+                       ("--nmea-udp", nmea_udp_port)):
+        if port is not None and not 1 <= int(port) <= 65535:
+            raise InputError(f"{flag} must be a UDP port (1..65535), got {port}")
     stats = ReplayStats()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
