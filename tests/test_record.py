@@ -318,3 +318,19 @@ def _free_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+@pytest.mark.parametrize(
+    "args", [["--duration", "-1"], ["--duration", "0"], ["--status-every", "0"]],
+    ids=["duration-negative", "duration-zero", "status-every"],
+)
+def test_cli_rejects_bad_durations_before_recording(tmp_path, args):
+    from typer.testing import CliRunner
+
+    from orchardmap.cli.app import app
+
+    out = tmp_path / "r.pcap"
+    res = CliRunner().invoke(app, ["record", "-o", str(out), "--msop-port", "9", *args])
+    assert res.exit_code == 1, res.output
+    assert "error:" in res.output and args[0] in res.output
+    assert not out.exists()

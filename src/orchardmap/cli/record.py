@@ -20,17 +20,20 @@ Examples:
 
   orchardmap record -o bench.pcap --msop-port 6699 --duration 60
 
-LiDAR datagrams are kept as captured (real source address and ports), NMEA sentences as UDP
-datagrams to port 10110, each stamped with its host receive time in nanoseconds. The file is
-flushed and fsynced every 0.5 s, so a power cut loses at most the last second. Ctrl-C or SIGTERM
-stops cleanly and prints a summary. A full disk stops the writing and leaves the file readable
-up to its last whole packet (exit code 1). A serial receiver that is unplugged is reopened as
-soon as it is back (the gap is reported); point --gnss at a stable name such as
+LiDAR datagrams are kept as captured (real source address and ports),
+NMEA sentences as UDP datagrams to port 10110, each stamped with its
+host receive time in nanoseconds. The file is flushed and fsynced every
+0.5 s, so a power cut loses at most the last second. Ctrl-C or SIGTERM
+stops cleanly and prints a summary. A full disk stops the writing and
+leaves the file readable up to its last whole packet (exit code 1).
+A serial receiver that is unplugged is reopened as soon as it is back
+(the gap is reported); point --gnss at a stable name such as
 /dev/serial/by-id/… so the replugged device is found again.
 
-On the vehicle: run as root (or with CAP_NET_ADMIN), or raise net.core.rmem_max
-(sysctl -w net.core.rmem_max=67108864), so the 64 MiB receive buffers ride out stalls; the
-serial port needs the user in the dialout group.
+On the vehicle: run as root (or with CAP_NET_ADMIN), or raise
+net.core.rmem_max (sysctl -w net.core.rmem_max=67108864), so the 64 MiB
+receive buffers ride out stalls; the serial port needs the user in the
+dialout group.
 """
 
 
@@ -75,17 +78,25 @@ def record(
     rec_log = logging.getLogger("orchardmap.record")
     rec_log.propagate = False
     rec_log.addHandler(logging.NullHandler())
-    spec = parse_gnss_spec(gnss, baud) if gnss else None
-    rec = Recorder(
-        output,
-        msop_port=msop_port,
-        difop_port=difop_port,
-        bind_ip=bind,
-        lidar_ip=lidar_ip,
-        gnss=spec,
-        rotate_mb=rotate_mb,
-        overwrite=overwrite,
-    )
+    from orchardmap.cli.info import cli_errors
+    from orchardmap.errors import InputError
+
+    with cli_errors():  # bad options: ``error: …`` and exit 1, before anything is opened
+        if duration is not None and not duration > 0:
+            raise InputError(f"--duration must be a positive number of seconds, got {duration}")
+        if not status_every > 0:
+            raise InputError(f"--status-every must be positive, got {status_every}")
+        spec = parse_gnss_spec(gnss, baud) if gnss else None
+        rec = Recorder(
+            output,
+            msop_port=msop_port,
+            difop_port=difop_port,
+            bind_ip=bind,
+            lidar_ip=lidar_ip,
+            gnss=spec,
+            rotate_mb=rotate_mb,
+            overwrite=overwrite,
+        )
     err = Console(stderr=True, highlight=False)
     stop = threading.Event()
     reason = {"why": "duration reached" if duration else "stopped"}
