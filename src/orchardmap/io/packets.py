@@ -692,7 +692,38 @@ def _resync_pcapng(f: BinaryIO, start: int, order: str) -> int | None:
     return None
 
 
-def _iter_pcap(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
+def iter_nmea(path: str | os.PathLike[str], *, stats: ReadStats | None = None) -> Iterator[Datagram]:
+    """The datagrams :func:`iter_classified` calls ``nmea``, in capture order.
+
+    In a plain (uncompressed) pcap a record too long to hold an NMEA sentence is stepped over
+    from its record header alone, without parsing its frame, so reading the GNSS track of a
+    LiDAR capture costs little more than a walk over the record headers; other containers go
+    through :func:`iter_classified`. ``stats`` then counts the NMEA datagrams only.
+    """
+    stats = ReadStats() if stats is None else stats
+    kind = detect_container(path)
+    plain = False
+    if kind == "pcap":
+        with open(path, "rb") as raw:
+            plain = raw.read(2) != _GZIP_MAGIC
+    if not plain:
+        for k, d in iter_classified(path, stats=stats):
+            if k == "nmea":
+                yield d
+        return
+    stats.container = kind
+    by_kind = stats.by_kind
+    with open(path, "rb") as f:
+        # link + IPv4 (with options) + UDP headers are well under 256 bytes
+        for d in _iter_pcap(f, stats, str(path), skip_caplen_above=_NMEA_MAX_LEN + 256):
+            if classify_payload(d.payload, d.dst_port) == "nmea":
+                by_kind["nmea"] += 1
+                yield d
+
+
+def _iter_pcap(
+    f: BinaryIO, stats: ReadStats, name: str, skip_caplen_above: int | None = None
+) -> Iterator[Datagram]:
     head = f.read(24)
     if len(head) < 24:
         raise PcapError(f"{name}: pcap global header is {len(head)} bytes, needs 24")
@@ -775,6 +806,9 @@ def _iter_pcap(f: BinaryIO, stats: ReadStats, name: str) -> Iterator[Datagram]:
             last = t
             if caplen < origlen:
                 problems["snapped_record"] += 1
+            if skip_caplen_above is not None and caplen > skip_caplen_above:
+                pos = end
+                continue
             r = parse(buf, pos + 16, end - fcs_len)
             pos = end
             if r is None:

@@ -322,10 +322,12 @@ class Scan:
             return read_nmea_log(self.nmea_path, **builder_options)
         if self.input_kind == "nmea":
             return read_nmea_log(self.path, **builder_options)
+        from orchardmap.io.packets import iter_nmea
+
         builder = TrackBuilder(**builder_options)
-        for kind, d in self.iter_classified():
-            if kind == "nmea":
-                builder.feed(d.payload, host_time_s=d.time_s)
+        self.read_stats = ReadStats()
+        for d in iter_nmea(self.path, stats=self.read_stats):
+            builder.feed(d.payload, host_time_s=d.time_s)
         return builder.finish()
 
     # ---- summary --------------------------------------------------------------------------
