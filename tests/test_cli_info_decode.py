@@ -29,8 +29,7 @@ def _run(*args):
 def decoders():
     import orchardmap.sensors as sensors
 
-    if not hasattr(sensors, "make_decoder"):
-        pytest.skip("orchardmap.sensors.make_decoder not available yet")
+    assert hasattr(sensors, "make_decoder")  # a missing decoder is a failure, not a skip
     return sensors
 
 
@@ -84,7 +83,7 @@ def test_info_decodes_frames(real_data, decoders):
 
 
 def test_info_voxel_map(tmp_path):
-    vx = pytest.importorskip("orchardmap.voxels")
+    import orchardmap.voxels as vx
     acc = vx.VoxelAccumulator(0.25)
     acc.add(np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [1.1, 0.0, 0.0]]), [10, 20, 30], 0, 0)
     path = acc.finish(
@@ -192,3 +191,13 @@ def test_info_on_a_decoded_point_file(real_data, tmp_path, decoders, suffix):
     assert _run("info", out).exit_code == 0
     r = _run("decode", out, "-o", tmp_path / "again.csv")
     assert r.exit_code == 1 and "point file, not a recording" in r.output
+
+
+def test_decode_frames_past_the_end_warn_with_the_frame_count(real_data, tmp_path):
+    out = tmp_path / "none.parquet"
+    r = _run("decode", real_data / HELIOS_PCAP, "-o", out, "--frames", "50:60")
+    assert r.exit_code == 0, r.output
+    assert "wrote 0 points of 0 frames" in r.output
+    assert "warning: --frames 50:60: the recording has only 6 frames (0..5)" in r.output
+    r = _run("decode", real_data / HELIOS_PCAP, "-o", out, "--frames", "1")
+    assert r.exit_code == 0 and "wrote 15,795 points of 1 frame to" in r.output

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import warnings
 from pathlib import Path
 
 import typer
@@ -107,4 +108,11 @@ def decode(
                 with contextlib.suppress(Exception):
                     writer.close()
                 partial.unlink(missing_ok=True)
-        typer.echo(f"wrote {n_points:,} points of {n_frames:,} frames to {output}", err=True)
+        if n_frames == 0 and index > 0 and index <= start:
+            warnings.warn(
+                f"--frames {frames}: the recording has only {index:,} frames (0..{index - 1}); "
+                "no points written",
+                stacklevel=1,
+            )
+        noun = "frame" if n_frames == 1 else "frames"
+        typer.echo(f"wrote {n_points:,} points of {n_frames:,} {noun} to {output}", err=True)
