@@ -810,8 +810,11 @@ def run_build(
         is_ground = np.asarray(res.is_ground, bool)
         if res.ok:
             ground_stats["inlier_fraction_sum"] += float(res.inlier_fraction)
-            pl = np.asarray(res.plane, np.float64)
-            height = xyz.astype(np.float64) @ pl[:3] + pl[3]
+            if res.height_m is not None:
+                height = res.height_m
+            else:
+                pl = np.asarray(res.plane, np.float64)
+                height = xyz.astype(np.float64) @ pl[:3] + pl[3]
         else:
             ground_stats["failed"] += 1
             height = np.full(xyz.shape[0], np.nan)

@@ -78,6 +78,9 @@ class GroundResult:
         Hypotheses rejected by the normal constraint or as degenerate.
     local_cells : int
         Cells whose local ground height was used by the local pass (0 when off).
+    height_m : ndarray of float64, shape (N,), optional
+        Signed distance of every input point from ``plane`` (NaN for non-finite rows), when
+        the method computed it anyway (``constrained``); None otherwise.
     """
 
     is_ground: np.ndarray
@@ -91,6 +94,7 @@ class GroundResult:
     rejected: int = 0
     local_cells: int = 0
     stats: dict = field(default_factory=dict)
+    height_m: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -222,9 +226,13 @@ def _check_seed_plane(seed_plane) -> np.ndarray | None:
 
 def _refit(
     xyz: np.ndarray, plane: np.ndarray, thr: float, rounds: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares refit on the inliers, ``rounds`` times; returns (plane, inlier mask)."""
-    mask = np.abs(plane_distance_m(xyz, plane)) < thr
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares refit on the inliers, ``rounds`` times.
+
+    Returns (plane, inlier mask, signed distances), the last two of the returned plane.
+    """
+    dist = plane_distance_m(xyz, plane)
+    mask = np.abs(dist) < thr
     for _ in range(rounds):
         if np.count_nonzero(mask) < 3:
             break
@@ -234,8 +242,9 @@ def _refit(
         if new[:3] @ plane[:3] < 0:
             new = -new
         plane = new
-        mask = np.abs(plane_distance_m(xyz, plane)) < thr
-    return plane, mask
+        dist = plane_distance_m(xyz, plane)
+        mask = np.abs(dist) < thr
+    return plane, mask, dist
 
 
 def _local_pass(
@@ -489,7 +498,7 @@ def _constrained(
 
     if seedp is not None:
         iterations += 1
-        sp, smask = _refit(sub, seedp, thr, 1)
+        sp, smask, _ = _refit(sub, seedp, thr, 1)
         if expected is None or abs(sp[:3] @ expected) >= cos_max:
             best_count = int(np.count_nonzero(smask))
             best_plane = sp
@@ -528,21 +537,34 @@ def _constrained(
                             rejected=rejected, stats={"reason": "no admissible plane"})
     # The first refits run on the scoring subset; the last one, on the whole frame, pins the
     # plane where the ground is uneven and many planes hold about as many inliers.
-    plane, _ = _refit(sub, best_plane, thr, max(refit_rounds - 1, 0))
+    plane, _, _ = _refit(sub, best_plane, thr, max(refit_rounds - 1, 0))
+    # the whole-frame refit's mask and distances belong to its plane; orienting the plane up
+    # only flips the sign of the distances (bit for bit), so they are not computed again
     if refit_rounds > 0:
-        plane, _ = _refit(pts, plane, thr, 1)
-    plane = _orient_up(plane, expected)
-    mask = np.abs(plane_distance_m(pts, plane)) < thr
+        plane, mask, dist = _refit(pts, plane, thr, 1)
+    else:
+        dist = plane_distance_m(pts, plane)
+        mask = np.abs(dist) < thr
+    up = _orient_up(plane, expected)
+    if up is not plane:
+        np.negative(dist, out=dist)
+    plane = up
     inl = int(np.count_nonzero(mask))
     local_cells = 0
     if local_cell_m is not None:
         mask, local_cells = _local_pass(pts, plane, thr, local_cell_m, local_min_points,
                                           local_max_offset_m)
-    is_ground[idx_f[mask]] = True
+    if nf == n_all:
+        is_ground = mask
+        height = dist
+    else:
+        is_ground[idx_f[mask]] = True
+        height = np.full(n_all, np.nan)
+        height[idx_f] = dist
     return GroundResult(
         is_ground, plane, inl, iterations, "constrained", inl / nf,
         normal_angle_deg=_angle_deg(plane, expected), seeded=seeded, rejected=rejected,
-        local_cells=local_cells,
+        local_cells=local_cells, height_m=height,
     )
 
 
