@@ -120,7 +120,7 @@ def opposite_passes(
     a0.set_xlabel("along the row, y (m)")
     a0.set_ylabel("z (m)")
     a0.set_title("side view")
-    a0.set_aspect("equal", adjustable="datalim")
+    a0.set_aspect("equal", adjustable="box")
     leg = a0.legend(loc="upper right", markerscale=15, fontsize=8)
     for lh in leg.legend_handles:
         lh.set_alpha(1)

@@ -219,6 +219,10 @@ def make_report(
     if pair is not None:
         pts = sampler.points
         m = np.isin(pts[:, 3].astype(np.int64), pair)
+        # a 12 m stretch of the row, as in the paper's figure (a whole row is a thin strip)
+        if m.any():
+            yc = float(np.median(pts[m, 1]))
+            m &= np.abs(pts[:, 1] - yc) <= 6.0
         figs[f"Fig. 9 — row at x = {sampler.row_x_m:.1f} m from passes {pair[0]} (red) and "
              f"{pair[1]} (blue), driven in opposite directions"] = F.opposite_passes(
             pts[m, 0], pts[m, 1], pts[m, 2], pts[m, 3].astype(np.int64) == pair[0],
