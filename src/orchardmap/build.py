@@ -370,11 +370,40 @@ class BuildResult:
     paths: dict[float, Path] = field(default_factory=dict)
 
 
+class _Kept:
+    """The range-kept points of a frame without copying its (packed) record array.
+
+    ``kept["intensity"]`` is that column of the kept points (gathered once, then cached);
+    ``kept[index]`` the POINT_DTYPE records at those positions among the kept points.
+    """
+
+    __slots__ = ("frame", "idx", "_cols")
+
+    def __init__(self, frame: np.ndarray, idx: np.ndarray | None) -> None:
+        self.frame = frame
+        self.idx = idx  # positions of the kept points in ``frame``; None: all of them
+        self._cols: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, key):
+        if isinstance(key, str):
+            col = self._cols.get(key)
+            if col is None:
+                col = self.frame[key]
+                if self.idx is not None:
+                    col = col[self.idx]
+                self._cols[key] = col
+            return col
+        key = np.asarray(key)
+        if key.dtype == bool:
+            key = np.flatnonzero(key)
+        return self.frame[key] if self.idx is None else self.frame[self.idx[key]]
+
+
 @dataclass
 class _Pending:
     seq: int
     frame_no: int
-    pts: np.ndarray  # range-kept points (POINT_DTYPE)
+    pts: _Kept  # range-kept points (columns of the frame's POINT_DTYPE records)
     time_s: np.ndarray  # corrected times
     is_ground: np.ndarray
     height_m: np.ndarray  # signed height above the frame's ground plane
@@ -798,9 +827,13 @@ def run_build(
             if progress:
                 progress(decoded, 0)
             continue
-        pts = frame[rng_ok]
-        tk = t[rng_ok]
-        xyz = np.column_stack([pts["x"], pts["y"], pts["z"]])
+        n_ok = int(np.count_nonzero(rng_ok))
+        ridx = None if n_ok == n0 else np.flatnonzero(rng_ok)
+        pts = _Kept(frame, ridx)
+        tk = t if ridx is None else t[ridx]
+        xyz = np.empty((n_ok, 3), np.float32)
+        for j, name in enumerate(("x", "y", "z")):
+            xyz[:, j] = frame[name] if ridx is None else frame[name][ridx]
         g0 = time.perf_counter()
         res = tracker.segment(xyz)
         ground_stats["seconds"] += time.perf_counter() - g0
