@@ -370,6 +370,27 @@ class BuildResult:
     paths: dict[float, Path] = field(default_factory=dict)
 
 
+def _xyz_of(frame: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """``(N, 3)`` float32 x, y, z of the records of ``frame`` where ``mask`` (all when None).
+
+    The packed record layout leaves the float fields unaligned, where numpy gathers them
+    field by field slowly; x, y, z are the first 12 bytes of a record, so the kept records'
+    first 12 bytes are copied as one opaque item each instead (same values).
+    """
+    f = frame.dtype.fields
+    n = frame.shape[0]
+    if (
+        frame.flags.c_contiguous
+        and all(f[k][0] == np.dtype("<f4") and f[k][1] == 4 * j for j, k in enumerate("xyz"))
+        and n
+    ):
+        v = np.ndarray((n,), dtype="V12", buffer=frame, strides=(frame.dtype.itemsize,))
+        v = np.ascontiguousarray(v) if mask is None else np.compress(mask, v)
+        return v.view("<f4").reshape(-1, 3)
+    xyz = np.column_stack([frame["x"], frame["y"], frame["z"]]).astype(np.float32, copy=False)
+    return xyz if mask is None else xyz[mask]
+
+
 class _Kept:
     """The range-kept points of a frame without copying its (packed) record array.
 
@@ -831,9 +852,7 @@ def run_build(
         ridx = None if n_ok == n0 else np.flatnonzero(rng_ok)
         pts = _Kept(frame, ridx)
         tk = t if ridx is None else t[ridx]
-        xyz = np.empty((n_ok, 3), np.float32)
-        for j, name in enumerate(("x", "y", "z")):
-            xyz[:, j] = frame[name] if ridx is None else frame[name][ridx]
+        xyz = _xyz_of(frame, None if ridx is None else rng_ok)
         g0 = time.perf_counter()
         res = tracker.segment(xyz)
         ground_stats["seconds"] += time.perf_counter() - g0
