@@ -144,11 +144,13 @@ def fit_plane_lstsq(xyz: np.ndarray) -> np.ndarray:
     xyz = np.asarray(xyz, dtype=np.float64)
     if xyz.shape[0] < 3:
         return np.full(4, np.nan)
-    # the column means as one matrix-vector product: ``mean(axis=0)`` of an (N, 3) array is
-    # about 15x slower (a strided reduction)
-    c = (np.ones(xyz.shape[0]) @ xyz) / xyz.shape[0]
-    r = xyz - c
-    cov = r.T @ r
+    # the column means as one matrix-vector product (``mean(axis=0)`` of an (N, 3) array is a
+    # slow strided reduction) and the scatter from the raw second moments, without the
+    # centred copy: LiDAR-frame points lie within tens of metres, where the cancellation
+    # costs ~1e-10 relative, far below any plane's thickness
+    n_pts = xyz.shape[0]
+    c = (np.ones(n_pts) @ xyz) / n_pts
+    cov = xyz.T @ xyz - n_pts * np.outer(c, c)
     w, v = np.linalg.eigh(cov)
     if w[1] <= 1e-12 * max(w[2], 1e-300):
         return np.full(4, np.nan)
@@ -187,11 +189,13 @@ def _count_inliers(xyz32: np.ndarray, n: np.ndarray, d: np.ndarray, thr: float) 
     step = max(1, _SCORE_BLOCK_ELEMENTS // max(1, xyz32.shape[0]))
     n32 = n.astype(np.float32)
     d32 = d.astype(np.float32)
+    xt = xyz32.T
     for s in range(0, nb, step):
-        dist = xyz32 @ n32[s : s + step].T
-        dist += d32[s : s + step]
+        # hypotheses along rows: the count runs over contiguous memory
+        dist = n32[s : s + step] @ xt
+        dist += d32[s : s + step, None]
         np.abs(dist, out=dist)
-        out[s : s + step] = np.count_nonzero(dist < thr, axis=0)
+        out[s : s + step] = np.count_nonzero(dist < thr, axis=1)
     return out
 
 
