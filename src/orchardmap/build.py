@@ -171,7 +171,7 @@ class TileSampler:
         h = self._hash(xyz[:, :2])
         sel = h < self.threshold
         if sel.any():
-            self._pts.append(np.asarray(xyz[sel], np.float32))
+            self._pts.append(np.compress(sel, xyz, axis=0).astype(np.float32, copy=False))
             self._h.append(h[sel])
             self._n += int(sel.sum())
             if self._n > 2 * self.k:
@@ -738,13 +738,19 @@ def run_build(
             for v in np.unique(cp):
                 sel = cidx[cp == v]
                 for acc in accs.values():
-                    acc.add(xyz_row[sel], p.pts["intensity"][sel], p.frame_no, int(v))
+                    # np.take along axis 0: several times faster than fancy row indexing
+                    acc.add(
+                        np.take(xyz_row, sel, axis=0),
+                        p.pts["intensity"][sel],
+                        p.frame_no,
+                        int(v),
+                    )
             c2 = time.perf_counter()
             stage["voxels"] += c2 - c1
             if passes.count:
                 d = passes.direction[np.maximum(cp.astype(np.int64) - 1, 0)]
                 for s in (1, -1):
-                    samplers[s].add(xyz_row[cidx[d == s]])
+                    samplers[s].add(np.take(xyz_row, cidx[d == s], axis=0))
             stage["self_checks"] += time.perf_counter() - c2
         if writer is not None:
             c3 = time.perf_counter()
@@ -757,7 +763,7 @@ def run_build(
                 band = keep & (truth.point_labels(p.pts["packet"], p.pts["slot"]) == 2)
             else:
                 band = keep & ~p.is_ground & (p.height_m > 0.25) & (p.height_m < 0.55)
-            tcent.add(xyz_row[band, :2])
+            tcent.add(np.compress(band, xyz_row[:, :2], axis=0))
 
     def release_ready(final: bool = False) -> None:
         while pending:

@@ -488,7 +488,7 @@ def _constrained(
     nf = pts.shape[0]
     if nf > score_points:
         # with replacement: a repeated point now and then changes nothing and is faster
-        sub = pts[rng.integers(0, nf, size=score_points)]
+        sub = np.take(pts, rng.integers(0, nf, size=score_points), axis=0)
     else:
         sub = pts
     sub32 = sub.astype(np.float32)
