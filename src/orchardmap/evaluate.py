@@ -345,7 +345,7 @@ class HeightParams:
     overhang_gap_m: float = 0.02
     overhang_offset_m: float = 0.12
     overhang_density: float = 0.05
-    overhang_min_points: int = 20
+    overhang_min_points: int = 3
     ground_buffer: int = 4096
     ground_min_points: int = 10
     seed: int = 0
@@ -597,15 +597,17 @@ class TreeHeightAccumulator:
             # a bin counts as occupied above a few % of the densest bin: the thin layer of
             # noise between a floating branch and the apex below it does not bridge the gap
             thr = max(2.0, self.p.overhang_density * float(hn[t].max()))
-            occ = np.flatnonzero(hn[t] >= thr)[::-1]  # occupied bins, top down
+            dense = np.flatnonzero(hn[t] >= thr)
             cut_bin = None
-            if occ.size > 1:
-                steps = occ[:-1] - occ[1:]
-                for g in np.flatnonzero(steps > gap_bins):
-                    lo_top = occ[g + 1]  # highest occupied bin below the gap
-                    if (occ[0] - lo_top) * w > 1.5:
+            if dense.size:
+                top_any = int(np.flatnonzero(hn[t] > 0).max())
+                # non-dense bins above each dense bin, up to the next dense bin (or the top)
+                nxt = np.r_[dense[1:], top_any + 1]
+                cand = dense[nxt - dense - 1 >= gap_bins][::-1]  # top down
+                for lo_top in cand:
+                    if (top_any - lo_top) * w > 1.5:
                         break
-                    above = slice(occ[g], nb)
+                    above = slice(lo_top + 1, nb)
                     below = slice(max(lo_top - look + 1, 0), lo_top + 1)
                     na, nbl = hn[t, above].sum(), hn[t, below].sum()
                     if (na < self.p.overhang_min_points or nbl <= 0
@@ -615,7 +617,7 @@ class TreeHeightAccumulator:
                     cb = (hdx[t, below].sum() / nbl, hdy[t, below].sum() / nbl)
                     apart = math.hypot(ca[0] - cb[0], ca[1] - cb[1])
                     if apart > self.p.overhang_offset_m and math.hypot(*ca) > math.hypot(*cb):
-                        cut_bin = lo_top + 1
+                        cut_bin = int(lo_top) + 1
                         break
             if cut_bin is None:
                 top[t] = zs[k - 1]
