@@ -734,23 +734,30 @@ def run_build(
         cidx = np.flatnonzero(canopy)
         if cidx.size:
             cp = pid[cidx]
-            # one chunk per pass present in the frame (normally one)
-            for v in np.unique(cp):
-                sel = cidx[cp == v]
+            # the canopy rows once (np.take along axis 0: several times faster than fancy row
+            # indexing), then one chunk per pass present in the frame (normally one)
+            xc = np.take(xyz_row, cidx, axis=0)
+            ic = p.pts["intensity"][cidx]
+            one_pass = bool(cp[0] == cp[-1]) and bool(np.all(cp == cp[0]))
+            for v in cp[:1] if one_pass else np.unique(cp):
+                if one_pass:
+                    xs, it = xc, ic
+                else:
+                    j = np.flatnonzero(cp == v)
+                    xs, it = np.take(xc, j, axis=0), ic[j]
                 for acc in accs.values():
-                    # np.take along axis 0: several times faster than fancy row indexing
-                    acc.add(
-                        np.take(xyz_row, sel, axis=0),
-                        p.pts["intensity"][sel],
-                        p.frame_no,
-                        int(v),
-                    )
+                    acc.add(xs, it, p.frame_no, int(v))
             c2 = time.perf_counter()
             stage["voxels"] += c2 - c1
             if passes.count:
-                d = passes.direction[np.maximum(cp.astype(np.int64) - 1, 0)]
-                for s in (1, -1):
-                    samplers[s].add(np.take(xyz_row, cidx[d == s], axis=0))
+                if one_pass:
+                    s0 = int(passes.direction[max(int(cp[0]) - 1, 0)])
+                    for s in (1, -1):
+                        samplers[s].add(xc if s == s0 else xc[:0])
+                else:
+                    d = passes.direction[np.maximum(cp.astype(np.int64) - 1, 0)]
+                    for s in (1, -1):
+                        samplers[s].add(np.take(xc, np.flatnonzero(d == s), axis=0))
             stage["self_checks"] += time.perf_counter() - c2
         if writer is not None:
             c3 = time.perf_counter()
