@@ -692,7 +692,9 @@ def _resync_pcapng(f: BinaryIO, start: int, order: str) -> int | None:
     return None
 
 
-def iter_nmea(path: str | os.PathLike[str], *, stats: ReadStats | None = None) -> Iterator[Datagram]:
+def iter_nmea(
+    path: str | os.PathLike[str], *, stats: ReadStats | None = None
+) -> Iterator[Datagram]:
     """The datagrams :func:`iter_classified` calls ``nmea``, in capture order.
 
     In a plain (uncompressed) pcap a record too long to hold an NMEA sentence is stepped over
