@@ -596,3 +596,29 @@ def test_host_time_missing_falls_back_to_the_lidar_clock():
     f = np.concatenate(dec.finish())
     assert dec.stats["decoded"] == 4 and dec.stats["bad_time"] == 0
     assert f["time_s"].min() == pytest.approx(t[0], abs=1e-3)
+
+
+@pytest.mark.parametrize("dual", [False, True])
+def test_columns_option_gives_the_same_frames_as_columns(dual):
+    from orchardmap.sensors._stream import ColumnFrame
+
+    t, az, dist, inten = packets(200, az0=30000, seed=3, dual=dual)
+    pk = [p.tobytes() for p in rs16.encode_msop(t, az, dist, inten)]
+    opts = dict(
+        vertical_deg=ROS_ANGLES,
+        time_source="lidar",
+        batch_packets=7,
+        return_mode="dual" if dual else "single",
+    )
+    ref = decode_all(make_decoder("rs16", **opts), t, pk)
+    names = ("x", "z", "time_s", "frame", "slot", "return")
+    got = decode_all(make_decoder("rs16", columns=names, **opts), t, pk)
+    assert len(got) == len(ref) >= 2
+    for g, r in zip(got, ref, strict=True):
+        assert isinstance(g, ColumnFrame) and g.shape == r.shape and len(g) == len(r)
+        assert set(g) == set(names)
+        for name in names:
+            assert g[name].dtype == r.dtype[name] and g[name].flags.c_contiguous
+            np.testing.assert_array_equal(g[name], r[name])
+    with pytest.raises(ConfigError):
+        make_decoder("rs16", columns=("x", "nope"))

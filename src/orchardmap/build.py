@@ -375,8 +375,19 @@ def _xyz_of(frame: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
 
     The packed record layout leaves the float fields unaligned, where numpy gathers them
     field by field slowly; x, y, z are the first 12 bytes of a record, so the kept records'
-    first 12 bytes are copied as one opaque item each instead (same values).
+    first 12 bytes are copied as one opaque item each instead (same values). A
+    :class:`~orchardmap.sensors._stream.ColumnFrame` has them as three contiguous columns.
     """
+    if isinstance(frame, dict):
+        cx, cy, cz = frame["x"], frame["y"], frame["z"]
+        m = cx.shape[0] if mask is None else int(np.count_nonzero(mask))
+        xyz = np.empty((m, 3), np.float32)
+        for j, c in enumerate((cx, cy, cz)):
+            if mask is None:
+                xyz[:, j] = c
+            else:
+                np.compress(mask, c, out=xyz[:, j])
+        return xyz
     f = frame.dtype.fields
     n = frame.shape[0]
     if (
@@ -393,6 +404,8 @@ def _xyz_of(frame: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
 
 class _Kept:
     """The range-kept points of a frame without copying its (packed) record array.
+
+    ``frame`` is a POINT_DTYPE record array or a ColumnFrame (string keys only).
 
     ``kept["intensity"]`` is that column of the kept points (gathered once, then cached);
     ``kept[index]`` the POINT_DTYPE records at those positions among the kept points.
@@ -586,7 +599,14 @@ def run_build(
     scan = open_scan(scan_path, nmea_path=nmea_path, sensor=cfg.decode.sensor, **dec_opts)
     track = scan.read_track()
     traj0 = make_trajectory(track, cfg)
-    frames_iter = iter(scan.iter_frames())
+    # the decoder hands the build only the columns it reads (no packed point records); the
+    # points file writes whole records
+    want_cols = None
+    if points_path is None:
+        want_cols = ("x", "y", "z", "range_m", "intensity", "time_s", "frame")
+        if truth_dir is not None:
+            want_cols += ("packet", "slot")
+    frames_iter = iter(scan.iter_frames(columns=want_cols))
     first = next(frames_iter, None)
     if first is not None and first.shape[0]:
         t_first = float(first["time_s"].min()) + float(cfg.decode.lidar_time_offset_s)

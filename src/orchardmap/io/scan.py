@@ -48,6 +48,8 @@ log = logging.getLogger(__name__)
 SENSORS = ("rs16", "helios16p", "vlp16")
 KIND_TO_SENSOR = {"rs16_msop": "rs16", "helios_msop": "helios16p", "vlp16_data": "vlp16"}
 SENSOR_TO_KIND = {v: k for k, v in KIND_TO_SENSOR.items()}
+#: decoders that take ``columns=`` (frames as ColumnFrame of those fields)
+COLUMN_SENSORS = frozenset({"rs16", "helios16p"})
 ROBOSENSE = ("rs16", "helios16p")
 # A pause in the LiDAR stream longer than this (a whole revolution at 10 Hz) counts as a gap.
 LIDAR_GAP_S = 0.1
@@ -264,11 +266,14 @@ class Scan:
 
     # ---- frames ---------------------------------------------------------------------------
 
-    def iter_frames(self, *, stats: ReadStats | None = None) -> Iterator[np.ndarray]:
+    def iter_frames(self, *, stats: ReadStats | None = None, columns=None) -> Iterator[np.ndarray]:
         """Decoded frames (POINT_DTYPE arrays, LiDAR frame, metres, UTC seconds), streamed.
 
         The last, unfinished frame is flushed at the end. ``self.decoder`` holds the decoder
-        (its ``stats`` and ``info``) once iteration has started.
+        (its ``stats`` and ``info``) once iteration has started. With ``columns`` (POINT_DTYPE
+        field names) a RoboSense decoder hands out each frame as a
+        :class:`orchardmap.sensors._stream.ColumnFrame` of those fields only (no packed
+        records); other sensors still give POINT_DTYPE arrays.
 
         Raises
         ------
@@ -288,7 +293,11 @@ class Scan:
                 if role == "difop":
                     held.append(d)
                     continue
-                decoder = make_decoder(KIND_TO_SENSOR[kind], **self.decoder_options)
+                sensor = KIND_TO_SENSOR[kind]
+                opts = dict(self.decoder_options)
+                if columns is not None and sensor in COLUMN_SENSORS:
+                    opts["columns"] = columns
+                decoder = make_decoder(sensor, **opts)
                 self.decoder = decoder
                 for h in held:
                     yield from decoder.feed(h.time_s, h.payload)

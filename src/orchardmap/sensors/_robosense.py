@@ -367,6 +367,7 @@ class RoboSenseDecoder:
         batch_packets: int = 128,
         wait_for_difop_packets: int = 2000,
         clock_tolerance_s: float = 1.0,
+        columns=None,
     ):
         from orchardmap.errors import ConfigError
 
@@ -382,7 +383,9 @@ class RoboSenseDecoder:
             raise ConfigError("need 0 <= min_range_m <= max_range_m")
         if not (0.0 <= float(split_azimuth_deg) < 360.0):
             raise ConfigError("split_azimuth_deg must be in [0, 360)")
-        self._frames = FrameAssembler(int(float(split_azimuth_deg) * 100))
+        # columns: frames as ColumnFrame of these POINT_DTYPE fields (None: full records)
+        self._frames = FrameAssembler(int(float(split_azimuth_deg) * 100), columns=columns)
+        self._want = None if self._frames.columns is None else frozenset(self._frames.columns)
         self._user_return_mode = return_mode
         self._user_resolution = distance_resolution_m
         self._clock_tol = float(clock_tolerance_s)
@@ -714,45 +717,53 @@ class RoboSenseDecoder:
         else:
             lut_final = lut
         take = np.take
-        ca = take(COS_TABLE_EXT, lut_final)
-        nsa = take(NEG_SIN_TABLE_EXT, lut_final)
-        dc = d * take(t["cos_v"], ch)
-        rx = np.float32(m.rx_m)
-        if t["has_horiz"]:
-            ca0 = take(COS_TABLE_EXT, lut)
-            nsa0 = take(NEG_SIN_TABLE_EXT, lut)
-        else:
-            ca0, nsa0 = ca, nsa
-        x = dc * ca
-        x += rx * ca0
-        y = dc * nsa
-        y += rx * nsa0
-        z = d * take(t["sin_v"], ch)
-        tt = take(block_time, blk)
-        tt += take(chan_ts, ch)
+        want = self._want
+        cols: dict = {}
+        if want is None or not want.isdisjoint("xy"):
+            ca = take(COS_TABLE_EXT, lut_final)
+            nsa = take(NEG_SIN_TABLE_EXT, lut_final)
+            dc = d * take(t["cos_v"], ch)
+            rx = np.float32(m.rx_m)
+            if t["has_horiz"]:
+                ca0 = take(COS_TABLE_EXT, lut)
+                nsa0 = take(NEG_SIN_TABLE_EXT, lut)
+            else:
+                ca0, nsa0 = ca, nsa
+            x = dc * ca
+            x += rx * ca0
+            y = dc * nsa
+            y += rx * nsa0
+            cols["x"] = x
+            cols["y"] = y
+        if want is None or "z" in want:
+            cols["z"] = d * take(t["sin_v"], ch)
+        cols["range_m"] = d
+        if want is None or "intensity" in want:
+            cols["intensity"] = take(inten.reshape(-1), idx)
+        if want is None or "ring" in want:
+            cols["ring"] = take(t["ring"], ch)
+        if want is None or "azimuth_deg" in want:
+            cols["azimuth_deg"] = take(AZ_DEG_TABLE_EXT, lut_final)
+        if want is None or "time_s" in want:
+            tt = take(block_time, blk)
+            tt += take(chan_ts, ch)
+            cols["time_s"] = tt
         fr = take(block_frame, blk)
-        if self._echo != "dual":
-            ret = 1
-        elif dual_pairs:
-            ret = (1 + ((blk % BLOCKS) & 1)).astype(np.uint8)
-        else:
-            ret = take(t["ret_dual"], ch)
-        slot = take(block_slot, blk)
-        slot += ch.astype(np.uint16)
-        cols = {
-            "x": x,
-            "y": y,
-            "z": z,
-            "range_m": d,
-            "intensity": take(inten.reshape(-1), idx),
-            "ring": take(t["ring"], ch),
-            "azimuth_deg": take(AZ_DEG_TABLE_EXT, lut_final),
-            "time_s": tt,
-            "frame": fr,
-            "return": ret,
-            "packet": take(block_packet, blk),
-            "slot": slot,
-        }
+        cols["frame"] = fr
+        if want is None or "return" in want:
+            if self._echo != "dual":
+                ret = 1
+            elif dual_pairs:
+                ret = (1 + ((blk % BLOCKS) & 1)).astype(np.uint8)
+            else:
+                ret = take(t["ret_dual"], ch)
+            cols["return"] = ret
+        if want is None or "packet" in want:
+            cols["packet"] = take(block_packet, blk)
+        if want is None or "slot" in want:
+            slot = take(block_slot, blk)
+            slot += ch.astype(np.uint16)
+            cols["slot"] = slot
         self._counts["points"] += idx.shape[0]
         frames = self._frames.emit_columns(cols, fr, int(block_frame[-1]))
         return frames

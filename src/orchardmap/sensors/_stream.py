@@ -20,16 +20,51 @@ def concat_points(parts: list[np.ndarray]) -> np.ndarray:
     return np.concatenate([p.view(_VOID) for p in parts]).view(POINT_DTYPE)
 
 
+class ColumnFrame(dict):
+    """A decoded frame as columns: field name -> 1-D array (POINT_DTYPE field dtypes).
+
+    What a decoder built with ``columns=(...)`` hands out instead of a POINT_DTYPE record
+    array: ``frame["x"]``, ``frame.shape`` and ``len(frame)`` read as on the record array, but
+    only the asked-for fields are present and each is contiguous.
+    """
+
+    __slots__ = ("shape",)
+
+    def __init__(self, cols: dict, n: int) -> None:
+        super().__init__(cols)
+        self.shape = (int(n),)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+
+def check_columns(columns) -> tuple[str, ...] | None:
+    """``columns`` as a tuple of POINT_DTYPE field names (None: full records)."""
+    if columns is None:
+        return None
+    from orchardmap.errors import ConfigError
+
+    cols = tuple(dict.fromkeys(str(c) for c in columns))
+    bad = [c for c in cols if c not in POINT_DTYPE.names]
+    if bad or not cols:
+        raise ConfigError(
+            f"columns must name fields of {', '.join(POINT_DTYPE.names)} (got {list(columns)})"
+        )
+    return cols
+
+
 class FrameAssembler:
     """Numbers blocks into frames and hands out each frame once it is complete.
 
     A new frame starts at the first block whose azimuth crosses ``split_cdeg`` (the driver's
     ``SplitStrategyByAngle``: with ``prev`` unwrapped by −36000 when the azimuth decreases,
     ``prev < split <= azimuth``). The first frame is whatever precedes the first crossing.
+    With ``columns`` (field names) the frames are :class:`ColumnFrame` of those fields only.
     """
 
-    def __init__(self, split_cdeg: int):
+    def __init__(self, split_cdeg: int, columns=None):
         self.split_cdeg = int(split_cdeg)
+        self.columns = check_columns(columns)
         self.prev_az = int(split_cdeg)
         self.frame = 0
         self._buf: np.ndarray | None = None
@@ -77,6 +112,9 @@ class FrameAssembler:
             start = end
 
     def _append(self, cols: dict, a: int, b: int) -> None:
+        if self.columns is not None:
+            self._append_columns(cols, a, b)
+            return
         k = b - a
         need = self._fill + k
         if self._buf is None or need > self._buf.shape[0]:
@@ -90,7 +128,27 @@ class FrameAssembler:
             seg[name] = v[a:b] if isinstance(v, np.ndarray) else v
         self._fill = need
 
+    def _append_columns(self, cols: dict, a: int, b: int) -> None:
+        k = b - a
+        need = self._fill + k
+        bufs = self._buf
+        if bufs is None or need > bufs[self.columns[0]].shape[0]:
+            old = 0 if bufs is None else bufs[self.columns[0]].shape[0]
+            cap = max(need, self._cap_hint, 2 * old)
+            new = {name: np.empty(cap, POINT_DTYPE.fields[name][0]) for name in self.columns}
+            if self._fill:
+                for name, arr in new.items():
+                    arr[: self._fill] = bufs[name][: self._fill]
+            self._buf = bufs = new
+        f = self._fill
+        for name in self.columns:
+            v = cols[name]
+            bufs[name][f:need] = v[a:b] if isinstance(v, np.ndarray) else v
+        self._fill = need
+
     def close(self) -> np.ndarray:
+        if self.columns is not None:
+            return self._close_columns()
         n = self._fill
         if self._buf is None or n == 0:
             frame = np.empty(0, POINT_DTYPE)
@@ -106,6 +164,24 @@ class FrameAssembler:
         self.frame += 1
         self.frames_out += 1
         return frame
+
+    def _close_columns(self) -> ColumnFrame:
+        n = self._fill
+        bufs = self._buf
+        if bufs is None or n == 0:
+            cols = {name: np.empty(0, POINT_DTYPE.fields[name][0]) for name in self.columns}
+        else:
+            cols = {}
+            for name, arr in bufs.items():
+                if n < arr.shape[0]:
+                    arr.resize(n, refcheck=False)
+                cols[name] = arr
+            self._cap_hint = max(1024, int(n * 1.15))
+        self._buf = None
+        self._fill = 0
+        self.frame += 1
+        self.frames_out += 1
+        return ColumnFrame(cols, n)
 
     def flush(self) -> list[np.ndarray]:
         """The last, unfinished frame (if it holds any point)."""
