@@ -63,7 +63,9 @@ _COS = np.cos(_RAD.astype(np.float64)).astype(np.float32)
 _SIN = np.sin(_RAD.astype(np.float64)).astype(np.float32)
 _AZ_DEG = (np.arange(36000, dtype=np.float32) * np.float32(0.01)).astype(np.float32)
 _WRAP = np.arange(3 * 36000 + 1) % 36000  # lround(az + rate*dt) + 36000 < 108000
-_COS_X, _NEG_SIN_X, _AZ_DEG_X = _COS[_WRAP], -_SIN[_WRAP], _AZ_DEG[_WRAP]
+#: per rounded azimuth index (36000..108000): cos, −sin, degrees, in one row (one gather a point)
+_AZ_ROWS = np.zeros((_WRAP.shape[0], 4), np.float32)
+_AZ_ROWS[:, 0], _AZ_ROWS[:, 1], _AZ_ROWS[:, 2] = _COS[_WRAP], -_SIN[_WRAP], _AZ_DEG[_WRAP]
 del _RAD
 
 
@@ -85,6 +87,49 @@ _DUR = {
     False: np.float32(_TIMING[11, 0] - _TIMING[0, 0]),
     True: np.float32(_TIMING[5, 0] - _TIMING[0, 0]),
 }
+
+
+def _tally(counts: dict, values: np.ndarray) -> None:
+    """Add the occurrences of each byte value in ``values`` to ``counts``."""
+    v0 = int(values[0])
+    if (values == v0).all():
+        counts[v0] = counts.get(v0, 0) + values.shape[0]
+        return
+    hist = np.bincount(values, minlength=256)
+    for v in np.flatnonzero(hist).tolist():
+        counts[v] = counts.get(v, 0) + int(hist[v])
+
+
+def _slot_tables(batch: int) -> dict:
+    """Per-slot tables tiled over a batch of ``batch`` packets (grid index = packet * 384 +
+    slot), so that each per-point value is one gather by the point's grid index."""
+    tab = _SLOT_TABLES.get(batch)
+    if tab is None:
+        g = batch * BLOCKS * CHANNELS
+        laser = np.arange(g) % LASERS
+        rad = np.radians(VERTICAL_DEG).astype(np.float32).astype(np.float64)
+        beam = np.zeros((g, 4), np.float32)  # cos ω, sin ω, Δz, ring (in the last 4 bytes)
+        beam[:, 0] = np.cos(rad).astype(np.float32)[laser]
+        beam[:, 1] = np.sin(rad).astype(np.float32)[laser]
+        beam[:, 2] = VERTICAL_OFFSET_M[laser]
+        beam.view(np.uint8)[:, 12] = ring_of_laser()[laser]
+        slot = np.arange(g) % (BLOCKS * CHANNELS)
+        tab = {
+            "beam": beam,
+            "slot": slot.astype(np.uint16),
+            # dual return: the even block of a pair is the last echo
+            "ret": np.where((slot // CHANNELS) % 2 == 0, 2, 1).astype(np.uint8),
+            "t": {k: np.tile(_T[k], batch) for k in (False, True)},
+        }
+        for v in (tab["beam"], tab["slot"], tab["ret"], *tab["t"].values()):
+            v.flags.writeable = False
+        if len(_SLOT_TABLES) > 8:
+            _SLOT_TABLES.clear()
+        _SLOT_TABLES[batch] = tab
+    return tab
+
+
+_SLOT_TABLES: dict = {}
 
 
 def ring_of_laser(vertical_deg=VERTICAL_DEG) -> np.ndarray:
@@ -187,6 +232,7 @@ class Vlp16Decoder:
         self._sin_v = np.sin(rad).astype(np.float32)[laser]
         self._z_off = VERTICAL_OFFSET_M[laser]
         self._ring = ring_of_laser()[laser]
+        self._grid = None
         r = np.arange(65536, dtype=np.float32) * np.float32(DISTANCE_RESOLUTION_M)
         ok = np.flatnonzero((r >= np.float32(min_range_m)) & (r <= np.float32(max_range_m)))
         ok = ok[ok > 0]
@@ -252,20 +298,46 @@ class Vlp16Decoder:
         frames += self._frames.flush()
         return frames
 
+    def _scratch(self) -> dict:
+        """This decoder's buffers for one batch, reused batch after batch (no page faults)."""
+        if self._grid is None:
+            g = self._batch * BLOCKS * CHANNELS
+            self._grid = {
+                "dist": np.empty(g, np.uint16),
+                "tmp": np.empty(g, np.uint16),
+                "keep": np.empty(g, bool),
+                "inten_grid": np.empty(g, np.uint8),
+                "az_grid": np.empty(g, np.float32),
+                "a_pt": np.empty(g, np.intp),
+                "ang": np.empty((g, 4), np.float32),
+                "beam": np.empty((g, 4), np.float32),
+                "d_raw": np.empty(g, np.uint16),
+                "d": np.empty(g, np.float32),
+                "x": np.empty(g, np.float32),
+                "y": np.empty(g, np.float32),
+                "z": np.empty(g, np.float32),
+                "t": np.empty(g, np.float64),
+                "inten": np.empty(g, np.uint8),
+                "slot": np.empty(g, np.uint16),
+                "frame": np.empty(g, np.uint32),
+                "ret": np.empty(g, np.uint8),
+            }
+        return self._grid
+
     def _decode(self) -> list[np.ndarray]:
         n = self._n
         self._n = 0
         raw = self._buf[:n]
-        host = np.array([np.nan if h is None else h for h in self._host], np.float64)
+        host = np.array(self._host, np.float64)  # None -> nan
         ordinal = np.array(self._ord, np.int64)
         self._host.clear()
         self._ord.clear()
-        blocks = raw[:, : BLOCKS * 100].reshape(n, BLOCKS, 100)
-        good = ((blocks[:, :, 0] == 0xFF) & (blocks[:, :, 1] == 0xEE)).all(axis=1)
-        self._counts["bad_block_id"] += int((~good).sum())
-        az = blocks[:, :, 2].astype(np.int32) | (blocks[:, :, 3].astype(np.int32) << 8)
+        flag = np.ndarray((n, BLOCKS), "<u2", raw.data, 0, (PACKET_LEN, 100))
+        good = (flag == 0xEEFF).all(axis=1)
+        self._counts["bad_block_id"] += int(n - np.count_nonzero(good))
+        az = np.ndarray((n, BLOCKS), "<u2", raw.data, 2, (PACKET_LEN, 100)).astype(np.int32)
         az_ok = (az < 36000).all(axis=1)
-        self._counts["bad_azimuth"] += int((good & ~az_ok).sum())
+        self._counts["bad_azimuth"] += int(np.count_nonzero(good & ~az_ok))
         good &= az_ok
         if not good.all():
             raw, host, ordinal, az = raw[good], host[good], ordinal[good], az[good]
@@ -275,16 +347,14 @@ class Vlp16Decoder:
             return []
         self._counts["decoded"] += p
         mode = raw[:, 1204]
-        for v in np.flatnonzero(np.bincount(mode, minlength=256)):
-            self._modes[int(v)] = self._modes.get(int(v), 0) + int((mode == v).sum())
-        prod = raw[:, 1205]
-        for v in np.flatnonzero(np.bincount(prod, minlength=256)):
-            self._products[int(v)] = self._products.get(int(v), 0) + int((prod == v).sum())
+        _tally(self._modes, mode)
+        _tally(self._products, raw[:, 1205])
         dual = mode == RETURN_DUAL  # (p,)
+        any_dual = bool(dual.any())
 
         toh = np.ndarray((p,), "<u4", raw.data, 1200, (PACKET_LEN,)).astype(np.float64) * 1e-6
         lidar = resolve_hour_s(toh, host)
-        span = np.where(dual, 6, 12) * 2 * SEQUENCE_S
+        span = np.where(dual, 6, 12) * 2 * SEQUENCE_S if any_dual else 24 * SEQUENCE_S
         host_first = host - span
         both = np.isfinite(host)
         if both.any():
@@ -300,63 +370,95 @@ class Vlp16Decoder:
         if not ok.all():  # host time asked for but missing: fall back to the lidar stamp
             pkt_t = np.where(ok, pkt_t, lidar)
 
-        dist_raw = np.ndarray(
-            (p, BLOCKS, CHANNELS), "<u2", raw.data, 4, (PACKET_LEN, 100, 3)
-        ).astype(np.uint16)
-        inten = np.ndarray((p, BLOCKS, CHANNELS), "u1", raw.data, 6, (PACKET_LEN, 100, 3))
+        # per-firing values are computed on the (p, 12 * 32) grid or looked up in per-slot
+        # tables, then gathered once per point by its grid index (mode="wrap": in range anyway,
+        # and the fastest take into a given buffer)
+        sc = self._scratch()
+        tab = _slot_tables(self._batch)
+        g = p * BLOCKS * CHANNELS
+        dist = sc["dist"][:g]
+        np.copyto(
+            dist.reshape(p, BLOCKS, CHANNELS),
+            np.ndarray((p, BLOCKS, CHANNELS), "<u2", raw.data, 4, (PACKET_LEN, 100, 3)),
+        )
+        keep = sc["keep"][:g]
         if self._window is None:
-            keep = np.zeros(dist_raw.shape, bool)
+            keep[:] = False
         else:
             lo, hi = self._window
-            keep = (dist_raw - np.uint16(lo)) <= np.uint16(hi - lo)
+            tmp = np.subtract(dist, np.uint16(lo), out=sc["tmp"][:g])
+            np.less_equal(tmp, np.uint16(hi - lo), out=keep)
+        idx = keep.nonzero()[0]
+        m = idx.shape[0]
+        take = np.take
 
         # per-packet mean rotation rate, block 0 to block 11 (velodyne_decoder), float32
         az_diff = (az[:, -1] - az[:, 0] + 36000) % 36000
-        mixed = bool(dual.any()) and not bool(dual.all())
+        mixed = any_dual and not bool(dual.all())
         d0 = bool(dual[0])
         if mixed:
             dur = np.where(dual, _DUR[True], _DUR[False]).astype(np.float32)
-            dt = np.where(dual[:, None, None], _DT[True], _DT[False])
+            dt = np.where(dual[:, None], _DT[True].reshape(-1), _DT[False].reshape(-1))
         else:
             dur = _DUR[d0]
-            dt = _DT[d0]
+            dt = _DT[d0].reshape(1, -1)
         rate = az_diff.astype(np.float32) / dur
         block_frame = self._frames.block_frames(az)
 
-        idx = np.flatnonzero(keep)
-        blk = idx >> 5
-        ch = idx & 31
-        take = np.take
-        pk = take(np.repeat(np.arange(p), BLOCKS), blk)
-        slot = take(np.tile(np.arange(0, BLOCKS * CHANNELS, CHANNELS), p), blk)
-        slot += ch
-        # lround(block_az + rate * dt + 36000) in float32 as velodyne_decoder, per point; the
-        # tables are indexed by that value (36000..108000) directly, so no wrap is needed
-        a = take(az.astype(np.float32).reshape(-1), blk)
-        a += (
-            take(rate, pk) * take(dt.reshape(-1), slot)
-            if not mixed
-            else (take(rate, pk) * take(dt.reshape(-1), idx))
-        )
+        # lround(block_az + rate * dt + 36000) in float32 as velodyne_decoder; the tables are
+        # indexed by that value (36000..108000) directly, so no wrap is needed
+        a = sc["az_grid"][:g]
+        np.multiply(rate[:, None], dt, out=a.reshape(p, BLOCKS * CHANNELS))
+        a3 = a.reshape(p, BLOCKS, CHANNELS)
+        a3 += az.astype(np.float32)[:, :, None]
         a += np.float32(36000)
-        a64 = a.astype(np.float64)
-        a64 += 0.5
-        a_pt = a64.astype(np.intp)
-        d = take(dist_raw.reshape(-1), idx).astype(np.float32)
-        d *= np.float32(DISTANCE_RESOLUTION_M)
-        dc = d * take(self._cos_v, ch)
-        x = dc * take(_COS_X, a_pt)
-        y = dc * take(_NEG_SIN_X, a_pt)
-        z = d * take(self._sin_v, ch)
-        z += take(self._z_off, ch)
-        tt = take(pkt_t, pk)
+        a_pt = sc["a_pt"][:m]
+        # float32 a + 0.5 is exact here (or rounds within the same integer), so this is lround
+        np.add(a.take(idx, out=sc["x"][:m], mode="wrap"), np.float32(0.5), out=a_pt,
+               casting="unsafe")  # fmt: skip
+        ang = _AZ_ROWS.take(a_pt, axis=0, out=sc["ang"][:m], mode="wrap")
+        beam = tab["beam"].take(idx, axis=0, out=sc["beam"][:m], mode="wrap")
+        d = np.multiply(
+            dist.take(idx, out=sc["d_raw"][:m], mode="wrap"),
+            np.float32(DISTANCE_RESOLUTION_M),
+            out=sc["d"][:m],
+        )
+        dc = np.multiply(d, beam[:, 0], out=sc["y"][:m])
+        x = np.multiply(dc, ang[:, 0], out=sc["x"][:m])
+        y = np.multiply(dc, ang[:, 1], out=dc)
+        z = np.multiply(d, beam[:, 1], out=sc["z"][:m])
+        z += beam[:, 2]
+
+        # packet (and its time) is constant over runs of points: repeat instead of gathering
+        starts = np.searchsorted(idx, np.arange(p + 1) * (BLOCKS * CHANNELS))
+        per_packet = starts[1:] - starts[:-1]
+        tt = sc["t"][:m]
         if mixed:
-            tt += np.where(take(dual, pk), take(_T[True], slot), take(_T[False], slot))
+            t_slot = np.where(dual[:, None], _T[True], _T[False]).reshape(-1)
+            t_slot.take(idx, out=tt, mode="wrap")
         else:
-            tt += take(_T[d0], slot)
-        fr = take(block_frame, blk)
-        if dual.any():  # even block of a pair: the last echo
-            ret = np.where(take(dual, pk) & ((slot & 32) == 0), 2, 1).astype(np.uint8)
+            tab["t"][d0].take(idx, out=tt, mode="wrap")
+        tt += np.repeat(pkt_t, per_packet)
+        pkt = np.repeat(ordinal.astype(np.uint32), per_packet)
+        inten_grid = sc["inten_grid"][:g]
+        np.copyto(
+            inten_grid.reshape(p, BLOCKS, CHANNELS),
+            np.ndarray((p, BLOCKS, CHANNELS), "u1", raw.data, 6, (PACKET_LEN, 100, 3)),
+        )
+        # a batch spans a frame or two: fill the frame index run by run
+        fr = sc["frame"][:m]
+        change = (block_frame[1:] != block_frame[:-1]).nonzero()[0] + 1
+        if change.shape[0]:
+            cuts = [0, *idx.searchsorted(change * CHANNELS).tolist(), m]
+            values = [int(block_frame[0]), *block_frame[change].tolist()]
+        else:
+            cuts, values = [0, m], [int(block_frame[0])]
+        for k, f in enumerate(values):
+            fr[cuts[k] : cuts[k + 1]] = f
+        if mixed:
+            ret = np.where(np.repeat(dual, per_packet), take(tab["ret"], idx), 1).astype(np.uint8)
+        elif d0:
+            ret = tab["ret"].take(idx, out=sc["ret"][:m], mode="wrap")
         else:
             ret = 1
         cols = {
@@ -364,15 +466,15 @@ class Vlp16Decoder:
             "y": y,
             "z": z,
             "range_m": d,
-            "intensity": take(inten.reshape(-1), idx),
-            "ring": take(self._ring, ch),
-            "azimuth_deg": take(_AZ_DEG_X, a_pt),
+            "intensity": inten_grid.take(idx, out=sc["inten"][:m], mode="wrap"),
+            "ring": beam.view(np.uint8)[:, 12],
+            "azimuth_deg": ang[:, 2],
             "time_s": tt,
             "frame": fr,
             "return": ret,
-            "packet": take(ordinal, pk),
-            "slot": slot,
+            "packet": pkt,
+            "slot": tab["slot"].take(idx, out=sc["slot"][:m], mode="wrap"),
         }
-        self._counts["points"] += idx.shape[0]
+        self._counts["points"] += m
         frames = self._frames.emit_columns(cols, fr, int(block_frame[-1]))
         return frames
