@@ -28,7 +28,6 @@ SD, against the map's estimate.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from collections.abc import Iterator
@@ -38,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from orchardmap.errors import InputError
+from orchardmap.voxels import read_map_meta
 
 __all__ = [
     "MapGeo",
@@ -77,32 +77,6 @@ class MapGeo:
     h0_m: float
     row_angle_deg: float
     voxel_m: float | None = None
-
-
-def read_map_meta(path: str | Path) -> dict:
-    """The ``orchardmap`` JSON metadata of a VoxelMap Parquet file.
-
-    Raises
-    ------
-    InputError
-        The file is missing, not Parquet, or has no ``orchardmap`` metadata.
-    """
-    import pyarrow.parquet as pq
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such map file")
-    try:
-        schema = pq.read_schema(path)
-    except Exception as exc:  # pyarrow raises several types for a bad file
-        raise InputError(f"{path}: not a Parquet voxel map ({exc})") from exc
-    raw = (schema.metadata or {}).get(b"orchardmap")
-    if raw is None:
-        raise InputError(f"{path}: Parquet file without orchardmap metadata (not a voxel map)")
-    try:
-        return json.loads(raw)
-    except ValueError as exc:
-        raise InputError(f"{path}: orchardmap metadata is not JSON ({exc})") from exc
 
 
 def read_map_voxels(path: str | Path) -> dict[str, np.ndarray]:

@@ -770,7 +770,7 @@ class VoxelMap:
         import pyarrow.parquet as pq
 
         path = Path(path)
-        meta = _read_meta(path)
+        meta = read_map_meta(path)
         try:
             table = pq.read_table(path)
         except Exception as exc:  # pyarrow raises several types for a damaged file
@@ -807,9 +807,11 @@ def _json_default(obj):
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
-def _read_meta(path: Path) -> dict:
+def read_map_meta(path: str | Path) -> dict:
+    """The ``orchardmap`` JSON metadata of a VoxelMap Parquet file (raises ``InputError``)."""
     import pyarrow.parquet as pq
 
+    path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such map file")
     try:
@@ -845,7 +847,7 @@ def map_info(path) -> dict:
     import pyarrow.parquet as pq
 
     path = Path(path)
-    meta = _read_meta(path)
+    meta = read_map_meta(path)
     try:
         table = pq.read_table(path, columns=["i", "j", "k", "count"])
     except Exception as exc:

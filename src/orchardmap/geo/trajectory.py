@@ -15,22 +15,12 @@ import numpy as np
 
 from orchardmap.errors import NoFixError
 from orchardmap.geo.frames import geodetic2enu
+from orchardmap.io.nmea import FIX_NAMES
 
 __all__ = ["Trajectory", "Passes", "find_passes", "interp_gapped", "default_origin"]
 
 logger = logging.getLogger(__name__)
 
-FIX_NAMES = {
-    0: "invalid",
-    1: "GPS",
-    2: "DGPS",
-    3: "PPS",
-    4: "RTK fixed",
-    5: "RTK float",
-    6: "dead reckoning",
-    7: "manual",
-    8: "simulation",
-}
 
 
 def interp_gapped(t_query, t_knots, values, max_gap_s: float):

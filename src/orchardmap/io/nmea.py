@@ -52,9 +52,23 @@ __all__ = [
     "iter_log_lines",
     "KNOWN_KINDS",
     "TRACK_COLUMNS",
+    "FIX_NAMES",
 ]
 
 log = logging.getLogger(__name__)
+
+#: GGA fix quality (NMEA 0183) → short name.
+FIX_NAMES = {
+    0: "invalid",
+    1: "GPS",
+    2: "DGPS",
+    3: "PPS",
+    4: "RTK fixed",
+    5: "RTK float",
+    6: "dead reckoning",
+    7: "manual",
+    8: "simulation",
+}
 
 NAN = float("nan")
 KNOTS_TO_M_S = 1852.0 / 3600.0

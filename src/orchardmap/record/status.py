@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from orchardmap.errors import NmeaError
-from orchardmap.io.nmea import parse_sentence
+from orchardmap.io.nmea import FIX_NAMES, parse_sentence
 from orchardmap.sensors import _robosense as _rs
 from orchardmap.sensors import rs16
 
@@ -28,18 +28,6 @@ __all__ = [
     "FIX_NAMES",
 ]
 
-#: GGA fix quality → short name.
-FIX_NAMES = {
-    0: "none",
-    1: "GPS",
-    2: "DGPS",
-    3: "PPS",
-    4: "RTK fixed",
-    5: "RTK float",
-    6: "dead reckoning",
-    7: "manual",
-    8: "simulated",
-}
 RTK_FIXED = 4
 _NOMINAL_PERIOD_S = rs16.BLOCKS * 2 * rs16.SEQUENCE_S  # single return, 1.332 ms
 _MAX_GAP_S = 5.0  # a longer jump is a clock step (PPS lock), not lost packets
