@@ -63,9 +63,11 @@ _COS = np.cos(_RAD.astype(np.float64)).astype(np.float32)
 _SIN = np.sin(_RAD.astype(np.float64)).astype(np.float32)
 _AZ_DEG = (np.arange(36000, dtype=np.float32) * np.float32(0.01)).astype(np.float32)
 _WRAP = np.arange(3 * 36000 + 1) % 36000  # lround(az + rate*dt) + 36000 < 108000
-#: per rounded azimuth index (36000..108000): cos, −sin, degrees, in one row (one gather a point)
-_AZ_ROWS = np.zeros((_WRAP.shape[0], 4), np.float32)
-_AZ_ROWS[:, 0], _AZ_ROWS[:, 1], _AZ_ROWS[:, 2] = _COS[_WRAP], -_SIN[_WRAP], _AZ_DEG[_WRAP]
+#: per rounded azimuth index (36000..108000): cos + i·(−sin) as one complex64 (one gather a
+#: point for both), and the azimuth in degrees
+_AZ_CS = np.empty(_WRAP.shape[0], np.complex64)
+_AZ_CS.real, _AZ_CS.imag = _COS[_WRAP], -_SIN[_WRAP]
+_AZ_DEG_X = _AZ_DEG[_WRAP]
 del _RAD
 
 
@@ -105,28 +107,32 @@ def _slot_tables(batch: int) -> dict:
     slot), so that each per-point value is one gather by the point's grid index."""
     tab = _SLOT_TABLES.get(batch)
     if tab is None:
-        g = batch * BLOCKS * CHANNELS
-        laser = np.arange(g) % LASERS
-        rad = np.radians(VERTICAL_DEG).astype(np.float32).astype(np.float64)
-        beam = np.zeros((g, 4), np.float32)  # cos ω, sin ω, Δz, ring (in the last 4 bytes)
-        beam[:, 0] = np.cos(rad).astype(np.float32)[laser]
-        beam[:, 1] = np.sin(rad).astype(np.float32)[laser]
-        beam[:, 2] = VERTICAL_OFFSET_M[laser]
-        beam.view(np.uint8)[:, 12] = ring_of_laser()[laser]
-        slot = np.arange(g) % (BLOCKS * CHANNELS)
+        slot = np.arange(batch * BLOCKS * CHANNELS) % (BLOCKS * CHANNELS)
         tab = {
-            "beam": beam,
             "slot": slot.astype(np.uint16),
             # dual return: the even block of a pair is the last echo
             "ret": np.where((slot // CHANNELS) % 2 == 0, 2, 1).astype(np.uint8),
             "t": {k: np.tile(_T[k], batch) for k in (False, True)},
         }
-        for v in (tab["beam"], tab["slot"], tab["ret"], *tab["t"].values()):
+        for v in (tab["slot"], tab["ret"], *tab["t"].values()):
             v.flags.writeable = False
         if len(_SLOT_TABLES) > 8:
             _SLOT_TABLES.clear()
         _SLOT_TABLES[batch] = tab
     return tab
+
+
+def _beam_rows() -> np.ndarray:
+    """(32, 4) float32 per channel: cos ω, sin ω, Δz and the ring (in the last 4 bytes)."""
+    laser = np.arange(CHANNELS) % LASERS
+    rad = np.radians(VERTICAL_DEG).astype(np.float32).astype(np.float64)
+    rows = np.zeros((CHANNELS, 4), np.float32)
+    rows[:, 0] = np.cos(rad).astype(np.float32)[laser]
+    rows[:, 1] = np.sin(rad).astype(np.float32)[laser]
+    rows[:, 2] = VERTICAL_OFFSET_M[laser]
+    rows.view(np.uint8)[:, 12] = ring_of_laser()[laser]
+    rows.flags.writeable = False
+    return rows
 
 
 _SLOT_TABLES: dict = {}
@@ -140,6 +146,9 @@ def ring_of_laser(vertical_deg=VERTICAL_DEG) -> np.ndarray:
     """
     v = np.asarray(vertical_deg, np.float64)
     return (v[None, :] < v[:, None]).sum(axis=1).astype(np.uint8)
+
+
+_BEAM = _beam_rows()
 
 
 def encode_packet(
@@ -233,6 +242,7 @@ class Vlp16Decoder:
         self._z_off = VERTICAL_OFFSET_M[laser]
         self._ring = ring_of_laser()[laser]
         self._grid = None
+        self._pkt_bounds = np.arange(self._batch + 1) * (BLOCKS * CHANNELS)
         r = np.arange(65536, dtype=np.float32) * np.float32(DISTANCE_RESOLUTION_M)
         ok = np.flatnonzero((r >= np.float32(min_range_m)) & (r <= np.float32(max_range_m)))
         ok = ok[ok > 0]
@@ -309,7 +319,9 @@ class Vlp16Decoder:
                 "inten_grid": np.empty(g, np.uint8),
                 "az_grid": np.empty(g, np.float32),
                 "a_pt": np.empty(g, np.intp),
-                "ang": np.empty((g, 4), np.float32),
+                "ch": np.empty(g, np.intp),
+                "ang": np.empty(g, np.complex64),
+                "az_deg": np.empty(g, np.float32),
                 "beam": np.empty((g, 4), np.float32),
                 "d_raw": np.empty(g, np.uint16),
                 "d": np.empty(g, np.float32),
@@ -416,8 +428,10 @@ class Vlp16Decoder:
         # float32 a + 0.5 is exact here (or rounds within the same integer), so this is lround
         np.add(a.take(idx, out=sc["x"][:m], mode="wrap"), np.float32(0.5), out=a_pt,
                casting="unsafe")  # fmt: skip
-        ang = _AZ_ROWS.take(a_pt, axis=0, out=sc["ang"][:m], mode="wrap")
-        beam = tab["beam"].take(idx, axis=0, out=sc["beam"][:m], mode="wrap")
+        ang = _AZ_CS.take(a_pt, out=sc["ang"][:m], mode="wrap").view(np.float32).reshape(m, 2)
+        az_deg = _AZ_DEG_X.take(a_pt, out=sc["az_deg"][:m], mode="wrap")
+        ch = np.bitwise_and(idx, CHANNELS - 1, out=sc["ch"][:m])
+        beam = _BEAM.take(ch, axis=0, out=sc["beam"][:m], mode="wrap")
         d = np.multiply(
             dist.take(idx, out=sc["d_raw"][:m], mode="wrap"),
             np.float32(DISTANCE_RESOLUTION_M),
@@ -430,7 +444,7 @@ class Vlp16Decoder:
         z += beam[:, 2]
 
         # packet (and its time) is constant over runs of points: repeat instead of gathering
-        starts = np.searchsorted(idx, np.arange(p + 1) * (BLOCKS * CHANNELS))
+        starts = idx.searchsorted(self._pkt_bounds[: p + 1])
         per_packet = starts[1:] - starts[:-1]
         tt = sc["t"][:m]
         if mixed:
@@ -468,7 +482,7 @@ class Vlp16Decoder:
             "range_m": d,
             "intensity": inten_grid.take(idx, out=sc["inten"][:m], mode="wrap"),
             "ring": beam.view(np.uint8)[:, 12],
-            "azimuth_deg": ang[:, 2],
+            "azimuth_deg": az_deg,
             "time_s": tt,
             "frame": fr,
             "return": ret,
