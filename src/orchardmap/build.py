@@ -370,8 +370,11 @@ class BuildResult:
     paths: dict[float, Path] = field(default_factory=dict)
 
 
-def _xyz_of(frame: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-    """``(N, 3)`` float32 x, y, z of the records of ``frame`` where ``mask`` (all when None).
+def _xyz_of(
+    frame: np.ndarray, mask: np.ndarray | None, idx: np.ndarray | None = None
+) -> np.ndarray:
+    """``(N, 3)`` float32 x, y, z of the records of ``frame`` where ``mask`` (all when None;
+    ``idx``: the positions of ``mask``, when known).
 
     The packed record layout leaves the float fields unaligned, where numpy gathers them
     field by field slowly; x, y, z are the first 12 bytes of a record, so the kept records'
@@ -379,14 +382,17 @@ def _xyz_of(frame: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
     :class:`~orchardmap.sensors._stream.ColumnFrame` has them as three contiguous columns.
     """
     if isinstance(frame, dict):
-        cx, cy, cz = frame["x"], frame["y"], frame["z"]
-        m = cx.shape[0] if mask is None else int(np.count_nonzero(mask))
-        xyz = np.empty((m, 3), np.float32)
-        for j, c in enumerate((cx, cy, cz)):
-            if mask is None:
+        cols = (frame["x"], frame["y"], frame["z"])
+        if mask is None:
+            xyz = np.empty((cols[0].shape[0], 3), np.float32)
+            for j, c in enumerate(cols):
                 xyz[:, j] = c
-            else:
-                np.compress(mask, c, out=xyz[:, j])
+            return xyz
+        # positions once, then one gather per column (faster than compressing each column)
+        idx = np.flatnonzero(mask) if idx is None else idx
+        xyz = np.empty((idx.shape[0], 3), np.float32)
+        for j, c in enumerate(cols):
+            np.take(c, idx, out=xyz[:, j])
         return xyz
     f = frame.dtype.fields
     n = frame.shape[0]
@@ -851,13 +857,15 @@ def run_build(
                         "use --time-source host (or decode.lidar_time_offset_s)"
                     )
                     logger.warning(clock["problem"])
-        t = frame["time_s"].astype(np.float64) + time_offset
-        lidar_range[0] = min(lidar_range[0], float(t.min()))
-        lidar_range[1] = max(lidar_range[1], float(t.max()))
-        rng_ok = (frame["range_m"] >= rmin) & (frame["range_m"] <= rmax)
-        counts["points_in_range"] += int(np.count_nonzero(rng_ok))
-        pts_drop["range"] += int(n0 - np.count_nonzero(rng_ok))
+        t = np.asarray(frame["time_s"], np.float64) + time_offset
         tf0, tf1 = float(t.min()), float(t.max())
+        lidar_range[0] = min(lidar_range[0], tf0)
+        lidar_range[1] = max(lidar_range[1], tf1)
+        range_m = frame["range_m"]
+        rng_ok = (range_m >= rmin) & (range_m <= rmax)
+        n_ok = int(np.count_nonzero(rng_ok))
+        counts["points_in_range"] += n_ok
+        pts_drop["range"] += int(n0 - n_ok)
         reason = None
         if tf1 < t_lo or tf0 > t_hi:
             reason = "outside_gnss_time"
@@ -873,7 +881,7 @@ def run_build(
             reason = "empty"
         if reason is not None:
             skipped[reason] += 1
-            pts_drop[reason] += int(np.count_nonzero(rng_ok))
+            pts_drop[reason] += n_ok
             if last_seq_time is not None:
                 flush_attitude()
                 last_seq_time = None
@@ -881,11 +889,10 @@ def run_build(
             if progress:
                 progress(decoded, 0)
             continue
-        n_ok = int(np.count_nonzero(rng_ok))
         ridx = None if n_ok == n0 else np.flatnonzero(rng_ok)
         pts = _Kept(frame, ridx)
         tk = t if ridx is None else t[ridx]
-        xyz = _xyz_of(frame, None if ridx is None else rng_ok)
+        xyz = _xyz_of(frame, None if ridx is None else rng_ok, ridx)
         g0 = time.perf_counter()
         res = tracker.segment(xyz)
         ground_stats["seconds"] += time.perf_counter() - g0
@@ -913,8 +920,8 @@ def run_build(
             tk,
             is_ground,
             height,
-            pid[rng_ok],
-            keep[rng_ok],
+            pid if ridx is None else np.take(pid, ridx),
+            keep if ridx is None else np.take(keep, ridx),
             t_mid,
             xyz,
         )
