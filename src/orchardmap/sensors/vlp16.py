@@ -314,7 +314,6 @@ class Vlp16Decoder:
             g = self._batch * BLOCKS * CHANNELS
             self._grid = {
                 "dist": np.empty(g, np.uint16),
-                "tmp": np.empty(g, np.uint16),
                 "keep": np.empty(g, bool),
                 "inten_grid": np.empty(g, np.uint8),
                 "az_grid": np.empty(g, np.float32),
@@ -388,18 +387,19 @@ class Vlp16Decoder:
         sc = self._scratch()
         tab = _slot_tables(self._batch)
         g = p * BLOCKS * CHANNELS
+        # raw distance minus the window's low end (wrapping below it): in range if <= hi - lo
+        lo, hi = (0, 0) if self._window is None else self._window
         dist = sc["dist"][:g]
-        np.copyto(
-            dist.reshape(p, BLOCKS, CHANNELS),
+        np.subtract(
             np.ndarray((p, BLOCKS, CHANNELS), "<u2", raw.data, 4, (PACKET_LEN, 100, 3)),
+            np.uint16(lo),
+            out=dist.reshape(p, BLOCKS, CHANNELS),
         )
         keep = sc["keep"][:g]
         if self._window is None:
             keep[:] = False
         else:
-            lo, hi = self._window
-            tmp = np.subtract(dist, np.uint16(lo), out=sc["tmp"][:g])
-            np.less_equal(tmp, np.uint16(hi - lo), out=keep)
+            np.less_equal(dist, np.uint16(hi - lo), out=keep)
         idx = keep.nonzero()[0]
         m = idx.shape[0]
         take = np.take
@@ -432,11 +432,9 @@ class Vlp16Decoder:
         az_deg = _AZ_DEG_X.take(a_pt, out=sc["az_deg"][:m], mode="wrap")
         ch = np.bitwise_and(idx, CHANNELS - 1, out=sc["ch"][:m])
         beam = _BEAM.take(ch, axis=0, out=sc["beam"][:m], mode="wrap")
-        d = np.multiply(
-            dist.take(idx, out=sc["d_raw"][:m], mode="wrap"),
-            np.float32(DISTANCE_RESOLUTION_M),
-            out=sc["d"][:m],
-        )
+        d_raw = dist.take(idx, out=sc["d_raw"][:m], mode="wrap")
+        d_raw += np.uint16(lo)
+        d = np.multiply(d_raw, np.float32(DISTANCE_RESOLUTION_M), out=sc["d"][:m])
         dc = np.multiply(d, beam[:, 0], out=sc["y"][:m])
         x = np.multiply(dc, ang[:, 0], out=sc["x"][:m])
         y = np.multiply(dc, ang[:, 1], out=dc)
