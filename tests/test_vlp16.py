@@ -139,3 +139,49 @@ def test_arbitrary_bytes_never_raise(chunks, pos):
     frames += dec.finish()
     assert sum(len(f) for f in frames) == dec.stats["points"]
     assert dec.stats["packets"] == 2 * len(chunks)
+
+
+def test_batch_size_does_not_change_the_points():
+    # single and dual return packets mixed in one batch, bad packets, a range window that cuts
+    # points on both sides, frame splits inside a batch: every batch size gives the same frames
+    rng = np.random.default_rng(5)
+    n = 120
+    single = (np.arange(n * 12) * 20 % 36000).reshape(n, 12)
+    pairs = (np.arange(n * 6).repeat(2) * 40).reshape(n, 12) % 36000
+    dist = rng.integers(0, 65536, (n, 12, 32))
+    dist[rng.random(dist.shape) < 0.3] = 0
+    inten = rng.integers(0, 256, dist.shape)
+    dual = rng.random(n) < 0.5
+    pk = np.concatenate(
+        [
+            vlp16.encode_packet(
+                [3_000_000_000 + 1327 * i],
+                pairs[i] if dual[i] else single[i],
+                dist[i],
+                inten[i],
+                return_mode=vlp16.RETURN_DUAL if dual[i] else vlp16.RETURN_STRONGEST,
+            )
+            for i in range(n)
+        ]
+    )
+    pk[17, 200] = 0  # a block flag
+    pk[23, 102:104] = 0xFF  # an azimuth past 360°
+    host = 1.7e9 + np.arange(n) * 1.327e-3
+
+    def decode(batch):
+        dec = vlp16.Vlp16Decoder(
+            time_source="host", batch_packets=batch, min_range_m=1.0, max_range_m=90.0,
+            split_azimuth_deg=90.0,
+        )  # fmt: skip
+        frames = []
+        for t, p in zip(host, pk, strict=True):
+            frames += dec.feed(t, p.tobytes())
+        return frames + dec.finish(), dec.stats
+
+    ref, ref_stats = decode(1)
+    assert ref_stats["bad_block_id"] == 1 and ref_stats["bad_azimuth"] == 1
+    assert {1, 2} <= set(np.concatenate(ref)["return"].tolist())
+    for batch in (7, 50, 128):
+        frames, stats = decode(batch)
+        assert stats == ref_stats and len(frames) == len(ref)
+        assert all(a.tobytes() == b.tobytes() for a, b in zip(frames, ref, strict=True))

@@ -309,7 +309,11 @@ class Vlp16Decoder:
         return frames
 
     def _scratch(self) -> dict:
-        """This decoder's buffers for one batch, reused batch after batch (no page faults)."""
+        """This decoder's buffers for one batch, reused batch after batch (no page faults).
+
+        Safe because ``FrameAssembler.emit_columns`` copies the columns into the frame buffers
+        before ``_decode`` returns; the frames never alias these buffers.
+        """
         if self._grid is None:
             g = self._batch * BLOCKS * CHANNELS
             self._grid = {
@@ -343,14 +347,15 @@ class Vlp16Decoder:
         ordinal = np.array(self._ord, np.int64)
         self._host.clear()
         self._ord.clear()
-        flag = np.ndarray((n, BLOCKS), "<u2", raw.data, 0, (PACKET_LEN, 100))
-        good = (flag == 0xEEFF).all(axis=1)
-        self._counts["bad_block_id"] += int(n - np.count_nonzero(good))
+        flag_ok = np.ndarray((n, BLOCKS), "<u2", raw.data, 0, (PACKET_LEN, 100)) == 0xEEFF
         az = np.ndarray((n, BLOCKS), "<u2", raw.data, 2, (PACKET_LEN, 100)).astype(np.int32)
-        az_ok = (az < 36000).all(axis=1)
-        self._counts["bad_azimuth"] += int(np.count_nonzero(good & ~az_ok))
-        good &= az_ok
-        if not good.all():
+        az_ok = az < 36000
+        if not (flag_ok.all() and az_ok.all()):
+            good = flag_ok.all(axis=1)
+            self._counts["bad_block_id"] += int(n - np.count_nonzero(good))
+            az_ok = az_ok.all(axis=1)
+            self._counts["bad_azimuth"] += int(np.count_nonzero(good & ~az_ok))
+            good &= az_ok
             raw, host, ordinal, az = raw[good], host[good], ordinal[good], az[good]
             raw = np.ascontiguousarray(raw)
         p = raw.shape[0]
@@ -368,8 +373,10 @@ class Vlp16Decoder:
         span = np.where(dual, 6, 12) * 2 * SEQUENCE_S if any_dual else 24 * SEQUENCE_S
         host_first = host - span
         both = np.isfinite(host)
-        if both.any():
-            off = _rs._median(lidar[both] - host_first[both])
+        all_host = bool(both.all())
+        if all_host or both.any():
+            diff = lidar - host_first if all_host else lidar[both] - host_first[both]
+            off = _rs._median(diff)
             if len(self._offsets) < 4096:
                 self._offsets.append(off)
             if self._chosen is None:
