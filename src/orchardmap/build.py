@@ -599,7 +599,9 @@ def run_build(
     cfg = config or BuildConfig()
     t_start = time.perf_counter()
     cpu_start = _cpu_s()
-    dec_opts: dict[str, Any] = {}
+    # 384 packets (~0.5 s of RS-16 data) per decoder batch: fewer numpy calls per point than
+    # the decoder's default 128; the same points
+    dec_opts: dict[str, Any] = {"batch_packets": 384}
     if cfg.decode.time_source != "auto":
         dec_opts["time_source"] = cfg.decode.time_source
     scan = open_scan(scan_path, nmea_path=nmea_path, sensor=cfg.decode.sensor, **dec_opts)
