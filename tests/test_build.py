@@ -319,3 +319,16 @@ def test_host_time_option_puts_host_times_on_the_gnss_clock(sim_small):
     assert c["host_time_corrected_by_s"] == pytest.approx(c["gnss_minus_host_s"])
     assert abs(c["host_time_corrected_by_s"]) < 0.1
     assert res.summary["frames"]["used"] > 0
+
+
+def test_build_without_a_points_file_gives_the_same_maps(built):
+    # without --points the decoder hands the build columns instead of packed point records
+    b, _out, sim = built
+    cfg = load_config(None, {"voxels": {"voxel_m": [0.1, 0.25], "min_points": 1}})
+    res = run_build(sim / "scan.pcap", config=cfg, truth_dir=sim)
+    assert res.summary["frames"] == b.summary["frames"]
+    assert res.summary["points"] == b.summary["points"]
+    for v in (0.1, 0.25):
+        a, m = res.maps[v], b.maps[v]
+        for col in ("i", "j", "k", "count", "mean_intensity", "frames", "passes", "z_min_m"):
+            np.testing.assert_array_equal(getattr(a, col), getattr(m, col), err_msg=col)
