@@ -233,6 +233,11 @@ def test_maps_share_the_work_and_carry_the_contract_metadata(built):
         pq.read_table(out / "map_0.10.parquet").num_rows
         > pq.read_table(out / "map_0.25.parquet").num_rows
     )
+    # each size's own voxel work is timed apart from the shared work, for the voxel-size study
+    t = res.summary["time"]
+    assert set(t["voxels_by_size_s"]) == {"0.10", "0.25"}
+    own = sum(t["voxels_by_size_s"].values())
+    assert 0 < own <= t["stages_s"]["voxels"] + 1e-3
 
 
 def test_points_file_is_utm_and_matches_the_map(built):

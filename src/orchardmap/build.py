@@ -642,6 +642,8 @@ def run_build(
 
     tracker = GroundTracker(expected_normal=geo.expected_normal, **cfg.ground.tracker_kwargs())
     accs = {float(v): VoxelAccumulator(float(v)) for v in cfg.voxels.voxel_m}
+    # each size's own voxel work, so the voxel-size study can tell sizes apart (the rest is shared)
+    voxel_s = dict.fromkeys(accs, 0.0)
     att_cfg = cfg.attitude
     use_receiver = att_cfg.source == "receiver" or (att_cfg.source == "auto" and traj.has_attitude)
     # a dual-antenna receiver measures pitch along its baseline, not roll: a roll column of
@@ -773,8 +775,10 @@ def run_build(
                 else:
                     j = np.flatnonzero(cp == v)
                     xs, it = np.take(xc, j, axis=0), ic[j]
-                for acc in accs.values():
+                for size, acc in accs.items():
+                    a0 = time.perf_counter()
                     acc.add(xs, it, p.frame_no, int(v))
+                    voxel_s[size] += time.perf_counter() - a0
             c2 = time.perf_counter()
             stage["voxels"] += c2 - c1
             if passes.count:
@@ -1027,6 +1031,7 @@ def run_build(
             "real_time_factor_cpu": round(drive_s / cpu, 2) if cpu > 0 else None,
             "points_per_s": round(counts["points_in"] / elapsed) if elapsed > 0 else None,
             "stages_s": {k: round(v, 3) for k, v in sorted(stage.items())},
+            "voxels_by_size_s": {f"{v:.2f}": round(t, 3) for v, t in voxel_s.items()},
         },
     }
     if scan.decoder is not None:

@@ -191,6 +191,27 @@ def _build_seconds(meta: dict) -> float | None:
         return None
 
 
+def _own_voxel_seconds(meta: dict, voxel_m: float) -> float | None:
+    """Seconds the build spent on this voxel size alone (accumulating its voxels)."""
+    try:
+        by_size = meta["build_summary"]["time"]["voxels_by_size_s"]
+        return float(by_size[f"{voxel_m:.2f}"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _alone_seconds(meta: dict, voxel_m: float) -> float | None:
+    """Build time of this size as if built alone: the run's time less the other sizes' own work."""
+    total = _build_seconds(meta)
+    try:
+        by_size = meta["build_summary"]["time"]["voxels_by_size_s"]
+    except (KeyError, TypeError):
+        return None
+    if total is None or f"{voxel_m:.2f}" not in by_size:
+        return None
+    return total - sum(float(t) for k, t in by_size.items() if k != f"{voxel_m:.2f}")
+
+
 def voxel_study(
     maps: list[dict],
     trees,
@@ -214,7 +235,9 @@ def voxel_study(
     Returns
     -------
     list of dict
-        Keys ``voxel_m, voxels, file_bytes, build_s, height_rmse_m, height_mape_pct,
+        Keys ``voxel_m, voxels, file_bytes, build_s`` (the whole run, shared by every size built
+        in it), ``voxel_s`` (this size's own voxel work), ``build_alone_s`` (the shared work plus
+        this size's: the build time of this size alone), ``height_rmse_m, height_mape_pct,
         height_bias_m, height_n, gaps_total, gaps_empty, missing_trees_total,
         missing_trees_empty``.
     """
@@ -242,6 +265,8 @@ def voxel_study(
             "voxels": int(len(vox["i"])),
             "file_bytes": int(path.stat().st_size),
             "build_s": m.get("build_s", _build_seconds(meta)),
+            "voxel_s": _own_voxel_seconds(meta, s),
+            "build_alone_s": _alone_seconds(meta, s),
             "height_rmse_m": hm["rmse_m"],
             "height_mape_pct": hm["mape_pct"],
             "height_bias_m": hm["bias_m"],

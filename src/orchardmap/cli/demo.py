@@ -80,11 +80,12 @@ def _print(s: dict, report) -> None:
                   f(m["bias_m"]))
     con.print(t)
     v = Table(title="voxel size")
-    for c in ("voxel m", "voxels", "file kB", "height RMSE m", "gaps empty", "missing empty"):
+    for c in ("voxel m", "voxels", "file kB", "voxel work s", "height RMSE m", "gaps empty",
+              "missing empty"):
         v.add_column(c, justify="right")
     for r in s.get("voxel_study", []):
         v.add_row(f(r["voxel_m"], 2), f(r["voxels"]), f(r["file_bytes"] / 1000, 1),
-                  f(r["height_rmse_m"]),
+                  f(r.get("voxel_s"), 2), f(r["height_rmse_m"]),
                   f"{f(r['gaps_empty'])}/{f(r['gaps_total'])}",
                   f"{f(r['missing_trees_empty'])}/{f(r['missing_trees_total'])}")
     con.print(v)

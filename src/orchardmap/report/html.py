@@ -165,14 +165,18 @@ def write_report(
 
     if voxel_study:
         parts.append("<h2>Voxel size (paper §3.2)</h2>")
-        cols = ["voxel_m", "voxels", "file_bytes", "build_s", "height_rmse_m", "height_bias_m",
-                "gaps_total", "gaps_empty", "missing_trees_total", "missing_trees_empty"]
-        names = ["voxel (m)", "voxels", "file (bytes)", "build (s)", "height RMSE (m)",
+        cols = ["voxel_m", "voxels", "file_bytes", "build_alone_s", "voxel_s", "height_rmse_m",
+                "height_bias_m", "gaps_total", "gaps_empty", "missing_trees_total",
+                "missing_trees_empty"]
+        names = ["voxel (m)", "voxels", "file (bytes)", "build alone (s)",
+                 "own voxel work (s)", "height RMSE (m)",
                  "height bias (m)", "gaps", "gaps empty", "missing trees", "missing empty"]
         parts.append(_table(names, [[r.get(c) for c in cols] for r in voxel_study], left_cols=0))
         parts.append("<p class='note'>Height here is read from the voxel map alone: the top face "
                      "of the highest voxel over the tree minus the local ground. A gap counts "
-                     "as empty when no voxel above the ground band occupies its column.</p>")
+                     "as empty when no voxel above the ground band occupies its column. All "
+                     "sizes share one decode and georeferencing pass; 'build alone' is that "
+                     "run's time less the other sizes' own voxel work.</p>")
 
     if voxels_3d is not None:
         parts.append("<h2>Interactive 3D voxel view</h2>")
