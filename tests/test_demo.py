@@ -43,6 +43,15 @@ def test_demo_runs_end_to_end(demo_out):
     assert figs == ["fig08_heading_histogram.png", "fig09_opposite_passes.png",
                     "fig10_voxel_maps.png", "fig11_height_scatter.png",
                     "fig13_error_vs_distance.png"]
+    # the report shows the input's info: the map's and the recording's (sensors, NMEA, fixes)
+    import html
+    import re
+
+    text = html.unescape(rep.read_text())
+    inputs = text[text.index("<h2>Inputs</h2>"):]
+    assert '"recording"' in inputs and '"fix_quality"' in inputs and '"rpm"' in inputs
+    # each voxel size's own work is timed: the finest grid costs the most
+    assert study[0.1]["voxel_s"] is not None and study[0.1]["build_alone_s"] is not None
 
 
 def test_evaluate_command_json(demo_out, sim_small):

@@ -343,10 +343,12 @@ def evaluate_and_report(
     params = params or HeightParams()
     geo = map_geo(read_map_meta(map_path))
     track = None
+    scan = None
     if scan_path is not None:
         from orchardmap.io.scan import open_scan
 
-        track = open_scan(scan_path).read_track()
+        scan = open_scan(scan_path)
+        track = scan.read_track()
     path_xy = None
     if track is not None and len(track):
         from orchardmap.geo.frames import geodetic2row
@@ -386,9 +388,15 @@ def evaluate_and_report(
         from orchardmap.voxels import map_info
 
         try:
-            info = map_info(map_path)
+            info = {"map": map_info(map_path)}
         except Exception as exc:  # info is decoration; never fail the report for it
-            info = {"error": str(exc)}
+            info = {"map": {"error": str(exc)}}
+        if scan is not None:
+            # what `orchardmap info --quick` shows of the drive: headers only, no LiDAR decode
+            try:
+                info["recording"] = scan.summary(decode=False)
+            except Exception as exc:  # decoration, as above
+                info["recording"] = {"error": str(exc)}
         rep = make_report(outdir, res, maps=maps, sampler=sampler if points_path else None,
                           track=track, study=study, config=res.meta.get("config"), info=info,
                           gaps=gaps)
