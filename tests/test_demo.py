@@ -45,7 +45,6 @@ def test_demo_runs_end_to_end(demo_out):
                     "fig13_error_vs_distance.png"]
     # the report shows the input's info: the map's and the recording's (sensors, NMEA, fixes)
     import html
-    import re
 
     text = html.unescape(rep.read_text())
     inputs = text[text.index("<h2>Inputs</h2>"):]
