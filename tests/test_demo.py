@@ -75,3 +75,13 @@ def test_evaluate_command_bad_input(tmp_path, sim_small):
                                  str(sim_small / "trees.csv")])
     assert r.exit_code == 1
     assert "error:" in r.output and "Traceback" not in r.output
+
+
+def test_demo_command_prints_the_summary_and_the_report_path(tmp_path):
+    res = CliRunner().invoke(app, ["demo", str(tmp_path / "demo")], env={"COLUMNS": "200"})
+    assert res.exit_code == 0, res.output
+    out = res.output
+    for text in ("paper", "improved", "voxel size", "row angle", "simulated truth 12.750°",
+                 "report:"):
+        assert text in out
+    assert (tmp_path / "demo" / "report" / "report.html").is_file()

@@ -92,6 +92,16 @@ def _print(s: dict, report) -> None:
     ra = s["row_angle"]
     con.print(f"row angle: map {f(ra['estimated_deg'])}°, from trees {f(ra['from_trees_deg'])}°, "
               f"error {f(ra['abs_error_deg'])}°")
+    truth = (s.get("build") or {}).get("truth") or {}
+    if truth.get("row_angle_true_deg") is not None:
+        # a simulated drive knows the true bearing: the field sheet's own fit is noisy on short rows
+        line = (f"  simulated truth {f(truth['row_angle_true_deg'])}°: map error "
+                f"{f(abs(truth.get('row_angle_error_deg', float('nan'))))}°")
+        if (truth.get("ground") or {}).get("f1") is not None:
+            line += f", ground F1 {f(truth['ground']['f1'])}"
+        if (truth.get("tree_position") or {}).get("median_m") is not None:
+            line += f", tree position error {f(truth['tree_position']['median_m'] * 100, 1)} cm"
+        con.print(line)
     tm = s["timing_s"]
     con.print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in tm.items()))
     if report:
