@@ -28,7 +28,7 @@ AttitudeFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 def knot_times(time_s: np.ndarray, knot_dt_s: float = 0.01) -> np.ndarray:
-    """Knot times covering ``[min(time_s), max(time_s)]`` at most ``knot_dt_s`` apart, shape (K,)."""
+    """Knot times covering ``[min(time_s), max(time_s)]``, at most ``knot_dt_s`` apart; (K,)."""
     t0, t1 = float(np.min(time_s)), float(np.max(time_s))
     k = max(1, int(np.ceil((t1 - t0) / knot_dt_s)))
     return t0 + (t1 - t0) * np.arange(k + 1) / k

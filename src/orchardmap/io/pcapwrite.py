@@ -65,7 +65,9 @@ def udp_frame(
         raise ValueError(f"UDP payload of {len(payload)} bytes does not fit one IPv4 datagram")
     src = ipaddress.IPv4Address(src_ip).packed
     dst = ipaddress.IPv4Address(dst_ip).packed
-    ip_wo_sum = struct.pack("!BBHHHBBH4s4s", 0x45, 0, ip_len, ip_id & 0xFFFF, 0x4000, 64, 17, 0, src, dst)
+    ip_wo_sum = struct.pack(
+        "!BBHHHBBH4s4s", 0x45, 0, ip_len, ip_id & 0xFFFF, 0x4000, 64, 17, 0, src, dst
+    )
     ip_header = ip_wo_sum[:10] + struct.pack("!H", _ip_checksum(ip_wo_sum)) + ip_wo_sum[12:]
     udp_header = struct.pack("!HHHH", src_port, dst_port, udp_len, 0)
     return dst_mac + src_mac + _ETH_IPV4 + ip_header + udp_header + payload

@@ -238,7 +238,8 @@ def format_status(snap: StatusSnapshot) -> str:
     secs = int(snap.elapsed_s)
     parts = [
         f"{secs // 3600:02d}:{secs // 60 % 60:02d}:{secs % 60:02d}",
-        f"LiDAR {snap.lidar_pps:.0f} pkt/s lost {snap.lidar_lost} ({100 * snap.lidar_loss_fraction:.2f}%)",
+        f"LiDAR {snap.lidar_pps:.0f} pkt/s lost {snap.lidar_lost} "
+        f"({100 * snap.lidar_loss_fraction:.2f}%)",
     ]
     if snap.kernel_drops:
         parts[-1] += f" kernel drops {snap.kernel_drops}"
