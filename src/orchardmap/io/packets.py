@@ -507,19 +507,14 @@ def _make_frame_parser(linktype: int, stats: ReadStats):
                 return None
             o = start + 12
             etype = u16(buf, o)[0]
-            if etype in _ETHERTYPE_VLAN:
-                # up to two stacked tags (802.1Q inside 802.1ad)
+            for _ in range(2):  # up to two stacked tags (802.1Q inside 802.1ad)
+                if etype not in _ETHERTYPE_VLAN:
+                    break
                 o += 4
                 if end - o < 2:
                     problems["short_frame"] += 1
                     return None
                 etype = u16(buf, o)[0]
-                if etype in _ETHERTYPE_VLAN:
-                    o += 4
-                    if end - o < 2:
-                        problems["short_frame"] += 1
-                        return None
-                    etype = u16(buf, o)[0]
             if etype != _ETHERTYPE_IPV4:
                 stray[
                     "arp" if etype == 0x0806 else "ipv6" if etype == 0x86DD else "other_ethertype"

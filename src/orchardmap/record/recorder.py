@@ -771,44 +771,24 @@ class Recorder:
         msop = other = difop = 0
         for _t, kind, rec in entries:
             if kind == "nmea":
-                time_ns, src_ip, line = rec
-                self.gnss_state.feed(time_ns, line)
-                if limit is not None and self._full_after(pcap, len(line)):
-                    self._rotate()
-                    pcap = self._pcap
-                self._ip_id += 1
-                pcap.write_frame(
-                    time_ns,
-                    frame(
-                        line,
-                        src_ip or GNSS_IP,
-                        HOST_IP,
-                        NMEA_PORT,
-                        NMEA_PORT,
-                        GNSS_MAC,
-                        HOST_MAC,
-                        self._ip_id,
-                    ),
-                )
-                continue
-            time_ns, src_ip, src_port, dst_ip, dst_port, payload = rec
+                time_ns, src_ip, payload = rec
+                self.gnss_state.feed(time_ns, payload)
+                addr = (src_ip or GNSS_IP, HOST_IP, NMEA_PORT, NMEA_PORT, GNSS_MAC)
+            else:
+                time_ns, src_ip, src_port, dst_ip, dst_port, payload = rec
+                addr = (src_ip, dst_ip, src_port, dst_port, LIDAR_MAC)
             if limit is not None and self._full_after(pcap, len(payload)):
                 self._rotate()
                 pcap = self._pcap
             self._ip_id += 1
-            pcap.write_frame(
-                time_ns,
-                frame(
-                    payload, src_ip, dst_ip, src_port, dst_port, LIDAR_MAC, HOST_MAC, self._ip_id
-                ),
-            )
+            pcap.write_frame(time_ns, frame(payload, *addr, HOST_MAC, self._ip_id))
             if kind == "msop":
                 if len(payload) == _MSOP_LEN and payload[:8] == _MSOP_MAGIC:
                     msop += 1
                 else:
                     other += 1
                 self._loss_pending.append(payload)
-            else:
+            elif kind != "nmea":
                 difop += 1
         self.msop_packets += msop
         self.other_packets += other

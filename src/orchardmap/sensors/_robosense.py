@@ -253,7 +253,7 @@ import warnings  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 
-from orchardmap.sensors._stream import FrameAssembler  # noqa: E402
+from orchardmap.sensors._stream import BufferedDecoder, FrameAssembler  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -344,7 +344,7 @@ class _Geometry:
         self.ring = (v[None, :] < v[:, None]).sum(axis=1).astype(np.uint8)
 
 
-class RoboSenseDecoder:
+class RoboSenseDecoder(BufferedDecoder):
     """Streaming decoder for RoboSense mechanical LiDARs: packets in, frames out.
 
     See :func:`orchardmap.sensors.rs16.Rs16Decoder` for the options; this class holds the
@@ -492,23 +492,8 @@ class RoboSenseDecoder:
         self._ord.append(ordinal)
         self._n = i + 1
         if self._n >= self._batch and self._ready() or self._n >= self._cap:
-            return self._decode_pending()
+            return self._decode_buffered()
         return []
-
-    @property
-    def stats(self) -> dict:
-        """Counts: packets (non-DIFOP datagrams fed), decoded, bad_* (skipped), difop, points,
-        frames."""
-        out = dict(self._counts)
-        out["packets"] = self._packets
-        out["frames"] = self._frames.frames_out
-        return out
-
-    def finish(self) -> list[np.ndarray]:
-        """Decode what is buffered and flush the last, unfinished frame."""
-        frames = self._decode_pending() if self._n else []
-        frames += self._frames.flush()
-        return frames
 
     # ------------------------------------------------------------------ internals
     def _ready(self) -> bool:
@@ -535,7 +520,7 @@ class RoboSenseDecoder:
         )
         if self._n and changed and not first:
             # packets received before the change decode with the parameters they were sent under
-            frames = self._decode_pending()
+            frames = self._decode_buffered()
         self._difop = d
         self._rpm = int(d["rpm"])
         self._fov = tuple(d["fov_cdeg"])
@@ -619,7 +604,7 @@ class RoboSenseDecoder:
             return azis, ts, 2 * az_diff, 2 * blk_s, blind_s
         return azis, ts, az_diff, blk_s, blind_s
 
-    def _decode_pending(self) -> list[np.ndarray]:
+    def _decode_buffered(self) -> list[np.ndarray]:
         n = self._n
         self._n = 0
         if n == 0:

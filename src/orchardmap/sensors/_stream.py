@@ -195,6 +195,30 @@ class FrameAssembler:
         return self._fill
 
 
+class BufferedDecoder:
+    """What every batching decoder shares: its counts and the end-of-stream flush.
+
+    A subclass keeps ``_counts`` (Counter of decoded/bad_*/points/…), ``_packets`` (data
+    datagrams fed), ``_n`` (packets buffered, not yet decoded), ``_frames`` (a
+    :class:`FrameAssembler`) and implements ``_decode_buffered() -> list`` (decode the buffer).
+    """
+
+    @property
+    def stats(self) -> dict:
+        """Counts: packets (data datagrams fed), decoded, bad_* (skipped), points, frames, and
+        the sensor's own (e.g. ``difop``)."""
+        out = dict(self._counts)
+        out["packets"] = self._packets
+        out["frames"] = self._frames.frames_out
+        return out
+
+    def finish(self) -> list:
+        """Decode what is buffered and flush the last, unfinished frame."""
+        frames = self._decode_buffered() if self._n else []
+        frames += self._frames.flush()
+        return frames
+
+
 def resolve_hour_s(seconds_past_hour: np.ndarray, host_s: np.ndarray) -> np.ndarray:
     """UTC seconds from a time within the hour, taking the hour that puts it nearest the host time.
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from orchardmap.errors import ConfigError
 from orchardmap.sensors import _robosense as _rs
-from orchardmap.sensors._stream import FrameAssembler, resolve_hour_s
+from orchardmap.sensors._stream import BufferedDecoder, FrameAssembler, resolve_hour_s
 
 log = logging.getLogger(__name__)
 
@@ -184,7 +184,7 @@ def encode_packet(
     return out
 
 
-class Vlp16Decoder:
+class Vlp16Decoder(BufferedDecoder):
     """Streaming VLP-16 decoder: ``feed(time_s, payload) -> frames``, ``finish()``, ``stats``,
     ``info``.
 
@@ -292,21 +292,8 @@ class Vlp16Decoder:
         self._ord.append(ordinal)
         self._n = i + 1
         if self._n >= self._batch:
-            return self._decode()
+            return self._decode_buffered()
         return []
-
-    @property
-    def stats(self) -> dict:
-        """Counts: packets fed, decoded, bad_* (skipped), points, frames."""
-        out = dict(self._counts)
-        out["packets"] = self._packets
-        out["frames"] = self._frames.frames_out
-        return out
-
-    def finish(self) -> list[np.ndarray]:
-        frames = self._decode() if self._n else []
-        frames += self._frames.flush()
-        return frames
 
     def _scratch(self) -> dict:
         """This decoder's buffers for one batch, reused batch after batch (no page faults).
@@ -339,7 +326,7 @@ class Vlp16Decoder:
             }
         return self._grid
 
-    def _decode(self) -> list[np.ndarray]:
+    def _decode_buffered(self) -> list[np.ndarray]:
         n = self._n
         self._n = 0
         raw = self._buf[:n]
