@@ -51,10 +51,22 @@ def _reference(chunks, voxel_m):
     ).reset_index()
 
 
-@pytest.mark.parametrize("merge_min", [1 << 16, 257])
-def test_statistics_match_pandas(monkeypatch, merge_min):
+@pytest.mark.parametrize(
+    ("merge_min", "inten_dtype", "local_bits"),
+    [
+        (1 << 16, np.int64, 23),
+        (257, np.int64, 23),
+        (1 << 16, np.uint8, 23),  # 8-bit intensities: the one-sort reduction
+        (257, np.uint8, 23),
+        (257, np.uint8, 4),  # chunks too wide for it: the argsort reduction
+    ],
+)
+def test_statistics_match_pandas(monkeypatch, merge_min, inten_dtype, local_bits):
     monkeypatch.setattr(vx, "_MERGE_MIN", merge_min)
-    chunks = _stream()
+    monkeypatch.setattr(vx, "_LOCAL_BITS", local_bits)
+    chunks = [(x, i.astype(inten_dtype), f, p) for x, i, f, p in _stream()]
+    # signed zeros and negative heights sort by value in the one-sort codes
+    chunks[3][0][:4, 2] = [0.0, -0.0, -1e-30, 1e-30]
     acc = VoxelAccumulator(0.25)
     for xyz, inten, f, p in chunks:
         acc.add(xyz, inten, f, p)

@@ -8,9 +8,9 @@ angle line up voxel for voxel.
 :class:`VoxelAccumulator` takes points chunk by chunk (a frame at a time) and keeps per
 occupied voxel: point count, intensity sum, distinct frames and passes that saw it, and the
 lowest / highest point. Memory grows with the number of occupied voxels, not with points:
-each chunk is reduced to its distinct voxels (keys packed into one int64 and sorted), and the
-reduced chunks are merged into sorted key arrays once they add up to twice as many entries as
-the map holds (so each entry is merged O(log) times).
+each chunk is reduced to its distinct voxels (one sort of int64 codes), the voxels the map
+already holds are updated in place (a binary search in its sorted keys), and the new ones are
+merged into the sorted key arrays once they add up to twice as many entries as the map holds.
 
 :class:`VoxelMap` is the finished map; :meth:`VoxelMap.save` writes one Parquet file with the
 columns and the ``orchardmap`` JSON metadata of ``docs/architecture.md``, readable with plain
@@ -129,6 +129,108 @@ def _keys_of(x, y, z, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
     return keys, ok
 
 
+def _grid_indices(xyz: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """Offset voxel indices ``floor(p / voxel_m) + _OFF`` as int64 (3, N), and a mask.
+
+    The mask (None when every point qualifies) marks the finite points inside the key range;
+    the others get index 0 and must be dropped by the caller.
+    """
+    f = np.empty((3, xyz.shape[0]), np.float64)
+    np.multiply(xyz.T, 1.0 / voxel_m, out=f)
+    np.floor(f, out=f)
+    lim = float(_OFF)
+    ok = None
+    lo, hi = f.min(), f.max()
+    if not (lo >= -lim and hi < lim):  # NaN compares False, so non-finite points are out too
+        ok = np.all((f >= -lim) & (f < lim), axis=0)
+        f[:, ~ok] = 0.0
+    f += _OFF
+    return f.astype(np.int64), ok
+
+
+def _pack(q: np.ndarray) -> np.ndarray:
+    return (q[0] << (2 * _BITS)) | (q[1] << _BITS) | q[2]
+
+
+#: bits of a chunk-local voxel number in the sort codes of :func:`_reduce_sorted_codes`
+_LOCAL_BITS = 23
+
+
+def _reduce_sorted_codes(q: np.ndarray, z32: np.ndarray, inten_u8: np.ndarray):
+    """One chunk's distinct voxels with count, intensity sum and z range, from one sort.
+
+    Each point becomes one int64 code ``local voxel | z (order-preserving bits) | intensity``,
+    so a plain sort of the codes groups the voxels with each voxel's points in z order: the
+    lowest and highest z are the first and last of a group, and the intensities read back
+    from the low byte. None when the chunk spans more than 2**23 voxels (caller falls back).
+    """
+    lo = q.min(axis=1)
+    span = q.max(axis=1) - lo + 1
+    if int(span[0]) * int(span[1]) * int(span[2]) > (1 << _LOCAL_BITS):
+        return None
+    local = (q[0] - lo[0]) * span[1]
+    local += q[1] - lo[1]
+    local *= span[2]
+    local += q[2] - lo[2]
+    zb = z32.view(np.int32).astype(np.int64)
+    # IEEE floats sort as sign-magnitude integers: flip the negatives' magnitude bits
+    zb ^= (zb >> 31) & 0x7FFFFFFF
+    zb += 1 << 31
+    code = local << 40
+    code |= zb << 8
+    code |= inten_u8
+    code.sort()
+    vox = code >> 40
+    m = code.shape[0]
+    new = np.empty(m, bool)
+    new[0] = True
+    np.not_equal(vox[1:], vox[:-1], out=new[1:])
+    starts = np.flatnonzero(new)
+    nu = starts.shape[0]
+    ends = np.empty_like(starts)
+    ends[:-1] = starts[1:]
+    ends[-1] = m
+    counts = (ends - starts).astype(np.uint32)
+    ends -= 1
+    isum = np.add.reduceat(code & 0xFF, starts).astype(np.float64)
+    # first and last code of each voxel: its lowest and highest z
+    zc = (np.concatenate([code[starts], code[ends]]) >> 8) & 0xFFFFFFFF
+    zc -= 1 << 31
+    zc ^= (zc >> 31) & 0x7FFFFFFF
+    zr = zc.astype(np.int32).view(np.float32)
+    lv = vox[starts]
+    rest, k = np.divmod(lv, span[2])
+    i, j = np.divmod(rest, span[1])
+    u = (i + lo[0]) << (2 * _BITS)
+    u |= (j + lo[1]) << _BITS
+    u |= k + lo[2]
+    return u, counts, isum, zr[:nu], zr[nu:]
+
+
+def _reduce_argsort(q: np.ndarray, z32: np.ndarray, inten: np.ndarray):
+    """:func:`_reduce_sorted_codes` for any intensity values (argsort and group sums)."""
+    keys = _pack(q)
+    m = keys.shape[0]
+    order = np.argsort(keys)
+    ks = keys[order]
+    new = np.empty(m, bool)
+    new[0] = True
+    np.not_equal(ks[1:], ks[:-1], out=new[1:])
+    starts = np.flatnonzero(new)
+    nu = starts.shape[0]
+    # reduceat is slow per segment; bincount and ufunc.at on group numbers are not.
+    grp = np.empty(m, np.intp)
+    grp[order] = np.cumsum(new) - 1
+    counts = np.bincount(grp, minlength=nu).astype(np.uint32)
+    isum = np.bincount(grp, weights=np.asarray(inten, np.float64), minlength=nu)
+    zmin = np.full(nu, np.inf, np.float32)
+    zmax = np.full(nu, -np.inf, np.float32)
+    np.minimum.at(zmin, grp, z32)
+    np.maximum.at(zmax, grp, z32)
+    return ks[starts], counts, isum, zmin, zmax
+
+
+
 def _segment_starts(sorted_keys: np.ndarray) -> np.ndarray:
     if sorted_keys.size == 0:
         return np.zeros(0, dtype=np.int64)
@@ -220,9 +322,12 @@ class VoxelAccumulator:
             raise InputError(f"points must have shape (N, 3); got {xyz.shape}")
         n = xyz.shape[0]
         if intensity is None:
-            inten = np.zeros(n, np.float64)
+            inten = np.zeros(n, np.uint8)
         else:
-            inten = np.asarray(intensity, dtype=np.float64).reshape(-1)
+            # 8-bit intensities (what the sensors send) take the one-sort reduction
+            inten = np.asarray(intensity).reshape(-1)
+            if inten.dtype != np.uint8:
+                inten = inten.astype(np.float64)
             if inten.shape[0] != n:
                 raise InputError(f"intensity has {inten.shape[0]} values for {n} points")
         frame_id = int(frame_id)
@@ -231,41 +336,64 @@ class VoxelAccumulator:
         self.stats["points_in"] += n
         if n == 0:
             return 0
-        keys, ok = _keys_of(xyz[:, 0], xyz[:, 1], xyz[:, 2], self.voxel_m)
+        q, ok = _grid_indices(xyz, self.voxel_m)
         z = xyz[:, 2]
-        if not ok.all():
+        if ok is not None:
             finite = np.isfinite(xyz).all(axis=1)
             self.stats["skipped_nonfinite"] += int(np.count_nonzero(~finite))
             self.stats["skipped_out_of_range"] += int(np.count_nonzero(finite & ~ok))
-            keys, z, inten = keys[ok], z[ok], inten[ok]
-        m = keys.shape[0]
+            q, z, inten = q[:, ok], z[ok], inten[ok]
+        m = q.shape[1]
         if m == 0:
             return 0
-        order = np.argsort(keys)
-        ks = keys[order]
-        new = np.empty(m, bool)
-        new[0] = True
-        np.not_equal(ks[1:], ks[:-1], out=new[1:])
-        starts = np.flatnonzero(new)
-        nu = starts.shape[0]
-        # reduceat is slow per segment; bincount and ufunc.at on group numbers are not.
-        grp = np.empty(m, np.intp)
-        grp[order] = np.cumsum(new) - 1
-        counts = np.bincount(grp, minlength=nu).astype(np.uint32)
-        isum = np.bincount(grp, weights=inten, minlength=nu)
         z32 = z.astype(np.float32)
-        zmin = np.full(nu, np.inf, np.float32)
-        zmax = np.full(nu, -np.inf, np.float32)
-        np.minimum.at(zmin, grp, z32)
-        np.maximum.at(zmax, grp, z32)
-        u = ks[starts]
-        self._pending.append((u, counts, isum, zmin, zmax, frame_id, pass_id))
-        self._pending_n += u.shape[0]
+        red = _reduce_sorted_codes(q, z32, inten) if inten.dtype == np.uint8 else None
+        if red is None:
+            red = _reduce_argsort(q, z32, inten)
+        self._accumulate(*red, frame_id, pass_id)
         self.stats["points_added"] += m
         self.stats["chunks"] += 1
+        return m
+
+    def _update(self, pos, counts, isum, zmin, zmax, frame_id: int, pass_id: int) -> None:
+        """Add a chunk's statistics to the table voxels at ``pos`` (distinct positions)."""
+        self._count[pos] += counts
+        self._isum[pos] += isum
+        self._zmin[pos] = np.minimum(self._zmin[pos], zmin)
+        self._zmax[pos] = np.maximum(self._zmax[pos], zmax)
+        self._frames[pos] += self._last_frame[pos] != frame_id
+        self._last_frame[pos] = frame_id
+        self._passes[pos] += self._last_pass[pos] != pass_id
+        self._last_pass[pos] = pass_id
+
+    def _accumulate(self, u, counts, isum, zmin, zmax, frame_id: int, pass_id: int) -> None:
+        """Fold one chunk's distinct voxels (sorted keys ``u``) into the map.
+
+        Voxels already in the sorted key table are updated in place; the others wait in
+        ``_pending`` for the next merge (so the table changes only there, and a voxel's
+        entries stay in arrival order).
+        """
+        nk = self._keys.shape[0]
+        if nk:
+            pos = np.searchsorted(self._keys, u)
+            np.minimum(pos, nk - 1, out=pos)
+            found = self._keys[pos] == u
+            every = bool(found.all())
+            if not every:
+                pos = pos[found]
+                new = ~found
+                old = (u[found], counts[found], isum[found], zmin[found], zmax[found])
+                u, counts, isum, zmin, zmax = u[new], counts[new], isum[new], zmin[new], zmax[new]
+            else:
+                old = (u, counts, isum, zmin, zmax)
+            if pos.shape[0]:
+                self._update(pos, *old[1:], frame_id, pass_id)
+            if every:
+                return
+        self._pending.append((u, counts, isum, zmin, zmax, frame_id, pass_id))
+        self._pending_n += u.shape[0]
         if self._pending_n >= max(_MERGE_MIN, 2 * self._keys.shape[0]):
             self._merge()
-        return m
 
     def add_rays(self, origin_row, xyz_row, *, max_crossings: int = 1 << 21) -> int:
         """Count the voxels each ray passes through before it stops (free-space traversal).
