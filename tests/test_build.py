@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from orchardmap.build import BottomKSampler, map_path_for, run_build, two_pass_agreement
+from orchardmap.build import (
+    BottomKSampler,
+    TileSampler,
+    map_path_for,
+    run_build,
+    two_pass_agreement,
+)
 from orchardmap.config import BuildConfig, load_config
 from orchardmap.errors import ConfigError, NoFixError, TimeRangeError
 
@@ -75,6 +81,24 @@ def test_bottom_k_sampler_is_uniform_and_bounded():
     assert pts.shape == (1000, 3) and s.seen == 50_000
     # uniform over the stream: the mean chunk index is near 49.5
     assert abs(pts[:, 0].mean() - 49.5) < 3
+
+
+def test_tile_sampler_keeps_whole_tiles_by_their_hash():
+    g = np.random.default_rng(5)
+    chunks = [
+        g.normal([x0, 0.0, 2.0], [1.5, 4.0, 1.0], (3000, 3)) for x0 in np.arange(0, 60, 0.5)
+    ]
+    chunks.append(g.uniform(-500, 500, (50, 3)))  # spread wide: hashed point by point
+    s = TileSampler(20_000, tile_m=1.0)
+    for c in chunks:
+        s.add(c)
+    got = s.points()
+    allp = np.concatenate(chunks)
+    h = s._hash(allp[:, :2])
+    want = allp[h < s.threshold].astype(np.float32)
+    assert 10_000 <= len(got) <= 40_000 and s.threshold < 1
+    # the same points as hashing every point, in arrival order
+    np.testing.assert_array_equal(got, want)
 
 
 def test_two_pass_agreement_sees_a_shift():

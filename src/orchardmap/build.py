@@ -150,8 +150,8 @@ class TileSampler:
         self._n = 0
         self.seen = 0
 
-    def _hash(self, xy: np.ndarray) -> np.ndarray:
-        ij = np.floor(xy / self.tile_m).astype(np.int64)
+    def _hash_tiles(self, ij: np.ndarray) -> np.ndarray:
+        """Hash of integer tile indices (M, 2) to [0, 1)."""
         with np.errstate(over="ignore"):
             h = (
                 (ij[:, 0].astype(np.uint64) * np.uint64(0x9E3779B185EBCA87))
@@ -163,12 +163,34 @@ class TileSampler:
             h ^= h >> np.uint64(29)
         return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53)
 
+    def _hash(self, xy: np.ndarray) -> np.ndarray:
+        return self._hash_tiles(np.floor(xy / self.tile_m).astype(np.int64))
+
     def add(self, xyz: np.ndarray) -> None:
         n = xyz.shape[0]
         self.seen += n
         if n == 0:
             return
-        h = self._hash(xyz[:, :2])
+        tx = np.floor(xyz[:, 0] / self.tile_m)
+        ty = np.floor(xyz[:, 1] / self.tile_m)
+        x0, y0 = tx.min(), ty.min()
+        sx, sy = tx.max() - x0 + 1, ty.max() - y0 + 1
+        if np.isfinite(sx * sy) and sx * sy <= 4 * n + 64:
+            # a frame covers few tiles: hash each tile of its bounding box once, then look
+            # the points' tiles up (the same hash values as per point)
+            s1 = int(sy)
+            grid = np.stack(np.divmod(np.arange(int(sx) * s1), s1), axis=1)
+            grid += np.array([x0, y0], np.int64)
+            h_tile = self._hash_tiles(grid)
+            if not (h_tile < self.threshold).any():
+                return
+            tx -= x0
+            tx *= s1
+            tx += ty
+            tx -= y0
+            h = np.take(h_tile, tx.astype(np.intp))
+        else:
+            h = self._hash_tiles(np.stack([tx, ty], axis=1).astype(np.int64))
         sel = h < self.threshold
         if sel.any():
             self._pts.append(np.compress(sel, xyz, axis=0).astype(np.float32, copy=False))
