@@ -116,6 +116,26 @@ def test_two_pass_agreement_sees_a_shift():
 # --------------------------------------------------------------------------- bad input, real data
 
 
+def test_two_pass_agreement_neighbours_match_scipy(monkeypatch):
+    import pykdtree.kdtree
+    from scipy.spatial import cKDTree
+
+    class ScipyTree:  # scipy's cKDTree behind pykdtree's interface
+        def __init__(self, data):
+            self.tree = cKDTree(data)
+
+        def query(self, q, k=1, distance_upper_bound=np.inf):
+            return self.tree.query(q, k=k, distance_upper_bound=distance_upper_bound)
+
+    g = np.random.default_rng(3)
+    a = g.normal([0, 0, 2], 0.4, (30_000, 3)).astype(np.float32)
+    b = (g.normal([0, 0, 2], 0.4, (30_000, 3)) + [0.01, 0, 0]).astype(np.float32)
+    got = two_pass_agreement(a, b)
+    monkeypatch.setattr(pykdtree.kdtree, "KDTree", ScipyTree)
+    assert got == two_pass_agreement(a, b)
+    assert got["median_nn_m"] is not None
+
+
 def test_lidar_and_gnss_not_overlapping_names_both_ranges(real_data):
     with pytest.raises(TimeRangeError, match=r"LiDAR from 2023-08-03.*GNSS.*2020-03-18"):
         run_build(real_data / HELIOS, nmea_path=real_data / "nmea-gpsd/nmea-rtk.log")

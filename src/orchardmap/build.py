@@ -240,18 +240,20 @@ def two_pass_agreement(
     ``a`` and ``b`` are full-density points of the same tiles (:class:`TileSampler`). The
     comparison is restricted to the canopy both directions saw well: voxels (``voxel_m``)
     holding at least ``min_each`` points of each. From a random subset of ``a``'s points there,
-    the median nearest-neighbour distance (scipy cKDTree) to ``b`` is the agreement; the same
+    the median nearest-neighbour distance (pykdtree) to ``b`` is the agreement; the same
     statistic against ``a`` itself with the query point left out is the sampling floor; the
     mean neighbour offset shows a systematic shift (lever arm, heading offset, clock offset).
     """
-    from scipy.spatial import cKDTree
+    # pykdtree: the same exact neighbours as scipy's cKDTree, without the 0.3 s import of
+    # scipy.spatial that every build would pay
+    from pykdtree.kdtree import KDTree
 
     out: dict[str, Any] = {"points_a": int(len(a)), "points_b": int(len(b))}
     if len(a) < 100 or len(b) < 100:
         out["median_nn_m"] = None
         return out
-    a = np.asarray(a, np.float64)
-    b = np.asarray(b, np.float64)
+    a = np.ascontiguousarray(a, np.float64)
+    b = np.ascontiguousarray(b, np.float64)
     k3 = np.floor(np.concatenate([a, b]) / voxel_m).astype(np.int64)
     k3 -= k3.min(axis=0)
     span = k3.max(axis=0) + 1
@@ -270,9 +272,10 @@ def two_pass_agreement(
     rng = np.random.default_rng(seed)
     qi = rng.choice(ia, size=min(query_points, ia.size), replace=False)
     q = a[qi]
-    d, i = cKDTree(b).query(q, distance_upper_bound=max_distance_m)
+    q = np.ascontiguousarray(q)
+    d, i = KDTree(b).query(q, distance_upper_bound=max_distance_m)
     ok = np.isfinite(d)
-    d0, _ = cKDTree(a).query(q, k=2, distance_upper_bound=max_distance_m)
+    d0, _ = KDTree(a).query(q, k=2, distance_upper_bound=max_distance_m)
     d0 = d0[:, 1]
     ok0 = np.isfinite(d0)
     out.update(
