@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import gzip
 import logging
+import mmap
 import os
 import socket
 import struct
@@ -57,6 +58,8 @@ HELIOS_MSOP_ID = bytes.fromhex("55aa055a")
 RS_DIFOP_ID = bytes.fromhex("a5ff005a11115555")
 VLP_BLOCK_FLAG = b"\xff\xee"
 _NMEA_MAX_LEN = 1024
+# link + IPv4 (with options) + UDP headers are well under 256 bytes
+_NMEA_MAX_CAPLEN = _NMEA_MAX_LEN + 256
 
 # Link types (https://www.tcpdump.org/linktypes.html).
 LINKTYPE_NULL = 0
@@ -98,6 +101,18 @@ _CHUNK = 1 << 22
 # Larger than any real link-layer frame; a bigger caplen means the record walk lost its place.
 _MAX_CAPLEN = 1 << 18
 
+#: Read same-shape records in runs with numpy where the container allows (classic pcap);
+#: False walks every record on its own, the reference that the runs must reproduce.
+_BATCHED_READS = True
+# Payload magics that start a run of LiDAR data records, and their length.
+_RUN_MAGICS = (RS16_MSOP_ID, HELIOS_MSOP_ID)
+_RUN_PAYLOAD_LEN = RS_PACKET_LEN
+# Ethernet + IPv4 (no options) + UDP headers before the payload.
+_ETH_UDP_HEADERS = 42
+# Records checked at once when a run starts; doubled while the run goes on.
+_RUN_WINDOW = 32
+_RUN_WINDOW_MAX = 4096
+
 _U16 = struct.Struct("!H")
 _IP_FIXED = struct.Struct("!BxHxxHxB")  # ver/ihl, total length, flags/fragment, protocol
 _UDP = struct.Struct("!HHH")
@@ -132,6 +147,49 @@ class Datagram(NamedTuple):
     def time_s(self) -> float:
         """Host capture time, UTC seconds (float; use ``time_ns`` where nanoseconds matter)."""
         return self.time_ns * 1e-9
+
+
+class DatagramRun:
+    """Consecutive UDP datagrams of one stream whose records have the same shape, read at once.
+
+    Every datagram of a run has the same addresses, ports and payload length, and its payload
+    opens with the same magic bytes, so :func:`classify` gives all of them one kind. The
+    payloads are a read-only view into the reader's buffer.
+
+    Attributes
+    ----------
+    time_ns : (n,) int64
+        Host capture times, UTC nanoseconds since 1970.
+    src_ip, dst_ip : str
+        Dotted IPv4 addresses.
+    src_port, dst_port : int
+        UDP ports.
+    payloads : (n, L) uint8
+        The UDP payloads, one row per datagram.
+    """
+
+    __slots__ = ("time_ns", "src_ip", "dst_ip", "src_port", "dst_port", "payloads")
+
+    def __init__(self, time_ns, src_ip, dst_ip, src_port, dst_port, payloads) -> None:
+        self.time_ns = time_ns
+        self.src_ip = src_ip
+        self.dst_ip = dst_ip
+        self.src_port = src_port
+        self.dst_port = dst_port
+        self.payloads = payloads
+
+    def __len__(self) -> int:
+        return self.payloads.shape[0]
+
+    @property
+    def time_s(self) -> np.ndarray:
+        """Host capture times, UTC seconds (float64, as :attr:`Datagram.time_s` of each)."""
+        return self.time_ns.astype(np.float64) * 1e-9
+
+    def datagrams(self) -> Iterator[Datagram]:
+        """The run as single :class:`Datagram` objects."""
+        for t, p in zip(self.time_ns.tolist(), self.payloads, strict=True):
+            yield Datagram(t, self.src_ip, self.dst_ip, self.src_port, self.dst_port, p.tobytes())
 
 
 @dataclass
@@ -367,7 +425,38 @@ def iter_classified(
         yield kind, d
 
 
-def _iter_raw(path: str | os.PathLike[str], stats: ReadStats) -> Iterator[Datagram]:
+def iter_classified_runs(
+    path: str | os.PathLike[str], *, stats: ReadStats | None = None
+) -> Iterator[tuple[str, Datagram | DatagramRun]]:
+    """:func:`iter_classified`, with runs of same-shape LiDAR data records read at once.
+
+    In a classic pcap (plain or gzip) of untagged Ethernet, consecutive RS-16 or Helios data
+    records of one stream come as one :class:`DatagramRun` ``(kind, run)``; everything else (other
+    lengths, NMEA, DIFOP, damaged records, other containers) as ``(kind, datagram)``. The order
+    of the datagrams and every count in ``stats`` are those of :func:`iter_classified`.
+    """
+    stats = ReadStats() if stats is None else stats
+    by_kind = stats.by_kind
+    stray = stats.stray
+    for d in _iter_raw(path, stats, runs=_BATCHED_READS):
+        if d.__class__ is DatagramRun:
+            # a run shares the payload length and magic bytes that classify() reads
+            kind = classify_payload(d.payloads[0].tobytes(), d.dst_port)
+            by_kind[kind] += len(d)
+            if kind == "stray":
+                stray["udp"] += len(d)
+            yield kind, d
+            continue
+        kind = classify_payload(d.payload, d.dst_port)
+        by_kind[kind] += 1
+        if kind == "stray":
+            stray["udp"] += 1
+        yield kind, d
+
+
+def _iter_raw(
+    path: str | os.PathLike[str], stats: ReadStats, runs: bool = False
+) -> Iterator[Datagram | DatagramRun]:
     kind = detect_container(path)
     stats.container = kind
     if kind == "rosbag2":
@@ -383,7 +472,7 @@ def _iter_raw(path: str | os.PathLike[str], stats: ReadStats) -> Iterator[Datagr
             if gz:
                 stats.container += ".gz"
             if kind == "pcap":
-                yield from _iter_pcap(f, stats, str(path))
+                yield from _iter_pcap(f, stats, str(path), runs=runs)
             else:
                 yield from _iter_pcapng(f, stats, str(path))
             if gz and f.error:
@@ -711,16 +800,173 @@ def iter_nmea(
     stats.container = kind
     by_kind = stats.by_kind
     with open(path, "rb") as f:
-        # link + IPv4 (with options) + UDP headers are well under 256 bytes
-        for d in _iter_pcap(f, stats, str(path), skip_caplen_above=_NMEA_MAX_LEN + 256):
+        for d in _iter_pcap(
+            f, stats, str(path), skip_caplen_above=_NMEA_MAX_CAPLEN, runs=_BATCHED_READS
+        ):
             if classify_payload(d.payload, d.dst_port) == "nmea":
                 by_kind["nmea"] += 1
                 yield d
 
 
+# Bytes (from the start of a record header) that the records of a run share with its first:
+# caplen and origlen, then in the frame the ethertype, IP version/IHL, total length,
+# flags/fragment offset, protocol, addresses, ports and UDP length. Time stamps, MAC addresses,
+# IP identification and checksums may differ.
+_RUN_LEN_BYTES = np.arange(8, 16)
+_RUN_SAME_BYTES = np.r_[_RUN_LEN_BYTES, 16 + np.r_[12:15, 16:18, 20:22, 23, 26:40]]
+_RUN_MAGIC_BYTES = {
+    m: np.r_[_RUN_SAME_BYTES, 16 + _ETH_UDP_HEADERS + np.arange(len(m))] for m in _RUN_MAGICS
+}
+
+
+def _run_length(buf: bytes, pos: int, stride: int, same: np.ndarray, want: np.ndarray) -> int:
+    """Records from ``buf[pos]`` on, ``stride`` bytes apart and complete in ``buf``, whose bytes
+    ``same`` (offsets in the record) equal ``want``: the run a record walk would see."""
+    avail = (len(buf) - pos) // stride
+    n = 0
+    window = _RUN_WINDOW
+    while n < avail:
+        m = min(window, avail - n)
+        rows = np.ndarray((m, stride), np.uint8, buf, pos + n * stride, (stride, 1))
+        bad = (rows.take(same, axis=1) != want).any(axis=1)
+        k = int(bad.argmax())
+        if bad[k]:
+            return n + k
+        n += m
+        window = min(2 * window, _RUN_WINDOW_MAX)
+    return n
+
+
+def _same_length_run(buf: bytes, pos: int, stride: int, order: str) -> int:
+    """Records from ``buf[pos]`` on whose caplen and origlen are those of the first, assuming
+    each is ``stride`` bytes long (at least 1)."""
+    avail = (len(buf) - pos) // stride
+    lens = np.dtype(order + "u8")
+    want = np.ndarray((), lens, buf, pos + 8)
+    n = 0
+    window = _RUN_WINDOW
+    while n < avail:
+        m = min(window, avail - n)
+        same = np.ndarray((m,), lens, buf, pos + 8 + n * stride, (stride,)) == want
+        k = int(same.argmin())
+        if not same[k]:
+            return n + k
+        n += m
+        window = min(2 * window, _RUN_WINDOW_MAX)
+    return max(n, 1)
+
+
+def _lidar_run(buf: bytes, pos: int, stats: ReadStats, parse, rec, u4: np.dtype, frac_mult: int):
+    """The run of LiDAR data records that starts at ``buf[pos]`` (an Ethernet record of
+    ``_RUN_PAYLOAD_LEN`` payload bytes), or None when there is no run of at least two.
+
+    The run goes on past NMEA sentences between its records: those are held back and handed out
+    right after the run (their order among themselves kept). The record that ends the run, if
+    short, is read too and handed out last, so that everything else keeps the file order.
+
+    Returns ``(run, held, end, records, last_time_ns)``: the :class:`DatagramRun`, the
+    datagrams to hand out after it, the buffer offset after the last record read, the records
+    read and the time of the last one.
+    """
+    etype, vihl, total_len, frag, proto, _a, _sp, _dp, ulen = _ETH_IPV4_UDP.unpack_from(
+        buf, pos + 16
+    )
+    if not (
+        etype == _ETHERTYPE_IPV4
+        and vihl == 0x45
+        and proto == 17
+        and not frag & 0x3FFF
+        and ulen == _RUN_PAYLOAD_LEN + 8
+        and total_len == ulen + 20
+    ):
+        return None  # not the per-record parser's fast path, which the run's records all take
+    p0 = pos + 16 + _ETH_UDP_HEADERS
+    for magic in _RUN_MAGICS:
+        if buf[p0 : p0 + len(magic)] == magic:
+            break
+    else:
+        return None
+    stride = 16 + _ETH_UDP_HEADERS + _RUN_PAYLOAD_LEN
+    same = _RUN_MAGIC_BYTES[magic]
+    want = np.frombuffer(buf, np.uint8, stride, pos)[same]
+    n = _run_length(buf, pos, stride, same, want)
+    if n < 2:
+        return None
+    src, dst, sport, dport, _payload = parse(buf, pos + 16, pos + stride)
+    segments = [(pos, n)]
+    held: list[Datagram] = []
+    by_port = stats.by_port
+    problems = stats.problems
+    p = pos + n * stride
+    records = n
+    t_short = None
+    giga = 1_000_000_000
+    while len(buf) - p >= 16:
+        sec, frac, caplen, origlen = rec(buf, p)
+        if caplen > _NMEA_MAX_CAPLEN or p + 16 + caplen > len(buf):
+            break
+        records += 1
+        t_short = sec * giga + frac * frac_mult
+        if caplen < origlen:
+            problems["snapped_record"] += 1
+        r = parse(buf, p + 16, p + 16 + caplen)
+        p += 16 + caplen
+        if r is None:
+            break
+        by_port[r[3]] += 1
+        held.append(Datagram(t_short, r[0], r[1], r[2], r[3], r[4]))
+        if classify_payload(r[4], r[3]) != "nmea":
+            break
+        n = _run_length(buf, p, stride, same, want)
+        if not n:
+            break
+        segments.append((p, n))
+        records += n
+        p += n * stride
+        t_short = None
+    n_data = sum(k for _p, k in segments)
+    by_port[dport] += n_data
+    heads = [np.ndarray((k, 2), u4, buf, q, (stride, 4)) for q, k in segments]
+    rows = [
+        np.ndarray((k, _RUN_PAYLOAD_LEN), np.uint8, buf, q + 16 + _ETH_UDP_HEADERS, (stride, 1))
+        for q, k in segments
+    ]
+    if len(segments) > 1:
+        hdr = np.concatenate(heads)
+        payloads = np.concatenate(rows)
+    else:
+        hdr, payloads = heads[0], rows[0]
+    t_ns = hdr[:, 0].astype(np.int64) * giga + hdr[:, 1].astype(np.int64) * frac_mult
+    t_last = int(t_ns[-1]) if t_short is None else t_short
+    return DatagramRun(t_ns, src, dst, sport, dport, payloads), held, p, records, t_last
+
+
+def _map_file(f) -> mmap.mmap | None:
+    """The whole of a plain file, memory-mapped read-only (None for a stream, or on failure)."""
+    try:
+        fileno = f.fileno()
+    except (AttributeError, OSError, ValueError):  # gzip streams have no file number
+        return None
+    try:
+        return mmap.mmap(fileno, 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError, OverflowError):  # empty, not mappable, or too large
+        return None
+
+
 def _iter_pcap(
-    f: BinaryIO, stats: ReadStats, name: str, skip_caplen_above: int | None = None
-) -> Iterator[Datagram]:
+    f: BinaryIO,
+    stats: ReadStats,
+    name: str,
+    skip_caplen_above: int | None = None,
+    runs: bool = False,
+) -> Iterator[Datagram | DatagramRun]:
+    """Datagrams of a classic pcap, in record order.
+
+    ``skip_caplen_above``: records longer than this are counted but not parsed. ``runs``: same-
+    shape records are handled a run at a time — LiDAR data records (untagged Ethernet, no FCS)
+    come out as one :class:`DatagramRun`, skipped records are stepped over together; the
+    datagrams and counts are the same as without.
+    """
     head = f.read(24)
     if len(head) < 24:
         raise PcapError(f"{name}: pcap global header is {len(head)} bytes, needs 24")
@@ -739,10 +985,21 @@ def _iter_pcap(
     frac_mult = 1 if nano else 1000
     rec = struct.Struct(order + "IIII").unpack_from
     giga = 1_000_000_000
+    u4 = np.dtype(order + "u4")
+    lidar_runs = runs and skip_caplen_above is None and linktype == LINKTYPE_ETHERNET
+    lidar_runs = lidar_runs and not fcs_len
+    run_caplen = _ETH_UDP_HEADERS + _RUN_PAYLOAD_LEN
 
     buf = b""
     pos = 0
     base = 24  # file offset of buf[0]
+    if runs:
+        mapped = _map_file(f)
+        if mapped is not None:
+            # the walk reads the file's pages in place; reads (at the end, after damage) go on
+            # from its end
+            buf, pos, base = mapped, 24, 0
+            f.seek(len(mapped))
     records = datagrams = 0
     first = last = None
     by_port = stats.by_port
@@ -796,6 +1053,31 @@ def _iter_pcap(
                     f.seek(good)
                     buf, pos, base = b"", 0, good
                     continue
+            if lidar_runs and caplen == run_caplen and origlen == caplen:
+                run = _lidar_run(buf, pos, stats, parse, rec, u4, frac_mult)
+                if run is not None:
+                    d, held, end, n_rec, t_last = run
+                    records += n_rec
+                    datagrams += len(d) + len(held)
+                    if first is None:
+                        first = int(d.time_ns[0])
+                    last = t_last
+                    pos = end
+                    yield d
+                    yield from held
+                    continue
+            if skip_caplen_above is not None and caplen > skip_caplen_above:
+                n = _same_length_run(buf, pos, 16 + caplen, order) if runs else 1
+                records += n
+                if first is None:
+                    first = sec * giga + frac * frac_mult
+                if n > 1:
+                    sec, frac = rec(buf, pos + (n - 1) * (16 + caplen))[:2]
+                last = sec * giga + frac * frac_mult
+                if caplen < origlen:
+                    problems["snapped_record"] += n
+                pos += n * (16 + caplen)
+                continue
             records += 1
             t = sec * giga + frac * frac_mult
             if first is None:
@@ -803,9 +1085,6 @@ def _iter_pcap(
             last = t
             if caplen < origlen:
                 problems["snapped_record"] += 1
-            if skip_caplen_above is not None and caplen > skip_caplen_above:
-                pos = end
-                continue
             r = parse(buf, pos + 16, end - fcs_len)
             pos = end
             if r is None:

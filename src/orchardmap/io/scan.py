@@ -38,9 +38,11 @@ from orchardmap.errors import (
 from orchardmap.io.packets import (
     LIDAR_DATA_KINDS,
     Datagram,
+    DatagramRun,
     ReadStats,
     detect_container,
     iter_classified,
+    iter_classified_runs,
 )
 
 log = logging.getLogger(__name__)
@@ -261,7 +263,20 @@ class Scan:
                 return "difop"
             return None
 
+        def select_run(kind: str, run: DatagramRun) -> str | None:
+            # what select() gives each datagram of a run (one kind, one source), at once
+            if state["kind"] is None:
+                state["kind"] = kind
+            src = (run.src_ip, run.dst_port)
+            if kind == state["kind"] and state["source"] is None:
+                state["source"] = src
+            if kind != state["kind"] or src != state["source"]:
+                stray["other_lidar"] += len(run)
+                return None
+            return "data"
+
         select.state = state  # type: ignore[attr-defined]
+        select.run = select_run  # type: ignore[attr-defined]
         return select
 
     # ---- frames ---------------------------------------------------------------------------
@@ -284,8 +299,44 @@ class Scan:
         stats = ReadStats() if stats is None else stats
         select = self._lidar_selector(stats)
         decoder = None
+        feed_run = None
         held: list[Datagram] = []  # DIFOPs seen before the first data packet
-        for kind, d in self.iter_classified(stats):
+
+        def start(kind: str) -> list:
+            nonlocal decoder, feed_run
+            sensor = KIND_TO_SENSOR[kind]
+            opts = dict(self.decoder_options)
+            if columns is not None and sensor in COLUMN_SENSORS:
+                opts["columns"] = columns
+            decoder = make_decoder(sensor, **opts)
+            self.decoder = decoder
+            feed_run = getattr(decoder, "feed_packets", None)
+            frames = []
+            for h in held:
+                frames += decoder.feed(h.time_s, h.payload)
+            held.clear()
+            return frames
+
+        self.read_stats = stats
+        if self.input_kind == "nmea":
+            stats.container = "nmea"
+            classified = iter(())
+        else:
+            # runs of same-shape data packets come at once; NMEA (not read here) may come after
+            # the run it arrived in, everything else in capture order
+            classified = iter_classified_runs(self.path, stats=stats)
+        for kind, d in classified:
+            if d.__class__ is DatagramRun:
+                if select.run(kind, d) is None:
+                    continue
+                if decoder is None:
+                    yield from start(kind)
+                if feed_run is not None:
+                    yield from feed_run(d.time_s, d.payloads)
+                else:
+                    for t, p in zip(d.time_s.tolist(), d.payloads, strict=True):
+                        yield from decoder.feed(t, p.tobytes())
+                continue
             role = select(kind, d)
             if role is None:
                 continue
@@ -293,15 +344,7 @@ class Scan:
                 if role == "difop":
                     held.append(d)
                     continue
-                sensor = KIND_TO_SENSOR[kind]
-                opts = dict(self.decoder_options)
-                if columns is not None and sensor in COLUMN_SENSORS:
-                    opts["columns"] = columns
-                decoder = make_decoder(sensor, **opts)
-                self.decoder = decoder
-                for h in held:
-                    yield from decoder.feed(h.time_s, h.payload)
-                held.clear()
+                yield from start(kind)
             yield from decoder.feed(d.time_s, d.payload)
         if decoder is None:
             want = self.sensor if self.sensor != "auto" else "LiDAR"

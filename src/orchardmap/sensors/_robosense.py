@@ -394,8 +394,8 @@ class RoboSenseDecoder(BufferedDecoder):
         self._cap = self._wait
         self._buf = np.empty((self._cap, PACKET_LEN), np.uint8)
         self._mv = memoryview(self._buf).cast("B")
-        self._host: list = []
-        self._ord: list[int] = []
+        self._host = np.empty(self._cap, np.float64)  # host time (UTC s, NaN unknown) per row
+        self._ord = np.empty(self._cap, np.int64)  # data-packet ordinal per row
         self._n = 0
         self._packets = 0
         self._chosen_time: str | None = None if time_source == "auto" else time_source
@@ -488,12 +488,53 @@ class RoboSenseDecoder(BufferedDecoder):
             return []
         i = self._n
         self._mv[i * PACKET_LEN : (i + 1) * PACKET_LEN] = payload
-        self._host.append(time_s)
-        self._ord.append(ordinal)
+        self._host[i] = np.nan if time_s is None else time_s
+        self._ord[i] = ordinal
         self._n = i + 1
         if self._n >= self._batch and self._ready() or self._n >= self._cap:
             return self._decode_buffered()
         return []
+
+    def feed_packets(self, time_s, payloads) -> list[np.ndarray]:
+        """Feed a run of MSOP packets at once: the frames :meth:`feed` would give over its rows.
+
+        Parameters
+        ----------
+        time_s : (n,) float64
+            Host capture times, UTC seconds (NaN where unknown).
+        payloads : (n, PACKET_LEN) uint8
+            One MSOP payload per row.
+
+        Returns
+        -------
+        list
+            The frames these packets completed, in order.
+        """
+        payloads = np.asarray(payloads, np.uint8)
+        times = np.asarray(time_s, np.float64).reshape(-1)
+        n = payloads.shape[0] if payloads.ndim == 2 else 0
+        if payloads.ndim != 2 or payloads.shape[1] != PACKET_LEN or (payloads[:, 0] == 0xA5).any():
+            # other lengths or DIFOPs among them: feed() sorts each out
+            frames: list[np.ndarray] = []
+            for t, p in zip(times.tolist(), payloads, strict=True):
+                frames += self.feed(t, p.tobytes())
+            return frames
+        frames = []
+        done = 0
+        while done < n:
+            i = self._n
+            # where feed() would decode: once a batch is buffered and the geometry known, or full
+            limit = max(self._batch, i + 1) if self._ready() else self._cap
+            k = min(n - done, limit - i)
+            self._buf[i : i + k] = payloads[done : done + k]
+            self._host[i : i + k] = times[done : done + k]
+            self._ord[i : i + k] = np.arange(self._packets, self._packets + k)
+            self._packets += k
+            self._n = i + k
+            done += k
+            if self._n >= limit:
+                frames += self._decode_buffered()
+        return frames
 
     # ------------------------------------------------------------------ internals
     def _ready(self) -> bool:
@@ -610,10 +651,8 @@ class RoboSenseDecoder(BufferedDecoder):
         if n == 0:
             return []
         raw = self._buf[:n]
-        host = np.array([np.nan if h is None else h for h in self._host], np.float64)
-        ordinal = np.array(self._ord, np.int64)
-        self._host.clear()
-        self._ord.clear()
+        host = self._host[:n]
+        ordinal = self._ord[:n]
         m = self.model
         mlen = len(m.msop_magic)
         good = (raw[:, :mlen] == np.frombuffer(m.msop_magic, np.uint8)).all(axis=1)

@@ -1,0 +1,310 @@
+"""Runs of same-shape LiDAR records read at once give what the one-record-at-a-time walk gives:
+the same frames, ReadStats, decoder stats and warnings, on clean and damaged captures."""
+
+from __future__ import annotations
+
+import gzip
+import struct
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchardmap.io import nmea_write as nw
+from orchardmap.io import packets
+from orchardmap.io.pcapwrite import PcapWriter
+from orchardmap.io.scan import open_scan
+from orchardmap.sensors import make_decoder, rs16
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+SMALL_DRIVE = Path("/tmp/s8/small/scan.pcap")
+T0_NS = 1_700_000_000_000_000_000
+PKT_NS = 1_332_000
+N_PKT = 2400
+COLUMNS = ("x", "y", "z", "range_m", "intensity", "time_s", "frame", "packet", "slot")
+
+
+def _msop(n: int) -> np.ndarray:
+    rng = np.random.default_rng(7)
+    az = (np.arange(n * 12).reshape(n, 12) * 40) % 36000
+    dist = rng.integers(100, 8000, (n, 12, 32))
+    dist[rng.random(dist.shape) < 0.3] = 0
+    t = 1.7e9 + 0.02 + np.arange(n) * PKT_NS * 1e-9
+    return rs16.encode_msop(t, az, dist, rng.integers(0, 256, dist.shape))
+
+
+def _events(extra: dict[int, list] | None = None) -> list:
+    """(time_ns, kind, payload, options): MSOP, a DIFOP every 750 packets, NMEA every 25."""
+    pk = _msop(N_PKT)
+    difop = rs16.encode_difop(time_s=1.7e9, rpm=600, vertical_deg=rs16.NOMINAL_VERTICAL_DEG)
+    out = []
+    for i in range(N_PKT):
+        t = T0_NS + i * PKT_NS
+        if i % 750 == 5:
+            out.append((t, "difop", difop, {}))
+        if i % 25 == 3:
+            out.append(
+                (t, "nmea", nw.gga(1.7e9 + i * 1e-3, 48.1, 11.5, 500.0, 47.0, 4, 20, 0.6), {})
+            )
+            out.append((t, "nmea", nw.hdt(12.5 + i * 1e-3), {}))
+        for e in (extra or {}).get(i, []):
+            out.append((t, *e))
+        out.append((t, "msop", pk[i].tobytes(), {}))
+    return out
+
+
+def _write(path: Path, events: list) -> Path:
+    with PcapWriter(path) as w:
+        for t, kind, data, opt in events:
+            if kind == "msop":
+                w.write_lidar(t, data, **opt)
+            elif kind == "difop":
+                w.write_lidar(t, data, port=7788)
+            elif kind == "nmea":
+                w.write_nmea(t, data)
+            elif kind == "udp":
+                w.write_udp(t, data, **opt)
+            else:
+                w.write_frame(t, data)
+    return path
+
+
+def _record_offsets(data: bytes) -> list[int]:
+    out, off = [], 24
+    while off + 16 <= len(data):
+        out.append(off)
+        off += 16 + struct.unpack_from("<I", data, off + 8)[0]
+    return out
+
+
+def _run_record(data: bytes, offsets: list[int], near: int) -> int:
+    """Offset of an MSOP record (1290 bytes, with MSOP neighbours) near record ``near``."""
+    for k in range(near, len(offsets) - 1):
+        o = offsets[k]
+        if (
+            struct.unpack_from("<I", data, o + 8)[0] == 1290
+            and struct.unpack_from("<I", data, offsets[k - 1] + 8)[0] == 1290
+            and data[o + 58 : o + 66] == packets.RS16_MSOP_ID
+        ):
+            return o
+    raise AssertionError("no MSOP record")
+
+
+@pytest.fixture(scope="module")
+def captures(tmp_path_factory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("batched")
+    out: dict[str, Path] = {}
+    out["clean"] = _write(d / "clean.pcap", _events())
+    base = out["clean"].read_bytes()
+    offs = _record_offsets(base)
+
+    out["truncated"] = d / "truncated.pcap"
+    out["truncated"].write_bytes(base[:-700])
+
+    bad = bytearray(base)
+    o = _run_record(base, offs, len(offs) // 3)
+    struct.pack_into("<I", bad, o + 8, 0x7FFFFFF0)  # caplen past any frame: resync
+    o = _run_record(base, offs, 2 * len(offs) // 3)
+    struct.pack_into("<II", bad, o + 8, 1280, 1280)  # a plausible length, walk misaligned
+    o = _run_record(base, offs, len(offs) // 2)
+    struct.pack_into("<I", bad, o + 12, 1400)  # snapped record in a run
+    o = _run_record(base, offs, len(offs) // 6)
+    bad[o + 16 + 23] = 6  # TCP in the middle of a run
+    o = _run_record(base, offs, len(offs) // 5)
+    bad[o + 16 + 14] = 0x46  # IP options claimed
+    o = _run_record(base, offs, len(offs) // 4)
+    bad[o + 16 + 42 + 3] ^= 0xFF  # wrong magic: a damaged data packet of the stream
+    out["corrupt_headers"] = d / "corrupt_headers.pcap"
+    out["corrupt_headers"].write_bytes(bytes(bad))
+
+    pk = _msop(4)
+    arp = bytes(12) + b"\x08\x06" + bytes(28)
+    extra = {
+        100: [("msop", pk[0].tobytes()[:-1], {})],  # odd length, same stream
+        101: [("msop", pk[0].tobytes() + b"\x00", {})],
+        300: [
+            ("udp", bytes(1248), dict(src_ip="10.9.9.9", dst_ip="10.9.9.1", src_port=5, dst_port=5))
+        ],  # non-LiDAR, LiDAR length
+        301: [
+            ("udp", b"hello", dict(src_ip="10.9.9.9", dst_ip="10.9.9.1", src_port=9, dst_port=9))
+        ],
+        500: [("msop", pk[1].tobytes(), dict(src_ip="192.168.1.201"))],  # a second LiDAR
+        501: [("frame", arp, {})],
+        502: [("difop", rs16.encode_difop(time_s=1.7e9, rpm=600), {})],  # DIFOP mid-run
+        900: [("nmea", b"$GPHDT,1.0,T*00", {})] * 3,
+    }
+    out["foreign"] = _write(d / "foreign.pcap", _events(extra))
+
+    for name in ("clean", "truncated", "corrupt_headers"):
+        gz = d / f"{name}.pcap.gz"
+        gz.write_bytes(gzip.compress(out[name].read_bytes()))
+        out[name + ".gz"] = gz
+    return out
+
+
+def _decode(path: Path, batched: bool, columns, monkeypatch, **options):
+    monkeypatch.setattr(packets, "_BATCHED_READS", batched)
+    scan = open_scan(path, **options)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        frames = list(scan.iter_frames(columns=columns))
+    return (
+        frames,
+        scan.read_stats.to_dict(),
+        scan.decoder.stats,
+        repr(scan.decoder.info),
+        [str(w.message) for w in caught],
+    )
+
+
+def _assert_same_frames(a: list, b: list) -> None:
+    assert len(a) == len(b)
+    for fa, fb in zip(a, b, strict=True):
+        if isinstance(fa, dict):
+            assert fa.keys() == fb.keys() and len(fa) == len(fb)
+            for k in fa:
+                assert fa[k].dtype == fb[k].dtype and np.array_equal(fa[k], fb[k]), k
+        else:
+            assert fa.dtype == fb.dtype and fa.tobytes() == fb.tobytes()
+
+
+def _assert_same_decode(path: Path, monkeypatch, columns, **options) -> tuple:
+    new = _decode(path, True, columns, monkeypatch, **options)
+    old = _decode(path, False, columns, monkeypatch, **options)
+    _assert_same_frames(new[0], old[0])
+    assert new[1:] == old[1:]
+    return new
+
+
+def _assert_same_nmea(path: Path, monkeypatch) -> None:
+    got = {}
+    for batched in (True, False):
+        monkeypatch.setattr(packets, "_BATCHED_READS", batched)
+        stats = packets.ReadStats()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            nmea = list(packets.iter_nmea(path, stats=stats))
+        got[batched] = (nmea, stats.to_dict(), [str(w.message) for w in caught])
+    assert got[True] == got[False]
+
+
+NAMES = [
+    "clean",
+    "truncated",
+    "corrupt_headers",
+    "foreign",
+    "clean.gz",
+    "truncated.gz",
+    "corrupt_headers.gz",
+]
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("columns", [COLUMNS, None])
+def test_runs_decode_as_single_records(captures, monkeypatch, name, columns):
+    for options in ({}, {"batch_packets": 384}):
+        frames, stats, dec_stats, _info, _warns = _assert_same_decode(
+            captures[name], monkeypatch, columns, **options
+        )
+        assert frames and dec_stats["decoded"] > 2000
+    if name.startswith("corrupt"):
+        assert stats["problems"]["resync"] >= 1 and stats["problems"]["snapped_record"] == 1
+        assert stats["problems"]["damaged_lidar_packet"] == 1 and stats["stray"]["tcp"] == 1
+    if name.startswith("truncated"):
+        assert stats["problems"]["truncated"] == 1
+    if name == "foreign":
+        assert stats["stray"]["other_lidar"] == 1 and stats["stray"]["arp"] == 1
+        assert dec_stats["difop"] == 5
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_nmea_pass_skips_runs_as_single_records(captures, monkeypatch, name):
+    _assert_same_nmea(captures[name], monkeypatch)
+
+
+@pytest.mark.parametrize("name", ["clean", "corrupt_headers", "foreign", "truncated.gz"])
+def test_classified_runs_keep_every_datagram_and_count(captures, monkeypatch, name):
+    """Every datagram once; all but NMEA in capture order, NMEA in its own order."""
+    path = captures[name]
+    monkeypatch.setattr(packets, "_BATCHED_READS", True)
+    s_new, s_old = packets.ReadStats(), packets.ReadStats()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        new = []
+        runs = 0
+        for kind, d in packets.iter_classified_runs(path, stats=s_new):
+            if isinstance(d, packets.DatagramRun):
+                runs += 1
+                new += [(kind, x) for x in d.datagrams()]
+            else:
+                new.append((kind, d))
+        old = list(packets.iter_classified(path, stats=s_old))
+    assert runs > 3
+    assert s_new.to_dict() == s_old.to_dict()
+    assert [x for x in new if x[0] != "nmea"] == [x for x in old if x[0] != "nmea"]
+    assert [x for x in new if x[0] == "nmea"] == [x for x in old if x[0] == "nmea"]
+    for _kind, d in new:
+        assert type(d.payload) is bytes and type(d.time_ns) is int
+
+
+def test_run_times_match_single_record_times(captures):
+    for _kind, d in packets.iter_classified_runs(captures["clean"]):
+        if isinstance(d, packets.DatagramRun):
+            assert d.time_s.tolist() == [x.time_s for x in d.datagrams()]
+
+
+@pytest.mark.skipif(not SMALL_DRIVE.is_file(), reason="simulated drive not generated")
+def test_simulated_drive_decodes_the_same(monkeypatch):
+    _assert_same_decode(SMALL_DRIVE, monkeypatch, COLUMNS[:7], batch_packets=384)
+    _assert_same_decode(SMALL_DRIVE, monkeypatch, None)
+    _assert_same_nmea(SMALL_DRIVE, monkeypatch)
+
+
+@pytest.mark.parametrize(
+    "rel",
+    [
+        "robosense-helios16p-nebula/helios_from_nebula_bag.DERIVED.pcap",
+        "robosense-helios16p-nebula/rosbag2_2023_08_03-11_02_46",
+        "vlp16-rust-lidar-utils/velodyne_vlp16.pcap",
+    ],
+)
+def test_real_captures_decode_the_same(monkeypatch, rel):
+    path = REAL / rel
+    if not path.exists():
+        pytest.skip("shared real captures not present")
+    _assert_same_decode(path, monkeypatch, COLUMNS)
+    _assert_same_decode(path, monkeypatch, None)
+
+
+@pytest.mark.parametrize("batch", [1, 7, 128])
+@pytest.mark.parametrize("difop_at", [None, 0, 300])
+def test_feed_packets_equals_feed(batch, difop_at):
+    """Rows fed at once give the frames, counts and clock choice of feeding them one by one,
+    whatever the batch size and whether the DIFOP has come yet."""
+    pk = _msop(1500)
+    pk[40, 0] = 0  # a bad magic among them
+    t = 1.7e9 + np.arange(1500) * PKT_NS * 1e-9
+    t[77] = np.nan
+    difop = rs16.encode_difop(time_s=1.7e9, rpm=600, vertical_deg=rs16.NOMINAL_VERTICAL_DEG)
+    cuts = [0, 3, 4, 250, 251, 900, 1500]
+
+    def run(batched: bool):
+        dec = make_decoder("rs16", batch_packets=batch, columns=COLUMNS, wait_for_difop_packets=400)
+        frames = []
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+                if difop_at is not None and a <= difop_at < b:
+                    frames += dec.feed(float(t[a]), difop)
+                if batched:
+                    frames += dec.feed_packets(t[a:b], pk[a:b])
+                else:
+                    for i in range(a, b):
+                        frames += dec.feed(None if np.isnan(t[i]) else float(t[i]), pk[i].tobytes())
+            frames += dec.finish()
+        return frames, dec.stats, repr(dec.info)
+
+    new, old = run(True), run(False)
+    _assert_same_frames(new[0], old[0])
+    assert new[1:] == old[1:]
