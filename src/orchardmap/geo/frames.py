@@ -222,7 +222,13 @@ def utm2geodetic(easting_m, northing_m, epsg: int):
 
 
 def _stack(rows, shape):
-    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2).reshape(shape + (3, 3))
+    # element by element into one array: a few µs for the per-frame knots (np.stack of
+    # nested lists costs ten times that)
+    out = np.empty(shape + (3, 3))
+    for i, row in enumerate(rows):
+        for j, v in enumerate(row):
+            out[..., i, j] = v
+    return out
 
 
 def rot_x(angle_deg):
