@@ -598,8 +598,9 @@ def test_host_time_missing_falls_back_to_the_lidar_clock():
     assert f["time_s"].min() == pytest.approx(t[0], abs=1e-3)
 
 
+@pytest.mark.parametrize("batch", [7, 384])  # frames across batches, frames inside one
 @pytest.mark.parametrize("dual", [False, True])
-def test_columns_option_gives_the_same_frames_as_columns(dual):
+def test_columns_option_gives_the_same_frames_as_columns(dual, batch):
     from orchardmap.sensors._stream import ColumnFrame
 
     t, az, dist, inten = packets(200, az0=30000, seed=3, dual=dual)
@@ -607,7 +608,7 @@ def test_columns_option_gives_the_same_frames_as_columns(dual):
     opts = dict(
         vertical_deg=ROS_ANGLES,
         time_source="lidar",
-        batch_packets=7,
+        batch_packets=batch,
         return_mode="dual" if dual else "single",
     )
     ref = decode_all(make_decoder("rs16", **opts), t, pk)

@@ -93,17 +93,26 @@ class FrameAssembler:
     def emit_columns(self, cols: dict, point_frame: np.ndarray, last_frame: int) -> list:
         """Like :meth:`emit` from columns (field name -> array of the batch's length, or scalar).
 
-        The fields are written straight into the open frame's buffer, so a point is written once
-        whichever batch its frame started in.
+        A frame that starts and ends in this batch gets slices of the batch's arrays; one that
+        spans batches is written straight into the open frame's buffer, so a point is written
+        once whichever batch its frame started in.
         """
         frames: list[np.ndarray] = []
         n = point_frame.shape[0]
         start = 0
+        # the frame number in the array's own dtype: a Python int would have the whole array
+        # converted for every search
+        as_frame = point_frame.dtype.type
         while True:
             if self.frame >= last_frame:
                 end = n
             else:
-                end = int(np.searchsorted(point_frame, self.frame, side="right"))
+                end = int(np.searchsorted(point_frame, as_frame(self.frame), side="right"))
+                if self.columns is not None and not self._fill:
+                    # the whole frame is in this batch: its columns are slices of the batch's
+                    frames.append(self._slice_frame(cols, start, end))
+                    start = end
+                    continue
             if end > start:
                 self._append(cols, start, end)
             if self.frame >= last_frame:
@@ -145,6 +154,26 @@ class FrameAssembler:
             v = cols[name]
             bufs[name][f:need] = v[a:b] if isinstance(v, np.ndarray) else v
         self._fill = need
+
+    def _slice_frame(self, cols: dict, a: int, b: int) -> ColumnFrame:
+        """Close a frame that lies wholly in one batch, without copying its columns."""
+        k = b - a
+        out = {}
+        for name in self.columns:
+            want = POINT_DTYPE.fields[name][0]
+            v = cols[name]
+            if isinstance(v, np.ndarray):
+                v = v[a:b]
+                if v.dtype != want:
+                    v = v.astype(want)
+            else:
+                v = np.full(k, v, want)
+            out[name] = v
+        if k:
+            self._cap_hint = max(1024, int(k * 1.15))
+        self.frame += 1
+        self.frames_out += 1
+        return ColumnFrame(out, k)
 
     def close(self) -> np.ndarray:
         if self.columns is not None:
