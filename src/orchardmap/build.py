@@ -758,16 +758,28 @@ def run_build(
 
     def process(p: _Pending) -> None:
         c0 = time.perf_counter()
-        xyz = p.xyz
         fn = attitude_fn_for(p)
-        xyz_row, valid = georeference_points(
-            xyz,
+        # only the points something reads are georeferenced: the canopy (map, self-checks),
+        # every kept point for the points file, the true trunk points for the truth check
+        band_truth = None
+        if truth is not None and tcent is not None and truth.labels is not None:
+            band_truth = truth.point_labels(p.pts["packet"], p.pts["slot"]) == 2
+        if writer is not None:
+            need = p.keep
+        else:
+            need = p.keep & ~p.is_ground
+            if band_truth is not None:
+                need |= p.keep & band_truth
+        idx = np.flatnonzero(need)
+        xyz_sel, valid = georeference_points(
+            p.xyz,
             p.time_s,
             traj,
             mount_rotation=geo.r_mount,
             lever_arm_m=geo.lever_arm_m,
             row_angle_deg=row_angle,
             attitude=fn,
+            index=idx,
         )
         if fn is not None and use_ground:
             a = fn(np.array([p.t_mid]))
@@ -779,19 +791,22 @@ def run_build(
         pts_drop["fix_gap"] += int(np.count_nonzero(~valid))
         pts_drop["not_steady"] += int(np.count_nonzero(valid & ~p.keep))
         canopy = keep & ~p.is_ground
-        counts["points_kept"] += int(np.count_nonzero(keep))
-        counts["points_ground"] += int(np.count_nonzero(keep & p.is_ground))
-        counts["points_canopy"] += int(np.count_nonzero(canopy))
-        if not keep.any():
+        n_keep = int(np.count_nonzero(keep))
+        n_canopy = int(np.count_nonzero(canopy))
+        counts["points_kept"] += n_keep
+        counts["points_ground"] += n_keep - n_canopy
+        counts["points_canopy"] += n_canopy
+        if not n_keep:
             return
         counts["frames_used"] += 1
         pid = p.pass_id
-        cidx = np.flatnonzero(canopy)
+        sel_canopy = canopy[idx]  # which of the georeferenced points are canopy
+        every = n_canopy == idx.shape[0]
+        cidx = idx if every else idx[sel_canopy]
         if cidx.size:
             cp = pid[cidx]
-            # the canopy rows once (np.take along axis 0: several times faster than fancy row
-            # indexing), then one chunk per pass present in the frame (normally one)
-            xc = np.take(xyz_row, cidx, axis=0)
+            # np.take along axis 0: several times faster than fancy row indexing
+            xc = xyz_sel if every else np.take(xyz_sel, np.flatnonzero(sel_canopy), axis=0)
             ic = p.pts["intensity"][cidx]
             one_pass = bool(cp[0] == cp[-1]) and bool(np.all(cp == cp[0]))
             for v in cp[:1] if one_pass else np.unique(cp):
@@ -818,16 +833,17 @@ def run_build(
             stage["self_checks"] += time.perf_counter() - c2
         if writer is not None:
             c3 = time.perf_counter()
-            k = np.flatnonzero(keep)
-            writer.write(xyz_row[k], p.pts[k], p.time_s[k], p.is_ground[k], pid[k])
+            kv = valid[idx]  # idx holds every kept point here
+            k = idx[kv]
+            writer.write(xyz_sel[kv], p.pts[k], p.time_s[k], p.is_ground[k], pid[k])
             stage["points_file"] += time.perf_counter() - c3
         if truth is not None and tcent is not None:
-            if truth.labels is not None:
+            if band_truth is not None:
                 # the points truly on a trunk: where the build put them vs the true trunk axis
-                band = keep & (truth.point_labels(p.pts["packet"], p.pts["slot"]) == 2)
+                band = keep & band_truth
             else:
                 band = keep & ~p.is_ground & (p.height_m > 0.25) & (p.height_m < 0.55)
-            tcent.add(np.compress(band, xyz_row[:, :2], axis=0))
+            tcent.add(np.compress(band[idx], xyz_sel[:, :2], axis=0))
 
     def release_ready(final: bool = False) -> None:
         while pending:

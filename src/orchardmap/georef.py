@@ -154,6 +154,7 @@ def georeference_points(
     row_angle_deg: float,
     attitude: AttitudeFn | None = None,
     knot_dt_s: float = 0.01,
+    index: np.ndarray | None = None,
 ):
     """Row-frame coordinates of LiDAR points, each at the pose of its own time.
 
@@ -168,13 +169,17 @@ def georeference_points(
         See :func:`knot_transforms`.
     knot_dt_s : float
         Knot spacing, seconds.
+    index : ndarray of int, shape (M,), optional
+        Increasing positions of the only points to transform (the knots still span all
+        ``time_s``, so each of them gets exactly the coordinates it gets without ``index``).
 
     Returns
     -------
-    xyz_row : ndarray of float64, shape (N, 3)
+    xyz_row : ndarray of float64, shape (N, 3), or (M, 3) with ``index``
         Row-frame metres (NaN where not covered).
     valid : ndarray of bool, shape (N,)
-        The pose at the point's time was covered by the track (both neighbouring knots).
+        The pose at the point's time was covered by the track (both neighbouring knots), for
+        every point.
     """
     n = xyz.shape[0]
     if n == 0:
@@ -188,7 +193,10 @@ def georeference_points(
         row_angle_deg=row_angle_deg,
         attitude=attitude,
     )
-    out = apply_transforms(xyz, time_s, knots, m, b)
+    if index is None:
+        out = apply_transforms(xyz, time_s, knots, m, b)
+    else:
+        out = apply_transforms(np.take(xyz, index, axis=0), np.take(time_s, index), knots, m, b)
     if kvalid.all():
         return out, np.ones(n, bool)
     nk = knots.size
@@ -196,5 +204,5 @@ def georeference_points(
     u = (np.asarray(time_s, np.float64) - knots[0]) / dt if dt > 0 else np.zeros(n)
     k = np.clip(u.astype(np.int64), 0, max(nk - 2, 0))
     valid = kvalid[k] & kvalid[np.minimum(k + 1, nk - 1)]
-    out[~valid] = np.nan
+    out[~(valid if index is None else valid[index])] = np.nan
     return out, valid
