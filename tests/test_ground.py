@@ -116,6 +116,34 @@ def test_fit_plane_exact():
     assert np.all(np.isnan(fit_plane_lstsq(np.array([[0, 0, 0], [1, 1, 1], [2, 2, 2.0]]))))
 
 
+def test_fit_plane_far_from_origin():
+    # centred accumulation: the normal does not suffer from where the points lie
+    g = np.random.default_rng(3)
+    n = np.array([0.1, -0.7, 0.7])
+    n /= np.linalg.norm(n)
+    u = np.cross(n, [1, 0, 0])
+    v = np.cross(n, u)
+    pts = g.normal(size=(200, 1)) * u + g.normal(size=(200, 1)) * v - 1.2 * n
+    p = fit_plane_lstsq(pts + [4e5, -6e6, 2e3])
+    np.testing.assert_allclose(p[:3] * np.sign(p[:3] @ n), n, atol=1e-9)
+
+
+def test_float32_frame_as_float64(frame):
+    # the build passes float32 frames: scored in float32, the same split as in float64
+    xyz, _ = frame
+    a = segment_ground(xyz, expected_normal=UP_LIDAR, seed=3)
+    b = segment_ground(xyz.astype(np.float32), expected_normal=UP_LIDAR, seed=3)
+    assert np.count_nonzero(a.is_ground != b.is_ground) <= 2
+    np.testing.assert_allclose(b.plane, a.plane, atol=1e-6)
+    assert b.height_m.dtype == np.float64
+    np.testing.assert_allclose(b.height_m, a.height_m, atol=1e-5)
+    x = xyz.astype(np.float32)
+    x[::7] = np.nan
+    c = segment_ground(x, expected_normal=UP_LIDAR, seed=3)
+    assert not c.is_ground[::7].any() and np.isnan(c.height_m[::7]).all()
+    assert np.isfinite(np.delete(c.height_m, np.s_[::7])).all()
+
+
 def test_flat_ground_recovers_mount_plane(frame):
     xyz, lab = frame
     res = segment_ground(xyz, expected_normal=UP_LIDAR, seed=1)
@@ -175,7 +203,8 @@ def test_seed_plane_used_and_cheap(frame):
     assert only_seed.seeded and only_seed.iterations == 1
     np.testing.assert_allclose(only_seed.plane, first.plane, atol=1e-3)
     again = segment_ground(xyz, expected_normal=UP_LIDAR, seed_plane=first.plane, seed=0)
-    assert again.iterations <= 1 + 64  # the seed meets the stopping bound after one batch
+    # a good seed sets the stopping bound below one batch, and no more is drawn
+    assert again.seeded and again.iterations < 64
     np.testing.assert_allclose(again.plane, first.plane, atol=1e-3)
 
 

@@ -13,13 +13,15 @@ drawn, fitted and scored at once):
 ``"constrained"`` (default)
     3-point samples; hypotheses whose normal is more than ``max_normal_angle_deg`` from the
     ground normal expected from the mount (``expected_normal``, LiDAR frame) are rejected
-    before scoring; the first hypothesis is the previous frame's plane (``seed_plane``)
-    refitted on its own inliers; hypotheses are ranked on a fixed random subset of the frame
-    (``score_points``) and sampling stops as soon as the standard RANSAC bound for
-    ``confidence`` is met; the winner is refitted by least squares on its inliers of the whole
-    frame. An optional local pass (``local_cell_m``) follows uneven ground: per cell of a coarse
-    grid laid in the plane, a robust local ground height over the plane replaces zero.
+    before scoring; the first hypothesis is the previous frame's plane (``seed_plane``) as it
+    is; hypotheses are ranked on a fixed random subset of the frame (``score_points``) and
+    sampling stops as soon as the standard RANSAC bound for ``confidence`` is met; the winner
+    is refitted by least squares on its inliers of the whole frame. An optional local pass
+    (``local_cell_m``) follows uneven ground: per cell of a coarse grid laid in the plane, a
+    robust local ground height over the plane replaces zero.
 
+float32 points (as decoded) are scored and measured in float32, which is accurate to
+micrometres over a frame; planes are always fitted in float64 on centred coordinates.
 Everything is deterministic for a given ``seed`` (or ``rng``). Points are in the LiDAR frame,
 metres; a plane is ``(a, b, c, d)`` with ``a x + b y + c z + d = 0``, ``(a, b, c)`` a unit
 normal pointing up (towards ``expected_normal`` when given, else towards the sensor origin).
@@ -99,7 +101,7 @@ class GroundResult:
     @property
     def ok(self) -> bool:
         """A plane was found."""
-        return bool(np.all(np.isfinite(self.plane)))
+        return all(map(math.isfinite, np.ravel(self.plane).tolist()))
 
 
 def plane_distance_m(xyz: np.ndarray, plane: np.ndarray) -> np.ndarray:
@@ -141,30 +143,52 @@ def fit_plane_lstsq(xyz: np.ndarray) -> np.ndarray:
     >>> np.round(np.abs(p), 6).tolist()
     [0.0, 0.0, 1.0, 1.0]
     """
-    xyz = np.asarray(xyz, dtype=np.float64)
+    xyz = np.asarray(xyz)
+    if xyz.dtype not in (np.float32, np.float64):
+        xyz = xyz.astype(np.float64)
     if xyz.shape[0] < 3:
         return np.full(4, np.nan)
-    # the column means as one matrix-vector product (``mean(axis=0)`` of an (N, 3) array is a
-    # slow strided reduction) and the scatter from the raw second moments, without the
-    # centred copy: LiDAR-frame points lie within tens of metres, where the cancellation
-    # costs ~1e-10 relative, far below any plane's thickness
+    return _fit_centred(xyz, np.asarray(xyz[0], dtype=np.float64))
+
+
+def _fit_centred(xyz: np.ndarray, centre_m: np.ndarray) -> np.ndarray:
+    """Least-squares plane through points ``xyz`` (M, 3), M >= 3, float32 or float64.
+
+    The scatter is accumulated in float64 on coordinates relative to ``centre_m`` (3,), any
+    point near the cloud: what is left of the mean is removed exactly afterwards, so the
+    result does not depend on where the cloud lies. NaN plane when the points are collinear.
+    """
     n_pts = xyz.shape[0]
-    c = (np.ones(n_pts) @ xyz) / n_pts
-    cov = xyz.T @ xyz - n_pts * np.outer(c, c)
+    # one pass casts, transposes and centres; the rows of ``r`` are then contiguous, where
+    # six 1-D dot products beat a (3, M) @ (M, 3) product (which BLAS handles poorly)
+    r = np.empty((3, n_pts))
+    np.subtract(xyz.T, centre_m[:, None], out=r)
+    rx, ry, rz = r
+    s = r.sum(axis=1)
+    xx, xy, xz, yy, yz, zz = rx @ rx, rx @ ry, rx @ rz, ry @ ry, ry @ rz, rz @ rz
+    cov = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]) - np.outer(s, s / n_pts)
     w, v = np.linalg.eigh(cov)
-    if w[1] <= 1e-12 * max(w[2], 1e-300):
+    if not w[1] > 1e-12 * max(w[2], 1e-300):
         return np.full(4, np.nan)
     n = v[:, 0]
-    return np.array([n[0], n[1], n[2], -n @ c])
+    return np.array([n[0], n[1], n[2], -(n @ (centre_m + s / n_pts))])
 
 
-def _planes_from_samples(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Planes through batched samples ``s`` (B, n, 3): unit normals (B, 3), offsets (B,).
+def _planes_from_samples(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Planes through batched samples ``s`` (B, n, 3), computed in float64.
 
-    Degenerate samples give a zero normal (and are rejected by the caller).
+    Returns unit normals (B, 3), offsets (B,) and which samples were not degenerate (B,);
+    degenerate samples get a zero normal.
     """
+    s = s.astype(np.float64, copy=False)
     if s.shape[1] == 3:
-        n = np.cross(s[:, 1] - s[:, 0], s[:, 2] - s[:, 0])
+        u = s[:, 1] - s[:, 0]
+        v = s[:, 2] - s[:, 0]
+        # the cross product spelt out: np.cross costs twice as much on (B, 3)
+        n = np.empty_like(u)
+        n[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+        n[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+        n[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
         c = s[:, 0]
     else:
         c = s.mean(axis=1)
@@ -176,31 +200,46 @@ def _planes_from_samples(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n[flat] = 0.0
     norm = np.linalg.norm(n, axis=1)
     good = norm > 1e-12
-    n[good] /= norm[good, None]
-    n[~good] = 0.0
+    n /= np.where(good, norm, 1.0)[:, None]
+    n *= good[:, None]
     d = -np.einsum("bi,bi->b", n, c)
-    return n, d
+    return n, d, good
 
 
-def _count_inliers(xyz32: np.ndarray, n: np.ndarray, d: np.ndarray, thr: float) -> np.ndarray:
-    """Inlier count of each hypothesis (B,) against points (N, 3) float32."""
+def _homogeneous_t32(xyz: np.ndarray) -> np.ndarray:
+    """Points (N, 3) as float32 rows x, y, z and a row of ones, shape (4, N)."""
+    out = np.empty((4, xyz.shape[0]), dtype=np.float32)
+    out[:3] = xyz.T
+    out[3] = 1.0
+    return out
+
+
+def _count_inliers(pts4t: np.ndarray, n: np.ndarray, d: np.ndarray, thr: float) -> np.ndarray:
+    """Inlier count (B,) of each hypothesis (normals (B, 3), offsets (B,)).
+
+    ``pts4t`` is the (4, N) float32 array of :func:`_homogeneous_t32`: one product gives the
+    signed distances, offset included.
+    """
     nb = n.shape[0]
+    n_pts = pts4t.shape[1]
     out = np.empty(nb, dtype=np.int64)
-    step = max(1, _SCORE_BLOCK_ELEMENTS // max(1, xyz32.shape[0]))
-    n32 = n.astype(np.float32)
-    d32 = d.astype(np.float32)
-    xt = xyz32.T
+    step = max(1, _SCORE_BLOCK_ELEMENTS // max(1, n_pts))
+    h = np.empty((nb, 4), dtype=np.float32)
+    h[:, :3] = n
+    h[:, 3] = d
+    # a row sum over the mask's bytes is vectorised when accumulated in int16 (4x faster than
+    # count_nonzero along an axis); int16 holds any count below 32768
+    acc = np.int16 if n_pts < 32768 else np.int64
     for s in range(0, nb, step):
         # hypotheses along rows: the count runs over contiguous memory
-        dist = n32[s : s + step] @ xt
-        dist += d32[s : s + step, None]
+        dist = h[s : s + step] @ pts4t
         np.abs(dist, out=dist)
-        out[s : s + step] = np.count_nonzero(dist < thr, axis=1)
+        out[s : s + step] = (dist < thr).view(np.uint8).sum(axis=1, dtype=acc)
     return out
 
 
 def _orient_up(plane: np.ndarray, expected_normal: np.ndarray | None) -> np.ndarray:
-    if not np.all(np.isfinite(plane)):
+    if not all(map(math.isfinite, plane.tolist())):
         return plane
     flip = (plane[:3] @ expected_normal < 0) if expected_normal is not None else plane[3] < 0
     return -plane if flip else plane
@@ -210,10 +249,11 @@ def _normalise_expected(expected_normal) -> np.ndarray | None:
     if expected_normal is None:
         return None
     e = np.asarray(expected_normal, dtype=np.float64).reshape(-1)
-    if e.shape != (3,) or not np.all(np.isfinite(e)) or np.linalg.norm(e) == 0:
+    norm = math.hypot(*e.tolist()) if e.shape == (3,) else math.nan
+    if not (math.isfinite(norm) and norm > 0):
         raise InputError(
             f"expected_normal must be 3 finite numbers, not zero; got {expected_normal!r}")
-    return e / np.linalg.norm(e)
+    return e / norm
 
 
 def _check_seed_plane(seed_plane) -> np.ndarray | None:
@@ -222,40 +262,60 @@ def _check_seed_plane(seed_plane) -> np.ndarray | None:
     p = np.asarray(seed_plane, dtype=np.float64).reshape(-1)
     if p.shape != (4,):
         raise InputError(f"seed_plane must be (a, b, c, d); got shape {p.shape}")
-    if not np.all(np.isfinite(p)):
+    v = p.tolist()
+    if not all(map(math.isfinite, v)):
         return None
-    norm = np.linalg.norm(p[:3])
+    norm = math.hypot(*v[:3])
     if norm == 0:
         return None
     return p / norm
 
 
+def _distance(pts: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """Signed distances (N,) of points (N, 3) from ``plane``, in the points' float dtype.
+
+    float32 points give float32 distances, accurate to a few micrometres within the 20 m of a
+    LiDAR frame: far below the data's own resolution, at half the cost of float64.
+    """
+    p = plane.astype(pts.dtype)
+    dist = pts @ p[:3]
+    dist += p[3]
+    return dist
+
+
 def _refit(
-    xyz: np.ndarray, plane: np.ndarray, thr: float, rounds: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    pts: np.ndarray, plane: np.ndarray, thr: float, rounds: int, last: bool = True,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Least-squares refit on the inliers, ``rounds`` times.
 
-    Returns (plane, inlier mask, signed distances), the last two of the returned plane.
+    ``pts`` (N, 3) float32 or float64. Returns (plane, inlier mask, signed distances in the
+    points' dtype), the last two of the returned plane; with ``last=False`` they are not
+    computed for a refitted plane (None).
     """
-    dist = plane_distance_m(xyz, plane)
+    if rounds == 0 and not last:
+        return plane, None, None
+    dist = _distance(pts, plane)
     mask = np.abs(dist) < thr
-    for _ in range(rounds):
+    for k in range(rounds):
         if np.count_nonzero(mask) < 3:
             break
-        new = fit_plane_lstsq(np.compress(mask, xyz, axis=0))  # compress: 4x a boolean index
-        if not np.all(np.isfinite(new)):
+        # centred on the foot of the perpendicular from the sensor, a point of the ground
+        new = _fit_centred(np.compress(mask, pts, axis=0), -plane[3] * plane[:3])
+        if not math.isfinite(new[0]):
             break
         if new[:3] @ plane[:3] < 0:
             new = -new
         plane = new
-        dist = plane_distance_m(xyz, plane)
+        if k == rounds - 1 and not last:
+            return plane, None, None
+        dist = _distance(pts, plane)
         mask = np.abs(dist) < thr
     return plane, mask, dist
 
 
 def _local_pass(
-    xyz: np.ndarray, plane: np.ndarray, thr: float, cell_m: float, min_cell_points: int,
-    max_offset_m: float, quantile: float = 0.1,
+    xyz: np.ndarray, h: np.ndarray, plane: np.ndarray, thr: float, cell_m: float,
+    min_cell_points: int, max_offset_m: float, quantile: float = 0.1,
 ) -> tuple[np.ndarray, int]:
     """Ground mask relative to a per-cell ground height over the plane.
 
@@ -264,17 +324,19 @@ def _local_pass(
     ``max_offset_m`` of the plane: the lowest surface of a cell is its ground, whatever stands
     on it, as long as it is near the plane (a cell that sees only crown stays on the plane). A
     point is ground if it lies within ``thr`` of its cell's height. Cells with fewer than
-    ``min_cell_points`` candidates keep height 0.
+    ``min_cell_points`` candidates keep height 0. ``xyz`` (N, 3) float32 or float64, ``h`` (N,)
+    the signed distances of the points from ``plane``, metres.
     """
-    h = plane_distance_m(xyz, plane)
     n = plane[:3]
     # Two in-plane axes: any vector not parallel to n, then the cross products.
     a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u_ax = np.cross(n, a)
     u_ax /= np.linalg.norm(u_ax)
     v_ax = np.cross(n, u_ax)
-    cu = np.floor(xyz @ u_ax / cell_m).astype(np.int64)
-    cv = np.floor(xyz @ v_ax / cell_m).astype(np.int64)
+    # both in-plane coordinates in one product, in the points' own dtype
+    uv = xyz @ (np.stack([u_ax, v_ax], axis=1) / cell_m).astype(xyz.dtype)
+    cu = np.floor(uv[:, 0]).astype(np.int64)
+    cv = np.floor(uv[:, 1]).astype(np.int64)
     cu -= cu.min()
     cv -= cv.min()
     cell = cu * (cv.max() + 1) + cv
@@ -334,7 +396,7 @@ def segment_ground(
     max_normal_angle_deg : float
         Cone half-angle of the normal constraint, degrees.
     seed_plane : array_like, shape (4,), optional
-        Previous frame's plane; ``constrained`` tries it (refitted on its inliers) first.
+        Previous frame's plane; ``constrained`` tries it first.
     confidence : float, optional
         Stop once the probability of having drawn an all-inlier sample reaches this. Default
         0.999 (constrained) or Open3D's 0.99999999 (paper; with 50-point samples the bound
@@ -344,7 +406,9 @@ def segment_ground(
         hypotheses are ranked on and the winner is refitted on (constrained only); the final
         inlier test covers the whole frame.
     refit_rounds : int
-        Least-squares refits of the winner on its inliers in the subset (constrained).
+        Least-squares refits of the winner on its inliers (constrained): the last on the whole
+        frame, the others on the scoring subset; a winning ``seed_plane`` (a fitted plane
+        already) gets the whole-frame one only.
     local_cell_m : float, optional
         Cell size of the local pass for uneven ground (constrained); off when None.
     local_min_points : int
@@ -399,12 +463,19 @@ def segment_ground(
     thr = float(distance_threshold_m)
 
     n_all = xyz.shape[0]
-    if np.isfinite(xyz.sum(dtype=np.float64)):  # fast path: no NaN or inf anywhere
-        idx_f = np.arange(n_all)
-        pts = xyz.astype(np.float64, copy=False)
+    # float32 frames (as decoded) are kept as they are: distances and scores are computed in
+    # float32, only the plane fits in float64
+    if xyz.dtype != np.float32 and xyz.dtype != np.float64:
+        xyz = xyz.astype(np.float64)
+    flat = xyz.reshape(-1)
+    # fast path, no NaN or inf anywhere: the sum of squares is then finite (short of
+    # coordinates beyond 1e19 m, which the exact test below handles as well)
+    if np.isfinite(flat @ flat):
+        idx_f = None
+        pts = xyz
     else:
         idx_f = np.flatnonzero(np.all(np.isfinite(xyz), axis=1))
-        pts = xyz[idx_f].astype(np.float64, copy=False)
+        pts = xyz[idx_f]
     nf = pts.shape[0]
     is_ground = np.zeros(n_all, dtype=bool)
     if nf < max(3, ransac_n):
@@ -435,7 +506,7 @@ def _ransac_bound(w: float, ransac_n: int, confidence: float) -> float:
 def _paper(pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, confidence,
            rng) -> GroundResult:
     nf = pts.shape[0]
-    pts32 = pts.astype(np.float32)
+    pts4t = _homogeneous_t32(pts)
     best_count = -1
     best_plane = np.full(4, np.nan)
     rejected = 0
@@ -445,15 +516,14 @@ def _paper(pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, confidenc
     while done < needed:
         b = min(batch, needed - done)
         sample = rng.integers(0, nf, size=(b, ransac_n))
-        n, d = _planes_from_samples(pts[sample])
-        good = np.any(n != 0, axis=1)
+        n, d, good = _planes_from_samples(pts[sample])
         rejected += int(b - np.count_nonzero(good))
         if np.any(good):
-            counts = _count_inliers(pts32, n[good], d[good], thr)
+            counts = _count_inliers(pts4t, n[good], d[good], thr)
             k = int(np.argmax(counts))
             if counts[k] > best_count:
                 best_count = int(counts[k])
-                best_plane = np.r_[n[good][k], d[good][k]]
+                best_plane = np.append(n[good][k], d[good][k])
                 # Open3D's early exit, checked per batch instead of per draw.
                 needed = int(min(max_iterations, math.ceil(
                     _ransac_bound(best_count / nf, ransac_n, confidence))))
@@ -466,7 +536,7 @@ def _paper(pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, confidenc
     if not np.all(np.isfinite(plane)):
         plane = best_plane
     plane = _orient_up(plane, expected)
-    is_ground[idx_f[mask]] = True
+    is_ground[mask if idx_f is None else idx_f[mask]] = True
     inl = int(np.count_nonzero(mask))
     return GroundResult(
         is_ground, plane, inl, done, "paper", inl / nf,
@@ -475,7 +545,7 @@ def _paper(pts, idx_f, n_all, thr, ransac_n, max_iterations, expected, confidenc
 
 
 def _angle_deg(plane: np.ndarray, expected: np.ndarray | None) -> float:
-    if expected is None or not np.all(np.isfinite(plane)):
+    if expected is None or not all(map(math.isfinite, plane.tolist())):
         return math.nan
     return math.degrees(math.acos(min(1.0, abs(float(plane[:3] @ expected)))))
 
@@ -491,7 +561,7 @@ def _constrained(
         sub = np.take(pts, rng.integers(0, nf, size=score_points), axis=0)
     else:
         sub = pts
-    sub32 = sub.astype(np.float32)
+    sub4t = _homogeneous_t32(sub)
     ns = sub.shape[0]
     cos_max = math.cos(math.radians(max_angle_deg))
 
@@ -504,10 +574,10 @@ def _constrained(
 
     if seedp is not None:
         iterations += 1
-        sp, smask, _ = _refit(sub, seedp, thr, 1)
-        if expected is None or abs(sp[:3] @ expected) >= cos_max:
-            best_count = int(np.count_nonzero(smask))
-            best_plane = sp
+        # scored as it is: the previous frame's plane is a whole-frame fit already
+        if expected is None or abs(seedp[:3] @ expected) >= cos_max:
+            best_count = int(np.count_nonzero(np.abs(_distance(sub, seedp)) < thr))
+            best_plane = seedp
             seeded = True
         else:
             rejected += 1
@@ -518,21 +588,23 @@ def _constrained(
     if best_count > 0:
         needed = min(max_iterations, _bound(best_count))
     while iterations < needed:
-        b = int(min(_BATCH_CONSTRAINED, max_iterations - iterations))
+        # no more draws than the bound asks for: the seed alone mostly sets it below a batch
+        b = int(min(_BATCH_CONSTRAINED, max_iterations - iterations,
+                    math.ceil(needed - iterations)))
         sample = rng.integers(0, ns, size=(b, ransac_n))
-        n, d = _planes_from_samples(sub[sample])
-        norm_ok = np.any(n != 0, axis=1)
+        n, d, norm_ok = _planes_from_samples(sub[sample])
         if expected is not None:
-            cosang = np.abs(n @ expected)
-            norm_ok &= cosang >= cos_max
+            norm_ok &= np.abs(n @ expected) >= cos_max
         iterations += b
-        rejected += int(b - np.count_nonzero(norm_ok))
-        if np.any(norm_ok):
-            counts = _count_inliers(sub32, n[norm_ok], d[norm_ok], thr)
+        ok = np.flatnonzero(norm_ok)
+        rejected += b - ok.size
+        if ok.size:
+            n, d = n[ok], d[ok]
+            counts = _count_inliers(sub4t, n, d, thr)
             k = int(np.argmax(counts))
             if counts[k] > best_count:
                 best_count = int(counts[k])
-                best_plane = np.r_[n[norm_ok][k], d[norm_ok][k]]
+                best_plane = np.append(n[k], d[k])
                 seeded = False
                 needed = min(max_iterations, _bound(best_count))
 
@@ -541,32 +613,32 @@ def _constrained(
         logger.debug("no plane hypothesis passed the normal constraint in %d draws", iterations)
         return GroundResult(is_ground, best_plane, 0, iterations, "constrained", 0.0,
                             rejected=rejected, stats={"reason": "no admissible plane"})
-    # The first refits run on the scoring subset; the last one, on the whole frame, pins the
-    # plane where the ground is uneven and many planes hold about as many inliers.
-    plane, _, _ = _refit(sub, best_plane, thr, max(refit_rounds - 1, 0))
+    # The first refits run on the scoring subset (not for a winning seed, which is a refitted
+    # plane already); the last one, on the whole frame, pins the plane where the ground is
+    # uneven and many planes hold about as many inliers.
+    plane = best_plane
+    if not seeded:
+        plane, _, _ = _refit(sub, plane, thr, max(refit_rounds - 1, 0), last=False)
     # the whole-frame refit's mask and distances belong to its plane; orienting the plane up
     # only flips the sign of the distances (bit for bit), so they are not computed again
-    if refit_rounds > 0:
-        plane, mask, dist = _refit(pts, plane, thr, 1)
-    else:
-        dist = plane_distance_m(pts, plane)
-        mask = np.abs(dist) < thr
+    plane, mask, dist = _refit(pts, plane, thr, 1 if refit_rounds > 0 else 0)
+    height = dist.astype(np.float64, copy=False)
     up = _orient_up(plane, expected)
     if up is not plane:
-        np.negative(dist, out=dist)
+        np.negative(height, out=height)
     plane = up
     inl = int(np.count_nonzero(mask))
     local_cells = 0
     if local_cell_m is not None:
-        mask, local_cells = _local_pass(pts, plane, thr, local_cell_m, local_min_points,
-                                          local_max_offset_m)
-    if nf == n_all:
+        mask, local_cells = _local_pass(pts, height, plane, thr, local_cell_m,
+                                        local_min_points, local_max_offset_m)
+    if idx_f is None:
         is_ground = mask
-        height = dist
     else:
         is_ground[idx_f[mask]] = True
-        height = np.full(n_all, np.nan)
-        height[idx_f] = dist
+        full = np.full(n_all, np.nan)
+        full[idx_f] = height
+        height = full
     return GroundResult(
         is_ground, plane, inl, iterations, "constrained", inl / nf,
         normal_angle_deg=_angle_deg(plane, expected), seeded=seeded, rejected=rejected,
