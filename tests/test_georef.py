@@ -96,6 +96,18 @@ def test_unsorted_times_take_the_gather_path():
     np.testing.assert_allclose(b, a[perm], atol=1e-5)
 
 
+def test_index_gives_exactly_those_points():
+    trk = curving_track()
+    tr = Trajectory.from_track(trk, origin=(LAT0, LON0, H0))
+    kw = dict(mount_rotation=mount_rotation(), lever_arm_m=LEVER, row_angle_deg=12.75)
+    xyz, t = _frame(n=5000)
+    idx = np.flatnonzero(np.random.default_rng(2).random(t.size) < 0.4)
+    full, ok_full = georeference_points(xyz, t, tr, **kw)
+    part, ok = georeference_points(xyz, t, tr, index=idx, **kw)
+    assert part.shape == (idx.size, 3) and ok.shape == (t.size,) and ok.all()
+    np.testing.assert_array_equal(part, full[idx])  # bit for bit: the same knots
+
+
 def test_recovers_fixed_targets_while_moving():
     """Targets fixed in ENU, seen from the moving vehicle, land on themselves (motion comp.)."""
     trk = curving_track()
@@ -158,6 +170,11 @@ def test_gap_points_invalid():
     )
     assert not ok.any()
     assert np.isnan(got).all()
+    part, ok_part = georeference_points(
+        xyz, t, tr, mount_rotation=mount_rotation(), lever_arm_m=LEVER, row_angle_deg=0.0,
+        index=np.arange(0, t.size, 3),
+    )
+    assert not ok_part.any() and part.shape == (334, 3) and np.isnan(part).all()
 
 
 @pytest.mark.parametrize("pitch,roll", [(0.0, 0.0), (3.0, 0.0), (0.0, -4.0), (2.5, 1.5)])
