@@ -22,6 +22,27 @@ __all__ = ["Trajectory", "Passes", "find_passes", "interp_gapped", "default_orig
 logger = logging.getLogger(__name__)
 
 
+def _bracket(t: np.ndarray, t_knots: np.ndarray, max_gap_s: float):
+    """Bracketing knots ``i0 < i1`` (and their times) of each query, and whether it is covered."""
+    m = t_knots.size
+    # np.minimum/np.maximum: np.clip's wrapper costs more than the search for a frame's knots
+    i1 = np.minimum(np.maximum(np.searchsorted(t_knots, t, side="right"), 1), m - 1)
+    i0 = i1 - 1
+    t0, t1 = t_knots[i0], t_knots[i1]
+    valid = (
+        (t >= t_knots[0]) & (t <= t_knots[-1]) & ((t1 - t0 <= max_gap_s) | (t == t0) | (t == t1))
+    )
+    return i0, i1, t0, t1, valid
+
+
+def covered_by(t_query, t_knots, max_gap_s: float) -> np.ndarray:
+    """Where :func:`interp_gapped` on these knots is valid (without interpolating anything)."""
+    t = np.asarray(t_query, dtype=np.float64)
+    m = t_knots.size
+    if m < 2:
+        return t == t_knots[0] if m == 1 else np.zeros(t.shape, dtype=bool)
+    return _bracket(t, t_knots, max_gap_s)[4]
+
 
 def interp_gapped(t_query, t_knots, values, max_gap_s: float):
     """Linear interpolation that refuses to bridge gaps.
@@ -53,12 +74,7 @@ def interp_gapped(t_query, t_knots, values, max_gap_s: float):
         out = np.broadcast_to(values[0], t.shape + values.shape[1:]).astype(np.float64)
         out = np.where(valid.reshape(valid.shape + (1,) * (values.ndim - 1)), out, np.nan)
         return out, valid
-    i1 = np.clip(np.searchsorted(t_knots, t, side="right"), 1, m - 1)
-    i0 = i1 - 1
-    t0, t1 = t_knots[i0], t_knots[i1]
-    valid = (
-        (t >= t_knots[0]) & (t <= t_knots[-1]) & ((t1 - t0 <= max_gap_s) | (t == t0) | (t == t1))
-    )
+    i0, i1, t0, t1, valid = _bracket(t, t_knots, max_gap_s)
     f = (t - t0) / (t1 - t0)
     if values.ndim == 1:
         out = values[i0] + f * (values[i1] - values[i0])
@@ -296,9 +312,9 @@ class Trajectory:
 
     def covered(self, time_s) -> np.ndarray:
         """True where both position and heading can be interpolated."""
-        _, a = interp_gapped(time_s, self.time_s, self.time_s, self.max_gap_s)
-        _, b = interp_gapped(time_s, self.heading_time_s, self.heading_deg, self.max_gap_s)
-        return a & b
+        t = np.asarray(time_s, dtype=np.float64)
+        a = covered_by(t, self.time_s, self.max_gap_s)
+        return a & covered_by(t, self.heading_time_s, self.max_gap_s)
 
     def heading_at_epochs(self) -> np.ndarray:
         """Vehicle heading at the position epochs, degrees [0, 360) (NaN where not covered)."""
