@@ -4,12 +4,18 @@ UniversalReader + Ethernet/IP/UDP parse on the same file in the same run, and th
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from pathlib import Path
 
 N_PACKETS = 40_000
 TARGET_PER_S = 200_000
+# A simulated drive (``orchardmap simulate``) for the read + decode figures; the bench's own
+# synthetic capture when it is not there.
+DRIVE = Path(os.environ.get("ORCHARDMAP_BENCH_DRIVE", "/tmp/om/paper0/scan.pcap"))
+DRIVE_FRAMES = 3000
+BUILD_COLUMNS = ("x", "y", "z", "range_m", "intensity", "time_s", "frame")
 
 
 def _msop_packets(n: int):
@@ -79,6 +85,38 @@ def _best(fn, repeat: int = 3) -> float:
     return best
 
 
+def _drive_ab(path: Path, repeat: int = 3) -> dict:
+    """CPU seconds of the build's decode pass (first DRIVE_FRAMES frames, the build's columns and
+    batch) and of the NMEA pass, with same-shape records read in runs and record by record,
+    alternating in this process (best of ``repeat``)."""
+    from orchardmap.io import packets
+    from orchardmap.io.scan import open_scan
+
+    def frames() -> None:
+        k = 0
+        for _ in open_scan(path, batch_packets=384).iter_frames(columns=BUILD_COLUMNS):
+            k += 1
+            if k >= DRIVE_FRAMES:
+                break
+
+    def nmea() -> None:
+        for _ in packets.iter_nmea(path):
+            pass
+
+    best = {}
+    try:
+        for _ in range(repeat):
+            for batched in (True, False):
+                packets._BATCHED_READS = batched
+                for name, fn in (("frames", frames), ("nmea", nmea)):
+                    t = _best(fn, repeat=1)
+                    key = (name, batched)
+                    best[key] = min(best.get(key, t), t)
+    finally:
+        packets._BATCHED_READS = True
+    return best
+
+
 def rows() -> list[dict]:
     import dpkt
 
@@ -140,6 +178,8 @@ def rows() -> list[dict]:
         n_points = decoder_only()
         t_dec = _best(decoder_only, repeat=2)
         t_all = _best(read_and_decode, repeat=2)
+        drive = DRIVE if DRIVE.is_file() else path
+        ab = _drive_ab(drive)
     ours_rate, cls_rate, ref_rate = n / t_ours, n / t_cls, n / t_ref
     reader_share = max(0.0, (t_all - t_dec) / t_all)
     return [
@@ -184,6 +224,20 @@ def rows() -> list[dict]:
             "unit": "1/s",
             "reference": f"decoder alone on the same payloads {n_points / t_dec:,.0f}/s",
             "ratio": t_dec / t_all,
+        },
+        {
+            "figure": f"drive decode pass: CPU s, first {DRIVE_FRAMES} frames ({drive.name})",
+            "value": ab["frames", True],
+            "unit": "s",
+            "reference": f"record-by-record walk {ab['frames', False]:.3f} s",
+            "ratio": ab["frames", False] / ab["frames", True],
+        },
+        {
+            "figure": f"drive NMEA pass (iter_nmea): CPU s ({drive.name})",
+            "value": ab["nmea", True],
+            "unit": "s",
+            "reference": f"record-by-record walk {ab['nmea', False]:.3f} s",
+            "ratio": ab["nmea", False] / ab["nmea", True],
         },
         {
             "figure": "reader share of read + decode time",
