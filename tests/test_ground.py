@@ -321,3 +321,40 @@ def test_simulated_drive_f1(sim_frames):
     pure3 = np.mean([np.all(lab[g.integers(0, len(lab), (500, 3))] == 1, axis=1).mean()
                      for _, lab in sim_frames])
     assert pure50 < 1e-3 and pure3 > 0.15
+
+
+def _local_pass_reference(xyz, h, plane, thr, cell_m, min_cell_points, max_offset_m,
+                          quantile=0.1):
+    """The local pass spelt out cell by cell (float64 throughout)."""
+    n = plane[:3]
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(n, a)
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    cu = np.floor(xyz @ u / cell_m).astype(int)
+    cv = np.floor(xyz @ v / cell_m).astype(int)
+    offset = np.zeros(len(xyz))
+    used = 0
+    for key in set(zip(cu.tolist(), cv.tolist(), strict=True)):
+        in_cell = (cu == key[0]) & (cv == key[1])
+        cand = np.sort(h[in_cell & (np.abs(h) < max_offset_m)])
+        if len(cand) >= min_cell_points:
+            offset[in_cell] = cand[int(quantile * (len(cand) - 1))]
+            used += 1
+    return np.abs(h - offset) < thr, used
+
+
+def test_local_pass_matches_cell_by_cell():
+    from orchardmap.ground import _local_pass
+
+    xyz, _ = synth_frame(2, wave_m=0.35, n_az=600)
+    res = segment_ground(xyz, expected_normal=UP_LIDAR, seed=0)
+    for cell_m in (0.7, 2.0):
+        got = _local_pass(xyz, res.height_m, res.plane, 0.2, cell_m, 10, 0.6)
+        want = _local_pass_reference(xyz, res.height_m, res.plane, 0.2, cell_m, 10, 0.6)
+        assert got[1] == want[1] > 10
+        # cell edges may fall differently for a point within rounding of an edge
+        assert np.count_nonzero(got[0] != want[0]) <= 2
+    # no point near the plane: nothing to follow, the plane stays
+    far = _local_pass(xyz, res.height_m + 5.0, res.plane, 0.2, 2.0, 10, 0.6)
+    assert far[1] == 0 and not far[0].any()

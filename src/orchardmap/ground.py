@@ -327,27 +327,41 @@ def _local_pass(
     ``min_cell_points`` candidates keep height 0. ``xyz`` (N, 3) float32 or float64, ``h`` (N,)
     the signed distances of the points from ``plane``, metres.
     """
-    n = plane[:3]
-    # Two in-plane axes: any vector not parallel to n, then the cross products.
-    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u_ax = np.cross(n, a)
-    u_ax /= np.linalg.norm(u_ax)
-    v_ax = np.cross(n, u_ax)
-    # both in-plane coordinates in one product, in the points' own dtype
-    uv = xyz @ (np.stack([u_ax, v_ax], axis=1) / cell_m).astype(xyz.dtype)
-    cu = np.floor(uv[:, 0]).astype(np.int64)
-    cv = np.floor(uv[:, 1]).astype(np.int64)
+    n0, n1, n2 = plane[:3].tolist()
+    # Two in-plane axes: u = n x a for an axis a not parallel to n, v = n x u (unit length as
+    # n and u are unit and orthogonal).
+    u0, u1, u2 = (0.0, n2, -n1) if abs(n0) < 0.9 else (-n2, 0.0, n0)
+    norm = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    u0, u1, u2 = u0 / norm, u1 / norm, u2 / norm
+    axes = np.array([[u0, u1, u2], [n1 * u2 - n2 * u1, n2 * u0 - n0 * u2, n0 * u1 - n1 * u0]])
+    # both in-plane coordinates in one product, in the points' own dtype, as two contiguous
+    # rows (2, N)
+    cuv = np.floor((axes / cell_m).astype(xyz.dtype) @ xyz.T).astype(np.int64)
+    cu, cv = cuv
     cu -= cu.min()
     cv -= cv.min()
-    cell = cu * (cv.max() + 1) + cv
-    cand = np.abs(h) < max_offset_m
+    cell = cu * (cv.max() + 1)
+    cell += cv
+    cand = np.flatnonzero(np.abs(h) < max_offset_m)
+    if cand.size == 0:
+        return np.abs(h) < thr, 0
     c_in = cell[cand]
-    h_in = h[cand]
-    order = np.lexsort((h_in, c_in))
-    c_sorted = c_in[order]
-    h_sorted = h_in[order]
-    cells, start, counts = np.unique(c_sorted, return_index=True, return_counts=True)
-    low = h_sorted[start + (quantile * (counts - 1)).astype(np.int64)]
+    # One sort orders the candidates by cell, then by height: the key is the cell index plus
+    # the height mapped into [0, 0.5), from which the height is read back (to ~1e-13 m); a
+    # plain sort of floats is several times faster than lexsort or argsort.
+    scale = 0.25 / max_offset_m
+    key = h[cand] + max_offset_m
+    key *= scale
+    key += c_in
+    key.sort()
+    c_sorted = key.astype(np.int64)
+    start = np.flatnonzero(c_sorted[1:] != c_sorted[:-1])
+    start += 1
+    start = np.concatenate(([0], start))
+    counts = np.diff(start, append=c_sorted.size)
+    cells = c_sorted[start]
+    pick = start + (quantile * (counts - 1)).astype(np.int64)
+    low = (key[pick] - cells) / scale - max_offset_m
     good = counts >= min_cell_points
     offset = np.zeros(int(cell.max()) + 1)
     offset[cells[good]] = low[good]
