@@ -1,6 +1,7 @@
 """Ground split: F1 against the simulator's labels and time per frame, ours vs Open3D.
 
-Frames: a simulated drive, decoded by our RS-16 decoder, range filter 0.2-20 m:
+Frames: a simulated drive, decoded by our RS-16 decoder, range filter 0.2-20 m, float32 (N, 3)
+as the build passes them:
 ``ORCHARDMAP_BENCH_SIM`` = an existing ``orchardmap simulate`` output folder to reuse, else
 the preset ``ORCHARDMAP_BENCH_PRESET`` (default ``small``; ``paper`` takes minutes) is simulated
 into a temporary folder. Truth: label 1 (ground, grass included)
@@ -18,7 +19,8 @@ default 20, for the slow paper-parameter runs; ours runs on all of them):
 Also measured: the fraction of random 50- and 3-point samples that are all ground, and per
 method the fraction of frames whose own F1 is below 0.9 (the paper's parameters either find
 the ground or a plane tilted into the crowns, so few frames make a noisy mean).
-Run: ``python benchmarks/run.py ground``.
+Times are CPU seconds (``time.process_time``) per frame, so other jobs on the machine do not
+count. Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/run.py ground``.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ def _load_frames(folder: Path) -> list[tuple[np.ndarray, np.ndarray]]:
         if len(fr) < 1000:
             continue
         lab = labels[fr["packet"], fr["slot"]]
-        out.append((np.c_[fr["x"], fr["y"], fr["z"]].astype(np.float64), lab))
+        out.append((np.c_[fr["x"], fr["y"], fr["z"]].astype(np.float32), lab))
     return out
 
 
@@ -106,21 +108,21 @@ def rows() -> list[dict]:
     up = mount_rotation(-45.0, 0.0, 0.0).T @ np.array([0.0, 0.0, 1.0])
     results: dict[str, tuple[dict, float, int]] = {}
 
-    t = time.perf_counter()
+    t = time.process_time()
     tr = GroundTracker(up, seed=0)
     ours = [(tr.segment(x).is_ground, lab) for x, lab in frames]
-    results["ours constrained (all frames)"] = (_f1(ours), (time.perf_counter() - t) / len(frames),
+    results["ours constrained (all frames)"] = (_f1(ours), (time.process_time() - t) / len(frames),
                                                 len(frames))
-    t = time.perf_counter()
+    t = time.process_time()
     tr = GroundTracker(up, seed=0)
     ours_sub = [(tr.segment(x).is_ground, lab) for x, lab in sub]
-    t_ours_sub = (time.perf_counter() - t) / len(sub)
+    t_ours_sub = (time.process_time() - t) / len(sub)
     results["ours constrained (same frames)"] = (_f1(ours_sub), t_ours_sub, len(sub))
     for n in (50, 3):
-        t = time.perf_counter()
+        t = time.process_time()
         res = [(segment_ground(x, method="paper", ransac_n=n, seed=k).is_ground, lab)
                for k, (x, lab) in enumerate(sub)]
-        dt = (time.perf_counter() - t) / len(sub)
+        dt = (time.process_time() - t) / len(sub)
         results[f"ours paper-literal ransac_n={n}"] = (_f1(res), dt, len(sub))
     try:
         import open3d as o3d
@@ -128,17 +130,18 @@ def rows() -> list[dict]:
         o3d = None
     if o3d is not None:
         o3d.utility.random.seed(0)
+        sub64 = [(x.astype(np.float64), lab) for x, lab in sub]  # what Open3D takes
         for n in (50, 3):
             pairs = []
-            t = time.perf_counter()
-            for x, lab in sub:
+            t = time.process_time()
+            for x, lab in sub64:
                 pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(x))
                 _, inl = pc.segment_plane(distance_threshold=0.2, ransac_n=n, num_iterations=10000)
                 m = np.zeros(len(x), bool)
                 m[np.asarray(inl, dtype=np.int64)] = True
                 pairs.append((m, lab))
             results[f"Open3D segment_plane ransac_n={n}"] = (
-                _f1(pairs), (time.perf_counter() - t) / len(sub), len(sub))
+                _f1(pairs), (time.process_time() - t) / len(sub), len(sub))
 
     ref_name = "Open3D segment_plane ransac_n=50"
     ref = results.get(ref_name)
