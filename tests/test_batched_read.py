@@ -91,6 +91,18 @@ def _run_record(data: bytes, offsets: list[int], near: int) -> int:
     raise AssertionError("no MSOP record")
 
 
+def _after_nmea(data: bytes, offsets: list[int], near: int, k: int) -> int:
+    """Offset of the k-th record after an NMEA record (one between two MSOP stretches) near
+    record ``near``: a place where a run has already gone past an NMEA sentence."""
+    for i in range(near, len(offsets) - k - 1):
+        o = offsets[i]
+        if struct.unpack_from("<I", data, o + 8)[0] < 200 and all(
+            struct.unpack_from("<I", data, offsets[i + j] + 8)[0] == 1290 for j in range(1, k + 1)
+        ):
+            return offsets[i + k]
+    raise AssertionError("no NMEA record")
+
+
 @pytest.fixture(scope="module")
 def captures(tmp_path_factory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("batched")
@@ -115,6 +127,10 @@ def captures(tmp_path_factory) -> dict[str, Path]:
     bad[o + 16 + 14] = 0x46  # IP options claimed
     o = _run_record(base, offs, len(offs) // 4)
     bad[o + 16 + 42 + 3] ^= 0xFF  # wrong magic: a damaged data packet of the stream
+    o = _after_nmea(base, offs, len(offs) // 8, 1)
+    bad[o + 16 + 23] = 1  # ICMP right after an NMEA sentence inside a run
+    o = _after_nmea(base, offs, 3 * len(offs) // 8, 4)
+    bad[o + 16 + 12] = 0x86  # IPv6 ethertype a few records after one
     out["corrupt_headers"] = d / "corrupt_headers.pcap"
     out["corrupt_headers"].write_bytes(bytes(bad))
 
@@ -211,6 +227,7 @@ def test_runs_decode_as_single_records(captures, monkeypatch, name, columns):
     if name.startswith("corrupt"):
         assert stats["problems"]["resync"] >= 1 and stats["problems"]["snapped_record"] == 1
         assert stats["problems"]["damaged_lidar_packet"] == 1 and stats["stray"]["tcp"] == 1
+        assert stats["stray"]["icmp"] == 1 and stats["stray"]["other_ethertype"] == 1
     if name.startswith("truncated"):
         assert stats["problems"]["truncated"] == 1
     if name == "foreign":

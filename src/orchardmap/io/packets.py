@@ -112,6 +112,8 @@ _ETH_UDP_HEADERS = 42
 # Records checked at once when a run starts; doubled while the run goes on.
 _RUN_WINDOW = 32
 _RUN_WINDOW_MAX = 4096
+# Data records in one run at most (a damaged header cuts a run after all its records are walked).
+_RUN_MAX_RECORDS = 4096
 
 _U16 = struct.Struct("!H")
 _IP_FIXED = struct.Struct("!BxHxxHxB")  # ver/ihl, total length, flags/fragment, protocol
@@ -812,61 +814,53 @@ def iter_nmea(
 # caplen and origlen, then in the frame the ethertype, IP version/IHL, total length,
 # flags/fragment offset, protocol, addresses, ports and UDP length. Time stamps, MAC addresses,
 # IP identification and checksums may differ.
-_RUN_LEN_BYTES = np.arange(8, 16)
-_RUN_SAME_BYTES = np.r_[_RUN_LEN_BYTES, 16 + np.r_[12:15, 16:18, 20:22, 23, 26:40]]
+_RUN_SAME_BYTES = np.r_[8:16, 16 + np.r_[12:15, 16:18, 20:22, 23, 26:40]]
 _RUN_MAGIC_BYTES = {
     m: np.r_[_RUN_SAME_BYTES, 16 + _ETH_UDP_HEADERS + np.arange(len(m))] for m in _RUN_MAGICS
 }
 
 
-def _run_length(buf: bytes, pos: int, stride: int, same: np.ndarray, want: np.ndarray) -> int:
-    """Records from ``buf[pos]`` on, ``stride`` bytes apart and complete in ``buf``, whose bytes
-    ``same`` (offsets in the record) equal ``want``: the run a record walk would see."""
-    avail = (len(buf) - pos) // stride
+def _length_run(buf, pos: int, stride: int, want: np.uint64, limit: int, magic=None) -> int:
+    """Records from ``buf[pos]`` on (at most ``limit``), ``stride`` bytes apart and complete in
+    ``buf``, whose caplen/origlen word (record bytes 8..16 as one uint64) is ``want`` and, with
+    ``magic`` (a uint32), whose payload opens with it."""
+    avail = min(limit, (len(buf) - pos) // stride)
     n = 0
     window = _RUN_WINDOW
     while n < avail:
         m = min(window, avail - n)
-        rows = np.ndarray((m, stride), np.uint8, buf, pos + n * stride, (stride, 1))
-        bad = (rows.take(same, axis=1) != want).any(axis=1)
-        k = int(bad.argmax())
-        if bad[k]:
+        at = pos + n * stride
+        same = np.ndarray((m,), np.uint64, buf, at + 8, (stride,)) == want
+        if magic is not None:
+            same &= np.ndarray((m,), np.uint32, buf, at + 16 + _ETH_UDP_HEADERS, (stride,)) == magic
+        k = int(same.argmin())
+        if not same[k]:
             return n + k
         n += m
         window = min(2 * window, _RUN_WINDOW_MAX)
     return n
 
 
-def _same_length_run(buf: bytes, pos: int, stride: int, order: str) -> int:
+def _same_length_run(buf, pos: int, stride: int) -> int:
     """Records from ``buf[pos]`` on whose caplen and origlen are those of the first, assuming
     each is ``stride`` bytes long (at least 1)."""
-    avail = (len(buf) - pos) // stride
-    lens = np.dtype(order + "u8")
-    want = np.ndarray((), lens, buf, pos + 8)
-    n = 0
-    window = _RUN_WINDOW
-    while n < avail:
-        m = min(window, avail - n)
-        same = np.ndarray((m,), lens, buf, pos + 8 + n * stride, (stride,)) == want
-        k = int(same.argmin())
-        if not same[k]:
-            return n + k
-        n += m
-        window = min(2 * window, _RUN_WINDOW_MAX)
-    return max(n, 1)
+    want = np.ndarray((), np.uint64, buf, pos + 8)[()]
+    return max(1, _length_run(buf, pos, stride, want, len(buf)))
 
 
-def _lidar_run(buf: bytes, pos: int, stats: ReadStats, parse, rec, u4: np.dtype, frac_mult: int):
+def _lidar_run(buf, pos: int, stats: ReadStats, parse, rec, u4: np.dtype, frac_mult: int):
     """The run of LiDAR data records that starts at ``buf[pos]`` (an Ethernet record of
     ``_RUN_PAYLOAD_LEN`` payload bytes), or None when there is no run of at least two.
 
     The run goes on past NMEA sentences between its records: those are held back and handed out
-    right after the run (their order among themselves kept). The record that ends the run, if
-    short, is read too and handed out last, so that everything else keeps the file order.
+    right after the run (their order among themselves kept); any other record ends it. The walk
+    first steps over the records by their lengths alone, then checks every header of the run
+    against the first at once, and cuts the run at the first that differs. Nothing is counted
+    before that, so a cut run leaves the rest to the record-by-record walk.
 
     Returns ``(run, held, end, records, last_time_ns)``: the :class:`DatagramRun`, the
-    datagrams to hand out after it, the buffer offset after the last record read, the records
-    read and the time of the last one.
+    datagrams to hand out after it, the buffer offset after the last record taken, the records
+    taken and the time of the last one.
     """
     etype, vihl, total_len, frag, proto, _a, _sp, _dp, ulen = _ETH_IPV4_UDP.unpack_from(
         buf, pos + 16
@@ -887,58 +881,86 @@ def _lidar_run(buf: bytes, pos: int, stats: ReadStats, parse, rec, u4: np.dtype,
     else:
         return None
     stride = 16 + _ETH_UDP_HEADERS + _RUN_PAYLOAD_LEN
-    same = _RUN_MAGIC_BYTES[magic]
-    want = np.frombuffer(buf, np.uint8, stride, pos)[same]
-    n = _run_length(buf, pos, stride, same, want)
+    lens = np.ndarray((), np.uint64, buf, pos + 8)[()]
+    # the data records' first payload word: tells them from DIFOPs of the same length
+    word = np.ndarray((), np.uint32, buf, p0)[()]
+    n = _length_run(buf, pos, stride, lens, _RUN_MAX_RECORDS, word)
     if n < 2:
         return None
-    src, dst, sport, dport, _payload = parse(buf, pos + 16, pos + stride)
-    segments = [(pos, n)]
-    held: list[Datagram] = []
-    by_port = stats.by_port
-    problems = stats.problems
-    p = pos + n * stride
-    records = n
-    t_short = None
+    fast = _ETH_IPV4_UDP.unpack_from
     giga = 1_000_000_000
-    while len(buf) - p >= 16:
+    size = len(buf)
+    starts = [pos]  # first record of each stretch of data records
+    counts = [n]
+    held: list[tuple[int, Datagram]] = []  # (buffer offset, NMEA datagram) between stretches
+    p = pos + n * stride
+    while size - p >= 16:
         sec, frac, caplen, origlen = rec(buf, p)
-        if caplen > _NMEA_MAX_CAPLEN or p + 16 + caplen > len(buf):
+        if caplen > _NMEA_MAX_CAPLEN or caplen != origlen or p + 16 + caplen > size:
             break
-        records += 1
-        t_short = sec * giga + frac * frac_mult
-        if caplen < origlen:
-            problems["snapped_record"] += 1
+        if caplen < 42:
+            break
+        etype, vihl, total_len, frag, proto, _a, _sp, dport, ulen = fast(buf, p + 16)
+        if not (
+            etype == _ETHERTYPE_IPV4
+            and vihl == 0x45
+            and proto == 17
+            and not frag & 0x3FFF
+            and 8 <= ulen <= total_len - 20
+            and 14 + total_len <= caplen
+        ):
+            break  # the parser would take its slow path (and may count something): not here
         r = parse(buf, p + 16, p + 16 + caplen)
+        if classify_payload(r[4], dport) != "nmea":
+            break
+        held.append((p, Datagram(sec * giga + frac * frac_mult, r[0], r[1], r[2], r[3], r[4])))
         p += 16 + caplen
-        if r is None:
-            break
-        by_port[r[3]] += 1
-        held.append(Datagram(t_short, r[0], r[1], r[2], r[3], r[4]))
-        if classify_payload(r[4], r[3]) != "nmea":
-            break
-        n = _run_length(buf, p, stride, same, want)
-        if not n:
-            break
-        segments.append((p, n))
-        records += n
-        p += n * stride
-        t_short = None
-    n_data = sum(k for _p, k in segments)
-    by_port[dport] += n_data
-    heads = [np.ndarray((k, 2), u4, buf, q, (stride, 4)) for q, k in segments]
-    rows = [
-        np.ndarray((k, _RUN_PAYLOAD_LEN), np.uint8, buf, q + 16 + _ETH_UDP_HEADERS, (stride, 1))
-        for q, k in segments
-    ]
-    if len(segments) > 1:
-        hdr = np.concatenate(heads)
-        payloads = np.concatenate(rows)
+        total = sum(counts)
+        n = _length_run(buf, p, stride, lens, _RUN_MAX_RECORDS - total, word)
+        if n:  # else another sentence may follow
+            starts.append(p)
+            counts.append(n)
+            p += n * stride
+            if total + n >= _RUN_MAX_RECORDS:
+                break
+    # every data record's header and magic against the first's, at once
+    offsets = np.concatenate(
+        [q + stride * np.arange(k, dtype=np.intp) for q, k in zip(starts, counts, strict=True)]
+    )
+    same = _RUN_MAGIC_BYTES[magic]
+    raw = np.frombuffer(buf, np.uint8)
+    bad = (raw[offsets[:, None] + same] != raw[pos + same]).any(axis=1)
+    cut = int(bad.argmax())
+    if bad[cut]:
+        end = int(offsets[cut])
+        held = [h for h in held if h[0] < end]
+        offsets = offsets[:cut]
+        if cut < 2 and not held:
+            return None
     else:
-        hdr, payloads = heads[0], rows[0]
+        end = p
+    n_data = offsets.shape[0]
+    src, dst, sport, dport, _payload = parse(buf, pos + 16, pos + stride)
+    by_port = stats.by_port
+    by_port[dport] += n_data
+    for _q, d in held:
+        by_port[d.dst_port] += 1
+    heads, rows = [], []
+    for q, k in zip(starts, counts, strict=True):
+        heads.append(np.ndarray((k, 2), u4, buf, q, (stride, 4)))
+        rows.append(np.ndarray((k, _RUN_PAYLOAD_LEN), np.uint8, buf, q + p0 - pos, (stride, 1)))
+    if len(starts) > 1:
+        hdr = np.concatenate(heads)[:n_data]
+        payloads = np.concatenate(rows)[:n_data]
+    else:
+        hdr, payloads = heads[0][:n_data], rows[0][:n_data]
     t_ns = hdr[:, 0].astype(np.int64) * giga + hdr[:, 1].astype(np.int64) * frac_mult
-    t_last = int(t_ns[-1]) if t_short is None else t_short
-    return DatagramRun(t_ns, src, dst, sport, dport, payloads), held, p, records, t_last
+    if held and held[-1][0] > offsets[-1]:
+        t_last = held[-1][1].time_ns
+    else:
+        t_last = int(t_ns[-1])
+    run = DatagramRun(t_ns, src, dst, sport, dport, payloads)
+    return run, [d for _q, d in held], end, n_data + len(held), t_last
 
 
 def _map_file(f) -> mmap.mmap | None:
@@ -1067,7 +1089,7 @@ def _iter_pcap(
                     yield from held
                     continue
             if skip_caplen_above is not None and caplen > skip_caplen_above:
-                n = _same_length_run(buf, pos, 16 + caplen, order) if runs else 1
+                n = _same_length_run(buf, pos, 16 + caplen) if runs else 1
                 records += n
                 if first is None:
                     first = sec * giga + frac * frac_mult
