@@ -103,6 +103,18 @@ def _after_nmea(data: bytes, offsets: list[int], near: int, k: int) -> int:
     raise AssertionError("no NMEA record")
 
 
+def _big_endian_us(data: bytes, offsets: list[int]) -> bytes:
+    """The same capture as a big-endian microsecond pcap, record by record at ``offsets`` (so
+    that damaged record headers stay damaged, byte-swapped)."""
+    _magic, vmaj, vmin, tz, sig, snap, link = struct.unpack_from("<IHHiIII", data)
+    out = [struct.pack(">IHHiIII", 0xA1B2C3D4, vmaj, vmin, tz, sig, snap, link)]
+    for off, nxt in zip(offsets, [*offsets[1:], len(data)], strict=True):
+        sec, nsec, caplen, origlen = struct.unpack_from("<IIII", data, off)
+        out.append(struct.pack(">IIII", sec, nsec // 1000, caplen, origlen))
+        out.append(data[off + 16 : nxt])
+    return b"".join(out)
+
+
 @pytest.fixture(scope="module")
 def captures(tmp_path_factory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("batched")
@@ -151,6 +163,9 @@ def captures(tmp_path_factory) -> dict[str, Path]:
         900: [("nmea", b"$GPHDT,1.0,T*00", {})] * 3,
     }
     out["foreign"] = _write(d / "foreign.pcap", _events(extra))
+
+    out["big_endian_us"] = d / "big_endian_us.pcap"
+    out["big_endian_us"].write_bytes(_big_endian_us(bytes(bad), offs))
 
     for name in ("clean", "truncated", "corrupt_headers"):
         gz = d / f"{name}.pcap.gz"
@@ -207,6 +222,7 @@ def _assert_same_nmea(path: Path, monkeypatch) -> None:
 
 NAMES = [
     "clean",
+    "big_endian_us",
     "truncated",
     "corrupt_headers",
     "foreign",
@@ -240,7 +256,9 @@ def test_nmea_pass_skips_runs_as_single_records(captures, monkeypatch, name):
     _assert_same_nmea(captures[name], monkeypatch)
 
 
-@pytest.mark.parametrize("name", ["clean", "corrupt_headers", "foreign", "truncated.gz"])
+@pytest.mark.parametrize(
+    "name", ["clean", "corrupt_headers", "foreign", "truncated.gz", "big_endian_us"]
+)
 def test_classified_runs_keep_every_datagram_and_count(captures, monkeypatch, name):
     """Every datagram once; all but NMEA in capture order, NMEA in its own order."""
     path = captures[name]
