@@ -723,8 +723,6 @@ class RoboSenseDecoder(BufferedDecoder):
         slot_az += az[:, :, None]
         block_time = (pkt_ts[:, None] + block_ts).reshape(-1)
         block_frame = self._frames.block_frames(az)
-        block_packet = np.repeat(ordinal.astype(np.uint32), BLOCKS)
-        block_slot = np.tile(np.arange(0, BLOCKS * CHANNELS, CHANNELS, dtype=np.uint16), p)
 
         idx = np.flatnonzero(keep)
         blk = idx >> 5
@@ -783,8 +781,10 @@ class RoboSenseDecoder(BufferedDecoder):
                 ret = take(t["ret_dual"], ch)
             cols["return"] = ret
         if want is None or "packet" in want:
+            block_packet = np.repeat(ordinal.astype(np.uint32), BLOCKS)
             cols["packet"] = take(block_packet, blk)
         if want is None or "slot" in want:
+            block_slot = np.tile(np.arange(0, BLOCKS * CHANNELS, CHANNELS, dtype=np.uint16), p)
             slot = take(block_slot, blk)
             slot += ch.astype(np.uint16)
             cols["slot"] = slot
