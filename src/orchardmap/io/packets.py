@@ -17,6 +17,13 @@ interface of a pcapng file (its link type and time resolution are applied to eve
 raises ``NeedData`` on a truncated record without saying where. dpkt still parses the pcapng
 section and interface blocks here (``SectionHeaderBlock``, ``InterfaceDescriptionBlock`` and
 their options), and the tests check every payload and stamp against ``UniversalReader``.
+
+The build's passes (:func:`iter_classified_runs`, :func:`iter_nmea`) read a classic pcap in runs:
+from a LiDAR data record, the following records are assumed to have its length, and their
+headers are checked with numpy all at once; a run of same-shape data records goes to the
+decoder as one 2-D array. Anything that does not fit (other lengths, DIFOP, damage) falls back
+to the record-by-record walk, and every count comes out the same (``_BATCHED_READS = False``
+forces that walk, which the tests compare the runs against).
 """
 
 from __future__ import annotations
@@ -784,9 +791,10 @@ def iter_nmea(
     """The datagrams :func:`iter_classified` calls ``nmea``, in capture order.
 
     In a plain (uncompressed) pcap a record too long to hold an NMEA sentence is stepped over
-    from its record header alone, without parsing its frame, so reading the GNSS track of a
-    LiDAR capture costs little more than a walk over the record headers; other containers go
-    through :func:`iter_classified`. ``stats`` then counts the NMEA datagrams only.
+    from its record header alone, without parsing its frame — a stretch of records of one
+    length at once — so reading the GNSS track of a LiDAR capture costs little more than a walk
+    over the record headers; other containers go through :func:`iter_classified`. ``stats``
+    then counts the NMEA datagrams only.
     """
     stats = ReadStats() if stats is None else stats
     kind = detect_container(path)
