@@ -18,7 +18,6 @@ from orchardmap.io.scan import open_scan
 from orchardmap.sensors import make_decoder, rs16
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
-SMALL_DRIVE = Path("/tmp/s8/small/scan.pcap")
 T0_NS = 1_700_000_000_000_000_000
 PKT_NS = 1_332_000
 N_PKT = 2400
@@ -113,6 +112,14 @@ def _big_endian_us(data: bytes, offsets: list[int]) -> bytes:
         out.append(struct.pack(">IIII", sec, nsec // 1000, caplen, origlen))
         out.append(data[off + 16 : nxt])
     return b"".join(out)
+
+
+@pytest.fixture(autouse=True, params=[8192, 1 << 20], ids=["mapped", "read"])
+def map_tail(request, monkeypatch):
+    """Both ways the walk gets its bytes: memory-mapped up to the last 8 KiB (then read), and
+    read throughout (files up to twice the 1 MiB tail are not mapped at all)."""
+    monkeypatch.setattr(packets, "_MAP_TAIL", request.param)
+    return request.param
 
 
 @pytest.fixture(scope="module")
@@ -289,11 +296,34 @@ def test_run_times_match_single_record_times(captures):
             assert d.time_s.tolist() == [x.time_s for x in d.datagrams()]
 
 
-@pytest.mark.skipif(not SMALL_DRIVE.is_file(), reason="simulated drive not generated")
-def test_simulated_drive_decodes_the_same(monkeypatch):
-    _assert_same_decode(SMALL_DRIVE, monkeypatch, COLUMNS[:7], batch_packets=384)
-    _assert_same_decode(SMALL_DRIVE, monkeypatch, None)
-    _assert_same_nmea(SMALL_DRIVE, monkeypatch)
+def test_simulated_drive_decodes_the_same(monkeypatch, sim_small):
+    drive = sim_small / "scan.pcap"
+    _assert_same_decode(drive, monkeypatch, COLUMNS[:7], batch_packets=384)
+    _assert_same_decode(drive, monkeypatch, None)
+    _assert_same_nmea(drive, monkeypatch)
+
+
+def test_file_cut_back_while_read_loses_only_its_tail(sim_small, tmp_path, map_tail):
+    """A recorder on a full disk cuts its file back to the last whole record while a reader
+    is inside it: the mapped part never shrinks under the reader (no SIGBUS), and the reader
+    ends where the file now ends."""
+    path = tmp_path / "live.pcap"
+    path.write_bytes((sim_small / "scan.pcap").read_bytes())
+    size = path.stat().st_size
+    it = packets.iter_classified_runs(path)
+    head = [next(it) for _ in range(20)]
+    with open(path, "r+b") as f:
+        # a whole memory page past the new end (a mapped page there would raise SIGBUS)
+        f.truncate(size // 4096 * 4096 - 100)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rest = list(it)
+    n = sum(len(d) if isinstance(d, packets.DatagramRun) else 1 for _k, d in head + rest)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        after = sum(1 for _ in packets.iter_datagrams(path))  # the file as it is now
+    assert n == after > 17_000
+    assert any("byte offset" in str(w.message) for w in caught)
 
 
 @pytest.mark.parametrize(

@@ -971,15 +971,28 @@ def _lidar_run(buf, pos: int, stats: ReadStats, parse, rec, u4: np.dtype, frac_m
     return run, [d for _q, d in held], end, n_data + len(held), t_last
 
 
+#: bytes at the end of a file that are read, not memory-mapped
+_MAP_TAIL = 1 << 20
+
+
 def _map_file(f) -> mmap.mmap | None:
-    """The whole of a plain file, memory-mapped read-only (None for a stream, or on failure)."""
+    """A plain file but its last ``_MAP_TAIL`` bytes, memory-mapped read-only.
+
+    None for a stream, a small file, or on failure. The tail is left to plain reads because a
+    mapped page that another process truncates away (a recorder cutting its file back to the
+    last whole record on a full disk) would kill the reader with SIGBUS, where a read just
+    comes back short.
+    """
     try:
         fileno = f.fileno()
+        size = os.fstat(fileno).st_size
     except (AttributeError, OSError, ValueError):  # gzip streams have no file number
         return None
+    if size <= 2 * _MAP_TAIL:
+        return None
     try:
-        return mmap.mmap(fileno, 0, access=mmap.ACCESS_READ)
-    except (OSError, ValueError, OverflowError):  # empty, not mappable, or too large
+        return mmap.mmap(fileno, size - _MAP_TAIL, access=mmap.ACCESS_READ)
+    except (OSError, ValueError, OverflowError):  # not mappable, or too large
         return None
 
 
