@@ -623,3 +623,29 @@ def test_columns_option_gives_the_same_frames_as_columns(dual, batch):
             np.testing.assert_array_equal(g[name], r[name])
     with pytest.raises(ConfigError):
         make_decoder("rs16", columns=("x", "nope"))
+
+
+@pytest.mark.parametrize("batch", [7, 384])
+@pytest.mark.parametrize("dual", [False, True])
+def test_keep_range_drops_the_returns_a_range_filter_would_and_counts_them(dual, batch):
+    t, az, dist, inten = packets(200, az0=30000, seed=4, dual=dual)
+    pk = [p.tobytes() for p in rs16.encode_msop(t, az, dist, inten)]
+    opts = dict(
+        vertical_deg=ROS_ANGLES,
+        time_source="lidar",
+        batch_packets=batch,
+        return_mode="dual" if dual else "single",
+        columns=("x", "range_m", "time_s", "frame"),
+    )
+    ref = decode_all(make_decoder("rs16", **opts), t, pk)
+    dec = make_decoder("rs16", keep_range_m=(2.0, 20.0), **opts)
+    got = decode_all(dec, t, pk)
+    assert len(got) == len(ref) >= 2
+    for g, r in zip(got, ref, strict=True):
+        ok = (r["range_m"] >= 2.0) & (r["range_m"] <= 20.0)  # the build's float32 test
+        for name in opts["columns"]:
+            np.testing.assert_array_equal(g[name], r[name][ok])
+        assert g.out_of_range == int(np.count_nonzero(~ok)) and r.out_of_range == 0
+    assert dec.stats["out_of_range"] == sum(g.out_of_range for g in got) > 1000
+    with pytest.raises(ConfigError):
+        make_decoder("rs16", keep_range_m=(2.0, 20.0))  # needs columns

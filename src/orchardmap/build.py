@@ -639,7 +639,10 @@ def run_build(
         want_cols = ("x", "y", "z", "range_m", "intensity", "time_s", "frame")
         if truth_dir is not None:
             want_cols += ("packet", "slot")
-    frames_iter = iter(scan.iter_frames(columns=want_cols))
+    # with columns, a RoboSense decoder applies the range filter itself and counts what it
+    # dropped per frame (frame.out_of_range): no compaction of every column here
+    keep_range = None if want_cols is None else (cfg.range_filter.min_m, cfg.range_filter.max_m)
+    frames_iter = iter(scan.iter_frames(columns=want_cols, keep_range_m=keep_range))
     first = next(frames_iter, None)
     if first is not None and first.shape[0]:
         t_first = float(first["time_s"].min()) + float(cfg.decode.lidar_time_offset_s)
@@ -879,7 +882,9 @@ def run_build(
         if max_frames is not None and decoded > max_frames:
             break
         n0 = frame.shape[0]
-        counts["points_in"] += n0
+        n_out = getattr(frame, "out_of_range", 0)
+        counts["points_in"] += n0 + n_out
+        pts_drop["range"] += n_out
         if n0 == 0:
             skipped["empty"] += 1
             if progress:

@@ -281,14 +281,19 @@ class Scan:
 
     # ---- frames ---------------------------------------------------------------------------
 
-    def iter_frames(self, *, stats: ReadStats | None = None, columns=None) -> Iterator[np.ndarray]:
+    def iter_frames(
+        self, *, stats: ReadStats | None = None, columns=None, keep_range_m=None
+    ) -> Iterator[np.ndarray]:
         """Decoded frames (POINT_DTYPE arrays, LiDAR frame, metres, UTC seconds), streamed.
 
         The last, unfinished frame is flushed at the end. ``self.decoder`` holds the decoder
         (its ``stats`` and ``info``) once iteration has started. With ``columns`` (POINT_DTYPE
         field names) a RoboSense decoder hands out each frame as a
         :class:`orchardmap.sensors._stream.ColumnFrame` of those fields only (no packed
-        records); other sensors still give POINT_DTYPE arrays.
+        records); other sensors still give POINT_DTYPE arrays. With ``columns`` also,
+        ``keep_range_m=(min, max)`` has such a decoder drop the returns outside that range
+        (metres, the float32 test ``min <= range_m <= max``) and count them in each frame's
+        ``out_of_range``.
 
         Raises
         ------
@@ -308,6 +313,8 @@ class Scan:
             opts = dict(self.decoder_options)
             if columns is not None and sensor in COLUMN_SENSORS:
                 opts["columns"] = columns
+                if keep_range_m is not None:
+                    opts["keep_range_m"] = keep_range_m
             decoder = make_decoder(sensor, **opts)
             self.decoder = decoder
             feed_run = getattr(decoder, "feed_packets", None)

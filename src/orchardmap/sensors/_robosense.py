@@ -368,6 +368,7 @@ class RoboSenseDecoder(BufferedDecoder):
         wait_for_difop_packets: int = 2000,
         clock_tolerance_s: float = 1.0,
         columns=None,
+        keep_range_m: tuple[float, float] | None = None,
     ):
         from orchardmap.errors import ConfigError
 
@@ -381,6 +382,16 @@ class RoboSenseDecoder(BufferedDecoder):
         self.max_range_m = float(model.max_range_m if max_range_m is None else max_range_m)
         if not (0 <= self.min_range_m <= self.max_range_m):
             raise ConfigError("need 0 <= min_range_m <= max_range_m")
+        # keep_range_m: a narrower range than the sensor's window (the build's range filter);
+        # returns inside the window but outside it are dropped and counted per frame
+        self.keep_range_m = None
+        if keep_range_m is not None:
+            if columns is None:
+                raise ConfigError("keep_range_m needs columns= (the count rides on ColumnFrame)")
+            lo, hi = (float(v) for v in keep_range_m)
+            if not (0 <= lo <= hi):
+                raise ConfigError("keep_range_m needs 0 <= min <= max")
+            self.keep_range_m = (lo, hi)
         if not (0.0 <= float(split_azimuth_deg) < 360.0):
             raise ConfigError("split_azimuth_deg must be in [0, 360)")
         # columns: frames as ColumnFrame of these POINT_DTYPE fields (None: full records)
@@ -411,6 +422,7 @@ class RoboSenseDecoder(BufferedDecoder):
             "bad_azimuth": 0,
             "bad_time": 0,
             "bad_difop": 0,
+            "out_of_range": 0,
             "points": 0,
             "frames": 0,
         }
@@ -595,14 +607,24 @@ class RoboSenseDecoder(BufferedDecoder):
         """Raw-distance bounds [lo, hi] equivalent to the float32 range test of the driver."""
         key = (self._resolution, self.min_range_m, self.max_range_m)
         if getattr(self, "_window_key", None) != key:
-            r = np.arange(65536, dtype=np.uint32).astype(np.float32) * np.float32(self._resolution)
-            ok = np.flatnonzero(
-                (r >= np.float32(self.min_range_m)) & (r <= np.float32(self.max_range_m))
-            )
-            ok = ok[ok > 0]  # raw 0 is "no return" whatever the window
-            self._window = (int(ok[0]), int(ok[-1])) if ok.size else None
+            self._window = self._raw_bounds(self.min_range_m, self.max_range_m)
             self._window_key = key
         return self._window
+
+    def _raw_keep(self) -> tuple[int, int] | None:
+        """Raw-distance bounds of ``keep_range_m``: the float32 range test a caller makes on
+        ``range_m`` (``lo <= range_m <= hi``)."""
+        key = (self._resolution, self.keep_range_m)
+        if getattr(self, "_keep_key", None) != key:
+            self._keep = self._raw_bounds(*self.keep_range_m)
+            self._keep_key = key
+        return self._keep
+
+    def _raw_bounds(self, lo_m: float, hi_m: float) -> tuple[int, int] | None:
+        r = np.arange(65536, dtype=np.uint32).astype(np.float32) * np.float32(self._resolution)
+        ok = np.flatnonzero((r >= np.float32(lo_m)) & (r <= np.float32(hi_m)))
+        ok = ok[ok > 0]  # raw 0 is "no return" whatever the window
+        return (int(ok[0]), int(ok[-1])) if ok.size else None
 
     def _frac_table(self, azis: np.ndarray, max_diff: int) -> np.ndarray:
         key = (azis.tobytes(), max_diff)
@@ -723,6 +745,19 @@ class RoboSenseDecoder(BufferedDecoder):
         slot_az += az[:, :, None]
         block_time = (pkt_ts[:, None] + block_ts).reshape(-1)
         block_frame = self._frames.block_frames(az)
+        if self.keep_range_m is not None:
+            kept = self._raw_keep()
+            inside = (
+                np.zeros(dist_raw.shape, bool)
+                if kept is None
+                else (dist_raw - np.uint16(kept[0])) <= np.uint16(kept[1] - kept[0])
+            )
+            out = keep & ~inside
+            keep &= inside
+            per_block = np.count_nonzero(out.reshape(-1, CHANNELS), axis=1)
+            if per_block.any():
+                self._counts["out_of_range"] += int(per_block.sum())
+                self._frames.count_dropped(block_frame, per_block)
 
         idx = np.flatnonzero(keep)
         blk = idx >> 5

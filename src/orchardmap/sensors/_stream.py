@@ -25,14 +25,16 @@ class ColumnFrame(dict):
 
     What a decoder built with ``columns=(...)`` hands out instead of a POINT_DTYPE record
     array: ``frame["x"]``, ``frame.shape`` and ``len(frame)`` read as on the record array, but
-    only the asked-for fields are present and each is contiguous.
+    only the asked-for fields are present and each is contiguous. ``out_of_range`` counts the
+    frame's returns the decoder dropped for its ``keep_range_m`` (0 without one).
     """
 
-    __slots__ = ("shape",)
+    __slots__ = ("shape", "out_of_range")
 
-    def __init__(self, cols: dict, n: int) -> None:
+    def __init__(self, cols: dict, n: int, out_of_range: int = 0) -> None:
         super().__init__(cols)
         self.shape = (int(n),)
+        self.out_of_range = int(out_of_range)
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -71,6 +73,7 @@ class FrameAssembler:
         self._fill = 0
         self._cap_hint = 32768
         self.frames_out = 0
+        self._dropped: dict[int, int] = {}  # frame -> returns dropped before assembly
 
     def block_frames(self, block_az: np.ndarray) -> np.ndarray:
         """Frame index (uint32) of each block, in stream order (1-D azimuths in 0.01°)."""
@@ -84,6 +87,14 @@ class FrameAssembler:
         cross = (prev < self.split_cdeg) & (self.split_cdeg <= az)
         self.prev_az = int(az[-1])
         return (self.frame + np.cumsum(cross)).astype(np.uint32)
+
+    def count_dropped(self, block_frame: np.ndarray, dropped_per_block: np.ndarray) -> None:
+        """Count returns a decoder dropped, per block (frames from :meth:`block_frames`); each
+        column frame carries its total as ``out_of_range``."""
+        f0 = int(block_frame[0])
+        per_frame = np.bincount(block_frame - block_frame[0], weights=dropped_per_block)
+        for i in np.flatnonzero(per_frame):
+            self._dropped[f0 + int(i)] = self._dropped.get(f0 + int(i), 0) + int(per_frame[i])
 
     def emit(self, points: np.ndarray, point_frame: np.ndarray, last_frame: int) -> list:
         """Add a batch of points (frame indices non-decreasing); return the frames it completed."""
@@ -171,9 +182,10 @@ class FrameAssembler:
             out[name] = v
         if k:
             self._cap_hint = max(1024, int(k * 1.15))
+        dropped = self._dropped.pop(self.frame, 0) if self._dropped else 0
         self.frame += 1
         self.frames_out += 1
-        return ColumnFrame(out, k)
+        return ColumnFrame(out, k, dropped)
 
     def close(self) -> np.ndarray:
         if self.columns is not None:
@@ -208,13 +220,14 @@ class FrameAssembler:
             self._cap_hint = max(1024, int(n * 1.15))
         self._buf = None
         self._fill = 0
+        dropped = self._dropped.pop(self.frame, 0) if self._dropped else 0
         self.frame += 1
         self.frames_out += 1
-        return ColumnFrame(cols, n)
+        return ColumnFrame(cols, n, dropped)
 
     def flush(self) -> list[np.ndarray]:
-        """The last, unfinished frame (if it holds any point)."""
-        if self._fill:
+        """The last, unfinished frame (if it holds any point, or any dropped return)."""
+        if self._fill or self._dropped.get(self.frame):
             return [self.close()]
         return []
 
