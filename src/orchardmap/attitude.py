@@ -14,6 +14,7 @@ sloping alley the along-track slope of the RTK path can be added to the pitch
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -148,11 +149,14 @@ class AttitudeSmoother:
     def _release(self, i: int) -> tuple[float, float, float]:
         lo = max(0, i - self.half)
         hi = min(len(self._t), i + self.half + 1)
-        p = np.array(list(self._p)[lo:hi])
-        r = np.array(list(self._r)[lo:hi])
-        good = np.isfinite(p)
-        if np.any(good):
-            val = (float(np.mean(p[good])), float(np.mean(r[good])))
+        # a handful of floats a frame: plain Python (the same sums in the same order as
+        # np.mean's) costs a tenth of building arrays
+        good = [k for k in range(lo, hi) if math.isfinite(self._p[k])]
+        if good:
+            val = (
+                sum(self._p[k] for k in good) / len(good),
+                sum(self._r[k] for k in good) / len(good),
+            )
             self._last = val
         else:
             val = self._last
