@@ -752,12 +752,11 @@ class RoboSenseDecoder(BufferedDecoder):
                 if kept is None
                 else (dist_raw - np.uint16(kept[0])) <= np.uint16(kept[1] - kept[0])
             )
-            out = keep & ~inside
+            out = np.flatnonzero(keep & ~inside)  # few: positions, not a per-block count
             keep &= inside
-            per_block = np.count_nonzero(out.reshape(-1, CHANNELS), axis=1)
-            if per_block.any():
-                self._counts["out_of_range"] += int(per_block.sum())
-                self._frames.count_dropped(block_frame, per_block)
+            if out.size:
+                self._counts["out_of_range"] += int(out.size)
+                self._frames.count_dropped(np.take(block_frame, out >> 5))
 
         idx = np.flatnonzero(keep)
         blk = idx >> 5

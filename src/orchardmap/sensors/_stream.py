@@ -88,13 +88,12 @@ class FrameAssembler:
         self.prev_az = int(az[-1])
         return (self.frame + np.cumsum(cross)).astype(np.uint32)
 
-    def count_dropped(self, block_frame: np.ndarray, dropped_per_block: np.ndarray) -> None:
-        """Count returns a decoder dropped, per block (frames from :meth:`block_frames`); each
+    def count_dropped(self, frame_of_dropped: np.ndarray) -> None:
+        """Count returns a decoder dropped (the frame of each, from :meth:`block_frames`); each
         column frame carries its total as ``out_of_range``."""
-        f0 = int(block_frame[0])
-        per_frame = np.bincount(block_frame - block_frame[0], weights=dropped_per_block)
-        for i in np.flatnonzero(per_frame):
-            self._dropped[f0 + int(i)] = self._dropped.get(f0 + int(i), 0) + int(per_frame[i])
+        frames, n = np.unique(frame_of_dropped, return_counts=True)
+        for f, k in zip(frames.tolist(), n.tolist(), strict=True):
+            self._dropped[f] = self._dropped.get(f, 0) + k
 
     def emit(self, points: np.ndarray, point_frame: np.ndarray, last_frame: int) -> list:
         """Add a batch of points (frame indices non-decreasing); return the frames it completed."""
