@@ -134,6 +134,15 @@ def test_two_pass_agreement_neighbours_match_scipy(monkeypatch):
     monkeypatch.setattr(pykdtree.kdtree, "KDTree", ScipyTree)
     assert got == two_pass_agreement(a, b)
     assert got["median_nn_m"] is not None
+    # the neighbours themselves, not only the rounded statistics
+    monkeypatch.undo()
+    a64, b64 = a.astype(np.float64), b.astype(np.float64)
+    for k in (1, 2):
+        d, i = pykdtree.kdtree.KDTree(b64).query(a64[:5000], k=k, distance_upper_bound=0.05)
+        d_ref, i_ref = cKDTree(b64).query(a64[:5000], k=k, distance_upper_bound=0.05)
+        np.testing.assert_array_equal(np.isinf(d), np.isinf(d_ref))
+        np.testing.assert_allclose(d[np.isfinite(d)], d_ref[np.isfinite(d_ref)], rtol=1e-12)
+        np.testing.assert_array_equal(i[np.isfinite(d)], i_ref[np.isfinite(d_ref)])
 
 
 def test_lidar_and_gnss_not_overlapping_names_both_ranges(real_data):
@@ -381,3 +390,39 @@ def test_build_without_a_points_file_gives_the_same_maps(built):
         a, m = res.maps[v], b.maps[v]
         for col in ("i", "j", "k", "count", "mean_intensity", "frames", "passes", "z_min_m"):
             np.testing.assert_array_equal(getattr(a, col), getattr(m, col), err_msg=col)
+
+
+@pytest.mark.parametrize("window_m", [(0.2, 20.0), (19.8, 20.0)])
+def test_range_filter_in_the_decoder_changes_nothing(sim_small, monkeypatch, window_m):
+    """The decoder's keep_range_m (with its per-frame out-of-range times) gives the build
+    exactly what filtering every point itself gives: maps, counts, skip reasons, time span.
+    The narrow window leaves whole frames with nothing in range."""
+    import pandas as pd
+
+    from orchardmap.io.scan import Scan
+
+    cfg = load_config(
+        None, {"range_filter": {"min_m": window_m[0], "max_m": window_m[1]}, "voxels": {
+            "min_points": 1}}
+    )
+    scan = sim_small / "scan.pcap"
+    cropped = run_build(scan, config=cfg)
+    decoded = Scan.iter_frames
+    monkeypatch.setattr(
+        Scan, "iter_frames", lambda self, *, stats=None, columns=None, keep_range_m=None:
+        decoded(self, stats=stats, columns=columns),
+    )
+    plain = run_build(scan, config=cfg)
+    a, b = cropped.summary, plain.summary
+    assert a["decoder_stats"]["out_of_range"] > 0 == b["decoder_stats"]["out_of_range"]
+    for key in ("frames", "points", "row_angle_deg", "lidar_time_range_s", "passes", "ground",
+                "self_checks", "attitude"):
+        sa, sb = a[key], b[key]
+        if key == "ground":
+            sa = {k: v for k, v in sa.items() if k != "ms_per_frame"}
+            sb = {k: v for k, v in sb.items() if k != "ms_per_frame"}
+        assert sa == sb, key
+    if window_m[0] > 1:
+        assert a["frames"]["skipped"]["empty"] > 0
+    for v in cropped.maps:
+        pd.testing.assert_frame_equal(cropped.maps[v].to_pandas(), plain.maps[v].to_pandas())

@@ -106,6 +106,15 @@ def test_index_gives_exactly_those_points():
     part, ok = georeference_points(xyz, t, tr, index=idx, **kw)
     assert part.shape == (idx.size, 3) and ok.shape == (t.size,) and ok.all()
     np.testing.assert_array_equal(part, full[idx])  # bit for bit: the same knots
+    # a frame out of knot order (host times, dual returns) whose chosen points are in order:
+    # they still get the frame's arithmetic
+    late = np.arange(0, t.size, 50)
+    t_unordered = t.copy()
+    t_unordered[late] = t[late] + 0.03
+    ordered_part = np.setdiff1d(np.arange(t.size), late)
+    full, _ = georeference_points(xyz, t_unordered, tr, **kw)
+    part, _ = georeference_points(xyz, t_unordered, tr, index=ordered_part, **kw)
+    np.testing.assert_array_equal(part, full[ordered_part])
 
 
 def test_recovers_fixed_targets_while_moving():

@@ -149,13 +149,19 @@ class AttitudeSmoother:
     def _release(self, i: int) -> tuple[float, float, float]:
         lo = max(0, i - self.half)
         hi = min(len(self._t), i + self.half + 1)
-        # a handful of floats a frame: plain Python (the same sums in the same order as
-        # np.mean's) costs a tenth of building arrays
         good = [k for k in range(lo, hi) if math.isfinite(self._p[k])]
-        if good:
+        if 0 < len(good) < 8:
+            # a handful of floats a frame: plain Python costs a tenth of building arrays, and
+            # below 8 values np.mean adds them in this same order (pairwise above)
             val = (
                 sum(self._p[k] for k in good) / len(good),
                 sum(self._r[k] for k in good) / len(good),
+            )
+            self._last = val
+        elif good:
+            val = (
+                float(np.mean([self._p[k] for k in good])),
+                float(np.mean([self._r[k] for k in good])),
             )
             self._last = val
         else:

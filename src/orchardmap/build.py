@@ -39,6 +39,8 @@ from orchardmap.geo.rowangle import (
 from orchardmap.geo.trajectory import Passes, Trajectory, find_passes
 from orchardmap.georef import georeference_points
 
+_NO_TIMES = np.empty(0, np.float64)
+
 __all__ = [
     "BuildResult",
     "run_build",
@@ -271,8 +273,7 @@ def two_pass_agreement(
         return out
     rng = np.random.default_rng(seed)
     qi = rng.choice(ia, size=min(query_points, ia.size), replace=False)
-    q = a[qi]
-    q = np.ascontiguousarray(q)
+    q = a[qi]  # fancy indexing: a new C-contiguous array, as pykdtree needs
     d, i = KDTree(b).query(q, distance_upper_bound=max_distance_m)
     ok = np.isfinite(d)
     d0, _ = KDTree(a).query(q, k=2, distance_upper_bound=max_distance_m)
@@ -431,6 +432,12 @@ def _xyz_of(
         return v.view("<f4").reshape(-1, 3)
     xyz = np.column_stack([frame["x"], frame["y"], frame["z"]]).astype(np.float32, copy=False)
     return xyz if mask is None else xyz[mask]
+
+
+def _out_of_range_times(frame) -> np.ndarray:
+    """Times of the returns the decoder dropped for the range filter (empty when it did not)."""
+    t = getattr(frame, "out_of_range_time_s", None)
+    return _NO_TIMES if t is None else t
 
 
 class _Kept:
@@ -644,8 +651,11 @@ def run_build(
     keep_range = None if want_cols is None else (cfg.range_filter.min_m, cfg.range_filter.max_m)
     frames_iter = iter(scan.iter_frames(columns=want_cols, keep_range_m=keep_range))
     first = next(frames_iter, None)
-    if first is not None and first.shape[0]:
-        t_first = float(first["time_s"].min()) + float(cfg.decode.lidar_time_offset_s)
+    if first is not None and (first.shape[0] or _out_of_range_times(first).size):
+        t_first = min(
+            float(first["time_s"].min()) if first.shape[0] else np.inf,
+            float(_out_of_range_times(first).min(initial=np.inf)),
+        ) + float(cfg.decode.lidar_time_offset_s)
         lo0, hi0 = traj0.time_range_s
         host_mode = scan.decoder is not None and scan.decoder.info.get("time_source") == "host"
         hst = np.asarray(getattr(track, "host_time_s", np.full(len(track.time_s), np.nan)), float)
@@ -882,10 +892,12 @@ def run_build(
         if max_frames is not None and decoded > max_frames:
             break
         n0 = frame.shape[0]
-        n_out = getattr(frame, "out_of_range", 0)
+        # returns the decoder dropped for the range filter: they count, and take part in the
+        # frame's time span and steadiness, as when the build filtered them itself
+        t_out = _out_of_range_times(frame)
+        n_out = t_out.shape[0]
         counts["points_in"] += n0 + n_out
-        pts_drop["range"] += n_out
-        if n0 == 0:
+        if n0 + n_out == 0:
             skipped["empty"] += 1
             if progress:
                 progress(decoded, 0)
@@ -910,14 +922,17 @@ def run_build(
                     )
                     logger.warning(clock["problem"])
         t = np.asarray(frame["time_s"], np.float64) + time_offset
-        tf0, tf1 = float(t.min()), float(t.max())
+        if n_out:
+            t_out = t_out + time_offset
+        tf0 = min(float(t.min(initial=np.inf)), float(t_out.min(initial=np.inf)))
+        tf1 = max(float(t.max(initial=-np.inf)), float(t_out.max(initial=-np.inf)))
         lidar_range[0] = min(lidar_range[0], tf0)
         lidar_range[1] = max(lidar_range[1], tf1)
         range_m = frame["range_m"]
         rng_ok = (range_m >= rmin) & (range_m <= rmax)
         n_ok = int(np.count_nonzero(rng_ok))
         counts["points_in_range"] += n_ok
-        pts_drop["range"] += int(n0 - n_ok)
+        pts_drop["range"] += int(n0 - n_ok) + n_out
         reason = None
         if tf1 < t_lo or tf0 > t_hi:
             reason = "outside_gnss_time"
@@ -927,9 +942,14 @@ def run_build(
         if reason is None:
             pid, steady = passes.label(t)
             keep = steady if cfg.steady.enabled else np.ones(n0, bool)
-            if not keep.any():
-                reason = "turn" if not (pid > 0).any() else "unsteady_speed"
-        if reason is None and not rng_ok.any():
+            any_keep, any_pass = bool(keep.any()), bool((pid > 0).any())
+            if n_out and not (any_keep and any_pass):
+                pid_o, steady_o = passes.label(t_out)
+                any_keep = any_keep or not cfg.steady.enabled or bool(steady_o.any())
+                any_pass = any_pass or bool((pid_o > 0).any())
+            if not any_keep:
+                reason = "turn" if not any_pass else "unsteady_speed"
+        if reason is None and n_ok == 0:
             reason = "empty"
         if reason is not None:
             skipped[reason] += 1

@@ -85,7 +85,12 @@ def knot_transforms(
 
 
 def apply_transforms(
-    xyz: np.ndarray, time_s: np.ndarray, knots_s: np.ndarray, m: np.ndarray, b: np.ndarray
+    xyz: np.ndarray,
+    time_s: np.ndarray,
+    knots_s: np.ndarray,
+    m: np.ndarray,
+    b: np.ndarray,
+    ordered: bool | None = None,
 ) -> np.ndarray:
     """Apply knot transforms, linearly interpolated in time, to every point.
 
@@ -97,6 +102,10 @@ def apply_transforms(
         Their firing times, inside ``[knots_s[0], knots_s[-1]]``.
     knots_s, m, b
         From :func:`knot_times` / :func:`knot_transforms`.
+    ordered : bool, optional
+        Whether the times are in knot order (found out when omitted). Points taken from a
+        frame must follow the frame's way, so that each gets the same float32 arithmetic
+        whichever subset it is transformed with.
 
     Returns
     -------
@@ -110,12 +119,10 @@ def apply_transforms(
     x = np.asarray(xyz)
     if nk == 1 or knots_s[-1] <= knots_s[0]:
         return x.astype(np.float64) @ m[0].T + b[0]
-    t = np.asarray(time_s, np.float64)
-    dt = (knots_s[-1] - knots_s[0]) / (nk - 1)
-    u = (t - knots_s[0]) / dt
-    k = np.clip(u.astype(np.int64), 0, nk - 2)
+    u, k = _knot_interval(np.asarray(time_s, np.float64), knots_s)
     f = u - k
-    ordered = n < 2 or bool(np.all(k[1:] >= k[:-1]))
+    if ordered is None:
+        ordered = _in_knot_order(k)
     # p = [Mᵀ; dMᵀ; b; db]ᵀ · [x; f x; 1; f] within knot interval j, f its fraction there.
     # float32, points along columns (contiguous rows): the knots' first translation b0 is
     # taken out first, so values stay small (1e-7 relative over < 50 m is under 0.01 mm)
@@ -142,6 +149,19 @@ def apply_transforms(
     else:
         out3 = np.einsum("nij,jn->in", w[k], big)
     return np.add(out3.T, b0)
+
+
+def _knot_interval(t: np.ndarray, knots_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position ``u`` of each time on the (uniform, ≥ 2) knots and its interval ``k``."""
+    nk = knots_s.size
+    dt = (knots_s[-1] - knots_s[0]) / (nk - 1)
+    u = (t - knots_s[0]) / dt
+    # np.minimum/np.maximum: np.clip's wrapper costs more than the work on a frame's points
+    return u, np.minimum(np.maximum(u.astype(np.int64), 0), nk - 2)
+
+
+def _in_knot_order(k: np.ndarray) -> bool:
+    return k.shape[0] < 2 or bool(np.all(k[1:] >= k[:-1]))
 
 
 def georeference_points(
@@ -196,7 +216,15 @@ def georeference_points(
     if index is None:
         out = apply_transforms(xyz, time_s, knots, m, b)
     else:
-        out = apply_transforms(np.take(xyz, index, axis=0), np.take(time_s, index), knots, m, b)
+        # the frame's order decides the arithmetic (a subset of an unordered frame may be
+        # ordered), so each point gets exactly what it gets without ``index``
+        t = np.asarray(time_s, np.float64)
+        ordered = None
+        if knots.size > 1 and knots[-1] > knots[0]:
+            ordered = _in_knot_order(_knot_interval(t, knots)[1])
+        out = apply_transforms(
+            np.take(xyz, index, axis=0), np.take(t, index), knots, m, b, ordered=ordered
+        )
     if kvalid.all():
         return out, np.ones(n, bool)
     nk = knots.size

@@ -350,7 +350,7 @@ def _local_pass(
     # the height mapped into [0, 0.5), from which the height is read back (to ~1e-13 m); a
     # plain sort of floats is several times faster than lexsort or argsort.
     scale = 0.25 / max_offset_m
-    key = h[cand] + max_offset_m
+    key = np.add(h[cand], max_offset_m, dtype=np.float64)  # float64 whatever h is
     key *= scale
     key += c_in
     key.sort()

@@ -108,21 +108,8 @@ def voxel_indices(xyz_row: np.ndarray, voxel_m: float) -> np.ndarray:
 
 def _keys_of(x, y, z, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Keys of points and a mask of those inside the key range (others get key -1)."""
-    f = np.empty((3, np.shape(x)[0]), np.float64)
-    np.multiply(x, 1.0 / voxel_m, out=f[0])
-    np.multiply(y, 1.0 / voxel_m, out=f[1])
-    np.multiply(z, 1.0 / voxel_m, out=f[2])
-    np.floor(f, out=f)
-    lim = float(_OFF)
-    lo, hi = f.min(), f.max()
-    if lo >= -lim and hi < lim:  # fast path: every point finite and in range
-        ok = None
-    else:  # NaN compares False, so non-finite points are out too
-        ok = np.all((f >= -lim) & (f < lim), axis=0)
-        f[:, ~ok] = 0.0
-    f += _OFF
-    q = f.astype(np.int64)
-    keys = (q[0] << (2 * _BITS)) | (q[1] << _BITS) | q[2]
+    q, ok = _grid_indices(np.column_stack([x, y, z]), voxel_m)
+    keys = _pack(q)
     if ok is None:
         return keys, np.ones(keys.shape[0], bool)
     keys[~ok] = -1
@@ -228,13 +215,6 @@ def _reduce_argsort(q: np.ndarray, z32: np.ndarray, inten: np.ndarray):
     np.minimum.at(zmin, grp, z32)
     np.maximum.at(zmax, grp, z32)
     return ks[starts], counts, isum, zmin, zmax
-
-
-
-def _segment_starts(sorted_keys: np.ndarray) -> np.ndarray:
-    if sorted_keys.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    return np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
 
 
 class VoxelAccumulator:
@@ -347,6 +327,7 @@ class VoxelAccumulator:
         if m == 0:
             return 0
         z32 = z.astype(np.float32)
+        z32 += 0.0  # -0.0 -> +0.0: the sort codes would order the two zeros
         red = _reduce_sorted_codes(q, z32, inten) if inten.dtype == np.uint8 else None
         if red is None:
             red = _reduce_argsort(q, z32, inten)

@@ -756,7 +756,11 @@ class RoboSenseDecoder(BufferedDecoder):
             keep &= inside
             if out.size:
                 self._counts["out_of_range"] += int(out.size)
-                self._frames.count_dropped(np.take(block_frame, out >> 5))
+                # their times too: a caller decides on a frame's time span and steadiness
+                # with every return, as without the crop
+                t_out = np.take(block_time, out >> 5)
+                t_out += np.take(chan_ts, out & 31)
+                self._frames.count_dropped(np.take(block_frame, out >> 5), t_out)
 
         idx = np.flatnonzero(keep)
         blk = idx >> 5

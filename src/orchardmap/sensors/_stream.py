@@ -8,6 +8,8 @@ from orchardmap.points import POINT_DTYPE
 
 ONE_ROUND_CDEG = 36000
 _VOID = np.dtype((np.void, POINT_DTYPE.itemsize))
+_NO_TIMES = np.empty(0, np.float64)
+_NO_TIMES.flags.writeable = False
 
 
 def concat_points(parts: list[np.ndarray]) -> np.ndarray:
@@ -25,16 +27,21 @@ class ColumnFrame(dict):
 
     What a decoder built with ``columns=(...)`` hands out instead of a POINT_DTYPE record
     array: ``frame["x"]``, ``frame.shape`` and ``len(frame)`` read as on the record array, but
-    only the asked-for fields are present and each is contiguous. ``out_of_range`` counts the
-    frame's returns the decoder dropped for its ``keep_range_m`` (0 without one).
+    only the asked-for fields are present and each is contiguous. ``out_of_range_time_s``
+    holds the firing times (UTC s) of the frame's returns the decoder dropped for its
+    ``keep_range_m`` (empty without one); ``out_of_range`` is their number.
     """
 
-    __slots__ = ("shape", "out_of_range")
+    __slots__ = ("shape", "out_of_range_time_s")
 
-    def __init__(self, cols: dict, n: int, out_of_range: int = 0) -> None:
+    def __init__(self, cols: dict, n: int, out_of_range_time_s: np.ndarray | None = None) -> None:
         super().__init__(cols)
         self.shape = (int(n),)
-        self.out_of_range = int(out_of_range)
+        self.out_of_range_time_s = _NO_TIMES if out_of_range_time_s is None else out_of_range_time_s
+
+    @property
+    def out_of_range(self) -> int:
+        return int(self.out_of_range_time_s.shape[0])
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -73,7 +80,7 @@ class FrameAssembler:
         self._fill = 0
         self._cap_hint = 32768
         self.frames_out = 0
-        self._dropped: dict[int, int] = {}  # frame -> returns dropped before assembly
+        self._dropped: dict[int, list[np.ndarray]] = {}  # frame -> times of dropped returns
 
     def block_frames(self, block_az: np.ndarray) -> np.ndarray:
         """Frame index (uint32) of each block, in stream order (1-D azimuths in 0.01°)."""
@@ -88,12 +95,19 @@ class FrameAssembler:
         self.prev_az = int(az[-1])
         return (self.frame + np.cumsum(cross)).astype(np.uint32)
 
-    def count_dropped(self, frame_of_dropped: np.ndarray) -> None:
-        """Count returns a decoder dropped (the frame of each, from :meth:`block_frames`); each
-        column frame carries its total as ``out_of_range``."""
-        frames, n = np.unique(frame_of_dropped, return_counts=True)
-        for f, k in zip(frames.tolist(), n.tolist(), strict=True):
-            self._dropped[f] = self._dropped.get(f, 0) + k
+    def count_dropped(self, frame_of_dropped: np.ndarray, time_s: np.ndarray) -> None:
+        """Note returns a decoder dropped: the frame of each (from :meth:`block_frames`, non-
+        decreasing) and its time; each column frame carries them as ``out_of_range_time_s``."""
+        frames, first = np.unique(frame_of_dropped, return_index=True)
+        ends = [*first[1:].tolist(), frame_of_dropped.shape[0]]
+        for f, a, b in zip(frames.tolist(), first.tolist(), ends, strict=True):
+            self._dropped.setdefault(f, []).append(time_s[a:b])
+
+    def _dropped_times(self) -> np.ndarray | None:
+        parts = self._dropped.pop(self.frame, None) if self._dropped else None
+        if parts is None:
+            return None
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def emit(self, points: np.ndarray, point_frame: np.ndarray, last_frame: int) -> list:
         """Add a batch of points (frame indices non-decreasing); return the frames it completed."""
@@ -181,7 +195,7 @@ class FrameAssembler:
             out[name] = v
         if k:
             self._cap_hint = max(1024, int(k * 1.15))
-        dropped = self._dropped.pop(self.frame, 0) if self._dropped else 0
+        dropped = self._dropped_times()
         self.frame += 1
         self.frames_out += 1
         return ColumnFrame(out, k, dropped)
@@ -219,7 +233,7 @@ class FrameAssembler:
             self._cap_hint = max(1024, int(n * 1.15))
         self._buf = None
         self._fill = 0
-        dropped = self._dropped.pop(self.frame, 0) if self._dropped else 0
+        dropped = self._dropped_times()
         self.frame += 1
         self.frames_out += 1
         return ColumnFrame(cols, n, dropped)
