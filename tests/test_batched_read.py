@@ -4,7 +4,9 @@ the same frames, ReadStats, decoder stats and warnings, on clean and damaged cap
 from __future__ import annotations
 
 import gzip
+import os
 import struct
+import time
 import warnings
 from pathlib import Path
 
@@ -117,8 +119,10 @@ def _big_endian_us(data: bytes, offsets: list[int]) -> bytes:
 @pytest.fixture(autouse=True, params=[8192, 1 << 20], ids=["mapped", "read"])
 def map_tail(request, monkeypatch):
     """Both ways the walk gets its bytes: memory-mapped up to the last 8 KiB (then read), and
-    read throughout (files up to twice the 1 MiB tail are not mapped at all)."""
+    read throughout (files up to twice the 1 MiB tail are not mapped at all). The captures here
+    are written just before they are read, so the live-file rule is off."""
     monkeypatch.setattr(packets, "_MAP_TAIL", request.param)
+    monkeypatch.setattr(packets, "_MAP_SETTLED_S", 0.0)
     return request.param
 
 
@@ -373,3 +377,73 @@ def test_feed_packets_equals_feed(batch, difop_at):
     new, old = run(True), run(False)
     _assert_same_frames(new[0], old[0])
     assert new[1:] == old[1:]
+
+
+def _interleaved(path: Path, pattern: list[dict], n: int = 1200) -> Path:
+    """MSOP records of two LiDAR streams of the same length and magic, taking turns by
+    ``pattern`` (write_lidar options, one per record, repeated), with NMEA and a DIFOP among
+    them."""
+    pk = _msop(n)
+    difop = rs16.encode_difop(time_s=1.7e9, rpm=600, vertical_deg=rs16.NOMINAL_VERTICAL_DEG)
+    events = []
+    for i in range(n):
+        t = T0_NS + i * PKT_NS // 2
+        if i == 7:
+            events.append((t, "difop", difop, {}))
+        if i % 40 == 3:
+            events.append((t, "nmea", nw.hdt(12.5 + i * 1e-3), {}))
+        events.append((t, "msop", pk[i].tobytes(), pattern[i % len(pattern)]))
+    return _write(path, events)
+
+
+@pytest.mark.parametrize(
+    "pattern",
+    [
+        [{}, {"src_ip": "192.168.1.201"}],  # another sensor, record by record
+        [{}, {}, {}, {"src_ip": "192.168.1.201"}, {"src_ip": "192.168.1.201"}],
+        [{}, {"src_port": 6698}],  # same address, other port
+        [{}] * 50 + [{"src_ip": "192.168.1.201"}] * 3,
+    ],
+    ids=["alternate", "three-two", "other-port", "long-runs"],
+)
+def test_interleaved_second_lidar_reads_as_single_records(tmp_path, monkeypatch, pattern):
+    """A second LiDAR stream between the records of the first (same length and magic, other
+    address or port) cuts the runs where it comes: the datagrams, counts and frames are those of
+    the record-by-record walk."""
+    path = _interleaved(tmp_path / "two.pcap", pattern)
+    monkeypatch.setattr(packets, "_BATCHED_READS", True)
+    s_new, s_old = packets.ReadStats(), packets.ReadStats()
+    new, runs = [], 0
+    for kind, d in packets.iter_classified_runs(path, stats=s_new):
+        if isinstance(d, packets.DatagramRun):
+            runs += 1
+            new += [(kind, x) for x in d.datagrams()]
+        else:
+            new.append((kind, d))
+    old = list(packets.iter_classified(path, stats=s_old))
+    assert s_new.to_dict() == s_old.to_dict()
+    assert [x for x in new if x[0] != "nmea"] == [x for x in old if x[0] != "nmea"]
+    assert [x for x in new if x[0] == "nmea"] == [x for x in old if x[0] == "nmea"]
+    assert (runs > 0) == (len(pattern) > 2)
+    _frames, stats, _dec, _info, _warns = _assert_same_decode(
+        path, monkeypatch, COLUMNS[:7], batch_packets=384
+    )
+    if any("src_ip" in o for o in pattern):
+        assert stats["stray"]["other_lidar"] > 0
+
+
+def test_recently_modified_file_is_read_not_mapped(tmp_path, monkeypatch):
+    """A file written in the last seconds (or stamped in the future) may be a live recording
+    and is not memory-mapped; once it has settled it is."""
+    monkeypatch.setattr(packets, "_MAP_SETTLED_S", 10.0)
+    path = tmp_path / "live.pcap"
+    path.write_bytes(bytes(4 * packets._MAP_TAIL))
+    now = time.time()
+    for age_s, mapped in ((0.0, False), (-3600.0, False), (9.0, False), (60.0, True)):
+        os.utime(path, (now - age_s, now - age_s))
+        with open(path, "rb") as f:
+            m = packets._map_file(f)
+            assert (m is not None) == mapped, age_s
+            if m is not None:
+                assert len(m) == 3 * packets._MAP_TAIL
+                m.close()

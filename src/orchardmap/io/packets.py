@@ -20,10 +20,12 @@ their options), and the tests check every payload and stamp against ``UniversalR
 
 The build's passes (:func:`iter_classified_runs`, :func:`iter_nmea`) read a classic pcap in runs:
 from a LiDAR data record, the following records are assumed to have its length, and their
-headers are checked with numpy all at once; a run of same-shape data records goes to the
-decoder as one 2-D array. Anything that does not fit (other lengths, DIFOP, damage) falls back
-to the record-by-record walk, and every count comes out the same (``_BATCHED_READS = False``
-forces that walk, which the tests compare the runs against).
+headers (lengths, addresses, ports, magic bytes) are checked with numpy a window of records at
+a time; a run of same-shape data records goes to the decoder as one 2-D array. Anything that
+does not fit (other lengths, DIFOP, another sensor's interleaved stream, damage) falls back to
+the record-by-record walk, and every count comes out the same (``_BATCHED_READS = False``
+forces that walk, which the tests compare the runs against). The walk memory-maps a settled
+file but its last MiB (see ``_map_file``); a file modified in the last seconds is read.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import mmap
 import os
 import socket
 import struct
+import time
 import warnings
 import zlib
 from collections import Counter
@@ -119,7 +122,7 @@ _ETH_UDP_HEADERS = 42
 # Records checked at once when a run starts; doubled while the run goes on.
 _RUN_WINDOW = 32
 _RUN_WINDOW_MAX = 4096
-# Data records in one run at most (a damaged header cuts a run after all its records are walked).
+# Data records in one run at most.
 _RUN_MAX_RECORDS = 4096
 
 _U16 = struct.Struct("!H")
@@ -163,7 +166,9 @@ class DatagramRun:
 
     Every datagram of a run has the same addresses, ports and payload length, and its payload
     opens with the same magic bytes, so :func:`classify` gives all of them one kind. The
-    payloads are a read-only view into the reader's buffer.
+    payloads are a read-only view into the reader's buffer (the memory-mapped file or a chunk
+    read from it) when the run is one stretch of records, and a writable copy when NMEA
+    sentences captured between its records split it into stretches.
 
     Attributes
     ----------
@@ -423,15 +428,7 @@ def iter_classified(
     path: str | os.PathLike[str], *, stats: ReadStats | None = None
 ) -> Iterator[tuple[str, Datagram]]:
     """``(classify(d), d)`` for every datagram of :func:`iter_datagrams` (same arguments)."""
-    stats = ReadStats() if stats is None else stats
-    by_kind = stats.by_kind
-    stray = stats.stray
-    for d in _iter_raw(path, stats):
-        kind = classify_payload(d.payload, d.dst_port)
-        by_kind[kind] += 1
-        if kind == "stray":
-            stray["udp"] += 1
-        yield kind, d
+    return _classified(path, ReadStats() if stats is None else stats, runs=False)
 
 
 def iter_classified_runs(
@@ -441,19 +438,25 @@ def iter_classified_runs(
 
     In a classic pcap (plain or gzip) of untagged Ethernet, consecutive RS-16 or Helios data
     records of one stream come as one :class:`DatagramRun` ``(kind, run)``; everything else (other
-    lengths, NMEA, DIFOP, damaged records, other containers) as ``(kind, datagram)``. The order
-    of the datagrams and every count in ``stats`` are those of :func:`iter_classified`.
+    lengths, NMEA, DIFOP, damaged records, other containers) as ``(kind, datagram)``. Every
+    datagram comes once and every count in ``stats`` is that of :func:`iter_classified`; the
+    order is that of :func:`iter_classified` too, except that NMEA sentences captured between
+    the records of a run come right after the run (in their own order).
     """
-    stats = ReadStats() if stats is None else stats
+    return _classified(path, ReadStats() if stats is None else stats, runs=_BATCHED_READS)
+
+
+def _classified(
+    path: str | os.PathLike[str], stats: ReadStats, runs: bool
+) -> Iterator[tuple[str, Datagram | DatagramRun]]:
     by_kind = stats.by_kind
     stray = stats.stray
-    for d in _iter_raw(path, stats, runs=_BATCHED_READS):
+    for d in _iter_raw(path, stats, runs=runs):
         if d.__class__ is DatagramRun:
-            # a run shares the payload length and magic bytes that classify() reads
+            # a run shares the payload length and magic bytes that classify() reads, and those
+            # are of LiDAR data (never stray)
             kind = classify_payload(d.payloads[0].tobytes(), d.dst_port)
             by_kind[kind] += len(d)
-            if kind == "stray":
-                stray["udp"] += len(d)
             yield kind, d
             continue
         kind = classify_payload(d.payload, d.dst_port)
@@ -828,19 +831,36 @@ _RUN_MAGIC_BYTES = {
 }
 
 
-def _length_run(buf, pos: int, stride: int, want: np.uint64, limit: int, magic=None) -> int:
+def _word_mask(same_bytes: np.ndarray) -> np.ndarray:
+    """(W,) uint64: record bytes 8.. (from the caplen on) as W 64-bit words in native order,
+    all ones over ``same_bytes`` (byte offsets from the record start, each at least 8) and zero
+    elsewhere."""
+    mask = np.zeros(-(-(int(same_bytes.max()) - 7) // 8) * 8, np.uint8)
+    mask[same_bytes - 8] = 0xFF
+    return mask.view(np.uint64)
+
+
+_LENGTH_MASK = _word_mask(np.r_[8:16])
+_RUN_MASKS = {m: _word_mask(b) for m, b in _RUN_MAGIC_BYTES.items()}
+
+
+def _length_run(buf, pos: int, stride: int, ref: int, mask: np.ndarray, limit: int) -> int:
     """Records from ``buf[pos]`` on (at most ``limit``), ``stride`` bytes apart and complete in
-    ``buf``, whose caplen/origlen word (record bytes 8..16 as one uint64) is ``want`` and, with
-    ``magic`` (a uint32), whose payload opens with it."""
+    ``buf``, whose bytes under ``mask`` (from :func:`_word_mask`) equal those of the record at
+    ``buf[ref]``.
+
+    Records are compared a window at a time, doubled while they all match, so a run that ends
+    after ``k`` records costs O(k), not the longest run there could be.
+    """
     avail = min(limit, (len(buf) - pos) // stride)
+    w = mask.shape[0]
+    want = np.ndarray((w,), np.uint64, buf, ref + 8) & mask
     n = 0
     window = _RUN_WINDOW
     while n < avail:
         m = min(window, avail - n)
-        at = pos + n * stride
-        same = np.ndarray((m,), np.uint64, buf, at + 8, (stride,)) == want
-        if magic is not None:
-            same &= np.ndarray((m,), np.uint32, buf, at + 16 + _ETH_UDP_HEADERS, (stride,)) == magic
+        words = np.ndarray((m, w), np.uint64, buf, pos + n * stride + 8, (stride, 8))
+        same = ((words & mask) == want).all(axis=1)
         k = int(same.argmin())
         if not same[k]:
             return n + k
@@ -852,8 +872,7 @@ def _length_run(buf, pos: int, stride: int, want: np.uint64, limit: int, magic=N
 def _same_length_run(buf, pos: int, stride: int) -> int:
     """Records from ``buf[pos]`` on whose caplen and origlen are those of the first, assuming
     each is ``stride`` bytes long (at least 1)."""
-    want = np.ndarray((), np.uint64, buf, pos + 8)[()]
-    return max(1, _length_run(buf, pos, stride, want, len(buf)))
+    return max(1, _length_run(buf, pos, stride, pos, _LENGTH_MASK, len(buf)))
 
 
 def _lidar_run(buf, pos: int, stats: ReadStats, parse, rec, u4: np.dtype, frac_mult: int):
@@ -862,17 +881,17 @@ def _lidar_run(buf, pos: int, stats: ReadStats, parse, rec, u4: np.dtype, frac_m
 
     The run goes on past NMEA sentences between its records: those are held back and handed out
     right after the run (their order among themselves kept); any other record ends it. The walk
-    first steps over the records by their lengths alone, then checks every header of the run
-    against the first at once, and cuts the run at the first that differs. Nothing is counted
-    before that, so a cut run leaves the rest to the record-by-record walk.
+    compares the record headers and magic bytes of the run (``_RUN_MAGIC_BYTES``) with the
+    first's a window of records at a time, and ends the run at the first that differs, which the
+    record-by-record walk then takes. Nothing is counted before the run is known.
 
     Returns ``(run, held, end, records, last_time_ns)``: the :class:`DatagramRun`, the
     datagrams to hand out after it, the buffer offset after the last record taken, the records
     taken and the time of the last one.
     """
-    etype, vihl, total_len, frag, proto, _a, _sp, _dp, ulen = _ETH_IPV4_UDP.unpack_from(
-        buf, pos + 16
-    )
+    fast = _ETH_IPV4_UDP.unpack_from
+    head = fast(buf, pos + 16)
+    etype, vihl, total_len, frag, proto, _a, _sp, _dp, ulen = head
     if not (
         etype == _ETHERTYPE_IPV4
         and vihl == 0x45
@@ -889,13 +908,18 @@ def _lidar_run(buf, pos: int, stats: ReadStats, parse, rec, u4: np.dtype, frac_m
     else:
         return None
     stride = 16 + _ETH_UDP_HEADERS + _RUN_PAYLOAD_LEN
-    lens = np.ndarray((), np.uint64, buf, pos + 8)[()]
-    # the data records' first payload word: tells them from DIFOPs of the same length
-    word = np.ndarray((), np.uint32, buf, p0)[()]
-    n = _length_run(buf, pos, stride, lens, _RUN_MAX_RECORDS, word)
+    if (
+        len(buf) - pos < 2 * stride
+        or fast(buf, pos + stride + 16) != head
+        or rec(buf, pos + stride)[2:] != rec(buf, pos)[2:]
+    ):
+        # the next record is not of this stream (another sensor's, interleaved): no run, and
+        # not even one window of numpy work
+        return None
+    mask = _RUN_MASKS[magic]
+    n = _length_run(buf, pos, stride, pos, mask, _RUN_MAX_RECORDS)
     if n < 2:
         return None
-    fast = _ETH_IPV4_UDP.unpack_from
     giga = 1_000_000_000
     size = len(buf)
     starts = [pos]  # first record of each stretch of data records
@@ -924,30 +948,14 @@ def _lidar_run(buf, pos: int, stats: ReadStats, parse, rec, u4: np.dtype, frac_m
         held.append((p, Datagram(sec * giga + frac * frac_mult, r[0], r[1], r[2], r[3], r[4])))
         p += 16 + caplen
         total = sum(counts)
-        n = _length_run(buf, p, stride, lens, _RUN_MAX_RECORDS - total, word)
+        n = _length_run(buf, p, stride, pos, mask, _RUN_MAX_RECORDS - total)
         if n:  # else another sentence may follow
             starts.append(p)
             counts.append(n)
             p += n * stride
             if total + n >= _RUN_MAX_RECORDS:
                 break
-    # every data record's header and magic against the first's, at once
-    offsets = np.concatenate(
-        [q + stride * np.arange(k, dtype=np.intp) for q, k in zip(starts, counts, strict=True)]
-    )
-    same = _RUN_MAGIC_BYTES[magic]
-    raw = np.frombuffer(buf, np.uint8)
-    bad = (raw[offsets[:, None] + same] != raw[pos + same]).any(axis=1)
-    cut = int(bad.argmax())
-    if bad[cut]:
-        end = int(offsets[cut])
-        held = [h for h in held if h[0] < end]
-        offsets = offsets[:cut]
-        if cut < 2 and not held:
-            return None
-    else:
-        end = p
-    n_data = offsets.shape[0]
+    n_data = sum(counts)
     src, dst, sport, dport, _payload = parse(buf, pos + 16, pos + stride)
     by_port = stats.by_port
     by_port[dport] += n_data
@@ -958,37 +966,49 @@ def _lidar_run(buf, pos: int, stats: ReadStats, parse, rec, u4: np.dtype, frac_m
         heads.append(np.ndarray((k, 2), u4, buf, q, (stride, 4)))
         rows.append(np.ndarray((k, _RUN_PAYLOAD_LEN), np.uint8, buf, q + p0 - pos, (stride, 1)))
     if len(starts) > 1:
-        hdr = np.concatenate(heads)[:n_data]
-        payloads = np.concatenate(rows)[:n_data]
+        hdr = np.concatenate(heads)
+        payloads = np.concatenate(rows)
     else:
-        hdr, payloads = heads[0][:n_data], rows[0][:n_data]
+        hdr, payloads = heads[0], rows[0]
     t_ns = hdr[:, 0].astype(np.int64) * giga + hdr[:, 1].astype(np.int64) * frac_mult
-    if held and held[-1][0] > offsets[-1]:
+    if held and held[-1][0] > starts[-1]:
         t_last = held[-1][1].time_ns
     else:
         t_last = int(t_ns[-1])
     run = DatagramRun(t_ns, src, dst, sport, dport, payloads)
-    return run, [d for _q, d in held], end, n_data + len(held), t_last
+    return run, [d for _q, d in held], p, n_data + len(held), t_last
 
 
 #: bytes at the end of a file that are read, not memory-mapped
 _MAP_TAIL = 1 << 20
+#: a file modified less than this many seconds ago (or stamped in the future) is read, not
+#: memory-mapped: it may be a recording still being written
+_MAP_SETTLED_S = 10.0
 
 
 def _map_file(f) -> mmap.mmap | None:
     """A plain file but its last ``_MAP_TAIL`` bytes, memory-mapped read-only.
 
-    None for a stream, a small file, or on failure. The tail is left to plain reads because a
-    mapped page that another process truncates away (a recorder cutting its file back to the
-    last whole record on a full disk) would kill the reader with SIGBUS, where a read just
-    comes back short.
+    None for a stream, a small file, a file modified within the last ``_MAP_SETTLED_S``
+    seconds (a live recording), or on failure; the walk then reads the file. A mapped page that
+    is no longer backed by the file kills the reader with SIGBUS, where a read just comes back
+    short or raises OSError. The unmapped tail covers a recorder cutting its file back to the
+    last whole record on a full disk; the settled-file rule keeps a file that is still being
+    written, and so may be truncated or rewritten, out of the map. What is left: a settled file
+    truncated by more than ``_MAP_TAIL`` bytes while it is read (``copytruncate``,
+    ``: > file``), or an I/O error under a mapped page (NFS, FUSE, a failing disk), still ends
+    the reading process with SIGBUS.
     """
     try:
         fileno = f.fileno()
-        size = os.fstat(fileno).st_size
+        st = os.fstat(fileno)
     except (AttributeError, OSError, ValueError):  # gzip streams have no file number
         return None
+    size = st.st_size
     if size <= 2 * _MAP_TAIL:
+        return None
+    age_s = time.time() - st.st_mtime
+    if not age_s >= _MAP_SETTLED_S:
         return None
     try:
         return mmap.mmap(fileno, size - _MAP_TAIL, access=mmap.ACCESS_READ)
