@@ -1,6 +1,13 @@
 """Packet-reader throughput: datagrams per CPU second from a recording-layout pcap, against dpkt's
 UniversalReader + Ethernet/IP/UDP parse on the same file in the same run, and the 200 k/s target
-(an RS-16 sends ~750 packets/s, so 200 k/s is ~270x real time)."""
+(an RS-16 sends ~750 packets/s, so 200 k/s is ~270x real time).
+
+Drive for the decode and NMEA pass figures: ``ORCHARDMAP_BENCH_DRIVE`` = a pcap, else
+``ORCHARDMAP_BENCH_SIM`` = an ``orchardmap simulate`` output folder (its ``scan.pcap``), else
+the bench's own synthetic capture; the rows name the one used. A further row times the run walk
+on two LiDAR streams interleaved record by record (no run can form), against the record-by-record
+walk. Run: ``python benchmarks/run.py read``.
+"""
 
 from __future__ import annotations
 
@@ -11,11 +18,24 @@ from pathlib import Path
 
 N_PACKETS = 40_000
 TARGET_PER_S = 200_000
-# A simulated drive (``orchardmap simulate``) for the read + decode figures; the bench's own
-# synthetic capture when it is not there.
-DRIVE = Path(os.environ.get("ORCHARDMAP_BENCH_DRIVE", "/tmp/om/paper0/scan.pcap"))
 DRIVE_FRAMES = 3000
+# what the build's decode pass asks of the decoder (build.run_build without a points file, the
+# default range filter)
 BUILD_COLUMNS = ("x", "y", "z", "range_m", "intensity", "time_s", "frame")
+BUILD_KEEP_RANGE_M = (0.2, 20.0)
+BUILD_BATCH_PACKETS = 384
+N_INTERLEAVED = 4000
+
+
+def _drive() -> tuple[Path | None, str]:
+    """The drive named by the environment, and how the rows name it (None: not given)."""
+    env = os.environ.get("ORCHARDMAP_BENCH_DRIVE")
+    if env:
+        return Path(env), f"ORCHARDMAP_BENCH_DRIVE={env}"
+    env = os.environ.get("ORCHARDMAP_BENCH_SIM")
+    if env:
+        return Path(env) / "scan.pcap", f"ORCHARDMAP_BENCH_SIM={env}"
+    return None, "the bench's synthetic capture"
 
 
 def _msop_packets(n: int):
@@ -94,7 +114,8 @@ def _drive_ab(path: Path, repeat: int = 3) -> dict:
 
     def frames() -> None:
         k = 0
-        for _ in open_scan(path, batch_packets=384).iter_frames(columns=BUILD_COLUMNS):
+        scan = open_scan(path, batch_packets=BUILD_BATCH_PACKETS)
+        for _ in scan.iter_frames(columns=BUILD_COLUMNS, keep_range_m=BUILD_KEEP_RANGE_M):
             k += 1
             if k >= DRIVE_FRAMES:
                 break
@@ -114,6 +135,39 @@ def _drive_ab(path: Path, repeat: int = 3) -> dict:
                     best[key] = min(best.get(key, t), t)
     finally:
         packets._BATCHED_READS = True
+    return best
+
+
+def _interleaved_ab(tmp: Path, repeat: int = 5) -> dict:
+    """CPU seconds of iter_classified_runs over ``N_INTERLEAVED`` records of two RS-16 streams
+    (other source addresses) taking turns record by record, run walk and record-by-record walk
+    alternating in this process (best of ``repeat``)."""
+    from orchardmap.io import packets
+    from orchardmap.io.pcapwrite import PcapWriter
+
+    path = tmp / "interleaved.pcap"
+    pk = _msop_packets(N_INTERLEAVED)
+    with PcapWriter(path) as w:
+        for i in range(N_INTERLEAVED):
+            ip = "192.168.1.200" if i % 2 else "192.168.1.201"
+            w.write_lidar(1_700_000_000_000_000_000 + i * 666_000, pk[i].tobytes(), src_ip=ip)
+
+    def walk() -> None:
+        for _ in packets.iter_classified_runs(path):
+            pass
+
+    best = {}
+    settled = packets._MAP_SETTLED_S
+    packets._MAP_SETTLED_S = 0.0  # just written: map it as a settled file would be
+    try:
+        for _ in range(repeat):
+            for batched in (True, False):
+                packets._BATCHED_READS = batched
+                t = _best(walk, repeat=1)
+                best[batched] = min(best.get(batched, t), t)
+    finally:
+        packets._BATCHED_READS = True
+        packets._MAP_SETTLED_S = settled
     return best
 
 
@@ -178,8 +232,13 @@ def rows() -> list[dict]:
         n_points = decoder_only()
         t_dec = _best(decoder_only, repeat=2)
         t_all = _best(read_and_decode, repeat=2)
-        drive = DRIVE if DRIVE.is_file() else path
+        drive, drive_name = _drive()
+        if drive is None:
+            drive = path
+        elif not drive.is_file():
+            raise FileNotFoundError(f"{drive_name}: no such pcap")
         ab = _drive_ab(drive)
+        inter = _interleaved_ab(Path(tmp))
     ours_rate, cls_rate, ref_rate = n / t_ours, n / t_cls, n / t_ref
     reader_share = max(0.0, (t_all - t_dec) / t_all)
     return [
@@ -226,18 +285,26 @@ def rows() -> list[dict]:
             "ratio": t_dec / t_all,
         },
         {
-            "figure": f"drive decode pass: CPU s, first {DRIVE_FRAMES} frames ({drive.name})",
+            "figure": f"build's decode pass: CPU s, first {DRIVE_FRAMES} frames ({drive_name})",
             "value": ab["frames", True],
             "unit": "s",
             "reference": f"record-by-record walk {ab['frames', False]:.3f} s",
             "ratio": ab["frames", False] / ab["frames", True],
         },
         {
-            "figure": f"drive NMEA pass (iter_nmea): CPU s ({drive.name})",
+            "figure": f"drive NMEA pass (iter_nmea): CPU s ({drive_name})",
             "value": ab["nmea", True],
             "unit": "s",
             "reference": f"record-by-record walk {ab['nmea', False]:.3f} s",
             "ratio": ab["nmea", False] / ab["nmea", True],
+        },
+        {
+            "figure": f"two interleaved RS-16 streams: iter_classified_runs CPU s "
+            f"({N_INTERLEAVED} records)",
+            "value": inter[True],
+            "unit": "s",
+            "reference": f"record-by-record walk {inter[False]:.3f} s",
+            "ratio": inter[False] / inter[True],
         },
         {
             "figure": "reader share of read + decode time",

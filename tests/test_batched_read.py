@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from orchardmap.errors import InputError
 from orchardmap.io import nmea_write as nw
 from orchardmap.io import packets
 from orchardmap.io.pcapwrite import PcapWriter
@@ -447,3 +448,20 @@ def test_recently_modified_file_is_read_not_mapped(tmp_path, monkeypatch):
             if m is not None:
                 assert len(m) == 3 * packets._MAP_TAIL
                 m.close()
+
+
+@pytest.mark.parametrize(
+    "payloads, n_times",
+    [
+        (np.zeros(1248, np.uint8), 1248),  # one packet as a flat row
+        (np.zeros(1248, np.uint8), 1),
+        (np.zeros((2, 3, 1248), np.uint8), 2),
+        (np.zeros((3, 1248), np.uint8), 2),  # a time short
+    ],
+    ids=["1-D", "1-D-one-time", "3-D", "times-short"],
+)
+def test_feed_packets_rejects_other_shapes(payloads, n_times):
+    dec = make_decoder("rs16", columns=COLUMNS)
+    with pytest.raises(InputError):
+        dec.feed_packets(1.7e9 + np.arange(n_times) * 1e-3, payloads)
+    assert dec.stats["decoded"] == 0

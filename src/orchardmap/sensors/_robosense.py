@@ -521,11 +521,23 @@ class RoboSenseDecoder(BufferedDecoder):
         -------
         list
             The frames these packets completed, in order.
+
+        Raises
+        ------
+        InputError
+            ``payloads`` is not 2-D, or there is not one time per row.
         """
         payloads = np.asarray(payloads, np.uint8)
         times = np.asarray(time_s, np.float64).reshape(-1)
-        n = payloads.shape[0] if payloads.ndim == 2 else 0
-        if payloads.ndim != 2 or payloads.shape[1] != PACKET_LEN or (payloads[:, 0] == 0xA5).any():
+        if payloads.ndim != 2 or times.shape[0] != payloads.shape[0]:
+            from orchardmap.errors import InputError
+
+            raise InputError(
+                f"feed_packets needs (n, L) payloads and n times, got payloads of shape "
+                f"{payloads.shape} and {times.shape[0]} times"
+            )
+        n = payloads.shape[0]
+        if payloads.shape[1] != PACKET_LEN or (payloads[:, 0] == 0xA5).any():
             # other lengths or DIFOPs among them: feed() sorts each out
             frames: list[np.ndarray] = []
             for t, p in zip(times.tolist(), payloads, strict=True):
