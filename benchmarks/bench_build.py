@@ -80,6 +80,9 @@ def cut_pcap(src: Path, dst: Path, seconds: float) -> bool:
             if len(body) < caplen:
                 break
             out.write(hdr + body)
+    # a cut of an old recording, not a live one (the reader maps settled files only)
+    st = os.stat(src)
+    os.utime(dst, ns=(st.st_atime_ns, st.st_mtime_ns))
     return True
 
 

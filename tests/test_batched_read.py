@@ -301,7 +301,10 @@ def test_run_times_match_single_record_times(captures):
             assert d.time_s.tolist() == [x.time_s for x in d.datagrams()]
 
 
-def test_simulated_drive_decodes_the_same(monkeypatch, sim_small):
+@pytest.mark.parametrize("release_bytes", [1 << 25, 1 << 16], ids=["default", "often"])
+def test_simulated_drive_decodes_the_same(monkeypatch, sim_small, release_bytes):
+    # handing walked pages back to the kernel (every 64 KiB here) changes no byte read
+    monkeypatch.setattr(packets, "_RELEASE_BYTES", release_bytes)
     drive = sim_small / "scan.pcap"
     _assert_same_decode(drive, monkeypatch, COLUMNS[:7], batch_packets=384)
     _assert_same_decode(drive, monkeypatch, None)

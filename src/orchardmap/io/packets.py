@@ -979,6 +979,24 @@ def _lidar_run(buf, pos: int, stats: ReadStats, parse, rec, u4: np.dtype, frac_m
     return run, [d for _q, d in held], p, n_data + len(held), t_last
 
 
+#: walked bytes of a mapped file after which its pages are handed back to the kernel: the
+#: process's resident memory then stays flat however long the file (the pages remain in the
+#: page cache; a view into them still reads the same bytes)
+_RELEASE_BYTES = 1 << 25
+
+
+def _release_pages(mapped: mmap.mmap, start: int, pos: int) -> int:
+    """Drop the mapped pages in ``[start, pos)`` from the process (MADV_DONTNEED); returns the
+    new start."""
+    end = pos // mmap.PAGESIZE * mmap.PAGESIZE
+    if end > start and hasattr(mapped, "madvise") and hasattr(mmap, "MADV_DONTNEED"):
+        try:
+            mapped.madvise(mmap.MADV_DONTNEED, start, end - start)
+        except OSError:  # not supported here: the pages stay, nothing else changes
+            return pos
+    return end
+
+
 #: bytes at the end of a file that are read, not memory-mapped
 _MAP_TAIL = 1 << 20
 #: a file modified less than this many seconds ago (or stamped in the future) is read, not
@@ -1056,19 +1074,21 @@ def _iter_pcap(
     buf = b""
     pos = 0
     base = 24  # file offset of buf[0]
-    if runs:
-        mapped = _map_file(f)
-        if mapped is not None:
-            # the walk reads the file's pages in place; reads (at the end, after damage) go on
-            # from its end
-            buf, pos, base = mapped, 24, 0
-            f.seek(len(mapped))
+    mapped = _map_file(f) if runs else None
+    if mapped is not None:
+        # the walk reads the file's pages in place; reads (at the end, after damage) go on
+        # from its end
+        buf, pos, base = mapped, 24, 0
+        f.seek(len(mapped))
+    released = 0  # mapped bytes before this are handed back (see _RELEASE_BYTES)
     records = datagrams = 0
     first = last = None
     by_port = stats.by_port
     problems = stats.problems
     try:
         while True:
+            if mapped is not None and pos - released >= _RELEASE_BYTES and buf is mapped:
+                released = _release_pages(mapped, released, pos)
             if len(buf) - pos < 16:
                 chunk = f.read(_CHUNK)
                 buf = buf[pos:] + chunk
