@@ -810,21 +810,19 @@ class Recorder:
         return pcap.bytes_written + _RECORD_OVERHEAD + payload_len > self.rotate_bytes
 
     def _flush(self) -> None:
+        # WholeRecordFile.flush writes and fsyncs; PcapWriter.flush would fsync a second time.
         self._estimate_loss()
         if self._file is not None and not self._file.closed:
-            self._pcap.flush()
+            self._file.flush()
 
     def _close_file(self) -> None:
         f = self._file
         if f is None or f.closed:
             return
         try:
-            if not f.failed:
-                self._pcap.flush()
+            f.close()
         finally:
             self._closed_bytes += f.committed
-            f.closed = True
-            os.close(f.fileno())
 
     def _rotate(self) -> None:
         self._flush()
