@@ -602,15 +602,10 @@ class Recorder:
         if self._gnss is not None:
             self._gnss.start()
         self._started = True
-        ts = (
-            "kernel (SO_TIMESTAMPNS)"
-            if any(r.kernel_timestamps for r in self._receivers)
-            else "time.time_ns()"
-        )
         self._event(
             "info",
             f"recording to {self.output} (receive buffer {self.rcvbuf_granted} bytes, "
-            f"host time from {ts})",
+            f"host time from {self._host_time_source()})",
         )
         if self._receivers and self.rcvbuf_granted < _MIN_GOOD_RCVBUF:
             self._event(
@@ -777,7 +772,7 @@ class Recorder:
             else:
                 time_ns, src_ip, src_port, dst_ip, dst_port, payload = rec
                 addr = (src_ip, dst_ip, src_port, dst_port, LIDAR_MAC)
-            if limit is not None and self._full_after(pcap, len(payload)):
+            if limit is not None and self._full_after(pcap, len(payload), limit):
                 self._rotate()
                 pcap = self._pcap
             self._ip_id += 1
@@ -803,11 +798,12 @@ class Recorder:
             self.loss.feed(self._loss_pending)
             self._loss_pending = []
 
-    def _full_after(self, pcap: PcapWriter, payload_len: int) -> bool:
-        """Would one more record of ``payload_len`` take the file past ``rotate_bytes``?"""
-        if self.rotate_bytes is None or pcap.frames_written == 0:
+    @staticmethod
+    def _full_after(pcap: PcapWriter, payload_len: int, limit: int) -> bool:
+        """Would one more record of ``payload_len`` take the file past ``limit`` bytes?"""
+        if pcap.frames_written == 0:
             return False
-        return pcap.bytes_written + _RECORD_OVERHEAD + payload_len > self.rotate_bytes
+        return pcap.bytes_written + _RECORD_OVERHEAD + payload_len > limit
 
     def _flush(self) -> None:
         # WholeRecordFile.flush writes and fsyncs; PcapWriter.flush would fsync a second time.
@@ -831,6 +827,17 @@ class Recorder:
         self._event("info", f"rotated to {self.files[-1]}")
 
     # -- status ----------------------------------------------------------------------------
+    def _lidar_packets(self) -> int:
+        return self.msop_packets + self.difop_packets + self.other_packets
+
+    def _kernel_drops(self) -> int:
+        return sum(r.kernel_drops for r in self._receivers)
+
+    def _host_time_source(self) -> str:
+        if any(r.kernel_timestamps for r in self._receivers):
+            return "kernel (SO_TIMESTAMPNS)"
+        return "time.time_ns()"
+
     def _free_bytes(self) -> int:
         now = time.monotonic()
         if now - self._free_cache[0] > 1.0:
@@ -845,7 +852,7 @@ class Recorder:
         """The current status (rates are averaged since the previous call)."""
         now = time.monotonic()
         t_prev, lidar_prev, nmea_prev = self._rate_prev
-        lidar = self.msop_packets + self.difop_packets + self.other_packets
+        lidar = self._lidar_packets()
         nmea = self.gnss_state.sentences
         if now - t_prev >= 0.5:
             self._rates = (
@@ -865,7 +872,7 @@ class Recorder:
             lidar_lost=self.loss.lost,
             lidar_loss_fraction=self.loss.loss_fraction,
             difop_packets=self.difop_packets,
-            kernel_drops=sum(r.kernel_drops for r in self._receivers),
+            kernel_drops=self._kernel_drops(),
             nmea_sentences=nmea,
             nmea_per_s=self._rates[1],
             nmea_bad=self.gnss_state.bad,
@@ -897,14 +904,14 @@ class Recorder:
             files=[str(p) for p in self.files],
             bytes_written=self._closed_bytes + current,
             duration_s=end - self._t0 if self._t0 else 0.0,
-            lidar_packets=self.msop_packets + self.difop_packets + self.other_packets,
+            lidar_packets=self._lidar_packets(),
             msop_packets=self.msop_packets,
             difop_packets=self.difop_packets,
             other_lidar_packets=self.other_packets,
             filtered_packets=sum(r.filtered for r in self._receivers),
             lidar_lost_estimate=self.loss.lost,
             lidar_time_jumps=self.loss.time_jumps,
-            kernel_drops=sum(r.kernel_drops for r in self._receivers),
+            kernel_drops=self._kernel_drops(),
             nmea_sentences=self.gnss_state.sentences,
             nmea_bad=self.gnss_state.bad,
             nmea_skipped_bytes=gnss.skipped_bytes if gnss else 0,
@@ -915,7 +922,5 @@ class Recorder:
             records_not_written=f.records_lost if f is not None else 0,
             stop_reason="disk full" if self.disk_full else reason,
             error=self.error,
-            timestamps="kernel (SO_TIMESTAMPNS)"
-            if any(r.kernel_timestamps for r in self._receivers)
-            else "time.time_ns()",
+            timestamps=self._host_time_source(),
         )
