@@ -24,7 +24,7 @@ from pathlib import Path
 
 from orchardmap.errors import InputError, RecorderError
 from orchardmap.io.packets import ReadStats, classify, iter_datagrams
-from orchardmap.io.pcapwrite import DIFOP_PORT, MSOP_PORT, NMEA_PORT
+from orchardmap.io.pcapwrite import NMEA_PORT
 
 __all__ = ["NmeaPty", "ReplayStats", "replay"]
 
@@ -308,6 +308,3 @@ def _send(sock: socket.socket, payload: bytes, addr: tuple[str, int], stats: Rep
             return False
         raise
 
-
-# Default ports, re-exported for the CLI help.
-DEFAULT_PORTS = {"msop": MSOP_PORT, "difop": DIFOP_PORT, "nmea": NMEA_PORT}
