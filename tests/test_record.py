@@ -208,10 +208,7 @@ def test_recorder_refuses_a_port_in_use(tmp_path):
 
 
 def test_recorder_in_process_records_and_stops_cleanly(tmp_path):
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    probe.bind(("127.0.0.1", 0))
-    port = probe.getsockname()[1]
-    probe.close()
+    port = _free_port()
     rec = Recorder(
         tmp_path / "in.pcap",
         msop_port=port,
@@ -221,13 +218,7 @@ def test_recorder_in_process_records_and_stops_cleanly(tmp_path):
     )
     rec.start()
     _, pkts = msop_packets(300)
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    for p in pkts:
-        s.sendto(p.tobytes(), ("127.0.0.1", port))
-    s.close()
-    deadline = time.monotonic() + 5
-    while rec.msop_packets < 300 and time.monotonic() < deadline:
-        time.sleep(0.02)
+    _send_and_wait(rec, port, pkts)
     snap = rec.snapshot()
     assert snap.lidar_packets == 300 and snap.file_bytes > 300 * 1248 and not snap.disk_full
     summary = rec.stop("test")
@@ -299,13 +290,7 @@ def test_recorder_never_clobbers_an_earlier_drive(tmp_path):
     )
     rec.start()
     _, pkts = msop_packets(2)
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    for p in pkts:
-        s.sendto(p.tobytes(), ("127.0.0.1", port))
-    s.close()
-    deadline = time.monotonic() + 5
-    while rec.msop_packets < 2 and time.monotonic() < deadline:
-        time.sleep(0.02)
+    _send_and_wait(rec, port, pkts)
     files = rec.stop().files
     assert files == [str(tmp_path / "b.pcap"), str(tmp_path / "b-0002.pcap")]
     assert (tmp_path / "b-0001.pcap").read_bytes() == b"keep"
@@ -318,6 +303,17 @@ def _free_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+def _send_and_wait(rec: Recorder, port: int, pkts: np.ndarray) -> None:
+    """Send ``pkts`` to ``port`` on loopback; wait (up to 5 s) until the recorder counted them."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for p in pkts:
+        s.sendto(p.tobytes(), ("127.0.0.1", port))
+    s.close()
+    deadline = time.monotonic() + 5
+    while rec.msop_packets < len(pkts) and time.monotonic() < deadline:
+        time.sleep(0.02)
 
 
 @pytest.mark.parametrize(
