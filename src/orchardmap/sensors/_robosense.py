@@ -8,7 +8,14 @@ comes from float32 tables of ``sin``/``cos`` evaluated in double precision at ev
 
 from __future__ import annotations
 
+import logging
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
 import numpy as np
+
+from orchardmap.sensors._stream import BufferedDecoder, FrameAssembler
 
 ONE_ROUND_CDEG = 36000
 
@@ -89,6 +96,20 @@ def interpolate_blocks(
     azimuth = az[:, :, None] + frac
     offset = block_ts[:, :, None] + np.asarray(chan_ts_s, np.float64)
     return azimuth, offset
+
+
+def rps_of_rpm(rpm: int) -> int:
+    """Revolutions per second as the driver derives them: integer ``rpm // 60``, 0 → 10."""
+    rps = int(rpm) // 60
+    return rps if rps > 0 else 10
+
+
+def fov_blind_s(fov_cdeg=(0, ONE_ROUND_CDEG), rpm: int = 600) -> float:
+    """Time the rotor spends in the FOV blind zone, seconds (0 for a full 360° FOV)."""
+    start, end = int(fov_cdeg[0]), int(fov_cdeg[1])
+    fov_range = (end - start) if start < end else (end + ONE_ROUND_CDEG - start)
+    blind = (ONE_ROUND_CDEG - fov_range) & 0xFFFF
+    return blind / (ONE_ROUND_CDEG * rps_of_rpm(rpm))
 
 
 def block_steps(
@@ -247,13 +268,6 @@ def encode_ymd(time_s) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Streaming decoder shared by the RoboSense mechanical models
 # --------------------------------------------------------------------------------------------
-
-import logging  # noqa: E402
-import warnings  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-
-from orchardmap.sensors._stream import BufferedDecoder, FrameAssembler  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -435,6 +449,7 @@ class RoboSenseDecoder(BufferedDecoder):
             model.resolution_m if distance_resolution_m is None else distance_resolution_m
         )
         self._temperature = float("nan")
+        self._bounds: dict = {}  # (resolution, lo_m, hi_m) -> raw bounds, see _raw_bounds
         self._geometry: _Geometry | None = None
         self._user_geometry = False
         if calibration_csv is not None:
@@ -615,28 +630,16 @@ class RoboSenseDecoder(BufferedDecoder):
                 stacklevel=3,
             )
 
-    def _raw_window(self) -> tuple[int, int] | None:
-        """Raw-distance bounds [lo, hi] equivalent to the float32 range test of the driver."""
-        key = (self._resolution, self.min_range_m, self.max_range_m)
-        if getattr(self, "_window_key", None) != key:
-            self._window = self._raw_bounds(self.min_range_m, self.max_range_m)
-            self._window_key = key
-        return self._window
-
-    def _raw_keep(self) -> tuple[int, int] | None:
-        """Raw-distance bounds of ``keep_range_m``: the float32 range test a caller makes on
-        ``range_m`` (``lo <= range_m <= hi``)."""
-        key = (self._resolution, self.keep_range_m)
-        if getattr(self, "_keep_key", None) != key:
-            self._keep = self._raw_bounds(*self.keep_range_m)
-            self._keep_key = key
-        return self._keep
-
     def _raw_bounds(self, lo_m: float, hi_m: float) -> tuple[int, int] | None:
-        r = np.arange(65536, dtype=np.uint32).astype(np.float32) * np.float32(self._resolution)
-        ok = np.flatnonzero((r >= np.float32(lo_m)) & (r <= np.float32(hi_m)))
-        ok = ok[ok > 0]  # raw 0 is "no return" whatever the window
-        return (int(ok[0]), int(ok[-1])) if ok.size else None
+        """Raw-distance bounds [lo, hi] equivalent to the float32 test ``lo_m <= range_m <=
+        hi_m`` at the current resolution (the driver's window, or ``keep_range_m``); cached."""
+        key = (self._resolution, lo_m, hi_m)
+        if key not in self._bounds:
+            r = np.arange(65536, dtype=np.uint32).astype(np.float32) * np.float32(self._resolution)
+            ok = np.flatnonzero((r >= np.float32(lo_m)) & (r <= np.float32(hi_m)))
+            ok = ok[ok > 0]  # raw 0 is "no return" whatever the window
+            self._bounds[key] = (int(ok[0]), int(ok[-1])) if ok.size else None
+        return self._bounds[key]
 
     def _frac_table(self, azis: np.ndarray, max_diff: int) -> np.ndarray:
         key = (azis.tobytes(), max_diff)
@@ -662,12 +665,9 @@ class RoboSenseDecoder(BufferedDecoder):
 
     def _slot_tables(self):
         m = self.model
-        rps = int(self._rpm) // 60 or 10
         blk_s = block_seconds(m.block_us)
-        az_diff = int(np.floor(ONE_ROUND_CDEG * rps * blk_s + 0.5))
-        start, end = int(self._fov[0]), int(self._fov[1])
-        fov_range = (end - start) if start < end else (end + ONE_ROUND_CDEG - start)
-        blind_s = ((ONE_ROUND_CDEG - fov_range) & 0xFFFF) / (ONE_ROUND_CDEG * rps)
+        az_diff = int(np.floor(ONE_ROUND_CDEG * rps_of_rpm(self._rpm) * blk_s + 0.5))
+        blind_s = fov_blind_s(self._fov, self._rpm)
         chan = np.arange(CHANNELS)
         if self._echo == "dual":
             f = m.firing_us[chan % 16]
@@ -733,7 +733,7 @@ class RoboSenseDecoder(BufferedDecoder):
         inten = np.ndarray(
             (p, BLOCKS, CHANNELS), "u1", raw.data, HEADER_LEN + 6, (PACKET_LEN, 100, 3)
         )
-        window = self._raw_window()
+        window = self._raw_bounds(self.min_range_m, self.max_range_m)
         if window is None:
             keep = np.zeros(dist_raw.shape, bool)
         else:
@@ -758,7 +758,7 @@ class RoboSenseDecoder(BufferedDecoder):
         block_time = (pkt_ts[:, None] + block_ts).reshape(-1)
         block_frame = self._frames.block_frames(az)
         if self.keep_range_m is not None:
-            kept = self._raw_keep()
+            kept = self._raw_bounds(*self.keep_range_m)
             inside = (
                 np.zeros(dist_raw.shape, bool)
                 if kept is None

@@ -55,26 +55,14 @@ _CHAN_TS_DUAL = FIRING_US[np.arange(CHANNELS) % 16].astype(np.float64) / 1e6
 RETURN_MODE_BYTES = {"dual": 0x00, "strongest": 0x01, "single": 0x01, "last": 0x02}
 
 
-def rps_of_rpm(rpm: int) -> int:
-    """Revolutions per second as the driver derives them: integer ``rpm // 60``, 0 → 10."""
-    rps = int(rpm) // 60
-    return rps if rps > 0 else 10
+ONE_ROUND = _rs.ONE_ROUND_CDEG
+rps_of_rpm = _rs.rps_of_rpm
+fov_blind_s = _rs.fov_blind_s
 
 
 def block_az_diff_cdeg(rpm: int = 600) -> int:
     """Azimuth swept in one firing sequence, 0.01° (20 at 600 rpm)."""
     return int(np.floor(ONE_ROUND * rps_of_rpm(rpm) * SEQUENCE_S + 0.5))
-
-
-ONE_ROUND = _rs.ONE_ROUND_CDEG
-
-
-def fov_blind_s(fov_cdeg=(0, ONE_ROUND), rpm: int = 600) -> float:
-    """Time the rotor spends in the FOV blind zone, seconds (0 for a full 360° FOV)."""
-    start, end = int(fov_cdeg[0]), int(fov_cdeg[1])
-    fov_range = (end - start) if start < end else (end + ONE_ROUND - start)
-    blind = (ONE_ROUND - fov_range) & 0xFFFF
-    return blind / (ONE_ROUND * rps_of_rpm(rpm))
 
 
 def slot_azimuth_time(
