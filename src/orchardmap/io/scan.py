@@ -518,13 +518,9 @@ def _header_time_s(kind: str, payload: bytes, host_s: float) -> float | None:
             toh = struct.unpack_from("<I", payload, 1200)[0] * 1e-6
             if toh >= 3600.0:
                 return None
-            hour = np.floor(host_s / 3600.0) * 3600.0
-            t = hour + toh
-            if t - host_s > 1800.0:
-                t -= 3600.0
-            elif host_s - t > 1800.0:
-                t += 3600.0
-            return float(t)
+            from orchardmap.sensors._stream import resolve_hour_s
+
+            return float(resolve_hour_s(toh, host_s))
     except (ValueError, OverflowError, struct.error):
         return None
     return None
