@@ -297,6 +297,24 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
         if finite.any():
             hits.append((ray[sel][finite], ts[finite], lab, own[finite], cos[finite]))
 
+    def add_porous(sel, t0, t1, mu, owner, lab):
+        """Stops inside porous primitives of pairs ``sel`` (entry t0, exit t1), cut at the
+        broad phase's far limit; ``mu`` per pair or one value, ``owner`` per pair or None (-1)."""
+        t1 = np.minimum(t1, t_far[ray[sel]])
+        with np.errstate(invalid="ignore"):
+            ok = t1 > np.maximum(t0, 0.0)
+        k = np.flatnonzero(ok)
+        if k.size:
+            e = rng.standard_exponential((k.size, s_count))
+            mu_k = mu[k] if np.ndim(mu) else np.full(k.size, mu)
+            ts = _porous_stop(t0[k], t1[k], mu_k, e)
+            cos = rng.uniform(0.2, 1.0, (k.size, s_count))
+            if owner is None:
+                own = np.full((k.size, s_count), -1, np.int64)
+            else:
+                own = np.repeat(owner[k, None], s_count, axis=1)
+            add(sel[k], ts, lab, own, cos)
+
     # Crowns (cut at the crown base), culled by the chord's height range.
     top = orchard.base_z + orchard.height_m
     sel = np.flatnonzero(orchard.present[slot] & (zhi >= orchard.crown_zcut[slot])
@@ -316,16 +334,7 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
         t0 = np.where(vz > 0, np.fmax(t0, tc), t0)
         t1 = np.where(vz < 0, np.fmin(t1, tc), t1)
         t1 = np.where((vz == 0) & (oz < zc), -np.inf, t1)
-        t1 = np.minimum(t1, t_far[ray[sel]])
-        with np.errstate(invalid="ignore"):
-            ok = (t1 > np.maximum(t0, 0.0))
-        k = np.flatnonzero(ok)
-        if k.size:
-            e = rng.standard_exponential((k.size, s_count))
-            ts = _porous_stop(t0[k], t1[k], orchard.crown_mu[s[k]], e)
-            cos = rng.uniform(0.2, 1.0, (k.size, s_count))
-            own = np.repeat(s[k, None], s_count, axis=1)
-            add(sel[k], ts, LABEL_CANOPY, own, cos)
+        add_porous(sel, t0, t1, orchard.crown_mu[s], s, LABEL_CANOPY)
 
     # Trunks: solid vertical cylinders from below the soil to into the crown.
     sel = np.flatnonzero(orchard.present[slot] & (zlo <= orchard.trunk_ztop[slot]))
@@ -364,16 +373,7 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
         t0, t1 = _ellipsoid(rays_of(selb), orchard.branch_cx[s], orchard.branch_cy[s],
                             orchard.branch_cz[s], orchard.branch_ax[s], orchard.branch_ay[s],
                             orchard.branch_az[s])
-        t1 = np.minimum(t1, t_far[ray[selb]])
-        with np.errstate(invalid="ignore"):
-            ok = t1 > np.maximum(t0, 0.0)
-        k = np.flatnonzero(ok)
-        if k.size:
-            e = rng.standard_exponential((k.size, s_count))
-            ts = _porous_stop(t0[k], t1[k], orchard.branch_mu[s[k]], e)
-            cos = rng.uniform(0.2, 1.0, (k.size, s_count))
-            own = np.repeat(orchard.branch_owner[s[k], None], s_count, axis=1)
-            add(selb[k], ts, LABEL_CANOPY, own, cos)
+        add_porous(selb, t0, t1, orchard.branch_mu[s], orchard.branch_owner[s], LABEL_CANOPY)
 
     # Weeds: porous domes on the ground.
     low = zlo <= (orchard.weed_cz + orchard.weed_h).max(axis=1)[slot]
@@ -385,17 +385,7 @@ def cast_rays(orchard: Orchard, origin: np.ndarray, direction: np.ndarray,
         a_ = orchard.weed_a[s, m]
         t0, t1 = _ellipsoid(rays_of(selw), orchard.weed_cx[s, m], orchard.weed_cy[s, m],
                             orchard.weed_cz[s, m], a_, a_, orchard.weed_h[s, m])
-        t1 = np.minimum(t1, t_far[ray[selw]])
-        with np.errstate(invalid="ignore"):
-            ok = t1 > np.maximum(t0, 0.0)
-        k = np.flatnonzero(ok)
-        if k.size:
-            e = rng.standard_exponential((k.size, s_count))
-            mu = np.full(k.size, orchard.params.weed_extinction_per_m)
-            ts = _porous_stop(t0[k], t1[k], mu, e)
-            cos = rng.uniform(0.2, 1.0, (k.size, s_count))
-            own = np.full((k.size, s_count), -1, np.int64)
-            add(selw[k], ts, LABEL_WEED, own, cos)
+        add_porous(selw, t0, t1, orchard.params.weed_extinction_per_m, None, LABEL_WEED)
 
     for r, ts, _lab, _own, _cos in hits:
         for j in range(s_count):
