@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from orchardmap.io import nmea_write
+from orchardmap.simulate.frames import enu2geodetic, row2enu
 
 
 @dataclass
@@ -86,11 +87,7 @@ def make_epochs(grid, row_angle_deg: float, gp: GnssParams, rng: np.random.Gener
     n = int(np.floor((grid.time_s[-1] - first) * gp.rate_hz)) + 1
     t = np.round(first + np.arange(n) * dt, 6)
     q = grid.interp(t)
-    th = np.radians(row_angle_deg)
-    x, y = q["x"], q["y"]
-    e = x * np.cos(th) + y * np.sin(th)
-    nn = -x * np.sin(th) + y * np.cos(th)
-    enu = np.stack([e, nn, q["z"]], axis=1)
+    enu = np.stack(row2enu(q["x"], q["y"], q["z"], row_angle_deg), axis=1)
     heading = (np.degrees(q["heading_row"]) + row_angle_deg + heading_offset_deg) % 360.0
     # Baseline pitch = vehicle pitch (the baseline lies on the vehicle's y axis).
     pitch = np.degrees(q["pitch"])
@@ -114,9 +111,7 @@ def make_epochs(grid, row_angle_deg: float, gp: GnssParams, rng: np.random.Gener
     tp = np.clip(t + 0.05, grid.time_s[0], grid.time_s[-1])
     tm = np.clip(t - 0.05, grid.time_s[0], grid.time_s[-1])
     qp, qm = grid.interp(tp), grid.interp(tm)
-    dxr, dyr = qp["x"] - qm["x"], qp["y"] - qm["y"]
-    de = dxr * np.cos(th) + dyr * np.sin(th)
-    dn = -dxr * np.sin(th) + dyr * np.cos(th)
+    de, dn, _ = row2enu(qp["x"] - qm["x"], qp["y"] - qm["y"], 0.0, row_angle_deg)
     course = np.degrees(np.arctan2(de, dn)) % 360.0
     course = np.where(spd > 0.05, course, np.nan)
     sats = np.clip(np.rint(19 + 3 * np.sin(rel / 97.0) + rng.normal(0, 0.4, n)), 8, 32)
@@ -129,8 +124,6 @@ def make_epochs(grid, row_angle_deg: float, gp: GnssParams, rng: np.random.Gener
 def nmea_records(ep: GnssEpochs, origin: tuple[float, float, float], gp: GnssParams,
                  rng: np.random.Generator) -> list[tuple[int, bytes]]:
     """(host time ns, sentence bytes) of every NMEA datagram, in time order."""
-    from orchardmap.simulate.frames import enu2geodetic
-
     lat, lon, h = enu2geodetic(ep.enu_reported[:, 0], ep.enu_reported[:, 1],
                                ep.enu_reported[:, 2], *origin)
     out: list[tuple[int, bytes]] = []
