@@ -39,6 +39,7 @@ from orchardmap.io.pcapwrite import (
     HOST_IP,
     LIDAR_IP,
     MSOP_PORT,
+    NMEA_PORT,
     PcapWriter,
     udp_frame,
 )
@@ -192,7 +193,7 @@ def _side_records(scene: Scene) -> tuple[list[tuple[int, int, bytes]], _gnss.Gns
     origin = (cfg.lat_deg, cfg.lon_deg, cfg.h_m)
     ep = _gnss.make_epochs(scene.grid, cfg.row_angle_deg, cfg.gnss,
                            np.random.default_rng([cfg.seed, 2]), cfg.vehicle.heading_offset_deg)
-    recs = [(t, 10110, s) for t, s in _gnss.nmea_records(ep, origin, cfg.gnss,
+    recs = [(t, NMEA_PORT, s) for t, s in _gnss.nmea_records(ep, origin, cfg.gnss,
                                                          np.random.default_rng([cfg.seed, 4]))]
     lp = cfg.lidar
     t_first = scene.t0_us * 1e-6
@@ -253,7 +254,7 @@ def simulate_drive(outdir: str | os.PathLike, cfg: SimConfig, *, workers: int = 
         nonlocal last_ns, lidar_id
         ts, port, data = rec
         ts = max(ts, last_ns + 1)
-        if port == 10110:
+        if port == NMEA_PORT:
             w.write_nmea(ts, data)
         else:
             lidar_id = (lidar_id + 1) & 0xFFFF
@@ -292,13 +293,14 @@ def simulate_drive(outdir: str | os.PathLike, cfg: SimConfig, *, workers: int = 
     labels.flush()
     del labels
     poses = _write_poses(out / "poses.npy", scene)
-    _write_trees_csv(out / "trees.csv", scene)
+    trees = tree_table(scene)
+    _write_trees_csv(out / "trees.csv", scene, trees)
     sizes = {name: (out / name).stat().st_size for name in
              ("scan.pcap", "labels.npy", "poses.npy", "trees.csv")}
-    summary = DriveSummary(out, n, n_difop, sum(1 for r in side if r[1] == 10110),
+    summary = DriveSummary(out, n, n_difop, sum(1 for r in side if r[1] == NMEA_PORT),
                            float(scene.grid.time_s[-1] - scene.grid.time_s[0]),
                            {LABEL_NAMES[i]: int(counts[i]) for i in range(5)}, sizes)
-    _write_truth(out / "truth.json", scene, ep, poses, summary)
+    _write_truth(out / "truth.json", scene, trees, ep, poses, summary)
     summary.file_bytes["truth.json"] = (out / "truth.json").stat().st_size
     return summary
 
@@ -336,9 +338,8 @@ def tree_table(scene: Scene) -> dict[str, np.ndarray]:
             "lat": lat, "lon": lon, "h": h, "height_m": o.height_m}
 
 
-def _write_trees_csv(path: Path, scene: Scene) -> None:
+def _write_trees_csv(path: Path, scene: Scene, tt: dict[str, np.ndarray]) -> None:
     cfg = scene.cfg
-    tt = tree_table(scene)
     rng = np.random.default_rng([cfg.seed, 5])
     m = tt["present"]
     k = int(m.sum())
@@ -354,10 +355,10 @@ def _write_trees_csv(path: Path, scene: Scene) -> None:
     path.write_text(buf.getvalue())
 
 
-def _write_truth(path: Path, scene: Scene, ep, poses: np.ndarray, summary: DriveSummary) -> None:
+def _write_truth(path: Path, scene: Scene, tt: dict[str, np.ndarray], ep, poses: np.ndarray,
+                 summary: DriveSummary) -> None:
     cfg = scene.cfg
     o = scene.orchard
-    tt = tree_table(scene)
     lp = cfg.lidar
     trees = []
     for s in range(o.n_slots):
