@@ -275,7 +275,6 @@ class _UdpReceiver(threading.Thread):
         self.lidar_ip = lidar_ip
         self.dst_ip = dst_ip
         self.batch_max = batch_max
-        self.received = 0
         self.filtered = 0
         self.kernel_drops = 0
         self.last_rx_ns = 0
@@ -349,7 +348,6 @@ class _UdpReceiver(threading.Thread):
                 time.sleep(_RX_COALESCE_S)
 
     def _hand_over(self, batch: list) -> None:
-        self.received += len(batch)
         self.last_rx_ns = batch[-1][0]
         self.out.put((self.kind, batch), self.stop_event)
 
@@ -445,13 +443,11 @@ class _BatchQueue:
     def __init__(self, max_batches: int) -> None:
         self._items: deque = deque()
         self.max_batches = max_batches
-        self.waits = 0
 
     def put(self, item, stop: threading.Event) -> None:
         while len(self._items) >= self.max_batches:
             if stop.is_set():
                 return
-            self.waits += 1
             time.sleep(0.001)
         self._items.append(item)
 
