@@ -139,6 +139,22 @@ def _pack(q: np.ndarray) -> np.ndarray:
     return (q[0] << (2 * _BITS)) | (q[1] << _BITS) | q[2]
 
 
+def _group_starts(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Runs of equal values in a sorted (non-empty) array: mask of each run's first element
+    and the positions of those firsts."""
+    first = np.empty(a.shape[0], bool)
+    first[0] = True
+    np.not_equal(a[1:], a[:-1], out=first[1:])
+    return first, np.flatnonzero(first)
+
+
+def _group_sums(values: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Per-run sums of ``values`` (sorted into runs whose last positions are ``ends``): int64
+    for integer values, float64 otherwise."""
+    cs = np.cumsum(values, dtype=np.int64 if values.dtype.kind in "biu" else np.float64)
+    return np.diff(np.r_[cs.dtype.type(0), cs[ends]])
+
+
 #: bits of a chunk-local voxel number in the sort codes of :func:`_reduce_sorted_codes`
 _LOCAL_BITS = 23
 
@@ -169,10 +185,7 @@ def _reduce_sorted_codes(q: np.ndarray, z32: np.ndarray, inten_u8: np.ndarray):
     code.sort()
     vox = code >> 40
     m = code.shape[0]
-    new = np.empty(m, bool)
-    new[0] = True
-    np.not_equal(vox[1:], vox[:-1], out=new[1:])
-    starts = np.flatnonzero(new)
+    starts = _group_starts(vox)[1]
     nu = starts.shape[0]
     ends = np.empty_like(starts)
     ends[:-1] = starts[1:]
@@ -200,10 +213,7 @@ def _reduce_argsort(q: np.ndarray, z32: np.ndarray, inten: np.ndarray):
     m = keys.shape[0]
     order = np.argsort(keys)
     ks = keys[order]
-    new = np.empty(m, bool)
-    new[0] = True
-    np.not_equal(ks[1:], ks[:-1], out=new[1:])
-    starts = np.flatnonzero(new)
+    new, starts = _group_starts(ks)
     nu = starts.shape[0]
     # reduceat is slow per segment; bincount and ufunc.at on group numbers are not.
     grp = np.empty(m, np.intp)
@@ -472,10 +482,7 @@ class VoxelAccumulator:
         ray = ray[order]
         step = np.concatenate(steps)[order]
         csum = np.cumsum(step)
-        new_ray = np.empty(ray.shape[0], bool)
-        new_ray[0] = True
-        np.not_equal(ray[1:], ray[:-1], out=new_ray[1:])
-        first = np.flatnonzero(new_ray)
+        first = _group_starts(ray)[1]
         # steps taken before this crossing within its ray
         before = csum - step
         before -= np.repeat(before[first], np.diff(np.r_[first, ray.shape[0]]))
@@ -498,13 +505,9 @@ class VoxelAccumulator:
         cnt = np.concatenate([self._ray_count] + [p[1] for p in self._ray_pending])
         order = np.argsort(keys, kind="stable")
         keys = keys[order]
-        first = np.empty(keys.shape[0], bool)
-        first[0] = True
-        np.not_equal(keys[1:], keys[:-1], out=first[1:])
-        starts = np.flatnonzero(first)
+        starts = _group_starts(keys)[1]
         ends = np.r_[starts[1:], keys.shape[0]] - 1
-        cs = np.cumsum(cnt[order], dtype=np.int64)
-        self._ray_count = np.diff(np.r_[0, cs[ends]]).astype(np.uint32)
+        self._ray_count = _group_sums(cnt[order], ends).astype(np.uint32)
         self._ray_keys = keys[starts]
         self._ray_pending = []
         self._ray_pending_n = 0
@@ -533,16 +536,8 @@ class VoxelAccumulator:
         order = np.argsort(keys, kind="stable")
         keys = keys[order]
         n = keys.shape[0]
-        first = np.empty(n, bool)
-        first[0] = True
-        np.not_equal(keys[1:], keys[:-1], out=first[1:])
-        starts = np.flatnonzero(first)
+        first, starts = _group_starts(keys)
         ends = np.r_[starts[1:], n] - 1
-
-        def sums(values: np.ndarray) -> np.ndarray:
-            cs = np.cumsum(values, dtype=np.int64 if values.dtype.kind in "biu" else np.float64)
-            return np.diff(np.r_[0, cs[ends]]) if cs.dtype.kind == "i" else np.diff(
-                np.r_[0.0, cs[ends]])
 
         def distinct(last_old: np.ndarray, ids: list[int], seen_old: np.ndarray) -> tuple:
             # Old entries lead their group and bring their count; a new entry adds one unless
@@ -553,15 +548,15 @@ class VoxelAccumulator:
             np.equal(last[1:], last[:-1], out=dup[1:])
             dup &= ~first
             contrib[dup] = 0
-            return sums(contrib).astype(np.uint32), last[ends]
+            return _group_sums(contrib, ends).astype(np.uint32), last[ends]
 
         self._frames, self._last_frame = distinct(self._last_frame, [p[5] for p in pend],
                                                   self._frames)
         self._passes, self._last_pass = distinct(self._last_pass, [p[6] for p in pend],
                                                  self._passes)
         count = np.concatenate([self._count] + [p[1] for p in pend])[order]
-        self._count = sums(count).astype(np.uint32)
-        self._isum = sums(np.concatenate([self._isum] + [p[2] for p in pend])[order])
+        self._count = _group_sums(count, ends).astype(np.uint32)
+        self._isum = _group_sums(np.concatenate([self._isum] + [p[2] for p in pend])[order], ends)
         gs = np.cumsum(first) - 1
         zmin = np.concatenate([self._zmin] + [p[3] for p in pend])[order]
         zmax = np.concatenate([self._zmax] + [p[4] for p in pend])[order]
