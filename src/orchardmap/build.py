@@ -624,7 +624,7 @@ def run_build(
     InputError
         Unreadable input.
     """
-    from orchardmap.ground import GroundTracker
+    from orchardmap.ground import GroundTracker, plane_distance_m
     from orchardmap.io.scan import open_scan
     from orchardmap.voxels import VoxelAccumulator
 
@@ -639,6 +639,12 @@ def run_build(
     scan = open_scan(scan_path, nmea_path=nmea_path, sensor=cfg.decode.sensor, **dec_opts)
     track = scan.read_track()
     traj0 = make_trajectory(track, cfg)
+    # GNSS − host clock, from NMEA sentences captured with host times
+    host = np.asarray(getattr(track, "host_time_s", np.full(len(track.time_s), np.nan)), float)
+    okh = np.isfinite(host) & np.isfinite(track.time_s)
+    gnss_minus_host = (
+        float(np.median(np.asarray(track.time_s)[okh] - host[okh])) if okh.any() else None
+    )
     # the decoder hands the build only the columns it reads (no packed point records); the
     # points file writes whole records
     want_cols = None
@@ -658,10 +664,8 @@ def run_build(
         ) + float(cfg.decode.lidar_time_offset_s)
         lo0, hi0 = traj0.time_range_s
         host_mode = scan.decoder is not None and scan.decoder.info.get("time_source") == "host"
-        hst = np.asarray(getattr(track, "host_time_s", np.full(len(track.time_s), np.nan)), float)
-        okh0 = np.isfinite(hst) & np.isfinite(track.time_s)
-        if host_mode and okh0.any():
-            t_first += float(np.median(np.asarray(track.time_s)[okh0] - hst[okh0]))
+        if host_mode and gnss_minus_host is not None:
+            t_first += gnss_minus_host
         if t_first > hi0 + traj0.max_gap_s:
             raise TimeRangeError(
                 f"LiDAR and GNSS do not overlap in time: LiDAR from {_fmt_time(t_first)}, "
@@ -670,13 +674,6 @@ def run_build(
     geo = prepare_geometry(traj0, cfg)
     traj, passes = geo.traj, geo.passes
     row_angle = geo.row.row_angle_deg
-
-    # GNSS − host clock, from NMEA sentences captured with host times
-    host = np.asarray(getattr(track, "host_time_s", np.full(len(track.time_s), np.nan)), float)
-    okh = np.isfinite(host) & np.isfinite(track.time_s)
-    gnss_minus_host = (
-        float(np.median(np.asarray(track.time_s)[okh] - host[okh])) if okh.any() else None
-    )
 
     tracker = GroundTracker(expected_normal=geo.expected_normal, **cfg.ground.tracker_kwargs())
     accs = {float(v): VoxelAccumulator(float(v)) for v in cfg.voxels.voxel_m}
@@ -868,9 +865,13 @@ def run_build(
             for s in [s for s in released if s < p.seq - 1]:
                 del released[s]
 
-    def flush_attitude() -> None:
-        for t, pi, ro in smoother.flush():
+    def take_attitudes(items) -> None:
+        # smoothed (time, pitch, roll) of frames, filed under their sequence numbers
+        for t, pi, ro in items:
             released[_seq_of_time.pop(t)] = (t, pi, ro)
+
+    def flush_attitude() -> None:
+        take_attitudes(smoother.flush())
         release_ready(final=True)
         smoother.reset()
         released.clear()
@@ -967,8 +968,9 @@ def run_build(
         xyz = _xyz_of(frame, None if ridx is None else rng_ok, ridx)
         g0 = time.perf_counter()
         res = tracker.segment(xyz)
-        ground_stats["seconds"] += time.perf_counter() - g0
-        stage["ground"] += time.perf_counter() - g0
+        g1 = time.perf_counter() - g0
+        ground_stats["seconds"] += g1
+        stage["ground"] += g1
         ground_stats["frames"] += 1
         ground_stats["iterations_sum"] += int(res.iterations)
         is_ground = np.asarray(res.is_ground, bool)
@@ -977,8 +979,7 @@ def run_build(
             if res.height_m is not None:
                 height = res.height_m
             else:
-                pl = np.asarray(res.plane, np.float64)
-                height = xyz.astype(np.float64) @ pl[:3] + pl[3]
+                height = plane_distance_m(xyz, res.plane)
         else:
             ground_stats["failed"] += 1
             height = np.full(xyz.shape[0], np.nan)
@@ -1003,16 +1004,14 @@ def run_build(
                 attitude_from_plane(res.plane, geo.r_mount) if res.ok else (np.nan, np.nan)
             )
             _seq_of_time[t_mid] = seq
-            for tt, pi, ro in smoother.push(t_mid, pitch, roll):
-                released[_seq_of_time.pop(tt)] = (tt, pi, ro)
+            take_attitudes(smoother.push(t_mid, pitch, roll))
             last_seq_time = t_mid
         seq += 1
         release_ready()
         if progress:
             progress(decoded, 0)
     if use_ground:
-        for tt, pi, ro in smoother.flush():
-            released[_seq_of_time.pop(tt)] = (tt, pi, ro)
+        take_attitudes(smoother.flush())
     release_ready(final=True)
     if writer is not None:
         writer.close()
@@ -1123,10 +1122,7 @@ def run_build(
         summary["truth"] = acc_t
 
     sha = input_sha256(scan_path)
-    acc_bytes = {}
-    for v, acc in accs.items():
-        mb = getattr(acc, "memory_bytes", 0)
-        acc_bytes[v] = int(mb() if callable(mb) else mb)
+    acc_bytes = {v: acc.memory_bytes for v, acc in accs.items()}
     maps = {}
     paths = {}
     for v, acc in accs.items():
