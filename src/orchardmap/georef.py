@@ -213,24 +213,23 @@ def georeference_points(
         row_angle_deg=row_angle_deg,
         attitude=attitude,
     )
+    t = np.asarray(time_s, np.float64)
+    spread = knots.size > 1 and knots[-1] > knots[0]
+    k = _knot_interval(t, knots)[1] if spread and (index is not None or not kvalid.all()) else None
     if index is None:
-        out = apply_transforms(xyz, time_s, knots, m, b)
+        out = apply_transforms(xyz, t, knots, m, b)
     else:
         # the frame's order decides the arithmetic (a subset of an unordered frame may be
         # ordered), so each point gets exactly what it gets without ``index``
-        t = np.asarray(time_s, np.float64)
-        ordered = None
-        if knots.size > 1 and knots[-1] > knots[0]:
-            ordered = _in_knot_order(_knot_interval(t, knots)[1])
+        ordered = _in_knot_order(k) if spread else None
         out = apply_transforms(
             np.take(xyz, index, axis=0), np.take(t, index), knots, m, b, ordered=ordered
         )
     if kvalid.all():
         return out, np.ones(n, bool)
     nk = knots.size
-    dt = (knots[-1] - knots[0]) / max(nk - 1, 1)
-    u = (np.asarray(time_s, np.float64) - knots[0]) / dt if dt > 0 else np.zeros(n)
-    k = np.clip(u.astype(np.int64), 0, max(nk - 2, 0))
+    if k is None:  # all the points at one time: the first knot interval
+        k = np.zeros(n, np.int64)
     valid = kvalid[k] & kvalid[np.minimum(k + 1, nk - 1)]
     out[~(valid if index is None else valid[index])] = np.nan
     return out, valid
