@@ -101,13 +101,18 @@ def frame():
     return synth_frame(0)
 
 
-def test_fit_plane_exact():
+def tilted_plane_points():
+    """200 points on the plane with unit normal ``n`` at distance 1.2 from the origin."""
     g = np.random.default_rng(3)
     n = np.array([0.1, -0.7, 0.7])
     n /= np.linalg.norm(n)
     u = np.cross(n, [1, 0, 0])
     v = np.cross(n, u)
-    pts = g.normal(size=(200, 1)) * u + g.normal(size=(200, 1)) * v - 1.2 * n
+    return n, g.normal(size=(200, 1)) * u + g.normal(size=(200, 1)) * v - 1.2 * n
+
+
+def test_fit_plane_exact():
+    n, pts = tilted_plane_points()
     p = fit_plane_lstsq(pts)
     if p[:3] @ n < 0:
         p = -p
@@ -118,12 +123,7 @@ def test_fit_plane_exact():
 
 def test_fit_plane_far_from_origin():
     # centred accumulation: the normal does not suffer from where the points lie
-    g = np.random.default_rng(3)
-    n = np.array([0.1, -0.7, 0.7])
-    n /= np.linalg.norm(n)
-    u = np.cross(n, [1, 0, 0])
-    v = np.cross(n, u)
-    pts = g.normal(size=(200, 1)) * u + g.normal(size=(200, 1)) * v - 1.2 * n
+    n, pts = tilted_plane_points()
     p = fit_plane_lstsq(pts + [4e5, -6e6, 2e3])
     np.testing.assert_allclose(p[:3] * np.sign(p[:3] @ n), n, atol=1e-9)
 
