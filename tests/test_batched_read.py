@@ -232,6 +232,21 @@ def _assert_same_nmea(path: Path, monkeypatch) -> None:
     assert got[True] == got[False]
 
 
+def _runs_and_walk(path: Path) -> tuple:
+    """``iter_classified_runs`` with its runs split into datagrams, the number of runs and its
+    stats, then ``iter_classified`` and its stats: ``(new, runs, s_new, old, s_old)``."""
+    s_new, s_old = packets.ReadStats(), packets.ReadStats()
+    new, runs = [], 0
+    for kind, d in packets.iter_classified_runs(path, stats=s_new):
+        if isinstance(d, packets.DatagramRun):
+            runs += 1
+            new += [(kind, x) for x in d.datagrams()]
+        else:
+            new.append((kind, d))
+    old = list(packets.iter_classified(path, stats=s_old))
+    return new, runs, s_new, old, s_old
+
+
 NAMES = [
     "clean",
     "big_endian_us",
@@ -275,18 +290,9 @@ def test_classified_runs_keep_every_datagram_and_count(captures, monkeypatch, na
     """Every datagram once; all but NMEA in capture order, NMEA in its own order."""
     path = captures[name]
     monkeypatch.setattr(packets, "_BATCHED_READS", True)
-    s_new, s_old = packets.ReadStats(), packets.ReadStats()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        new = []
-        runs = 0
-        for kind, d in packets.iter_classified_runs(path, stats=s_new):
-            if isinstance(d, packets.DatagramRun):
-                runs += 1
-                new += [(kind, x) for x in d.datagrams()]
-            else:
-                new.append((kind, d))
-        old = list(packets.iter_classified(path, stats=s_old))
+        new, runs, s_new, old, s_old = _runs_and_walk(path)
     assert runs > 3
     assert s_new.to_dict() == s_old.to_dict()
     assert [x for x in new if x[0] != "nmea"] == [x for x in old if x[0] != "nmea"]
@@ -416,15 +422,7 @@ def test_interleaved_second_lidar_reads_as_single_records(tmp_path, monkeypatch,
     the record-by-record walk."""
     path = _interleaved(tmp_path / "two.pcap", pattern)
     monkeypatch.setattr(packets, "_BATCHED_READS", True)
-    s_new, s_old = packets.ReadStats(), packets.ReadStats()
-    new, runs = [], 0
-    for kind, d in packets.iter_classified_runs(path, stats=s_new):
-        if isinstance(d, packets.DatagramRun):
-            runs += 1
-            new += [(kind, x) for x in d.datagrams()]
-        else:
-            new.append((kind, d))
-    old = list(packets.iter_classified(path, stats=s_old))
+    new, runs, s_new, old, s_old = _runs_and_walk(path)
     assert s_new.to_dict() == s_old.to_dict()
     assert [x for x in new if x[0] != "nmea"] == [x for x in old if x[0] != "nmea"]
     assert [x for x in new if x[0] == "nmea"] == [x for x in old if x[0] == "nmea"]
