@@ -379,6 +379,19 @@ def _row_neighbour_gaps(trees: Trees) -> tuple[np.ndarray, np.ndarray]:
     return prev, nxt
 
 
+def _crown_footprints(trees: Trees, params: HeightParams):
+    """Tree bases as an (n, 2) array, a k-d tree over them, and how far each crown footprint
+    reaches back (``lo``) and forward (``hi``) along the row: half the gap to the neighbour,
+    capped at ``crown_half_length_m``."""
+    from scipy.spatial import cKDTree
+
+    xy = np.column_stack([trees.x_m, trees.y_m])
+    prev, nxt = _row_neighbour_gaps(trees)
+    lo = np.minimum(prev / 2.0, params.crown_half_length_m)
+    hi = np.minimum(nxt / 2.0, params.crown_half_length_m)
+    return xy, cKDTree(xy), lo, hi
+
+
 class TreeHeightAccumulator:
     """Streaming per-tree state for both height methods; memory bounded by the tree count.
 
@@ -396,14 +409,11 @@ class TreeHeightAccumulator:
     """
 
     def __init__(self, trees: Trees, params: HeightParams = HeightParams(), n_passes: int = 0):
-        from scipy.spatial import cKDTree
-
         self.trees = trees
         self.p = params
         self.n = len(trees)
         self.n_passes = int(n_passes)
-        self._xy = np.column_stack([trees.x_m, trees.y_m])
-        self._kd = cKDTree(self._xy)
+        self._xy, self._kd, self._lo, self._hi = _crown_footprints(trees, params)
         self._reach = max(params.ground_radius_m, params.paper_radius_m,
                           math.hypot(params.crown_half_width_m, params.crown_half_length_m))
         # candidate trees per 0.25 m cell: every tree within reach of any point of the cell
@@ -420,9 +430,6 @@ class TreeHeightAccumulator:
         if self._k == 1:
             d, cand = d[:, None], cand[:, None]
         self._cand = np.where(np.isfinite(d), cand, self.n)
-        prev, nxt = _row_neighbour_gaps(trees)
-        self._lo = np.minimum(prev / 2.0, params.crown_half_length_m)
-        self._hi = np.minimum(nxt / 2.0, params.crown_half_length_m)
         self.paper_max = np.full(self.n, -np.inf)
         self.paper_min = np.full(self.n, np.inf)
         self.paper_n = np.zeros(self.n, np.int64)
@@ -745,20 +752,18 @@ def voxel_tree_heights(
     bottom_face = k * s
     zmax = np.asarray(voxels.get("z_max_m", top_face), np.float64)
     zmin = np.asarray(voxels.get("z_min_m", bottom_face), np.float64)
-    acc = TreeHeightAccumulator(trees, params)
-    n = acc.n
-    from scipy.spatial import cKDTree  # noqa: F401  (acc holds the tree index)
-
-    dist, t = acc._kd.query(np.column_stack([cx, cy]), k=1)
+    n = len(trees)
+    xy, kd, lo, hi = _crown_footprints(trees, params)
+    dist, t = kd.query(np.column_stack([cx, cy]), k=1)
     tc = np.minimum(t, n - 1)
-    dx = cx - acc._xy[tc, 0]
-    dy = cy - acc._xy[tc, 1]
+    dx = cx - xy[tc, 0]
+    dy = cy - xy[tc, 1]
     # a voxel belongs to the footprint if its centre does, widened by half a voxel
     half = s / 2.0
     foot = (
         (np.abs(dx) <= params.crown_half_width_m + half)
-        & (dy >= -acc._lo[tc] - half)
-        & (dy <= acc._hi[tc] + half)
+        & (dy >= -lo[tc] - half)
+        & (dy <= hi[tc] + half)
     )
     near = dist <= max(params.paper_radius_m, half * math.sqrt(2))
 
@@ -973,6 +978,7 @@ def evaluate(
     trees_path: str | Path,
     points_path: str | Path | None = None,
     *,
+    trees: Trees | None = None,
     params: HeightParams = HeightParams(),
     path_xy_m: tuple[np.ndarray, np.ndarray] | None = None,
     n_passes: int = 0,
@@ -990,6 +996,9 @@ def evaluate(
     points_path : path, optional
         The build's georeferenced LAZ (``build --points``). Without it both methods run on the
         voxel map alone (coarser: ground comes from the lowest canopy voxel).
+    trees : Trees, optional
+        ``trees_path`` already read with this map's geometry (:func:`read_trees`); read here
+        without it.
     path_xy_m : (x, y) arrays, optional
         The LiDAR's path in the row frame, metres (for the distance in Fig. 13).
     n_passes : int
@@ -1007,7 +1016,8 @@ def evaluate(
     """
     meta = read_map_meta(map_path)
     geo = map_geo(meta)
-    trees = read_trees(trees_path, geo)
+    if trees is None:
+        trees = read_trees(trees_path, geo)
     voxels = read_map_voxels(map_path)
     per_tree: dict[str, np.ndarray] = {"height_m": trees.height_m}
     source = "voxels"
