@@ -251,6 +251,18 @@ def voxel_study(
         voxel_tree_heights,
     )
 
+    gz = None
+    if gaps is not None and len(gaps):
+        # ground at each gap from the nearest tree with a ground estimate (the same for every map)
+        g_ok = np.isfinite(ground_z_m)
+        if g_ok.any():
+            kd = cKDTree(np.column_stack([trees.x_m[g_ok], trees.y_m[g_ok]]))
+            _, nn = kd.query(np.column_stack([gaps.x_m, gaps.y_m]))
+            gz = np.asarray(ground_z_m)[g_ok][nn]
+        else:
+            gz = np.zeros(len(gaps))
+        betw = gaps.kind == "between"
+        miss = gaps.kind == "missing"
     rows = []
     for m in maps:
         path = Path(m["path"])
@@ -274,17 +286,8 @@ def voxel_study(
             "gaps_total": None, "gaps_empty": None,
             "missing_trees_total": None, "missing_trees_empty": None,
         }
-        if gaps is not None and len(gaps):
-            g_ok = np.isfinite(ground_z_m)
-            if g_ok.any():
-                kd = cKDTree(np.column_stack([trees.x_m[g_ok], trees.y_m[g_ok]]))
-                _, nn = kd.query(np.column_stack([gaps.x_m, gaps.y_m]))
-                gz = np.asarray(ground_z_m)[g_ok][nn]
-            else:
-                gz = np.zeros(len(gaps))
+        if gz is not None:
             empty = gap_columns_empty(vox, s, gaps, gz)
-            betw = gaps.kind == "between"
-            miss = gaps.kind == "missing"
             row.update(gaps_total=int(betw.sum()), gaps_empty=int((empty & betw).sum()),
                        missing_trees_total=int(miss.sum()),
                        missing_trees_empty=int((empty & miss).sum()))
