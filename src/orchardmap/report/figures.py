@@ -142,14 +142,18 @@ def _grid_image(u, v, w, s):
     return img, extent
 
 
-def _colorbar(fig, im, ax):
+def _count_image(fig, ax, img, extent):
+    """Draw a count image (empty cells blank, log colours) with its colour bar."""
+    from matplotlib.colors import LogNorm
     from matplotlib.ticker import LogLocator, NullFormatter, NullLocator
 
+    im = ax.imshow(np.ma.masked_equal(img, 0), origin="lower", extent=extent, cmap="viridis",
+                   norm=LogNorm(vmin=max(1, img[img > 0].min()), vmax=img.max()),
+                   interpolation="nearest", aspect="equal")
     cb = fig.colorbar(im, ax=ax, fraction=0.025, pad=0.01, label="points")
     cb.ax.yaxis.set_major_locator(LogLocator(numticks=4))
     cb.ax.yaxis.set_minor_locator(NullLocator())
     cb.ax.yaxis.set_minor_formatter(NullFormatter())
-    return cb
 
 
 def voxel_views(
@@ -169,8 +173,6 @@ def voxel_views(
         counts across x within ``x_range_m`` (one row when it spans one row).
     """
     plt = _plt()
-    from matplotlib.colors import LogNorm
-
     fig, axes = plt.subplots(len(maps), 2, figsize=(14, 3.0 * len(maps)), squeeze=False,
                              gridspec_kw={"width_ratios": [3, 2]}, layout="constrained")
     for r, (s, vox) in enumerate(maps):
@@ -189,22 +191,13 @@ def voxel_views(
             ax_side.text(0.5, 0.5, "no voxels in the window", ha="center",
                          transform=ax_side.transAxes)
             continue
-        img, ext = _grid_image(j[m], k[m], c[m], s)
-        im = ax_side.imshow(np.ma.masked_equal(img, 0), origin="lower", extent=ext,
-                            cmap="viridis", norm=LogNorm(vmin=max(1, img[img > 0].min()),
-                                                         vmax=img.max()),
-                            interpolation="nearest", aspect="equal")
+        _count_image(fig, ax_side, *_grid_image(j[m], k[m], c[m], s))
         ax_side.set_ylabel(f"voxel {s:g} m\nz (m)")
         ax_side.set_xlabel("along the row, y (m)")
-        _colorbar(fig, im, ax_side)
         img, ext = _grid_image(i[m], j[m], c[m], s)
-        im = ax_top.imshow(np.ma.masked_equal(img, 0).T, origin="lower",
-                           extent=(ext[2], ext[3], ext[0], ext[1]), cmap="viridis",
-                           norm=LogNorm(vmin=max(1, img[img > 0].min()), vmax=img.max()),
-                           interpolation="nearest", aspect="equal")
+        _count_image(fig, ax_top, img.T, (ext[2], ext[3], ext[0], ext[1]))
         ax_top.set_xlabel("along the row, y (m)")
         ax_top.set_ylabel("across, x (m)")
-        _colorbar(fig, im, ax_top)
         if r == 0:
             ax_side.set_title("side view (counts summed across the row)")
             ax_top.set_title("top view (counts summed over height)")

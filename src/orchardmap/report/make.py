@@ -90,16 +90,30 @@ class FigureSampler:
         return t0 - offset, t1 - offset
 
 
-def pass_paths_x(track, geo, t0_utc: np.ndarray, t1_utc: np.ndarray) -> np.ndarray:
-    """Row-frame x (m) of the antenna's path during each pass (median over the pass's span)."""
+def _track_row_frame(track, geo) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A GNSS track's times (UTC s) and antenna positions ``x, y`` in the map's row frame (m);
+    ``None`` without a track."""
     from orchardmap.geo.frames import geodetic2row
 
-    out = np.full(t0_utc.shape, np.nan)
     if track is None or len(track) == 0:
-        return out
-    x, _, _ = geodetic2row(track.lat_deg, track.lon_deg, track.height_m, geo.lat0_deg,
+        return None
+    x, y, _ = geodetic2row(track.lat_deg, track.lon_deg, track.height_m, geo.lat0_deg,
                            geo.lon0_deg, geo.h0_m, geo.row_angle_deg)
-    t = np.asarray(track.time_s, np.float64)
+    return np.asarray(track.time_s, np.float64), x, y
+
+
+def _row_centres_x(trees) -> dict:
+    """Row label → the row's centre line (median row-frame x of its trees, m), rows sorted."""
+    return {r: float(np.median(trees.x_m[trees.row == r])) for r in sorted(set(trees.row.tolist()))}
+
+
+def pass_paths_x(track, geo, t0_utc: np.ndarray, t1_utc: np.ndarray) -> np.ndarray:
+    """Row-frame x (m) of the antenna's path during each pass (median over the pass's span)."""
+    out = np.full(t0_utc.shape, np.nan)
+    row = _track_row_frame(track, geo)
+    if row is None:
+        return out
+    t, x, _ = row
     for p in np.flatnonzero(np.isfinite(t0_utc)):  # one slice per pass
         m = (t >= t0_utc[p]) & (t <= t1_utc[p]) & np.isfinite(x)
         if m.any():
@@ -124,14 +138,11 @@ def _headings(track) -> np.ndarray:
 
 def pass_directions(track, geo, t0_utc: np.ndarray, t1_utc: np.ndarray) -> np.ndarray:
     """+1 where a pass drove along +y of the row frame, −1 against it, 0 unknown."""
-    from orchardmap.geo.frames import geodetic2row
-
     out = np.zeros(t0_utc.shape, np.int64)
-    if track is None or len(track) == 0:
+    row = _track_row_frame(track, geo)
+    if row is None:
         return out
-    _, y, _ = geodetic2row(track.lat_deg, track.lon_deg, track.height_m, geo.lat0_deg,
-                           geo.lon0_deg, geo.h0_m, geo.row_angle_deg)
-    t = np.asarray(track.time_s, np.float64)
+    t, _, y = row
     ok = np.isfinite(y) & np.isfinite(t)
     t, y = t[ok], y[ok]
     if t.size < 2:
@@ -213,9 +224,10 @@ def make_report(
         notes.append("Fig. 8 left out: no GNSS track given (pass the drive to draw it).")
 
     pair = None
-    if sampler is not None and sampler.points.size:
+    if sampler is not None:
         t0, t1 = sampler.pass_times_utc()
-        pair = _opposite_pair(sampler.count, pass_directions(track, geo, t0, t1))
+        if sampler.points.size:
+            pair = _opposite_pair(sampler.count, pass_directions(track, geo, t0, t1))
     if pair is not None:
         pts = sampler.points
         m = np.isin(pts[:, 3].astype(np.int64), pair)
@@ -237,8 +249,8 @@ def make_report(
         meta = read_map_meta(mp["path"])
         loaded.append((float(meta["voxel_m"]), read_map_voxels(mp["path"])))
     loaded.sort(key=lambda t: t[0])
-    rows = sorted(set(trees.row.tolist()))
-    row_x = {r: float(np.median(trees.x_m[trees.row == r])) for r in rows}
+    row_x = _row_centres_x(trees)
+    rows = list(row_x)
     mid_row = rows[len(rows) // 2]
     if gaps is not None and len(gaps) and (gaps.kind == "missing").any():
         # show the row of a missing tree, centred on it, as in the paper's Fig. 10e
@@ -263,7 +275,6 @@ def make_report(
 
     pass_d = pass_e = None
     if "pass_height_m" in pt and sampler is not None and track is not None:
-        t0, t1 = sampler.pass_times_utc()
         px = pass_paths_x(track, geo, t0, t1)[: pt["pass_height_m"].shape[1]]
         d = np.abs(trees.x_m[:, None] - px[None, :])
         e = pt["pass_height_m"][:, : px.size] - trees.height_m[:, None]
@@ -350,18 +361,16 @@ def evaluate_and_report(
         scan = open_scan(scan_path)
         track = scan.read_track()
     path_xy = None
-    if track is not None and len(track):
-        from orchardmap.geo.frames import geodetic2row
-
-        x, y, _ = geodetic2row(track.lat_deg, track.lon_deg, track.height_m, geo.lat0_deg,
-                               geo.lon0_deg, geo.h0_m, geo.row_angle_deg)
+    track_row = _track_row_frame(track, geo)
+    if track_row is not None:
+        _, x, y = track_row
         ok = np.isfinite(x) & np.isfinite(y)
         path_xy = (x[ok], y[ok])
     trees = read_trees(trees_path, geo)
-    rows = sorted(set(trees.row.tolist()))
-    mid = rows[len(rows) // 2]
-    sampler = FigureSampler(float(np.median(trees.x_m[trees.row == mid])))
-    res = evaluate(map_path, trees_path, points_path, params=params, path_xy_m=path_xy,
+    row_x = list(_row_centres_x(trees).values())
+    sampler = FigureSampler(row_x[len(row_x) // 2])
+    res = evaluate(map_path, trees_path, points_path, trees=trees, params=params,
+                   path_xy_m=path_xy,
                    n_passes=128 if points_path is not None else 0,
                    on_chunk=sampler if points_path is not None else None, progress=progress)
     gaps = None
