@@ -61,28 +61,17 @@ def info(
         if kind == "voxelmap":
             from orchardmap.voxels import map_info
 
-            summary = map_info(file)
-            if as_json:
-                typer.echo(json.dumps(summary, indent=2, default=str))
-            else:
-                _print_map(summary)
+            _show(map_info(file), as_json, _print_map, default=str)
             return
         if kind == "points":
             from orchardmap.io.pointfile import point_file_info
 
-            summary = point_file_info(file)
-            if as_json:
-                typer.echo(json.dumps(summary, indent=2, default=str))
-            else:
-                _print_points(summary)
+            _show(point_file_info(file), as_json, _print_points, default=str)
             return
         scan = open_scan(file, nmea_path=nmea, sensor=sensor)
         with progress_bar("reading", estimated_packets(file)) as update:
             summary = scan.summary(decode=not quick, progress=update)
-        if as_json:
-            typer.echo(json.dumps(summary, indent=2))
-        else:
-            _print_summary(summary)
+        _show(summary, as_json, _print_summary)
 
 
 def _input_error(msg: str) -> OrchardmapError:
@@ -92,6 +81,14 @@ def _input_error(msg: str) -> OrchardmapError:
 
 
 # ---- rendering ------------------------------------------------------------------------------
+
+
+def _show(summary: dict, as_json: bool, print_table, **dumps) -> None:
+    """The summary as JSON (``json.dumps`` options in ``dumps``) or as rich tables."""
+    if as_json:
+        typer.echo(json.dumps(summary, indent=2, **dumps))
+    else:
+        print_table(summary)
 
 
 def _fmt(v) -> str:
