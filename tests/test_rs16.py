@@ -598,19 +598,26 @@ def test_host_time_missing_falls_back_to_the_lidar_clock():
     assert f["time_s"].min() == pytest.approx(t[0], abs=1e-3)
 
 
-@pytest.mark.parametrize("batch", [7, 384])  # frames across batches, frames inside one
-@pytest.mark.parametrize("dual", [False, True])
-def test_columns_option_gives_the_same_frames_as_columns(dual, batch):
-    from orchardmap.sensors._stream import ColumnFrame
-
-    t, az, dist, inten = packets(200, az0=30000, seed=3, dual=dual)
+def _column_case(dual, batch, *, seed, **extra):
+    """200 packets across a frame split and the decoder options of the column tests."""
+    t, az, dist, inten = packets(200, az0=30000, seed=seed, dual=dual)
     pk = [p.tobytes() for p in rs16.encode_msop(t, az, dist, inten)]
     opts = dict(
         vertical_deg=ROS_ANGLES,
         time_source="lidar",
         batch_packets=batch,
         return_mode="dual" if dual else "single",
+        **extra,
     )
+    return t, pk, opts
+
+
+@pytest.mark.parametrize("batch", [7, 384])  # frames across batches, frames inside one
+@pytest.mark.parametrize("dual", [False, True])
+def test_columns_option_gives_the_same_frames_as_columns(dual, batch):
+    from orchardmap.sensors._stream import ColumnFrame
+
+    t, pk, opts = _column_case(dual, batch, seed=3)
     ref = decode_all(make_decoder("rs16", **opts), t, pk)
     names = ("x", "z", "time_s", "frame", "slot", "return")
     got = decode_all(make_decoder("rs16", columns=names, **opts), t, pk)
@@ -628,15 +635,7 @@ def test_columns_option_gives_the_same_frames_as_columns(dual, batch):
 @pytest.mark.parametrize("batch", [7, 384])
 @pytest.mark.parametrize("dual", [False, True])
 def test_keep_range_drops_the_returns_a_range_filter_would_and_counts_them(dual, batch):
-    t, az, dist, inten = packets(200, az0=30000, seed=4, dual=dual)
-    pk = [p.tobytes() for p in rs16.encode_msop(t, az, dist, inten)]
-    opts = dict(
-        vertical_deg=ROS_ANGLES,
-        time_source="lidar",
-        batch_packets=batch,
-        return_mode="dual" if dual else "single",
-        columns=("x", "range_m", "time_s", "frame"),
-    )
+    t, pk, opts = _column_case(dual, batch, seed=4, columns=("x", "range_m", "time_s", "frame"))
     ref = decode_all(make_decoder("rs16", **opts), t, pk)
     dec = make_decoder("rs16", keep_range_m=(2.0, 20.0), **opts)
     got = decode_all(dec, t, pk)
