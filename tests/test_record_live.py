@@ -21,7 +21,7 @@ import pytest
 from orchardmap.io import nmea_write
 from orchardmap.io.packets import ReadStats, classify, iter_datagrams
 from orchardmap.io.pcapwrite import NMEA_PORT
-from orchardmap.record._testdrive import msop_packets, write_test_drive
+from orchardmap.record._testdrive import free_udp_ports, msop_packets, write_test_drive
 from orchardmap.record.replay import NmeaPty, replay
 
 pytestmark = pytest.mark.skipif(
@@ -76,16 +76,6 @@ def by_kind(path, stats=None) -> dict[str, list]:
     return out
 
 
-def free_udp_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
 def _check_with_dpkt(path: Path, n: int) -> None:
     """An independent reader (dpkt, as Wireshark would) sees n valid Ethernet/IPv4/UDP frames."""
     import dpkt
@@ -108,27 +98,22 @@ def _check_with_dpkt(path: Path, n: int) -> None:
     assert k == n
 
 
+def record_cmd(out: Path, *args: str) -> list[str]:
+    """The command line of ``orchardmap record -o OUT --bind 127.0.0.1 ARGS…``."""
+    return [
+        sys.executable, "-m", "orchardmap", "record", "-o", str(out), "--bind", "127.0.0.1", *args
+    ]
+
+
 class RecorderProcess:
     """``orchardmap record`` in a subprocess, with its stderr collected line by line."""
 
     def __init__(self, out: Path, *args: str, fsize_limit: int | None = None) -> None:
         self.out = out
         self.summary_path = out.with_suffix(".summary.json")
-        cmd = [
-            sys.executable,
-            "-m",
-            "orchardmap",
-            "record",
-            "-o",
-            str(out),
-            "--bind",
-            "127.0.0.1",
-            "--summary-json",
-            str(self.summary_path),
-            "--status-every",
-            "1",
-            *args,
-        ]
+        cmd = record_cmd(
+            out, "--summary-json", str(self.summary_path), "--status-every", "1", *args
+        )
 
         def limit():
             if fsize_limit is not None:
@@ -179,27 +164,40 @@ class RecorderProcess:
 
 
 @pytest.fixture
-def recorders():
+def start_recorder(tmp_path):
+    """Start a recorder into ``tmp_path/rec.pcap`` listening on ``msop`` and ``difop`` (0 = none),
+    with more ``args``, and wait until it printed ``ready``; killed after the test if still up."""
     started: list[RecorderProcess] = []
-    yield started
-    for r in started:
-        r.kill()
 
-
-def test_real_pace_drive_through_pty_is_recorded_byte_for_byte(tmp_path, drive, recorders):
-    msop, difop = free_udp_ports(2)
-    with NmeaPty(tmp_path / "gnss0") as pty:
+    def start(
+        msop: int,
+        difop: int,
+        *args: str,
+        ready: str = "recording to",
+        fsize_limit: int | None = None,
+    ) -> RecorderProcess:
         rec = RecorderProcess(
             tmp_path / "rec.pcap",
             "--msop-port",
             str(msop),
             "--difop-port",
             str(difop),
-            "--gnss",
-            pty.path,
+            *args,
+            fsize_limit=fsize_limit,
         )
-        recorders.append(rec)
-        rec.wait_for("GNSS link")
+        started.append(rec)
+        rec.wait_for(ready)
+        return rec
+
+    yield start
+    for r in started:
+        r.kill()
+
+
+def test_real_pace_drive_through_pty_is_recorded_byte_for_byte(tmp_path, drive, start_recorder):
+    msop, difop = free_udp_ports(2)
+    with NmeaPty(tmp_path / "gnss0") as pty:
+        rec = start_recorder(msop, difop, "--gnss", pty.path, ready="GNSS link")
         t_start = time.time_ns()
         stats = replay(drive, msop_port=msop, difop_port=difop, nmea_pty=pty)
         t_end = time.time_ns()
@@ -263,13 +261,9 @@ def test_real_pace_drive_through_pty_is_recorded_byte_for_byte(tmp_path, drive, 
         assert len(maps[0]) > 500
 
 
-def test_sigkill_mid_drive_leaves_a_file_readable_up_to_the_last_flush(tmp_path, drive, recorders):
+def test_sigkill_mid_drive_leaves_a_file_readable_up_to_the_last_flush(drive, start_recorder):
     msop, difop = free_udp_ports(2)
-    rec = RecorderProcess(
-        tmp_path / "rec.pcap", "--msop-port", str(msop), "--difop-port", str(difop)
-    )
-    recorders.append(rec)
-    rec.wait_for("recording to")
+    rec = start_recorder(msop, difop)
     killed_at = {}
 
     def kill_later():
@@ -293,20 +287,10 @@ def test_sigkill_mid_drive_leaves_a_file_readable_up_to_the_last_flush(tmp_path,
     assert read.problems.get("truncated", 0) <= 1
 
 
-def test_pty_unplugged_and_replugged_mid_drive(tmp_path, drive, recorders):
+def test_pty_unplugged_and_replugged_mid_drive(tmp_path, drive, start_recorder):
     msop, difop = free_udp_ports(2)
     with NmeaPty(tmp_path / "gnss0") as pty:
-        rec = RecorderProcess(
-            tmp_path / "rec.pcap",
-            "--msop-port",
-            str(msop),
-            "--difop-port",
-            str(difop),
-            "--gnss",
-            pty.path,
-        )
-        recorders.append(rec)
-        rec.wait_for("GNSS link")
+        rec = start_recorder(msop, difop, "--gnss", pty.path, ready="GNSS link")
         times = {}
 
         def replug():
@@ -342,19 +326,10 @@ def test_pty_unplugged_and_replugged_mid_drive(tmp_path, drive, recorders):
     assert "back after" in rec.stderr and "lost" in rec.stderr
 
 
-def test_full_disk_stops_writing_and_keeps_the_file_readable(tmp_path, drive, recorders):
+def test_full_disk_stops_writing_and_keeps_the_file_readable(drive, start_recorder):
     msop, difop = free_udp_ports(2)
     limit = 300_000
-    rec = RecorderProcess(
-        tmp_path / "rec.pcap",
-        "--msop-port",
-        str(msop),
-        "--difop-port",
-        str(difop),
-        fsize_limit=limit,
-    )
-    recorders.append(rec)
-    rec.wait_for("recording to")
+    rec = start_recorder(msop, difop, fsize_limit=limit)
     replay(drive, msop_port=msop, difop_port=difop, speed=4.0)
     rc = rec.wait(20)
     assert rc == 1, rec.stderr
@@ -374,19 +349,9 @@ def test_full_disk_stops_writing_and_keeps_the_file_readable(tmp_path, drive, re
     assert s["msop_packets"] + s["difop_packets"] == written + s["records_not_written"]
 
 
-def test_burst_and_lidar_ip_filter(tmp_path, recorders):
+def test_burst_and_lidar_ip_filter(start_recorder):
     (msop,) = free_udp_ports(1)
-    rec = RecorderProcess(
-        tmp_path / "rec.pcap",
-        "--msop-port",
-        str(msop),
-        "--difop-port",
-        "0",
-        "--lidar-ip",
-        "127.0.0.2",
-    )
-    recorders.append(rec)
-    rec.wait_for("recording to")
+    rec = start_recorder(msop, 0, "--lidar-ip", "127.0.0.2")
     _, pkts = msop_packets(2007)
     pkts = np.delete(
         pkts, [500, 1200, 1201, 1202, 1203, 1204, 1205], axis=0
@@ -412,19 +377,9 @@ def test_burst_and_lidar_ip_filter(tmp_path, recorders):
     assert s["lidar_lost_estimate"] == 7  # the status line's loss estimate finds the gaps
 
 
-def test_bad_nmea_over_udp_is_counted_and_recording_goes_on(tmp_path, recorders):
+def test_bad_nmea_over_udp_is_counted_and_recording_goes_on(start_recorder):
     msop, gnss = free_udp_ports(2)
-    rec = RecorderProcess(
-        tmp_path / "rec.pcap",
-        "--msop-port",
-        str(msop),
-        "--difop-port",
-        "0",
-        "--gnss",
-        f"udp://127.0.0.1:{gnss}",
-    )
-    recorders.append(rec)
-    rec.wait_for("recording to")
+    rec = start_recorder(msop, 0, "--gnss", f"udp://127.0.0.1:{gnss}")
     float_fix = nmea_write.gga(1.75e9, 39.9, 116.3, 50.0, -8.0, 5, 17, 0.8).encode()
     good = [b"$GNHDT,244.28,T*13", b"$GNTHS,244.65,A*18"]
     datagrams = [
@@ -457,19 +412,9 @@ def test_bad_nmea_over_udp_is_counted_and_recording_goes_on(tmp_path, recorders)
     assert "hdg 244.7°" in rec.stderr and "sats 17" in rec.stderr
 
 
-def test_rotation_splits_the_drive_into_whole_files(tmp_path, drive, recorders):
+def test_rotation_splits_the_drive_into_whole_files(drive, start_recorder):
     msop, difop = free_udp_ports(2)
-    rec = RecorderProcess(
-        tmp_path / "rec.pcap",
-        "--msop-port",
-        str(msop),
-        "--difop-port",
-        str(difop),
-        "--rotate-mb",
-        "0.8",
-    )
-    recorders.append(rec)
-    rec.wait_for("recording to")
+    rec = start_recorder(msop, difop, "--rotate-mb", "0.8")
     replay(drive, msop_port=msop, difop_port=difop, speed=4.0)
     time.sleep(0.5)
     assert rec.terminate() == 0, rec.stderr
@@ -490,15 +435,8 @@ def test_status_on_a_terminal_and_warnings_for_silence(tmp_path):
 
     msop, gnss = free_udp_ports(2)
     master, slave = _pty.openpty()
-    cmd = [
-        sys.executable,
-        "-m",
-        "orchardmap",
-        "record",
-        "-o",
-        str(tmp_path / "t.pcap"),
-        "--bind",
-        "127.0.0.1",
+    cmd = record_cmd(
+        tmp_path / "t.pcap",
         "--msop-port",
         str(msop),
         "--difop-port",
@@ -507,7 +445,7 @@ def test_status_on_a_terminal_and_warnings_for_silence(tmp_path):
         f"udp://127.0.0.1:{gnss}",
         "--duration",
         "2.5",
-    ]
+    )
     env = dict(os.environ, COLUMNS="200", TERM="xterm")
     proc = subprocess.Popen(
         cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=slave, env=env
