@@ -76,12 +76,10 @@ def interp_gapped(t_query, t_knots, values, max_gap_s: float):
         return out, valid
     i0, i1, t0, t1, valid = _bracket(t, t_knots, max_gap_s)
     f = (t - t0) / (t1 - t0)
-    if values.ndim == 1:
-        out = values[i0] + f * (values[i1] - values[i0])
-        out[~valid] = np.nan
-    else:
-        out = values[i0] + f[:, None] * (values[i1] - values[i0])
-        out[~valid] = np.nan
+    if values.ndim > 1:
+        f = f[:, None]
+    out = values[i0] + f * (values[i1] - values[i0])
+    out[~valid] = np.nan
     return out, valid
 
 
@@ -99,6 +97,13 @@ def default_origin(
         round(round(lon_deg / round_deg) * round_deg, nd),
         float(round(h_m / round_m) * round_m),
     )
+
+
+def _by_time(t_all: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Positions of the ``rows`` (mask) in time order, one per distinct time (the first)."""
+    ii = np.flatnonzero(rows)
+    ii = ii[np.argsort(t_all[ii], kind="stable")]
+    return ii[np.diff(t_all[ii], prepend=-np.inf) > 0] if ii.size else ii
 
 
 def _col(track, name: str, n: int) -> np.ndarray:
@@ -197,11 +202,8 @@ class Trajectory:
             raise NoFixError(
                 f"no GNSS epoch with an accepted fix ({want}) in {n} epochs; fixes seen: {names}"
             )
-        idx = np.flatnonzero(pos_ok)
-        idx = idx[np.argsort(t_all[idx], kind="stable")]
+        idx = _by_time(t_all, pos_ok)
         t = t_all[idx]
-        keep = np.r_[True, np.diff(t) > 0]
-        idx, t = idx[keep], t[keep]
         if origin is None:
             origin = default_origin(
                 lat[idx[0]], lon[idx[0]], h[idx[0]], origin_round_deg, origin_round_m
@@ -209,17 +211,17 @@ class Trajectory:
         e, nn, u = geodetic2enu(lat[idx], lon[idx], h[idx], *origin)
         enu = np.column_stack([e, nn, u])
 
-        # heading: accepted-fix rows with a heading, else any row with one
-        hd = _col(track, "heading_deg", n)
-        hrow = np.isfinite(hd) & np.isfinite(t_all) & (accepted | ~np.isfinite(fixq))
+        def _opt(name):
+            # epochs of a column sent with an accepted fix, or with no fix quality at all
+            v = _col(track, name, n)
+            ii = _by_time(t_all, np.isfinite(v) & np.isfinite(t_all)
+                          & (accepted | ~np.isfinite(fixq)))
+            return t_all[ii], v[ii]
+
+        ht, hd = _opt("heading_deg")
         heading_source = "receiver"
-        if np.any(hrow):
-            hidx = np.flatnonzero(hrow)
-            hidx = hidx[np.argsort(t_all[hidx], kind="stable")]
-            ht = t_all[hidx]
-            k = np.r_[True, np.diff(ht) > 0]
-            hidx, ht = hidx[k], ht[k]
-            hdeg = np.unwrap(hd[hidx] - heading_offset_deg, period=360.0)
+        if ht.size:
+            hdeg = np.unwrap(hd - heading_offset_deg, period=360.0)
         else:
             # no dual-antenna heading: the course over ground (RMC/VTG, else from positions)
             heading_source = "course"
@@ -233,15 +235,6 @@ class Trajectory:
             ht = t[ok]
             hdeg = np.unwrap(cog[ok] - heading_offset_deg, period=360.0)
         stats["heading_epochs"] = int(ht.size)
-
-        def _opt(name):
-            v = _col(track, name, n)
-            r = np.isfinite(v) & np.isfinite(t_all) & (accepted | ~np.isfinite(fixq))
-            ii = np.flatnonzero(r)
-            ii = ii[np.argsort(t_all[ii], kind="stable")]
-            tt = t_all[ii]
-            k = np.r_[True, np.diff(tt) > 0] if tt.size else np.zeros(0, bool)
-            return tt[k], v[ii][k]
 
         pt, pv = _opt("pitch_deg")
         rt, rv = _opt("roll_deg")
@@ -371,15 +364,21 @@ class Trajectory:
         return np.where(ok, slope, 0.0)
 
 
+def _displacement(t: np.ndarray, enu: np.ndarray, max_gap_s: float):
+    """Horizontal displacement (N, 2) over ±0.5 s around each epoch (cut at the track's ends),
+    its time span (N,) and where both ends are covered (N,). ``t`` has at least 2 epochs."""
+    a, oka = interp_gapped(np.maximum(t - 0.5, t[0]), t, enu[:, :2], max_gap_s)
+    b, okb = interp_gapped(np.minimum(t + 0.5, t[-1]), t, enu[:, :2], max_gap_s)
+    dt = np.minimum(t + 0.5, t[-1]) - np.maximum(t - 0.5, t[0])
+    return b - a, dt, oka & okb
+
+
 def _course_from_positions(t: np.ndarray, enu: np.ndarray, max_gap_s: float) -> np.ndarray:
     """Course over ground from positions ±0.5 s apart, degrees; NaN below 0.3 m/s."""
     if t.size < 2:
         return np.full(t.size, np.nan)
-    a, oka = interp_gapped(np.maximum(t - 0.5, t[0]), t, enu[:, :2], max_gap_s)
-    b, okb = interp_gapped(np.minimum(t + 0.5, t[-1]), t, enu[:, :2], max_gap_s)
-    dt = np.minimum(t + 0.5, t[-1]) - np.maximum(t - 0.5, t[0])
-    d = b - a
-    fast = oka & okb & (np.hypot(d[:, 0], d[:, 1]) >= 0.3 * np.maximum(dt, 1e-9))
+    d, dt, ok = _displacement(t, enu, max_gap_s)
+    fast = ok & (np.hypot(d[:, 0], d[:, 1]) >= 0.3 * np.maximum(dt, 1e-9))
     return np.where(fast, np.rad2deg(np.arctan2(d[:, 0], d[:, 1])) % 360.0, np.nan)
 
 
@@ -387,12 +386,9 @@ def _speed_from_positions(t: np.ndarray, enu: np.ndarray, max_gap_s: float) -> n
     """Ground speed from positions: distance over ±0.5 s (central), m/s."""
     if t.size < 2:
         return np.zeros_like(t)
-    half = 0.5
-    a, oka = interp_gapped(np.maximum(t - half, t[0]), t, enu[:, :2], max_gap_s)
-    b, okb = interp_gapped(np.minimum(t + half, t[-1]), t, enu[:, :2], max_gap_s)
-    dt = np.minimum(t + half, t[-1]) - np.maximum(t - half, t[0])
-    v = np.hypot(*(b - a).T) / np.maximum(dt, 1e-9)
-    return np.where(oka & okb & (dt > 0), v, np.nan)
+    d, dt, ok = _displacement(t, enu, max_gap_s)
+    v = np.hypot(*d.T) / np.maximum(dt, 1e-9)
+    return np.where(ok & (dt > 0), v, np.nan)
 
 
 @dataclass
