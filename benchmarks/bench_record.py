@@ -28,14 +28,6 @@ RATES = (15_000, 20_000, 30_000, 40_000, 55_000, 75_000)
 STEP_S = 3.0
 
 
-def _free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -45,7 +37,9 @@ class _Recorder:
     def __init__(self, tmp: Path, *args: str) -> None:
         self.out = tmp / f"bench-{time.monotonic_ns()}.pcap"
         self.summary = self.out.with_suffix(".json")
-        self.port = _free_port()
+        from orchardmap.record._testdrive import free_udp_ports
+
+        (self.port,) = free_udp_ports(1)
         cmd = [
             sys.executable,
             "-m",
@@ -135,10 +129,10 @@ def _loss_free_rate(tmp: Path, packets: list[bytes]) -> tuple[float, float, list
 
 def _cpu_at_rs16_rate(tmp: Path, seconds: float = 10.0) -> float:
     from orchardmap.io import nmea_write
-    from orchardmap.record._testdrive import PACKET_S, msop_packets
+    from orchardmap.record._testdrive import PACKET_S, free_udp_ports, msop_packets
     from orchardmap.sensors import rs16
 
-    nmea_port = _free_port()
+    (nmea_port,) = free_udp_ports(1)
     rec = _Recorder(tmp, "--gnss", f"udp://127.0.0.1:{nmea_port}")
     n = int(seconds / PACKET_S) + 10
     _, pkts = msop_packets(n)

@@ -17,7 +17,7 @@ from orchardmap.io import nmea_write
 from orchardmap.io.packets import ReadStats, iter_datagrams
 from orchardmap.io.pcapwrite import PcapWriter
 from orchardmap.record import recorder as recorder_mod
-from orchardmap.record._testdrive import msop_packets
+from orchardmap.record._testdrive import free_udp_ports, msop_packets
 from orchardmap.record.gnss_link import GnssLink, parse_gnss_spec
 from orchardmap.record.recorder import DiskFullError, Recorder, WholeRecordFile
 from orchardmap.record.status import GnssState, LidarLossEstimator, StatusSnapshot, status_warnings
@@ -208,7 +208,7 @@ def test_recorder_refuses_a_port_in_use(tmp_path):
 
 
 def test_recorder_in_process_records_and_stops_cleanly(tmp_path):
-    port = _free_port()
+    (port,) = free_udp_ports(1)
     rec = Recorder(
         tmp_path / "in.pcap",
         msop_port=port,
@@ -280,10 +280,10 @@ def test_recorder_never_clobbers_an_earlier_drive(tmp_path):
     out = tmp_path / "drive.pcap"
     out.write_bytes(b"yesterday")
     with pytest.raises(RecorderError, match="exists"):
-        Recorder(out, msop_port=_free_port(), difop_port=0, bind_ip="127.0.0.1").start()
+        Recorder(out, msop_port=free_udp_ports(1)[0], difop_port=0, bind_ip="127.0.0.1").start()
     assert out.read_bytes() == b"yesterday"
     (tmp_path / "b-0001.pcap").write_bytes(b"keep")
-    port = _free_port()
+    (port,) = free_udp_ports(1)
     # 2 kB files: every 1248-byte packet starts a new one.
     rec = Recorder(
         tmp_path / "b.pcap", msop_port=port, difop_port=0, bind_ip="127.0.0.1", rotate_mb=0.002
@@ -295,14 +295,6 @@ def test_recorder_never_clobbers_an_earlier_drive(tmp_path):
     assert files == [str(tmp_path / "b.pcap"), str(tmp_path / "b-0002.pcap")]
     assert (tmp_path / "b-0001.pcap").read_bytes() == b"keep"
     assert [d.payload for f in files for d in iter_datagrams(f)] == [p.tobytes() for p in pkts]
-
-
-def _free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _send_and_wait(rec: Recorder, port: int, pkts: np.ndarray) -> None:

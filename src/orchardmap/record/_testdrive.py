@@ -1,4 +1,5 @@
-"""A short synthetic RS-16 + NMEA stream for the recorder's tests and benchmark.
+"""A short synthetic RS-16 + NMEA stream for the recorder's tests and benchmark, and free
+loopback UDP ports to run them on.
 
 Real packet layouts (RS-16 MSOP/DIFOP from :mod:`orchardmap.sensors.rs16`, NMEA from
 :mod:`orchardmap.io.nmea_write`) with made-up content: the LiDAR spins at 600 rpm in single-return
@@ -8,6 +9,7 @@ mode (≈750.75 packets/s), the receiver sends GGA + RMC + HDT at ``nmea_hz``.
 from __future__ import annotations
 
 import os
+import socket
 
 import numpy as np
 
@@ -16,6 +18,17 @@ from orchardmap.io.pcapwrite import PcapWriter
 from orchardmap.sensors import rs16
 
 PACKET_S = rs16.BLOCKS * 2 * rs16.SEQUENCE_S
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """``n`` different UDP ports on 127.0.0.1 that were free a moment ago."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
 
 
 def msop_packets(
