@@ -101,8 +101,6 @@ def row_angle_from_headings(
     # smooth circularly over three bins so a peak split across a bin edge is still found
     smooth = counts + 0.5 * (np.roll(counts, 1) + np.roll(counts, -1))
     peak = (int(np.argmax(smooth)) + 0.5) * width
-    d = axial_difference_deg(h, peak)
-    near = np.abs(d) <= refine_halfwidth_deg
     # two rounds: the mean of the window, then the window re-centred on that mean
     est = peak
     for _ in range(2):
@@ -151,7 +149,7 @@ def row_angle_from_passes(enu_m, pass_id, *, min_points: int = 20) -> RowAngle:
     pid = np.asarray(pass_id)
     s = np.zeros((2, 2))
     used = 0
-    lengths = []
+    passes_used = 0
     for p in np.unique(pid[pid > 0]):  # one iteration per pass
         q = xy[pid == p]
         if q.shape[0] < min_points:
@@ -159,7 +157,7 @@ def row_angle_from_passes(enu_m, pass_id, *, min_points: int = 20) -> RowAngle:
         c = q - q.mean(axis=0)
         s += c.T @ c
         used += q.shape[0]
-        lengths.append(float(np.ptp(c @ np.linalg.eigh(c.T @ c)[1][:, -1])))
+        passes_used += 1
     if used == 0:
         raise InputError("no pass long enough to fit the row direction")
     w, v = np.linalg.eigh(s)
@@ -171,7 +169,7 @@ def row_angle_from_passes(enu_m, pass_id, *, min_points: int = 20) -> RowAngle:
         row_angle_deg=est,
         peak_bin_deg=float("nan"),
         samples=int(used),
-        samples_used=len(lengths),
+        samples_used=passes_used,
         spread_deg=spread,
         stderr_deg=spread / np.sqrt(max(used, 1)),
         method="passes",
