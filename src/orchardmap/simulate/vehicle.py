@@ -248,20 +248,23 @@ def make_pose_grid(orchard, vp: VehicleParams, start_time_s: float, rng: np.rand
                     speed_m_s=speed, alley=al)
 
 
-def rotate_vehicle_to_row(v, heading_row, pitch, roll):
-    """Apply ``R_yaw(ψ)·Rx(pitch)·Ry(roll)`` to vectors v (3 arrays of shape (N,)), per-row angles.
+def rotate_vehicle_to_row(vectors, heading_row, pitch, roll):
+    """Apply ``R_yaw(ψ)·Rx(pitch)·Ry(roll)`` to each of ``vectors`` (each 3 arrays of shape (N,)),
+    per-row angles; the angles' sines and cosines are computed once for all of them.
 
-    Returns the rotated x, y, z components.
+    Returns the rotated (x, y, z) components of each vector, in order.
     """
-    vx, vy, vz = v
     cr, sr = np.cos(roll), np.sin(roll)
-    x = cr * vx + sr * vz
-    z = cr * vz - sr * vx
     cp, sp = np.cos(pitch), np.sin(pitch)
-    y = cp * vy - sp * z
-    z = sp * vy + cp * z
     ch, sh = np.cos(heading_row), np.sin(heading_row)
-    return ch * x + sh * y, ch * y - sh * x, z
+    out = []
+    for vx, vy, vz in vectors:
+        x = cr * vx + sr * vz
+        z = cr * vz - sr * vx
+        y = cp * vy - sp * z
+        z = sp * vy + cp * z
+        out.append((ch * x + sh * y, ch * y - sh * x, z))
+    return out
 
 
 def _rotate_const(m, v):
@@ -290,9 +293,8 @@ def lidar_rays_to_row(grid: PoseGrid, mount: Mount, t: np.ndarray, origin_l: np.
     px, py, pz = _rotate_const(rm, (origin_l[:, 0], origin_l[:, 1], origin_l[:, 2]))
     pv = (px + lever[0], py + lever[1], pz + lever[2])
     dv = _rotate_const(rm, (direction_l[:, 0], direction_l[:, 1], direction_l[:, 2]))
-    h, pi, ro = q["heading_row"], q["pitch"], q["roll"]
-    ox, oy, oz = rotate_vehicle_to_row(pv, h, pi, ro)
-    dx, dy, dz = rotate_vehicle_to_row(dv, h, pi, ro)
+    (ox, oy, oz), (dx, dy, dz) = rotate_vehicle_to_row((pv, dv), q["heading_row"], q["pitch"],
+                                                        q["roll"])
     origin = np.empty((t.shape[0], 3))
     origin[:, 0] = ox + q["x"]
     origin[:, 1] = oy + q["y"]
