@@ -39,6 +39,9 @@ CALIBRATED_VERTICAL_DEG = np.array([
 
 #: Material reflectivity (0..1) by label.
 REFLECTIVITY = {LABEL_GROUND: 0.22, LABEL_TRUNK: 0.30, LABEL_CANOPY: 0.45, LABEL_WEED: 0.50}
+#: The same indexed by label (0 for no return).
+_REFLECTIVITY_BY_LABEL = np.zeros(max(REFLECTIVITY) + 1)
+_REFLECTIVITY_BY_LABEL[list(REFLECTIVITY)] = list(REFLECTIVITY.values())
 
 
 @dataclass
@@ -159,10 +162,8 @@ def simulate_packets(k: np.ndarray, t0_us: int, lp: LidarParams, orchard, grid, 
     res = cast_rays(orchard, origin, direction, rng, sub_beams=sub)
 
     t = res.t
-    label = res.label.copy()
-    refl = np.zeros(t.shape)
-    for lab, r in REFLECTIVITY.items():
-        refl[label == lab] = r
+    label = res.label
+    refl = _REFLECTIVITY_BY_LABEL[label]
     cos = np.clip(res.cos_incidence, 0.0, 1.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         strength = refl * (0.3 + 0.7 * cos) * np.minimum(1.0, (20.0 / t) ** 2)
