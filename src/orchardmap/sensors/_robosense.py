@@ -649,7 +649,7 @@ class RoboSenseDecoder(BufferedDecoder):
             self._frac_key = key
         return self._frac
 
-    def _chan_tables(self, g: _Geometry, azis) -> dict:
+    def _chan_tables(self, g: _Geometry) -> dict:
         if getattr(self, "_chan_geom", None) is not g:  # holds g, so identity cannot be reused
             laser = np.arange(CHANNELS) % self.model.lasers
             self._chan = {
@@ -778,7 +778,7 @@ class RoboSenseDecoder(BufferedDecoder):
         blk = idx >> 5
         ch = idx & 31
         g = self._geometry
-        t = self._chan_tables(g, azis)
+        t = self._chan_tables(g)
         a0 = slot_az.reshape(-1)[idx]
         d = dist_raw.reshape(-1)[idx].astype(np.float32)
         d *= np.float32(self._resolution)

@@ -20,7 +20,7 @@ import numpy as np
 
 from orchardmap.sensors import _robosense as _rs
 
-PACKET_LEN = 1248
+PACKET_LEN = _rs.PACKET_LEN
 MSOP_MAGIC = bytes([0x55, 0xAA, 0x05, 0x5A])
 DIFOP_MAGIC = _rs.DIFOP_MAGIC
 #: Firing times of the 32 channels from the block start, µs (nebula ``calcParam``).

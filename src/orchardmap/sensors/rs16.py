@@ -17,16 +17,16 @@ import numpy as np
 from orchardmap.sensors import _robosense as _rs
 
 #: Length of an MSOP (point data) and DIFOP (device info) packet, bytes.
-PACKET_LEN = 1248
+PACKET_LEN = _rs.PACKET_LEN
 MSOP_MAGIC = bytes([0x55, 0xAA, 0x05, 0x0A, 0x5A, 0xA5, 0x50, 0xA0])
-DIFOP_MAGIC = bytes([0xA5, 0xFF, 0x00, 0x5A, 0x11, 0x11, 0x55, 0x55])
+DIFOP_MAGIC = _rs.DIFOP_MAGIC
 BLOCK_ID = bytes([0xFF, 0xEE])
 MSOP_TAIL = bytes([0x00, 0xFF])
 DIFOP_TAIL = bytes([0x0F, 0xF0])
-BLOCKS = 12
-CHANNELS = 32
+BLOCKS = _rs.BLOCKS
+CHANNELS = _rs.CHANNELS
 LASERS = 16
-HEADER_LEN = 42
+HEADER_LEN = _rs.HEADER_LEN
 BLOCK_LEN = 100
 #: Model byte (header offset 30) of an RS-LiDAR-16.
 MODEL_RS16 = 0x01
