@@ -36,8 +36,9 @@ _MAX_GAP_S = 5.0  # a longer jump is a clock step (PPS lock), not lost packets
 class LidarLossEstimator:
     """Count RS-16 MSOP packets and estimate how many were lost between them.
 
-    Feed batches of payloads in arrival order (:meth:`feed`); anything that is not an RS-16/Helios
-    MSOP packet (1248 bytes, MSOP magic) is counted in ``other`` and ignored.
+    Feed batches of payloads in arrival order (:meth:`feed`); anything that is not an RS-16
+    MSOP packet (1248 bytes, the RS-16 MSOP magic) is counted in ``other`` and ignored —
+    Helios-16P packets too: their magic differs, and the estimate covers the RS-16 only.
 
     Attributes
     ----------
