@@ -483,6 +483,7 @@ class _Pending:
     keep: np.ndarray  # steady (or steadiness off)
     t_mid: float
     xyz: np.ndarray  # (N, 3) LiDAR-frame metres of ``pts``
+    labels: np.ndarray | None = None  # truth labels of ``pts`` (with --truth)
 
 
 class _CloudWriter:
@@ -696,7 +697,7 @@ def run_build(
     gscore = tcent = None
     if truth_dir is not None:
         from orchardmap.geo.frames import geodetic2row
-        from orchardmap.truth import GroundScore, TreeCentroids, load_truth
+        from orchardmap.truth import TRUNK, GroundScore, TreeCentroids, load_truth
 
         truth = load_truth(truth_dir)
         gscore = GroundScore()
@@ -773,7 +774,7 @@ def run_build(
         # every kept point for the points file, the true trunk points for the truth check
         band_truth = None
         if truth is not None and tcent is not None and truth.labels is not None:
-            band_truth = truth.point_labels(p.pts["packet"], p.pts["slot"]) == 2
+            band_truth = p.labels == TRUNK
         if writer is not None:
             need = p.keep
         else:
@@ -983,8 +984,10 @@ def run_build(
         else:
             ground_stats["failed"] += 1
             height = np.full(xyz.shape[0], np.nan)
+        labels = None
         if gscore is not None:
-            gscore.add(is_ground, truth.point_labels(pts["packet"], pts["slot"]))
+            labels = truth.point_labels(pts["packet"], pts["slot"])
+            gscore.add(is_ground, labels)
         t_mid = float(0.5 * (tk.min() + tk.max()))
         p = _Pending(
             seq,
@@ -997,6 +1000,7 @@ def run_build(
             keep if ridx is None else np.take(keep, ridx),
             t_mid,
             xyz,
+            labels,
         )
         pending.append(p)
         if use_ground:
