@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from orchardmap.errors import InputError
+from orchardmap.simulate.vehicle import Mount, vehicle_rotation
 
 
 def load_truth(outdir: str | os.PathLike) -> dict:
@@ -31,27 +32,6 @@ def load_truth(outdir: str | os.PathLike) -> dict:
     except (OSError, ValueError) as exc:
         raise InputError(f"{out}: not a simulated drive ({exc})") from exc
     return truth
-
-
-def _rot_x(a):
-    c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1),
-                     np.stack([z, s, c], -1)], -2)
-
-
-def _rot_y(a):
-    c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1),
-                     np.stack([-s, z, c], -1)], -2)
-
-
-def _rot_z(a):
-    c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1),
-                     np.stack([z, z, o], -1)], -2)
 
 
 def lidar_to_enu(xyz_lidar: np.ndarray, time_s: np.ndarray, truth: dict) -> np.ndarray:
@@ -79,9 +59,8 @@ def lidar_to_enu(xyz_lidar: np.ndarray, time_s: np.ndarray, truth: dict) -> np.n
     pitch = np.interp(t, tp, np.radians(poses["pitch_deg"]))
     roll = np.interp(t, tp, np.radians(poses["roll_deg"]))
     ant = np.stack([np.interp(t, tp, poses[c]) for c in ("e", "n", "u")], axis=-1)
-    r_mount = (_rot_z(np.radians(m["yaw_deg"])) @ _rot_y(np.radians(m["pitch_deg"]))
-               @ _rot_x(np.radians(m["roll_deg"])))
+    r_mount = Mount(m["roll_deg"], m["pitch_deg"], m["yaw_deg"]).rotation()
     p_vehicle = np.asarray(xyz_lidar, np.float64) @ r_mount.T + np.asarray(m["lever_arm_m"])
-    # R_yaw(psi) = Rz(-psi): forward (0, 1, 0) maps to (sin psi, cos psi, 0).
-    r_vehicle = _rot_z(-heading) @ _rot_x(pitch) @ _rot_y(roll)
+    # The simulator's vehicle rotation, with the ENU heading in place of the row-frame one.
+    r_vehicle = vehicle_rotation(heading, pitch, roll)
     return np.einsum("nij,nj->ni", r_vehicle, p_vehicle) + ant
