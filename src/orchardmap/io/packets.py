@@ -513,6 +513,11 @@ def _link_offset(linktype: int) -> int | None:
     return None
 
 
+def _ethertype_reason(etype: int) -> str:
+    """The stray count a frame of a non-IPv4 ethertype goes to."""
+    return "arp" if etype == 0x0806 else "ipv6" if etype == 0x86DD else "other_ethertype"
+
+
 def _make_frame_parser(linktype: int, stats: ReadStats):
     """A function ``(buf, start, end) -> (src_ip, dst_ip, src_port, dst_port, payload) | None``.
 
@@ -617,9 +622,7 @@ def _make_frame_parser(linktype: int, stats: ReadStats):
                     return None
                 etype = u16(buf, o)[0]
             if etype != _ETHERTYPE_IPV4:
-                stray[
-                    "arp" if etype == 0x0806 else "ipv6" if etype == 0x86DD else "other_ethertype"
-                ] += 1
+                stray[_ethertype_reason(etype)] += 1
                 return None
             return ip_udp(buf, o + 2, end)
 
@@ -635,9 +638,7 @@ def _make_frame_parser(linktype: int, stats: ReadStats):
                 return None
             etype = u16(buf, start + proto_at)[0]
             if etype != _ETHERTYPE_IPV4:
-                stray[
-                    "arp" if etype == 0x0806 else "ipv6" if etype == 0x86DD else "other_ethertype"
-                ] += 1
+                stray[_ethertype_reason(etype)] += 1
                 return None
             return ip_udp(buf, start + hdr, end)
 
