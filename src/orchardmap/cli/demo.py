@@ -67,18 +67,12 @@ def _print(s: dict, report) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    def f(v, nd=3):
-        return "–" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+    from orchardmap.cli.evaluate import fmt as f
+    from orchardmap.cli.evaluate import height_table
 
     con = Console()
-    t = Table(title="tree height vs the simulated field sheet")
-    for c in ("method", "n", "RMSE m", "rRMSE %", "MAPE %", "bias m"):
-        t.add_column(c, justify="right")
-    for k in ("paper", "improved"):
-        m = s[k]
-        t.add_row(k, f(m["n"]), f(m["rmse_m"]), f(m["rrmse_pct"], 2), f(m["mape_pct"], 2),
-                  f(m["bias_m"]))
-    con.print(t)
+    con.print(height_table(s, "tree height vs the simulated field sheet", ("paper", "improved"),
+                           r2=False))
     v = Table(title="voxel size")
     for c in ("voxel m", "voxels", "file kB", "voxel work s", "height RMSE m", "gaps empty",
               "missing empty"):

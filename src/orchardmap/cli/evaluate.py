@@ -71,26 +71,34 @@ def _laz_points(path: Path) -> int:
         return 0
 
 
-def _print_summary(s: dict) -> None:
-    from rich.console import Console
+def fmt(v, nd: int = 3) -> str:
+    """A value for the terminal tables: floats to ``nd`` decimals, ``None`` as a dash."""
+    return "–" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+
+
+def height_table(s: dict, title: str, methods: tuple[str, ...], r2: bool = True):
+    """The tree-height metrics of an evaluation summary, one row per method (a rich Table)."""
     from rich.table import Table
 
-    con = Console()
-    t = Table(title="tree height")
-    for c in ("method", "n", "RMSE m", "rRMSE %", "MAPE %", "bias m", "R²"):
+    t = Table(title=title)
+    for c in ("method", "n", "RMSE m", "rRMSE %", "MAPE %", "bias m") + (("R²",) if r2 else ()):
         t.add_column(c, justify="right")
-
-    def f(v, nd=3):
-        return "–" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
-
-    for k in ("paper", "improved", "voxel_top"):
+    for k in methods:
         m = s.get(k) or {}
-        t.add_row(k, f(m.get("n")), f(m.get("rmse_m")), f(m.get("rrmse_pct"), 2),
-                  f(m.get("mape_pct"), 2), f(m.get("bias_m")), f(m.get("r2")))
-    con.print(t)
+        cells = [k, fmt(m.get("n")), fmt(m.get("rmse_m")), fmt(m.get("rrmse_pct"), 2),
+                 fmt(m.get("mape_pct"), 2), fmt(m.get("bias_m"))]
+        t.add_row(*cells, *([fmt(m.get("r2"))] if r2 else []))
+    return t
+
+
+def _print_summary(s: dict) -> None:
+    from rich.console import Console
+
+    con = Console()
+    con.print(height_table(s, "tree height", ("paper", "improved", "voxel_top")))
     ra = s.get("row_angle") or {}
-    con.print(f"row angle: map {f(ra.get('estimated_deg'))}°, from trees "
-              f"{f(ra.get('from_trees_deg'))}° (SD {f(ra.get('sd_deg'))}°, "
-              f"{ra.get('rows')} rows), error {f(ra.get('abs_error_deg'))}°")
+    con.print(f"row angle: map {fmt(ra.get('estimated_deg'))}°, from trees "
+              f"{fmt(ra.get('from_trees_deg'))}° (SD {fmt(ra.get('sd_deg'))}°, "
+              f"{ra.get('rows')} rows), error {fmt(ra.get('abs_error_deg'))}°")
     if s.get("report"):
         con.print(f"report: {s['report']}")
