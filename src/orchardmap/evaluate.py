@@ -126,6 +126,11 @@ class Trees:
     def __len__(self) -> int:
         return len(self.tree_id)
 
+    def row_centres_x(self) -> dict[str, float]:
+        """Row label → the row's centre line (median ``x_m`` of its trees), rows sorted."""
+        rows = sorted(set(self.row.tolist()))
+        return {r: float(np.median(self.x_m[self.row == r])) for r in rows}
+
 
 def read_trees(path: str | Path, geo: MapGeo) -> Trees:
     """Read a field sheet: ``tree_id,row,lat,lon,height_m`` or ``tree_id,row,x,y,height_m``.
@@ -924,8 +929,7 @@ def path_distance_m(trees: Trees, path_x_m=None, path_y_m=None) -> np.ndarray:
         kd = cKDTree(np.column_stack([path_x_m, path_y_m]))
         d, _ = kd.query(np.column_stack([trees.x_m, trees.y_m]))
         return d
-    rows = sorted(set(trees.row.tolist()))
-    rx = np.sort([float(np.median(trees.x_m[trees.row == r])) for r in rows])
+    rx = np.sort(list(trees.row_centres_x().values()))
     if rx.size < 2:
         return np.full(len(trees), math.nan)
     mids = (rx[1:] + rx[:-1]) / 2.0
@@ -1021,6 +1025,7 @@ def evaluate(
     voxels = read_map_voxels(map_path)
     per_tree: dict[str, np.ndarray] = {"height_m": trees.height_m}
     source = "voxels"
+    ground_z = None
     if points_path is not None:
         acc = TreeHeightAccumulator(trees, params, n_passes=n_passes)
         for chunk in iter_laz_row_frame(points_path, geo):
@@ -1032,9 +1037,9 @@ def evaluate(
         res = acc.result()
         per_tree.update(res)
         source = "points"
-        vox = voxel_tree_heights(voxels, geo.voxel_m or 0.25, trees, res["ground_z_m"], params)
-    else:
-        vox = voxel_tree_heights(voxels, geo.voxel_m or 0.25, trees, None, params)
+        ground_z = res["ground_z_m"]
+    vox = voxel_tree_heights(voxels, geo.voxel_m or 0.25, trees, ground_z, params)
+    if points_path is None:
         per_tree["paper_m"] = vox["paper_m"]
         per_tree["improved_m"] = vox["zmax_m"]
     per_tree["voxel_top_m"] = vox["voxel_top_m"]

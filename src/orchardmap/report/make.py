@@ -102,11 +102,6 @@ def _track_row_frame(track, geo) -> tuple[np.ndarray, np.ndarray, np.ndarray] | 
     return np.asarray(track.time_s, np.float64), x, y
 
 
-def _row_centres_x(trees) -> dict:
-    """Row label → the row's centre line (median row-frame x of its trees, m), rows sorted."""
-    return {r: float(np.median(trees.x_m[trees.row == r])) for r in sorted(set(trees.row.tolist()))}
-
-
 def pass_paths_x(track, geo, t0_utc: np.ndarray, t1_utc: np.ndarray) -> np.ndarray:
     """Row-frame x (m) of the antenna's path during each pass (median over the pass's span)."""
     out = np.full(t0_utc.shape, np.nan)
@@ -249,7 +244,7 @@ def make_report(
         meta = read_map_meta(mp["path"])
         loaded.append((float(meta["voxel_m"]), read_map_voxels(mp["path"])))
     loaded.sort(key=lambda t: t[0])
-    row_x = _row_centres_x(trees)
+    row_x = trees.row_centres_x()
     rows = list(row_x)
     mid_row = rows[len(rows) // 2]
     if gaps is not None and len(gaps) and (gaps.kind == "missing").any():
@@ -367,7 +362,7 @@ def evaluate_and_report(
         ok = np.isfinite(x) & np.isfinite(y)
         path_xy = (x[ok], y[ok])
     trees = read_trees(trees_path, geo)
-    row_x = list(_row_centres_x(trees).values())
+    row_x = list(trees.row_centres_x().values())
     sampler = FigureSampler(row_x[len(row_x) // 2])
     res = evaluate(map_path, trees_path, points_path, trees=trees, params=params,
                    path_xy_m=path_xy,
