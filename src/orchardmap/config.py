@@ -273,9 +273,12 @@ def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 
 def merge_overrides(cfg: BuildConfig, overrides: dict[str, Any]) -> BuildConfig:
     """A new config with nested overrides (``{"voxels": {"min_points": 3}}``) applied."""
-    merged = _deep_merge(cfg.model_dump(), overrides)
+    return _validate(_deep_merge(cfg.model_dump(), overrides))
+
+
+def _validate(data: dict[str, Any]) -> BuildConfig:
     try:
-        return BuildConfig.model_validate(merged)
+        return BuildConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(_message(exc)) from exc
 
@@ -310,10 +313,7 @@ def load_config(
         data = _read_file(path)
     if overrides:
         data = _deep_merge(data, _drop_none(overrides))
-    try:
-        return BuildConfig.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(_message(exc)) from exc
+    return _validate(data)
 
 
 def _drop_none(d: dict[str, Any]) -> dict[str, Any]:
