@@ -48,16 +48,24 @@ def _decode(payloads, header_s, lp):
     return np.concatenate(pts) if pts else np.zeros(0)
 
 
-def _expected_lidar_xyz(scene, k, b):
-    """Noise-free simulated return per slot in the LiDAR frame (P, 384, 3) and the unquantised
-    true surface hit, computed from the slot geometry and the truth range."""
+def _slot_rays(scene, k):
+    """LiDAR-frame origin and direction of every slot of packets ``k``, (P*384, 3) each, and
+    the slots' firing times."""
     lp = scene.cfg.lidar
     _, _, az_slot, fire_s = packet_geometry(k, scene.t0_us, lp)
     lasers = np.tile(np.arange(32) % 16, k.size * 12)
     o, u = lidar_rays(az_slot.reshape(-1), lasers, lp.vertical_deg())
+    return o, u, fire_s.reshape(-1)
+
+
+def _expected_lidar_xyz(scene, k, b):
+    """Noise-free simulated return per slot in the LiDAR frame (P, 384, 3) and the unquantised
+    true surface hit, computed from the slot geometry and the truth range."""
+    lp = scene.cfg.lidar
+    o, u, fire = _slot_rays(scene, k)
     t = b.truth_range_m.reshape(-1)
     d_q = np.rint(t / lp.distance_resolution_m) * lp.distance_resolution_m
-    return o + d_q[:, None] * u, o + t[:, None] * u, fire_s.reshape(-1)
+    return o + d_q[:, None] * u, o + t[:, None] * u, fire
 
 
 @pytest.mark.parametrize("calibration", ["calibrated", "nominal"])
@@ -115,11 +123,8 @@ def test_labels_consistent_with_geometry(small_scene, name, k0):
     scene = small_scene if name == "small" else build_scene(preset(name))
     o_ = scene.orchard
     k, b = _batch(scene, k0=k0, n=200, seed=3)
-    lp = scene.cfg.lidar
-    _, _, az_slot, fire_s = packet_geometry(k, scene.t0_us, lp)
-    lasers = np.tile(np.arange(32) % 16, k.size * 12)
-    ol, ul = lidar_rays(az_slot.reshape(-1), lasers, lp.vertical_deg())
-    origin, direction = lidar_rays_to_row(scene.grid, scene.cfg.mount, fire_s.reshape(-1), ol, ul)
+    ol, ul, fire = _slot_rays(scene, k)
+    origin, direction = lidar_rays_to_row(scene.grid, scene.cfg.mount, fire, ol, ul)
     lab = b.labels.reshape(-1)
     own = b.owner.reshape(-1)
     t = b.truth_range_m.reshape(-1)
@@ -166,15 +171,11 @@ def test_labels_consistent_with_geometry(small_scene, name, k0):
         assert qw.min(axis=1).max() <= 1 + 1e-9
 
 
-def _iter_records(path):
-    from orchardmap.io.packets import iter_datagrams
-
-    return list(iter_datagrams(path))
-
-
 @pytest.fixture(scope="module")
 def small_records(sim_small):
-    return _iter_records(sim_small / "scan.pcap")
+    from orchardmap.io.packets import iter_datagrams
+
+    return list(iter_datagrams(sim_small / "scan.pcap"))
 
 
 def test_packets_conform_to_the_spec(sim_small, small_records):
@@ -283,7 +284,7 @@ def test_paper_orchard_parameters():
     assert abs(np.median(v) - 1.0) < 1e-6
 
 
-def test_every_tree_top_is_hit(sim_small):
+def test_every_tree_top_is_hit(sim_small, small_scene):
     """Decode the pcap, georeference with the true poses; each tree's top has a canopy return."""
     from orchardmap.sensors import iter_frames
 
@@ -295,20 +296,19 @@ def test_every_tree_top_is_hit(sim_small):
     canopy = pts[lab == LABEL_CANOPY]
     xyz = np.stack([canopy["x"], canopy["y"], canopy["z"]], 1)
     enu = lidar_to_enu(xyz, canopy["time_s"], truth)
+    x, y, _ = enu2row(enu[:, 0], enu[:, 1], enu[:, 2], truth["row_angle_deg"])
     for t in truth["trees"]:
         if not t["present"]:
             continue
         cx, cy, _ = t["crown"]["centre_row"]
         top = t["u"] + t["height_m"]
-        x, y, _ = enu2row(enu[:, 0], enu[:, 1], enu[:, 2], truth["row_angle_deg"])
         near = (np.hypot(x - cx, y - cy) < 0.3) & (np.abs(enu[:, 2] - top) < 0.12)
         assert near.any(), f"tree {t['tree_id']}: no return within 12 cm of its top"
     # Ground returns land on the true ground (noise 2 cm, grass 3-6 cm).
     ground = pts[lab == LABEL_GROUND][::50]
     g = lidar_to_enu(np.stack([ground["x"], ground["y"], ground["z"]], 1), ground["time_s"], truth)
-    scene = build_scene(preset("small"))
     x, y, _ = enu2row(g[:, 0], g[:, 1], g[:, 2], truth["row_angle_deg"])
-    dz = g[:, 2] - scene.orchard.ground.surface(x, y)
+    dz = g[:, 2] - small_scene.orchard.ground.surface(x, y)
     assert np.median(np.abs(dz)) < 0.03
 
 
