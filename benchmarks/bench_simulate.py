@@ -50,13 +50,10 @@ def _run(name: str) -> list[dict]:
                      "value": s.file_bytes["scan.pcap"] / 1e6, "unit": "MB",
                      "reference": f"RS-16 stream of {s.duration_s:.0f} s: {real_pcap / 1e6:.1f} MB",
                      "ratio": s.file_bytes["scan.pcap"] / real_pcap})
+        side_bytes = sum(s.file_bytes[f] for f in ("labels.npy", "truth.json", "poses.npy"))
         rows.append({"figure": f"{label}: labels.npy + truth.json + poses.npy",
-                     "value": (s.file_bytes["labels.npy"] + s.file_bytes["truth.json"]
-                               + s.file_bytes["poses.npy"]) / 1e6, "unit": "MB",
-                     "reference": "scan.pcap", "ratio": (s.file_bytes["labels.npy"]
-                                                         + s.file_bytes["truth.json"]
-                                                         + s.file_bytes["poses.npy"])
-                     / s.file_bytes["scan.pcap"]})
+                     "value": side_bytes / 1e6, "unit": "MB", "reference": "scan.pcap",
+                     "ratio": side_bytes / s.file_bytes["scan.pcap"]})
     return rows
 
 
