@@ -310,6 +310,15 @@ class MechModel:
     lasers: int = 16
 
 
+def raw_window(resolution_m: float, lo_m: float, hi_m: float) -> tuple[int, int] | None:
+    """Raw-distance bounds [lo, hi] (raw 0, "no return", excluded) of the float32 range test
+    ``lo_m <= raw * resolution_m <= hi_m``, or None when no raw value passes."""
+    r = np.arange(65536, dtype=np.uint32).astype(np.float32) * np.float32(resolution_m)
+    ok = np.flatnonzero((r >= np.float32(lo_m)) & (r <= np.float32(hi_m)))
+    ok = ok[ok > 0]
+    return (int(ok[0]), int(ok[-1])) if ok.size else None
+
+
 def block_seconds(block_us) -> float:
     """Block duration as the driver keeps it: float32 µs / 1e6, widened to double."""
     return float(np.float32(np.float32(block_us) / np.float32(1e6)))
@@ -635,10 +644,7 @@ class RoboSenseDecoder(BufferedDecoder):
         hi_m`` at the current resolution (the driver's window, or ``keep_range_m``); cached."""
         key = (self._resolution, lo_m, hi_m)
         if key not in self._bounds:
-            r = np.arange(65536, dtype=np.uint32).astype(np.float32) * np.float32(self._resolution)
-            ok = np.flatnonzero((r >= np.float32(lo_m)) & (r <= np.float32(hi_m)))
-            ok = ok[ok > 0]  # raw 0 is "no return" whatever the window
-            self._bounds[key] = (int(ok[0]), int(ok[-1])) if ok.size else None
+            self._bounds[key] = raw_window(self._resolution, lo_m, hi_m)
         return self._bounds[key]
 
     def _frac_table(self, azis: np.ndarray, max_diff: int) -> np.ndarray:

@@ -235,18 +235,9 @@ class Vlp16Decoder(BufferedDecoder):
         self._offsets: list[float] = []
         self._modes: dict[int, int] = {}
         self._products: dict[int, int] = {}
-        laser = np.arange(CHANNELS) % LASERS
-        rad = np.radians(VERTICAL_DEG).astype(np.float32).astype(np.float64)
-        self._cos_v = np.cos(rad).astype(np.float32)[laser]
-        self._sin_v = np.sin(rad).astype(np.float32)[laser]
-        self._z_off = VERTICAL_OFFSET_M[laser]
-        self._ring = ring_of_laser()[laser]
         self._grid = None
         self._pkt_bounds = np.arange(self._batch + 1) * (BLOCKS * CHANNELS)
-        r = np.arange(65536, dtype=np.float32) * np.float32(DISTANCE_RESOLUTION_M)
-        ok = np.flatnonzero((r >= np.float32(min_range_m)) & (r <= np.float32(max_range_m)))
-        ok = ok[ok > 0]
-        self._window = (int(ok[0]), int(ok[-1])) if ok.size else None
+        self._window = _rs.raw_window(DISTANCE_RESOLUTION_M, min_range_m, max_range_m)
         self._counts = {
             "packets": 0,
             "decoded": 0,
