@@ -13,6 +13,8 @@ voxel accumulators grow with occupied voxels, the self-check samplers are bounde
 from __future__ import annotations
 
 import hashlib
+import itertools
+import json
 import logging
 import os
 import time
@@ -532,8 +534,6 @@ class _CloudWriter:
             "config": config or {},
             "version": __version__,
         }
-        import json
-
         hdr.vlrs.append(
             laspy.VLR(
                 user_id="orchardmap",
@@ -727,7 +727,6 @@ def run_build(
         "frames": 0,
         "failed": 0,
         "inlier_fraction_sum": 0.0,
-        "seconds": 0.0,
         "iterations_sum": 0,
     }
     time_offset = float(cfg.decode.lidar_time_offset_s)
@@ -881,8 +880,6 @@ def run_build(
     stage: Counter[str] = Counter()
     last_seq_time = None
 
-    import itertools
-
     chained = itertools.chain([] if first is None else [first], frames_iter)
     while True:
         d0 = time.perf_counter()
@@ -969,9 +966,7 @@ def run_build(
         xyz = _xyz_of(frame, None if ridx is None else rng_ok, ridx)
         g0 = time.perf_counter()
         res = tracker.segment(xyz)
-        g1 = time.perf_counter() - g0
-        ground_stats["seconds"] += g1
-        stage["ground"] += g1
+        stage["ground"] += time.perf_counter() - g0
         ground_stats["frames"] += 1
         ground_stats["iterations_sum"] += int(res.iterations)
         is_ground = np.asarray(res.is_ground, bool)
@@ -1088,7 +1083,7 @@ def run_build(
                 ground_stats["iterations_sum"] / max(ground_stats["frames"], 1), 1
             ),
             "ms_per_frame": round(
-                1000 * ground_stats["seconds"] / max(ground_stats["frames"], 1), 3
+                1000 * stage["ground"] / max(ground_stats["frames"], 1), 3
             ),
         },
         "self_checks": {"two_pass": two_pass},
