@@ -138,17 +138,18 @@ def write_report(
         parts.append(f"<p class='note'>{html.escape(n)}</p>")
 
     parts.append("<h2>Tree height</h2>")
+    def metric_row(name: str, m: dict) -> list:
+        return [name] + [m.get(k) for k in ("n", "rmse_m", "rrmse_pct", "mape_pct", "bias_m", "r2")]
+
     rows = []
     for key, name in (("paper", "paper (max − min within 0.5 m)"),
                       ("improved", "improved (local ground, crown top)"),
                       ("voxel_top", "voxel map top face")):
         m = summary.get(key)
         if m:
-            rows.append([name, m.get("n"), m.get("rmse_m"), m.get("rrmse_pct"),
-                         m.get("mape_pct"), m.get("bias_m"), m.get("r2")])
+            rows.append(metric_row(name, m))
     for key, m in (summary.get("vs_true_heights") or {}).items():
-        rows.append([f"{key}, against the simulator's true heights", m.get("n"), m.get("rmse_m"),
-                     m.get("rrmse_pct"), m.get("mape_pct"), m.get("bias_m"), m.get("r2")])
+        rows.append(metric_row(f"{key}, against the simulator's true heights", m))
     rows.append(["paper's own result (20 pear trees)", 20, 0.42, 10.86, 8.16, None, None])
     parts.append(_table(["method", "n", "RMSE (m)", "rRMSE (%)", "MAPE (%)", "bias (m)", "R²"],
                         rows))
