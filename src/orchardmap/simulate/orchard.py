@@ -99,6 +99,19 @@ class Ground:
         """Upper bound of |soil waves| + |grass waves| (metres)."""
         return float(np.abs(self.amp).sum() + np.abs(self.grass_amp).sum())
 
+    @property
+    def shortest_wavelength_m(self) -> float:
+        """Shortest wavelength of the soil and grass waves (inf: a plane)."""
+        k = np.hypot(np.r_[self.kx, self.grass_kx], np.r_[self.ky, self.grass_ky])
+        return 2 * np.pi / float(np.max(k)) if k.size else np.inf
+
+    @property
+    def steepest_wave_slope(self) -> float:
+        """Upper bound of the waves' slope along any horizontal direction: sum |amp·k|."""
+        return float(np.sum(np.abs(np.r_[self.amp, self.grass_amp])
+                            * np.hypot(np.r_[self.kx, self.grass_kx],
+                                       np.r_[self.ky, self.grass_ky])))
+
     def soil(self, x, y):
         """Soil height (m, row frame) at row-frame x, y (any broadcastable shape)."""
         x = np.asarray(x, np.float64)
@@ -107,16 +120,6 @@ class Ground:
         for a, kx, ky, ph in zip(self.amp, self.kx, self.ky, self.phase, strict=True):
             z = z + a * np.sin(kx * x + ky * y + ph)
         return z
-
-    def grass(self, x, y):
-        """Grass layer thickness above the soil (m)."""
-        x = np.asarray(x, np.float64)
-        y = np.asarray(y, np.float64)
-        h = np.full(np.broadcast(x, y).shape, self.grass_m)
-        for a, kx, ky, ph in zip(self.grass_amp, self.grass_kx, self.grass_ky, self.grass_phase,
-                                 strict=True):
-            h = h + a * np.sin(kx * x + ky * y + ph)
-        return h
 
     def surface(self, x, y):
         """Top of the grass (what a ground return hits), metres."""
@@ -269,10 +272,6 @@ class Orchard:
     @property
     def row_length_m(self) -> float:
         return (self.params.trees_per_row - 1) * self.params.plant_spacing_m
-
-    def tree_top_z(self) -> np.ndarray:
-        """Row-frame z of every tree top, (n_slots,) (NaN for gaps)."""
-        return np.where(self.present, self.base_z + self.height_m, np.nan)
 
 
 def make_orchard(params: OrchardParams, rng: np.random.Generator) -> Orchard:

@@ -97,14 +97,11 @@ def intersect_ground(orchard: Orchard, origin: np.ndarray, direction: np.ndarray
     dx, dy, dz = dx[idx], dy[idx], dz[idx]
     guess = np.clip(h0[idx] / d, lo, hi)
 
-    k = np.concatenate([g.kx, g.grass_kx, g.ky, g.grass_ky])
-    if k.size:
-        kmax = float(np.max(np.hypot(np.r_[g.kx, g.grass_kx], np.r_[g.ky, g.grass_ky])))
-        lam_min = 2 * np.pi / kmax
+    lam_min = g.shortest_wavelength_m
+    if np.isfinite(lam_min):
         # Along the ray, f(t) = z - surface is monotone (a single crossing) when the ray
         # descends faster than the steepest the waves can rise: |den| > sum|A k| |d_h|.
-        steep = float(np.sum(np.abs(np.r_[g.amp, g.grass_amp])
-                             * np.hypot(np.r_[g.kx, g.grass_kx], np.r_[g.ky, g.grass_ky])))
+        steep = g.steepest_wave_slope
         dh = np.hypot(dx, dy)
         horiz = (hi - lo) * dh
         long_ = np.flatnonzero((horiz > lam_min / 4) & (d <= steep * dh))
