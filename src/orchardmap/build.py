@@ -330,6 +330,7 @@ def prepare_geometry(track_or_traj, cfg: BuildConfig) -> Geometry:
         else make_trajectory(track_or_traj, cfg)
     )
     ra = cfg.row_angle
+    hd = traj.heading_at_epochs() if ra.row_angle_deg is None else None
     if ra.row_angle_deg is not None:
         row = RowAngle(
             float(ra.row_angle_deg) % 180.0,
@@ -341,7 +342,6 @@ def prepare_geometry(track_or_traj, cfg: BuildConfig) -> Geometry:
             method="given",
         )
     else:
-        hd = traj.heading_at_epochs()
         moving = np.isfinite(traj.speed_m_s) & (traj.speed_m_s >= ra.min_speed_m_s)
         try:
             row = row_angle_from_headings(
@@ -366,7 +366,7 @@ def prepare_geometry(track_or_traj, cfg: BuildConfig) -> Geometry:
     alt = None
     if ra.row_angle_deg is None and passes.count:
         # straight driving only: headings within 2° of the first estimate (no turn entries)
-        dev = np.abs(axial_difference_deg(traj.heading_at_epochs(), row.row_angle_deg))
+        dev = np.abs(axial_difference_deg(hd, row.row_angle_deg))
         sel = passes.pass_id * (passes.steady & (dev <= 2.0))
         try:
             alt = row_angle_from_passes(traj.enu_m, sel)
