@@ -44,11 +44,10 @@ from orchardmap.io.packets import (
     iter_classified,
     iter_classified_runs,
 )
+from orchardmap.sensors import KIND_TO_SENSOR, SENSORS
 
 log = logging.getLogger(__name__)
 
-SENSORS = ("rs16", "helios16p", "vlp16")
-KIND_TO_SENSOR = {"rs16_msop": "rs16", "helios_msop": "helios16p", "vlp16_data": "vlp16"}
 SENSOR_TO_KIND = {v: k for k, v in KIND_TO_SENSOR.items()}
 #: decoders that take ``columns=`` (frames as ColumnFrame of those fields)
 COLUMN_SENSORS = frozenset({"rs16", "helios16p"})

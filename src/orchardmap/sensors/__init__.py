@@ -19,12 +19,11 @@ from collections.abc import Iterator
 import numpy as np
 
 from orchardmap.errors import ConfigError, InputError
+from orchardmap.io.packets import classify_payload, iter_classified
 
 SENSORS = ("rs16", "helios16p", "vlp16")
-
-_RS16_MSOP = bytes.fromhex("55aa050a5aa550a0")
-_HELIOS_MSOP = bytes.fromhex("55aa055a")
-_RS_DIFOP = bytes.fromhex("a5ff005a11115555")
+#: The sensor of each LiDAR data kind of :func:`orchardmap.io.packets.classify`.
+KIND_TO_SENSOR = {"rs16_msop": "rs16", "helios_msop": "helios16p", "vlp16_data": "vlp16"}
 
 
 def make_decoder(sensor: str, **options):
@@ -59,17 +58,8 @@ def detect_sensor(payload: bytes) -> str | None:
     >>> detect_sensor(bytes(1206)) is None
     True
     """
-    n = len(payload)
-    head = bytes(payload[:8])
-    if n == 1248:
-        if head == _RS16_MSOP:
-            return "rs16"
-        if head[:4] == _HELIOS_MSOP:
-            return "helios16p"
-        return None
-    if n == 1206 and payload[0:2] == b"\xff\xee" and payload[1100:1102] == b"\xff\xee":
-        return "vlp16"
-    return None
+    # the port only tells VLP-16 position packets apart, which name no sensor either way
+    return KIND_TO_SENSOR.get(classify_payload(bytes(payload), 0))
 
 
 def iter_frames(
@@ -77,7 +67,7 @@ def iter_frames(
 ) -> Iterator[np.ndarray]:
     """Stream decoded frames from a pcap / pcapng / ROS 2 bag.
 
-    Datagrams come from :func:`orchardmap.io.packets.iter_datagrams`; the sensor is the first
+    Datagrams come from :func:`orchardmap.io.packets.iter_classified`; the sensor is the first
     LiDAR data packet's (``sensor="auto"``) or the one given. DIFOPs seen before the first data
     packet are held and fed first. The last, unfinished frame is flushed at the end.
 
@@ -86,16 +76,14 @@ def iter_frames(
     InputError
         The file holds no data packet of the sensor.
     """
-    from orchardmap.io.packets import iter_datagrams
-
     if sensor != "auto" and sensor not in SENSORS:
         raise ConfigError(f"unknown sensor {sensor!r}; choose one of auto, {', '.join(SENSORS)}")
     decoder = None
     chosen = None if sensor == "auto" else sensor
     held = []
-    for d in iter_datagrams(path):
+    for kind, d in iter_classified(path):
         p = d.payload
-        if len(p) == 1248 and p[:8] == _RS_DIFOP:
+        if kind == "rs_difop":
             if chosen == "vlp16":
                 continue
             if decoder is None:
@@ -103,15 +91,15 @@ def iter_frames(
             else:
                 yield from decoder.feed(d.time_s, p)
             continue
-        kind = detect_sensor(p)
-        if kind is None:
+        of = KIND_TO_SENSOR.get(kind)
+        if of is None:
             # on the sensor's data port a corrupt packet still counts as one of its datagrams
             if decoder is not None and d.dst_port in _data_ports(chosen) and len(p) in (1248, 1206):
                 yield from decoder.feed(d.time_s, p)
             continue
         if chosen is None:
-            chosen = kind
-        if kind != chosen:
+            chosen = of
+        if of != chosen:
             continue
         if decoder is None:
             decoder = make_decoder(chosen, **options)
