@@ -13,7 +13,7 @@ from pathlib import Path
 
 import typer
 
-from orchardmap.errors import OrchardmapError
+from orchardmap.errors import InputError, OrchardmapError
 
 HELP = """Show what a recording holds and every problem found in it.
 
@@ -56,7 +56,7 @@ def info(
         from orchardmap.io.scan import detect_input, open_scan
 
         if not file.exists():
-            raise _input_error(f"{file}: no such file or folder")
+            raise InputError(f"{file}: no such file or folder")
         kind = detect_input(file)
         if kind == "voxelmap":
             from orchardmap.voxels import map_info
@@ -72,12 +72,6 @@ def info(
         with progress_bar("reading", estimated_packets(file)) as update:
             summary = scan.summary(decode=not quick, progress=update)
         _show(summary, as_json, _print_summary)
-
-
-def _input_error(msg: str) -> OrchardmapError:
-    from orchardmap.errors import InputError
-
-    return InputError(msg)
 
 
 # ---- rendering ------------------------------------------------------------------------------
