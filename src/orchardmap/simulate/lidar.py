@@ -30,6 +30,7 @@ from orchardmap.simulate.orchard import (
     LABEL_WEED,
 )
 from orchardmap.simulate.raycast import cast_rays
+from orchardmap.simulate.vehicle import lidar_rays_to_row
 
 #: A real unit's calibrated vertical angles (ROS driver's rs_lidar_16 angle.csv), degrees.
 CALIBRATED_VERTICAL_DEG = np.array([
@@ -147,8 +148,6 @@ def simulate_packets(k: np.ndarray, t0_us: int, lp: LidarParams, orchard, grid, 
     noise : bool
         False: no ranging noise and no drop-outs (for checking the geometry).
     """
-    from orchardmap.simulate.vehicle import lidar_rays_to_row
-
     t_us, az, az_slot, fire_s = packet_geometry(k, t0_us, lp)
     p = t_us.shape[0]
     vert = lp.vertical_deg()
