@@ -8,8 +8,9 @@ pitch positive nose up, roll positive right side down), which inverts to
 ``pitch = asin(n_y)``, ``roll = atan2(−n_x, n_z)``.
 
 The plane measures the tilt relative to the ground the LiDAR sees (a few metres ahead); on a
-sloping alley the along-track slope of the RTK path can be added to the pitch
-(:meth:`orchardmap.geo.trajectory.Trajectory.along_track_slope_deg`).
+sloping orchard the build adds the terrain's own tilt under the vehicle, from a plane through
+the RTK path (:meth:`orchardmap.geo.trajectory.Trajectory.terrain_attitude_deg`,
+``attitude.terrain_from_track``).
 """
 
 from __future__ import annotations

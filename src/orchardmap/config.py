@@ -168,7 +168,6 @@ class AttitudeConfig(_Stage):
         description="Add the terrain's tilt under the vehicle, from a plane through the RTK "
         "path, to the ground-plane attitude (which only sees the tilt relative to the terrain)",
     )
-    terrain_window_m: float = Field(3.0, gt=0)
 
 
 class RowAngleConfig(_Stage):
