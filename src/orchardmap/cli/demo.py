@@ -34,8 +34,6 @@ def demo(
     from orchardmap.cli.info import cli_errors
 
     with cli_errors():
-        import contextlib
-
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -44,15 +42,12 @@ def demo(
         err = Console(stderr=True)
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[n]}"),
                       TimeElapsedColumn(), console=err, transient=True,
-                      disable=not err.is_terminal) as prog, contextlib.ExitStack():
-            tasks: dict[str, int] = {}
-
+                      disable=not err.is_terminal) as prog:
             def step(name):
-                tasks[name] = prog.add_task(name, total=None, n="")
+                task = prog.add_task(name, total=None, n="")
 
                 def update(done, total):
-                    prog.update(tasks[name], completed=done, total=total or None,
-                                n=f"{done:,}")
+                    prog.update(task, completed=done, total=total or None, n=f"{done:,}")
                 return update
 
             out = run_demo(outdir, preset=preset, seed=seed, attitude=attitude, step=step)
