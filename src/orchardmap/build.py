@@ -19,7 +19,7 @@ import logging
 import os
 import time
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC
 from pathlib import Path
@@ -56,6 +56,13 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
+
+#: seconds of frames decoded before a time window (:func:`run_build`'s ``time_windows_s``):
+#: the ground tracker seeds each frame with the previous plane and the attitude smoother
+#: averages a few frames, both settled well within this
+WARMUP_S = 3.0
+#: seconds decoded after the last window: the centred attitude average needs the next frames
+TAIL_S = 1.0
 
 #: reasons a frame is skipped (summary keys)
 SKIP_REASONS = ("outside_gnss_time", "fix_gap", "turn", "unsteady_speed", "empty")
@@ -500,6 +507,11 @@ class _Pending:
     nr_time_s: np.ndarray | None = None
     nr_dir: np.ndarray | None = None
     nr_keep: np.ndarray | None = None
+    # points of ``pts`` inside the build's time windows (None: no windows; ``keep`` holds
+    # them already), and whether the frame has any firing there (else it only warms up the
+    # ground tracker and the attitude smoother)
+    win: np.ndarray | None = None
+    counted: bool = True
 
 
 class _CloudWriter:
@@ -603,6 +615,8 @@ def run_build(
     progress: Callable[[int, int], None] | None = None,
     max_frames: int | None = None,
     two_pass_sample: int = 200_000,
+    time_windows_s: Sequence[tuple[float, float]] | None = None,
+    gnss_track: Any = None,
 ) -> BuildResult:
     """Build voxel map(s) from a drive.
 
@@ -625,6 +639,18 @@ def run_build(
         Called as ``progress(frames_done, lidar_bytes_or_0)`` after every frame.
     max_frames : int, optional
         Stop after this many decoded frames (tests, previews).
+    time_windows_s : sequence of (t0, t1), optional
+        Build only the firings whose (corrected, UTC seconds) time falls in one of these
+        half-open windows ``[t0, t1)`` (sorted, not overlapping). The frames from
+        :data:`WARMUP_S` before the first window to :data:`TAIL_S` after the last are decoded
+        and run through the ground tracker and the attitude smoother, so a window's firings
+        get the same treatment as in a longer build; the frames before are not decoded. The
+        grid is the configuration's: give ``georef.origin`` and ``row_angle.row_angle_deg``
+        so that builds of different windows share it (else both come from the whole GNSS
+        track, which every window reads alike). A window without usable frames gives empty
+        maps instead of an error.
+    gnss_track : GnssTrack, optional
+        The drive's GNSS track, already read (a time-chunked build reads it once).
 
     Returns
     -------
@@ -645,6 +671,7 @@ def run_build(
     from orchardmap.voxels import VoxelAccumulator
 
     cfg = config or BuildConfig()
+    windows = _windows_array(time_windows_s)
     t_start = time.perf_counter()
     cpu_start = _cpu_s()
     # 384 packets (~0.5 s of RS-16 data) per decoder batch: fewer numpy calls per point than
@@ -655,7 +682,7 @@ def run_build(
     if cfg.decode.calibration_csv is not None:
         dec_opts["calibration_csv"] = cfg.decode.calibration_csv
     scan = open_scan(scan_path, nmea_path=nmea_path, sensor=cfg.decode.sensor, **dec_opts)
-    track = scan.read_track()
+    track = scan.read_track() if gnss_track is None else gnss_track
     traj0 = make_trajectory(track, cfg)
     # GNSS − host clock, from NMEA sentences captured with host times
     host = np.asarray(getattr(track, "host_time_s", np.full(len(track.time_s), np.nan)), float)
@@ -683,9 +710,21 @@ def run_build(
     # the no-return firings ride on column frames only (a --points build walks returns only)
     want_no_returns = use_rays and want_cols is not None
     nr_opt = {"no_returns": True} if want_no_returns else {}
+    decode_from_s, decode_until_s = -np.inf, np.inf
+    if windows is not None:
+        decode_from_s = float(windows[0, 0]) - WARMUP_S
+        decode_until_s = float(windows[-1, 1]) + TAIL_S
+        if cfg.decode.time_source != "lidar" and np.isfinite(decode_from_s):
+            # packets are skipped by their capture time before decoding: the firing times
+            # are the LiDAR clock (within the decoder's clock tolerance of the host's, else
+            # the host's) plus the offsets, so a margin covers both
+            slack = abs(gnss_minus_host or 0.0) + 2.0
+            nr_opt["host_time_from_s"] = (
+                decode_from_s - float(cfg.decode.lidar_time_offset_s) - slack)
     frames_iter = iter(scan.iter_frames(columns=want_cols, keep_range_m=keep_range, **nr_opt))
     first = next(frames_iter, None)
-    if first is not None and (first.shape[0] or _out_of_range_times(first).size):
+    if windows is None and first is not None and (
+            first.shape[0] or _out_of_range_times(first).size):
         t_first = min(
             float(first["time_s"].min()) if first.shape[0] else np.inf,
             float(_out_of_range_times(first).min(initial=np.inf)),
@@ -833,15 +872,19 @@ def run_build(
             attitude=fn,
             index=idx,
         )
-        if fn is not None and use_ground:
+        if fn is not None and use_ground and p.counted:
             a = fn(np.array([p.t_mid]))
             pa, ro = float(a[0][0]), float(a[1][0])
             att_log[:] += (1.0, pa, pa * pa, ro, ro * ro)
         c1 = time.perf_counter()
         stage["georef"] += c1 - c0
         keep = valid & p.keep
-        pts_drop["fix_gap"] += int(np.count_nonzero(~valid))
-        pts_drop["not_steady"] += int(np.count_nonzero(valid & ~p.keep))
+        if p.win is None:
+            pts_drop["fix_gap"] += int(np.count_nonzero(~valid))
+            pts_drop["not_steady"] += int(np.count_nonzero(valid & ~p.keep))
+        else:
+            pts_drop["fix_gap"] += int(np.count_nonzero(~valid & p.win))
+            pts_drop["not_steady"] += int(np.count_nonzero(valid & ~p.keep & p.win))
         canopy = keep & ~p.is_ground
         n_keep = int(np.count_nonzero(keep))
         n_canopy = int(np.count_nonzero(canopy))
@@ -984,9 +1027,9 @@ def run_build(
         # frame's time span and steadiness, as when the build filtered them itself
         t_out = _out_of_range_times(frame)
         n_out = t_out.shape[0]
-        counts["points_in"] += n0 + n_out
         if n0 + n_out == 0:
-            skipped["empty"] += 1
+            if windows is None:
+                skipped["empty"] += 1
             if progress:
                 progress(decoded, 0)
             continue
@@ -1014,13 +1057,28 @@ def run_build(
             t_out = t_out + time_offset
         tf0 = min(float(t.min(initial=np.inf)), float(t_out.min(initial=np.inf)))
         tf1 = max(float(t.max(initial=-np.inf)), float(t_out.max(initial=-np.inf)))
-        lidar_range[0] = min(lidar_range[0], tf0)
-        lidar_range[1] = max(lidar_range[1], tf1)
         range_m = frame["range_m"]
         rng_ok = (range_m >= rmin) & (range_m <= rmax)
         n_ok = int(np.count_nonzero(rng_ok))
-        counts["points_in_range"] += n_ok
-        pts_drop["range"] += int(n0 - n_ok) + n_out
+        win = None  # firings of this frame inside the time windows (None: no windows)
+        if windows is not None:
+            if tf1 < decode_from_s:
+                continue
+            if tf0 >= decode_until_s:
+                break
+            win = _in_windows(t, windows)
+            n_win_out = int(np.count_nonzero(_in_windows(t_out, windows))) if n_out else 0
+            n_win = int(np.count_nonzero(win))
+            n_win_ok = int(np.count_nonzero(rng_ok & win))
+            counted = n_win + n_win_out > 0
+        else:
+            n_win, n_win_out, n_win_ok, counted = n0, n_out, n_ok, True
+        if counted:
+            counts["points_in"] += n_win + n_win_out
+            lidar_range[0] = min(lidar_range[0], tf0)
+            lidar_range[1] = max(lidar_range[1], tf1)
+            counts["points_in_range"] += n_win_ok
+            pts_drop["range"] += int(n_win - n_win_ok) + n_win_out
         reason = None
         if tf1 < t_lo or tf0 > t_hi:
             reason = "outside_gnss_time"
@@ -1040,11 +1098,14 @@ def run_build(
         if reason is None and n_ok == 0:
             reason = "empty"
         if reason is not None:
-            if use_rays and reason in ("outside_gnss_time", "fix_gap"):
-                ray_counts["skipped_unknown_pose"] += n_ok + int(
-                    getattr(frame, "no_return_time_s", _NO_TIMES).shape[0])
-            skipped[reason] += 1
-            pts_drop[reason] += n_ok
+            if counted:
+                if use_rays and reason in ("outside_gnss_time", "fix_gap"):
+                    nr_t = getattr(frame, "no_return_time_s", _NO_TIMES)
+                    n_nr = (nr_t.shape[0] if win is None else
+                            int(np.count_nonzero(_in_windows(nr_t + time_offset, windows))))
+                    ray_counts["skipped_unknown_pose"] += n_win_ok + n_nr
+                skipped[reason] += 1
+                pts_drop[reason] += n_win_ok
             if last_seq_time is not None:
                 flush_attitude()
                 last_seq_time = None
@@ -1052,6 +1113,10 @@ def run_build(
             if progress:
                 progress(decoded, 0)
             continue
+        if win is not None:
+            # the frame takes part in the ground tracking and attitude smoothing as a whole,
+            # but only its firings inside the windows reach the sums
+            keep = keep & win
         ridx = None if n_ok == n0 else np.flatnonzero(rng_ok)
         pts = _Kept(frame, ridx)
         tk = t if ridx is None else t[ridx]
@@ -1059,17 +1124,19 @@ def run_build(
         g0 = time.perf_counter()
         res = tracker.segment(xyz)
         stage["ground"] += time.perf_counter() - g0
-        ground_stats["frames"] += 1
-        ground_stats["iterations_sum"] += int(res.iterations)
+        if counted:
+            ground_stats["frames"] += 1
+            ground_stats["iterations_sum"] += int(res.iterations)
         is_ground = np.asarray(res.is_ground, bool)
         if res.ok:
-            ground_stats["inlier_fraction_sum"] += float(res.inlier_fraction)
+            if counted:
+                ground_stats["inlier_fraction_sum"] += float(res.inlier_fraction)
             if res.height_m is not None:
                 height = res.height_m
             else:
                 height = plane_distance_m(xyz, res.plane)
         else:
-            ground_stats["failed"] += 1
+            ground_stats["failed"] += int(counted)
             height = np.full(xyz.shape[0], np.nan)
         labels = None
         if gscore is not None:
@@ -1088,6 +1155,8 @@ def run_build(
             t_mid,
             xyz,
             labels,
+            win=None if win is None else (win if ridx is None else np.take(win, ridx)),
+            counted=counted,
         )
         if want_no_returns:
             nr_t = getattr(frame, "no_return_time_s", _NO_TIMES)
@@ -1097,6 +1166,8 @@ def run_build(
                 p.nr_time_s = nr_t
                 p.nr_dir = frame.no_return_dir
                 p.nr_keep = steady_nr if cfg.steady.enabled else np.ones(nr_t.size, bool)
+                if windows is not None:
+                    p.nr_keep = p.nr_keep & _in_windows(nr_t, windows)
         pending.append(p)
         if use_ground:
             pitch, roll = (
@@ -1116,7 +1187,7 @@ def run_build(
         writer.close()
 
     frames_used = counts["frames_used"]
-    if frames_used == 0:
+    if frames_used == 0 and windows is None:
         if skipped["outside_gnss_time"] and skipped["outside_gnss_time"] == sum(skipped.values()):
             raise TimeRangeError(
                 f"LiDAR and GNSS do not overlap in time: LiDAR {_fmt_range(lidar_range)}, "
@@ -1276,6 +1347,32 @@ def run_build(
             "epsg": writer.epsg,
         }
     return BuildResult(maps, summary, paths)
+
+
+def _windows_array(time_windows_s) -> np.ndarray | None:
+    """Time windows as a sorted (M, 2) float64 array of ``[t0, t1)``; None for None."""
+    if time_windows_s is None:
+        return None
+    try:
+        w = np.asarray([(float(a), float(b)) for a, b in time_windows_s], np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"time windows must be (t0, t1) pairs of seconds; got "
+                         f"{time_windows_s!r}") from None
+    w = w.reshape(-1, 2)
+    if not w.size:
+        raise InputError("time windows: at least one (t0, t1) window is needed")
+    if np.isnan(w).any() or not (w[:, 1] > w[:, 0]).all():
+        raise InputError(f"time windows need t0 < t1; got {w.tolist()}")
+    w = w[np.argsort(w[:, 0], kind="stable")]
+    if (w[1:, 0] < w[:-1, 1]).any():
+        raise InputError(f"time windows overlap: {w.tolist()}")
+    return w
+
+
+def _in_windows(time_s: np.ndarray, windows: np.ndarray) -> np.ndarray:
+    """Mask of the times (s) inside one of the sorted half-open ``windows`` (M, 2)."""
+    pos = np.searchsorted(windows.reshape(-1), time_s, side="right")
+    return (pos & 1).astype(bool)
 
 
 def _check_grid_extent(traj, cfg: BuildConfig) -> None:

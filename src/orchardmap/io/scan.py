@@ -283,7 +283,7 @@ class Scan:
 
     def iter_frames(
         self, *, stats: ReadStats | None = None, columns=None, keep_range_m=None,
-        no_returns: bool = False,
+        no_returns: bool = False, host_time_from_s: float | None = None,
     ) -> Iterator[np.ndarray]:
         """Decoded frames (POINT_DTYPE arrays, LiDAR frame, metres, UTC seconds), streamed.
 
@@ -296,6 +296,8 @@ class Scan:
         (metres, the float32 test ``min <= range_m <= max``) and count them in each frame's
         ``out_of_range``; ``no_returns=True`` has it hand out each frame's firings without a
         usable return (``no_return_time_s``, ``no_return_dir``) for the ray walk.
+        ``host_time_from_s``: data packets captured (host clock, UTC seconds) before this are
+        not decoded (a time chunk of a build starts there; DIFOPs still are).
 
         Raises
         ------
@@ -340,6 +342,14 @@ class Scan:
             if d.__class__ is DatagramRun:
                 if select.run(kind, d) is None:
                     continue
+                if host_time_from_s is not None:
+                    ts = d.time_s
+                    if ts[-1] < host_time_from_s:
+                        continue
+                    if ts[0] < host_time_from_s:
+                        at = np.flatnonzero(ts >= host_time_from_s)
+                        d = DatagramRun(d.time_ns[at], d.src_ip, d.dst_ip, d.src_port,
+                                        d.dst_port, d.payloads[at])
                 if decoder is None:
                     yield from start(kind)
                 if feed_run is not None:
@@ -350,6 +360,8 @@ class Scan:
                 continue
             role = select(kind, d)
             if role is None:
+                continue
+            if role == "data" and host_time_from_s is not None and d.time_s < host_time_from_s:
                 continue
             if decoder is None:
                 if role == "difop":
