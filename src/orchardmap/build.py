@@ -665,6 +665,30 @@ def run_build(
     InputError
         Unreadable input.
     """
+    sums = accumulate_drive(
+        scan_path, config=config, nmea_path=nmea_path, points_path=points_path,
+        truth_dir=truth_dir, progress=progress, max_frames=max_frames,
+        two_pass_sample=two_pass_sample, time_windows_s=time_windows_s, gnss_track=gnss_track,
+    )
+    return finish_maps(sums, config or BuildConfig(), input_sha256=input_sha256(scan_path),
+                       map_paths=map_paths)
+
+
+def accumulate_drive(
+    scan_path: str | os.PathLike[str],
+    *,
+    config: BuildConfig | None = None,
+    nmea_path: str | os.PathLike[str] | None = None,
+    points_path: str | os.PathLike[str] | None = None,
+    truth_dir: str | os.PathLike[str] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    max_frames: int | None = None,
+    two_pass_sample: int = 200_000,
+    time_windows_s: Sequence[tuple[float, float]] | None = None,
+    gnss_track: Any = None,
+) -> DriveSums:
+    """The streaming part of :func:`run_build` (same parameters but ``map_paths``): the
+    drive's (or its time windows') sums, before any voxel is dropped."""
     from orchardmap.ground import GroundTracker, plane_distance_m
     from orchardmap.io.scan import open_scan
     from orchardmap.terrain import TerrainAccumulator
@@ -1303,31 +1327,52 @@ def run_build(
         summary["terrain"] = {"cell_m": terrain.cell_m, "bin_m": terrain.bin_m,
                               "bins": len(terrain), "points": terrain.points,
                               "max_range_m": cfg.terrain.max_range_m}
-    sha = input_sha256(scan_path)
-    acc_bytes = {v: acc.memory_bytes for v, acc in accs.items()}
+    points_file = None if writer is None else {
+        "path": str(writer.path), "points": writer.points, "epsg": writer.epsg}
+    return DriveSums(accs, terrain, summary, points_file=points_file, ray_params={
+        "min_pulses": cfg.voxels.min_pulses,
+        "pad_max_m2_m3": cfg.voxels.pad_max_m2_m3,
+        "leaf_projection_g": cfg.voxels.leaf_projection_g,
+        "below_m": cfg.voxels.ray_below_m,
+        "above_m": cfg.voxels.ray_above_m,
+        "reach_m": cfg.voxels.ray_reach_m,
+        "range_max_m": float(rmax),
+        "no_return_firings": bool(want_no_returns),
+    })
+
+
+@dataclass
+class DriveSums:
+    """What the streaming stages of a build (or of one time chunk) end with: the voxel (and
+    ray) sums of every voxel size, the terrain grid's sums and the build summary."""
+
+    accs: dict[float, Any]  # voxel_m -> VoxelAccumulator
+    terrain: Any  # TerrainGrid | None
+    summary: dict
+    points_file: dict | None = None
+    ray_params: dict = field(default_factory=dict)
+
+
+def finish_maps(sums: DriveSums, cfg: BuildConfig, *, input_sha256: str | None,
+                map_paths: dict[float, Path] | None = None) -> BuildResult:
+    """The maps of the sums (voxels with at least ``voxels.min_points`` points), saved to
+    ``map_paths`` when given; the summary gains ``voxels``."""
+    summary = sums.summary
     maps = {}
     paths = {}
-    for v, acc in accs.items():
+    acc_bytes = {v: acc.memory_bytes for v, acc in sums.accs.items()}
+    for v, acc in sums.accs.items():
         vm = acc.finish(
             min_points=cfg.voxels.min_points,
             origin=summary["origin"],
-            row_angle_deg=row_angle,
+            row_angle_deg=summary["row_angle_deg"],
             frame_definitions=frame_definitions(),
             config=cfg.to_json_dict(),
-            input_sha256=sha,
+            input_sha256=input_sha256,
             build_summary=summary,
-            ray_params=None if acc.rays is None else {
-                "min_pulses": cfg.voxels.min_pulses,
-                "pad_max_m2_m3": cfg.voxels.pad_max_m2_m3,
-                "leaf_projection_g": cfg.voxels.leaf_projection_g,
-                "below_m": cfg.voxels.ray_below_m,
-                "above_m": cfg.voxels.ray_above_m,
-                "reach_m": cfg.voxels.ray_reach_m,
-                "range_max_m": float(rmax),
-                "no_return_firings": bool(want_no_returns),
-            },
+            ray_params=None if acc.rays is None else dict(sums.ray_params),
         )
-        vm.terrain = terrain
+        vm.terrain = sums.terrain
         maps[v] = vm
         if map_paths and v in map_paths:
             paths[v] = vm.save(map_paths[v])
@@ -1340,12 +1385,8 @@ def run_build(
         }
         for v, m in maps.items()
     }
-    if writer is not None:
-        summary["points_file"] = {
-            "path": str(writer.path),
-            "points": writer.points,
-            "epsg": writer.epsg,
-        }
+    if sums.points_file is not None:
+        summary["points_file"] = sums.points_file
     return BuildResult(maps, summary, paths)
 
 

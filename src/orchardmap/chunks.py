@@ -1,0 +1,380 @@
+"""Time chunks of a drive: each built on its own (any process, any machine), merged by sums.
+
+A drive is cut into windows of :data:`CHUNK_S` seconds of GNSS time, counted from the first
+usable epoch (the first window open to the past, the last to the future), whatever runs them:
+one process, local worker processes or a Dask cluster build the same chunks. Before cutting,
+the drive-wide steps run once (:func:`plan_drive`): the GNSS track, the trajectory, the row
+angle and the origin, which every chunk then takes as given, so all chunks share one grid
+and one set of passes. A chunk (:func:`build_chunk`) is :func:`orchardmap.build.
+accumulate_drive` over its window (with the warm-up frames before it that the ground tracker
+and the attitude smoother need) and hands back its sums (:class:`ChunkSums`): per voxel size
+the point sums (count, intensity sum, z range, distinct frames and passes) and the ray sums
+(hits, pulses, path lengths), and the terrain grid's counts and µm sums.
+
+Merging (:func:`merge_chunk_sums`) adds the sums voxel by voxel in chunk order. Counts,
+intensity sums (integers held exactly in float64), z extremes and the terrain grid's integer
+sums are exact in any order; the ray path lengths are float64 sums, which are added in the
+fixed chunk order so that every executor gives the same bits (results arrive in any order and
+are sorted first). Distinct frames and passes are counted per chunk and added, as
+:func:`orchardmap.voxels.merge_maps` adds drives: a pass that crosses a chunk boundary counts
+once in each chunk for a voxel seen on both sides of it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchardmap.config import BuildConfig, OriginConfig
+from orchardmap.errors import InputError
+
+__all__ = [
+    "CHUNK_S",
+    "Chunk",
+    "ChunkSums",
+    "DrivePlan",
+    "build_chunk",
+    "merge_chunk_sums",
+    "plan_drive",
+]
+
+#: default chunk length, seconds of GNSS time (independent of the number of workers)
+CHUNK_S = 60.0
+
+# counters of a chunk's summary that add up to the drive's
+_SUM_KEYS = {
+    "frames": ("used",),
+    "points": ("in", "in_range", "kept", "ground", "canopy"),
+}
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """One time window ``[t0_s, t1_s)`` of a drive (UTC seconds; ±inf at the ends)."""
+
+    index: int
+    t0_s: float
+    t1_s: float
+
+    def to_dict(self) -> dict:
+        return {"index": self.index, "t0_s": _finite(self.t0_s), "t1_s": _finite(self.t1_s)}
+
+
+@dataclass
+class DrivePlan:
+    """A drive's drive-wide steps, done once: the chunks and what every chunk shares."""
+
+    scan_path: Path
+    nmea_path: Path | None
+    config: BuildConfig  # origin and row angle fixed
+    chunks: list[Chunk]
+    track: Any  # GnssTrack, read once and handed to every chunk
+    geometry: dict  # row angle (as estimated), origin, passes: the drive's summary entries
+    input_sha256: str
+    key: str  # what the chunk results depend on (input, configuration, windows, version)
+
+    def task(self, chunk: Chunk) -> dict:
+        """The arguments of :func:`build_chunk` for one chunk (picklable)."""
+        return {"scan_path": str(self.scan_path),
+                "nmea_path": None if self.nmea_path is None else str(self.nmea_path),
+                "config": self.config, "track": self.track,
+                "window": (chunk.t0_s, chunk.t1_s), "index": chunk.index}
+
+
+def _finite(x: float):
+    return x if math.isfinite(x) else None
+
+
+def chunk_windows(t_lo_s: float, t_hi_s: float, chunk_s: float = CHUNK_S) -> list[Chunk]:
+    """Windows of ``chunk_s`` from ``t_lo_s``; the first open to the past, the last to the
+    future, so every firing falls in exactly one.
+
+    >>> [(c.t0_s, c.t1_s) for c in chunk_windows(0.0, 130.0, 60.0)]
+    [(-inf, 60.0), (60.0, 120.0), (120.0, inf)]
+    >>> len(chunk_windows(0.0, 20.0, 60.0))
+    1
+    """
+    if not (chunk_s > 0 and math.isfinite(chunk_s)):
+        raise InputError(f"chunk length must be a positive number of seconds; got {chunk_s}")
+    n = max(1, math.ceil((t_hi_s - t_lo_s) / chunk_s)) if math.isfinite(t_hi_s - t_lo_s) else 1
+    edges = [-math.inf] + [t_lo_s + chunk_s * i for i in range(1, n)] + [math.inf]
+    return [Chunk(i, edges[i], edges[i + 1]) for i in range(n)]
+
+
+def plan_drive(scan_path, config: BuildConfig | None = None, *, nmea_path=None,
+               chunk_s: float = CHUNK_S) -> DrivePlan:
+    """The drive-wide steps: GNSS track → trajectory → row angle, origin, passes → chunks.
+
+    The returned plan's configuration gives the origin and the row angle explicitly, so every
+    chunk (and every later build that should share the grid) uses them.
+    """
+    from orchardmap.build import (
+        _check_grid_extent,
+        input_sha256,
+        make_trajectory,
+        prepare_geometry,
+    )
+    from orchardmap.io.scan import open_scan
+    from orchardmap import __version__
+
+    cfg = config or BuildConfig()
+    scan = open_scan(scan_path, nmea_path=nmea_path, sensor=cfg.decode.sensor)
+    track = scan.read_track()
+    traj = make_trajectory(track, cfg)
+    geo = prepare_geometry(traj, cfg)
+    _check_grid_extent(geo.traj, cfg)
+    o = traj.origin
+    fixed = cfg.model_copy(deep=True)
+    if cfg.georef.origin is None:
+        fixed.georef.origin = OriginConfig(lat=float(o[0]), lon=float(o[1]), h=float(o[2]))
+    fixed.row_angle.row_angle_deg = float(geo.row.row_angle_deg)
+    t_lo, t_hi = traj.time_range_s
+    chunks = chunk_windows(float(t_lo), float(t_hi), chunk_s)
+    geometry = {
+        "row_angle": dict(geo.row.to_dict(), alternative=None if geo.row_alternative is None
+                          else geo.row_alternative.to_dict()),
+        "row_angle_deg": float(geo.row.row_angle_deg),
+        "origin": {"lat": o[0], "lon": o[1], "h": o[2]},
+        "passes": geo.passes.summary(),
+        "gnss": dict(traj.stats, heading_source=traj.heading_source),
+    }
+    sha = input_sha256(scan_path)
+    nmea_sha = None if nmea_path is None else input_sha256(nmea_path)
+    key_src = json.dumps({"input": sha, "nmea": nmea_sha, "config": fixed.to_json_dict(),
+                          "chunks": [c.to_dict() for c in chunks],
+                          "version": __version__}, sort_keys=True, default=str)
+    key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
+    return DrivePlan(Path(scan_path), None if nmea_path is None else Path(nmea_path), fixed,
+                     chunks, track, geometry, sha, key)
+
+
+# ---------------------------------------------------------------------- one chunk
+@dataclass
+class ChunkSums:
+    """A chunk's sums: per voxel size ``{name: array}`` (point and ray sums, sorted keys),
+    the terrain grid (or None) and the chunk's summary."""
+
+    index: int
+    voxels: dict[float, dict[str, np.ndarray]]
+    terrain: Any
+    summary: dict
+    stats: dict[float, dict] = field(default_factory=dict)
+
+    # ---- files (the build's .work/ folder): one .npz per chunk, written atomically
+    def save(self, path: Path) -> Path:
+        arrays: dict[str, np.ndarray] = {}
+        for j, (v, cols) in enumerate(sorted(self.voxels.items())):
+            for name, a in cols.items():
+                arrays[f"v{j}__{name}"] = a
+        meta = {"index": self.index, "voxel_m": sorted(self.voxels), "summary": self.summary,
+                "stats": {f"{v!r}": s for v, s in self.stats.items()}}
+        arrays["meta_json"] = np.frombuffer(json.dumps(meta, default=str).encode(), np.uint8)
+        if self.terrain is not None:
+            arrays["terrain"] = np.frombuffer(self.terrain.to_bytes(), np.uint8)
+        path = Path(path)
+        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+        with tmp.open("wb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: Path) -> ChunkSums:
+        """Read a chunk file; :class:`InputError` naming it when it is damaged."""
+        from orchardmap.terrain import TerrainGrid
+
+        try:
+            with np.load(Path(path), allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+            meta = json.loads(bytes(data.pop("meta_json")).decode())
+            terrain = data.pop("terrain", None)
+            voxels: dict[float, dict[str, np.ndarray]] = {}
+            for j, v in enumerate(meta["voxel_m"]):
+                pre = f"v{j}__"
+                voxels[float(v)] = {k[len(pre):]: a for k, a in data.items() if k.startswith(pre)}
+            stats = {float(k): s for k, s in meta.get("stats", {}).items()}
+            return cls(int(meta["index"]), voxels,
+                       None if terrain is None else TerrainGrid.from_bytes(bytes(terrain)),
+                       meta["summary"], stats)
+        except (OSError, ValueError, KeyError, EOFError, json.JSONDecodeError) as exc:
+            raise InputError(f"chunk result {path} is unreadable ({exc})") from None
+        except Exception as exc:  # zipfile.BadZipFile and the like
+            raise InputError(f"chunk result {path} is unreadable ({exc})") from None
+
+
+def accumulator_sums(acc) -> tuple[dict[str, np.ndarray], dict]:
+    """A :class:`~orchardmap.voxels.VoxelAccumulator`'s sums as arrays (sorted keys), and
+    its counters."""
+    acc._merge()
+    cols = {"keys": acc._keys, "count": acc._count, "isum": acc._isum, "zmin": acc._zmin,
+            "zmax": acc._zmax, "frames": acc._frames, "passes": acc._passes}
+    stats = {"voxels": dict(acc.stats)}
+    if acc.rays is not None:
+        rk, (h, p, pm, ph) = acc.rays.sparse()
+        cols.update(ray_keys=rk, hits=h, pulses=p, path_m=pm, path_hit_m=ph)
+        stats["rays"] = dict(acc.rays.stats)
+    return {k: np.ascontiguousarray(v) for k, v in cols.items()}, stats
+
+
+def build_chunk(task: dict) -> ChunkSums:
+    """Build one chunk (the task of :meth:`DrivePlan.task`): its sums."""
+    from orchardmap.build import accumulate_drive
+
+    sums = accumulate_drive(task["scan_path"], config=task["config"],
+                            nmea_path=task["nmea_path"], time_windows_s=[task["window"]],
+                            gnss_track=task["track"])
+    voxels, stats = {}, {}
+    for v, acc in sums.accs.items():
+        voxels[float(v)], stats[float(v)] = accumulator_sums(acc)
+    summary = {k: sums.summary.get(k) for k in ("frames", "points", "ground", "rays", "clock",
+                                                 "attitude", "decoder", "decoder_stats",
+                                                 "lidar_time_range_s", "time")}
+    summary["ray_params"] = sums.ray_params
+    return ChunkSums(int(task["index"]), voxels, sums.terrain, summary, stats)
+
+
+# ---------------------------------------------------------------------- merge
+def _group(keys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Concatenated keys in chunk order → (order, distinct sorted keys, group starts)."""
+    k = np.concatenate(keys) if keys else np.zeros(0, np.int64)
+    order = np.argsort(k, kind="stable")  # stable: a voxel's entries stay in chunk order
+    ks = k[order]
+    if ks.size == 0:
+        return order, ks, np.zeros(0, np.intp)
+    first = np.empty(ks.size, bool)
+    first[0] = True
+    np.not_equal(ks[1:], ks[:-1], out=first[1:])
+    starts = np.flatnonzero(first)
+    return order, ks[starts], starts
+
+
+def _sum(parts: list[np.ndarray], order, starts, dtype, acc_dtype) -> np.ndarray:
+    if starts.size == 0:
+        return np.zeros(0, dtype)
+    col = np.concatenate([np.asarray(p, acc_dtype) for p in parts])[order]
+    s = np.add.reduceat(col, starts)
+    if np.issubdtype(np.dtype(dtype), np.integer) and s.size and s.max() > np.iinfo(dtype).max:
+        raise InputError(f"a voxel sum passes the {np.dtype(dtype).name} limit "
+                         f"({int(s.max())}); build the drive in parts and keep them apart")
+    return s.astype(dtype)
+
+
+def merge_chunk_sums(chunks: list[ChunkSums], cfg: BuildConfig) -> dict[float, Any]:
+    """One accumulator per voxel size holding every chunk's sums, added in chunk order
+    (:meth:`VoxelAccumulator.finish` then makes the map exactly as for one stream)."""
+    from orchardmap.voxels import VoxelAccumulator
+
+    chunks = sorted(chunks, key=lambda c: c.index)
+    sizes = sorted({v for c in chunks for v in c.voxels}) or [float(v)
+                                                               for v in cfg.voxels.voxel_m]
+    out = {}
+    for v in sizes:
+        parts = [c.voxels[v] for c in chunks if v in c.voxels]
+        acc = VoxelAccumulator(v)
+        order, keys, st = _group([p["keys"] for p in parts])
+        acc._keys = keys
+        acc._count = _sum([p["count"] for p in parts], order, st, np.uint32, np.int64)
+        acc._isum = _sum([p["isum"] for p in parts], order, st, np.float64, np.float64)
+        if st.size:
+            acc._zmin = np.minimum.reduceat(np.concatenate([p["zmin"] for p in parts])[order], st)
+            acc._zmax = np.maximum.reduceat(np.concatenate([p["zmax"] for p in parts])[order], st)
+        acc._frames = _sum([p["frames"] for p in parts], order, st, np.uint32, np.int64)
+        acc._passes = _sum([p["passes"] for p in parts], order, st, np.uint32, np.int64)
+        acc._last_frame = np.full(keys.size, -1, np.int64)
+        acc._last_pass = np.full(keys.size, -1, np.int64)
+        for c in chunks:
+            for name, n in c.stats.get(v, {}).get("voxels", {}).items():
+                acc.stats[name] = acc.stats.get(name, 0) + n
+        ray_parts = [p for p in parts if "ray_keys" in p]
+        if ray_parts:
+            vc = cfg.voxels
+            acc.enable_rays(below_m=vc.ray_below_m, above_m=vc.ray_above_m,
+                            reach_m=vc.ray_reach_m)
+            order, rkeys, st = _group([p["ray_keys"] for p in ray_parts])
+            acc.rays._keys = rkeys
+            acc.rays._vals = [
+                _sum([p["hits"] for p in ray_parts], order, st, np.uint32, np.int64),
+                _sum([p["pulses"] for p in ray_parts], order, st, np.uint32, np.int64),
+                _sum([p["path_m"] for p in ray_parts], order, st, np.float64, np.float64),
+                _sum([p["path_hit_m"] for p in ray_parts], order, st, np.float64, np.float64),
+            ]
+            for name in acc.rays.stats:
+                acc.rays.stats[name] = sum(int(c.stats.get(v, {}).get("rays", {}).get(name, 0))
+                                           for c in chunks)
+        out[v] = acc
+    return out
+
+
+def merge_terrain(chunks: list[ChunkSums]):
+    """The chunks' terrain grids added (exact integer sums), or None."""
+    grids = [c.terrain for c in sorted(chunks, key=lambda c: c.index) if c.terrain is not None]
+    if not grids:
+        return None
+    g = grids[0]
+    for other in grids[1:]:
+        g = g.merge(other)
+    return g
+
+
+def merge_summaries(plan: DrivePlan, chunks: list[ChunkSums]) -> dict:
+    """The drive's summary: the drive-wide entries of the plan and the chunks' counters
+    added."""
+    from collections import Counter
+
+    from orchardmap import __version__
+
+    chunks = sorted(chunks, key=lambda c: c.index)
+    s: dict[str, Any] = {"version": __version__, "input": str(plan.scan_path),
+                         "nmea": None if plan.nmea_path is None else str(plan.nmea_path)}
+    frames: dict[str, Any] = {"decoded": 0, "used": 0}
+    skipped: Counter[str] = Counter()
+    points: dict[str, Any] = dict.fromkeys(_SUM_KEYS["points"], 0)
+    dropped: Counter[str] = Counter()
+    ground = {"frames": 0, "failed": 0}
+    rays: Counter[str] = Counter()
+    lo, hi = math.inf, -math.inf
+    for c in chunks:
+        cs = c.summary
+        frames["used"] += cs["frames"]["used"]
+        skipped.update(cs["frames"]["skipped"])
+        for k in points:
+            points[k] += cs["points"][k]
+        dropped.update(cs["points"]["dropped"])
+        ground["frames"] += cs["ground"]["frames"]
+        ground["failed"] += cs["ground"]["failed"]
+        if cs.get("rays", {}).get("enabled"):
+            for k in ("returns", "no_return", "skipped_unknown_pose"):
+                rays[k] += cs["rays"][k]
+        if cs.get("lidar_time_range_s"):
+            lo = min(lo, cs["lidar_time_range_s"][0])
+            hi = max(hi, cs["lidar_time_range_s"][1])
+    frames["decoded"] = frames["used"] + sum(skipped.values())
+    frames["skipped"] = dict(skipped)
+    points["dropped"] = dict(sorted(dropped.items()))
+    s["frames"], s["points"] = frames, points
+    s.update(plan.geometry)
+    s["lidar_time_range_s"] = [lo, hi] if math.isfinite(lo) else None
+    first = chunks[0].summary if chunks else {}
+    for k in ("clock", "decoder", "decoder_stats"):
+        if first.get(k) is not None:
+            s[k] = first[k]
+    s["attitude"] = {"source": (first.get("attitude") or {}).get("source")}
+    s["ground"] = dict(ground, method=plan.config.ground.method)
+    s["self_checks"] = {"two_pass": {"median_nn_m": None,
+                                     "note": "not computed in a chunked build"}}
+    r0 = first.get("rays") or {"enabled": False}
+    s["rays"] = dict(r0, **rays) if r0.get("enabled") else r0
+    drive_s = max(hi - lo, 0.0) if math.isfinite(lo) else 0.0
+    s["time"] = {"drive_seconds": round(drive_s, 3),
+                 "chunk_cpu_seconds": round(sum((c.summary.get("time") or {}).get(
+                     "cpu_seconds", 0.0) for c in chunks), 3)}
+    return s

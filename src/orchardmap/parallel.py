@@ -1,0 +1,322 @@
+"""A drive built in time chunks on local processes or a Dask cluster, resumable.
+
+:func:`build_drive` reads like the job: plan the drive (the drive-wide steps and its chunks,
+:func:`orchardmap.chunks.plan_drive`) → reuse the chunk results a killed build left in the
+work folder → build the others on the executor → merge the sums → finish and save the maps.
+
+Executors (:func:`run_tasks`): the calling process (one worker), local worker processes
+(``workers=N``, a process pool), or a Dask distributed cluster (``scheduler="tcp://HOST:PORT"``
+or a ``distributed.Client``). Every executor builds the same chunks, and the merge adds them in
+chunk order, so all give the same map bit for bit. A worker lost mid-chunk: a local pool is
+restarted and the unfinished chunks are submitted again; Dask reschedules a lost worker's
+tasks itself and retries a failed one ``retries`` times. A chunk that still fails is reported
+(its error and window) while the others are built and kept for the next run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from orchardmap.chunks import (
+    CHUNK_S,
+    ChunkSums,
+    DrivePlan,
+    build_chunk,
+    merge_chunk_sums,
+    merge_summaries,
+    merge_terrain,
+    plan_drive,
+)
+from orchardmap.config import BuildConfig
+from orchardmap.errors import InputError
+
+__all__ = ["ChunkFailure", "build_drive", "default_workers", "run_tasks"]
+
+logger = logging.getLogger(__name__)
+
+#: called as ``progress(done, failed, total)`` whenever a chunk ends
+Progress = Callable[[int, int, int], None]
+
+
+class ChunkFailure(InputError):
+    """Some chunks could not be built (the others were, and are kept in the work folder)."""
+
+    def __init__(self, message: str, failures: list[dict]) -> None:
+        super().__init__(message)
+        self.failures = failures
+
+
+def default_workers() -> int:
+    """The CPUs this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+# ---------------------------------------------------------------------- executors
+def run_tasks(fn: Callable[[dict], Any], tasks: list[dict], *, workers: int = 1,
+              scheduler: Any = None, retries: int = 2,
+              key_prefix: str = "orchardmap-chunk") -> Iterator[tuple[int, Any]]:
+    """Run ``fn(task)`` for every task; yields ``(task["index"], result or exception)`` in
+    the order they end."""
+    if not tasks:
+        return
+    if scheduler is not None:
+        yield from _run_dask(fn, tasks, scheduler, retries, key_prefix)
+    elif workers <= 1 or len(tasks) == 1:
+        for t in tasks:
+            try:
+                yield t["index"], fn(t)
+            except Exception as exc:  # reported per chunk; the others go on
+                yield t["index"], exc
+    else:
+        yield from _run_pool(fn, tasks, min(workers, len(tasks)), retries)
+
+
+def _run_pool(fn, tasks, workers: int, retries: int):
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    # spawn: a fresh interpreter per worker (the caller's threads, such as a progress bar's,
+    # are not forked into it)
+    ctx = multiprocessing.get_context("spawn")
+    attempts = {t["index"]: 0 for t in tasks}
+    todo = list(tasks)
+    while todo:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        broken = False
+        try:
+            futs = {pool.submit(fn, t): t for t in todo}
+            todo = []
+            pending = set(futs)
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in done:
+                    t = futs[f]
+                    try:
+                        yield t["index"], f.result()
+                    except BrokenProcessPool as exc:
+                        # a worker died (killed, out of memory): this chunk and the others in
+                        # flight go to a new pool
+                        broken = True
+                        attempts[t["index"]] += 1
+                        if attempts[t["index"]] > retries:
+                            yield t["index"], InputError(
+                                f"worker lost {attempts[t['index']]} times ({exc})")
+                        else:
+                            logger.warning("worker lost during chunk %s: retried", t["index"])
+                            todo.append(t)
+                    except Exception as exc:
+                        yield t["index"], exc
+        finally:
+            pool.shutdown(wait=not broken, cancel_futures=True)
+
+
+def _run_dask(fn, tasks, scheduler, retries: int, key_prefix: str):
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        from orchardmap.errors import MissingDependencyError
+
+        raise MissingDependencyError(
+            "--scheduler needs Dask distributed: pip install 'dask[distributed]'") from None
+    own = not isinstance(scheduler, Client)
+    try:
+        client = Client(scheduler, timeout="20s") if own else scheduler
+    except OSError as exc:
+        raise InputError(f"cannot reach the Dask scheduler {scheduler}: {exc}") from None
+    try:
+        # what every task shares (the GNSS track) goes to the workers once
+        shared = {k: tasks[0][k] for k in ("track", "config")}
+        scattered = client.scatter(shared, broadcast=True)
+        futs = {}
+        for t in tasks:
+            tt = dict(t, **scattered)
+            f = client.submit(fn, tt, key=f"{key_prefix}-{t['index']}", retries=retries,
+                              pure=False)
+            futs[f] = t["index"]
+        for f in as_completed(list(futs)):
+            try:
+                yield futs[f], f.result()
+            except Exception as exc:
+                yield futs[f], exc
+    finally:
+        if own:
+            client.close()
+
+
+# ---------------------------------------------------------------------- the build
+def work_dir_for(map_path: Path) -> Path:
+    """Where the chunk results of a one-drive build live: ``.work/<map stem>/`` beside it."""
+    map_path = Path(map_path)
+    return map_path.parent / ".work" / map_path.stem
+
+
+def _chunk_path(work: Path, plan: DrivePlan, index: int) -> Path:
+    return work / f"chunk-{index:05d}.npz"
+
+
+def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> dict[int, ChunkSums]:
+    """The chunk results a previous run of the same build left (others are removed)."""
+    done: dict[int, ChunkSums] = {}
+    manifest = work / "manifest.json"
+    same = False
+    if manifest.is_file():
+        try:
+            same = json.loads(manifest.read_text()).get("key") == plan.key
+        except (OSError, ValueError):
+            same = False
+    if not same:
+        if work.exists():
+            for f in work.glob("chunk-*.npz*"):
+                f.unlink()
+        work.mkdir(parents=True, exist_ok=True)
+        manifest.write_text(json.dumps({"key": plan.key, "input": str(plan.scan_path),
+                                        "chunks": [c.to_dict() for c in plan.chunks]}, indent=1))
+        return done
+    for c in plan.chunks:
+        p = _chunk_path(work, plan, c.index)
+        if not p.is_file():
+            continue
+        try:
+            cs = ChunkSums.load(p)
+            if cs.index != c.index:
+                raise InputError(f"chunk result {p} holds chunk {cs.index}")
+            done[c.index] = cs
+        except InputError as exc:
+            events.append({"chunk": c.index, "problem": "unreadable result, rebuilt",
+                           "detail": str(exc)})
+            logger.warning("%s: rebuilt", exc)
+            p.unlink(missing_ok=True)
+    return done
+
+
+def build_drive(
+    scan_path,
+    *,
+    config: BuildConfig | None = None,
+    nmea_path=None,
+    map_paths: dict[float, Path] | None = None,
+    work_dir: Path | None = None,
+    workers: int | None = None,
+    scheduler: Any = None,
+    chunk_s: float = CHUNK_S,
+    retries: int = 2,
+    keep_work: bool = False,
+    progress: Progress | None = None,
+):
+    """Build a drive's map(s) in time chunks (see the module docstring).
+
+    Parameters
+    ----------
+    scan_path, config, nmea_path, map_paths
+        As for :func:`orchardmap.build.run_build`.
+    work_dir : path, optional
+        Folder for the chunk results (resumable builds); default
+        :func:`work_dir_for` of the first map path, or none (results in memory) without one.
+    workers : int, optional
+        Local worker processes (default: every CPU); 1 builds in this process.
+    scheduler : str or distributed.Client, optional
+        A Dask scheduler address (``tcp://HOST:PORT``) or client: build there instead.
+    chunk_s : float
+        Chunk length, seconds (the same chunks whatever the executor).
+    retries : int
+        Times a failed (or lost) chunk is run again.
+    keep_work : bool
+        Keep the chunk results after a successful build (else removed).
+    progress : callable, optional
+        ``progress(done, failed, total)`` as chunks end.
+
+    Returns
+    -------
+    BuildResult
+        Its summary has ``chunks``: total, built, reused, failed, the executor.
+
+    Raises
+    ------
+    ChunkFailure
+        Chunks failed (named with their windows and errors); the others are kept.
+    """
+    from orchardmap.build import DriveSums, finish_maps, run_build
+
+    t0 = time.perf_counter()
+    cfg = config or BuildConfig()
+    workers = default_workers() if workers is None else max(1, int(workers))
+    plan = plan_drive(scan_path, cfg, nmea_path=nmea_path, chunk_s=chunk_s)
+    executor = ("dask" if scheduler is not None else
+                "processes" if workers > 1 else "this process")
+    total = len(plan.chunks)
+    if total == 1:
+        # shorter than a chunk: the plain build (the same map as ever)
+        res = run_build(scan_path, config=cfg, nmea_path=nmea_path, map_paths=map_paths,
+                        gnss_track=plan.track)
+        res.summary["chunks"] = {"total": 1, "built": 1, "reused": 0, "failed": 0,
+                                 "chunk_s": chunk_s, "executor": "this process"}
+        if progress:
+            progress(1, 0, 1)
+        return res
+    if work_dir is None and map_paths:
+        work_dir = work_dir_for(next(iter(map_paths.values())))
+    events: list[dict] = []
+    done: dict[int, ChunkSums] = {}
+    work = None if work_dir is None else Path(work_dir)
+    if work is not None:
+        done = _load_done(work, plan, events)
+    reused = len(done)
+    todo = [plan.task(c) for c in plan.chunks if c.index not in done]
+    failures: list[dict] = []
+    if progress:
+        progress(len(done), 0, total)
+    by_index = {c.index: c for c in plan.chunks}
+    for index, out in run_tasks(build_chunk, todo, workers=workers, scheduler=scheduler,
+                                retries=retries, key_prefix=f"orchardmap-{plan.key}"):
+        if isinstance(out, BaseException):
+            c = by_index[index]
+            failures.append({"chunk": index, "window_s": [c.to_dict()["t0_s"],
+                                                          c.to_dict()["t1_s"]],
+                             "error": f"{type(out).__name__}: {out}"})
+            logger.warning("chunk %s failed: %s", index, out)
+        else:
+            done[index] = out
+            if work is not None:
+                out.save(_chunk_path(work, plan, index))
+        if progress:
+            progress(len(done), len(failures), total)
+    if failures:
+        failures.sort(key=lambda f: f["chunk"])
+        lines = "; ".join(f"chunk {f['chunk']} {f['window_s']}: {f['error']}" for f in failures)
+        kept = f" (the {len(done)} built are kept in {work}; run again to finish)" if work else ""
+        raise ChunkFailure(f"{len(failures)} of {total} chunks failed: {lines}{kept}", failures)
+    chunks = [done[c.index] for c in plan.chunks]
+    accs = merge_chunk_sums(chunks, plan.config)
+    summary = merge_summaries(plan, chunks)
+    summary["chunks"] = {"total": total, "built": total - reused, "reused": reused,
+                         "failed": 0, "chunk_s": chunk_s, "executor": executor,
+                         "workers": workers if scheduler is None else None,
+                         "problems": events}
+    ray_params = next((c.summary.get("ray_params") for c in chunks
+                       if c.summary.get("ray_params")), {})
+    terrain = merge_terrain(chunks)
+    if terrain is not None:
+        summary["terrain"] = {"cell_m": terrain.cell_m, "bin_m": terrain.bin_m,
+                              "bins": len(terrain), "points": terrain.points,
+                              "max_range_m": plan.config.terrain.max_range_m}
+    summary["time"]["seconds"] = round(time.perf_counter() - t0, 3)
+    res = finish_maps(DriveSums(accs, terrain, summary, ray_params=ray_params or {}),
+                      plan.config, input_sha256=plan.input_sha256, map_paths=map_paths)
+    if work is not None and not keep_work:
+        shutil.rmtree(work, ignore_errors=True)
+        try:
+            work.parent.rmdir()  # .work/ when it holds nothing else
+        except OSError:
+            pass
+    return res
