@@ -63,3 +63,19 @@ def sim_small(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sim_small")
     simulate_drive(out, preset("small"))
     return out
+
+
+#: chunk length of the time-chunk tests: the small drive (21.6 s) in two chunks
+SMALL_CHUNK_S = 11.0
+
+
+@pytest.fixture(scope="session")
+def small_chunked(sim_small, tmp_path_factory):
+    """The small drive built in time chunks in this process (``orchardmap.parallel``), its
+    chunk results kept: ``(BuildResult, work folder)``, the reference of the executors."""
+    from orchardmap.parallel import build_drive
+
+    work = tmp_path_factory.mktemp("small_chunked") / ".work"
+    res = build_drive(sim_small / "scan.pcap", workers=1, chunk_s=SMALL_CHUNK_S,
+                      work_dir=work, keep_work=True)
+    return res, work

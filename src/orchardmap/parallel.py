@@ -310,7 +310,10 @@ def build_drive(
         summary["terrain"] = {"cell_m": terrain.cell_m, "bin_m": terrain.bin_m,
                               "bins": len(terrain), "points": terrain.points,
                               "max_range_m": plan.config.terrain.max_range_m}
-    summary["time"]["seconds"] = round(time.perf_counter() - t0, 3)
+    elapsed = time.perf_counter() - t0
+    tm = summary["time"]
+    tm["seconds"] = round(elapsed, 3)
+    tm["real_time_factor"] = round(tm["drive_seconds"] / elapsed, 2) if elapsed > 0 else None
     res = finish_maps(DriveSums(accs, terrain, summary, ray_params=ray_params or {}),
                       plan.config, input_sha256=plan.input_sha256, map_paths=map_paths)
     if work is not None and not keep_work:

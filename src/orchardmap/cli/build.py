@@ -21,12 +21,20 @@ Examples:
 
   orchardmap build helios.pcap --nmea receiver.nmea --calibration angles.csv -o map.parquet
 
+  orchardmap build long_drive.pcap --workers 2 -o map.parquet
+
+  orchardmap build long_drive.pcap --scheduler tcp://10.0.0.5:8786 -o map.parquet
+
 Range filter 0.2-20 m, per-frame ground split, every point at the pose of its own time from the
 RTK track (RTK-fixed epochs only unless --accept-float), attitude from the ground plane (or the
 receiver's pitch/roll), ENU at a fixed origin rotated to the row bearing (heading histogram),
 steady driving only, voxels of each --voxel size (one map file each: map_0.10.parquet ...).
 --calibration FILE: a RoboSense angle file (vert_deg,horiz_deg per laser, as nebula and
 rs_driver read it) instead of the DIFOP's angles.
+A drive longer than a chunk (--chunk-s, 60 s) is built in time chunks on --workers local
+processes (default: every CPU) or on a Dask cluster (--scheduler); the chunk results wait in
+.work/ beside the map, so a killed build re-runs only the unfinished ones (docs/parallel.md).
+--points, --truth and --max-frames build in one process.
 Settings: defaults < --config FILE (TOML/YAML/JSON, one table per stage) < flags; the resolved
 configuration is stored in every map.
 """
@@ -78,6 +86,16 @@ def build(
     calibration: Path = typer.Option(
         None, "--calibration", help="RoboSense angle CSV (vert_deg,horiz_deg per laser)."
     ),
+    workers: int = typer.Option(
+        None, "--workers", min=1, help="Local worker processes for the time chunks (all CPUs)."
+    ),
+    scheduler: str = typer.Option(
+        None, "--scheduler", help="Dask scheduler tcp://HOST:PORT: build the chunks there."
+    ),
+    chunk_s: float = typer.Option(None, "--chunk-s", help="Chunk length, s (60)."),
+    keep_work: bool = typer.Option(
+        False, "--keep-work", help="Keep the chunk results in .work/ after the build."
+    ),
 ) -> None:
     from orchardmap.cli.info import cli_errors, estimated_packets, progress_bar
 
@@ -106,6 +124,13 @@ def build(
         paths = {v: map_path_for(output, v, len(sizes) > 1) for v in sizes}
         for p in paths.values():
             p.parent.mkdir(parents=True, exist_ok=True)
+        if points is None and truth is None and max_frames is None:
+            res = _build_chunked(scan, cfg, nmea, paths, workers, scheduler, chunk_s, keep_work)
+            if as_json:
+                typer.echo(json.dumps(res.summary, indent=2, default=str))
+                return
+            _print(res.summary)
+            return
         frames_est = max(1, estimated_packets(scan) // 76)
         with progress_bar("building", frames_est) as update:
             res = run_build(
@@ -123,6 +148,43 @@ def build(
             typer.echo(json.dumps(s, indent=2, default=str))
             return
         _print(s)
+
+
+def _build_chunked(scan, cfg, nmea, paths, workers, scheduler, chunk_s, keep_work):
+    """The drive in time chunks (orchardmap.parallel), with one bar: chunks done, failed, ETA."""
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from orchardmap.chunks import CHUNK_S
+    from orchardmap.parallel import build_drive
+
+    console = Console(stderr=True)
+    with Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("{task.fields[failed]} failed"), TimeElapsedColumn(),
+        TextColumn("ETA"), TimeRemainingColumn(),
+        console=console, transient=True, disable=not console.is_terminal,
+    ) as prog:
+        task = prog.add_task("chunks", total=None, failed=0)
+
+        def update(done: int, failed: int, total: int) -> None:
+            prog.update(task, total=total, completed=done + failed, failed=failed)
+
+        res = build_drive(scan, config=cfg, nmea_path=nmea, map_paths=paths, workers=workers,
+                          scheduler=scheduler, chunk_s=CHUNK_S if chunk_s is None else chunk_s,
+                          keep_work=keep_work, progress=update)
+    ch = res.summary.get("chunks", {})
+    if ch.get("total", 1) > 1:
+        typer.echo(f"chunks: {ch['total']} of {ch['chunk_s']:g} s ({ch['built']} built, "
+                   f"{ch['reused']} reused) on {ch['executor']}", err=True)
+    return res
 
 
 def _print(s: dict) -> None:
@@ -175,7 +237,7 @@ def _print(s: dict) -> None:
     tm = s["time"]
     typer.echo(
         f"time: {tm['seconds']:.1f} s for {tm['drive_seconds']:.1f} s of drive "
-        f"({tm['real_time_factor']}x real time)"
+        f"({tm.get('real_time_factor')}x real time)"
     )
     if s["clock"].get("problem"):
         typer.secho(f"warning: {s['clock']['problem']}", fg=typer.colors.YELLOW, err=True)

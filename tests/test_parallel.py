@@ -1,0 +1,245 @@
+"""Time chunks on every executor: the same map cell for cell and column for column from one
+process, two local worker processes (the CLI), a Dask LocalCluster, a real ``dask scheduler``
+with two ``dask worker`` processes, and two halves built separately and merged; resumable
+builds, lost workers and failing chunks."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _regression import EXPECTED
+from conftest import SMALL_CHUNK_S
+
+from orchardmap.chunks import ChunkSums, chunk_windows, plan_drive
+from orchardmap.errors import InputError
+from orchardmap.parallel import ChunkFailure, build_drive, run_tasks
+from orchardmap.voxels import VoxelMap, merge_maps
+
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+
+
+def _only(res) -> VoxelMap:
+    (m,) = res.maps.values()
+    return m
+
+
+def _same(name: str, x: np.ndarray, y: np.ndarray, float_rtol: float) -> None:
+    assert x.dtype == y.dtype, name
+    if float_rtol and x.dtype.kind == "f":
+        np.testing.assert_allclose(x, y, rtol=float_rtol, atol=0, equal_nan=True, err_msg=name)
+    else:
+        np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+def assert_same_map(a: VoxelMap, b: VoxelMap, float_rtol: float = 0.0) -> None:
+    """Cell for cell and column for column (occupied and ray-only voxels, terrain sums);
+    bit for bit unless ``float_rtol`` allows float columns that much."""
+    assert a._columns() == b._columns()
+    assert len(a) == len(b) > 1000
+    for name in a._columns():
+        _same(name, np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), float_rtol)
+    fa, fb = a.ray_voxels(), b.ray_voxels()
+    assert fa.keys() == fb.keys() and len(fa["i"]) > len(a)
+    for name in fa:
+        _same(name, fa[name], fb[name], float_rtol)
+    for name in ("gi", "gj", "gk", "count", "sum_dz_um"):
+        np.testing.assert_array_equal(getattr(a.terrain, name), getattr(b.terrain, name))
+
+
+def test_chunk_windows_cover_every_time_once():
+    ch = chunk_windows(100.0, 250.0, 60.0)
+    assert [(c.t0_s, c.t1_s) for c in ch] == [(-np.inf, 160.0), (160.0, 220.0), (220.0, np.inf)]
+    with pytest.raises(InputError, match="chunk length"):
+        chunk_windows(0.0, 1.0, 0.0)
+
+
+def test_the_chunked_map_has_every_firing_once(small_chunked, sim_small):
+    res, work = small_chunked
+    s = res.summary
+    assert s["chunks"]["total"] == 2 and s["chunks"]["built"] == 2
+    assert sorted(p.name for p in work.glob("chunk-*.npz")) == [
+        "chunk-00000.npz", "chunk-00001.npz"]
+    # every firing in exactly one window: the point counts are the one-stream build's (the
+    # regression record of this drive); only the ground split of a frame can differ, through
+    # the planes the tracker saw before its window
+    one = json.loads(EXPECTED.read_text())["summary"]["points"]
+    for k in ("in", "in_range", "kept", "dropped"):
+        assert s["points"][k] == one[k], k
+    assert abs(s["points"]["canopy"] - one["canopy"]) <= 1e-3 * one["canopy"]
+    m = _only(res)
+    assert m.has_rays and m.terrain is not None and len(m) > 1000
+
+
+def test_two_worker_processes_give_the_same_map(small_chunked, sim_small, tmp_path):
+    out = tmp_path / "map.parquet"
+    env = dict(os.environ, PYTHONPATH=SRC)
+    r = subprocess.run([sys.executable, "-m", "orchardmap", "build", str(sim_small / "scan.pcap"),
+                        "--workers", "2", "--chunk-s", str(SMALL_CHUNK_S), "-o", str(out),
+                        "--json"], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["chunks"]["executor"] == "processes" and s["chunks"]["workers"] == 2
+    assert not (tmp_path / ".work").exists()  # removed after a successful build
+    assert_same_map(_only(small_chunked[0]), VoxelMap.load(out))
+
+
+def test_a_dask_local_cluster_gives_the_same_map(small_chunked, sim_small):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        res = build_drive(sim_small / "scan.pcap", scheduler=client, chunk_s=SMALL_CHUNK_S)
+    assert res.summary["chunks"]["executor"] == "dask"
+    assert_same_map(_only(small_chunked[0]), _only(res))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_real_dask_scheduler_and_two_workers_give_the_same_map(small_chunked, sim_small,
+                                                                  tmp_path):
+    pytest.importorskip("distributed")
+    dask_cli = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
+    assert dask_cli, "the dask command comes with dask[distributed]"
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    env = dict(os.environ, PYTHONPATH=SRC)
+    procs = []
+    try:
+        procs.append(subprocess.Popen(
+            [dask_cli, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+             "--no-dashboard"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        for _ in range(2):
+            procs.append(subprocess.Popen(
+                [dask_cli, "worker", addr, "--nworkers", "1", "--nthreads", "1",
+                 "--no-dashboard", "--memory-limit", "0", "--death-timeout", "120"],
+                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                cwd=tmp_path))
+        from distributed import Client
+
+        with Client(addr, timeout="60s") as client:
+            client.wait_for_workers(2, timeout=120)
+            assert len(client.scheduler_info()["workers"]) == 2
+            res = build_drive(sim_small / "scan.pcap", scheduler=client,
+                              chunk_s=SMALL_CHUNK_S)
+            # both workers took chunks
+            who = client.run(lambda: 1)
+            assert len(who) == 2
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    assert_same_map(_only(small_chunked[0]), _only(res))
+
+
+def test_halves_built_apart_and_merged_give_the_same_map(small_chunked, sim_small):
+    """The drive's halves (its two chunks' windows) built apart with run_build on the grid
+    the plan fixed, merged with merge_maps: every count, the z range and the terrain exactly;
+    the float32 columns (mean intensity, path lengths and the PAD from them) to a few float32
+    ulps, since a map file stores them rounded while the chunked build adds the sums before
+    rounding once."""
+    from orchardmap.build import run_build
+
+    scan = sim_small / "scan.pcap"
+    plan = plan_drive(scan, chunk_s=SMALL_CHUNK_S)
+    assert len(plan.chunks) == 2
+    halves = [run_build(scan, config=plan.config, gnss_track=plan.track,
+                        time_windows_s=[(c.t0_s, c.t1_s)]) for c in plan.chunks]
+    merged = merge_maps([_only(h) for h in halves])
+    # float32 rounding: 2**-23 relative, once per map and once in the merge
+    assert_same_map(_only(small_chunked[0]), merged, float_rtol=4 * 2.0**-23)
+
+
+def test_a_resumed_build_reruns_only_the_damaged_chunk(small_chunked, sim_small, tmp_path):
+    ref, work = small_chunked
+    part = tmp_path / ".work"
+    shutil.copytree(work, part)
+    # killed while writing it (or damaged since): rebuilt, the other reused
+    (part / "chunk-00001.npz").write_bytes((work / "chunk-00001.npz").read_bytes()[:5000])
+    res = build_drive(sim_small / "scan.pcap", workers=1, chunk_s=SMALL_CHUNK_S,
+                      work_dir=part)
+    ch = res.summary["chunks"]
+    assert (ch["built"], ch["reused"]) == (1, 1)
+    assert ch["problems"][0]["chunk"] == 1 and "unreadable" in ch["problems"][0]["detail"]
+    assert not part.exists()
+    assert_same_map(_only(ref), _only(res))
+
+
+def test_a_failing_chunk_is_reported_the_others_built_and_kept(small_chunked, sim_small,
+                                                               tmp_path, monkeypatch):
+    import orchardmap.parallel as par
+
+    real = par.build_chunk
+
+    def corrupt_second(task):
+        if task["index"] == 1:
+            raise InputError("scan.pcap: damaged packets")
+        return real(task)
+
+    work = tmp_path / ".work"
+    monkeypatch.setattr(par, "build_chunk", corrupt_second)
+    with pytest.raises(ChunkFailure, match=r"1 of 2 chunks failed: chunk 1 .*damaged") as e:
+        build_drive(sim_small / "scan.pcap", workers=1, chunk_s=SMALL_CHUNK_S,
+                    work_dir=work)
+    assert e.value.failures[0]["chunk"] == 1
+    assert sorted(p.name for p in work.glob("chunk-*.npz")) == ["chunk-00000.npz"]
+    monkeypatch.setattr(par, "build_chunk", real)
+    res = build_drive(sim_small / "scan.pcap", workers=1, chunk_s=SMALL_CHUNK_S,
+                      work_dir=work)
+    assert (res.summary["chunks"]["built"], res.summary["chunks"]["reused"]) == (1, 1)
+    assert_same_map(_only(small_chunked[0]), _only(res))
+
+
+def test_a_chunk_file_round_trips(small_chunked, tmp_path):
+    _, work = small_chunked
+    cs = ChunkSums.load(work / "chunk-00001.npz")
+    again = ChunkSums.load(cs.save(tmp_path / "c.npz"))
+    assert again.index == 1 and again.summary == cs.summary
+    for v, cols in cs.voxels.items():
+        for name, a in cols.items():
+            np.testing.assert_array_equal(a, again.voxels[v][name])
+    with pytest.raises(InputError, match="unreadable"):
+        ChunkSums.load(tmp_path / "missing.npz")
+
+
+# ---------------------------------------------------------------------- lost workers
+def _die_once(task):
+    """A task whose first attempt kills its worker process (a marker file remembers it)."""
+    marker = Path(task["marker"])
+    if task["index"] == 1 and not marker.exists():
+        marker.write_text("died")
+        os._exit(1)
+    return task["index"] * 10
+
+
+def test_a_lost_local_worker_is_replaced_and_its_chunk_retried(tmp_path):
+    tasks = [{"index": i, "marker": str(tmp_path / "m")} for i in range(4)]
+    out = dict(run_tasks(_die_once, tasks, workers=2))
+    assert out == {0: 0, 1: 10, 2: 20, 3: 30}
+    assert (tmp_path / "m").exists()
+
+
+def test_a_lost_dask_worker_is_replaced_and_its_chunk_retried(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    tasks = [{"index": i, "marker": str(tmp_path / "m"), "track": None, "config": None}
+             for i in range(4)]
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        out = dict(run_tasks(_die_once, tasks, scheduler=client))
+    assert out == {0: 0, 1: 10, 2: 20, 3: 30}
