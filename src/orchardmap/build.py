@@ -19,7 +19,7 @@ import logging
 import os
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC
 from pathlib import Path
@@ -604,6 +604,262 @@ class _CloudWriter:
         self._w.close()
 
 
+class _AttitudeQueue:
+    """Frames wait here until the smoothed attitude of their neighbours is known (a centred
+    average), then leave in order; :meth:`fn_for` gives a frame's attitude function.
+
+    ``released`` holds the smoothed ``(time, pitch, roll)`` by frame sequence number.
+    """
+
+    def __init__(self, traj, att_cfg, *, use_ground: bool, use_receiver: bool,
+                 receiver_pitch: bool, receiver_roll: bool) -> None:
+        self.traj = traj
+        self.att_cfg = att_cfg
+        self.use_ground = use_ground
+        self.use_receiver = use_receiver
+        self.receiver_pitch = receiver_pitch
+        self.receiver_roll = receiver_roll
+        self.smoother = AttitudeSmoother(att_cfg.smoothing_frames, att_cfg.max_tilt_deg)
+        self.pending: deque[_Pending] = deque()
+        self.released: dict[int, tuple[float, float, float]] = {}
+        self._seq_of_time: dict[float, int] = {}
+        self.last_seq_time: float | None = None
+
+    def fn_for(self, p: _Pending):
+        """``fn(times) -> (pitch_deg, roll_deg)`` for the frame (None: no attitude)."""
+        traj, released = self.traj, self.released
+        use_receiver, use_ground = self.use_receiver, self.use_ground
+        receiver_pitch, receiver_roll = self.receiver_pitch, self.receiver_roll
+        if use_receiver and (not use_ground or (receiver_pitch and receiver_roll)):
+            return traj.receiver_attitude
+        if not use_ground:
+            return None
+        keys = [s for s in (p.seq - 1, p.seq, p.seq + 1) if s in released]
+        tt = np.array([released[s][0] for s in keys])
+        pp = np.array([released[s][1] for s in keys])
+        rr = np.array([released[s][2] for s in keys])
+        terrain_from_track = self.att_cfg.terrain_from_track
+
+        def fn(times):
+            pitch = np.interp(times, tt, pp)
+            roll = np.interp(times, tt, rr)
+            if terrain_from_track:
+                tp, tr_ = traj.terrain_attitude_deg(times)
+                pitch = pitch + tp
+                roll = roll + tr_
+            if use_receiver:
+                # the receiver's pitch where it sends one; its roll only when it measures it
+                rp, rr_ = traj.receiver_attitude(times)
+                pitch = rp if receiver_pitch else pitch
+                roll = rr_ if receiver_roll else roll
+            return pitch, roll
+
+        return fn
+
+    def push(self, p: _Pending, pitch_deg: float, roll_deg: float) -> None:
+        """Queue a frame with its own (unsmoothed) attitude estimate."""
+        self.pending.append(p)
+        if self.use_ground:
+            self._seq_of_time[p.t_mid] = p.seq
+            self._take(self.smoother.push(p.t_mid, pitch_deg, roll_deg))
+            self.last_seq_time = p.t_mid
+
+    def ready(self, final: bool = False) -> Iterator[_Pending]:
+        """The frames whose neighbours' attitudes are known (every queued one if ``final``)."""
+        while self.pending:
+            p = self.pending[0]
+            if not final and self.use_ground and (p.seq + 1) not in self.released:
+                break
+            self.pending.popleft()
+            yield p
+            for s in [s for s in self.released if s < p.seq - 1]:
+                del self.released[s]
+
+    def gap(self) -> Iterator[_Pending]:
+        """A skipped frame ends the sequence: every queued frame leaves, smoothing restarts."""
+        if self.last_seq_time is None:
+            return
+        self._take(self.smoother.flush())
+        yield from self.ready(final=True)
+        self.smoother.reset()
+        self.released.clear()
+        self.last_seq_time = None
+
+    def finish(self) -> Iterator[_Pending]:
+        if self.use_ground:
+            self._take(self.smoother.flush())
+        yield from self.ready(final=True)
+
+    def _take(self, items) -> None:
+        # smoothed (time, pitch, roll) of frames, filed under their sequence numbers
+        for t, pi, ro in items:
+            self.released[self._seq_of_time.pop(t)] = (t, pi, ro)
+
+
+class _Accumulate:
+    """The last stage of a frame: georeference what something reads, add the canopy to the
+    voxel sums of every size, walk the rays, add the ground returns to the terrain grid, feed
+    the self-check samplers, the points file and the truth checks. Counts go to ``counts``,
+    ``pts_drop`` and ``ray_counts``, seconds to ``stage`` and ``voxel_s``."""
+
+    def __init__(self, cfg: BuildConfig, *, geo: Geometry, row_angle: float, accs: dict,
+                 terrain_acc, samplers: dict, writer, truth, tcent, trunk_label,
+                 counts: Counter, pts_drop: Counter, ray_counts: Counter, stage: Counter,
+                 voxel_s: dict, att_log: np.ndarray, use_ground: bool) -> None:
+        self.cfg, self.geo, self.row_angle = cfg, geo, row_angle
+        self.traj, self.passes = geo.traj, geo.passes
+        self.use_rays, self.rmax = bool(cfg.voxels.rays), cfg.range_filter.max_m
+        self.accs, self.terrain_acc, self.samplers = accs, terrain_acc, samplers
+        self.writer, self.truth, self.tcent, self.TRUNK = writer, truth, tcent, trunk_label
+        self.counts, self.pts_drop, self.ray_counts = counts, pts_drop, ray_counts
+        self.stage, self.voxel_s, self.att_log = stage, voxel_s, att_log
+        self.use_ground = use_ground
+
+    def frame(self, p: _Pending, fn) -> None:
+        """Georeference what something reads of one frame and add it to every sum."""
+        c0 = time.perf_counter()
+        # only the points something reads are georeferenced: the canopy (map, self-checks),
+        # every kept point for the points file, the true trunk points for the self.truth check
+        band_truth = None
+        tmask = _terrain_points(p, self.cfg) if self.terrain_acc is not None else None
+        if self.truth is not None and self.tcent is not None and self.truth.labels is not None:
+            band_truth = p.labels == self.TRUNK
+        if self.writer is not None:
+            need = p.keep
+        else:
+            # with rays every kept return ends a ray (ground ones too): all are georeferenced
+            need = p.keep if self.use_rays else p.keep & ~p.is_ground
+            if band_truth is not None:
+                need |= p.keep & band_truth
+            if tmask is not None:
+                need |= tmask
+        idx = np.flatnonzero(need)
+        xyz_sel, valid = georeference_points(
+            p.xyz,
+            p.time_s,
+            self.traj,
+            mount_rotation=self.geo.r_mount,
+            lever_arm_m=self.geo.lever_arm_m,
+            row_angle_deg=self.row_angle,
+            attitude=fn,
+            index=idx,
+        )
+        if fn is not None and self.use_ground and p.counted:
+            a = fn(np.array([p.t_mid]))
+            pa, ro = float(a[0][0]), float(a[1][0])
+            self.att_log[:] += (1.0, pa, pa * pa, ro, ro * ro)
+        c1 = time.perf_counter()
+        self.stage["georef"] += c1 - c0
+        keep = valid & p.keep
+        if p.win is None:
+            self.pts_drop["fix_gap"] += int(np.count_nonzero(~valid))
+            self.pts_drop["not_steady"] += int(np.count_nonzero(valid & ~p.keep))
+        else:
+            self.pts_drop["fix_gap"] += int(np.count_nonzero(~valid & p.win))
+            self.pts_drop["not_steady"] += int(np.count_nonzero(valid & ~p.keep & p.win))
+        canopy = keep & ~p.is_ground
+        n_keep = int(np.count_nonzero(keep))
+        n_canopy = int(np.count_nonzero(canopy))
+        self.counts["points_kept"] += n_keep
+        self.counts["points_ground"] += n_keep - n_canopy
+        self.counts["points_canopy"] += n_canopy
+        if not n_keep:
+            return
+        self.counts["frames_used"] += 1
+        if self.use_rays:
+            r0 = time.perf_counter()
+            self._rays(p, xyz_sel, idx, valid, fn)
+            self.stage["rays"] += time.perf_counter() - r0
+            c1 = time.perf_counter()
+        pid = p.pass_id
+        sel_canopy = canopy[idx]  # which of the georeferenced points are canopy
+        every = n_canopy == idx.shape[0]
+        cidx = idx if every else idx[sel_canopy]
+        if cidx.size:
+            cp = pid[cidx]
+            # np.take along axis 0: several times faster than fancy row indexing
+            xc = xyz_sel if every else np.take(xyz_sel, np.flatnonzero(sel_canopy), axis=0)
+            ic = p.pts["intensity"][cidx]
+            one_pass = bool(cp[0] == cp[-1]) and bool(np.all(cp == cp[0]))
+            for v in cp[:1] if one_pass else np.unique(cp):
+                if one_pass:
+                    xs, it = xc, ic
+                else:
+                    j = np.flatnonzero(cp == v)
+                    xs, it = np.take(xc, j, axis=0), ic[j]
+                for size, acc in self.accs.items():
+                    a0 = time.perf_counter()
+                    acc.add(xs, it, p.frame_no, int(v))
+                    self.voxel_s[size] += time.perf_counter() - a0
+            c2 = time.perf_counter()
+            self.stage["voxels"] += c2 - c1
+            if self.passes.count:
+                if one_pass:
+                    s0 = int(self.passes.direction[max(int(cp[0]) - 1, 0)])
+                    for s in (1, -1):
+                        self.samplers[s].add(xc if s == s0 else xc[:0])
+                else:
+                    d = self.passes.direction[np.maximum(cp.astype(np.int64) - 1, 0)]
+                    for s in (1, -1):
+                        self.samplers[s].add(np.take(xc, np.flatnonzero(d == s), axis=0))
+            self.stage["self_checks"] += time.perf_counter() - c2
+        if self.terrain_acc is not None:
+            c5 = time.perf_counter()
+            tsel = tmask[idx] & valid[idx]
+            self.terrain_acc.add(np.compress(tsel, xyz_sel, axis=0))
+            self.stage["terrain"] += time.perf_counter() - c5
+        if self.writer is not None:
+            c3 = time.perf_counter()
+            kv = valid[idx]  # idx holds every kept point here
+            k = idx[kv]
+            self.writer.write(xyz_sel[kv], p.pts[k], p.time_s[k], p.is_ground[k], pid[k])
+            self.stage["points_file"] += time.perf_counter() - c3
+        if self.truth is not None and self.tcent is not None:
+            if band_truth is not None:
+                # the points truly on a trunk: where the build put them vs the true trunk axis
+                band = keep & band_truth
+            else:
+                band = keep & ~p.is_ground & (p.height_m > 0.25) & (p.height_m < 0.55)
+            self.tcent.add(np.compress(band[idx], xyz_sel[:, :2], axis=0))
+
+    def _rays(self, p: _Pending, xyz_sel, idx, valid, fn) -> None:
+        """Every kept firing of the frame as a ray from the LiDAR origin at its own pose: to
+        its return (a hit unless ground), or for no return, to the range filter's maximum."""
+        kv = (valid & p.keep)[idx]
+        ends = [xyz_sel[kv]]
+        t_end = [p.time_s[idx[kv]]]
+        hit = [~p.is_ground[idx[kv]]]
+        self.ray_counts["returns"] += int(np.count_nonzero(kv))
+        self.ray_counts["skipped_unknown_pose"] += int(np.count_nonzero(p.keep & ~valid))
+        if p.nr_time_s is not None and p.nr_time_s.size:
+            sel = np.flatnonzero(p.nr_keep)
+            t_nr = p.nr_time_s[sel]
+            d = p.nr_dir[sel] * np.float32(self.rmax)
+            e_nr, v_nr = georeference_points(
+                d, t_nr, self.traj, mount_rotation=self.geo.r_mount,
+                lever_arm_m=self.geo.lever_arm_m, row_angle_deg=self.row_angle, attitude=fn,
+            )
+            self.ray_counts["no_return"] += int(np.count_nonzero(v_nr))
+            self.ray_counts["skipped_unknown_pose"] += int(np.count_nonzero(~v_nr))
+            if not v_nr.all():
+                e_nr, t_nr = e_nr[v_nr], t_nr[v_nr]
+            ends.append(e_nr)
+            t_end.append(t_nr)
+            hit.append(np.zeros(t_nr.shape[0], bool))
+        e = np.concatenate(ends) if len(ends) > 1 else ends[0]
+        if e.shape[0] == 0:
+            return
+        t = np.concatenate(t_end) if len(t_end) > 1 else t_end[0]
+        h = np.concatenate(hit) if len(hit) > 1 else hit[0]
+        k0, kdt, kb = _lidar_origin_knots(t, self.traj, self.geo, self.row_angle, fn)
+        for size, acc in self.accs.items():
+            if acc.rays is None:
+                continue
+            a0 = time.perf_counter()
+            acc.add_ray_batch_timed(t, k0, kdt, kb, e, h)
+            self.voxel_s[size] += time.perf_counter() - a0
+
+
 def run_build(
     scan_path: str | os.PathLike[str],
     *,
@@ -836,205 +1092,20 @@ def accumulate_drive(
         "lidar_time_offset_s": time_offset,
     }
     clock_checked = False
-    pending: deque[_Pending] = deque()
-    released: dict[int, tuple[float, float, float]] = {}
     seq = 0
     decoded = 0
 
-    def attitude_fn_for(p: _Pending):
-        if use_receiver and (not use_ground or (receiver_pitch and receiver_roll)):
-            return traj.receiver_attitude
-        if not use_ground:
-            return None
-        keys = [s for s in (p.seq - 1, p.seq, p.seq + 1) if s in released]
-        tt = np.array([released[s][0] for s in keys])
-        pp = np.array([released[s][1] for s in keys])
-        rr = np.array([released[s][2] for s in keys])
-
-        def fn(times):
-            pitch = np.interp(times, tt, pp)
-            roll = np.interp(times, tt, rr)
-            if att_cfg.terrain_from_track:
-                tp, tr_ = traj.terrain_attitude_deg(times)
-                pitch = pitch + tp
-                roll = roll + tr_
-            if use_receiver:
-                # the receiver's pitch where it sends one; its roll only when it measures it
-                rp, rr_ = traj.receiver_attitude(times)
-                pitch = rp if receiver_pitch else pitch
-                roll = rr_ if receiver_roll else roll
-            return pitch, roll
-
-        return fn
-
-    def process(p: _Pending) -> None:
-        c0 = time.perf_counter()
-        fn = attitude_fn_for(p)
-        # only the points something reads are georeferenced: the canopy (map, self-checks),
-        # every kept point for the points file, the true trunk points for the truth check
-        band_truth = None
-        tmask = _terrain_points(p, cfg) if terrain_acc is not None else None
-        if truth is not None and tcent is not None and truth.labels is not None:
-            band_truth = p.labels == TRUNK
-        if writer is not None:
-            need = p.keep
-        else:
-            # with rays every kept return ends a ray (ground ones too): all are georeferenced
-            need = p.keep if use_rays else p.keep & ~p.is_ground
-            if band_truth is not None:
-                need |= p.keep & band_truth
-            if tmask is not None:
-                need |= tmask
-        idx = np.flatnonzero(need)
-        xyz_sel, valid = georeference_points(
-            p.xyz,
-            p.time_s,
-            traj,
-            mount_rotation=geo.r_mount,
-            lever_arm_m=geo.lever_arm_m,
-            row_angle_deg=row_angle,
-            attitude=fn,
-            index=idx,
-        )
-        if fn is not None and use_ground and p.counted:
-            a = fn(np.array([p.t_mid]))
-            pa, ro = float(a[0][0]), float(a[1][0])
-            att_log[:] += (1.0, pa, pa * pa, ro, ro * ro)
-        c1 = time.perf_counter()
-        stage["georef"] += c1 - c0
-        keep = valid & p.keep
-        if p.win is None:
-            pts_drop["fix_gap"] += int(np.count_nonzero(~valid))
-            pts_drop["not_steady"] += int(np.count_nonzero(valid & ~p.keep))
-        else:
-            pts_drop["fix_gap"] += int(np.count_nonzero(~valid & p.win))
-            pts_drop["not_steady"] += int(np.count_nonzero(valid & ~p.keep & p.win))
-        canopy = keep & ~p.is_ground
-        n_keep = int(np.count_nonzero(keep))
-        n_canopy = int(np.count_nonzero(canopy))
-        counts["points_kept"] += n_keep
-        counts["points_ground"] += n_keep - n_canopy
-        counts["points_canopy"] += n_canopy
-        if not n_keep:
-            return
-        counts["frames_used"] += 1
-        if use_rays:
-            r0 = time.perf_counter()
-            walk_rays_of(p, xyz_sel, idx, valid, fn)
-            stage["rays"] += time.perf_counter() - r0
-            c1 = time.perf_counter()
-        pid = p.pass_id
-        sel_canopy = canopy[idx]  # which of the georeferenced points are canopy
-        every = n_canopy == idx.shape[0]
-        cidx = idx if every else idx[sel_canopy]
-        if cidx.size:
-            cp = pid[cidx]
-            # np.take along axis 0: several times faster than fancy row indexing
-            xc = xyz_sel if every else np.take(xyz_sel, np.flatnonzero(sel_canopy), axis=0)
-            ic = p.pts["intensity"][cidx]
-            one_pass = bool(cp[0] == cp[-1]) and bool(np.all(cp == cp[0]))
-            for v in cp[:1] if one_pass else np.unique(cp):
-                if one_pass:
-                    xs, it = xc, ic
-                else:
-                    j = np.flatnonzero(cp == v)
-                    xs, it = np.take(xc, j, axis=0), ic[j]
-                for size, acc in accs.items():
-                    a0 = time.perf_counter()
-                    acc.add(xs, it, p.frame_no, int(v))
-                    voxel_s[size] += time.perf_counter() - a0
-            c2 = time.perf_counter()
-            stage["voxels"] += c2 - c1
-            if passes.count:
-                if one_pass:
-                    s0 = int(passes.direction[max(int(cp[0]) - 1, 0)])
-                    for s in (1, -1):
-                        samplers[s].add(xc if s == s0 else xc[:0])
-                else:
-                    d = passes.direction[np.maximum(cp.astype(np.int64) - 1, 0)]
-                    for s in (1, -1):
-                        samplers[s].add(np.take(xc, np.flatnonzero(d == s), axis=0))
-            stage["self_checks"] += time.perf_counter() - c2
-        if terrain_acc is not None:
-            c5 = time.perf_counter()
-            tsel = tmask[idx] & valid[idx]
-            terrain_acc.add(np.compress(tsel, xyz_sel, axis=0))
-            stage["terrain"] += time.perf_counter() - c5
-        if writer is not None:
-            c3 = time.perf_counter()
-            kv = valid[idx]  # idx holds every kept point here
-            k = idx[kv]
-            writer.write(xyz_sel[kv], p.pts[k], p.time_s[k], p.is_ground[k], pid[k])
-            stage["points_file"] += time.perf_counter() - c3
-        if truth is not None and tcent is not None:
-            if band_truth is not None:
-                # the points truly on a trunk: where the build put them vs the true trunk axis
-                band = keep & band_truth
-            else:
-                band = keep & ~p.is_ground & (p.height_m > 0.25) & (p.height_m < 0.55)
-            tcent.add(np.compress(band[idx], xyz_sel[:, :2], axis=0))
-
-    def walk_rays_of(p: _Pending, xyz_sel, idx, valid, fn) -> None:
-        """Every kept firing of the frame as a ray from the LiDAR origin at its own pose: to
-        its return (a hit unless ground), or for no return, to the range filter's maximum."""
-        kv = (valid & p.keep)[idx]
-        ends = [xyz_sel[kv]]
-        t_end = [p.time_s[idx[kv]]]
-        hit = [~p.is_ground[idx[kv]]]
-        ray_counts["returns"] += int(np.count_nonzero(kv))
-        ray_counts["skipped_unknown_pose"] += int(np.count_nonzero(p.keep & ~valid))
-        if p.nr_time_s is not None and p.nr_time_s.size:
-            sel = np.flatnonzero(p.nr_keep)
-            t_nr = p.nr_time_s[sel]
-            d = p.nr_dir[sel] * np.float32(rmax)
-            e_nr, v_nr = georeference_points(
-                d, t_nr, traj, mount_rotation=geo.r_mount, lever_arm_m=geo.lever_arm_m,
-                row_angle_deg=row_angle, attitude=fn,
-            )
-            ray_counts["no_return"] += int(np.count_nonzero(v_nr))
-            ray_counts["skipped_unknown_pose"] += int(np.count_nonzero(~v_nr))
-            if not v_nr.all():
-                e_nr, t_nr = e_nr[v_nr], t_nr[v_nr]
-            ends.append(e_nr)
-            t_end.append(t_nr)
-            hit.append(np.zeros(t_nr.shape[0], bool))
-        e = np.concatenate(ends) if len(ends) > 1 else ends[0]
-        if e.shape[0] == 0:
-            return
-        t = np.concatenate(t_end) if len(t_end) > 1 else t_end[0]
-        h = np.concatenate(hit) if len(hit) > 1 else hit[0]
-        k0, kdt, kb = _lidar_origin_knots(t, traj, geo, row_angle, fn)
-        for size, acc in accs.items():
-            if acc.rays is None:
-                continue
-            a0 = time.perf_counter()
-            acc.add_ray_batch_timed(t, k0, kdt, kb, e, h)
-            voxel_s[size] += time.perf_counter() - a0
-
-    def release_ready(final: bool = False) -> None:
-        while pending:
-            p = pending[0]
-            if not final and use_ground and (p.seq + 1) not in released:
-                break
-            pending.popleft()
-            process(p)
-            for s in [s for s in released if s < p.seq - 1]:
-                del released[s]
-
-    def take_attitudes(items) -> None:
-        # smoothed (time, pitch, roll) of frames, filed under their sequence numbers
-        for t, pi, ro in items:
-            released[_seq_of_time.pop(t)] = (t, pi, ro)
-
-    def flush_attitude() -> None:
-        take_attitudes(smoother.flush())
-        release_ready(final=True)
-        smoother.reset()
-        released.clear()
-
-    _seq_of_time: dict[float, int] = {}
     stage: Counter[str] = Counter()
-    last_seq_time = None
+    queue = _AttitudeQueue(traj, att_cfg, use_ground=use_ground, use_receiver=use_receiver,
+                           receiver_pitch=receiver_pitch, receiver_roll=receiver_roll)
+    smoother = queue.smoother
+    sink = _Accumulate(
+        cfg, geo=geo, row_angle=row_angle, accs=accs, terrain_acc=terrain_acc,
+        samplers=samplers, writer=writer, truth=truth, tcent=tcent,
+        trunk_label=TRUNK if truth is not None else None, counts=counts, pts_drop=pts_drop,
+        ray_counts=ray_counts, stage=stage, voxel_s=voxel_s, att_log=att_log,
+        use_ground=use_ground,
+    )
 
     chained = itertools.chain([] if first is None else [first], frames_iter)
     while True:
@@ -1130,9 +1201,8 @@ def accumulate_drive(
                     ray_counts["skipped_unknown_pose"] += n_win_ok + n_nr
                 skipped[reason] += 1
                 pts_drop[reason] += n_win_ok
-            if last_seq_time is not None:
-                flush_attitude()
-                last_seq_time = None
+            for q in queue.gap():
+                sink.frame(q, queue.fn_for(q))
             tracker.reset()
             if progress:
                 progress(decoded, 0)
@@ -1192,21 +1262,17 @@ def accumulate_drive(
                 p.nr_keep = steady_nr if cfg.steady.enabled else np.ones(nr_t.size, bool)
                 if windows is not None:
                     p.nr_keep = p.nr_keep & _in_windows(nr_t, windows)
-        pending.append(p)
-        if use_ground:
-            pitch, roll = (
-                attitude_from_plane(res.plane, geo.r_mount) if res.ok else (np.nan, np.nan)
-            )
-            _seq_of_time[t_mid] = seq
-            take_attitudes(smoother.push(t_mid, pitch, roll))
-            last_seq_time = t_mid
+        pitch = roll = np.nan
+        if use_ground and res.ok:
+            pitch, roll = attitude_from_plane(res.plane, geo.r_mount)
+        queue.push(p, pitch, roll)
         seq += 1
-        release_ready()
+        for q in queue.ready():
+            sink.frame(q, queue.fn_for(q))
         if progress:
             progress(decoded, 0)
-    if use_ground:
-        take_attitudes(smoother.flush())
-    release_ready(final=True)
+    for q in queue.finish():
+        sink.frame(q, queue.fn_for(q))
     if writer is not None:
         writer.close()
 

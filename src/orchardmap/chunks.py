@@ -115,6 +115,7 @@ def plan_drive(scan_path, config: BuildConfig | None = None, *, nmea_path=None,
     The returned plan's configuration gives the origin and the row angle explicitly, so every
     chunk (and every later build that should share the grid) uses them.
     """
+    from orchardmap import __version__
     from orchardmap.build import (
         _check_grid_extent,
         input_sha256,
@@ -122,7 +123,6 @@ def plan_drive(scan_path, config: BuildConfig | None = None, *, nmea_path=None,
         prepare_geometry,
     )
     from orchardmap.io.scan import open_scan
-    from orchardmap import __version__
 
     cfg = config or BuildConfig()
     scan = open_scan(scan_path, nmea_path=nmea_path, sensor=cfg.decode.sensor)
@@ -170,7 +170,7 @@ class ChunkSums:
     # ---- files (the build's .work/ folder): one .npz per chunk, written atomically
     def save(self, path: Path) -> Path:
         arrays: dict[str, np.ndarray] = {}
-        for j, (v, cols) in enumerate(sorted(self.voxels.items())):
+        for j, (_v, cols) in enumerate(sorted(self.voxels.items())):
             for name, a in cols.items():
                 arrays[f"v{j}__{name}"] = a
         meta = {"index": self.index, "voxel_m": sorted(self.voxels), "summary": self.summary,
