@@ -200,6 +200,23 @@ def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> dict[int, Chu
     return done
 
 
+def _check_used(summary: dict, plan: DrivePlan) -> None:
+    """A drive none of whose frames could be used is an error, as in a one-stream build."""
+    from orchardmap.build import _fmt_range
+    from orchardmap.errors import TimeRangeError
+
+    fr = summary["frames"]
+    if fr["used"]:
+        return
+    sk = {k: v for k, v in fr["skipped"].items() if v}
+    if sk and set(sk) == {"outside_gnss_time"}:
+        lo, hi = summary.get("lidar_time_range_s") or (float("nan"), float("nan"))
+        t = plan.track.time_s
+        raise TimeRangeError(f"LiDAR and GNSS do not overlap in time: LiDAR {_fmt_range([lo, hi])}"
+                             f", GNSS {_fmt_range([float(t.min()), float(t.max())])}")
+    raise InputError(f"{plan.scan_path}: no usable LiDAR frame (skipped: {sk or 'none'})")
+
+
 def build_drive(
     scan_path,
     *,
@@ -299,6 +316,7 @@ def build_drive(
     chunks = [done[c.index] for c in plan.chunks]
     accs = merge_chunk_sums(chunks, plan.config)
     summary = merge_summaries(plan, chunks)
+    _check_used(summary, plan)
     summary["chunks"] = {"total": total, "built": total - reused, "reused": reused,
                          "failed": 0, "chunk_s": chunk_s, "executor": executor,
                          "workers": workers if scheduler is None else None,
