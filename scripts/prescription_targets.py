@@ -7,8 +7,9 @@ Usage::
 MAP: the drive's voxel map (``orchardmap build SIM_DIR/scan.pcap --voxel 0.1``); SIM_DIR: the
 simulated drive (``truth.json``). For each sprayer × dose it writes the prescription into
 OUT_DIR/<sprayer>_<dose>/ and sprays it on the truth (:func:`orchardmap.spray_check.check_drive`),
-then prints one JSON line per run and a table: worst band's coverage (target ≥ 99 %), gaps
-with a command more than 0.25 m from the crowns (target 0), volume into cells without canopy
+then prints one JSON line per run and a table: worst band's coverage (target ≥ 99 %), missing-tree
+gaps wider than 1 m with a command for a window wholly inside the gap (target 0) and how far
+the delivered spray ran past the crowns' edges into a gap, volume into cells without canopy
 (target ≤ 10 %), saving against uniform.
 """
 
@@ -44,11 +45,11 @@ def main() -> None:
             r["map_saving_pct"] = s["saving_pct"]
             print(json.dumps({"sprayer": sp, **r}))
             rows.append((sp, dose, r))
-    print(f"{'sprayer':16} {'dose':10} {'worst band %':>12} {'gaps cmd':>9} {'into empty %':>12} "
-          f"{'saving %':>9}")
+    print(f"{'sprayer':16} {'dose':10} {'worst band %':>12} {'gaps cmd':>9} {'reach m':>8} "
+          f"{'into empty %':>12} {'saving %':>9}")
     for sp, dose, r in rows:
         print(f"{sp:16} {dose:10} {r['coverage_pct_worst_band']:12.2f} "
-              f"{r['gaps_with_command_inside_edges']:>4}/{r['gaps']:<4} "
+              f"{r['gaps_with_command']:>4}/{r['gaps']:<4} {r['gap_spray_reach_max_m']:8.3f} "
               f"{r['into_empty_pct']:12.2f} {r['saving_pct']:9.2f}")
 
 

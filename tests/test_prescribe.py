@@ -404,14 +404,56 @@ def test_spray_check_on_a_perfect_map(tmp_path, tower):
     plan = make_plan(vmap, tower.model_copy(update={"band_margin_m": 0.0}), "on-off")
     write_prescription(plan, vmap, tmp_path / "rx")
     r = check_drive(tmp_path / "rx", tmp_path)
-    assert r["alleys"] == 2 and r["gaps"] == 1
+    assert r["alleys"] == 2 and r["gaps"] == 1 and r["gap_halves"] == 2
     # the map is the truth on a 0.1 m grid: every band's canopy gets sprayed
     assert r["coverage_pct_worst_band"] >= 99.0
-    # the missing tree's gap (1.6 m) is dry more than a plan step from either crown
-    assert r["gaps_with_command_inside_edges"] == 0
-    assert r["gap_sprayed_max_m"] <= 0.5
+    # the missing tree's gap: between the neighbours' crown edges (1.5 m apart, 0.7 m
+    # semi-axes), no command for a window inside it; the spray that runs past the edges
+    # stays within a window and one 20 Hz hold (1.5 m/s · 0.05 s)
+    g = r["gap_detail"][0]
+    assert g["y_lo_m"] == pytest.approx(TREES_Y[3] + 0.7, abs=0.01)
+    assert g["y_hi_m"] == pytest.approx(TREES_Y[5] - 0.7, abs=0.01)
+    assert r["gaps_with_command"] == 0 and r["gap_commands"] == 0
+    assert 0 < r["gap_spray_reach_max_m"] <= 0.25 + 1.5 * 0.05 + 1e-9
     assert 0 < r["saving_pct"] < 100
     assert r["into_empty_pct"] < 2.0
+
+
+def test_truth_cells_exact_against_fine_sampling():
+    """The cells an envelope reaches (ellipsoid against box) equal those that 1 cm samples of
+    it reach, except cells only a sliver thinner than the samples enters."""
+    from orchardmap.spray_check import truth_cells
+
+    truth = {"ground": {"sx": 0.01, "sy": -0.02, "offset": 0.0, "waves": [[0.03, 0.9, 0.4, 1.0]]}}
+    centre = np.array([[0.05, 1.13, 1.6], [4.43, 2.71, 1.9], [0.1, 3.0, 3.3]])
+    axes = np.array([[0.55, 0.64, 1.9], [0.7, 0.8, 2.1], [0.25, 0.4, 0.2]])
+    base = np.array([0.75, 0.62, -np.inf])
+    bodies = {"centre": centre, "centre_sim": centre, "axes": axes, "base_z": base}
+    rows = np.array([0.0, 4.5, 9.0])
+    lo = np.array([0.3, 0.8, 1.3, 1.8, 2.3, 2.8, 3.3])
+    hi = np.r_[lo[1:], 3.8]
+    w_m, w0, n_w = 0.25, -8, 40
+    occ = truth_cells(truth, bodies, rows, lo, hi, w_m, w0, n_w)
+    g = 0.01
+    fine = np.zeros_like(occ)
+    for c, a, b in zip(centre, axes, base):
+        ax = [np.arange(c[d] - a[d] + g / 2, c[d] + a[d], g) for d in range(3)]
+        x, y, z = (v.ravel() for v in np.meshgrid(*ax, indexing="ij"))
+        ins = (((x - c[0]) / a[0]) ** 2 + ((y - c[1]) / a[1]) ** 2 + ((z - c[2]) / a[2]) ** 2
+               <= 1) & (z >= b)
+        x, y, z = x[ins], y[ins], z[ins]
+        g0 = truth["ground"]
+        zag = z - (g0["sx"] * x + g0["sy"] * y + 0.03 * np.sin(0.9 * x + 0.4 * y + 1.0))
+        r = np.clip(np.searchsorted((rows[1:] + rows[:-1]) / 2, x), 0, 2)
+        east = x >= rows[r]
+        al, h = np.where(east, r, r - 1), np.where(east, 0, 1)
+        w = np.floor(y / w_m).astype(int) - w0
+        for n in range(lo.size):
+            m = (zag >= lo[n]) & (zag < hi[n]) & (al >= 0) & (al < 2)
+            fine[al[m], h[m], w[m], n] = True
+    assert fine.sum() > 100
+    assert not (fine & ~occ).any()  # nothing the samples reach is missed
+    assert (occ & ~fine).sum() <= 0.03 * fine.sum()  # only slivers under 1 cm are added
 
 
 def test_unobserved_canopy_sprayed_at_uniform_rate(low6):
