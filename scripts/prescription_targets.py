@@ -3,6 +3,7 @@
 Usage::
 
     python scripts/prescription_targets.py MAP SIM_DIR OUT_DIR [--sprayer NAME ...] [--dose D ...]
+        [--step M]
 
 MAP: the drive's voxel map (``orchardmap build SIM_DIR/scan.pcap --voxel 0.1``); SIM_DIR: the
 simulated drive (``truth.json``). For each sprayer × dose it writes the prescription into
@@ -27,17 +28,23 @@ def main() -> None:
     ap.add_argument("out_dir")
     ap.add_argument("--sprayer", action="append")
     ap.add_argument("--dose", action="append")
+    ap.add_argument("--step", type=float, help="plan step along the alley, m (else the "
+                    "sprayer file's)")
     a = ap.parse_args()
     from orchardmap.errors import InputError
     from orchardmap.prescribe import prescribe
     from orchardmap.spray_check import check_drive
+    from orchardmap.sprayer import load_sprayer
 
     rows = []
     for sp in a.sprayer or ["tower-airblast", "low-6"]:
         for dose in a.dose or ["on-off", "volume", "leaf-area"]:
             out = Path(a.out_dir) / f"{sp}_{dose}"
             try:
-                s = prescribe(a.map, sp, out, dose=dose, report=False)
+                sprayer = load_sprayer(sp)
+                if a.step:
+                    sprayer = sprayer.model_copy(update={"step_m": a.step})
+                s = prescribe(a.map, sprayer, out, dose=dose, report=False)
             except InputError as exc:
                 print(json.dumps({"sprayer": sp, "dose": dose, "error": str(exc)}))
                 continue

@@ -42,8 +42,9 @@ def synthetic_map() -> VoxelMap:
             ii.append(g[0].ravel()), jj.append(g[1].ravel()), kk.append(g[2].ravel())
     i, j, k = (np.concatenate(a) for a in (ii, jj, kk))
     n = i.size
-    z = (k + 0.5) * V
-    return VoxelMap(V, i, j, k, np.full(n, 10), np.zeros(n), np.ones(n), np.ones(n), z, z,
+    # the points fill every voxel from its bottom to its top
+    return VoxelMap(V, i, j, k, np.full(n, 10), np.zeros(n), np.ones(n), np.ones(n), k * V,
+                    (k + 1) * V,
                     origin={"lat": 40.18, "lon": 116.97, "h": 25.0}, row_angle_deg=12.75,
                     build_summary={"attitude": {"terrain_gradient": [0.0, 0.0]}})
 
@@ -118,6 +119,27 @@ def test_plan_depth_and_volume_dose_exact(vmap, low6):
     np.testing.assert_allclose(c.depth_m[0, :, w, 2], 0.6 * 0.25 / 0.3, atol=1e-9)
     # driving +y the left side faces the row at lower x; -y the other one
     assert plan.section_half(0)[0] == 0 and plan.section_half(1)[0] == 1
+
+
+def test_band_from_the_points_not_the_whole_voxel(low6):
+    """A crown base whose points fill only the upper part of its voxels: the band below the
+    voxels' bottom edge stays off, the band the points are in opens."""
+    m = synthetic_map()
+    base = m.k == m.k.min()  # the crowns' lowest layer, 0.8-0.9 m above the ground
+    zmin = np.where(base, m.k * V + 0.06, m.z_min_m)
+    m2 = VoxelMap(V, m.i, m.j, m.k, m.count, m.mean_intensity, m.frames, m.passes, zmin,
+                  m.z_max_m, origin=m.origin, row_angle_deg=m.row_angle_deg,
+                  build_summary=m.build_summary)
+    # band 0.45-0.75 m with a margin of 0.1 m reaches 0.85 m: the full voxel (0.8-0.9)
+    # touches it, points from 0.86 m do not
+    sp = low6.model_copy(update={"band_margin_m": 0.1})
+    c_full = make_plan(m, sp, "on-off").cells
+    c_pts = make_plan(m2, sp, "on-off").cells
+    w = int((TREES_Y[2] - c_full.y0_m) // c_full.step_m)
+    assert c_full.near[0, :, w, 1].all() and not c_pts.near[0, :, w, 1].any()
+    assert c_pts.near[0, :, w, 2:].all()  # the bands with the crown stay open
+    # the depth (volume dose) still counts the voxel's part inside its band
+    np.testing.assert_allclose(c_pts.depth_m[0, :, w, 2], c_full.depth_m[0, :, w, 2])
 
 
 def test_plan_off_in_missing_tree_gap_and_saving(vmap, tower):
@@ -195,10 +217,12 @@ def test_outputs_present(rx_dir):
                                      "heading_deg", "side", "nozzle", "band_low_m",
                                      "band_high_m", "rate_l_min", "on"]
     assert len(df) == plan.rate_l_min.size
+    # the step defaults to the map's voxel (0.1 m), never over 0.25 m
     steps = np.diff(np.unique(df.station_m))
-    assert steps.max() <= 0.25 + 1e-9 and steps.min() > 0
+    np.testing.assert_allclose(steps, V, atol=1e-6)
+    assert s["step_m"] == pytest.approx(V)
     assert s["volume_l"] == pytest.approx(
-        (df.rate_l_min / 60 * 0.25 / plan.sprayer.planned_speed_m_s).sum() / 2, abs=1e-3)
+        (df.rate_l_min / 60 * V / plan.sprayer.planned_speed_m_s).sum() / 2, abs=1e-3)
 
 
 def test_isoxml_valid_read_back_and_decoded(rx_dir):
@@ -384,8 +408,8 @@ def _ellipsoid_orchard():
             ii.append(g[0][inside]), jj.append(g[1][inside]), kk.append(g[2][inside] - 20)
     i, j, k = (np.concatenate(a) for a in (ii, jj, kk))
     n = i.size
-    z = (k + 0.5) * V
-    vmap = VoxelMap(V, i, j, k, np.full(n, 10), np.zeros(n), np.ones(n), np.ones(n), z, z,
+    vmap = VoxelMap(V, i, j, k, np.full(n, 10), np.zeros(n), np.ones(n), np.ones(n), k * V,
+                    (k + 1) * V,
                     origin={"lat": 40.18, "lon": 116.97, "h": 25.0}, row_angle_deg=12.75,
                     build_summary={"attitude": {"terrain_gradient": [0.0, 0.0]}})
     truth = {"origin": {"lat": 40.18, "lon": 116.97, "h": 23.0}, "row_angle_deg": 12.75,
@@ -416,7 +440,9 @@ def test_spray_check_on_a_perfect_map(tmp_path, tower):
     assert r["gaps_with_command"] == 0 and r["gap_commands"] == 0
     assert 0 < r["gap_spray_reach_max_m"] <= 0.25 + 1.5 * 0.05 + 1e-9
     assert 0 < r["saving_pct"] < 100
-    assert r["into_empty_pct"] < 2.0
+    # what goes into cells without canopy on a perfect map: the 20 Hz hold (up to 7.5 cm past
+    # each end of a crown) and the voxels' parts outside the ellipsoid in the next band
+    assert 0 < r["into_empty_pct"] < 5.0
 
 
 def test_truth_cells_exact_against_fine_sampling():
@@ -436,7 +462,7 @@ def test_truth_cells_exact_against_fine_sampling():
     occ = truth_cells(truth, bodies, rows, lo, hi, w_m, w0, n_w)
     g = 0.01
     fine = np.zeros_like(occ)
-    for c, a, b in zip(centre, axes, base):
+    for c, a, b in zip(centre, axes, base, strict=True):
         ax = [np.arange(c[d] - a[d] + g / 2, c[d] + a[d], g) for d in range(3)]
         x, y, z = (v.ravel() for v in np.meshgrid(*ax, indexing="ij"))
         ins = (((x - c[0]) / a[0]) ** 2 + ((y - c[1]) / a[1]) ** 2 + ((z - c[2]) / a[2]) ** 2

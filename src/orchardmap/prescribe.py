@@ -3,8 +3,8 @@
 The sprayer drives each alley (the centre line between two rows fitted to the map's canopy) in
 the direction(s) asked for; each side's nozzles face the near half of that side's row (the
 canopy between the row's centre line and the alley). Per nozzle and per step along the alley
-(``Sprayer.step_m`` ≤ 0.25 m), the canopy it faces in its band above the ground comes from the
-map alone:
+(``Sprayer.step_m``, by default the map's voxel, ≤ 0.25 m), the canopy it faces in its band
+above the ground comes from the map alone:
 
 - its *depth* ``d``: the envelope of the canopy from the row centre towards the alley, averaged
   over the band's layers and the step's slices (m);
@@ -218,7 +218,7 @@ def canopy_cells(vmap, block: Block, sprayer: Sprayer, ground, *,
     Voxels below ``min_canopy_m`` above the ground (trunks, weeds, grass) are not canopy.
     """
     v = vmap.voxel_m
-    step = sprayer.step_m
+    step = sprayer.plan_step_m(v)
     x = (vmap.i.astype(np.float64) + 0.5) * v
     y = (vmap.j.astype(np.float64) + 0.5) * v
     z = (vmap.k.astype(np.float64) + 0.5) * v
@@ -262,13 +262,17 @@ def canopy_cells(vmap, block: Block, sprayer: Sprayer, ground, *,
     p_vol = np.zeros_like(d_slice)
     pad_sel = None if pad_all is None else pad_all[sel]
     zs = zag[sel]
+    p_lo, p_hi = _point_heights(vmap, sel, zs, v)
     for n in range(n_noz):  # a handful of nozzles; every voxel of the band at once
-        # the part of each voxel's height inside the band (voxels straddle band edges)
-        # (1 µm: a voxel that only touches the band's edge is not near it)
-        near = (zs + v / 2 > lo[n] - margin + 1e-6) & (zs - v / 2 < hi[n] + margin - 1e-6)
+        # a voxel is in a band where its points are: voxels straddle band edges, and at a
+        # crown's base or top the points often fill only part of the outer voxel
+        # (1 µm: points that only touch the band's edge are not in it)
+        near = (p_hi > lo[n] - margin + 1e-6) & (p_lo < hi[n] + margin - 1e-6)
         near_slice[..., n] = np.bincount((a[near] * 2 + h[near]) * n_j + jsel[near],
                                          minlength=flat_n).reshape(n_alleys, 2, n_j)
+        # the part of each voxel's height inside the band (for the depth and volume)
         part = np.clip(np.minimum(zs + v / 2, hi[n]) - np.maximum(zs - v / 2, lo[n]), 0.0, v)
+        part = np.where((p_hi > lo[n] + 1e-6) & (p_lo < hi[n] - 1e-6), part, 0.0)
         inb = part > 1e-6
         if not inb.any():
             continue
@@ -312,6 +316,24 @@ def canopy_cells(vmap, block: Block, sprayer: Sprayer, ground, *,
             "sj,ahjn->ahsn", weights, p_vol)
     observed, osrc = _observed(vmap, block, ground, lo, hi, y0, step, n_st)
     return Cells(depth, vol, pad, observed, near, y0, step, dsrc, osrc)
+
+
+def _point_heights(vmap, sel: np.ndarray, zag_centre: np.ndarray, v: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Lowest and highest point of each selected voxel above the ground (m): the map's
+    ``z_min_m``/``z_max_m`` moved by the same ground as the voxel centre, clipped to the
+    voxel; the voxel's own bottom and top where the map does not hold them."""
+    bot, top = zag_centre - v / 2, zag_centre + v / 2
+    zmin, zmax = getattr(vmap, "z_min_m", None), getattr(vmap, "z_max_m", None)
+    if zmin is None or zmax is None or np.shape(zmin) != (len(vmap),):
+        return bot, top
+    zc = (vmap.k[sel].astype(np.float64) + 0.5) * v
+    lo = np.asarray(zmin, np.float64)[sel] - zc + zag_centre
+    hi = np.asarray(zmax, np.float64)[sel] - zc + zag_centre
+    ok = np.isfinite(lo) & np.isfinite(hi) & (hi >= lo)
+    lo = np.where(ok, np.clip(lo, bot, top), bot)
+    hi = np.where(ok, np.clip(hi, bot, top), top)
+    return lo, hi
 
 
 def _observed(vmap, block: Block, ground, lo, hi, y0: float, step: float, n_st: int,

@@ -270,6 +270,7 @@ def prescription_meta(plan, vmap) -> dict:
         "alleys_x_m": plan.block.alleys_x_m.tolist(), "rows_x_m": plan.block.rows_x_m.tolist(),
         "directions": list(plan.directions), "y0_m": float(plan.cells.y0_m),
         "step_m": float(plan.cells.step_m), "n_windows": int(plan.n_stations),
+        "map_voxel_m": float(vmap.voxel_m),
         "row_spacing_m": plan.block.row_spacing_m,
         "boundary_xy_m": plan.block.boundary_xy_m.tolist(),
         "lever_arm_y_m": float(sp.lever_arm_m[1]), "latency_s": float(sp.latency_s),

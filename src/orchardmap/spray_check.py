@@ -20,10 +20,13 @@ one row (from the row's centre line to the alley) in its nozzle band.
 - ``gaps``: a missing-tree gap is the free stretch of a row half around a planting position
   without a tree, between the nearest envelopes on either side (crowns and branches, at
   their widest in that half); gaps wider than ``min_gap_m`` count. A *command in the gap*
-  is an ``on`` command for a plan window lying wholly inside that free stretch; a command
-  whose window covers a neighbouring crown's true edge is the crown's, not the gap's. Also
-  reported: the length the delivered spray ran into each gap and how far past the nearer
-  edge it reached (the switching resolution: window, hold and map voxel).
+  is an ``on`` command for a plan window lying wholly inside that free stretch, more than
+  ``edge_tol_m`` (default the map's voxel) from both edges: a command whose window covers a
+  neighbouring crown's true edge is the crown's, not the gap's, and the map places an edge
+  only to its voxel (the returns of a crown's edge scatter a few centimetres across it with
+  the ranging noise). Also reported: the length the delivered spray ran into each gap and
+  how far past the nearer edge it reached (the switching resolution: window, 20 Hz hold and
+  map voxel).
 - ``saving_pct``: against every nozzle at full flow while the nozzle plane is in the block.
 
 Frames: the truth's row frame is taken to the map's through WGS-84 (both origins and
@@ -93,7 +96,7 @@ def truth_canopy(truth: dict, grid_m: float = 0.1):
     """
     bodies = truth_bodies(truth)
     xs, ys, zs = [], [], []
-    for centre, axes, base in zip(bodies["centre"], bodies["axes"], bodies["base_z"]):
+    for centre, axes, base in zip(bodies["centre"], bodies["axes"], bodies["base_z"], strict=True):
         lo = np.floor((centre - axes) / grid_m) * grid_m + grid_m / 2
         axes_grid = [np.arange(lo[d], centre[d] + axes[d], grid_m) for d in range(3)]
         gx, gy, gz = np.meshgrid(*axes_grid, indexing="ij")
@@ -255,7 +258,8 @@ def _window_shares(seg_lo, seg_hi, window_m: float, w0: int, n_w: int, max_span:
 
 
 def check_drive(rx_dir, truth_dir, *, dt_s: float = 0.05, grid_m: float = 0.1,
-                min_gap_m: float = 1.0, window_m: float | None = None) -> dict:
+                min_gap_m: float = 1.0, window_m: float | None = None,
+                edge_tol_m: float | None = None) -> dict:
     """Spray the prescription in ``rx_dir`` on the simulated drive's truth; the scores.
 
     ``truth_dir``: the simulated drive folder (``truth.json``). Returns a JSON-able dict.
@@ -266,6 +270,8 @@ def check_drive(rx_dir, truth_dir, *, dt_s: float = 0.05, grid_m: float = 0.1,
     meta = rx.meta
     if window_m is None:
         window_m = float(meta["step_m"])
+    if edge_tol_m is None:
+        edge_tol_m = float(meta.get("map_voxel_m", 0.1))
     sp = meta["sprayer"]
     truth_path = Path(truth_dir) / "truth.json"
     if not truth_path.is_file():
@@ -314,7 +320,8 @@ def check_drive(rx_dir, truth_dir, *, dt_s: float = 0.05, grid_m: float = 0.1,
     gap_cmds = np.zeros(len(gaps), int)
     for gi, g in enumerate(gaps):
         pa = int(np.argmin(np.abs(plan_alleys - true_alleys[g["alley"]])))
-        inside = (win_lo >= g["y_lo_m"]) & (win_lo + step <= g["y_hi_m"])
+        inside = ((win_lo >= g["y_lo_m"] + edge_tol_m)
+                  & (win_lo + step <= g["y_hi_m"] - edge_tol_m))
         for di, direction in enumerate(meta["directions"]):
             left_half = 0 if direction > 0 else 1
             for s_i in range(rx.n_sections):
@@ -381,7 +388,7 @@ def check_drive(rx_dir, truth_dir, *, dt_s: float = 0.05, grid_m: float = 0.1,
     cov = np.where(band_vol > 0, 100 * covered_vol / np.maximum(band_vol, 1e-12), np.nan)
     n_dirs = len(meta["directions"])
     slots_in_gaps = sorted({g["slot"] for g in gaps})
-    slots_cmd = sorted({g["slot"] for g, c in zip(gaps, gap_cmds) if c > 0})
+    slots_cmd = sorted({g["slot"] for g, c in zip(gaps, gap_cmds, strict=True) if c > 0})
     return {
         "dose": meta["dose"], "sprayer": sp["name"],
         "coverage_pct_per_band": [[None if math.isnan(c) else round(float(c), 3) for c in r]
@@ -393,14 +400,14 @@ def check_drive(rx_dir, truth_dir, *, dt_s: float = 0.05, grid_m: float = 0.1,
         "gaps": len(slots_in_gaps),
         "gap_halves": len(gaps),
         "gaps_with_command": len(slots_cmd),
-        "gap_commands": int(gap_cmds.sum()),
+        "gap_commands": int(gap_cmds.sum()), "gap_edge_tol_m": edge_tol_m,
         "gap_spray_reach_max_m": round(float(gap_reach.max(initial=0.0)), 3),
         "gap_sprayed_max_m": round(float(gap_len.max(initial=0.0)), 3),
         "gap_detail": [{"slot": g["slot"], "row": g["row"] + 1, "half": g["half"],
                         "y_lo_m": round(g["y_lo_m"], 3), "y_hi_m": round(g["y_hi_m"], 3),
                         "width_m": round(g["width_m"], 3), "commands": int(c),
                         "sprayed_m": round(float(ln), 3), "reach_m": round(float(rc), 3)}
-                       for g, c, ln, rc in zip(gaps, gap_cmds, gap_len, gap_reach)],
+                       for g, c, ln, rc in zip(gaps, gap_cmds, gap_len, gap_reach, strict=True)],
         "volume_l": round(tot_vol / n_dirs, 3), "uniform_volume_l": round(tot_uni / n_dirs, 3),
         "saving_pct": round(100 * (1 - tot_vol / tot_uni), 2) if tot_uni else None,
         "into_empty_pct": round(100 * tot_empty / tot_vol, 3) if tot_vol else 0.0,

@@ -130,7 +130,9 @@ class Sprayer(_Model):
     reference_pad_m2_m3: float | None = Field(
         None, gt=0, description="leaf-area dose: plant area density that gets the full volume "
         "dose (default: the map's 90th percentile)")
-    step_m: float = Field(0.25, gt=0, le=0.25, description="plan step along the alley, m")
+    step_m: float | None = Field(
+        None, gt=0, le=0.25, description="plan step along the alley, m (default: the map's "
+        "voxel, at most 0.25 m: the plan switches where the map can tell canopy from gap)")
     band_margin_m: float | None = Field(
         None, ge=0, le=0.5, description="a nozzle also opens for canopy this close above or "
         "below its band (absorbs ground-height error); default 0 on a map with its terrain "
@@ -171,6 +173,10 @@ class Sprayer(_Model):
         if self.valve.kind == "pwm":
             lo = np.maximum(lo, self.valve.flow_fraction[0] * self.column("flow_max_l_min"))
         return lo
+
+    def plan_step_m(self, voxel_m: float) -> float:
+        """The plan's step along the alley for a map of ``voxel_m`` voxels (m)."""
+        return float(self.step_m) if self.step_m is not None else min(0.25, float(voxel_m))
 
 
 def _messages(exc: ValidationError) -> list[str]:
