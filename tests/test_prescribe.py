@@ -445,6 +445,41 @@ def test_spray_check_on_a_perfect_map(tmp_path, tower):
     assert 0 < r["into_empty_pct"] < 5.0
 
 
+def test_truth_gaps_between_the_crowns_edges():
+    """A missing tree's gap runs from one neighbour's crown edge to the other's, whatever the
+    crowns' sizes; two missing neighbours make one stretch; a branch into the gap shortens it
+    (in the half it reaches)."""
+    from orchardmap.spray_check import truth_gaps
+
+    def slot(n, y, present=True, half_y=0.6, x=0.0):
+        t = {"row": 1, "x_row": x, "y_row": y, "present": present}
+        if present:
+            t["crown"] = {"centre_row": [x, y, 1.5], "semi_axes_m": [0.5, half_y, 1.5],
+                          "base_z_row": 0.7}
+        return t
+
+    trees = [slot(0, 0.0), slot(1, 1.5, False), slot(2, 3.0, half_y=0.4), slot(3, 4.5),
+             slot(4, 6.0, False), slot(5, 7.5, False), slot(6, 9.0, half_y=0.7)]
+    trees += [dict(t, row=2, x_row=4.5) for t in (slot(0, 0.0, x=4.5), slot(1, 9.0, x=4.5))]
+    for t in trees[-2:]:
+        t["crown"] = dict(t["crown"], centre_row=[4.5, t["y_row"], 1.5])
+    # a branch of tree 3 reaching into the two-slot gap on the row's +x side only
+    branch = {"centre_row": [0.3, 5.2, 3.0], "semi_axes_m": [0.25, 0.3, 0.2]}
+    truth = {"trees": trees, "branches": [branch]}
+    from orchardmap.spray_check import truth_bodies
+
+    b = truth_bodies(truth)
+    bm = {**b, "centre_sim": b["centre"]}
+    gaps = truth_gaps(truth, bm, np.array([0.0, 4.5]), np.array([t["y_row"] for t in trees]))
+    got = {(g["slot"], g["half"]): (g["y_lo_m"], g["y_hi_m"]) for g in gaps}
+    # row 1 only has a faced +x half (half 0) towards the one alley
+    assert set(got) == {(1, 0), (4, 0), (5, 0)}
+    np.testing.assert_allclose(got[(1, 0)], (0.6, 2.6))  # 0 + 0.6 .. 3.0 - 0.4
+    # slots 4 and 5 share the stretch from the branch's edge (5.2 + 0.3) to 9.0 - 0.7
+    np.testing.assert_allclose(got[(4, 0)], (5.5, 8.3))
+    np.testing.assert_allclose(got[(5, 0)], (5.5, 8.3))
+
+
 def test_truth_cells_exact_against_fine_sampling():
     """The cells an envelope reaches (ellipsoid against box) equal those that 1 cm samples of
     it reach, except cells only a sliver thinner than the samples enters."""
