@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-HELP = """Turn a voxel map into the spray plan for a sprayer: per alley, direction, side, nozzle and 0.25 m station, the flow each nozzle sprays, in the formats valve controllers, ISOBUS terminals and GIS read.
+HELP = """Turn a voxel map into the spray plan for a sprayer: per alley, direction, side, nozzle and station (the map's voxel, at most 0.25 m), the flow each nozzle sprays, in the formats valve controllers, ISOBUS terminals and GIS read.
 
 Examples:
 
