@@ -42,8 +42,9 @@ def synthetic_map() -> VoxelMap:
             ii.append(g[0].ravel()), jj.append(g[1].ravel()), kk.append(g[2].ravel())
     i, j, k = (np.concatenate(a) for a in (ii, jj, kk))
     n = i.size
-    z = (k + 0.5) * V
-    return VoxelMap(V, i, j, k, np.full(n, 10), np.zeros(n), np.ones(n), np.ones(n), z, z,
+    # the points fill every voxel from its bottom to its top
+    return VoxelMap(V, i, j, k, np.full(n, 10), np.zeros(n), np.ones(n), np.ones(n), k * V,
+                    (k + 1) * V,
                     origin={"lat": 40.18, "lon": 116.97, "h": 25.0}, row_angle_deg=12.75,
                     build_summary={"attitude": {"terrain_gradient": [0.0, 0.0]}})
 
@@ -118,6 +119,27 @@ def test_plan_depth_and_volume_dose_exact(vmap, low6):
     np.testing.assert_allclose(c.depth_m[0, :, w, 2], 0.6 * 0.25 / 0.3, atol=1e-9)
     # driving +y the left side faces the row at lower x; -y the other one
     assert plan.section_half(0)[0] == 0 and plan.section_half(1)[0] == 1
+
+
+def test_band_from_the_points_not_the_whole_voxel(low6):
+    """A crown base whose points fill only the upper part of its voxels: the band below the
+    voxels' bottom edge stays off, the band the points are in opens."""
+    m = synthetic_map()
+    base = m.k == m.k.min()  # the crowns' lowest layer, 0.8-0.9 m above the ground
+    zmin = np.where(base, m.k * V + 0.06, m.z_min_m)
+    m2 = VoxelMap(V, m.i, m.j, m.k, m.count, m.mean_intensity, m.frames, m.passes, zmin,
+                  m.z_max_m, origin=m.origin, row_angle_deg=m.row_angle_deg,
+                  build_summary=m.build_summary)
+    # band 0.45-0.75 m with a margin of 0.1 m reaches 0.85 m: the full voxel (0.8-0.9)
+    # touches it, points from 0.86 m do not
+    sp = low6.model_copy(update={"band_margin_m": 0.1})
+    c_full = make_plan(m, sp, "on-off").cells
+    c_pts = make_plan(m2, sp, "on-off").cells
+    w = int((TREES_Y[2] - c_full.y0_m) // c_full.step_m)
+    assert c_full.near[0, :, w, 1].all() and not c_pts.near[0, :, w, 1].any()
+    assert c_pts.near[0, :, w, 2:].all()  # the bands with the crown stay open
+    # the depth (volume dose) still counts the voxel's part inside its band
+    np.testing.assert_allclose(c_pts.depth_m[0, :, w, 2], c_full.depth_m[0, :, w, 2])
 
 
 def test_plan_off_in_missing_tree_gap_and_saving(vmap, tower):
@@ -195,10 +217,12 @@ def test_outputs_present(rx_dir):
                                      "heading_deg", "side", "nozzle", "band_low_m",
                                      "band_high_m", "rate_l_min", "on"]
     assert len(df) == plan.rate_l_min.size
+    # the step defaults to the map's voxel (0.1 m), never over 0.25 m
     steps = np.diff(np.unique(df.station_m))
-    assert steps.max() <= 0.25 + 1e-9 and steps.min() > 0
+    np.testing.assert_allclose(steps, V, atol=1e-6)
+    assert s["step_m"] == pytest.approx(V)
     assert s["volume_l"] == pytest.approx(
-        (df.rate_l_min / 60 * 0.25 / plan.sprayer.planned_speed_m_s).sum() / 2, abs=1e-3)
+        (df.rate_l_min / 60 * V / plan.sprayer.planned_speed_m_s).sum() / 2, abs=1e-3)
 
 
 def test_isoxml_valid_read_back_and_decoded(rx_dir):
@@ -384,8 +408,8 @@ def _ellipsoid_orchard():
             ii.append(g[0][inside]), jj.append(g[1][inside]), kk.append(g[2][inside] - 20)
     i, j, k = (np.concatenate(a) for a in (ii, jj, kk))
     n = i.size
-    z = (k + 0.5) * V
-    vmap = VoxelMap(V, i, j, k, np.full(n, 10), np.zeros(n), np.ones(n), np.ones(n), z, z,
+    vmap = VoxelMap(V, i, j, k, np.full(n, 10), np.zeros(n), np.ones(n), np.ones(n), k * V,
+                    (k + 1) * V,
                     origin={"lat": 40.18, "lon": 116.97, "h": 25.0}, row_angle_deg=12.75,
                     build_summary={"attitude": {"terrain_gradient": [0.0, 0.0]}})
     truth = {"origin": {"lat": 40.18, "lon": 116.97, "h": 23.0}, "row_angle_deg": 12.75,
@@ -404,14 +428,93 @@ def test_spray_check_on_a_perfect_map(tmp_path, tower):
     plan = make_plan(vmap, tower.model_copy(update={"band_margin_m": 0.0}), "on-off")
     write_prescription(plan, vmap, tmp_path / "rx")
     r = check_drive(tmp_path / "rx", tmp_path)
-    assert r["alleys"] == 2 and r["gaps"] == 1
+    assert r["alleys"] == 2 and r["gaps"] == 1 and r["gap_halves"] == 2
     # the map is the truth on a 0.1 m grid: every band's canopy gets sprayed
     assert r["coverage_pct_worst_band"] >= 99.0
-    # the missing tree's gap (1.6 m) is dry more than a plan step from either crown
-    assert r["gaps_with_command_inside_edges"] == 0
-    assert r["gap_sprayed_max_m"] <= 0.5
+    # the missing tree's gap: between the neighbours' crown edges (1.5 m apart, 0.7 m
+    # semi-axes), no command for a window inside it; the spray that runs past the edges
+    # stays within a window and one 20 Hz hold (1.5 m/s · 0.05 s)
+    g = r["gap_detail"][0]
+    assert g["y_lo_m"] == pytest.approx(TREES_Y[3] + 0.7, abs=0.01)
+    assert g["y_hi_m"] == pytest.approx(TREES_Y[5] - 0.7, abs=0.01)
+    assert r["gaps_with_command"] == 0 and r["gap_commands"] == 0
+    assert 0 < r["gap_spray_reach_max_m"] <= 0.25 + 1.5 * 0.05 + 1e-9
     assert 0 < r["saving_pct"] < 100
-    assert r["into_empty_pct"] < 2.0
+    # what goes into cells without canopy on a perfect map: the 20 Hz hold (up to 7.5 cm past
+    # each end of a crown) and the voxels' parts outside the ellipsoid in the next band
+    assert 0 < r["into_empty_pct"] < 5.0
+
+
+def test_truth_gaps_between_the_crowns_edges():
+    """A missing tree's gap runs from one neighbour's crown edge to the other's, whatever the
+    crowns' sizes; two missing neighbours make one stretch; a branch into the gap shortens it
+    (in the half it reaches)."""
+    from orchardmap.spray_check import truth_gaps
+
+    def slot(n, y, present=True, half_y=0.6, x=0.0):
+        t = {"row": 1, "x_row": x, "y_row": y, "present": present}
+        if present:
+            t["crown"] = {"centre_row": [x, y, 1.5], "semi_axes_m": [0.5, half_y, 1.5],
+                          "base_z_row": 0.7}
+        return t
+
+    trees = [slot(0, 0.0), slot(1, 1.5, False), slot(2, 3.0, half_y=0.4), slot(3, 4.5),
+             slot(4, 6.0, False), slot(5, 7.5, False), slot(6, 9.0, half_y=0.7)]
+    trees += [dict(t, row=2, x_row=4.5) for t in (slot(0, 0.0, x=4.5), slot(1, 9.0, x=4.5))]
+    for t in trees[-2:]:
+        t["crown"] = dict(t["crown"], centre_row=[4.5, t["y_row"], 1.5])
+    # a branch of tree 3 reaching into the two-slot gap on the row's +x side only
+    branch = {"centre_row": [0.3, 5.2, 3.0], "semi_axes_m": [0.25, 0.3, 0.2]}
+    truth = {"trees": trees, "branches": [branch]}
+    from orchardmap.spray_check import truth_bodies
+
+    b = truth_bodies(truth)
+    bm = {**b, "centre_sim": b["centre"]}
+    gaps = truth_gaps(truth, bm, np.array([0.0, 4.5]), np.array([t["y_row"] for t in trees]))
+    got = {(g["slot"], g["half"]): (g["y_lo_m"], g["y_hi_m"]) for g in gaps}
+    # row 1 only has a faced +x half (half 0) towards the one alley
+    assert set(got) == {(1, 0), (4, 0), (5, 0)}
+    np.testing.assert_allclose(got[(1, 0)], (0.6, 2.6))  # 0 + 0.6 .. 3.0 - 0.4
+    # slots 4 and 5 share the stretch from the branch's edge (5.2 + 0.3) to 9.0 - 0.7
+    np.testing.assert_allclose(got[(4, 0)], (5.5, 8.3))
+    np.testing.assert_allclose(got[(5, 0)], (5.5, 8.3))
+
+
+def test_truth_cells_exact_against_fine_sampling():
+    """The cells an envelope reaches (ellipsoid against box) equal those that 1 cm samples of
+    it reach, except cells only a sliver thinner than the samples enters."""
+    from orchardmap.spray_check import truth_cells
+
+    truth = {"ground": {"sx": 0.01, "sy": -0.02, "offset": 0.0, "waves": [[0.03, 0.9, 0.4, 1.0]]}}
+    centre = np.array([[0.05, 1.13, 1.6], [4.43, 2.71, 1.9], [0.1, 3.0, 3.3]])
+    axes = np.array([[0.55, 0.64, 1.9], [0.7, 0.8, 2.1], [0.25, 0.4, 0.2]])
+    base = np.array([0.75, 0.62, -np.inf])
+    bodies = {"centre": centre, "centre_sim": centre, "axes": axes, "base_z": base}
+    rows = np.array([0.0, 4.5, 9.0])
+    lo = np.array([0.3, 0.8, 1.3, 1.8, 2.3, 2.8, 3.3])
+    hi = np.r_[lo[1:], 3.8]
+    w_m, w0, n_w = 0.25, -8, 40
+    occ = truth_cells(truth, bodies, rows, lo, hi, w_m, w0, n_w)
+    g = 0.01
+    fine = np.zeros_like(occ)
+    for c, a, b in zip(centre, axes, base, strict=True):
+        ax = [np.arange(c[d] - a[d] + g / 2, c[d] + a[d], g) for d in range(3)]
+        x, y, z = (v.ravel() for v in np.meshgrid(*ax, indexing="ij"))
+        ins = (((x - c[0]) / a[0]) ** 2 + ((y - c[1]) / a[1]) ** 2 + ((z - c[2]) / a[2]) ** 2
+               <= 1) & (z >= b)
+        x, y, z = x[ins], y[ins], z[ins]
+        g0 = truth["ground"]
+        zag = z - (g0["sx"] * x + g0["sy"] * y + 0.03 * np.sin(0.9 * x + 0.4 * y + 1.0))
+        r = np.clip(np.searchsorted((rows[1:] + rows[:-1]) / 2, x), 0, 2)
+        east = x >= rows[r]
+        al, h = np.where(east, r, r - 1), np.where(east, 0, 1)
+        w = np.floor(y / w_m).astype(int) - w0
+        for n in range(lo.size):
+            m = (zag >= lo[n]) & (zag < hi[n]) & (al >= 0) & (al < 2)
+            fine[al[m], h[m], w[m], n] = True
+    assert fine.sum() > 100
+    assert not (fine & ~occ).any()  # nothing the samples reach is missed
+    assert (occ & ~fine).sum() <= 0.03 * fine.sum()  # only slivers under 1 cm are added
 
 
 def test_unobserved_canopy_sprayed_at_uniform_rate(low6):
