@@ -33,9 +33,9 @@ def register(app: typer.Typer) -> None:
 def spray_cmd(
     rx_dir: Path = typer.Argument(..., metavar="RX", help="Prescription folder from "
                                   "`orchardmap prescribe` (plan.parquet)."),
-    gnss: str = typer.Option(..., "--gnss", help="Receiver: tty:DEV@BAUD, a device path, "
+    gnss: str = typer.Option(None, "--gnss", help="Receiver: tty:DEV@BAUD, a device path, "
                              "udp://[HOST]:PORT or tcp://HOST:PORT."),
-    valves: str = typer.Option(..., "--valves", help="udp://HOST:PORT or tty:DEV[@BAUD]."),
+    valves: str = typer.Option(None, "--valves", help="udp://HOST:PORT or tty:DEV[@BAUD]."),
     baud: int = typer.Option(115200, help="Serial baud rate of --gnss (tty:DEV@BAUD wins)."),
     valve_format: str = typer.Option("json", "--valve-format", help="json | binary"),
     rate_hz: float = typer.Option(20.0, "--rate-hz", help="Valve commands per second."),
@@ -48,6 +48,16 @@ def spray_cmd(
                                  "predicted one is a jump."),
     duration: float = typer.Option(None, help="Stop after this many seconds."),
     status_every: float = typer.Option(1.0, help="Seconds between status lines."),
+    simulate: Path = typer.Option(None, "--simulate", help="A simulated drive folder "
+                                  "(`orchardmap simulate`, truth.json): drive its orchard "
+                                  "through this loop over loopback and score the dose."),
+    speeds: str = typer.Option("constant", "--speeds", help="--simulate: constant (the "
+                               "plan's speed) or varied (0.8-2 m/s and one stop)."),
+    alleys: int = typer.Option(None, "--alleys", help="--simulate: drive only the first N "
+                               "alleys."),
+    seed: int = typer.Option(12, "--seed", help="--simulate: the receiver's error draw."),
+    json_out: bool = typer.Option(False, "--json", help="--simulate: the scores as JSON on "
+                                  "stdout."),
 ) -> None:
     from orchardmap.cli.info import cli_errors
     from orchardmap.errors import InputError
@@ -59,6 +69,18 @@ def spray_cmd(
             raise InputError(f"--hold-s must be positive, got {hold_s}")
         if duration is not None and not duration > 0:
             raise InputError(f"--duration must be a positive number of seconds, got {duration}")
+        if simulate is not None:
+            from orchardmap.cli.spray_sim import print_scores, simulate_spray
+
+            scores = simulate_spray(rx_dir, simulate, speeds=speeds, alleys=alleys, seed=seed,
+                                    rate_hz=rate_hz, log_path=log_path,
+                                    valve_format=valve_format, hold_s=hold_s,
+                                    min_speed=min_speed, jump_m=jump_m,
+                                    status_every=status_every, spray=_spray)
+            print_scores(scores, json_out)
+            return
+        if gnss is None or valves is None:
+            raise InputError("give --gnss and --valves (or --simulate SIMDIR)")
         summary = _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s,
                          min_speed, jump_m, duration, status_every)
     _print_summary(summary)
@@ -103,8 +125,10 @@ def _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s, 
     if gspec.kind == "udp":
         link.check_openable()
     loop = SprayLoop(ctrl, feed, out, record, fmt=valve_format)
-    prev = signal.signal(signal.SIGINT, lambda *_: loop.stop())
-    prev_term = signal.signal(signal.SIGTERM, lambda *_: loop.stop())
+    main = threading.current_thread() is threading.main_thread()
+    if main:
+        prev = signal.signal(signal.SIGINT, lambda *_: loop.stop())
+        prev_term = signal.signal(signal.SIGTERM, lambda *_: loop.stop())
     last_status = [time.monotonic()]
     tty = sys.stderr.isatty()
 
@@ -123,8 +147,9 @@ def _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s, 
     try:
         st = loop.run(duration, on_cycle)
     finally:
-        signal.signal(signal.SIGINT, prev)
-        signal.signal(signal.SIGTERM, prev_term)
+        if main:
+            signal.signal(signal.SIGINT, prev)
+            signal.signal(signal.SIGTERM, prev_term)
         link.stop()
         link.join(2.0)
         out.close()
