@@ -5,9 +5,14 @@ directions, 300 m rows at 0.25 m (1200 windows), 16 nozzles, random flows with 3
 cycle is what the loop does every period: the controller step (fail-safe checks, extrapolation,
 lookup), the JSON encoding, a UDP send to 127.0.0.1 and the as-applied record (Parquet + CSV).
 The reference in the same run is the bare minimum a cycle must do anyway: encoding a fixed
-message and the same UDP send. Then the real loop runs paced at 50 Hz for
+message and the same UDP send. Then the real loop runs paced at 20 Hz for
+``ORCHARDMAP_BENCH_SPRAY_20HZ_S`` seconds (default: as the 50 Hz run) and at 50 Hz for
 ``ORCHARDMAP_BENCH_SPRAY_S`` seconds (default 20; 600 for the 10-minute figure) with a
-receiver thread feeding 10 Hz fixes; missed cycles are counted by the loop.
+receiver thread feeding 10 Hz fixes; missed cycles are counted by the loop. The rows name the
+scheduling the process ran under (``SCHED_OTHER`` at its nice value, or ``SCHED_FIFO`` and its
+priority, and the cores it may run on), so a run under ``chrt -f 50 taskset -c 1`` (the
+sprayer computer's deployment: real-time priority on a core of its own) is told apart from one
+at normal priority beside the machine's other jobs.
 Targets (issue): p99 <= 5 ms per cycle at 20 Hz; no missed cycle in 10 minutes at 50 Hz.
 Run: ``python benchmarks/run.py spray``.
 """
@@ -151,28 +156,45 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0):
     return st, summ
 
 
+def scheduling() -> str:
+    """How this process is scheduled: policy, priority or nice, allowed cores."""
+    pol = os.sched_getscheduler(0)
+    cores = ",".join(str(c) for c in sorted(os.sched_getaffinity(0)))
+    if pol == os.SCHED_FIFO:
+        return f"SCHED_FIFO {os.sched_getparam(0).sched_priority}, cores {cores}"
+    if pol == os.SCHED_RR:
+        return f"SCHED_RR {os.sched_getparam(0).sched_priority}, cores {cores}"
+    return f"SCHED_OTHER nice {os.nice(0)}, cores {cores}"
+
+
 def rows() -> list[dict]:
     rx = _rx()
+    sched = scheduling()
     with tempfile.TemporaryDirectory() as tmp:
         ours, ref, on = _cycles(rx, Path(tmp))
     p99, p99_ref = float(np.percentile(ours, 99)), float(np.percentile(ref, 99))
     seconds = float(os.environ.get("ORCHARDMAP_BENCH_SPRAY_S", "20"))
-    st20, summ20 = _paced(rx, seconds, 20.0)
+    seconds_20 = float(os.environ.get("ORCHARDMAP_BENCH_SPRAY_20HZ_S", str(seconds)))
+    st20, summ20 = _paced(rx, seconds_20, 20.0)
     st50, summ50 = _paced(rx, seconds, 50.0)
     p99_20 = summ20["cycle_ms"]["p99"]
     return [
         {"figure": f"spray cycle back to back, {N_CYCLES} cycles, {N_ALLEYS}x{N_WIN}x{N_SEC} "
                    f"prescription, {on:.0%} on: p99 (p50 {np.median(ours):.3f} ms against "
-                   f"{np.median(ref):.3f} ms)",
+                   f"{np.median(ref):.3f} ms) [{sched}]",
          "value": p99, "unit": "ms",
          "reference": f"encode + UDP send alone p99 {p99_ref:.3f} ms", "ratio": p99 / p99_ref},
-        {"figure": f"spray loop paced at 20 Hz for {seconds:g} s: cycle p99 (target <= 5 ms)",
+        {"figure": f"spray loop paced at 20 Hz for {seconds_20:g} s: cycle p99 (target <= 5 ms)"
+                   f" [{sched}]",
          "value": p99_20, "unit": "ms",
-         "reference": f"encode + UDP send alone p99 {p99_ref:.3f} ms (back to back)",
+         "reference": f"encode + UDP send alone p99 {p99_ref:.3f} ms (back to back); "
+                      f"cycle max {summ20['cycle_ms']['max']:.3f} ms, {st20.missed} missed of "
+                      f"{st20.cycles}",
          "ratio": p99_20 / p99_ref},
         {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: missed cycles (target 0 "
-                   "in 600 s)", "value": st50.missed, "unit": "cycles",
-         "reference": f"{st50.cycles} cycles run, cycle p99 {summ50['cycle_ms']['p99']:.3f} ms",
+                   f"in 600 s) [{sched}]", "value": st50.missed, "unit": "cycles",
+         "reference": f"{st50.cycles} cycles run, cycle p99 {summ50['cycle_ms']['p99']:.3f} ms,"
+                      f" max {summ50['cycle_ms']['max']:.3f} ms",
          "ratio": st50.missed / max(st50.cycles, 1)},
     ]
 

@@ -114,6 +114,7 @@ class AppliedLog:
     def _write_loop(self) -> None:
         import pyarrow as pa
 
+        _below_real_time()
         while True:
             rows = self._queue.get()
             if rows is None:
@@ -177,6 +178,21 @@ class AppliedLog:
                   driver="GPKG", geometry_type="Point", crs="EPSG:4326",
                   append=not first)
             first = False
+
+
+def _below_real_time() -> None:
+    """Under a real-time policy (``chrt -f``), put the calling (writer) thread back to normal
+    scheduling: at the loop's own priority it would run to completion ahead of a woken
+    control cycle on the same core."""
+    import os
+
+    if not hasattr(os, "sched_getscheduler"):
+        return
+    try:
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
 
 
 def _gis(a: np.ndarray) -> np.ndarray:

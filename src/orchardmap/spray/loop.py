@@ -269,11 +269,21 @@ class SprayLoop:
     def run(self, duration_s: float | None = None,
             on_cycle: Callable[[LoopStats], None] | None = None) -> LoopStats:
         """Loop until :meth:`stop` (or ``duration_s``); the last message sent is all off."""
+        import gc
+        import sys
+
         period = self.ctrl.period_s
-        t_start = self.clock()
-        t_next = t_start
         st = self.stats
         encode = protocol.encode
+        # A woken loop thread gets the interpreter from a busy one within 0.5 ms instead of
+        # 5 ms; the objects alive at the start (modules, the prescription) are left out of
+        # the collector's passes, whose full sweeps over them took tens of milliseconds.
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, 0.0005))
+        gc.collect()
+        gc.freeze()
+        t_start = self.clock()
+        t_next = t_start
         try:
             while not self.stop_event.is_set():
                 if duration_s is not None and t_next - t_start >= duration_s:
@@ -301,6 +311,8 @@ class SprayLoop:
                 t_next += period
         finally:
             self._all_off()
+            gc.unfreeze()
+            sys.setswitchinterval(switch)
         if self.record is not None:
             self.record.missed = st.missed
         return st
