@@ -68,7 +68,7 @@ def simulated(orchard):
     out, _ = orchard
     r = CliRunner().invoke(app, ["spray", str(out / "rx"), "--simulate", str(out), "--alleys",
                                  "1", "--speeds", "varied", "--json", "--log",
-                                 str(out / "applied.parquet")])
+                                 str(out / "applied.parquet"), "--isoxml"])
     assert r.exit_code == 0, r.output
     return json.loads(r.stdout), out
 
@@ -107,3 +107,14 @@ def test_gap_stays_dry_and_fix_dropout_switches_off_and_back(simulated):
     assert f["first_on_after_return_s"] <= 1.0
     assert s["applied"]["time_off_s"]["fix"] >= 1.0
     assert any("RTK-fixed" in w for w in s["applied"]["warnings"])
+
+
+def test_simulated_drive_timelog_reads_back(simulated):
+    from orchardmap.export.isoxml_timelog import L_MIN_TO_MM3_S, read_timelog
+
+    s, _ = simulated
+    r = read_timelog(s["isoxml"])
+    assert r["values"].shape[0] == s["applied"]["commands"]
+    # the TimeLog's litres: each command's flows held one period (the record's volume)
+    litres = float(r["values"][:, 3:].sum()) / L_MIN_TO_MM3_S / 60.0 * 0.05
+    assert litres == pytest.approx(s["applied"]["volume_l"], rel=1e-3)

@@ -21,9 +21,15 @@ Examples:
 
   orchardmap replay drive.pcap --nmea-udp 10110 &  orchardmap spray rx/ --gnss udp://127.0.0.1:10110 --valves udp://127.0.0.1:5005 --duration 60
 
+  orchardmap spray rx/ --simulate sims/paper-s1 --speeds varied --log sim/applied.parquet --isoxml
+
 --gnss takes what `orchardmap record` takes (a serial device, tty:DEV@BAUD, udp://[HOST]:PORT, tcp://HOST:PORT), with the same reconnects and warnings; NMEA GGA (position, fix quality), HDT/THS (heading, else RMC/VTG course), RMC/VTG (speed). One valve message a cycle (--rate-hz, default 20), JSON lines or a binary frame, documented in docs/valve-protocol.md. Fail-safe: no RTK-fixed solution for --hold-s (default 1 s) -> all nozzles off (with a warning); outside the block, stopped (below --min-speed) or the receiver silent -> off; a position jump or receiver time going backwards -> off for --hold-s; spraying resumes by itself. The last message on exit is all off.
 
---log writes the as-applied record: applied.parquet, applied.csv, applied.gpkg (points) and applied.summary.json (volume, time off and why, loop latency)."""
+--log writes the as-applied record: applied.parquet, applied.csv, applied.gpkg (points) and applied.summary.json (volume, time off and why, loop latency); with --isoxml also an ISO 11783-10 TimeLog (applied_taskdata/TASKDATA/).
+
+--simulate SIMDIR drives the simulated orchard of SIMDIR (`orchardmap simulate`) through this same loop over loopback (a pty receiver with its own RTK noise and one fix dropout, UDP valves on 127.0.0.1; --speeds constant or varied: 0.8-2 m/s and one stop) and scores the delivered dose per tree side and nozzle band against the true canopy:
+
+  orchardmap spray rx/ --simulate sims/paper-s1 --speeds varied --json > scores.json"""
 
 
 def register(app: typer.Typer) -> None:
@@ -58,6 +64,8 @@ def spray_cmd(
     seed: int = typer.Option(12, "--seed", help="--simulate: the receiver's error draw."),
     json_out: bool = typer.Option(False, "--json", help="--simulate: the scores as JSON on "
                                   "stdout."),
+    isoxml: bool = typer.Option(False, "--isoxml", help="With --log: also the as-applied "
+                                "record as an ISOXML TimeLog (<log>_taskdata/TASKDATA/)."),
 ) -> None:
     from orchardmap.cli.info import cli_errors
     from orchardmap.errors import InputError
@@ -76,18 +84,21 @@ def spray_cmd(
                                     rate_hz=rate_hz, log_path=log_path,
                                     valve_format=valve_format, hold_s=hold_s,
                                     min_speed=min_speed, jump_m=jump_m,
-                                    status_every=status_every, spray=_spray)
+                                    status_every=status_every, spray=_spray,
+                                    isoxml=isoxml)
             print_scores(scores, json_out)
             return
         if gnss is None or valves is None:
             raise InputError("give --gnss and --valves (or --simulate SIMDIR)")
+        if isoxml and log_path is None:
+            raise InputError("--isoxml needs --log (the TimeLog is written beside it)")
         summary = _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s,
-                         min_speed, jump_m, duration, status_every)
+                         min_speed, jump_m, duration, status_every, isoxml=isoxml)
     _print_summary(summary)
 
 
 def _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s, min_speed,
-           jump_m, duration, status_every) -> dict:
+           jump_m, duration, status_every, *, isoxml: bool = False) -> dict:
     import logging
 
     from orchardmap.prescription import Prescription
@@ -161,7 +172,14 @@ def _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s, 
              "warnings": [m for _, lvl, m in events if lvl == "warning"]}
     if record is not None:
         record.missed = st.missed
-        return record.close(extra) | {"log": str(log_path)}
+        out = record.close(extra) | {"log": str(log_path)}
+        if isoxml:
+            from orchardmap.export.isoxml_timelog import write_timelog
+
+            folder = write_timelog(log_path, rx.meta, Path(log_path).with_name(
+                Path(log_path).stem + "_taskdata"))
+            out["isoxml"] = str(folder)
+        return out
     return {"commands": st.cycles, **extra}
 
 
@@ -192,5 +210,7 @@ def _print_summary(s: dict) -> None:
                    f"{lat['max']:.3f} ms; missed cycles {s.get('missed_cycles', 0)}")
     if "log" in s:
         typer.echo(f"as-applied: {s['log']} (+ .csv, .gpkg, .summary.json)")
+    if "isoxml" in s:
+        typer.echo(f"ISOXML TimeLog: {s['isoxml']} (TASKDATA.XML, TLG00001.XML/.BIN)")
     typer.echo(json.dumps({k: s[k] for k in ("nmea_sentences", "nmea_bad", "gnss_gaps_s")
                            if k in s}))

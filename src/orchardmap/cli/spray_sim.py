@@ -23,7 +23,8 @@ import typer
 def simulate_spray(rx_dir, sim_dir, *, speeds: str = "constant", alleys: int | None = None,
                    seed: int = 12, rate_hz: float = 20.0, log_path=None,
                    valve_format: str = "json", hold_s: float = 1.0, min_speed: float = 0.2,
-                   jump_m: float = 10.0, status_every: float = 1.0, spray=None) -> dict:
+                   jump_m: float = 10.0, status_every: float = 1.0, spray=None,
+                   isoxml: bool = False) -> dict:
     """Drive ``sim_dir``'s orchard through ``spray`` (the CLI's loop function) and score it."""
     from orchardmap.errors import InputError
     from orchardmap.prescription import Prescription
@@ -53,7 +54,8 @@ def simulate_spray(rx_dir, sim_dir, *, speeds: str = "constant", alleys: int | N
             recv.start(delay_s=0.5)
             summary = spray(rx_dir, f"tty:{recv.path}@115200", f"udp://127.0.0.1:{vl.port}",
                             115200, valve_format, rate_hz, Path(log_path), hold_s, min_speed,
-                            jump_m, drive.duration_s + 0.5 + 0.3, status_every)
+                            jump_m, drive.duration_s + 0.5 + 0.3, status_every,
+                            isoxml=isoxml and tmp is None)
             time.sleep(0.3)  # the last datagrams
             recv.stop()
         msgs = vl.messages
@@ -106,6 +108,7 @@ def simulate_spray(rx_dir, sim_dir, *, speeds: str = "constant", alleys: int | N
                                                  "time_off_s", "cycle_ms", "missed_cycles",
                                                  "nmea_sentences", "nmea_bad", "warnings")},
         "log": None if tmp is not None else str(log_path),
+        "isoxml": summary.get("isoxml"),
     }
 
 
