@@ -278,6 +278,11 @@ def score_drive(drive: Drive, flows_l_min: np.ndarray, rx, truth: dict, *,
     uniform_l = float(dy[in_block].sum()) / float(rx.v_plan) * fmax / 60.0
     block_l = float(litres[in_block].sum())
     standing = drive.speed_m_s <= 0.0
+    # standing for more than 0.5 s (the valves' latency and the receiver's last moving fix)
+    still = np.zeros(standing.size, bool)
+    if standing.any():
+        run_start = np.maximum.accumulate(np.where(~standing, np.arange(standing.size), -1))
+        still = standing & ((np.arange(standing.size) - run_start) * DT_S > 0.5)
     at_max = (flows_l_min >= np.asarray(rx.fmax)[None, :] - 1e-9) & (flows_l_min > 0)
     return {
         "target_dose_l_m3": k_target,
@@ -298,6 +303,7 @@ def score_drive(drive: Drive, flows_l_min: np.ndarray, rx, truth: dict, *,
         "saving_pct": round(100 * (1 - block_l / uniform_l), 2) if uniform_l else None,
         "into_empty_pct": round(100 * into_empty_l / total_l, 2) if total_l else 0.0,
         "litres_while_standing": round(float(litres[standing].sum()), 4),
+        "litres_standing_after_0_5_s": round(float(litres[still].sum()), 4),
         "litres_at_max_flow_pct": (round(float(100 * litres[at_max].sum() / total_l), 2)
                                    if total_l else 0.0),
         "_unit_dose": dose, "_unit_volume": u_v, "_unit_fault": hit_fault,
