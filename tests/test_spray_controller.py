@@ -58,18 +58,21 @@ def state(t, y, v=1.5, q=4, x=0.0, hdg=THETA, time_s=None):
 
 
 def expected(y_ant, v, direction=1, hold_s=0.05):
-    """Flows from the table at the window the nozzles reach after the latency (and over the
-    held cycle), computed here from the table's definition."""
+    """Flows from the table at the window the nozzles reach after the latency (over the held
+    cycle), computed here from the table's definition."""
     yc = y_ant + direction * (LEVER_Y + v * LATENCY)
-    w1 = math.floor(yc / STEP)
-    w2 = math.floor((yc + direction * v * hold_s) / STEP)
-    out = np.zeros(2)
-    for w in {w1, w2}:
-        if 0 <= w < N_WIN:
-            f = np.array([0.0 if 120 <= w < 160 else 1.0 + w / 1000.0,
-                          2.0 if 200 <= w < 240 else 0.0])
-            out = np.maximum(out, f)
-    return out
+
+    def table(y):
+        w = math.floor(y / STEP)
+        if not 0 <= w < N_WIN:
+            return np.zeros(2)
+        return np.array([0.0 if 120 <= w < 160 else 1.0 + w / 1000.0,
+                         2.0 if 200 <= w < 240 else 0.0])
+
+    # the middle of the held stretch; a section off there: the larger of its two ends
+    mid = table(yc + direction * v * hold_s / 2)
+    ends = np.maximum(table(yc), table(yc + direction * v * hold_s))
+    return np.where(mid > 0, mid, ends)
 
 
 def run(ctrl, states, t_end, t0=0.0):

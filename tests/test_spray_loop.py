@@ -159,15 +159,22 @@ def test_spray_end_to_end(tmp_path, rx_setup):
     table[:, 0, plan.window_index(0)] = plan.rate_l_min[:, 0]
     nz = y_eff + rx.lever_y  # nozzle plane where the command takes effect
     step, y0 = plan.cells.step_m, plan.cells.y0_m
-    w1 = np.floor((nz - y0) / step).astype(int)
-    w2 = np.floor((nz + v / 20.0 - y0) / step).astype(int)
-    want = np.zeros((nz.size, rx.n_sections))
-    for w in (w1, w2):
+
+    def at(y):
+        w = np.floor((y - y0) / step).astype(int)
         ok = (w >= 0) & (w < plan.n_stations)
-        want[ok] = np.maximum(want[ok], table[0, 0, w[ok]])
+        out = np.zeros((y.size, rx.n_sections))
+        out[ok] = table[0, 0, w[ok]]
+        return out
+
+    # the held stretch's middle; a section off there: the larger of its start and end
+    mid = at(nz + v / 40.0)
+    want = np.where(mid > 0, mid, np.maximum(at(nz), at(nz + v / 20.0)))
     # float32 record positions: a command within 2 mm of a window edge may fall either side
-    edge = np.minimum(np.abs((nz - y0) / step - np.rint((nz - y0) / step)),
-                      np.abs((nz + v / 20 - y0) / step - np.rint((nz + v / 20 - y0) / step)))
+    def edge_of(y):
+        return np.abs((y - y0) / step - np.rint((y - y0) / step))
+
+    edge = np.minimum(np.minimum(edge_of(nz), edge_of(nz + v / 20)), edge_of(nz + v / 40))
     sure = edge * step > 0.002
     np.testing.assert_allclose(flows[spraying][sure], want[sure])
     # how many commands land near a window edge depends on when the cycles fell against the
