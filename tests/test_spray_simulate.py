@@ -120,3 +120,21 @@ def test_simulated_drive_timelog_reads_back(simulated):
     # the TimeLog's litres: each command's flows held one period (the record's volume)
     litres = float(r["values"][:, 3:].sum()) / L_MIN_TO_MM3_S / 60.0 * 0.05
     assert litres == pytest.approx(s["applied"]["volume_l"], rel=1e-3)
+
+
+def test_bad_simulate_and_option_inputs(orchard, tmp_path):
+    from orchardmap.cli.app import app
+
+    out, _ = orchard
+    runner = CliRunner()
+    cases = [
+        (["spray", str(out / "rx")], "give --gnss and --valves"),
+        (["spray", str(out / "rx"), "--simulate", str(out), "--isoxml"], "--isoxml needs --log"),
+        (["spray", str(out / "rx"), "--simulate", str(tmp_path)], "no truth.json"),
+        (["spray", str(out / "rx"), "--simulate", str(out), "--speeds", "fast"],
+         "use constant or varied"),
+    ]
+    for args, msg in cases:
+        r = runner.invoke(app, args)
+        assert r.exit_code == 1, (args, r.output)
+        assert msg in r.output and "Traceback" not in r.output

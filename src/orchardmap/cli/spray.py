@@ -77,6 +77,8 @@ def spray_cmd(
             raise InputError(f"--hold-s must be positive, got {hold_s}")
         if duration is not None and not duration > 0:
             raise InputError(f"--duration must be a positive number of seconds, got {duration}")
+        if isoxml and log_path is None:
+            raise InputError("--isoxml needs --log (the TimeLog is written beside it)")
         if simulate is not None:
             from orchardmap.cli.spray_sim import print_scores, simulate_spray
 
@@ -90,8 +92,6 @@ def spray_cmd(
             return
         if gnss is None or valves is None:
             raise InputError("give --gnss and --valves (or --simulate SIMDIR)")
-        if isoxml and log_path is None:
-            raise InputError("--isoxml needs --log (the TimeLog is written beside it)")
         summary = _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s,
                          min_speed, jump_m, duration, status_every, isoxml=isoxml)
     _print_summary(summary)

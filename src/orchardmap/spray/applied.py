@@ -181,16 +181,21 @@ class AppliedLog:
 
 
 def _below_real_time() -> None:
-    """Under a real-time policy (``chrt -f``), put the calling (writer) thread back to normal
-    scheduling: at the loop's own priority it would run to completion ahead of a woken
-    control cycle on the same core."""
+    """Under a real-time policy (``chrt -f``), put the calling (writer) thread one priority
+    below the loop: at the loop's own priority it would run to completion ahead of a woken
+    control cycle on the same core, and at normal scheduling it could hold the interpreter
+    lock while the other processes on that core keep it from running (the loop then waits
+    for it: 172 missed 50 Hz cycles in 10 minutes)."""
     import os
 
     if not hasattr(os, "sched_getscheduler"):
         return
     try:
-        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        policy = os.sched_getscheduler(0)
+        if policy in (os.SCHED_FIFO, os.SCHED_RR):
+            prio = os.sched_getparam(0).sched_priority
+            lowest = os.sched_get_priority_min(policy)
+            os.sched_setscheduler(0, policy, os.sched_param(max(lowest, prio - 1)))
     except OSError:
         pass
 
