@@ -21,9 +21,15 @@ Examples:
 
   orchardmap replay drive.pcap --nmea-udp 10110 &  orchardmap spray rx/ --gnss udp://127.0.0.1:10110 --valves udp://127.0.0.1:5005 --duration 60
 
+  orchardmap spray rx/ --simulate sims/paper-s1 --speeds varied --log sim/applied.parquet --isoxml
+
 --gnss takes what `orchardmap record` takes (a serial device, tty:DEV@BAUD, udp://[HOST]:PORT, tcp://HOST:PORT), with the same reconnects and warnings; NMEA GGA (position, fix quality), HDT/THS (heading, else RMC/VTG course), RMC/VTG (speed). One valve message a cycle (--rate-hz, default 20), JSON lines or a binary frame, documented in docs/valve-protocol.md. Fail-safe: no RTK-fixed solution for --hold-s (default 1 s) -> all nozzles off (with a warning); outside the block, stopped (below --min-speed) or the receiver silent -> off; a position jump or receiver time going backwards -> off for --hold-s; spraying resumes by itself. The last message on exit is all off.
 
---log writes the as-applied record: applied.parquet, applied.csv, applied.gpkg (points) and applied.summary.json (volume, time off and why, loop latency)."""
+--log writes the as-applied record: applied.parquet, applied.csv, applied.gpkg (points) and applied.summary.json (volume, time off and why, loop latency); with --isoxml also an ISO 11783-10 TimeLog (applied_taskdata/TASKDATA/).
+
+--simulate SIMDIR drives the simulated orchard of SIMDIR (`orchardmap simulate`) through this same loop over loopback (a pty receiver with its own RTK noise and one fix dropout, UDP valves on 127.0.0.1; --speeds constant or varied: 0.8-2 m/s and one stop) and scores the delivered dose per tree side and nozzle band against the true canopy:
+
+  orchardmap spray rx/ --simulate sims/paper-s1 --speeds varied --json > scores.json"""
 
 
 def register(app: typer.Typer) -> None:
@@ -33,9 +39,9 @@ def register(app: typer.Typer) -> None:
 def spray_cmd(
     rx_dir: Path = typer.Argument(..., metavar="RX", help="Prescription folder from "
                                   "`orchardmap prescribe` (plan.parquet)."),
-    gnss: str = typer.Option(..., "--gnss", help="Receiver: tty:DEV@BAUD, a device path, "
+    gnss: str = typer.Option(None, "--gnss", help="Receiver: tty:DEV@BAUD, a device path, "
                              "udp://[HOST]:PORT or tcp://HOST:PORT."),
-    valves: str = typer.Option(..., "--valves", help="udp://HOST:PORT or tty:DEV[@BAUD]."),
+    valves: str = typer.Option(None, "--valves", help="udp://HOST:PORT or tty:DEV[@BAUD]."),
     baud: int = typer.Option(115200, help="Serial baud rate of --gnss (tty:DEV@BAUD wins)."),
     valve_format: str = typer.Option("json", "--valve-format", help="json | binary"),
     rate_hz: float = typer.Option(20.0, "--rate-hz", help="Valve commands per second."),
@@ -48,6 +54,18 @@ def spray_cmd(
                                  "predicted one is a jump."),
     duration: float = typer.Option(None, help="Stop after this many seconds."),
     status_every: float = typer.Option(1.0, help="Seconds between status lines."),
+    simulate: Path = typer.Option(None, "--simulate", help="A simulated drive folder "
+                                  "(`orchardmap simulate`, truth.json): drive its orchard "
+                                  "through this loop over loopback and score the dose."),
+    speeds: str = typer.Option("constant", "--speeds", help="--simulate: constant (the "
+                               "plan's speed) or varied (0.8-2 m/s and one stop)."),
+    alleys: int = typer.Option(None, "--alleys", help="--simulate: drive only the first N "
+                               "alleys."),
+    seed: int = typer.Option(12, "--seed", help="--simulate: the receiver's error draw."),
+    json_out: bool = typer.Option(False, "--json", help="--simulate: the scores as JSON on "
+                                  "stdout."),
+    isoxml: bool = typer.Option(False, "--isoxml", help="With --log: also the as-applied "
+                                "record as an ISOXML TimeLog (<log>_taskdata/TASKDATA/)."),
 ) -> None:
     from orchardmap.cli.info import cli_errors
     from orchardmap.errors import InputError
@@ -59,13 +77,28 @@ def spray_cmd(
             raise InputError(f"--hold-s must be positive, got {hold_s}")
         if duration is not None and not duration > 0:
             raise InputError(f"--duration must be a positive number of seconds, got {duration}")
+        if isoxml and log_path is None:
+            raise InputError("--isoxml needs --log (the TimeLog is written beside it)")
+        if simulate is not None:
+            from orchardmap.cli.spray_sim import print_scores, simulate_spray
+
+            scores = simulate_spray(rx_dir, simulate, speeds=speeds, alleys=alleys, seed=seed,
+                                    rate_hz=rate_hz, log_path=log_path,
+                                    valve_format=valve_format, hold_s=hold_s,
+                                    min_speed=min_speed, jump_m=jump_m,
+                                    status_every=status_every, spray=_spray,
+                                    isoxml=isoxml)
+            print_scores(scores, json_out)
+            return
+        if gnss is None or valves is None:
+            raise InputError("give --gnss and --valves (or --simulate SIMDIR)")
         summary = _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s,
-                         min_speed, jump_m, duration, status_every)
+                         min_speed, jump_m, duration, status_every, isoxml=isoxml)
     _print_summary(summary)
 
 
 def _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s, min_speed,
-           jump_m, duration, status_every) -> dict:
+           jump_m, duration, status_every, *, isoxml: bool = False) -> dict:
     import logging
 
     from orchardmap.prescription import Prescription
@@ -103,8 +136,10 @@ def _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s, 
     if gspec.kind == "udp":
         link.check_openable()
     loop = SprayLoop(ctrl, feed, out, record, fmt=valve_format)
-    prev = signal.signal(signal.SIGINT, lambda *_: loop.stop())
-    prev_term = signal.signal(signal.SIGTERM, lambda *_: loop.stop())
+    main = threading.current_thread() is threading.main_thread()
+    if main:
+        prev = signal.signal(signal.SIGINT, lambda *_: loop.stop())
+        prev_term = signal.signal(signal.SIGTERM, lambda *_: loop.stop())
     last_status = [time.monotonic()]
     tty = sys.stderr.isatty()
 
@@ -123,8 +158,9 @@ def _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s, 
     try:
         st = loop.run(duration, on_cycle)
     finally:
-        signal.signal(signal.SIGINT, prev)
-        signal.signal(signal.SIGTERM, prev_term)
+        if main:
+            signal.signal(signal.SIGINT, prev)
+            signal.signal(signal.SIGTERM, prev_term)
         link.stop()
         link.join(2.0)
         out.close()
@@ -136,7 +172,14 @@ def _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s, 
              "warnings": [m for _, lvl, m in events if lvl == "warning"]}
     if record is not None:
         record.missed = st.missed
-        return record.close(extra) | {"log": str(log_path)}
+        out = record.close(extra) | {"log": str(log_path)}
+        if isoxml:
+            from orchardmap.export.isoxml_timelog import write_timelog
+
+            folder = write_timelog(log_path, rx.meta, Path(log_path).with_name(
+                Path(log_path).stem + "_taskdata"))
+            out["isoxml"] = str(folder)
+        return out
     return {"commands": st.cycles, **extra}
 
 
@@ -167,5 +210,7 @@ def _print_summary(s: dict) -> None:
                    f"{lat['max']:.3f} ms; missed cycles {s.get('missed_cycles', 0)}")
     if "log" in s:
         typer.echo(f"as-applied: {s['log']} (+ .csv, .gpkg, .summary.json)")
+    if "isoxml" in s:
+        typer.echo(f"ISOXML TimeLog: {s['isoxml']} (TASKDATA.XML, TLG00001.XML/.BIN)")
     typer.echo(json.dumps({k: s[k] for k in ("nmea_sentences", "nmea_bad", "gnss_gaps_s")
                            if k in s}))
