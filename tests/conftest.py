@@ -63,3 +63,24 @@ def sim_small(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sim_small")
     simulate_drive(out, preset("small"))
     return out
+
+
+@pytest.fixture(scope="session")
+def farm_small(tmp_path_factory) -> Path:
+    """OUTDIR of the simulated ``farm-small`` farm (seed 0): drive1/, drive2/ (scan.pcap,
+    labels.npy, truth.json), blocks/A, blocks/B (truth.json, trees.csv), farm.json."""
+    from orchardmap.simulate.farm import farm_preset, simulate_farm
+
+    out = tmp_path_factory.mktemp("farm_small")
+    simulate_farm(out, farm_preset("farm-small"))
+    return out
+
+
+@pytest.fixture(scope="session")
+def farm_small_built(farm_small, tmp_path_factory) -> Path:
+    """``orchardmap build`` of both farm-small drives together into one farm folder."""
+    from orchardmap.farm.build import build_farm
+
+    out = tmp_path_factory.mktemp("farm_small_built") / "farm"
+    build_farm([farm_small], out)
+    return out

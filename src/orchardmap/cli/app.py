@@ -43,6 +43,7 @@ COMMAND_MODULES: list[str] = [
     "trees",
     "guidance",
     "spray",
+    "merge",
 ]
 
 

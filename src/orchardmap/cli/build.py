@@ -13,6 +13,10 @@ Examples:
 
   orchardmap build drive.pcap -o map.parquet
 
+  orchardmap build drives/2024-05-*/ -o farm/
+
+  orchardmap build day1.pcap day2.pcap --blocks blocks.geojson -o farm/
+
   orchardmap build lidar.pcapng --nmea receiver.nmea --voxel 0.1 --voxel 0.25 --voxel 0.5 -o map.parquet
 
   orchardmap build sim/scan.pcap --truth sim --points cloud.laz --json > summary.json
@@ -29,6 +33,9 @@ steady driving only, voxels of each --voxel size (one map file each: map_0.10.pa
 rs_driver read it) instead of the DIFOP's angles.
 Settings: defaults < --config FILE (TOML/YAML/JSON, one table per stage) < flags; the resolved
 configuration is stored in every map.
+Several drives (files, folders, globs) or -o FOLDER/: a farm (docs/farm.md): blocks found from
+the straight passes (or --blocks), one grid per block shared by its drives,
+FOLDER/<block>/map_<voxel>.parquet and FOLDER/blocks.gpkg.
 """
 
 
@@ -51,7 +58,15 @@ def _origin(text: str | None):
 
 
 def build(
-    scan: Path = typer.Argument(..., help="Recording: pcap, pcapng or ROS 2 bag."),
+    scan: list[str] = typer.Argument(  # noqa: B008
+        ..., help="Recording(s): pcap, pcapng or ROS 2 bag; several, folders or globs: a farm."
+    ),
+    blocks: Path = typer.Option(
+        None, "--blocks", help="Farm: block polygons (.gpkg | .geojson) instead of finding them."
+    ),
+    tile_rows: int = typer.Option(
+        None, "--tile-rows", help="Farm: a block map of more rows is written as 50 m tiles."
+    ),
     nmea: Path = typer.Option(None, "--nmea", help="A separate NMEA log."),
     config: Path = typer.Option(None, "--config", help="TOML/YAML/JSON settings file."),
     voxel: list[float] = typer.Option(None, "--voxel", help="Voxel size, m (repeatable)."),
@@ -82,6 +97,13 @@ def build(
     from orchardmap.cli.info import cli_errors, estimated_packets, progress_bar
 
     with cli_errors():
+        from orchardmap.cli.farm import farm_build, is_farm_build
+
+        if is_farm_build(scan, output, blocks):
+            farm_build(scan, output, config, voxel, min_points, blocks, tile_rows, truth,
+                       as_json, attitude=attitude, accept_float=accept_float)
+            return
+        scan = Path(scan[0])
         from orchardmap.build import map_path_for, run_build
         from orchardmap.config import load_config
 

@@ -15,6 +15,7 @@ HELP = (
     " --lon 5.2\n\n"
     "  orchardmap simulate out/vase --preset vase --seed 3\n\n"
     "  orchardmap simulate out/vines --preset slope --crown vineyard --rows 3\n\n"
+    "  orchardmap simulate out/farm --preset farm\n\n"
     "Writes OUTDIR/scan.pcap (RS-16 MSOP on 6699, DIFOP on 7788 once a second, NMEA GGA, HDT or"
     " TRA, RMC, VTG at 10 Hz and ZDA at 1 Hz on 10110), labels.npy (per-return truth: 0 none,"
     " 1 ground, 2 trunk, 3 canopy, 4 weed; shape packets x 384), trees.csv"
@@ -29,6 +30,10 @@ HELP = (
     " (open-vase peach, hollow centre), citrus (round crowns), hedgerow (crowns touching),"
     " vineyard (1.8 m hedges with posts). --crown NAME gives any preset that training system"
     " (spacing, heights, crown)."
+    " farm (three blocks at their own bearings and tree sizes, two drives a day apart, each"
+    " driving about half of every block's alleys, transits on a farm track: OUTDIR/drive1/,"
+    " drive2/ as above, blocks/<block>/ truth and field sheet, farm.json; docs/farm.md),"
+    " farm-small (the same, smaller: tests)."
     " --heading none: a single-antenna receiver (no heading"
     " sentence; the build heads by the course over ground). The same seed gives the same"
     " bytes."
@@ -44,7 +49,7 @@ def simulate(
     preset: str = typer.Option(
         "small", "--preset",
         help="small | paper | bumpy | slope | pear | apple | v-trellis | vase | citrus |"
-             " hedgerow | vineyard"),
+             " hedgerow | vineyard | farm | farm-small"),
     crown: str = typer.Option(
         None, "--crown",
         help="Training system on the preset: pear | apple | v-trellis | vase | citrus |"
@@ -76,7 +81,11 @@ def simulate(
         from orchardmap.errors import ConfigError
         from orchardmap.simulate import preset as make_preset
         from orchardmap.simulate import simulate_drive
+        from orchardmap.simulate.farm import FARM_PRESETS
 
+        if preset in FARM_PRESETS:
+            _simulate_farm(outdir, preset, seed, workers, as_json)
+            return
         cfg = make_preset(preset)
         if crown is not None:
             from orchardmap.simulate.presets import apply_crown
@@ -158,3 +167,32 @@ def simulate(
                        f"{summary.n_msop} MSOP + {summary.n_difop} DIFOP packets, "
                        f"{summary.n_nmea} NMEA sentences, "
                        f"{summary.file_bytes['scan.pcap'] / 1e6:.1f} MB scan.pcap")
+
+
+def _simulate_farm(outdir: Path, preset: str, seed: int, workers: int | None,
+                   as_json: bool) -> None:
+    """``--preset farm``: every drive of the simulated farm (only --seed and --workers apply)."""
+    import json
+
+    from orchardmap.cli.info import progress_bar
+    from orchardmap.errors import ConfigError
+    from orchardmap.simulate.farm import farm_preset, simulate_farm
+
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {workers}")
+    cfg = farm_preset(preset)
+    cfg.seed = seed
+    with progress_bar(f"simulate {preset}: packets", 1) as update:
+        farm = simulate_farm(outdir, cfg, workers=workers,
+                             progress=lambda done, _total: update(done))
+    if as_json:
+        typer.echo(json.dumps({k: farm[k] for k in ("preset", "seed", "blocks", "drives")},
+                              indent=1))
+        return
+    for d in farm["drives"]:
+        typer.echo(f"{outdir / d['name']}: {d['date']}, {d['end_s'] - d['start_s']:.1f} s, "
+                   f"{d['msop_packets']} MSOP packets, blocks "
+                   + ", ".join(f"{v['block']} (alleys {v['alleys']})" for v in d["visits"]))
+    typer.echo(f"{outdir / 'farm.json'}: " + ", ".join(
+        f"block {b['name']} {b['crown']} at {b['row_angle_deg']} deg, {b['trees']} trees"
+        for b in farm["blocks"]))

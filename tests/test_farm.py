@@ -1,0 +1,285 @@
+"""Farm builds: blocks from several drives, one grid per block, merge identity, bad inputs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from orchardmap.cli.app import app
+from orchardmap.errors import InputError
+
+COLS = ("i", "j", "k", "count", "mean_intensity", "frames", "passes", "z_min_m", "z_max_m",
+        "hits", "pulses", "path_m", "path_hit_m")
+
+
+def _truth(farm_dir):
+    return json.loads((farm_dir / "farm.json").read_text())
+
+
+def _same_map(a, b) -> None:
+    """Column for column, occupied and ray-only voxels, and the terrain sums."""
+    assert a.voxel_m == b.voxel_m and a.origin == b.origin and a.row_angle_deg == b.row_angle_deg
+    for c in COLS:
+        assert np.array_equal(getattr(a, c), getattr(b, c), equal_nan=True), c
+    for c in a.free:
+        assert np.array_equal(a.free[c], b.free[c], equal_nan=True), c
+    ta, tb = a.terrain, b.terrain
+    assert ta is not None and tb is not None
+    assert ta.to_bytes() == tb.to_bytes()
+
+
+def test_farm_small_simulation(farm_small):
+    t = _truth(farm_small)
+    assert [b["name"] for b in t["blocks"]] == ["A", "B"]
+    d1, d2 = t["drives"]
+    assert (d1["date"], d2["date"]) == ("2022-09-15", "2022-09-16")
+    # each drive: a block, a transit, the other block; the middle alley in both
+    assert [p["kind"] for p in d1["pieces"]] == ["block", "transit", "block"]
+    assert d1["visits"][0]["alleys"] == [-1, 0] and d2["visits"][1]["alleys"] == [0, 1]
+    for d in (d1, d2):
+        pcap = farm_small / d["name"] / "scan.pcap"
+        labels = np.load(farm_small / d["name"] / "labels.npy", mmap_mode="r")
+        assert labels.shape == (d["msop_packets"], 384)
+        assert pcap.stat().st_size > 1e6
+    # a block's truth folder rebuilds its orchard from the seed (the single-drive layout)
+    from orchardmap.simulate.truth import sim_truth
+
+    st = sim_truth(farm_small / "blocks" / "A")
+    assert st is not None
+
+
+def test_blocks_found_with_their_grids(farm_small, farm_small_built):
+    import pyogrio
+    import shapely
+
+    from orchardmap.export.gis import read_gpkg_layer
+    from orchardmap.voxels import VoxelMap
+
+    truth = _truth(farm_small)
+    s = json.loads((farm_small_built / "farm.json").read_text())
+    assert s["failed"] == [] and s["warnings"] == []
+    assert len(s["blocks"]) == 2
+    geoms, cols = read_gpkg_layer(farm_small_built / "blocks.gpkg", "blocks")
+    assert [str(x) for x in pyogrio.list_layers(str(farm_small_built / "blocks.gpkg"))[:, 0]] \
+        == ["blocks"]
+    for tb in truth["blocks"]:
+        trees = [t for t in json.loads((farm_small / tb["truth"] / "truth.json").read_text())
+                 ["trees"] if t["present"]]
+        pts = shapely.points([t["lon"] for t in trees], [t["lat"] for t in trees])
+        hit = [k for k, g in enumerate(geoms) if shapely.contains(g, pts).all()]
+        assert len(hit) == 1, tb["name"]  # one found block holds every tree of the true block
+        k = hit[0]
+        name = str(cols["name"][k])
+        err = abs((cols["bearing_deg"][k] - tb["row_angle_deg"] + 90) % 180 - 90)
+        assert err < 0.5, (name, err)  # 2 short passes a drive: the full farm's figure is 0.1
+        assert str(cols["drives"][k]) == "drive1,drive2"
+        assert str(cols["dates"][k]) == "2022-09-15,2022-09-16"
+        assert str(cols["voxel_m"][k]) == "0.25"
+        m = VoxelMap.load(farm_small_built / name / "map_0.25.parquet")
+        assert m.row_angle_deg == pytest.approx(float(cols["bearing_deg"][k]), abs=1e-12)
+        assert m.origin == {"lat": cols["origin_lat"][k], "lon": cols["origin_lon"][k],
+                            "h": cols["origin_h"][k]}
+        assert [d["name"] for d in m.extra["drives"]] == ["drive1", "drive2"]
+        assert [d["date"] for d in m.extra["drives"]] == ["2022-09-15", "2022-09-16"]
+        # the map's canopy lies inside its block
+        c = m.centres()[m.z_min_m > 1.0]
+        from orchardmap.geo.frames import row2geodetic
+
+        lat, lon, _ = row2geodetic(c[:, 0], c[:, 1], c[:, 2], m.origin["lat"], m.origin["lon"],
+                                   m.origin["h"], m.row_angle_deg)
+        inside = shapely.contains(shapely.buffer(geoms[k], 2e-5), shapely.points(lon, lat))
+        assert inside.mean() > 0.99
+
+
+@pytest.fixture(scope="module")
+def separate(farm_small, farm_small_built, tmp_path_factory):
+    """Each drive built alone on the together-build's blocks (drive1's tiled)."""
+    out = tmp_path_factory.mktemp("farm_separate")
+    gpkg = farm_small_built / "blocks.gpkg"
+    r1 = CliRunner().invoke(app, ["build", str(farm_small / "drive1" / "scan.pcap"),
+                                  "--blocks", str(gpkg), "--tile-rows", "20000",
+                                  "-o", str(out / "f1")])
+    assert r1.exit_code == 0, r1.output
+    r2 = CliRunner().invoke(app, ["build", str(farm_small / "drive2"), "--blocks", str(gpkg),
+                                  "-o", str(out / "f2")])
+    assert r2.exit_code == 0, r2.output
+    return out
+
+
+def test_together_equals_separate_and_merged(farm_small_built, separate, tmp_path):
+    from orchardmap.tiles import is_tiled, load_any_map
+    from orchardmap.voxels import VoxelMap
+
+    s = json.loads((farm_small_built / "farm.json").read_text())
+    for b in s["blocks"]:
+        name = b["name"]
+        together = VoxelMap.load(farm_small_built / name / "map_0.25.parquet")
+        p1 = separate / "f1" / name / "map_0.25.parquet"
+        p2 = separate / "f2" / name / "map_0.25.parquet"
+        assert is_tiled(p1) and p2.is_file()
+        out = tmp_path / f"{name}.parquet"
+        r = CliRunner().invoke(app, ["merge", str(p2), str(p1), "-o", str(out)])
+        assert r.exit_code == 0, r.output
+        merged = load_any_map(out)  # tiled: an input was
+        _same_map(together, merged)
+        assert [d["name"] for d in merged.extra["drives"]] == ["drive1", "drive2"]
+        # untiled merge of the same maps, in the other order
+        out2 = tmp_path / f"{name}_flat.parquet"
+        from orchardmap.farm.merge import merge_block_maps
+
+        flat = merge_block_maps([VoxelMap.load(p2), load_any_map(p1)])
+        flat.save(out2)
+        _same_map(together, VoxelMap.load(out2))
+
+
+def test_tiled_lookups_read_tiles_on_demand(separate):
+    from orchardmap.tiles import TiledMap, load_any_map, read_dataset, tiles_info
+
+    p = next((separate / "f1").glob("*/map_0.25.parquet"))
+    whole = load_any_map(p)
+    info = tiles_info(p)
+    assert info["tile_m"] == 50.0 and len(info["rows"]) >= 2
+    assert read_dataset(p).count_rows() == len(whole) + len(whole.free["i"])
+    tm = TiledMap(p, cache_tiles=1)
+    rng = np.random.default_rng(1)
+    q = whole.centres()[rng.integers(0, len(whole), 400)] + rng.normal(0, 0.4, (400, 3))
+    assert np.array_equal(tm.count_at(*q.T), whole.count_at(*q.T))
+    assert np.array_equal(tm.pad_at(*q.T), whole.pad_at(*q.T), equal_nan=True)
+    assert np.array_equal(tm.state_at(*q.T), whole.state_at(*q.T))
+    assert tm.tiles_read >= 2
+    one = TiledMap(p)
+    c = whole.centres()[:1]
+    one.count_at(*c.T)
+    assert one.tiles_read == 1  # one point, one tile read
+
+
+def test_newer_replaces_keeps_the_latest_drive(separate, tmp_path):
+    from orchardmap.tiles import load_any_map
+    from orchardmap.voxels import VoxelMap, merge_maps
+
+    p1 = next((separate / "f1").glob("*/map_0.25.parquet"))
+    p2 = separate / "f2" / p1.parent.name / "map_0.25.parquet"
+    out = tmp_path / "new.parquet"
+    r = CliRunner().invoke(app, ["merge", str(p1), str(p2), "--newer-replaces", "-o",
+                                 str(out)])
+    assert r.exit_code == 0, r.output
+    m = load_any_map(out)
+    only2 = merge_maps([VoxelMap.load(p2)])
+    for c in COLS:
+        assert np.array_equal(getattr(m, c), getattr(only2, c), equal_nan=True), c
+    assert [d["name"] for d in m.extra["drives"]] == ["drive2"]
+
+
+def test_merge_refuses_other_grids_naming_both(farm_small_built, tmp_path):
+    from orchardmap.tiles import _like
+    from orchardmap.voxels import VoxelMap
+
+    p = next(farm_small_built.glob("*/map_0.25.parquet"))
+    m = VoxelMap.load(p)
+    cols = {c: getattr(m, c) for c in COLS}
+    half = VoxelMap(voxel_m=0.5, origin=m.origin, row_angle_deg=m.row_angle_deg,
+                    extra={"drives": [{"name": "drive9", "date": "2023-01-01"}]},
+                    **{c: cols[c] for c in COLS[:9]})
+    q = tmp_path / "half.parquet"
+    half.save(q)
+    r = CliRunner().invoke(app, ["merge", str(p), str(q), "-o", str(tmp_path / "x.parquet")])
+    assert r.exit_code == 1
+    assert str(p) in r.output and str(q) in r.output and "drive9" in r.output
+    assert "0.25 m" in r.output and "0.5 m" in r.output
+    moved = _like(m, {c: cols[c] for c in COLS}, m.free)
+    moved.row_angle_deg = m.row_angle_deg + 1.0
+    q2 = tmp_path / "turned.parquet"
+    moved.save(q2)
+    r = CliRunner().invoke(app, ["merge", str(p), str(q2), "-o", str(tmp_path / "y.parquet")])
+    assert r.exit_code == 1 and "different grids" in r.output
+    assert str(p) in r.output and str(q2) in r.output
+
+
+def test_corrupt_drive_is_reported_others_build(farm_small, tmp_path):
+    from orchardmap.farm.build import build_farm
+
+    bad = tmp_path / "broken" / "scan.pcap"
+    bad.parent.mkdir()
+    bad.write_bytes(np.random.default_rng(3).bytes(50_000))
+    # a drive cut in the middle of its first block: its GNSS track is short, its packets stop
+    cut = tmp_path / "cut" / "scan.pcap"
+    cut.parent.mkdir()
+    src = (farm_small / "drive2" / "scan.pcap").read_bytes()
+    cut.write_bytes(src[: len(src) // 8])
+    res = build_farm([farm_small / "drive1" / "scan.pcap", bad, cut], tmp_path / "farm")
+    s = res.summary
+    failed = {f["drive"]: f for f in s["failed"]}
+    assert "broken" in failed and failed["broken"]["stage"] == "read"
+    built = {b["name"]: b["built"] for b in s["blocks"]}
+    assert sum("drive1" in v for v in built.values()) == 2  # drive1 built both its blocks
+    for b in s["blocks"]:
+        for v in b["maps"].values():
+            assert (tmp_path / "farm").exists() and v.endswith(".parquet")
+
+
+def test_far_drive_makes_its_own_block(farm_small, farm_small_built):
+    import copy
+
+    from orchardmap.config import BuildConfig
+    from orchardmap.farm.blocks import find_blocks
+    from orchardmap.farm.build import read_tracks
+    from orchardmap.farm.drives import drive_names, resolve_drives
+
+    paths = resolve_drives([farm_small])
+    tracks, origin = read_tracks(paths, drive_names(paths), BuildConfig(), [])
+    far = copy.deepcopy(tracks[0])
+    far.name = "elsewhere"
+    far.enu_m = far.enu_m + [3000.0, 4000.0, 0.0]  # 5 km away
+    far.lat_deg = far.lat_deg + 4000.0 / 111_000.0
+    blocks, warnings = find_blocks(tracks + [far], origin)
+    assert len(blocks) == 4
+    mine = [b for b in blocks if 2 in b.windows]
+    assert len(mine) == 2 and all(set(b.windows) == {2} for b in mine)
+    assert any("elsewhere" in w and "5.0 km" in w for w in warnings)
+
+
+def test_given_polygons_name_the_blocks(farm_small, tmp_path):
+    from orchardmap.config import BuildConfig
+    from orchardmap.farm.blocks import find_blocks, read_blocks_file
+    from orchardmap.farm.build import read_tracks
+    from orchardmap.farm.drives import drive_names, resolve_drives
+
+    truth = _truth(farm_small)
+    feats = [{"type": "Feature", "properties": {"name": f"block-{b['name']}"},
+              "geometry": {"type": "Polygon",
+                           "coordinates": [[[lon, lat] for lat, lon in b["outline_latlon"]]]}}
+             for b in truth["blocks"][:1]]
+    gj = tmp_path / "blocks.geojson"
+    gj.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    given = read_blocks_file(gj)
+    paths = resolve_drives([str(farm_small / "drive*")])
+    tracks, origin = read_tracks(paths, drive_names(paths), BuildConfig(), [])
+    blocks, warnings = find_blocks(tracks, origin, given=given)
+    names = [b.name for b in blocks]
+    assert names[0] == "block-A" and blocks[0].source == "given"
+    assert set(blocks[0].windows) == {0, 1}
+    # block B lies outside the one polygon given: a block of its own, with a warning
+    assert len(blocks) == 2 and blocks[1].source == "found"
+    assert len(warnings) == 1 and "outside every given block" in warnings[0]
+    err = abs((blocks[0].row_angle_deg - truth["blocks"][0]["row_angle_deg"] + 90) % 180 - 90)
+    assert err < 0.5
+    with pytest.raises(InputError, match="no such file"):
+        read_blocks_file(tmp_path / "nope.gpkg")
+    bad = tmp_path / "bad.geojson"
+    bad.write_text("{not json")
+    with pytest.raises(InputError, match="cannot read polygons"):
+        read_blocks_file(bad)
+
+
+def test_single_drive_keeps_the_map_file_build():
+    from pathlib import Path
+
+    from orchardmap.cli.farm import is_farm_build
+
+    assert not is_farm_build(["drive.pcap"], Path("map.parquet"), None)
+    assert is_farm_build(["a.pcap", "b.pcap"], Path("farm"), None)
+    assert is_farm_build(["drive.pcap"], Path("farm/"), None)
+    assert is_farm_build(["drives/*.pcap"], Path("farm"), None)
