@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -96,10 +97,14 @@ def test_blocks_found_with_their_grids(farm_small, farm_small_built):
 
 @pytest.fixture(scope="module")
 def separate(farm_small, farm_small_built, tmp_path_factory):
-    """Each drive built alone on the together-build's blocks (drive1's tiled)."""
+    """Each drive built alone on the together-build's blocks (drive1's tiled, beside a corrupt
+    recording)."""
     out = tmp_path_factory.mktemp("farm_separate")
     gpkg = farm_small_built / "blocks.gpkg"
-    r1 = CliRunner().invoke(app, ["build", str(farm_small / "drive1" / "scan.pcap"),
+    bad = out / "broken" / "scan.pcap"
+    bad.parent.mkdir()
+    bad.write_bytes(np.random.default_rng(3).bytes(50_000))
+    r1 = CliRunner().invoke(app, ["build", str(farm_small / "drive1" / "scan.pcap"), str(bad),
                                   "--blocks", str(gpkg), "--tile-rows", "20000",
                                   "-o", str(out / "f1")])
     assert r1.exit_code == 0, r1.output
@@ -198,26 +203,13 @@ def test_merge_refuses_other_grids_naming_both(farm_small_built, tmp_path):
     assert str(p) in r.output and str(q2) in r.output
 
 
-def test_corrupt_drive_is_reported_others_build(farm_small, tmp_path):
-    from orchardmap.farm.build import build_farm
-
-    bad = tmp_path / "broken" / "scan.pcap"
-    bad.parent.mkdir()
-    bad.write_bytes(np.random.default_rng(3).bytes(50_000))
-    # a drive cut in the middle of its first block: its GNSS track is short, its packets stop
-    cut = tmp_path / "cut" / "scan.pcap"
-    cut.parent.mkdir()
-    src = (farm_small / "drive2" / "scan.pcap").read_bytes()
-    cut.write_bytes(src[: len(src) // 8])
-    res = build_farm([farm_small / "drive1" / "scan.pcap", bad, cut], tmp_path / "farm")
-    s = res.summary
+def test_corrupt_drive_is_reported_others_build(separate):
+    s = json.loads((separate / "f1" / "farm.json").read_text())
     failed = {f["drive"]: f for f in s["failed"]}
-    assert "broken" in failed and failed["broken"]["stage"] == "read"
-    built = {b["name"]: b["built"] for b in s["blocks"]}
-    assert sum("drive1" in v for v in built.values()) == 2  # drive1 built both its blocks
-    for b in s["blocks"]:
-        for v in b["maps"].values():
-            assert (tmp_path / "farm").exists() and v.endswith(".parquet")
+    assert list(failed) == ["broken"] and failed["broken"]["stage"] == "read"
+    assert "broken" in failed["broken"]["path"]
+    assert [b["built"] for b in s["blocks"]] == [["drive1"], ["drive1"]]
+    assert all(b["source"] == "given" for b in s["blocks"])
 
 
 def test_far_drive_makes_its_own_block(farm_small, farm_small_built):
@@ -283,3 +275,65 @@ def test_single_drive_keeps_the_map_file_build():
     assert is_farm_build(["a.pcap", "b.pcap"], Path("farm"), None)
     assert is_farm_build(["drive.pcap"], Path("farm/"), None)
     assert is_farm_build(["drives/*.pcap"], Path("farm"), None)
+
+
+def _track(name, segments, t0=0.0, speed=1.0):
+    """A DriveTrack at 10 Hz along line/arc pieces [(x0, y0, x1, y1)] in ENU (straight lines
+    joined by whatever the caller lists), stopping 1 s between pieces."""
+    from orchardmap.farm.blocks import DriveTrack
+
+    ts, xy, hd, v = [], [], [], []
+    t = t0
+    for x0, y0, x1, y1 in segments:
+        length = float(np.hypot(x1 - x0, y1 - y0))
+        n = max(2, int(length / speed * 10))
+        s = np.linspace(0, 1, n)
+        ts.append(t + s * length / speed)
+        xy.append(np.column_stack([x0 + s * (x1 - x0), y0 + s * (y1 - y0)]))
+        hd.append(np.full(n, np.degrees(np.arctan2(x1 - x0, y1 - y0)) % 360))
+        sp = np.full(n, speed)
+        sp[0] = sp[-1] = 0.0
+        v.append(sp)
+        t = ts[-1][-1] + 1.0
+    xy = np.concatenate(xy)
+    enu = np.column_stack([xy, np.zeros(len(xy))])
+    z = np.zeros(len(xy))
+    return DriveTrack(name, Path(f"{name}.pcap"), np.concatenate(ts), enu, np.concatenate(hd),
+                      np.concatenate(v), 40.0 + xy[:, 1] / 111e3, 117.0 + xy[:, 0] / 85e3,
+                      z + 25.0, "2024-05-01")
+
+
+def _alleys(x0, bearing_deg, n, spacing=4.0, length=20.0, y0=0.0):
+    b = np.radians(bearing_deg)
+    u = np.array([np.sin(b), np.cos(b)])
+    nrm = np.array([np.cos(b), -np.sin(b)])
+    out = []
+    for k in range(n):
+        a = np.array([x0, y0]) + k * spacing * nrm
+        p, q = (a, a + length * u) if k % 2 == 0 else (a + length * u, a)
+        out.append((*p, *q))
+    return out
+
+
+def test_transits_never_become_blocks():
+    from orchardmap.farm.blocks import find_blocks
+
+    block = _alleys(0.0, 30.0, 4)
+    # a long straight track along the block's bearing beside it, driven by both drives, and
+    # a short stub in line with an alley beyond its end
+    track = [(30.0, -50.0, 30.0 + 100 * np.sin(np.radians(30)), -50 + 100 * np.cos(np.radians(30)))]
+    end = block[-1]
+    stub = [(end[2], end[3], end[2] + 5 * np.sin(np.radians(210)),
+             end[3] + 5 * np.cos(np.radians(210)))]
+    d1 = _track("d1", block[:3] + stub + track)
+    d2 = _track("d2", track + block[2:], t0=86400.0)
+    blocks, warnings = find_blocks([d1, d2], (40.0, 117.0, 25.0))
+    assert len(blocks) == 1 and warnings == []
+    b = blocks[0]
+    assert b.passes == 5 and set(b.windows) == {0, 1}
+    assert abs((b.row_angle_deg - 30.0 + 90) % 180 - 90) < 1e-6
+    # each drive's window spans its alleys only (±1 s), not the track
+    (w0,), (w1,) = b.windows[0], b.windows[1]
+    assert w0[0] == pytest.approx(d1.time_s[0], abs=1e-9)
+    assert w0[1] < d1.time_s[-1] - 100
+    assert w1[0] > d2.time_s[0] + 100

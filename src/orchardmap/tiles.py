@@ -160,7 +160,12 @@ def _concat(meta, parts: list, terrain) -> object:
             for n, v in main0.items()}
     free = None
     if free0 is not None:
+        from orchardmap.voxels import pack_keys
+
         free = {n: np.concatenate([v] + [p.free[n] for p in parts]) for n, v in free0.items()}
+        # sorted by (i, j, k) as a whole map's are (the tiles come in tile order)
+        order = np.argsort(pack_keys(free["i"], free["j"], free["k"]), kind="stable")
+        free = {n: v[order] for n, v in free.items()}
     extra = {k: v for k, v in meta.extra.items() if k != TILES_KEY}
     return _like(meta, main, free, terrain=terrain, extra=extra)
 

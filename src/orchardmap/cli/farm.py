@@ -41,6 +41,11 @@ def farm_build(scan, output, config, voxel, min_points, blocks, tile_rows, truth
     from orchardmap.errors import InputError
     from orchardmap.farm.build import build_farm
 
+    if truth is not None:
+        # the per-drive truth labels are numbered from the file's first packet; a windowed
+        # build decodes from its window
+        raise InputError("--truth scores a single-drive build; score a simulated farm's blocks "
+                         "with benchmarks/farm_accuracy.py")
     if tile_rows is not None and tile_rows < 1:
         raise InputError(f"--tile-rows must be at least 1, got {tile_rows}")
     overrides = {
@@ -63,7 +68,7 @@ def farm_build(scan, output, config, voxel, min_points, blocks, tile_rows, truth
                               f"{st['parts_failed']} failed")
 
         res = build_farm(scan, output, config=cfg, blocks_file=blocks, tile_threshold=tile_rows,
-                         truth=truth, progress=progress)
+                         progress=progress)
     s = res.summary
     if as_json:
         typer.echo(json.dumps(s, indent=1, default=str))

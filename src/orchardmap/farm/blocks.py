@@ -7,8 +7,10 @@ bearings agree within ``bearing_tol_deg``, one's centre lies within ``max_gap_m`
 other's line across it, and they overlap along the line by at least ``min_overlap`` of the
 shorter: the alleys of one block. A connected group of at least ``min_passes`` passes is a
 block; a lone straight stretch (a farm track between blocks, a straight bit running out of a
-headland) never is. Given polygons, a pass belongs to the polygon holding its centre; passes
-outside every polygon are grouped as above into blocks of their own (with a warning).
+headland) never is. Given polygons, a pass belongs to the polygon holding its centre when it
+runs along the block (within ``bearing_tol_deg`` of the given bearing, else of the inside
+passes' mean: a bend of the farm track crossing the polygon does not); passes outside every
+polygon are grouped as above into blocks of their own (with a warning).
 
 Per block: the row bearing from the headings of its passes' epochs (the build's own
 ``row_angle_from_headings``), an origin (the first fix of its earliest pass, rounded as the
@@ -301,6 +303,15 @@ def find_blocks(tracks: list[DriveTrack], farm_origin, p: BlockParams | None = N
                 lat, lon, _ = enu2geodetic(q.centre[0], q.centre[1], 0.0, lat0, lon0, h0)
                 if poly.covers(shapely.Point(float(lon), float(lat))):
                     idx.append(i)
+            # alleys only: the block's bearing (given, else the passes' length-weighted
+            # axial mean), not a bend of the farm track that crosses the polygon
+            if idx:
+                ref = g.get("row_angle_deg")
+                if ref is None:
+                    ref = _axial_mean([passes[i].bearing_deg for i in idx],
+                                      [passes[i].length_m for i in idx])
+                idx = [i for i in idx if _axial_diff(passes[i].bearing_deg, ref)
+                       <= p.bearing_tol_deg]
             if not idx:
                 warnings.append(f"block {g['name']}: no drive passes through it")
                 continue

@@ -271,7 +271,7 @@ def build_farm(drives, outdir: str | Path, *, config=None, blocks_file=None,
         "voxel_m": sizes, "tile_threshold": tile_threshold,
     }
     (outdir / "farm.json").write_text(json.dumps(summary, indent=1, default=str) + "\n")
-    if not keep_work and not failed:
+    if not keep_work:
         shutil.rmtree(outdir / WORK_DIR, ignore_errors=True)
         if (outdir / ".work").is_dir() and not any((outdir / ".work").iterdir()):
             (outdir / ".work").rmdir()

@@ -105,7 +105,8 @@ def read_track(path: Path, name: str, cfg, origin=None, track=None) -> DriveTrac
         try:
             track = open_scan(path, sensor=cfg.decode.sensor).read_track()
         except OrchardmapError as exc:
-            raise InputError(f"{path}: {exc}") from exc
+            msg = str(exc)
+            raise InputError(msg if str(path) in msg else f"{path}: {msg}") from exc
         except (OSError, ValueError) as exc:
             raise InputError(f"{path}: cannot read ({exc})") from exc
     traj = make_trajectory(track, cfg)
