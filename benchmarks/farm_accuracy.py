@@ -118,7 +118,8 @@ def main(argv=None) -> int:
         m3, f3 = peak_rss_mb(dpath, mcfg, every, b0["origin"], b0["row_angle_deg"])
         span1 = sum(b - a_ for a_, b in one)
         span3 = sum(b - a_ for a_, b in every)
-        mem = {"drive": drive, "voxel_m": a.memory_voxel, "one_block_s": round(span1, 1), "one_block_frames": f1,
+        mem = {"drive": drive, "voxel_m": a.memory_voxel, "one_block_s": round(span1, 1),
+               "one_block_frames": f1,
                "one_block_peak_mb": round(m1, 1), "every_block_s": round(span3, 1),
                "every_block_frames": f3, "every_block_peak_mb": round(m3, 1),
                "peak_ratio": round(m3 / m1, 3), "length_ratio": round(span3 / span1, 3)}

@@ -145,6 +145,9 @@ def test_tiled_lookups_read_tiles_on_demand(separate):
 
     p = next((separate / "f1").glob("*/map_0.25.parquet"))
     whole = load_any_map(p)
+    from orchardmap.voxels import VoxelMap
+
+    _same_map(VoxelMap.load(p), whole)  # every command reads a tiled folder whole
     info = tiles_info(p)
     assert info["tile_m"] == 50.0 and len(info["rows"]) >= 2
     assert read_dataset(p).count_rows() == len(whole) + len(whole.free["i"])

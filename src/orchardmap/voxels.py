@@ -1245,6 +1245,10 @@ class VoxelMap:
         import pyarrow.parquet as pq
 
         path = Path(path)
+        if path.is_dir() and (path / "_map.parquet").is_file():
+            from orchardmap.tiles import load_tiled  # a tiled map folder (docs/farm.md)
+
+            return load_tiled(path)
         meta = read_map_meta(path)
         try:
             table = pq.read_table(path)

@@ -8,8 +8,9 @@ other's line across it, and they overlap along the line by at least ``min_overla
 shorter: the alleys of one block. A connected group of at least ``min_passes`` passes is a
 block; a lone straight stretch (a farm track between blocks, a straight bit running out of a
 headland) never is. Given polygons, a pass belongs to the polygon holding its centre when it
-runs along the block (within ``bearing_tol_deg`` of the given bearing, else of the inside
-passes' mean: a bend of the farm track crossing the polygon does not); passes outside every
+runs along the block (within ``bearing_tol_deg`` of the given bearing, else of the bearing
+most of the inside passes' length shares: a bend of the farm track crossing the polygon does
+not); passes outside every
 polygon are grouped as above into blocks of their own (with a warning).
 
 Per block: the row bearing from the headings of its passes' epochs (the build's own
@@ -308,8 +309,12 @@ def find_blocks(tracks: list[DriveTrack], farm_origin, p: BlockParams | None = N
             if idx:
                 ref = g.get("row_angle_deg")
                 if ref is None:
-                    ref = _axial_mean([passes[i].bearing_deg for i in idx],
-                                      [passes[i].length_m for i in idx])
+                    # the bearing most of the inside passes' length agrees with
+                    b = np.array([passes[i].bearing_deg for i in idx])
+                    w = np.array([passes[i].length_m for i in idx])
+                    near = _axial_diff(b[:, None], b[None, :]) <= p.bearing_tol_deg
+                    best = int(np.argmax(near @ w))
+                    ref = _axial_mean(b[near[best]], w[near[best]])
                 idx = [i for i in idx if _axial_diff(passes[i].bearing_deg, ref)
                        <= p.bearing_tol_deg]
             if not idx:
