@@ -9,8 +9,8 @@ writes it first). The farm is built into ``--out`` (reused when ``farm.json`` is
 0.1 m (the inventory finds trunks best there). Per true block: the found block holding all its
 trees, the bearing error (map row angle − true bearing), and the inventory's trees
 (``benchmarks/inventory_accuracy.score``: found trunk bases matched one-to-one to the true
-bases within 0.5 m). Memory: one drive's part of one block, and the same drive's parts of
-every block in one build (three times the drive), each in a fresh process (``ru_maxrss``).
+bases within 0.5 m). Memory: one drive's part of one block, the first half of its window and
+all of it, each in a fresh process (``ru_maxrss``).
 Long (minutes): not part of ``benchmarks/run.py``. Prints JSON lines and a table.
 """
 
@@ -60,6 +60,7 @@ def main(argv=None) -> int:
     ap.add_argument("--simulate", action="store_true")
     ap.add_argument("--voxel", type=float, default=0.1)
     ap.add_argument("--no-memory", action="store_true")
+    ap.add_argument("--memory-only", action="store_true")
     ap.add_argument("--memory-voxel", type=float, default=0.25,
                     help="Voxel size of the memory runs (the build's default)")
     a = ap.parse_args(argv)
@@ -75,13 +76,15 @@ def main(argv=None) -> int:
 
         simulate_farm(a.farm, farm_preset("farm"))
     cfg = load_config(None, {"voxels": {"voxel_m": [a.voxel]}})
+    if a.memory_only:
+        rows = []
     if not (a.out / "farm.json").is_file():
         build_farm([a.farm], a.out, config=cfg, keep_work=True)
     built = json.loads((a.out / "farm.json").read_text())
     truth = json.loads((a.farm / "farm.json").read_text())
     geoms, cols = read_gpkg_layer(a.out / "blocks.gpkg", "blocks")
     rows = []
-    for tb in truth["blocks"]:
+    for tb in ([] if a.memory_only else truth["blocks"]):
         tdir = a.farm / tb["truth"]
         trees = [t for t in json.loads((tdir / "truth.json").read_text())["trees"]
                  if t["present"]]
@@ -107,22 +110,21 @@ def main(argv=None) -> int:
     print(json.dumps({"true_blocks": len(truth["blocks"]), "found_blocks": found_blocks,
                       "warnings": built["warnings"], "failed": built["failed"]}))
     if not a.no_memory:
-        # one drive: its part of the first block vs its parts of every block in one build
+        # one drive's part of the first block: the first half of its window, then all of it
+        # (the same grid and bearing: only the length of drive differs)
         b0 = built["blocks"][0]
         drive = next(iter(b0["drives"]))
         dpath = next(d["path"] for d in built["drives"] if d["name"] == drive)
-        one = [tuple(w) for w in b0["drives"][drive]]
-        every = sorted(tuple(w) for b in built["blocks"] for w in b["drives"].get(drive, []))
+        (w0, w1), = [tuple(w) for w in b0["drives"][drive]][:1]
+        half = [(w0, (w0 + w1) / 2)]
+        full = [(w0, w1)]
         mcfg = load_config(None, {"voxels": {"voxel_m": [a.memory_voxel]}})
-        m1, f1 = peak_rss_mb(dpath, mcfg, one, b0["origin"], b0["row_angle_deg"])
-        m3, f3 = peak_rss_mb(dpath, mcfg, every, b0["origin"], b0["row_angle_deg"])
-        span1 = sum(b - a_ for a_, b in one)
-        span3 = sum(b - a_ for a_, b in every)
-        mem = {"drive": drive, "voxel_m": a.memory_voxel, "one_block_s": round(span1, 1),
-               "one_block_frames": f1,
-               "one_block_peak_mb": round(m1, 1), "every_block_s": round(span3, 1),
-               "every_block_frames": f3, "every_block_peak_mb": round(m3, 1),
-               "peak_ratio": round(m3 / m1, 3), "length_ratio": round(span3 / span1, 3)}
+        m1, f1 = peak_rss_mb(dpath, mcfg, half, b0["origin"], b0["row_angle_deg"])
+        m2, f2 = peak_rss_mb(dpath, mcfg, full, b0["origin"], b0["row_angle_deg"])
+        mem = {"drive": drive, "block": b0["name"], "voxel_m": a.memory_voxel,
+               "half_s": round((w1 - w0) / 2, 1), "half_frames": f1, "half_peak_mb": round(m1, 1),
+               "full_s": round(w1 - w0, 1), "full_frames": f2, "full_peak_mb": round(m2, 1),
+               "peak_ratio": round(m2 / m1, 3), "frames_ratio": round(f2 / max(f1, 1), 3)}
         print(json.dumps(mem))
     print("\nblock  crown   bearing err deg  trees matched/true  base median / p90 cm")
     for r in rows:
