@@ -10,6 +10,8 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	# compile the numba kernels once here (cached on disk), not in the first demo
+	$(BIN)/python -c "from orchardmap.demo import warm_up; warm_up()"
 	touch $(STAMP)
 
 demo: $(STAMP)

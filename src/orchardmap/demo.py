@@ -17,11 +17,41 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["VOXEL_SIZES_M", "run_demo"]
+__all__ = ["VOXEL_SIZES_M", "RAY_VOXEL_M", "run_demo", "warm_up"]
 
 log = logging.getLogger(__name__)
 
 VOXEL_SIZES_M = (0.1, 0.25, 0.5)
+#: Sizes whose maps get the ray sums: the report's density figure reads the 0.25 m map; at
+#: 0.1 m the walk costs four times the 0.25 m one and the demo reads no density from it.
+RAY_VOXEL_M = (0.25,)
+#: The demo's point cloud is uncompressed LAS: the evaluation reads back every point the build
+#: wrote, and LAZ's compression and decompression were a third of both steps' CPU time.
+CLOUD_NAME = "cloud.las"
+
+
+def warm_up() -> None:
+    """Compile the numba kernels the demo runs (the simulator's and the ray walk), or load them
+    from numba's on-disk cache: ``make`` calls it once after installing, so the first demo does
+    not spend its time compiling."""
+    import numpy as np
+
+    from orchardmap.rays import RaySums
+    from orchardmap.simulate import compiled
+
+    compiled.warm_up()
+    RaySums(0.25).add_timed(np.zeros(1), 0.0, 1.0, np.zeros((2, 3)), np.ones((1, 3)),
+                            np.ones(1, bool))
+
+
+def _cpu_s() -> float:
+    """CPU seconds (user + system) of this process and of its children that have ended (the
+    simulator's joined workers)."""
+    import resource
+
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def _drive_info(sim_dir: Path) -> dict:
@@ -68,7 +98,8 @@ def run_demo(
     Returns
     -------
     dict
-        ``summary`` (the evaluation JSON plus ``timing_s``), ``report`` path (if drawn),
+        ``summary`` (the evaluation JSON plus ``timing_s``, wall seconds per step, and
+        ``timing_cpu_s``, CPU seconds per step), ``report`` path (if drawn),
         ``paths`` (sim, maps, cloud).
     """
     from orchardmap.build import map_path_for, run_build
@@ -83,30 +114,38 @@ def run_demo(
     out = Path(outdir)
     build_dir = out / "build"
     timing: dict[str, float] = {}
-    t0 = time.perf_counter()
+    cpu: dict[str, float] = {}
+    t0, c0 = time.perf_counter(), _cpu_s()
+    mark = [t0, c0]
+
+    def step_done(name: str) -> None:
+        t, c = time.perf_counter(), _cpu_s()
+        timing[name], cpu[name] = t - mark[0], c - mark[1]
+        mark[:] = [t, c]
+
     if sim_dir is None:
         sim_dir = out / "sim"
         cfg = sim_preset(preset)
         cfg.seed = seed
         simulate_drive(sim_dir, cfg, progress=progress("simulate"))
-        timing["simulate"] = time.perf_counter() - t0
+        step_done("simulate")
     sim_dir = Path(sim_dir)
 
-    t1 = time.perf_counter()
-    overrides: dict = {"voxels": {"voxel_m": list(VOXEL_SIZES_M)}}
+    mark[:] = [time.perf_counter(), _cpu_s()]
+    overrides: dict = {"voxels": {"voxel_m": list(VOXEL_SIZES_M),
+                                  "ray_voxel_m": list(RAY_VOXEL_M)}}
     if attitude is not None:
         overrides["attitude"] = {"source": attitude}
     bcfg = load_config(None, overrides)
     build_dir.mkdir(parents=True, exist_ok=True)
     paths = {v: map_path_for(build_dir / "map.parquet", v, True) for v in VOXEL_SIZES_M}
-    cloud = build_dir / "cloud.laz"
+    cloud = build_dir / CLOUD_NAME
     bprog = progress("build")
     res = run_build(sim_dir / "scan.pcap", config=bcfg, map_paths=paths, points_path=cloud,
                     truth_dir=sim_dir,
                     progress=(lambda n, _b: bprog(n, 0)) if bprog is not None else None)
-    timing["build"] = time.perf_counter() - t1
+    step_done("build")
 
-    t2 = time.perf_counter()
     eprog = progress("evaluate")
     done = [0]
 
@@ -120,13 +159,16 @@ def run_demo(
     ev = evaluate_and_report(paths[0.25], sim_dir / "trees.csv", points_path=cloud,
                              scan_path=sim_dir / "scan.pcap", truth_dir=sim_dir, maps=maps,
                              outdir=out / "report" if report else None, progress=on_points)
-    timing["evaluate_and_report"] = time.perf_counter() - t2
+    step_done("evaluate_and_report")
     rx = _prescribe(paths[0.1], out / "rx", ev.get("report"), report, progress("prescribe"))
-    timing["prescribe"] = time.perf_counter() - t2 - timing["evaluate_and_report"]
-    timing["total"] = time.perf_counter() - t0
+    step_done("prescribe")
+    timing["total"], cpu["total"] = time.perf_counter() - t0, _cpu_s() - c0
     summary = ev["summary"]
     summary["prescription"] = rx
     summary["timing_s"] = {k: round(v, 2) for k, v in timing.items()}
+    # CPU seconds per step (user + system, the simulator's workers included): the measure that
+    # holds on a loaded machine, where wall time depends on what else runs
+    summary["timing_cpu_s"] = {k: round(v, 2) for k, v in cpu.items()}
     summary["build"] = {k: res.summary.get(k) for k in ("row_angle_deg", "passes", "attitude",
                                                         "truth", "time")}
     summary["drive"] = _drive_info(sim_dir)

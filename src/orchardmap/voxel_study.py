@@ -237,7 +237,8 @@ def voxel_study(
     list of dict
         Keys ``voxel_m, voxels, file_bytes, build_s`` (the whole run, shared by every size built
         in it), ``voxel_s`` (this size's own voxel work), ``build_alone_s`` (the shared work plus
-        this size's: the build time of this size alone), ``height_rmse_m, height_mape_pct,
+        this size's: the build time of this size alone), ``rays`` (the map holds ray sums;
+        their walk is in ``voxel_s``), ``height_rmse_m, height_mape_pct,
         height_bias_m, height_n, gaps_total, gaps_empty, missing_trees_total,
         missing_trees_empty``.
     """
@@ -278,6 +279,8 @@ def voxel_study(
             "file_bytes": int(path.stat().st_size),
             "build_s": m.get("build_s", _build_seconds(meta)),
             "voxel_s": _own_voxel_seconds(meta, s),
+            # the ray walk is most of a size's own work: a size built without it is cheap
+            "rays": bool(meta.get("rays")),
             "build_alone_s": _alone_seconds(meta, s),
             "height_rmse_m": hm["rmse_m"],
             "height_mape_pct": hm["mape_pct"],

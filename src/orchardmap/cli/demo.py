@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-HELP = """Simulate an orchard drive (3 rows of 24 trees, both alleys between them, about 85 s), build its voxel maps at 0.1, 0.25 and 0.5 m, score them against the simulated field sheet, and write the HTML report.
+HELP = """Simulate an orchard drive (3 rows of 24 trees, both alleys between them, about 85 s), build its voxel maps at 0.1, 0.25 and 0.5 m (rays walked at 0.25 m), score them against the simulated field sheet, and write the HTML report.
 
 Examples:
 
@@ -79,11 +79,13 @@ def _print(s: dict, report) -> None:
     con.print(height_table(s, "tree height vs the simulated field sheet", ("paper", "improved"),
                            r2=False))
     v = Table(title="voxel size")
-    for c in ("voxel m", "voxels", "file kB", "voxel work s", "height RMSE m", "gaps empty",
-              "missing empty"):
+    for c in ("voxel m", "voxels", "file kB", "rays", "voxel work s", "height RMSE m",
+              "gaps empty", "missing empty"):
         v.add_column(c, justify="right")
     for r in s.get("voxel_study", []):
+        rays = r.get("rays")
         v.add_row(f(r["voxel_m"], 2), f(r["voxels"]), f(r["file_bytes"] / 1000, 1),
+                  "–" if rays is None else ("yes" if rays else "no"),
                   f(r.get("voxel_s"), 2), f(r["height_rmse_m"]),
                   f"{f(r['gaps_empty'])}/{f(r['gaps_total'])}",
                   f"{f(r['missing_trees_empty'])}/{f(r['missing_trees_total'])}")
