@@ -1,8 +1,8 @@
 """The one-command demo as a user runs it (``orchardmap demo --json`` in a fresh process:
 simulate the ``demo`` drive → build 0.1/0.25/0.5 m → evaluate → report) against the 60 s the
-issue allows on a 2-core machine, with each step's wall time, the CPU time of the command and
-its simulator workers, how loaded the machine was (load average against its CPUs), and the
-demo's figures against the thresholds. Run: ``python benchmarks/run.py demo``
+issue allows on a 2-core machine, with each step's wall and CPU time, the CPU time of the
+command and its simulator workers, how loaded the machine was (load average against its
+CPUs), and the demo's figures against the thresholds. Run: ``python benchmarks/run.py demo``
 (``ORCHARDMAP_BENCH_DEMO_PRESET=small`` for the quick drive).
 """
 
@@ -51,10 +51,18 @@ def rows() -> list[dict]:
          "value": f"{load0:.1f} / {load1:.1f}", "unit": "", "reference": f"{ncpu} CPUs",
          "ratio": round(max(load0, load1) / ncpu, 2)},
     ]
-    for step in ("simulate", "build", "evaluate_and_report"):
+    cpu_steps = s.get("timing_cpu_s") or {}
+    for step in ("simulate", "build", "evaluate_and_report", "prescribe"):
         out.append({"figure": f"demo step: {step}", "value": tm.get(step), "unit": "s",
                     "reference": "demo wall time",
                     "ratio": round(tm.get(step, 0.0) / wall, 3)})
+        if step in cpu_steps:
+            # CPU time holds on a loaded machine, where the wall time is what else runs
+            out.append({"figure": f"demo step CPU (user + system): {step}",
+                        "value": cpu_steps[step], "unit": "s",
+                        "reference": "the demo's CPU time",
+                        "ratio": round(cpu_steps[step] / max(cpu_steps.get("total", 0.0), 1e-9),
+                                       3)})
     out.append({"figure": "demo improved height RMSE", "value": round(s["improved"]["rmse_m"], 4),
                 "unit": "m", "reference": "paper's method, same trees",
                 "ratio": round(s["improved"]["rmse_m"] / s["paper"]["rmse_m"], 3)})
