@@ -380,15 +380,38 @@ class _BestPerGroup:
         ok = key < self._thresh[group]
         if not ok.any():
             return
-        self.group = np.concatenate([self.group, group[ok]])
-        self.key = np.concatenate([self.key, key[ok]])
-        self.payload = np.concatenate([self.payload, payload[ok]])
+        group, key, payload = group[ok], key[ok], payload[ok]
+        if group.size > 4 * self.m:
+            keep = self._coarse_cut(group, key)
+            if keep is not None:
+                group, key, payload = group[keep], key[keep], payload[keep]
+        self.group = np.concatenate([self.group, group])
+        self.key = np.concatenate([self.key, key])
+        self.payload = np.concatenate([self.payload, payload])
         sel = _first_per_group(self.group, self.key, self.m)
         self.group, self.key, self.payload = self.group[sel], self.key[sel], self.payload[sel]
         cnt = np.bincount(self.group, minlength=self.n_groups)
         worst = np.full(self.n_groups, -np.inf)
         np.maximum.at(worst, self.group, self.key)
         self._thresh = np.where(cnt >= self.m, worst, np.inf)
+
+    def _coarse_cut(self, group: np.ndarray, key: np.ndarray) -> np.ndarray | None:
+        """Entries of a new batch that can still be among their group's ``m`` smallest.
+
+        Keys are binned (bins monotone in the key); per group, every bin up to the one where
+        the batch alone reaches ``m`` entries is kept whole, so the kept set holds each group's
+        ``m`` smallest with all their ties, in the batch's order: the sort that follows picks
+        exactly what it would from the whole batch, at a fraction of the entries."""
+        lo, hi = float(key.min()), float(key.max())
+        if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+            return None
+        nb = int(min(1024, max(16, (1 << 21) // self.n_groups)))
+        b = np.minimum(((key - lo) * (nb / (hi - lo))).astype(np.int64), nb - 1)
+        cum = np.cumsum(np.bincount(group * nb + b, minlength=self.n_groups * nb)
+                        .reshape(self.n_groups, nb), axis=1)
+        full = cum[:, -1] >= self.m
+        cut = np.where(full, np.argmax(cum >= self.m, axis=1), nb - 1)
+        return b <= cut[group]
 
 
 def _row_neighbour_gaps(trees: Trees) -> tuple[np.ndarray, np.ndarray]:
