@@ -184,3 +184,20 @@ def test_bad_inputs_raise_input_error(tmp_path):
     (tmp_path / "c.laz").write_bytes(b"LASF-but-not-really")
     with pytest.raises(InputError):
         list(ev.iter_laz_row_frame(tmp_path / "c.laz", GEO))
+
+
+def test_candidate_distances_compiled_equal_numpy():
+    """The compiled candidate distances are numpy's bit for bit, padding and NaN included."""
+    from orchardmap._evaluate_kernel import candidate_distances
+
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-20, 20, (30, 2))
+    x, y = rng.uniform(-25, 25, 5000), rng.uniform(-25, 25, 5000)
+    x[::97] = np.nan
+    cand = rng.integers(0, 31, (5000, 6))  # 30: no candidate
+    xy_pad = np.vstack([xy, [np.inf, np.inf]])
+    want = np.hypot(x[:, None] - xy_pad[cand, 0], y[:, None] - xy_pad[cand, 1])
+    want[~np.isfinite(want)] = np.inf
+    got = candidate_distances(x, y, xy[:, 0].copy(), xy[:, 1].copy(), cand)
+    assert np.isinf(got[::97]).all() and np.isinf(got[cand == 30]).all()
+    assert np.array_equal(got, want)

@@ -31,15 +31,18 @@ CLOUD_NAME = "cloud.las"
 
 
 def warm_up() -> None:
-    """Compile the numba kernels the demo runs (the simulator's and the ray walk), or load them
-    from numba's on-disk cache: ``make`` calls it once after installing, so the first demo does
-    not spend its time compiling."""
+    """Compile the numba kernels the demo runs (the simulator's, the ray walk, the height
+    accumulator's distances), or load them from numba's on-disk cache: ``make`` calls it once
+    after installing, so the first demo does not spend its time compiling."""
     import numpy as np
 
+    from orchardmap._evaluate_kernel import candidate_distances
     from orchardmap.rays import RaySums
     from orchardmap.simulate import compiled
 
     compiled.warm_up()
+    candidate_distances(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1),
+                        np.zeros((1, 1), np.int64))
     RaySums(0.25).add_timed(np.zeros(1), 0.0, 1.0, np.zeros((2, 3)), np.ones((1, 3)),
                             np.ones(1, bool))
 

@@ -414,6 +414,25 @@ class _BestPerGroup:
         return b <= cut[group]
 
 
+def _candidate_distances(x: np.ndarray, y: np.ndarray, xy: np.ndarray,
+                         cand: np.ndarray) -> np.ndarray:
+    """(N, k) distances (m) from each point to its candidate trees (``cand`` rows; the value
+    ``len(xy)`` is no candidate, at infinity); non-finite distances are infinite. Compiled
+    (``orchardmap._evaluate_kernel``); numpy gives the same bits where numba is missing."""
+    try:
+        from orchardmap._evaluate_kernel import candidate_distances
+    except ImportError:
+        xy_pad = np.vstack([xy, [np.inf, np.inf]])
+        dist = np.hypot(x[:, None] - xy_pad[cand, 0], y[:, None] - xy_pad[cand, 1])
+        dist[~np.isfinite(dist)] = np.inf
+        return dist
+    return candidate_distances(np.ascontiguousarray(x, np.float64),
+                               np.ascontiguousarray(y, np.float64),
+                               np.ascontiguousarray(xy[:, 0], np.float64),
+                               np.ascontiguousarray(xy[:, 1], np.float64),
+                               np.ascontiguousarray(cand, np.int64))
+
+
 def _row_neighbour_gaps(trees: Trees) -> tuple[np.ndarray, np.ndarray]:
     """Distance along the row (y) to the previous and next tree of the same row (inf at ends)."""
     prev = np.full(len(trees), np.inf)
@@ -560,9 +579,7 @@ class TreeHeightAccumulator:
         if pass_id is not None:
             pass_id = np.asarray(pass_id)[keep]
         k = self._k
-        xy_pad = np.vstack([self._xy, [np.inf, np.inf]])
-        dist = np.hypot(x[:, None] - xy_pad[cand, 0], y[:, None] - xy_pad[cand, 1])
-        dist[~np.isfinite(dist)] = np.inf
+        dist = _candidate_distances(x, y, self._xy, cand)
         idx = cand
         nearest = np.argmin(dist, axis=1)
         t_near = idx[np.arange(idx.shape[0]), nearest]
