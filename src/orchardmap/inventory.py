@@ -69,6 +69,7 @@ class InventoryParams:
     crown_reach_m: float = 0.3
     crown_check_from_m: float = 0.55
     lattice_tolerance: float = 0.3
+    crown_mass_fraction: float = 0.25
     small_fraction: float = 0.6
     branch_max_thickness_m: float = 0.6
     height_window_fraction: float = 0.3
@@ -512,18 +513,38 @@ def _planting_spacing(trunks_per_row, min_sep_m: float) -> float:
     return est
 
 
-def _near_lattice(v, keep, spacing_m, tolerance) -> np.ndarray | None:
-    """Mask of positions within ``tolerance`` spacings of the lattice ``a + s·k`` fitted (least
-    squares) to the kept positions; None with fewer than 4 kept."""
+def _lattice_dev(v, keep, spacing_m, iterations: int = 3) -> np.ndarray | None:
+    """Distance of every position ``v`` (metres along the row) from the row's planting lattice
+    ``a + s·k``, in spacings; the lattice fitted (least squares, positions more than 0.15
+    spacing off it left out and fitted again) to the kept positions. None with fewer than 4
+    kept."""
     kv = np.sort(v[keep])
     if kv.size < 4:
         return None
     k = np.round((kv - kv[0]) / spacing_m)
-    s, a = np.polyfit(k, kv, 1)
-    if not s > 0:
-        return None
-    dev = np.abs((v - a) / s - np.round((v - a) / s))
-    return dev <= tolerance
+    use = np.ones(kv.size, bool)
+    s, a = spacing_m, kv[0]
+    for _ in range(iterations):
+        if np.count_nonzero(use) < 3 or np.unique(k[use]).size < 2:
+            break
+        s, a = np.polyfit(k[use], kv[use], 1)
+        if not s > 0:
+            return None
+        use = np.abs((kv - a) / s - k) <= 0.15
+    return np.abs((v - a) / s - np.round((v - a) / s))
+
+
+def _line_dev(u, v, keep) -> np.ndarray:
+    """Across-row distance of every candidate from the line through the kept ones (least
+    squares ``u = c + d·v``, metres); from their median where fewer than 3 are kept."""
+    if np.count_nonzero(keep) < 3:
+        return np.abs(u - (float(np.median(u[keep])) if keep.any() else float(np.median(u))))
+    d, c = np.polyfit(v[keep], u[keep], 1)
+    r = u[keep] - (c + d * v[keep])
+    good = np.abs(r) <= 3.0 * _robust_sigma(r)
+    if np.count_nonzero(good) >= 3:
+        d, c = np.polyfit(v[keep][good], u[keep][good], 1)
+    return np.abs(u - (c + d * v))
 
 
 def _best_apart(v, score, min_sep_m) -> np.ndarray:
@@ -560,6 +581,92 @@ def _strongest_apart(v, strength, min_sep_m):
         if not np.any(keep & (np.abs(v - v[k]) < min_sep_m)):
             keep[k] = True
     return keep
+
+
+def _robust_sigma(r) -> float:
+    return max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-3) if r.size else 1.0
+
+
+def _grid_slope(rows, spacing_m: float, iterations: int = 4) -> tuple[float, bool]:
+    """The block's common slope ``s`` (``u = a_r + s·v`` in the block frame, radians ≈ tan) from
+    every row's trunks ``(u, v)`` (metres), and whether the planting grid gave it.
+
+    First the rows' common slope (one offset per row) with trunks more than 3 robust sigmas off
+    their row line left out. Where the trees of neighbouring rows stand at the same along-row
+    positions (a rectangular planting grid: each row's planting phase, corrected for the slope,
+    within 0.1 spacing of the others'), the along-row positions hold the bearing too:
+    ``v = b + spacing·k − s·u`` with ``k`` the tree's index in the common grid. Both equations
+    of every trunk are then solved together (weighted by their robust scatter, outliers out),
+    which adds the block's width to its length as lever arm. Staggered plantings and rows
+    of unequal phase keep the common slope."""
+    rows = [(np.asarray(u, np.float64), np.asarray(v, np.float64)) for u, v in rows]
+    rows = [(u, v) for u, v in rows if u.size >= 2]
+    if not rows:
+        return 0.0, False
+    nr = len(rows)
+    uu = np.concatenate([u for u, _ in rows])
+    vv = np.concatenate([v for _, v in rows])
+    rid = np.concatenate([np.full(u.size, r) for r, (u, _) in enumerate(rows)])
+    n = uu.size
+    # common slope: [a_0 .. a_{nr-1}, s]
+    ma = np.zeros((n, nr + 1))
+    ma[np.arange(n), rid] = 1.0
+    ma[:, nr] = vv
+    good = np.ones(n, bool)
+    slope = 0.0
+    for _ in range(iterations):
+        if np.count_nonzero(good) <= nr + 1:
+            break
+        sol = np.linalg.lstsq(ma[good], uu[good], rcond=None)[0]
+        slope = float(sol[nr])
+        r = uu - ma @ sol
+        good = np.abs(r) <= 3.0 * _robust_sigma(r[good])
+    if not (math.isfinite(spacing_m) and spacing_m > 0) or nr < 2 \
+            or min(u.size for u, _ in rows) < 3:
+        return slope, False
+    # each row's index of its trees and planting phase, the phases brought to one grid
+    k_row = [np.round((v - v.min()) / spacing_m) for _, v in rows]
+    u_row = np.array([float(np.mean(u)) for u, _ in rows])
+    phase = np.array([float(np.median(v - spacing_m * k)) for (_, v), k in zip(rows, k_row,
+                                                                              strict=True)])
+    c = phase + slope * u_row
+    shift = np.round((c - c[0]) / spacing_m)
+    res = c - c[0] - shift * spacing_m
+    res -= np.median(res)
+    if float(np.sqrt(np.mean(res ** 2))) > 0.1 * spacing_m:
+        return slope, False
+    kk = np.concatenate([k + q for k, q in zip(k_row, shift, strict=True)])
+    # [a_0 .. a_{nr-1}, b, spacing, s]; rows of u equations, then rows of v equations
+    m = np.zeros((2 * n, nr + 3))
+    m[np.arange(n), rid] = 1.0
+    m[:n, nr + 2] = vv
+    m[n:, nr] = 1.0
+    m[n:, nr + 1] = kk
+    m[n:, nr + 2] = -uu
+    y = np.r_[uu, vv]
+    w = np.r_[good, good].astype(np.float64)
+    grid_slope = slope
+    for _ in range(iterations):
+        if np.count_nonzero(w) <= nr + 3:
+            return slope, False
+        sol = np.linalg.lstsq(m * w[:, None], y * w, rcond=None)[0]
+        grid_slope = float(sol[nr + 2])
+        r = y - m @ sol
+        ok = w > 0
+        su = _robust_sigma(r[:n][ok[:n]])
+        sv = _robust_sigma(r[n:][ok[n:]])
+        w = np.r_[(np.abs(r[:n]) <= 3 * su) / su, (np.abs(r[n:]) <= 3 * sv) / sv]
+    return grid_slope, True
+
+
+def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams):
+    """Crown voxels over each trunk candidate: above the trunk band, within a quarter of the
+    planting spacing along the row and ``crown_half_width_m`` across it (counts, (n,))."""
+    top = band_lo + p.trunk_band_m
+    cm = (np.abs(u_all - ru) <= p.crown_half_width_m) & (h_all >= top) & (h_all <= p.crown_max_m)
+    cv = np.sort(w_all[cm])
+    half = 0.25 * spacing_m
+    return (np.searchsorted(cv, tv + half) - np.searchsorted(cv, tv - half)).astype(np.float64)
 
 
 def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angle, density,
@@ -624,17 +731,32 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             # of the rest, the set of trunks at least min_spacing apart with the highest total
             # score (a weed between two trunks does not push both out)
             sep = p.min_spacing_fraction * spacing0
-            keep = np.zeros(tv.size, bool)
-            sub = np.flatnonzero(ok)
-            keep[sub[_best_apart(tv[sub], lv[sub], sep)]] = True
-            # trees stand on the row's planting lattice: a candidate far off it (a post
-            # half-way between two vines, a weed) goes, and the set is chosen again
-            on = _near_lattice(tv, keep, spacing0, p.lattice_tolerance)
-            if on is not None and np.any(keep & ~on):
-                ok &= on
-                keep[:] = False
+
+            def choose(ok, sc, tv=tv, sep=sep):
+                keep = np.zeros(tv.size, bool)
                 sub = np.flatnonzero(ok)
-                keep[sub[_best_apart(tv[sub], lv[sub], sep)]] = True
+                keep[sub[_best_apart(tv[sub], sc[sub], sep)]] = True
+                return keep
+
+            keep = choose(ok, lv)
+            # a weed in an empty planting position has only the neighbours' crown edges over
+            # it: far less crown than over the row's trees
+            mass = _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing0, p)
+            if keep.any():
+                low = mass < p.crown_mass_fraction * float(np.median(mass[keep]))
+                if np.any(keep & low):
+                    ok &= ~low
+                    keep = choose(ok, lv)
+            # trees stand on the row's planting lattice and its line: a candidate far off
+            # the lattice (a post half-way between two vines, a weed) goes, and of two in
+            # one planting position the one nearer the lattice and the row line is the trunk
+            dev = _lattice_dev(tv, keep, spacing0)
+            if dev is not None:
+                du = _line_dev(tu, tv, keep)
+                eff = (lv * np.clip(1.0 - (dev / p.lattice_tolerance) ** 2, 0.0, None)
+                       * np.clip(1.0 - (du / p.trunk_half_width_m) ** 2, 0.0, None))
+                ok &= eff > 0
+                keep = choose(ok, eff)
             cleaned.append((ru, tu[keep], tv[keep], band_lo))
         trunks_per_row = cleaned
     else:
@@ -648,14 +770,11 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     if not keep_rows:
         return None
     del counts
-    # common slope of all rows (one bearing, an offset per row): u = a_r + s·v
-    num = den = 0.0
-    for _, tu, tv, _ in keep_rows:
-        if tu.size >= 2:
-            dv = tv - tv.mean()
-            num += float(np.sum(dv * (tu - tu.mean())))
-            den += float(np.sum(dv * dv))
-    slope = num / den if den > 0 else 0.0
+    # one bearing for the block from all its trunks: the planting grid where the rows' trees
+    # line up across the rows, else the rows' common slope (an offset per row)
+    slope, grid = _grid_slope([(t[1], t[2]) for t in keep_rows], spacing0)
+    if grid:
+        log.debug("block %d: bearing from the planting grid of %d rows", b, len(keep_rows))
     bearing2 = float(_fold180(bearing + math.degrees(math.atan(slope))))
     if len(keep_rows) == 1:
         messages.append(f"block {b}: a single row; no alleys between rows (its bearing comes "
