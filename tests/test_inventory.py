@@ -311,3 +311,61 @@ def test_cli_trees_and_guidance(tmp_path, sim_small):
     assert (tmp_path / "report" / "figures" / "fig_inventory.png").stat().st_size > 10_000
     r = runner.invoke(app, ["trees", str(tmp_path / "nope.parquet")])
     assert r.exit_code == 1 and "no such file" in r.output
+
+
+def _grid(slope, rows=6, per_row=25, spacing_m=1.5, row_spacing_m=4.5, sigma_m=0.0, seed=0,
+          stagger=False, drop=()):
+    """Trunks (u, v) per row of a rectangular planting grid turned by ``slope`` (u = a + s·v)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for r in range(rows):
+        k = np.arange(per_row, dtype=np.float64)
+        k = np.delete(k, [d for d in drop if d < per_row]) if r == 1 else k
+        big_u = r * row_spacing_m + rng.normal(0, sigma_m, k.size)
+        big_v = (k + (0.5 if stagger and r % 2 else 0.0)) * spacing_m + rng.normal(0, sigma_m,
+                                                                                  k.size)
+        # small rotation by atan(slope): u = U + s·V, v = V − s·U (to first order, exactly
+        # rotated here)
+        t = math.atan(slope)
+        out.append((big_u * math.cos(t) + big_v * math.sin(t),
+                    big_v * math.cos(t) - big_u * math.sin(t)))
+    return out
+
+
+def test_grid_slope_exact_outliers_and_staggered():
+    from orchardmap.inventory import _grid_slope
+
+    s0 = math.tan(math.radians(0.3))
+    s, grid = _grid_slope(_grid(s0, drop=(4, 11)), 1.5)
+    assert grid and s == pytest.approx(s0, abs=1e-9)
+    # a trunk half a metre off its row and one 0.6 m along it change nothing
+    rows = _grid(s0)
+    rows[2][0][7] += 0.5
+    rows[4][1][3] += 0.6
+    s, grid = _grid_slope(rows, 1.5)
+    assert grid and s == pytest.approx(s0, abs=1e-9)
+    # staggered rows (every other row half a spacing on): the rows' common slope alone
+    s, grid = _grid_slope(_grid(s0, stagger=True), 1.5)
+    assert not grid and s == pytest.approx(s0, abs=1e-9)
+
+
+def test_grid_slope_beats_the_rows_alone_with_planting_noise():
+    from orchardmap.inventory import _grid_slope
+
+    s0 = math.tan(math.radians(0.3))
+    err_grid, err_rows = [], []
+    for seed in range(200):
+        rows = _grid(s0, sigma_m=0.04, seed=seed)
+        s, grid = _grid_slope(rows, 1.5)
+        assert grid
+        err_grid.append(s - s0)
+        num = sum(float(np.sum((v - v.mean()) * (u - u.mean()))) for u, v in rows)
+        den = sum(float(np.sum((v - v.mean()) ** 2)) for _, v in rows)
+        err_rows.append(num / den - s0)
+    rms_grid = math.degrees(math.sqrt(np.mean(np.square(err_grid))))
+    rms_rows = math.degrees(math.sqrt(np.mean(np.square(err_rows))))
+    # the grid adds the block's 22.5 m width to the rows' 36 m length as lever arm (0.82 of
+    # the rows' alone in theory, 0.88 with the trimming and the grid's own unknowns)
+    assert rms_grid < 0.93 * rms_rows
+    assert rms_grid < 0.02
+

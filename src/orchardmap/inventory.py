@@ -655,7 +655,9 @@ def _grid_slope(rows, spacing_m: float, iterations: int = 4) -> tuple[float, boo
         ok = w > 0
         su = _robust_sigma(r[:n][ok[:n]])
         sv = _robust_sigma(r[n:][ok[n:]])
-        w = np.r_[(np.abs(r[:n]) <= 3 * su) / su, (np.abs(r[n:]) <= 3 * sv) / sv]
+        # a trunk off in either coordinate is out of both equations
+        inl = (np.abs(r[:n]) <= 3 * su) & (np.abs(r[n:]) <= 3 * sv)
+        w = np.r_[inl / su, inl / sv]
     return grid_slope, True
 
 
@@ -667,6 +669,61 @@ def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryPar
     cv = np.sort(w_all[cm])
     half = 0.25 * spacing_m
     return (np.searchsorted(cv, tv + half) - np.searchsorted(cv, tv - half)).astype(np.float64)
+
+
+def _crown_centres(tu, tv, u_all, w_all, h_all, from_h_m, half_width_m, spacing_m):
+    """Each tree's crown centre ``(u, v)`` (metres, the block frame): the middle of its crown
+    voxels' extent (2nd to 98th percentile) across and along the row, in the cell half-way to
+    each neighbour along the row and ``half_width_m`` across the row line; NaN without crown.
+    A hollow vase and a round citrus crown are centred over the trunk even where the trunk is
+    hidden."""
+    n = tv.size
+    cu = np.full(n, np.nan)
+    cv = np.full(n, np.nan)
+    if n == 0:
+        return cu, cv
+    order = np.argsort(tv)
+    vs = tv[order]
+    mid = (vs[1:] + vs[:-1]) / 2
+    half = 0.5 * spacing_m
+    lo = np.r_[vs[0] - half, mid]
+    hi = np.r_[mid, vs[-1] + half]
+    ru = float(np.median(tu))
+    m = (np.abs(u_all - ru) <= half_width_m) & (h_all >= from_h_m) & (w_all >= lo[0]) \
+        & (w_all < hi[-1])
+    uu, ww = u_all[m], w_all[m]
+    cell = np.minimum(np.searchsorted(hi, ww, side="right"), n - 1)
+    srt = np.argsort(cell, kind="stable")
+    bounds = np.searchsorted(cell[srt], np.arange(n + 1))
+    for c in range(n):  # one pass per tree
+        sel = srt[bounds[c]:bounds[c + 1]]
+        if sel.size < 10:
+            continue
+        qu = np.percentile(uu[sel], (2, 98))
+        qv = np.percentile(ww[sel], (2, 98))
+        cu[order[c]] = 0.5 * (qu[0] + qu[1])
+        cv[order[c]] = 0.5 * (qv[0] + qv[1])
+    return cu, cv
+
+
+def _grid_scatter(rows, spacing_m) -> float:
+    """Robust scatter (metres) of positions about their rows' lines (across) and planting
+    lattices (along), over rows of ``(u, v)``; inf when no row has 4 positions."""
+    res = []
+    for u, v in rows:
+        ok = np.isfinite(u) & np.isfinite(v)
+        if np.count_nonzero(ok) < 4:
+            continue
+        u, v = u[ok], v[ok]
+        keep = np.ones(u.size, bool)
+        res.append(_line_dev(u, v, keep))
+        dev = _lattice_dev(v, keep, spacing_m)
+        if dev is not None:
+            res.append(dev * spacing_m)
+    if not res:
+        return math.inf
+    r = np.concatenate(res)
+    return 1.4826 * float(np.median(r))
 
 
 def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angle, density,
@@ -770,6 +827,24 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     if not keep_rows:
         return None
     del counts
+    # where the crowns' centres sit closer to the planting grid than the trunks found (trunks
+    # hidden under low crowns, weeds at their foot), the trees stand at their crown centres
+    if math.isfinite(spacing0):
+        centres = []
+        for _ru, tu, tv, band_lo in keep_rows:
+            cw = p.crown_half_width_m
+            centres.append(_crown_centres(tu, tv, u_all, w_all, h_all, band_lo + p.trunk_band_m,
+                                          cw, spacing0))
+        s_trunk = _grid_scatter([(t[1], t[2]) for t in keep_rows], spacing0)
+        s_crown = _grid_scatter(centres, spacing0)
+        if s_crown < s_trunk:
+            messages.append(f"block {b}: trees placed at their crown centres (they sit "
+                            f"{s_crown * 100:.0f} cm from the planting grid, the trunks found "
+                            f"{s_trunk * 100:.0f} cm)")
+            keep_rows = [(ru, np.where(np.isfinite(cu), cu, tu), np.where(np.isfinite(cv), cv, tv),
+                          band_lo)
+                         for (ru, tu, tv, band_lo), (cu, cv) in zip(keep_rows, centres,
+                                                                    strict=True)]
     # one bearing for the block from all its trunks: the planting grid where the rows' trees
     # line up across the rows, else the rows' common slope (an offset per row)
     slope, grid = _grid_slope([(t[1], t[2]) for t in keep_rows], spacing0)
