@@ -74,6 +74,7 @@ class InventoryParams:
     branch_max_thickness_m: float = 0.6
     height_window_fraction: float = 0.3
     branch_min_offset_m: float = 0.15
+    overhang_step_m: float = 0.25
     bearing_step_deg: float = 0.05
 
 
@@ -915,6 +916,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         stats["top_z"] = _tops_without_branches(cell[near], all_v, u_all[cand][near],
                                                 w_all[cand][near], z_top[gi][near], v_m,
                                                 stats["top_z"], is_miss, p)
+        stats["top_z"] = _tops_without_overhang(cell[near], all_v, w_all[cand][near],
+                                                z_top[gi][near], v_m, stats["top_z"], is_miss,
+                                                p.height_window_fraction * half * 2, p)
         base_e, base_n = _unrotate(all_u, all_v, bearing2)
         base_x, base_y, _ = enu2row(base_e, base_n, np.zeros(all_v.size), map_angle)
         heights = stats["top_z"] - ground_fn(base_x, base_y)
@@ -1005,6 +1009,49 @@ def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: Inven
             drop = floating & (lev >= lev[cluster].min())
             if np.any(~drop):
                 out[c] = float(np.max(ztop[sel][~drop]))
+    return out
+
+
+def _tops_without_overhang(cell, tree_v, w, ztop, v_m, top, is_miss, window_m,
+                           p: InventoryParams):
+    """Each tree's top, leaving out a taller neighbour's branch resting on its crown.
+
+    A branch lying on a shorter tree's crown (too close to it for an empty voxel level between)
+    shows in the tree's along-row top profile (the highest voxel top per voxel-wide slice, over
+    the whole crown across the row): the profile's highest slice is at the window's end towards
+    the taller neighbour and stays high from there, then drops by more than
+    ``overhang_step_m`` from one slice to the next; the tree's own top is the highest slice
+    beyond that drop. One pass per tree."""
+    out = top.copy()
+    order = np.argsort(cell, kind="stable")
+    bounds = np.searchsorted(cell[order], np.arange(tree_v.size + 1))
+    nb_bins = int(round(window_m / v_m))
+    if nb_bins < 2:
+        return out
+    for c in range(tree_v.size):
+        if is_miss[c] or not np.isfinite(top[c]):
+            continue
+        sel = order[bounds[c]:bounds[c + 1]]
+        if sel.size < 5:
+            continue
+        q = np.clip(np.round((w[sel] - tree_v[c]) / v_m).astype(np.int64), -nb_bins, nb_bins)
+        prof = np.full(2 * nb_bins + 1, -np.inf)
+        np.maximum.at(prof, q + nb_bins, ztop[sel])
+        prof = prof[np.isfinite(prof)]  # the window's ends: its last slices with voxels
+        if prof.size < 3:
+            continue
+        hi = prof >= prof.max() - 1e-6
+        if hi[0] == hi[-1]:
+            continue  # the highest slices inside the window (or at both ends): its own top
+        side = 1 if hi[-1] else -1
+        nb = c + side
+        if nb < 0 or nb >= tree_v.size or not np.isfinite(top[nb]) or top[nb] <= top[c] - v_m:
+            continue
+        seq = prof[::-1] if side > 0 else prof  # from the neighbour's end inwards
+        steps = np.flatnonzero(seq[:-1] - seq[1:] > p.overhang_step_m)
+        if steps.size == 0 or seq.size - steps[0] - 1 < 2:
+            continue
+        out[c] = float(np.max(seq[steps[0] + 1:]))
     return out
 
 
