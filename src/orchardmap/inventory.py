@@ -76,6 +76,7 @@ class InventoryParams:
     branch_min_offset_m: float = 0.15
     overhang_step_m: float = 0.25
     bearing_step_deg: float = 0.05
+    bearing_repeat_deg: float = 0.1
 
 
 @dataclass
@@ -310,8 +311,24 @@ def find_inventory(vmap, params: InventoryParams | None = None, ground_fn=None,
             idx_b = np.flatnonzero(inb)[own]
         else:
             idx_b = np.flatnonzero(inb)
-        blk = _analyse_block(b, bearing, idx_b, e, n, hz, z_top, counts, ground_fn,
-                             float(vmap.row_angle_deg), density, v, p, messages)
+        # the canopy's profile gives the bearing to a few tenths of a degree where crowns
+        # spread wide (a vase's scaffolds), and rows looked for in a frame that far off are
+        # smeared across their trunk windows: the block is analysed again in the bearing its
+        # trunks give until that changes by less than bearing_repeat_deg
+        said: list[str] = []
+        blk = None
+        for _ in range(3):
+            said = []
+            nxt = _analyse_block(b, bearing, idx_b, e, n, hz, z_top, counts, ground_fn,
+                                 float(vmap.row_angle_deg), density, v, p, said)
+            if nxt is None:
+                break
+            blk = nxt
+            turn = abs(((blk[0].bearing_deg - bearing) + 90.0) % 180.0 - 90.0)
+            if turn < p.bearing_repeat_deg:
+                break
+            bearing = blk[0].bearing_deg
+        messages.extend(said)
         if blk is None:
             continue
         block, btrees, bgaps = blk
