@@ -69,11 +69,14 @@ class InventoryParams:
     crown_reach_m: float = 0.3
     crown_check_from_m: float = 0.55
     lattice_tolerance: float = 0.3
+    crown_mass_fraction: float = 0.25
     small_fraction: float = 0.6
     branch_max_thickness_m: float = 0.6
     height_window_fraction: float = 0.3
     branch_min_offset_m: float = 0.15
+    overhang_step_m: float = 0.25
     bearing_step_deg: float = 0.05
+    bearing_repeat_deg: float = 0.1
 
 
 @dataclass
@@ -308,8 +311,24 @@ def find_inventory(vmap, params: InventoryParams | None = None, ground_fn=None,
             idx_b = np.flatnonzero(inb)[own]
         else:
             idx_b = np.flatnonzero(inb)
-        blk = _analyse_block(b, bearing, idx_b, e, n, hz, z_top, counts, ground_fn,
-                             float(vmap.row_angle_deg), density, v, p, messages)
+        # the canopy's profile gives the bearing to a few tenths of a degree where crowns
+        # spread wide (a vase's scaffolds), and rows looked for in a frame that far off are
+        # smeared across their trunk windows: the block is analysed again in the bearing its
+        # trunks give until that changes by less than bearing_repeat_deg
+        said: list[str] = []
+        blk = None
+        for _ in range(3):
+            said = []
+            nxt = _analyse_block(b, bearing, idx_b, e, n, hz, z_top, counts, ground_fn,
+                                 float(vmap.row_angle_deg), density, v, p, said)
+            if nxt is None:
+                break
+            blk = nxt
+            turn = abs(((blk[0].bearing_deg - bearing) + 90.0) % 180.0 - 90.0)
+            if turn < p.bearing_repeat_deg:
+                break
+            bearing = blk[0].bearing_deg
+        messages.extend(said)
         if blk is None:
             continue
         block, btrees, bgaps = blk
@@ -512,18 +531,38 @@ def _planting_spacing(trunks_per_row, min_sep_m: float) -> float:
     return est
 
 
-def _near_lattice(v, keep, spacing_m, tolerance) -> np.ndarray | None:
-    """Mask of positions within ``tolerance`` spacings of the lattice ``a + s·k`` fitted (least
-    squares) to the kept positions; None with fewer than 4 kept."""
+def _lattice_dev(v, keep, spacing_m, iterations: int = 3) -> np.ndarray | None:
+    """Distance of every position ``v`` (metres along the row) from the row's planting lattice
+    ``a + s·k``, in spacings; the lattice fitted (least squares, positions more than 0.15
+    spacing off it left out and fitted again) to the kept positions. None with fewer than 4
+    kept."""
     kv = np.sort(v[keep])
     if kv.size < 4:
         return None
     k = np.round((kv - kv[0]) / spacing_m)
-    s, a = np.polyfit(k, kv, 1)
-    if not s > 0:
-        return None
-    dev = np.abs((v - a) / s - np.round((v - a) / s))
-    return dev <= tolerance
+    use = np.ones(kv.size, bool)
+    s, a = spacing_m, kv[0]
+    for _ in range(iterations):
+        if np.count_nonzero(use) < 3 or np.unique(k[use]).size < 2:
+            break
+        s, a = np.polyfit(k[use], kv[use], 1)
+        if not s > 0:
+            return None
+        use = np.abs((kv - a) / s - k) <= 0.15
+    return np.abs((v - a) / s - np.round((v - a) / s))
+
+
+def _line_dev(u, v, keep) -> np.ndarray:
+    """Across-row distance of every candidate from the line through the kept ones (least
+    squares ``u = c + d·v``, metres); from their median where fewer than 3 are kept."""
+    if np.count_nonzero(keep) < 3:
+        return np.abs(u - (float(np.median(u[keep])) if keep.any() else float(np.median(u))))
+    d, c = np.polyfit(v[keep], u[keep], 1)
+    r = u[keep] - (c + d * v[keep])
+    good = np.abs(r) <= 3.0 * _robust_sigma(r)
+    if np.count_nonzero(good) >= 3:
+        d, c = np.polyfit(v[keep][good], u[keep][good], 1)
+    return np.abs(u - (c + d * v))
 
 
 def _best_apart(v, score, min_sep_m) -> np.ndarray:
@@ -560,6 +599,149 @@ def _strongest_apart(v, strength, min_sep_m):
         if not np.any(keep & (np.abs(v - v[k]) < min_sep_m)):
             keep[k] = True
     return keep
+
+
+def _robust_sigma(r) -> float:
+    return max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-3) if r.size else 1.0
+
+
+def _grid_slope(rows, spacing_m: float, iterations: int = 4) -> tuple[float, bool]:
+    """The block's common slope ``s`` (``u = a_r + s·v`` in the block frame, radians ≈ tan) from
+    every row's trunks ``(u, v)`` (metres), and whether the planting grid gave it.
+
+    First the rows' common slope (one offset per row) with trunks more than 3 robust sigmas off
+    their row line left out. Where the trees of neighbouring rows stand at the same along-row
+    positions (a rectangular planting grid: each row's planting phase, corrected for the slope,
+    within 0.1 spacing of the others'), the along-row positions hold the bearing too:
+    ``v = b + spacing·k − s·u`` with ``k`` the tree's index in the common grid. Both equations
+    of every trunk are then solved together (weighted by their robust scatter, outliers out),
+    which adds the block's width to its length as lever arm. Staggered plantings and rows
+    of unequal phase keep the common slope."""
+    rows = [(np.asarray(u, np.float64), np.asarray(v, np.float64)) for u, v in rows]
+    rows = [(u, v) for u, v in rows if u.size >= 2]
+    if not rows:
+        return 0.0, False
+    nr = len(rows)
+    uu = np.concatenate([u for u, _ in rows])
+    vv = np.concatenate([v for _, v in rows])
+    rid = np.concatenate([np.full(u.size, r) for r, (u, _) in enumerate(rows)])
+    n = uu.size
+    # common slope: [a_0 .. a_{nr-1}, s]
+    ma = np.zeros((n, nr + 1))
+    ma[np.arange(n), rid] = 1.0
+    ma[:, nr] = vv
+    good = np.ones(n, bool)
+    slope = 0.0
+    for _ in range(iterations):
+        if np.count_nonzero(good) <= nr + 1:
+            break
+        sol = np.linalg.lstsq(ma[good], uu[good], rcond=None)[0]
+        slope = float(sol[nr])
+        r = uu - ma @ sol
+        good = np.abs(r) <= 3.0 * _robust_sigma(r[good])
+    if not (math.isfinite(spacing_m) and spacing_m > 0) or nr < 2 \
+            or min(u.size for u, _ in rows) < 3:
+        return slope, False
+    # each row's index of its trees and planting phase, the phases brought to one grid
+    k_row = [np.round((v - v.min()) / spacing_m) for _, v in rows]
+    u_row = np.array([float(np.mean(u)) for u, _ in rows])
+    phase = np.array([float(np.median(v - spacing_m * k)) for (_, v), k in zip(rows, k_row,
+                                                                              strict=True)])
+    c = phase + slope * u_row
+    shift = np.round((c - c[0]) / spacing_m)
+    res = c - c[0] - shift * spacing_m
+    res -= np.median(res)
+    if float(np.sqrt(np.mean(res ** 2))) > 0.1 * spacing_m:
+        return slope, False
+    kk = np.concatenate([k + q for k, q in zip(k_row, shift, strict=True)])
+    # [a_0 .. a_{nr-1}, b, spacing, s]; rows of u equations, then rows of v equations
+    m = np.zeros((2 * n, nr + 3))
+    m[np.arange(n), rid] = 1.0
+    m[:n, nr + 2] = vv
+    m[n:, nr] = 1.0
+    m[n:, nr + 1] = kk
+    m[n:, nr + 2] = -uu
+    y = np.r_[uu, vv]
+    w = np.r_[good, good].astype(np.float64)
+    grid_slope = slope
+    for _ in range(iterations):
+        if np.count_nonzero(w) <= nr + 3:
+            return slope, False
+        sol = np.linalg.lstsq(m * w[:, None], y * w, rcond=None)[0]
+        grid_slope = float(sol[nr + 2])
+        r = y - m @ sol
+        ok = w > 0
+        su = _robust_sigma(r[:n][ok[:n]])
+        sv = _robust_sigma(r[n:][ok[n:]])
+        # a trunk off in either coordinate is out of both equations
+        inl = (np.abs(r[:n]) <= 3 * su) & (np.abs(r[n:]) <= 3 * sv)
+        w = np.r_[inl / su, inl / sv]
+    return grid_slope, True
+
+
+def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams):
+    """Crown voxels over each trunk candidate: above the trunk band, within a quarter of the
+    planting spacing along the row and ``crown_half_width_m`` across it (counts, (n,))."""
+    top = band_lo + p.trunk_band_m
+    cm = (np.abs(u_all - ru) <= p.crown_half_width_m) & (h_all >= top) & (h_all <= p.crown_max_m)
+    cv = np.sort(w_all[cm])
+    half = 0.25 * spacing_m
+    return (np.searchsorted(cv, tv + half) - np.searchsorted(cv, tv - half)).astype(np.float64)
+
+
+def _crown_centres(tu, tv, u_all, w_all, h_all, from_h_m, half_width_m, spacing_m):
+    """Each tree's crown centre ``(u, v)`` (metres, the block frame): the middle of its crown
+    voxels' extent (2nd to 98th percentile) across and along the row, in the cell half-way to
+    each neighbour along the row and ``half_width_m`` across the row line; NaN without crown.
+    A hollow vase and a round citrus crown are centred over the trunk even where the trunk is
+    hidden."""
+    n = tv.size
+    cu = np.full(n, np.nan)
+    cv = np.full(n, np.nan)
+    if n == 0:
+        return cu, cv
+    order = np.argsort(tv)
+    vs = tv[order]
+    mid = (vs[1:] + vs[:-1]) / 2
+    half = 0.5 * spacing_m
+    lo = np.r_[vs[0] - half, mid]
+    hi = np.r_[mid, vs[-1] + half]
+    ru = float(np.median(tu))
+    m = (np.abs(u_all - ru) <= half_width_m) & (h_all >= from_h_m) & (w_all >= lo[0]) \
+        & (w_all < hi[-1])
+    uu, ww = u_all[m], w_all[m]
+    cell = np.minimum(np.searchsorted(hi, ww, side="right"), n - 1)
+    srt = np.argsort(cell, kind="stable")
+    bounds = np.searchsorted(cell[srt], np.arange(n + 1))
+    for c in range(n):  # one pass per tree
+        sel = srt[bounds[c]:bounds[c + 1]]
+        if sel.size < 10:
+            continue
+        qu = np.percentile(uu[sel], (2, 98))
+        qv = np.percentile(ww[sel], (2, 98))
+        cu[order[c]] = 0.5 * (qu[0] + qu[1])
+        cv[order[c]] = 0.5 * (qv[0] + qv[1])
+    return cu, cv
+
+
+def _grid_scatter(rows, spacing_m) -> float:
+    """Robust scatter (metres) of positions about their rows' lines (across) and planting
+    lattices (along), over rows of ``(u, v)``; inf when no row has 4 positions."""
+    res = []
+    for u, v in rows:
+        ok = np.isfinite(u) & np.isfinite(v)
+        if np.count_nonzero(ok) < 4:
+            continue
+        u, v = u[ok], v[ok]
+        keep = np.ones(u.size, bool)
+        res.append(_line_dev(u, v, keep))
+        dev = _lattice_dev(v, keep, spacing_m)
+        if dev is not None:
+            res.append(dev * spacing_m)
+    if not res:
+        return math.inf
+    r = np.concatenate(res)
+    return 1.4826 * float(np.median(r))
 
 
 def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angle, density,
@@ -624,17 +806,32 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             # of the rest, the set of trunks at least min_spacing apart with the highest total
             # score (a weed between two trunks does not push both out)
             sep = p.min_spacing_fraction * spacing0
-            keep = np.zeros(tv.size, bool)
-            sub = np.flatnonzero(ok)
-            keep[sub[_best_apart(tv[sub], lv[sub], sep)]] = True
-            # trees stand on the row's planting lattice: a candidate far off it (a post
-            # half-way between two vines, a weed) goes, and the set is chosen again
-            on = _near_lattice(tv, keep, spacing0, p.lattice_tolerance)
-            if on is not None and np.any(keep & ~on):
-                ok &= on
-                keep[:] = False
+
+            def choose(ok, sc, tv=tv, sep=sep):
+                keep = np.zeros(tv.size, bool)
                 sub = np.flatnonzero(ok)
-                keep[sub[_best_apart(tv[sub], lv[sub], sep)]] = True
+                keep[sub[_best_apart(tv[sub], sc[sub], sep)]] = True
+                return keep
+
+            keep = choose(ok, lv)
+            # a weed in an empty planting position has only the neighbours' crown edges over
+            # it: far less crown than over the row's trees
+            mass = _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing0, p)
+            if keep.any():
+                low = mass < p.crown_mass_fraction * float(np.median(mass[keep]))
+                if np.any(keep & low):
+                    ok &= ~low
+                    keep = choose(ok, lv)
+            # trees stand on the row's planting lattice and its line: a candidate far off
+            # the lattice (a post half-way between two vines, a weed) goes, and of two in
+            # one planting position the one nearer the lattice and the row line is the trunk
+            dev = _lattice_dev(tv, keep, spacing0)
+            if dev is not None:
+                du = _line_dev(tu, tv, keep)
+                eff = (lv * np.clip(1.0 - (dev / p.lattice_tolerance) ** 2, 0.0, None)
+                       * np.clip(1.0 - (du / p.trunk_half_width_m) ** 2, 0.0, None))
+                ok &= eff > 0
+                keep = choose(ok, eff)
             cleaned.append((ru, tu[keep], tv[keep], band_lo))
         trunks_per_row = cleaned
     else:
@@ -648,14 +845,29 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     if not keep_rows:
         return None
     del counts
-    # common slope of all rows (one bearing, an offset per row): u = a_r + s·v
-    num = den = 0.0
-    for _, tu, tv, _ in keep_rows:
-        if tu.size >= 2:
-            dv = tv - tv.mean()
-            num += float(np.sum(dv * (tu - tu.mean())))
-            den += float(np.sum(dv * dv))
-    slope = num / den if den > 0 else 0.0
+    # where the crowns' centres sit closer to the planting grid than the trunks found (trunks
+    # hidden under low crowns, weeds at their foot), the trees stand at their crown centres
+    if math.isfinite(spacing0):
+        centres = []
+        for _ru, tu, tv, band_lo in keep_rows:
+            cw = p.crown_half_width_m
+            centres.append(_crown_centres(tu, tv, u_all, w_all, h_all, band_lo + p.trunk_band_m,
+                                          cw, spacing0))
+        s_trunk = _grid_scatter([(t[1], t[2]) for t in keep_rows], spacing0)
+        s_crown = _grid_scatter(centres, spacing0)
+        if s_crown < s_trunk:
+            messages.append(f"block {b}: trees placed at their crown centres (they sit "
+                            f"{s_crown * 100:.0f} cm from the planting grid, the trunks found "
+                            f"{s_trunk * 100:.0f} cm)")
+            keep_rows = [(ru, np.where(np.isfinite(cu), cu, tu), np.where(np.isfinite(cv), cv, tv),
+                          band_lo)
+                         for (ru, tu, tv, band_lo), (cu, cv) in zip(keep_rows, centres,
+                                                                    strict=True)]
+    # one bearing for the block from all its trunks: the planting grid where the rows' trees
+    # line up across the rows, else the rows' common slope (an offset per row)
+    slope, grid = _grid_slope([(t[1], t[2]) for t in keep_rows], spacing0)
+    if grid:
+        log.debug("block %d: bearing from the planting grid of %d rows", b, len(keep_rows))
     bearing2 = float(_fold180(bearing + math.degrees(math.atan(slope))))
     if len(keep_rows) == 1:
         messages.append(f"block {b}: a single row; no alleys between rows (its bearing comes "
@@ -721,6 +933,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         stats["top_z"] = _tops_without_branches(cell[near], all_v, u_all[cand][near],
                                                 w_all[cand][near], z_top[gi][near], v_m,
                                                 stats["top_z"], is_miss, p)
+        stats["top_z"] = _tops_without_overhang(cell[near], all_v, w_all[cand][near],
+                                                z_top[gi][near], v_m, stats["top_z"], is_miss,
+                                                p.height_window_fraction * half * 2, p)
         base_e, base_n = _unrotate(all_u, all_v, bearing2)
         base_x, base_y, _ = enu2row(base_e, base_n, np.zeros(all_v.size), map_angle)
         heights = stats["top_z"] - ground_fn(base_x, base_y)
@@ -811,6 +1026,49 @@ def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: Inven
             drop = floating & (lev >= lev[cluster].min())
             if np.any(~drop):
                 out[c] = float(np.max(ztop[sel][~drop]))
+    return out
+
+
+def _tops_without_overhang(cell, tree_v, w, ztop, v_m, top, is_miss, window_m,
+                           p: InventoryParams):
+    """Each tree's top, leaving out a taller neighbour's branch resting on its crown.
+
+    A branch lying on a shorter tree's crown (too close to it for an empty voxel level between)
+    shows in the tree's along-row top profile (the highest voxel top per voxel-wide slice, over
+    the whole crown across the row): the profile's highest slice is at the window's end towards
+    the taller neighbour and stays high from there, then drops by more than
+    ``overhang_step_m`` from one slice to the next; the tree's own top is the highest slice
+    beyond that drop. One pass per tree."""
+    out = top.copy()
+    order = np.argsort(cell, kind="stable")
+    bounds = np.searchsorted(cell[order], np.arange(tree_v.size + 1))
+    nb_bins = int(round(window_m / v_m))
+    if nb_bins < 2:
+        return out
+    for c in range(tree_v.size):
+        if is_miss[c] or not np.isfinite(top[c]):
+            continue
+        sel = order[bounds[c]:bounds[c + 1]]
+        if sel.size < 5:
+            continue
+        q = np.clip(np.round((w[sel] - tree_v[c]) / v_m).astype(np.int64), -nb_bins, nb_bins)
+        prof = np.full(2 * nb_bins + 1, -np.inf)
+        np.maximum.at(prof, q + nb_bins, ztop[sel])
+        prof = prof[np.isfinite(prof)]  # the window's ends: its last slices with voxels
+        if prof.size < 3:
+            continue
+        hi = prof >= prof.max() - 1e-6
+        if hi[0] == hi[-1]:
+            continue  # the highest slices inside the window (or at both ends): its own top
+        side = 1 if hi[-1] else -1
+        nb = c + side
+        if nb < 0 or nb >= tree_v.size or not np.isfinite(top[nb]) or top[nb] <= top[c] - v_m:
+            continue
+        seq = prof[::-1] if side > 0 else prof  # from the neighbour's end inwards
+        steps = np.flatnonzero(seq[:-1] - seq[1:] > p.overhang_step_m)
+        if steps.size == 0 or seq.size - steps[0] - 1 < 2:
+            continue
+        out[c] = float(np.max(seq[steps[0] + 1:]))
     return out
 
 
