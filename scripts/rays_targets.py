@@ -8,7 +8,11 @@ Usage (maps built with ``orchardmap build SIM/scan.pcap -o SIM/map.parquet``)::
 ``speed``: per-voxel PAD median absolute relative difference between the first and the last
 drive (``|a − b| / a``, a = the slowest drive; infinite where a = 0 < b) on voxels with at
 least 20 pulses in both and plant in either, and the block totals (Σ PAD · voxel volume
-over observed voxels) of every drive relative to the first.
+over observed voxels, with the uncapped estimate that sums without bias, and with the capped
+per-voxel value for comparison) of every drive relative to the first. Voxel by voxel
+comparison needs one grid: build the later drives with the first one's origin and row angle
+(``orchardmap build ... --origin LAT,LON,H --row-angle DEG``, the values in its metadata);
+maps on different grids are refused.
 ``truth``: per-voxel PAD R² against the simulator's true PAD (voxel means, crowns and
 branches) on the observed voxels of the tree-row strips above the weeds, and per-tree total
 plant area (voxels assigned to the nearest tree of their row) against the same truth grid and
@@ -33,8 +37,19 @@ def _map(folder: str) -> VoxelMap:
     return VoxelMap.load(Path(folder) / "map.parquet")
 
 
+def _same_grid(maps, folders) -> None:
+    m0 = maps[0]
+    for m, f in zip(maps[1:], folders[1:], strict=True):
+        if (m.voxel_m, m.origin, m.row_angle_deg) != (m0.voxel_m, m0.origin, m0.row_angle_deg):
+            o = m0.origin
+            sys.exit(f"{f}: not on the grid of {folders[0]} (voxel, origin or row angle differ); "
+                     f"build it with --origin {o['lat']!r},{o['lon']!r},{o['h']!r} "
+                     f"--row-angle {m0.row_angle_deg!r}")
+
+
 def speed(folders: list[str]) -> dict:
     maps = [_map(f) for f in folders]
+    _same_grid(maps, folders)
     tabs = [m.ray_voxels() for m in maps]
     vol = maps[0].voxel_m ** 3
     a, b = tabs[0], tabs[-1]
@@ -49,7 +64,16 @@ def speed(folders: list[str]) -> dict:
     # |a − b| / a over every voxel with plant in either drive (a = 0 < b counts as infinite)
     with np.errstate(divide="ignore"):
         rel = np.abs(pa - pb)[plant] / pa[plant]
-    totals = [float(np.nansum(t["pad_m2_m3"]) * vol) for t in tabs]
+    totals = [float(np.nansum(t["pad_uncapped_m2_m3"]) * vol) for t in tabs]
+    totals_capped = [float(np.nansum(t["pad_m2_m3"]) * vol) for t in tabs]
+    # the per-voxel spread by the slowest drive's hits (sampling noise shrinks as hits grow)
+    ha = a["hits"][ia][sel][plant]
+    by_hits = {}
+    for lo, hi in ((0, 1), (1, 5), (5, 20), (20, 50), (50, 1 << 31)):
+        m_ = (ha >= lo) & (ha < hi)
+        if m_.any():
+            by_hits[f"{lo}-{hi - 1 if hi < 1 << 31 else ''}"] = {
+                "voxels": int(m_.sum()), "median_abs_rel_diff": round(float(np.median(rel[m_])), 4)}
     counts = [int(t["count"].sum()) for t in tabs]
     # the same totals over the voxels every drive observed
     keys = [pack_keys(t["i"], t["j"], t["k"])[t["state"] != STATE_UNOBSERVED] for t in tabs]
@@ -60,15 +84,19 @@ def speed(folders: list[str]) -> dict:
     for t in tabs:
         k = pack_keys(t["i"], t["j"], t["k"])
         pos = np.searchsorted(k, common)
-        tot_common.append(float(np.nansum(t["pad_m2_m3"][pos]) * vol))
+        tot_common.append(float(np.nansum(t["pad_uncapped_m2_m3"][pos]) * vol))
     return {
         "drives": folders,
         "voxels_compared": int(np.count_nonzero(plant)),
         "voxels_compared_plant_in_slowest": int(np.count_nonzero(plant & both)),
         "median_abs_rel_diff_first_last": round(float(np.median(rel)), 4),
         "median_ratio_last_first": round(float(np.median(pb[plant & both] / pa[plant & both])), 4),
+        "median_abs_rel_diff_by_hits_in_first": by_hits,
         "block_total_m2": [round(t, 2) for t in totals],
         "block_total_rel_to_first": [round(t / totals[0] - 1, 4) for t in totals],
+        "block_total_capped_m2": [round(t, 2) for t in totals_capped],
+        "block_total_capped_rel_to_first": [round(t / totals_capped[0] - 1, 4)
+                                            for t in totals_capped],
         "block_total_common_observed_m2": [round(t, 2) for t in tot_common],
         "block_total_common_rel_to_first": [round(t / tot_common[0] - 1, 4) for t in tot_common],
         "point_counts": counts,
@@ -133,15 +161,18 @@ def truth(folder: str) -> dict:
     # voxels of the cells no ray entered are absent from the map: the truth grid over them is
     # the part the map cannot see
     vol = v ** 3
-    est_all = np.nan_to_num(t["pad_m2_m3"][zone_all].astype(np.float64))
+    est_all = np.nan_to_num(t["pad_uncapped_m2_m3"][zone_all].astype(np.float64))
     n = len(trees)
     est_tree = np.bincount(slot[zone_all], weights=est_all * vol, minlength=n)
+    capped = np.nan_to_num(t["pad_m2_m3"][zone_all].astype(np.float64))
+    capped_tree = np.bincount(slot[zone_all], weights=capped * vol, minlength=n)
     grid_tree = np.bincount(slot[zone_all], weights=tz * vol, minlength=n)
     ana = true_tree_plant_area(folder)
     ana_tree = ana["total_m2"]
     ids = np.flatnonzero(present)
     rel_grid = est_tree[ids] / grid_tree[ids] - 1
     rel_ana = est_tree[ids] / ana_tree[ids] - 1
+    rel_capped = capped_tree[ids] / grid_tree[ids] - 1
     return {
         "drive": folder,
         "voxel_m": v,
@@ -155,6 +186,11 @@ def truth(folder: str) -> dict:
             "median_abs": round(float(np.median(np.abs(rel_grid))), 4),
             "mean": round(float(np.mean(rel_grid)), 4),
             "within_15pct": int(np.count_nonzero(np.abs(rel_grid) <= 0.15)),
+        },
+        "tree_area_capped_rel_err_vs_grid": {
+            "max_abs": round(float(np.max(np.abs(rel_capped))), 4),
+            "mean": round(float(np.mean(rel_capped)), 4),
+            "within_15pct": int(np.count_nonzero(np.abs(rel_capped) <= 0.15)),
         },
         "tree_area_rel_err_vs_analytic": {
             "max_abs": round(float(np.max(np.abs(rel_ana))), 4),

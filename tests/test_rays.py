@@ -13,6 +13,7 @@ from orchardmap.rays import (
     RaySums,
     attenuation_fpl_per_m,
     pad_m2_m3,
+    pad_uncapped_m2_m3,
     transmittance,
     walk_rays,
 )
@@ -87,6 +88,25 @@ def test_bias_corrected_mle_reduces_to_one_minus_one_over_n():
     assert pad_m2_m3(40, 40, 1.0, 1.0) == 5.0  # capped
     assert transmittance(ni, n) == pytest.approx(0.75)
     assert np.isnan(attenuation_fpl_per_m(0, 0, 0.0, 0.0))
+
+
+def test_uncapped_pad_sums_without_bias_at_few_pulses():
+    """A dense voxel (PAD 6 m²/m³, over the 5 cap) seen by 5 to 80 rays of 0.25 m path: the
+    mean of the uncapped estimates is the truth at every pulse count, the capped mean falls
+    short, and the more so the fewer the rays (what a faster drive gives a voxel)."""
+    rng = np.random.default_rng(11)
+    lam, z, reps = 3.0, 0.25, 40_000
+    capped_mean = []
+    for n in (5, 20, 80):
+        x = rng.exponential(1 / lam, (reps, n))
+        hit = x < z
+        path = np.minimum(x, z)
+        args = (hit.sum(1), np.full(reps, n), path.sum(1), (path * hit).sum(1))
+        assert np.mean(pad_uncapped_m2_m3(*args)) == pytest.approx(2 * lam, rel=0.02)
+        capped_mean.append(float(np.mean(pad_m2_m3(*args))))
+    assert capped_mean[0] < capped_mean[1] < capped_mean[2] < 5.0
+    assert np.isnan(pad_uncapped_m2_m3(1, 4, 1.0, 0.1))  # below min_pulses: unobserved
+    assert pad_uncapped_m2_m3(40, 40, 1.0, 1.0) == pytest.approx(2 * 39.0)  # no cap
 
 
 def test_pad_of_a_beer_lambert_medium():
@@ -165,9 +185,35 @@ def test_map_states_and_lookups_round_trip(tmp_path):
     assert STATE_PLANT in t["state"] and STATE_EMPTY in t["state"]
     p = m.save(tmp_path / "m.parquet")
     back = VoxelMap.load(p)
-    assert back.format_version == 2 and back.has_rays
-    np.testing.assert_array_equal(back.count, m.count)
-    np.testing.assert_array_equal(back.ray_voxels()["pulses"], t["pulses"])
+    assert back.format_version == 3 and back.has_rays
+    # the lean layout reads back exactly: every column of the occupied rows and of the grid
+    for name in back._columns():
+        a, b = getattr(m, name), getattr(back, name)
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
+    tb = back.ray_voxels()
+    for name, v in t.items():
+        assert v.dtype == tb[name].dtype and v.tobytes() == tb[name].tobytes(), name
+    # in the file: no point statistics where no point fell, no path_hit_m where no hit
+    table = pq.read_table(p)
+    no_pts = int(np.count_nonzero(t["count"] == 0))
+    assert no_pts > 0 and table.column("z_min_m").null_count == no_pts
+    assert table.column("frames").null_count == no_pts
+    assert table.column("count").null_count == 0
+    assert table.column("path_hit_m").null_count == int(np.count_nonzero(t["hits"] == 0))
+    assert "pad_m2_m3" not in table.column_names  # recomputed from the sums
+    # a format-2 file (every row full, pad_m2_m3 stored) still loads to the same map
+    import pyarrow as pa
+
+    names = ["i", "j", "k", "count", "mean_intensity", "frames", "passes", "z_min_m", "z_max_m",
+             "occupied", "hits", "pulses", "path_m", "path_hit_m", "pad_m2_m3", "state"]
+    meta = json.loads(table.schema.metadata[b"orchardmap"])
+    meta["format_version"] = 2
+    pq.write_table(pa.table({n: t[n] for n in names}).replace_schema_metadata(
+        {"orchardmap": json.dumps(meta)}), tmp_path / "v2.parquet", compression="zstd")
+    v2 = VoxelMap.load(tmp_path / "v2.parquet")
+    assert v2.format_version == 2
+    for name, v in t.items():
+        assert v.tobytes() == v2.ray_voxels()[name].tobytes(), name
     # lookups: an empty voxel on the rays' way, a plant voxel, and far away (unobserved)
     x = np.array([1.2, 2.2, 50.0])
     y = np.array([0.5, 0.5, 50.0])
@@ -176,16 +222,17 @@ def test_map_states_and_lookups_round_trip(tmp_path):
     pad = back.pad_at(x, y, z)
     assert st.tolist() == [STATE_EMPTY, STATE_PLANT, STATE_UNOBSERVED]
     assert pad[0] == 0.0 and pad[1] > 0 and np.isnan(pad[2])
-    # plain readers: the occupied rows are the old map
-    table = pq.read_table(p)
+    # plain readers: the occupied rows are the old map, without nulls
     assert table.num_rows == len(t["i"])
     occ = table.filter(table.column("occupied"))
     assert occ.num_rows == len(m)
+    assert sum(occ.column(c).null_count for c in occ.column_names) == 0
+    np.testing.assert_array_equal(occ.column("z_max_m").to_numpy(), m.z_max_m)
     from orchardmap.evaluate import read_map_voxels
 
     assert len(read_map_voxels(p)["i"]) == len(m)
     info = map_info(p)
-    assert info["voxels"] == len(m) and info["format_version"] == 2
+    assert info["voxels"] == len(m) and info["format_version"] == 3
     assert info["lacks"] == ["terrain"]  # rays present; this synthetic map has no ground
     assert info["rays"]["plant"] == int(np.count_nonzero(t["state"] == STATE_PLANT))
 
@@ -255,7 +302,7 @@ def test_build_rays_summary_and_sums(sim_map):
     t = m.ray_voxels()
     assert np.all(t["hits"] <= t["pulses"])
     assert int(t["pulses"].sum()) == walked["voxel_steps"]
-    assert m.format_version == 2 and m.has_rays
+    assert m.format_version == 3 and m.has_rays
     assert set(np.unique(t["state"]).tolist()) == {STATE_UNOBSERVED, STATE_EMPTY, STATE_PLANT}
     # hits sit where the canopy points are: occupied voxels were entered, but for those past
     # the rays' clip (beyond 10 m of horizontal reach)

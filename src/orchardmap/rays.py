@@ -37,6 +37,7 @@ __all__ = [
     "RaySums",
     "attenuation_fpl_per_m",
     "pad_m2_m3",
+    "pad_uncapped_m2_m3",
     "transmittance",
     "walk_rays",
 ]
@@ -466,6 +467,24 @@ def pad_m2_m3(hits, pulses, path_m, path_hit_m, *, g: float = G_SPHERICAL,
     lam = attenuation_fpl_per_m(hits, pulses, path_m, path_hit_m)
     pad = np.minimum(lam / float(g), float(max_pad))
     return np.where(np.asarray(pulses) >= int(min_pulses), pad, np.nan)
+
+
+def pad_uncapped_m2_m3(hits, pulses, path_m, path_hit_m, *, g: float = G_SPHERICAL,
+                       min_pulses: int = 5) -> np.ndarray:
+    """Plant area density ``λ / G`` (m²/m³) without the cap, NaN below ``min_pulses``: the
+    estimate to add up over many voxels (plant area of a tree, a block: ``Σ pad · voxel
+    volume``).
+
+    The bias-corrected free-path estimator is unbiased in the mean at any number of pulses
+    (from two) and stays finite when every ray that entered a voxel stopped in it, because it
+    divides by the path the rays travelled, never by a transmittance. The cap of
+    :func:`pad_m2_m3` bounds a single voxel's noise for display and lookups, but it cuts the
+    upper tail of every voxel's spread: a sum of capped values loses the area of the voxels
+    denser than the cap and, below it, loses more the fewer rays a voxel got (the faster the
+    drive). The uncapped estimates add up to an unbiased total whatever the driving speed.
+    """
+    lam = attenuation_fpl_per_m(hits, pulses, path_m, path_hit_m)
+    return np.where(np.asarray(pulses) >= int(min_pulses), lam / float(g), np.nan)
 
 
 def transmittance(hits, pulses) -> np.ndarray:

@@ -73,8 +73,15 @@ COLUMNS = {
 }
 """The map file's columns and their types (``docs/architecture.md``)."""
 
-FORMAT_VERSION = 2
-"""Map file format: 1 (no ``format_version`` key) = points only; 2 = with the ray sums."""
+FORMAT_VERSION = 3
+"""Map file format: 1 (no ``format_version`` key) = points only; 2 = with the ray sums;
+3 = the same rows and sums in the lean layout of docs/voxel-rays.md (ray-only voxels store
+null point statistics, no ``pad_m2_m3`` column, delta and byte-split encodings)."""
+
+#: point statistics a voxel without points stores as null in a format-3 file, with the value
+#: they read back as (what the accumulator and merge_maps give a voxel no point fell in)
+_NULL_WITHOUT_POINTS = {"mean_intensity": 0.0, "frames": 0, "passes": 0, "z_min_m": np.nan,
+                        "z_max_m": np.nan}
 
 RAY_COLUMNS = {
     "hits": "uint32",
@@ -1047,15 +1054,13 @@ class VoxelMap:
         """The map as a ``pyarrow.Table`` with the file's schema metadata.
 
         With rays, the rows are the occupied voxels and every other voxel a ray entered,
-        sorted by (i, j, k), with ``occupied``, the ray sums, ``pad_m2_m3`` and ``state``
-        (docs/voxel-rays.md).
+        sorted by (i, j, k), with ``occupied``, the ray sums and ``state``; a voxel without
+        points holds nulls in the point statistics but ``count`` (docs/voxel-rays.md).
         """
         import pyarrow as pa
 
         if self.has_rays:
-            t = self.ray_voxels()
-            names = list(COLUMNS) + ["occupied"] + list(RAY_COLUMNS) + ["pad_m2_m3", "state"]
-            table = pa.table({name: t[name] for name in names})
+            table = pa.table(_lean_ray_columns(self.ray_voxels()))
         else:
             table = pa.table({name: getattr(self, name) for name in self._columns()})
         meta = json.dumps(self.metadata(), default=_json_default, allow_nan=True)
@@ -1116,7 +1121,9 @@ class VoxelMap:
     def ray_voxels(self) -> dict[str, np.ndarray]:
         """Every voxel of the observed grid (occupied ones and those rays entered), sorted by
         (i, j, k): the file's columns plus ``occupied`` (bool), ``pad_m2_m3`` (float32, NaN
-        unobserved), ``state`` (uint8), ``transmittance`` and ``attenuation_per_m`` (float64).
+        unobserved, capped), ``pad_uncapped_m2_m3`` (float64, NaN unobserved: the estimate to
+        sum over many voxels, :func:`orchardmap.rays.pad_uncapped_m2_m3`), ``state`` (uint8),
+        ``transmittance`` and ``attenuation_per_m`` (float64).
 
         Raises
         ------
@@ -1125,19 +1132,18 @@ class VoxelMap:
         """
         self._require_rays("plant area density")
         if self._ray_table is None:
-            from orchardmap.rays import attenuation_fpl_per_m, transmittance
+            from orchardmap.rays import (
+                attenuation_fpl_per_m,
+                pad_uncapped_m2_m3,
+                transmittance,
+            )
 
-            f = self.free
-            names = list(COLUMNS) + list(RAY_COLUMNS)
-            t = {n: np.concatenate([getattr(self, n), f[n]]) for n in names}
-            t["occupied"] = np.r_[np.ones(len(self), bool), np.zeros(len(f["i"]), bool)]
-            keys = np.concatenate([self._keys, pack_keys(f["i"], f["j"], f["k"])])
-            order = np.argsort(keys, kind="stable")
-            t = {n: v[order] for n, v in t.items()}
-            keys = keys[order]
-            if keys.size > 1 and np.any(keys[1:] == keys[:-1]):
-                raise InputError("voxel map holds the same voxel as occupied and free")
+            t, keys = self._observed_grid()
             t["pad_m2_m3"] = self._pad(t).astype(np.float32)
+            p = self.ray_params
+            t["pad_uncapped_m2_m3"] = pad_uncapped_m2_m3(
+                t["hits"], t["pulses"], t["path_m"], t["path_hit_m"],
+                g=p["leaf_projection_g"], min_pulses=p["min_pulses"])
             t["state"] = self._state(t)
             t["transmittance"] = transmittance(t["hits"], t["pulses"])
             t["attenuation_per_m"] = attenuation_fpl_per_m(t["hits"], t["pulses"], t["path_m"],
@@ -1145,6 +1151,27 @@ class VoxelMap:
             self._ray_table = t
             self._ray_keys = keys
         return self._ray_table
+
+    def _observed_grid(self) -> tuple[dict, np.ndarray]:
+        """The occupied and the other ray voxels as one table sorted by key, and the keys."""
+        names = list(COLUMNS) + list(RAY_COLUMNS)
+        g = getattr(self, "_file_grid", None)
+        self._file_grid = None
+        if g is not None:
+            # a loaded file: its rows are the observed grid already, in key order (checked)
+            keys = pack_keys(g["i"], g["j"], g["k"])
+            if keys.size < 2 or bool(np.all(keys[1:] > keys[:-1])):
+                return {n: g[n] for n in names + ["occupied"]}, keys
+        f = self.free
+        t = {n: np.concatenate([getattr(self, n), f[n]]) for n in names}
+        t["occupied"] = np.r_[np.ones(len(self), bool), np.zeros(len(f["i"]), bool)]
+        keys = np.concatenate([self._keys, pack_keys(f["i"], f["j"], f["k"])])
+        order = np.argsort(keys, kind="stable")
+        t = {n: v[order] for n, v in t.items()}
+        keys = keys[order]
+        if keys.size > 1 and np.any(keys[1:] == keys[:-1]):
+            raise InputError("voxel map holds the same voxel as occupied and free")
+        return t, keys
 
     def _pad(self, t: dict) -> np.ndarray:
         from orchardmap.rays import pad_m2_m3
@@ -1223,7 +1250,7 @@ class VoxelMap:
         terrain = self._pop_terrain_metadata(meta)
         try:
             with pq.ParquetWriter(path, table.replace_schema_metadata(meta).schema,
-                                  compression="zstd") as writer:
+                                  **_writer_options(table)) as writer:
                 writer.write_table(table.replace_schema_metadata(meta))
                 if terrain is not None:
                     # the file's key-value metadata only: in the schema, pyarrow would store it
@@ -1263,12 +1290,14 @@ class VoxelMap:
             raise InputError(f"{path}: map format_version {fmt} is newer than this orchardmap "
                              f"reads ({FORMAT_VERSION}); update orchardmap")
         ray_names = list(RAY_COLUMNS) + ["occupied"]
+        grid = None
         if all(c in table.column_names for c in ray_names):
             occ = table.column("occupied").to_numpy(zero_copy_only=False).astype(bool)
-            allc = {c: table.column(c).to_numpy() for c in list(COLUMNS) + list(RAY_COLUMNS)}
+            allc = {c: _filled_column(table, c) for c in list(COLUMNS) + list(RAY_COLUMNS)}
             cols = {c: v[occ] for c, v in allc.items()}
             cols["free"] = {c: v[~occ] for c, v in allc.items()}
             cols["ray_params"] = meta.get("rays") or {}
+            grid = dict(allc, occupied=occ)
         elif fmt >= 2 and meta.get("rays"):
             raise InputError(f"{path}: voxel map lacks the ray columns "
                              f"{[c for c in ray_names if c not in table.column_names]}")
@@ -1288,7 +1317,75 @@ class VoxelMap:
             **cols,
         )
         vmap._path = str(path)
+        if grid is not None:
+            vmap._file_grid = grid
         return vmap
+
+
+def _lean_ray_columns(t: dict) -> dict:
+    """The file columns of a map with rays (format 3) from :meth:`VoxelMap.ray_voxels`.
+
+    A voxel without points stores null point statistics (``count`` stays, 0) and a voxel
+    without hits a null ``path_hit_m``, where the value is the one :func:`_filled_column` reads
+    back (so the round trip is exact). ``pad_m2_m3`` is not stored: it is recomputed from the
+    sums on load.
+    """
+    import pyarrow as pa
+
+    names = list(COLUMNS) + ["occupied"] + list(RAY_COLUMNS) + ["state"]
+    cols = {}
+    for name in names:
+        v = np.asarray(t[name])
+        fill = _NULL_WITHOUT_POINTS.get(name)
+        if name == "path_hit_m":
+            mask = (t["hits"] == 0) & (v == 0) & ~np.signbit(v)
+        elif fill is None:
+            mask = None
+        elif isinstance(fill, float) and math.isnan(fill):
+            mask = (t["count"] == 0) & np.isnan(v)
+        else:
+            mask = (t["count"] == 0) & (v == fill)
+            if v.dtype.kind == "f":
+                mask &= ~np.signbit(v)
+        cols[name] = pa.array(v, mask=mask) if mask is not None and mask.any() else pa.array(v)
+    return cols
+
+
+def _filled_column(table, name: str) -> np.ndarray:
+    """A map file column as numpy, its nulls read as the value they stand for."""
+    import pyarrow.compute as pc
+
+    dtype = COLUMNS.get(name) or RAY_COLUMNS.get(name)
+    col = table.column(name)
+    if col.null_count:
+        fill = 0 if name == "path_hit_m" else _NULL_WITHOUT_POINTS.get(name)
+        if fill is None:
+            raise InputError(f"voxel map column {name!r} holds nulls")
+        col = pc.fill_null(col, np.array(fill, dtype=dtype).item())
+    out = col.to_numpy()
+    return out.astype(dtype, copy=False) if dtype is not None else out
+
+
+def _writer_options(table) -> dict:
+    """Parquet writer options of the map file: zstd, and for a map with rays the encodings
+    that fit its columns (docs/voxel-rays.md): sorted indices and counts as deltas, floats
+    split by byte; dictionaries only for the flags and the state."""
+    import pyarrow as pa
+
+    names = table.column_names
+    if "occupied" not in names:
+        return {"compression": "zstd"}
+    # integers as deltas, not byte-split: pyarrow reads byte-split integers only from 16 on
+    enc = {}
+    for f in table.schema:
+        if f.name in ("i", "j", "k", "count", "frames", "passes"):
+            enc[f.name] = "DELTA_BINARY_PACKED"
+        elif pa.types.is_floating(f.type):
+            enc[f.name] = "BYTE_STREAM_SPLIT"
+        elif pa.types.is_integer(f.type) and f.name in RAY_COLUMNS:
+            enc[f.name] = "DELTA_BINARY_PACKED"
+    return {"compression": "zstd", "compression_level": 6,
+            "use_dictionary": [n for n in names if n not in enc], "column_encoding": enc}
 
 
 def _check_key_limit(i, j, k, voxel_m: float) -> None:
