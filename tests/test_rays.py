@@ -222,6 +222,15 @@ def test_map_states_and_lookups_round_trip(tmp_path):
     pad = back.pad_at(x, y, z)
     assert st.tolist() == [STATE_EMPTY, STATE_PLANT, STATE_UNOBSERVED]
     assert pad[0] == 0.0 and pad[1] > 0 and np.isnan(pad[2])
+    # many points at once (the queries are sorted first) answer as small batches do
+    rng = np.random.default_rng(2)
+    q = [rng.uniform(-1, 5, 20_000), rng.uniform(-1, 2, 20_000), rng.uniform(-1, 3, 20_000)]
+    small = [np.concatenate([f(*(a[c:c + 1000] for a in q)) for c in range(0, 20_000, 1000)])
+             for f in (back.state_at, back.pad_at, back.count_at)]
+    np.testing.assert_array_equal(back.state_at(*q), small[0])
+    np.testing.assert_array_equal(back.pad_at(*q), small[1])
+    np.testing.assert_array_equal(back.count_at(*q), small[2])
+    assert len(set(small[0].tolist())) == 3
     # plain readers: the occupied rows are the old map, without nulls
     assert table.num_rows == len(t["i"])
     occ = table.filter(table.column("occupied"))

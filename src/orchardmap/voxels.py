@@ -163,6 +163,21 @@ def _grid_indices(xyz: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarr
     return f.astype(np.int64), ok
 
 
+#: queries from which a lookup sorts them first (a binary search of sorted queries walks the
+#: map's keys in order, cache-friendly; random ones miss the cache at every step)
+_SORT_QUERIES_FROM = 4096
+
+
+def _search(keys: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``np.searchsorted(keys, q)`` for sorted ``keys``, sorting many queries first."""
+    if q.shape[0] < _SORT_QUERIES_FROM:
+        return np.searchsorted(keys, q)
+    order = np.argsort(q)
+    pos = np.empty(q.shape[0], np.intp)
+    pos[order] = np.searchsorted(keys, q[order])
+    return pos
+
+
 def _pack(q: np.ndarray) -> np.ndarray:
     return (q[0] << (2 * _BITS)) | (q[1] << _BITS) | q[2]
 
@@ -891,7 +906,7 @@ class VoxelMap:
         x, y, z = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64)
                                         for a in (x_row, y_row, z_row)))
         keys, ok = _keys_of(x.ravel(), y.ravel(), z.ravel(), self.voxel_m)
-        pos = np.searchsorted(self._keys, keys)
+        pos = _search(self._keys, keys)
         pos_c = np.minimum(pos, max(len(self) - 1, 0))
         hit = ok & (pos < len(self))
         if len(self):
@@ -1199,7 +1214,7 @@ class VoxelMap:
                                         for a in (x_row, y_row, z_row)))
         keys, ok = _keys_of(x.ravel(), y.ravel(), z.ravel(), self.voxel_m)
         rk = self._ray_keys
-        pos = np.searchsorted(rk, keys)
+        pos = _search(rk, keys)
         posc = np.minimum(pos, max(rk.size - 1, 0))
         hit = ok & (pos < rk.size)
         if rk.size:
