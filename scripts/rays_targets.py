@@ -47,6 +47,40 @@ def _same_grid(maps, folders) -> None:
                      f"--row-angle {m0.row_angle_deg!r}")
 
 
+def _edge_breakdown(a, b, ka, ia, ib, pa, pb, rel) -> dict:
+    """The per-voxel spread of the voxels with ≥ 100 hits in the slowest drive, in terciles of
+    their neighbour contrast (max − min PAD of the 6 face neighbours over the voxel's own, in
+    the slowest drive: low inside a crown, high at its surface), against the spread that
+    sampling alone would give the same voxels (hits redrawn as Poisson counts at the rate of
+    both drives' summed hits over summed path, capped as the map caps)."""
+    pad_a = np.nan_to_num(a["pad_m2_m3"].astype(np.float64))
+    lo = hi = None
+    for d in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)):
+        kk = pack_keys(a["i"][ia] + d[0], a["j"][ia] + d[1], a["k"][ia] + d[2])
+        pos = np.minimum(np.searchsorted(ka, kk), ka.size - 1)
+        v = np.where(ka[pos] == kk, pad_a[pos], 0.0)
+        lo = v if lo is None else np.minimum(lo, v)
+        hi = v if hi is None else np.maximum(hi, v)
+    contrast = (hi - lo) / np.maximum(pa, 1e-9)
+    za, zb = a["path_m"][ia].astype(np.float64), b["path_m"][ib].astype(np.float64)
+    rate = (a["hits"][ia] + b["hits"][ib]) / (za + zb)
+    rng = np.random.default_rng(0)
+    cap = 2.5  # λ of the 5 m²/m³ cap at G = 0.5
+    sa = np.minimum(rng.poisson(rate * za) / za, cap)
+    sb = np.minimum(rng.poisson(rate * zb) / zb, cap)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        srel = np.abs(sa - sb) / sa
+    many = a["hits"][ia] >= 100
+    q = np.quantile(contrast[many], [1 / 3, 2 / 3])
+    out = {}
+    for name, m_ in (("inside", contrast <= q[0]), ("middle", (contrast > q[0]) & (contrast <= q[1])),
+                     ("surface", contrast > q[1])):
+        m_ = m_ & many
+        out[name] = {"voxels": int(m_.sum()), "median_abs_rel_diff": round(float(np.median(rel[m_])), 4),
+                     "sampling_only": round(float(np.median(srel[m_])), 4)}
+    return out
+
+
 def speed(folders: list[str]) -> dict:
     maps = [_map(f) for f in folders]
     _same_grid(maps, folders)
@@ -74,6 +108,8 @@ def speed(folders: list[str]) -> dict:
         if m_.any():
             by_hits[f"{lo}-{hi - 1 if hi < 1 << 31 else ''}"] = {
                 "voxels": int(m_.sum()), "median_abs_rel_diff": round(float(np.median(rel[m_])), 4)}
+    edges = _edge_breakdown(a, b, ka, ia[sel][plant], ib[sel][plant], pa[plant], pb[plant],
+                            rel)
     counts = [int(t["count"].sum()) for t in tabs]
     # the same totals over the voxels every drive observed
     keys = [pack_keys(t["i"], t["j"], t["k"])[t["state"] != STATE_UNOBSERVED] for t in tabs]
@@ -92,6 +128,7 @@ def speed(folders: list[str]) -> dict:
         "median_abs_rel_diff_first_last": round(float(np.median(rel)), 4),
         "median_ratio_last_first": round(float(np.median(pb[plant & both] / pa[plant & both])), 4),
         "median_abs_rel_diff_by_hits_in_first": by_hits,
+        "median_abs_rel_diff_by_neighbour_contrast": edges,
         "block_total_m2": [round(t, 2) for t in totals],
         "block_total_rel_to_first": [round(t / totals[0] - 1, 4) for t in totals],
         "block_total_capped_m2": [round(t, 2) for t in totals_capped],
