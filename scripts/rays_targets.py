@@ -81,6 +81,30 @@ def _edge_breakdown(a, b, ka, ia, ib, pa, pb, rel) -> dict:
     return out
 
 
+def _plant_shift_cm(a, b, voxel_m: float) -> dict:
+    """Where each drive puts the plant area: the PAD-weighted centroid of every 3 m (across)
+    × 1.5 m (along the row) column of voxels with ≥ 20 pulses, last drive minus first; the
+    median and the median absolute deviation of the columns' shifts, cm per axis."""
+    def cents(t):
+        w = np.nan_to_num(t["pad_uncapped_m2_m3"]) * (t["pulses"] >= MIN_PULSES_BOTH)
+        c = (np.stack([t["i"], t["j"], t["k"]], 1) + 0.5) * voxel_m
+        key = np.floor(c[:, 0] / 3.0).astype(np.int64) * 100_000 + np.floor(c[:, 1] / 1.5).astype(
+            np.int64)
+        u, inv = np.unique(key, return_inverse=True)
+        wsum = np.bincount(inv, w)
+        xyz = np.stack([np.bincount(inv, w * c[:, d]) for d in range(3)], 1) / np.maximum(
+            wsum, 1e-12)[:, None]
+        return u, xyz, wsum
+    ua, ca, wa = cents(a)
+    ub, cb, wb = cents(b)
+    _, i1, i2 = np.intersect1d(ua, ub, return_indices=True)
+    ok = (wa[i1] > 5) & (wb[i2] > 5)  # columns holding more than 5 m² of plant area
+    d = (cb[i2] - ca[i1])[ok] * 100
+    med = np.median(d, axis=0)
+    return {"columns": int(ok.sum()), "median_cm": np.round(med, 2).tolist(),
+            "mad_cm": np.round(np.median(np.abs(d - med), axis=0), 2).tolist()}
+
+
 def speed(folders: list[str]) -> dict:
     maps = [_map(f) for f in folders]
     _same_grid(maps, folders)
@@ -129,6 +153,7 @@ def speed(folders: list[str]) -> dict:
         "median_ratio_last_first": round(float(np.median(pb[plant & both] / pa[plant & both])), 4),
         "median_abs_rel_diff_by_hits_in_first": by_hits,
         "median_abs_rel_diff_by_neighbour_contrast": edges,
+        "plant_centroid_shift_last_first_xyz": _plant_shift_cm(a, b, maps[0].voxel_m),
         "block_total_m2": [round(t, 2) for t in totals],
         "block_total_rel_to_first": [round(t / totals[0] - 1, 4) for t in totals],
         "block_total_capped_m2": [round(t, 2) for t in totals_capped],
