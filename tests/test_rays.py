@@ -246,10 +246,15 @@ def test_map_states_and_lookups_round_trip(tmp_path):
     assert info["rays"]["plant"] == int(np.count_nonzero(t["state"] == STATE_PLANT))
 
 
-def test_merge_by_sums_equals_one_map():
+def test_merge_by_sums_equals_one_map(tmp_path):
     (whole,) = _ray_map(halves=False)
     a, b = _ray_map(halves=True)
     merged = merge_maps([a, b])
+    # maps read back from their files merge to the same bytes as the maps in memory
+    la, lb = (VoxelMap.load(m.save(tmp_path / f"{n}.parquet")) for n, m in (("a", a), ("b", b)))
+    from_files = merge_maps([la, lb]).ray_voxels()
+    for c, v in merged.ray_voxels().items():
+        assert v.tobytes() == from_files[c].tobytes(), c
     tw, tm = whole.ray_voxels(), merged.ray_voxels()
     for c in ("i", "j", "k", "count", "hits", "pulses", "state"):
         np.testing.assert_array_equal(tw[c], tm[c])
