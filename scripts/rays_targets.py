@@ -73,10 +73,13 @@ def _edge_breakdown(a, b, ka, ia, ib, pa, pb, rel) -> dict:
     many = a["hits"][ia] >= 100
     q = np.quantile(contrast[many], [1 / 3, 2 / 3])
     out = {}
-    for name, m_ in (("inside", contrast <= q[0]), ("middle", (contrast > q[0]) & (contrast <= q[1])),
-                     ("surface", contrast > q[1])):
+    terciles = (("inside", contrast <= q[0]),
+                ("middle", (contrast > q[0]) & (contrast <= q[1])),
+                ("surface", contrast > q[1]))
+    for name, m_ in terciles:
         m_ = m_ & many
-        out[name] = {"voxels": int(m_.sum()), "median_abs_rel_diff": round(float(np.median(rel[m_])), 4),
+        out[name] = {"voxels": int(m_.sum()),
+                     "median_abs_rel_diff": round(float(np.median(rel[m_])), 4),
                      "sampling_only": round(float(np.median(srel[m_])), 4)}
     return out
 
