@@ -308,7 +308,10 @@ def test_maps_share_the_work_and_carry_the_contract_metadata(built):
         assert "row" in meta["frames"] and "build_summary" in meta
         # min_points 1: every canopy point is in exactly one voxel of each map
         assert int(tbl["count"].to_numpy().sum()) == canopy
-        assert tbl["passes"].to_numpy().max() == 2
+        # ray-only rows hold null point statistics (format 3): the paper's map is the
+        # occupied rows, which hold none
+        occ = tbl.filter(tbl["occupied"])
+        assert occ["passes"].null_count == 0 and occ["passes"].to_numpy().max() == 2
         m = VoxelMap.load(path)
         # with rays the file also holds the free-space voxels rays entered
         assert len(m) == int(tbl["occupied"].to_numpy().sum())
