@@ -184,3 +184,35 @@ def test_bad_inputs_raise_input_error(tmp_path):
     (tmp_path / "c.laz").write_bytes(b"LASF-but-not-really")
     with pytest.raises(InputError):
         list(ev.iter_laz_row_frame(tmp_path / "c.laz", GEO))
+
+
+def test_overhang_split_needs_a_real_gap():
+    """Two spindles 1.5 m apart on flat ground. Tree 0's core is sparse (two points per 2 cm
+    of height, a dense crown's top seen past its shoulder): its chance 5 cm gap, with the cap
+    above leaning 0.15 m to one side, is no floating branch. Tree 1's core is dense up to
+    2.36 m with a sparse apex, and three points 0.45 m above it lean 0.28 m towards tree 0 (the
+    tip of tree 0's branch, below tree 0's own top): they are split off although the sparse
+    apex bins lie between."""
+    rng = np.random.default_rng(0)
+    trees = ev.Trees(np.array(["a", "b"]), np.array(["0", "0"]), np.array([3.0, 3.0]),
+                     np.array([0.0, 0.0]), np.array([0.0, 1.5]), np.zeros(2), np.zeros(2))
+    gx, gy = np.meshgrid(np.linspace(-2, 2, 41), np.linspace(-2, 3.5, 56))
+    gz = rng.normal(0.0, 0.005, gx.size)
+    # tree 0: 2 cm steps from 2.0 to 3.0 m, a 5 cm gap below the top 0.3 m, which leans +x
+    za = np.repeat(np.r_[np.arange(2.0, 2.65, 0.02), np.arange(2.70, 3.001, 0.02)], 2)
+    xa = np.where(za > 2.67, 0.15, 0.0) + rng.normal(0, 0.03, za.size)
+    ya = rng.normal(0, 0.03, za.size)
+    # tree 1: 60 points per 2 cm bin up to 2.36 m, two per bin to 2.4 m, three strays above
+    zb = np.r_[np.repeat(np.arange(1.4, 2.36, 0.02), 60), np.repeat([2.37, 2.39], 2),
+               [2.80, 2.84, 2.88]]
+    xb = np.r_[rng.normal(0, 0.08, zb.size - 3), [0.0, 0.02, -0.01]]
+    yb = 1.5 + np.r_[rng.normal(0, 0.08, zb.size - 3), [-0.28, -0.29, -0.27]]
+    x = np.r_[gx.ravel(), xa, xb]
+    y = np.r_[gy.ravel(), ya, yb]
+    z = np.r_[gz, za, zb]
+    ground = np.r_[np.ones(gx.size, bool), np.zeros(za.size + zb.size, bool)]
+    res = ev.tree_heights(trees, x, y, z, ground)
+    assert res["overhang_points_dropped"][0] == 0
+    assert abs(res["improved_m"][0] - 2.98) < 0.03  # the 3rd highest of the sparse cap
+    assert res["overhang_points_dropped"][1] == 3
+    assert abs(res["improved_m"][1] - 2.37) < 0.03

@@ -339,6 +339,7 @@ class HeightParams:
     overhang_offset_m: float = 0.12
     overhang_density: float = 0.05
     overhang_min_points: int = 3
+    overhang_gap_spacings: float = 10.0
     ground_buffer: int = 4096
     ground_min_points: int = 10
     axis_rise_m: float = 0.15
@@ -618,7 +619,10 @@ class TreeHeightAccumulator:
 
         In the z histogram (2 cm bins) of the canopy points within ``core_radius_m`` of the
         root, a vertical gap of at least ``overhang_gap_m`` (bins under ``overhang_density`` of
-        the densest one count as empty), with at least ``overhang_min_points`` above it whose
+        the densest one count as empty; so, too, does any run of empty bins) and of at least
+        ``overhang_gap_spacings`` times the mean vertical spacing of the 10 cm of points below
+        it (in a sparse core a gap of a few cm is chance), with at least
+        ``overhang_min_points`` above it whose
         centroid lies more than ``overhang_offset_m`` from that of the top 10 cm below it and
         farther off the axis, marks a branch from a neighbour floating over this tree's apex (on
         the axis): the points above the topmost such gap are dropped. Returns the top z and
@@ -643,15 +647,23 @@ class TreeHeightAccumulator:
                 continue
             # a bin counts as occupied above a few % of the densest bin: the thin layer of
             # noise between a floating branch and the apex below it does not bridge the gap
+            # (and, as well, plain empty runs: a neighbour's branch seen as a few points far
+            # above an apex whose own top bins are sparse)
             thr = max(2.0, self.p.overhang_density * float(hn[t].max()))
-            dense = np.flatnonzero(hn[t] >= thr)
             cut_bin = None
-            if dense.size:
-                top_any = int(np.flatnonzero(hn[t] > 0).max())
+            top_any = int(np.flatnonzero(hn[t] > 0).max())
+            cand, cgap = [], []
+            for level in (thr, 1.0):
+                dense = np.flatnonzero(hn[t] >= level)
                 # non-dense bins above each dense bin, up to the next dense bin (or the top)
-                nxt = np.r_[dense[1:], top_any + 1]
-                cand = dense[nxt - dense - 1 >= gap_bins][::-1]  # top down
-                for lo_top in cand:
+                gaps = np.r_[dense[1:], top_any + 1] - dense - 1
+                sel = gaps >= gap_bins
+                cand.append(dense[sel])
+                cgap.append(gaps[sel])
+            cand, cgap = np.concatenate(cand), np.concatenate(cgap)
+            if cand.size:
+                order = np.lexsort((-cgap, -cand))  # top down
+                for lo_top, gap in zip(cand[order], cgap[order]):
                     if (top_any - lo_top) * w > 1.5:
                         break
                     above = slice(lo_top + 1, nb)
@@ -659,6 +671,11 @@ class TreeHeightAccumulator:
                     na, nbl = hn[t, above].sum(), hn[t, below].sum()
                     if (na < self.p.overhang_min_points or nbl <= 0
                             or hn[t, : lo_top + 1].sum() < k):
+                        continue
+                    # in a sparse core (a dense crown's top seen past its shoulder) gaps of a
+                    # few cm are chance: a gap counts only when it spans several times the
+                    # mean vertical spacing of the points just below it
+                    if gap * w < self.p.overhang_gap_spacings * look * w / nbl:
                         continue
                     ca = (hdx[t, above].sum() / na, hdy[t, above].sum() / na)
                     cb = (hdx[t, below].sum() / nbl, hdy[t, below].sum() / nbl)
