@@ -663,7 +663,7 @@ class TreeHeightAccumulator:
             cand, cgap = np.concatenate(cand), np.concatenate(cgap)
             if cand.size:
                 order = np.lexsort((-cgap, -cand))  # top down
-                for lo_top, gap in zip(cand[order], cgap[order]):
+                for lo_top, gap in zip(cand[order], cgap[order], strict=True):
                     if (top_any - lo_top) * w > 1.5:
                         break
                     above = slice(lo_top + 1, nb)
