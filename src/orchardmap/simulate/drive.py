@@ -325,7 +325,7 @@ def simulate_drive(outdir: str | os.PathLike, cfg: SimConfig, *, workers: int | 
     del labels
     poses = _write_poses(out / "poses.npy", scene)
     trees = tree_table(scene)
-    _write_trees_csv(out / "trees.csv", scene, trees)
+    write_field_sheet(out / "trees.csv", trees, scene.cfg)
     sizes = {name: (out / name).stat().st_size for name in
              ("scan.pcap", "labels.npy", "poses.npy", "trees.csv")}
     summary = DriveSummary(out, n, n_difop, sum(1 for r in side if r[1] == NMEA_PORT),
@@ -369,8 +369,10 @@ def tree_table(scene: Scene) -> dict[str, np.ndarray]:
             "lat": lat, "lon": lon, "h": h, "height_m": o.height_m}
 
 
-def _write_trees_csv(path: Path, scene: Scene, tt: dict[str, np.ndarray]) -> None:
-    cfg = scene.cfg
+def write_field_sheet(path: Path, tt: dict[str, np.ndarray], cfg: SimConfig) -> None:
+    """The simulated field crew's sheet (``trees.csv``): the present trees' positions with the
+    crew's RTK-pole error and their heights with the crew's measuring error (seeded by
+    ``cfg.seed``). ``tt``: the truth arrays of ``_tree_table`` (ENU metres at ``cfg``'s origin)."""
     rng = np.random.default_rng([cfg.seed, 5])
     m = tt["present"]
     k = int(m.sum())

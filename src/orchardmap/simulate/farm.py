@@ -32,10 +32,8 @@ the number of worker processes.
 from __future__ import annotations
 
 import copy
-import csv
 import dataclasses
 import datetime as _dt
-import io
 import json
 import multiprocessing
 import os
@@ -50,7 +48,7 @@ from orchardmap.io.pcapwrite import DIFOP_PORT, HOST_IP, LIDAR_IP, NMEA_PORT, Pc
 from orchardmap.sensors import rs16
 from orchardmap.simulate import compiled
 from orchardmap.simulate import gnss as _gnss
-from orchardmap.simulate.drive import _with_ip_id, default_workers, lidar_frames
+from orchardmap.simulate.drive import _with_ip_id, default_workers, lidar_frames, write_field_sheet
 from orchardmap.simulate.frames import enu2geodetic, enu2row, geodetic2enu, row2enu
 from orchardmap.simulate.gnss import GnssParams
 from orchardmap.simulate.lidar import LidarParams, simulate_packets
@@ -488,19 +486,7 @@ def _write_block_truth(folder: Path, frame: SimConfig, orchard: Orchard,
              "orchard": frame.orchard.to_dict(), "ground": o.ground.to_dict(), "trees": trees,
              "config": frame.to_dict()}
     (folder / "truth.json").write_text(json.dumps(truth, indent=1, default=_plain) + "\n")
-    rng = np.random.default_rng([frame.seed, 5])
-    m = tt["present"]
-    k = int(m.sum())
-    de, dn = rng.normal(0, frame.crew_position_sigma_m / np.sqrt(2), (2, k))
-    lat, lon, _ = enu2geodetic(tt["e"][m] + de, tt["n"][m] + dn, tt["u"][m],
-                               frame.lat_deg, frame.lon_deg, frame.h_m)
-    hm = np.round(tt["height_m"][m] + rng.normal(0, frame.crew_height_sigma_m, k), 2)
-    buf = io.StringIO()
-    wr = csv.writer(buf, lineterminator="\n")
-    wr.writerow(["tree_id", "row", "lat", "lon", "height_m"])
-    for i, r, la, lo, hh in zip(tt["tree_id"][m], tt["row"][m], lat, lon, hm, strict=True):
-        wr.writerow([int(i), int(r), f"{la:.9f}", f"{lo:.9f}", f"{hh:.2f}"])
-    (folder / "trees.csv").write_text(buf.getvalue())
+    write_field_sheet(folder / "trees.csv", tt, frame)
 
 
 def _plain(value):
