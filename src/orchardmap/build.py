@@ -514,6 +514,58 @@ class _Pending:
     counted: bool = True
 
 
+class _Worker:
+    """One background thread running submitted calls in order (a bounded queue keeps memory
+    flat: at most ``depth`` calls wait). The ray walk and the points file run here, beside the
+    decode/ground/voxel stream: their compiled kernel and PROJ transform release the GIL, so a
+    one-stream build uses a second core. Every call runs in submission order on one thread,
+    so the sums and the file are the same bytes as when run inline. An exception in a call is
+    raised again by the next :meth:`submit` or by :meth:`join`."""
+
+    def __init__(self, name: str, depth: int = 4) -> None:
+        import queue
+        import threading
+
+        self._q: Any = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self.cpu_s = 0.0  # the thread's CPU seconds, once joined
+        self.name = name
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                self.cpu_s = time.thread_time()
+                return
+            if self._error is None:
+                try:
+                    item[0](*item[1])
+                except BaseException as exc:  # raised again in the submitting thread
+                    self._error = exc
+            item = None  # hold no frame while waiting
+
+    def submit(self, fn: Callable, *args) -> None:
+        if self._error is not None:
+            self.join()
+        self._q.put((fn, args))
+
+    def stop(self) -> None:
+        """Let the thread end after the calls already submitted (without waiting)."""
+        if self._thread.is_alive():
+            self._q.put(None)
+
+    def join(self) -> None:
+        """Wait for every submitted call; raise the first error one of them raised."""
+        if self._thread.is_alive():
+            self._q.put(None)
+            self._thread.join()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+
 class _CloudWriter:
     """Georeferenced classified LAZ/LAS (docs/architecture.md point-cloud contract)."""
 
@@ -705,15 +757,43 @@ class _Accumulate:
     def __init__(self, cfg: BuildConfig, *, geo: Geometry, row_angle: float, accs: dict,
                  terrain_acc, samplers: dict, writer, truth, tcent, trunk_label,
                  counts: Counter, pts_drop: Counter, ray_counts: Counter, stage: Counter,
-                 voxel_s: dict, att_log: np.ndarray, use_ground: bool) -> None:
+                 voxel_s: dict, att_log: np.ndarray, use_ground: bool,
+                 overlap: bool = False) -> None:
+        import weakref
+
         self.cfg, self.geo, self.row_angle = cfg, geo, row_angle
         self.traj, self.passes = geo.traj, geo.passes
         self.use_rays, self.rmax = bool(cfg.voxels.rays), cfg.range_filter.max_m
         self.accs, self.terrain_acc, self.samplers = accs, terrain_acc, samplers
         self.writer, self.truth, self.tcent, self.TRUNK = writer, truth, tcent, trunk_label
-        self.counts, self.pts_drop, self.ray_counts = counts, pts_drop, ray_counts
+        self.counts, self.pts_drop = counts, pts_drop
         self.stage, self.voxel_s, self.att_log = stage, voxel_s, att_log
         self.use_ground = use_ground
+        # the ray walk's counts and seconds are its own (it may run on a thread of its own),
+        # added to the caller's by :meth:`close`
+        self._ray_counts_out, self.ray_counts = ray_counts, Counter()
+        self._ray_s = dict.fromkeys(accs, 0.0)
+        self._rays_bg = self._cloud_bg = None
+        self.thread_cpu_s: dict[str, float] = {}  # background threads' CPU seconds
+        if overlap and self.use_rays and any(a.rays is not None for a in accs.values()):
+            self._rays_bg = _Worker("orchardmap-rays")
+            weakref.finalize(self, self._rays_bg.stop)
+        if overlap and writer is not None:
+            self._cloud_bg = _Worker("orchardmap-points-file")
+            weakref.finalize(self, self._cloud_bg.stop)
+
+    def close(self) -> None:
+        """Wait for the background ray walk and points file; add their counts and seconds."""
+        for w, name in ((self._rays_bg, "rays"), (self._cloud_bg, "points_file")):
+            if w is not None:
+                w.join()
+                self.thread_cpu_s[name] = w.cpu_s
+        self._rays_bg = self._cloud_bg = None
+        self._ray_counts_out.update(self.ray_counts)
+        self.ray_counts.clear()
+        for size, s in self._ray_s.items():
+            self.voxel_s[size] += s
+            self._ray_s[size] = 0.0
 
     def frame(self, p: _Pending, fn) -> None:
         """Georeference what something reads of one frame and add it to every sum."""
@@ -767,9 +847,10 @@ class _Accumulate:
             return
         self.counts["frames_used"] += 1
         if self.use_rays:
-            r0 = time.perf_counter()
-            self._rays(p, xyz_sel, idx, valid, fn)
-            self.stage["rays"] += time.perf_counter() - r0
+            if self._rays_bg is not None:
+                self._rays_bg.submit(self._rays, p, xyz_sel, idx, valid, fn)
+            else:
+                self._rays(p, xyz_sel, idx, valid, fn)
             c1 = time.perf_counter()
         pid = p.pass_id
         sel_canopy = canopy[idx]  # which of the georeferenced points are canopy
@@ -809,11 +890,13 @@ class _Accumulate:
             self.terrain_acc.add(np.compress(tsel, xyz_sel, axis=0))
             self.stage["terrain"] += time.perf_counter() - c5
         if self.writer is not None:
-            c3 = time.perf_counter()
             kv = valid[idx]  # idx holds every kept point here
             k = idx[kv]
-            self.writer.write(xyz_sel[kv], p.pts[k], p.time_s[k], p.is_ground[k], pid[k])
-            self.stage["points_file"] += time.perf_counter() - c3
+            args = (xyz_sel[kv], p.pts[k], p.time_s[k], p.is_ground[k], pid[k])
+            if self._cloud_bg is not None:
+                self._cloud_bg.submit(self._write_points, *args)
+            else:
+                self._write_points(*args)
         if self.truth is not None and self.tcent is not None:
             if band_truth is not None:
                 # the points truly on a trunk: where the build put them vs the true trunk axis
@@ -822,9 +905,19 @@ class _Accumulate:
                 band = keep & ~p.is_ground & (p.height_m > 0.25) & (p.height_m < 0.55)
             self.tcent.add(np.compress(band[idx], xyz_sel[:, :2], axis=0))
 
+    def _write_points(self, *args) -> None:
+        c0 = time.perf_counter()
+        self.writer.write(*args)
+        self.stage["points_file"] += time.perf_counter() - c0
+
     def _rays(self, p: _Pending, xyz_sel, idx, valid, fn) -> None:
         """Every kept firing of the frame as a ray from the LiDAR origin at its own pose: to
         its return (a hit unless ground), or for no return, to the range filter's maximum."""
+        r0 = time.perf_counter()
+        self._walk(p, xyz_sel, idx, valid, fn)
+        self.stage["rays"] += time.perf_counter() - r0
+
+    def _walk(self, p: _Pending, xyz_sel, idx, valid, fn) -> None:
         kv = (valid & p.keep)[idx]
         ends = [xyz_sel[kv]]
         t_end = [p.time_s[idx[kv]]]
@@ -857,7 +950,7 @@ class _Accumulate:
                 continue
             a0 = time.perf_counter()
             acc.add_ray_batch_timed(t, k0, kdt, kb, e, h)
-            self.voxel_s[size] += time.perf_counter() - a0
+            self._ray_s[size] += time.perf_counter() - a0
 
 
 def run_build(
@@ -873,6 +966,7 @@ def run_build(
     two_pass_sample: int = 200_000,
     time_windows_s: Sequence[tuple[float, float]] | None = None,
     gnss_track: Any = None,
+    overlap: bool = True,
 ) -> BuildResult:
     """Build voxel map(s) from a drive.
 
@@ -907,6 +1001,9 @@ def run_build(
         maps instead of an error.
     gnss_track : GnssTrack, optional
         The drive's GNSS track, already read (a time-chunked build reads it once).
+    overlap : bool
+        Walk the rays and write the points file on background threads (one each, in frame
+        order: the same bytes as inline), beside the decode, ground split and voxel sums.
 
     Returns
     -------
@@ -925,6 +1022,7 @@ def run_build(
         scan_path, config=config, nmea_path=nmea_path, points_path=points_path,
         truth_dir=truth_dir, progress=progress, max_frames=max_frames,
         two_pass_sample=two_pass_sample, time_windows_s=time_windows_s, gnss_track=gnss_track,
+        overlap=overlap,
     )
     return finish_maps(sums, config or BuildConfig(), input_sha256=input_sha256(scan_path),
                        map_paths=map_paths)
@@ -942,9 +1040,12 @@ def accumulate_drive(
     two_pass_sample: int = 200_000,
     time_windows_s: Sequence[tuple[float, float]] | None = None,
     gnss_track: Any = None,
+    overlap: bool = False,
 ) -> DriveSums:
     """The streaming part of :func:`run_build` (same parameters but ``map_paths``): the
-    drive's (or its time windows') sums, before any voxel is dropped."""
+    drive's (or its time windows') sums, before any voxel is dropped. ``overlap`` runs the
+    ray walk and the points file on threads of their own (off by default here: a time chunk
+    runs in a worker process of a pool that fills the cores already)."""
     from orchardmap.ground import GroundTracker, plane_distance_m
     from orchardmap.io.scan import open_scan
     from orchardmap.terrain import TerrainAccumulator
@@ -954,6 +1055,7 @@ def accumulate_drive(
     windows = _windows_array(time_windows_s)
     t_start = time.perf_counter()
     cpu_start = _cpu_s()
+    thread_cpu_start = time.thread_time()
     # 384 packets (~0.5 s of RS-16 data) per decoder batch: fewer numpy calls per point than
     # the decoder's default 128; the same points
     dec_opts: dict[str, Any] = {"batch_packets": 384}
@@ -1104,7 +1206,7 @@ def accumulate_drive(
         samplers=samplers, writer=writer, truth=truth, tcent=tcent,
         trunk_label=TRUNK if truth is not None else None, counts=counts, pts_drop=pts_drop,
         ray_counts=ray_counts, stage=stage, voxel_s=voxel_s, att_log=att_log,
-        use_ground=use_ground,
+        use_ground=use_ground, overlap=overlap,
     )
 
     chained = itertools.chain([] if first is None else [first], frames_iter)
@@ -1273,6 +1375,7 @@ def accumulate_drive(
             progress(decoded, 0)
     for q in queue.finish():
         sink.frame(q, queue.fn_for(q))
+    sink.close()
     if writer is not None:
         writer.close()
 
@@ -1288,6 +1391,7 @@ def accumulate_drive(
             raise InputError(f"{scan_path}: no LiDAR frames decoded")
     elapsed = time.perf_counter() - t_start
     cpu = _cpu_s() - cpu_start
+    thread_cpu = {"stream": time.thread_time() - thread_cpu_start, **sink.thread_cpu_s}
     drive_s = max(lidar_range[1] - lidar_range[0], 0.0) if np.isfinite(lidar_range[0]) else 0.0
 
     pa, pb = samplers[1].points(), samplers[-1].points()
@@ -1360,6 +1464,9 @@ def accumulate_drive(
             "points_per_s": round(counts["points_in"] / elapsed) if elapsed > 0 else None,
             "stages_s": {k: round(v, 3) for k, v in sorted(stage.items())},
             "voxels_by_size_s": {f"{v:.2f}": round(t, 3) for v, t in voxel_s.items()},
+            # CPU seconds by thread: the stream (decode → voxel sums) and, with ``overlap``,
+            # the ray walk's and the points file's own threads
+            "thread_cpu_seconds": {k: round(v, 3) for k, v in thread_cpu.items()},
         },
     }
     if scan.decoder is not None:
