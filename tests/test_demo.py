@@ -12,11 +12,24 @@ from orchardmap.cli.app import app
 
 
 @pytest.fixture(scope="module")
-def demo_out(sim_small, tmp_path_factory):
-    from orchardmap.demo import run_demo
+def demo_run(sim_small, tmp_path_factory):
+    """One ``orchardmap demo`` on the session's small drive, shared by every test here (the
+    demo is the suite's slowest single step): its folder, printed output and summary."""
+    out = tmp_path_factory.mktemp("demo") / "demo"
+    res = CliRunner().invoke(app, ["demo", str(out), "--drive", str(sim_small)],
+                             env={"COLUMNS": "200"})
+    assert res.exit_code == 0, res.output
+    summary = json.loads((out / "summary.json").read_text())
+    return out, res.output, summary
 
-    out = tmp_path_factory.mktemp("demo")
-    return out, run_demo(out, sim_dir=sim_small)
+
+@pytest.fixture(scope="module")
+def demo_out(demo_run):
+    out, _, summary = demo_run
+    build = out / "build"
+    return out, {"summary": summary, "report": out / "report" / "report.html",
+                 "paths": {"maps": {v: build / f"map_{v:.2f}.parquet" for v in (0.1, 0.25, 0.5)},
+                           "cloud": build / "cloud.las"}}
 
 
 def test_demo_runs_end_to_end(demo_out):
@@ -95,13 +108,10 @@ def test_evaluate_command_bad_input(tmp_path, sim_small):
     assert "error:" in r.output and "Traceback" not in r.output
 
 
-def test_demo_command_prints_the_summary_and_the_report_path(tmp_path):
-    # the small preset keeps the suite quick; the default demo drive is checked by the
+def test_demo_command_prints_the_summary_and_the_report_path(demo_run):
+    # the small drive keeps the suite quick; the default demo drive is checked by the
     # benchmark (benchmarks/bench_demo.py) and by hand
-    res = CliRunner().invoke(app, ["demo", str(tmp_path / "demo"), "--preset", "small"],
-                             env={"COLUMNS": "200"})
-    assert res.exit_code == 0, res.output
-    out = res.output
+    folder, out, _ = demo_run
     for text in ("paper", "improved", "voxel size", "row angle", "simulated truth 12.750°",
                  "prescription (tower airblast", "report:"):
         assert text in out
@@ -109,7 +119,8 @@ def test_demo_command_prints_the_summary_and_the_report_path(tmp_path):
     for text in ("per-row SD", "standard error of the mean",
                  "drive: preset small (seed 0), 3 rows x 4 trees"):
         assert text in flat
-    assert (tmp_path / "demo" / "report" / "report.html").is_file()
+    assert (folder / "report" / "report.html").is_file()
+    assert f"report: {folder / 'report' / 'report.html'}" in flat
 
 
 def test_demo_preset_is_the_default_and_stays_short():

@@ -1,10 +1,12 @@
 """The one-command demo: simulate a small drive, build maps at 0.1/0.25/0.5 m, evaluate, report,
 and end with a prescription (the tower sprayer's, from the 0.1 m map).
 
-Everything runs in this process (the ray casting in the simulator's worker pool) on the
-simulator's ``demo`` preset (or another preset), so the whole pipeline — RS-16 packets and NMEA
-in a pcap, decoding, georeferencing, ground split, voxels, tree heights and the report — is
-exercised end to end. The ``demo`` drive (3 rows of 24 trees, both alleys between them, about
+The simulator's ``demo`` preset (or another) is run through the whole pipeline — RS-16 packets
+and NMEA in a pcap, decoding, georeferencing, ground split, voxels, tree heights and the
+report — end to end, on both cores of a small machine: the simulator casts rays in its worker
+pool, the build walks the rays and writes the cloud on threads of their own, and while this
+process evaluates the cloud a second one draws the figures that need only the maps and the
+drive, then writes the prescription. The ``demo`` drive (3 rows of 24 trees, both alleys between them, about
 85 s) is long enough that its figures are the tool's, not the noise of a few trees: the field
 sheet's own row-bearing uncertainty is a few hundredths of a degree and some 70 trees are
 measured.
@@ -12,6 +14,7 @@ measured.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -59,8 +62,6 @@ def _cpu_s() -> float:
 
 def _drive_info(sim_dir: Path) -> dict:
     """What was driven: preset, seed, rows x trees, duration (from the drive's truth.json)."""
-    import json
-
     try:
         t = json.loads((sim_dir / "truth.json").read_text())
     except (OSError, ValueError):
@@ -102,12 +103,15 @@ def run_demo(
     -------
     dict
         ``summary`` (the evaluation JSON plus ``timing_s``, wall seconds per step, and
-        ``timing_cpu_s``, CPU seconds per step), ``report`` path (if drawn),
-        ``paths`` (sim, maps, cloud).
+        ``timing_cpu_s``, CPU seconds per step; also written to ``outdir/summary.json``),
+        ``report`` path (if drawn), ``paths`` (sim, maps, cloud).
     """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
     from orchardmap.build import map_path_for, run_build
     from orchardmap.config import load_config
-    from orchardmap.report.make import evaluate_and_report
+    from orchardmap.report.make import draw_map_figures, evaluate_and_report
     from orchardmap.simulate.drive import simulate_drive
     from orchardmap.simulate.presets import preset as sim_preset
 
@@ -159,12 +163,42 @@ def run_demo(
 
     maps = [{"path": paths[v], "build_s": round(timing["build"], 2), "build_shared": True}
             for v in VOXEL_SIZES_M]
-    ev = evaluate_and_report(paths[0.25], sim_dir / "trees.csv", points_path=cloud,
-                             scan_path=sim_dir / "scan.pcap", truth_dir=sim_dir, maps=maps,
-                             outdir=out / "report" if report else None, progress=on_points)
-    step_done("evaluate_and_report")
-    rx = _prescribe(paths[0.1], out / "rx", ev.get("report"), report, progress("prescribe"))
-    step_done("prescribe")
+    report_dir = out / "report" if report else None
+    trees_csv, scan = sim_dir / "trees.csv", sim_dir / "scan.pcap"
+    # The evaluation reads the cloud on this core; a second process draws the figures that
+    # need only the maps and the drive, then writes the prescription (from the 0.1 m map).
+    # Both run while the evaluation does; their CPU seconds are added to their steps.
+    side_cpu: dict[str, float] = {}
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        figs = None
+        if report_dir is not None:
+            figs = pool.submit(_timed, draw_map_figures, report_dir, paths[0.25], trees_csv,
+                               maps=maps, scan_path=scan, truth_dir=sim_dir)
+        rx_job = pool.submit(_timed, _prescribe, paths[0.1], out / "rx", report)
+
+        def predrawn():
+            d, side_cpu["evaluate_and_report"] = figs.result()
+            return d
+
+        rx_prog = progress("prescribe")
+        ev = evaluate_and_report(paths[0.25], trees_csv, points_path=cloud, scan_path=scan,
+                                 truth_dir=sim_dir, maps=maps, outdir=report_dir,
+                                 progress=on_points,
+                                 predrawn=predrawn if figs is not None else None)
+        step_done("evaluate_and_report")
+        if rx_prog is not None:
+            rx_prog(0, 0)
+        doc, side_cpu["prescribe"] = rx_job.result()
+        if ev.get("report") and doc.get("figures"):
+            from orchardmap.report.rx import append_to_report
+
+            append_to_report(ev["report"], doc, {k: Path(v) for k, v in doc["figures"].items()})
+        rx = {k: doc[k] for k in ("sprayer", "dose", "volume_l", "uniform_volume_l",
+                                  "saving_pct", "canopy_covered_pct", "volume_into_empty_pct")}
+        step_done("prescribe")
+    for k, v in side_cpu.items():
+        cpu[k] += v
+    # the total holds the second process whole (its start-up too), ended with the pool
     timing["total"], cpu["total"] = time.perf_counter() - t0, _cpu_s() - c0
     summary = ev["summary"]
     summary["prescription"] = rx
@@ -175,21 +209,21 @@ def run_demo(
     summary["build"] = {k: res.summary.get(k) for k in ("row_angle_deg", "passes", "attitude",
                                                         "truth", "time")}
     summary["drive"] = _drive_info(sim_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     return {"summary": summary, "report": ev.get("report"),
             "paths": {"sim": sim_dir, "maps": paths, "cloud": cloud, "rx": out / "rx"}}
 
 
-def _prescribe(map_path, rx_dir, report_html, report: bool, prog) -> dict:
-    """The demo's last step: the tower sprayer's volume prescription from the 0.1 m map, its
-    nozzle maps added to the report."""
+def _timed(fn, *args, **kwargs):
+    """``(fn(*args, **kwargs), CPU seconds it took)``, for calls run in the second process."""
+    c0 = time.process_time()
+    return fn(*args, **kwargs), time.process_time() - c0
+
+
+def _prescribe(map_path, rx_dir, report: bool) -> dict:
+    """The demo's last step: the tower sprayer's volume prescription from the 0.1 m map (its
+    nozzle maps drawn when ``report``, for the report)."""
     from orchardmap.prescribe import prescribe
 
-    if prog is not None:
-        prog(0, 0)
-    doc = prescribe(map_path, "tower-airblast", rx_dir, dose="volume", report=report)
-    if report_html and doc.get("figures"):
-        from orchardmap.report.rx import append_to_report
-
-        append_to_report(report_html, doc, {k: Path(v) for k, v in doc["figures"].items()})
-    return {k: doc[k] for k in ("sprayer", "dose", "volume_l", "uniform_volume_l", "saving_pct",
-                                "canopy_covered_pct", "volume_into_empty_pct")}
+    return prescribe(map_path, "tower-airblast", rx_dir, dose="volume", report=report)

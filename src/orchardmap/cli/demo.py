@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-HELP = """Simulate an orchard drive (3 rows of 24 trees, both alleys between them, about 85 s), build its voxel maps at 0.1, 0.25 and 0.5 m (rays walked at 0.25 m), score them against the simulated field sheet, and write the HTML report.
+HELP = """Simulate an orchard drive (3 rows of 24 trees, both alleys between them, about 85 s), build its voxel maps at 0.1, 0.25 and 0.5 m (rays walked at 0.25 m), score them against the simulated field sheet, and write the HTML report. The summary is also written to OUTDIR/summary.json.
 
 Examples:
 
@@ -18,6 +18,8 @@ Examples:
   orchardmap demo out/quick --preset small
 
   orchardmap demo out/paper --preset paper --seed 2 --json
+
+  orchardmap demo out/again --drive out/demo/sim
 """
 
 
@@ -33,6 +35,8 @@ def demo(
     attitude: str = typer.Option(None, "--attitude", help="Build attitude: auto | ground | "
                                  "receiver | none"),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    drive: Path = typer.Option(None, "--drive", help="Use this simulated drive (an "
+                               "`orchardmap simulate` folder) instead of simulating one."),
 ) -> None:
     import os
 
@@ -60,7 +64,8 @@ def demo(
                     prog.update(task, completed=done, total=total or None, n=f"{done:,}")
                 return update
 
-            out = run_demo(outdir, preset=preset, seed=seed, attitude=attitude, step=step)
+            out = run_demo(outdir, preset=preset, seed=seed, attitude=attitude, step=step,
+                           sim_dir=drive)
         s = out["summary"]
         if as_json:
             typer.echo(json.dumps(s, indent=2, default=str))

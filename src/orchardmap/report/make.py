@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FigureSampler", "pass_paths_x", "pass_directions", "make_report"]
+__all__ = ["FigureSampler", "pass_paths_x", "pass_directions", "make_report", "map_figures",
+           "draw_map_figures", "evaluate_and_report"]
 
 log = logging.getLogger(__name__)
 
@@ -161,84 +163,47 @@ def _opposite_pair(counts: np.ndarray, direction: np.ndarray) -> tuple[int, int]
     return int(order[0]), int(order[1])
 
 
-def make_report(
-    outdir: str | Path,
-    evaluation,
-    *,
-    maps: list[dict] | None = None,
-    sampler: FigureSampler | None = None,
-    track=None,
-    study: list[dict] | None = None,
-    config: dict | None = None,
-    info: dict | None = None,
-    gaps=None,
-    title: str = "orchardmap accuracy report",
-) -> dict:
-    """Draw the figures and write ``report.html`` into ``outdir``.
+def map_figures(figdir: str | Path, geo, trees, maps: list[dict] | None, *, track=None,
+                gaps=None) -> dict:
+    """The report's figures that need no evaluation: Fig. 8 (the track's headings), Fig. 10
+    (the voxel maps of one row) and Fig. 10b (its ray density), drawn into ``figdir``. They
+    read the maps, the field sheet and the drive only, so they can be drawn while the
+    evaluation runs (the demo draws them in a second process).
 
     Parameters
     ----------
-    outdir : path
-        Output folder (created).
-    evaluation : orchardmap.evaluate.Evaluation
-        Result of :func:`orchardmap.evaluate.evaluate`.
-    maps : list of dict, optional
-        ``{"path", "voxel_m"}`` per voxel size (Fig. 10, the 3D view); default the evaluated map.
-    sampler : FigureSampler, optional
-        Filled during the evaluation (Fig. 9, pass times for Fig. 13).
+    geo : MapGeo
+        The evaluated map's frame (:func:`orchardmap.evaluate.map_geo`).
+    trees : FieldSheet
+        The field sheet in that frame (:func:`orchardmap.evaluate.read_trees`).
+    maps : list of dict
+        ``{"path"}`` per voxel size.
     track : GnssTrack, optional
-        The drive's GNSS track (Fig. 8, the LiDAR path for Fig. 13).
-    study : list of dict, optional
-        :func:`orchardmap.voxel_study.voxel_study` rows.
+    gaps : optional
+        The true gaps (:func:`orchardmap.voxel_study.gaps_from_truth`): Fig. 10 shows the row
+        of a missing tree.
 
     Returns
     -------
     dict
-        ``report`` (path of the HTML) and ``figures`` (caption → PNG path).
+        ``before`` and ``after`` (Fig. 9's place in the report): each ``(figures, notes)``,
+        caption → PNG path and the notes on figures left out.
     """
     from orchardmap.evaluate import read_map_meta, read_map_voxels
     from orchardmap.report import figures as F
-    from orchardmap.report.html import write_report
 
-    out = Path(outdir)
-    figdir = out / "figures"
+    figdir = Path(figdir)
     figdir.mkdir(parents=True, exist_ok=True)
-    ev = evaluation
-    geo = ev.geo
-    trees = ev.trees
-    pt = ev.per_tree
-    summary = ev.summary()
     figs: dict[str, Path] = {}
     notes: list[str] = []
-
     heads = _headings(track)
     if heads.size:
         figs["Fig. 8 — heading histogram of moving RTK-fixed epochs; red: the map's row angle"] = (
             F.heading_histogram(heads, geo.row_angle_deg, figdir / "fig08_heading_histogram.png"))
     else:
         notes.append("Fig. 8 left out: no GNSS track given (pass the drive to draw it).")
-
-    pair = None
-    if sampler is not None:
-        t0, t1 = sampler.pass_times_utc()
-        if sampler.points.size:
-            pair = _opposite_pair(sampler.count, pass_directions(track, geo, t0, t1))
-    if pair is not None:
-        pts = sampler.points
-        m = np.isin(pts[:, 3].astype(np.int64), pair)
-        # a 12 m stretch of the row, as in the paper's figure (a whole row is a thin strip)
-        if m.any():
-            yc = float(np.median(pts[m, 1]))
-            m &= np.abs(pts[:, 1] - yc) <= 6.0
-        figs[f"Fig. 9 — row at x = {sampler.row_x_m:.1f} m from passes {pair[0]} (red) and "
-             f"{pair[1]} (blue), driven in opposite directions"] = F.opposite_passes(
-            pts[m, 0], pts[m, 1], pts[m, 2], pts[m, 3].astype(np.int64) == pair[0],
-            figdir / "fig09_opposite_passes.png", row_x_m=sampler.row_x_m,
-            labels=(f"pass {pair[0]}", f"pass {pair[1]}"))
-    else:
-        notes.append("Fig. 9 left out: no point cloud with two passes over one row.")
-
-    maps = maps or [{"path": ev.inputs["map"], "voxel_m": geo.voxel_m}]
+    before = (figs, notes)
+    figs, notes = {}, []
     loaded = []
     for mp in maps:
         meta = read_map_meta(mp["path"])
@@ -264,6 +229,98 @@ def make_report(
          "coloured by point count"] = F.voxel_views(
         loaded, figdir / "fig10_voxel_maps.png", y_range_m=y_win, x_range_m=(rx - 1.5, rx + 1.5))
     _density_figure(maps, figs, notes, figdir, y_win, rx, mid_row)
+    return {"before": before, "after": (figs, notes)}
+
+
+def _map_for_3d(maps: list[dict]) -> tuple[float, object]:
+    """The report's 3D view: the 0.25 m map's voxels (else the middle size's)."""
+    from orchardmap.evaluate import read_map_meta, read_map_voxels
+
+    sizes = sorted((float(read_map_meta(m["path"])["voxel_m"]), m["path"]) for m in maps)
+    s, path = next(((s, p) for s, p in sizes if math.isclose(s, 0.25)), sizes[len(sizes) // 2])
+    return s, read_map_voxels(path)
+
+
+def make_report(
+    outdir: str | Path,
+    evaluation,
+    *,
+    maps: list[dict] | None = None,
+    sampler: FigureSampler | None = None,
+    track=None,
+    study: list[dict] | None = None,
+    config: dict | None = None,
+    info: dict | None = None,
+    gaps=None,
+    title: str = "orchardmap accuracy report",
+    predrawn: dict | None = None,
+) -> dict:
+    """Draw the figures and write ``report.html`` into ``outdir``.
+
+    Parameters
+    ----------
+    outdir : path
+        Output folder (created).
+    evaluation : orchardmap.evaluate.Evaluation
+        Result of :func:`orchardmap.evaluate.evaluate`.
+    maps : list of dict, optional
+        ``{"path", "voxel_m"}`` per voxel size (Fig. 10, the 3D view); default the evaluated map.
+    sampler : FigureSampler, optional
+        Filled during the evaluation (Fig. 9, pass times for Fig. 13).
+    track : GnssTrack, optional
+        The drive's GNSS track (Fig. 8, the LiDAR path for Fig. 13).
+    study : list of dict, optional
+        :func:`orchardmap.voxel_study.voxel_study` rows.
+    predrawn : dict, optional
+        :func:`map_figures` drawn already into this ``outdir`` (drawn here when omitted).
+
+    Returns
+    -------
+    dict
+        ``report`` (path of the HTML) and ``figures`` (caption → PNG path).
+    """
+    from orchardmap.report import figures as F
+    from orchardmap.report.html import write_report
+
+    out = Path(outdir)
+    figdir = out / "figures"
+    figdir.mkdir(parents=True, exist_ok=True)
+    ev = evaluation
+    geo = ev.geo
+    trees = ev.trees
+    pt = ev.per_tree
+    summary = ev.summary()
+    figs: dict[str, Path] = {}
+    notes: list[str] = []
+
+    maps = maps or [{"path": ev.inputs["map"], "voxel_m": geo.voxel_m}]
+    if predrawn is None:
+        predrawn = map_figures(figdir, geo, trees, maps, track=track, gaps=gaps)
+    figs.update(predrawn["before"][0])
+    notes.extend(predrawn["before"][1])
+
+    pair = None
+    if sampler is not None:
+        t0, t1 = sampler.pass_times_utc()
+        if sampler.points.size:
+            pair = _opposite_pair(sampler.count, pass_directions(track, geo, t0, t1))
+    if pair is not None:
+        pts = sampler.points
+        m = np.isin(pts[:, 3].astype(np.int64), pair)
+        # a 12 m stretch of the row, as in the paper's figure (a whole row is a thin strip)
+        if m.any():
+            yc = float(np.median(pts[m, 1]))
+            m &= np.abs(pts[:, 1] - yc) <= 6.0
+        figs[f"Fig. 9 — row at x = {sampler.row_x_m:.1f} m from passes {pair[0]} (red) and "
+             f"{pair[1]} (blue), driven in opposite directions"] = F.opposite_passes(
+            pts[m, 0], pts[m, 1], pts[m, 2], pts[m, 3].astype(np.int64) == pair[0],
+            figdir / "fig09_opposite_passes.png", row_x_m=sampler.row_x_m,
+            labels=(f"pass {pair[0]}", f"pass {pair[1]}"))
+    else:
+        notes.append("Fig. 9 left out: no point cloud with two passes over one row.")
+
+    figs.update(predrawn["after"][0])
+    notes.extend(predrawn["after"][1])
 
     figs["Fig. 11 — measured vs estimated tree height, both methods, 1:1 line"] = (
         F.height_scatter(trees.height_m, pt["paper_m"], pt["improved_m"],
@@ -300,7 +357,7 @@ def make_report(
             inv.trees, rows_xy, figdir / "fig_inventory.png", measured_x=trees.x_m,
             measured_y=trees.y_m, title="Inventory from the map")
 
-    s3d, v3d = next(((s, v) for s, v in loaded if math.isclose(s, 0.25)), loaded[len(loaded) // 2])
+    s3d, v3d = _map_for_3d(maps)
     path = write_report(out / "report.html", summary=summary,
                         per_tree={"tree_id": trees.tree_id, "row": trees.row, **{
                             k: v for k, v in pt.items() if np.ndim(v) == 1}},
@@ -361,6 +418,7 @@ def evaluate_and_report(
     outdir: str | Path | None = None,
     params=None,
     progress=None,
+    predrawn: Callable[[], dict] | None = None,
 ) -> dict:
     """Evaluate a map, run the voxel-size study, and (with ``outdir``) draw the report.
 
@@ -380,6 +438,9 @@ def evaluate_and_report(
         ``{"path", "build_s"}`` per voxel size for the study and Fig. 10 (default: ``map_path``).
     outdir : path, optional
         Where ``report.html`` and ``figures/`` go; no report without it.
+    predrawn : callable, optional
+        Returns :func:`draw_map_figures` of the same inputs and ``outdir``, drawn elsewhere
+        while this evaluates (called once the evaluation is done).
 
     Returns
     -------
@@ -387,11 +448,9 @@ def evaluate_and_report(
         ``evaluation`` (:class:`~orchardmap.evaluate.Evaluation`), ``summary`` (JSON-able,
         with ``voxel_study``), and with ``outdir`` also ``report`` and ``figures``.
     """
-    import json as _json
-
     from orchardmap.errors import InputError
     from orchardmap.evaluate import HeightParams, evaluate, map_geo, read_map_meta, read_trees
-    from orchardmap.voxel_study import gaps_from_truth, voxel_study
+    from orchardmap.voxel_study import voxel_study
 
     params = params or HeightParams()
     geo = map_geo(read_map_meta(map_path))
@@ -419,17 +478,13 @@ def evaluate_and_report(
                    path_xy_m=path_xy,
                    n_passes=128 if points_path is not None else 0,
                    on_chunk=sampler if points_path is not None else None, progress=progress)
-    gaps = None
+    truth, gaps = _truth_gaps(truth_dir, geo)
     vs_truth = None
-    if truth_dir is not None:
-        tj = Path(truth_dir) / "truth.json"
-        if tj.is_file():
-            try:
-                truth = _json.loads(tj.read_text())
-                gaps = gaps_from_truth(truth, geo)
-                vs_truth = _against_true_heights(truth, res)
-            except (ValueError, KeyError, TypeError, InputError) as exc:
-                log.warning("%s: no gaps read (%s)", tj, exc)
+    if truth is not None:
+        try:
+            vs_truth = _against_true_heights(truth, res)
+        except (ValueError, KeyError, TypeError, InputError) as exc:
+            log.warning("%s: no true heights read (%s)", truth_dir, exc)
     maps = maps or [{"path": map_path}]
     ground = res.per_tree.get("ground_z_m")
     study = voxel_study(maps, res.trees, ground if ground is not None else
@@ -440,21 +495,71 @@ def evaluate_and_report(
         summary["vs_true_heights"] = vs_truth
     out = {"evaluation": res, "summary": summary}
     if outdir is not None:
-        from orchardmap.voxels import map_info
-
-        try:
-            info = {"map": map_info(map_path)}
-        except Exception as exc:  # info is decoration; never fail the report for it
-            info = {"map": {"error": str(exc)}}
-        if scan is not None:
-            # what `orchardmap info --quick` shows of the drive: headers only, no LiDAR decode
-            try:
-                info["recording"] = scan.summary(decode=False)
-            except Exception as exc:  # decoration, as above
-                info["recording"] = {"error": str(exc)}
+        drawn = predrawn() if predrawn is not None else None
+        info = drawn["info"] if drawn is not None else _inputs_info(map_path, scan)
         rep = make_report(outdir, res, maps=maps, sampler=sampler if points_path else None,
                           track=track, study=study, config=res.meta.get("config"), info=info,
-                          gaps=gaps)
+                          gaps=gaps, predrawn=drawn)
         out.update(rep)
         summary["report"] = str(rep["report"])
+    return out
+
+
+def _truth_gaps(truth_dir, geo) -> tuple[dict | None, object]:
+    """A simulated drive's ``truth.json`` and its true gaps in the map's frame (``None``s
+    without one)."""
+    import json
+
+    from orchardmap.errors import InputError
+    from orchardmap.voxel_study import gaps_from_truth
+
+    if truth_dir is None:
+        return None, None
+    tj = Path(truth_dir) / "truth.json"
+    if not tj.is_file():
+        return None, None
+    try:
+        truth = json.loads(tj.read_text())
+        return truth, gaps_from_truth(truth, geo)
+    except (ValueError, KeyError, TypeError, InputError) as exc:
+        log.warning("%s: no gaps read (%s)", tj, exc)
+        return None, None
+
+
+def _inputs_info(map_path, scan) -> dict:
+    """The report's inputs: the map's info and the recording's (headers only)."""
+    from orchardmap.voxels import map_info
+
+    try:
+        info = {"map": map_info(map_path)}
+    except Exception as exc:  # info is decoration; never fail the report for it
+        info = {"map": {"error": str(exc)}}
+    if scan is not None:
+        # what `orchardmap info --quick` shows of the drive: headers only, no LiDAR decode
+        try:
+            info["recording"] = scan.summary(decode=False)
+        except Exception as exc:  # decoration, as above
+            info["recording"] = {"error": str(exc)}
+    return info
+
+
+def draw_map_figures(outdir: str | Path, map_path: str | Path, trees_path: str | Path, *,
+                     maps: list[dict] | None = None, scan_path: str | Path | None = None,
+                     truth_dir: str | Path | None = None) -> dict:
+    """:func:`map_figures` and the inputs' info from the files :func:`evaluate_and_report`
+    reads (same parameters), without the evaluation: what a second process draws while the
+    evaluation runs. Returns :func:`map_figures`' dict plus ``info``."""
+    from orchardmap.evaluate import map_geo, read_map_meta, read_trees
+
+    geo = map_geo(read_map_meta(map_path))
+    scan = track = None
+    if scan_path is not None:
+        from orchardmap.io.scan import open_scan
+
+        scan = open_scan(scan_path)
+        track = scan.read_track()
+    _, gaps = _truth_gaps(truth_dir, geo)
+    out = map_figures(Path(outdir) / "figures", geo, read_trees(trees_path, geo),
+                      maps or [{"path": map_path}], track=track, gaps=gaps)
+    out["info"] = _inputs_info(map_path, scan)
     return out
