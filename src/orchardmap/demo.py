@@ -206,6 +206,9 @@ def run_demo(
     # CPU seconds per step (user + system, the simulator's workers included): the measure that
     # holds on a loaded machine, where wall time depends on what else runs
     summary["timing_cpu_s"] = {k: round(v, 2) for k, v in cpu.items()}
+    # of which the second process's (drawn beside the evaluation: the step's wall time on
+    # free cores is about the larger of the two shares)
+    summary["timing_side_cpu_s"] = {k: round(v, 2) for k, v in side_cpu.items()}
     summary["build"] = {k: res.summary.get(k) for k in ("row_angle_deg", "passes", "attitude",
                                                         "truth", "time")}
     summary["drive"] = _drive_info(sim_dir)

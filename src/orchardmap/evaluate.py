@@ -251,6 +251,54 @@ class _Chunk:
     gps_time: np.ndarray
 
 
+def _read_ahead(chunks: Iterator[_Chunk], on_chunk=None, depth: int = 2) -> Iterator[_Chunk]:
+    """``chunks`` read on a thread of their own, up to ``depth`` ahead of the consumer, and
+    handed to ``on_chunk`` there after being queued: reading and scaling the cloud (file reads
+    and numpy, which release the GIL) overlap the height accumulator's work. The chunks come
+    in their order, so every sum is as when read inline; an error in the reader is raised
+    here."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    end = object()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def run() -> None:
+        try:
+            for c in chunks:
+                if not put(c):
+                    return
+                if on_chunk is not None:
+                    on_chunk(c)
+            put(end)
+        except BaseException as exc:  # raised again in the consumer
+            put(exc)
+
+    t = threading.Thread(target=run, name="orchardmap-cloud-reader", daemon=True)
+    t.start()
+    try:
+        while True:
+            item = q.get()
+            if item is end:
+                break
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+        t.join()
+    finally:
+        stop.set()
+
+
 def iter_laz_row_frame(
     path: str | Path, geo: MapGeo, *, chunk_points: int = 2_000_000
 ) -> Iterator[_Chunk]:
@@ -1367,10 +1415,8 @@ def evaluate(
     ground_z = None
     if points_path is not None:
         acc = TreeHeightAccumulator(trees, params, n_passes=n_passes)
-        for chunk in iter_laz_row_frame(points_path, geo):
+        for chunk in _read_ahead(iter_laz_row_frame(points_path, geo), on_chunk):
             acc.feed(chunk.x_m, chunk.y_m, chunk.z_m, chunk.ground, chunk.pass_id)
-            if on_chunk is not None:
-                on_chunk(chunk)
             if progress is not None:
                 progress(chunk.x_m.size)
         res = acc.result()
