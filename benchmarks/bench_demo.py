@@ -63,6 +63,16 @@ def rows() -> list[dict]:
                         "reference": "the demo's CPU time",
                         "ratio": round(cpu_steps[step] / max(cpu_steps.get("total", 0.0), 1e-9),
                                        3)})
+    # what runs beside what: the build's threads, the second process of the evaluation step
+    threads = ((s.get("build") or {}).get("time") or {}).get("thread_cpu_seconds") or {}
+    for name, v in threads.items():
+        out.append({"figure": f"demo build CPU on thread: {name}", "value": v, "unit": "s",
+                    "reference": "the build step's CPU",
+                    "ratio": round(v / max(cpu_steps.get("build", 0.0), 1e-9), 3)})
+    for step, v in (s.get("timing_side_cpu_s") or {}).items():
+        out.append({"figure": f"demo step CPU in the second process: {step}", "value": v,
+                    "unit": "s", "reference": "the step's CPU",
+                    "ratio": round(v / max(cpu_steps.get(step, 0.0), 1e-9), 3)})
     out.append({"figure": "demo improved height RMSE", "value": round(s["improved"]["rmse_m"], 4),
                 "unit": "m", "reference": "paper's method, same trees",
                 "ratio": round(s["improved"]["rmse_m"] / s["paper"]["rmse_m"], 3)})
