@@ -6,10 +6,10 @@ and NMEA in a pcap, decoding, georeferencing, ground split, voxels, tree heights
 report — end to end, on both cores of a small machine: the simulator casts rays in its worker
 pool, the build walks the rays and writes the cloud on threads of their own, and while this
 process evaluates the cloud a second one draws the figures that need only the maps and the
-drive, then writes the prescription. The ``demo`` drive (3 rows of 24 trees, both alleys between them, about
-85 s) is long enough that its figures are the tool's, not the noise of a few trees: the field
-sheet's own row-bearing uncertainty is a few hundredths of a degree and some 70 trees are
-measured.
+drive, then writes the prescription. The ``demo`` drive (3 rows of 24 trees, both alleys
+between them, about 85 s) is long enough that its figures are the tool's, not the noise of a
+few trees: the field sheet's own row-bearing uncertainty is a few hundredths of a degree and
+some 70 trees are measured.
 """
 
 from __future__ import annotations
