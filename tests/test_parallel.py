@@ -217,6 +217,72 @@ def test_a_chunk_file_round_trips(small_chunked, tmp_path):
         ChunkSums.load(tmp_path / "missing.npz")
 
 
+def test_the_fold_adds_chunks_in_chunk_order_whatever_their_arrival(small_chunked):
+    """A chunk arriving before the one ahead of it waits (here as its file) and is added
+    after it: the same sums, bit for bit, as chunk by chunk in order."""
+    from orchardmap.chunks import ChunkFold, merge_chunk_sums
+    from orchardmap.config import BuildConfig
+
+    _, work = small_chunked
+    files = {i: work / f"chunk-{i:05d}.npz" for i in (0, 1)}
+    chunks = [ChunkSums.load(files[i]) for i in (0, 1)]
+    cfg = BuildConfig()  # the fold takes the voxel sizes and ray parameters from it
+    ref = merge_chunk_sums(chunks, cfg)
+    fold = ChunkFold([0, 1], cfg, load=lambda i: ChunkSums.load(files[i]))
+    fold.add(1, None)
+    assert fold.next_index == 0 and not fold.accs  # waiting, nothing added
+    fold.add(0, chunks[0])
+    assert fold.complete and fold.peak_waiting == 2
+    got = fold.result()
+    assert got.keys() == ref.keys()
+    for v in ref:
+        a, b = ref[v].sums(), got[v].sums()
+        assert a.keys() == b.keys() and "ray_keys" in a
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+            assert a[name].dtype == b[name].dtype
+    assert [c.index for c in fold.summaries] == [0, 1] and not fold.summaries[0].voxels
+
+
+def test_accumulator_sums_round_trip_and_add_up():
+    """sums() → from_sums() keeps every column; two accumulators' sums added give one's
+    counts for their points together (distinct frames and passes included)."""
+    from orchardmap.voxels import VoxelAccumulator
+
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform(-2, 2, (4000, 3))
+    inten = rng.integers(0, 255, 4000)
+    whole, a, b = VoxelAccumulator(0.5), VoxelAccumulator(0.5), VoxelAccumulator(0.5)
+    for f in range(4):
+        sl = slice(f * 1000, (f + 1) * 1000)
+        whole.add(xyz[sl], inten[sl], f, f // 2)
+        (a if f < 2 else b).add(xyz[sl], inten[sl], f, f // 2)
+    for acc in (whole, a):
+        acc.enable_rays()
+        acc.add_ray_batch(np.zeros((10, 3)), xyz[:10], np.ones(10, bool))
+    back = VoxelAccumulator.from_sums(0.5, whole.sums(), ray_params={"below_m": 3.0})
+    s0, s1 = whole.sums(), back.sums()
+    assert s0.keys() == s1.keys() == set(VoxelAccumulator.POINT_SUMS) | set(
+        VoxelAccumulator.RAY_SUMS)
+    for name in s0:
+        np.testing.assert_array_equal(s0[name], s1[name], err_msg=name)
+    m0, m1 = whole.finish(min_points=1), back.finish(min_points=1)
+    np.testing.assert_array_equal(m0.count, m1.count)
+    np.testing.assert_array_equal(m0.mean_intensity, m1.mean_intensity)
+    ab = VoxelAccumulator.from_sums(0.5, a.sums())
+    ab.add_sums(b.sums())
+    sw, sab = whole.sums(), ab.sums()
+    for name in ("keys", "count", "zmin", "zmax", "frames", "passes", "ray_keys", "hits",
+                 "pulses"):
+        np.testing.assert_array_equal(sw[name], sab[name], err_msg=name)
+    np.testing.assert_allclose(sw["isum"], sab["isum"], rtol=1e-12)
+    assert int(sw["passes"].max()) == 2 and int(sw["frames"].max()) == 4
+    big = {k: v.copy() for k, v in a.sums().items() if k in VoxelAccumulator.POINT_SUMS}
+    big["count"][:] = np.iinfo(np.uint32).max
+    with pytest.raises(InputError, match="uint32 limit"):
+        VoxelAccumulator.from_sums(0.5, a.sums()).add_sums(big)
+
+
 # ---------------------------------------------------------------------- lost workers
 def _die_once(task):
     """A task whose first attempt kills its worker process (a marker file remembers it)."""

@@ -26,6 +26,7 @@ import hashlib
 import json
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -212,26 +213,25 @@ class ChunkSums:
 
 
 def accumulator_sums(acc) -> tuple[dict[str, np.ndarray], dict]:
-    """A :class:`~orchardmap.voxels.VoxelAccumulator`'s sums as arrays (sorted keys), and
-    its counters."""
-    acc._merge()
-    cols = {"keys": acc._keys, "count": acc._count, "isum": acc._isum, "zmin": acc._zmin,
-            "zmax": acc._zmax, "frames": acc._frames, "passes": acc._passes}
+    """A :class:`~orchardmap.voxels.VoxelAccumulator`'s sums (:meth:`~orchardmap.voxels.
+    VoxelAccumulator.sums`) and its counters."""
     stats = {"voxels": dict(acc.stats)}
     if acc.rays is not None:
-        rk, (h, p, pm, ph) = acc.rays.sparse()
-        cols.update(ray_keys=rk, hits=h, pulses=p, path_m=pm, path_hit_m=ph)
         stats["rays"] = dict(acc.rays.stats)
-    return {k: np.ascontiguousarray(v) for k, v in cols.items()}, stats
+    return acc.sums(), stats
 
 
 def build_chunk(task: dict) -> ChunkSums:
-    """Build one chunk (the task of :meth:`DrivePlan.task`): its sums."""
+    """Build one chunk (the task of :meth:`DrivePlan.task`): its sums. One thread per
+    numeric library (:func:`orchardmap.threads.single_threaded`) whatever the executor: a
+    build scales by running chunks side by side, one per core."""
     from orchardmap.build import accumulate_drive
+    from orchardmap.threads import single_threaded
 
-    sums = accumulate_drive(task["scan_path"], config=task["config"],
-                            nmea_path=task["nmea_path"], time_windows_s=[task["window"]],
-                            gnss_track=task["track"])
+    with single_threaded():
+        sums = accumulate_drive(task["scan_path"], config=task["config"],
+                                nmea_path=task["nmea_path"], time_windows_s=[task["window"]],
+                                gnss_track=task["track"])
     voxels, stats = {}, {}
     for v, acc in sums.accs.items():
         voxels[float(v)], stats[float(v)] = accumulator_sums(acc)
@@ -243,75 +243,96 @@ def build_chunk(task: dict) -> ChunkSums:
 
 
 # ---------------------------------------------------------------------- merge
-def _group(keys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Concatenated keys in chunk order → (order, distinct sorted keys, group starts)."""
-    k = np.concatenate(keys) if keys else np.zeros(0, np.int64)
-    order = np.argsort(k, kind="stable")  # stable: a voxel's entries stay in chunk order
-    ks = k[order]
-    if ks.size == 0:
-        return order, ks, np.zeros(0, np.intp)
-    first = np.empty(ks.size, bool)
-    first[0] = True
-    np.not_equal(ks[1:], ks[:-1], out=first[1:])
-    starts = np.flatnonzero(first)
-    return order, ks[starts], starts
+class ChunkFold:
+    """The drive's sums, each chunk added as it arrives, in chunk order: a chunk that
+    arrives before those ahead of it waits (in memory, or as its file in the work folder
+    when ``load`` reads it back), and is added, then dropped, once they are in. The
+    coordinating process so holds the map's sums and the waiting chunks, not every chunk;
+    the fixed order makes the float sums the same bits whatever the executor.
 
+    Parameters
+    ----------
+    order : list of int
+        The chunk indices, in the order they are added.
+    cfg : BuildConfig
+        The plan's configuration (voxel sizes and ray parameters).
+    load : callable, optional
+        ``load(index) -> ChunkSums`` for a chunk handed in as ``None`` (its file).
+    """
 
-def _sum(parts: list[np.ndarray], order, starts, dtype, acc_dtype) -> np.ndarray:
-    if starts.size == 0:
-        return np.zeros(0, dtype)
-    col = np.concatenate([np.asarray(p, acc_dtype) for p in parts])[order]
-    s = np.add.reduceat(col, starts)
-    if np.issubdtype(np.dtype(dtype), np.integer) and s.size and s.max() > np.iinfo(dtype).max:
-        raise InputError(f"a voxel sum passes the {np.dtype(dtype).name} limit "
-                         f"({int(s.max())}); build the drive in parts and keep them apart")
-    return s.astype(dtype)
+    def __init__(self, order: list[int], cfg: BuildConfig,
+                 load: Callable[[int], ChunkSums] | None = None) -> None:
+        self.cfg = cfg
+        self.accs: dict[float, Any] = {}
+        self.terrain = None
+        self.summaries: list[ChunkSums] = []  # each chunk's summary and counters (no sums)
+        self._order = list(order)
+        self._next = 0
+        self._waiting: dict[int, ChunkSums | None] = {}
+        self._load = load
+        self.peak_waiting = 0
+
+    @property
+    def next_index(self) -> int | None:
+        """The chunk the fold waits for (None when complete)."""
+        return None if self.complete else self._order[self._next]
+
+    @property
+    def complete(self) -> bool:
+        return self._next == len(self._order)
+
+    def add(self, index: int, chunk: ChunkSums | None) -> None:
+        """Hand in chunk ``index`` (``None``: read it with ``load`` when its turn comes)."""
+        self._waiting[index] = chunk
+        self.peak_waiting = max(self.peak_waiting, len(self._waiting))
+        while self._next < len(self._order) and self._order[self._next] in self._waiting:
+            i = self._order[self._next]
+            c = self._waiting.pop(i)
+            self._fold(c if c is not None else self._load(i))
+            self._next += 1
+
+    def _fold(self, c: ChunkSums) -> None:
+        from orchardmap.voxels import VoxelAccumulator
+
+        vc = self.cfg.voxels
+        ray_params = {"below_m": vc.ray_below_m, "above_m": vc.ray_above_m,
+                      "reach_m": vc.ray_reach_m}
+        for v in sorted(c.voxels):
+            acc = self.accs.get(v)
+            if acc is None:
+                acc = self.accs[v] = VoxelAccumulator(v)
+            acc.add_sums(c.voxels[v], ray_params=ray_params)
+            st = c.stats.get(v, {})
+            for name, n in st.get("voxels", {}).items():
+                acc.stats[name] = acc.stats.get(name, 0) + n
+            if acc.rays is not None:
+                for name, n in st.get("rays", {}).items():
+                    acc.rays.stats[name] = acc.rays.stats.get(name, 0) + int(n)
+        if c.terrain is not None:
+            self.terrain = c.terrain if self.terrain is None else self.terrain.merge(c.terrain)
+        self.summaries.append(ChunkSums(c.index, {}, None, c.summary, c.stats))
+
+    def result(self) -> dict[float, Any]:
+        """One accumulator per voxel size (every size of the configuration)."""
+        if not self.complete:
+            missing = self._order[self._next:]
+            raise InputError(f"chunks not merged yet: {missing[:10]}")
+        from orchardmap.voxels import VoxelAccumulator
+
+        out = dict(self.accs)
+        for v in self.cfg.voxels.voxel_m:
+            out.setdefault(float(v), VoxelAccumulator(float(v)))
+        return dict(sorted(out.items()))
 
 
 def merge_chunk_sums(chunks: list[ChunkSums], cfg: BuildConfig) -> dict[float, Any]:
     """One accumulator per voxel size holding every chunk's sums, added in chunk order
     (:meth:`VoxelAccumulator.finish` then makes the map exactly as for one stream)."""
-    from orchardmap.voxels import VoxelAccumulator
-
     chunks = sorted(chunks, key=lambda c: c.index)
-    sizes = sorted({v for c in chunks for v in c.voxels}) or [float(v)
-                                                               for v in cfg.voxels.voxel_m]
-    out = {}
-    for v in sizes:
-        parts = [c.voxels[v] for c in chunks if v in c.voxels]
-        acc = VoxelAccumulator(v)
-        order, keys, st = _group([p["keys"] for p in parts])
-        acc._keys = keys
-        acc._count = _sum([p["count"] for p in parts], order, st, np.uint32, np.int64)
-        acc._isum = _sum([p["isum"] for p in parts], order, st, np.float64, np.float64)
-        if st.size:
-            acc._zmin = np.minimum.reduceat(np.concatenate([p["zmin"] for p in parts])[order], st)
-            acc._zmax = np.maximum.reduceat(np.concatenate([p["zmax"] for p in parts])[order], st)
-        acc._frames = _sum([p["frames"] for p in parts], order, st, np.uint32, np.int64)
-        acc._passes = _sum([p["passes"] for p in parts], order, st, np.uint32, np.int64)
-        acc._last_frame = np.full(keys.size, -1, np.int64)
-        acc._last_pass = np.full(keys.size, -1, np.int64)
-        for c in chunks:
-            for name, n in c.stats.get(v, {}).get("voxels", {}).items():
-                acc.stats[name] = acc.stats.get(name, 0) + n
-        ray_parts = [p for p in parts if "ray_keys" in p]
-        if ray_parts:
-            vc = cfg.voxels
-            acc.enable_rays(below_m=vc.ray_below_m, above_m=vc.ray_above_m,
-                            reach_m=vc.ray_reach_m)
-            order, rkeys, st = _group([p["ray_keys"] for p in ray_parts])
-            acc.rays._keys = rkeys
-            acc.rays._vals = [
-                _sum([p["hits"] for p in ray_parts], order, st, np.uint32, np.int64),
-                _sum([p["pulses"] for p in ray_parts], order, st, np.uint32, np.int64),
-                _sum([p["path_m"] for p in ray_parts], order, st, np.float64, np.float64),
-                _sum([p["path_hit_m"] for p in ray_parts], order, st, np.float64, np.float64),
-            ]
-            for name in acc.rays.stats:
-                acc.rays.stats[name] = sum(int(c.stats.get(v, {}).get("rays", {}).get(name, 0))
-                                           for c in chunks)
-        out[v] = acc
-    return out
+    fold = ChunkFold([c.index for c in chunks], cfg)
+    for c in chunks:
+        fold.add(c.index, c)
+    return fold.result()
 
 
 def merge_terrain(chunks: list[ChunkSums]):

@@ -2,7 +2,9 @@
 
 :func:`build_drive` reads like the job: plan the drive (the drive-wide steps and its chunks,
 :func:`orchardmap.chunks.plan_drive`) → reuse the chunk results a killed build left in the
-work folder → build the others on the executor → merge the sums → finish and save the maps.
+work folder → build the others on the executor → fold each chunk's sums into the drive's
+as it arrives, in chunk order (:class:`orchardmap.chunks.ChunkFold`) → finish and save the
+maps.
 
 Executors (:func:`run_tasks`): the calling process (one worker), local worker processes
 (``workers=N``, a process pool), or a Dask distributed cluster (``scheduler="tcp://HOST:PORT"``
@@ -26,16 +28,16 @@ from typing import Any
 
 from orchardmap.chunks import (
     CHUNK_S,
+    ChunkFold,
     ChunkSums,
     DrivePlan,
     build_chunk,
-    merge_chunk_sums,
     merge_summaries,
-    merge_terrain,
     plan_drive,
 )
 from orchardmap.config import BuildConfig
 from orchardmap.errors import InputError
+from orchardmap.threads import limit_process
 
 __all__ = ["ChunkFailure", "build_drive", "default_workers", "run_tasks"]
 
@@ -92,7 +94,8 @@ def _run_pool(fn, tasks, workers: int, retries: int):
     attempts = {t["index"]: 0 for t in tasks}
     todo = list(tasks)
     while todo:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                   initializer=limit_process, initargs=(1,))
         broken = False
         try:
             futs = {pool.submit(fn, t): t for t in todo}
@@ -165,9 +168,10 @@ def _chunk_path(work: Path, plan: DrivePlan, index: int) -> Path:
     return work / f"chunk-{index:05d}.npz"
 
 
-def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> dict[int, ChunkSums]:
-    """The chunk results a previous run of the same build left (others are removed)."""
-    done: dict[int, ChunkSums] = {}
+def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> set[int]:
+    """The chunks whose results a previous run of the same build left, readable (others are
+    removed); read again when the merge comes to them."""
+    done: set[int] = set()
     manifest = work / "manifest.json"
     same = False
     if manifest.is_file():
@@ -188,16 +192,21 @@ def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> dict[int, Chu
         if not p.is_file():
             continue
         try:
-            cs = ChunkSums.load(p)
-            if cs.index != c.index:
-                raise InputError(f"chunk result {p} holds chunk {cs.index}")
-            done[c.index] = cs
+            _load_chunk(p, c.index)
+            done.add(c.index)
         except InputError as exc:
             events.append({"chunk": c.index, "problem": "unreadable result, rebuilt",
                            "detail": str(exc)})
             logger.warning("%s: rebuilt", exc)
             p.unlink(missing_ok=True)
     return done
+
+
+def _load_chunk(path: Path, index: int) -> ChunkSums:
+    cs = ChunkSums.load(path)
+    if cs.index != index:
+        raise InputError(f"chunk result {path} holds chunk {cs.index}")
+    return cs
 
 
 def _check_used(summary: dict, plan: DrivePlan) -> None:
@@ -284,11 +293,19 @@ def build_drive(
     if work_dir is None and map_paths:
         work_dir = work_dir_for(next(iter(map_paths.values())))
     events: list[dict] = []
-    done: dict[int, ChunkSums] = {}
+    done: set[int] = set()
     work = None if work_dir is None else Path(work_dir)
     if work is not None:
         done = _load_done(work, plan, events)
     reused = len(done)
+    # the sums are folded in as the chunks arrive, in chunk order; a chunk ahead of its turn
+    # waits as its file when there is a work folder, else in memory
+    fold = ChunkFold([c.index for c in plan.chunks], plan.config,
+                     load=None if work is None else
+                     (lambda i: _load_chunk(_chunk_path(work, plan, i), i)))
+    for c in plan.chunks:
+        if c.index in done:
+            fold.add(c.index, None)
     todo = [plan.task(c) for c in plan.chunks if c.index not in done]
     failures: list[dict] = []
     if progress:
@@ -303,9 +320,11 @@ def build_drive(
                              "error": f"{type(out).__name__}: {out}"})
             logger.warning("chunk %s failed: %s", index, out)
         else:
-            done[index] = out
+            done.add(index)
             if work is not None:
                 out.save(_chunk_path(work, plan, index))
+            fold.add(index, out if work is None or fold.next_index == index else None)
+            del out
         if progress:
             progress(len(done), len(failures), total)
     if failures:
@@ -313,17 +332,17 @@ def build_drive(
         lines = "; ".join(f"chunk {f['chunk']} {f['window_s']}: {f['error']}" for f in failures)
         kept = f" (the {len(done)} built are kept in {work}; run again to finish)" if work else ""
         raise ChunkFailure(f"{len(failures)} of {total} chunks failed: {lines}{kept}", failures)
-    chunks = [done[c.index] for c in plan.chunks]
-    accs = merge_chunk_sums(chunks, plan.config)
+    accs = fold.result()
+    chunks = fold.summaries
     summary = merge_summaries(plan, chunks)
     _check_used(summary, plan)
     summary["chunks"] = {"total": total, "built": total - reused, "reused": reused,
                          "failed": 0, "chunk_s": chunk_s, "executor": executor,
                          "workers": workers if scheduler is None else None,
-                         "problems": events}
+                         "waiting_max": fold.peak_waiting, "problems": events}
     ray_params = next((c.summary.get("ray_params") for c in chunks
                        if c.summary.get("ray_params")), {})
-    terrain = merge_terrain(chunks)
+    terrain = fold.terrain
     if terrain is not None:
         summary["terrain"] = {"cell_m": terrain.cell_m, "bin_m": terrain.bin_m,
                               "bins": len(terrain), "points": terrain.points,

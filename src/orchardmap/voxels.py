@@ -270,6 +270,32 @@ def _reduce_argsort(q: np.ndarray, z32: np.ndarray, inten: np.ndarray):
     return ks[starts], counts, isum, zmin, zmax
 
 
+def _union_sorted(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two sorted, distinct key arrays → their sorted union and where each of ``a`` and
+    ``b`` sits in it."""
+    if a.size == 0:
+        return b, np.zeros(0, np.intp), np.arange(b.size)
+    pos = np.searchsorted(a, b)
+    hit = pos < a.size
+    hit[hit] = a[pos[hit]] == b[hit]
+    keys = np.insert(a, pos[~hit], b[~hit])
+    return keys, np.searchsorted(keys, a), np.searchsorted(keys, b)
+
+
+def _add_at(n: int, ia: np.ndarray, a: np.ndarray, ib: np.ndarray, b: np.ndarray,
+            dtype) -> np.ndarray:
+    """``a`` (at ``ia``) plus ``b`` (at ``ib``) in an array of ``n``; integer counts summed
+    in int64 and checked against ``dtype``'s limit."""
+    wide = np.int64 if np.issubdtype(np.dtype(dtype), np.integer) else np.float64
+    out = np.zeros(n, wide)
+    out[ia] = a
+    out[ib] += np.asarray(b, wide)
+    if wide is np.int64 and n and int(out.max()) > np.iinfo(dtype).max:
+        raise InputError(f"a voxel sum passes the {np.dtype(dtype).name} limit "
+                         f"({int(out.max())}); build the drive in parts and keep them apart")
+    return out.astype(dtype, copy=False)
+
+
 class VoxelAccumulator:
     """Streaming voxel statistics of row-frame points.
 
@@ -651,6 +677,75 @@ class VoxelAccumulator:
                                       self._last_frame, self._last_pass, self._ray_keys,
                                       self._ray_count)) + (
             0 if self.rays is None else self.rays.memory_bytes)
+
+    # ------------------------------------------------------------------ sums (chunks, merges)
+    #: the point sums' columns and dtypes, as :meth:`sums` gives them
+    POINT_SUMS = {"keys": np.int64, "count": np.uint32, "isum": np.float64, "zmin": np.float32,
+                  "zmax": np.float32, "frames": np.uint32, "passes": np.uint32}
+    #: the ray sums' columns and dtypes (with rays)
+    RAY_SUMS = {"ray_keys": np.int64, "hits": np.uint32, "pulses": np.uint32,
+                "path_m": np.float64, "path_hit_m": np.float64}
+
+    def sums(self) -> dict[str, np.ndarray]:
+        """Everything so far as per-voxel sums: :data:`POINT_SUMS` (``keys`` sorted, packed
+        as :func:`pack_keys`) and, with rays, :data:`RAY_SUMS` (``ray_keys`` sorted).
+
+        The arrays are the accumulator's own (contiguous, not copied): read them, or add
+        more to the accumulator, not both.
+        """
+        self._merge()
+        cols = {"keys": self._keys, "count": self._count, "isum": self._isum,
+                "zmin": self._zmin, "zmax": self._zmax, "frames": self._frames,
+                "passes": self._passes}
+        if self.rays is not None:
+            rk, (h, p, pm, ph) = self.rays.sparse()
+            cols.update(ray_keys=rk, hits=h, pulses=p, path_m=pm, path_hit_m=ph)
+        return {k: np.ascontiguousarray(v) for k, v in cols.items()}
+
+    @classmethod
+    def from_sums(cls, voxel_m: float, sums: dict[str, np.ndarray], *,
+                  ray_params: dict | None = None) -> VoxelAccumulator:
+        """An accumulator holding the sums of :meth:`sums` (rays when ``sums`` has
+        ``ray_keys``, walked with ``ray_params``: ``below_m``, ``above_m``, ``reach_m``).
+        Points or rays added after it count as new frames and passes."""
+        acc = cls(voxel_m)
+        acc.add_sums(sums, ray_params=ray_params)
+        return acc
+
+    def add_sums(self, sums: dict[str, np.ndarray], *, ray_params: dict | None = None) -> None:
+        """Add another accumulator's :meth:`sums` to these, voxel by voxel: counts and sums
+        added (this one's first, so a fixed order of calls gives the same bits), extremes
+        combined. :class:`InputError` when a count would pass its dtype's limit."""
+        self._merge()
+        keys, ia, ib = _union_sorted(self._keys, np.asarray(sums["keys"], np.int64))
+        old = {"count": self._count, "isum": self._isum, "frames": self._frames,
+               "passes": self._passes}
+        out = {name: _add_at(keys.size, ia, old[name], ib, sums[name], self.POINT_SUMS[name])
+               for name in old}
+        zmin = np.full(keys.size, np.inf, np.float32)
+        zmax = np.full(keys.size, -np.inf, np.float32)
+        zmin[ia], zmax[ia] = self._zmin, self._zmax
+        zmin[ib] = np.minimum(zmin[ib], np.asarray(sums["zmin"], np.float32))
+        zmax[ib] = np.maximum(zmax[ib], np.asarray(sums["zmax"], np.float32))
+        self._keys, self._zmin, self._zmax = keys, zmin, zmax
+        self._count, self._isum = out["count"], out["isum"]
+        self._frames, self._passes = out["frames"], out["passes"]
+        # the frames and passes of the added sums are not these: a later add starts anew
+        self._last_frame = np.full(keys.size, -1, np.int64)
+        self._last_pass = np.full(keys.size, -1, np.int64)
+        if "ray_keys" not in sums:
+            return
+        if self.rays is None:
+            rp = ray_params or {}
+            self.enable_rays(**{k: float(rp[k]) for k in ("below_m", "above_m", "reach_m")
+                                if rp.get(k) is not None})
+        r = self.rays
+        rk, vals = r.sparse()
+        keys, ia, ib = _union_sorted(rk, np.asarray(sums["ray_keys"], np.int64))
+        r._keys = keys
+        r._vals = [_add_at(keys.size, ia, v, ib, sums[name], self.RAY_SUMS[name])
+                   for v, name in zip(vals, ("hits", "pulses", "path_m", "path_hit_m"),
+                                      strict=True)]
 
     def finish(self, min_points: int = 5, **metadata) -> VoxelMap:
         """The map of voxels holding at least ``min_points`` points.
