@@ -93,10 +93,13 @@ SMALL_CHUNK_S = 11.0
 @pytest.fixture(scope="session")
 def small_chunked(sim_small, tmp_path_factory):
     """The small drive built in time chunks in this process (``orchardmap.parallel``), its
-    chunk results kept: ``(BuildResult, work folder)``, the reference of the executors."""
+    chunk results kept, scored against its truth and its cloud written (``cloud.las``
+    beside the work folder): ``(BuildResult, work folder)``, the reference of the
+    executors."""
     from orchardmap.parallel import build_drive
 
     work = tmp_path_factory.mktemp("small_chunked") / ".work"
     res = build_drive(sim_small / "scan.pcap", workers=1, chunk_s=SMALL_CHUNK_S,
-                      work_dir=work, keep_work=True)
+                      work_dir=work, keep_work=True, truth_dir=sim_small,
+                      points_path=work.parent / "cloud.las")
     return res, work

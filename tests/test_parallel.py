@@ -78,6 +78,66 @@ def test_the_chunked_map_has_every_firing_once(small_chunked, sim_small):
     assert m.has_rays and m.terrain is not None and len(m) > 1000
 
 
+def test_a_chunked_build_has_the_one_stream_self_checks(small_chunked):
+    """The two-pass agreement from the chunks' samples and the truth scores from their sums,
+    against the one-stream build's (regression record; the ground split of a chunk differs
+    from one stream's only in the frames after a chunk's start)."""
+    s = small_chunked[0].summary
+    one = json.loads(EXPECTED.read_text())["summary"]
+    tp, tp1 = s["self_checks"]["two_pass"], one["self_checks"]["two_pass"]
+    assert tp["median_nn_m"] == pytest.approx(tp1["median_nn_m"], abs=0.002)
+    assert tp["same_direction_median_nn_m"] == pytest.approx(
+        tp1["same_direction_median_nn_m"], abs=0.002)
+    assert tp["points_a"] > 0.5 * tp1["points_a"] and tp["points_b"] > 0.5 * tp1["points_b"]
+    g = s["truth"]["ground"]
+    # every point of the frames used scored once (the kept points among them): absolute
+    # packet numbers in the second chunk, else a label looked up would be another point's
+    scored = g["tp"] + g["fp"] + g["fn"] + g["tn"] + g["unlabelled_points"]
+    assert one["points"]["kept"] <= scored <= one["points"]["in_range"]
+    assert g["f1"] > 0.97 and g["unlabelled_points"] == 0
+    assert s["truth"]["tree_position"]["trees_measured"] > 0
+    assert s["truth"]["tree_position"]["median_m"] < 0.05
+
+
+def test_a_chunked_build_writes_the_whole_cloud_in_order(small_chunked):
+    """The chunks' clouds appended in chunk order: every kept point once, in time order,
+    classified as in the summary."""
+    import laspy
+
+    res, work = small_chunked
+    s = res.summary
+    las = laspy.read(work.parent / "cloud.las")
+    assert s["points_file"]["points"] == len(las.points) == s["points"]["kept"]
+    assert not list(work.glob("points-*.las"))  # the parts are removed once appended
+    assert np.all(np.diff(np.asarray(las.gps_time)) >= -0.2)  # frames in order
+    assert int(np.count_nonzero(np.asarray(las.classification) == 2)) == s["points"]["ground"]
+    assert las.header.parse_crs().to_epsg() == s["points_file"]["epsg"]
+
+
+def test_a_time_window_keeps_the_packet_numbers_of_the_whole_stream(sim_small):
+    """Decoding from a later capture time: each firing keeps its whole-stream packet and
+    slot (the truth labels' index)."""
+    from orchardmap.io.scan import open_scan
+
+    cols = ("time_s", "packet", "slot")
+
+    def firings(**kw):
+        fr = list(open_scan(sim_small / "scan.pcap").iter_frames(columns=cols, **kw))
+        return {c: np.concatenate([np.asarray(f[c]) for f in fr]) for c in cols}
+
+    whole = firings()
+    t_from = float(np.quantile(whole["time_s"], 0.6))
+    late = firings(host_time_from_s=t_from)
+    assert 0 < late["packet"].size < 0.5 * whole["packet"].size
+    assert late["packet"].min() > 0.5 * whole["packet"].max()
+    key_w = whole["packet"].astype(np.int64) * 384 + whole["slot"]
+    key_l = late["packet"].astype(np.int64) * 384 + late["slot"]
+    order = np.argsort(key_w)
+    at = order[np.minimum(np.searchsorted(key_w[order], key_l), key_w.size - 1)]
+    np.testing.assert_array_equal(key_w[at], key_l)
+    np.testing.assert_array_equal(whole["time_s"][at], late["time_s"])
+
+
 def test_two_worker_processes_give_the_same_map(small_chunked, sim_small, tmp_path):
     out = tmp_path / "map.parquet"
     env = dict(os.environ, PYTHONPATH=SRC)
@@ -172,7 +232,7 @@ def test_a_resumed_build_reruns_only_the_damaged_chunk(small_chunked, sim_small,
     # killed while writing it (or damaged since): rebuilt, the other reused
     (part / "chunk-00001.npz").write_bytes((work / "chunk-00001.npz").read_bytes()[:5000])
     res = build_drive(sim_small / "scan.pcap", workers=1, chunk_s=SMALL_CHUNK_S,
-                      work_dir=part)
+                      work_dir=part, truth_dir=sim_small)  # the reference's key
     ch = res.summary["chunks"]
     assert (ch["built"], ch["reused"]) == (1, 1)
     assert ch["problems"][0]["chunk"] == 1 and "unreadable" in ch["problems"][0]["detail"]

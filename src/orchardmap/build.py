@@ -235,6 +235,36 @@ class TileSampler:
         """Mask of the points whose tile is below ``threshold`` (to align two samplers)."""
         return self._hash(xyz[:, :2]) < threshold
 
+    def sample(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """What is kept: points (N, 3) float32, their tiles' hashes (N,) and the threshold
+        (every point seen whose tile hashes below it is in)."""
+        if not self._pts:
+            return np.zeros((0, 3), np.float32), np.zeros(0), self.threshold
+        self.shrink(self.k)
+        return self._pts[0], self._h[0], self.threshold
+
+    def add_sample(self, pts: np.ndarray, h: np.ndarray, threshold: float) -> None:
+        """Take in another sampler's :meth:`sample` (same ``tile_m`` and ``salt``, other
+        points: a time chunk): the points of both whose tiles hash below both thresholds."""
+        self.threshold = min(self.threshold, float(threshold))
+        self.seen += int(h.shape[0])
+        hh = np.concatenate(self._h + [np.asarray(h, np.float64)])
+        pp = np.concatenate(self._pts + [np.asarray(pts, np.float32).reshape(-1, 3)])
+        keep = hh < self.threshold
+        self._pts, self._h, self._n = [pp[keep]], [hh[keep]], int(np.count_nonzero(keep))
+        if self._n > 2 * self.k:
+            self.shrink(self.k)
+
+
+def two_pass_check(samplers: dict[int, TileSampler]) -> dict:
+    """:func:`two_pass_agreement` of the two pass directions' samplers (keys 1 and -1)."""
+    pa, pb = samplers[1].points(), samplers[-1].points()
+    # the same tiles on both sides: cut both to the lower of the two thresholds
+    thr = min(samplers[1].threshold, samplers[-1].threshold)
+    pa = pa[samplers[1].tiles_below(thr, pa)]
+    pb = pb[samplers[-1].tiles_below(thr, pb)]
+    return two_pass_agreement(pa, pb)
+
 
 def two_pass_agreement(
     a: np.ndarray,
@@ -1053,20 +1083,11 @@ def accumulate_drive(
     truth = None
     gscore = tcent = None
     if truth_dir is not None:
-        from orchardmap.geo.frames import geodetic2row
-        from orchardmap.truth import TRUNK, GroundScore, TreeCentroids, load_truth
+        from orchardmap.truth import TRUNK, GroundScore, load_truth
 
         truth = load_truth(truth_dir)
         gscore = GroundScore()
-        if truth.lat_deg.size:
-            tx, ty, _ = geodetic2row(
-                truth.lat_deg,
-                truth.lon_deg,
-                np.full(truth.lat_deg.size, traj.origin[2]),
-                *traj.origin,
-                row_angle,
-            )
-            tcent = TreeCentroids(tx, ty)
+        tcent = tree_centroids(truth, traj.origin, row_angle)
     writer = (
         _CloudWriter(Path(points_path), traj.origin, row_angle, cfg.to_json_dict())
         if points_path
@@ -1235,7 +1256,11 @@ def accumulate_drive(
         labels = None
         if gscore is not None:
             labels = truth.point_labels(pts["packet"], pts["slot"])
-            gscore.add(is_ground, labels)
+            if win is None:
+                gscore.add(is_ground, labels)
+            else:  # the points of the windows only, as for every other count
+                w = win if ridx is None else win[ridx]
+                gscore.add(is_ground[w], labels[w])
         t_mid = float(0.5 * (tk.min() + tk.max()))
         p = _Pending(
             seq,
@@ -1290,13 +1315,8 @@ def accumulate_drive(
     cpu = _cpu_s() - cpu_start
     drive_s = max(lidar_range[1] - lidar_range[0], 0.0) if np.isfinite(lidar_range[0]) else 0.0
 
-    pa, pb = samplers[1].points(), samplers[-1].points()
-    # the same tiles on both sides: cut both to the lower of the two thresholds
-    thr = min(samplers[1].threshold, samplers[-1].threshold)
-    pa = pa[samplers[1].tiles_below(thr, pa)]
-    pb = pb[samplers[-1].tiles_below(thr, pb)]
     c4 = time.perf_counter()
-    two_pass = two_pass_agreement(pa, pb)
+    two_pass = two_pass_check(samplers)
     stage["self_checks"] += time.perf_counter() - c4
     summary: dict[str, Any] = {
         "version": __version__,
@@ -1366,26 +1386,9 @@ def accumulate_drive(
         summary["decoder"] = {k: v for k, v in scan.decoder.info.items() if k != "vertical_deg"}
         summary["decoder_stats"] = dict(scan.decoder.stats)
     if truth is not None:
-        acc_t: dict[str, Any] = {"ground": gscore.result()}
-        if truth.row_angle_deg is not None:
-            acc_t["row_angle_error_deg"] = round(
-                float(axial_difference_deg(row_angle, truth.row_angle_deg)), 5
-            )
-            acc_t["row_angle_true_deg"] = truth.row_angle_deg
-            if geo.row_alternative is not None:
-                acc_t["row_angle_alternative_error_deg"] = round(
-                    float(
-                        axial_difference_deg(geo.row_alternative.row_angle_deg, truth.row_angle_deg)
-                    ),
-                    5,
-                )
-                acc_t["row_angle_alternative_method"] = geo.row_alternative.method
-        sheet = _field_sheet_row_angle(Path(truth_dir) / "trees.csv", traj.origin, row_angle)
-        if sheet is not None:
-            acc_t["row_angle_field_sheet"] = sheet
-        if tcent is not None:
-            acc_t["tree_position"] = tcent.result()
-        summary["truth"] = acc_t
+        summary["truth"] = truth_summary(
+            truth, truth_dir, gscore, tcent, row_angle, traj.origin,
+            None if geo.row_alternative is None else geo.row_alternative.to_dict())
 
     terrain = None
     if terrain_acc is not None:
@@ -1395,7 +1398,8 @@ def accumulate_drive(
                               "max_range_m": cfg.terrain.max_range_m}
     points_file = None if writer is None else {
         "path": str(writer.path), "points": writer.points, "epsg": writer.epsg}
-    return DriveSums(accs, terrain, summary, points_file=points_file, ray_params={
+    return DriveSums(accs, terrain, summary, points_file=points_file,
+                     checks=SelfCheckSums(samplers, gscore, tcent), ray_params={
         "min_pulses": cfg.voxels.min_pulses,
         "pad_max_m2_m3": cfg.voxels.pad_max_m2_m3,
         "leaf_projection_g": cfg.voxels.leaf_projection_g,
@@ -1408,15 +1412,63 @@ def accumulate_drive(
 
 
 @dataclass
+class SelfCheckSums:
+    """What the self-checks are computed from, mergeable over time chunks: the two pass
+    directions' samplers (:func:`two_pass_check`) and, with a truth, the ground split's
+    confusion counts and the per-tree trunk sums."""
+
+    samplers: dict[int, TileSampler]
+    ground_score: Any = None  # truth.GroundScore
+    trees: Any = None  # truth.TreeCentroids
+
+
+@dataclass
 class DriveSums:
     """What the streaming stages of a build (or of one time chunk) end with: the voxel (and
-    ray) sums of every voxel size, the terrain grid's sums and the build summary."""
+    ray) sums of every voxel size, the terrain grid's sums, the self-checks' sums and the
+    build summary."""
 
     accs: dict[float, Any]  # voxel_m -> VoxelAccumulator
     terrain: Any  # TerrainGrid | None
     summary: dict
     points_file: dict | None = None
     ray_params: dict = field(default_factory=dict)
+    checks: SelfCheckSums | None = None
+
+
+def tree_centroids(truth, origin, row_angle_deg: float):
+    """A :class:`~orchardmap.truth.TreeCentroids` of the true trunks in the row frame at
+    ``origin`` (lat, lon, h) and ``row_angle_deg``; None without trees."""
+    from orchardmap.geo.frames import geodetic2row
+    from orchardmap.truth import TreeCentroids
+
+    if not truth.lat_deg.size:
+        return None
+    tx, ty, _ = geodetic2row(truth.lat_deg, truth.lon_deg,
+                             np.full(truth.lat_deg.size, origin[2]), *origin, row_angle_deg)
+    return TreeCentroids(tx, ty)
+
+
+def truth_summary(truth, truth_dir, gscore, tcent, row_angle_deg: float, origin,
+                  alternative: dict | None) -> dict:
+    """The build summary's ``truth``: the ground split's score, the row angle against the
+    truth and the field sheet, the trunk positions (``alternative``: the other row-angle
+    estimate, ``{row_angle_deg, method}``)."""
+    acc_t: dict[str, Any] = {"ground": gscore.result()}
+    if truth.row_angle_deg is not None:
+        acc_t["row_angle_error_deg"] = round(
+            float(axial_difference_deg(row_angle_deg, truth.row_angle_deg)), 5)
+        acc_t["row_angle_true_deg"] = truth.row_angle_deg
+        if alternative is not None:
+            acc_t["row_angle_alternative_error_deg"] = round(float(axial_difference_deg(
+                alternative["row_angle_deg"], truth.row_angle_deg)), 5)
+            acc_t["row_angle_alternative_method"] = alternative["method"]
+    sheet = _field_sheet_row_angle(Path(truth_dir) / "trees.csv", origin, row_angle_deg)
+    if sheet is not None:
+        acc_t["row_angle_field_sheet"] = sheet
+    if tcent is not None:
+        acc_t["tree_position"] = tcent.result()
+    return acc_t
 
 
 def finish_maps(sums: DriveSums, cfg: BuildConfig, *, input_sha256: str | None,

@@ -48,6 +48,8 @@ __all__ = [
 
 #: default chunk length, seconds of GNSS time (independent of the number of workers)
 CHUNK_S = 60.0
+#: points each pass direction's self-check sampler keeps (run_build's ``two_pass_sample``)
+TWO_PASS_SAMPLE = 200_000
 
 # counters of a chunk's summary that add up to the drive's
 _SUM_KEYS = {
@@ -80,13 +82,15 @@ class DrivePlan:
     geometry: dict  # row angle (as estimated), origin, passes: the drive's summary entries
     input_sha256: str
     key: str  # what the chunk results depend on (input, configuration, windows, version)
+    truth_dir: Path | None = None  # a simulated drive's folder: the chunks score against it
 
     def task(self, chunk: Chunk) -> dict:
         """The arguments of :func:`build_chunk` for one chunk (picklable)."""
         return {"scan_path": str(self.scan_path),
                 "nmea_path": None if self.nmea_path is None else str(self.nmea_path),
                 "config": self.config, "track": self.track,
-                "window": (chunk.t0_s, chunk.t1_s), "index": chunk.index}
+                "window": (chunk.t0_s, chunk.t1_s), "index": chunk.index,
+                "truth_dir": None if self.truth_dir is None else str(self.truth_dir)}
 
 
 def _finite(x: float):
@@ -110,7 +114,7 @@ def chunk_windows(t_lo_s: float, t_hi_s: float, chunk_s: float = CHUNK_S) -> lis
 
 
 def plan_drive(scan_path, config: BuildConfig | None = None, *, nmea_path=None,
-               chunk_s: float = CHUNK_S) -> DrivePlan:
+               chunk_s: float = CHUNK_S, truth_dir=None) -> DrivePlan:
     """The drive-wide steps: GNSS track → trajectory → row angle, origin, passes → chunks.
 
     The returned plan's configuration gives the origin and the row angle explicitly, so every
@@ -150,10 +154,12 @@ def plan_drive(scan_path, config: BuildConfig | None = None, *, nmea_path=None,
     nmea_sha = None if nmea_path is None else input_sha256(nmea_path)
     key_src = json.dumps({"input": sha, "nmea": nmea_sha, "config": fixed.to_json_dict(),
                           "chunks": [c.to_dict() for c in chunks],
+                          "truth": None if truth_dir is None else str(Path(truth_dir).resolve()),
                           "version": __version__}, sort_keys=True, default=str)
     key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
     return DrivePlan(Path(scan_path), None if nmea_path is None else Path(nmea_path), fixed,
-                     chunks, track, geometry, sha, key)
+                     chunks, track, geometry, sha, key,
+                     None if truth_dir is None else Path(truth_dir))
 
 
 # ---------------------------------------------------------------------- one chunk
@@ -167,6 +173,8 @@ class ChunkSums:
     terrain: Any
     summary: dict
     stats: dict[float, dict] = field(default_factory=dict)
+    #: the self-checks' sums (:func:`check_arrays`)
+    checks: dict[str, np.ndarray] = field(default_factory=dict)
 
     # ---- files (the build's .work/ folder): one .npz per chunk, written atomically
     def save(self, path: Path) -> Path:
@@ -176,6 +184,8 @@ class ChunkSums:
                 arrays[f"v{j}__{name}"] = a
         meta = {"index": self.index, "voxel_m": sorted(self.voxels), "summary": self.summary,
                 "stats": {f"{v!r}": s for v, s in self.stats.items()}}
+        for name, a in self.checks.items():
+            arrays[f"c__{name}"] = a
         arrays["meta_json"] = np.frombuffer(json.dumps(meta, default=str).encode(), np.uint8)
         if self.terrain is not None:
             arrays["terrain"] = np.frombuffer(self.terrain.to_bytes(), np.uint8)
@@ -198,6 +208,7 @@ class ChunkSums:
                 data = {k: z[k] for k in z.files}
             meta = json.loads(bytes(data.pop("meta_json")).decode())
             terrain = data.pop("terrain", None)
+            checks = {k[3:]: data.pop(k) for k in [k for k in data if k.startswith("c__")]}
             voxels: dict[float, dict[str, np.ndarray]] = {}
             for j, v in enumerate(meta["voxel_m"]):
                 pre = f"v{j}__"
@@ -205,7 +216,7 @@ class ChunkSums:
             stats = {float(k): s for k, s in meta.get("stats", {}).items()}
             return cls(int(meta["index"]), voxels,
                        None if terrain is None else TerrainGrid.from_bytes(bytes(terrain)),
-                       meta["summary"], stats)
+                       meta["summary"], stats, checks)
         except (OSError, ValueError, KeyError, EOFError, json.JSONDecodeError) as exc:
             raise InputError(f"chunk result {path} is unreadable ({exc})") from None
         except Exception as exc:  # zipfile.BadZipFile and the like
@@ -221,6 +232,29 @@ def accumulator_sums(acc) -> tuple[dict[str, np.ndarray], dict]:
     return acc.sums(), stats
 
 
+_GROUND_SCORE = ("tp", "fp", "fn", "tn", "unlabelled", "weeds", "weed_as_ground")
+
+
+def check_arrays(checks) -> dict[str, np.ndarray]:
+    """A :class:`~orchardmap.build.SelfCheckSums` as arrays: each pass direction's sample
+    (``two_pass_{1,-1}_{pts,h,threshold}``), and with a truth the ground split's counts
+    (``ground_score``, in :data:`_GROUND_SCORE` order) and the trunk sums
+    (``tree_sums`` (T, 8), ``tree_n`` (T,))."""
+    out: dict[str, np.ndarray] = {}
+    for side, smp in checks.samplers.items():
+        pts, h, thr = smp.sample()
+        out[f"two_pass_{side}_pts"] = np.ascontiguousarray(pts, np.float32)
+        out[f"two_pass_{side}_h"] = np.ascontiguousarray(h, np.float64)
+        out[f"two_pass_{side}_threshold"] = np.array(thr, np.float64)
+    if checks.ground_score is not None:
+        out["ground_score"] = np.array([getattr(checks.ground_score, k) for k in _GROUND_SCORE],
+                                       np.int64)
+    if checks.trees is not None:
+        out["tree_sums"] = np.ascontiguousarray(checks.trees.sums, np.float64)
+        out["tree_n"] = np.ascontiguousarray(checks.trees.n, np.int64)
+    return out
+
+
 def build_chunk(task: dict) -> ChunkSums:
     """Build one chunk (the task of :meth:`DrivePlan.task`): its sums. One thread per
     numeric library (:func:`orchardmap.threads.single_threaded`) whatever the executor: a
@@ -231,7 +265,8 @@ def build_chunk(task: dict) -> ChunkSums:
     with single_threaded():
         sums = accumulate_drive(task["scan_path"], config=task["config"],
                                 nmea_path=task["nmea_path"], time_windows_s=[task["window"]],
-                                gnss_track=task["track"])
+                                gnss_track=task["track"], truth_dir=task.get("truth_dir"),
+                                points_path=task.get("points_path"))
     voxels, stats = {}, {}
     for v, acc in sums.accs.items():
         voxels[float(v)], stats[float(v)] = accumulator_sums(acc)
@@ -239,7 +274,9 @@ def build_chunk(task: dict) -> ChunkSums:
                                                  "attitude", "decoder", "decoder_stats",
                                                  "lidar_time_range_s", "time")}
     summary["ray_params"] = sums.ray_params
-    return ChunkSums(int(task["index"]), voxels, sums.terrain, summary, stats)
+    summary["points_file"] = sums.points_file
+    return ChunkSums(int(task["index"]), voxels, sums.terrain, summary, stats,
+                     check_arrays(sums.checks))
 
 
 # ---------------------------------------------------------------------- merge
@@ -258,10 +295,13 @@ class ChunkFold:
         The plan's configuration (voxel sizes and ray parameters).
     load : callable, optional
         ``load(index) -> ChunkSums`` for a chunk handed in as ``None`` (its file).
+    then : callable, optional
+        Called with each chunk after its sums are added (in chunk order).
     """
 
     def __init__(self, order: list[int], cfg: BuildConfig,
-                 load: Callable[[int], ChunkSums] | None = None) -> None:
+                 load: Callable[[int], ChunkSums] | None = None,
+                 then: Callable[[ChunkSums], None] | None = None) -> None:
         self.cfg = cfg
         self.accs: dict[float, Any] = {}
         self.terrain = None
@@ -270,7 +310,14 @@ class ChunkFold:
         self._next = 0
         self._waiting: dict[int, ChunkSums | None] = {}
         self._load = load
+        self._then = then
         self.peak_waiting = 0
+        from orchardmap.build import TileSampler
+
+        self.samplers = {1: TileSampler(TWO_PASS_SAMPLE), -1: TileSampler(TWO_PASS_SAMPLE)}
+        self.ground_score: np.ndarray | None = None
+        self.tree_sums: np.ndarray | None = None
+        self.tree_n: np.ndarray | None = None
 
     @property
     def next_index(self) -> int | None:
@@ -310,7 +357,23 @@ class ChunkFold:
                     acc.rays.stats[name] = acc.rays.stats.get(name, 0) + int(n)
         if c.terrain is not None:
             self.terrain = c.terrain if self.terrain is None else self.terrain.merge(c.terrain)
+        ch = c.checks
+        for side, smp in self.samplers.items():
+            if f"two_pass_{side}_h" in ch:
+                smp.add_sample(ch[f"two_pass_{side}_pts"], ch[f"two_pass_{side}_h"],
+                               float(ch[f"two_pass_{side}_threshold"]))
+        if "ground_score" in ch:
+            self.ground_score = (ch["ground_score"].copy() if self.ground_score is None
+                                 else self.ground_score + ch["ground_score"])
+        if "tree_sums" in ch:
+            if self.tree_sums is None:
+                self.tree_sums, self.tree_n = ch["tree_sums"].copy(), ch["tree_n"].copy()
+            else:
+                self.tree_sums += ch["tree_sums"]
+                self.tree_n += ch["tree_n"]
         self.summaries.append(ChunkSums(c.index, {}, None, c.summary, c.stats))
+        if self._then is not None:
+            self._then(c)
 
     def result(self) -> dict[float, Any]:
         """One accumulator per voxel size (every size of the configuration)."""
@@ -323,6 +386,31 @@ class ChunkFold:
         for v in self.cfg.voxels.voxel_m:
             out.setdefault(float(v), VoxelAccumulator(float(v)))
         return dict(sorted(out.items()))
+
+
+def fold_self_checks(fold: ChunkFold, plan: DrivePlan) -> dict:
+    """The summary's ``self_checks`` and, with a truth, ``truth``, from the folded sums, as
+    a one-stream build computes them."""
+    from orchardmap.build import tree_centroids, truth_summary, two_pass_check
+
+    out: dict[str, Any] = {"self_checks": {"two_pass": two_pass_check(fold.samplers)}}
+    if plan.truth_dir is not None:
+        from orchardmap.truth import GroundScore, load_truth
+
+        truth = load_truth(plan.truth_dir)
+        gs = GroundScore()
+        if fold.ground_score is not None:
+            for k, n in zip(_GROUND_SCORE, fold.ground_score.tolist(), strict=True):
+                setattr(gs, k, int(n))
+        o = plan.geometry["origin"]
+        origin = (o["lat"], o["lon"], o["h"])
+        row = plan.geometry["row_angle_deg"]
+        tc = tree_centroids(truth, origin, row)
+        if tc is not None and fold.tree_sums is not None:
+            tc.sums, tc.n = fold.tree_sums, fold.tree_n
+        out["truth"] = truth_summary(truth, plan.truth_dir, gs, tc, row, origin,
+                                     plan.geometry["row_angle"].get("alternative"))
+    return out
 
 
 def merge_chunk_sums(chunks: list[ChunkSums], cfg: BuildConfig) -> dict[float, Any]:
@@ -390,8 +478,6 @@ def merge_summaries(plan: DrivePlan, chunks: list[ChunkSums]) -> dict:
             s[k] = first[k]
     s["attitude"] = {"source": (first.get("attitude") or {}).get("source")}
     s["ground"] = dict(ground, method=plan.config.ground.method)
-    s["self_checks"] = {"two_pass": {"median_nn_m": None,
-                                     "note": "not computed in a chunked build"}}
     r0 = first.get("rays") or {"enabled": False}
     s["rays"] = dict(r0, **rays) if r0.get("enabled") else r0
     drive_s = max(hi - lo, 0.0) if math.isfinite(lo) else 0.0

@@ -32,6 +32,7 @@ from orchardmap.chunks import (
     ChunkSums,
     DrivePlan,
     build_chunk,
+    fold_self_checks,
     merge_summaries,
     plan_drive,
 )
@@ -168,7 +169,7 @@ def _chunk_path(work: Path, plan: DrivePlan, index: int) -> Path:
     return work / f"chunk-{index:05d}.npz"
 
 
-def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> set[int]:
+def _load_done(work: Path, plan: DrivePlan, events: list[dict], points: bool) -> set[int]:
     """The chunks whose results a previous run of the same build left, readable (others are
     removed); read again when the merge comes to them."""
     done: set[int] = set()
@@ -181,7 +182,7 @@ def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> set[int]:
             same = False
     if not same:
         if work.exists():
-            for f in work.glob("chunk-*.npz*"):
+            for f in [*work.glob("chunk-*.npz*"), *work.glob("points-*.las")]:
                 f.unlink()
         work.mkdir(parents=True, exist_ok=True)
         manifest.write_text(json.dumps({"key": plan.key, "input": str(plan.scan_path),
@@ -189,7 +190,7 @@ def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> set[int]:
         return done
     for c in plan.chunks:
         p = _chunk_path(work, plan, c.index)
-        if not p.is_file():
+        if not p.is_file() or (points and not _points_part(work, c.index).is_file()):
             continue
         try:
             _load_chunk(p, c.index)
@@ -200,6 +201,40 @@ def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> set[int]:
             logger.warning("%s: rebuilt", exc)
             p.unlink(missing_ok=True)
     return done
+
+
+def _points_part(work: Path, index: int) -> Path:
+    return work / f"points-{index:05d}.las"
+
+
+class _PointsJoin:
+    """The chunks' point files (uncompressed LAS, one header) appended in chunk order into
+    one LAZ/LAS file, each part removed once copied."""
+
+    def __init__(self, path: Path, work: Path) -> None:
+        self.path, self.work = Path(path), work
+        self._w = None
+        self.points = 0
+        self.epsg = None
+
+    def __call__(self, chunk: ChunkSums) -> None:
+        import laspy
+
+        part = _points_part(self.work, chunk.index)
+        with laspy.open(str(part)) as r:
+            if self._w is None:
+                self._w = laspy.open(str(self.path), mode="w", header=r.header,
+                                     do_compress=self.path.suffix.lower() == ".laz")
+            for pts in r.chunk_iterator(1_000_000):
+                self._w.write_points(pts)
+                self.points += len(pts)
+        self.epsg = (chunk.summary.get("points_file") or {}).get("epsg", self.epsg)
+        part.unlink()
+
+    def close(self) -> dict:
+        if self._w is not None:
+            self._w.close()
+        return {"path": str(self.path), "points": self.points, "epsg": self.epsg}
 
 
 def _load_chunk(path: Path, index: int) -> ChunkSums:
@@ -239,6 +274,8 @@ def build_drive(
     retries: int = 2,
     keep_work: bool = False,
     progress: Progress | None = None,
+    truth_dir=None,
+    points_path=None,
 ):
     """Build a drive's map(s) in time chunks (see the module docstring).
 
@@ -261,6 +298,12 @@ def build_drive(
         Keep the chunk results after a successful build (else removed).
     progress : callable, optional
         ``progress(done, failed, total)`` as chunks end.
+    truth_dir : path, optional
+        A simulated drive's folder: the summary's ``truth`` (as :func:`run_build`'s), the
+        chunks' scores added.
+    points_path : path, optional
+        Also write the classified cloud (.laz/.las): each chunk writes its part in the work
+        folder, appended in chunk order (a temporary work folder without one).
 
     Returns
     -------
@@ -277,14 +320,15 @@ def build_drive(
     t0 = time.perf_counter()
     cfg = config or BuildConfig()
     workers = default_workers() if workers is None else max(1, int(workers))
-    plan = plan_drive(scan_path, cfg, nmea_path=nmea_path, chunk_s=chunk_s)
+    plan = plan_drive(scan_path, cfg, nmea_path=nmea_path, chunk_s=chunk_s,
+                      truth_dir=truth_dir)
     executor = ("dask" if scheduler is not None else
                 "processes" if workers > 1 else "this process")
     total = len(plan.chunks)
     if total == 1:
         # shorter than a chunk: the plain build (the same map as ever)
         res = run_build(scan_path, config=cfg, nmea_path=nmea_path, map_paths=map_paths,
-                        gnss_track=plan.track)
+                        gnss_track=plan.track, truth_dir=truth_dir, points_path=points_path)
         res.summary["chunks"] = {"total": 1, "built": 1, "reused": 0, "failed": 0,
                                  "chunk_s": chunk_s, "executor": "this process"}
         if progress:
@@ -292,21 +336,31 @@ def build_drive(
         return res
     if work_dir is None and map_paths:
         work_dir = work_dir_for(next(iter(map_paths.values())))
+    tmp_work = None
+    if work_dir is None and points_path is not None:
+        import tempfile
+
+        tmp_work = tempfile.TemporaryDirectory(prefix="orchardmap-work-")
+        work_dir = tmp_work.name
     events: list[dict] = []
     done: set[int] = set()
     work = None if work_dir is None else Path(work_dir)
     if work is not None:
-        done = _load_done(work, plan, events)
+        done = _load_done(work, plan, events, points_path is not None)
     reused = len(done)
     # the sums are folded in as the chunks arrive, in chunk order; a chunk ahead of its turn
     # waits as its file when there is a work folder, else in memory
+    join = None if points_path is None else _PointsJoin(Path(points_path), work)
     fold = ChunkFold([c.index for c in plan.chunks], plan.config,
                      load=None if work is None else
-                     (lambda i: _load_chunk(_chunk_path(work, plan, i), i)))
+                     (lambda i: _load_chunk(_chunk_path(work, plan, i), i)), then=join)
     for c in plan.chunks:
         if c.index in done:
             fold.add(c.index, None)
     todo = [plan.task(c) for c in plan.chunks if c.index not in done]
+    if points_path is not None:
+        for t in todo:
+            t["points_path"] = str(_points_part(work, t["index"]))
     failures: list[dict] = []
     if progress:
         progress(len(done), 0, total)
@@ -333,9 +387,11 @@ def build_drive(
         kept = f" (the {len(done)} built are kept in {work}; run again to finish)" if work else ""
         raise ChunkFailure(f"{len(failures)} of {total} chunks failed: {lines}{kept}", failures)
     accs = fold.result()
+    points_file = None if join is None else join.close()
     chunks = fold.summaries
     summary = merge_summaries(plan, chunks)
     _check_used(summary, plan)
+    summary.update(fold_self_checks(fold, plan))
     summary["chunks"] = {"total": total, "built": total - reused, "reused": reused,
                          "failed": 0, "chunk_s": chunk_s, "executor": executor,
                          "workers": workers if scheduler is None else None,
@@ -351,9 +407,12 @@ def build_drive(
     tm = summary["time"]
     tm["seconds"] = round(elapsed, 3)
     tm["real_time_factor"] = round(tm["drive_seconds"] / elapsed, 2) if elapsed > 0 else None
-    res = finish_maps(DriveSums(accs, terrain, summary, ray_params=ray_params or {}),
+    res = finish_maps(DriveSums(accs, terrain, summary, ray_params=ray_params or {},
+                                points_file=points_file),
                       plan.config, input_sha256=plan.input_sha256, map_paths=map_paths)
-    if work is not None and not keep_work:
+    if tmp_work is not None:
+        tmp_work.cleanup()
+    elif work is not None and not keep_work:
         shutil.rmtree(work, ignore_errors=True)
         try:
             work.parent.rmdir()  # .work/ when it holds nothing else

@@ -38,7 +38,7 @@ rs_driver read it) instead of the DIFOP's angles.
 A drive longer than a chunk (--chunk-s, 60 s) is built in time chunks on --workers local
 processes (default: every CPU) or on a Dask cluster (--scheduler); the chunk results wait in
 .work/ beside the map, so a killed build re-runs only the unfinished ones (docs/parallel.md).
---points, --truth and --max-frames build in one process.
+--max-frames builds in one process.
 Settings: defaults < --config FILE (TOML/YAML/JSON, one table per stage) < flags; the resolved
 configuration is stored in every map.
 Several drives (files, folders, globs) or -o FOLDER/: a farm (docs/farm.md): blocks found from
@@ -146,8 +146,9 @@ def build(
         paths = {v: map_path_for(output, v, len(sizes) > 1) for v in sizes}
         for p in paths.values():
             p.parent.mkdir(parents=True, exist_ok=True)
-        if points is None and truth is None and max_frames is None:
-            res = _build_chunked(scan, cfg, nmea, paths, workers, scheduler, chunk_s, keep_work)
+        if max_frames is None:
+            res = _build_chunked(scan, cfg, nmea, paths, workers, scheduler, chunk_s, keep_work,
+                                 truth, points)
             if as_json:
                 typer.echo(json.dumps(res.summary, indent=2, default=str))
                 return
@@ -172,7 +173,8 @@ def build(
         _print(s)
 
 
-def _build_chunked(scan, cfg, nmea, paths, workers, scheduler, chunk_s, keep_work):
+def _build_chunked(scan, cfg, nmea, paths, workers, scheduler, chunk_s, keep_work, truth=None,
+                   points=None):
     """The drive in time chunks (orchardmap.parallel), with one bar: chunks done, failed, ETA."""
     from rich.console import Console
     from rich.progress import (
@@ -201,7 +203,8 @@ def _build_chunked(scan, cfg, nmea, paths, workers, scheduler, chunk_s, keep_wor
 
         res = build_drive(scan, config=cfg, nmea_path=nmea, map_paths=paths, workers=workers,
                           scheduler=scheduler, chunk_s=CHUNK_S if chunk_s is None else chunk_s,
-                          keep_work=keep_work, progress=update)
+                          keep_work=keep_work, progress=update, truth_dir=truth,
+                          points_path=points)
     ch = res.summary.get("chunks", {})
     if ch.get("total", 1) > 1:
         typer.echo(f"chunks: {ch['total']} of {ch['chunk_s']:g} s ({ch['built']} built, "

@@ -297,7 +297,8 @@ class Scan:
         ``out_of_range``; ``no_returns=True`` has it hand out each frame's firings without a
         usable return (``no_return_time_s``, ``no_return_dir``) for the ray walk.
         ``host_time_from_s``: data packets captured (host clock, UTC seconds) before this are
-        not decoded (a time chunk of a build starts there; DIFOPs still are).
+        not decoded (a time chunk of a build starts there; DIFOPs still are); the packets
+        decoded keep the numbers (``packet``) they have in a decode of the whole input.
 
         Raises
         ------
@@ -338,20 +339,28 @@ class Scan:
             # runs of same-shape data packets come at once; NMEA (not read here) may come after
             # the run it arrived in, everything else in capture order
             classified = iter_classified_runs(self.path, stats=stats)
+        # data packets passed over before the first one decoded: the decoder numbers the
+        # others as in a decode of the whole stream (truth labels are looked up by packet).
+        # Once decoding has begun every packet is fed, so the numbers stay exact.
+        unfed = 0
         for kind, d in classified:
             if d.__class__ is DatagramRun:
                 if select.run(kind, d) is None:
                     continue
-                if host_time_from_s is not None:
+                if host_time_from_s is not None and decoder is None:
                     ts = d.time_s
                     if ts[-1] < host_time_from_s:
+                        unfed += ts.shape[0]
                         continue
                     if ts[0] < host_time_from_s:
-                        at = np.flatnonzero(ts >= host_time_from_s)
-                        d = DatagramRun(d.time_ns[at], d.src_ip, d.dst_ip, d.src_port,
-                                        d.dst_port, d.payloads[at])
+                        at = int(np.argmax(ts >= host_time_from_s))
+                        unfed += at
+                        d = DatagramRun(d.time_ns[at:], d.src_ip, d.dst_ip, d.src_port,
+                                        d.dst_port, d.payloads[at:])
                 if decoder is None:
                     yield from start(kind)
+                    if unfed:
+                        decoder.skip_packets(unfed)
                 if feed_run is not None:
                     yield from feed_run(d.time_s, d.payloads)
                 else:
@@ -361,13 +370,17 @@ class Scan:
             role = select(kind, d)
             if role is None:
                 continue
-            if role == "data" and host_time_from_s is not None and d.time_s < host_time_from_s:
+            if (role == "data" and host_time_from_s is not None and decoder is None
+                    and d.time_s < host_time_from_s):
+                unfed += 1
                 continue
             if decoder is None:
                 if role == "difop":
                     held.append(d)
                     continue
                 yield from start(kind)
+                if unfed:
+                    decoder.skip_packets(unfed)
             yield from decoder.feed(d.time_s, d.payload)
         if decoder is None:
             want = self.sensor if self.sensor != "auto" else "LiDAR"

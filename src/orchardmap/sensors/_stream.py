@@ -334,6 +334,13 @@ class BufferedDecoder:
         out["frames"] = self._frames.frames_out
         return out
 
+    def skip_packets(self, n: int) -> None:
+        """``n`` data packets of the stream were passed over, not fed (a time chunk starts
+        later): the packets fed next keep the numbers (``packet``) they would have had.
+        Counted in ``stats["packets"]`` and ``stats["unfed"]``."""
+        self._packets += int(n)
+        self._counts["unfed"] = self._counts.get("unfed", 0) + int(n)
+
     def finish(self) -> list:
         """Decode what is buffered and flush the last, unfinished frame."""
         frames = self._decode_buffered() if self._n else []
