@@ -634,6 +634,229 @@ class _CloudWriter:
         self._w.close()
 
 
+@dataclass
+class _Taken:
+    """A frame the intake let through: its firings' GNSS times, the range filter's mask,
+    its firings inside the time windows (None: no windows), passes and steadiness."""
+
+    frame: Any
+    t: np.ndarray  # (N,) s, GNSS clock
+    rng_ok: np.ndarray  # (N,) bool
+    n_ok: int
+    win: np.ndarray | None
+    counted: bool  # any firing inside the windows
+    pid: np.ndarray
+    keep: np.ndarray
+
+
+class _Intake:
+    """The first stage of a frame: its times on the GNSS clock (the decoder's clock checked
+    on the first frame), the range filter, the time windows, and whether it can be used
+    (GNSS time and coverage, a pass, steady driving). :meth:`frame` counts what it drops in
+    ``counts``, ``skipped``, ``pts_drop`` and ``ray_counts`` and says what to do with it."""
+
+    STOP = "stop"  # past the last window: the stream ends here
+
+    def __init__(self, cfg: BuildConfig, scan, geo: Geometry, windows, decode_s, *,
+                 gnss_minus_host, counts: Counter, skipped: Counter, pts_drop: Counter,
+                 ray_counts: Counter, lidar_range: list) -> None:
+        self.cfg, self.scan, self.windows = cfg, scan, windows
+        self.traj, self.passes = geo.traj, geo.passes
+        self.decode_from_s, self.decode_until_s = decode_s
+        self.gnss_minus_host = gnss_minus_host
+        self.counts, self.skipped, self.pts_drop = counts, skipped, pts_drop
+        self.ray_counts, self.lidar_range = ray_counts, lidar_range
+        self.use_rays = bool(cfg.voxels.rays)
+        self.rmin, self.rmax = cfg.range_filter.min_m, cfg.range_filter.max_m
+        self.t_lo, self.t_hi = self.traj.time_range_s
+        self.time_offset = float(cfg.decode.lidar_time_offset_s)
+        self.clock: dict[str, Any] = {"gnss_minus_host_s": gnss_minus_host,
+                                      "lidar_time_offset_s": self.time_offset}
+        self._clock_checked = False
+
+    def _check_clock(self) -> None:
+        """The decoder's time source, once: host capture times move to the GNSS clock; a
+        LiDAR clock far from the GNSS clock is reported."""
+        self._clock_checked = True
+        info, clock, gmh = self.scan.decoder.info, self.clock, self.gnss_minus_host
+        clock["time_source"] = info.get("time_source")
+        lmh = info.get("lidar_minus_host_s")
+        clock["lidar_minus_host_s"] = lmh
+        if info.get("time_source") == "host" and gmh is not None:
+            # host capture times on the GNSS clock
+            self.time_offset += gmh
+            clock["host_time_corrected_by_s"] = gmh
+        if lmh is not None and gmh is not None:
+            lmg = lmh + self.time_offset - gmh
+            clock["lidar_minus_gnss_s"] = round(lmg, 6)
+            if abs(lmg) > self.cfg.decode.max_clock_offset_s and info.get("time_source") != "host":
+                clock["problem"] = (
+                    f"LiDAR clock is {lmg:+.3f} s from the GNSS clock; "
+                    "use --time-source host (or decode.lidar_time_offset_s)"
+                )
+                logger.warning(clock["problem"])
+
+    def frame(self, frame) -> _Taken | str | None:
+        """A :class:`_Taken`; :data:`STOP`; a skip reason (``outside_gnss_time``,
+        ``fix_gap``, ``turn``, ``unsteady_speed``, ``empty``: the frame breaks the ground
+        tracking and attitude smoothing); or None (nothing in it, or only before the
+        windows' warm-up)."""
+        cfg, windows, counts = self.cfg, self.windows, self.counts
+        n0 = frame.shape[0]
+        # returns the decoder dropped for the range filter: they count, and take part in the
+        # frame's time span and steadiness, as when the build filtered them itself
+        t_out = _out_of_range_times(frame)
+        n_out = t_out.shape[0]
+        if n0 + n_out == 0:
+            if windows is None:
+                self.skipped["empty"] += 1
+            return None
+        if not self._clock_checked and self.scan.decoder is not None:
+            self._check_clock()
+        time_offset = self.time_offset
+        t = np.asarray(frame["time_s"], np.float64) + time_offset
+        if n_out:
+            t_out = t_out + time_offset
+        tf0 = min(float(t.min(initial=np.inf)), float(t_out.min(initial=np.inf)))
+        tf1 = max(float(t.max(initial=-np.inf)), float(t_out.max(initial=-np.inf)))
+        range_m = frame["range_m"]
+        rng_ok = (range_m >= self.rmin) & (range_m <= self.rmax)
+        n_ok = int(np.count_nonzero(rng_ok))
+        win = None  # firings of this frame inside the time windows (None: no windows)
+        if windows is not None:
+            if tf1 < self.decode_from_s:
+                return None
+            if tf0 >= self.decode_until_s:
+                return self.STOP
+            win = _in_windows(t, windows)
+            n_win_out = int(np.count_nonzero(_in_windows(t_out, windows))) if n_out else 0
+            n_win = int(np.count_nonzero(win))
+            n_win_ok = int(np.count_nonzero(rng_ok & win))
+            counted = n_win + n_win_out > 0
+        else:
+            n_win, n_win_out, n_win_ok, counted = n0, n_out, n_ok, True
+        if counted:
+            counts["points_in"] += n_win + n_win_out
+            self.lidar_range[0] = min(self.lidar_range[0], tf0)
+            self.lidar_range[1] = max(self.lidar_range[1], tf1)
+            counts["points_in_range"] += n_win_ok
+            self.pts_drop["range"] += int(n_win - n_win_ok) + n_win_out
+        reason = None
+        if tf1 < self.t_lo or tf0 > self.t_hi:
+            reason = "outside_gnss_time"
+        elif not self.traj.covered(np.array([tf0, 0.5 * (tf0 + tf1), tf1])).all():
+            reason = "fix_gap"
+        pid = keep = None
+        if reason is None:
+            pid, steady = self.passes.label(t)
+            keep = steady if cfg.steady.enabled else np.ones(n0, bool)
+            any_keep, any_pass = bool(keep.any()), bool((pid > 0).any())
+            if n_out and not (any_keep and any_pass):
+                pid_o, steady_o = self.passes.label(t_out)
+                any_keep = any_keep or not cfg.steady.enabled or bool(steady_o.any())
+                any_pass = any_pass or bool((pid_o > 0).any())
+            if not any_keep:
+                reason = "turn" if not any_pass else "unsteady_speed"
+        if reason is None and n_ok == 0:
+            reason = "empty"
+        if reason is not None:
+            if counted:
+                if self.use_rays and reason in ("outside_gnss_time", "fix_gap"):
+                    nr_t = getattr(frame, "no_return_time_s", _NO_TIMES)
+                    n_nr = (nr_t.shape[0] if win is None else
+                            int(np.count_nonzero(_in_windows(nr_t + time_offset, windows))))
+                    self.ray_counts["skipped_unknown_pose"] += n_win_ok + n_nr
+                self.skipped[reason] += 1
+                self.pts_drop[reason] += n_win_ok
+            return reason
+        if win is not None:
+            # the frame takes part in the ground tracking and attitude smoothing as a whole,
+            # but only its firings inside the windows reach the sums
+            keep = keep & win
+        return _Taken(frame, t, rng_ok, n_ok, win, counted, pid, keep)
+
+
+class _Ground:
+    """The second stage: the range-filtered points of a frame split into ground and the rest
+    by the tracker (each frame's plane seeds the next), their height above it, the ground
+    split scored against the truth labels, the frame's attitude from its plane. Makes the
+    :class:`_Pending` frame the attitude queue holds."""
+
+    def __init__(self, cfg: BuildConfig, geo: Geometry, tracker, *, windows, use_ground: bool,
+                 want_no_returns: bool, truth, gscore, ground_stats: dict,
+                 stage: Counter) -> None:
+        self.cfg, self.geo, self.tracker, self.windows = cfg, geo, tracker, windows
+        self.use_ground, self.want_no_returns = use_ground, want_no_returns
+        self.truth, self.gscore = truth, gscore
+        self.ground_stats, self.stage = ground_stats, stage
+
+    def frame(self, f: _Taken, seq: int, time_offset: float):
+        """``(pending frame, pitch_deg, roll_deg)`` (NaN without a ground attitude)."""
+        from orchardmap.ground import plane_distance_m
+
+        frame, counted, win, n0 = f.frame, f.counted, f.win, f.frame.shape[0]
+        ridx = None if f.n_ok == n0 else np.flatnonzero(f.rng_ok)
+        pts = _Kept(frame, ridx)
+        tk = f.t if ridx is None else f.t[ridx]
+        xyz = _xyz_of(frame, None if ridx is None else f.rng_ok, ridx)
+        g0 = time.perf_counter()
+        res = self.tracker.segment(xyz)
+        self.stage["ground"] += time.perf_counter() - g0
+        gs = self.ground_stats
+        if counted:
+            gs["frames"] += 1
+            gs["iterations_sum"] += int(res.iterations)
+        is_ground = np.asarray(res.is_ground, bool)
+        if res.ok:
+            if counted:
+                gs["inlier_fraction_sum"] += float(res.inlier_fraction)
+            if res.height_m is not None:
+                height = res.height_m
+            else:
+                height = plane_distance_m(xyz, res.plane)
+        else:
+            gs["failed"] += int(counted)
+            height = np.full(xyz.shape[0], np.nan)
+        labels = None
+        if self.gscore is not None:
+            labels = self.truth.point_labels(pts["packet"], pts["slot"])
+            if win is None:
+                self.gscore.add(is_ground, labels)
+            else:  # the points of the windows only, as for every other count
+                w = win if ridx is None else win[ridx]
+                self.gscore.add(is_ground[w], labels[w])
+        t_mid = float(0.5 * (tk.min() + tk.max()))
+        p = _Pending(
+            seq,
+            int(frame["frame"][0]),
+            pts,
+            tk,
+            is_ground,
+            height,
+            f.pid if ridx is None else np.take(f.pid, ridx),
+            f.keep if ridx is None else np.take(f.keep, ridx),
+            t_mid,
+            xyz,
+            labels,
+            win=None if win is None else (win if ridx is None else np.take(win, ridx)),
+            counted=counted,
+        )
+        if self.want_no_returns:
+            nr_t = getattr(frame, "no_return_time_s", _NO_TIMES)
+            if nr_t.size:
+                nr_t = nr_t + time_offset
+                _, steady_nr = self.geo.passes.label(nr_t)
+                p.nr_time_s = nr_t
+                p.nr_dir = frame.no_return_dir
+                p.nr_keep = steady_nr if self.cfg.steady.enabled else np.ones(nr_t.size, bool)
+                if self.windows is not None:
+                    p.nr_keep = p.nr_keep & _in_windows(nr_t, self.windows)
+        pitch = roll = np.nan
+        if self.use_ground and res.ok:
+            pitch, roll = attitude_from_plane(res.plane, self.geo.r_mount)
+        return p, pitch, roll
+
+
 class _AttitudeQueue:
     """Frames wait here until the smoothed attitude of their neighbours is known (a centred
     average), then leave in order; :meth:`fn_for` gives a frame's attitude function.
@@ -975,7 +1198,7 @@ def accumulate_drive(
 ) -> DriveSums:
     """The streaming part of :func:`run_build` (same parameters but ``map_paths``): the
     drive's (or its time windows') sums, before any voxel is dropped."""
-    from orchardmap.ground import GroundTracker, plane_distance_m
+    from orchardmap.ground import GroundTracker
     from orchardmap.io.scan import open_scan
     from orchardmap.terrain import TerrainAccumulator
     from orchardmap.voxels import VoxelAccumulator
@@ -1094,7 +1317,7 @@ def accumulate_drive(
         else None
     )
     samplers = {1: TileSampler(two_pass_sample), -1: TileSampler(two_pass_sample)}
-    rmin, rmax = cfg.range_filter.min_m, cfg.range_filter.max_m
+    rmax = cfg.range_filter.max_m
     t_lo, t_hi = traj.time_range_s
     skipped: Counter[str] = Counter()
     pts_drop: Counter[str] = Counter()
@@ -1107,12 +1330,6 @@ def accumulate_drive(
         "inlier_fraction_sum": 0.0,
         "iterations_sum": 0,
     }
-    time_offset = float(cfg.decode.lidar_time_offset_s)
-    clock: dict[str, Any] = {
-        "gnss_minus_host_s": gnss_minus_host,
-        "lidar_time_offset_s": time_offset,
-    }
-    clock_checked = False
     seq = 0
     decoded = 0
 
@@ -1128,6 +1345,13 @@ def accumulate_drive(
         use_ground=use_ground,
     )
 
+    intake = _Intake(cfg, scan, geo, windows, (decode_from_s, decode_until_s),
+                     gnss_minus_host=gnss_minus_host, counts=counts, skipped=skipped,
+                     pts_drop=pts_drop, ray_counts=ray_counts, lidar_range=lidar_range)
+    ground = _Ground(cfg, geo, tracker, windows=windows, use_ground=use_ground,
+                     want_no_returns=want_no_returns, truth=truth, gscore=gscore,
+                     ground_stats=ground_stats, stage=stage)
+    # decode → intake → ground → attitude queue → accumulate, one frame at a time
     chained = itertools.chain([] if first is None else [first], frames_iter)
     while True:
         d0 = time.perf_counter()
@@ -1138,166 +1362,24 @@ def accumulate_drive(
         decoded += 1
         if max_frames is not None and decoded > max_frames:
             break
-        n0 = frame.shape[0]
-        # returns the decoder dropped for the range filter: they count, and take part in the
-        # frame's time span and steadiness, as when the build filtered them itself
-        t_out = _out_of_range_times(frame)
-        n_out = t_out.shape[0]
-        if n0 + n_out == 0:
-            if windows is None:
-                skipped["empty"] += 1
-            if progress:
-                progress(decoded, 0)
-            continue
-        if not clock_checked and scan.decoder is not None:
-            clock_checked = True
-            info = scan.decoder.info
-            clock["time_source"] = info.get("time_source")
-            lmh = info.get("lidar_minus_host_s")
-            clock["lidar_minus_host_s"] = lmh
-            if info.get("time_source") == "host" and gnss_minus_host is not None:
-                # host capture times on the GNSS clock
-                time_offset += gnss_minus_host
-                clock["host_time_corrected_by_s"] = gnss_minus_host
-            if lmh is not None and gnss_minus_host is not None:
-                lmg = lmh + time_offset - gnss_minus_host
-                clock["lidar_minus_gnss_s"] = round(lmg, 6)
-                if abs(lmg) > cfg.decode.max_clock_offset_s and info.get("time_source") != "host":
-                    clock["problem"] = (
-                        f"LiDAR clock is {lmg:+.3f} s from the GNSS clock; "
-                        "use --time-source host (or decode.lidar_time_offset_s)"
-                    )
-                    logger.warning(clock["problem"])
-        t = np.asarray(frame["time_s"], np.float64) + time_offset
-        if n_out:
-            t_out = t_out + time_offset
-        tf0 = min(float(t.min(initial=np.inf)), float(t_out.min(initial=np.inf)))
-        tf1 = max(float(t.max(initial=-np.inf)), float(t_out.max(initial=-np.inf)))
-        range_m = frame["range_m"]
-        rng_ok = (range_m >= rmin) & (range_m <= rmax)
-        n_ok = int(np.count_nonzero(rng_ok))
-        win = None  # firings of this frame inside the time windows (None: no windows)
-        if windows is not None:
-            if tf1 < decode_from_s:
-                continue
-            if tf0 >= decode_until_s:
-                break
-            win = _in_windows(t, windows)
-            n_win_out = int(np.count_nonzero(_in_windows(t_out, windows))) if n_out else 0
-            n_win = int(np.count_nonzero(win))
-            n_win_ok = int(np.count_nonzero(rng_ok & win))
-            counted = n_win + n_win_out > 0
-        else:
-            n_win, n_win_out, n_win_ok, counted = n0, n_out, n_ok, True
-        if counted:
-            counts["points_in"] += n_win + n_win_out
-            lidar_range[0] = min(lidar_range[0], tf0)
-            lidar_range[1] = max(lidar_range[1], tf1)
-            counts["points_in_range"] += n_win_ok
-            pts_drop["range"] += int(n_win - n_win_ok) + n_win_out
-        reason = None
-        if tf1 < t_lo or tf0 > t_hi:
-            reason = "outside_gnss_time"
-        elif not traj.covered(np.array([tf0, 0.5 * (tf0 + tf1), tf1])).all():
-            reason = "fix_gap"
-        pid = keep = None
-        if reason is None:
-            pid, steady = passes.label(t)
-            keep = steady if cfg.steady.enabled else np.ones(n0, bool)
-            any_keep, any_pass = bool(keep.any()), bool((pid > 0).any())
-            if n_out and not (any_keep and any_pass):
-                pid_o, steady_o = passes.label(t_out)
-                any_keep = any_keep or not cfg.steady.enabled or bool(steady_o.any())
-                any_pass = any_pass or bool((pid_o > 0).any())
-            if not any_keep:
-                reason = "turn" if not any_pass else "unsteady_speed"
-        if reason is None and n_ok == 0:
-            reason = "empty"
-        if reason is not None:
-            if counted:
-                if use_rays and reason in ("outside_gnss_time", "fix_gap"):
-                    nr_t = getattr(frame, "no_return_time_s", _NO_TIMES)
-                    n_nr = (nr_t.shape[0] if win is None else
-                            int(np.count_nonzero(_in_windows(nr_t + time_offset, windows))))
-                    ray_counts["skipped_unknown_pose"] += n_win_ok + n_nr
-                skipped[reason] += 1
-                pts_drop[reason] += n_win_ok
+        taken = intake.frame(frame)
+        if taken is _Intake.STOP:
+            break
+        if isinstance(taken, str):  # skipped: the tracking and smoothing start again after it
             for q in queue.gap():
                 sink.frame(q, queue.fn_for(q))
             tracker.reset()
-            if progress:
-                progress(decoded, 0)
-            continue
-        if win is not None:
-            # the frame takes part in the ground tracking and attitude smoothing as a whole,
-            # but only its firings inside the windows reach the sums
-            keep = keep & win
-        ridx = None if n_ok == n0 else np.flatnonzero(rng_ok)
-        pts = _Kept(frame, ridx)
-        tk = t if ridx is None else t[ridx]
-        xyz = _xyz_of(frame, None if ridx is None else rng_ok, ridx)
-        g0 = time.perf_counter()
-        res = tracker.segment(xyz)
-        stage["ground"] += time.perf_counter() - g0
-        if counted:
-            ground_stats["frames"] += 1
-            ground_stats["iterations_sum"] += int(res.iterations)
-        is_ground = np.asarray(res.is_ground, bool)
-        if res.ok:
-            if counted:
-                ground_stats["inlier_fraction_sum"] += float(res.inlier_fraction)
-            if res.height_m is not None:
-                height = res.height_m
-            else:
-                height = plane_distance_m(xyz, res.plane)
-        else:
-            ground_stats["failed"] += int(counted)
-            height = np.full(xyz.shape[0], np.nan)
-        labels = None
-        if gscore is not None:
-            labels = truth.point_labels(pts["packet"], pts["slot"])
-            if win is None:
-                gscore.add(is_ground, labels)
-            else:  # the points of the windows only, as for every other count
-                w = win if ridx is None else win[ridx]
-                gscore.add(is_ground[w], labels[w])
-        t_mid = float(0.5 * (tk.min() + tk.max()))
-        p = _Pending(
-            seq,
-            int(frame["frame"][0]),
-            pts,
-            tk,
-            is_ground,
-            height,
-            pid if ridx is None else np.take(pid, ridx),
-            keep if ridx is None else np.take(keep, ridx),
-            t_mid,
-            xyz,
-            labels,
-            win=None if win is None else (win if ridx is None else np.take(win, ridx)),
-            counted=counted,
-        )
-        if want_no_returns:
-            nr_t = getattr(frame, "no_return_time_s", _NO_TIMES)
-            if nr_t.size:
-                nr_t = nr_t + time_offset
-                _, steady_nr = passes.label(nr_t)
-                p.nr_time_s = nr_t
-                p.nr_dir = frame.no_return_dir
-                p.nr_keep = steady_nr if cfg.steady.enabled else np.ones(nr_t.size, bool)
-                if windows is not None:
-                    p.nr_keep = p.nr_keep & _in_windows(nr_t, windows)
-        pitch = roll = np.nan
-        if use_ground and res.ok:
-            pitch, roll = attitude_from_plane(res.plane, geo.r_mount)
-        queue.push(p, pitch, roll)
-        seq += 1
-        for q in queue.ready():
-            sink.frame(q, queue.fn_for(q))
+        elif taken is not None:
+            p, pitch, roll = ground.frame(taken, seq, intake.time_offset)
+            queue.push(p, pitch, roll)
+            seq += 1
+            for q in queue.ready():
+                sink.frame(q, queue.fn_for(q))
         if progress:
             progress(decoded, 0)
     for q in queue.finish():
         sink.frame(q, queue.fn_for(q))
+    clock = intake.clock
     if writer is not None:
         writer.close()
 
