@@ -2,7 +2,9 @@
 
 :func:`build_drive` reads like the job: plan the drive (the drive-wide steps and its chunks,
 :func:`orchardmap.chunks.plan_drive`) → reuse the chunk results a killed build left in the
-work folder → build the others on the executor → merge the sums → finish and save the maps.
+work folder → build the others on the executor → fold each chunk's sums into the drive's
+as it arrives, in chunk order (:class:`orchardmap.chunks.ChunkFold`) → finish and save the
+maps.
 
 Executors (:func:`run_tasks`): the calling process (one worker), local worker processes
 (``workers=N``, a process pool), or a Dask distributed cluster (``scheduler="tcp://HOST:PORT"``
@@ -26,16 +28,17 @@ from typing import Any
 
 from orchardmap.chunks import (
     CHUNK_S,
+    ChunkFold,
     ChunkSums,
     DrivePlan,
     build_chunk,
-    merge_chunk_sums,
+    fold_self_checks,
     merge_summaries,
-    merge_terrain,
     plan_drive,
 )
 from orchardmap.config import BuildConfig
 from orchardmap.errors import InputError
+from orchardmap.threads import limit_process
 
 __all__ = ["ChunkFailure", "build_drive", "default_workers", "run_tasks"]
 
@@ -92,7 +95,8 @@ def _run_pool(fn, tasks, workers: int, retries: int):
     attempts = {t["index"]: 0 for t in tasks}
     todo = list(tasks)
     while todo:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                   initializer=limit_process, initargs=(1,))
         broken = False
         try:
             futs = {pool.submit(fn, t): t for t in todo}
@@ -165,9 +169,10 @@ def _chunk_path(work: Path, plan: DrivePlan, index: int) -> Path:
     return work / f"chunk-{index:05d}.npz"
 
 
-def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> dict[int, ChunkSums]:
-    """The chunk results a previous run of the same build left (others are removed)."""
-    done: dict[int, ChunkSums] = {}
+def _load_done(work: Path, plan: DrivePlan, events: list[dict], points: bool) -> set[int]:
+    """The chunks whose results a previous run of the same build left, readable (others are
+    removed); read again when the merge comes to them."""
+    done: set[int] = set()
     manifest = work / "manifest.json"
     same = False
     if manifest.is_file():
@@ -177,7 +182,7 @@ def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> dict[int, Chu
             same = False
     if not same:
         if work.exists():
-            for f in work.glob("chunk-*.npz*"):
+            for f in [*work.glob("chunk-*.npz*"), *work.glob("points-*.las")]:
                 f.unlink()
         work.mkdir(parents=True, exist_ok=True)
         manifest.write_text(json.dumps({"key": plan.key, "input": str(plan.scan_path),
@@ -185,19 +190,58 @@ def _load_done(work: Path, plan: DrivePlan, events: list[dict]) -> dict[int, Chu
         return done
     for c in plan.chunks:
         p = _chunk_path(work, plan, c.index)
-        if not p.is_file():
+        if not p.is_file() or (points and not _points_part(work, c.index).is_file()):
             continue
         try:
-            cs = ChunkSums.load(p)
-            if cs.index != c.index:
-                raise InputError(f"chunk result {p} holds chunk {cs.index}")
-            done[c.index] = cs
+            _load_chunk(p, c.index)
+            done.add(c.index)
         except InputError as exc:
             events.append({"chunk": c.index, "problem": "unreadable result, rebuilt",
                            "detail": str(exc)})
             logger.warning("%s: rebuilt", exc)
             p.unlink(missing_ok=True)
     return done
+
+
+def _points_part(work: Path, index: int) -> Path:
+    return work / f"points-{index:05d}.las"
+
+
+class _PointsJoin:
+    """The chunks' point files (uncompressed LAS, one header) appended in chunk order into
+    one LAZ/LAS file, each part removed once copied."""
+
+    def __init__(self, path: Path, work: Path) -> None:
+        self.path, self.work = Path(path), work
+        self._w = None
+        self.points = 0
+        self.epsg = None
+
+    def __call__(self, chunk: ChunkSums) -> None:
+        import laspy
+
+        part = _points_part(self.work, chunk.index)
+        with laspy.open(str(part)) as r:
+            if self._w is None:
+                self._w = laspy.open(str(self.path), mode="w", header=r.header,
+                                     do_compress=self.path.suffix.lower() == ".laz")
+            for pts in r.chunk_iterator(1_000_000):
+                self._w.write_points(pts)
+                self.points += len(pts)
+        self.epsg = (chunk.summary.get("points_file") or {}).get("epsg", self.epsg)
+        part.unlink()
+
+    def close(self) -> dict:
+        if self._w is not None:
+            self._w.close()
+        return {"path": str(self.path), "points": self.points, "epsg": self.epsg}
+
+
+def _load_chunk(path: Path, index: int) -> ChunkSums:
+    cs = ChunkSums.load(path)
+    if cs.index != index:
+        raise InputError(f"chunk result {path} holds chunk {cs.index}")
+    return cs
 
 
 def _check_used(summary: dict, plan: DrivePlan) -> None:
@@ -230,6 +274,8 @@ def build_drive(
     retries: int = 2,
     keep_work: bool = False,
     progress: Progress | None = None,
+    truth_dir=None,
+    points_path=None,
 ):
     """Build a drive's map(s) in time chunks (see the module docstring).
 
@@ -252,6 +298,12 @@ def build_drive(
         Keep the chunk results after a successful build (else removed).
     progress : callable, optional
         ``progress(done, failed, total)`` as chunks end.
+    truth_dir : path, optional
+        A simulated drive's folder: the summary's ``truth`` (as :func:`run_build`'s), the
+        chunks' scores added.
+    points_path : path, optional
+        Also write the classified cloud (.laz/.las): each chunk writes its part in the work
+        folder, appended in chunk order (a temporary work folder without one).
 
     Returns
     -------
@@ -268,14 +320,15 @@ def build_drive(
     t0 = time.perf_counter()
     cfg = config or BuildConfig()
     workers = default_workers() if workers is None else max(1, int(workers))
-    plan = plan_drive(scan_path, cfg, nmea_path=nmea_path, chunk_s=chunk_s)
+    plan = plan_drive(scan_path, cfg, nmea_path=nmea_path, chunk_s=chunk_s,
+                      truth_dir=truth_dir)
     executor = ("dask" if scheduler is not None else
                 "processes" if workers > 1 else "this process")
     total = len(plan.chunks)
     if total == 1:
         # shorter than a chunk: the plain build (the same map as ever)
         res = run_build(scan_path, config=cfg, nmea_path=nmea_path, map_paths=map_paths,
-                        gnss_track=plan.track)
+                        gnss_track=plan.track, truth_dir=truth_dir, points_path=points_path)
         res.summary["chunks"] = {"total": 1, "built": 1, "reused": 0, "failed": 0,
                                  "chunk_s": chunk_s, "executor": "this process"}
         if progress:
@@ -283,13 +336,31 @@ def build_drive(
         return res
     if work_dir is None and map_paths:
         work_dir = work_dir_for(next(iter(map_paths.values())))
+    tmp_work = None
+    if work_dir is None and points_path is not None:
+        import tempfile
+
+        tmp_work = tempfile.TemporaryDirectory(prefix="orchardmap-work-")
+        work_dir = tmp_work.name
     events: list[dict] = []
-    done: dict[int, ChunkSums] = {}
+    done: set[int] = set()
     work = None if work_dir is None else Path(work_dir)
     if work is not None:
-        done = _load_done(work, plan, events)
+        done = _load_done(work, plan, events, points_path is not None)
     reused = len(done)
+    # the sums are folded in as the chunks arrive, in chunk order; a chunk ahead of its turn
+    # waits as its file when there is a work folder, else in memory
+    join = None if points_path is None else _PointsJoin(Path(points_path), work)
+    fold = ChunkFold([c.index for c in plan.chunks], plan.config,
+                     load=None if work is None else
+                     (lambda i: _load_chunk(_chunk_path(work, plan, i), i)), then=join)
+    for c in plan.chunks:
+        if c.index in done:
+            fold.add(c.index, None)
     todo = [plan.task(c) for c in plan.chunks if c.index not in done]
+    if points_path is not None:
+        for t in todo:
+            t["points_path"] = str(_points_part(work, t["index"]))
     failures: list[dict] = []
     if progress:
         progress(len(done), 0, total)
@@ -303,9 +374,11 @@ def build_drive(
                              "error": f"{type(out).__name__}: {out}"})
             logger.warning("chunk %s failed: %s", index, out)
         else:
-            done[index] = out
+            done.add(index)
             if work is not None:
                 out.save(_chunk_path(work, plan, index))
+            fold.add(index, out if work is None or fold.next_index == index else None)
+            del out
         if progress:
             progress(len(done), len(failures), total)
     if failures:
@@ -313,17 +386,19 @@ def build_drive(
         lines = "; ".join(f"chunk {f['chunk']} {f['window_s']}: {f['error']}" for f in failures)
         kept = f" (the {len(done)} built are kept in {work}; run again to finish)" if work else ""
         raise ChunkFailure(f"{len(failures)} of {total} chunks failed: {lines}{kept}", failures)
-    chunks = [done[c.index] for c in plan.chunks]
-    accs = merge_chunk_sums(chunks, plan.config)
+    accs = fold.result()
+    points_file = None if join is None else join.close()
+    chunks = fold.summaries
     summary = merge_summaries(plan, chunks)
     _check_used(summary, plan)
+    summary.update(fold_self_checks(fold, plan))
     summary["chunks"] = {"total": total, "built": total - reused, "reused": reused,
                          "failed": 0, "chunk_s": chunk_s, "executor": executor,
                          "workers": workers if scheduler is None else None,
-                         "problems": events}
+                         "waiting_max": fold.peak_waiting, "problems": events}
     ray_params = next((c.summary.get("ray_params") for c in chunks
                        if c.summary.get("ray_params")), {})
-    terrain = merge_terrain(chunks)
+    terrain = fold.terrain
     if terrain is not None:
         summary["terrain"] = {"cell_m": terrain.cell_m, "bin_m": terrain.bin_m,
                               "bins": len(terrain), "points": terrain.points,
@@ -332,9 +407,12 @@ def build_drive(
     tm = summary["time"]
     tm["seconds"] = round(elapsed, 3)
     tm["real_time_factor"] = round(tm["drive_seconds"] / elapsed, 2) if elapsed > 0 else None
-    res = finish_maps(DriveSums(accs, terrain, summary, ray_params=ray_params or {}),
+    res = finish_maps(DriveSums(accs, terrain, summary, ray_params=ray_params or {},
+                                points_file=points_file),
                       plan.config, input_sha256=plan.input_sha256, map_paths=map_paths)
-    if work is not None and not keep_work:
+    if tmp_work is not None:
+        tmp_work.cleanup()
+    elif work is not None and not keep_work:
         shutil.rmtree(work, ignore_errors=True)
         try:
             work.parent.rmdir()  # .work/ when it holds nothing else
