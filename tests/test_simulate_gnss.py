@@ -205,3 +205,23 @@ def test_row_frame_geodesy_round_trip():
                   - np.array([e, n, u])).max() < 1e-6
     back = geodetic2enu(lat, lon, h, 40.18, 116.97, 23.0)
     assert np.abs(np.array(back) - np.array([e, n, u])).max() < 1e-6
+
+
+def test_rtk_error_scale_keeps_the_draws(paper_stream):
+    """``GnssParams.scale_errors``: 0 reports the truth; 0.5 halves every error exactly (the
+    same random draws, so the rest of a drive keeps its bytes)."""
+    import copy
+
+    scene, ep, _ = paper_stream
+    cfg = scene.cfg
+    for f in (0.0, 0.5):
+        gp = copy.deepcopy(cfg.gnss)
+        gp.scale_errors(f)
+        e2 = make_epochs(scene.grid, cfg.row_angle_deg, gp, np.random.default_rng(5))
+        assert np.allclose(e2.enu_reported - e2.enu_true, f * (ep.enu_reported - ep.enu_true),
+                           atol=1e-12)
+        dh = (e2.heading_reported_deg - e2.heading_true_deg + 180) % 360 - 180
+        dh0 = (ep.heading_reported_deg - ep.heading_true_deg + 180) % 360 - 180
+        assert np.allclose(dh, f * dh0, atol=1e-9)
+        assert np.allclose(e2.pitch_reported_deg - e2.pitch_true_deg,
+                           f * (ep.pitch_reported_deg - ep.pitch_true_deg), atol=1e-12)

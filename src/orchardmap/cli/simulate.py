@@ -68,6 +68,9 @@ def simulate(
     calibration: str = typer.Option(None, "--calibration", help="calibrated | nominal"),
     fix_dropouts: bool = typer.Option(False, "--fix-dropouts",
                                       help="Add an RTK-float span and a lost-fix span."),
+    rtk_error_scale: float = typer.Option(
+        None, "--rtk-error-scale",
+        help="Multiply the receiver's position, heading and pitch errors (0: error-free fixes)."),
     workers: int = typer.Option(None, "--workers", help="Processes for ray casting (default: "
                                 "the CPUs available, at most 4; the bytes do not depend on it)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -134,6 +137,10 @@ def simulate(
             cfg.lidar.calibration = calibration
         if fix_dropouts:
             cfg.gnss.fix_spans = [(6.0, 10.0, 5), (12.0, 13.5, 0)]
+        if rtk_error_scale is not None:
+            if not 0.0 <= rtk_error_scale <= 100.0:
+                raise ConfigError(f"--rtk-error-scale must be within 0..100, got {rtk_error_scale}")
+            cfg.gnss.scale_errors(rtk_error_scale)
         if workers is not None and workers < 1:
             raise ConfigError(f"--workers must be at least 1, got {workers}")
         from rich.console import Console

@@ -51,6 +51,14 @@ class GnssParams:
     #: Spans (start_s, end_s, quality) relative to the first epoch; quality 5 float, 0 lost.
     fix_spans: list = field(default_factory=list)
 
+    def scale_errors(self, factor: float) -> None:
+        """Multiply every error σ (position, heading, pitch; Gauss–Markov and white) by
+        ``factor``: 0 gives a receiver that reports the truth. The random draws stay the same,
+        so a drive keeps its bytes apart from the NMEA."""
+        for name in ("sigma_h_m", "sigma_v_m", "white_h_m", "white_v_m", "sigma_heading_deg",
+                     "white_heading_deg", "sigma_pitch_deg"):
+            setattr(self, name, getattr(self, name) * factor)
+
 
 def _gauss_markov(rng, n, dt, tau, sigma, dims):
     """First-order Gauss–Markov series (n, dims), stationary with standard deviation sigma."""
