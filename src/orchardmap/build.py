@@ -873,6 +873,8 @@ def run_build(
     two_pass_sample: int = 200_000,
     time_windows_s: Sequence[tuple[float, float]] | None = None,
     gnss_track: Any = None,
+    register_to: str | os.PathLike[str] | None = None,
+    register_window_s: float | None = None,
 ) -> BuildResult:
     """Build voxel map(s) from a drive.
 
@@ -907,6 +909,11 @@ def run_build(
         maps instead of an error.
     gnss_track : GnssTrack, optional
         The drive's GNSS track, already read (a time-chunked build reads it once).
+    register_to : path, optional
+        A reference map: the drive is built on its grid with its poses moved, per
+        ``register_window_s`` (default :data:`orchardmap.registration.DEFAULT_WINDOW_S`), by the
+        translation that puts its points on the reference (:mod:`orchardmap.registration`; one
+        extra pass over the drive without rays). The summary gains ``registration``.
 
     Returns
     -------
@@ -921,11 +928,22 @@ def run_build(
     InputError
         Unreadable input.
     """
+    offsets = reg_summary = None
+    if register_to is not None:
+        from orchardmap.registration import DEFAULT_WINDOW_S, register_drive
+
+        config, offsets, reg_summary = register_drive(
+            scan_path, register_to, config=config, nmea_path=nmea_path,
+            window_s=DEFAULT_WINDOW_S if register_window_s is None else register_window_s,
+            max_frames=max_frames, time_windows_s=time_windows_s, gnss_track=gnss_track)
     sums = accumulate_drive(
         scan_path, config=config, nmea_path=nmea_path, points_path=points_path,
         truth_dir=truth_dir, progress=progress, max_frames=max_frames,
         two_pass_sample=two_pass_sample, time_windows_s=time_windows_s, gnss_track=gnss_track,
+        pose_offsets=offsets,
     )
+    if reg_summary is not None:
+        sums.summary["registration"] = reg_summary
     return finish_maps(sums, config or BuildConfig(), input_sha256=input_sha256(scan_path),
                        map_paths=map_paths)
 
@@ -942,9 +960,14 @@ def accumulate_drive(
     two_pass_sample: int = 200_000,
     time_windows_s: Sequence[tuple[float, float]] | None = None,
     gnss_track: Any = None,
+    pose_offsets: Any = None,
+    point_sink: Any = None,
 ) -> DriveSums:
     """The streaming part of :func:`run_build` (same parameters but ``map_paths``): the
-    drive's (or its time windows') sums, before any voxel is dropped."""
+    drive's (or its time windows') sums, before any voxel is dropped. ``pose_offsets``
+    (:class:`orchardmap.registration.PoseOffsets`) moves the trajectory's positions before
+    anything is georeferenced; ``point_sink`` (an object with the points file's ``write``)
+    receives every kept georeferenced point."""
     from orchardmap.ground import GroundTracker, plane_distance_m
     from orchardmap.io.scan import open_scan
     from orchardmap.terrain import TerrainAccumulator
@@ -964,6 +987,8 @@ def accumulate_drive(
     scan = open_scan(scan_path, nmea_path=nmea_path, sensor=cfg.decode.sensor, **dec_opts)
     track = scan.read_track() if gnss_track is None else gnss_track
     traj0 = make_trajectory(track, cfg)
+    if pose_offsets is not None:
+        traj0 = pose_offsets.apply(traj0)
     # GNSS − host clock, from NMEA sentences captured with host times
     host = np.asarray(getattr(track, "host_time_s", np.full(len(track.time_s), np.nan)), float)
     okh = np.isfinite(host) & np.isfinite(track.time_s)
@@ -1101,7 +1126,8 @@ def accumulate_drive(
     smoother = queue.smoother
     sink = _Accumulate(
         cfg, geo=geo, row_angle=row_angle, accs=accs, terrain_acc=terrain_acc,
-        samplers=samplers, writer=writer, truth=truth, tcent=tcent,
+        samplers=samplers, writer=writer if point_sink is None else point_sink,
+        truth=truth, tcent=tcent,
         trunk_label=TRUNK if truth is not None else None, counts=counts, pts_drop=pts_drop,
         ray_counts=ray_counts, stage=stage, voxel_s=voxel_s, att_log=att_log,
         use_ground=use_ground,

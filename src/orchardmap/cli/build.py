@@ -29,6 +29,8 @@ Examples:
 
   orchardmap build long_drive.pcap --scheduler tcp://10.0.0.5:8786 -o map.parquet
 
+  orchardmap build drive2.pcap --register-to drive1/map.parquet -o drive2/map.parquet
+
 Range filter 0.2-20 m, per-frame ground split, every point at the pose of its own time from the
 RTK track (RTK-fixed epochs only unless --accept-float), attitude from the ground plane (or the
 receiver's pitch/roll), ENU at a fixed origin rotated to the row bearing (heading histogram),
@@ -38,7 +40,10 @@ rs_driver read it) instead of the DIFOP's angles.
 A drive longer than a chunk (--chunk-s, 60 s) is built in time chunks on --workers local
 processes (default: every CPU) or on a Dask cluster (--scheduler); the chunk results wait in
 .work/ beside the map, so a killed build re-runs only the unfinished ones (docs/parallel.md).
---points, --truth and --max-frames build in one process.
+--register-to MAP: build on the reference map's grid with the poses moved, per
+--register-window-s (2 s), by the translation that puts the drive's returns on the reference
+(its attenuation and terrain; one extra pass without rays; the summary's "registration").
+--points, --truth, --max-frames and --register-to build in one process.
 Settings: defaults < --config FILE (TOML/YAML/JSON, one table per stage) < flags; the resolved
 configuration is stored in every map.
 Several drives (files, folders, globs) or -o FOLDER/: a farm (docs/farm.md): blocks found from
@@ -111,6 +116,11 @@ def build(
     keep_work: bool = typer.Option(
         False, "--keep-work", help="Keep the chunk results in .work/ after the build."
     ),
+    register_to: Path = typer.Option(
+        None, "--register-to",
+        help="Reference map: register the drive's poses to it (per time window)."),
+    register_window_s: float = typer.Option(
+        None, "--register-window-s", help="Registration window, s (2)."),
 ) -> None:
     from orchardmap.cli.info import cli_errors, estimated_packets, progress_bar
 
@@ -146,7 +156,11 @@ def build(
         paths = {v: map_path_for(output, v, len(sizes) > 1) for v in sizes}
         for p in paths.values():
             p.parent.mkdir(parents=True, exist_ok=True)
-        if points is None and truth is None and max_frames is None:
+        if register_window_s is not None and register_to is None:
+            from orchardmap.errors import InputError
+
+            raise InputError("--register-window-s needs --register-to MAP")
+        if points is None and truth is None and max_frames is None and register_to is None:
             res = _build_chunked(scan, cfg, nmea, paths, workers, scheduler, chunk_s, keep_work)
             if as_json:
                 typer.echo(json.dumps(res.summary, indent=2, default=str))
@@ -164,6 +178,8 @@ def build(
                 truth_dir=truth,
                 progress=lambda n, _b: update(n),
                 max_frames=max_frames,
+                register_to=register_to,
+                register_window_s=register_window_s,
             )
         s = res.summary
         if as_json:
@@ -256,6 +272,13 @@ def _print(s: dict) -> None:
                 f"truth: tree position median {100 * tp['median_m']:.1f} cm, "
                 f"p90 {100 * tp['p90_m']:.1f} cm over {tp['trees_measured']} trees"
             )
+    reg = s.get("registration")
+    if reg:
+        typer.echo(
+            f"registration to {reg['reference']}: {reg['windows_estimated']} of "
+            f"{reg['windows']} windows of {reg['window_s']:g} s ({reg['axes']}), translation "
+            f"median |x, y, z| {', '.join(f'{v:.1f}' for v in reg['median_abs_cm'])} cm, max "
+            f"{', '.join(f'{v:.1f}' for v in reg['max_abs_cm'])} cm")
     tm = s["time"]
     typer.echo(
         f"time: {tm['seconds']:.1f} s for {tm['drive_seconds']:.1f} s of drive "
