@@ -16,18 +16,22 @@ The drive is built on the reference map's grid (its origin and row bearing).
 The translation of a window maximises the likelihood of its points under two fields of the
 reference map, jointly (Fisher scoring, a few steps):
 
-- canopy points under the reference's point density (the ``count`` of its occupied voxels,
-  trilinear between voxel centres): ``Σ log(D(p + t) + ε)``. The drive's points are a sample of
-  the same density when it scanned the same crowns from the same alleys, so the maximum sits at
-  the translation between the two drives, and sub-voxel: the interpolated density has a slope
-  wherever crowns have surfaces;
+- each canopy return under the reference's attenuation λ (1/m per voxel, from its rays;
+  trilinear between voxel centres), shifted by t: ``log λ(p + t) − ∫ λ`` over the last metre
+  of the return's ray, the Beer–Lambert density of a return. λ is the medium's, whichever
+  side or pass saw it, so the maximum sits at the translation between the two drives. (A
+  point-count density is not: the reference's counts hold both sides of a row, a window's
+  returns one, which moved the estimate by ~2 cm, opposite on the two sides of a row.) The
+  reference should be fine (0.1 m): a 0.25 m voxel smears a crown surface, and the likelihood
+  keeps too little slope;
 - ground points under the reference's terrain grid: ``z + t_z`` against the ground height there
   (Gaussian, with the spread of the window's own residuals), which holds the vertical even where
   a window sees few crowns.
 
-A window with too few points of either kind keeps the translation of its neighbours
-(interpolated in time); one with none anywhere gets zero. The correction moves positions only:
-the attitude (from the ground plane or the receiver) is not changed.
+A window with too few canopy returns takes its horizontal translation from its neighbours
+(interpolated in time) and the vertical from the ground alone; one with too few of both takes
+all of it from its neighbours; a drive with no estimate anywhere gets zero. The correction
+moves positions only: the attitude (from the ground plane or the receiver) is not changed.
 """
 
 from __future__ import annotations
