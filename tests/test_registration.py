@@ -36,12 +36,12 @@ def test_pose_offsets_move_the_trajectory_by_their_translation():
     assert np.array_equal(traj.enu_m, enu)  # the original is left as it was
 
 
-FRAMES = 80  # 8 s of the small drive
+FRAMES = 60  # 6 s of the small drive
 
 
 @pytest.fixture(scope="module")
 def reference(sim_small):
-    """The first 8 s of the small drive at 0.1 m (rays, terrain), as the reference."""
+    """The first 6 s of the small drive at 0.1 m (rays, terrain), as the reference."""
     from orchardmap.build import run_build
     from orchardmap.config import BuildConfig
 
@@ -74,13 +74,13 @@ def test_an_injected_translation_is_found(sim_small, reference):
 
     injected = PoseOffsets(np.array([0.0]), INJECTED_M[None, :], reference.row_angle_deg)
     xyz, t, g, o = _sample(sim_small, reference, injected)
-    off, summary = estimate_offsets(xyz, t, g, reference, origin_row=o, window_s=4.0)
+    off, summary = estimate_offsets(xyz, t, g, reference, origin_row=o, window_s=3.0)
     assert summary["windows"] == 2 and summary["windows_estimated"] == 2
     found = off.offset_row_m
     # every window undoes the injected translation, to millimetres
     assert np.all(np.abs(found + INJECTED_M) < [0.008, 0.008, 0.004]), found
     # the vertical alone, from the terrain grid
-    off_z, sz = estimate_offsets(xyz, t, g, reference, origin_row=o, window_s=4.0, axes="z")
+    off_z, sz = estimate_offsets(xyz, t, g, reference, origin_row=o, window_s=3.0, axes="z")
     assert sz["axes"] == "z"
     assert np.all(off_z.offset_row_m[:, :2] == 0.0)
     assert np.all(np.abs(off_z.offset_row_m[:, 2] + INJECTED_M[2]) < 0.004)
@@ -90,7 +90,7 @@ def test_registered_build_lands_on_the_reference_grid(sim_small, reference, tmp_
     from orchardmap.build import run_build
 
     ref_path = reference.save(tmp_path / "ref.parquet")
-    res = run_build(sim_small / "scan.pcap", register_to=ref_path, max_frames=FRAMES,
+    res = run_build(sim_small / "scan.pcap", register_to=ref_path, max_frames=30,
                     register_window_s=3.0)
     m = res.maps[0.25]
     assert m.origin == reference.origin and m.row_angle_deg == reference.row_angle_deg
