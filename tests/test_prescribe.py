@@ -97,6 +97,13 @@ def test_bad_sprayer_fields_each_named(tmp_path):
         load_sprayer(bad)
     with pytest.raises(ConfigError, match="not found"):
         load_sprayer(tmp_path / "none.toml")
+    data = tomllib.loads(EXAMPLES["low-6"].read_text())
+    data["pressure_max_bar"] = 2.0
+    with pytest.raises(ConfigError, match=r"pressure_max_bar \(2.0\) is below pressure_bar"):
+        parse_sprayer(data, "bad.toml")
+    del data["pressure_bar"]
+    with pytest.raises(ConfigError, match="pressure_max_bar needs pressure_bar"):
+        parse_sprayer(data, "bad.toml")
 
 
 # ---------------------------------------------------------------------- plan
@@ -105,18 +112,22 @@ def test_plan_depth_and_volume_dose_exact(vmap, low6):
     np.testing.assert_allclose(plan.block.rows_x_m, ROWS_X, atol=V)
     np.testing.assert_allclose(plan.block.alleys_x_m, [2.25, 6.75], atol=V)
     c = plan.cells
-    # a window inside tree 2's crown, bands 0.75-1.95 m: depth = the crown's half width
+    # a window inside tree 2's crown, bands 0.75-1.95 m: the crown's surface lies somewhere in
+    # its outermost voxels (0.5-0.6 m from the row centre; a map holds no across-row point
+    # extent), so the depth is their centre, 0.55 m: what a surface anywhere in that voxel
+    # gives on average
+    depth = CROWN["half_x"] - V / 2
     w = int((TREES_Y[2] - c.y0_m) // c.step_m)
     d = c.depth_m[0, :, w, 3:]
-    np.testing.assert_allclose(d, CROWN["half_x"], atol=1e-9)
-    q = 60 * low6.planned_speed_m_s * 0.3 * CROWN["half_x"] * low6.dose_l_m3
+    np.testing.assert_allclose(d, depth, atol=1e-9)
+    q = 60 * low6.planned_speed_m_s * 0.3 * depth * low6.dose_l_m3
     np.testing.assert_allclose(plan.half_rate_l_min[0, :, w, 3:], q)
     # the lowest band (0.15-0.45 m) is off; 0.45-0.75 m holds no canopy but the crowns' base
     # (0.8 m) lies within its 0.1 m margin: the least flow the valve gives (below_min = min)
     np.testing.assert_array_equal(plan.half_on[0, :, w, 0], False)
     np.testing.assert_allclose(plan.half_rate_l_min[0, :, w, 1], low6.min_flow_l_min()[1])
-    # band 0.75-1.05 holds canopy from 0.8 m: depth 0.6 × (0.25 / 0.3)
-    np.testing.assert_allclose(c.depth_m[0, :, w, 2], 0.6 * 0.25 / 0.3, atol=1e-9)
+    # band 0.75-1.05 holds canopy from 0.8 m: depth 0.55 × (0.25 / 0.3)
+    np.testing.assert_allclose(c.depth_m[0, :, w, 2], depth * 0.25 / 0.3, atol=1e-9)
     # driving +y the left side faces the row at lower x; -y the other one
     assert plan.section_half(0)[0] == 0 and plan.section_half(1)[0] == 1
 
@@ -138,8 +149,19 @@ def test_band_from_the_points_not_the_whole_voxel(low6):
     w = int((TREES_Y[2] - c_full.y0_m) // c_full.step_m)
     assert c_full.near[0, :, w, 1].all() and not c_pts.near[0, :, w, 1].any()
     assert c_pts.near[0, :, w, 2:].all()  # the bands with the crown stay open
-    # the depth (volume dose) still counts the voxel's part inside its band
-    np.testing.assert_allclose(c_pts.depth_m[0, :, w, 2], c_full.depth_m[0, :, w, 2])
+    # the depth (volume dose) counts the canopy's part of its band: from the crown base's
+    # lowest point (0.86 m) up, not from the base voxel's bottom (0.8 m)
+    depth = CROWN["half_x"] - V / 2
+    np.testing.assert_allclose(c_full.depth_m[0, :, w, 2], depth * 0.25 / 0.3, atol=1e-9)
+    np.testing.assert_allclose(c_pts.depth_m[0, :, w, 2], depth * 0.19 / 0.3, atol=1e-9)
+    # inside a crown the canopy goes through each voxel whatever the span of its few points:
+    # points 2 cm inside every voxel's bottom and top change only the crown's base and top
+    m3 = VoxelMap(V, m.i, m.j, m.k, m.count, m.mean_intensity, m.frames, m.passes,
+                  m.z_min_m + 0.02, m.z_max_m - 0.02, origin=m.origin,
+                  row_angle_deg=m.row_angle_deg, build_summary=m.build_summary)
+    c_in = make_plan(m3, sp, "volume").cells
+    np.testing.assert_allclose(c_in.depth_m[0, :, w, 3:], depth, atol=1e-9)
+    np.testing.assert_allclose(c_in.depth_m[0, :, w, 2], depth * 0.23 / 0.3, atol=1e-6)  # float32
 
 
 def test_plan_off_in_missing_tree_gap_and_saving(vmap, tower):
@@ -355,6 +377,17 @@ def test_rates_at_matches_plan_lead_and_off(rx_dir):
     # below the least flow: the minimum, as the low sprayer's file says (below_min = min)
     want = np.where(full > 0, np.maximum(full / 2, rx.fmin), 0.0)
     np.testing.assert_allclose(half, want)
+    # faster than planned the boom pressure rises (3 -> 10 bar at most in low-6's file): the
+    # flows follow the speed past the nozzles' 3-bar max, up to √(10/3) of it
+    assert rx.flow_scale_max == pytest.approx(math.sqrt(10 / 3))
+    for f in (1.5, 3.0):
+        la, lo = _positions(rx, 0, 1, y_mid[k:k + 1], f * v)
+        fast = rx.rates_at(la, lo, 12.75, f * v)[0]
+        g = min(f, math.sqrt(10 / 3))
+        want = np.where(full > 0, np.minimum(full * f, rx.fmax * g), 0.0)
+        np.testing.assert_allclose(fast, want)
+        np.testing.assert_allclose(rx.rates_at(float(la[0]), float(lo[0]), 12.75, f * v), want)
+    assert (full * 3.0 > rx.fmax * math.sqrt(10 / 3)).any()  # the ceiling was reached
 
 
 # ---------------------------------------------------------------------- command line

@@ -7,7 +7,10 @@ canopy between the row's centre line and the alley). Per nozzle and per step alo
 above the ground comes from the map alone:
 
 - its *depth* ``d``: the envelope of the canopy from the row centre towards the alley, averaged
-  over the band's layers and the step's slices (m);
+  over the band's layers and the step's slices (m). The envelope of a layer ends at the centre
+  of its outermost voxel (the canopy's surface lies somewhere inside it); a layer counts the
+  part of the band its canopy fills, which at a crown's base or top (no occupied voxel below or
+  above) ends at the voxel's lowest or highest point (``z_min_m``/``z_max_m``);
 - its *volume*: occupied voxel volume in the cell (m³), for the coverage and waste figures;
 - its *density*: the mean plant-area density of the cell's voxels (``leaf-area`` dose only).
 
@@ -249,7 +252,9 @@ def canopy_cells(vmap, block: Block, sprayer: Sprayer, ground, *,
     keep &= (jj >= 0) & (jj < n_j)
     sel = np.flatnonzero(keep)
     a, h, jsel = alley[sel], half[sel], jj[sel]
-    ext = np.abs(dx[sel]) + v / 2.0
+    # the canopy's surface lies somewhere inside the outermost voxel of a layer: its centre is
+    # the unbiased estimate of where (its outer face overstates the depth by half a voxel)
+    ext = np.abs(dx[sel])
     k = vmap.k[sel].astype(np.int64)
     k -= k.min() if k.size else 0
     n_k = int(k.max()) + 1 if k.size else 1
@@ -263,6 +268,7 @@ def canopy_cells(vmap, block: Block, sprayer: Sprayer, ground, *,
     pad_sel = None if pad_all is None else pad_all[sel]
     zs = zag[sel]
     p_lo, p_hi = _point_heights(vmap, sel, zs, v)
+    f_lo, f_hi = _filled_heights(vmap, sel, zs, v, p_lo, p_hi)
     for n in range(n_noz):  # a handful of nozzles; every voxel of the band at once
         # a voxel is in a band where its points are: voxels straddle band edges, and at a
         # crown's base or top the points often fill only part of the outer voxel
@@ -270,8 +276,9 @@ def canopy_cells(vmap, block: Block, sprayer: Sprayer, ground, *,
         near = (p_hi > lo[n] - margin + 1e-6) & (p_lo < hi[n] + margin - 1e-6)
         near_slice[..., n] = np.bincount((a[near] * 2 + h[near]) * n_j + jsel[near],
                                          minlength=flat_n).reshape(n_alleys, 2, n_j)
-        # the part of each voxel's height inside the band (for the depth and volume)
-        part = np.clip(np.minimum(zs + v / 2, hi[n]) - np.maximum(zs - v / 2, lo[n]), 0.0, v)
+        # the part of each voxel's height inside the band that its points span (for the depth
+        # and volume): a crown's base or top fills only part of its outer voxels
+        part = np.clip(np.minimum(f_hi, hi[n]) - np.maximum(f_lo, lo[n]), 0.0, v)
         part = np.where((p_hi > lo[n] + 1e-6) & (p_lo < hi[n] - 1e-6), part, 0.0)
         inb = part > 1e-6
         if not inb.any():
@@ -316,6 +323,34 @@ def canopy_cells(vmap, block: Block, sprayer: Sprayer, ground, *,
             "sj,ahjn->ahsn", weights, p_vol)
     observed, osrc = _observed(vmap, block, ground, lo, hi, y0, step, n_st)
     return Cells(depth, vol, pad, observed, near, y0, step, dsrc, osrc)
+
+
+def _filled_heights(vmap, sel: np.ndarray, zag_centre: np.ndarray, v: float,
+                    p_lo: np.ndarray, p_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bottom and top of the canopy inside each selected voxel above the ground (m).
+
+    Where the voxel above (below) is occupied too, the canopy goes on through the voxel's top
+    (bottom); where it is not, the voxel is the crown's top (base) in its column and the
+    canopy ends at its highest (lowest) point. (Inside a crown the points' own span is a little
+    short of the voxel: the extremes of a few dozen points, not the foliage's.)
+    """
+    i = vmap.i.astype(np.int64)
+    j = vmap.j.astype(np.int64)
+    k = vmap.k.astype(np.int64)
+    if i.size == 0:
+        return p_lo, p_hi
+    n_k = int(k.max() - k.min()) + 3  # a free layer above and below: no wrap to the next column
+    n_jj = int(j.max() - j.min()) + 1
+    key = ((i - i.min()) * n_jj + (j - j.min())) * n_k + (k - k.min() + 1)
+    ks = np.sort(key)
+
+    def has(q):
+        pos = np.clip(np.searchsorted(ks, q), 0, ks.size - 1)
+        return ks[pos] == q
+
+    above, below = has(key[sel] + 1), has(key[sel] - 1)
+    return (np.where(below, zag_centre - v / 2, p_lo),
+            np.where(above, zag_centre + v / 2, p_hi))
 
 
 def _point_heights(vmap, sel: np.ndarray, zag_centre: np.ndarray, v: float
