@@ -74,6 +74,9 @@ class Prescription:
         self.fmin = np.asarray(meta["flow_min_l_min"], np.float64)
         self.fmax = np.asarray(meta["flow_max_l_min"], np.float64)
         self.below_min = meta.get("below_min", "off")
+        # faster than planned the boom pressure rises with the speed, up to the sprayer's
+        # pressure_max_bar: the nozzles' flow range grows by up to this factor
+        self.flow_scale_max = float(meta.get("flow_scale_max", 1.0))
         self._alleys = self.alleys_x.tolist()
         self._off = np.zeros(self.n_sections)
         self._affine()
@@ -169,11 +172,19 @@ class Prescription:
             out = self._scale(out, (v / self.v_plan)[:, None])
         return out
 
+    def pressure_factor(self, speed_m_s):
+        """The nozzles' flow range at ``speed_m_s`` relative to the planned speed's: the
+        boom pressure stays at the working pressure up to the planned speed and rises with the
+        speed beyond it (flow ∝ √pressure ∝ speed), at most to ``flow_scale_max``."""
+        return np.clip(np.asarray(speed_m_s, np.float64) / self.v_plan, 1.0, self.flow_scale_max)
+
     def _scale(self, rate: np.ndarray, factor) -> np.ndarray:
-        q = np.minimum(rate * factor, self.fmax)
-        low = (q > 0) & (q < self.fmin)
+        g = np.clip(factor, 1.0, self.flow_scale_max)
+        fmax, fmin = self.fmax * g, self.fmin * g
+        q = np.minimum(rate * factor, fmax)
+        low = (q > 0) & (q < fmin)
         if self.below_min == "min":
-            return np.where(low, self.fmin, q)
+            return np.where(low, fmin, q)
         return np.where(low, 0.0, q)
 
     def _rates_one(self, lat: float, lon: float, hdg: float, v: float, hold_s: float
@@ -217,10 +228,12 @@ class Prescription:
         return out
 
     def _scale_one(self, rate: np.ndarray, factor: float) -> np.ndarray:
-        q = np.minimum(rate * factor, self.fmax)
-        low = (q > 0) & (q < self.fmin)
+        g = min(max(factor, 1.0), self.flow_scale_max)
+        fmin = self.fmin * g if g != 1.0 else self.fmin
+        q = np.minimum(rate * factor, self.fmax * g if g != 1.0 else self.fmax)
+        low = (q > 0) & (q < fmin)
         if low.any():
-            q[low] = self.fmin[low] if self.below_min == "min" else 0.0
+            q[low] = fmin[low] if self.below_min == "min" else 0.0
         return q
 
     # ------------------------------------------------------------------ files
@@ -278,6 +291,7 @@ def prescription_meta(plan, vmap) -> dict:
         "valve": sp.valve.kind, "below_min": sp.below_min,
         "flow_min_l_min": np.tile(sp.min_flow_l_min(), len(sp.sides)).tolist(),
         "flow_max_l_min": np.tile(sp.column("flow_max_l_min"), len(sp.sides)).tolist(),
+        "flow_scale_max": sp.flow_scale_max,
         "sections": [f"{side} {n + 1}" for side in sp.sides for n in range(sp.n_nozzles)],
         "sprayer": sp.model_dump(mode="json"),
     }

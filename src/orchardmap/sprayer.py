@@ -7,6 +7,8 @@ A file (TOML)::
     latency_s = 0.15               # valve + compute + link, from command to spray
     lever_arm_m = [0.0, -1.8, 0.0] # main antenna -> nozzle plane (x right, y fwd, z up)
     sides = ["left", "right"]      # the nozzle list is mounted on each side (mirrored)
+    pressure_bar = 3.0             # the flows below are at this boom pressure ...
+    pressure_max_bar = 10.0        # ... which rises with the speed past the planned one, to this
 
     [valve]
     kind = "pwm"                   # "on-off" | "pwm"
@@ -137,6 +139,24 @@ class Sprayer(_Model):
         None, ge=0, le=0.5, description="a nozzle also opens for canopy this close above or "
         "below its band (absorbs ground-height error); default 0 on a map with its terrain "
         "grid, 0.1 m on one without (ground from the RTK path's plane)")
+    pressure_bar: float | None = Field(
+        None, gt=0, le=50, description="boom pressure at which the nozzles' flow_min/max are "
+        "given (the working pressure at the planned speed), bar")
+    pressure_max_bar: float | None = Field(
+        None, gt=0, le=50, description="highest boom pressure the nozzles and pump allow: "
+        "faster than the planned speed the rate controller raises the pressure with the "
+        "speed (flow ∝ √pressure) up to this, bar; unset: no rise, the flows stay within "
+        "flow_max_l_min")
+
+    @model_validator(mode="after")
+    def _pressures(self) -> Sprayer:
+        p, pmax = self.pressure_bar, self.pressure_max_bar
+        if pmax is not None and p is None:
+            raise ValueError("pressure_max_bar needs pressure_bar (the pressure the flows are "
+                             "given at)")
+        if pmax is not None and pmax < p:
+            raise ValueError(f"pressure_max_bar ({pmax}) is below pressure_bar ({p})")
+        return self
 
     @field_validator("lever_arm_m")
     @classmethod
@@ -173,6 +193,15 @@ class Sprayer(_Model):
         if self.valve.kind == "pwm":
             lo = np.maximum(lo, self.valve.flow_fraction[0] * self.column("flow_max_l_min"))
         return lo
+
+    @property
+    def flow_scale_max(self) -> float:
+        """How far above ``flow_max_l_min`` (and ``flow_min_l_min``) the flows can go when the
+        boom pressure rises to ``pressure_max_bar``: √(pressure_max / pressure) (1 without a
+        pressure range)."""
+        if self.pressure_bar is None or self.pressure_max_bar is None:
+            return 1.0
+        return float(np.sqrt(self.pressure_max_bar / self.pressure_bar))
 
     def plan_step_m(self, voxel_m: float) -> float:
         """The plan's step along the alley for a map of ``voxel_m`` voxels (m)."""

@@ -283,7 +283,9 @@ def score_drive(drive: Drive, flows_l_min: np.ndarray, rx, truth: dict, *,
     if standing.any():
         run_start = np.maximum.accumulate(np.where(~standing, np.arange(standing.size), -1))
         still = standing & ((np.arange(standing.size) - run_start) * DT_S > 0.5)
-    at_max = (flows_l_min >= np.asarray(rx.fmax)[None, :] - 1e-9) & (flows_l_min > 0)
+    # at the nozzles' ceiling: their max flow at the boom pressure the speed allows
+    ceiling = np.asarray(rx.fmax)[None, :] * rx.pressure_factor(drive.speed_m_s)[:, None]
+    at_max = (flows_l_min >= ceiling - 1e-9) & (flows_l_min > 0)
     return {
         "target_dose_l_m3": k_target,
         "canopy_in_bands_m3": round(v_all, 3),
