@@ -19,6 +19,8 @@ Run: ``python benchmarks/run.py spray``.
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import socket
 import tempfile
@@ -147,13 +149,71 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0):
         log = AppliedLog(Path(tmp) / "a.parquet", rx.meta["sections"], 1 / rate_hz)
         loop = SprayLoop(Controller(rx, rate_hz=rate_hz), feed,
                          ValveOutput(ValveSpec("udp", "127.0.0.1", port), lambda *a: None), log)
+        sampler = _steal_sampler(seconds + 2.0, Path(tmp) / "steal.json")
         st = loop.run(seconds)
         summ = log.close()
+        samples = None
+        if sampler is not None:
+            sampler.wait()
+            try:
+                samples = json.loads((Path(tmp) / "steal.json").read_text())
+            except (OSError, ValueError):
+                samples = None
     stop.set()
     for th in ths:
         th.join(1)
     sink.close()
+    summ["stolen"] = _stolen(st, samples)
     return st, summ
+
+
+_SAMPLER = r"""
+import json, os, sys, time
+os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # not the loop's real-time class
+os.sched_setaffinity(0, range(os.cpu_count()))
+line, seconds, out = sys.argv[1], float(sys.argv[2]), sys.argv[3]
+f = open("/proc/stat")
+rows = []
+t_end = time.monotonic() + seconds
+while time.monotonic() < t_end:
+    f.seek(0)
+    for text in f:
+        parts = text.split()
+        if parts[0] == line:
+            rows.append((time.monotonic(), int(parts[8])))  # steal, in clock ticks
+            break
+    time.sleep(0.005)
+json.dump({"hz": os.sysconf("SC_CLK_TCK"), "rows": rows}, open(out, "w"))
+"""
+
+
+def _steal_sampler(seconds: float, out: Path):
+    """A process sampling the hypervisor's steal time of the loop's core (its ``/proc/stat``
+    line; the whole machine's when the process may run on several cores) every 5 ms, at normal
+    priority, on the monotonic clock the loop uses; None where there is no /proc/stat."""
+    import subprocess
+    import sys
+
+    if not Path("/proc/stat").is_file():
+        return None
+    cores = sorted(os.sched_getaffinity(0))
+    line = f"cpu{cores[0]}" if len(cores) == 1 else "cpu"
+    return subprocess.Popen([sys.executable, "-c", _SAMPLER, line, str(seconds), str(out)])
+
+
+def _stolen(st, samples: dict | None) -> tuple[int, float]:
+    """(missed wakes during which the hypervisor took time from the loop's core, that core's
+    steal as a share of the run's time)."""
+    if not samples or len(samples["rows"]) < 2:
+        return 0, math.nan
+    t, ticks = (np.array(c, np.float64) for c in zip(*samples["rows"], strict=True))
+    n = 0
+    for t_wake, late_s in st.missed_at:
+        a = max(int(np.searchsorted(t, t_wake - late_s - 0.01, side="right")) - 1, 0)
+        b = min(int(np.searchsorted(t, t_wake + 0.01)), t.size - 1)
+        n += ticks[b] > ticks[a]
+    share = (ticks[-1] - ticks[0]) / samples["hz"] / (t[-1] - t[0])
+    return int(n), float(share)
 
 
 def scheduling() -> str:
@@ -178,6 +238,7 @@ def rows() -> list[dict]:
     st20, summ20 = _paced(rx, seconds_20, 20.0)
     st50, summ50 = _paced(rx, seconds, 50.0)
     p99_20 = summ20["cycle_ms"]["p99"]
+    stolen50, steal50 = summ50["stolen"]
     return [
         {"figure": f"spray cycle back to back, {N_CYCLES} cycles, {N_ALLEYS}x{N_WIN}x{N_SEC} "
                    f"prescription, {on:.0%} on: p99 (p50 {np.median(ours):.3f} ms against "
@@ -194,8 +255,17 @@ def rows() -> list[dict]:
         {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: missed cycles (target 0 "
                    f"in 600 s) [{sched}]", "value": st50.missed, "unit": "cycles",
          "reference": f"{st50.cycles} cycles run, cycle p99 {summ50['cycle_ms']['p99']:.3f} ms,"
-                      f" max {summ50['cycle_ms']['max']:.3f} ms",
+                      f" max {summ50['cycle_ms']['max']:.3f} ms; wake late p99 "
+                      f"{st50.late_percentile_ms(99):.1f} ms, p99.9 "
+                      f"{st50.late_percentile_ms(99.9):.1f} ms, max {st50.late_max_ms:.1f} ms",
          "ratio": st50.missed / max(st50.cycles, 1)},
+        {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: late wakes (> 1 period) with"
+                   f" no hypervisor steal on the loop's core [{sched}]",
+         "value": len(st50.missed_at) - stolen50, "unit": "wakes",
+         "reference": f"{len(st50.missed_at)} late wakes ({st50.missed} cycles), {stolen50} of "
+                      f"them while the hypervisor took the core (/proc/stat steal); steal "
+                      f"{100 * steal50:.1f} % of the core's time in the run",
+         "ratio": (len(st50.missed_at) - stolen50) / max(len(st50.missed_at), 1)},
     ]
 
 if __name__ == "__main__":

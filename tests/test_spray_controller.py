@@ -69,10 +69,8 @@ def expected(y_ant, v, direction=1, hold_s=0.05):
         return np.array([0.0 if 120 <= w < 160 else 1.0 + w / 1000.0,
                          2.0 if 200 <= w < 240 else 0.0])
 
-    # the middle of the held stretch; a section off there: the larger of its two ends
-    mid = table(yc + direction * v * hold_s / 2)
-    ends = np.maximum(table(yc), table(yc + direction * v * hold_s))
-    return np.where(mid > 0, mid, ends)
+    # the middle of the held stretch
+    return table(yc + direction * v * hold_s / 2)
 
 
 def run(ctrl, states, t_end, t0=0.0):

@@ -167,14 +167,13 @@ def test_spray_end_to_end(tmp_path, rx_setup):
         out[ok] = table[0, 0, w[ok]]
         return out
 
-    # the held stretch's middle; a section off there: the larger of its start and end
-    mid = at(nz + v / 40.0)
-    want = np.where(mid > 0, mid, np.maximum(at(nz), at(nz + v / 20.0)))
+    # the held stretch's middle
+    want = at(nz + v / 40.0)
     # float32 record positions: a command within 2 mm of a window edge may fall either side
     def edge_of(y):
         return np.abs((y - y0) / step - np.rint((y - y0) / step))
 
-    edge = np.minimum(np.minimum(edge_of(nz), edge_of(nz + v / 20)), edge_of(nz + v / 40))
+    edge = edge_of(nz + v / 40)
     sure = edge * step > 0.002
     np.testing.assert_allclose(flows[spraying][sure], want[sure])
     # how many commands land near a window edge depends on when the cycles fell against the

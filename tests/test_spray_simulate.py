@@ -78,10 +78,13 @@ def test_loop_delivers_the_plans_dose_through_speed_changes(simulated):
     loop, plan = s["loop"], s["plan"]
     assert s["speed_m_s"]["min_on_passes"] == 0.8 and s["speed_m_s"]["max"] == 2.0
     # the perfect map's plan gives the target where the crowns fill a band (above 1.05 m;
-    # the crowns start at 0.8 m, inside the 0.75-1.05 m band)
+    # the crowns start at 0.8 m, inside the 0.75-1.05 m band). This map holds the voxels whose
+    # centre lies in a crown, so a crown's surface lies on average at its outermost voxels'
+    # outer face, half a voxel beyond the centre the plan takes (a LiDAR map's outermost
+    # voxels hold the surface itself): 0.05 m of 0.6 m crowns, about 8 % under
     for b in plan["per_band"]:
         if b["band_m"][0] >= 1.05:
-            assert 0.9 <= b["dose_l_m3"] / plan["target_dose_l_m3"] <= 1.1, b
+            assert 0.85 <= b["dose_l_m3"] / plan["target_dose_l_m3"] <= 1.05, b
     # through the real loop (receiver noise, 10 Hz fixes, extrapolation, the 20 Hz command
     # cycle) every tree side and band outside the dropout gets 80-120 % of the plan's dose
     assert s["loop_vs_plan"]["within_80_120_pct"] >= 90.0

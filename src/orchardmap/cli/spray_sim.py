@@ -64,7 +64,7 @@ def simulate_spray(rx_dir, sim_dir, *, speeds: str = "constant", alleys: int | N
         arr = np.array([t for t, _ in msgs]) - recv.t0
         flows = np.array([m["flow_l_min"] for _, m in msgs])
         loop_q = effective_flows(drive, arr, flows, rx.latency)
-        ref_q = plan_flows(drive, rx, truth)
+        ref_q = plan_flows(drive, rx, truth, min_speed_m_s=min_speed)
         hi = max(n["band_high_m"] for n in rx.meta["sprayer"]["nozzles"])
         canopy = truth_canopy_trees(truth, 0.1, z_top_m=float(hi))
         fault = (drive.dropout_s[0], drive.dropout_s[1] + hold_s)

@@ -142,8 +142,7 @@ class Controller:
         The loaded prescription (``rates_at``, ``to_row``, the block's bounds).
     rate_hz : float
         Command rate; a command is held ``1 / rate_hz`` s: the lookup takes the plan's flow
-        at the middle of the canopy passed in that time, and a nozzle off there the larger of
-        the flows at its start and end (a canopy start is not missed between two commands).
+        at the middle of the canopy passed in that time.
     hold_s : float
         How long a lost / degraded fix or a silent receiver is bridged before the safe state.
     min_speed_m_s : float
@@ -282,20 +281,14 @@ class Controller:
         return cmd
 
     def _held_flows(self, heading_deg: float, v: float) -> np.ndarray:
-        """Flows for the canopy the nozzles pass while this command is held (one period):
-        the plan's flow at the middle of that stretch, so the litres are the plan's on
-        average; a nozzle the middle has off takes the larger of the stretch's start and end,
-        so a canopy start (or end) inside the held stretch is not missed."""
+        """Flows for the canopy the nozzles pass while this command is held (one period): the
+        plan's flow at the middle of that stretch. The litres are the plan's on average, and a
+        canopy's start or end is met within half a stretch either way (widening every nozzle's
+        spell to both ends of the stretch, as before, sprayed half a stretch into every gap on
+        each side: 3 cm at 1.2 m/s and 20 Hz, 5 cm at 2 m/s)."""
         lat, lon = self._pos_now
-        d = v * self.period_s
-        rates = self.rx.rates_at
-        lat_m, lon_m = offset_latlon(lat, lon, heading_deg, 0.5 * d)
-        mid = rates(lat_m, lon_m, heading_deg, v)
-        if mid.all():
-            return mid
-        lat_e, lon_e = offset_latlon(lat, lon, heading_deg, d)
-        ends = np.maximum(rates(lat, lon, heading_deg, v), rates(lat_e, lon_e, heading_deg, v))
-        return np.where(mid > 0.0, mid, ends)
+        lat_m, lon_m = offset_latlon(lat, lon, heading_deg, 0.5 * v * self.period_s)
+        return self.rx.rates_at(lat_m, lon_m, heading_deg, v)
 
     def _reason(self, state: ReceiverState | None, now_s: float, cmd: Command) -> str:
         if state is None or now_s - state.t_s > self.hold_s:

@@ -114,10 +114,12 @@ def effective_flows(drive: Drive, arrivals_s: np.ndarray, flows_l_min: np.ndarra
     return out
 
 
-def plan_flows(drive: Drive, rx, truth: dict) -> np.ndarray:
+def plan_flows(drive: Drive, rx, truth: dict, min_speed_m_s: float = 0.2) -> np.ndarray:
     """The prescription's flows (K, S) at each sample for the true position, heading and speed
     with an instant, perfect controller (the command for the canopy the nozzles face at ``t``
-    is issued at ``t − latency`` from the antenna there)."""
+    is issued at ``t − latency`` from the antenna there), off below ``min_speed_m_s`` as the
+    controller's stop rule is (crawling into or out of a stop, the nozzles' least flow would
+    otherwise dose the canopy there many times over)."""
     from orchardmap.geo.frames import row2geodetic
 
     q = drive.at(drive.t_s - rx.latency)
@@ -125,7 +127,9 @@ def plan_flows(drive: Drive, rx, truth: dict) -> np.ndarray:
     lat, lon, _ = row2geodetic(q["x"], q["y"], np.zeros(q["x"].size), o["lat"], o["lon"],
                                o["h"], float(truth["row_angle_deg"]))
     hdg = (q["heading_row_deg"] + float(truth["row_angle_deg"])) % 360.0
-    return rx.rates_at(np.asarray(lat), np.asarray(lon), hdg, q["speed"], hold_s=0.0)
+    out = rx.rates_at(np.asarray(lat), np.asarray(lon), hdg, q["speed"], hold_s=0.0)
+    out[np.asarray(q["speed"]) < min_speed_m_s] = 0.0
+    return out
 
 
 def _faced(drive: Drive, tol_x: float, n_rows: int):

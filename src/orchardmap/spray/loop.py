@@ -11,6 +11,7 @@ skips ahead rather than bursting). On stop an all-off command is sent last.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import re
@@ -94,6 +95,10 @@ def parse_valve_spec(spec: str) -> ValveSpec:
     raise InputError(f"--valves {spec!r}: expected udp://HOST:PORT or tty:DEV[@BAUD]")
 
 
+EPOCH_BURST_S = 0.05
+"""Heading and speed sentences this soon after a GGA belong to its epoch (s)."""
+
+
 class ReceiverFeed:
     """NMEA sentences → the newest :class:`ReceiverState` (GGA starts a new solution; heading
     from HDT/THS and the other heading sentences, speed and course from RMC/VTG; course over
@@ -130,20 +135,32 @@ class ReceiverFeed:
             self._speed = (float(v.get("speed_m_s", math.nan)), float(v.get("course_deg",
                                                                            math.nan)), now)
         if s.kind != "GGA":
+            # a receiver sends an epoch's heading and speed after its GGA: they complete the
+            # solution just made (otherwise it would carry the previous epoch's, 0.1 s older
+            # at 10 Hz: while the sprayer speeds up or slows down its flow lags that much)
+            st = self.state
+            if (st is not None and now - st.t_s <= EPOCH_BURST_S
+                    and (hdg is not None or s.kind in ("RMC", "VTG"))):
+                heading, speed = self._heading_speed(now)
+                self.state = dataclasses.replace(st, heading_deg=heading, speed_m_s=speed)
             return
         lat, lon = v["lat_deg"], v["lon_deg"]
         q = int(v.get("fix_quality", 0))
         if not (math.isfinite(lat) and math.isfinite(lon)):
             q = 0
+        heading, speed = self._heading_speed(now)
+        self.state = ReceiverState(t_s=now, time_s=float(v["time_of_day_s"]), lat_deg=lat,
+                                   lon_deg=lon, heading_deg=heading, speed_m_s=speed,
+                                   fix_quality=q)
+
+    def _heading_speed(self, now: float) -> tuple[float, float]:
         speed, course, at_v = self._speed
         if now - at_v > 1.0:
             speed = math.nan
         heading, at_h = self._heading
         if now - at_h > 1.0:
             heading = course if (math.isfinite(speed) and speed > 0.5) else math.nan
-        self.state = ReceiverState(t_s=now, time_s=float(v["time_of_day_s"]), lat_deg=lat,
-                                   lon_deg=lon, heading_deg=heading, speed_m_s=speed,
-                                   fix_quality=q)
+        return heading, speed
 
 
 class ValveOutput:
@@ -236,6 +253,22 @@ class LoopStats:
     missed: int = 0
     last: Command | None = None
     cycle_ms: list[float] = field(default_factory=list)  # since the last status line
+    # how late each wake was (wake - its scheduled time): counts in 0.5 ms bins, the last bin
+    # everything from LATE_BINS_MS on; and the missed ones, (loop clock s, late s)
+    late_hist: np.ndarray = field(default_factory=lambda: np.zeros(LATE_BINS, np.int64))
+    late_max_ms: float = 0.0
+    missed_at: list[tuple[float, float]] = field(default_factory=list)
+
+    def late_percentile_ms(self, q: float) -> float:
+        """The ``q``-th percentile of the wake lateness (ms, to the 0.5 ms bin's top)."""
+        c = np.cumsum(self.late_hist)
+        if c[-1] == 0:
+            return math.nan
+        return (int(np.searchsorted(c, q / 100.0 * c[-1])) + 1) * LATE_BIN_MS
+
+
+LATE_BIN_MS = 0.5
+LATE_BINS = 200
 
 
 class SprayLoop:
@@ -293,9 +326,13 @@ class SprayLoop:
                     self.stop_event.wait(wait)
                 t0 = self.clock()
                 late = t0 - t_next
+                st.late_hist[min(max(int(late * (1e3 / LATE_BIN_MS)), 0), LATE_BINS - 1)] += 1
+                if late * 1e3 > st.late_max_ms:
+                    st.late_max_ms = late * 1e3
                 if late > period:  # slept through at least one whole cycle
                     skipped = int(late / period)
                     st.missed += skipped
+                    st.missed_at.append((t0, late))
                     t_next += skipped * period
                 cmd = self.ctrl.step(self.feed.state, t0, time.time())
                 self.out.send(encode(self.fmt, cmd.time_s, cmd.seq, cmd.flow_l_min, cmd.on))
