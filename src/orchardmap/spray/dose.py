@@ -153,6 +153,37 @@ def _faced(drive: Drive, tol_x: float, n_rows: int):
     return a, (left_row, left_half), (right_row, right_half)
 
 
+def _row_crowns(truth: dict, rows_x: np.ndarray) -> dict:
+    """Per row index (nearest true row centre line): the present crowns' along-row extents,
+    ``(lo, hi)`` arrays (m, sim row frame), sorted by centre."""
+    out: dict = {}
+    for t in truth["trees"]:
+        c = t.get("crown")
+        if not (t.get("present", True) and c):
+            continue
+        cx, cy = float(c["centre_row"][0]), float(c["centre_row"][1])
+        ay = float(c["semi_axes_m"][1])
+        r = int(np.argmin(np.abs(rows_x - cx)))
+        out.setdefault(r, []).append((cy, cy - ay, cy + ay))
+    return {r: (np.array([v[1] for v in sorted(lst)]), np.array([v[2] for v in sorted(lst)]),
+                np.array([v[0] for v in sorted(lst)])) for r, lst in out.items()}
+
+
+def _gap_bounds(crowns, y_m: float, width_m: float) -> tuple[float, float]:
+    """The gap around the missing slot at ``y_m``: from the end of the last crown before it to
+    the start of the first after it; ``y_m ± width_m / 2`` where a side has no crown."""
+    lo, hi = y_m - width_m / 2, y_m + width_m / 2
+    if crowns is None:
+        return lo, hi
+    c_lo, c_hi, c_y = crowns
+    before, after = c_y < y_m, c_y > y_m
+    if before.any():
+        lo = float(c_hi[before].max())
+    if after.any():
+        hi = float(c_lo[after].min())
+    return lo, hi
+
+
 def score_drive(drive: Drive, flows_l_min: np.ndarray, rx, truth: dict, *,
                 grid_m: float = 0.1, min_gap_m: float = 1.0, edge_m: float = 0.25,
                 canopy: dict | None = None, fault_s: tuple[float, float] | None = None
@@ -261,18 +292,24 @@ def score_drive(drive: Drive, flows_l_min: np.ndarray, rx, truth: dict, *,
     right_on = (flows_l_min[:, n_noz:2 * n_noz] > 0).any(axis=1) if len(sides) > 1 else \
         np.zeros(y_noz.size, bool)
     gap_rows = []
+    seen_gaps = set()
+    crowns = _row_crowns(truth, rows_x)
     for g in sel:
         g_row = int(np.argmin(np.abs(rows_x - gaps.x_m[g])))
-        g_lo = gaps.y_m[g] - gaps.width_m[g] / 2
-        g_hi = gaps.y_m[g] + gaps.width_m[g] / 2
+        # between the neighbouring crowns' envelopes (two or more missing trees in a row are
+        # one gap, listed once; centring it on each missing slot would reach into a crown)
+        g_lo, g_hi = _gap_bounds(crowns.get(g_row), float(gaps.y_m[g]), float(gaps.width_m[g]))
+        if (g_row, round(g_lo, 3), round(g_hi, 3)) in seen_gaps:
+            continue
+        seen_gaps.add((g_row, round(g_lo, 3), round(g_hi, 3)))
         facing = (a >= 0) & (((lr == g_row) & left_on) | ((rr == g_row) & right_on))
         faced_at_all = (a >= 0) & ((lr == g_row) | (rr == g_row))
         if not faced_at_all.any():
             continue
         inside = (y_noz >= g_lo) & (y_noz < g_hi)
         inner = (y_noz >= g_lo + edge_m) & (y_noz < g_hi - edge_m)
-        gap_rows.append({"row": g_row + 1, "y_m": round(float(gaps.y_m[g]), 2),
-                         "width_m": round(float(gaps.width_m[g]), 2),
+        gap_rows.append({"row": g_row + 1, "y_m": round(float((g_lo + g_hi) / 2), 2),
+                         "width_m": round(float(g_hi - g_lo), 2),
                          "sprayed_m": round(float(dy[facing & inside].sum()), 3),
                          "sprayed_inside_edges_m": round(float(dy[facing & inner].sum()), 3)})
     # saving against uniform at the plan's speed over the same path in the block
