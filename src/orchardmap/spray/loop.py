@@ -192,8 +192,11 @@ class ValveOutput:
         import serial
 
         try:
+            # non-blocking writes: with a finite write_timeout pyserial raises a timeout after a
+            # complete write when the thread was only descheduled past it (a loaded computer),
+            # and the port would be closed and reopened for nothing
             self._handle = serial.Serial(self.spec.path, self.spec.baud, timeout=0,
-                                         write_timeout=0.02, exclusive=True)
+                                         write_timeout=0, exclusive=True)
         except (serial.SerialException, ValueError, OSError) as exc:
             self._handle = None
             self._mark_down(str(exc))
@@ -219,7 +222,11 @@ class ValveOutput:
                     if self._handle is None:
                         self.failed += 1
                         return False
-                self._handle.write(data)
+                n = self._handle.write(data)
+                if n is not None and n < len(data):  # the line's buffer is full: not sent whole
+                    self.failed += 1
+                    self._mark_down(f"line congested: {n} of {len(data)} bytes written")
+                    return False
         except Exception as exc:  # noqa: BLE001 - OSError, pyserial's SerialException types
             self.failed += 1
             if self.spec.kind == "serial":
