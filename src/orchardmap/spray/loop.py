@@ -267,11 +267,13 @@ class LoopStats:
     missed_at: list[tuple[float, float]] = field(default_factory=list)
 
     def late_percentile_ms(self, q: float) -> float:
-        """The ``q``-th percentile of the wake lateness (ms, to the 0.5 ms bin's top)."""
+        """The ``q``-th percentile of the wake lateness (ms, to the 0.5 ms bin's top, at most the
+        largest lateness seen)."""
         c = np.cumsum(self.late_hist)
         if c[-1] == 0:
             return math.nan
-        return (int(np.searchsorted(c, q / 100.0 * c[-1])) + 1) * LATE_BIN_MS
+        return min((int(np.searchsorted(c, q / 100.0 * c[-1])) + 1) * LATE_BIN_MS,
+                   self.late_max_ms)
 
 
 LATE_BIN_MS = 0.5
