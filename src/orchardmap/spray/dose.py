@@ -114,10 +114,12 @@ def effective_flows(drive: Drive, arrivals_s: np.ndarray, flows_l_min: np.ndarra
     return out
 
 
-def plan_flows(drive: Drive, rx, truth: dict) -> np.ndarray:
+def plan_flows(drive: Drive, rx, truth: dict, min_speed_m_s: float = 0.2) -> np.ndarray:
     """The prescription's flows (K, S) at each sample for the true position, heading and speed
     with an instant, perfect controller (the command for the canopy the nozzles face at ``t``
-    is issued at ``t − latency`` from the antenna there)."""
+    is issued at ``t − latency`` from the antenna there), off below ``min_speed_m_s`` as the
+    controller's stop rule is (crawling into or out of a stop, the nozzles' least flow would
+    otherwise dose the canopy there many times over)."""
     from orchardmap.geo.frames import row2geodetic
 
     q = drive.at(drive.t_s - rx.latency)
@@ -125,7 +127,9 @@ def plan_flows(drive: Drive, rx, truth: dict) -> np.ndarray:
     lat, lon, _ = row2geodetic(q["x"], q["y"], np.zeros(q["x"].size), o["lat"], o["lon"],
                                o["h"], float(truth["row_angle_deg"]))
     hdg = (q["heading_row_deg"] + float(truth["row_angle_deg"])) % 360.0
-    return rx.rates_at(np.asarray(lat), np.asarray(lon), hdg, q["speed"], hold_s=0.0)
+    out = rx.rates_at(np.asarray(lat), np.asarray(lon), hdg, q["speed"], hold_s=0.0)
+    out[np.asarray(q["speed"]) < min_speed_m_s] = 0.0
+    return out
 
 
 def _faced(drive: Drive, tol_x: float, n_rows: int):
@@ -147,6 +151,37 @@ def _faced(drive: Drive, tol_x: float, n_rows: int):
     ok_rows = (left_row < n_rows) & (right_row < n_rows)
     a = np.where(ok_rows, a, -1)
     return a, (left_row, left_half), (right_row, right_half)
+
+
+def _row_crowns(truth: dict, rows_x: np.ndarray) -> dict:
+    """Per row index (nearest true row centre line): the present crowns' along-row extents,
+    ``(lo, hi)`` arrays (m, sim row frame), sorted by centre."""
+    out: dict = {}
+    for t in truth["trees"]:
+        c = t.get("crown")
+        if not (t.get("present", True) and c):
+            continue
+        cx, cy = float(c["centre_row"][0]), float(c["centre_row"][1])
+        ay = float(c["semi_axes_m"][1])
+        r = int(np.argmin(np.abs(rows_x - cx)))
+        out.setdefault(r, []).append((cy, cy - ay, cy + ay))
+    return {r: (np.array([v[1] for v in sorted(lst)]), np.array([v[2] for v in sorted(lst)]),
+                np.array([v[0] for v in sorted(lst)])) for r, lst in out.items()}
+
+
+def _gap_bounds(crowns, y_m: float, width_m: float) -> tuple[float, float]:
+    """The gap around the missing slot at ``y_m``: from the end of the last crown before it to
+    the start of the first after it; ``y_m ± width_m / 2`` where a side has no crown."""
+    lo, hi = y_m - width_m / 2, y_m + width_m / 2
+    if crowns is None:
+        return lo, hi
+    c_lo, c_hi, c_y = crowns
+    before, after = c_y < y_m, c_y > y_m
+    if before.any():
+        lo = float(c_hi[before].max())
+    if after.any():
+        hi = float(c_lo[after].min())
+    return lo, hi
 
 
 def score_drive(drive: Drive, flows_l_min: np.ndarray, rx, truth: dict, *,
@@ -257,18 +292,24 @@ def score_drive(drive: Drive, flows_l_min: np.ndarray, rx, truth: dict, *,
     right_on = (flows_l_min[:, n_noz:2 * n_noz] > 0).any(axis=1) if len(sides) > 1 else \
         np.zeros(y_noz.size, bool)
     gap_rows = []
+    seen_gaps = set()
+    crowns = _row_crowns(truth, rows_x)
     for g in sel:
         g_row = int(np.argmin(np.abs(rows_x - gaps.x_m[g])))
-        g_lo = gaps.y_m[g] - gaps.width_m[g] / 2
-        g_hi = gaps.y_m[g] + gaps.width_m[g] / 2
+        # between the neighbouring crowns' envelopes (two or more missing trees in a row are
+        # one gap, listed once; centring it on each missing slot would reach into a crown)
+        g_lo, g_hi = _gap_bounds(crowns.get(g_row), float(gaps.y_m[g]), float(gaps.width_m[g]))
+        if (g_row, round(g_lo, 3), round(g_hi, 3)) in seen_gaps:
+            continue
+        seen_gaps.add((g_row, round(g_lo, 3), round(g_hi, 3)))
         facing = (a >= 0) & (((lr == g_row) & left_on) | ((rr == g_row) & right_on))
         faced_at_all = (a >= 0) & ((lr == g_row) | (rr == g_row))
         if not faced_at_all.any():
             continue
         inside = (y_noz >= g_lo) & (y_noz < g_hi)
         inner = (y_noz >= g_lo + edge_m) & (y_noz < g_hi - edge_m)
-        gap_rows.append({"row": g_row + 1, "y_m": round(float(gaps.y_m[g]), 2),
-                         "width_m": round(float(gaps.width_m[g]), 2),
+        gap_rows.append({"row": g_row + 1, "y_m": round(float((g_lo + g_hi) / 2), 2),
+                         "width_m": round(float(g_hi - g_lo), 2),
                          "sprayed_m": round(float(dy[facing & inside].sum()), 3),
                          "sprayed_inside_edges_m": round(float(dy[facing & inner].sum()), 3)})
     # saving against uniform at the plan's speed over the same path in the block
@@ -283,7 +324,9 @@ def score_drive(drive: Drive, flows_l_min: np.ndarray, rx, truth: dict, *,
     if standing.any():
         run_start = np.maximum.accumulate(np.where(~standing, np.arange(standing.size), -1))
         still = standing & ((np.arange(standing.size) - run_start) * DT_S > 0.5)
-    at_max = (flows_l_min >= np.asarray(rx.fmax)[None, :] - 1e-9) & (flows_l_min > 0)
+    # at the nozzles' ceiling: their max flow at the boom pressure the speed allows
+    ceiling = np.asarray(rx.fmax)[None, :] * rx.pressure_factor(drive.speed_m_s)[:, None]
+    at_max = (flows_l_min >= ceiling - 1e-9) & (flows_l_min > 0)
     return {
         "target_dose_l_m3": k_target,
         "canopy_in_bands_m3": round(v_all, 3),
