@@ -33,9 +33,35 @@ def _ensure_map(sim: Path, mp: Path) -> Path:
     return mp
 
 
+def _fold_deg(a: float) -> float:
+    """|a| folded to a line's direction: [0, 90] degrees."""
+    return abs(((a + 90.0) % 180.0) - 90.0)
+
+
+def true_rows(x, y, row) -> dict:
+    """The planted rows' lines from the true trunk bases ``x, y`` (metres, a row frame: y
+    roughly along the rows) and their row numbers: the shared direction (``angle``, radians
+    from +y towards +x; plain total least squares of all rows, an offset per row), each row's
+    offset across that direction (``offset``, sorted across), each row's own TLS direction
+    (``row_angle``) and the alley centres half-way between neighbouring rows and half the median
+    row spacing outside the outer ones (``alleys``)."""
+    from orchardmap.inventory import common_direction
+
+    ids = np.unique(row)
+    rows = [(x[row == r], y[row == r]) for r in ids]
+    ang, _ = common_direction(rows, iterations=1)
+    off = np.array([float(np.mean(u * math.cos(ang) - v * math.sin(ang))) for u, v in rows])
+    own = np.array([common_direction([rw], iterations=1)[0] for rw in rows])
+    order = np.argsort(off)
+    off, own = off[order], own[order]
+    sp = float(np.median(np.diff(off))) if off.size >= 2 else math.nan
+    alleys = np.r_[off[0] - sp / 2, (off[1:] + off[:-1]) / 2, off[-1] + sp / 2]
+    return {"angle": ang, "offset": off, "row_angle": own, "alleys": alleys}
+
+
 def score(sim: Path, mp: Path) -> dict:
     """Every inventory/guidance figure of one drive against its truth."""
-    from orchardmap.geo.frames import enu2geodetic, geodetic2row
+    from orchardmap.geo.frames import enu2row
     from orchardmap.guidance import plan_guidance
     from orchardmap.inventory import find_inventory, match_trees
     from orchardmap.voxels import VoxelMap
@@ -63,24 +89,34 @@ def score(sim: Path, mp: Path) -> dict:
     mm = match_trees(np.column_stack([tx[~present], ty[~present]]),
                      np.column_stack([t["x"][t["missing"]], t["y"][t["missing"]]]),
                      MATCH_RADIUS_M)
-    # rows and alleys in the simulator's row frame (its origin and true bearing)
-    o = truth["origin"]
-    orch = truth["orchard"]
+    # Rows and alleys against the planted trunks: the simulator jitters every trunk about its
+    # design position (planting_sigma_m, both coordinates), so the rows it planted run along the
+    # lines of their trunks, not along the design bearing (on 3 rows of 16 m with 4 cm the two
+    # differ by ~0.07 deg RMS, more than the 0.05 deg target). The true lines are the same fit
+    # the inventory makes of the trunks it finds (one shared direction, an offset per row),
+    # without trimming; the design bearing's error is reported beside it.
     theta = float(truth["row_angle_deg"])
+    orch = truth["orchard"]
+    map_angle = float(vmap.row_angle_deg)
+    tr = true_rows(tx[present], ty[present], np.array([x["row"] for x in trees])[present])
+    true_bearing = map_angle + math.degrees(tr["angle"])
     bearings = [r["block_bearing_deg"] for r in inv.rows]
-    row_err = [abs(((r["bearing_deg"] - theta + 90) % 180) - 90) for r in inv.rows]
     g = plan_guidance(inv)
-    spacing = float(orch["row_spacing_m"])
-    centres = (np.arange(-1, int(orch["rows"])) + 0.5) * spacing
+    ca, sa = math.cos(tr["angle"]), math.sin(tr["angle"])
+    row_err = []
+    for r in inv.rows:
+        ex, ey, _ = enu2row(np.array(r["end_e"]), np.array(r["end_n"]), np.zeros(2), map_angle)
+        q = float(np.mean(ex * ca - ey * sa))
+        k = int(np.argmin(np.abs(tr["offset"] - q)))
+        row_err.append(_fold_deg(r["bearing_deg"] - (map_angle + math.degrees(tr["row_angle"][k]))))
     dev = []
     for a in g.alleys:
         s = np.linspace(0, 1, 21)
         en = np.array(a.a_en)[None, :] * (1 - s[:, None]) + np.array(a.b_en)[None, :] * s[:, None]
-        la, lo, _ = enu2geodetic(en[:, 0], en[:, 1], np.zeros(s.size), vmap.origin["lat"],
-                                 vmap.origin["lon"], vmap.origin["h"])
-        x, _, _ = geodetic2row(la, lo, np.full(s.size, o["h"]), o["lat"], o["lon"], o["h"], theta)
-        c = centres[np.argmin(np.abs(centres[:, None] - x.mean()), axis=0)]
-        dev.append(x - c)
+        x, y, _ = enu2row(en[:, 0], en[:, 1], np.zeros(s.size), map_angle)
+        q = x * ca - y * sa
+        c = tr["alleys"][np.argmin(np.abs(tr["alleys"] - q.mean()))]
+        dev.append(q - c)
     dev = np.concatenate(dev) if dev else np.zeros(0)
     return {
         "drive": str(sim), "training": truth.get("training", "spindle"),
@@ -94,8 +130,11 @@ def score(sim: Path, mp: Path) -> dict:
         "missing_true": int((~present).sum()), "missing_found": int(t["missing"].sum()),
         "missing_matched": int((mm >= 0).sum()),
         "rows_true": int(orch["rows"]), "rows_found": len(inv.rows),
-        "block_bearing_error_deg": (abs(((float(np.mean(bearings)) - theta + 90) % 180) - 90)
+        "block_bearing_error_deg": (_fold_deg(float(np.mean(bearings)) - true_bearing)
                                     if bearings else math.nan),
+        "block_bearing_error_design_deg": (_fold_deg(float(np.mean(bearings)) - theta)
+                                           if bearings else math.nan),
+        "planted_vs_design_deg": _fold_deg(true_bearing - theta),
         "row_bearing_error_max_deg": float(max(row_err)) if row_err else math.nan,
         "alleys": len(g.alleys),
         "alley_rms_m": float(np.sqrt(np.mean(dev ** 2))) if dev.size else math.nan,
@@ -180,7 +219,8 @@ def main(argv=None) -> int:
         print("figure:", guidance_figure(jobs[0][0], jobs[0][1], args.figure))
     cols = ["preset", "training", "seed", "trees_true", "precision", "recall", "base_median_m",
             "height_rmse_m", "missing_true", "missing_matched", "missing_found",
-            "block_bearing_error_deg", "row_bearing_error_max_deg", "alley_rms_m"]
+            "block_bearing_error_deg", "block_bearing_error_design_deg", "planted_vs_design_deg",
+            "row_bearing_error_max_deg", "alley_rms_m"]
     print(" | ".join(cols))
     for r in rows:
         print(" | ".join(f"{r[c]:.4f}" if isinstance(r[c], float) else str(r[c]) for c in cols))

@@ -332,40 +332,37 @@ def _grid(slope, rows=6, per_row=25, spacing_m=1.5, row_spacing_m=4.5, sigma_m=0
     return out
 
 
-def test_grid_slope_exact_outliers_and_staggered():
-    from orchardmap.inventory import _grid_slope
+def test_common_direction_exact_outliers_and_independent_fit():
+    from scipy.optimize import minimize_scalar
 
-    s0 = math.tan(math.radians(0.3))
-    s, grid = _grid_slope(_grid(s0, drop=(4, 11)), 1.5)
-    assert grid and s == pytest.approx(s0, abs=1e-9)
-    # a trunk half a metre off its row and one 0.6 m along it change nothing
-    rows = _grid(s0)
+    from orchardmap.inventory import common_direction
+
+    a0 = math.radians(0.3)
+    # noise-free rows (one missing two trees, staggered or not): the direction exactly
+    for kw in ({"drop": (4, 11)}, {"stagger": True}):
+        ang, masks = common_direction(_grid(math.tan(a0), **kw))
+        assert ang == pytest.approx(a0, abs=1e-12) and all(m.all() for m in masks)
+    # a trunk half a metre off its row changes nothing (it is left out); one 0.6 m along it
+    # is still on the line
+    rows = _grid(math.tan(a0))
     rows[2][0][7] += 0.5
-    rows[4][1][3] += 0.6
-    s, grid = _grid_slope(rows, 1.5)
-    assert grid and s == pytest.approx(s0, abs=1e-9)
-    # staggered rows (every other row half a spacing on): the rows' common slope alone
-    s, grid = _grid_slope(_grid(s0, stagger=True), 1.5)
-    assert not grid and s == pytest.approx(s0, abs=1e-9)
+    rows[4][0][3] += 0.6 * math.sin(a0)
+    rows[4][1][3] += 0.6 * math.cos(a0)
+    ang, masks = common_direction(rows)
+    assert ang == pytest.approx(a0, abs=1e-12)
+    assert not masks[2][7] and int(sum(np.count_nonzero(~m) for m in masks)) == 1
+    # with planting noise and rows of unequal length: the angle minimising the sum of squared
+    # perpendicular distances, every row through its own centroid (a 1-D search, not the
+    # closed form)
+    rows = _grid(math.tan(a0), rows=4, per_row=12, sigma_m=0.04, seed=3)
+    rows[1] = (rows[1][0][:5], rows[1][1][:5])
 
+    def cost(t):
+        return sum(float(np.sum(((u - u.mean()) * math.cos(t) - (v - v.mean()) * math.sin(t))
+                                ** 2)) for u, v in rows)
 
-def test_grid_slope_beats_the_rows_alone_with_planting_noise():
-    from orchardmap.inventory import _grid_slope
-
-    s0 = math.tan(math.radians(0.3))
-    err_grid, err_rows = [], []
-    for seed in range(200):
-        rows = _grid(s0, sigma_m=0.04, seed=seed)
-        s, grid = _grid_slope(rows, 1.5)
-        assert grid
-        err_grid.append(s - s0)
-        num = sum(float(np.sum((v - v.mean()) * (u - u.mean()))) for u, v in rows)
-        den = sum(float(np.sum((v - v.mean()) ** 2)) for _, v in rows)
-        err_rows.append(num / den - s0)
-    rms_grid = math.degrees(math.sqrt(np.mean(np.square(err_grid))))
-    rms_rows = math.degrees(math.sqrt(np.mean(np.square(err_rows))))
-    # the grid adds the block's 22.5 m width to the rows' 36 m length as lever arm (0.82 of
-    # the rows' alone in theory, 0.88 with the trimming and the grid's own unknowns)
-    assert rms_grid < 0.93 * rms_rows
-    assert rms_grid < 0.02
-
+    ref = minimize_scalar(cost, bounds=(-0.05, 0.05), method="bounded",
+                          options={"xatol": 1e-12}).x
+    ang, _ = common_direction(rows, iterations=1)
+    assert ang == pytest.approx(ref, abs=1e-8)
+    assert abs(ang - a0) > 1e-4  # the planted rows are not the design direction

@@ -17,7 +17,9 @@ Everything is found from the map's occupied voxels (no field sheet):
    The planting spacing is the median trunk spacing; a gap of about ``k`` spacings holds
    ``k − 1`` missing trees (empty planting positions).
 5. **Row lines**: a total-least-squares line through each row's trunks; the block bearing is
-   the common slope of all its rows (one angle, an offset per row).
+   the direction all its rows share, fitted by total least squares of every row at once (one
+   angle, an offset per row, trunks off their row's line left out):
+   :func:`common_direction`.
 6. **Per tree**: height above the ground at the trunk (the highest voxel top in the tree's
    cell: half-way to each neighbour along the row and ``crown_half_width_m`` across), crown
    width across and length along the row (extent of the cell's crown voxels), volume (occupied
@@ -38,8 +40,8 @@ import numpy as np
 
 from orchardmap.errors import InputError
 
-__all__ = ["InventoryParams", "Inventory", "Block", "find_inventory", "map_ground_z",
-           "match_trees"]
+__all__ = ["InventoryParams", "Inventory", "Block", "common_direction", "find_inventory",
+           "map_ground_z", "match_trees"]
 
 log = logging.getLogger(__name__)
 
@@ -605,78 +607,57 @@ def _robust_sigma(r) -> float:
     return max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-3) if r.size else 1.0
 
 
-def _grid_slope(rows, spacing_m: float, iterations: int = 4) -> tuple[float, bool]:
-    """The block's common slope ``s`` (``u = a_r + s·v`` in the block frame, radians ≈ tan) from
-    every row's trunks ``(u, v)`` (metres), and whether the planting grid gave it.
+def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]]:
+    """The one direction shared by several rows' lines: total least squares of all rows
+    together, each row through its own centroid (one offset per row, one angle for all).
 
-    First the rows' common slope (one offset per row) with trunks more than 3 robust sigmas off
-    their row line left out. Where the trees of neighbouring rows stand at the same along-row
-    positions (a rectangular planting grid: each row's planting phase, corrected for the slope,
-    within 0.1 spacing of the others'), the along-row positions hold the bearing too:
-    ``v = b + spacing·k − s·u`` with ``k`` the tree's index in the common grid. Both equations
-    of every trunk are then solved together (weighted by their robust scatter, outliers out),
-    which adds the block's width to its length as lever arm. Staggered plantings and rows
-    of unequal phase keep the common slope."""
+    ``rows``: ``(u, v)`` arrays per row (metres; ``v`` roughly along the rows). The pooled
+    scatter of every row's points about its centroid gives the direction (its principal
+    axis), so each row counts by its points' spread along it (a long row more than a short
+    one) and neither coordinate is privileged (no regression of ``u`` on ``v``). Points more
+    than 3 robust sigmas of the pooled perpendicular residuals off their row's line are left
+    out and the fit repeated (``iterations`` fits in all; 1: plain TLS). Rows with fewer than
+    2 points count for nothing.
+
+    Returns the angle (radians, from +v towards +u) and each row's inlier mask; 0.0 with no
+    usable row."""
     rows = [(np.asarray(u, np.float64), np.asarray(v, np.float64)) for u, v in rows]
-    rows = [(u, v) for u, v in rows if u.size >= 2]
-    if not rows:
-        return 0.0, False
-    nr = len(rows)
+    masks = [np.ones(u.size, bool) for u, _ in rows]
+    if not rows or not any(u.size >= 2 for u, _ in rows):
+        return 0.0, masks
     uu = np.concatenate([u for u, _ in rows])
     vv = np.concatenate([v for _, v in rows])
     rid = np.concatenate([np.full(u.size, r) for r, (u, _) in enumerate(rows)])
-    n = uu.size
-    # common slope: [a_0 .. a_{nr-1}, s]
-    ma = np.zeros((n, nr + 1))
-    ma[np.arange(n), rid] = 1.0
-    ma[:, nr] = vv
-    good = np.ones(n, bool)
-    slope = 0.0
-    for _ in range(iterations):
-        if np.count_nonzero(good) <= nr + 1:
+    nr = len(rows)
+    good = np.ones(uu.size, bool)
+    ang = 0.0
+    for it in range(max(iterations, 1)):
+        n = np.bincount(rid[good], minlength=nr).astype(np.float64)
+        use = good & (n[rid] >= 2)
+        if not use.any():
             break
-        sol = np.linalg.lstsq(ma[good], uu[good], rcond=None)[0]
-        slope = float(sol[nr])
-        r = uu - ma @ sol
-        good = np.abs(r) <= 3.0 * _robust_sigma(r[good])
-    if not (math.isfinite(spacing_m) and spacing_m > 0) or nr < 2 \
-            or min(u.size for u, _ in rows) < 3:
-        return slope, False
-    # each row's index of its trees and planting phase, the phases brought to one grid
-    k_row = [np.round((v - v.min()) / spacing_m) for _, v in rows]
-    u_row = np.array([float(np.mean(u)) for u, _ in rows])
-    phase = np.array([float(np.median(v - spacing_m * k)) for (_, v), k in zip(rows, k_row,
-                                                                              strict=True)])
-    c = phase + slope * u_row
-    shift = np.round((c - c[0]) / spacing_m)
-    res = c - c[0] - shift * spacing_m
-    res -= np.median(res)
-    if float(np.sqrt(np.mean(res ** 2))) > 0.1 * spacing_m:
-        return slope, False
-    kk = np.concatenate([k + q for k, q in zip(k_row, shift, strict=True)])
-    # [a_0 .. a_{nr-1}, b, spacing, s]; rows of u equations, then rows of v equations
-    m = np.zeros((2 * n, nr + 3))
-    m[np.arange(n), rid] = 1.0
-    m[:n, nr + 2] = vv
-    m[n:, nr] = 1.0
-    m[n:, nr + 1] = kk
-    m[n:, nr + 2] = -uu
-    y = np.r_[uu, vv]
-    w = np.r_[good, good].astype(np.float64)
-    grid_slope = slope
-    for _ in range(iterations):
-        if np.count_nonzero(w) <= nr + 3:
-            return slope, False
-        sol = np.linalg.lstsq(m * w[:, None], y * w, rcond=None)[0]
-        grid_slope = float(sol[nr + 2])
-        r = y - m @ sol
-        ok = w > 0
-        su = _robust_sigma(r[:n][ok[:n]])
-        sv = _robust_sigma(r[n:][ok[n:]])
-        # a trunk off in either coordinate is out of both equations
-        inl = (np.abs(r[:n]) <= 3 * su) & (np.abs(r[n:]) <= 3 * sv)
-        w = np.r_[inl / su, inl / sv]
-    return grid_slope, True
+        nu = np.maximum(n, 1.0)
+        cu = np.bincount(rid[use], weights=uu[use], minlength=nr) / nu
+        cv = np.bincount(rid[use], weights=vv[use], minlength=nr) / nu
+        du, dv = uu - cu[rid], vv - cv[rid]
+        suu = float(np.sum(du[use] ** 2))
+        svv = float(np.sum(dv[use] ** 2))
+        suv = float(np.sum(du[use] * dv[use]))
+        ang = 0.5 * math.atan2(2.0 * suv, svv - suu)
+        if it == iterations - 1:
+            break
+        # residuals about each row's median line (an outlier pulls its row's centroid)
+        r = uu * math.cos(ang) - vv * math.sin(ang)
+        med = np.array([float(np.median(r[use & (rid == k)])) if n[k] >= 2 else 0.0
+                        for k in range(nr)])  # a loop over rows, not points
+        r = r - med[rid]
+        nxt = np.abs(r) <= 3.0 * _robust_sigma(r[use])
+        if np.array_equal(nxt, good):
+            break
+        good = nxt
+    bounds = np.cumsum([0] + [u.size for u, _ in rows])
+    masks = [good[bounds[k]:bounds[k + 1]] for k in range(nr)]
+    return float(ang), masks
 
 
 def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams):
@@ -863,12 +844,10 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                           band_lo)
                          for (ru, tu, tv, band_lo), (cu, cv) in zip(keep_rows, centres,
                                                                     strict=True)]
-    # one bearing for the block from all its trunks: the planting grid where the rows' trees
-    # line up across the rows, else the rows' common slope (an offset per row)
-    slope, grid = _grid_slope([(t[1], t[2]) for t in keep_rows], spacing0)
-    if grid:
-        log.debug("block %d: bearing from the planting grid of %d rows", b, len(keep_rows))
-    bearing2 = float(_fold180(bearing + math.degrees(math.atan(slope))))
+    # one bearing for the block from all its trunks: the rows' lines fitted together with one
+    # direction (total least squares, an offset per row, outliers out)
+    ang_b, _ = common_direction([(t[1], t[2]) for t in keep_rows])
+    bearing2 = float(_fold180(bearing + math.degrees(ang_b)))
     if len(keep_rows) == 1:
         messages.append(f"block {b}: a single row; no alleys between rows (its bearing comes "
                         "from its own trunks)")
@@ -893,7 +872,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         # per-row TLS line
         cu, cv, ang = _tls_line(tu, tv)
         row_bearing = float(_fold180(bearing2 + math.degrees(ang)))
-        a_r = float(np.mean(tu - slope * 0 - 0.0))
+        a_r = float(np.mean(tu))
         # planting positions: trunks plus the missing ones in the gaps
         pos_v = list(tv)
         miss_v: list[float] = []
