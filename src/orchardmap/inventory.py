@@ -79,6 +79,10 @@ class InventoryParams:
     overhang_step_m: float = 0.25
     bearing_step_deg: float = 0.05
     bearing_repeat_deg: float = 0.1
+    trunk_refine_m: float = 0.25
+    crown_period_factor: float = 1.6
+    crown_period_prominence: float = 0.3
+    trunk_refine_fraction: float = 0.2
 
 
 @dataclass
@@ -514,6 +518,61 @@ def _trunk_scores(tu, tv, uq, vq, hq, band_lo, p: InventoryParams, v_m, w_all, u
     return np.where(hi - lo >= 3, score, 0.0)
 
 
+def _trunk_centres(tu, tv, band, half_m):
+    """Each chosen trunk at the centroid (count-weighted) of its row's trunk-band voxels
+    within ``half_m`` along and ``0.15 m`` across it (metres, the block frame): a thick trunk
+    seen from both alleys shows its two edges as two peaks of the along-row profile, and the
+    candidate at one peak sits a trunk radius off its centre."""
+    if band is None or tv.size == 0:
+        return tu, tv
+    ub, vb, wb = band
+    d = np.abs(vb[:, None] - tv[None, :])
+    near = d.argmin(axis=1)
+    rr = np.arange(vb.size)
+    ok = (d[rr, near] <= half_m) & (np.abs(ub - tu[near]) <= 0.15)
+    sw = np.bincount(near[ok], weights=wb[ok], minlength=tv.size)
+    sv = np.bincount(near[ok], weights=wb[ok] * vb[ok], minlength=tv.size)
+    has = sw > 0
+    return tu, np.where(has, sv / np.where(has, sw, 1.0), tv)
+
+
+def _crown_period(rows_u, u_all, w_all, h_all, p: InventoryParams):
+    """The along-row period (metres) of the crowns where they stand apart, and every lag
+    (metres) where their profile repeats at all: the first clear peak of the rows' summed
+    autocorrelation of the crown voxels' along-row profile (0.1 m bins, mean removed, 1 at lag
+    0), rising ``crown_period_prominence`` above the lowest value before it, and all its local
+    maxima. The period is NaN where the crowns touch (hedgerows, vineyards: no clear peak)."""
+    bin_m = 0.1
+    ac = None
+    for ru in rows_u:
+        m = (np.abs(u_all - ru) <= p.crown_half_width_m) & (h_all >= p.crown_min_m) \
+            & (h_all <= p.crown_max_m)
+        if np.count_nonzero(m) < 50:
+            continue
+        v = w_all[m]
+        h = np.bincount(((v - v.min()) / bin_m).astype(np.int64)).astype(np.float64)
+        h -= h.mean()
+        n = h.size
+        f = np.fft.rfft(h, 2 * n)
+        a = np.fft.irfft(f * np.conj(f))[:n]
+        ac = a if ac is None else (ac[:min(ac.size, n)] + a[:min(ac.size, n)])
+    if ac is None or ac.size < 4 or ac[0] <= 0:
+        return math.nan, np.zeros(0)
+    ac = ac / ac[0]
+    lo = max(int(p.trunk_min_separation_m / bin_m), 1)
+    peaks, _ = find_peaks(ac)
+    for k in peaks[peaks >= lo]:
+        if ac[k] - float(ac[:k].min()) >= p.crown_period_prominence and ac[k] > 0:
+            return float(k * bin_m), peaks * bin_m
+    return math.nan, peaks * bin_m
+
+
+def _near(x, ref, lo=0.8, hi=1.25) -> bool:
+    """Whether any of ``x`` lies within ``lo``-``hi`` times ``ref``."""
+    x = np.atleast_1d(np.asarray(x, np.float64))
+    return bool(np.any((x >= lo * ref) & (x <= hi * ref)))
+
+
 def _planting_spacing(trunks_per_row, min_sep_m: float) -> float:
     """Median spacing of the strong trunk candidates (strongest first, ``min_sep_m`` apart,
     then once more at 0.6 of that first estimate), over all rows; NaN with too few."""
@@ -740,13 +799,18 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     if rows_u.size == 0:
         return None
     trunks_per_row = []
+    fills: list[float] = []
     for ru in rows_u:
         m = (np.abs(u_all - ru) <= p.trunk_half_width_m) & (h_all < p.trunk_band_range_m[1])
         vq, hq, uq, cq = w_all[m], h_all[m], u_all[m], c_all[m]
         band_lo = _trunk_band(vq, hq, p, v_m)
         tb = (hq >= band_lo) & (hq < band_lo + p.trunk_band_m)
+        if vq.size:
+            # how much of the row's length the trunk band is occupied over
+            vb = np.floor(vq / 0.1).astype(np.int64)
+            fills.append(np.unique(vb[tb]).size / max(np.unique(vb).size, 1))
         if np.count_nonzero(tb) < 2:
-            trunks_per_row.append((ru, np.zeros(0), np.zeros(0), band_lo, np.zeros(0)))
+            trunks_per_row.append((ru, np.zeros(0), np.zeros(0), band_lo, np.zeros(0), None))
             continue
         vt, ut, wt = vq[tb], uq[tb], cq[tb]
         bin_m = 0.05
@@ -758,7 +822,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                                          else 1.0))
         pv = lo + (peaks + 0.5) * bin_m
         if pv.size == 0:
-            trunks_per_row.append((ru, np.zeros(0), np.zeros(0), band_lo, np.zeros(0)))
+            trunks_per_row.append((ru, np.zeros(0), np.zeros(0), band_lo, np.zeros(0), None))
             continue
         # each candidate: centroid of the band voxels within 0.1 m of its peak
         d = np.abs(vt[:, None] - pv[None, :])
@@ -771,14 +835,24 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         good = cnt >= 2
         tu, tv = su[good] / sw[good], sv[good] / sw[good]
         score = _trunk_scores(tu, tv, uq, vq, hq, band_lo, p, v_m, w_all, u_all, h_all, ru)
-        trunks_per_row.append((ru, tu, tv, band_lo, score))
+        trunks_per_row.append((ru, tu, tv, band_lo, score, (ut, vt, wt)))
 
     # planting spacing from all rows, then in each row a trunk closer than
     # min_spacing_fraction of it to a stronger one is a weed or a post beside a trunk
     spacing0 = _planting_spacing(trunks_per_row, p.trunk_min_separation_m)
+    # crowns standing apart repeat at the planting spacing; where that period is far longer
+    # than the trunk candidates' spacing, those were two peaks per trunk (a thick trunk's
+    # edges, a low crown's skirt beside it), and the trees are chosen at the crowns' period
+    period, repeats = _crown_period(rows_u, u_all, w_all, h_all, p)
+    if math.isfinite(period) and math.isfinite(spacing0) \
+            and period > p.crown_period_factor * spacing0 and not _near(repeats, spacing0):
+        messages.append(f"block {b}: the crowns repeat every {period:.2f} m, the trunk "
+                        f"candidates every {spacing0:.2f} m; the trees are chosen at the "
+                        "crowns' period")
+        spacing0 = _planting_spacing(trunks_per_row, p.min_spacing_fraction * period)
     if math.isfinite(spacing0):
         cleaned = []
-        for ru, tu, tv, band_lo, lv in trunks_per_row:
+        for ru, tu, tv, band_lo, lv, band in trunks_per_row:
             # no crown over it (score 0): a weed in an empty planting position; a trunk
             # scores about as high as the row's other trunks, a weed lower
             ref = _strongest_apart(tv, lv, p.min_spacing_fraction * spacing0) & (lv > 0)
@@ -813,7 +887,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                        * np.clip(1.0 - (du / p.trunk_half_width_m) ** 2, 0.0, None))
                 ok &= eff > 0
                 keep = choose(ok, eff)
-            cleaned.append((ru, tu[keep], tv[keep], band_lo))
+            tu_k, tv_k = _trunk_centres(tu[keep], tv[keep], band,
+                                        min(p.trunk_refine_m, p.trunk_refine_fraction * spacing0))
+            cleaned.append((ru, tu_k, tv_k, band_lo))
         trunks_per_row = cleaned
     else:
         trunks_per_row = [t[:4] for t in trunks_per_row]
@@ -826,9 +902,13 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     if not keep_rows:
         return None
     del counts
-    # where the crowns' centres sit closer to the planting grid than the trunks found (trunks
-    # hidden under low crowns, weeds at their foot), the trees stand at their crown centres
-    if math.isfinite(spacing0):
+    # where the trunk band is occupied over more than trunk_band_max_fill of the rows' length
+    # (trunks hidden under low crowns, weeds at their foot), the crowns stand apart at the
+    # planting spacing and their centres sit closer to the planting grid than the trunks
+    # found, the trees stand at their crown centres; crowns that touch (a hedgerow) have no
+    # centre of their own, and trunks seen clearly are better than any crown centre
+    hidden = bool(fills) and float(np.median(fills)) > p.trunk_band_max_fill
+    if math.isfinite(spacing0) and math.isfinite(period) and _near(period, spacing0) and hidden:
         centres = []
         for _ru, tu, tv, band_lo in keep_rows:
             cw = p.crown_half_width_m
@@ -836,6 +916,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                                           cw, spacing0))
         s_trunk = _grid_scatter([(t[1], t[2]) for t in keep_rows], spacing0)
         s_crown = _grid_scatter(centres, spacing0)
+        log.debug("block %d: grid scatter crowns %.4f m, trunks %.4f m", b, s_crown, s_trunk)
         if s_crown < s_trunk:
             messages.append(f"block {b}: trees placed at their crown centres (they sit "
                             f"{s_crown * 100:.0f} cm from the planting grid, the trunks found "
