@@ -366,3 +366,14 @@ def test_common_direction_exact_outliers_and_independent_fit():
     ang, _ = common_direction(rows, iterations=1)
     assert ang == pytest.approx(ref, abs=1e-8)
     assert abs(ang - a0) > 1e-4  # the planted rows are not the design direction
+
+
+def test_trunk_off_its_lattice_is_out_of_the_direction():
+    from orchardmap.inventory import _on_lattice
+
+    v = np.arange(12) * 1.5 + np.random.default_rng(1).normal(0, 0.03, 12)
+    u = 0.01 * v
+    v[5] += 0.35  # a misplaced find: 0.35 m along the row off its planting position
+    ku, kv = _on_lattice(u, v, 1.5)
+    assert kv.size == 11 and not np.any(np.isclose(kv, v[5]))
+    assert _on_lattice(u[:3], v[:3], 1.5)[1].size == 3  # too few for a lattice: all kept

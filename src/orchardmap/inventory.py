@@ -536,6 +536,19 @@ def _trunk_centres(tu, tv, band, half_m):
     return tu, np.where(has, sv / np.where(has, sw, 1.0), tv)
 
 
+def _on_lattice(u, v, spacing_m, k_sigma: float = 3.0):
+    """The trunks ``(u, v)`` of one row (metres) within ``k_sigma`` robust sigmas (at least
+    2 cm) of its planting lattice along the row; all of them where no lattice is fitted."""
+    if not math.isfinite(spacing_m):
+        return u, v
+    dev = _lattice_dev(v, np.ones(v.size, bool), spacing_m)
+    if dev is None:
+        return u, v
+    dev = dev * spacing_m
+    keep = dev <= k_sigma * max(1.4826 * float(np.median(dev)), 0.02)
+    return u[keep], v[keep]
+
+
 def _crown_period(rows_u, u_all, w_all, h_all, p: InventoryParams):
     """The along-row period (metres) of the crowns where they stand apart, and every lag
     (metres) where their profile repeats at all: the first clear peak of the rows' summed
@@ -927,7 +940,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                                                                     strict=True)]
     # one bearing for the block from all its trunks: the rows' lines fitted together with one
     # direction (total least squares, an offset per row, outliers out)
-    ang_b, _ = common_direction([(t[1], t[2]) for t in keep_rows])
+    # (a trunk far off its row's planting lattice along the row is a misplaced find, and its
+    # across-row position is no better: it is left out of the direction)
+    ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
     bearing2 = float(_fold180(bearing + math.degrees(ang_b)))
     if len(keep_rows) == 1:
         messages.append(f"block {b}: a single row; no alleys between rows (its bearing comes "
