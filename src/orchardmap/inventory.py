@@ -17,7 +17,9 @@ Everything is found from the map's occupied voxels (no field sheet):
    The planting spacing is the median trunk spacing; a gap of about ``k`` spacings holds
    ``k − 1`` missing trees (empty planting positions).
 5. **Row lines**: a total-least-squares line through each row's trunks; the block bearing is
-   the common slope of all its rows (one angle, an offset per row).
+   the direction all its rows share, fitted by total least squares of every row at once (one
+   angle, an offset per row, trunks off their row's line left out):
+   :func:`common_direction`.
 6. **Per tree**: height above the ground at the trunk (the highest voxel top in the tree's
    cell: half-way to each neighbour along the row and ``crown_half_width_m`` across), crown
    width across and length along the row (extent of the cell's crown voxels), volume (occupied
@@ -38,8 +40,8 @@ import numpy as np
 
 from orchardmap.errors import InputError
 
-__all__ = ["InventoryParams", "Inventory", "Block", "find_inventory", "map_ground_z",
-           "match_trees"]
+__all__ = ["InventoryParams", "Inventory", "Block", "common_direction", "find_inventory",
+           "map_ground_z", "match_trees"]
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +79,10 @@ class InventoryParams:
     overhang_step_m: float = 0.25
     bearing_step_deg: float = 0.05
     bearing_repeat_deg: float = 0.1
+    trunk_refine_m: float = 0.25
+    crown_period_factor: float = 1.6
+    crown_period_prominence: float = 0.3
+    trunk_refine_fraction: float = 0.2
 
 
 @dataclass
@@ -512,6 +518,74 @@ def _trunk_scores(tu, tv, uq, vq, hq, band_lo, p: InventoryParams, v_m, w_all, u
     return np.where(hi - lo >= 3, score, 0.0)
 
 
+def _trunk_centres(tu, tv, band, half_m):
+    """Each chosen trunk at the centroid (count-weighted) of its row's trunk-band voxels
+    within ``half_m`` along and ``0.15 m`` across it (metres, the block frame): a thick trunk
+    seen from both alleys shows its two edges as two peaks of the along-row profile, and the
+    candidate at one peak sits a trunk radius off its centre."""
+    if band is None or tv.size == 0:
+        return tu, tv
+    ub, vb, wb = band
+    d = np.abs(vb[:, None] - tv[None, :])
+    near = d.argmin(axis=1)
+    rr = np.arange(vb.size)
+    ok = (d[rr, near] <= half_m) & (np.abs(ub - tu[near]) <= 0.15)
+    sw = np.bincount(near[ok], weights=wb[ok], minlength=tv.size)
+    sv = np.bincount(near[ok], weights=wb[ok] * vb[ok], minlength=tv.size)
+    has = sw > 0
+    return tu, np.where(has, sv / np.where(has, sw, 1.0), tv)
+
+
+def _on_lattice(u, v, spacing_m, k_sigma: float = 3.0):
+    """The trunks ``(u, v)`` of one row (metres) within ``k_sigma`` robust sigmas (at least
+    2 cm) of its planting lattice along the row; all of them where no lattice is fitted."""
+    if not math.isfinite(spacing_m):
+        return u, v
+    dev = _lattice_dev(v, np.ones(v.size, bool), spacing_m)
+    if dev is None:
+        return u, v
+    dev = dev * spacing_m
+    keep = dev <= k_sigma * max(1.4826 * float(np.median(dev)), 0.02)
+    return u[keep], v[keep]
+
+
+def _crown_period(rows_u, u_all, w_all, h_all, p: InventoryParams):
+    """The along-row period (metres) of the crowns where they stand apart, and every lag
+    (metres) where their profile repeats at all: the first clear peak of the rows' summed
+    autocorrelation of the crown voxels' along-row profile (0.1 m bins, mean removed, 1 at lag
+    0), rising ``crown_period_prominence`` above the lowest value before it, and all its local
+    maxima. The period is NaN where the crowns touch (hedgerows, vineyards: no clear peak)."""
+    bin_m = 0.1
+    ac = None
+    for ru in rows_u:
+        m = (np.abs(u_all - ru) <= p.crown_half_width_m) & (h_all >= p.crown_min_m) \
+            & (h_all <= p.crown_max_m)
+        if np.count_nonzero(m) < 50:
+            continue
+        v = w_all[m]
+        h = np.bincount(((v - v.min()) / bin_m).astype(np.int64)).astype(np.float64)
+        h -= h.mean()
+        n = h.size
+        f = np.fft.rfft(h, 2 * n)
+        a = np.fft.irfft(f * np.conj(f))[:n]
+        ac = a if ac is None else (ac[:min(ac.size, n)] + a[:min(ac.size, n)])
+    if ac is None or ac.size < 4 or ac[0] <= 0:
+        return math.nan, np.zeros(0)
+    ac = ac / ac[0]
+    lo = max(int(p.trunk_min_separation_m / bin_m), 1)
+    peaks, _ = find_peaks(ac)
+    for k in peaks[peaks >= lo]:
+        if ac[k] - float(ac[:k].min()) >= p.crown_period_prominence and ac[k] > 0:
+            return float(k * bin_m), peaks * bin_m
+    return math.nan, peaks * bin_m
+
+
+def _near(x, ref, lo=0.8, hi=1.25) -> bool:
+    """Whether any of ``x`` lies within ``lo``-``hi`` times ``ref``."""
+    x = np.atleast_1d(np.asarray(x, np.float64))
+    return bool(np.any((x >= lo * ref) & (x <= hi * ref)))
+
+
 def _planting_spacing(trunks_per_row, min_sep_m: float) -> float:
     """Median spacing of the strong trunk candidates (strongest first, ``min_sep_m`` apart,
     then once more at 0.6 of that first estimate), over all rows; NaN with too few."""
@@ -605,78 +679,57 @@ def _robust_sigma(r) -> float:
     return max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-3) if r.size else 1.0
 
 
-def _grid_slope(rows, spacing_m: float, iterations: int = 4) -> tuple[float, bool]:
-    """The block's common slope ``s`` (``u = a_r + s·v`` in the block frame, radians ≈ tan) from
-    every row's trunks ``(u, v)`` (metres), and whether the planting grid gave it.
+def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]]:
+    """The one direction shared by several rows' lines: total least squares of all rows
+    together, each row through its own centroid (one offset per row, one angle for all).
 
-    First the rows' common slope (one offset per row) with trunks more than 3 robust sigmas off
-    their row line left out. Where the trees of neighbouring rows stand at the same along-row
-    positions (a rectangular planting grid: each row's planting phase, corrected for the slope,
-    within 0.1 spacing of the others'), the along-row positions hold the bearing too:
-    ``v = b + spacing·k − s·u`` with ``k`` the tree's index in the common grid. Both equations
-    of every trunk are then solved together (weighted by their robust scatter, outliers out),
-    which adds the block's width to its length as lever arm. Staggered plantings and rows
-    of unequal phase keep the common slope."""
+    ``rows``: ``(u, v)`` arrays per row (metres; ``v`` roughly along the rows). The pooled
+    scatter of every row's points about its centroid gives the direction (its principal
+    axis), so each row counts by its points' spread along it (a long row more than a short
+    one) and neither coordinate is privileged (no regression of ``u`` on ``v``). Points more
+    than 3 robust sigmas of the pooled perpendicular residuals off their row's line are left
+    out and the fit repeated (``iterations`` fits in all; 1: plain TLS). Rows with fewer than
+    2 points count for nothing.
+
+    Returns the angle (radians, from +v towards +u) and each row's inlier mask; 0.0 with no
+    usable row."""
     rows = [(np.asarray(u, np.float64), np.asarray(v, np.float64)) for u, v in rows]
-    rows = [(u, v) for u, v in rows if u.size >= 2]
-    if not rows:
-        return 0.0, False
-    nr = len(rows)
+    masks = [np.ones(u.size, bool) for u, _ in rows]
+    if not rows or not any(u.size >= 2 for u, _ in rows):
+        return 0.0, masks
     uu = np.concatenate([u for u, _ in rows])
     vv = np.concatenate([v for _, v in rows])
     rid = np.concatenate([np.full(u.size, r) for r, (u, _) in enumerate(rows)])
-    n = uu.size
-    # common slope: [a_0 .. a_{nr-1}, s]
-    ma = np.zeros((n, nr + 1))
-    ma[np.arange(n), rid] = 1.0
-    ma[:, nr] = vv
-    good = np.ones(n, bool)
-    slope = 0.0
-    for _ in range(iterations):
-        if np.count_nonzero(good) <= nr + 1:
+    nr = len(rows)
+    good = np.ones(uu.size, bool)
+    ang = 0.0
+    for it in range(max(iterations, 1)):
+        n = np.bincount(rid[good], minlength=nr).astype(np.float64)
+        use = good & (n[rid] >= 2)
+        if not use.any():
             break
-        sol = np.linalg.lstsq(ma[good], uu[good], rcond=None)[0]
-        slope = float(sol[nr])
-        r = uu - ma @ sol
-        good = np.abs(r) <= 3.0 * _robust_sigma(r[good])
-    if not (math.isfinite(spacing_m) and spacing_m > 0) or nr < 2 \
-            or min(u.size for u, _ in rows) < 3:
-        return slope, False
-    # each row's index of its trees and planting phase, the phases brought to one grid
-    k_row = [np.round((v - v.min()) / spacing_m) for _, v in rows]
-    u_row = np.array([float(np.mean(u)) for u, _ in rows])
-    phase = np.array([float(np.median(v - spacing_m * k)) for (_, v), k in zip(rows, k_row,
-                                                                              strict=True)])
-    c = phase + slope * u_row
-    shift = np.round((c - c[0]) / spacing_m)
-    res = c - c[0] - shift * spacing_m
-    res -= np.median(res)
-    if float(np.sqrt(np.mean(res ** 2))) > 0.1 * spacing_m:
-        return slope, False
-    kk = np.concatenate([k + q for k, q in zip(k_row, shift, strict=True)])
-    # [a_0 .. a_{nr-1}, b, spacing, s]; rows of u equations, then rows of v equations
-    m = np.zeros((2 * n, nr + 3))
-    m[np.arange(n), rid] = 1.0
-    m[:n, nr + 2] = vv
-    m[n:, nr] = 1.0
-    m[n:, nr + 1] = kk
-    m[n:, nr + 2] = -uu
-    y = np.r_[uu, vv]
-    w = np.r_[good, good].astype(np.float64)
-    grid_slope = slope
-    for _ in range(iterations):
-        if np.count_nonzero(w) <= nr + 3:
-            return slope, False
-        sol = np.linalg.lstsq(m * w[:, None], y * w, rcond=None)[0]
-        grid_slope = float(sol[nr + 2])
-        r = y - m @ sol
-        ok = w > 0
-        su = _robust_sigma(r[:n][ok[:n]])
-        sv = _robust_sigma(r[n:][ok[n:]])
-        # a trunk off in either coordinate is out of both equations
-        inl = (np.abs(r[:n]) <= 3 * su) & (np.abs(r[n:]) <= 3 * sv)
-        w = np.r_[inl / su, inl / sv]
-    return grid_slope, True
+        nu = np.maximum(n, 1.0)
+        cu = np.bincount(rid[use], weights=uu[use], minlength=nr) / nu
+        cv = np.bincount(rid[use], weights=vv[use], minlength=nr) / nu
+        du, dv = uu - cu[rid], vv - cv[rid]
+        suu = float(np.sum(du[use] ** 2))
+        svv = float(np.sum(dv[use] ** 2))
+        suv = float(np.sum(du[use] * dv[use]))
+        ang = 0.5 * math.atan2(2.0 * suv, svv - suu)
+        if it == iterations - 1:
+            break
+        # residuals about each row's median line (an outlier pulls its row's centroid)
+        r = uu * math.cos(ang) - vv * math.sin(ang)
+        med = np.array([float(np.median(r[use & (rid == k)])) if n[k] >= 2 else 0.0
+                        for k in range(nr)])  # a loop over rows, not points
+        r = r - med[rid]
+        nxt = np.abs(r) <= 3.0 * _robust_sigma(r[use])
+        if np.array_equal(nxt, good):
+            break
+        good = nxt
+    bounds = np.cumsum([0] + [u.size for u, _ in rows])
+    masks = [good[bounds[k]:bounds[k + 1]] for k in range(nr)]
+    return float(ang), masks
 
 
 def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams):
@@ -759,13 +812,18 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     if rows_u.size == 0:
         return None
     trunks_per_row = []
+    fills: list[float] = []
     for ru in rows_u:
         m = (np.abs(u_all - ru) <= p.trunk_half_width_m) & (h_all < p.trunk_band_range_m[1])
         vq, hq, uq, cq = w_all[m], h_all[m], u_all[m], c_all[m]
         band_lo = _trunk_band(vq, hq, p, v_m)
         tb = (hq >= band_lo) & (hq < band_lo + p.trunk_band_m)
+        if vq.size:
+            # how much of the row's length the trunk band is occupied over
+            vb = np.floor(vq / 0.1).astype(np.int64)
+            fills.append(np.unique(vb[tb]).size / max(np.unique(vb).size, 1))
         if np.count_nonzero(tb) < 2:
-            trunks_per_row.append((ru, np.zeros(0), np.zeros(0), band_lo, np.zeros(0)))
+            trunks_per_row.append((ru, np.zeros(0), np.zeros(0), band_lo, np.zeros(0), None))
             continue
         vt, ut, wt = vq[tb], uq[tb], cq[tb]
         bin_m = 0.05
@@ -777,7 +835,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                                          else 1.0))
         pv = lo + (peaks + 0.5) * bin_m
         if pv.size == 0:
-            trunks_per_row.append((ru, np.zeros(0), np.zeros(0), band_lo, np.zeros(0)))
+            trunks_per_row.append((ru, np.zeros(0), np.zeros(0), band_lo, np.zeros(0), None))
             continue
         # each candidate: centroid of the band voxels within 0.1 m of its peak
         d = np.abs(vt[:, None] - pv[None, :])
@@ -790,14 +848,24 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         good = cnt >= 2
         tu, tv = su[good] / sw[good], sv[good] / sw[good]
         score = _trunk_scores(tu, tv, uq, vq, hq, band_lo, p, v_m, w_all, u_all, h_all, ru)
-        trunks_per_row.append((ru, tu, tv, band_lo, score))
+        trunks_per_row.append((ru, tu, tv, band_lo, score, (ut, vt, wt)))
 
     # planting spacing from all rows, then in each row a trunk closer than
     # min_spacing_fraction of it to a stronger one is a weed or a post beside a trunk
     spacing0 = _planting_spacing(trunks_per_row, p.trunk_min_separation_m)
+    # crowns standing apart repeat at the planting spacing; where that period is far longer
+    # than the trunk candidates' spacing, those were two peaks per trunk (a thick trunk's
+    # edges, a low crown's skirt beside it), and the trees are chosen at the crowns' period
+    period, repeats = _crown_period(rows_u, u_all, w_all, h_all, p)
+    if math.isfinite(period) and math.isfinite(spacing0) \
+            and period > p.crown_period_factor * spacing0 and not _near(repeats, spacing0):
+        messages.append(f"block {b}: the crowns repeat every {period:.2f} m, the trunk "
+                        f"candidates every {spacing0:.2f} m; the trees are chosen at the "
+                        "crowns' period")
+        spacing0 = _planting_spacing(trunks_per_row, p.min_spacing_fraction * period)
     if math.isfinite(spacing0):
         cleaned = []
-        for ru, tu, tv, band_lo, lv in trunks_per_row:
+        for ru, tu, tv, band_lo, lv, band in trunks_per_row:
             # no crown over it (score 0): a weed in an empty planting position; a trunk
             # scores about as high as the row's other trunks, a weed lower
             ref = _strongest_apart(tv, lv, p.min_spacing_fraction * spacing0) & (lv > 0)
@@ -832,7 +900,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                        * np.clip(1.0 - (du / p.trunk_half_width_m) ** 2, 0.0, None))
                 ok &= eff > 0
                 keep = choose(ok, eff)
-            cleaned.append((ru, tu[keep], tv[keep], band_lo))
+            tu_k, tv_k = _trunk_centres(tu[keep], tv[keep], band,
+                                        min(p.trunk_refine_m, p.trunk_refine_fraction * spacing0))
+            cleaned.append((ru, tu_k, tv_k, band_lo))
         trunks_per_row = cleaned
     else:
         trunks_per_row = [t[:4] for t in trunks_per_row]
@@ -845,9 +915,13 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     if not keep_rows:
         return None
     del counts
-    # where the crowns' centres sit closer to the planting grid than the trunks found (trunks
-    # hidden under low crowns, weeds at their foot), the trees stand at their crown centres
-    if math.isfinite(spacing0):
+    # where the trunk band is occupied over more than trunk_band_max_fill of the rows' length
+    # (trunks hidden under low crowns, weeds at their foot), the crowns stand apart at the
+    # planting spacing and their centres sit closer to the planting grid than the trunks
+    # found, the trees stand at their crown centres; crowns that touch (a hedgerow) have no
+    # centre of their own, and trunks seen clearly are better than any crown centre
+    hidden = bool(fills) and float(np.median(fills)) > p.trunk_band_max_fill
+    if math.isfinite(spacing0) and math.isfinite(period) and _near(period, spacing0) and hidden:
         centres = []
         for _ru, tu, tv, band_lo in keep_rows:
             cw = p.crown_half_width_m
@@ -855,6 +929,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                                           cw, spacing0))
         s_trunk = _grid_scatter([(t[1], t[2]) for t in keep_rows], spacing0)
         s_crown = _grid_scatter(centres, spacing0)
+        log.debug("block %d: grid scatter crowns %.4f m, trunks %.4f m", b, s_crown, s_trunk)
         if s_crown < s_trunk:
             messages.append(f"block {b}: trees placed at their crown centres (they sit "
                             f"{s_crown * 100:.0f} cm from the planting grid, the trunks found "
@@ -863,12 +938,12 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                           band_lo)
                          for (ru, tu, tv, band_lo), (cu, cv) in zip(keep_rows, centres,
                                                                     strict=True)]
-    # one bearing for the block from all its trunks: the planting grid where the rows' trees
-    # line up across the rows, else the rows' common slope (an offset per row)
-    slope, grid = _grid_slope([(t[1], t[2]) for t in keep_rows], spacing0)
-    if grid:
-        log.debug("block %d: bearing from the planting grid of %d rows", b, len(keep_rows))
-    bearing2 = float(_fold180(bearing + math.degrees(math.atan(slope))))
+    # one bearing for the block from all its trunks: the rows' lines fitted together with one
+    # direction (total least squares, an offset per row, outliers out)
+    # (a trunk far off its row's planting lattice along the row is a misplaced find, and its
+    # across-row position is no better: it is left out of the direction)
+    ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
+    bearing2 = float(_fold180(bearing + math.degrees(ang_b)))
     if len(keep_rows) == 1:
         messages.append(f"block {b}: a single row; no alleys between rows (its bearing comes "
                         "from its own trunks)")
@@ -893,7 +968,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         # per-row TLS line
         cu, cv, ang = _tls_line(tu, tv)
         row_bearing = float(_fold180(bearing2 + math.degrees(ang)))
-        a_r = float(np.mean(tu - slope * 0 - 0.0))
+        a_r = float(np.mean(tu))
         # planting positions: trunks plus the missing ones in the gaps
         pos_v = list(tv)
         miss_v: list[float] = []
