@@ -13,8 +13,8 @@ most of the inside passes' length shares: a bend of the farm track crossing the 
 not); passes outside every
 polygon are grouped as above into blocks of their own (with a warning).
 
-Per block: the row bearing from the headings of its passes' epochs (the build's own
-``row_angle_from_headings``), an origin (the first fix of its earliest pass, rounded as the
+Per block: the row bearing from its passes by the build's method (:func:`block_row_angle`: the
+headings of their epochs by default), an origin (the first fix of its earliest pass, rounded as the
 build rounds a first-fix origin), an outline (the outermost pass lines ± half the alley
 spacing, the pass ends), and per drive the time windows that hold its passes there (the turns
 between them included; the build keeps only steady straight driving anyway).
@@ -55,6 +55,13 @@ class BlockParams:
     pad_s: float = 1.0
     #: Passes of one drive in one block less than this apart share one time window, seconds.
     join_s: float = 120.0
+    #: The block's row bearing as a single drive's build estimates it (``row_angle.method``):
+    #: ``histogram``, the headings of the passes' epochs; ``passes``, the driven lines'
+    #: common direction (total least squares).
+    row_angle_method: str = "histogram"
+    #: ``row_angle.bin_deg`` and ``row_angle.refine_halfwidth_deg`` of the histogram method.
+    bin_deg: float = 0.5
+    refine_halfwidth_deg: float = 3.0
 
 
 @dataclass
@@ -232,20 +239,36 @@ def _trim_windows(blocks: list[Block]) -> None:
                 items[k + 1] = ((mid, b1), bb)
 
 
+def block_row_angle(ps: list[Pass], tracks: list[DriveTrack], p: BlockParams) -> float:
+    """Row bearing of a block's passes ``ps`` (degrees, [0, 180)) by ``p.row_angle_method``.
+
+    ``histogram`` (the default, as for one drive): the headings of every drive's straight
+    epochs there. On a block of short rows it is the steadier of the two: a pass's mean
+    heading averages the heading sensor's error over the pass, while a line fitted through
+    12–15 m of positions turns with the few centimetres the positions wander in that time
+    (farm preset, seeds 0 and 1: 0.006–0.078° against 0.044–0.108° over six passes a block).
+    ``passes``: the driven lines' common direction (total least squares), free of a heading
+    offset the configuration does not correct; the headings when no pass is long enough.
+    """
+    hd = np.concatenate([tracks[q.drive].heading_deg[q.i0:q.i1] for q in ps])
+    if p.row_angle_method == "passes":
+        enu = np.concatenate([tracks[q.drive].enu_m[q.i0:q.i1, :2] for q in ps])
+        pid = np.concatenate([np.full(q.i1 - q.i0, k + 1) for k, q in enumerate(ps)])
+        try:
+            return float(row_angle_from_passes(enu, pid).row_angle_deg) % 180.0
+        except InputError:
+            pass
+    return float(row_angle_from_headings(hd, bin_deg=p.bin_deg,
+                                         refine_halfwidth_deg=p.refine_halfwidth_deg)
+                 .row_angle_deg) % 180.0
+
+
 def _make_block(name: str, idx: list[int], passes: list[Pass], tracks: list[DriveTrack],
                 farm_origin, p: BlockParams, row_angle_deg: float | None = None,
                 origin: dict | None = None, outline=None, source: str = "found") -> Block:
     ps = [passes[i] for i in idx]
     if row_angle_deg is None:
-        # the driven lines' common direction (total least squares over every drive's passes:
-        # no heading bias or autosteer wobble), else the headings' histogram
-        enu = np.concatenate([tracks[q.drive].enu_m[q.i0:q.i1, :2] for q in ps])
-        pid = np.concatenate([np.full(q.i1 - q.i0, k + 1) for k, q in enumerate(ps)])
-        try:
-            row_angle_deg = float(row_angle_from_passes(enu, pid).row_angle_deg) % 180.0
-        except InputError:
-            hd = np.concatenate([tracks[q.drive].heading_deg[q.i0:q.i1] for q in ps])
-            row_angle_deg = float(row_angle_from_headings(hd).row_angle_deg) % 180.0
+        row_angle_deg = block_row_angle(ps, tracks, p)
     if origin is None:
         first = min(ps, key=lambda q: (tracks[q.drive].time_s[0], q.t0_s))
         tr = tracks[first.drive]

@@ -200,6 +200,10 @@ def build_farm(drives, outdir: str | Path, *, config=None, blocks_file=None,
         raise InputError("no drive could be read: " + "; ".join(
             f"{f['drive']}: {f['error']}" for f in failed))
     given = read_blocks_file(blocks_file) if blocks_file is not None else None
+    if block_params is None:
+        ra = cfg.row_angle
+        block_params = BlockParams(row_angle_method=ra.method, bin_deg=ra.bin_deg,
+                                   refine_halfwidth_deg=ra.refine_halfwidth_deg)
     blocks, warnings = find_blocks(tracks, origin, block_params, given)
     for w in warnings:
         log.warning(w)
