@@ -340,3 +340,67 @@ def test_transits_never_become_blocks():
     assert w0[0] == pytest.approx(d1.time_s[0], abs=1e-9)
     assert w0[1] < d1.time_s[-1] - 100
     assert w1[0] > d2.time_s[0] + 100
+
+
+def test_halves_merged_from_files_are_the_map_built_together(small_chunked, tmp_path):
+    """The small drive's two time chunks, each made a map and saved to a file, merged by
+    ``orchardmap merge``'s code from the files: bit for bit the map of the build that added
+    both chunks' sums in memory — every column (the float sums included: the file holds them
+    in float64 as summed, from format 4 on), the PAD and states from them, and the terrain."""
+    import copy
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from orchardmap.build import DriveSums, finish_maps
+    from orchardmap.chunks import ChunkSums, merge_chunk_sums
+    from orchardmap.config import BuildConfig
+    from orchardmap.farm.merge import merge_files
+    from orchardmap.voxels import FORMAT_VERSION, VoxelMap
+
+    res, work = small_chunked
+    (v, together), = res.maps.items()
+    cfg = BuildConfig.model_validate(together.config)
+    files = []
+    for k, path in enumerate(sorted(work.glob("chunk-*.npz"))):
+        chunk = ChunkSums.load(path)
+        half = finish_maps(DriveSums(merge_chunk_sums([chunk], cfg), chunk.terrain,
+                                     copy.deepcopy(res.summary),
+                                     ray_params=chunk.summary.get("ray_params") or {}),
+                           cfg, input_sha256=None).maps[v]
+        files.append(half.save(tmp_path / f"half{k}.parquet"))
+    assert len(files) == 2
+    merge_files(files, tmp_path / "merged.parquet")
+    merged = VoxelMap.load(tmp_path / "merged.parquet")
+    assert merged.format_version == FORMAT_VERSION == 4
+    assert together._columns() == merged._columns() and "intensity_sum" in merged._columns()
+    assert len(merged) == len(together) > 1000
+    for name in together._columns():
+        a, b = getattr(together, name), getattr(merged, name)
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
+    ta, tb = together.ray_voxels(), merged.ray_voxels()
+    assert ta.keys() == tb.keys()
+    for name in ta:
+        assert ta[name].dtype == tb[name].dtype and ta[name].tobytes() == tb[name].tobytes(), name
+    assert together.path_m.dtype == np.float64 and not np.all(
+        together.path_m == together.path_m.astype(np.float32))  # float64 sums, not float32
+    assert together.terrain.to_bytes() == merged.terrain.to_bytes()
+    # a format-3 file (path sums stored as float32, no intensity_sum) still loads and merges:
+    # intensity_sum from mean_intensity × count, the float32 path sums widened
+    table = pq.read_table(files[0])
+    meta = json.loads(table.schema.metadata[b"orchardmap"])
+    meta["format_version"] = 3
+    old = table.drop_columns(["intensity_sum"])
+    for c in ("path_m", "path_hit_m"):
+        old = old.set_column(old.column_names.index(c), c, old.column(c).cast(pa.float32()))
+    pq.write_table(old.replace_schema_metadata({"orchardmap": json.dumps(meta)}),
+                   tmp_path / "v3.parquet")
+    v3, v4 = VoxelMap.load(tmp_path / "v3.parquet"), VoxelMap.load(files[0])
+    assert v3.format_version == 3 and v3.path_m.dtype == np.float64
+    assert np.array_equal(v3.path_m, v4.path_m.astype(np.float32).astype(np.float64))
+    assert np.array_equal(v3.intensity_sum,
+                          v4.mean_intensity.astype(np.float64) * v4.count.astype(np.float64))
+    assert np.array_equal(v3.count, v4.count)
+    both = merge_files([tmp_path / "v3.parquet", files[1]], tmp_path / "mixed.parquet")
+    assert np.array_equal(both.count, together.count)
+    np.testing.assert_allclose(both.path_m, together.path_m, rtol=2.0**-23)

@@ -185,7 +185,7 @@ def test_map_states_and_lookups_round_trip(tmp_path):
     assert STATE_PLANT in t["state"] and STATE_EMPTY in t["state"]
     p = m.save(tmp_path / "m.parquet")
     back = VoxelMap.load(p)
-    assert back.format_version == 3 and back.has_rays
+    assert back.format_version == 4 and back.has_rays
     # the lean layout reads back exactly: every column of the occupied rows and of the grid
     for name in back._columns():
         a, b = getattr(m, name), getattr(back, name)
@@ -241,7 +241,7 @@ def test_map_states_and_lookups_round_trip(tmp_path):
 
     assert len(read_map_voxels(p)["i"]) == len(m)
     info = map_info(p)
-    assert info["voxels"] == len(m) and info["format_version"] == 3
+    assert info["voxels"] == len(m) and info["format_version"] == 4
     assert info["lacks"] == ["terrain"]  # rays present; this synthetic map has no ground
     assert info["rays"]["plant"] == int(np.count_nonzero(t["state"] == STATE_PLANT))
 
@@ -316,7 +316,7 @@ def test_build_rays_summary_and_sums(sim_map):
     t = m.ray_voxels()
     assert np.all(t["hits"] <= t["pulses"])
     assert int(t["pulses"].sum()) == walked["voxel_steps"]
-    assert m.format_version == 3 and m.has_rays
+    assert m.format_version == 4 and m.has_rays
     assert set(np.unique(t["state"]).tolist()) == {STATE_UNOBSERVED, STATE_EMPTY, STATE_PLANT}
     # hits sit where the canopy points are: occupied voxels were entered, but for those past
     # the rays' clip (beyond 10 m of horizontal reach)

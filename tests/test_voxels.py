@@ -163,9 +163,10 @@ def small_map():
 def test_save_load_roundtrip_plain_pyarrow(tmp_path, small_map):
     path = small_map.save(tmp_path / "map.parquet")
     table = pq.read_table(path)
-    assert table.column_names == list(vx.COLUMNS)
+    assert table.column_names == list(vx.COLUMNS) + list(vx.SUM_COLUMNS)
     assert [str(t) for t in table.schema.types] == [
-        "int32", "int32", "int32", "uint32", "float", "uint32", "uint16", "float", "float"]
+        "int32", "int32", "int32", "uint32", "float", "uint32", "uint16", "float", "float",
+        "double"]
     meta = json.loads(table.schema.metadata[b"orchardmap"])
     for key in ("voxel_m", "origin", "row_angle_deg", "frames", "config", "version",
                 "input_sha256", "build_summary"):
@@ -175,7 +176,7 @@ def test_save_load_roundtrip_plain_pyarrow(tmp_path, small_map):
     df = pd.read_parquet(path)
     assert len(df) == len(small_map)
     back = VoxelMap.load(path)
-    for c in vx.COLUMNS:
+    for c in list(vx.COLUMNS) + list(vx.SUM_COLUMNS):
         np.testing.assert_array_equal(getattr(back, c), getattr(small_map, c))
     assert back.origin == ORIGIN and back.build_summary == {"frames_used": 10}
     assert back.frame_definitions == {"row": "ENU rotated"}

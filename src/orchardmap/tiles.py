@@ -35,9 +35,10 @@ TILES_KEY = "tiles"
 
 
 def _columns_of(vmap) -> tuple[dict, dict | None]:
-    from orchardmap.voxels import COLUMNS, RAY_COLUMNS
+    from orchardmap.voxels import COLUMNS, RAY_COLUMNS, SUM_COLUMNS
 
-    names = list(COLUMNS) + (["rays_through"] if vmap.rays_through is not None else [])
+    names = list(COLUMNS) + list(SUM_COLUMNS)
+    names += ["rays_through"] if vmap.rays_through is not None else []
     if vmap.hits is not None:
         names += list(RAY_COLUMNS)
     main = {n: getattr(vmap, n) for n in names}

@@ -37,6 +37,7 @@ __all__ = [
     "KEY_LIMIT",
     "RAY_COLUMNS",
     "STATE_EMPTY",
+    "SUM_COLUMNS",
     "STATE_PLANT",
     "STATE_UNOBSERVED",
     "VoxelAccumulator",
@@ -73,23 +74,31 @@ COLUMNS = {
 }
 """The map file's columns and their types (``docs/architecture.md``)."""
 
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 """Map file format: 1 (no ``format_version`` key) = points only; 2 = with the ray sums;
 3 = the same rows and sums in the lean layout of docs/voxel-rays.md (ray-only voxels store
-null point statistics, no ``pad_m2_m3`` column, delta and byte-split encodings)."""
+null point statistics, no ``pad_m2_m3`` column, delta and byte-split encodings); 4 = the float
+sums as the accumulator holds them (``intensity_sum``, ``path_m``, ``path_hit_m`` in float64),
+so maps merged from files are the map built in one go, bit for bit. Older files read with
+``intensity_sum = mean_intensity × count`` and their float32 path sums."""
+
+SUM_COLUMNS = {"intensity_sum": "float64"}
+"""Sums behind a derived file column (``mean_intensity`` = ``intensity_sum / count``), kept so
+maps merge exactly; files before format 4 lack them (recomputed from the derived column)."""
 
 #: point statistics a voxel without points stores as null in a format-3 file, with the value
 #: they read back as (what the accumulator and merge_maps give a voxel no point fell in)
-_NULL_WITHOUT_POINTS = {"mean_intensity": 0.0, "frames": 0, "passes": 0, "z_min_m": np.nan,
+_NULL_WITHOUT_POINTS = {"mean_intensity": 0.0, "intensity_sum": 0.0, "frames": 0, "passes": 0, "z_min_m": np.nan,
                         "z_max_m": np.nan}
 
 RAY_COLUMNS = {
     "hits": "uint32",
     "pulses": "uint32",
-    "path_m": "float32",
-    "path_hit_m": "float32",
+    "path_m": "float64",
+    "path_hit_m": "float64",
 }
-"""Per-voxel ray sums (``orchardmap.rays``): mergeable by addition."""
+"""Per-voxel ray sums (``orchardmap.rays``): mergeable by addition (path lengths in float64,
+as summed, from format 4 on)."""
 
 #: voxel states (``state`` column, :meth:`VoxelMap.state_at`)
 STATE_UNOBSERVED, STATE_EMPTY, STATE_PLANT = 0, 1, 2
@@ -701,7 +710,7 @@ class VoxelAccumulator:
                               stats=dict(self.rays.stats))
         return VoxelMap(
             voxel_m=self.voxel_m, i=i, j=j, k=k, count=cnt, mean_intensity=mean_i,
-            frames=self._frames[keep].copy(), passes=passes,
+            intensity_sum=self._isum[keep].copy(), frames=self._frames[keep].copy(), passes=passes,
             z_min_m=self._zmin[keep].copy(), z_max_m=self._zmax[keep].copy(),
             rays_through=rays_through, build_summary=summary, voxel_stats=stats,
             free=free, ray_params=ray_params if self.rays is not None else None,
@@ -745,9 +754,10 @@ class VoxelAccumulator:
         fi, fj, fkk = unpack_keys(fk)
         free = {"i": fi, "j": fj, "k": fkk, "count": cnt,
                 "mean_intensity": (isum / np.maximum(cnt, 1)).astype(np.float32),
+                "intensity_sum": isum,
                 "frames": frames, "passes": passes, "z_min_m": zmin, "z_max_m": zmax,
                 "hits": rh[rest].astype(np.uint32), "pulses": rp[rest].astype(np.uint32),
-                "path_m": rpm[rest].astype(np.float32), "path_hit_m": rph[rest].astype(np.float32)}
+                "path_m": rpm[rest].astype(np.float64), "path_hit_m": rph[rest].astype(np.float64)}
         return cols, free
 
 
@@ -783,7 +793,7 @@ class VoxelMap:
         Build configuration, the build's summary, the accumulator's counts, other metadata.
     version, input_sha256 : str
     hits, pulses : ndarray of uint32, shape (M,), optional
-    path_m, path_hit_m : ndarray of float32, shape (M,), optional
+    path_m, path_hit_m : ndarray of float64, shape (M,), optional
         Ray sums of the occupied voxels (:mod:`orchardmap.rays`); None in a map without rays.
     free : dict of ndarray, optional
         Every other voxel a ray entered: the same columns (``count`` 0 where no point fell,
@@ -826,6 +836,9 @@ class VoxelMap:
     ray_params: dict | None = None
     format_version: int = FORMAT_VERSION
     source: str | None = None
+    #: Intensity sums (M,) float64 behind ``mean_intensity``; None: ``mean_intensity × count``
+    #: (a map file before format 4).
+    intensity_sum: np.ndarray | None = None
     #: The ground in the map (:class:`orchardmap.terrain.TerrainGrid`); None in maps built
     #: without it (before the terrain grid existed).
     terrain: Any = None
@@ -836,6 +849,9 @@ class VoxelMap:
             raise InputError(f"voxel_m must be a positive number; got {self.voxel_m}")
         for name, dtype in COLUMNS.items():
             setattr(self, name, np.ascontiguousarray(getattr(self, name), dtype=dtype))
+        if self.intensity_sum is None:
+            self.intensity_sum = self.mean_intensity.astype(np.float64) * self.count
+        self.intensity_sum = np.ascontiguousarray(self.intensity_sum, dtype=np.float64)
         if self.rays_through is not None:
             self.rays_through = np.ascontiguousarray(self.rays_through, dtype=np.uint32)
         self._init_rays()
@@ -862,7 +878,8 @@ class VoxelMap:
             self._keys = ks
 
     def _columns(self) -> list[str]:
-        return (list(COLUMNS) + (["rays_through"] if self.rays_through is not None else [])
+        return (list(COLUMNS) + list(SUM_COLUMNS)
+                + (["rays_through"] if self.rays_through is not None else [])
                 + (list(RAY_COLUMNS) if self.hits is not None else []))
 
     # ------------------------------------------------------------------ basics
@@ -1095,11 +1112,14 @@ class VoxelMap:
             params.update(self.ray_params or {})
             self.ray_params = params
             free = dict(self.free or {})
-            names = list(COLUMNS) + list(RAY_COLUMNS)
+            names = list(COLUMNS) + list(RAY_COLUMNS) + list(SUM_COLUMNS)
             nf = len(free["i"]) if free else 0
             for name in names:
-                dtype = COLUMNS.get(name) or RAY_COLUMNS[name]
+                dtype = COLUMNS.get(name) or RAY_COLUMNS.get(name) or SUM_COLUMNS[name]
                 v = free.get(name)
+                if v is None and name == "intensity_sum":
+                    v = (np.asarray(free["mean_intensity"], np.float32).astype(np.float64)
+                         * np.asarray(free["count"], np.uint32))
                 if v is None:
                     v = np.full(nf, np.nan if name.startswith("z_") else 0, dtype)
                 free[name] = np.ascontiguousarray(v, dtype=dtype)
@@ -1169,7 +1189,7 @@ class VoxelMap:
 
     def _observed_grid(self) -> tuple[dict, np.ndarray]:
         """The occupied and the other ray voxels as one table sorted by key, and the keys."""
-        names = list(COLUMNS) + list(RAY_COLUMNS)
+        names = list(COLUMNS) + list(SUM_COLUMNS) + list(RAY_COLUMNS)
         g = getattr(self, "_file_grid", None)
         self._file_grid = None
         if g is not None:
@@ -1300,6 +1320,9 @@ class VoxelMap:
         if missing:
             raise InputError(f"{path}: voxel map lacks columns {missing}")
         cols = {c: table.column(c).to_numpy() for c in COLUMNS}
+        sums = [c for c in SUM_COLUMNS if c in table.column_names]
+        for c in sums:
+            cols[c] = _filled_column(table, c)
         if "rays_through" in table.column_names:
             cols["rays_through"] = table.column("rays_through").to_numpy()
         if "voxel_m" not in meta:
@@ -1313,6 +1336,10 @@ class VoxelMap:
         if all(c in table.column_names for c in ray_names):
             occ = table.column("occupied").to_numpy(zero_copy_only=False).astype(bool)
             allc = {c: _filled_column(table, c) for c in list(COLUMNS) + list(RAY_COLUMNS)}
+            allc.update({c: _filled_column(table, c) for c in sums})
+            if "intensity_sum" not in allc:  # before format 4
+                allc["intensity_sum"] = (allc["mean_intensity"].astype(np.float64)
+                                         * allc["count"])
             cols = {c: v[occ] for c, v in allc.items()}
             cols["free"] = {c: v[~occ] for c, v in allc.items()}
             cols["ray_params"] = meta.get("rays") or {}
@@ -1351,7 +1378,7 @@ def _lean_ray_columns(t: dict) -> dict:
     """
     import pyarrow as pa
 
-    names = list(COLUMNS) + ["occupied"] + list(RAY_COLUMNS) + ["state"]
+    names = list(COLUMNS) + list(SUM_COLUMNS) + ["occupied"] + list(RAY_COLUMNS) + ["state"]
     cols = {}
     for name in names:
         v = np.asarray(t[name])
@@ -1374,7 +1401,7 @@ def _filled_column(table, name: str) -> np.ndarray:
     """A map file column as numpy, its nulls read as the value they stand for."""
     import pyarrow.compute as pc
 
-    dtype = COLUMNS.get(name) or RAY_COLUMNS.get(name)
+    dtype = COLUMNS.get(name) or RAY_COLUMNS.get(name) or SUM_COLUMNS.get(name)
     col = table.column(name)
     if col.null_count:
         fill = 0 if name == "path_hit_m" else _NULL_WITHOUT_POINTS.get(name)
@@ -1580,7 +1607,7 @@ def merge_maps(maps, *, min_points: int | None = None) -> VoxelMap:
     if min_points is None:
         min_points = int((m0.ray_params or {}).get("min_points")
                          or m0.voxel_stats.get("min_points") or 5)
-    names = list(COLUMNS) + (list(RAY_COLUMNS) if rays[0] else [])
+    names = list(COLUMNS) + list(SUM_COLUMNS) + (list(RAY_COLUMNS) if rays[0] else [])
     parts = [m.ray_voxels() if rays[0] else {n: getattr(m, n) for n in names} for m in maps]
     cat = {n: np.concatenate([p[n] for p in parts]) for n in names}
     keys = pack_keys(cat["i"], cat["j"], cat["k"])
@@ -1592,8 +1619,8 @@ def merge_maps(maps, *, min_points: int | None = None) -> VoxelMap:
         return np.bincount(inv, weights=np.asarray(v, np.float64), minlength=nu).astype(dtype)
 
     cnt = total(cat["count"], np.uint32)
-    isum = np.bincount(inv, weights=cat["mean_intensity"].astype(np.float64)
-                       * cat["count"], minlength=nu)
+    # the float sums add in map order, as the chunks of one build add in chunk order
+    isum = total(cat["intensity_sum"], np.float64)
     zmin = np.full(nu, np.inf, np.float32)
     zmax = np.full(nu, -np.inf, np.float32)
     np.fmin.at(zmin, inv, cat["z_min_m"])
@@ -1603,14 +1630,15 @@ def merge_maps(maps, *, min_points: int | None = None) -> VoxelMap:
     i, j, k = unpack_keys(u)
     out = {"i": i, "j": j, "k": k, "count": cnt,
            "mean_intensity": (isum / np.maximum(cnt, 1)).astype(np.float32),
+           "intensity_sum": isum,
            "frames": total(cat["frames"], np.uint32),
            "passes": np.minimum(total(cat["passes"], np.int64), 65535).astype(np.uint16),
            "z_min_m": zmin, "z_max_m": zmax}
     if rays[0]:
         out["hits"] = total(cat["hits"], np.uint32)
         out["pulses"] = total(cat["pulses"], np.uint32)
-        out["path_m"] = total(cat["path_m"], np.float32)
-        out["path_hit_m"] = total(cat["path_hit_m"], np.float32)
+        out["path_m"] = total(cat["path_m"], np.float64)
+        out["path_hit_m"] = total(cat["path_hit_m"], np.float64)
     occ = cnt >= int(min_points)
     main = {n: v[occ] for n, v in out.items()}
     free = {n: v[~occ] for n, v in out.items()} if rays[0] else None
