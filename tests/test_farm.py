@@ -106,19 +106,25 @@ def separate(farm_small, farm_small_built, tmp_path_factory):
     bad.write_bytes(np.random.default_rng(3).bytes(50_000))
     r1 = CliRunner().invoke(app, ["build", str(farm_small / "drive1" / "scan.pcap"), str(bad),
                                   "--blocks", str(gpkg), "--tile-rows", "20000",
-                                  "-o", str(out / "f1")])
+                                  "--workers", "1", "-o", str(out / "f1")])
     assert r1.exit_code == 0, r1.output
     r2 = CliRunner().invoke(app, ["build", str(farm_small / "drive2"), "--blocks", str(gpkg),
-                                  "-o", str(out / "f2")])
+                                  "--workers", "1", "-o", str(out / "f2")])
     assert r2.exit_code == 0, r2.output
     return out
 
 
 def test_together_equals_separate_and_merged(farm_small_built, separate, tmp_path):
+    """Both drives built together, their parts on two worker processes, against each drive
+    built alone in this process and merged: the same maps, column for column."""
     from orchardmap.tiles import is_tiled, load_any_map
     from orchardmap.voxels import VoxelMap
 
     s = json.loads((farm_small_built / "farm.json").read_text())
+    assert len(s["parts"]) == 4 and s["failed"] == []
+    s1 = json.loads((separate / "f1" / "farm.json").read_text())
+    for key, part in s1["parts"].items():  # the same part, built in a worker and here
+        assert part == s["parts"][key], key
     for b in s["blocks"]:
         name = b["name"]
         together = VoxelMap.load(farm_small_built / name / "map_0.25.parquet")

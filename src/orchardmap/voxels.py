@@ -88,8 +88,8 @@ maps merge exactly; files before format 4 lack them (recomputed from the derived
 
 #: point statistics a voxel without points stores as null in a format-3 file, with the value
 #: they read back as (what the accumulator and merge_maps give a voxel no point fell in)
-_NULL_WITHOUT_POINTS = {"mean_intensity": 0.0, "intensity_sum": 0.0, "frames": 0, "passes": 0, "z_min_m": np.nan,
-                        "z_max_m": np.nan}
+_NULL_WITHOUT_POINTS = {"mean_intensity": 0.0, "intensity_sum": 0.0, "frames": 0, "passes": 0,
+                        "z_min_m": np.nan, "z_max_m": np.nan}
 
 RAY_COLUMNS = {
     "hits": "uint32",

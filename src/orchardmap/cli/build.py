@@ -43,7 +43,8 @@ Settings: defaults < --config FILE (TOML/YAML/JSON, one table per stage) < flags
 configuration is stored in every map.
 Several drives (files, folders, globs) or -o FOLDER/: a farm (docs/farm.md): blocks found from
 the straight passes (or --blocks), one grid per block shared by its drives,
-FOLDER/<block>/map_<voxel>.parquet and FOLDER/blocks.gpkg.
+FOLDER/<block>/map_<voxel>.parquet and FOLDER/blocks.gpkg; its parts (a drive in a block)
+are built side by side on --workers.
 """
 
 
@@ -102,7 +103,8 @@ def build(
         None, "--calibration", help="RoboSense angle CSV (vert_deg,horiz_deg per laser)."
     ),
     workers: int = typer.Option(
-        None, "--workers", min=1, help="Local worker processes for the time chunks (all CPUs)."
+        None, "--workers", min=1,
+        help="Local worker processes for the time chunks, or a farm's parts (all CPUs)."
     ),
     scheduler: str = typer.Option(
         None, "--scheduler", help="Dask scheduler tcp://HOST:PORT: build the chunks there."
@@ -119,7 +121,8 @@ def build(
 
         if is_farm_build(scan, output, blocks):
             farm_build(scan, output, config, voxel, min_points, blocks, tile_rows, truth,
-                       as_json, attitude=attitude, accept_float=accept_float)
+                       as_json, attitude=attitude, accept_float=accept_float, workers=workers,
+                       scheduler=scheduler)
             return
         scan = Path(scan[0])
         from orchardmap.build import map_path_for, run_build

@@ -26,7 +26,7 @@ def is_farm_build(scan: list[str], output: Path, blocks: Path | None) -> bool:
 
 
 def farm_build(scan, output, config, voxel, min_points, blocks, tile_rows, truth, as_json, *,
-               attitude=None, accept_float=False) -> None:
+               attitude=None, accept_float=False, workers=None, scheduler=None) -> None:
     """Run :func:`orchardmap.farm.build.build_farm` under one progress bar for the farm."""
     from rich.console import Console
     from rich.progress import (
@@ -40,6 +40,7 @@ def farm_build(scan, output, config, voxel, min_points, blocks, tile_rows, truth
     from orchardmap.config import load_config
     from orchardmap.errors import InputError
     from orchardmap.farm.build import build_farm
+    from orchardmap.parallel import default_workers
 
     if truth is not None:
         # the per-drive truth labels are numbered from the file's first packet; a windowed
@@ -68,7 +69,9 @@ def farm_build(scan, output, config, voxel, min_points, blocks, tile_rows, truth
                               f"{st['parts_failed']} failed")
 
         res = build_farm(scan, output, config=cfg, blocks_file=blocks, tile_threshold=tile_rows,
-                         progress=progress)
+                         progress=progress,
+                         workers=default_workers() if workers is None else workers,
+                         scheduler=scheduler)
     s = res.summary
     if as_json:
         typer.echo(json.dumps(s, indent=1, default=str))

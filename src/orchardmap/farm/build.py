@@ -9,7 +9,10 @@ Stages, top to bottom (:func:`build_farm`):
 3. ``build_parts``: each drive's part of each block by :func:`orchardmap.build.run_build` with
    the block's grid (``georef.origin``, ``row_angle.row_angle_deg``) and the drive's windows
    (``time_windows_s``), saved under ``farm/.work/<block>/<drive>/`` with the drive's name
-   and date in the map metadata. A part that fails is reported; the rest build.
+   and date in the map metadata. A part that fails is reported; the rest build. With
+   ``workers`` > 1 (or a Dask ``scheduler``) the parts are tasks of the chunk executor
+   (:func:`orchardmap.parallel.run_tasks`: a spawn pool, a lost worker's part retried), each
+   built as in one process, so the maps are the same bytes.
 4. ``merge_parts``: per block and voxel size the parts' sums (:mod:`orchardmap.farm.merge`,
    the same function ``orchardmap merge`` uses, so building drives together or separately and
    merging gives the same map) → ``farm/<block>/map_<voxel>.parquet``, tiled
@@ -106,6 +109,26 @@ def build_part(tr: DriveTrack, blk: Block, cfg, windows, out: Path, *, truth_dir
     return res.summary
 
 
+def _part_task(index: int, tr: DriveTrack, blk: Block, cfg, windows, out: Path) -> dict:
+    """A part as a task of :func:`orchardmap.parallel.run_tasks` (plain values and the GNSS
+    track already read, so a worker process does not read the drive's track again)."""
+    return {"index": index, "track": {k: getattr(tr, k) for k in (
+        "name", "path", "time_s", "enu_m", "heading_deg", "speed_m_s", "lat_deg", "lon_deg",
+        "h_m", "date", "origin", "track")},
+        "block": blk, "config": cfg.to_json_dict(), "windows": [list(w) for w in windows],
+        "out": str(out)}
+
+
+def build_part_task(task: dict) -> dict:
+    """Build the part ``task`` (:func:`_part_task`) in this process: its summary."""
+    from orchardmap.config import BuildConfig
+
+    tr = DriveTrack(**task["track"])
+    cfg = BuildConfig.model_validate(task["config"])
+    return build_part(tr, task["block"], cfg, [tuple(w) for w in task["windows"]],
+                      Path(task["out"]))
+
+
 def merge_parts(parts: list[Path], voxel_m: float, out: Path, block: str,
                 tile_threshold: int | None = None, newer_replaces: bool = False) -> Path:
     """The block's map of one voxel size from its parts' files (see :func:`merge_files`)."""
@@ -161,7 +184,7 @@ def write_blocks_gpkg(path: Path, blocks: list[Block], tracks: list[DriveTrack],
 def build_farm(drives, outdir: str | Path, *, config=None, blocks_file=None,
                block_params: BlockParams | None = None, tile_threshold: int | None = None,
                truth=None, progress: Callable[[dict], None] | None = None,
-               keep_work: bool = False) -> FarmResult:
+               keep_work: bool = False, workers: int = 1, scheduler=None) -> FarmResult:
     """Build every block of the farm the ``drives`` (files, folders, globs) scanned.
 
     Parameters
@@ -180,6 +203,12 @@ def build_farm(drives, outdir: str | Path, *, config=None, blocks_file=None,
     progress : callable, optional
         Called with ``{done, total, parts_done, parts_failed, parts, what}`` (frames as the
         unit of ``done``/``total``).
+    workers : int
+        Local worker processes building parts side by side (1: one after the other in this
+        process, the only way with ``truth``).
+    scheduler : str or distributed.Client, optional
+        A Dask scheduler: the parts are built there (the workers must see ``outdir`` and the
+        drives at the same paths).
 
     Raises
     ------
@@ -223,32 +252,61 @@ def build_farm(drives, outdir: str | Path, *, config=None, blocks_file=None,
     built: dict[str, list[str]] = {}
     part_dirs: dict[str, list[Path]] = {}
     summaries: dict[str, dict] = {}
-    for (blk, d), n_est in zip(tasks, est, strict=True):
+    def count(out) -> None:
+        state["parts_failed" if isinstance(out, BaseException) else "parts_done"] += 1
+
+    def record(k: int, out) -> None:
+        blk, d = tasks[k]
         tr = tracks[d]
-        state["what"] = f"{blk.name} / {tr.name}"
-        base = state["done"]
-        report()
-
-        def step(n, _b, base=base, n_est=n_est):
-            state["done"] = base + min(int(n), n_est)
-            report()
-
-        out = _part_dir(outdir, blk, tr)
-        tdir = None if truth is None else Path(truth) / tr.name
-        try:
-            s = build_part(tr, blk, cfg, blk.windows[d], out, truth_dir=tdir, progress=step)
-        except (OrchardmapError, OSError, ValueError) as exc:
+        if isinstance(out, BaseException):
             failed.append({"drive": tr.name, "path": str(tr.path), "block": blk.name,
-                           "stage": "build", "error": str(exc)})
-            state["parts_failed"] += 1
-            log.warning("%s in %s: %s", tr.name, blk.name, exc)
+                           "stage": "build", "error": str(out)})
+            log.warning("%s in %s: %s", tr.name, blk.name, out)
         else:
             built.setdefault(blk.name, []).append(tr.name)
-            part_dirs.setdefault(blk.name, []).append(out)
-            summaries[f"{blk.name}/{tr.name}"] = _part_summary(s)
-            state["parts_done"] += 1
-        state["done"] = base + n_est
+            part_dirs.setdefault(blk.name, []).append(_part_dir(outdir, blk, tr))
+            summaries[f"{blk.name}/{tr.name}"] = _part_summary(out)
+
+    if (workers > 1 or scheduler is not None) and truth is None and len(tasks) > 1:
+        from orchardmap.parallel import run_tasks
+
+        jobs = [_part_task(k, tracks[d], blk, cfg, blk.windows[d],
+                           _part_dir(outdir, blk, tracks[d]))
+                for k, (blk, d) in enumerate(tasks)]
+        where = "a Dask cluster" if scheduler is not None else f"{workers} workers"
+        state["what"] = f"{len(jobs)} parts on {where}"
         report()
+        results = {}
+        for k, out in run_tasks(build_part_task, jobs, workers=workers, scheduler=scheduler,
+                                key_prefix="orchardmap-farm-part"):
+            results[k] = out
+            state["done"] += est[k]
+            count(out)
+            report()
+        for k in sorted(results):  # in task order, as one process records them
+            record(k, results[k])
+        report()
+    else:
+        for k, ((blk, d), n_est) in enumerate(zip(tasks, est, strict=True)):
+            tr = tracks[d]
+            state["what"] = f"{blk.name} / {tr.name}"
+            base = state["done"]
+            report()
+
+            def step(n, _b, base=base, n_est=n_est):
+                state["done"] = base + min(int(n), n_est)
+                report()
+
+            tdir = None if truth is None else Path(truth) / tr.name
+            try:
+                out = build_part(tr, blk, cfg, blk.windows[d], _part_dir(outdir, blk, tr),
+                                 truth_dir=tdir, progress=step)
+            except (OrchardmapError, OSError, ValueError) as exc:
+                out = exc
+            count(out)
+            record(k, out)
+            state["done"] = base + n_est
+            report()
     maps: dict[str, dict[float, Path]] = {}
     for blk in blocks:
         if blk.name not in part_dirs:
