@@ -3,6 +3,7 @@ simulator's truth, and a build worker's peak memory against the length of drive 
 
     python benchmarks/farm_accuracy.py --farm out/farm --out out/farm-built
     python benchmarks/farm_accuracy.py --simulate --farm out/farm --out out/farm-built
+    python benchmarks/farm_accuracy.py --simulate --seed 1 --farm out/farm1 --out out/farm1-built
 
 ``--farm`` is a simulated farm (``orchardmap simulate DIR --preset farm``; ``--simulate``
 writes it first). The farm is built into ``--out`` (reused when ``farm.json`` is there) at
@@ -58,6 +59,8 @@ def main(argv=None) -> int:
     ap.add_argument("--farm", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--simulate", action="store_true")
+    ap.add_argument("--seed", type=int, default=0, help="Seed of --simulate (0)")
+    ap.add_argument("--workers", type=int, default=1, help="Processes building the parts (1)")
     ap.add_argument("--voxel", type=float, default=0.1)
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--memory-only", action="store_true")
@@ -74,12 +77,14 @@ def main(argv=None) -> int:
     if a.simulate:
         from orchardmap.simulate.farm import farm_preset, simulate_farm
 
-        simulate_farm(a.farm, farm_preset("farm"))
+        fc = farm_preset("farm")
+        fc.seed = a.seed
+        simulate_farm(a.farm, fc)
     cfg = load_config(None, {"voxels": {"voxel_m": [a.voxel]}})
     if a.memory_only:
         rows = []
     if not (a.out / "farm.json").is_file():
-        build_farm([a.farm], a.out, config=cfg, keep_work=True)
+        build_farm([a.farm], a.out, config=cfg, keep_work=True, workers=a.workers)
     built = json.loads((a.out / "farm.json").read_text())
     truth = json.loads((a.farm / "farm.json").read_text())
     geoms, cols = read_gpkg_layer(a.out / "blocks.gpkg", "blocks")
