@@ -246,7 +246,7 @@ def block_row_angle(ps: list[Pass], tracks: list[DriveTrack], p: BlockParams) ->
     epochs there. On a block of short rows it is the steadier of the two: a pass's mean
     heading averages the heading sensor's error over the pass, while a line fitted through
     12–15 m of positions turns with the few centimetres the positions wander in that time
-    (farm preset, seeds 0 and 1: 0.006–0.078° against 0.044–0.108° over six passes a block).
+    (farm preset, seeds 0 and 1: 0.005–0.078° against 0.044–0.108° over six passes a block).
     ``passes``: the driven lines' common direction (total least squares), free of a heading
     offset the configuration does not correct; the headings when no pass is long enough.
     """
