@@ -78,12 +78,11 @@ def farm_small(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def farm_small_built(farm_small, tmp_path_factory) -> Path:
-    """``orchardmap build`` of both farm-small drives together into one farm folder, its four
-    parts on two worker processes (the separate builds of tests/test_farm.py run in one)."""
+    """``orchardmap build`` of both farm-small drives together into one farm folder."""
     from orchardmap.farm.build import build_farm
 
     out = tmp_path_factory.mktemp("farm_small_built") / "farm"
-    build_farm([farm_small], out, workers=2)
+    build_farm([farm_small], out)
     return out
 
 

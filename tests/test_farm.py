@@ -115,8 +115,8 @@ def separate(farm_small, farm_small_built, tmp_path_factory):
 
 
 def test_together_equals_separate_and_merged(farm_small_built, separate, tmp_path):
-    """Both drives built together, their parts on two worker processes, against each drive
-    built alone in this process and merged: the same maps, column for column."""
+    """Both drives built together against each drive built alone and merged: the same part
+    summaries and maps, column for column."""
     from orchardmap.tiles import is_tiled, load_any_map
     from orchardmap.voxels import VoxelMap
 
