@@ -402,30 +402,45 @@ def _post_truth(scene: Scene, parts) -> list[dict]:
              "radius_m": float(parts.post_r[s])} for i, s in enumerate(k)]
 
 
+def tree_records(tt: dict[str, np.ndarray], o) -> list[dict]:
+    """truth.json's per-planting-position records: ids, geodetic/ENU/row-frame trunk base
+    (from :func:`tree_table`), height and crown centre (row frame, m); ``None`` for a missing
+    tree's height and crown."""
+    return [{
+        "tree_id": int(tt["tree_id"][s]), "row": int(tt["row"][s]),
+        "index": int(tt["index"][s]), "present": bool(tt["present"][s]),
+        "lat": float(tt["lat"][s]), "lon": float(tt["lon"][s]), "h": float(tt["h"][s]),
+        "e": float(tt["e"][s]), "n": float(tt["n"][s]), "u": float(tt["u"][s]),
+        "x_row": float(tt["x_row"][s]), "y_row": float(tt["y_row"][s]),
+        "height_m": float(o.height_m[s]) if o.present[s] else None,
+        "crown": None if not o.present[s] else {
+            "centre_row": [float(o.crown_cx[s]), float(o.crown_cy[s]), float(o.crown_cz[s])]},
+    } for s in range(o.n_slots)]
+
+
+def json_plain(value):
+    """``json.dumps`` default: numpy scalars as Python numbers."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
 def _write_truth(path: Path, scene: Scene, tt: dict[str, np.ndarray], ep, poses: np.ndarray,
                  summary: DriveSummary) -> None:
     cfg = scene.cfg
     o = scene.orchard
     lp = cfg.lidar
-    trees = []
-    for s in range(o.n_slots):
-        trees.append({
-            "tree_id": int(tt["tree_id"][s]), "row": int(tt["row"][s]),
-            "index": int(tt["index"][s]), "present": bool(tt["present"][s]),
-            "lat": float(tt["lat"][s]), "lon": float(tt["lon"][s]), "h": float(tt["h"][s]),
-            "e": float(tt["e"][s]), "n": float(tt["n"][s]), "u": float(tt["u"][s]),
-            "x_row": float(tt["x_row"][s]), "y_row": float(tt["y_row"][s]),
-            "height_m": float(o.height_m[s]) if o.present[s] else None,
-            "crown": None if not o.present[s] else {
-                "centre_row": [float(o.crown_cx[s]), float(o.crown_cy[s]), float(o.crown_cz[s])],
+    trees = tree_records(tt, o)
+    for s, rec in enumerate(trees):
+        if o.present[s]:
+            rec["crown"].update({
                 "semi_axes_m": [float(o.crown_ax[s]), float(o.crown_ay[s]),
                                 float(o.crown_az[s])],
                 "base_z_row": float(o.crown_zcut[s]),
-                "extinction_per_m": float(o.crown_mu[s])},
-            "trunk_radius_m": float(o.trunk_r[s]) if o.present[s] else None,
-        })
+                "extinction_per_m": float(o.crown_mu[s])})
+        rec["trunk_radius_m"] = float(o.trunk_r[s]) if o.present[s] else None
         if o.parts is not None and o.present[s]:
-            trees[-1]["crown"].update(o.parts.truth(s))
+            rec["crown"].update(o.parts.truth(s))
     branches = [{
         "owner_tree_id": int(o.branch_owner[s]) + 1, "over_tree_id": int(s) + 1,
         "centre_row": [float(o.branch_cx[s]), float(o.branch_cy[s]), float(o.branch_cz[s])],
@@ -489,9 +504,4 @@ def _write_truth(path: Path, scene: Scene, tt: dict[str, np.ndarray], ep, poses:
         "duration_s": summary.duration_s,
         "config": cfg.to_dict(),
     }
-    def plain(value):
-        if isinstance(value, np.generic):
-            return value.item()
-        raise TypeError(f"not JSON serialisable: {type(value).__name__}")
-
-    path.write_text(json.dumps(truth, indent=1, allow_nan=False, default=plain) + "\n")
+    path.write_text(json.dumps(truth, indent=1, allow_nan=False, default=json_plain) + "\n")

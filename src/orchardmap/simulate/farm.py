@@ -48,7 +48,14 @@ from orchardmap.io.pcapwrite import DIFOP_PORT, HOST_IP, LIDAR_IP, NMEA_PORT, Pc
 from orchardmap.sensors import rs16
 from orchardmap.simulate import compiled
 from orchardmap.simulate import gnss as _gnss
-from orchardmap.simulate.drive import _with_ip_id, default_workers, lidar_frames, write_field_sheet
+from orchardmap.simulate.drive import (
+    _with_ip_id,
+    default_workers,
+    json_plain,
+    lidar_frames,
+    tree_records,
+    write_field_sheet,
+)
 from orchardmap.simulate.frames import enu2geodetic, enu2row, geodetic2enu, row2enu
 from orchardmap.simulate.gnss import GnssParams
 from orchardmap.simulate.lidar import LidarParams, simulate_packets
@@ -467,32 +474,14 @@ def _write_block_truth(folder: Path, frame: SimConfig, orchard: Orchard,
     """A block's truth.json (the single-drive layout's orchard part) and its field sheet."""
     folder.mkdir(parents=True, exist_ok=True)
     o = orchard
-    trees = []
-    for s in range(o.n_slots):
-        trees.append({
-            "tree_id": int(tt["tree_id"][s]), "row": int(tt["row"][s]),
-            "index": int(tt["index"][s]), "present": bool(tt["present"][s]),
-            "lat": float(tt["lat"][s]), "lon": float(tt["lon"][s]), "h": float(tt["h"][s]),
-            "e": float(tt["e"][s]), "n": float(tt["n"][s]), "u": float(tt["u"][s]),
-            "x_row": float(tt["x_row"][s]), "y_row": float(tt["y_row"][s]),
-            "height_m": float(o.height_m[s]) if o.present[s] else None,
-            "crown": None if not o.present[s] else {
-                "centre_row": [float(o.crown_cx[s]), float(o.crown_cy[s]),
-                               float(o.crown_cz[s])]},
-        })
+    trees = tree_records(tt, o)
     truth = {"format": "orchardmap-simulate", "version": 1, "preset": frame.preset,
              "seed": frame.seed, "row_angle_deg": frame.row_angle_deg,
              "origin": {"lat": frame.lat_deg, "lon": frame.lon_deg, "h": frame.h_m},
              "orchard": frame.orchard.to_dict(), "ground": o.ground.to_dict(), "trees": trees,
              "config": frame.to_dict()}
-    (folder / "truth.json").write_text(json.dumps(truth, indent=1, default=_plain) + "\n")
+    (folder / "truth.json").write_text(json.dumps(truth, indent=1, default=json_plain) + "\n")
     write_field_sheet(folder / "trees.csv", tt, frame)
-
-
-def _plain(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 def _date(t: float) -> str:
@@ -565,7 +554,7 @@ def simulate_farm(outdir: str | os.PathLike, cfg: FarmConfig, *, workers: int | 
                       "heading_offset_deg": cfg.vehicle.heading_offset_deg},
         }
         (out / drv.name / "truth.json").write_text(
-            json.dumps(drive_truth, indent=1, default=_plain) + "\n")
+            json.dumps(drive_truth, indent=1, default=json_plain) + "\n")
         drives.append({"name": drv.name, "date": _date(t_start), "start_s": t_start,
                        "end_s": float(ds.pieces[-1].grid.time_s[-1]),
                        "msop_packets": info["msop_packets"],
@@ -576,7 +565,7 @@ def simulate_farm(outdir: str | os.PathLike, cfg: FarmConfig, *, workers: int | 
     farm = {"format": "orchardmap-farm", "version": FARM_FORMAT_VERSION, "preset": cfg.preset,
             "seed": cfg.seed, "origin": {"lat": cfg.lat_deg, "lon": cfg.lon_deg, "h": cfg.h_m},
             "blocks": blocks, "drives": drives, "config": cfg.to_dict()}
-    (out / "farm.json").write_text(json.dumps(farm, indent=1, default=_plain) + "\n")
+    (out / "farm.json").write_text(json.dumps(farm, indent=1, default=json_plain) + "\n")
     return farm
 
 
