@@ -1278,6 +1278,22 @@ def run_build(
     InputError
         Unreadable input.
     """
+    from orchardmap.threads import single_threaded
+
+    # one BLAS thread: the build's products are small and OpenBLAS's idle threads spin on
+    # the cores the ray walk and the points file use (same map, see orchardmap.threads)
+    with single_threaded():
+        return _run_build(scan_path, config=config, nmea_path=nmea_path, map_paths=map_paths,
+                          points_path=points_path, truth_dir=truth_dir, progress=progress,
+                          max_frames=max_frames, two_pass_sample=two_pass_sample,
+                          time_windows_s=time_windows_s, gnss_track=gnss_track,
+                          overlap=overlap, register_to=register_to,
+                          register_window_s=register_window_s)
+
+
+def _run_build(scan_path, *, config, nmea_path, map_paths, points_path, truth_dir, progress,
+               max_frames, two_pass_sample, time_windows_s, gnss_track, overlap, register_to,
+               register_window_s) -> BuildResult:
     offsets = reg_summary = None
     if register_to is not None:
         from orchardmap.registration import DEFAULT_WINDOW_S, register_drive
