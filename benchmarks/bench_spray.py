@@ -7,14 +7,28 @@ lookup), the JSON encoding, a UDP send to 127.0.0.1 and the as-applied record (P
 The reference in the same run is the bare minimum a cycle must do anyway: encoding a fixed
 message and the same UDP send. Then the real loop runs paced at 20 Hz for
 ``ORCHARDMAP_BENCH_SPRAY_20HZ_S`` seconds (default: as the 50 Hz run) and at 50 Hz for
-``ORCHARDMAP_BENCH_SPRAY_S`` seconds (default 20; 600 for the 10-minute figure) with a
-receiver thread feeding 10 Hz fixes; missed cycles are counted by the loop. The rows name the
-scheduling the process ran under (``SCHED_OTHER`` at its nice value, or ``SCHED_FIFO`` and its
-priority, and the cores it may run on), so a run under ``chrt -f 50 taskset -c 1`` (the
-sprayer computer's deployment: real-time priority on a core of its own) is told apart from one
-at normal priority beside the machine's other jobs.
+``ORCHARDMAP_BENCH_SPRAY_S`` seconds (default 20; 60 for development, 600 for the 10-minute
+figure) with a receiver thread feeding 10 Hz fixes; missed cycles are counted by the loop
+(a cycle whose command was not sent before the next cycle's deadline, docs/spray.md).
+
+Beside the 50 Hz loop, in the same run, a reference process runs
+:func:`orchardmap.spray.loop.reference_loop`: the same absolute-deadline schedule with nothing
+in its cycles, at the same scheduling (it inherits the policy, priority and cores). Its misses
+are the machine's; the rows give the spray loop's misses, the reference's, how many of the
+spray loop's late cycles fell within one period of a reference miss, and how many of each had
+hypervisor steal on the core (``/proc/stat``, sampled every 5 ms by a third process at normal
+priority), with the load average before and after.
+
+``ORCHARDMAP_BENCH_SPRAY_REALTIME=50`` puts the benchmark under SCHED_FIFO 50 with its memory
+locked (:func:`orchardmap.spray.realtime.enter_realtime`, what ``spray --realtime`` does) and
+``ORCHARDMAP_BENCH_SPRAY_CPU=1`` pins it to core 1 (the sprayer computer's deployment: real-time
+priority on a core of its own). The rows name the scheduling the process ran under.
 Targets (issue): p99 <= 5 ms per cycle at 20 Hz; no missed cycle in 10 minutes at 50 Hz.
-Run: ``python benchmarks/run.py spray``.
+Run: ``python benchmarks/run.py spray``; the 10-minute figure::
+
+    ORCHARDMAP_BENCH_SPRAY_S=600 ORCHARDMAP_BENCH_SPRAY_20HZ_S=60 \
+    ORCHARDMAP_BENCH_SPRAY_REALTIME=50 ORCHARDMAP_BENCH_SPRAY_CPU=1 \
+    PYTHONPATH=src python benchmarks/run.py spray
 """
 
 from __future__ import annotations
@@ -113,7 +127,7 @@ def _cycles(rx, tmp: Path):
     return ours * 1e3, ref * 1e3, on / N_CYCLES
 
 
-def _paced(rx, seconds: float, rate_hz: float = 50.0):
+def _paced(rx, seconds: float, rate_hz: float = 50.0, reference: bool = False):
     from orchardmap.spray.applied import AppliedLog
     from orchardmap.spray.controller import Controller
     from orchardmap.spray.loop import ReceiverFeed, SprayLoop, ValveOutput, ValveSpec
@@ -149,9 +163,15 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0):
         log = AppliedLog(Path(tmp) / "a.parquet", rx.meta["sections"], 1 / rate_hz)
         loop = SprayLoop(Controller(rx, rate_hz=rate_hz), feed,
                          ValveOutput(ValveSpec("udp", "127.0.0.1", port), lambda *a: None), log)
-        sampler = _steal_sampler(seconds + 2.0, Path(tmp) / "steal.json")
-        st = loop.run(seconds)
+        # the reference's deadlines are the loop's own: a stall of the machine that makes one
+        # miss a cycle makes the other miss the same one
+        t_start = time.monotonic() + 1.5 if reference else None
+        ref = _start_reference(rate_hz, seconds, t_start) if reference else None
+        sampler = _steal_sampler(seconds + 3.0, Path(tmp) / "steal.json")
+        load0 = os.getloadavg()
+        st = loop.run(seconds, t_start=t_start)
         summ = log.close()
+        summ["load"] = (load0, os.getloadavg())
         samples = None
         if sampler is not None:
             sampler.wait()
@@ -159,12 +179,47 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0):
                 samples = json.loads((Path(tmp) / "steal.json").read_text())
             except (OSError, ValueError):
                 samples = None
+        if ref is not None:
+            out, _ = ref.communicate(timeout=30)
+            summ["reference"] = json.loads(out.splitlines()[-1])
     stop.set()
     for th in ths:
         th.join(1)
     sink.close()
-    summ["stolen"] = _stolen(st, samples)
+    summ["stolen"] = _stolen(st.missed_at, samples)
+    summ["steal_samples"] = samples
     return st, summ
+
+
+_REFERENCE = r"""
+import json, sys, time
+from orchardmap.spray import realtime
+from orchardmap.spray.loop import reference_loop
+rate_hz, seconds, t_start = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+if sys.argv[4] == "1":
+    realtime._mlockall()
+print("ready", flush=True)
+st = reference_loop(rate_hz, seconds, t_start)
+print(json.dumps({"cycles": st.cycles, "missed": st.missed, "missed_at": st.missed_at,
+                  "late_p99_ms": st.late_percentile_ms(99), "late_max_ms": st.late_max_ms,
+                  "gc_ms_max": st.gc_ms_max, "scheduling": realtime.describe_scheduling()}))
+"""
+
+
+def _start_reference(rate_hz: float, seconds: float, t_start: float):
+    """The reference loop in its own process (the same policy, priority and cores as this
+    thread, inherited; memory locked if this process's is) with its first deadline at
+    ``t_start`` (monotonic s), started and ready."""
+    import subprocess
+    import sys
+
+    lock = "memory locked" in _describe()
+    proc = subprocess.Popen([sys.executable, "-c", _REFERENCE, str(rate_hz), str(seconds),
+                             repr(t_start), "1" if lock else "0"], stdout=subprocess.PIPE,
+                            text=True)
+    if proc.stdout.readline().strip() != "ready":
+        raise RuntimeError("the reference loop did not start")
+    return proc
 
 
 _SAMPLER = r"""
@@ -201,44 +256,84 @@ def _steal_sampler(seconds: float, out: Path):
     return subprocess.Popen([sys.executable, "-c", _SAMPLER, line, str(seconds), str(out)])
 
 
-def _stolen(st, samples: dict | None) -> tuple[int, float]:
-    """(missed wakes during which the hypervisor took time from the loop's core, that core's
-    steal as a share of the run's time)."""
+def _stolen(missed_at, samples: dict | None) -> tuple[int, float]:
+    """(late cycles, ``(sent s, s since the first missed deadline)``, during which the
+    hypervisor took time from the loop's core, that core's steal as a share of the run's
+    time)."""
     if not samples or len(samples["rows"]) < 2:
         return 0, math.nan
     t, ticks = (np.array(c, np.float64) for c in zip(*samples["rows"], strict=True))
     n = 0
-    for t_wake, late_s in st.missed_at:
-        a = max(int(np.searchsorted(t, t_wake - late_s - 0.01, side="right")) - 1, 0)
-        b = min(int(np.searchsorted(t, t_wake + 0.01)), t.size - 1)
+    for t_sent, late_s in missed_at:
+        a = max(int(np.searchsorted(t, t_sent - late_s - 0.01, side="right")) - 1, 0)
+        b = min(int(np.searchsorted(t, t_sent + 0.01)), t.size - 1)
         n += ticks[b] > ticks[a]
     share = (ticks[-1] - ticks[0]) / samples["hz"] / (t[-1] - t[0])
     return int(n), float(share)
 
 
+def _coincide(missed_at, other, tol_s: float) -> int:
+    """How many of ``missed_at``'s late spans ``[sent - late, sent]`` come within ``tol_s`` of
+    one of ``other``'s."""
+    if not other:
+        return 0
+    o = np.array(other, np.float64)
+    o_end, o_start = o[:, 0], o[:, 0] - o[:, 1]
+    n = 0
+    for t_sent, late_s in missed_at:
+        n += bool(np.any((o_start - tol_s <= t_sent) & (t_sent - late_s <= o_end + tol_s)))
+    return n
+
+
+def _describe() -> str:
+    from orchardmap.spray.realtime import describe_scheduling
+
+    return describe_scheduling()
+
+
 def scheduling() -> str:
-    """How this process is scheduled: policy, priority or nice, allowed cores."""
-    pol = os.sched_getscheduler(0)
-    cores = ",".join(str(c) for c in sorted(os.sched_getaffinity(0)))
-    if pol == os.SCHED_FIFO:
-        return f"SCHED_FIFO {os.sched_getparam(0).sched_priority}, cores {cores}"
-    if pol == os.SCHED_RR:
-        return f"SCHED_RR {os.sched_getparam(0).sched_priority}, cores {cores}"
-    return f"SCHED_OTHER nice {os.nice(0)}, cores {cores}"
+    """How this process is scheduled: policy, priority or nice, allowed cores, memory locked;
+    entering real-time first if ``ORCHARDMAP_BENCH_SPRAY_REALTIME`` asks (a problem is
+    printed and the benchmark goes on as it can)."""
+    prio = os.environ.get("ORCHARDMAP_BENCH_SPRAY_REALTIME")
+    cpu = os.environ.get("ORCHARDMAP_BENCH_SPRAY_CPU")
+    if prio or cpu:
+        import sys
+
+        from orchardmap.spray.realtime import enter_realtime
+
+        if prio:
+            for msg in enter_realtime(int(prio), int(cpu) if cpu else None).problems:
+                print(f"bench_spray: {msg}", file=sys.stderr)
+        else:
+            os.sched_setaffinity(0, {int(cpu)})
+    return _describe()
+
+
+def _load(pair) -> str:
+    (a, b) = pair
+    return (f"load average {a[0]:.2f} / {a[1]:.2f} / {a[2]:.2f} before, {b[0]:.2f} / "
+            f"{b[1]:.2f} / {b[2]:.2f} after (1 / 5 / 15 min, 2 cores)")
 
 
 def rows() -> list[dict]:
-    rx = _rx()
     sched = scheduling()
+    rx = _rx()
     with tempfile.TemporaryDirectory() as tmp:
         ours, ref, on = _cycles(rx, Path(tmp))
     p99, p99_ref = float(np.percentile(ours, 99)), float(np.percentile(ref, 99))
     seconds = float(os.environ.get("ORCHARDMAP_BENCH_SPRAY_S", "20"))
     seconds_20 = float(os.environ.get("ORCHARDMAP_BENCH_SPRAY_20HZ_S", str(seconds)))
     st20, summ20 = _paced(rx, seconds_20, 20.0)
-    st50, summ50 = _paced(rx, seconds, 50.0)
+    st50, summ50 = _paced(rx, seconds, 50.0, reference=True)
     p99_20 = summ20["cycle_ms"]["p99"]
     stolen50, steal50 = summ50["stolen"]
+    rl = summ50["reference"]
+    ref_stolen, _ = _stolen(rl["missed_at"], summ50["steal_samples"])
+    n_late, n_ref_late = len(st50.missed_at), len(rl["missed_at"])
+    at_ref = _coincide(st50.missed_at, rl["missed_at"], 0.005)
+    ref_at_spray = _coincide(rl["missed_at"], st50.missed_at, 0.005)
+    load = _load(summ50["load"])
     return [
         {"figure": f"spray cycle back to back, {N_CYCLES} cycles, {N_ALLEYS}x{N_WIN}x{N_SEC} "
                    f"prescription, {on:.0%} on: p99 (p50 {np.median(ours):.3f} ms against "
@@ -254,18 +349,32 @@ def rows() -> list[dict]:
          "ratio": p99_20 / p99_ref},
         {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: missed cycles (target 0 "
                    f"in 600 s) [{sched}]", "value": st50.missed, "unit": "cycles",
-         "reference": f"{st50.cycles} cycles run, cycle p99 {summ50['cycle_ms']['p99']:.3f} ms,"
-                      f" max {summ50['cycle_ms']['max']:.3f} ms; wake late p99 "
+         "reference": f"reference loop (the same deadlines, empty cycles, same scheduling, "
+                      f"same run) missed {rl['missed']} ({rl['cycles']} cycles run) "
+                      f"[{rl['scheduling']}]; spray loop {st50.cycles} cycles run, cycle p99 "
+                      f"{summ50['cycle_ms']['p99']:.3f} ms, max "
+                      f"{summ50['cycle_ms']['max']:.3f} ms; wake late p99 "
                       f"{st50.late_percentile_ms(99):.1f} ms, p99.9 "
-                      f"{st50.late_percentile_ms(99.9):.1f} ms, max {st50.late_max_ms:.1f} ms",
-         "ratio": st50.missed / max(st50.cycles, 1)},
-        {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: late wakes (> 1 period) with"
-                   f" no hypervisor steal on the loop's core [{sched}]",
-         "value": len(st50.missed_at) - stolen50, "unit": "wakes",
-         "reference": f"{len(st50.missed_at)} late wakes ({st50.missed} cycles), {stolen50} of "
-                      f"them while the hypervisor took the core (/proc/stat steal); steal "
-                      f"{100 * steal50:.1f} % of the core's time in the run",
-         "ratio": (len(st50.missed_at) - stolen50) / max(len(st50.missed_at), 1)},
+                      f"{st50.late_percentile_ms(99.9):.1f} ms, max {st50.late_max_ms:.1f} ms "
+                      f"(reference max {rl['late_max_ms']:.1f} ms); young collection max "
+                      f"{st50.gc_ms_max:.2f} ms; {load}",
+         "ratio": st50.missed / rl["missed"] if rl["missed"] else ""},
+        {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: late cycles (with misses) "
+                   f"with no reference-loop miss at the same deadlines [{sched}]",
+         "value": n_late - at_ref, "unit": "late cycles",
+         "reference": f"{n_late} late cycles ({st50.missed} missed) in the spray loop, "
+                      f"{at_ref} of them at a miss of the reference's (same deadlines; it had "
+                      f"{n_ref_late} late cycles, {rl['missed']} missed; {ref_at_spray} of those "
+                      f"at a spray loop's)",
+         "ratio": (n_late - at_ref) / n_late if n_late else ""},
+        {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: late cycles with no "
+                   f"hypervisor steal on the loop's core [{sched}]",
+         "value": n_late - stolen50, "unit": "late cycles",
+         "reference": f"{stolen50} of the spray loop's {n_late} late cycles and {ref_stolen} of "
+                      f"the reference's {n_ref_late} while the hypervisor took the core "
+                      f"(/proc/stat steal); steal {100 * steal50:.1f} % of the core's time in "
+                      f"the run; {load}",
+         "ratio": (n_late - stolen50) / n_late if n_late else ""},
     ]
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import signal
 import sys
@@ -66,6 +67,14 @@ def spray_cmd(
                                   "stdout."),
     isoxml: bool = typer.Option(False, "--isoxml", help="With --log: also the as-applied "
                                 "record as an ISOXML TimeLog (<log>_taskdata/TASKDATA/)."),
+    realtime: bool = typer.Option(False, "--realtime", help="Run the loop under SCHED_FIFO "
+                                  "(--rt-priority) with its memory locked (needs root or "
+                                  "CAP_SYS_NICE + CAP_IPC_LOCK; otherwise a warning and normal "
+                                  "priority)."),
+    rt_priority: int = typer.Option(50, "--rt-priority", help="--realtime: SCHED_FIFO "
+                                    "priority 1-99."),
+    cpu: int = typer.Option(None, "--cpu", help="Pin the loop to this core (best: one kept "
+                            "free with isolcpus=)."),
 ) -> None:
     from orchardmap.cli.info import cli_errors
     from orchardmap.errors import InputError
@@ -79,6 +88,9 @@ def spray_cmd(
             raise InputError(f"--duration must be a positive number of seconds, got {duration}")
         if isoxml and log_path is None:
             raise InputError("--isoxml needs --log (the TimeLog is written beside it)")
+        if not 1 <= rt_priority <= 99:
+            raise InputError(f"--rt-priority must be 1..99, got {rt_priority}")
+        rt = {"realtime": realtime, "rt_priority": rt_priority, "cpu": cpu}
         if simulate is not None:
             from orchardmap.cli.spray_sim import print_scores, simulate_spray
 
@@ -86,19 +98,40 @@ def spray_cmd(
                                     rate_hz=rate_hz, log_path=log_path,
                                     valve_format=valve_format, hold_s=hold_s,
                                     min_speed=min_speed, jump_m=jump_m,
-                                    status_every=status_every, spray=_spray,
-                                    isoxml=isoxml)
+                                    status_every=status_every,
+                                    spray=functools.partial(_spray, **rt), isoxml=isoxml)
             print_scores(scores, json_out)
             return
         if gnss is None or valves is None:
             raise InputError("give --gnss and --valves (or --simulate SIMDIR)")
         summary = _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s,
-                         min_speed, jump_m, duration, status_every, isoxml=isoxml)
+                         min_speed, jump_m, duration, status_every, isoxml=isoxml, **rt)
     _print_summary(summary)
 
 
 def _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s, min_speed,
-           jump_m, duration, status_every, *, isoxml: bool = False) -> dict:
+           jump_m, duration, status_every, *, isoxml: bool = False, realtime: bool = False,
+           rt_priority: int = 50, cpu: int | None = None) -> dict:
+    rt = None
+    if realtime or cpu is not None:
+        # before any thread starts: the loop's threads inherit the policy and the core
+        from orchardmap.spray.realtime import enter_realtime
+
+        rt = enter_realtime(rt_priority if realtime else None, cpu, lock_memory=realtime)
+        for msg in rt.problems:
+            typer.secho(f"warning: {msg}", fg=typer.colors.YELLOW, err=True)
+    try:
+        return _spray_loop(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path,
+                           hold_s, min_speed, jump_m, duration, status_every, isoxml=isoxml)
+    finally:
+        if rt is not None:
+            from orchardmap.spray.realtime import leave_realtime
+
+            leave_realtime(rt)
+
+
+def _spray_loop(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s,
+                min_speed, jump_m, duration, status_every, *, isoxml: bool = False) -> dict:
     import logging
 
     from orchardmap.prescription import Prescription
@@ -152,8 +185,11 @@ def _spray(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hold_s, 
         st.cycle_ms.clear()
         typer.echo(("\r" + line + "\x1b[K") if tty else line, err=True, nl=not tty)
 
+    from orchardmap.spray.realtime import describe_scheduling
+
     typer.echo(f"spray: {rx_dir} ({rx.n_sections} nozzles), receiver {gspec.describe()}, "
-               f"valves {vspec.describe()} ({valve_format}) at {rate_hz:g} Hz", err=True)
+               f"valves {vspec.describe()} ({valve_format}) at {rate_hz:g} Hz; "
+               f"{describe_scheduling()}", err=True)
     link.start()
     try:
         st = loop.run(duration, on_cycle)

@@ -2,11 +2,13 @@
 
 Threads: the :class:`~orchardmap.record.gnss_link.GnssLink` receive thread (the same inputs,
 reconnects and warnings as ``orchardmap record``) updates a :class:`ReceiverFeed`; the loop
-thread wakes at a fixed rate on the monotonic clock, runs
-:meth:`~orchardmap.spray.controller.Controller.step` on the newest state, sends the message and
-hands the command to the as-applied record. A cycle's own latency (wake → message sent) is
-measured every cycle; a wake later than one period is a missed cycle (counted, the schedule
-skips ahead rather than bursting). On stop an all-off command is sent last.
+thread sleeps to each cycle's absolute deadline on the monotonic clock (:class:`Deadlines`),
+runs :meth:`~orchardmap.spray.controller.Controller.step` on the newest state, sends the message
+and hands the command to the as-applied record. A cycle's own latency (wake → message sent) is
+measured every cycle; a cycle whose command is not sent before the next cycle's deadline is a
+missed cycle (counted; a late wake sends the newest due command at once rather than a burst).
+On stop an all-off command is sent last. :func:`reference_loop` is the same schedule with
+empty cycles, the benchmark's measure of what the machine itself misses.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from orchardmap.spray.applied import AppliedLog
 from orchardmap.spray.controller import Command, Controller, ReceiverState
 
 __all__ = ["ReceiverFeed", "ValveSpec", "parse_receiver_spec", "parse_valve_spec",
-           "ValveOutput", "SprayLoop"]
+           "ValveOutput", "SprayLoop", "Deadlines", "reference_loop"]
 
 log = logging.getLogger(__name__)
 
@@ -260,11 +262,13 @@ class LoopStats:
     missed: int = 0
     last: Command | None = None
     cycle_ms: list[float] = field(default_factory=list)  # since the last status line
-    # how late each wake was (wake - its scheduled time): counts in 0.5 ms bins, the last bin
-    # everything from LATE_BINS_MS on; and the missed ones, (loop clock s, late s)
+    # how late each wake was (wake - its deadline): counts in 0.5 ms bins, the last bin
+    # everything from LATE_BINS_MS on; and for every cycle with misses, (loop clock s when its
+    # command was sent, s from the first missed deadline to then)
     late_hist: np.ndarray = field(default_factory=lambda: np.zeros(LATE_BINS, np.int64))
     late_max_ms: float = 0.0
     missed_at: list[tuple[float, float]] = field(default_factory=list)
+    gc_ms_max: float = 0.0  # the longest young-generation collection between two cycles
 
     def late_percentile_ms(self, q: float) -> float:
         """The ``q``-th percentile of the wake lateness (ms, to the 0.5 ms bin's top, at most the
@@ -309,44 +313,34 @@ class SprayLoop:
         self.stop_event = threading.Event()
 
     def run(self, duration_s: float | None = None,
-            on_cycle: Callable[[LoopStats], None] | None = None) -> LoopStats:
-        """Loop until :meth:`stop` (or ``duration_s``); the last message sent is all off."""
-        import gc
+            on_cycle: Callable[[LoopStats], None] | None = None, *,
+            t_start: float | None = None) -> LoopStats:
+        """Loop until :meth:`stop` (or ``duration_s``); the last message sent is all off.
+
+        Cycle ``k``'s deadline is ``t_start + k / rate_hz`` (see :class:`Deadlines`; default
+        ``t_start``: now, on the loop's clock); the loop sleeps to it, steps the controller,
+        sends and records."""
         import sys
 
-        period = self.ctrl.period_s
         st = self.stats
         encode = protocol.encode
+        sched = Deadlines(self.ctrl.period_s, self.clock, st, self.stop_event)
         # A woken loop thread gets the interpreter from a busy one within 0.5 ms instead of
-        # 5 ms; the objects alive at the start (modules, the prescription) are left out of
-        # the collector's passes, whose full sweeps over them took tens of milliseconds.
+        # 5 ms. The collector is off while the loop runs (see _quiet_gc); its young
+        # generations are collected once a second right after a send.
         switch = sys.getswitchinterval()
         sys.setswitchinterval(min(switch, 0.0005))
-        gc.collect()
-        gc.freeze()
-        t_start = self.clock()
-        t_next = t_start
+        gc_state = _quiet_gc()
+        every = max(int(round(1.0 / self.ctrl.period_s)), 1)
+        sched.start(t_start)
         try:
-            while not self.stop_event.is_set():
-                if duration_s is not None and t_next - t_start >= duration_s:
-                    break
-                wait = t_next - self.clock()
-                if wait > 0:
-                    self.stop_event.wait(wait)
-                t0 = self.clock()
-                late = t0 - t_next
-                st.late_hist[min(max(int(late * (1e3 / LATE_BIN_MS)), 0), LATE_BINS - 1)] += 1
-                if late * 1e3 > st.late_max_ms:
-                    st.late_max_ms = late * 1e3
-                if late > period:  # slept through at least one whole cycle
-                    skipped = int(late / period)
-                    st.missed += skipped
-                    st.missed_at.append((t0, late))
-                    t_next += skipped * period
+            while sched.sleep(duration_s):
+                t0 = sched.t_wake
                 cmd = self.ctrl.step(self.feed.state, t0, time.time())
                 self.out.send(encode(self.fmt, cmd.time_s, cmd.seq, cmd.flow_l_min, cmd.on))
-                cycle_ms = (self.clock() - t0) * 1e3
-                st.cycles += 1
+                t_sent = self.clock()
+                sched.sent(t_sent)
+                cycle_ms = (t_sent - t0) * 1e3
                 st.seq = cmd.seq
                 st.last = cmd
                 st.cycle_ms.append(cycle_ms)
@@ -354,10 +348,11 @@ class SprayLoop:
                     self.record.add(cmd, cycle_ms)
                 if on_cycle is not None:
                     on_cycle(st)
-                t_next += period
+                if st.cycles % every == 0:
+                    _young_gc(st, self.clock)
         finally:
             self._all_off()
-            gc.unfreeze()
+            _restore_gc(gc_state)
             sys.setswitchinterval(switch)
         if self.record is not None:
             self.record.missed = st.missed
@@ -371,6 +366,174 @@ class SprayLoop:
 
     def stop(self) -> None:
         self.stop_event.set()
+
+
+class Deadlines:
+    """The loop's schedule: cycle ``k`` is due at ``t_start + k * period_s`` (computed from the
+    start, never accumulated, so the schedule does not drift), and its command must be sent
+    before cycle ``k + 1``'s deadline.
+
+    :meth:`sleep` sleeps to the next due deadline (an absolute ``clock_nanosleep`` on the
+    monotonic clock where the loop runs on it). A wake past one or more deadlines sends the
+    newest due cycle's command at once and the next one on its own deadline (no burst of
+    catch-up commands). **Missed cycle**: a cycle whose command was not sent before the next
+    cycle's deadline: the cycles skipped by a late wake, and a cycle whose send completed after
+    the next deadline. Counted in ``stats.missed``; ``stats.missed_at`` keeps, for each cycle
+    with misses, when it was sent and how long after the first missed deadline.
+
+    Used by :class:`SprayLoop` and by :func:`reference_loop` alike."""
+
+    def __init__(self, period_s: float, clock: Callable[[], float], stats: LoopStats,
+                 stop_event: threading.Event) -> None:
+        self.period_s = float(period_s)
+        self.clock = clock
+        self.st = stats
+        self.stop_event = stop_event
+        self.k = 0  # the next cycle to run
+        self.k_run = 0  # the cycle being run (after sleep)
+        self.t_due = 0.0  # the first deadline since the last send (after sleep)
+        self.t_wake = 0.0
+        self._sleep_until = _absolute_sleep() if clock is time.monotonic else None
+        self.t_start = math.nan
+
+    def start(self, t_start: float | None = None) -> None:
+        """Cycle 0 is due at ``t_start`` (default: now)."""
+        self.t_start = self.clock() if t_start is None else float(t_start)
+
+    def sleep(self, duration_s: float | None = None) -> bool:
+        """Sleep to the next deadline; False when stopped or ``duration_s`` is over."""
+        p = self.period_s
+        t_due = self.t_start + self.k * p
+        if self.stop_event.is_set() or (duration_s is not None
+                                        and self.k * p >= duration_s):
+            return False
+        while True:
+            wait = t_due - self.clock()
+            if wait <= 0.0:
+                break
+            if wait > 0.1:  # a long period: stay responsive to stop()
+                if self.stop_event.wait(wait - 0.05):
+                    return False
+            elif self._sleep_until is not None:
+                self._sleep_until(t_due)
+            else:
+                time.sleep(wait)
+        t = self.clock()
+        st = self.st
+        late = t - t_due
+        st.late_hist[min(max(int(late * (1e3 / LATE_BIN_MS)), 0), LATE_BINS - 1)] += 1
+        if late * 1e3 > st.late_max_ms:
+            st.late_max_ms = late * 1e3
+        # the newest cycle whose deadline has passed (a late wake skips the ones before it)
+        self.k_run = max(self.k, int((t - self.t_start) / p))
+        self.t_due = t_due
+        self.t_wake = t
+        return True
+
+    def sent(self, t_sent: float) -> None:
+        """The command of the cycle :meth:`sleep` woke for was sent at ``t_sent``."""
+        st = self.st
+        missed = self.k_run - self.k
+        if t_sent >= self.t_start + (self.k_run + 1) * self.period_s:
+            missed += 1
+        if missed:
+            st.missed += missed
+            st.missed_at.append((t_sent, t_sent - self.t_due))
+        st.cycles += 1
+        self.k = self.k_run + 1
+
+
+def _absolute_sleep() -> Callable[[float], None] | None:
+    """``sleep_until(t)``: ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` to ``t``
+    (``time.monotonic`` seconds; the interpreter lock is released while asleep, the
+    ``timespec`` is allocated once); None where libc has no such call."""
+    import ctypes
+    import ctypes.util
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+        fn = libc.clock_nanosleep
+    except (OSError, AttributeError):
+        return None
+
+    class Timespec(ctypes.Structure):
+        _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+    fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(Timespec), ctypes.c_void_p]
+    fn.restype = ctypes.c_int
+    ts = Timespec()
+    ref = ctypes.byref(ts)
+    clock_monotonic, timer_abstime = time.CLOCK_MONOTONIC, 1
+
+    def sleep_until(t_s: float) -> None:
+        ns = int(t_s * 1e9)
+        ts.tv_sec, ts.tv_nsec = divmod(ns, 1_000_000_000)
+        fn(clock_monotonic, timer_abstime, ref, None)  # EINTR: the caller re-checks the time
+
+    return sleep_until
+
+
+def _quiet_gc() -> tuple[bool, tuple[int, int, int]]:
+    """No automatic collection while the loop runs: the objects alive at its start (modules,
+    the prescription) are frozen out of the collector, whose full passes over them took tens
+    of milliseconds, and the automatic collection any thread's allocations could start, at
+    any moment, is off. Returns what :func:`_restore_gc` puts back."""
+    import gc
+
+    state = (gc.isenabled(), gc.get_threshold())
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    return state
+
+
+def _young_gc(st: LoopStats, clock: Callable[[], float]) -> None:
+    """Collect the young generations (what the loop's cycles and the other threads made since
+    the last pass: small) in the slack right after a send; the longest pass is kept."""
+    import gc
+
+    t = clock()
+    gc.collect(1)
+    ms = (clock() - t) * 1e3
+    if ms > st.gc_ms_max:
+        st.gc_ms_max = ms
+
+
+def _restore_gc(state: tuple[bool, tuple[int, int, int]]) -> None:
+    import gc
+
+    gc.unfreeze()
+    gc.set_threshold(*state[1])
+    if state[0]:
+        gc.enable()
+
+
+def reference_loop(rate_hz: float, duration_s: float, t_start: float | None = None
+                   ) -> LoopStats:
+    """The spray loop with nothing in its cycles: the same :class:`Deadlines` (sleep to
+    absolute deadlines, the same missed-cycle rule), the same collector settings, run in the
+    calling thread at its scheduling. What it misses, the machine missed: run beside the spray
+    loop (same priority, same cores), it tells the host's stalls from the loop's own.
+    ``t_start`` (monotonic s, default now) places its deadlines, e.g. half a period off the
+    spray loop's."""
+    st = LoopStats()
+    stop = threading.Event()
+    sched = Deadlines(1.0 / rate_hz, time.monotonic, st, stop)
+    gc_state = _quiet_gc()
+    every = max(int(round(rate_hz)), 1)
+    clock = time.monotonic
+    sched.start(t_start)
+    try:
+        while sched.sleep(duration_s):
+            sched.sent(clock())
+            if st.cycles % every == 0:
+                _young_gc(st, clock)
+    finally:
+        _restore_gc(gc_state)
+    return st
 
 
 def open_link(spec: GnssSpec, feed: ReceiverFeed, on_event) -> GnssLink:
