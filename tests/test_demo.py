@@ -14,9 +14,10 @@ from orchardmap.cli.app import app
 @pytest.fixture(scope="module")
 def demo_run(sim_small, tmp_path_factory):
     """One ``orchardmap demo`` on the session's small drive, shared by every test here (the
-    demo is the suite's slowest single step): its folder, printed output and summary."""
+    demo is the suite's slowest single step): its folder, printed output and summary. It also
+    writes the cloud (``--cloud``), which the evaluation of it from the file is held to."""
     out = tmp_path_factory.mktemp("demo") / "demo"
-    res = CliRunner().invoke(app, ["demo", str(out), "--drive", str(sim_small)],
+    res = CliRunner().invoke(app, ["demo", str(out), "--drive", str(sim_small), "--cloud"],
                              env={"COLUMNS": "200"})
     assert res.exit_code == 0, res.output
     summary = json.loads((out / "summary.json").read_text())
@@ -87,7 +88,15 @@ def test_evaluate_command_json(demo_out, sim_small):
                                  str(res["paths"]["cloud"]), "--json"])
     assert r.exit_code == 0, r.output
     s = json.loads(r.output)
-    assert s["improved"]["rmse_m"] == pytest.approx(res["summary"]["improved"]["rmse_m"])
+    # the demo took the build's points in memory (float64 row frame), the file holds them as
+    # millimetres in UTM: the same trees, heights within about a millimetre
+    d = res["summary"]
+    assert d["inputs"]["points"] == "in memory, from the build"
+    assert d["height_source"] == s["height_source"] == "points"
+    for method in ("paper", "improved"):
+        assert s[method]["n"] == d[method]["n"]
+        assert s[method]["rmse_m"] == pytest.approx(d[method]["rmse_m"], abs=1e-3)
+        assert s[method]["rmse_m"] != d[method]["rmse_m"]  # two paths, not one read twice
     assert s["paper"]["n"] == 11 and "abs_error_deg" in s["row_angle"]
     ra = s["row_angle"]
     assert ra["sem_deg"] == pytest.approx(ra["sd_deg"] / 3 ** 0.5)
@@ -113,7 +122,7 @@ def test_demo_command_prints_the_summary_and_the_report_path(demo_run):
     # benchmark (benchmarks/bench_demo.py) and by hand
     folder, out, _ = demo_run
     for text in ("paper", "improved", "voxel size", "row angle", "simulated truth 12.750°",
-                 "prescription (tower airblast", "report:"):
+                 "prescription (tower airblast", "report:", "point cloud:", "CPU s)"):
         assert text in out
     flat = " ".join(out.split())
     for text in ("per-row SD", "standard error of the mean",

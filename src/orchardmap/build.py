@@ -686,6 +686,17 @@ class _CloudWriter:
         self._w.close()
 
 
+class _Tee:
+    """The points file and a point sink, fed the same points in the same order."""
+
+    def __init__(self, *sinks) -> None:
+        self.sinks = sinks
+
+    def write(self, *args) -> None:
+        for s in self.sinks:
+            s.write(*args)
+
+
 @dataclass
 class _Taken:
     """A frame the intake let through: its firings' GNSS times, the range filter's mask,
@@ -1222,6 +1233,7 @@ def run_build(
     overlap: bool = True,
     register_to: str | os.PathLike[str] | None = None,
     register_window_s: float | None = None,
+    point_sink: Any = None,
 ) -> BuildResult:
     """Build voxel map(s) from a drive.
 
@@ -1264,6 +1276,9 @@ def run_build(
         ``register_window_s`` (default :data:`orchardmap.registration.DEFAULT_WINDOW_S`), by the
         translation that puts its points on the reference (:mod:`orchardmap.registration`; one
         extra pass over the drive without rays). The summary gains ``registration``.
+    point_sink : object, optional
+        Also receives every kept georeferenced point, as the points file does (see
+        :func:`accumulate_drive`; e.g. :class:`orchardmap.evaluate.PointFeed`).
 
     Returns
     -------
@@ -1288,12 +1303,12 @@ def run_build(
                           max_frames=max_frames, two_pass_sample=two_pass_sample,
                           time_windows_s=time_windows_s, gnss_track=gnss_track,
                           overlap=overlap, register_to=register_to,
-                          register_window_s=register_window_s)
+                          register_window_s=register_window_s, point_sink=point_sink)
 
 
 def _run_build(scan_path, *, config, nmea_path, map_paths, points_path, truth_dir, progress,
                max_frames, two_pass_sample, time_windows_s, gnss_track, overlap, register_to,
-               register_window_s) -> BuildResult:
+               register_window_s, point_sink=None) -> BuildResult:
     offsets = reg_summary = None
     if register_to is not None:
         from orchardmap.registration import DEFAULT_WINDOW_S, register_drive
@@ -1307,7 +1322,7 @@ def _run_build(scan_path, *, config, nmea_path, map_paths, points_path, truth_di
         truth_dir=truth_dir, progress=progress, max_frames=max_frames,
         two_pass_sample=two_pass_sample, time_windows_s=time_windows_s, gnss_track=gnss_track,
         overlap=overlap,
-        pose_offsets=offsets,
+        pose_offsets=offsets, point_sink=point_sink,
     )
     if reg_summary is not None:
         sums.summary["registration"] = reg_summary
@@ -1334,10 +1349,11 @@ def accumulate_drive(
     """The streaming part of :func:`run_build` (same parameters but ``map_paths``): the
     drive's (or its time windows') sums, before any voxel is dropped. ``pose_offsets``
     (:class:`orchardmap.registration.PoseOffsets`) moves the trajectory's positions before
-    anything is georeferenced; ``point_sink`` (an object with the points file's ``write``)
-    receives every kept georeferenced point. ``overlap`` runs the ray walk and the points file
-    on threads of their own (off by default here: a time chunk runs in a worker process of a
-    pool that fills the cores already)."""
+    anything is georeferenced; ``point_sink`` (an object with the points file's ``write``,
+    and optionally ``begin(origin, row_angle_deg)``, called once the grid is known) receives
+    every kept georeferenced point, beside the points file if one is written. ``overlap``
+    runs the ray walk and the points file on threads of their own (off by default here: a
+    time chunk runs in a worker process of a pool that fills the cores already)."""
     from orchardmap.ground import GroundTracker
     from orchardmap.io.scan import open_scan
     from orchardmap.terrain import TerrainAccumulator
@@ -1459,6 +1475,10 @@ def accumulate_drive(
         if points_path
         else None
     )
+    if point_sink is not None and hasattr(point_sink, "begin"):
+        point_sink.begin(traj.origin, row_angle)
+    if point_sink is not None and writer is not None:
+        point_sink = _Tee(writer, point_sink)
     samplers = {1: TileSampler(two_pass_sample), -1: TileSampler(two_pass_sample)}
     rmax = cfg.range_filter.max_m
     t_lo, t_hi = traj.time_range_s

@@ -4,8 +4,9 @@ and end with a prescription (the tower sprayer's, from the 0.1 m map).
 The simulator's ``demo`` preset (or another) is run through the whole pipeline — RS-16 packets
 and NMEA in a pcap, decoding, georeferencing, ground split, voxels, tree heights and the
 report — end to end, on both cores of a small machine: the simulator casts rays in its worker
-pool, the build walks the rays and writes the cloud on threads of their own, and while this
-process evaluates the cloud a second one draws the figures that need only the maps and the
+pool; the build walks the rays on a thread of its own and hands its points, in memory, to the
+height accumulator on another (no point-cloud file unless asked for); while this process
+finishes the evaluation a second one draws the figures that need only the maps and the
 drive, then writes the prescription. The ``demo`` drive (3 rows of 24 trees, both alleys
 between them, about 85 s) is long enough that its figures are the tool's, not the noise of a
 few trees: the field sheet's own row-bearing uncertainty is a few hundredths of a degree and
@@ -28,8 +29,9 @@ VOXEL_SIZES_M = (0.1, 0.25, 0.5)
 #: Sizes whose maps get the ray sums: the report's density figure reads the 0.25 m map; at
 #: 0.1 m the walk costs four times the 0.25 m one and the demo reads no density from it.
 RAY_VOXEL_M = (0.25,)
-#: The demo's point cloud is uncompressed LAS: the evaluation reads back every point the build
-#: wrote, and LAZ's compression and decompression were a third of both steps' CPU time.
+#: The demo's point cloud, written only when asked for (``cloud=True``): the evaluation takes
+#: the build's points in memory while the build runs (``orchardmap.evaluate.PointFeed``);
+#: uncompressed LAS, since LAZ's compression was a third of the writer's CPU time.
 CLOUD_NAME = "cloud.las"
 
 
@@ -81,13 +83,14 @@ def run_demo(
     report: bool = True,
     sim_dir: str | Path | None = None,
     step: Callable[[str], Callable[[int, int], None]] | None = None,
+    cloud: bool = False,
 ) -> dict:
     """Simulate → build (three voxel sizes, one pass) → evaluate → report.
 
     Parameters
     ----------
     outdir : path
-        Output folder: ``sim/`` (the drive), ``build/`` (maps, cloud), ``report/``.
+        Output folder: ``sim/`` (the drive), ``build/`` (maps; the cloud if asked), ``report/``.
     preset, seed : str, int
         Simulator preset and seed.
     attitude : str, optional
@@ -98,20 +101,23 @@ def run_demo(
         Use this existing simulated drive instead of simulating one.
     step : callable, optional
         ``step(name)`` returns a ``progress(done, total)`` callback for that step (progress bars).
+    cloud : bool
+        Also write the georeferenced point cloud (``build/cloud.las``, about 630 MB for the
+        ``demo`` drive). The evaluation does not read it: it takes the points in memory.
 
     Returns
     -------
     dict
         ``summary`` (the evaluation JSON plus ``timing_s``, wall seconds per step, and
         ``timing_cpu_s``, CPU seconds per step; also written to ``outdir/summary.json``),
-        ``report`` path (if drawn), ``paths`` (sim, maps, cloud).
+        ``report`` path (if drawn), ``paths`` (sim, maps, cloud or None).
     """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     from orchardmap.build import map_path_for, run_build
     from orchardmap.config import load_config
-    from orchardmap.report.make import draw_map_figures, evaluate_and_report
+    from orchardmap.report.make import draw_map_figures, evaluate_and_report, point_feed
     from orchardmap.simulate.drive import simulate_drive
     from orchardmap.simulate.presets import preset as sim_preset
 
@@ -146,13 +152,9 @@ def run_demo(
     bcfg = load_config(None, overrides)
     build_dir.mkdir(parents=True, exist_ok=True)
     paths = {v: map_path_for(build_dir / "map.parquet", v, True) for v in VOXEL_SIZES_M}
-    cloud = build_dir / CLOUD_NAME
+    cloud_path = build_dir / CLOUD_NAME if cloud else None
+    trees_csv, scan = sim_dir / "trees.csv", sim_dir / "scan.pcap"
     bprog = progress("build")
-    res = run_build(sim_dir / "scan.pcap", config=bcfg, map_paths=paths, points_path=cloud,
-                    truth_dir=sim_dir,
-                    progress=(lambda n, _b: bprog(n, 0)) if bprog is not None else None)
-    step_done("build")
-
     eprog = progress("evaluate")
     done = [0]
 
@@ -161,11 +163,21 @@ def run_demo(
         if eprog is not None:
             eprog(done[0], 0)
 
+    # the heights are accumulated from the build's points on a thread of their own while the
+    # build runs (no points file written and read back)
+    feed = point_feed(trees_csv, progress=on_points)
+    res = run_build(scan, config=bcfg, map_paths=paths, points_path=cloud_path,
+                    truth_dir=sim_dir, point_sink=feed,
+                    progress=(lambda n, _b: bprog(n, 0)) if bprog is not None else None)
+    step_done("build")
+    w0 = time.perf_counter()
+    feed.close()
+    feed_wait_s = time.perf_counter() - w0
+
     maps = [{"path": paths[v], "build_s": round(timing["build"], 2), "build_shared": True}
             for v in VOXEL_SIZES_M]
     report_dir = out / "report" if report else None
-    trees_csv, scan = sim_dir / "trees.csv", sim_dir / "scan.pcap"
-    # The evaluation reads the cloud on this core; a second process draws the figures that
+    # The evaluation ends on this core; a second process draws the figures that
     # need only the maps and the drive, then writes the prescription (from the 0.1 m map).
     # Both run while the evaluation does; their CPU seconds are added to their steps.
     side_cpu: dict[str, float] = {}
@@ -181,9 +193,8 @@ def run_demo(
             return d
 
         rx_prog = progress("prescribe")
-        ev = evaluate_and_report(paths[0.25], trees_csv, points_path=cloud, scan_path=scan,
+        ev = evaluate_and_report(paths[0.25], trees_csv, feed=feed, scan_path=scan,
                                  truth_dir=sim_dir, maps=maps, outdir=report_dir,
-                                 progress=on_points,
                                  predrawn=predrawn if figs is not None else None)
         step_done("evaluate_and_report")
         if rx_prog is not None:
@@ -209,13 +220,17 @@ def run_demo(
     # of which the second process's (drawn beside the evaluation: the step's wall time on
     # free cores is about the larger of the two shares)
     summary["timing_side_cpu_s"] = {k: round(v, 2) for k, v in side_cpu.items()}
+    # the height accumulator's thread, which ran beside the build (its CPU is in the build's
+    # step), and how long the evaluation waited for it after the build had ended
+    summary["timing_point_feed"] = {"points": feed.points, "thread_cpu_s": round(feed.cpu_s, 2),
+                                    "wait_after_build_s": round(feed_wait_s, 2)}
     summary["build"] = {k: res.summary.get(k) for k in ("row_angle_deg", "passes", "attitude",
                                                         "truth", "time")}
     summary["drive"] = _drive_info(sim_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     return {"summary": summary, "report": ev.get("report"),
-            "paths": {"sim": sim_dir, "maps": paths, "cloud": cloud, "rx": out / "rx"}}
+            "paths": {"sim": sim_dir, "maps": paths, "cloud": cloud_path, "rx": out / "rx"}}
 
 
 def _timed(fn, *args, **kwargs):

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +57,7 @@ __all__ = [
     "map_geo",
     "read_trees",
     "iter_laz_row_frame",
+    "PointFeed",
     "TreeHeightAccumulator",
     "tree_heights",
     "voxel_tree_heights",
@@ -1313,6 +1315,129 @@ def detection_metrics(trees: Trees, inv, radius_m: float | None = None) -> tuple
     return metrics, per_tree
 
 
+# --------------------------------------------------------------------------- points in memory
+
+
+class PointFeed:
+    """The build's points handed to the height accumulator as they are georeferenced, instead
+    of through a points file: the build calls :meth:`begin` once its grid is known and then
+    :meth:`write` with every kept point, in frame order (the interface of the build's points
+    file; ``run_build(point_sink=...)``), and the accumulator works on a thread of its own
+    while the build goes on. Chunks of ``chunk_points`` points in the build's order reach the
+    accumulator as a points file's chunks would (:func:`iter_laz_row_frame`), so the reservoirs
+    draw the same keys; the coordinates are the build's float64 row frame, not the file's
+    millimetres in UTM read back (the heights differ from a file's by about a millimetre).
+
+    Parameters
+    ----------
+    trees_path : path
+        The field sheet (read in the build's frame at :meth:`begin`).
+    params : HeightParams
+    n_passes : int
+        As :class:`TreeHeightAccumulator`'s.
+    on_trees : callable, optional
+        ``on_trees(trees)`` at :meth:`begin` returns a ``chunk -> None`` callback called with
+        every chunk (a :class:`_Chunk`), before the accumulator sees it (figure samples).
+    progress : callable, optional
+        Called with the number of points in each chunk once accumulated.
+    """
+
+    def __init__(self, trees_path: str | Path, params: HeightParams | None = None, *,
+                 n_passes: int = 0, on_trees=None, progress=None,
+                 chunk_points: int = 2_000_000, depth: int = 2) -> None:
+        self.trees_path = Path(trees_path)
+        self.params = params or HeightParams()
+        self.n_passes, self.on_trees, self.progress = int(n_passes), on_trees, progress
+        self.chunk_points, self.depth = int(chunk_points), int(depth)
+        self.geo: MapGeo | None = None
+        self.trees: Trees | None = None
+        self.acc: TreeHeightAccumulator | None = None
+        self.points = 0
+        self.cpu_s = 0.0  # the accumulating thread's CPU seconds, once closed
+        self._parts: list[tuple] = []
+        self._buffered = 0
+        self._thread = None
+        self._error: BaseException | None = None
+
+    def begin(self, origin, row_angle_deg: float) -> None:
+        """The build's grid: origin ``(lat, lon, h)`` (degrees, ellipsoidal m) and row bearing
+        (degrees). Reads the field sheet in that frame and starts the accumulating thread."""
+        import queue
+        import threading
+
+        self.geo = MapGeo(float(origin[0]), float(origin[1]), float(origin[2]),
+                          float(row_angle_deg))
+        self.trees = read_trees(self.trees_path, self.geo)
+        self.acc = TreeHeightAccumulator(self.trees, self.params, n_passes=self.n_passes)
+        self.chunk_callback = self.on_trees(self.trees) if self.on_trees is not None else None
+        self._q: queue.Queue = queue.Queue(maxsize=self.depth)
+        self._thread = threading.Thread(target=self._run, name="orchardmap-point-feed",
+                                        daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            c = self._q.get()
+            if c is None:
+                break
+            if self._error is not None:
+                continue
+            try:
+                if self.chunk_callback is not None:
+                    self.chunk_callback(c)
+                self.acc.feed(c.x_m, c.y_m, c.z_m, c.ground, c.pass_id)
+                if self.progress is not None:
+                    self.progress(c.x_m.size)
+            except BaseException as exc:  # raised again by write() or close()
+                self._error = exc
+        self.cpu_s = time.thread_time()
+
+    def write(self, xyz_row, pts, time_s, is_ground, pass_id) -> None:
+        """Kept points of one frame: ``xyz_row`` (N, 3) float64 row frame (m), ``time_s`` (N,)
+        UTC s, ``is_ground`` (N,) bool, ``pass_id`` (N,); ``pts`` (the records) is not read."""
+        if self._thread is None:
+            raise RuntimeError("PointFeed.write before begin")
+        if self._error is not None:
+            self.close()
+        n = int(xyz_row.shape[0])
+        if n == 0:
+            return
+        self._parts.append((xyz_row, np.asarray(time_s, np.float64),
+                            np.asarray(is_ground, bool), np.asarray(pass_id, np.uint16)))
+        self._buffered += n
+        self.points += n
+        while self._buffered >= self.chunk_points:
+            self._emit(self.chunk_points)
+
+    def _emit(self, n: int) -> None:
+        """Cut the first ``n`` buffered points into a chunk and queue it."""
+        from orchardmap.io.pointfile import utc2gps_adjusted
+
+        xyz = np.concatenate([p[0] for p in self._parts])
+        t = np.concatenate([p[1] for p in self._parts])
+        g = np.concatenate([p[2] for p in self._parts])
+        pid = np.concatenate([p[3] for p in self._parts])
+        rest = xyz.shape[0] - n
+        self._parts = [(xyz[n:], t[n:], g[n:], pid[n:])] if rest else []
+        self._buffered = rest
+        self._q.put(_Chunk(x_m=np.ascontiguousarray(xyz[:n, 0]),
+                           y_m=np.ascontiguousarray(xyz[:n, 1]),
+                           z_m=np.ascontiguousarray(xyz[:n, 2]), ground=g[:n],
+                           pass_id=pid[:n], gps_time=utc2gps_adjusted(t[:n])))
+
+    def close(self) -> None:
+        """Hand over the last points and wait for the accumulator; raise its first error."""
+        if self._thread is not None:
+            if self._buffered and self._error is None:
+                self._emit(self._buffered)
+            self._q.put(None)
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+
 # --------------------------------------------------------------------------- one call
 
 
@@ -1366,6 +1491,7 @@ def evaluate(
     progress=None,
     detect: bool = True,
     detect_map_path: str | Path | None = None,
+    feed: PointFeed | None = None,
 ) -> Evaluation:
     """Score a map against a field sheet (and its point cloud, when given).
 
@@ -1400,6 +1526,9 @@ def evaluate(
         :func:`detection_metrics`).
     detect_map_path : path, optional
         The map to find the trees in (default ``map_path``; a 0.1 m map finds trunks best).
+    feed : PointFeed, optional
+        The build's points, already accumulated while the map was built (instead of
+        ``points_path``; closed here). Its frame must be the map's.
 
     Returns
     -------
@@ -1407,13 +1536,26 @@ def evaluate(
     """
     meta = read_map_meta(map_path)
     geo = map_geo(meta)
+    if feed is not None:
+        feed.close()
+        fg = feed.geo
+        if fg is None or (fg.lat0_deg, fg.lon0_deg, fg.h0_m, fg.row_angle_deg) != (
+                geo.lat0_deg, geo.lon0_deg, geo.h0_m, geo.row_angle_deg):
+            raise InputError(f"{map_path}: the points fed were not in this map's frame "
+                             "(origin/row angle differ)")
+        trees = feed.trees
     if trees is None:
         trees = read_trees(trees_path, geo)
     voxels = read_map_voxels(map_path)
     per_tree: dict[str, np.ndarray] = {"height_m": trees.height_m}
     source = "voxels"
     ground_z = None
-    if points_path is not None:
+    if feed is not None:
+        res = feed.acc.result()
+        per_tree.update(res)
+        source = "points"
+        ground_z = res["ground_z_m"]
+    elif points_path is not None:
         acc = TreeHeightAccumulator(trees, params, n_passes=n_passes)
         for chunk in _read_ahead(iter_laz_row_frame(points_path, geo), on_chunk):
             acc.feed(chunk.x_m, chunk.y_m, chunk.z_m, chunk.ground, chunk.pass_id)
@@ -1423,8 +1565,9 @@ def evaluate(
         per_tree.update(res)
         source = "points"
         ground_z = res["ground_z_m"]
-    ground_source = "points" if points_path is not None else "lowest voxel"
-    if points_path is None:
+    from_points = points_path is not None or feed is not None
+    ground_source = "points" if from_points else "lowest voxel"
+    if not from_points:
         ground_z = map_ground_at_roots(map_path, trees)
         if ground_z is not None:
             ground_source = "map terrain"
@@ -1434,7 +1577,7 @@ def evaluate(
                         "the lowest voxel of each crown footprint (rebuild for the ground)",
                         map_path)
     vox = voxel_tree_heights(voxels, geo.voxel_m or 0.25, trees, ground_z, params)
-    if points_path is None:
+    if not from_points:
         per_tree["paper_m"] = vox["paper_m"]
         if ground_source == "map terrain":
             # the crown core over the trunk, on the map's own ground
@@ -1468,6 +1611,7 @@ def evaluate(
         per_tree.update(det)
     ra = row_angle_check(trees, geo.row_angle_deg)
     inputs = {"map": str(map_path), "trees": str(trees_path),
-              "points": str(points_path) if points_path else None,
+              "points": (str(points_path) if points_path else
+                         "in memory, from the build" if feed is not None else None),
               "voxel_m": geo.voxel_m, "params": params.__dict__}
     return Evaluation(metrics, per_tree, ra, trees, geo, meta, inputs, inv)

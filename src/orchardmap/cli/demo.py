@@ -20,6 +20,8 @@ Examples:
   orchardmap demo out/paper --preset paper --seed 2 --json
 
   orchardmap demo out/again --drive out/demo/sim
+
+  orchardmap demo out/demo --cloud    # also write build/cloud.las (about 630 MB)
 """
 
 
@@ -37,6 +39,9 @@ def demo(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
     drive: Path = typer.Option(None, "--drive", help="Use this simulated drive (an "
                                "`orchardmap simulate` folder) instead of simulating one."),
+    cloud: bool = typer.Option(False, "--cloud", help="Also write the georeferenced point "
+                               "cloud as OUTDIR/build/cloud.las (the evaluation takes the "
+                               "points in memory and does not need it)."),
 ) -> None:
     import os
 
@@ -65,15 +70,15 @@ def demo(
                 return update
 
             out = run_demo(outdir, preset=preset, seed=seed, attitude=attitude, step=step,
-                           sim_dir=drive)
+                           sim_dir=drive, cloud=cloud)
         s = out["summary"]
         if as_json:
             typer.echo(json.dumps(s, indent=2, default=str))
             return
-        _print(s, out.get("report"))
+        _print(s, out.get("report"), out["paths"].get("cloud"))
 
 
-def _print(s: dict, report) -> None:
+def _print(s: dict, report, cloud=None) -> None:
     from rich.console import Console
     from rich.table import Table
 
@@ -115,6 +120,11 @@ def _print(s: dict, report) -> None:
     if d.get("rows"):
         con.print(f"drive: preset {d['preset']} (seed {d['seed']}), {d['rows']} rows x "
                   f"{d['trees_per_row']} trees, {d['duration_s']:.0f} s")
-    con.print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in tm.items()))
+    # wall and CPU seconds per step: on a loaded machine the wall time is what else runs
+    cpu = s.get("timing_cpu_s") or {}
+    con.print("time: " + ", ".join(
+        f"{k} {v:.1f} s" + (f" ({cpu[k]:.1f} CPU s)" if k in cpu else "") for k, v in tm.items()))
+    if cloud:
+        con.print(f"point cloud: {cloud}")
     if report:
         con.print(f"report: {report}")

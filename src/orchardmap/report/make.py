@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["FigureSampler", "pass_paths_x", "pass_directions", "make_report", "map_figures",
-           "draw_map_figures", "evaluate_and_report"]
+           "draw_map_figures", "evaluate_and_report", "point_feed"]
 
 log = logging.getLogger(__name__)
 
@@ -407,6 +407,26 @@ def _density_figure(maps, figs, notes, figdir, y_win, rx, mid_row) -> None:
         x_range_m=(rx - 1.5, rx + 1.5))
 
 
+#: Passes whose per-pass heights the report's Fig. 13 panel reads (ids at or above: ignored).
+REPORT_PASSES = 128
+
+
+def _sampler_for(trees) -> FigureSampler:
+    """Fig. 9's sample: the middle row's points."""
+    row_x = list(trees.row_centres_x().values())
+    return FigureSampler(row_x[len(row_x) // 2])
+
+
+def point_feed(trees_path: str | Path, params=None, progress=None):
+    """A :class:`~orchardmap.evaluate.PointFeed` for :func:`evaluate_and_report` (``feed``):
+    the build's points scored and sampled for the figures while the build runs
+    (``run_build(point_sink=...)``), with no points file in between."""
+    from orchardmap.evaluate import PointFeed
+
+    return PointFeed(trees_path, params, n_passes=REPORT_PASSES, on_trees=_sampler_for,
+                     progress=progress)
+
+
 def evaluate_and_report(
     map_path: str | Path,
     trees_path: str | Path,
@@ -419,6 +439,7 @@ def evaluate_and_report(
     params=None,
     progress=None,
     predrawn: Callable[[], dict] | None = None,
+    feed=None,
 ) -> dict:
     """Evaluate a map, run the voxel-size study, and (with ``outdir``) draw the report.
 
@@ -441,6 +462,9 @@ def evaluate_and_report(
     predrawn : callable, optional
         Returns :func:`draw_map_figures` of the same inputs and ``outdir``, drawn elsewhere
         while this evaluates (called once the evaluation is done).
+    feed : PointFeed, optional
+        The build's points, accumulated while it ran (:func:`point_feed`), instead of
+        ``points_path``.
 
     Returns
     -------
@@ -467,17 +491,20 @@ def evaluate_and_report(
         _, x, y = track_row
         ok = np.isfinite(x) & np.isfinite(y)
         path_xy = (x[ok], y[ok])
-    trees = read_trees(trees_path, geo)
-    row_x = list(trees.row_centres_x().values())
-    sampler = FigureSampler(row_x[len(row_x) // 2])
+    if feed is not None:
+        trees, sampler = feed.trees, feed.chunk_callback
+    else:
+        trees = read_trees(trees_path, geo)
+        sampler = _sampler_for(trees)
     # the trees are found in the finest map at hand (trunks show best at 0.1 m)
     finest = min(maps or [{"path": map_path}],
                  key=lambda m: float(read_map_meta(m["path"]).get("voxel_m") or 1e9))["path"]
     res = evaluate(map_path, trees_path, points_path, trees=trees, params=params,
                    detect_map_path=finest,
                    path_xy_m=path_xy,
-                   n_passes=128 if points_path is not None else 0,
-                   on_chunk=sampler if points_path is not None else None, progress=progress)
+                   n_passes=REPORT_PASSES if points_path is not None else 0,
+                   on_chunk=sampler if points_path is not None else None, progress=progress,
+                   feed=feed)
     truth, gaps = _truth_gaps(truth_dir, geo)
     vs_truth = None
     if truth is not None:
@@ -497,7 +524,8 @@ def evaluate_and_report(
     if outdir is not None:
         drawn = predrawn() if predrawn is not None else None
         info = drawn["info"] if drawn is not None else _inputs_info(map_path, scan)
-        rep = make_report(outdir, res, maps=maps, sampler=sampler if points_path else None,
+        with_points = points_path is not None or feed is not None
+        rep = make_report(outdir, res, maps=maps, sampler=sampler if with_points else None,
                           track=track, study=study, config=res.meta.get("config"), info=info,
                           gaps=gaps, predrawn=drawn)
         out.update(rep)
