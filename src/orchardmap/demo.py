@@ -7,7 +7,7 @@ report — end to end, on both cores of a small machine: the simulator casts ray
 pool; the build walks the rays on a thread of its own and hands its points, in memory, to the
 height accumulator on another (no point-cloud file unless asked for); while this process
 finishes the evaluation a second one draws the figures that need only the maps and the
-drive, then writes the prescription. The ``demo`` drive (3 rows of 24 trees, both alleys
+drive and a third writes the prescription. The ``demo`` drive (3 rows of 24 trees, both alleys
 between them, about 85 s) is long enough that its figures are the tool's, not the noise of a
 few trees: the field sheet's own row-bearing uncertainty is a few hundredths of a degree and
 some 70 trees are measured.
@@ -177,11 +177,13 @@ def run_demo(
     maps = [{"path": paths[v], "build_s": round(timing["build"], 2), "build_shared": True}
             for v in VOXEL_SIZES_M]
     report_dir = out / "report" if report else None
-    # The evaluation ends on this core; a second process draws the figures that
-    # need only the maps and the drive, then writes the prescription (from the 0.1 m map).
-    # Both run while the evaluation does; their CPU seconds are added to their steps.
+    # The evaluation ends in this process; a second one draws the figures that need only the
+    # maps and the drive, and a third writes the prescription (from the 0.1 m map), both
+    # while the evaluation runs (one after the other in one process, the two side jobs were
+    # the step's critical path: 13 CPU s against the evaluation's 7); their CPU seconds are
+    # added to their steps.
     side_cpu: dict[str, float] = {}
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         figs = None
         if report_dir is not None:
             figs = pool.submit(_timed, draw_map_figures, report_dir, paths[0.25], trees_csv,
@@ -209,7 +211,7 @@ def run_demo(
         step_done("prescribe")
     for k, v in side_cpu.items():
         cpu[k] += v
-    # the total holds the second process whole (its start-up too), ended with the pool
+    # the total holds the side processes whole (their start-up too), ended with the pool
     timing["total"], cpu["total"] = time.perf_counter() - t0, _cpu_s() - c0
     summary = ev["summary"]
     summary["prescription"] = rx
@@ -217,7 +219,7 @@ def run_demo(
     # CPU seconds per step (user + system, the simulator's workers included): the measure that
     # holds on a loaded machine, where wall time depends on what else runs
     summary["timing_cpu_s"] = {k: round(v, 2) for k, v in cpu.items()}
-    # of which the second process's (drawn beside the evaluation: the step's wall time on
+    # of which the side processes' (run beside the evaluation: the step's wall time on
     # free cores is about the larger of the two shares)
     summary["timing_side_cpu_s"] = {k: round(v, 2) for k, v in side_cpu.items()}
     # the height accumulator's thread, which ran beside the build (its CPU is in the build's
@@ -234,7 +236,7 @@ def run_demo(
 
 
 def _timed(fn, *args, **kwargs):
-    """``(fn(*args, **kwargs), CPU seconds it took)``, for calls run in the second process."""
+    """``(fn(*args, **kwargs), CPU seconds it took)``, for calls run in a side process."""
     c0 = time.process_time()
     return fn(*args, **kwargs), time.process_time() - c0
 
