@@ -73,6 +73,18 @@ def rows() -> list[dict]:
         out.append({"figure": f"demo step CPU in the second process: {step}", "value": v,
                     "unit": "s", "reference": "the step's CPU",
                     "ratio": round(v / max(cpu_steps.get(step, 0.0), 1e-9), 3)})
+    feed = s.get("timing_point_feed") or {}
+    if feed:
+        # the height accumulator took the build's points in memory on a thread beside it
+        out.append({"figure": "demo height accumulator's thread CPU (beside the build)",
+                    "value": feed["thread_cpu_s"], "unit": "s",
+                    "reference": "the build step's CPU",
+                    "ratio": round(feed["thread_cpu_s"] / max(cpu_steps.get("build", 0.0),
+                                                              1e-9), 3)})
+        out.append({"figure": "demo wait for the height accumulator after the build",
+                    "value": feed["wait_after_build_s"], "unit": "s",
+                    "reference": "demo wall time",
+                    "ratio": round(feed["wait_after_build_s"] / wall, 3)})
     out.append({"figure": "demo improved height RMSE", "value": round(s["improved"]["rmse_m"], 4),
                 "unit": "m", "reference": "paper's method, same trees",
                 "ratio": round(s["improved"]["rmse_m"] / s["paper"]["rmse_m"], 3)})

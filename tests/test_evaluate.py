@@ -203,6 +203,40 @@ def test_candidate_distances_compiled_equal_numpy():
     assert np.array_equal(got, want)
 
 
+def test_candidate_pass_compiled_equal_numpy():
+    """The accumulator's compiled pass over each point's candidate trees gives what its numpy
+    gives: nearest trees, paper max/min/counts, and the ground pairs in the same order (ties,
+    missing candidates, NaN heights and non-finite positions included)."""
+    rng = np.random.default_rng(7)
+    n_trees, n = 12, 20000
+    trees = ev.Trees(np.arange(n_trees).astype(str), np.repeat(["0", "1", "2"], 4),
+                     np.full(n_trees, 3.0), np.repeat([0.0, 4.0, 8.0], 4),
+                     np.tile([0.0, 1.5, 3.0, 4.5], 3), np.zeros(n_trees), np.zeros(n_trees))
+    x = np.round(rng.uniform(-1, 9, n), 2)  # rounded: equal distances to two trees occur
+    y = np.round(rng.uniform(-1, 5.5, n), 2)
+    z = rng.uniform(-0.2, 3.5, n)
+    x[:3], y[:3] = trees.x_m[:3], trees.y_m[:3]
+    z[:3] = np.nan
+    ground = rng.random(n) < 0.4
+    accs = [ev.TreeHeightAccumulator(trees) for _ in range(2)]
+    a = accs[0]
+    ci = np.floor((x - a._g0[0]) / a._cell).astype(np.int64)
+    cj = np.floor((y - a._g0[1]) / a._cell).astype(np.int64)
+    cand = a._cand[ci * a._gshape[1] + cj]
+    x[::977] = np.inf
+    keep = cand[:, 0] < n_trees
+    x, y, z, ground, cand = x[keep], y[keep], z[keep], ground[keep], cand[keep]
+    got = accs[0]._candidate_pass(x, y, z, ground, cand)
+    with np.errstate(invalid="ignore"):  # the NaN heights, in np.maximum.at
+        want = accs[1]._candidate_pass_numpy(x, y, z, ground, cand)
+    assert (cand == n_trees).any() and want[1].size > 1000
+    for g, w in zip(got, want, strict=True):
+        assert np.array_equal(g, w)
+    for name in ("paper_max", "paper_min", "paper_n"):
+        assert np.array_equal(getattr(accs[0], name), getattr(accs[1], name), equal_nan=True)
+    assert np.isnan(accs[0].paper_max).any()
+
+
 def test_overhang_split_needs_a_real_gap():
     """Two spindles 1.5 m apart on flat ground. Tree 0's core is sparse (two points per 2 cm
     of height, a dense crown's top seen past its shoulder): its chance 5 cm gap, with the cap

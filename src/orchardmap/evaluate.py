@@ -629,27 +629,9 @@ class TreeHeightAccumulator:
         x, y, z, ground = x[keep], y[keep], z[keep], ground[keep]
         if pass_id is not None:
             pass_id = np.asarray(pass_id)[keep]
-        k = self._k
-        dist = _candidate_distances(x, y, self._xy, cand)
-        idx = cand
-        nearest = np.argmin(dist, axis=1)
-        t_near = idx[np.arange(idx.shape[0]), nearest]
-        # paper: every point within the radius of a root, whatever its class
-        for col in range(k):
-            m = dist[:, col] <= self.p.paper_radius_m
-            if m.any():
-                t = idx[m, col]
-                np.maximum.at(self.paper_max, t, z[m])
-                np.minimum.at(self.paper_min, t, z[m])
-                self.paper_n += np.bincount(t, minlength=self.n)
-        # improved, ground: reservoir of ground points within ground_radius_m of each root
-        gt, gi = [], []
-        for col in range(k):
-            m = ground & (dist[:, col] <= self.p.ground_radius_m)
-            gt.append(idx[m, col])
-            gi.append(np.flatnonzero(m))
-        gt = np.concatenate(gt)
-        gi = np.concatenate(gi)
+        # paper: every point within the radius of a root, whatever its class (updated in
+        # place); improved, ground: the ground points within ground_radius_m of each root
+        t_near, gt, gi = self._candidate_pass(x, y, z, ground, cand)
         if gt.size:
             self.ground_n += np.bincount(gt, minlength=self.n)
             dxyz = np.column_stack([x[gi] - self._xy[gt, 0], y[gi] - self._xy[gt, 1], z[gi]])
@@ -689,6 +671,39 @@ class TreeHeightAccumulator:
                 g = tt[ok] * self.n_passes + pid[ok]
                 self._pass_n += np.bincount(g, minlength=self._pass_n.size)
                 self._pass.add(g, -zz[ok], zz[ok, None])
+
+    def _candidate_pass(self, x, y, z, ground, cand):
+        """Per point over its candidate trees (``cand``, (N, k)): update the paper method's
+        max/min z and counts, and return the nearest candidate (N,) and the ground points
+        within ``ground_radius_m`` of a root as (tree, point index) pairs. Compiled
+        (``orchardmap._evaluate_kernel.candidate_pass``: one pass, no (N, k) arrays); this
+        numpy gives the same results where numba is missing."""
+        pr, gr = self.p.paper_radius_m, self.p.ground_radius_m
+        try:
+            from orchardmap._evaluate_kernel import candidate_pass
+        except ImportError:
+            return self._candidate_pass_numpy(x, y, z, ground, cand)
+        return candidate_pass(x, y, z, ground, self._xy[:, 0].copy(), self._xy[:, 1].copy(),
+                              np.ascontiguousarray(cand, np.int64), pr, gr, self.paper_max,
+                              self.paper_min, self.paper_n)
+
+    def _candidate_pass_numpy(self, x, y, z, ground, cand):
+        """:meth:`_candidate_pass` in numpy (the reference of the compiled pass)."""
+        dist = _candidate_distances(x, y, self._xy, cand)
+        t_near = cand[np.arange(cand.shape[0]), np.argmin(dist, axis=1)]
+        for col in range(cand.shape[1]):
+            m = dist[:, col] <= self.p.paper_radius_m
+            if m.any():
+                t = cand[m, col]
+                np.maximum.at(self.paper_max, t, z[m])
+                np.minimum.at(self.paper_min, t, z[m])
+                self.paper_n += np.bincount(t, minlength=self.n)
+        gt, gi = [], []
+        for col in range(cand.shape[1]):
+            m = ground & (dist[:, col] <= self.p.ground_radius_m)
+            gt.append(cand[m, col])
+            gi.append(np.flatnonzero(m))
+        return t_near, np.concatenate(gt), np.concatenate(gi)
 
     def _ground_at_roots(self) -> np.ndarray:
         """Robust plane through each tree's ground reservoir, evaluated at the root (z, m)."""
