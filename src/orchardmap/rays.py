@@ -57,30 +57,35 @@ def _kernel():
     if _numba_walk is None:
         from numba import njit
 
-        _numba_walk = njit(cache=True, nogil=True)(_walk_py)
+        # numpy's error model: no zero-division checks (every division is guarded)
+        _numba_walk = njit(cache=True, nogil=True, error_model="numpy")(_walk_py)
     return _numba_walk
 
 
 def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, lo, shape,
-             acc):  # pragma: no cover - compiled by numba
+             acc_pp, acc_hh):  # pragma: no cover - compiled by numba
     """DDA walk of rays ``org[r] → end[r]`` into the dense grid ``lo + [0, shape)``.
 
     The origin of ray r is ``kb`` (K, 3) interpolated linearly at ``time_s[r]`` on the uniform
     knots ``k0 + kdt * [0, K)`` (the LiDAR origin of the georeferencing); end: (N, 3) float64
     row-frame metres; hit: (N,) bool (the end is a plant return). The ray is cut to the
     height slab ``[z_origin - below_m, z_origin + above_m]``, at ``reach_m`` horizontal
-    distance and at the grid box. Adds to ``acc`` (cells in C order of ``shape``, columns
-    pulses, hits, path_m, path_hit_m: one cache line per voxel step).
+    distance and at the grid box. Adds to ``acc_pp`` (cells in C order of ``shape``, columns
+    pulses, path_m: every voxel step writes 8 bytes) and ``acc_hh`` (hits, path_hit_m: the
+    ray's last voxel on a hit).
     Returns (voxel steps, rays cut before their end).
     """
     n = end.shape[0]
     nk = kb.shape[0]
     inv = 1.0 / voxel_m
     nx, ny, nz = shape[0], shape[1], shape[2]
-    bx0, by0, bz0 = lo[0] * voxel_m, lo[1] * voxel_m, lo[2] * voxel_m
-    bx1, by1, bz1 = (lo[0] + nx) * voxel_m, (lo[1] + ny) * voxel_m, (lo[2] + nz) * voxel_m
+    lx, ly, lz = lo[0], lo[1], lo[2]
+    bx0, by0, bz0 = lx * voxel_m, ly * voxel_m, lz * voxel_m
+    bx1, by1, bz1 = (lx + nx) * voxel_m, (ly + ny) * voxel_m, (lz + nz) * voxel_m
+    syz = ny * nz
     steps = 0
     cut = 0
+    big = 1e300
     for r in range(n):
         u = (time_s[r] - k0) / kdt
         ki = int(math.floor(u))
@@ -88,7 +93,7 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
             ki = 0
         if ki > nk - 2:
             ki = nk - 2
-        if ki < 0:  # one knot
+        if ki < 0:
             ox, oy, oz = kb[0, 0], kb[0, 1], kb[0, 2]
         else:
             f = u - ki
@@ -97,11 +102,11 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
             oz = kb[ki, 2] + f * (kb[ki + 1, 2] - kb[ki, 2])
         z_lo = oz - below_m
         z_hi = oz + above_m
-        dx, dy, dz = end[r, 0] - ox, end[r, 1] - oy, end[r, 2] - oz
+        exr, eyr, ezr = end[r, 0], end[r, 1], end[r, 2]
+        dx, dy, dz = exr - ox, eyr - oy, ezr - oz
         length = math.sqrt(dx * dx + dy * dy + dz * dz)
         if not (length > 0.0):
             continue
-        # the part of the segment (parameter t in [0, t1]) inside slab, reach and box
         t1 = 1.0
         if dz > 0.0:
             t1 = min(t1, (z_hi - oz) / dz, (bz1 - oz) / dz)
@@ -126,38 +131,62 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
         ix = int(math.floor(ox * inv))
         iy = int(math.floor(oy * inv))
         iz = int(math.floor(oz * inv))
-        # the ray's own end voxel: the walk stops there even if rounding would step past it
-        ex = int(math.floor(end[r, 0] * inv))
-        ey = int(math.floor(end[r, 1] * inv))
-        ez = int(math.floor(end[r, 2] * inv))
-        sx = 1 if dx > 0.0 else -1
-        sy = 1 if dy > 0.0 else -1
-        sz = 1 if dz > 0.0 else -1
-        big = 1e300
-        if dx != 0.0:
+        cx, cy, cz = ix - lx, iy - ly, iz - lz
+        if cx < 0 or cy < 0 or cz < 0 or cx >= nx or cy >= ny or cz >= nz:
+            continue
+        # the end voxel's cell (-1 when outside the grid, or when the ray is clipped)
+        end_cell = -1
+        if not clipped:
+            ex = int(math.floor(exr * inv)) - lx
+            ey = int(math.floor(eyr * inv)) - ly
+            ez = int(math.floor(ezr * inv)) - lz
+            if 0 <= ex < nx and 0 <= ey < ny and 0 <= ez < nz:
+                end_cell = (ex * ny + ey) * nz + ez
+        if dx > 0.0:
             tdx = voxel_m / abs(dx)
-            tmx = (((ix + 1) if dx > 0.0 else ix) * voxel_m - ox) / dx
+            tmx = ((ix + 1) * voxel_m - ox) / dx
+            sx = 1
+            dcx = syz
+        elif dx < 0.0:
+            tdx = voxel_m / abs(dx)
+            tmx = (ix * voxel_m - ox) / dx
+            sx = -1
+            dcx = -syz
         else:
             tdx = big
             tmx = big
-        if dy != 0.0:
+            sx = -1
+            dcx = -syz
+        if dy > 0.0:
             tdy = voxel_m / abs(dy)
-            tmy = (((iy + 1) if dy > 0.0 else iy) * voxel_m - oy) / dy
+            tmy = ((iy + 1) * voxel_m - oy) / dy
+            sy = 1
+            dcy = nz
+        elif dy < 0.0:
+            tdy = voxel_m / abs(dy)
+            tmy = (iy * voxel_m - oy) / dy
+            sy = -1
+            dcy = -nz
         else:
             tdy = big
             tmy = big
-        if dz != 0.0:
+            sy = -1
+            dcy = -nz
+        if dz > 0.0:
             tdz = voxel_m / abs(dz)
-            tmz = (((iz + 1) if dz > 0.0 else iz) * voxel_m - oz) / dz
+            tmz = ((iz + 1) * voxel_m - oz) / dz
+            sz = 1
+        elif dz < 0.0:
+            tdz = voxel_m / abs(dz)
+            tmz = (iz * voxel_m - oz) / dz
+            sz = -1
         else:
             tdz = big
             tmz = big
+            sz = -1
+        cell = (cx * ny + cy) * nz + cz
         t = 0.0
         while True:
-            cx, cy, cz = ix - lo[0], iy - lo[1], iz - lo[2]
-            if cx < 0 or cy < 0 or cz < 0 or cx >= nx or cy >= ny or cz >= nz:
-                break
-            cell = (cx * ny + cy) * nz + cz
             tn = tmx
             ax = 0
             if tmy < tn:
@@ -166,29 +195,37 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
             if tmz < tn:
                 tn = tmz
                 ax = 2
-            at_end = ix == ex and iy == ey and iz == ez
-            last = tn >= t1 or (at_end and not clipped)
+            last = tn >= t1 or cell == end_cell
             te = t1 if last else tn
             seg = (te - t) * length
             if seg < 0.0:
                 seg = 0.0
-            acc[cell, 0] += 1.0
-            acc[cell, 2] += seg
+            acc_pp[cell, 0] += 1.0
+            acc_pp[cell, 1] += seg
             steps += 1
             if last:
                 if hit[r] and not clipped:
-                    acc[cell, 1] += 1.0
-                    acc[cell, 3] += seg
+                    acc_hh[cell, 0] += 1.0
+                    acc_hh[cell, 1] += seg
                 break
             t = tn
             if ax == 0:
-                ix += sx
+                cx += sx
+                if cx < 0 or cx >= nx:
+                    break
+                cell += dcx
                 tmx += tdx
             elif ax == 1:
-                iy += sy
+                cy += sy
+                if cy < 0 or cy >= ny:
+                    break
+                cell += dcy
                 tmy += tdy
             else:
-                iz += sz
+                cz += sz
+                if cz < 0 or cz >= nz:
+                    break
+                cell += sz
                 tmz += tdz
     return steps, cut
 
@@ -298,6 +335,8 @@ class RaySums:
             raise InputError(f"ray ends and origins must have shape (N, 3); got {end.shape} "
                              f"and {kb.shape}")
         hit = np.ascontiguousarray(hit, np.bool_).reshape(-1)
+        if not (knot_dt_s > 0):
+            raise InputError(f"knot spacing must be positive; got {knot_dt_s} s")
         if hit.shape[0] != end.shape[0] or t.shape[0] != end.shape[0]:
             raise InputError(f"{hit.shape[0]} hit flags and {t.shape[0]} times for "
                              f"{end.shape[0]} rays")
@@ -316,9 +355,9 @@ class RaySums:
             if end.shape[0] == 0:
                 return 0
         self._place(kb)
-        lo, shape, _, acc = self._grid
+        lo, shape, _, (acc_pp, acc_hh) = self._grid
         steps, cut = _kernel()(t, float(knot0_s), float(knot_dt_s), kb, end, hit, self.below_m,
-                               self.above_m, self.reach_m, v, lo, shape, acc)
+                               self.above_m, self.reach_m, v, lo, shape, acc_pp, acc_hh)
         self.stats["rays"] += int(end.shape[0])
         self.stats["rays_hit"] += int(np.count_nonzero(hit))
         self.stats["rays_cut"] += int(cut)
@@ -350,16 +389,19 @@ class RaySums:
         if n > 200_000_000:
             raise InputError(f"ray window of {tuple(shape.tolist())} voxels at {v} m is too "
                              "large; lower voxels.ray_reach_m or the slab")
-        # float32 sums: counts are exact to 2**24 rays per voxel and window
-        self._grid = (lo, shape, (a_lo, a_hi), np.zeros((n, 4), np.float32))
+        # float32 sums: counts are exact to 2**24 rays per voxel and window. Pulses and path
+        # apart from hits and hit path: each voxel step touches 8 bytes, and the half of the
+        # window every step runs through fits the caches twice as well
+        self._grid = (lo, shape, (a_lo, a_hi),
+                      (np.zeros((n, 2), np.float32), np.zeros((n, 2), np.float32)))
 
     def flush(self) -> None:
         """Move the dense window's touched voxels into the sparse sums."""
         if self._grid is None:
             return
-        lo, shape, _, acc = self._grid
+        lo, shape, _, (acc_pp, acc_hh) = self._grid
         self._grid = None
-        nzi = np.flatnonzero(acc[:, 0])
+        nzi = np.flatnonzero(acc_pp[:, 0])
         self.stats["flushes"] += 1
         if nzi.size == 0:
             return
@@ -367,9 +409,9 @@ class RaySums:
         ci, cj = np.divmod(rest, shape[1])
         keys = (((ci + lo[0] + _OFF) << (2 * _BITS)) | ((cj + lo[1] + _OFF) << _BITS)
                 | (ck + lo[2] + _OFF))
-        a = acc[nzi]
-        vals = (a[:, 1].astype(np.uint32), a[:, 0].astype(np.uint32),
-                a[:, 2].astype(np.float64), a[:, 3].astype(np.float64))
+        pp, hh = acc_pp[nzi], acc_hh[nzi]
+        vals = (hh[:, 0].astype(np.uint32), pp[:, 0].astype(np.uint32),
+                pp[:, 1].astype(np.float64), hh[:, 1].astype(np.float64))
         self._pending.append((keys, *vals))  # keys ascending: C order of the grid
         self._pending_n += keys.size
         if self._pending_n >= max(1 << 18, 2 * self._keys.size):
@@ -402,7 +444,7 @@ class RaySums:
         n = self._keys.nbytes + sum(a.nbytes for a in self._vals)
         n += sum(sum(a.nbytes for a in p) for p in self._pending)
         if self._grid is not None:
-            n += self._grid[3].nbytes
+            n += sum(a.nbytes for a in self._grid[3])
         return int(n)
 
     def sparse(self) -> tuple[np.ndarray, list[np.ndarray]]:
