@@ -3,7 +3,8 @@
 Drive: ``ORCHARDMAP_BENCH_SIM`` (an ``orchardmap simulate`` folder) or the ``small`` preset
 simulated into a temporary folder. Each build runs in a fresh subprocess (its peak RSS is its
 own), alternating rays on / off twice; the CPU time of ``run_build`` (decode to saved map) is
-the best of the two. Speed ratio = CPU without rays / CPU with rays (target ≥ 0.5). Memory:
+the best of the two. Speed ratio = CPU without rays / CPU with rays (target ≥ 0.5); the part of
+the difference paid once per build (numba and its cached walk) is measured apart. Memory:
 peak RSS of the build with rays on the first half of the drive against the whole drive (flat
 in drive length = 1; the map itself grows with the area driven, reported beside it).
 Run: ``python benchmarks/run.py rays``.
@@ -36,6 +37,29 @@ print(json.dumps({"cpu_s": cpu, "drive_s": s["time"]["drive_seconds"],
 """
 
 
+# CPU of what a build with rays pays once, whatever the drive's length: importing numba and
+# loading the cached compiled walk (numba sets up its typing and target registries and imports
+# scipy.linalg on the first call of any compiled function)
+_START = r"""
+import resource, json
+def cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+import numpy as np
+import orchardmap.build
+c0 = cpu()
+from orchardmap.rays import RaySums
+RaySums(0.25).add_timed(np.zeros(1), 0.0, 1.0, np.zeros((2, 3)), np.ones((1, 3)), np.ones(1, bool))
+print(json.dumps({"cpu_s": cpu() - c0}))
+"""
+
+
+def _start_cpu_s() -> float:
+    out = subprocess.run([sys.executable, "-c", _START], check=True, capture_output=True,
+                         text=True)
+    return float(json.loads(out.stdout.strip().splitlines()[-1])["cpu_s"])
+
+
 def _run(scan: Path, out_map: Path, rays: bool) -> dict:
     out = subprocess.run([sys.executable, "-c", _CHILD, str(scan), str(out_map),
                           "1" if rays else "0"], check=True, capture_output=True, text=True)
@@ -57,6 +81,7 @@ def rows() -> list[dict]:
         half = tmp / "half.pcap"
         cut_pcap(scan, half, drive_s / 2)
         h = _run(half, tmp / "half.parquet", True)
+    start_s = min(_start_cpu_s() for _ in range(2))
     ratio = off["cpu_s"] / on["cpu_s"]
     steps = on["rays"].get("by_voxel_size", {}).get("0.25", {}).get("voxel_steps", 0)
     return [
@@ -81,6 +106,13 @@ def rows() -> list[dict]:
             "unit": "steps/s",
             "reference": "",
             "ratio": "",
+        },
+        {
+            "figure": "  of which once per build: import numba, load the cached walk (CPU)",
+            "value": round(start_s, 2),
+            "unit": "s",
+            "reference": round(on["cpu_s"] - off["cpu_s"], 2),
+            "ratio": round(start_s / max(on["cpu_s"] - off["cpu_s"], 1e-9), 3),
         },
         {
             "figure": "build peak RSS with rays, whole drive vs first half (flat = 1)",

@@ -293,6 +293,13 @@ def test_key_limit_refused_with_extent():
                  [0, 0], [0, 0])
 
 
+def test_timed_walk_refuses_a_knot_spacing_that_is_not_positive():
+    s = RaySums(0.25)
+    with pytest.raises(InputError, match="knot spacing must be positive"):
+        s.add_timed(np.zeros(1), 0.0, 0.0, np.zeros((2, 3)), np.ones((1, 3)), np.ones(1, bool))
+    assert s.stats["rays"] == 0
+
+
 @pytest.fixture(scope="module")
 def sim_map(sim_small, tmp_path_factory):
     """The default build (rays on, 0.25 m) of the small simulated drive, saved and loaded."""
