@@ -26,6 +26,7 @@ import hashlib
 import json
 import math
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,6 +84,20 @@ class DrivePlan:
     input_sha256: str
     key: str  # what the chunk results depend on (input, configuration, windows, version)
     truth_dir: Path | None = None  # a simulated drive's folder: the chunks score against it
+    #: per chunk (in chunk order): its seconds of GNSS time, and those driven in a pass
+    #: along the rows (where most points are: a chunk's build time follows them)
+    span_s: list[float] = field(default_factory=list)
+    in_pass_s: list[float] = field(default_factory=list)
+
+    def longest_first(self) -> list[Chunk]:
+        """The chunks, those expected to take longest first (ties in chunk order), so that
+        a pool ends with its shortest ones and no worker waits long for the last: the
+        expected time is the chunk's span plus 2.5× its seconds in passes (the paper
+        drive's 30 s chunks: 4.3 s of CPU with 20 s in passes, 8.2 s with 30 s)."""
+        if len(self.span_s) != len(self.chunks):
+            return list(self.chunks)
+        est = [a + 2.5 * b for a, b in zip(self.span_s, self.in_pass_s, strict=True)]
+        return sorted(self.chunks, key=lambda c: (-round(est[c.index], 3), c.index))
 
     def task(self, chunk: Chunk) -> dict:
         """The arguments of :func:`build_chunk` for one chunk (picklable)."""
@@ -150,6 +165,7 @@ def plan_drive(scan_path, config: BuildConfig | None = None, *, nmea_path=None,
         "passes": geo.passes.summary(),
         "gnss": dict(traj.stats, heading_source=traj.heading_source),
     }
+    span_s, in_pass_s = _time_in_passes(geo.passes, chunks, float(t_lo), float(t_hi))
     sha = input_sha256(scan_path)
     nmea_sha = None if nmea_path is None else input_sha256(nmea_path)
     key_src = json.dumps({"input": sha, "nmea": nmea_sha, "config": fixed.to_json_dict(),
@@ -159,7 +175,25 @@ def plan_drive(scan_path, config: BuildConfig | None = None, *, nmea_path=None,
     key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
     return DrivePlan(Path(scan_path), None if nmea_path is None else Path(nmea_path), fixed,
                      chunks, track, geometry, sha, key,
-                     None if truth_dir is None else Path(truth_dir))
+                     None if truth_dir is None else Path(truth_dir), span_s, in_pass_s)
+
+
+def _time_in_passes(passes, chunks: list[Chunk], t_lo_s: float,
+                    t_hi_s: float) -> tuple[list[float], list[float]]:
+    """Per chunk: its seconds of GNSS time within ``[t_lo_s, t_hi_s]``, and the seconds of
+    them in a pass (epochs weighted by their share of the time between neighbours)."""
+    t = np.asarray(passes.time_s, float)
+    if t.size < 2:
+        return [], []
+    dt = np.gradient(t)
+    in_pass = np.asarray(passes.pass_id) > 0
+    span, inp = [], []
+    for c in chunks:
+        a, b = max(c.t0_s, t_lo_s), min(c.t1_s, t_hi_s)
+        m = (t >= a) & (t < b)
+        span.append(round(max(b - a, 0.0), 3))
+        inp.append(round(float(dt[m & in_pass].sum()), 3))
+    return span, inp
 
 
 # ---------------------------------------------------------------------- one chunk
@@ -259,6 +293,8 @@ def build_chunk(task: dict) -> ChunkSums:
     """Build one chunk (the task of :meth:`DrivePlan.task`): its sums. One thread per
     numeric library (:func:`orchardmap.threads.single_threaded`) whatever the executor: a
     build scales by running chunks side by side, one per core."""
+    begin_unix = time.time()
+    cpu_before = process_cpu_s()
     from orchardmap.build import accumulate_drive
     from orchardmap.threads import single_threaded
 
@@ -275,8 +311,45 @@ def build_chunk(task: dict) -> ChunkSums:
                                                  "lidar_time_range_s", "time")}
     summary["ray_params"] = sums.ray_params
     summary["points_file"] = sums.points_file
+    # where and when it ran (the build's timeline, parallel.timeline_summary); the worker's
+    # CPU before this chunk is its start-up (imports, kernels) when it is its first
+    import resource
+
+    summary["worker"] = {"pid": os.getpid(), "begin_unix": begin_unix, "end_unix": time.time(),
+                         "cpu_before_s": round(cpu_before, 3),
+                         "cpu_s": round(process_cpu_s() - cpu_before, 3),
+                         "max_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}
     return ChunkSums(int(task["index"]), voxels, sums.terrain, summary, stats,
                      check_arrays(sums.checks))
+
+
+def warm_up() -> None:
+    """Import what building a chunk imports and load the ray walk's compiled kernel (numba's
+    disk cache), so that a worker process's first chunk costs what its others do (a local
+    pool's fork server calls it once, before it forks the workers). Best effort: whatever
+    fails here is loaded by the first chunk, as without it."""
+    import importlib
+
+    try:
+        for name in ("orchardmap.build", "orchardmap.ground", "orchardmap.io.scan",
+                     "orchardmap.sensors.rs16", "orchardmap.sensors.vlp16",
+                     "orchardmap.sensors.helios16p", "orchardmap.terrain", "orchardmap.voxels",
+                     "orchardmap.rays", "pyarrow", "pykdtree.kdtree", "threadpoolctl"):
+            importlib.import_module(name)
+        from orchardmap.rays import RaySums
+
+        RaySums(0.25).add_timed(np.zeros(1), 0.0, 1.0, np.zeros((2, 3)), np.ones((1, 3)),
+                                np.ones(1, bool))
+    except Exception:  # noqa: BLE001 - only a head start; the chunk loads what it needs
+        pass
+
+
+def process_cpu_s() -> float:
+    """CPU seconds (user + system, every thread) this process has used."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 # ---------------------------------------------------------------------- merge

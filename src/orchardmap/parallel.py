@@ -21,6 +21,7 @@ import json
 import logging
 import os
 import shutil
+import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -84,19 +85,73 @@ def run_tasks(fn: Callable[[dict], Any], tasks: list[dict], *, workers: int = 1,
         yield from _run_pool(fn, tasks, min(workers, len(tasks)), retries)
 
 
-def _run_pool(fn, tasks, workers: int, retries: int):
+#: what a local pool's fork server imports before it forks the workers
+_PRELOAD = "orchardmap._worker_preload"
+#: bytes of capture per second of driving of a 16-beam LiDAR (1.0 MB/s for the paper drive's
+#: RS-16 pcap): a guess of a drive's length from its file, before its GNSS track is read
+_CAPTURE_BYTES_PER_S = 1.0e6
+
+
+def pool_context():
+    """The start method of local worker processes: a fork server where the platform has one
+    (Linux, macOS), else spawn. The fork server is a fresh interpreter that imports the chunk
+    build and loads its kernels once (:mod:`orchardmap._worker_preload`), and forks each
+    worker from that state: a worker starts in milliseconds instead of ~2 s of imports, and
+    the caller's threads (a progress bar's) are not forked into it. Calling this starts the
+    server (it loads in the background while the caller goes on, e.g. plans the drive)."""
     import multiprocessing
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    from multiprocessing import forkserver
+
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload([_PRELOAD])
+    # the server imports the preload with the environment's PYTHONPATH only (Python 3.11
+    # does not hand it this process's sys.path): give it this process's, so that it loads
+    # the same orchardmap as the workers will
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join(os.path.abspath(p) for p in sys.path if p)
+    try:
+        forkserver.ensure_running()
+    finally:
+        if old is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = old
+    return ctx
+
+
+def _init_worker() -> None:
+    """A worker process's start: one thread per numeric library, the chunk build loaded (at
+    once when the fork server has loaded it)."""
+    from orchardmap.chunks import warm_up
+
+    limit_process(1)
+    warm_up()
+
+
+def _likely_chunked(scan_path, chunk_s: float) -> bool:
+    """Whether the capture is likely longer than one chunk (from its size; a guess)."""
+    try:
+        p = Path(scan_path)
+        size = (sum(f.stat().st_size for f in p.iterdir()) if p.is_dir()
+                else p.stat().st_size)
+    except OSError:
+        return False
+    return size > 1.5 * chunk_s * _CAPTURE_BYTES_PER_S
+
+
+def _run_pool(fn, tasks, workers: int, retries: int):
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
-    # spawn: a fresh interpreter per worker (the caller's threads, such as a progress bar's,
-    # are not forked into it)
-    ctx = multiprocessing.get_context("spawn")
+    ctx = pool_context()
     attempts = {t["index"]: 0 for t in tasks}
     todo = list(tasks)
     while todo:
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                   initializer=limit_process, initargs=(1,))
+                                   initializer=_init_worker)
         broken = False
         try:
             futs = {pool.submit(fn, t): t for t in todo}
@@ -156,6 +211,91 @@ def _run_dask(fn, tasks, scheduler, retries: int, key_prefix: str):
     finally:
         if own:
             client.close()
+
+
+# ---------------------------------------------------------------------- the timeline
+class _Marks:
+    """When the coordinator reached each step of the build and when each chunk came back
+    (seconds since the build began), and its CPU folding chunks in."""
+
+    def __init__(self) -> None:
+        self.t0_unix = time.time()
+        self.cpu0_s = _cpu_s()
+        self.steps: dict[str, float] = {}
+        self.arrivals: dict[int, float] = {}
+        self.fold_cpu_s = 0.0
+
+    def mark(self, step: str) -> None:
+        self.steps[step] = round(time.time() - self.t0_unix, 3)
+        self.steps[f"{step}_cpu"] = round(_cpu_s() - self.cpu0_s, 3)
+
+    def arrived(self, index: int) -> None:
+        self.arrivals[index] = round(time.time() - self.t0_unix, 3)
+
+    def to_dict(self, chunks: list[ChunkSums]) -> dict:
+        """``steps``, the coordinator's CPU folding, and per chunk built here: where it ran
+        (pid), when it began and ended and came back, its CPU, and the worker's CPU
+        before it (its start-up, for a worker's first chunk)."""
+        rows = []
+        for c in chunks:
+            w = c.summary.get("worker")
+            if not w or c.index not in self.arrivals:
+                continue  # reused from an earlier run
+            rows.append({"index": c.index, "pid": w["pid"],
+                         "begin_s": round(w["begin_unix"] - self.t0_unix, 3),
+                         "end_s": round(w["end_unix"] - self.t0_unix, 3),
+                         "arrived_s": self.arrivals[c.index], "cpu_s": w["cpu_s"],
+                         "cpu_before_s": w["cpu_before_s"],
+                         "max_rss_kb": w.get("max_rss_kb"),
+                         "points_kept": c.summary["points"]["kept"],
+                         "ray_returns": (c.summary.get("rays") or {}).get("returns")})
+        return {"steps": dict(self.steps), "fold_cpu_s": round(self.fold_cpu_s, 3),
+                "chunks": rows}
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process (every thread)."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def timeline_summary(timeline: dict) -> dict:
+    """The build's timeline (``summary["chunks"]["timeline"]``) as the parts of its wall
+    time, seconds: ``serial_before_s`` (build start → the first chunk begins: the drive plan
+    and the workers' start-up), per worker its ``startup_s`` (build start → its first chunk)
+    and ``busy_s`` / ``idle_s`` between the first chunk's start and the last one's end
+    (``pool_s``), ``serial_after_s`` (the last chunk's end → the map saved: the last folds,
+    finishing and writing the map), and the CPU of the coordinator and of the workers'
+    start-up."""
+    rows = timeline.get("chunks") or []
+    steps = timeline.get("steps", {})
+    end = steps.get("saved", steps.get("folded"))
+    if not rows or end is None:
+        return {}
+    first = min(r["begin_s"] for r in rows)
+    last = max(r["end_s"] for r in rows)
+    pool = last - first
+    per: dict[int, dict] = {}
+    for r in sorted(rows, key=lambda r: r["begin_s"]):
+        w = per.setdefault(r["pid"], {"chunks": 0, "startup_s": r["begin_s"],
+                                      "startup_cpu_s": r["cpu_before_s"], "busy_s": 0.0,
+                                      "cpu_s": 0.0, "max_rss_mib": 0.0})
+        w["chunks"] += 1
+        w["busy_s"] += r["end_s"] - r["begin_s"]
+        w["cpu_s"] += r["cpu_s"]
+        w["max_rss_mib"] = max(w["max_rss_mib"], (r.get("max_rss_kb") or 0) / 1024)
+    for w in per.values():
+        w["idle_s"] = pool - w["busy_s"]
+        for k in ("startup_s", "startup_cpu_s", "busy_s", "cpu_s", "idle_s", "max_rss_mib"):
+            w[k] = round(w[k], 2)
+    return {"wall_s": round(end, 2), "plan_s": steps.get("planned"),
+            "serial_before_s": round(first, 2), "pool_s": round(pool, 2),
+            "serial_after_s": round(end - last, 2),
+            "coordinator_cpu_s": steps.get("saved_cpu"),
+            "coordinator_fold_cpu_s": timeline.get("fold_cpu_s"),
+            "workers": list(per.values())}
 
 
 # ---------------------------------------------------------------------- the build
@@ -318,10 +458,15 @@ def build_drive(
     from orchardmap.build import DriveSums, finish_maps, run_build
 
     t0 = time.perf_counter()
+    marks = _Marks()
     cfg = config or BuildConfig()
     workers = default_workers() if workers is None else max(1, int(workers))
+    if scheduler is None and workers > 1 and _likely_chunked(scan_path, chunk_s):
+        # the workers' fork server loads the build while this process plans the drive
+        pool_context()
     plan = plan_drive(scan_path, cfg, nmea_path=nmea_path, chunk_s=chunk_s,
                       truth_dir=truth_dir)
+    marks.mark("planned")
     executor = ("dask" if scheduler is not None else
                 "processes" if workers > 1 else "this process")
     total = len(plan.chunks)
@@ -357,7 +502,10 @@ def build_drive(
     for c in plan.chunks:
         if c.index in done:
             fold.add(c.index, None)
-    todo = [plan.task(c) for c in plan.chunks if c.index not in done]
+    # worker processes take the chunks expected to take longest first (no straggler at the
+    # end); this process builds them in chunk order (each folded in as it ends)
+    order = plan.chunks if scheduler is None and workers <= 1 else plan.longest_first()
+    todo = [plan.task(c) for c in order if c.index not in done]
     if points_path is not None:
         for t in todo:
             t["points_path"] = str(_points_part(work, t["index"]))
@@ -365,8 +513,11 @@ def build_drive(
     if progress:
         progress(len(done), 0, total)
     by_index = {c.index: c for c in plan.chunks}
+    marks.mark("submitted")
     for index, out in run_tasks(build_chunk, todo, workers=workers, scheduler=scheduler,
                                 retries=retries, key_prefix=f"orchardmap-{plan.key}"):
+        marks.arrived(index)
+        c0 = time.thread_time()
         if isinstance(out, BaseException):
             c = by_index[index]
             failures.append({"chunk": index, "window_s": [c.to_dict()["t0_s"],
@@ -379,8 +530,10 @@ def build_drive(
                 out.save(_chunk_path(work, plan, index))
             fold.add(index, out if work is None or fold.next_index == index else None)
             del out
+        marks.fold_cpu_s += time.thread_time() - c0
         if progress:
             progress(len(done), len(failures), total)
+    marks.mark("folded")
     if failures:
         failures.sort(key=lambda f: f["chunk"])
         lines = "; ".join(f"chunk {f['chunk']} {f['window_s']}: {f['error']}" for f in failures)
@@ -407,9 +560,12 @@ def build_drive(
     tm = summary["time"]
     tm["seconds"] = round(elapsed, 3)
     tm["real_time_factor"] = round(tm["drive_seconds"] / elapsed, 2) if elapsed > 0 else None
+    summary["chunks"]["timeline"] = marks.to_dict(chunks)
     res = finish_maps(DriveSums(accs, terrain, summary, ray_params=ray_params or {},
                                 points_file=points_file),
                       plan.config, input_sha256=plan.input_sha256, map_paths=map_paths)
+    marks.mark("saved")
+    res.summary["chunks"]["timeline"] = marks.to_dict(chunks)
     if tmp_work is not None:
         tmp_work.cleanup()
     elif work is not None and not keep_work:
