@@ -84,20 +84,6 @@ class DrivePlan:
     input_sha256: str
     key: str  # what the chunk results depend on (input, configuration, windows, version)
     truth_dir: Path | None = None  # a simulated drive's folder: the chunks score against it
-    #: per chunk (in chunk order): its seconds of GNSS time, and those driven in a pass
-    #: along the rows (where most points are: a chunk's build time follows them)
-    span_s: list[float] = field(default_factory=list)
-    in_pass_s: list[float] = field(default_factory=list)
-
-    def longest_first(self) -> list[Chunk]:
-        """The chunks, those expected to take longest first (ties in chunk order), so that
-        a pool ends with its shortest ones and no worker waits long for the last: the
-        expected time is the chunk's span plus 2.5× its seconds in passes (the paper
-        drive's 30 s chunks: 4.3 s of CPU with 20 s in passes, 8.2 s with 30 s)."""
-        if len(self.span_s) != len(self.chunks):
-            return list(self.chunks)
-        est = [a + 2.5 * b for a, b in zip(self.span_s, self.in_pass_s, strict=True)]
-        return sorted(self.chunks, key=lambda c: (-round(est[c.index], 3), c.index))
 
     def task(self, chunk: Chunk) -> dict:
         """The arguments of :func:`build_chunk` for one chunk (picklable)."""
@@ -165,7 +151,6 @@ def plan_drive(scan_path, config: BuildConfig | None = None, *, nmea_path=None,
         "passes": geo.passes.summary(),
         "gnss": dict(traj.stats, heading_source=traj.heading_source),
     }
-    span_s, in_pass_s = _time_in_passes(geo.passes, chunks, float(t_lo), float(t_hi))
     sha = input_sha256(scan_path)
     nmea_sha = None if nmea_path is None else input_sha256(nmea_path)
     key_src = json.dumps({"input": sha, "nmea": nmea_sha, "config": fixed.to_json_dict(),
@@ -175,25 +160,7 @@ def plan_drive(scan_path, config: BuildConfig | None = None, *, nmea_path=None,
     key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
     return DrivePlan(Path(scan_path), None if nmea_path is None else Path(nmea_path), fixed,
                      chunks, track, geometry, sha, key,
-                     None if truth_dir is None else Path(truth_dir), span_s, in_pass_s)
-
-
-def _time_in_passes(passes, chunks: list[Chunk], t_lo_s: float,
-                    t_hi_s: float) -> tuple[list[float], list[float]]:
-    """Per chunk: its seconds of GNSS time within ``[t_lo_s, t_hi_s]``, and the seconds of
-    them in a pass (epochs weighted by their share of the time between neighbours)."""
-    t = np.asarray(passes.time_s, float)
-    if t.size < 2:
-        return [], []
-    dt = np.gradient(t)
-    in_pass = np.asarray(passes.pass_id) > 0
-    span, inp = [], []
-    for c in chunks:
-        a, b = max(c.t0_s, t_lo_s), min(c.t1_s, t_hi_s)
-        m = (t >= a) & (t < b)
-        span.append(round(max(b - a, 0.0), 3))
-        inp.append(round(float(dt[m & in_pass].sum()), 3))
-    return span, inp
+                     None if truth_dir is None else Path(truth_dir))
 
 
 # ---------------------------------------------------------------------- one chunk

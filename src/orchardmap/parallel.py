@@ -455,6 +455,20 @@ def build_drive(
     ChunkFailure
         Chunks failed (named with their windows and errors); the others are kept.
     """
+    from orchardmap.threads import single_threaded
+
+    # this process plans, folds and writes with one thread per library too: OpenBLAS's idle
+    # threads would spin on the cores the workers (and their fork server) build on
+    with single_threaded():
+        return _build_drive(scan_path, config=config, nmea_path=nmea_path,
+                            map_paths=map_paths, work_dir=work_dir, workers=workers,
+                            scheduler=scheduler, chunk_s=chunk_s, retries=retries,
+                            keep_work=keep_work, progress=progress, truth_dir=truth_dir,
+                            points_path=points_path)
+
+
+def _build_drive(scan_path, *, config, nmea_path, map_paths, work_dir, workers, scheduler,
+                 chunk_s, retries, keep_work, progress, truth_dir, points_path):
     from orchardmap.build import DriveSums, finish_maps, run_build
 
     t0 = time.perf_counter()
@@ -502,10 +516,7 @@ def build_drive(
     for c in plan.chunks:
         if c.index in done:
             fold.add(c.index, None)
-    # worker processes take the chunks expected to take longest first (no straggler at the
-    # end); this process builds them in chunk order (each folded in as it ends)
-    order = plan.chunks if scheduler is None and workers <= 1 else plan.longest_first()
-    todo = [plan.task(c) for c in order if c.index not in done]
+    todo = [plan.task(c) for c in plan.chunks if c.index not in done]
     if points_path is not None:
         for t in todo:
             t["points_path"] = str(_points_part(work, t["index"]))
@@ -545,6 +556,7 @@ def build_drive(
     summary = merge_summaries(plan, chunks)
     _check_used(summary, plan)
     summary.update(fold_self_checks(fold, plan))
+    marks.mark("summarised")
     summary["chunks"] = {"total": total, "built": total - reused, "reused": reused,
                          "failed": 0, "chunk_s": chunk_s, "executor": executor,
                          "workers": workers if scheduler is None else None,
