@@ -107,10 +107,12 @@ def _timeline_text(t: dict) -> str:
     idle = "/".join(f"{w['idle_s']:.1f}" for w in ws)
     start = "/".join(f"{w['startup_s']:.2f}" for w in ws)
     scpu = "/".join(f"{w['startup_cpu_s']:.2f}" for w in ws)
+    ccpu = "/".join(f"{w['cpu_s']:.1f}" for w in ws)
     return (f"plan {t['plan_s']:.2f} s, first chunk of each worker begins at {start} s "
             f"(worker CPU before it {scpu} s); pool {t['pool_s']:.1f} s (busy {busy} s, "
-            f"idle {idle} s); after the last chunk {t['serial_after_s']:.2f} s (last folds, "
-            f"self-checks, map finished and written); coordinator CPU "
+            f"idle {idle} s; chunks' CPU {ccpu} s); after the last chunk "
+            f"{t['serial_after_s']:.2f} s (last folds, self-checks, map finished and "
+            f"written); coordinator CPU "
             f"{t['coordinator_cpu_s']:.1f} s (folding {t['coordinator_fold_cpu_s']:.1f} s)")
 
 

@@ -20,7 +20,7 @@ from conftest import SMALL_CHUNK_S
 
 from orchardmap.chunks import ChunkSums, chunk_windows, plan_drive
 from orchardmap.errors import InputError
-from orchardmap.parallel import ChunkFailure, build_drive, run_tasks
+from orchardmap.parallel import ChunkFailure, build_drive, run_tasks, timeline_summary
 from orchardmap.voxels import VoxelMap, merge_maps
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
@@ -148,7 +148,38 @@ def test_two_worker_processes_give_the_same_map(small_chunked, sim_small, tmp_pa
     s = json.loads(r.stdout)
     assert s["chunks"]["executor"] == "processes" and s["chunks"]["workers"] == 2
     assert not (tmp_path / ".work").exists()  # removed after a successful build
+    # each chunk's worker, forked from the pool's fork server with the build loaded, began
+    # its first chunk without importing it (a spawned worker used ~0.5 s of CPU before it)
+    tl = s["chunks"]["timeline"]
+    assert sorted(r["index"] for r in tl["chunks"]) == [0, 1]
+    first: dict[int, dict] = {}
+    for r in sorted(tl["chunks"], key=lambda r: r["begin_s"]):
+        assert 0 < r["begin_s"] < r["end_s"] <= r["arrived_s"] + 0.05
+        first.setdefault(r["pid"], r)
+    assert all(r["cpu_before_s"] < 0.2 for r in first.values()), tl
+    assert timeline_summary(tl)["serial_before_s"] == min(r["begin_s"] for r in tl["chunks"])
     assert_same_map(_only(small_chunked[0]), VoxelMap.load(out))
+
+
+def test_the_timeline_splits_the_wall_time():
+    """Serial before the first chunk, each worker's busy and idle time in the pool, serial
+    after the last chunk: exact sums of a made-up timeline."""
+    tl = {"steps": {"planned": 1.5, "saved": 20.0, "saved_cpu": 4.0}, "fold_cpu_s": 0.5,
+          "chunks": [
+              {"index": 0, "pid": 7, "begin_s": 2.0, "end_s": 9.0, "cpu_s": 6.5,
+               "cpu_before_s": 0.03, "max_rss_kb": 204800},
+              {"index": 1, "pid": 8, "begin_s": 2.5, "end_s": 10.0, "cpu_s": 7.0,
+               "cpu_before_s": 0.04, "max_rss_kb": 102400},
+              {"index": 2, "pid": 7, "begin_s": 9.0, "end_s": 18.0, "cpu_s": 8.5,
+               "cpu_before_s": 6.6, "max_rss_kb": 307200}]}
+    t = timeline_summary(tl)
+    assert (t["wall_s"], t["plan_s"], t["serial_before_s"], t["pool_s"],
+            t["serial_after_s"]) == (20.0, 1.5, 2.0, 16.0, 2.0)
+    a, b = t["workers"]
+    assert (a["chunks"], a["startup_s"], a["busy_s"], a["idle_s"], a["cpu_s"],
+            a["max_rss_mib"]) == (2, 2.0, 16.0, 0.0, 15.0, 300.0)
+    assert (b["chunks"], b["startup_s"], b["busy_s"], b["idle_s"], b["startup_cpu_s"]) == (
+        1, 2.5, 7.5, 8.5, 0.04)
 
 
 def test_a_dask_local_cluster_gives_the_same_map(small_chunked, sim_small):
