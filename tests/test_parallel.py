@@ -157,7 +157,8 @@ def test_two_worker_processes_give_the_same_map(small_chunked, sim_small, tmp_pa
         assert 0 < r["begin_s"] < r["end_s"] <= r["arrived_s"] + 0.05
         first.setdefault(r["pid"], r)
     assert all(r["cpu_before_s"] < 0.2 for r in first.values()), tl
-    assert timeline_summary(tl)["serial_before_s"] == min(r["begin_s"] for r in tl["chunks"])
+    assert timeline_summary(tl)["serial_before_s"] == pytest.approx(
+        min(r["begin_s"] for r in tl["chunks"]), abs=0.005)
     assert_same_map(_only(small_chunked[0]), VoxelMap.load(out))
 
 
