@@ -26,6 +26,7 @@ import hashlib
 import json
 import math
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -259,6 +260,8 @@ def build_chunk(task: dict) -> ChunkSums:
     """Build one chunk (the task of :meth:`DrivePlan.task`): its sums. One thread per
     numeric library (:func:`orchardmap.threads.single_threaded`) whatever the executor: a
     build scales by running chunks side by side, one per core."""
+    begin_unix = time.time()
+    cpu_before = process_cpu_s()
     from orchardmap.build import accumulate_drive
     from orchardmap.threads import single_threaded
 
@@ -275,8 +278,45 @@ def build_chunk(task: dict) -> ChunkSums:
                                                  "lidar_time_range_s", "time")}
     summary["ray_params"] = sums.ray_params
     summary["points_file"] = sums.points_file
+    # where and when it ran (the build's timeline, parallel.timeline_summary); the worker's
+    # CPU before this chunk is its start-up (imports, kernels) when it is its first
+    import resource
+
+    summary["worker"] = {"pid": os.getpid(), "begin_unix": begin_unix, "end_unix": time.time(),
+                         "cpu_before_s": round(cpu_before, 3),
+                         "cpu_s": round(process_cpu_s() - cpu_before, 3),
+                         "max_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}
     return ChunkSums(int(task["index"]), voxels, sums.terrain, summary, stats,
                      check_arrays(sums.checks))
+
+
+def warm_up() -> None:
+    """Import what building a chunk imports and load the ray walk's compiled kernel (numba's
+    disk cache), so that a worker process's first chunk costs what its others do (a local
+    pool's fork server calls it once, before it forks the workers). Best effort: whatever
+    fails here is loaded by the first chunk, as without it."""
+    import importlib
+
+    try:
+        for name in ("orchardmap.build", "orchardmap.ground", "orchardmap.io.scan",
+                     "orchardmap.sensors.rs16", "orchardmap.sensors.vlp16",
+                     "orchardmap.sensors.helios16p", "orchardmap.terrain", "orchardmap.voxels",
+                     "orchardmap.rays", "pyarrow", "pykdtree.kdtree", "threadpoolctl"):
+            importlib.import_module(name)
+        from orchardmap.rays import RaySums
+
+        RaySums(0.25).add_timed(np.zeros(1), 0.0, 1.0, np.zeros((2, 3)), np.ones((1, 3)),
+                                np.ones(1, bool))
+    except Exception:  # noqa: BLE001 - only a head start; the chunk loads what it needs
+        pass
+
+
+def process_cpu_s() -> float:
+    """CPU seconds (user + system, every thread) this process has used."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 # ---------------------------------------------------------------------- merge
