@@ -128,6 +128,24 @@ def test_fit_plane_far_from_origin():
     np.testing.assert_allclose(p[:3] * np.sign(p[:3] @ n), n, atol=1e-9)
 
 
+def test_fit_plane_bits_do_not_depend_on_blas_threads():
+    """A frame's ground holds more than 10 000 points, where OpenBLAS splits a dot product
+    over its threads: the plane (and the attitude, and so every ray of the map) must be the
+    same bits with one thread or several (it was not: one ray-only voxel's path sum of a farm
+    part differed between a worker process and the test process)."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    g = np.random.default_rng(5)
+    xy = g.uniform(-8.0, 8.0, (30_000, 2))
+    pts = np.column_stack([xy, 0.02 * xy[:, 0] - 1.5 + g.normal(0, 0.03, len(xy))])
+    pts = pts.astype(np.float32)
+    planes = []
+    for n in (1, max(2, *(i["num_threads"] for i in threadpool_info()))):
+        with threadpool_limits(limits=n):
+            planes.append(fit_plane_lstsq(pts).tobytes())
+    assert planes[0] == planes[1]
+
+
 def test_float32_frame_as_float64(frame):
     # the build passes float32 frames: scored in float32, the same split as in float64
     xyz, _ = frame

@@ -151,6 +151,11 @@ def fit_plane_lstsq(xyz: np.ndarray) -> np.ndarray:
     return _fit_centred(xyz, np.asarray(xyz[0], dtype=np.float64))
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """``sum(a * b)`` of two 1-D float64 arrays, the same bits whatever the BLAS threads."""
+    return float(np.einsum("i,i->", a, b))
+
+
 def _fit_centred(xyz: np.ndarray, centre_m: np.ndarray) -> np.ndarray:
     """Least-squares plane through points ``xyz`` (M, 3), M >= 3, float32 or float64.
 
@@ -160,12 +165,16 @@ def _fit_centred(xyz: np.ndarray, centre_m: np.ndarray) -> np.ndarray:
     """
     n_pts = xyz.shape[0]
     # one pass casts, transposes and centres; the rows of ``r`` are then contiguous, where
-    # six 1-D dot products beat a (3, M) @ (M, 3) product (which BLAS handles poorly)
+    # six 1-D sums of products beat a (3, M) @ (M, 3) product (which BLAS handles poorly)
     r = np.empty((3, n_pts))
     np.subtract(xyz.T, centre_m[:, None], out=r)
     rx, ry, rz = r
     s = r.sum(axis=1)
-    xx, xy, xz, yy, yz, zz = rx @ rx, rx @ ry, rx @ rz, ry @ ry, ry @ rz, rz @ rz
+    # numpy's sums of products, not BLAS dot products: OpenBLAS splits a dot product of more
+    # than 10 000 elements over its threads, which changes the sum's last bits with the thread
+    # count, and every point and ray georeferenced with the attitude from this plane with them
+    xx, xy, xz, yy, yz, zz = (_dot(rx, rx), _dot(rx, ry), _dot(rx, rz), _dot(ry, ry),
+                              _dot(ry, rz), _dot(rz, rz))
     cov = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]) - np.outer(s, s / n_pts)
     w, v = np.linalg.eigh(cov)
     if not w[1] > 1e-12 * max(w[2], 1e-300):
