@@ -125,6 +125,15 @@ def _run_pool(fn, tasks, workers: int, retries: int):
             pool.shutdown(wait=not broken, cancel_futures=True)
 
 
+#: task entries a Dask cluster receives once per distinct object
+_SHARED_KEYS = ("track", "config")
+
+
+def _value(x):
+    """A shared task entry, as a Dask task of its own."""
+    return x
+
+
 def _run_dask(fn, tasks, scheduler, retries: int, key_prefix: str):
     try:
         from distributed import Client, as_completed
@@ -139,12 +148,21 @@ def _run_dask(fn, tasks, scheduler, retries: int, key_prefix: str):
     except OSError as exc:
         raise InputError(f"cannot reach the Dask scheduler {scheduler}: {exc}") from None
     try:
-        # what every task shares (the GNSS track) goes to the workers once
-        shared = {k: tasks[0][k] for k in ("track", "config")}
-        scattered = client.scatter(shared, broadcast=True)
+        # what tasks share (a drive's GNSS track, the configuration) goes to the cluster once
+        # per object, and each task gets its own (a farm's parts have different drives). Each
+        # is a task returning it, not scattered data: the scheduler makes it again when the
+        # worker holding it is lost, where scattered data lost with its worker (the scheduler
+        # may drop a broadcast value's extra copies) cancels every task needing it
+        shared: dict[int, Any] = {}
+        for t in tasks:
+            for k in _SHARED_KEYS:
+                if k in t:
+                    shared.setdefault(id(t[k]), t[k])
+        held = {i: client.submit(_value, v, key=f"{key_prefix}-shared-{n}", pure=False)
+                for n, (i, v) in enumerate(shared.items())}
         futs = {}
         for t in tasks:
-            tt = dict(t, **scattered)
+            tt = dict(t, **{k: held[id(t[k])] for k in _SHARED_KEYS if k in t})
             f = client.submit(fn, tt, key=f"{key_prefix}-{t['index']}", retries=retries,
                               pure=False)
             futs[f] = t["index"]
