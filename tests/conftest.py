@@ -78,11 +78,22 @@ def farm_small(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def farm_small_built(farm_small, tmp_path_factory) -> Path:
-    """``orchardmap build`` of both farm-small drives together into one farm folder."""
+    """``orchardmap build`` of both farm-small drives together into one farm folder, its four
+    parts on two worker processes, the first part ending last (tests/_farm_order.py; the
+    order they ended in is in ``parts_order.json`` beside the folder)."""
+    import json
+
+    import _farm_order
+
+    import orchardmap.parallel as par
     from orchardmap.farm.build import build_farm
 
     out = tmp_path_factory.mktemp("farm_small_built") / "farm"
-    build_farm([farm_small], out)
+    order: list[int] = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(par, "run_tasks", _farm_order.first_part_last(par.run_tasks, order))
+        build_farm([farm_small], out, workers=2)
+    (out.parent / "parts_order.json").write_text(json.dumps(order))
     return out
 
 

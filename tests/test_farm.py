@@ -97,8 +97,11 @@ def test_blocks_found_with_their_grids(farm_small, farm_small_built):
 
 @pytest.fixture(scope="module")
 def separate(farm_small, farm_small_built, tmp_path_factory):
-    """Each drive built alone on the together-build's blocks (drive1's tiled, beside a corrupt
-    recording)."""
+    """Each drive built alone on the together-build's blocks: drive1 in this process (tiled,
+    beside a corrupt recording), drive2's two parts on a Dask LocalCluster of two worker
+    processes (``--scheduler``)."""
+    import distributed
+
     out = tmp_path_factory.mktemp("farm_separate")
     gpkg = farm_small_built / "blocks.gpkg"
     bad = out / "broken" / "scan.pcap"
@@ -108,23 +111,36 @@ def separate(farm_small, farm_small_built, tmp_path_factory):
                                   "--blocks", str(gpkg), "--tile-rows", "20000",
                                   "--workers", "1", "-o", str(out / "f1")])
     assert r1.exit_code == 0, r1.output
-    r2 = CliRunner().invoke(app, ["build", str(farm_small / "drive2"), "--blocks", str(gpkg),
-                                  "--workers", "1", "-o", str(out / "f2")])
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        r2 = CliRunner().invoke(app, ["build", str(farm_small / "drive2"), "--blocks",
+                                      str(gpkg), "--scheduler", cluster.scheduler_address,
+                                      "-o", str(out / "f2")])
     assert r2.exit_code == 0, r2.output
     return out
 
 
+def test_parts_ended_in_a_forced_order(farm_small_built):
+    """The together-build's four parts ran on two workers and the first ended last (the
+    maps it merged are checked against the drives built alone below)."""
+    order = json.loads((farm_small_built.parent / "parts_order.json").read_text())
+    assert sorted(order) == [0, 1, 2, 3] and order[-1] == 0 and order != sorted(order)
+
+
 def test_together_equals_separate_and_merged(farm_small_built, separate, tmp_path):
-    """Both drives built together against each drive built alone and merged: the same part
-    summaries and maps, column for column."""
+    """Both drives built together (their parts on two worker processes, ending in a forced
+    order) against each drive built alone (drive1 in this process, drive2 on a Dask cluster)
+    and merged: the same part summaries and maps, column for column."""
     from orchardmap.tiles import is_tiled, load_any_map
     from orchardmap.voxels import VoxelMap
 
     s = json.loads((farm_small_built / "farm.json").read_text())
     assert len(s["parts"]) == 4 and s["failed"] == []
     s1 = json.loads((separate / "f1" / "farm.json").read_text())
-    for key, part in s1["parts"].items():  # the same part, built in a worker and here
-        assert part == s["parts"][key], key
+    s2 = json.loads((separate / "f2" / "farm.json").read_text())
+    assert len(s1["parts"]) == len(s2["parts"]) == 2 and s2["failed"] == []
+    for key, part in [*s1["parts"].items(), *s2["parts"].items()]:
+        assert part == s["parts"][key], key  # the same part, built by another executor
     for b in s["blocks"]:
         name = b["name"]
         together = VoxelMap.load(farm_small_built / name / "map_0.25.parquet")
@@ -144,6 +160,65 @@ def test_together_equals_separate_and_merged(farm_small_built, separate, tmp_pat
         flat = merge_block_maps([VoxelMap.load(p2), load_any_map(p1)])
         flat.save(out2)
         _same_map(together, VoxelMap.load(out2))
+
+
+def _drive_and_config(task: dict):
+    return task["track"]["name"], task["config"]["voxels"]
+
+
+def test_dask_parts_get_their_own_drive():
+    """On a Dask cluster the parts' tracks and configuration go to the workers once per
+    object, and each part gets its own drive's (every part once got the first part's)."""
+    import distributed
+
+    from orchardmap.parallel import run_tasks
+
+    tracks = [{"name": "drive1"}, {"name": "drive2"}]
+    config = {"voxels": 0.25}
+    tasks = [{"index": k, "track": tracks[k % 2], "config": config} for k in range(4)]
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        got = dict(run_tasks(_drive_and_config, tasks, scheduler=client))
+    assert got == {0: ("drive1", 0.25), 1: ("drive2", 0.25), 2: ("drive1", 0.25),
+                   3: ("drive2", 0.25)}
+
+
+def test_block_maps_merge_in_drive_order_whatever_their_order(separate):
+    """Three maps of one block whose float sums depend on the order they are added in
+    (path sums 1, 2**-53, 2**-53 in one voxel): merged in three orders, the same bits (the
+    maps are put in drive date and name order first), where adding them as given does not."""
+    from orchardmap.farm.merge import merge_block_maps
+    from orchardmap.tiles import _columns_of, _like
+    from orchardmap.voxels import VoxelMap, merge_maps
+
+    base = VoxelMap.load(next((separate / "f2").glob("*/map_0.25.parquet")))
+    main, free = _columns_of(base)
+    v = int(np.flatnonzero(free["count"] == 0)[0])  # a voxel only rays reached
+    key = tuple(int(free[c][v]) for c in "ijk")
+    maps = []
+    for k, (path_m, date) in enumerate([(1.0, "2022-09-15"), (2.0**-53, "2022-09-16"),
+                                        (2.0**-53, "2022-09-17")]):
+        f = dict(free, path_m=free["path_m"].copy())
+        f["path_m"][v] = path_m
+        maps.append(_like(base, main, f, extra=dict(
+            base.extra, drives=[{"name": f"drive{k + 1}", "date": date}])))
+
+    def path_at(m):
+        f = m.free
+        return f["path_m"][(f["i"] == key[0]) & (f["j"] == key[1]) & (f["k"] == key[2])][0]
+
+    orders = [(0, 1, 2), (2, 1, 0), (1, 2, 0)]
+    merged = [merge_block_maps([maps[k] for k in o]) for o in orders]
+    as_given = {path_at(merge_maps([maps[k] for k in o])) for o in orders}
+    assert as_given == {1.0, 1.0 + 2.0**-52}  # the inputs do depend on the order
+    for m in merged:
+        assert path_at(m) == 1.0  # 1 + 2**-53 + 2**-53, in date order
+        for c in COLS:
+            assert getattr(m, c).tobytes() == getattr(merged[0], c).tobytes(), c
+        for c in m.free:
+            assert m.free[c].tobytes() == merged[0].free[c].tobytes(), c
+        assert [d["name"] for d in m.extra["drives"]] == ["drive1", "drive2", "drive3"]
 
 
 def test_tiled_lookups_read_tiles_on_demand(separate):

@@ -109,14 +109,32 @@ def build_part(tr: DriveTrack, blk: Block, cfg, windows, out: Path, *, truth_dir
     return res.summary
 
 
-def _part_task(index: int, tr: DriveTrack, blk: Block, cfg, windows, out: Path) -> dict:
-    """A part as a task of :func:`orchardmap.parallel.run_tasks` (plain values and the GNSS
-    track already read, so a worker process does not read the drive's track again)."""
-    return {"index": index, "track": {k: getattr(tr, k) for k in (
+def _track_task(tr: DriveTrack) -> dict:
+    """A drive's track as plain values (the GNSS track already read, so a worker process
+    does not read it again)."""
+    return {k: getattr(tr, k) for k in (
         "name", "path", "time_s", "enu_m", "heading_deg", "speed_m_s", "lat_deg", "lon_deg",
-        "h_m", "date", "origin", "track")},
-        "block": blk, "config": cfg.to_json_dict(), "windows": [list(w) for w in windows],
-        "out": str(out)}
+        "h_m", "date", "origin", "track")}
+
+
+def _part_task(index: int, track: dict, blk: Block, config: dict, windows, out: Path) -> dict:
+    """A part as a task of :func:`orchardmap.parallel.run_tasks`: ``track`` of
+    :func:`_track_task` and ``config`` (``BuildConfig.to_json_dict``), the same objects for
+    every part that shares them (a Dask cluster receives each once)."""
+    return {"index": index, "track": track, "block": blk, "config": config,
+            "windows": [list(w) for w in windows], "out": str(out)}
+
+
+def _tasks_key(jobs: list[dict]) -> str:
+    """What the parts' results depend on, hashed: their Dask task names, so that two farm
+    builds on one cluster never take each other's results."""
+    import hashlib
+
+    src = json.dumps([{"drive": str(j["track"]["path"]), "block": j["block"].name,
+                       "origin": j["block"].origin, "bearing": j["block"].row_angle_deg,
+                       "windows": j["windows"], "out": j["out"], "config": j["config"]}
+                      for j in jobs], sort_keys=True, default=str)
+    return hashlib.sha256(src.encode()).hexdigest()[:16]
 
 
 def build_part_task(task: dict) -> dict:
@@ -270,15 +288,18 @@ def build_farm(drives, outdir: str | Path, *, config=None, blocks_file=None,
     if (workers > 1 or scheduler is not None) and truth is None and len(tasks) > 1:
         from orchardmap.parallel import run_tasks
 
-        jobs = [_part_task(k, tracks[d], blk, cfg, blk.windows[d],
+        plain = {d: _track_task(tracks[d]) for d in sorted({d for _, d in tasks})}
+        config = cfg.to_json_dict()
+        jobs = [_part_task(k, plain[d], blk, config, blk.windows[d],
                            _part_dir(outdir, blk, tracks[d]))
                 for k, (blk, d) in enumerate(tasks)]
         where = "a Dask cluster" if scheduler is not None else f"{workers} workers"
         state["what"] = f"{len(jobs)} parts on {where}"
         report()
         results = {}
+        # the parts end in any order; they are recorded, and so merged, in task order
         for k, out in run_tasks(build_part_task, jobs, workers=workers, scheduler=scheduler,
-                                key_prefix="orchardmap-farm-part"):
+                                key_prefix=f"orchardmap-farm-{_tasks_key(jobs)}"):
             results[k] = out
             state["done"] += est[k]
             count(out)
