@@ -83,6 +83,11 @@ class InventoryParams:
     crown_period_factor: float = 1.6
     crown_period_prominence: float = 0.3
     trunk_refine_fraction: float = 0.2
+    ring_band_m: tuple[float, float] = (0.05, 0.4)
+    ring_radius_m: float = 0.25
+    ring_min_fraction: float = 0.3
+    ring_max_shift_m: float = 0.2
+    ring_min_columns: float = 5.0
 
 
 @dataclass
@@ -536,6 +541,60 @@ def _trunk_centres(tu, tv, band, half_m):
     return tu, np.where(has, sv / np.where(has, sw, 1.0), tv)
 
 
+def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3):
+    """Each trunk ``(tu, tv)`` (metres, the block frame) at the centre of its trunk's ring
+    in the lowest voxels: a trunk is a solid column from the ground up, and the scanner, seen
+    from both alleys, fills a ring of voxel columns around its (hollow) axis. The voxels
+    ``(u, w, h, c)`` (across, along, height above ground, count) within ``ring_band_m`` above
+    the ground and ``ring_radius_m`` of the estimate are summed per voxel column; the columns
+    holding at least ``ring_min_fraction`` of the strongest one's returns (the trunk's solid
+    surface, not the thin weeds beside it, not scaffold limbs leaning out above) give the
+    centre, their count-weighted mean; repeated from the new centre ``iterations`` times.
+    Where no column is found, or the centre would move more than ``ring_max_shift_m``, the
+    estimate stays. Also returns which trees moved (n,) bool and how many columns each ring
+    has (n,) int."""
+    tu = np.array(tu, np.float64)
+    tv = np.array(tv, np.float64)
+    moved = np.zeros(tv.size, bool)
+    ncols = np.zeros(tv.size, np.int64)
+    if tv.size == 0:
+        return tu, tv, moved, ncols
+    m = (h >= p.ring_band_m[0]) & (h < p.ring_band_m[1])
+    r = p.ring_radius_m
+    m &= (u >= tu.min() - 2 * r) & (u <= tu.max() + 2 * r)
+    uu, ww, cc = u[m], w[m], c[m]
+    if uu.size == 0:
+        return tu, tv, moved, ncols
+    # one entry per voxel column (every voxel of a column has the same centre (u, w))
+    cols, inv = np.unique(np.column_stack([uu, ww]), axis=0, return_inverse=True)
+    inv = inv.ravel()
+    csum = np.bincount(inv, weights=cc, minlength=cols.shape[0])
+    order = np.argsort(cols[:, 1])
+    cw, cu, cs = cols[order, 1], cols[order, 0], csum[order]
+    for t in range(tv.size):  # a few dozen trees per row; each touches a few dozen columns
+        u0, v0 = tu[t], tv[t]
+        ok = False
+        for _ in range(iterations):
+            lo, hi = np.searchsorted(cw, [v0 - r, v0 + r])
+            du, dw = cu[lo:hi] - u0, cw[lo:hi] - v0
+            near = du * du + dw * dw <= r * r
+            s = cs[lo:hi][near]
+            if s.size == 0 or s.max() <= 0:
+                ok = False
+                break
+            strong = s >= p.ring_min_fraction * s.max()
+            wgt = s[strong]
+            u0 = float(np.sum(cu[lo:hi][near][strong] * wgt) / wgt.sum())
+            v0 = float(np.sum(cw[lo:hi][near][strong] * wgt) / wgt.sum())
+            ok = True
+        if ok:
+            ncols[t] = np.count_nonzero(strong)
+        if ok and math.hypot(u0 - tu[t], v0 - tv[t]) <= p.ring_max_shift_m:
+            tu[t], tv[t] = u0, v0
+            moved[t] = True
+    return tu, tv, moved, ncols
+
+
 def _on_lattice(u, v, spacing_m, k_sigma: float = 3.0):
     """The trunks ``(u, v)`` of one row (metres) within ``k_sigma`` robust sigmas (at least
     2 cm) of its planting lattice along the row; all of them where no lattice is fitted."""
@@ -863,8 +922,11 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                         f"candidates every {spacing0:.2f} m; the trees are chosen at the "
                         "crowns' period")
         spacing0 = _planting_spacing(trunks_per_row, p.min_spacing_fraction * period)
+    thick_trunks = False
     if math.isfinite(spacing0):
         cleaned = []
+        rings = []
+        ring_cols = []
         for ru, tu, tv, band_lo, lv, band in trunks_per_row:
             # no crown over it (score 0): a weed in an empty planting position; a trunk
             # scores about as high as the row's other trunks, a weed lower
@@ -902,8 +964,24 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                 keep = choose(ok, eff)
             tu_k, tv_k = _trunk_centres(tu[keep], tv[keep], band,
                                         min(p.trunk_refine_m, p.trunk_refine_fraction * spacing0))
+            ru_k, rv_k, moved, nc = _ring_centres(tu_k, tv_k, u_all, w_all, h_all, c_all, p)
             cleaned.append((ru, tu_k, tv_k, band_lo))
+            rings.append((ru, ru_k, rv_k, band_lo))
+            ring_cols.append(nc[moved])
         trunks_per_row = cleaned
+        # thick trunks (a vase's, a citrus's) show as rings of voxel columns around their axis;
+        # the trunk band's peaks sit on one edge of such a trunk, or among the scaffold limbs
+        # and weeds at its height. A thin trunk fills a column or two, and the centre of so
+        # few is no finer than the trunk band's: rings are taken where the block's trunks are
+        # thick (their rings' median column count at least ring_min_columns).
+        nc_all = np.concatenate(ring_cols) if ring_cols else np.zeros(0)
+        thick = float(np.median(nc_all)) if nc_all.size else 0.0
+        log.debug("block %d: ring columns median %.1f", b, thick)
+        thick_trunks = thick >= p.ring_min_columns
+        if thick_trunks:
+            messages.append(f"block {b}: thick trunks (rings of {thick:.0f} voxel columns): "
+                            "each placed at its ring's centre")
+            trunks_per_row = rings
     else:
         trunks_per_row = [t[:4] for t in trunks_per_row]
 
@@ -938,6 +1016,12 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                           band_lo)
                          for (ru, tu, tv, band_lo), (cu, cv) in zip(keep_rows, centres,
                                                                     strict=True)]
+            if thick_trunks:
+                # a round crown's centre is within a few centimetres of its trunk, the trunk
+                # band's peak under a low crown often on a weed beside it: from the crown's
+                # centre, the trunk's own ring
+                keep_rows = [(ru, *_ring_centres(tu, tv, u_all, w_all, h_all, c_all, p)[:2],
+                              band_lo) for ru, tu, tv, band_lo in keep_rows]
     # one bearing for the block from all its trunks: the rows' lines fitted together with one
     # direction (total least squares, an offset per row, outliers out)
     # (a trunk far off its row's planting lattice along the row is a misplaced find, and its
