@@ -4,6 +4,12 @@ against the simulator's truth (truth.json), per drive.
 
     python benchmarks/inventory_accuracy.py --drive sims/paper-s1 --drive sims/s2:maps/s2.parquet
     python benchmarks/inventory_accuracy.py --shapes pear hedgerow vineyard --seeds 3 --out out/inv
+    python benchmarks/inventory_accuracy.py --shapes vase citrus --seeds 0 --rows 4 --length-m 40
+
+The shape presets drive 3 rows of 24 m; a bearing from rows that short is limited by the trunk
+bases themselves (~3 cm per trunk over 16-24 m with 5-8 trees per row is ~0.05-0.1 deg), while
+real blocks run 100 m and more: ``--rows 4 --length-m 40`` gives each shape rows of a more
+realistic length (about 4x the simulation and build cost of the preset).
 
 A ``--drive`` folder holds a simulated drive (scan.pcap, truth.json) and its 0.1 m map
 (``map.parquet`` beside it, else built there). ``--shapes`` simulates and builds into
@@ -195,6 +201,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="*", type=int, default=[0])
     ap.add_argument("--out", type=Path, default=Path("out/inventory"))
     ap.add_argument("--figure", type=Path, help="draw the alley-line figure of the first drive")
+    ap.add_argument("--rows", type=int, default=None, help="rows per shape drive (preset's)")
+    ap.add_argument("--length-m", type=float, default=None,
+                    help="row length of the shape drives, metres (the preset's 24 m)")
     args = ap.parse_args(argv)
     jobs = []
     for d in args.drive:
@@ -203,11 +212,18 @@ def main(argv=None) -> int:
     for shape in args.shapes:
         for seed in args.seeds:
             from orchardmap.simulate import preset, simulate_drive
+            from orchardmap.simulate.presets import trees_for_length
 
-            d = args.out / f"{shape}-{seed}"
+            size = "" if args.rows is None and args.length_m is None else \
+                f"-r{args.rows or 'p'}-l{args.length_m or 'p'}"
+            d = args.out / f"{shape}-{seed}{size}"
             if not (d / "truth.json").is_file():
                 cfg = preset(shape)
                 cfg.seed = seed
+                if args.rows is not None:
+                    cfg.orchard.rows = args.rows
+                if args.length_m is not None:
+                    cfg.orchard.trees_per_row = trees_for_length(cfg, args.length_m)
                 simulate_drive(d, cfg)
             jobs.append((d, d / "map.parquet"))
     rows = []

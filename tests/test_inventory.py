@@ -377,3 +377,49 @@ def test_trunk_off_its_lattice_is_out_of_the_direction():
     ku, kv = _on_lattice(u, v, 1.5)
     assert kv.size == 11 and not np.any(np.isclose(kv, v[5]))
     assert _on_lattice(u[:3], v[:3], 1.5)[1].size == 3  # too few for a lattice: all kept
+
+
+def _ring_voxels(axis_uv, radius_m=0.1, v_m=0.1):
+    """Voxel centres (u, w, h, count) of a thick trunk's ring of columns about ``axis_uv``
+    (the scanner's solid surface, a hollow inside) from 0.1 to 0.3 m, thin weeds beside it
+    and a scaffold limb leaning out above (0.5 m)."""
+    g = (np.arange(-6, 7) + 0.5) * v_m
+    uu, ww = np.meshgrid(g, g, indexing="ij")
+    uu, ww = uu.ravel(), ww.ravel()
+    d = np.hypot(uu - axis_uv[0], ww - axis_uv[1])
+    ring = (d >= radius_m - 0.6 * v_m) & (d <= radius_m + 0.6 * v_m)
+    weed = (ww > axis_uv[1] + 0.2) & (ww < axis_uv[1] + 0.45) & (np.abs(uu - axis_uv[0]) < 0.2)
+    out = []
+    for h in (0.15, 0.25):
+        out += [(uu[ring], ww[ring], np.full(ring.sum(), h), np.full(ring.sum(), 80.0)),
+                (uu[weed], ww[weed], np.full(weed.sum(), h), np.full(weed.sum(), 12.0))]
+    limb = (ww > axis_uv[1] + 0.1) & (ww < axis_uv[1] + 0.5)
+    out.append((uu[limb], ww[limb], np.full(limb.sum(), 0.55), np.full(limb.sum(), 90.0)))
+    return tuple(np.concatenate([o[k] for o in out]) for k in range(4))
+
+
+def test_thick_trunk_at_its_ring_centre_not_at_its_edge():
+    from orchardmap.inventory import InventoryParams, _ring_centres
+
+    axis = (0.03, 0.04)
+    u, w, h, c = _ring_voxels(axis)
+    start_u, start_v = np.array([0.0]), np.array([0.16])  # a peak on the trunk's far edge
+    tu, tv, moved, ncols = _ring_centres(start_u, start_v, u, w, h, c, InventoryParams())
+    assert moved[0] and ncols[0] >= 5
+    assert math.hypot(tu[0] - axis[0], tv[0] - axis[1]) < 0.03
+    assert math.hypot(start_u[0] - axis[0], start_v[0] - axis[1]) > 0.1
+
+
+def test_find_with_nothing_down_by_the_ground_is_no_tree():
+    from orchardmap.inventory import InventoryParams, _grounded
+
+    u, w, h, _ = _ring_voxels((0.0, 0.0))
+    # a second find 1.5 m along the row over an empty planting position: only a limb above
+    u = np.r_[u, 0.0, 0.1]
+    w = np.r_[w, 1.5, 1.5]
+    h = np.r_[h, 0.6, 0.9]
+    said: list[str] = []
+    rows = _grounded([(0.0, np.array([0.0, 0.0]), np.array([0.0, 1.5]), 0.3)], u, w, h,
+                     InventoryParams(), said, 0)
+    assert rows[0][2].tolist() == [0.0]
+    assert any("no trees" in m for m in said)

@@ -15,7 +15,10 @@ Everything is found from the map's occupied voxels (no field sheet):
    peaks of the along-row occupancy of that band. A tree is found by its trunk, never by its
    crown's apex, so hedgerows whose crowns touch and crowns whose top is off the trunk work.
    The planting spacing is the median trunk spacing; a gap of about ``k`` spacings holds
-   ``k − 1`` missing trees (empty planting positions).
+   ``k − 1`` missing trees (empty planting positions). Thick trunks (a vase's, a citrus's:
+   rings of ``ring_min_columns`` voxel columns or more in the lowest ``ring_band_m``) are
+   placed at their rings' centres (:func:`_ring_centres`); a find with no voxel at all near
+   it down by the ground (``grounded_band_m``) is no tree.
 5. **Row lines**: a total-least-squares line through each row's trunks; the block bearing is
    the direction all its rows share, fitted by total least squares of every row at once (one
    angle, an offset per row, trunks off their row's line left out):
@@ -88,6 +91,8 @@ class InventoryParams:
     ring_min_fraction: float = 0.3
     ring_max_shift_m: float = 0.2
     ring_min_columns: float = 5.0
+    grounded_radius_m: float = 0.15
+    grounded_band_m: tuple[float, float] = (0.05, 0.3)
 
 
 @dataclass
@@ -595,6 +600,28 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3):
     return tu, tv, moved, ncols
 
 
+def _grounded(rows, u, w, h, p: InventoryParams, messages, b):
+    """``rows`` (``(ru, tu, tv, band_lo)`` per row, the block frame) without the trees that
+    have no voxel within ``grounded_radius_m`` of them and ``grounded_band_m`` above the
+    ground."""
+    m = (h >= p.grounded_band_m[0]) & (h < p.grounded_band_m[1])
+    order = np.argsort(w[m])
+    ws, us = w[m][order], u[m][order]
+    r = p.grounded_radius_m
+    out, dropped = [], 0
+    for ru, tu, tv, band_lo in rows:
+        keep = np.ones(tv.size, bool)
+        for t in range(tv.size):  # a few dozen trees per row
+            lo, hi = np.searchsorted(ws, [tv[t] - r, tv[t] + r])
+            keep[t] = bool(np.any((us[lo:hi] - tu[t]) ** 2 + (ws[lo:hi] - tv[t]) ** 2 <= r * r))
+        dropped += int(np.count_nonzero(~keep))
+        out.append((ru, tu[keep], tv[keep], band_lo))
+    if dropped:
+        messages.append(f"block {b}: {dropped} find(s) with nothing under them down to the "
+                        "ground are no trees")
+    return out
+
+
 def _on_lattice(u, v, spacing_m, k_sigma: float = 3.0):
     """The trunks ``(u, v)`` of one row (metres) within ``k_sigma`` robust sigmas (at least
     2 cm) of its planting lattice along the row; all of them where no lattice is fitted."""
@@ -1022,6 +1049,13 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                 # centre, the trunk's own ring
                 keep_rows = [(ru, *_ring_centres(tu, tv, u_all, w_all, h_all, c_all, p)[:2],
                               band_lo) for ru, tu, tv, band_lo in keep_rows]
+                messages.append(f"block {b}: from each crown centre, the trunk's ring below it")
+    # a trunk stands on the ground: a find with no voxel at all in the lowest band near it
+    # (a weed or a neighbour's limb above an empty planting position) is no tree
+    keep_rows = _grounded(keep_rows, u_all, w_all, h_all, p, messages, b)
+    keep_rows = [t for t in keep_rows if t[1].size >= p.row_min_trees]
+    if not keep_rows:
+        return None
     # one bearing for the block from all its trunks: the rows' lines fitted together with one
     # direction (total least squares, an offset per row, outliers out)
     # (a trunk far off its row's planting lattice along the row is a misplaced find, and its
