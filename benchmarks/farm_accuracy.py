@@ -11,7 +11,7 @@ writes it first). The farm is built into ``--out`` (reused when ``farm.json`` is
 trees, the bearing error (map row angle − true bearing), and the inventory's trees
 (``benchmarks/inventory_accuracy.score``: found trunk bases matched one-to-one to the true
 bases within 0.5 m). Memory: one drive's part of one block, the first half of its window and
-all of it, each in a fresh process (``ru_maxrss``).
+all of it, each in a fresh process (its own ``VmHWM``).
 Long (minutes): not part of ``benchmarks/run.py``. Prints JSON lines and a table.
 """
 
@@ -38,7 +38,20 @@ def _peak_rss_child(q, drive, cfg_json, windows, origin, row_angle):
     cfg.row_angle.row_angle_deg = row_angle
     res = run_build(drive, config=cfg, time_windows_s=windows)
     frames = res.summary["frames"]["used"]
-    q.put((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, frames))
+    q.put((_own_peak_rss_mb(), frames))
+
+
+def _own_peak_rss_mb() -> float:
+    """This process's own peak RSS, MiB. Not ``ru_maxrss``: Linux carries that over an
+    ``execve`` from the parent, so a spawned child reports the parent's peak when it is larger."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def peak_rss_mb(drive, cfg, windows, origin, row_angle) -> tuple[float, int]:
