@@ -1298,36 +1298,25 @@ def run_build(
     # one BLAS thread: the build's products are small and OpenBLAS's idle threads spin on
     # the cores the ray walk and the points file use (same map, see orchardmap.threads)
     with single_threaded():
-        return _run_build(scan_path, config=config, nmea_path=nmea_path, map_paths=map_paths,
-                          points_path=points_path, truth_dir=truth_dir, progress=progress,
-                          max_frames=max_frames, two_pass_sample=two_pass_sample,
-                          time_windows_s=time_windows_s, gnss_track=gnss_track,
-                          overlap=overlap, register_to=register_to,
-                          register_window_s=register_window_s, point_sink=point_sink)
+        offsets = reg_summary = None
+        if register_to is not None:
+            from orchardmap.registration import DEFAULT_WINDOW_S, register_drive
 
-
-def _run_build(scan_path, *, config, nmea_path, map_paths, points_path, truth_dir, progress,
-               max_frames, two_pass_sample, time_windows_s, gnss_track, overlap, register_to,
-               register_window_s, point_sink=None) -> BuildResult:
-    offsets = reg_summary = None
-    if register_to is not None:
-        from orchardmap.registration import DEFAULT_WINDOW_S, register_drive
-
-        config, offsets, reg_summary = register_drive(
-            scan_path, register_to, config=config, nmea_path=nmea_path,
-            window_s=DEFAULT_WINDOW_S if register_window_s is None else register_window_s,
-            max_frames=max_frames, time_windows_s=time_windows_s, gnss_track=gnss_track)
-    sums = accumulate_drive(
-        scan_path, config=config, nmea_path=nmea_path, points_path=points_path,
-        truth_dir=truth_dir, progress=progress, max_frames=max_frames,
-        two_pass_sample=two_pass_sample, time_windows_s=time_windows_s, gnss_track=gnss_track,
-        overlap=overlap,
-        pose_offsets=offsets, point_sink=point_sink,
-    )
-    if reg_summary is not None:
-        sums.summary["registration"] = reg_summary
-    return finish_maps(sums, config or BuildConfig(), input_sha256=input_sha256(scan_path),
-                       map_paths=map_paths)
+            config, offsets, reg_summary = register_drive(
+                scan_path, register_to, config=config, nmea_path=nmea_path,
+                window_s=DEFAULT_WINDOW_S if register_window_s is None else register_window_s,
+                max_frames=max_frames, time_windows_s=time_windows_s, gnss_track=gnss_track)
+        sums = accumulate_drive(
+            scan_path, config=config, nmea_path=nmea_path, points_path=points_path,
+            truth_dir=truth_dir, progress=progress, max_frames=max_frames,
+            two_pass_sample=two_pass_sample, time_windows_s=time_windows_s,
+            gnss_track=gnss_track, overlap=overlap, pose_offsets=offsets,
+            point_sink=point_sink,
+        )
+        if reg_summary is not None:
+            sums.summary["registration"] = reg_summary
+        return finish_maps(sums, config or BuildConfig(), input_sha256=input_sha256(scan_path),
+                           map_paths=map_paths)
 
 
 def accumulate_drive(
