@@ -267,6 +267,9 @@ class LoopStats:
     # command was sent, s from the first missed deadline to then)
     late_hist: np.ndarray = field(default_factory=lambda: np.zeros(LATE_BINS, np.int64))
     late_max_ms: float = 0.0
+    # how late each command was sent after the first deadline since the previous send (the
+    # same bins): from one period on, the cycle is missed
+    sent_hist: np.ndarray = field(default_factory=lambda: np.zeros(LATE_BINS, np.int64))
     missed_at: list[tuple[float, float]] = field(default_factory=list)
     gc_ms_max: float = 0.0  # the longest young-generation collection between two cycles
 
@@ -278,6 +281,16 @@ class LoopStats:
             return math.nan
         return min((int(np.searchsorted(c, q / 100.0 * c[-1])) + 1) * LATE_BIN_MS,
                    self.late_max_ms)
+
+    def tail(self, ms=(5.0, 10.0, 20.0)) -> dict:
+        """``{"wake_gt_5_ms": n, …, "sent_gt_5_ms": n, …}``: the cycles whose wake (and whose
+        send, after the first deadline since the previous send) came more than each of ``ms``
+        late (to the 0.5 ms bin)."""
+        out = {}
+        for name, h in (("wake", self.late_hist), ("sent", self.sent_hist)):
+            for m in ms:
+                out[f"{name}_gt_{m:g}_ms"] = int(h[int(m / LATE_BIN_MS):].sum())
+        return out
 
 
 LATE_BIN_MS = 0.5
@@ -325,6 +338,7 @@ class SprayLoop:
         st = self.stats
         encode = protocol.encode
         sched = Deadlines(self.ctrl.period_s, self.clock, st, self.stop_event)
+        self.sched = sched  # its t_due / t_wake / t_sent: for a tracing on_cycle
         # A woken loop thread gets the interpreter from a busy one within 0.5 ms instead of
         # 5 ms. The collector is off while the loop runs (see _quiet_gc); its young
         # generations are collected once a second right after a send.
@@ -393,6 +407,7 @@ class Deadlines:
         self.k_run = 0  # the cycle being run (after sleep)
         self.t_due = 0.0  # the first deadline since the last send (after sleep)
         self.t_wake = 0.0
+        self.t_sent = 0.0
         self._sleep_until = _absolute_sleep() if clock is time.monotonic else None
         self.t_start = math.nan
 
@@ -433,6 +448,9 @@ class Deadlines:
     def sent(self, t_sent: float) -> None:
         """The command of the cycle :meth:`sleep` woke for was sent at ``t_sent``."""
         st = self.st
+        self.t_sent = t_sent
+        late = t_sent - self.t_due
+        st.sent_hist[min(max(int(late * (1e3 / LATE_BIN_MS)), 0), LATE_BINS - 1)] += 1
         missed = self.k_run - self.k
         if t_sent >= self.t_start + (self.k_run + 1) * self.period_s:
             missed += 1
