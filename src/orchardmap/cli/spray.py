@@ -153,12 +153,13 @@ def _spray_loop(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hol
     lock = threading.Lock()
     events: list[tuple[float, str, str]] = []
 
+    printer = _Printer()
+
     def event(level: str, message: str) -> None:
         with lock:
             events.append((time.time(), level, message))
         colour = typer.colors.YELLOW if level == "warning" else None
-        typer.secho(f"{'warning' if level == 'warning' else 'info'}: {message}", fg=colour,
-                    err=True)
+        printer.put(f"{'warning' if level == 'warning' else 'info'}: {message}", colour)
 
     feed = ReceiverFeed(on_event=event)
     ctrl = Controller(rx, rate_hz=rate_hz, hold_s=hold_s, min_speed_m_s=min_speed,
@@ -181,9 +182,12 @@ def _spray_loop(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hol
         if now - last_status[0] < status_every:
             return
         last_status[0] = now
-        line = _status_line(st, feed, record)
-        st.cycle_ms.clear()
-        typer.echo(("\r" + line + "\x1b[K") if tty else line, err=True, nl=not tty)
+        # the loop only hands a snapshot over; the printer thread formats and writes it (a
+        # terminal or a pipe that is slow to take a line must not hold a control cycle)
+        ms, st.cycle_ms = st.cycle_ms, []
+        snap = (st.seq, st.last, ms, st.missed, feed.sentences, feed.bad,
+                None if record is None else record.volume_l)
+        printer.put(lambda: _status_line(*snap), None, status=tty)
 
     from orchardmap.spray.realtime import describe_scheduling
 
@@ -191,17 +195,17 @@ def _spray_loop(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hol
                f"valves {vspec.describe()} ({valve_format}) at {rate_hz:g} Hz; "
                f"{describe_scheduling()}", err=True)
     link.start()
+    printer.start()
     try:
         st = loop.run(duration, on_cycle)
     finally:
+        printer.close()
         if main:
             signal.signal(signal.SIGINT, prev)
             signal.signal(signal.SIGTERM, prev_term)
         link.stop()
         link.join(2.0)
         out.close()
-    if tty:
-        typer.echo("", err=True)
     extra = {"missed_cycles": st.missed, "valve_sends_failed": out.failed,
              "nmea_sentences": feed.sentences, "nmea_bad": feed.bad,
              "gnss_gaps_s": [round((b - a) * 1e-9, 2) for a, b in link.stats.gaps],
@@ -219,21 +223,73 @@ def _spray_loop(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hol
     return {"commands": st.cycles, **extra}
 
 
-def _status_line(st, feed, record) -> str:
+def _status_line(seq, c, cycle_ms, missed, sentences, bad, volume_l) -> str:
     import numpy as np
 
-    c = st.last
-    ms = np.asarray(st.cycle_ms)
+    ms = np.asarray(cycle_ms)
     q = "-" if c is None or c.fix_quality < 0 else str(c.fix_quality)
     n_on = 0 if c is None else int(np.count_nonzero(c.flow_l_min))
     n = 0 if c is None else len(c.flow_l_min)
     state = "on" if c is not None and c.on else f"off ({c.reason if c else '-'})"
     v = "-" if c is None or c.speed_m_s != c.speed_m_s else f"{c.speed_m_s:.2f} m/s"
-    vol = f"  {record.volume_l:.2f} L" if record is not None else ""
+    vol = f"  {volume_l:.2f} L" if volume_l is not None else ""
     lat = (f"cycle p50 {np.percentile(ms, 50):.2f} ms p99 {np.percentile(ms, 99):.2f} ms"
            if ms.size else "cycle -")
-    return (f"seq {st.seq}  fix {q}  {v}  {state} {n_on}/{n}{vol}  {lat}  missed {st.missed}"
-            f"  nmea {feed.sentences} bad {feed.bad}")
+    return (f"seq {seq}  fix {q}  {v}  {state} {n_on}/{n}{vol}  {lat}  missed {missed}"
+            f"  nmea {sentences} bad {bad}")
+
+
+class _Printer:
+    """Writes the status line and the warnings to stderr from a thread of its own, so that
+    the loop's thread never waits on a terminal or a pipe: :meth:`put` only queues (a text,
+    or a function making it, formatted here); a status line on a terminal is rewritten in
+    place."""
+
+    def __init__(self) -> None:
+        import queue
+
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._th = threading.Thread(target=self._run, name="spray-status", daemon=True)
+        self._in_place = False
+
+    def start(self) -> None:
+        self._th.start()
+
+    def put(self, text, colour=None, *, status: bool = False) -> None:
+        if self._th.is_alive():
+            self._q.put((text, colour, status))
+        else:  # before the loop starts and after it ends: at once
+            self._write(text, colour, status)
+
+    def _write(self, text, colour, status: bool) -> None:
+        line = text() if callable(text) else text
+        if status:
+            typer.echo("\r" + line + "\x1b[K", err=True, nl=False)
+            self._in_place = True
+            return
+        if self._in_place:
+            typer.echo("", err=True)
+            self._in_place = False
+        typer.secho(line, fg=colour, err=True)
+
+    def _run(self) -> None:
+        from orchardmap.spray.realtime import below_loop
+
+        below_loop()
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            self._write(*item)
+
+    def close(self) -> None:
+        """Write what is queued and stop."""
+        if self._th.is_alive():
+            self._q.put(None)
+            self._th.join(5.0)
+        if self._in_place:
+            typer.echo("", err=True)
+            self._in_place = False
 
 
 def _print_summary(s: dict) -> None:

@@ -26,7 +26,8 @@ import ctypes.util
 import os
 from dataclasses import dataclass, field
 
-__all__ = ["RealtimeResult", "enter_realtime", "leave_realtime", "describe_scheduling"]
+__all__ = ["RealtimeResult", "enter_realtime", "leave_realtime", "describe_scheduling",
+           "below_loop"]
 
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 
@@ -163,3 +164,17 @@ def describe_scheduling() -> str:
         pass
     return text
 
+
+
+def below_loop() -> None:
+    """Under a real-time policy, put the calling thread one priority below the loop (it
+    inherited the loop's): a helper thread of the loop's process (the status printer) then
+    never runs ahead of a woken control cycle on its core. Nothing at normal scheduling."""
+    try:
+        policy = os.sched_getscheduler(0)
+        if policy in (os.SCHED_FIFO, os.SCHED_RR):
+            prio = os.sched_getparam(0).sched_priority
+            lowest = os.sched_get_priority_min(policy)
+            os.sched_setscheduler(0, policy, os.sched_param(max(lowest, prio - 1)))
+    except (OSError, AttributeError):
+        pass
