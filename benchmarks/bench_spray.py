@@ -8,14 +8,16 @@ The reference in the same run is the bare minimum a cycle must do anyway: encodi
 message and the same UDP send. Then the real loop runs paced at 20 Hz for
 ``ORCHARDMAP_BENCH_SPRAY_20HZ_S`` seconds (default: as the 50 Hz run) and at 50 Hz for
 ``ORCHARDMAP_BENCH_SPRAY_S`` seconds (default 20; 60 for development, 600 for the 10-minute
-figure) with a receiver thread feeding 10 Hz fixes; missed cycles are counted by the loop
+figure) with a receiver thread parsing 10 Hz NMEA (GGA, HDT, RMC through
+``ReceiverFeed.on_sentence``, as the receive thread does); missed cycles are counted by the loop
 (a cycle whose command was not sent before the next cycle's deadline, docs/spray.md).
 
 Beside the 50 Hz loop, in the same run, a reference process runs
 :func:`orchardmap.spray.loop.reference_loop`: the same absolute-deadline schedule with nothing
 in its cycles, at the same scheduling (it inherits the policy, priority and cores). Its misses
-are the machine's; the rows give the spray loop's misses, the reference's, how many of the
-spray loop's late cycles fell within one period of a reference miss, and how many of each had
+are the machine's; the rows give the spray loop's misses, the reference's, both loops' lateness
+tails (cycles woken and sent more than 5, 10, 20 ms late), how many of the spray loop's late
+cycles overlapped a reference cycle sent more than 2 ms late, and how many of each had
 hypervisor steal on the core (``/proc/stat``, sampled every 5 ms by a third process at normal
 priority), with the load average before and after.
 
@@ -138,16 +140,7 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0, reference: bool = False):
     port = sink.getsockname()[1]
     feed = ReceiverFeed()
     stop = threading.Event()
-    _, states = _states(rx, int(seconds * 10) + 20, 10.0)
-
-    def feeder():
-        k = 0
-        while not stop.is_set() and k < len(states):
-            s = states[k]
-            feed.state = type(s)(time.monotonic(), s.time_s, s.lat_deg, s.lon_deg,
-                                 s.heading_deg, s.speed_m_s, s.fix_quality)
-            k += 1
-            stop.wait(0.1)
+    feeder = _nmea_feeder(rx, feed, seconds, stop)
 
     def drain():
         while not stop.is_set():
@@ -156,7 +149,7 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0, reference: bool = False):
             except TimeoutError:
                 continue
 
-    ths = [threading.Thread(target=f, daemon=True) for f in (feeder, drain)]
+    ths = [threading.Thread(target=f, name=f.__name__, daemon=True) for f in (feeder, drain)]
     for th in ths:
         th.start()
     with tempfile.TemporaryDirectory() as tmp:
@@ -165,9 +158,14 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0, reference: bool = False):
                          ValveOutput(ValveSpec("udp", "127.0.0.1", port), lambda *a: None), log)
         # the reference's deadlines are the loop's own: a stall of the machine that makes one
         # miss a cycle makes the other miss the same one
-        t_start = time.monotonic() + 1.5 if reference else None
-        ref = _start_reference(rate_hz, seconds, t_start) if reference else None
+        ref = _start_reference(rate_hz, seconds) if reference else None
         sampler = _steal_sampler(seconds + 3.0, Path(tmp) / "steal.json")
+        # the first deadline once everything is started (a deadline passed while the
+        # reference process was still importing was the spray loop's first, false, miss)
+        t_start = time.monotonic() + 0.5 if reference else None
+        if ref is not None:
+            ref.stdin.write(f"{t_start!r}\n")
+            ref.stdin.flush()
         load0 = os.getloadavg()
         st = loop.run(seconds, t_start=t_start)
         summ = log.close()
@@ -191,32 +189,58 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0, reference: bool = False):
     return st, summ
 
 
+def _nmea_feeder(rx, feed, seconds: float, stop: threading.Event):
+    """A receiver thread's body: every 0.1 s a GGA, HDT and RMC along :func:`_states`'s track,
+    as text through :meth:`ReceiverFeed.on_sentence` (the NMEA parse a receive thread does in
+    the loop's process, on its interpreter lock)."""
+    from orchardmap.io import nmea_write
+
+    _, states = _states(rx, int(seconds * 10) + 20, 10.0)
+    lines = [[x.encode() for x in (
+        nmea_write.gga(1.7e9 + s.time_s, s.lat_deg, s.lon_deg, 300.0, 0.0, 4, 20, 0.7),
+        nmea_write.hdt(s.heading_deg),
+        nmea_write.rmc(1.7e9 + s.time_s, s.lat_deg, s.lon_deg, s.speed_m_s, s.heading_deg))]
+        for s in states]
+
+    def feeder():
+        t0 = time.monotonic()
+        for k, epoch in enumerate(lines):
+            if stop.wait(max(0.0, t0 + 0.1 * k - time.monotonic())):
+                return
+            for line in epoch:
+                feed.on_sentence(time.time_ns(), "", line)
+
+    return feeder
+
+
 _REFERENCE = r"""
 import json, sys, time
 from orchardmap.spray import realtime
 from orchardmap.spray.loop import reference_loop
-rate_hz, seconds, t_start = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
-if sys.argv[4] == "1":
+rate_hz, seconds = float(sys.argv[1]), float(sys.argv[2])
+if sys.argv[3] == "1":
     realtime._mlockall()
 print("ready", flush=True)
+t_start = float(sys.stdin.readline())
 st = reference_loop(rate_hz, seconds, t_start)
 print(json.dumps({"cycles": st.cycles, "missed": st.missed, "missed_at": st.missed_at,
                   "late_p99_ms": st.late_percentile_ms(99), "late_max_ms": st.late_max_ms,
+                  "tail": st.tail(), "late": st.late_spans,
                   "gc_ms_max": st.gc_ms_max, "scheduling": realtime.describe_scheduling()}))
 """
 
 
-def _start_reference(rate_hz: float, seconds: float, t_start: float):
+def _start_reference(rate_hz: float, seconds: float):
     """The reference loop in its own process (the same policy, priority and cores as this
-    thread, inherited; memory locked if this process's is) with its first deadline at
-    ``t_start`` (monotonic s), started and ready."""
+    thread, inherited; memory locked if this process's is), started and ready: its first
+    deadline (monotonic s) is the line then written to its stdin."""
     import subprocess
     import sys
 
     lock = "memory locked" in _describe()
     proc = subprocess.Popen([sys.executable, "-c", _REFERENCE, str(rate_hz), str(seconds),
-                             repr(t_start), "1" if lock else "0"], stdout=subprocess.PIPE,
-                            text=True)
+                             "1" if lock else "0"], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
     if proc.stdout.readline().strip() != "ready":
         raise RuntimeError("the reference loop did not start")
     return proc
@@ -272,17 +296,23 @@ def _stolen(missed_at, samples: dict | None) -> tuple[int, float]:
     return int(n), float(share)
 
 
-def _coincide(missed_at, other, tol_s: float) -> int:
-    """How many of ``missed_at``'s late spans ``[sent - late, sent]`` come within ``tol_s`` of
-    one of ``other``'s."""
-    if not other:
+def _coincide(missed_at, spans, tol_s: float) -> int:
+    """How many of ``missed_at``'s late spans ``[sent - late, sent]`` overlap (within ``tol_s``)
+    one of the other loop's ``spans`` ``(deadline, late)``, ``[deadline, deadline + late]``
+    (its cycles sent more than 2 ms late: a stall that starts during a spray cycle's work
+    reaches the reference, asleep then, only as a late wake at the next deadline)."""
+    if not spans:
         return 0
-    o = np.array(other, np.float64)
-    o_end, o_start = o[:, 0], o[:, 0] - o[:, 1]
+    o = np.array(spans, np.float64)
+    o_start, o_end = o[:, 0], o[:, 0] + o[:, 1]
     n = 0
     for t_sent, late_s in missed_at:
         n += bool(np.any((o_start - tol_s <= t_sent) & (t_sent - late_s <= o_end + tol_s)))
     return n
+
+
+def _tail(t: dict) -> str:
+    return ", ".join(f"{t[f'{k}_gt_{m}_ms']}" for k in ("wake", "sent") for m in (5, 10, 20))
 
 
 def _describe() -> str:
@@ -331,8 +361,10 @@ def rows() -> list[dict]:
     rl = summ50["reference"]
     ref_stolen, _ = _stolen(rl["missed_at"], summ50["steal_samples"])
     n_late, n_ref_late = len(st50.missed_at), len(rl["missed_at"])
-    at_ref = _coincide(st50.missed_at, rl["missed_at"], 0.005)
-    ref_at_spray = _coincide(rl["missed_at"], st50.missed_at, 0.005)
+    at_ref = _coincide(st50.missed_at, rl["late"], 0.001)
+    ref_at_spray = _coincide(rl["missed_at"], st50.late_spans, 0.001)
+    tails = (f"lateness tail, cycles woken / sent > 5, 10, 20 ms late: spray loop "
+             f"{_tail(st50.tail())}; reference loop {_tail(rl['tail'])}")
     load = _load(summ50["load"])
     return [
         {"figure": f"spray cycle back to back, {N_CYCLES} cycles, {N_ALLEYS}x{N_WIN}x{N_SEC} "
@@ -350,8 +382,9 @@ def rows() -> list[dict]:
         {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: missed cycles (target 0 "
                    f"in 600 s) [{sched}]", "value": st50.missed, "unit": "cycles",
          "reference": f"reference loop (the same deadlines, empty cycles, same scheduling, "
-                      f"same run) missed {rl['missed']} ({rl['cycles']} cycles run) "
-                      f"[{rl['scheduling']}]; spray loop {st50.cycles} cycles run, cycle p99 "
+                      f"same run, at the same time) missed {rl['missed']} ({rl['cycles']} "
+                      f"cycles run) [{rl['scheduling']}]; {tails}; "
+                      f"spray loop {st50.cycles} cycles run, cycle p99 "
                       f"{summ50['cycle_ms']['p99']:.3f} ms, max "
                       f"{summ50['cycle_ms']['max']:.3f} ms; wake late p99 "
                       f"{st50.late_percentile_ms(99):.1f} ms, p99.9 "
@@ -360,12 +393,12 @@ def rows() -> list[dict]:
                       f"{st50.gc_ms_max:.2f} ms; {load}",
          "ratio": st50.missed / rl["missed"] if rl["missed"] else ""},
         {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: late cycles (with misses) "
-                   f"with no reference-loop miss at the same deadlines [{sched}]",
+                   f"while the reference loop was on time (its own) [{sched}]",
          "value": n_late - at_ref, "unit": "late cycles",
          "reference": f"{n_late} late cycles ({st50.missed} missed) in the spray loop, "
-                      f"{at_ref} of them at a miss of the reference's (same deadlines; it had "
-                      f"{n_ref_late} late cycles, {rl['missed']} missed; {ref_at_spray} of those "
-                      f"at a spray loop's)",
+                      f"{at_ref} of them while the reference was > 2 ms late (same deadlines; "
+                      f"it had {n_ref_late} late cycles, {rl['missed']} missed; {ref_at_spray} "
+                      f"of those while the spray loop was > 2 ms late); {tails}",
          "ratio": (n_late - at_ref) / n_late if n_late else ""},
         {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: late cycles with no "
                    f"hypervisor steal on the loop's core [{sched}]",

@@ -9,7 +9,7 @@ scheduling, the same deadlines) records every wake more than 1 ms late. Printed:
 lateness tails (wake and send > 5 / 10 / 20 ms) and, for each spray cycle sent more than
 2 ms late, what happened between the previous cycle's end and its send: wake lateness, work
 (wake → sent), the loop thread's time on the CPU and on the run queue, the other threads' time
-on the CPU, and the reference's lateness at the same deadline.
+on the CPU, and the reference's worst lateness (its send after its deadline) in a cycle overlapping it.
 
 Usage (as root for the real-time variables)::
 
@@ -39,10 +39,11 @@ import json, sys, time
 from orchardmap.spray import realtime
 from orchardmap.spray.loop import Deadlines, LoopStats, _quiet_gc, _restore_gc, _young_gc
 import threading
-rate_hz, seconds, t_start = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
-if sys.argv[4] == "1":
+rate_hz, seconds = float(sys.argv[1]), float(sys.argv[2])
+if sys.argv[3] == "1":
     realtime._mlockall()
 print("ready", flush=True)
+t_start = float(sys.stdin.readline())
 st = LoopStats()
 sched = Deadlines(1.0 / rate_hz, time.monotonic, st, threading.Event())
 late = []
@@ -95,16 +96,7 @@ def run(seconds: float, rate_hz: float = 50.0, *, with_record: bool = True) -> d
     port = sink.getsockname()[1]
     feed = ReceiverFeed()
     stop = threading.Event()
-    _, states = bench_spray._states(rx, int(seconds * 10) + 20, 10.0)
-
-    def feeder():
-        k = 0
-        while not stop.is_set() and k < len(states):
-            s = states[k]
-            feed.state = type(s)(time.monotonic(), s.time_s, s.lat_deg, s.lon_deg,
-                                 s.heading_deg, s.speed_m_s, s.fix_quality)
-            k += 1
-            stop.wait(0.1)
+    feeder = bench_spray._nmea_feeder(rx, feed, seconds, stop)
 
     def drain():
         while not stop.is_set():
@@ -136,12 +128,14 @@ def run(seconds: float, rate_hz: float = 50.0, *, with_record: bool = True) -> d
                 thr.read(ss[i])
                 k[0] = i + 1
 
-        t_start = time.monotonic() + 1.5
         lock = "memory locked" in bench_spray._describe()
         ref = subprocess.Popen([sys.executable, "-c", _REFERENCE, str(rate_hz), str(seconds),
-                                repr(t_start), "1" if lock else "0"], stdout=subprocess.PIPE,
-                               text=True)
+                                "1" if lock else "0"], stdin=subprocess.PIPE,
+                               stdout=subprocess.PIPE, text=True)
         assert ref.stdout.readline().strip() == "ready"
+        t_start = time.monotonic() + 0.5
+        ref.stdin.write(f"{t_start!r}\n")
+        ref.stdin.flush()
         load0 = os.getloadavg()
         st = loop.run(seconds, on_cycle, t_start=t_start)
         load1 = os.getloadavg()
@@ -157,16 +151,18 @@ def run(seconds: float, rate_hz: float = 50.0, *, with_record: bool = True) -> d
     m = k[0]
     times, ss = times[:m], ss[:m]
     main = thr.tids.index(threading.main_thread().native_id)
-    ref_late = {round(d, 4): (w, s) for d, w, s in rl["late"]}
+    ref = np.array(rl["late"] or [(np.nan, np.nan, np.nan)], np.float64)
     rows = []
-    for i in range(1, m):
+    for i in range(m):
         due, wake, sent, _ = times[i]
         if sent - due <= 2e-3:
             continue
-        d = (ss[i] - ss[i - 1]) / 1e6
+        d = (ss[i] - ss[max(i - 1, 0)]) / 1e6
         others = {thr.names[j]: round(float(d[j, 0]), 2) for j in range(len(thr.tids))
                   if j != main and d[j, 0] > 0.05}
-        r = ref_late.get(round(due, 4))
+        # the reference's late cycles whose span [deadline, sent] overlaps this one's
+        hit = (ref[:, 0] <= sent) & (ref[:, 0] + ref[:, 2] >= due)
+        r = (None, float(ref[hit, 2].max())) if hit.any() else None
         rows.append({"due_s": round(due - t_start, 3), "wake_late_ms": round(1e3 * (wake - due), 2),
                      "work_ms": round(1e3 * (sent - wake), 2),
                      "loop_cpu_ms": round(float(d[main, 0]), 2),

@@ -271,6 +271,9 @@ class LoopStats:
     # same bins): from one period on, the cycle is missed
     sent_hist: np.ndarray = field(default_factory=lambda: np.zeros(LATE_BINS, np.int64))
     missed_at: list[tuple[float, float]] = field(default_factory=list)
+    # every cycle sent more than LATE_SPAN_MS after the first deadline since the previous send:
+    # (that deadline, s from it to the send); what the benchmark matches with the reference's
+    late_spans: list[tuple[float, float]] = field(default_factory=list)
     gc_ms_max: float = 0.0  # the longest young-generation collection between two cycles
 
     def late_percentile_ms(self, q: float) -> float:
@@ -295,6 +298,7 @@ class LoopStats:
 
 LATE_BIN_MS = 0.5
 LATE_BINS = 200
+LATE_SPAN_MS = 2.0
 
 
 class SprayLoop:
@@ -451,6 +455,8 @@ class Deadlines:
         self.t_sent = t_sent
         late = t_sent - self.t_due
         st.sent_hist[min(max(int(late * (1e3 / LATE_BIN_MS)), 0), LATE_BINS - 1)] += 1
+        if late * 1e3 > LATE_SPAN_MS:
+            st.late_spans.append((self.t_due, late))
         missed = self.k_run - self.k
         if t_sent >= self.t_start + (self.k_run + 1) * self.period_s:
             missed += 1
