@@ -1,7 +1,10 @@
 """The spray loop in process on a receiver behind a pseudo-terminal (``tty:`` as on the
 sprayer) that is unplugged and replugged mid-drive, then jumps 30 m: every fault reported
 once, the loop never stops, nothing sprays while the position is unknown, spraying resumes by
-itself. Bounded: the loop runs a fixed 6.5 s, the writer thread stops with it."""
+itself. The windows are taken from what the loop itself saw (when each solution reached the
+feed, when each command was decided), so a loaded machine that delays a thread shifts them but
+cannot break the test. Bounded: the loop stops itself once spraying has resumed after the jump,
+at most 30 s; the writer thread stops with it."""
 
 from __future__ import annotations
 
@@ -38,6 +41,7 @@ def test_unplug_replug_and_jump(tmp_path):
     rx = synthetic_rx()
     events = []
     lock = threading.Lock()
+    hold_s = 1.0
 
     def on_event(level, msg):
         with lock:
@@ -45,9 +49,29 @@ def test_unplug_replug_and_jump(tmp_path):
 
     with NmeaPty(tmp_path / "gnss0") as pty:
         feed = ReceiverFeed(on_event=on_event)
-        link = GnssLink(parse_receiver_spec(f"tty:{pty.path}@115200"), feed.on_sentence,
+        # every new solution: (its stamp t_s, when the feed held it, its row-frame y)
+        arrivals = []
+
+        def on_sentence(time_ns, src, line):
+            before = feed.state
+            feed.on_sentence(time_ns, src, line)
+            st = feed.state
+            if st is not None and st is not before and st.t_s != getattr(before, "t_s", None):
+                arrivals.append((st.t_s, time.monotonic(),
+                                 float(rx.to_row(st.lat_deg, st.lon_deg)[1])))
+
+        link = GnssLink(parse_receiver_spec(f"tty:{pty.path}@115200"), on_sentence,
                         on_event, retry_s=0.1)
-        ctrl = Controller(rx, on_event=on_event)
+        ctrl = Controller(rx, hold_s=hold_s, on_event=on_event)
+        decided = []  # (loop clock the command was decided at, on, reason)
+        step = ctrl.step
+
+        def traced_step(state, now_s, time_s):
+            cmd = step(state, now_s, time_s)
+            decided.append((now_s, cmd.on, cmd.reason))
+            return cmd
+
+        ctrl.step = traced_step
         out = Capture()
         loop = SprayLoop(ctrl, feed, out)
         stop = threading.Event()
@@ -73,6 +97,10 @@ def test_unplug_replug_and_jump(tmp_path):
                 for s in (nmea_write.gga(ts, lat, lon, 300.0, 0.0, 4, 20, 0.7),
                           nmea_write.hdt(THETA), nmea_write.rmc(ts, lat, lon, 1.5, THETA)):
                     pty.write(s.encode())
+                # once the loop sprays again 0.5 s after the jump's hold: done
+                if "jump" in marks and any(on and now > marks["jump"] + hold_s + 0.5
+                                           for now, on, _ in decided[-5:]):
+                    loop.stop()
                 k += 1
                 stop.wait(max(0.0, t0 + k * 0.1 - time.monotonic()))
 
@@ -80,35 +108,50 @@ def test_unplug_replug_and_jump(tmp_path):
         th = threading.Thread(target=drive, daemon=True)
         th.start()
         try:
-            loop.run(6.5)
+            loop.run(30.0)
         finally:
             stop.set()
             th.join(2)
             link.stop()
             link.join(2)
-    cmds = []
     from orchardmap.spray.protocol import decode_json
 
-    for t, m in out.msgs:
-        cmds.append((t, decode_json(m)))
-    st = loop.stats
-    assert st.cycles >= 120 and st.missed <= 2
-    reasons = ctrl.counts
-    assert reasons["silent"] >= 15 and reasons["jump"] >= 15
+    cmds = [(t, decode_json(m)) for t, m in out.msgs]
     warns = [m for _, lvl, m in events if lvl == "warning"]
     assert sum("lost" in m for m in warns) == 1
     assert sum("silent" in m for m in warns) == 1
     assert sum("jumped" in m for m in warns) == 1
     assert any("back after" in m for _, _, m in events)
-    # off from at most hold_s + a cycle after the unplug until the link is back
-    t_unplug, t_plug, t_jump = marks["unplug"], marks["plug"], marks["jump"]
-    on_times = np.array([t for t, c in cmds if c["on"]])
-    assert not ((on_times > t_unplug + 1.15) & (on_times < t_plug)).any()
-    assert not ((on_times > t_jump + 0.3) & (on_times < t_jump + 0.95)).any()
-    # resumes by itself: spraying again within 1 s of the replug and after the jump's hold
-    assert ((on_times > t_plug) & (on_times < t_plug + 1.0)).any()
-    assert (on_times > t_jump + 1.05).any()
     assert not cmds[-1][1]["on"]  # the stop message
+    now = np.array([d[0] for d in decided])
+    on = np.array([d[1] for d in decided])
+    reason = np.array([d[2] for d in decided])
+    # the loop never stopped: a command decided at least every 0.5 s from start to end
+    assert np.diff(now).max() < 0.5 and now[-1] - now[0] > 6.0
+    t_unplug, t_plug, t_jump = marks["unplug"], marks["plug"], marks["jump"]
+    stamp = np.array([a[0] for a in arrivals])
+    held = np.array([a[1] for a in arrivals])
+    # the receiver silent: the last solution before the replug, the first after it
+    i_last = int(np.searchsorted(stamp, t_plug)) - 1
+    t_last, t_back = stamp[i_last], held[i_last + 1]
+    assert t_last < t_unplug + 1.0 and t_back > t_plug
+    silent = (now > t_last + hold_s) & (now < t_back)
+    assert silent.sum() >= 5 and not on[silent].any() and (reason[silent] == "silent").all()
+    # resumes by itself: the first command decided after the first solution back sprays, and
+    # that within 1 s of the solution's return
+    after = now > t_back
+    assert on[after][0] and now[after][0] < t_back + 1.0
+    # the jump: from the first command that saw it, the safe state for hold_s, then spraying
+    first = int(np.argmax(reason == "jump"))
+    assert reason[first] == "jump" and now[first] > t_jump
+    t_seen = now[first]
+    y = np.array([a[2] for a in arrivals])
+    i_jump = int(np.argmax(np.diff(y) > 20.0)) + 1  # the first solution 30 m on
+    assert stamp[i_jump] >= t_jump and now[first] < held[i_jump] + 0.5  # seen within 0.5 s
+    unsafe = (now >= t_seen) & (now < t_seen + hold_s)
+    assert unsafe.sum() >= 5 and not on[unsafe].any() and (reason[unsafe] == "jump").all()
+    resumed = now >= t_seen + hold_s
+    assert on[resumed][0] and now[resumed][0] < t_seen + hold_s + 0.5
 
 
 def test_serial_valve_output_binary_frames():
