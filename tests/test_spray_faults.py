@@ -126,9 +126,10 @@ def test_unplug_replug_and_jump(tmp_path):
     now = np.array([d[0] for d in decided])
     on = np.array([d[1] for d in decided])
     reason = np.array([d[2] for d in decided])
-    # the loop never stopped: a command decided at least every 0.5 s from start to end
-    assert np.diff(now).max() < 0.5 and now[-1] - now[0] > 6.0
+    # the loop never stopped: a command decided at least every 0.5 s, from before the unplug
+    # to after spraying resumed from the jump
     t_unplug, t_plug, t_jump = marks["unplug"], marks["plug"], marks["jump"]
+    assert np.diff(now).max() < 0.5 and now[0] < t_unplug and now[-1] > t_jump + hold_s
     stamp = np.array([a[0] for a in arrivals])
     held = np.array([a[1] for a in arrivals])
     # the receiver silent: the last solution before the replug, the first after it

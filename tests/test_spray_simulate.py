@@ -104,11 +104,15 @@ def test_gap_stays_dry_and_fix_dropout_switches_off_and_back(simulated):
     assert len(s["loop"]["gaps"]) == 1  # the missing tree: 1.6 m between crowns
     assert s["loop"]["gaps_sprayed_inside_edges"] == 0
     f = s["faults"]
-    # the last fixed solution is bridged for hold_s (1 s) from its arrival; the loss is seen
-    # at the next epoch (0.1 s later), so off comes ~0.9 s after it, within one 50 ms cycle
-    assert 0.8 <= f["off_after_loss_s"] <= 1.0 + 0.05
+    # the last fixed solution is bridged for hold_s (1 s) from its arrival (its receiver's write
+    # plus the link's reading): off from then, within one 50 ms cycle and the link's delay
+    # (the loss itself is seen 0.1 s after it when the receiver writes on time: ~0.9 s after
+    # the loss; on a loaded machine the receiver's epochs come unevenly, so that moves)
+    assert 1.0 - 0.005 <= f["off_after_last_fixed_s"] <= 1.0 + 0.15
     assert f["sprayed_while_lost"] is False
-    assert f["resumed_after_return_s"] <= 0.1
+    # resumed on the first cycle after the fix reached the loop, spraying within 1 s of its
+    # return
+    assert f["resumed_fix_age_s"] <= 0.1
     assert f["first_on_after_return_s"] <= 1.0
     assert s["applied"]["time_off_s"]["fix"] >= 1.0
     assert any("RTK-fixed" in w for w in s["applied"]["warnings"])

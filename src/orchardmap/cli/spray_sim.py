@@ -80,7 +80,7 @@ def simulate_spray(rx_dir, sim_dir, *, speeds: str = "constant", alleys: int | N
             if ok_u.any() else None,
             "median_ratio": round(float(np.median(ratio[ok_u])), 4) if ok_u.any() else None,
             "note": "units outside the fix dropout: loop dose / plan dose (perfect controller)"}
-        faults = _fault_timing(Path(log_path), recv, drive)
+        faults = _fault_timing(Path(log_path), recv, drive, float(rx.latency))
         seq = np.array([m["seq"] for _, m in msgs], np.int64)
         lost = int(np.sum(np.clip(np.diff(seq) - 1, 0, None))) if seq.size > 1 else 0
     finally:
@@ -116,13 +116,14 @@ def _public(s: dict) -> dict:
     return {k: v for k, v in s.items() if not k.startswith("_")}
 
 
-def _fault_timing(log_path: Path, recv, drive) -> dict:
+def _fault_timing(log_path: Path, recv, drive, latency_s: float) -> dict:
     """From the as-applied record: the first command off for the fix after the receiver lost
     it, the first command not held off for it (and the first spraying) after it came back."""
     import pyarrow.parquet as pq
 
-    t = pq.read_table(log_path, columns=["time_s", "reason", "on"]).to_pydict()
+    t = pq.read_table(log_path, columns=["time_s", "reason", "on", "lead_s"]).to_pydict()
     ts = np.asarray(t["time_s"])
+    lead = np.asarray(t["lead_s"], np.float64)
     reason = np.asarray(t["reason"], dtype=object)
     on = np.asarray(t["on"], bool)
     q = recv.quality
@@ -134,6 +135,13 @@ def _fault_timing(log_path: Path, recv, drive) -> dict:
     t_loss = recv.written_utc[i_loss]
     m = np.flatnonzero((ts >= t_loss) & (reason == "fix"))
     out["off_after_loss_s"] = round(float(ts[m[0]] - t_loss), 3) if m.size else None
+    # from the last fixed solution, which the loop bridges for hold_s from its arrival: on a
+    # loaded computer the receiver's epochs are written unevenly, so the loss's own time
+    # moves against it
+    fixed = np.flatnonzero((q == 4) & (np.arange(q.size) < i_loss))
+    if m.size and fixed.size:
+        out["off_after_last_fixed_s"] = round(float(ts[m[0]] - recv.written_utc[fixed[-1]]),
+                                              3)
     if after.size:
         t_ret = recv.written_utc[after[0]]
         out["fix_back_utc"] = float(t_ret)
@@ -142,6 +150,10 @@ def _fault_timing(log_path: Path, recv, drive) -> dict:
             out["sprayed_while_lost"] = bool(on[between].any())
         r = np.flatnonzero((ts >= t_ret) & (reason != "fix"))
         out["resumed_after_return_s"] = round(float(ts[r[0]] - t_ret), 3) if r.size else None
+        # the age of the solution that command used (lead_s is its age + the latency): how
+        # long the loop itself took to resume once the fix had reached it
+        out["resumed_fix_age_s"] = (round(float(lead[r[0]] - latency_s), 3)
+                                    if r.size and math.isfinite(lead[r[0]]) else None)
         o = np.flatnonzero((ts >= t_ret) & on)
         out["first_on_after_return_s"] = round(float(ts[o[0]] - t_ret), 3) if o.size else None
     out["hold_s_note"] = "the last fixed solution is extrapolated for --hold-s, then off"

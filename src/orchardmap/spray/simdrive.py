@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import socket
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -249,15 +250,12 @@ class SimReceiver:
 
     def __init__(self, drive: Drive, truth: dict, *, seed: int = 12, rate_hz: float = 10.0,
                  latency_s: float = 0.010) -> None:
-        from orchardmap.geo.frames import row2geodetic
-
         self.drive = drive
         self.rate_hz = rate_hz
         self.latency_s = latency_s
         rng = np.random.default_rng(seed)
         n = int(drive.duration_s * rate_hz) + 1
         self.epoch_s = np.arange(n) / rate_hz
-        q = drive.at(self.epoch_s)
         err = _gauss_markov(rng, n, 1 / rate_hz, 3.0, 0.012, 2)
         err += rng.normal(0.0, 0.003, (n, 2))
         herr = _gauss_markov(rng, n, 1 / rate_hz, 2.0, 0.12, 1)[:, 0]
@@ -269,12 +267,12 @@ class SimReceiver:
         ex, ny = err[:, 0], err[:, 1]
         dx = c * ex - s_ * ny
         dy = s_ * ex + c * ny
-        lat, lon, _ = row2geodetic(q["x"] + dx, q["y"] + dy, np.zeros(n), o["lat"], o["lon"],
-                                   o["h"], theta)
-        self.lat_deg, self.lon_deg = np.asarray(lat), np.asarray(lon)
-        self.heading_deg = (q["heading_row_deg"] + theta + herr) % 360.0
-        self.course_deg = (q["heading_row_deg"] + theta) % 360.0
-        self.speed_m_s = np.maximum(q["speed"] + rng.normal(0.0, 0.01, n), 0.0)
+        self._err = (dx, dy, herr, rng.normal(0.0, 0.01, n))
+        self._theta, self._origin = theta, o
+        self.lat_deg, self.lon_deg = np.zeros(n), np.zeros(n)
+        self.heading_deg, self.course_deg, self.speed_m_s = np.zeros(n), np.zeros(n), np.zeros(n)
+        self.measured_s = self.epoch_s.copy()  # drive time each epoch's solution is for
+        self._solve(np.arange(n), self.epoch_s)
         self.quality = np.full(n, 4)
         d0, d1 = drive.dropout_s
         self.quality[(self.epoch_s >= d0) & (self.epoch_s < d1)] = 0
@@ -286,6 +284,21 @@ class SimReceiver:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.pty = None
+
+    def _solve(self, i: np.ndarray, t_s: np.ndarray) -> None:
+        """Epochs ``i``'s solutions for the drive at ``t_s`` (s), with their own errors."""
+        from orchardmap.geo.frames import row2geodetic
+
+        dx, dy, herr, verr = (e[i] for e in self._err)
+        q = self.drive.at(t_s)
+        o, theta = self._origin, self._theta
+        lat, lon, _ = row2geodetic(q["x"] + dx, q["y"] + dy, np.zeros(len(i)), o["lat"],
+                                   o["lon"], o["h"], theta)
+        self.lat_deg[i], self.lon_deg[i] = np.asarray(lat), np.asarray(lon)
+        self.heading_deg[i] = (q["heading_row_deg"] + theta + herr) % 360.0
+        self.course_deg[i] = (q["heading_row_deg"] + theta) % 360.0
+        self.speed_m_s[i] = np.maximum(q["speed"] + verr, 0.0)
+        self.measured_s[i] = t_s
 
     def __enter__(self) -> SimReceiver:
         from orchardmap.record.replay import NmeaPty
@@ -339,10 +352,34 @@ class SimReceiver:
                 return
             if self._stop.is_set():
                 return
-            self.late_s[i] = time.monotonic() - due
+            late = time.monotonic() - due
+            self.late_s[i] = late
             self.written_utc[i] = time.time()
+            if late > 1e-3:
+                # this thread woke late (a loaded computer): the solution is the drive's when
+                # it is written, as a receiver's own clock would make it, not one that is
+                # late by this thread's scheduling (the loop would put the sprayer behind)
+                te = te + late
+                self._solve(np.array([i]), np.array([te]))
             for s in self.sentences(i, self.t0_utc + te):
                 self.pty.write(s.encode("ascii"))
+
+
+_SO_TIMESTAMPNS = 35  # Linux; SCM_TIMESTAMPNS is the same number
+
+
+def _real_to_mono() -> float:
+    """``time.time() - time.monotonic()`` (s), from a try whose two monotonic readings around
+    the UTC one are within 20 µs (not interrupted between them)."""
+    best = math.inf
+    for _ in range(20):
+        a = time.monotonic()
+        r = time.time()
+        b = time.monotonic()
+        if b - a < 2e-5:
+            return r - 0.5 * (a + b)
+        best = min(best, r - b)
+    return best
 
 
 class ValveListener:
@@ -357,6 +394,14 @@ class ValveListener:
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.2)
         self.port = self.sock.getsockname()[1]
+        # the kernel's receive time of each datagram (SO_TIMESTAMPNS, Linux): this thread,
+        # woken late on a loaded computer, would stamp the messages late
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            self._kernel_time = True
+        except OSError:
+            self._kernel_time = False
+        self._real_to_mono = _real_to_mono()
         self.messages: list[tuple[float, dict]] = []
         self.bad = 0
         self._stop = threading.Event()
@@ -378,12 +423,16 @@ class ValveListener:
         dec = protocol.decode_json if self.fmt == "json" else protocol.decode_binary
         while not self._stop.is_set():
             try:
-                data = self.sock.recv(65536)
+                data, anc, _, _ = self.sock.recvmsg(65536, socket.CMSG_SPACE(16))
             except TimeoutError:
                 continue
             except OSError:
                 return
             t = time.monotonic()
+            for level, kind, raw in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
+                    sec, ns = struct.unpack_from("qq", raw)
+                    t = sec + ns * 1e-9 - self._real_to_mono
             try:
                 self.messages.append((t, dec(data)))
             except InputError:
