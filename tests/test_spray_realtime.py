@@ -37,6 +37,11 @@ def test_deadlines_count_skipped_and_late_sent_cycles():
     assert cycle(0.1005, 0.101) == 5
     assert d.t_due == pytest.approx(0.1)
     assert st.missed == 2 and st.cycles == 5 and len(st.missed_at) == 2
+    # the lateness tails: wakes after their deadline, sends after the first deadline since
+    # the previous send (from one period on: missed)
+    assert st.tail() == {"wake_gt_5_ms": 1, "wake_gt_10_ms": 1, "wake_gt_20_ms": 1,
+                         "sent_gt_5_ms": 2, "sent_gt_10_ms": 2, "sent_gt_20_ms": 2}
+    assert st.late_spans == [(0.04, pytest.approx(0.026)), (0.08, pytest.approx(0.0205))]
 
 
 def test_deadlines_stop_at_duration():
