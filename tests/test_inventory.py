@@ -423,3 +423,18 @@ def test_find_with_nothing_down_by_the_ground_is_no_tree():
                      InventoryParams(), said, 0)
     assert rows[0][2].tolist() == [0.0]
     assert any("no trees" in m for m in said)
+
+
+def test_lattice_phase_from_most_trunks_not_a_post_at_the_row_start():
+    from orchardmap.inventory import _lattice_dev
+
+    rng = np.random.default_rng(3)
+    trees = 0.6 + 1.2 * np.arange(15) + rng.normal(0, 0.03, 15)
+    # vineyard posts half a spacing off the vines: at the row's start and every 5 vines
+    posts = np.array([0.0, 6.0, 12.0, 18.0])
+    v = np.r_[posts, trees]
+    keep = np.ones(v.size, bool)
+    keep[[4, 9]] = False  # two vines lost to their posts in the first choice
+    dev = _lattice_dev(v, keep, 1.2)
+    assert np.all(dev[4:] < 0.1)  # every vine on the lattice, even those not kept
+    assert np.all(dev[:4] > 0.4)  # the posts half a spacing off it

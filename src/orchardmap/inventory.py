@@ -83,7 +83,7 @@ class InventoryParams:
     bearing_step_deg: float = 0.05
     bearing_repeat_deg: float = 0.1
     trunk_refine_m: float = 0.25
-    crown_period_factor: float = 1.6
+    crown_period_factor: float = 1.25
     crown_period_prominence: float = 0.3
     trunk_refine_fraction: float = 0.2
     ring_band_m: tuple[float, float] = (0.05, 0.4)
@@ -695,13 +695,23 @@ def _lattice_dev(v, keep, spacing_m, iterations: int = 3) -> np.ndarray | None:
     """Distance of every position ``v`` (metres along the row) from the row's planting lattice
     ``a + s·k``, in spacings; the lattice fitted (least squares, positions more than 0.15
     spacing off it left out and fitted again) to the kept positions. None with fewer than 4
-    kept."""
+    kept.
+
+    The lattice's phase is the one most kept positions agree with (each kept position tried
+    as the anchor), not the first position's: a post or weed at the row's start, half a
+    spacing off the trees, must not set the phase of the whole row."""
     kv = np.sort(v[keep])
     if kv.size < 4:
         return None
-    k = np.round((kv - kv[0]) / spacing_m)
-    use = np.ones(kv.size, bool)
-    s, a = spacing_m, kv[0]
+    ph = (kv[None, :] - kv[:, None]) / spacing_m  # (anchor, position), in spacings
+    off = np.abs(ph - np.round(ph))
+    inl = off <= 0.15
+    # most positions within 0.15 spacing of the anchor's lattice; ties: the smallest offsets
+    best = int(np.lexsort((np.sum(np.where(inl, off, 0.15) ** 2, axis=1),
+                           -np.count_nonzero(inl, axis=1)))[0])
+    k = np.round(ph[best])
+    use = inl[best]
+    s, a = spacing_m, kv[best]
     for _ in range(iterations):
         if np.count_nonzero(use) < 3 or np.unique(k[use]).size < 2:
             break
@@ -939,9 +949,10 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     # planting spacing from all rows, then in each row a trunk closer than
     # min_spacing_fraction of it to a stronger one is a weed or a post beside a trunk
     spacing0 = _planting_spacing(trunks_per_row, p.trunk_min_separation_m)
-    # crowns standing apart repeat at the planting spacing; where that period is far longer
-    # than the trunk candidates' spacing, those were two peaks per trunk (a thick trunk's
-    # edges, a low crown's skirt beside it), and the trees are chosen at the crowns' period
+    # crowns standing apart repeat at the planting spacing; where that period is longer than
+    # the trunk candidates' spacing by more than crown_period_factor (beyond what _near calls
+    # the same), those were two peaks per trunk (a thick trunk's edges, a low crown's skirt
+    # beside it) or a mix of those and gaps, and the trees are chosen at the crowns' period
     period, repeats = _crown_period(rows_u, u_all, w_all, h_all, p)
     if math.isfinite(period) and math.isfinite(spacing0) \
             and period > p.crown_period_factor * spacing0 and not _near(repeats, spacing0):
