@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _synth_inventory import block_trees, points_of, voxel_map
+from _synth_inventory import GROUND_U, block_trees, points_of, voxel_map
 
 from orchardmap.inventory import find_inventory, match_trees
 
@@ -438,3 +438,25 @@ def test_lattice_phase_from_most_trunks_not_a_post_at_the_row_start():
     dev = _lattice_dev(v, keep, 1.2)
     assert np.all(dev[4:] < 0.1)  # every vine on the lattice, even those not kept
     assert np.all(dev[:4] > 0.4)  # the posts half a spacing off it
+
+
+def test_vineyard_posts_half_a_spacing_off_the_vines_do_not_shift_the_lattice():
+    """Posts (solid, as tall as the vines) half a spacing before each row's first vine and
+    every few vines: the vines are the trees, the posts none, the one gap is found."""
+    trees = block_trees(0.0, rows=2, per_row=14, spacing_m=1.2, row_spacing_m=2.5,
+                        missing=(6,))
+    rng = np.random.default_rng(5)
+    posts = []
+    for r in (1, 2):
+        first = np.flatnonzero(trees["row"] == r)[0]
+        for k in (-0.5, 4.5, 9.5, 13.5):
+            a = rng.uniform(0, 2 * np.pi, 1500)
+            posts.append(np.column_stack([trees["e"][first] + 0.05 * np.cos(a),
+                                          trees["n"][first] + k * 1.2 + 0.05 * np.sin(a),
+                                          rng.uniform(0.2, 1.8, 1500) + GROUND_U]))
+    inv = find_inventory(voxel_map(np.vstack([points_of(trees)] + posts), 0.0))
+    t, f, pres, match = _found_vs_true(inv, trees)
+    assert np.count_nonzero(f) == np.count_nonzero(pres) == np.count_nonzero(match >= 0)
+    gaps = np.column_stack([t["e"][~f], t["n"][~f]])
+    assert gaps.shape[0] == 1
+    assert math.hypot(*(gaps[0] - [trees["e"][6], trees["n"][6]])) < 0.2
