@@ -154,6 +154,42 @@ def test_streaming_window_equals_one_batch():
     np.testing.assert_allclose(one["path_m"], two["path_m"], rtol=1e-5, atol=1e-6)
 
 
+def test_two_timed_walks_into_one_window_are_one_walk_to_the_bit():
+    """The build walks a frame's returns, then its no-return firings, into the same window:
+    that must add to every voxel exactly what one walk of both concatenated adds."""
+    rng = np.random.default_rng(8)
+    n = 6000
+    t = np.sort(rng.uniform(0.0, 0.1, n))
+    kb = np.column_stack([np.linspace(0, 0.2, 11), np.zeros(11), np.full(11, 1.5)])
+    d = rng.normal(size=(n, 3))
+    e = kb[5] + d / np.linalg.norm(d, axis=1)[:, None] * rng.uniform(0.5, 20, n)[:, None]
+    hit = rng.random(n) < 0.4
+    one, two = RaySums(0.25), RaySums(0.25)
+    one.add_timed(t, 0.0, 0.01, kb, e, hit)
+    for part in (slice(0, 3500), slice(3500, n)):
+        two.add_timed(t[part], 0.0, 0.01, kb, e[part], hit[part])
+    a, b = one.result(), two.result()
+    assert one.stats == two.stats and a["pulses"].sum() > 10 * n
+    for c in a:
+        assert a[c].tobytes() == b[c].tobytes(), c
+
+
+def test_loading_the_walk_imports_no_scipy_and_leaves_it_importable():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import orchardmap
+
+    code = ("import sys; from orchardmap.rays import warm_up; warm_up(); "
+            "print('scipy' in sys.modules); import scipy.linalg; print(scipy.linalg.norm([3, 4]))")
+    env = dict(os.environ, PYTHONPATH=str(Path(orchardmap.__file__).resolve().parents[1]))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env=env)
+    assert out.stdout.split() == ["False", "5.0"]
+
+
 def _ray_map(seed=0, halves=False):
     """Occupied canopy in a box, rays from the side: a map with plant, empty and unseen."""
     rng = np.random.default_rng(seed)

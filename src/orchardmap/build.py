@@ -1182,38 +1182,47 @@ class _Accumulate:
         self.stage["rays"] += time.perf_counter() - r0
 
     def _walk(self, p: _Pending, xyz_sel, idx, valid, fn) -> None:
+        # the returns, then the no-return firings: two walks into the same window in that
+        # order add to every voxel what one walk of both concatenated adds, to the bit, without
+        # copying the returns' ends (usually every georeferenced point) into a batch of both
         kv = (valid & p.keep)[idx]
-        ends = [xyz_sel[kv]]
-        t_end = [p.time_s[idx[kv]]]
-        hit = [~p.is_ground[idx[kv]]]
-        self.ray_counts["returns"] += int(np.count_nonzero(kv))
+        n_ret = int(np.count_nonzero(kv))
+        every = n_ret == kv.shape[0]
+        ti = idx if every else idx[kv]
+        parts = [(p.time_s[ti], xyz_sel if every else xyz_sel[kv], ~p.is_ground[ti])]
+        self.ray_counts["returns"] += n_ret
         self.ray_counts["skipped_unknown_pose"] += int(np.count_nonzero(p.keep & ~valid))
         if p.nr_time_s is not None and p.nr_time_s.size:
-            sel = np.flatnonzero(p.nr_keep)
-            t_nr = p.nr_time_s[sel]
-            d = p.nr_dir[sel] * np.float32(self.rmax)
+            nr_keep = p.nr_keep
+            if nr_keep.all():
+                t_nr, d = p.nr_time_s, p.nr_dir * np.float32(self.rmax)
+            else:
+                sel = np.flatnonzero(nr_keep)
+                t_nr, d = p.nr_time_s[sel], p.nr_dir[sel] * np.float32(self.rmax)
             e_nr, v_nr = georeference_points(
                 d, t_nr, self.traj, mount_rotation=self.geo.r_mount,
                 lever_arm_m=self.geo.lever_arm_m, row_angle_deg=self.row_angle, attitude=fn,
             )
-            self.ray_counts["no_return"] += int(np.count_nonzero(v_nr))
-            self.ray_counts["skipped_unknown_pose"] += int(np.count_nonzero(~v_nr))
-            if not v_nr.all():
+            n_nr = int(np.count_nonzero(v_nr))
+            self.ray_counts["no_return"] += n_nr
+            self.ray_counts["skipped_unknown_pose"] += v_nr.shape[0] - n_nr
+            if n_nr < v_nr.shape[0]:
                 e_nr, t_nr = e_nr[v_nr], t_nr[v_nr]
-            ends.append(e_nr)
-            t_end.append(t_nr)
-            hit.append(np.zeros(t_nr.shape[0], bool))
-        e = np.concatenate(ends) if len(ends) > 1 else ends[0]
-        if e.shape[0] == 0:
+            if n_nr:
+                parts.append((t_nr, e_nr, np.zeros(n_nr, bool)))
+        parts = [q for q in parts if q[0].shape[0]]
+        if not parts:
             return
-        t = np.concatenate(t_end) if len(t_end) > 1 else t_end[0]
-        h = np.concatenate(hit) if len(hit) > 1 else hit[0]
-        k0, kdt, kb = _lidar_origin_knots(t, self.traj, self.geo, self.row_angle, fn)
+        # the knots span every ray's time: only the first and last time decide them
+        t_span = np.array([min(float(q[0].min()) for q in parts),
+                           max(float(q[0].max()) for q in parts)])
+        k0, kdt, kb = _lidar_origin_knots(t_span, self.traj, self.geo, self.row_angle, fn)
         for size, acc in self.accs.items():
             if acc.rays is None:
                 continue
             a0 = time.perf_counter()
-            acc.add_ray_batch_timed(t, k0, kdt, kb, e, h)
+            for t, e, h in parts:
+                acc.add_ray_batch_timed(t, k0, kdt, kb, e, h)
             self._ray_s[size] += time.perf_counter() - a0
 
 
@@ -1436,6 +1445,12 @@ def accumulate_drive(
                 continue
             acc.enable_rays(below_m=cfg.voxels.ray_below_m, above_m=cfg.voxels.ray_above_m,
                             reach_m=cfg.voxels.ray_reach_m)
+        if any(a.rays is not None for a in accs.values()):
+            from orchardmap.rays import warm_up
+
+            # numba's start-up here, on this thread, before the ray walk gets a thread of
+            # its own: it hides scipy from imports while it runs (orchardmap.rays._scipy_hidden)
+            warm_up()
     # each size's own voxel work, so the voxel-size study can tell sizes apart (the rest is shared)
     voxel_s = dict.fromkeys(accs, 0.0)
     att_cfg = cfg.attitude

@@ -26,6 +26,7 @@ moves on; memory grows with the voxels rays reached, not with the drive's length
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -51,15 +52,55 @@ _OFF = 1 << (_BITS - 1)
 _numba_walk = None
 
 
+@contextlib.contextmanager
+def _scipy_hidden():
+    """Hide scipy from imports for the block, unless it is imported already.
+
+    numba imports scipy when it is imported (a version check) and again when its first compiled
+    call sets up the CPU target: ``numba.np.arraymath`` imports ``scipy.linalg.cython_blas``
+    to learn whether ``np.convolve`` / ``np.correlate`` may call BLAS (else it uses a loop of
+    its own). No kernel here uses either, a build without rays imports no scipy at all, and
+    that import is 0.25-0.4 s of CPU, a third to a half of what loading the cached walk costs
+    a process. numba's linear algebra imports scipy when a kernel using it is compiled, after
+    this block, so nothing else changes.
+    """
+    import sys
+
+    if "scipy" in sys.modules:
+        yield
+        return
+    sys.modules["scipy"] = None  # import scipy... raises ImportError
+    try:
+        yield
+    finally:
+        if "scipy" in sys.modules and sys.modules["scipy"] is None:
+            del sys.modules["scipy"]
+
+
 def _kernel():
-    """The compiled walk (numba, cached on disk); compiled on first use."""
+    """The compiled walk (numba, cached on disk); compiled or loaded on first use.
+
+    The first call of any compiled function in a process sets up numba's typing and target
+    (and loads the walk from the disk cache). It is made here, on tiny arrays of the types
+    :meth:`RaySums.add_timed` passes, while scipy is hidden (:func:`_scipy_hidden`).
+    """
     global _numba_walk
     if _numba_walk is None:
-        from numba import njit
+        with _scipy_hidden():
+            from numba import njit
 
-        # numpy's error model: no zero-division checks (every division is guarded)
-        _numba_walk = njit(cache=True, nogil=True, error_model="numpy")(_walk_py)
+            # numpy's error model: no zero-division checks (every division is guarded)
+            walk = njit(cache=True, nogil=True, error_model="numpy")(_walk_py)
+            walk(np.zeros(1), 0.0, 1.0, np.zeros((2, 3)), np.ones((1, 3)), np.ones(1, np.bool_),
+                 1.0, 1.0, 1.0, 1.0, np.zeros(3, np.int64), np.ones(3, np.int64),
+                 np.zeros((1, 2), np.float32), np.zeros((1, 2), np.float32))
+        _numba_walk = walk
     return _numba_walk
+
+
+def warm_up() -> None:
+    """Load the compiled walk now (numba's start-up), e.g. before a build starts its threads."""
+    _kernel()
 
 
 def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, lo, shape,
