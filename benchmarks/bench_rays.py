@@ -1,18 +1,24 @@
 """Cost of the rays: the default build (rays) against the same build without rays, same run.
 
-Drive: ``ORCHARDMAP_BENCH_SIM`` (an ``orchardmap simulate`` folder) or the ``small`` preset
-simulated into a temporary folder. Each build runs in a fresh subprocess (its peak RSS is its
-own), alternating rays on / off twice; the CPU time of ``run_build`` (decode to saved map) is
-the best of the two. Speed ratio = CPU without rays / CPU with rays (target ≥ 0.5); the part of
-the difference paid once per build (numba and its cached walk) is measured apart. Memory:
-peak RSS of the build with rays on the first half of the drive against the whole drive (flat
-in drive length = 1; the map itself grows with the area driven, reported beside it).
+Drive: ``ORCHARDMAP_BENCH_RAYS_SIM`` (an ``orchardmap simulate`` folder), else the ``small``
+preset with 12 trees per row (a 46 s drive: on the preset's 22 s, numba's once-per-process
+start-up was a quarter of what the rays cost) simulated into a temporary folder. Each build is
+``run_build`` with its defaults (the ray walk on a thread of its own, as ``orchardmap build``
+builds a chunk) in a fresh subprocess (its peak RSS is its own), alternating rays off / on
+twice; each figure is the best of the two. Speed ratio = CPU without rays / CPU with rays
+(target ≥ 0.5: CPU seconds are what a machine whose cores all build chunks pays, and they
+mean something on a loaded machine); the wall-clock ratio of the same builds is given beside
+it (there the walk may get a second core), as is the part of the difference paid once per
+build (numba and its cached walk). Memory: peak RSS of the build with rays on the first half of
+the drive against the whole drive (flat in drive length = 1; the map itself grows with the
+area driven, reported beside it).
 Run: ``python benchmarks/run.py rays``.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -25,12 +31,12 @@ import json, resource, sys, time
 from orchardmap.build import run_build
 from orchardmap.config import BuildConfig, merge_overrides
 cfg = merge_overrides(BuildConfig(), {"voxels": {"rays": sys.argv[3] == "1"}})
-cpu0 = time.process_time()
+cpu0, wall0 = time.process_time(), time.perf_counter()
 res = run_build(sys.argv[1], config=cfg, map_paths={0.25: sys.argv[2]})
-cpu = time.process_time() - cpu0
+cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
 ru = resource.getrusage(resource.RUSAGE_SELF)
 s = res.summary
-print(json.dumps({"cpu_s": cpu, "drive_s": s["time"]["drive_seconds"],
+print(json.dumps({"cpu_s": cpu, "wall_s": wall, "drive_s": s["time"]["drive_seconds"],
                   "maxrss_kb": ru.ru_maxrss,
                   "acc_bytes": sum(v["accumulator_bytes"] for v in s["voxels"].values()),
                   "rays": s.get("rays", {})}))
@@ -38,8 +44,8 @@ print(json.dumps({"cpu_s": cpu, "drive_s": s["time"]["drive_seconds"],
 
 
 # CPU of what a build with rays pays once, whatever the drive's length: importing numba and
-# loading the cached compiled walk (numba sets up its typing and target registries and imports
-# scipy.linalg on the first call of any compiled function)
+# loading the cached compiled walk (numba sets up its typing and target registries on the first
+# call of any compiled function)
 _START = r"""
 import resource, json
 def cpu():
@@ -48,8 +54,8 @@ def cpu():
 import numpy as np
 import orchardmap.build
 c0 = cpu()
-from orchardmap.rays import RaySums
-RaySums(0.25).add_timed(np.zeros(1), 0.0, 1.0, np.zeros((2, 3)), np.ones((1, 3)), np.ones(1, bool))
+from orchardmap.rays import warm_up
+warm_up()
 print(json.dumps({"cpu_s": cpu() - c0}))
 """
 
@@ -66,8 +72,24 @@ def _run(scan: Path, out_map: Path, rays: bool) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+TREES_PER_ROW = 12
+
+
+def _drive(tmp: Path) -> tuple[str, Path]:
+    env = os.environ.get("ORCHARDMAP_BENCH_RAYS_SIM")
+    if env:
+        return Path(env).name, Path(env) / "scan.pcap"
+    from orchardmap.simulate.drive import simulate_drive
+    from orchardmap.simulate.presets import preset
+
+    cfg = preset("small")
+    cfg.orchard.trees_per_row = TREES_PER_ROW
+    simulate_drive(tmp / "sim", cfg)
+    return f"small preset, {TREES_PER_ROW} trees per row", tmp / "sim" / "scan.pcap"
+
+
 def rows() -> list[dict]:
-    from bench_build import _drive, cut_pcap  # the same drive as the build bench
+    from bench_build import cut_pcap
 
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
@@ -77,6 +99,8 @@ def rows() -> list[dict]:
             runs[rays].append(_run(scan, tmp / "map.parquet", rays))
         on = min(runs[True], key=lambda r: r["cpu_s"])
         off = min(runs[False], key=lambda r: r["cpu_s"])
+        wall_on = min(r["wall_s"] for r in runs[True])
+        wall_off = min(r["wall_s"] for r in runs[False])
         drive_s = on["drive_s"]
         half = tmp / "half.pcap"
         cut_pcap(scan, half, drive_s / 2)
@@ -92,6 +116,13 @@ def rows() -> list[dict]:
             "unit": "x",
             "reference": TARGET_SPEED_RATIO,
             "ratio": round(ratio / TARGET_SPEED_RATIO, 3),
+        },
+        {
+            "figure": "  the same builds' speed ratio in wall-clock time (shared machine)",
+            "value": round(wall_off / wall_on, 3),
+            "unit": "x",
+            "reference": f"{wall_on:.2f} s with rays, {wall_off:.2f} s without",
+            "ratio": "",
         },
         {
             "figure": "  build CPU with rays / without",

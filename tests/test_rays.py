@@ -174,6 +174,31 @@ def test_two_timed_walks_into_one_window_are_one_walk_to_the_bit():
         assert a[c].tobytes() == b[c].tobytes(), c
 
 
+def test_compiled_walk_equals_the_walk_run_as_python_to_the_bit():
+    """The compiled walk (flat unsigned cell indices, wrapping bound checks) against the same
+    source run by the interpreter, on rays leaving the window on every side and clipped."""
+    from orchardmap import rays
+
+    rng = np.random.default_rng(4)
+    n = 60
+    t = np.sort(rng.uniform(0.0, 0.05, n))
+    kb = np.array([[0.3, 0.2, 1.5], [0.35, 0.2, 1.5], [0.4, 0.21, 1.52], [0.45, 0.2, 1.5],
+                   [0.5, 0.22, 1.5], [0.55, 0.2, 1.49]])
+    d = rng.normal(size=(n, 3))
+    e = kb[2] + d / np.linalg.norm(d, axis=1)[:, None] * rng.uniform(0.3, 6, n)[:, None]
+    hit = rng.random(n) < 0.5
+    lo, shape = np.array([-8, -9, -2], np.int64), np.array([17, 18, 14], np.int64)
+    args = (t, 0.0, 0.01, kb, e, hit, 1.0, 1.5, 2.0, 0.25, lo, shape)
+    out = []
+    for walk in (rays._kernel(), rays._walk_py):
+        pp = np.zeros(2 * int(np.prod(shape)), np.float32)
+        hh = np.zeros_like(pp)
+        res = walk(*args, pp, hh)
+        out.append((tuple(int(x) for x in res), pp.tobytes(), hh.tobytes()))
+    assert out[0][0][1] > 0 and out[0][0] == out[1][0]
+    assert out[0][1] == out[1][1] and out[0][2] == out[1][2]
+
+
 def test_loading_the_walk_imports_no_scipy_and_leaves_it_importable():
     import os
     import subprocess

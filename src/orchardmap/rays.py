@@ -93,7 +93,7 @@ def _kernel():
             walk = njit(cache=True, nogil=True, error_model="numpy")(_walk_py)
             walk(np.zeros(1), 0.0, 1.0, np.zeros((2, 3)), np.ones((1, 3)), np.ones(1, np.bool_),
                  1.0, 1.0, 1.0, 1.0, np.zeros(3, np.int64), np.ones(3, np.int64),
-                 np.zeros((1, 2), np.float32), np.zeros((1, 2), np.float32))
+                 np.zeros(2, np.float32), np.zeros(2, np.float32))
         _numba_walk = walk
     return _numba_walk
 
@@ -111,9 +111,9 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
     knots ``k0 + kdt * [0, K)`` (the LiDAR origin of the georeferencing); end: (N, 3) float64
     row-frame metres; hit: (N,) bool (the end is a plant return). The ray is cut to the
     height slab ``[z_origin - below_m, z_origin + above_m]``, at ``reach_m`` horizontal
-    distance and at the grid box. Adds to ``acc_pp`` (cells in C order of ``shape``, columns
-    pulses, path_m: every voxel step writes 8 bytes) and ``acc_hh`` (hits, path_hit_m: the
-    ray's last voxel on a hit).
+    distance and at the grid box. Adds to ``acc_pp`` (float32, flat: cell c of the C order of
+    ``shape`` holds pulses at 2c and path_m at 2c + 1, so every voxel step writes 8 bytes) and
+    ``acc_hh`` (the same layout for hits and path_hit_m: the ray's last voxel on a hit).
     Returns (voxel steps, rays cut before their end).
     """
     n = end.shape[0]
@@ -124,6 +124,8 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
     bx0, by0, bz0 = lx * voxel_m, ly * voxel_m, lz * voxel_m
     bx1, by1, bz1 = (lx + nx) * voxel_m, (ly + ny) * voxel_m, (lz + nz) * voxel_m
     syz = ny * nz
+    # unsigned compares: a step below 0 wraps to a huge value, one test per bound
+    unx, uny, unz = np.uint64(nx), np.uint64(ny), np.uint64(nz)
     steps = 0
     cut = 0
     big = 1e300
@@ -241,30 +243,32 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
             seg = (te - t) * length
             if seg < 0.0:
                 seg = 0.0
-            acc_pp[cell, 0] += 1.0
-            acc_pp[cell, 1] += seg
+            # flat unsigned index: no multiply by a row stride, no negative-index wrap
+            uc = np.uint64(2 * cell)
+            acc_pp[uc] += 1.0
+            acc_pp[uc + np.uint64(1)] += seg
             steps += 1
             if last:
                 if hit[r] and not clipped:
-                    acc_hh[cell, 0] += 1.0
-                    acc_hh[cell, 1] += seg
+                    acc_hh[uc] += 1.0
+                    acc_hh[uc + np.uint64(1)] += seg
                 break
             t = tn
             if ax == 0:
                 cx += sx
-                if cx < 0 or cx >= nx:
+                if np.uint64(cx) >= unx:
                     break
                 cell += dcx
                 tmx += tdx
             elif ax == 1:
                 cy += sy
-                if cy < 0 or cy >= ny:
+                if np.uint64(cy) >= uny:
                     break
                 cell += dcy
                 tmy += tdy
             else:
                 cz += sz
-                if cz < 0 or cz >= nz:
+                if np.uint64(cz) >= unz:
                     break
                 cell += sz
                 tmz += tdz
@@ -398,7 +402,8 @@ class RaySums:
         self._place(kb)
         lo, shape, _, (acc_pp, acc_hh) = self._grid
         steps, cut = _kernel()(t, float(knot0_s), float(knot_dt_s), kb, end, hit, self.below_m,
-                               self.above_m, self.reach_m, v, lo, shape, acc_pp, acc_hh)
+                               self.above_m, self.reach_m, v, lo, shape, acc_pp.reshape(-1),
+                               acc_hh.reshape(-1))
         self.stats["rays"] += int(end.shape[0])
         self.stats["rays_hit"] += int(np.count_nonzero(hit))
         self.stats["rays_cut"] += int(cut)
