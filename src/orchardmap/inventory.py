@@ -78,6 +78,7 @@ class InventoryParams:
     small_fraction: float = 0.6
     branch_max_thickness_m: float = 0.6
     height_window_fraction: float = 0.3
+    apex_dip_m: float = 0.3
     branch_min_offset_m: float = 0.15
     overhang_step_m: float = 0.25
     bearing_step_deg: float = 0.05
@@ -1123,12 +1124,24 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         top_near = np.full(all_v.size, -np.inf)
         np.maximum.at(top_near, cell[near], z_top[gi][near])
         stats["top_z"] = np.where(np.isfinite(top_near), top_near, np.nan)
+        top_window = stats["top_z"]
         stats["top_z"] = _tops_without_branches(cell[near], all_v, u_all[cand][near],
                                                 w_all[cand][near], z_top[gi][near], v_m,
                                                 stats["top_z"], is_miss, p)
+        # a neighbour's branch found floating over a tree may float on past its window: such a
+        # tree's crown is not taken beyond the window
+        branched = stats["top_z"] < top_window - 1e-9
+        # where the row's canopy dips between two trees (crowns that stand apart: a vase's
+        # rim far off its trunk), each tree's crown reaches on to the dip
+        ext_lo, ext_hi = _crown_reach(all_v, w_all[cand], z_top[gi], v_m,
+                                      p.height_window_fraction * half * 2, p)
         stats["top_z"] = _tops_without_overhang(cell[near], all_v, w_all[cand][near],
                                                 z_top[gi][near], v_m, stats["top_z"], is_miss,
-                                                p.height_window_fraction * half * 2, p)
+                                                p.height_window_fraction * half * 2, p,
+                                                reach=(ext_lo, ext_hi))
+        stats["top_z"] = _tops_with_reach(all_v, w_all[cand], z_top[gi], stats["top_z"],
+                                          is_miss | branched, ext_lo, ext_hi,
+                                          p.height_window_fraction * half * 2)
         base_e, base_n = _unrotate(all_u, all_v, bearing2)
         base_x, base_y, _ = enu2row(base_e, base_n, np.zeros(all_v.size), map_angle)
         heights = stats["top_z"] - ground_fn(base_x, base_y)
@@ -1167,6 +1180,67 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                 ((tu - cu) * math.cos(ang) - (tv - cv) * math.sin(ang)) ** 2))),
         })
     return block, out_trees, out_gaps
+
+
+def _crown_reach(tree_v, w, ztop, v_m, window_m, p: InventoryParams):
+    """How far each tree's own crown reaches along the row, for its top: ``(lo, hi)`` (n,)
+    metres in the block frame, at least ``window_m`` either side of ``tree_v`` (sorted).
+
+    The row's along-row top profile (the highest voxel top ``ztop`` of the voxels at ``w`` per
+    voxel-wide slice, over the whole crown across the row, widened by a slice each way so
+    that a porous crown's missed slice is no gap) is searched between two neighbouring
+    planting positions, from ``window_m`` of each towards the other, for its lowest slice
+    (nearest the middle where several are as low). Where that slice is empty or at least
+    ``apex_dip_m`` below the highest slice on each side of it, the crowns stand apart there
+    and each reaches to it (a vase's rim stands far off its trunk, an apex off the trunk is
+    still the tree's own). Where the canopy does not dip (crowns merged into a hedge, a taller
+    neighbour's branch lying over a short tree), the reach stays ``window_m``. The row's end
+    trees reach as far outwards as inwards."""
+    n = tree_v.size
+    lo = tree_v - window_m
+    hi = tree_v + window_m
+    if n < 2 or w.size == 0:
+        return lo, hi
+    w0 = float(w.min()) - v_m
+    q = np.floor((w - w0) / v_m).astype(np.int64)
+    prof = np.full(int(q.max()) + 3, -np.inf)
+    np.maximum.at(prof, q + 1, ztop)
+    prof = np.maximum(np.maximum(prof[:-2], prof[1:-1]), prof[2:])  # slice k at prof[k]
+    centre = w0 + (np.arange(prof.size) + 0.5) * v_m
+    for k in range(n - 1):  # one search per pair of neighbours
+        a, b = np.searchsorted(centre, [tree_v[k] + window_m, tree_v[k + 1] - window_m])
+        if b <= a:
+            continue
+        seg = prof[a:b]
+        low = np.flatnonzero(seg <= seg.min())
+        s = a + low[np.argmin(np.abs(centre[a:b][low] - 0.5 * (tree_v[k] + tree_v[k + 1])))]
+        ka, kb = np.searchsorted(centre, [tree_v[k], tree_v[k + 1]])
+        left = prof[min(ka, s):s + 1].max()
+        right = prof[s:max(kb, s) + 1].max()
+        if not np.isfinite(prof[s]) or min(left, right) - prof[s] >= p.apex_dip_m:
+            hi[k] = lo[k + 1] = float(centre[s])
+    lo[0] = tree_v[0] - (hi[0] - tree_v[0])
+    hi[-1] = tree_v[-1] + (tree_v[-1] - lo[-1])
+    return lo, hi
+
+
+def _tops_with_reach(tree_v, w, ztop, top, skip, reach_lo, reach_hi, window_m):
+    """Each tree's top ``top`` (n,) raised to the highest voxel top ``ztop`` of the voxels at
+    ``w`` beyond its window (``window_m`` either side of ``tree_v``) within its crown's reach
+    ``(reach_lo, reach_hi)`` (:func:`_crown_reach`); not where ``skip`` (n,) bool (empty
+    planting positions; trees with a neighbour's branch over them, which may float on past
+    the window and dip before its own tree's crown)."""
+    out = top.copy()
+    if w.size == 0 or tree_v.size == 0:
+        return out
+    k = np.clip(np.searchsorted(reach_hi, w, side="right"), 0, tree_v.size - 1)
+    d = w - tree_v[k]
+    beyond = (w >= reach_lo[k]) & (w < reach_hi[k]) & (np.abs(d) > window_m) & ~skip[k]
+    ext = np.full(tree_v.size, -np.inf)
+    np.maximum.at(ext, k[beyond], ztop[beyond])
+    raise_ = np.isfinite(ext) & (~np.isfinite(out) | (ext > out))
+    out[raise_] = ext[raise_]
+    return out
 
 
 def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: InventoryParams):
@@ -1223,7 +1297,7 @@ def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: Inven
 
 
 def _tops_without_overhang(cell, tree_v, w, ztop, v_m, top, is_miss, window_m,
-                           p: InventoryParams):
+                           p: InventoryParams, reach=None):
     """Each tree's top, leaving out a taller neighbour's branch resting on its crown.
 
     A branch lying on a shorter tree's crown (too close to it for an empty voxel level between)
@@ -1231,7 +1305,8 @@ def _tops_without_overhang(cell, tree_v, w, ztop, v_m, top, is_miss, window_m,
     the whole crown across the row): the profile's highest slice is at the window's end towards
     the taller neighbour and stays high from there, then drops by more than
     ``overhang_step_m`` from one slice to the next; the tree's own top is the highest slice
-    beyond that drop. One pass per tree."""
+    beyond that drop. Not from a side where the tree's crown ``reach`` ``(lo, hi)`` goes past
+    the window (the canopy dips between the two trees). One pass per tree."""
     out = top.copy()
     order = np.argsort(cell, kind="stable")
     bounds = np.searchsorted(cell[order], np.arange(tree_v.size + 1))
@@ -1254,6 +1329,9 @@ def _tops_without_overhang(cell, tree_v, w, ztop, v_m, top, is_miss, window_m,
         if hi[0] == hi[-1]:
             continue  # the highest slices inside the window (or at both ends): its own top
         side = 1 if hi[-1] else -1
+        if reach is not None and (reach[1][c] > tree_v[c] + window_m + 1e-9 if side > 0
+                                  else reach[0][c] < tree_v[c] - window_m - 1e-9):
+            continue  # the canopy dips towards that neighbour: nothing of it rests on this one
         nb = c + side
         if nb < 0 or nb >= tree_v.size or not np.isfinite(top[nb]) or top[nb] <= top[c] - v_m:
             continue
