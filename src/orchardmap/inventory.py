@@ -80,6 +80,7 @@ class InventoryParams:
     height_window_fraction: float = 0.3
     apex_dip_m: float = 0.3
     branch_min_offset_m: float = 0.15
+    branch_touch_fraction: float = 0.2
     overhang_step_m: float = 0.25
     bearing_step_deg: float = 0.05
     bearing_repeat_deg: float = 0.1
@@ -1286,13 +1287,48 @@ def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: Inven
             continue
         offset = float(np.mean(w[sel][cluster])) - float(tree_v[c])
         nb = c + (1 if offset > 0 else -1)
-        if abs(offset) < p.branch_min_offset_m or nb < 0 or nb >= tree_v.size:
+        if nb < 0 or nb >= tree_v.size or not np.isfinite(top[nb]) or top[nb] <= top[c] - v_m:
             continue
-        if np.isfinite(top[nb]) and top[nb] > top[c] - v_m:
-            # the branch: what floats from its lowest level up
-            drop = floating & (lev >= lev[cluster].min())
+        # the branch: what floats from its lowest level up
+        lowest = lev[cluster].min()
+        drop = floating & (lev >= lowest)
+        if not np.any(~drop):
+            continue
+        own = float(np.max(ztop[sel][~drop]))
+        at = lev >= lowest
+        touching = round(own / v_m) >= lowest and np.mean(~drop[at]) < p.branch_touch_fraction
+        # a branch resting on the apex lies over it (its part in the window is centred
+        # nearer the trunk than that of one floating beside the apex)
+        if abs(offset) < (p.branch_min_offset_m / 2 if touching else p.branch_min_offset_m):
+            continue
+        if touching:
+            # no empty level between the branch and the apex in the few columns where they
+            # touch: what joins the floating part at its levels is the branch
+            drop = _joined(u[sel], w[sel], lev, drop, at, v_m)
             if np.any(~drop):
-                out[c] = float(np.max(ztop[sel][~drop]))
+                own = float(np.max(ztop[sel][~drop]))
+        out[c] = own
+    return out
+
+
+def _joined(u, w, lev, seed, among, v_m):
+    """The voxels (``u, w`` metres, ``lev`` integer levels) of ``among`` (bool) joined to the
+    ``seed`` (bool) voxels through face, edge or corner neighbours within ``among`` (bool,
+    ``seed`` included)."""
+    from scipy.ndimage import generate_binary_structure, label
+
+    m = among | seed
+    iu = np.floor(u[m] / v_m).astype(np.int64)
+    iw = np.floor(w[m] / v_m).astype(np.int64)
+    il = lev[m]
+    iu, iw, il = iu - iu.min(), iw - iw.min(), il - il.min()
+    grid = np.zeros((iu.max() + 1, iw.max() + 1, il.max() + 1), bool)
+    grid[iu, iw, il] = True
+    lab, _ = label(grid, structure=generate_binary_structure(3, 3))
+    vox = lab[iu, iw, il]
+    hit = np.unique(vox[seed[m]])
+    out = seed.copy()
+    out[np.flatnonzero(m)] = np.isin(vox, hit)
     return out
 
 
