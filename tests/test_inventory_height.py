@@ -94,7 +94,7 @@ def test_no_overhang_is_cut_across_an_empty_gap():
     np.testing.assert_allclose(kept, top)
 
 
-def _spindle_with_branch_on_its_apex():
+def _spindle_with_branch_on_its_apex(apex_lev=32):
     """Voxels (u, w, ztop) of a short spindle at w = 0 (apex 3.2 m over its trunk column)
     and a taller neighbour's branch (3.3-3.6 m, along w from -0.1 to 0.3) resting on that
     apex: in the trunk column no empty level between them, elsewhere an empty gap."""
@@ -103,7 +103,7 @@ def _spindle_with_branch_on_its_apex():
         for iw in range(-3, 3):
             u, w = (iu + 0.5) * V, (iw + 0.5) * V
             d = max(abs(iu + 0.5) - 0.5, abs(iw + 0.5) - 0.5)  # 0 in the trunk column
-            top = 32 if d == 0 and iu == 0 else 30 - 2 * int(d)
+            top = apex_lev if d == 0 and iu == 0 else min(30, apex_lev) - 2 * int(d)
             lev = np.arange(15, top + 1)
             if -1 <= iw <= 2:
                 lev = np.r_[lev, np.arange(33, 37)]  # the branch
@@ -125,4 +125,22 @@ def test_a_branch_resting_on_the_apex_is_left_out():
     # with no taller neighbour on the branch's side it is the tree's own top
     top2 = np.array([3.3, z.max(), 3.4])
     out = _tops_without_branches(cell, tree_v, u, w, z, V, top2, np.zeros(3, bool), p)
+    assert out[1] == z.max()
+
+
+def test_a_branch_going_on_past_the_window_is_left_out():
+    # the branch floats 0.2 m over the apex everywhere, but its part inside the apex window
+    # (it goes on past the window's end) is centred under branch_min_offset_m off the trunk
+    p = InventoryParams()
+    u, w, z = _spindle_with_branch_on_its_apex(apex_lev=31)
+    tree_v = np.array([-1.0, 0.0, 1.0])
+    cell = np.ones(w.size, np.int64)
+    top = np.array([3.3, z.max(), 3.7])
+    out = _tops_without_branches(cell, tree_v, u, w, z, V, top, np.zeros(3, bool), p)
+    assert out[1] == 3.1
+    # across a dip of the canopy towards that neighbour (crowns standing apart) it is no
+    # branch of that neighbour's: the tree's own floating dome stays
+    reach = (tree_v - 0.3, tree_v + np.array([0.3, 0.8, 0.3]))
+    out = _tops_without_branches(cell, tree_v, u, w, z, V, top, np.zeros(3, bool), p,
+                                 reach=reach)
     assert out[1] == z.max()

@@ -1125,17 +1125,18 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         top_near = np.full(all_v.size, -np.inf)
         np.maximum.at(top_near, cell[near], z_top[gi][near])
         stats["top_z"] = np.where(np.isfinite(top_near), top_near, np.nan)
-        top_window = stats["top_z"]
-        stats["top_z"] = _tops_without_branches(cell[near], all_v, u_all[cand][near],
-                                                w_all[cand][near], z_top[gi][near], v_m,
-                                                stats["top_z"], is_miss, p)
-        # a neighbour's branch found floating over a tree may float on past its window: such a
-        # tree's crown is not taken beyond the window
-        branched = stats["top_z"] < top_window - 1e-9
         # where the row's canopy dips between two trees (crowns that stand apart: a vase's
         # rim far off its trunk), each tree's crown reaches on to the dip
         ext_lo, ext_hi = _crown_reach(all_v, w_all[cand], z_top[gi], v_m,
                                       p.height_window_fraction * half * 2, p)
+        top_window = stats["top_z"]
+        stats["top_z"] = _tops_without_branches(cell[near], all_v, u_all[cand][near],
+                                                w_all[cand][near], z_top[gi][near], v_m,
+                                                stats["top_z"], is_miss, p,
+                                                reach=(ext_lo, ext_hi))
+        # a neighbour's branch found floating over a tree may float on past its window: such a
+        # tree's crown is not taken beyond the window
+        branched = stats["top_z"] < top_window - 1e-9
         stats["top_z"] = _tops_without_overhang(cell[near], all_v, w_all[cand][near],
                                                 z_top[gi][near], v_m, stats["top_z"], is_miss,
                                                 p.height_window_fraction * half * 2, p,
@@ -1244,7 +1245,8 @@ def _tops_with_reach(tree_v, w, ztop, top, skip, reach_lo, reach_hi, window_m):
     return out
 
 
-def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: InventoryParams):
+def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: InventoryParams,
+                           reach=None):
     """Each tree cell's top, leaving out a taller neighbour's branch reaching over it.
 
     A branch over a shorter tree floats: in the voxel columns under it, its voxels stand
@@ -1297,9 +1299,18 @@ def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: Inven
         own = float(np.max(ztop[sel][~drop]))
         at = lev >= lowest
         touching = round(own / v_m) >= lowest and np.mean(~drop[at]) < p.branch_touch_fraction
-        # a branch resting on the apex lies over it (its part in the window is centred
-        # nearer the trunk than that of one floating beside the apex)
-        if abs(offset) < (p.branch_min_offset_m / 2 if touching else p.branch_min_offset_m):
+        # a branch resting on the apex lies over it, one going on past the window's end is cut
+        # there: the part of either in the window is centred nearer the trunk than that of
+        # one floating beside the apex
+        side_w = w[sel][cluster] - float(tree_v[c])
+        past = float(np.max(np.abs(side_w[side_w * offset > 0]), initial=0.0)) \
+            >= float(np.max(np.abs(w[sel] - float(tree_v[c])))) - v_m
+        if past and reach is not None:
+            # not where the canopy dips towards that neighbour (a round crown's own dome)
+            far = reach[1][c] - tree_v[c] if offset > 0 else tree_v[c] - reach[0][c]
+            past = far <= float(np.max(np.abs(w[sel] - float(tree_v[c])))) + v_m
+        if abs(offset) < (p.branch_min_offset_m / 2 if touching or past
+                          else p.branch_min_offset_m):
             continue
         if touching:
             # no empty level between the branch and the apex in the few columns where they
