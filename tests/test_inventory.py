@@ -423,3 +423,46 @@ def test_find_with_nothing_down_by_the_ground_is_no_tree():
                      InventoryParams(), said, 0)
     assert rows[0][2].tolist() == [0.0]
     assert any("no trees" in m for m in said)
+
+
+def _disc_columns(axis_uv, radius_m=0.1, v_m=0.1):
+    """Voxel columns (centres on a 0.1 m grid, 0.05-0.35 m above the ground) around a solid
+    trunk of ``radius_m`` at ``axis_uv``: each voxel's solidity is the share of its footprint
+    the trunk fills; its point count that share times the rays it got, five times as many on
+    the +u side (the nearer alley) as on the -u side."""
+    g = np.arange(-0.45, 0.46, v_m)
+    cu, cw = [a.ravel() for a in np.meshgrid(g + 0.05, g + 0.05, indexing="ij")]
+    s = (np.arange(10) + 0.5) / 10 * v_m - v_m / 2  # 10 x 10 samples per footprint
+    su, sw = [a.ravel() for a in np.meshgrid(s, s, indexing="ij")]
+    inside = ((cu[:, None] + su[None, :] - axis_uv[0]) ** 2
+              + (cw[:, None] + sw[None, :] - axis_uv[1]) ** 2) <= radius_m ** 2
+    fill = inside.mean(axis=1)
+    keep = fill > 0
+    cu, cw, fill = cu[keep], cw[keep], fill[keep]
+    rays = np.where(cu > axis_uv[0], 500.0, 100.0)
+    hs = np.array([0.1, 0.2, 0.3])
+    u, w = np.repeat(cu, hs.size), np.repeat(cw, hs.size)
+    h = np.tile(hs, cu.size)
+    return u, w, h, np.repeat(np.round(fill * rays), hs.size), np.repeat(fill, hs.size)
+
+
+def test_ring_weighted_by_solidity_not_by_how_often_seen():
+    from types import SimpleNamespace
+
+    from orchardmap.inventory import InventoryParams, _ring_centres, _solidity
+
+    p = InventoryParams()
+    for axis in [(0.03, -0.02), (-0.04, 0.045), (0.0, 0.0)]:
+        u, w, h, counts, fill = _disc_columns(axis)
+        start_u, start_v = np.array([0.08]), np.array([0.0])
+        cu, cv, _, _ = _ring_centres(start_u, start_v, u, w, h, counts, p,
+                                     min_fraction=p.ring_solid_min_fraction)
+        su, sv, moved, _ = _ring_centres(start_u, start_v, u, w, h, fill, p,
+                                         min_fraction=p.ring_solid_min_fraction)
+        # counted points lean to the side seen more often; the trunk's filled share does not
+        assert math.hypot(cu[0] - axis[0], cv[0] - axis[1]) > 0.015
+        assert moved[0] and math.hypot(su[0] - axis[0], sv[0] - axis[1]) < 0.01
+    vm = SimpleNamespace(hits=np.array([0, 3, 8, 5]), pulses=np.array([0, 4, 8, 20]))
+    assert _solidity(vm).tolist() == [0.0, 0.75, 1.0, 0.25]
+    assert _solidity(SimpleNamespace(hits=None, pulses=None)) is None
+

@@ -91,6 +91,7 @@ class InventoryParams:
     ring_min_fraction: float = 0.3
     ring_max_shift_m: float = 0.2
     ring_min_columns: float = 5.0
+    ring_solid_min_fraction: float = 0.2
     grounded_radius_m: float = 0.15
     grounded_band_m: tuple[float, float] = (0.05, 0.3)
 
@@ -104,6 +105,9 @@ class Block:
     row_spacing_m: float
     plant_spacing_m: float
     rows: list[dict] = field(default_factory=list)
+    #: the bearing the trees were chosen in (the trunk band's centres); ``bearing_deg`` is
+    #: the rows' own, from the refined trunk bases
+    frame_bearing_deg: float = math.nan
 
 
 @dataclass
@@ -296,6 +300,7 @@ def find_inventory(vmap, params: InventoryParams | None = None, ground_fn=None,
     e = np.asarray(e, np.float64)
     n = np.asarray(n, np.float64)
     density = _plant_area_density(vmap, xr, yr, z_mid)
+    solid = _solidity(vmap)
     messages: list[str] = []
     blocks: list[Block] = []
     trees: list[dict] = []
@@ -336,14 +341,16 @@ def find_inventory(vmap, params: InventoryParams | None = None, ground_fn=None,
         for _ in range(3):
             said = []
             nxt = _analyse_block(b, bearing, idx_b, e, n, hz, z_top, counts, ground_fn,
-                                 float(vmap.row_angle_deg), density, v, p, said)
+                                 float(vmap.row_angle_deg), density, v, p, said, solid=solid)
             if nxt is None:
                 break
             blk = nxt
-            turn = abs(((blk[0].bearing_deg - bearing) + 90.0) % 180.0 - 90.0)
+            frame = blk[0].frame_bearing_deg
+            frame = blk[0].bearing_deg if not math.isfinite(frame) else frame
+            turn = abs(((frame - bearing) + 90.0) % 180.0 - 90.0)
             if turn < p.bearing_repeat_deg:
                 break
-            bearing = blk[0].bearing_deg
+            bearing = frame
         messages.extend(said)
         if blk is None:
             continue
@@ -546,11 +553,31 @@ def _trunk_centres(tu, tv, band, half_m):
     return tu, np.where(has, sv / np.where(has, sw, 1.0), tv)
 
 
-def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3):
+def _solidity(vmap) -> np.ndarray | None:
+    """How solid each voxel of ``vmap`` is: the fraction of the rays entering it that ended
+    there on a plant return (``hits / pulses``, (n,), 0-1); None for a map without ray sums.
+
+    A voxel's point count grows with how often and how closely it was looked at: a trunk
+    seen from two alleys at different ranges, or half hidden from one by weeds, has most of
+    its returns on one side, and a count-weighted centre leans that way by up to its radius.
+    Its voxels stop the rays in proportion to how much of them the trunk fills, from either
+    side."""
+    hits = getattr(vmap, "hits", None)
+    pulses = getattr(vmap, "pulses", None)
+    if hits is None or pulses is None:
+        return None
+    hits = np.asarray(hits, np.float64)
+    pulses = np.asarray(pulses, np.float64)
+    return np.where(pulses > 0, np.minimum(hits / np.maximum(pulses, 1.0), 1.0), 0.0)
+
+
+def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3,
+                  min_fraction: float | None = None):
     """Each trunk ``(tu, tv)`` (metres, the block frame) at the centre of its trunk's ring
     in the lowest voxels: a trunk is a solid column from the ground up, and the scanner, seen
     from both alleys, fills a ring of voxel columns around its (hollow) axis. The voxels
-    ``(u, w, h, c)`` (across, along, height above ground, count) within ``ring_band_m`` above
+    ``(u, w, h, c)`` (across, along, height above ground, weight: the point count, or the
+    voxel's solidity, :func:`_solidity`) within ``ring_band_m`` above
     the ground and ``ring_radius_m`` of the estimate are summed per voxel column; the columns
     holding at least ``ring_min_fraction`` of the strongest one's returns (the trunk's solid
     surface, not the thin weeds beside it, not scaffold limbs leaning out above) give the
@@ -558,6 +585,7 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3):
     Where no column is found, or the centre would move more than ``ring_max_shift_m``, the
     estimate stays. Also returns which trees moved (n,) bool and how many columns each ring
     has (n,) int."""
+    frac = p.ring_min_fraction if min_fraction is None else min_fraction
     tu = np.array(tu, np.float64)
     tv = np.array(tv, np.float64)
     moved = np.zeros(tv.size, bool)
@@ -587,7 +615,7 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3):
             if s.size == 0 or s.max() <= 0:
                 ok = False
                 break
-            strong = s >= p.ring_min_fraction * s.max()
+            strong = s >= frac * s.max()
             wgt = s[strong]
             u0 = float(np.sum(cu[lo:hi][near][strong] * wgt) / wgt.sum())
             v0 = float(np.sum(cw[lo:hi][near][strong] * wgt) / wgt.sum())
@@ -884,7 +912,7 @@ def _grid_scatter(rows, spacing_m) -> float:
 
 
 def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angle, density,
-                   v_m, p: InventoryParams, messages):
+                   v_m, p: InventoryParams, messages, solid=None):
     from orchardmap.geo.frames import enu2row
 
     u_all, w_all = _rotate(e[idx], n[idx], bearing)
@@ -1061,6 +1089,15 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     # (a trunk far off its row's planting lattice along the row is a misplaced find, and its
     # across-row position is no better: it is left out of the direction)
     ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
+    frame_bearing = float(_fold180(bearing + math.degrees(ang_b)))
+    if thick_trunks and solid is not None:
+        # the trees are chosen; their bases, and the rows' lines through them, from the rings
+        # weighted by how solid each voxel is (not by how often it was seen)
+        s_all = solid[idx]
+        keep_rows = [(ru, *_ring_centres(tu, tv, u_all, w_all, h_all, s_all, p,
+                                         min_fraction=p.ring_solid_min_fraction)[:2], band_lo)
+                     for ru, tu, tv, band_lo in keep_rows]
+        ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
     bearing2 = float(_fold180(bearing + math.degrees(ang_b)))
     if len(keep_rows) == 1:
         messages.append(f"block {b}: a single row; no alleys between rows (its bearing comes "
@@ -1079,7 +1116,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     row_u = np.array([float(np.mean(r[0])) for r in rows])
     row_spacing = float(np.median(np.diff(row_u))) if row_u.size >= 2 else math.nan
 
-    block = Block(b, bearing2, row_spacing, plant_spacing)
+    block = Block(b, bearing2, row_spacing, plant_spacing, frame_bearing_deg=frame_bearing)
     out_trees: list[dict] = []
     out_gaps: list[dict] = []
     for tu, tv, band_lo in rows:
