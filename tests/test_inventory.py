@@ -466,3 +466,27 @@ def test_ring_weighted_by_solidity_not_by_how_often_seen():
     assert _solidity(vm).tolist() == [0.0, 0.75, 1.0, 0.25]
     assert _solidity(SimpleNamespace(hits=None, pulses=None)) is None
 
+
+def test_common_direction_rejects_row_end_trunks_that_tilt_a_short_row():
+    from orchardmap.inventory import common_direction
+
+    ang = math.radians(0.3)
+    rows = []
+    scatter = np.array([[0.008, -0.01, 0.004, 0.01, -0.006, 0.0],
+                        [-0.004, 0.006, -0.01, 0.0, 0.01, -0.008]])  # metres, across
+    for k in range(2):  # two rows of six trunks 3.5 m apart (a citrus drive's)
+        v = np.arange(6) * 3.5 + 0.02 * np.cos(np.arange(6) + k)
+        u = 6.0 * k + v * math.tan(ang) + scatter[k]
+        rows.append((u, v))
+    # ring centres 8 cm off to either side on one row's two end trunks: they turn its least
+    # squares line so far that neither stands out of the residuals that turn has widened
+    rows[0][0][0] += 0.08
+    rows[0][0][-1] -= 0.08
+    clean = [(rows[0][0][1:-1], rows[0][1][1:-1]), rows[1]]
+    want, _ = common_direction(clean, iterations=1)
+    got, masks = common_direction(rows)
+    plain, _ = common_direction(rows, iterations=1)
+    assert masks[0].tolist() == [False] + [True] * 4 + [False] and masks[1].all()
+    assert got == pytest.approx(want, abs=1e-12)
+    assert abs(math.degrees(plain - want)) > 0.1
+    assert abs(math.degrees(got - ang)) < 0.05

@@ -817,6 +817,11 @@ def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]
     nr = len(rows)
     good = np.ones(uu.size, bool)
     ang = 0.0
+    if iterations > 1:
+        # the first outliers from a robust line, not from the least squares one they tilt:
+        # one trunk 10 cm off at a row's end turns a short row's TLS line enough to hide
+        # itself inside 3 sigmas of residuals that tilt has widened
+        good = _inliers(uu, vv, rid, nr, _pairwise_angle(rows))
     for it in range(max(iterations, 1)):
         n = np.bincount(rid[good], minlength=nr).astype(np.float64)
         use = good & (n[rid] >= 2)
@@ -844,6 +849,39 @@ def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]
     bounds = np.cumsum([0] + [u.size for u, _ in rows])
     masks = [good[bounds[k]:bounds[k + 1]] for k in range(nr)]
     return float(ang), masks
+
+
+def _pairwise_angle(rows, min_apart_m: float = 1.0) -> float:
+    """A robust shared direction of several rows (radians, from +v towards +u): the median of
+    the directions between every two points of one row at least ``min_apart_m`` apart along
+    it, each pair weighted by its squared separation (as in least squares, a long baseline
+    fixes an angle better); 0.0 with no such pair. ``rows``: ``(u, v)`` arrays (metres)."""
+    ang, wgt = [], []
+    for u, v in rows:
+        if u.size < 2:
+            continue
+        i, j = np.triu_indices(u.size, 1)  # a few dozen trunks per row
+        dv, du = v[j] - v[i], u[j] - u[i]
+        far = np.abs(dv) >= min_apart_m
+        s = np.sign(dv[far])
+        ang.append(np.arctan2(du[far] * s, dv[far] * s))
+        wgt.append(dv[far] ** 2)
+    if not ang or not np.concatenate(ang).size:
+        return 0.0
+    a, w = np.concatenate(ang), np.concatenate(wgt)
+    order = np.argsort(a)
+    cw = np.cumsum(w[order])
+    return float(a[order][np.searchsorted(cw, 0.5 * cw[-1])])
+
+
+def _inliers(uu, vv, rid, nr, ang) -> np.ndarray:
+    """Points within 3 robust sigmas of their row's line at ``ang`` through the row's median
+    (the pooled residuals' sigma, at least 5 mm); rows given by ``rid`` (0..nr-1)."""
+    r = uu * math.cos(ang) - vv * math.sin(ang)
+    med = np.array([float(np.median(r[rid == k])) if np.any(rid == k) else 0.0
+                    for k in range(nr)])  # a loop over rows, not points
+    r = r - med[rid]
+    return np.abs(r) <= 3.0 * max(_robust_sigma(r), 0.005)
 
 
 def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams):
