@@ -478,10 +478,11 @@ def test_common_direction_rejects_row_end_trunks_that_tilt_a_short_row():
         v = np.arange(6) * 3.5 + 0.02 * np.cos(np.arange(6) + k)
         u = 6.0 * k + v * math.tan(ang) + scatter[k]
         rows.append((u, v))
-    # ring centres 8 cm off to either side on one row's two end trunks: they turn its least
-    # squares line so far that neither stands out of the residuals that turn has widened
-    rows[0][0][0] += 0.08
-    rows[0][0][-1] -= 0.08
+    # two misplaced finds (a ring on a weed) 16 cm off to either side at one row's ends: they
+    # turn its least squares line so far that neither stands out of the residuals that turn
+    # has widened
+    rows[0][0][0] += 0.16
+    rows[0][0][-1] -= 0.16
     clean = [(rows[0][0][1:-1], rows[0][1][1:-1]), rows[1]]
     want, _ = common_direction(clean, iterations=1)
     got, masks = common_direction(rows)

@@ -793,6 +793,14 @@ def _robust_sigma(r) -> float:
     return max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-3) if r.size else 1.0
 
 
+#: the least robust sigma of the trunks' residuals about their rows' lines (metres) below
+#: which no trunk is an outlier of the direction: the lines to find are those of the planted
+#: trunks, which stand ~4 cm about them, so a residual within 3x that is a trunk where it was
+#: planted, not a misplaced find (a tighter cut drops real trunks and turns the line: vase-21
+#: 0.012 -> 0.102 deg at a 5 mm floor)
+_DIRECTION_MIN_SIGMA_M = 0.04
+
+
 def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]]:
     """The one direction shared by several rows' lines: total least squares of all rows
     together, each row through its own centroid (one offset per row, one angle for all).
@@ -801,8 +809,10 @@ def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]
     scatter of every row's points about its centroid gives the direction (its principal
     axis), so each row counts by its points' spread along it (a long row more than a short
     one) and neither coordinate is privileged (no regression of ``u`` on ``v``). Points more
-    than 3 robust sigmas of the pooled perpendicular residuals off their row's line are left
-    out and the fit repeated (``iterations`` fits in all; 1: plain TLS). Rows with fewer than
+    than 3 robust sigmas (at least ``_DIRECTION_MIN_SIGMA_M``) of the pooled perpendicular
+    residuals off their row's line are left out, first about a robust line (the weighted
+    median of within-row pair directions), and the fit repeated (``iterations`` fits in all;
+    1: plain TLS, nothing left out). Rows with fewer than
     2 points count for nothing.
 
     Returns the angle (radians, from +v towards +u) and each row's inlier mask; 0.0 with no
@@ -842,7 +852,7 @@ def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]
         med = np.array([float(np.median(r[use & (rid == k)])) if n[k] >= 2 else 0.0
                         for k in range(nr)])  # a loop over rows, not points
         r = r - med[rid]
-        nxt = np.abs(r) <= 3.0 * _robust_sigma(r[use])
+        nxt = np.abs(r) <= 3.0 * max(_robust_sigma(r[use]), _DIRECTION_MIN_SIGMA_M)
         if np.array_equal(nxt, good):
             break
         good = nxt
@@ -876,12 +886,13 @@ def _pairwise_angle(rows, min_apart_m: float = 1.0) -> float:
 
 def _inliers(uu, vv, rid, nr, ang) -> np.ndarray:
     """Points within 3 robust sigmas of their row's line at ``ang`` through the row's median
-    (the pooled residuals' sigma, at least 5 mm); rows given by ``rid`` (0..nr-1)."""
+    (the pooled residuals' sigma, at least ``_DIRECTION_MIN_SIGMA_M``); rows given by ``rid``
+    (0..nr-1)."""
     r = uu * math.cos(ang) - vv * math.sin(ang)
     med = np.array([float(np.median(r[rid == k])) if np.any(rid == k) else 0.0
                     for k in range(nr)])  # a loop over rows, not points
     r = r - med[rid]
-    return np.abs(r) <= 3.0 * max(_robust_sigma(r), 0.005)
+    return np.abs(r) <= 3.0 * max(_robust_sigma(r), _DIRECTION_MIN_SIGMA_M)
 
 
 def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams):
