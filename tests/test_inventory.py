@@ -460,3 +460,71 @@ def test_vineyard_posts_half_a_spacing_off_the_vines_do_not_shift_the_lattice():
     gaps = np.column_stack([t["e"][~f], t["n"][~f]])
     assert gaps.shape[0] == 1
     assert math.hypot(*(gaps[0] - [trees["e"][6], trees["n"][6]])) < 0.2
+
+
+def _disc_columns(axis_uv, radius_m=0.1, v_m=0.1):
+    """Voxel columns (centres on a 0.1 m grid, 0.05-0.35 m above the ground) around a solid
+    trunk of ``radius_m`` at ``axis_uv``: each voxel's solidity is the share of its footprint
+    the trunk fills; its point count that share times the rays it got, five times as many on
+    the +u side (the nearer alley) as on the -u side."""
+    g = np.arange(-0.45, 0.46, v_m)
+    cu, cw = [a.ravel() for a in np.meshgrid(g + 0.05, g + 0.05, indexing="ij")]
+    s = (np.arange(10) + 0.5) / 10 * v_m - v_m / 2  # 10 x 10 samples per footprint
+    su, sw = [a.ravel() for a in np.meshgrid(s, s, indexing="ij")]
+    inside = ((cu[:, None] + su[None, :] - axis_uv[0]) ** 2
+              + (cw[:, None] + sw[None, :] - axis_uv[1]) ** 2) <= radius_m ** 2
+    fill = inside.mean(axis=1)
+    keep = fill > 0
+    cu, cw, fill = cu[keep], cw[keep], fill[keep]
+    rays = np.where(cu > axis_uv[0], 500.0, 100.0)
+    hs = np.array([0.1, 0.2, 0.3])
+    u, w = np.repeat(cu, hs.size), np.repeat(cw, hs.size)
+    h = np.tile(hs, cu.size)
+    return u, w, h, np.repeat(np.round(fill * rays), hs.size), np.repeat(fill, hs.size)
+
+
+def test_ring_weighted_by_solidity_not_by_how_often_seen():
+    from types import SimpleNamespace
+
+    from orchardmap.inventory import InventoryParams, _ring_centres, _solidity
+
+    p = InventoryParams()
+    for axis in [(0.03, -0.02), (-0.04, 0.045), (0.0, 0.0)]:
+        u, w, h, counts, fill = _disc_columns(axis)
+        start_u, start_v = np.array([0.08]), np.array([0.0])
+        cu, cv, _, _ = _ring_centres(start_u, start_v, u, w, h, counts, p,
+                                     min_fraction=p.ring_solid_min_fraction)
+        su, sv, moved, _ = _ring_centres(start_u, start_v, u, w, h, fill, p,
+                                         min_fraction=p.ring_solid_min_fraction)
+        # counted points lean to the side seen more often; the trunk's filled share does not
+        assert math.hypot(cu[0] - axis[0], cv[0] - axis[1]) > 0.015
+        assert moved[0] and math.hypot(su[0] - axis[0], sv[0] - axis[1]) < 0.01
+    vm = SimpleNamespace(hits=np.array([0, 3, 8, 5]), pulses=np.array([0, 4, 8, 20]))
+    assert _solidity(vm).tolist() == [0.0, 0.75, 1.0, 0.25]
+    assert _solidity(SimpleNamespace(hits=None, pulses=None)) is None
+
+
+def test_common_direction_rejects_row_end_trunks_that_tilt_a_short_row():
+    from orchardmap.inventory import common_direction
+
+    ang = math.radians(0.3)
+    rows = []
+    scatter = np.array([[0.008, -0.01, 0.004, 0.01, -0.006, 0.0],
+                        [-0.004, 0.006, -0.01, 0.0, 0.01, -0.008]])  # metres, across
+    for k in range(2):  # two rows of six trunks 3.5 m apart (a citrus drive's)
+        v = np.arange(6) * 3.5 + 0.02 * np.cos(np.arange(6) + k)
+        u = 6.0 * k + v * math.tan(ang) + scatter[k]
+        rows.append((u, v))
+    # two misplaced finds (a ring on a weed) 16 cm off to either side at one row's ends: they
+    # turn its least squares line so far that neither stands out of the residuals that turn
+    # has widened
+    rows[0][0][0] += 0.16
+    rows[0][0][-1] -= 0.16
+    clean = [(rows[0][0][1:-1], rows[0][1][1:-1]), rows[1]]
+    want, _ = common_direction(clean, iterations=1)
+    got, masks = common_direction(rows)
+    plain, _ = common_direction(rows, iterations=1)
+    assert masks[0].tolist() == [False] + [True] * 4 + [False] and masks[1].all()
+    assert got == pytest.approx(want, abs=1e-12)
+    assert abs(math.degrees(plain - want)) > 0.1
+    assert abs(math.degrees(got - ang)) < 0.05

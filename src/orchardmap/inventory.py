@@ -93,6 +93,7 @@ class InventoryParams:
     ring_min_fraction: float = 0.3
     ring_max_shift_m: float = 0.2
     ring_min_columns: float = 5.0
+    ring_solid_min_fraction: float = 0.2
     grounded_radius_m: float = 0.15
     grounded_band_m: tuple[float, float] = (0.05, 0.3)
 
@@ -106,6 +107,9 @@ class Block:
     row_spacing_m: float
     plant_spacing_m: float
     rows: list[dict] = field(default_factory=list)
+    #: the bearing the trees were chosen in (the trunk band's centres); ``bearing_deg`` is
+    #: the rows' own, from the refined trunk bases
+    frame_bearing_deg: float = math.nan
 
 
 @dataclass
@@ -298,6 +302,7 @@ def find_inventory(vmap, params: InventoryParams | None = None, ground_fn=None,
     e = np.asarray(e, np.float64)
     n = np.asarray(n, np.float64)
     density = _plant_area_density(vmap, xr, yr, z_mid)
+    solid = _solidity(vmap)
     messages: list[str] = []
     blocks: list[Block] = []
     trees: list[dict] = []
@@ -338,14 +343,16 @@ def find_inventory(vmap, params: InventoryParams | None = None, ground_fn=None,
         for _ in range(3):
             said = []
             nxt = _analyse_block(b, bearing, idx_b, e, n, hz, z_top, counts, ground_fn,
-                                 float(vmap.row_angle_deg), density, v, p, said)
+                                 float(vmap.row_angle_deg), density, v, p, said, solid=solid)
             if nxt is None:
                 break
             blk = nxt
-            turn = abs(((blk[0].bearing_deg - bearing) + 90.0) % 180.0 - 90.0)
+            frame = blk[0].frame_bearing_deg
+            frame = blk[0].bearing_deg if not math.isfinite(frame) else frame
+            turn = abs(((frame - bearing) + 90.0) % 180.0 - 90.0)
             if turn < p.bearing_repeat_deg:
                 break
-            bearing = blk[0].bearing_deg
+            bearing = frame
         messages.extend(said)
         if blk is None:
             continue
@@ -548,11 +555,31 @@ def _trunk_centres(tu, tv, band, half_m):
     return tu, np.where(has, sv / np.where(has, sw, 1.0), tv)
 
 
-def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3):
+def _solidity(vmap) -> np.ndarray | None:
+    """How solid each voxel of ``vmap`` is: the fraction of the rays entering it that ended
+    there on a plant return (``hits / pulses``, (n,), 0-1); None for a map without ray sums.
+
+    A voxel's point count grows with how often and how closely it was looked at: a trunk
+    seen from two alleys at different ranges, or half hidden from one by weeds, has most of
+    its returns on one side, and a count-weighted centre leans that way by up to its radius.
+    Its voxels stop the rays in proportion to how much of them the trunk fills, from either
+    side."""
+    hits = getattr(vmap, "hits", None)
+    pulses = getattr(vmap, "pulses", None)
+    if hits is None or pulses is None:
+        return None
+    hits = np.asarray(hits, np.float64)
+    pulses = np.asarray(pulses, np.float64)
+    return np.where(pulses > 0, np.minimum(hits / np.maximum(pulses, 1.0), 1.0), 0.0)
+
+
+def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3,
+                  min_fraction: float | None = None):
     """Each trunk ``(tu, tv)`` (metres, the block frame) at the centre of its trunk's ring
     in the lowest voxels: a trunk is a solid column from the ground up, and the scanner, seen
     from both alleys, fills a ring of voxel columns around its (hollow) axis. The voxels
-    ``(u, w, h, c)`` (across, along, height above ground, count) within ``ring_band_m`` above
+    ``(u, w, h, c)`` (across, along, height above ground, weight: the point count, or the
+    voxel's solidity, :func:`_solidity`) within ``ring_band_m`` above
     the ground and ``ring_radius_m`` of the estimate are summed per voxel column; the columns
     holding at least ``ring_min_fraction`` of the strongest one's returns (the trunk's solid
     surface, not the thin weeds beside it, not scaffold limbs leaning out above) give the
@@ -560,6 +587,7 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3):
     Where no column is found, or the centre would move more than ``ring_max_shift_m``, the
     estimate stays. Also returns which trees moved (n,) bool and how many columns each ring
     has (n,) int."""
+    frac = p.ring_min_fraction if min_fraction is None else min_fraction
     tu = np.array(tu, np.float64)
     tv = np.array(tv, np.float64)
     moved = np.zeros(tv.size, bool)
@@ -589,7 +617,7 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3):
             if s.size == 0 or s.max() <= 0:
                 ok = False
                 break
-            strong = s >= p.ring_min_fraction * s.max()
+            strong = s >= frac * s.max()
             wgt = s[strong]
             u0 = float(np.sum(cu[lo:hi][near][strong] * wgt) / wgt.sum())
             v0 = float(np.sum(cw[lo:hi][near][strong] * wgt) / wgt.sum())
@@ -777,6 +805,14 @@ def _robust_sigma(r) -> float:
     return max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-3) if r.size else 1.0
 
 
+#: the least robust sigma of the trunks' residuals about their rows' lines (metres) below
+#: which no trunk is an outlier of the direction: the lines to find are those of the planted
+#: trunks, which stand ~4 cm about them, so a residual within 3x that is a trunk where it was
+#: planted, not a misplaced find (a tighter cut drops real trunks and turns the line: vase-21
+#: 0.012 -> 0.102 deg at a 5 mm floor)
+_DIRECTION_MIN_SIGMA_M = 0.04
+
+
 def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]]:
     """The one direction shared by several rows' lines: total least squares of all rows
     together, each row through its own centroid (one offset per row, one angle for all).
@@ -785,8 +821,10 @@ def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]
     scatter of every row's points about its centroid gives the direction (its principal
     axis), so each row counts by its points' spread along it (a long row more than a short
     one) and neither coordinate is privileged (no regression of ``u`` on ``v``). Points more
-    than 3 robust sigmas of the pooled perpendicular residuals off their row's line are left
-    out and the fit repeated (``iterations`` fits in all; 1: plain TLS). Rows with fewer than
+    than 3 robust sigmas (at least ``_DIRECTION_MIN_SIGMA_M``) of the pooled perpendicular
+    residuals off their row's line are left out, first about a robust line (the weighted
+    median of within-row pair directions), and the fit repeated (``iterations`` fits in all;
+    1: plain TLS, nothing left out). Rows with fewer than
     2 points count for nothing.
 
     Returns the angle (radians, from +v towards +u) and each row's inlier mask; 0.0 with no
@@ -801,6 +839,11 @@ def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]
     nr = len(rows)
     good = np.ones(uu.size, bool)
     ang = 0.0
+    if iterations > 1:
+        # the first outliers from a robust line, not from the least squares one they tilt:
+        # one trunk 10 cm off at a row's end turns a short row's TLS line enough to hide
+        # itself inside 3 sigmas of residuals that tilt has widened
+        good = _inliers(uu, vv, rid, nr, _pairwise_angle(rows))
     for it in range(max(iterations, 1)):
         n = np.bincount(rid[good], minlength=nr).astype(np.float64)
         use = good & (n[rid] >= 2)
@@ -821,13 +864,47 @@ def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]
         med = np.array([float(np.median(r[use & (rid == k)])) if n[k] >= 2 else 0.0
                         for k in range(nr)])  # a loop over rows, not points
         r = r - med[rid]
-        nxt = np.abs(r) <= 3.0 * _robust_sigma(r[use])
+        nxt = np.abs(r) <= 3.0 * max(_robust_sigma(r[use]), _DIRECTION_MIN_SIGMA_M)
         if np.array_equal(nxt, good):
             break
         good = nxt
     bounds = np.cumsum([0] + [u.size for u, _ in rows])
     masks = [good[bounds[k]:bounds[k + 1]] for k in range(nr)]
     return float(ang), masks
+
+
+def _pairwise_angle(rows, min_apart_m: float = 1.0) -> float:
+    """A robust shared direction of several rows (radians, from +v towards +u): the median of
+    the directions between every two points of one row at least ``min_apart_m`` apart along
+    it, each pair weighted by its squared separation (as in least squares, a long baseline
+    fixes an angle better); 0.0 with no such pair. ``rows``: ``(u, v)`` arrays (metres)."""
+    ang, wgt = [], []
+    for u, v in rows:
+        if u.size < 2:
+            continue
+        i, j = np.triu_indices(u.size, 1)  # a few dozen trunks per row
+        dv, du = v[j] - v[i], u[j] - u[i]
+        far = np.abs(dv) >= min_apart_m
+        s = np.sign(dv[far])
+        ang.append(np.arctan2(du[far] * s, dv[far] * s))
+        wgt.append(dv[far] ** 2)
+    if not ang or not np.concatenate(ang).size:
+        return 0.0
+    a, w = np.concatenate(ang), np.concatenate(wgt)
+    order = np.argsort(a)
+    cw = np.cumsum(w[order])
+    return float(a[order][np.searchsorted(cw, 0.5 * cw[-1])])
+
+
+def _inliers(uu, vv, rid, nr, ang) -> np.ndarray:
+    """Points within 3 robust sigmas of their row's line at ``ang`` through the row's median
+    (the pooled residuals' sigma, at least ``_DIRECTION_MIN_SIGMA_M``); rows given by ``rid``
+    (0..nr-1)."""
+    r = uu * math.cos(ang) - vv * math.sin(ang)
+    med = np.array([float(np.median(r[rid == k])) if np.any(rid == k) else 0.0
+                    for k in range(nr)])  # a loop over rows, not points
+    r = r - med[rid]
+    return np.abs(r) <= 3.0 * max(_robust_sigma(r), _DIRECTION_MIN_SIGMA_M)
 
 
 def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams):
@@ -896,7 +973,7 @@ def _grid_scatter(rows, spacing_m) -> float:
 
 
 def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angle, density,
-                   v_m, p: InventoryParams, messages):
+                   v_m, p: InventoryParams, messages, solid=None):
     from orchardmap.geo.frames import enu2row
 
     u_all, w_all = _rotate(e[idx], n[idx], bearing)
@@ -1074,6 +1151,15 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     # (a trunk far off its row's planting lattice along the row is a misplaced find, and its
     # across-row position is no better: it is left out of the direction)
     ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
+    frame_bearing = float(_fold180(bearing + math.degrees(ang_b)))
+    if thick_trunks and solid is not None:
+        # the trees are chosen; their bases, and the rows' lines through them, from the rings
+        # weighted by how solid each voxel is (not by how often it was seen)
+        s_all = solid[idx]
+        keep_rows = [(ru, *_ring_centres(tu, tv, u_all, w_all, h_all, s_all, p,
+                                         min_fraction=p.ring_solid_min_fraction)[:2], band_lo)
+                     for ru, tu, tv, band_lo in keep_rows]
+        ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
     bearing2 = float(_fold180(bearing + math.degrees(ang_b)))
     if len(keep_rows) == 1:
         messages.append(f"block {b}: a single row; no alleys between rows (its bearing comes "
@@ -1092,7 +1178,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     row_u = np.array([float(np.mean(r[0])) for r in rows])
     row_spacing = float(np.median(np.diff(row_u))) if row_u.size >= 2 else math.nan
 
-    block = Block(b, bearing2, row_spacing, plant_spacing)
+    block = Block(b, bearing2, row_spacing, plant_spacing, frame_bearing_deg=frame_bearing)
     out_trees: list[dict] = []
     out_gaps: list[dict] = []
     for tu, tv, band_lo in rows:
