@@ -35,6 +35,7 @@ Run: ``python benchmarks/run.py spray``; the 10-minute figure::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -132,27 +133,9 @@ def _cycles(rx, tmp: Path):
 def _paced(rx, seconds: float, rate_hz: float = 50.0, reference: bool = False):
     from orchardmap.spray.applied import AppliedLog
     from orchardmap.spray.controller import Controller
-    from orchardmap.spray.loop import ReceiverFeed, SprayLoop, ValveOutput, ValveSpec
+    from orchardmap.spray.loop import SprayLoop, ValveOutput, ValveSpec
 
-    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sink.bind(("127.0.0.1", 0))
-    sink.settimeout(0.2)
-    port = sink.getsockname()[1]
-    feed = ReceiverFeed()
-    stop = threading.Event()
-    feeder = _nmea_feeder(rx, feed, seconds, stop)
-
-    def drain():
-        while not stop.is_set():
-            try:
-                sink.recv(65535)
-            except TimeoutError:
-                continue
-
-    ths = [threading.Thread(target=f, name=f.__name__, daemon=True) for f in (feeder, drain)]
-    for th in ths:
-        th.start()
-    with tempfile.TemporaryDirectory() as tmp:
+    with _loopback_drive(rx, seconds) as (port, feed), tempfile.TemporaryDirectory() as tmp:
         log = AppliedLog(Path(tmp) / "a.parquet", rx.meta["sections"], 1 / rate_hz)
         loop = SprayLoop(Controller(rx, rate_hz=rate_hz), feed,
                          ValveOutput(ValveSpec("udp", "127.0.0.1", port), lambda *a: None), log)
@@ -180,13 +163,42 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0, reference: bool = False):
         if ref is not None:
             out, _ = ref.communicate(timeout=30)
             summ["reference"] = json.loads(out.splitlines()[-1])
-    stop.set()
-    for th in ths:
-        th.join(1)
-    sink.close()
     summ["stolen"] = _stolen(st.missed_at, samples)
     summ["steal_samples"] = samples
     return st, summ
+
+
+@contextlib.contextmanager
+def _loopback_drive(rx, seconds: float):
+    """The paced loop's surroundings over loopback: a UDP valve sink on 127.0.0.1 drained by a
+    thread, and a :class:`ReceiverFeed` fed the drive's NMEA by another (:func:`_nmea_feeder`).
+    Yields (sink port, feed); stops both threads and closes the sink on exit."""
+    from orchardmap.spray.loop import ReceiverFeed
+
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.settimeout(0.2)
+    feed = ReceiverFeed()
+    stop = threading.Event()
+    feeder = _nmea_feeder(rx, feed, seconds, stop)
+
+    def drain():
+        while not stop.is_set():
+            try:
+                sink.recv(65535)
+            except TimeoutError:
+                continue
+
+    ths = [threading.Thread(target=f, name=f.__name__, daemon=True) for f in (feeder, drain)]
+    for th in ths:
+        th.start()
+    try:
+        yield sink.getsockname()[1], feed
+    finally:
+        stop.set()
+        for th in ths:
+            th.join(1)
+        sink.close()
 
 
 def _nmea_feeder(rx, feed, seconds: float, stop: threading.Event):

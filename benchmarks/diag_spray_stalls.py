@@ -9,7 +9,8 @@ scheduling, the same deadlines) records every wake more than 1 ms late. Printed:
 lateness tails (wake and send > 5 / 10 / 20 ms) and, for each spray cycle sent more than
 2 ms late, what happened between the previous cycle's end and its send: wake lateness, work
 (wake → sent), the loop thread's time on the CPU and on the run queue, the other threads' time
-on the CPU, and the reference's worst lateness (its send after its deadline) in a cycle overlapping it.
+on the CPU, and the reference's worst lateness (its send after its deadline) in a cycle
+overlapping it.
 
 Usage (as root for the real-time variables)::
 
@@ -21,7 +22,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -86,30 +86,13 @@ class _Threads:
 def run(seconds: float, rate_hz: float = 50.0, *, with_record: bool = True) -> dict:
     from orchardmap.spray.applied import AppliedLog
     from orchardmap.spray.controller import Controller
-    from orchardmap.spray.loop import ReceiverFeed, SprayLoop, ValveOutput, ValveSpec
+    from orchardmap.spray.loop import SprayLoop, ValveOutput, ValveSpec
 
     sched_desc = bench_spray.scheduling()
     rx = bench_spray._rx()
-    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sink.bind(("127.0.0.1", 0))
-    sink.settimeout(0.2)
-    port = sink.getsockname()[1]
-    feed = ReceiverFeed()
-    stop = threading.Event()
-    feeder = bench_spray._nmea_feeder(rx, feed, seconds, stop)
-
-    def drain():
-        while not stop.is_set():
-            try:
-                sink.recv(65535)
-            except TimeoutError:
-                continue
-
-    ths = [threading.Thread(target=f, name=f.__name__, daemon=True) for f in (feeder, drain)]
-    for th in ths:
-        th.start()
     n = int(seconds * rate_hz) + 2
-    with tempfile.TemporaryDirectory() as tmp:
+    with bench_spray._loopback_drive(rx, seconds) as (port, feed), \
+            tempfile.TemporaryDirectory() as tmp:
         log = (AppliedLog(Path(tmp) / "a.parquet", rx.meta["sections"], 1 / rate_hz)
                if with_record else None)
         loop = SprayLoop(Controller(rx, rate_hz=rate_hz), feed,
@@ -144,10 +127,6 @@ def run(seconds: float, rate_hz: float = 50.0, *, with_record: bool = True) -> d
         out, _ = ref.communicate(timeout=60)
         rl = json.loads(out.splitlines()[-1])
         thr.close()
-    stop.set()
-    for th in ths:
-        th.join(1)
-    sink.close()
     m = k[0]
     times, ss = times[:m], ss[:m]
     main = thr.tids.index(threading.main_thread().native_id)
