@@ -188,7 +188,7 @@ def test_compiled_walk_equals_the_walk_run_as_python_to_the_bit():
     e = kb[2] + d / np.linalg.norm(d, axis=1)[:, None] * rng.uniform(0.3, 6, n)[:, None]
     hit = rng.random(n) < 0.5
     lo, shape = np.array([-8, -9, -2], np.int64), np.array([17, 18, 14], np.int64)
-    args = (t, 0.0, 0.01, kb, e, hit, 1.0, 1.5, 2.0, 0.25, lo, shape)
+    args = (t, 0.0, 0.01, kb, e, hit, 1.0, 1.5, 2.0, 0.25, 1e9, lo, shape)
     out = []
     for walk in (rays._kernel(), rays._walk_py):
         pp = np.zeros(2 * int(np.prod(shape)), np.float32)
@@ -197,6 +197,39 @@ def test_compiled_walk_equals_the_walk_run_as_python_to_the_bit():
         out.append((tuple(int(x) for x in res), pp.tobytes(), hh.tobytes()))
     assert out[0][0][1] > 0 and out[0][0] == out[1][0]
     assert out[0][1] == out[1][1] and out[0][2] == out[1][2]
+
+
+def test_walk_skips_bad_rays_and_reads_ends_in_any_layout():
+    """Rays with a NaN or past-the-key-limit end or a NaN time are skipped and counted by the
+    walk itself, leaving exactly the sums of the good rays; column-major ends (what the
+    georeferencing gives) walk to the same bytes as row-major ones."""
+    rng = np.random.default_rng(7)
+    n = 40
+    t = np.sort(rng.uniform(0.0, 0.05, n))
+    kb = np.array([[0.3, 0.2, 1.5], [0.4, 0.25, 1.5], [0.5, 0.3, 1.51], [0.6, 0.3, 1.5],
+                   [0.7, 0.35, 1.5], [0.8, 0.4, 1.49]])
+    e = kb[2] + rng.normal(size=(n, 3)) * 2.0
+    hit = rng.random(n) < 0.5
+    bad_e, bad_t = e.copy(), t.copy()
+    bad_e[3, 1] = np.nan
+    bad_e[10, 2] = 1e12  # past the key limit
+    bad_t[17] = np.nan
+    good = np.ones(n, bool)
+    good[[3, 10, 17]] = False
+
+    def walk(tt, ee, hh):
+        s = RaySums(0.25, below_m=3.0, above_m=5.0, reach_m=10.0, window_m=2.0)
+        s.add_timed(tt, 0.0, 0.01, kb, ee, hh)
+        keys, vals = s.sparse()
+        return [keys.tobytes()] + [v.tobytes() for v in vals], s.stats
+
+    ref, ref_st = walk(t[good], e[good], hit[good])
+    got, st = walk(bad_t, np.asfortranarray(bad_e), hit)
+    assert got == ref
+    assert st["rays_skipped_out_of_range"] == 3 and st["rays"] == n - 3
+    assert st["rays_hit"] == int(np.count_nonzero(hit[good])) == ref_st["rays_hit"]
+    assert st["voxel_steps"] == ref_st["voxel_steps"] > n
+    assert walk(t, np.asfortranarray(e), hit)[0] == walk(t, np.ascontiguousarray(e), hit)[0]
 
 
 def test_loading_the_walk_imports_no_scipy_and_leaves_it_importable():

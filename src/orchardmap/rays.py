@@ -77,12 +77,17 @@ def _scipy_hidden():
             del sys.modules["scipy"]
 
 
+_WALK_SIGNATURE = ("UniTuple(int64, 4)(float64[::1], float64, float64, float64[:, ::1], "
+                   "float64[:, :], boolean[::1], float64, float64, float64, float64, float64, "
+                   "int64[::1], int64[::1], float32[::1], float32[::1])")
+
+
 def _kernel():
     """The compiled walk (numba, cached on disk); compiled or loaded on first use.
 
-    The first call of any compiled function in a process sets up numba's typing and target
-    (and loads the walk from the disk cache). It is made here, on tiny arrays of the types
-    :meth:`RaySums.add_timed` passes, while scipy is hidden (:func:`_scipy_hidden`).
+    The first compiled function of a process sets up numba's typing and target (and loads the
+    walk from the disk cache). It is made here, for the one signature :meth:`RaySums.add_timed`
+    calls, while scipy is hidden (:func:`_scipy_hidden`).
     """
     global _numba_walk
     if _numba_walk is None:
@@ -90,10 +95,9 @@ def _kernel():
             from numba import njit
 
             # numpy's error model: no zero-division checks (every division is guarded)
-            walk = njit(cache=True, nogil=True, error_model="numpy")(_walk_py)
-            walk(np.zeros(1), 0.0, 1.0, np.zeros((2, 3)), np.ones((1, 3)), np.ones(1, np.bool_),
-                 1.0, 1.0, 1.0, 1.0, np.zeros(3, np.int64), np.ones(3, np.int64),
-                 np.zeros(2, np.float32), np.zeros(2, np.float32))
+            # one signature, loaded eagerly: the ends in any layout (the georeferencing gives
+            # them column-major), so no batch is copied to suit the kernel
+            walk = njit(_WALK_SIGNATURE, cache=True, nogil=True, error_model="numpy")(_walk_py)
         _numba_walk = walk
     return _numba_walk
 
@@ -103,8 +107,8 @@ def warm_up() -> None:
     _kernel()
 
 
-def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, lo, shape,
-             acc_pp, acc_hh):  # pragma: no cover - compiled by numba
+def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, lim_m, lo,
+             shape, acc_pp, acc_hh):  # pragma: no cover - compiled by numba
     """DDA walk of rays ``org[r] → end[r]`` into the dense grid ``lo + [0, shape)``.
 
     The origin of ray r is ``kb`` (K, 3) interpolated linearly at ``time_s[r]`` on the uniform
@@ -114,7 +118,9 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
     distance and at the grid box. Adds to ``acc_pp`` (float32, flat: cell c of the C order of
     ``shape`` holds pulses at 2c and path_m at 2c + 1, so every voxel step writes 8 bytes) and
     ``acc_hh`` (the same layout for hits and path_hit_m: the ray's last voxel on a hit).
-    Returns (voxel steps, rays cut before their end).
+    A ray whose time is not finite or whose end is not inside ``±lim_m`` on every axis (NaN
+    included) is skipped, as if it were not in the batch. Returns (voxel steps, rays cut
+    before their end, rays skipped, hits among the rays not skipped).
     """
     n = end.shape[0]
     nk = kb.shape[0]
@@ -128,8 +134,17 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
     unx, uny, unz = np.uint64(nx), np.uint64(ny), np.uint64(nz)
     steps = 0
     cut = 0
+    skipped = 0
+    hits = 0
     big = 1e300
     for r in range(n):
+        exr, eyr, ezr = end[r, 0], end[r, 1], end[r, 2]
+        if not (abs(exr) < lim_m and abs(eyr) < lim_m and abs(ezr) < lim_m
+                and math.isfinite(time_s[r])):
+            skipped += 1
+            continue
+        if hit[r]:
+            hits += 1
         u = (time_s[r] - k0) / kdt
         ki = int(math.floor(u))
         if ki < 0:
@@ -145,7 +160,6 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
             oz = kb[ki, 2] + f * (kb[ki + 1, 2] - kb[ki, 2])
         z_lo = oz - below_m
         z_hi = oz + above_m
-        exr, eyr, ezr = end[r, 0], end[r, 1], end[r, 2]
         dx, dy, dz = exr - ox, eyr - oy, ezr - oz
         length = math.sqrt(dx * dx + dy * dy + dz * dz)
         if not (length > 0.0):
@@ -272,7 +286,7 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
                     break
                 cell += sz
                 tmz += tdz
-    return steps, cut
+    return steps, cut, skipped, hits
 
 
 def walk_rays(origin_row, end_row, hit, voxel_m: float, *, below_m: float = 1e9,
@@ -374,7 +388,8 @@ class RaySums:
         ray r starts at their linear interpolation at ``time_s[r]`` and ends at
         ``end_row[r]``. Returns the voxel steps."""
         kb = np.ascontiguousarray(knot_origin_row, np.float64)
-        end = np.ascontiguousarray(end_row, np.float64)
+        # any layout: the walk reads the ends through their strides (no copy of the batch)
+        end = np.asarray(end_row, np.float64)
         t = np.ascontiguousarray(time_s, np.float64).reshape(-1)
         if end.ndim != 2 or end.shape[1] != 3 or kb.ndim != 2 or kb.shape[1] != 3 or not kb.size:
             raise InputError(f"ray ends and origins must have shape (N, 3); got {end.shape} "
@@ -392,21 +407,17 @@ class RaySums:
         if not (np.abs(kb).max() < lim):
             self.stats["rays_skipped_out_of_range"] += int(end.shape[0])
             return 0
-        # one reduction over the batch when all is well (NaN fails the comparison too)
-        if not (np.abs(end).max() < lim and np.isfinite(t.sum())):
-            ok = np.isfinite(end).all(axis=1) & (np.abs(end) < lim).all(axis=1) & np.isfinite(t)
-            self.stats["rays_skipped_out_of_range"] += int(np.count_nonzero(~ok))
-            end, hit, t = end[ok], hit[ok], t[ok]
-            if end.shape[0] == 0:
-                return 0
         self._place(kb)
         lo, shape, _, (acc_pp, acc_hh) = self._grid
-        steps, cut = _kernel()(t, float(knot0_s), float(knot_dt_s), kb, end, hit, self.below_m,
-                               self.above_m, self.reach_m, v, lo, shape, acc_pp.reshape(-1),
-                               acc_hh.reshape(-1))
-        self.stats["rays"] += int(end.shape[0])
-        self.stats["rays_hit"] += int(np.count_nonzero(hit))
+        # rays with an end past the key limit or a time that is not finite are skipped (and
+        # counted) by the walk itself
+        steps, cut, skipped, hits = _kernel()(
+            t, float(knot0_s), float(knot_dt_s), kb, end, hit, self.below_m, self.above_m,
+            self.reach_m, v, lim, lo, shape, acc_pp.reshape(-1), acc_hh.reshape(-1))
+        self.stats["rays"] += int(end.shape[0] - skipped)
+        self.stats["rays_hit"] += int(hits)
         self.stats["rays_cut"] += int(cut)
+        self.stats["rays_skipped_out_of_range"] += int(skipped)
         self.stats["voxel_steps"] += int(steps)
         return int(steps)
 
