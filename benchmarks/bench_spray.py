@@ -143,16 +143,29 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0, reference: bool = False):
         # miss a cycle makes the other miss the same one
         ref = _start_reference(rate_hz, seconds) if reference else None
         sampler = _steal_sampler(seconds + 3.0, Path(tmp) / "steal.json")
+        perf = perf_memory_start(os.getpid()) if reference else None
         # the first deadline once everything is started (a deadline passed while the
         # reference process was still importing was the spray loop's first, false, miss)
         t_start = time.monotonic() + 0.5 if reference else None
         if ref is not None:
             ref.stdin.write(f"{t_start!r}\n")
             ref.stdin.flush()
+        threads0 = thread_table()
+        counting = perf_memory_switch(perf, True)
         load0 = os.getloadavg()
         st = loop.run(seconds, t_start=t_start)
+        load1 = os.getloadavg()
+        counting = perf_memory_switch(perf, False) and counting
+        # the loop's process during the run: (where perf can count them) its memory system
+        # calls, thread by thread, and its threads' scheduling and page faults
+        summ_memory = perf_memory_stop(perf) if counting else None
+        summ_threads = thread_faults(threads0, thread_table())
         summ = log.close()
-        summ["load"] = (load0, os.getloadavg())
+        summ["load"] = (load0, load1)
+        summ["threads"] = summ_threads
+        summ["below"] = loop.below
+        summ["t_start"] = t_start if t_start is not None else math.nan
+        summ["memory_syscalls"] = summ_memory
         samples = None
         if sampler is not None:
             sampler.wait()
@@ -238,7 +251,8 @@ st = reference_loop(rate_hz, seconds, t_start)
 print(json.dumps({"cycles": st.cycles, "missed": st.missed, "missed_at": st.missed_at,
                   "late_p99_ms": st.late_percentile_ms(99), "late_max_ms": st.late_max_ms,
                   "tail": st.tail(), "late": st.late_spans,
-                  "gc_ms_max": st.gc_ms_max, "scheduling": realtime.describe_scheduling()}))
+                  "gc_ms_max": st.gc_ms_max, "start_margin_ms": st.start_margin_ms,
+                  "scheduling": realtime.describe_scheduling()}))
 """
 
 
@@ -292,6 +306,165 @@ def _steal_sampler(seconds: float, out: Path):
     return subprocess.Popen([sys.executable, "-c", _SAMPLER, line, str(seconds), str(out)])
 
 
+_POLICIES = {getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR",
+                                          "SCHED_BATCH", "SCHED_IDLE") if hasattr(os, n)}
+MEMORY_SYSCALLS = ("mmap", "munmap", "mremap", "brk", "mprotect", "madvise")
+
+
+def thread_table() -> dict[int, dict]:
+    """Every thread of this process now: ``{tid: {"name", "sched", "minflt", "majflt"}}``
+    (the Python thread's name where there is one, else the kernel's ``comm``; policy,
+    priority and cores; minor and major page faults so far, ``/proc/self/task/<tid>/stat``).
+    Empty where there is no ``/proc``."""
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    out = {}
+    try:
+        tids = sorted(int(t) for t in os.listdir("/proc/self/task"))
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                text = f.read()
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                comm = f.read().strip()
+            pol = os.sched_getscheduler(tid)
+            prio = os.sched_getparam(tid).sched_priority
+            cores = ",".join(str(c) for c in sorted(os.sched_getaffinity(tid)))
+        except OSError:  # the thread ended meanwhile
+            continue
+        fields = text[text.rindex(")") + 2:].split()
+        name = _POLICIES.get(pol, str(pol))
+        out[tid] = {"name": names.get(tid, comm),
+                    "sched": f"{name} {prio}, cores {cores}" if prio else f"{name}, cores {cores}",
+                    "minflt": int(fields[7]), "majflt": int(fields[9])}
+    return out
+
+
+def thread_faults(before: dict, after: dict) -> list[dict]:
+    """The threads alive at the end, each with its scheduling and the minor and major page
+    faults it took between the two :func:`thread_table` readings (a thread started between
+    them counts from 0, marked ``new``)."""
+    out = []
+    for tid, a in after.items():
+        b = before.get(tid)
+        out.append({"name": a["name"], "sched": a["sched"],
+                    "minflt": a["minflt"] - (b["minflt"] if b else 0),
+                    "majflt": a["majflt"] - (b["majflt"] if b else 0), "new": b is None})
+    return out
+
+
+def perf_memory_start(pid: int):
+    """``perf stat`` ready to count, thread by thread, the memory system calls (mmap, munmap,
+    mremap, brk, mprotect, madvise: each takes the process's ``mmap_lock`` for writing) and the
+    page faults of process ``pid``, its events off until :func:`perf_memory_switch` turns them
+    on; at normal priority on every core (it inherits the caller's real-time class). None where
+    perf is missing or cannot attach."""
+    import shutil
+    import subprocess
+
+    exe = shutil.which("perf")
+    if exe is None:
+        return None
+    out = tempfile.NamedTemporaryFile("w+", suffix=".perf.csv", delete=False)
+    out.close()
+    events = [f"syscalls:sys_enter_{s}" for s in MEMORY_SYSCALLS] + ["major-faults",
+                                                                     "minor-faults"]
+    ctl_r, ctl_w = os.pipe()
+    ack_r, ack_w = os.pipe()
+    try:
+        proc = subprocess.Popen([exe, "stat", "-x,", "--per-thread", "-D", "-1", "--control",
+                                 f"fd:{ctl_r},{ack_w}", "-e", ",".join(events), "-p", str(pid),
+                                 "-o", out.name], stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                pass_fds=(ctl_r, ack_w))
+    except OSError:
+        proc = None
+    os.close(ctl_r)
+    os.close(ack_w)
+    if proc is not None:
+        try:
+            os.sched_setscheduler(proc.pid, os.SCHED_OTHER, os.sched_param(0))
+            os.sched_setaffinity(proc.pid, range(os.cpu_count() or 1))
+        except (OSError, AttributeError):
+            pass
+        time.sleep(0.3)  # attached
+    if proc is None or proc.poll() is not None:
+        os.close(ctl_w)
+        os.close(ack_r)
+        os.unlink(out.name)
+        return None
+    return proc, out.name, ctl_w, ack_r
+
+
+def perf_memory_switch(handle, on: bool) -> bool:
+    """Turn :func:`perf_memory_start`'s counting on or off (waits for perf's
+    acknowledgement, at most 2 s); False when perf did not acknowledge."""
+    import select
+
+    if handle is None:
+        return False
+    _, _, ctl_w, ack_r = handle
+    try:
+        os.write(ctl_w, b"enable\n" if on else b"disable\n")
+        if not select.select([ack_r], [], [], 2.0)[0]:
+            return False
+        return os.read(ack_r, 16).startswith(b"ack")
+    except OSError:
+        return False
+
+
+def perf_memory_stop(handle) -> dict | None:
+    """Stop perf; what it counted while on: ``{"total": {event: n}, "threads": {"comm-tid":
+    {event: n}}}`` (events ``mmap`` … ``madvise``, ``major-faults``, ``minor-faults``; only
+    threads with a count); None when nothing was counted."""
+    import signal
+
+    if handle is None:
+        return None
+    proc, path, ctl_w, ack_r = handle
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=10)
+    except Exception:  # noqa: BLE001 - a perf that does not stop is killed, nothing counted
+        proc.kill()
+        proc.wait()
+    os.close(ctl_w)
+    os.close(ack_r)
+    try:
+        text = Path(path).read_text()
+    finally:
+        os.unlink(path)
+    total: dict[str, int] = {}
+    threads: dict[str, dict[str, int]] = {}
+    for line in text.splitlines():
+        parts = line.split(",")
+        if len(parts) < 4 or not parts[1].strip().isdigit():
+            continue
+        who, n, event = parts[0], int(parts[1]), parts[3].removeprefix("syscalls:sys_enter_")
+        total[event] = total.get(event, 0) + n
+        if n:
+            threads.setdefault(who, {})[event] = n
+    return {"total": total, "threads": threads} if total else None
+
+
+def memory_text(threads: list[dict], memory: dict | None) -> str:
+    """One line: every thread's scheduling and page faults during the run, and the memory
+    system calls counted by perf (or that perf was not available)."""
+    th = "; ".join(f"{t['name']}{' (new)' if t['new'] else ''} [{t['sched']}] "
+                   f"{t['minflt']} minor / {t['majflt']} major faults" for t in threads)
+    if memory is None:
+        sys_text = "memory system calls not counted (no perf)"
+    else:
+        tot = memory["total"]
+        calls = sum(tot.get(s, 0) for s in MEMORY_SYSCALLS)
+        per = ", ".join(f"{who}: " + " ".join(f"{e} {n}" for e, n in ev.items())
+                        for who, ev in memory["threads"].items()) or "none"
+        sys_text = (f"memory system calls (perf: {' '.join(MEMORY_SYSCALLS)}) {calls} in all, "
+                    f"by thread: {per}")
+    return f"threads of the loop's process during the run: {th}; {sys_text}"
+
+
 def _stolen(missed_at, samples: dict | None) -> tuple[int, float]:
     """(late cycles, ``(sent s, s since the first missed deadline)``, during which the
     hypervisor took time from the loop's core, that core's steal as a share of the run's
@@ -321,6 +494,16 @@ def _coincide(missed_at, spans, tol_s: float) -> int:
     for t_sent, late_s in missed_at:
         n += bool(np.any((o_start - tol_s <= t_sent) & (t_sent - late_s <= o_end + tol_s)))
     return n
+
+
+def _own(missed_at, spans, tol_s: float, t_start: float) -> list[tuple[float, float]]:
+    """``missed_at``'s late cycles that overlap none of ``spans`` (:func:`_coincide`'s rule):
+    (s from the first deadline to the missed deadline, ms from it to the send)."""
+    o = np.array(spans or [(math.inf, 0.0)], np.float64)
+    o_start, o_end = o[:, 0], o[:, 0] + o[:, 1]
+    return [(round(t_sent - late_s - t_start, 2), round(1e3 * late_s, 1))
+            for t_sent, late_s in missed_at
+            if not np.any((o_start - tol_s <= t_sent) & (t_sent - late_s <= o_end + tol_s))]
 
 
 def _tail(t: dict) -> str:
@@ -374,10 +557,12 @@ def rows() -> list[dict]:
     ref_stolen, _ = _stolen(rl["missed_at"], summ50["steal_samples"])
     n_late, n_ref_late = len(st50.missed_at), len(rl["missed_at"])
     at_ref = _coincide(st50.missed_at, rl["late"], 0.001)
+    own = _own(st50.missed_at, rl["late"], 0.001, summ50["t_start"])
     ref_at_spray = _coincide(rl["missed_at"], st50.late_spans, 0.001)
     tails = (f"lateness tail, cycles woken / sent > 5, 10, 20 ms late: spray loop "
              f"{_tail(st50.tail())}; reference loop {_tail(rl['tail'])}")
     load = _load(summ50["load"])
+    mem50 = summ50["memory_syscalls"]
     return [
         {"figure": f"spray cycle back to back, {N_CYCLES} cycles, {N_ALLEYS}x{N_WIN}x{N_SEC} "
                    f"prescription, {on:.0%} on: p99 (p50 {np.median(ours):.3f} ms against "
@@ -410,7 +595,11 @@ def rows() -> list[dict]:
          "reference": f"{n_late} late cycles ({st50.missed} missed) in the spray loop, "
                       f"{at_ref} of them while the reference was > 2 ms late (same deadlines; "
                       f"it had {n_ref_late} late cycles, {rl['missed']} missed; {ref_at_spray} "
-                      f"of those while the spray loop was > 2 ms late); {tails}",
+                      f"of those while the spray loop was > 2 ms late); the spray loop's own "
+                      f"(s from the first deadline, ms from the missed deadline to the send): "
+                      f"{own or 'none'}; ready {st50.start_margin_ms:.0f} ms before its first "
+                      f"deadline (reference {rl.get('start_margin_ms', math.nan):.0f} ms); "
+                      f"{tails}",
          "ratio": (n_late - at_ref) / n_late if n_late else ""},
         {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: late cycles with no "
                    f"hypervisor steal on the loop's core [{sched}]",
@@ -420,6 +609,19 @@ def rows() -> list[dict]:
                       f"(/proc/stat steal); steal {100 * steal50:.1f} % of the core's time in "
                       f"the run; {load}",
          "ratio": (n_late - stolen50) / n_late if n_late else ""},
+        {"figure": f"spray loop paced at 50 Hz for {seconds:g} s: memory system calls "
+                   f"(mmap, munmap, mremap, brk, mprotect, madvise) in the loop's process "
+                   f"during the run [{sched}]",
+         "value": ("not counted" if mem50 is None else
+                   sum(mem50["total"].get(c, 0) for c in MEMORY_SYSCALLS)),
+         "unit": "calls",
+         "reference": f"{memory_text(summ50['threads'], mem50)}; put one priority below the "
+                      f"loop at its start: {', '.join(summ50['below']) or 'none'}; page "
+                      f"faults of the whole "
+                      f"process {sum(t['minflt'] for t in summ50['threads'])} minor, "
+                      f"{sum(t['majflt'] for t in summ50['threads'])} major; {st50.missed} "
+                      f"missed",
+         "ratio": ""},
     ]
 
 if __name__ == "__main__":

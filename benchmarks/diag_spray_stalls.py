@@ -8,9 +8,13 @@ reference process (:func:`orchardmap.spray.loop.reference_loop`'s schedule, empt
 scheduling, the same deadlines) records every wake more than 1 ms late. Printed: both loops'
 lateness tails (wake and send > 5 / 10 / 20 ms) and, for each spray cycle sent more than
 2 ms late, what happened between the previous cycle's end and its send: wake lateness, work
-(wake → sent), the loop thread's time on the CPU and on the run queue, the other threads' time
-on the CPU, and the reference's worst lateness (its send after its deadline) in a cycle
-overlapping it.
+(wake → sent), the loop thread's time on the CPU and on the run queue and its page faults
+(minor, major), the other threads' time on the CPU, and the reference's worst lateness (its
+send after its deadline) in a cycle overlapping it. And for the whole run: the loop thread's
+page faults (and in how many cycles), every thread of the process with its scheduling and
+page faults, and the memory system calls (mmap, munmap, mremap, brk, mprotect, madvise) of
+each thread, counted by ``perf stat`` where perf is installed
+(:func:`bench_spray.perf_memory_start`).
 
 Usage (as root for the real-time variables)::
 
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -71,12 +76,19 @@ class _Threads:
         self.tids = sorted(int(t) for t in os.listdir("/proc/self/task"))
         self.names = [names.get(t, f"tid {t}") for t in self.tids]
         self.fds = [os.open(f"/proc/self/task/{t}/schedstat", os.O_RDONLY) for t in self.tids]
+        self.last = np.zeros((len(self.tids), 2), np.int64)
 
     def read(self, out: np.ndarray) -> None:
-        """``out`` (T, 2): ns on the CPU, ns on the run queue, per thread."""
+        """``out`` (T, 2): ns on the CPU, ns on the run queue, per thread (a thread that has
+        ended keeps its last reading)."""
         for i, fd in enumerate(self.fds):
-            a, b, _ = os.pread(fd, 64, 0).split()
+            try:
+                a, b, _ = os.pread(fd, 64, 0).split()
+            except OSError:
+                out[i] = self.last[i]
+                continue
             out[i, 0], out[i, 1] = int(a), int(b)
+        self.last = out
 
     def close(self) -> None:
         for fd in self.fds:
@@ -101,7 +113,9 @@ def run(seconds: float, rate_hz: float = 50.0, *, with_record: bool = True) -> d
         thr = _Threads()
         times = np.full((n, 4), np.nan)  # due, wake, sent, end
         ss = np.zeros((n, len(thr.tids), 2), np.int64)
+        flt = np.zeros((n, 2), np.int64)  # the loop thread's minor, major page faults so far
         k = [0]
+        usage, who = resource.getrusage, resource.RUSAGE_THREAD
 
         def on_cycle(_st):
             i = k[0]
@@ -109,6 +123,8 @@ def run(seconds: float, rate_hz: float = 50.0, *, with_record: bool = True) -> d
                 s = loop.sched
                 times[i] = (s.t_due, s.t_wake, s.t_sent, time.monotonic())
                 thr.read(ss[i])
+                u = usage(who)
+                flt[i] = (u.ru_minflt, u.ru_majflt)
                 k[0] = i + 1
 
         lock = "memory locked" in bench_spray._describe()
@@ -116,19 +132,26 @@ def run(seconds: float, rate_hz: float = 50.0, *, with_record: bool = True) -> d
                                 "1" if lock else "0"], stdin=subprocess.PIPE,
                                stdout=subprocess.PIPE, text=True)
         assert ref.stdout.readline().strip() == "ready"
+        perf = bench_spray.perf_memory_start(os.getpid())
         t_start = time.monotonic() + 0.5
         ref.stdin.write(f"{t_start!r}\n")
         ref.stdin.flush()
+        threads0 = bench_spray.thread_table()
+        counting = bench_spray.perf_memory_switch(perf, True)
         load0 = os.getloadavg()
         st = loop.run(seconds, on_cycle, t_start=t_start)
         load1 = os.getloadavg()
+        counting = bench_spray.perf_memory_switch(perf, False) and counting
+        memory = bench_spray.perf_memory_stop(perf)
+        memory = memory if counting else None
+        threads = bench_spray.thread_faults(threads0, bench_spray.thread_table())
         if log is not None:
             log.close()
         out, _ = ref.communicate(timeout=60)
         rl = json.loads(out.splitlines()[-1])
         thr.close()
     m = k[0]
-    times, ss = times[:m], ss[:m]
+    times, ss, flt = times[:m], ss[:m], flt[:m]
     main = thr.tids.index(threading.main_thread().native_id)
     ref = np.array(rl["late"] or [(np.nan, np.nan, np.nan)], np.float64)
     rows = []
@@ -137,6 +160,7 @@ def run(seconds: float, rate_hz: float = 50.0, *, with_record: bool = True) -> d
         if sent - due <= 2e-3:
             continue
         d = (ss[i] - ss[max(i - 1, 0)]) / 1e6
+        f = flt[i] - flt[max(i - 1, 0)]
         others = {thr.names[j]: round(float(d[j, 0]), 2) for j in range(len(thr.tids))
                   if j != main and d[j, 0] > 0.05}
         # the reference's late cycles whose span [deadline, sent] overlaps this one's
@@ -146,6 +170,7 @@ def run(seconds: float, rate_hz: float = 50.0, *, with_record: bool = True) -> d
                      "work_ms": round(1e3 * (sent - wake), 2),
                      "loop_cpu_ms": round(float(d[main, 0]), 2),
                      "loop_runqueue_ms": round(float(d[main, 1]), 2),
+                     "loop_faults": [int(f[0]), int(f[1])],
                      "others_cpu_ms": others,
                      "reference_late_ms": None if r is None else round(1e3 * r[1], 2)})
     own = [r for r in rows if r["reference_late_ms"] is None]
@@ -161,7 +186,15 @@ def run(seconds: float, rate_hz: float = 50.0, *, with_record: bool = True) -> d
             "load": (load0, load1), "spray": {"cycles": st.cycles, "missed": st.missed,
                                               "tail": st.tail()},
             "reference": {"cycles": rl["cycles"], "missed": rl["missed"], "tail": rl["tail"]},
-            "threads": thr.names, "late_cycles": rows}
+            "threads": thr.names, "late_cycles": rows,
+            # the loop thread's page faults while it ran (minor, major: each cycle's since the
+            # previous one's end), every thread's scheduling and faults, the memory calls
+            "loop_faults": {"minor": int(flt[-1, 0] - flt[0, 0]) if m else 0,
+                            "major": int(flt[-1, 1] - flt[0, 1]) if m else 0,
+                            "cycles_with_faults": int(np.count_nonzero(
+                                np.diff(flt, axis=0).sum(axis=1))) if m > 1 else 0},
+            "memory": bench_spray.memory_text(threads, memory), "below_loop": loop.below,
+            "memory_syscalls": memory}
 
 
 if __name__ == "__main__":

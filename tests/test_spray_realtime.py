@@ -82,3 +82,34 @@ def test_enter_realtime_reports_what_is_not_permitted(monkeypatch):
     assert "memlock" in res.problems[1]
     bad = realtime.enter_realtime(0)
     assert bad.problems == ["real-time priority 0: must be 1..99"]
+
+
+def test_others_below_loop_leaves_the_loop_alone_at_its_priority(monkeypatch):
+    me = threading.get_native_id()
+    # thread id -> (policy, priority): the loop, a library thread and the receiver at the
+    # loop's priority, one above it, one already below, one at normal scheduling
+    fifo, other = realtime.os.SCHED_FIFO, realtime.os.SCHED_OTHER
+    table = {me: (fifo, 50), 11: (fifo, 50), 12: (fifo, 50), 13: (fifo, 60), 14: (fifo, 40),
+             15: (other, 0)}
+    set_to = {}
+
+    def getscheduler(tid):
+        return table[me if tid == 0 else tid][0]
+
+    def getparam(tid):
+        return realtime.os.sched_param(table[me if tid == 0 else tid][1])
+
+    def setscheduler(tid, policy, param):
+        set_to[tid] = (policy, param.sched_priority)
+
+    monkeypatch.setattr(realtime.os, "sched_getscheduler", getscheduler)
+    monkeypatch.setattr(realtime.os, "sched_getparam", getparam)
+    monkeypatch.setattr(realtime.os, "sched_setscheduler", setscheduler)
+    monkeypatch.setattr(realtime.os, "listdir", lambda path: [str(t) for t in table])
+    monkeypatch.setattr(realtime, "_comm", lambda tid: f"t{tid}")
+    assert realtime.others_below_loop() == ["t11 11", "t12 12", "t13 13"]
+    assert set_to == {11: (fifo, 49), 12: (fifo, 49), 13: (fifo, 49)}
+    # at normal scheduling: nothing
+    table[me] = (other, 0)
+    set_to.clear()
+    assert realtime.others_below_loop() == [] and set_to == {}

@@ -28,7 +28,7 @@ import numpy as np
 from orchardmap.errors import InputError, NmeaError
 from orchardmap.io.nmea import parse_sentence
 from orchardmap.record.gnss_link import GnssLink, GnssSpec, parse_gnss_spec
-from orchardmap.spray import protocol
+from orchardmap.spray import protocol, realtime
 from orchardmap.spray.applied import AppliedLog
 from orchardmap.spray.controller import Command, Controller, ReceiverState
 
@@ -275,6 +275,7 @@ class LoopStats:
     # (that deadline, s from it to the send); what the benchmark matches with the reference's
     late_spans: list[tuple[float, float]] = field(default_factory=list)
     gc_ms_max: float = 0.0  # the longest young-generation collection between two cycles
+    start_margin_ms: float = 0.0  # how long before the first deadline the loop was ready
 
     def late_percentile_ms(self, q: float) -> float:
         """The ``q``-th percentile of the wake lateness (ms, to the 0.5 ms bin's top, at most the
@@ -328,6 +329,7 @@ class SprayLoop:
         self.clock = clock
         self.stats = LoopStats()
         self.stop_event = threading.Event()
+        self.below: list[str] = []  # the threads run() put below the loop's priority
 
     def run(self, duration_s: float | None = None,
             on_cycle: Callable[[LoopStats], None] | None = None, *,
@@ -348,6 +350,9 @@ class SprayLoop:
         # generations are collected once a second right after a send.
         switch = sys.getswitchinterval()
         sys.setswitchinterval(min(switch, 0.0005))
+        # under a real-time policy the loop's thread alone at its priority: the receiver's and
+        # the libraries' threads (pyarrow's, started when the prescription was read) one below
+        self.below = realtime.others_below_loop()
         gc_state = _quiet_gc()
         every = max(int(round(1.0 / self.ctrl.period_s)), 1)
         sched.start(t_start)
@@ -416,8 +421,12 @@ class Deadlines:
         self.t_start = math.nan
 
     def start(self, t_start: float | None = None) -> None:
-        """Cycle 0 is due at ``t_start`` (default: now)."""
-        self.t_start = self.clock() if t_start is None else float(t_start)
+        """Cycle 0 is due at ``t_start`` (default: now). ``stats.start_margin_ms``: how long
+        before its first deadline the loop was ready (negative: after it, the first cycles
+        missed)."""
+        now = self.clock()
+        self.t_start = now if t_start is None else float(t_start)
+        self.st.start_margin_ms = (self.t_start - now) * 1e3
 
     def sleep(self, duration_s: float | None = None) -> bool:
         """Sleep to the next deadline; False when stopped or ``duration_s`` is over."""
@@ -478,10 +487,15 @@ def _absolute_sleep() -> Callable[[float], None] | None:
     if not sys.platform.startswith("linux"):
         return None
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-        fn = libc.clock_nanosleep
+        # the interpreter's own symbols, libc's among them: ctypes.util.find_library runs
+        # `ldconfig -p` in a child process, which forked the loop's whole process (at its
+        # real-time priority, on its core) between the schedule's start and its first deadline
+        fn = ctypes.CDLL(None, use_errno=True).clock_nanosleep
     except (OSError, AttributeError):
-        return None
+        try:
+            fn = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True).clock_nanosleep
+        except (OSError, AttributeError):
+            return None
 
     class Timespec(ctypes.Structure):
         _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]

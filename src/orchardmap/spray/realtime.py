@@ -27,7 +27,7 @@ import os
 from dataclasses import dataclass, field
 
 __all__ = ["RealtimeResult", "enter_realtime", "leave_realtime", "describe_scheduling",
-           "below_loop"]
+           "below_loop", "others_below_loop"]
 
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 
@@ -164,6 +164,53 @@ def describe_scheduling() -> str:
         pass
     return text
 
+
+
+def others_below_loop() -> list[str]:
+    """Under a real-time policy, put every other thread of the process that runs at the
+    calling thread's priority or above one priority below it, and return their names
+    (``comm`` and thread id). Threads inherit the real-time policy and the core of the thread
+    that starts them, libraries' threads too: read after :func:`enter_realtime`, the
+    prescription's Parquet file leaves pyarrow's jemalloc purger (``jemalloc_bg_thd``) and its
+    thread pool at the loop's priority on the loop's core, where, whenever one of them ran, a
+    woken control cycle would wait for it to block (``SCHED_FIFO`` does not preempt at equal
+    priority). One below, they still run ahead of every process at normal priority. Nothing
+    at normal scheduling, and nothing for threads already below."""
+    import threading
+
+    fifo_rr = (os.SCHED_FIFO, os.SCHED_RR)
+    try:
+        policy = os.sched_getscheduler(0)
+        if policy not in fifo_rr:
+            return []
+        prio = os.sched_getparam(0).sched_priority
+        low = max(os.sched_get_priority_min(policy), prio - 1)
+        me = threading.get_native_id()
+        tids = sorted(int(t) for t in os.listdir("/proc/self/task"))
+    except (OSError, AttributeError, ValueError):
+        return []
+    if low >= prio:
+        return []
+    moved = []
+    for tid in tids:
+        if tid == me:
+            continue
+        try:
+            pol = os.sched_getscheduler(tid)
+            if pol in fifo_rr and os.sched_getparam(tid).sched_priority >= prio:
+                os.sched_setscheduler(tid, pol, os.sched_param(low))
+                moved.append(f"{_comm(tid)} {tid}")
+        except OSError:  # the thread ended meanwhile
+            continue
+    return moved
+
+
+def _comm(tid: int) -> str:
+    try:
+        with open(f"/proc/self/task/{tid}/comm") as f:
+            return f.read().strip()
+    except OSError:
+        return "thread"
 
 
 def below_loop() -> None:
