@@ -19,7 +19,10 @@ are the machine's; the rows give the spray loop's misses, the reference's, both 
 tails (cycles woken and sent more than 5, 10, 20 ms late), how many of the spray loop's late
 cycles overlapped a reference cycle sent more than 2 ms late, and how many of each had
 hypervisor steal on the core (``/proc/stat``, sampled every 5 ms by a third process at normal
-priority), with the load average before and after.
+priority), with the load average before and after. A last row gives the loop's process
+during the 50 Hz run: its memory system calls (mmap, munmap, mremap, brk, mprotect, madvise),
+thread by thread, counted by ``perf stat`` where perf is installed, and every thread's
+scheduling and page faults (``/proc/self/task``).
 
 ``ORCHARDMAP_BENCH_SPRAY_REALTIME=50`` puts the benchmark under SCHED_FIFO 50 with its memory
 locked (:func:`orchardmap.spray.realtime.enter_realtime`, what ``spray --realtime`` does) and
