@@ -528,3 +528,20 @@ def test_common_direction_rejects_row_end_trunks_that_tilt_a_short_row():
     assert got == pytest.approx(want, abs=1e-12)
     assert abs(math.degrees(plain - want)) > 0.1
     assert abs(math.degrees(got - ang)) < 0.05
+
+
+def test_solid_ring_pass_brings_back_a_find_drawn_off_by_a_weed():
+    """A thick trunk whose count-weighted centre a weed at its foot drew 21 cm off the axis
+    (a citrus row's first tree): the pass weighted by solidity finds the trunk's ring within
+    its search radius and takes its centre; the count pass keeps its shorter reach."""
+    from orchardmap.inventory import InventoryParams, _ring_centres
+
+    p = InventoryParams()
+    axis = (0.03, -0.02)
+    u, w, h, _counts, fill = _disc_columns(axis)
+    start_u, start_v = np.array([axis[0] - 0.21]), np.array([axis[1] + 0.02])
+    su, sv, moved, _ = _ring_centres(start_u, start_v, u, w, h, fill, p,
+                                     min_fraction=p.ring_solid_min_fraction)
+    assert moved[0] and math.hypot(su[0] - axis[0], sv[0] - axis[1]) < 0.01
+    cu, cv, moved_c, _ = _ring_centres(start_u, start_v, u, w, h, fill, p)
+    assert not moved_c[0] and (cu[0], cv[0]) == (start_u[0], start_v[0])

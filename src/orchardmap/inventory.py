@@ -586,8 +586,16 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3,
     centre, their count-weighted mean; repeated from the new centre ``iterations`` times.
     Where no column is found, or the centre would move more than ``ring_max_shift_m``, the
     estimate stays. Also returns which trees moved (n,) bool and how many columns each ring
-    has (n,) int."""
+    has (n,) int.
+
+    With ``min_fraction`` given (the pass weighted by solidity, from estimates already on
+    their rings) the centre may move as far as the ring's search radius ``ring_radius_m``:
+    the estimate it starts from is the count-weighted centre, which a weed at the trunk's foot
+    or the side seen more often has already drawn up to ``ring_max_shift_m`` off the axis,
+    and a centre within the search radius is that of the ring the estimate stands on."""
     frac = p.ring_min_fraction if min_fraction is None else min_fraction
+    max_shift = p.ring_max_shift_m if min_fraction is None else max(p.ring_max_shift_m,
+                                                                    p.ring_radius_m)
     tu = np.array(tu, np.float64)
     tv = np.array(tv, np.float64)
     moved = np.zeros(tv.size, bool)
@@ -624,7 +632,7 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3,
             ok = True
         if ok:
             ncols[t] = np.count_nonzero(strong)
-        if ok and math.hypot(u0 - tu[t], v0 - tv[t]) <= p.ring_max_shift_m:
+        if ok and math.hypot(u0 - tu[t], v0 - tv[t]) <= max_shift:
             tu[t], tv[t] = u0, v0
             moved[t] = True
     return tu, tv, moved, ncols
