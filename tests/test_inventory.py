@@ -528,3 +528,36 @@ def test_common_direction_rejects_row_end_trunks_that_tilt_a_short_row():
     assert got == pytest.approx(want, abs=1e-12)
     assert abs(math.degrees(plain - want)) > 0.1
     assert abs(math.degrees(got - ang)) < 0.05
+
+
+def _crown_row(centres_v, spacing_m=1.0, v_m=0.1, top_m=3.0):
+    """Voxel centres ``(u, w, h)`` (metres, the block frame) of round crowns (radius 0.4
+    spacing, from 0.6 m up to ``top_m``) at ``centres_v`` along a row at u = 0."""
+    g = np.arange(-0.4 * spacing_m, 0.4 * spacing_m + 1e-9, v_m)
+    hh = np.arange(0.6, top_m, v_m)
+    uu, dv, zz = np.meshgrid(g, g, hh, indexing="ij")
+    inside = uu ** 2 + dv ** 2 <= (0.4 * spacing_m) ** 2
+    u = np.concatenate([uu[inside]] * len(centres_v))
+    w = np.concatenate([dv[inside] + c for c in centres_v])
+    h = np.concatenate([zz[inside]] * len(centres_v))
+    return u, w, h
+
+
+def test_crowned_planting_positions_hold_trees_not_missing_ones():
+    from orchardmap.inventory import InventoryParams, _crowned_positions
+
+    # trees at 0..9 m, 1 m apart; position 4 is empty, the trunk under the crown at 7 and
+    # the row's last one (9) were not found
+    crowns = [k for k in range(10) if k != 4]
+    u, w, h = _crown_row(crowns)
+    tv = np.array([0.0, 1.0, 2.0, 3.0, 5.0, 6.0, 8.0])
+    crowned, missing = _crowned_positions(tv, [4.0, 7.0], 0.0, u, w, h, 0.3, 1.0,
+                                          InventoryParams())
+    assert missing == [4.0]
+    assert sorted(np.round(crowned, 2).tolist()) == [7.0, 9.0]
+    # no crown beyond either end: nothing added there, and a row with every gap empty keeps
+    # its missing trees
+    u, w, h = _crown_row([0, 1, 2, 3, 5, 6])
+    crowned, missing = _crowned_positions(np.array([0.0, 1.0, 2.0, 3.0, 5.0, 6.0]), [4.0],
+                                          0.0, u, w, h, 0.3, 1.0, InventoryParams())
+    assert crowned == [] and missing == [4.0]

@@ -917,6 +917,53 @@ def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryPar
     return (np.searchsorted(cv, tv + half) - np.searchsorted(cv, tv - half)).astype(np.float64)
 
 
+def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
+                       p: InventoryParams, max_end: int = 3):
+    """Planting positions of one row that hold a tree although no trunk was found there:
+    ``(crowned, still_missing)``, lists of along-row positions (metres, the block frame).
+
+    ``tv``: the row's trunks (sorted), ``miss_v``: the positions called missing in its gaps.
+    An empty planting position has only its neighbours' crown edges over it (a few percent of
+    a tree's crown within a quarter spacing of it), a tree far more: a position whose crown
+    mass (:func:`_crown_mass`) reaches ``crown_mass_fraction`` of the row's trees' median is
+    a tree whose trunk the band missed (hidden in weeds, its candidate dropped), not a
+    missing one. The same holds one spacing beyond each end of the row (up to ``max_end``
+    positions on): a row's last tree lost this way has no gap to be called missing in. Each
+    such tree stands at its crown's centre along the row (:func:`_crown_centres`, in its cell
+    between its neighbours), kept within a quarter spacing of the planting position."""
+    if not math.isfinite(spacing_m) or tv.size < 2:
+        return [], list(miss_v)
+    ref = float(np.median(_crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p)))
+    if not ref > 0:
+        return [], list(miss_v)
+
+    def crowned(pos):
+        pos = np.atleast_1d(np.asarray(pos, np.float64))
+        mass = _crown_mass(pos, ru, u_all, w_all, h_all, band_lo, spacing_m, p)
+        return mass >= p.crown_mass_fraction * ref
+
+    miss = np.asarray(miss_v, np.float64)
+    has = crowned(miss) if miss.size else np.zeros(0, bool)
+    found = list(miss[has])
+    for end, step in ((tv[0], -spacing_m), (tv[-1], spacing_m)):
+        for q in range(1, max_end + 1):
+            pos = end + q * step
+            if not crowned(pos)[0]:
+                break
+            found.append(float(pos))
+    if not found:
+        return [], list(miss[~has])
+    allv = np.sort(np.r_[tv, miss[~has], found])
+    _, cvv = _crown_centres(np.full(allv.size, ru), allv, u_all, w_all, h_all,
+                            band_lo + p.trunk_band_m, p.crown_half_width_m, spacing_m)
+    out = []
+    for f in found:
+        k = int(np.argmin(np.abs(allv - f)))
+        c = cvv[k]
+        out.append(float(c) if math.isfinite(c) and abs(c - f) <= 0.25 * spacing_m else f)
+    return out, list(miss[~has])
+
+
 def _crown_centres(tu, tv, u_all, w_all, h_all, from_h_m, half_width_m, spacing_m):
     """Each tree's crown centre ``(u, v)`` (metres, the block frame): the middle of its crown
     voxels' extent (2nd to 98th percentile) across and along the row, in the cell half-way to
@@ -1195,10 +1242,24 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                 n_miss = int(round(dv[k] / plant_spacing)) - 1
                 for q in range(1, max(n_miss, 0) + 1):
                     miss_v.append(float(tv[k] + dv[k] * q / (n_miss + 1)))
+        # a planting position in a gap, or one beyond a row's end, with a crown over it like
+        # the row's trees holds a tree whose trunk was not found (hidden in weeds, its
+        # candidate dropped): no missing tree there, a tree at its crown's centre
+        crowned_v, miss_v = _crowned_positions(tv, miss_v, a_r, u_all, w_all, h_all, band_lo,
+                                               plant_spacing, p)
+        pos_v += crowned_v
         all_v = np.array(sorted(pos_v + miss_v))
         is_miss = np.isin(all_v, np.array(miss_v)) if miss_v else np.zeros(all_v.size, bool)
-        all_u = np.where(is_miss, a_r + (all_v - cv) * math.tan(ang), 0.0)
-        all_u[~is_miss] = tu
+        is_crowned = (np.isin(all_v, np.array(crowned_v)) if crowned_v
+                      else np.zeros(all_v.size, bool))
+        on_line = a_r + (all_v - cv) * math.tan(ang)
+        all_u = np.where(is_miss | is_crowned, on_line, 0.0)
+        all_u[~(is_miss | is_crowned)] = tu
+        if crowned_v and thick_trunks:
+            # a thick trunk under the crown shows its ring even where its band peak was lost
+            ring_u, ring_v = _ring_centres(all_u[is_crowned], all_v[is_crowned], u_all, w_all,
+                                           h_all, c_all, p)[:2]
+            all_u[is_crowned], all_v[is_crowned] = ring_u, ring_v
         row_id = len(block.rows) + 1
         # tree cells: half-way to each neighbour along the row, crown_half_width across
         mid = (all_v[1:] + all_v[:-1]) / 2
@@ -1264,7 +1325,8 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             out_gaps.append({"block": b, "row_local": row_id, "e": float(base_e[k]),
                              "n": float(base_n[k]), "x": float(base_x[k]),
                              "y": float(base_y[k])})
-        v0, v1 = float(tv[0]) - half, float(tv[-1]) + half
+        v0 = float(np.min(all_v[~is_miss])) - half
+        v1 = float(np.max(all_v[~is_miss])) + half
         ends_u = cu + (np.array([v0, v1]) - cv) * math.tan(ang)
         ee, en = _unrotate(ends_u, np.array([v0, v1]), bearing2)
         block.rows.append({
