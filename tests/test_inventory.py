@@ -561,3 +561,22 @@ def test_crowned_planting_positions_hold_trees_not_missing_ones():
     crowned, missing = _crowned_positions(np.array([0.0, 1.0, 2.0, 3.0, 5.0, 6.0]), [4.0],
                                           0.0, u, w, h, 0.3, 1.0, InventoryParams())
     assert crowned == [] and missing == [4.0]
+
+
+def test_row_end_find_off_the_lattice_moves_onto_it_where_its_crown_says_so():
+    from orchardmap.inventory import InventoryParams, _recentre_off_lattice
+
+    p = InventoryParams()
+    tv = np.arange(8.0)
+    tu = np.full(8, 0.02)
+    # the last tree's find caught a weed 0.4 m past its trunk; its crown stands over the trunk
+    u, w, h = _crown_row(list(tv))
+    found = np.r_[tv[:-1], 7.4]
+    nu, nv, moved = _recentre_off_lattice(tu, found, u, w, h, 0.3, 1.0, p)
+    assert moved.tolist() == [False] * 7 + [True]
+    assert nv[-1] == pytest.approx(7.0, abs=1e-9) and nu[-1] == pytest.approx(0.02, abs=1e-9)
+    assert np.array_equal(nv[:-1], tv[:-1])
+    # a tree planted off the lattice, under its own crown, stays where it was found
+    u, w, h = _crown_row(list(found))
+    nu, nv, moved = _recentre_off_lattice(tu, found, u, w, h, 0.3, 1.0, p)
+    assert not moved.any() and np.array_equal(nv, found)

@@ -96,6 +96,7 @@ class InventoryParams:
     ring_solid_min_fraction: float = 0.2
     grounded_radius_m: float = 0.15
     grounded_band_m: tuple[float, float] = (0.05, 0.3)
+    recentre_min_dev: float = 0.2
 
 
 @dataclass
@@ -730,6 +731,16 @@ def _lattice_dev(v, keep, spacing_m, iterations: int = 3) -> np.ndarray | None:
     The lattice's phase is the one most kept positions agree with (each kept position tried
     as the anchor), not the first position's: a post or weed at the row's start, half a
     spacing off the trees, must not set the phase of the whole row."""
+    fit = _lattice_fit(v, keep, spacing_m, iterations)
+    if fit is None:
+        return None
+    a, s = fit
+    return np.abs((v - a) / s - np.round((v - a) / s))
+
+
+def _lattice_fit(v, keep, spacing_m, iterations: int = 3) -> tuple[float, float] | None:
+    """The planting lattice ``(a, s)`` (metres: positions ``a + s·k``) of :func:`_lattice_dev`;
+    None with fewer than 4 kept or no positive spacing."""
     kv = np.sort(v[keep])
     if kv.size < 4:
         return None
@@ -749,7 +760,7 @@ def _lattice_dev(v, keep, spacing_m, iterations: int = 3) -> np.ndarray | None:
         if not s > 0:
             return None
         use = np.abs((kv - a) / s - k) <= 0.15
-    return np.abs((v - a) / s - np.round((v - a) / s))
+    return float(a), float(s)
 
 
 def _line_dev(u, v, keep) -> np.ndarray:
@@ -915,6 +926,50 @@ def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryPar
     cv = np.sort(w_all[cm])
     half = 0.25 * spacing_m
     return (np.searchsorted(cv, tv + half) - np.searchsorted(cv, tv - half)).astype(np.float64)
+
+
+def _recentre_off_lattice(tu, tv, u_all, w_all, h_all, band_lo, spacing_m,
+                          p: InventoryParams):
+    """The trees ``(tu, tv)`` of one row (metres, the block frame, sorted along it) with each
+    find more than ``recentre_min_dev`` spacings off the row's planting lattice, whose crown
+    centre (:func:`_crown_centres`) stands nearer the lattice position than the find, moved
+    to that lattice position, on the line through the row's other trees.
+
+    Trees are planted on the lattice to a few centimetres (a fifth of a spacing is five times
+    that); a find that far off it, with its crown centred elsewhere, is a weed or a low limb
+    beside a trunk the band did not show, at a row's end most often (a tree there has a
+    neighbour on one side only, and the band's peaks and refinements are one-sided), and its
+    across-row position is no better. The crown only confirms it: a crown grows lopsided by
+    10-20 cm, while the lattice, fitted to the row's trunks, stands within a few centimetres
+    of where each was planted. A trunk truly planted off the lattice, under its own crown,
+    stays. Rows of fewer than 4 trees, or without a lattice, are left as found. Returns
+    ``(tu, tv, moved)``, sorted along the row."""
+    tu = np.array(tu, np.float64)
+    tv = np.array(tv, np.float64)
+    moved = np.zeros(tv.size, bool)
+    if not math.isfinite(spacing_m) or tv.size < 4:
+        return tu, tv, moved
+    fit = _lattice_fit(tv, np.ones(tv.size, bool), spacing_m)
+    if fit is None:
+        return tu, tv, moved
+    a, s = fit
+    lat = a + s * np.round((tv - a) / s)
+    off = np.abs(tv - lat) / s > p.recentre_min_dev
+    if not off.any() or np.count_nonzero(~off) < 2:
+        return tu, tv, moved
+    _, cv = _crown_centres(tu, tv, u_all, w_all, h_all, band_lo + p.trunk_band_m,
+                           p.crown_half_width_m, spacing_m)
+    moved = off & np.isfinite(cv) & (np.abs(cv - lat) < np.abs(tv - lat))
+    # no two trees in one planting position
+    moved &= ~np.isin(lat, lat[~moved])
+    if not moved.any():
+        return tu, tv, moved
+    d, c = np.polyfit(tv[~off], tu[~off], 1)
+    log.debug("%d find(s) off the planting lattice moved onto it", int(moved.sum()))
+    tv = np.where(moved, lat, tv)
+    tu = np.where(moved, c + d * tv, tu)
+    order = np.argsort(tv, kind="stable")
+    return tu[order], tv[order], moved[order]
 
 
 def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
@@ -1229,6 +1284,8 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     out_trees: list[dict] = []
     out_gaps: list[dict] = []
     for tu, tv, band_lo in rows:
+        tu, tv, _ = _recentre_off_lattice(tu, tv, u_all, w_all, h_all, band_lo, plant_spacing,
+                                          p)
         # per-row TLS line
         cu, cv, ang = _tls_line(tu, tv)
         row_bearing = float(_fold180(bearing2 + math.degrees(ang)))
