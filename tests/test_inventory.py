@@ -580,3 +580,23 @@ def test_row_end_find_off_the_lattice_moves_onto_it_where_its_crown_says_so():
     u, w, h = _crown_row(list(found))
     nu, nv, moved = _recentre_off_lattice(tu, found, u, w, h, 0.3, 1.0, p)
     assert not moved.any() and np.array_equal(nv, found)
+
+
+def test_a_longer_neighbouring_row_is_no_tree_beyond_this_rows_end():
+    from orchardmap.inventory import InventoryParams, _crowned_positions
+
+    # this row (u = 0) ends at 5 m; the next row, 1.8 m across (a narrow block), runs on to
+    # 9 m with crowns 0.6 m wide across, reaching to 1.2 m from this row's line
+    u, w, h = _crown_row(list(range(6)))
+    g = np.arange(-0.6, 0.6 + 1e-9, 0.1)
+    gu, gw, gh = np.meshgrid(g, np.arange(-0.4, 0.4 + 1e-9, 0.1), np.arange(0.6, 3.0, 0.1),
+                             indexing="ij")
+    disc = (gu / 0.6) ** 2 + (gw / 0.4) ** 2 <= 1.0
+    u = np.r_[u, np.tile(gu[disc] + 1.8, 10)]
+    w = np.r_[w, np.concatenate([gw[disc] + k for k in range(10)])]
+    h = np.r_[h, np.tile(gh[disc], 10)]
+    tv = np.arange(6.0)
+    p = InventoryParams()
+    assert _crowned_positions(tv, [], 0.0, u, w, h, 0.3, 1.0, p, 0.45 * 1.8) == ([], [])
+    # looked for across the whole crown_half_width_m, the neighbours' crowns pass for trees
+    assert len(_crowned_positions(tv, [], 0.0, u, w, h, 0.3, 1.0, p)[0]) > 0

@@ -918,11 +918,14 @@ def _inliers(uu, vv, rid, nr, ang) -> np.ndarray:
     return np.abs(r) <= 3.0 * max(_robust_sigma(r), _DIRECTION_MIN_SIGMA_M)
 
 
-def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams):
+def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams,
+                half_width_m: float | None = None):
     """Crown voxels over each trunk candidate: above the trunk band, within a quarter of the
-    planting spacing along the row and ``crown_half_width_m`` across it (counts, (n,))."""
+    planting spacing along the row and ``half_width_m`` (default ``crown_half_width_m``)
+    across it (counts, (n,))."""
     top = band_lo + p.trunk_band_m
-    cm = (np.abs(u_all - ru) <= p.crown_half_width_m) & (h_all >= top) & (h_all <= p.crown_max_m)
+    hw = p.crown_half_width_m if half_width_m is None else half_width_m
+    cm = (np.abs(u_all - ru) <= hw) & (h_all >= top) & (h_all <= p.crown_max_m)
     cv = np.sort(w_all[cm])
     half = 0.25 * spacing_m
     return (np.searchsorted(cv, tv + half) - np.searchsorted(cv, tv - half)).astype(np.float64)
@@ -973,7 +976,7 @@ def _recentre_off_lattice(tu, tv, u_all, w_all, h_all, band_lo, spacing_m,
 
 
 def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
-                       p: InventoryParams, max_end: int = 3):
+                       p: InventoryParams, half_width_m: float | None = None, max_end: int = 3):
     """Planting positions of one row that hold a tree although no trunk was found there:
     ``(crowned, still_missing)``, lists of along-row positions (metres, the block frame).
 
@@ -985,16 +988,20 @@ def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
     missing one. The same holds one spacing beyond each end of the row (up to ``max_end``
     positions on): a row's last tree lost this way has no gap to be called missing in. Each
     such tree stands at its crown's centre along the row (:func:`_crown_centres`, in its cell
-    between its neighbours), kept within a quarter spacing of the planting position."""
+    between its neighbours), kept within a quarter spacing of the planting position. Crowns
+    are looked for within ``half_width_m`` of the row line (default ``crown_half_width_m``;
+    less than half the row spacing, so that a longer neighbouring row's crowns are not taken
+    for trees beyond this row's end)."""
+    hw = p.crown_half_width_m if half_width_m is None else half_width_m
     if not math.isfinite(spacing_m) or tv.size < 2:
         return [], list(miss_v)
-    ref = float(np.median(_crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p)))
+    ref = float(np.median(_crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p, hw)))
     if not ref > 0:
         return [], list(miss_v)
 
     def crowned(pos):
         pos = np.atleast_1d(np.asarray(pos, np.float64))
-        mass = _crown_mass(pos, ru, u_all, w_all, h_all, band_lo, spacing_m, p)
+        mass = _crown_mass(pos, ru, u_all, w_all, h_all, band_lo, spacing_m, p, hw)
         return mass >= p.crown_mass_fraction * ref
 
     miss = np.asarray(miss_v, np.float64)
@@ -1010,7 +1017,7 @@ def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
         return [], list(miss[~has])
     allv = np.sort(np.r_[tv, miss[~has], found])
     _, cvv = _crown_centres(np.full(allv.size, ru), allv, u_all, w_all, h_all,
-                            band_lo + p.trunk_band_m, p.crown_half_width_m, spacing_m)
+                            band_lo + p.trunk_band_m, hw, spacing_m)
     out = []
     for f in found:
         k = int(np.argmin(np.abs(allv - f)))
@@ -1302,8 +1309,10 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         # a planting position in a gap, or one beyond a row's end, with a crown over it like
         # the row's trees holds a tree whose trunk was not found (hidden in weeds, its
         # candidate dropped): no missing tree there, a tree at its crown's centre
+        reach = (min(p.crown_half_width_m, 0.45 * row_spacing) if math.isfinite(row_spacing)
+                 else p.crown_half_width_m)
         crowned_v, miss_v = _crowned_positions(tv, miss_v, a_r, u_all, w_all, h_all, band_lo,
-                                               plant_spacing, p)
+                                               plant_spacing, p, reach)
         pos_v += crowned_v
         all_v = np.array(sorted(pos_v + miss_v))
         is_miss = np.isin(all_v, np.array(miss_v)) if miss_v else np.zeros(all_v.size, bool)
