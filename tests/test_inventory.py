@@ -545,3 +545,75 @@ def test_solid_ring_pass_brings_back_a_find_drawn_off_by_a_weed():
     assert moved[0] and math.hypot(su[0] - axis[0], sv[0] - axis[1]) < 0.01
     cu, cv, moved_c, _ = _ring_centres(start_u, start_v, u, w, h, fill, p)
     assert not moved_c[0] and (cu[0], cv[0]) == (start_u[0], start_v[0])
+
+
+def _crown_row(centres_v, spacing_m=1.0, v_m=0.1, top_m=3.0):
+    """Voxel centres ``(u, w, h)`` (metres, the block frame) of round crowns (radius 0.4
+    spacing, from 0.6 m up to ``top_m``) at ``centres_v`` along a row at u = 0."""
+    g = np.arange(-0.4 * spacing_m, 0.4 * spacing_m + 1e-9, v_m)
+    hh = np.arange(0.6, top_m, v_m)
+    uu, dv, zz = np.meshgrid(g, g, hh, indexing="ij")
+    inside = uu ** 2 + dv ** 2 <= (0.4 * spacing_m) ** 2
+    u = np.concatenate([uu[inside]] * len(centres_v))
+    w = np.concatenate([dv[inside] + c for c in centres_v])
+    h = np.concatenate([zz[inside]] * len(centres_v))
+    return u, w, h
+
+
+def test_crowned_planting_positions_hold_trees_not_missing_ones():
+    from orchardmap.inventory import InventoryParams, _crowned_positions
+
+    # trees at 0..9 m, 1 m apart; position 4 is empty, the trunk under the crown at 7 and
+    # the row's last one (9) were not found
+    crowns = [k for k in range(10) if k != 4]
+    u, w, h = _crown_row(crowns)
+    tv = np.array([0.0, 1.0, 2.0, 3.0, 5.0, 6.0, 8.0])
+    crowned, missing = _crowned_positions(tv, [4.0, 7.0], 0.0, u, w, h, 0.3, 1.0,
+                                          InventoryParams())
+    assert missing == [4.0]
+    assert sorted(np.round(crowned, 2).tolist()) == [7.0, 9.0]
+    # no crown beyond either end: nothing added there, and a row with every gap empty keeps
+    # its missing trees
+    u, w, h = _crown_row([0, 1, 2, 3, 5, 6])
+    crowned, missing = _crowned_positions(np.array([0.0, 1.0, 2.0, 3.0, 5.0, 6.0]), [4.0],
+                                          0.0, u, w, h, 0.3, 1.0, InventoryParams())
+    assert crowned == [] and missing == [4.0]
+
+
+def test_row_end_find_off_the_lattice_moves_onto_it_where_its_crown_says_so():
+    from orchardmap.inventory import InventoryParams, _recentre_off_lattice
+
+    p = InventoryParams()
+    tv = np.arange(8.0)
+    tu = np.full(8, 0.02)
+    # the last tree's find caught a weed 0.4 m past its trunk; its crown stands over the trunk
+    u, w, h = _crown_row(list(tv))
+    found = np.r_[tv[:-1], 7.4]
+    nu, nv, moved = _recentre_off_lattice(tu, found, u, w, h, 0.3, 1.0, p)
+    assert moved.tolist() == [False] * 7 + [True]
+    assert nv[-1] == pytest.approx(7.0, abs=1e-9) and nu[-1] == pytest.approx(0.02, abs=1e-9)
+    assert np.array_equal(nv[:-1], tv[:-1])
+    # a tree planted off the lattice, under its own crown, stays where it was found
+    u, w, h = _crown_row(list(found))
+    nu, nv, moved = _recentre_off_lattice(tu, found, u, w, h, 0.3, 1.0, p)
+    assert not moved.any() and np.array_equal(nv, found)
+
+
+def test_a_longer_neighbouring_row_is_no_tree_beyond_this_rows_end():
+    from orchardmap.inventory import InventoryParams, _crowned_positions
+
+    # this row (u = 0) ends at 5 m; the next row, 1.8 m across (a narrow block), runs on to
+    # 9 m with crowns 0.6 m wide across, reaching to 1.2 m from this row's line
+    u, w, h = _crown_row(list(range(6)))
+    g = np.arange(-0.6, 0.6 + 1e-9, 0.1)
+    gu, gw, gh = np.meshgrid(g, np.arange(-0.4, 0.4 + 1e-9, 0.1), np.arange(0.6, 3.0, 0.1),
+                             indexing="ij")
+    disc = (gu / 0.6) ** 2 + (gw / 0.4) ** 2 <= 1.0
+    u = np.r_[u, np.tile(gu[disc] + 1.8, 10)]
+    w = np.r_[w, np.concatenate([gw[disc] + k for k in range(10)])]
+    h = np.r_[h, np.tile(gh[disc], 10)]
+    tv = np.arange(6.0)
+    p = InventoryParams()
+    assert _crowned_positions(tv, [], 0.0, u, w, h, 0.3, 1.0, p, 0.45 * 1.8) == ([], [])
+    # looked for across the whole crown_half_width_m, the neighbours' crowns pass for trees
+    assert len(_crowned_positions(tv, [], 0.0, u, w, h, 0.3, 1.0, p)[0]) > 0

@@ -96,6 +96,7 @@ class InventoryParams:
     ring_solid_min_fraction: float = 0.2
     grounded_radius_m: float = 0.15
     grounded_band_m: tuple[float, float] = (0.05, 0.3)
+    recentre_min_dev: float = 0.2
 
 
 @dataclass
@@ -738,6 +739,16 @@ def _lattice_dev(v, keep, spacing_m, iterations: int = 3) -> np.ndarray | None:
     The lattice's phase is the one most kept positions agree with (each kept position tried
     as the anchor), not the first position's: a post or weed at the row's start, half a
     spacing off the trees, must not set the phase of the whole row."""
+    fit = _lattice_fit(v, keep, spacing_m, iterations)
+    if fit is None:
+        return None
+    a, s = fit
+    return np.abs((v - a) / s - np.round((v - a) / s))
+
+
+def _lattice_fit(v, keep, spacing_m, iterations: int = 3) -> tuple[float, float] | None:
+    """The planting lattice ``(a, s)`` (metres: positions ``a + s·k``) of :func:`_lattice_dev`;
+    None with fewer than 4 kept or no positive spacing."""
     kv = np.sort(v[keep])
     if kv.size < 4:
         return None
@@ -757,7 +768,7 @@ def _lattice_dev(v, keep, spacing_m, iterations: int = 3) -> np.ndarray | None:
         if not s > 0:
             return None
         use = np.abs((kv - a) / s - k) <= 0.15
-    return np.abs((v - a) / s - np.round((v - a) / s))
+    return float(a), float(s)
 
 
 def _line_dev(u, v, keep) -> np.ndarray:
@@ -915,14 +926,112 @@ def _inliers(uu, vv, rid, nr, ang) -> np.ndarray:
     return np.abs(r) <= 3.0 * max(_robust_sigma(r), _DIRECTION_MIN_SIGMA_M)
 
 
-def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams):
+def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams,
+                half_width_m: float | None = None):
     """Crown voxels over each trunk candidate: above the trunk band, within a quarter of the
-    planting spacing along the row and ``crown_half_width_m`` across it (counts, (n,))."""
+    planting spacing along the row and ``half_width_m`` (default ``crown_half_width_m``)
+    across it (counts, (n,))."""
     top = band_lo + p.trunk_band_m
-    cm = (np.abs(u_all - ru) <= p.crown_half_width_m) & (h_all >= top) & (h_all <= p.crown_max_m)
+    hw = p.crown_half_width_m if half_width_m is None else half_width_m
+    cm = (np.abs(u_all - ru) <= hw) & (h_all >= top) & (h_all <= p.crown_max_m)
     cv = np.sort(w_all[cm])
     half = 0.25 * spacing_m
     return (np.searchsorted(cv, tv + half) - np.searchsorted(cv, tv - half)).astype(np.float64)
+
+
+def _recentre_off_lattice(tu, tv, u_all, w_all, h_all, band_lo, spacing_m,
+                          p: InventoryParams):
+    """The trees ``(tu, tv)`` of one row (metres, the block frame, sorted along it) with each
+    find more than ``recentre_min_dev`` spacings off the row's planting lattice, whose crown
+    centre (:func:`_crown_centres`) stands nearer the lattice position than the find, moved
+    to that lattice position, on the line through the row's other trees.
+
+    Trees are planted on the lattice to a few centimetres (a fifth of a spacing is five times
+    that); a find that far off it, with its crown centred elsewhere, is a weed or a low limb
+    beside a trunk the band did not show, at a row's end most often (a tree there has a
+    neighbour on one side only, and the band's peaks and refinements are one-sided), and its
+    across-row position is no better. The crown only confirms it: a crown grows lopsided by
+    10-20 cm, while the lattice, fitted to the row's trunks, stands within a few centimetres
+    of where each was planted. A trunk truly planted off the lattice, under its own crown,
+    stays. Rows of fewer than 4 trees, or without a lattice, are left as found. Returns
+    ``(tu, tv, moved)``, sorted along the row."""
+    tu = np.array(tu, np.float64)
+    tv = np.array(tv, np.float64)
+    moved = np.zeros(tv.size, bool)
+    if not math.isfinite(spacing_m) or tv.size < 4:
+        return tu, tv, moved
+    fit = _lattice_fit(tv, np.ones(tv.size, bool), spacing_m)
+    if fit is None:
+        return tu, tv, moved
+    a, s = fit
+    lat = a + s * np.round((tv - a) / s)
+    off = np.abs(tv - lat) / s > p.recentre_min_dev
+    if not off.any() or np.count_nonzero(~off) < 2:
+        return tu, tv, moved
+    _, cv = _crown_centres(tu, tv, u_all, w_all, h_all, band_lo + p.trunk_band_m,
+                           p.crown_half_width_m, spacing_m)
+    moved = off & np.isfinite(cv) & (np.abs(cv - lat) < np.abs(tv - lat))
+    # no two trees in one planting position
+    moved &= ~np.isin(lat, lat[~moved])
+    if not moved.any():
+        return tu, tv, moved
+    d, c = np.polyfit(tv[~off], tu[~off], 1)
+    log.debug("%d find(s) off the planting lattice moved onto it", int(moved.sum()))
+    tv = np.where(moved, lat, tv)
+    tu = np.where(moved, c + d * tv, tu)
+    order = np.argsort(tv, kind="stable")
+    return tu[order], tv[order], moved[order]
+
+
+def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
+                       p: InventoryParams, half_width_m: float | None = None, max_end: int = 3):
+    """Planting positions of one row that hold a tree although no trunk was found there:
+    ``(crowned, still_missing)``, lists of along-row positions (metres, the block frame).
+
+    ``tv``: the row's trunks (sorted), ``miss_v``: the positions called missing in its gaps.
+    An empty planting position has only its neighbours' crown edges over it (a few percent of
+    a tree's crown within a quarter spacing of it), a tree far more: a position whose crown
+    mass (:func:`_crown_mass`) reaches ``crown_mass_fraction`` of the row's trees' median is
+    a tree whose trunk the band missed (hidden in weeds, its candidate dropped), not a
+    missing one. The same holds one spacing beyond each end of the row (up to ``max_end``
+    positions on): a row's last tree lost this way has no gap to be called missing in. Each
+    such tree stands at its crown's centre along the row (:func:`_crown_centres`, in its cell
+    between its neighbours), kept within a quarter spacing of the planting position. Crowns
+    are looked for within ``half_width_m`` of the row line (default ``crown_half_width_m``;
+    less than half the row spacing, so that a longer neighbouring row's crowns are not taken
+    for trees beyond this row's end)."""
+    hw = p.crown_half_width_m if half_width_m is None else half_width_m
+    if not math.isfinite(spacing_m) or tv.size < 2:
+        return [], list(miss_v)
+    ref = float(np.median(_crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p, hw)))
+    if not ref > 0:
+        return [], list(miss_v)
+
+    def crowned(pos):
+        pos = np.atleast_1d(np.asarray(pos, np.float64))
+        mass = _crown_mass(pos, ru, u_all, w_all, h_all, band_lo, spacing_m, p, hw)
+        return mass >= p.crown_mass_fraction * ref
+
+    miss = np.asarray(miss_v, np.float64)
+    has = crowned(miss) if miss.size else np.zeros(0, bool)
+    found = list(miss[has])
+    for end, step in ((tv[0], -spacing_m), (tv[-1], spacing_m)):
+        for q in range(1, max_end + 1):
+            pos = end + q * step
+            if not crowned(pos)[0]:
+                break
+            found.append(float(pos))
+    if not found:
+        return [], list(miss[~has])
+    allv = np.sort(np.r_[tv, miss[~has], found])
+    _, cvv = _crown_centres(np.full(allv.size, ru), allv, u_all, w_all, h_all,
+                            band_lo + p.trunk_band_m, hw, spacing_m)
+    out = []
+    for f in found:
+        k = int(np.argmin(np.abs(allv - f)))
+        c = cvv[k]
+        out.append(float(c) if math.isfinite(c) and abs(c - f) <= 0.25 * spacing_m else f)
+    return out, list(miss[~has])
 
 
 def _crown_centres(tu, tv, u_all, w_all, h_all, from_h_m, half_width_m, spacing_m):
@@ -1190,6 +1299,8 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     out_trees: list[dict] = []
     out_gaps: list[dict] = []
     for tu, tv, band_lo in rows:
+        tu, tv, _ = _recentre_off_lattice(tu, tv, u_all, w_all, h_all, band_lo, plant_spacing,
+                                          p)
         # per-row TLS line
         cu, cv, ang = _tls_line(tu, tv)
         row_bearing = float(_fold180(bearing2 + math.degrees(ang)))
@@ -1203,10 +1314,26 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                 n_miss = int(round(dv[k] / plant_spacing)) - 1
                 for q in range(1, max(n_miss, 0) + 1):
                     miss_v.append(float(tv[k] + dv[k] * q / (n_miss + 1)))
+        # a planting position in a gap, or one beyond a row's end, with a crown over it like
+        # the row's trees holds a tree whose trunk was not found (hidden in weeds, its
+        # candidate dropped): no missing tree there, a tree at its crown's centre
+        reach = (min(p.crown_half_width_m, 0.45 * row_spacing) if math.isfinite(row_spacing)
+                 else p.crown_half_width_m)
+        crowned_v, miss_v = _crowned_positions(tv, miss_v, a_r, u_all, w_all, h_all, band_lo,
+                                               plant_spacing, p, reach)
+        pos_v += crowned_v
         all_v = np.array(sorted(pos_v + miss_v))
         is_miss = np.isin(all_v, np.array(miss_v)) if miss_v else np.zeros(all_v.size, bool)
-        all_u = np.where(is_miss, a_r + (all_v - cv) * math.tan(ang), 0.0)
-        all_u[~is_miss] = tu
+        is_crowned = (np.isin(all_v, np.array(crowned_v)) if crowned_v
+                      else np.zeros(all_v.size, bool))
+        on_line = a_r + (all_v - cv) * math.tan(ang)
+        all_u = np.where(is_miss | is_crowned, on_line, 0.0)
+        all_u[~(is_miss | is_crowned)] = tu
+        if crowned_v and thick_trunks:
+            # a thick trunk under the crown shows its ring even where its band peak was lost
+            ring_u, ring_v = _ring_centres(all_u[is_crowned], all_v[is_crowned], u_all, w_all,
+                                           h_all, c_all, p)[:2]
+            all_u[is_crowned], all_v[is_crowned] = ring_u, ring_v
         row_id = len(block.rows) + 1
         # tree cells: half-way to each neighbour along the row, crown_half_width across
         mid = (all_v[1:] + all_v[:-1]) / 2
@@ -1272,7 +1399,8 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             out_gaps.append({"block": b, "row_local": row_id, "e": float(base_e[k]),
                              "n": float(base_n[k]), "x": float(base_x[k]),
                              "y": float(base_y[k])})
-        v0, v1 = float(tv[0]) - half, float(tv[-1]) + half
+        v0 = float(np.min(all_v[~is_miss])) - half
+        v1 = float(np.max(all_v[~is_miss])) + half
         ends_u = cu + (np.array([v0, v1]) - cv) * math.tan(ang)
         ee, en = _unrotate(ends_u, np.array([v0, v1]), bearing2)
         block.rows.append({
