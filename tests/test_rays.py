@@ -230,6 +230,13 @@ def test_walk_skips_bad_rays_and_reads_ends_in_any_layout():
     assert st["rays_hit"] == int(np.count_nonzero(hit[good])) == ref_st["rays_hit"]
     assert st["voxel_steps"] == ref_st["voxel_steps"] > n
     assert walk(t, np.asfortranarray(e), hit)[0] == walk(t, np.ascontiguousarray(e), hit)[0]
+    # read-only inputs (a memory-mapped file, a broadcast view) walk to the same bytes
+    ro_e, ro_t, ro_h = e.copy(), t.copy(), hit.copy()
+    for a in (ro_e, ro_t, ro_h):
+        a.flags.writeable = False
+    assert walk(ro_t, ro_e, ro_h)[0] == walk(t, e, hit)[0]
+    one = np.broadcast_to(e[:1], (5, 3))
+    assert walk(t[:5], one, hit[:5])[0] == walk(t[:5], np.repeat(e[:1], 5, axis=0), hit[:5])[0]
 
 
 def test_loading_the_walk_imports_no_scipy_and_leaves_it_importable():

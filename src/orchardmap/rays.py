@@ -449,6 +449,9 @@ class RaySums:
                              f"{end.shape[0]} rays")
         if end.shape[0] == 0:
             return 0
+        # the walk's one signature takes writeable arrays: a read-only input (a memory-mapped
+        # file, a broadcast view, zero-copy Arrow data) is copied once
+        kb, end, t, hit = (a if a.flags.writeable else a.copy() for a in (kb, end, t, hit))
         v = self.voxel_m
         lim = float(_OFF - 1) * v
         if not (np.abs(kb).max() < lim):
