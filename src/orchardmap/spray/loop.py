@@ -348,11 +348,11 @@ class SprayLoop:
         # A woken loop thread gets the interpreter from a busy one within 0.5 ms instead of
         # 5 ms. The collector is off while the loop runs (see _quiet_gc); its young
         # generations are collected once a second right after a send.
-        switch = sys.getswitchinterval()
-        sys.setswitchinterval(min(switch, 0.0005))
         # under a real-time policy the loop's thread alone at its priority: the receiver's and
         # the libraries' threads (pyarrow's, started when the prescription was read) one below
         self.below = realtime.others_below_loop()
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, 0.0005))
         gc_state = _quiet_gc()
         every = max(int(round(1.0 / self.ctrl.period_s)), 1)
         sched.start(t_start)

@@ -178,8 +178,8 @@ def others_below_loop() -> list[str]:
     at normal scheduling, and nothing for threads already below."""
     import threading
 
-    fifo_rr = (os.SCHED_FIFO, os.SCHED_RR)
     try:
+        fifo_rr = (os.SCHED_FIFO, os.SCHED_RR)  # absent where there is no such policy
         policy = os.sched_getscheduler(0)
         if policy not in fifo_rr:
             return []
