@@ -156,13 +156,24 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0, reference: bool = False):
         threads0 = thread_table()
         counting = perf_memory_switch(perf, True)
         load0 = os.getloadavg()
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
         st = loop.run(seconds, t_start=t_start)
+        threads1 = thread_table()
+        if ref is not None:
+            # Both loops' schedules are over: out of their real-time class before anything
+            # else. Each loop's wind-down (this process's record and counters, the
+            # reference's exit with its locked memory unmapped) at the loops' priority on
+            # their core could hold the other's last cycle (a quiet 10-minute run's only miss
+            # was the spray loop's last cycle, 28.1 ms late at 599.98 s).
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         load1 = os.getloadavg()
         counting = perf_memory_switch(perf, False) and counting
         # the loop's process during the run: (where perf can count them) its memory system
         # calls, thread by thread, and its threads' scheduling and page faults
-        summ_memory = perf_memory_stop(perf) if counting else None
-        summ_threads = thread_faults(threads0, thread_table())
+        summ_memory = perf_memory_stop(perf)  # stopped and cleaned up even if it never acked
+        if not counting:
+            summ_memory = None
+        summ_threads = thread_faults(threads0, threads1)
         summ = log.close()
         summ["load"] = (load0, load1)
         summ["threads"] = summ_threads
@@ -179,6 +190,11 @@ def _paced(rx, seconds: float, rate_hz: float = 50.0, reference: bool = False):
         if ref is not None:
             out, _ = ref.communicate(timeout=30)
             summ["reference"] = json.loads(out.splitlines()[-1])
+    if ref is not None:
+        try:
+            os.sched_setscheduler(0, policy, param)
+        except OSError:
+            pass
     summ["stolen"] = _stolen(st.missed_at, samples)
     summ["steal_samples"] = samples
     return st, summ
@@ -242,7 +258,7 @@ def _nmea_feeder(rx, feed, seconds: float, stop: threading.Event):
 
 
 _REFERENCE = r"""
-import json, sys, time
+import json, os, sys, time
 from orchardmap.spray import realtime
 from orchardmap.spray.loop import reference_loop
 rate_hz, seconds = float(sys.argv[1]), float(sys.argv[2])
@@ -251,11 +267,13 @@ if sys.argv[3] == "1":
 print("ready", flush=True)
 t_start = float(sys.stdin.readline())
 st = reference_loop(rate_hz, seconds, t_start)
+scheduling = realtime.describe_scheduling()
+os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # its exit below the loops
 print(json.dumps({"cycles": st.cycles, "missed": st.missed, "missed_at": st.missed_at,
                   "late_p99_ms": st.late_percentile_ms(99), "late_max_ms": st.late_max_ms,
                   "tail": st.tail(), "late": st.late_spans,
                   "gc_ms_max": st.gc_ms_max, "start_margin_ms": st.start_margin_ms,
-                  "scheduling": realtime.describe_scheduling()}))
+                  "scheduling": scheduling}))
 """
 
 
