@@ -952,8 +952,10 @@ def _recentre_off_lattice(tu, tv, u_all, w_all, h_all, band_lo, spacing_m,
     neighbour on one side only, and the band's peaks and refinements are one-sided), and its
     across-row position is no better. The crown only confirms it: a crown grows lopsided by
     10-20 cm, while the lattice, fitted to the row's trunks, stands within a few centimetres
-    of where each was planted. A trunk truly planted off the lattice, under its own crown,
-    stays. Rows of fewer than 4 trees, or without a lattice, are left as found. Returns
+    of where each was planted. A trunk truly planted off the lattice stays where its crown's
+    centre is no nearer the lattice than the trunk; one whose crown leans towards the lattice
+    is moved (the rule takes the lattice for where trees are planted). Rows of fewer than 4
+    trees, or without a lattice, are left as found. Returns
     ``(tu, tv, moved)``, sorted along the row."""
     tu = np.array(tu, np.float64)
     tv = np.array(tv, np.float64)
