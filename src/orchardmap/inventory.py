@@ -931,12 +931,25 @@ def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryPar
     """Crown voxels over each trunk candidate: above the trunk band, within a quarter of the
     planting spacing along the row and ``half_width_m`` (default ``crown_half_width_m``)
     across it (counts, (n,))."""
+    return _mass_near(_crown_along(ru, u_all, w_all, h_all, band_lo, p, half_width_m), tv,
+                      spacing_m)
+
+
+def _crown_along(ru, u_all, w_all, h_all, band_lo, p: InventoryParams,
+                 half_width_m: float | None = None) -> np.ndarray:
+    """The along-row positions (metres, sorted) of the crown voxels of the row at ``ru``:
+    above the trunk band, within ``half_width_m`` (default ``crown_half_width_m``) across."""
     top = band_lo + p.trunk_band_m
     hw = p.crown_half_width_m if half_width_m is None else half_width_m
     cm = (np.abs(u_all - ru) <= hw) & (h_all >= top) & (h_all <= p.crown_max_m)
-    cv = np.sort(w_all[cm])
+    return np.sort(w_all[cm])
+
+
+def _mass_near(crown_v, tv, spacing_m) -> np.ndarray:
+    """How many of the sorted ``crown_v`` lie within a quarter spacing of each ``tv`` ((n,))."""
     half = 0.25 * spacing_m
-    return (np.searchsorted(cv, tv + half) - np.searchsorted(cv, tv - half)).astype(np.float64)
+    return (np.searchsorted(crown_v, tv + half)
+            - np.searchsorted(crown_v, tv - half)).astype(np.float64)
 
 
 def _recentre_off_lattice(tu, tv, u_all, w_all, h_all, band_lo, spacing_m,
@@ -1005,14 +1018,14 @@ def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
     hw = p.crown_half_width_m if half_width_m is None else half_width_m
     if not math.isfinite(spacing_m) or tv.size < 2:
         return [], list(miss_v)
-    ref = float(np.median(_crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p, hw)))
+    crown_v = _crown_along(ru, u_all, w_all, h_all, band_lo, p, hw)  # once for the row
+    ref = float(np.median(_mass_near(crown_v, tv, spacing_m)))
     if not ref > 0:
         return [], list(miss_v)
 
     def crowned(pos):
         pos = np.atleast_1d(np.asarray(pos, np.float64))
-        mass = _crown_mass(pos, ru, u_all, w_all, h_all, band_lo, spacing_m, p, hw)
-        return mass >= p.crown_mass_fraction * ref
+        return _mass_near(crown_v, pos, spacing_m) >= p.crown_mass_fraction * ref
 
     miss = np.asarray(miss_v, np.float64)
     has = crowned(miss) if miss.size else np.zeros(0, bool)
