@@ -502,29 +502,29 @@ def _stolen(missed_at, samples: dict | None) -> tuple[int, float]:
     return int(n), float(share)
 
 
-def _coincide(missed_at, spans, tol_s: float) -> int:
-    """How many of ``missed_at``'s late spans ``[sent - late, sent]`` overlap (within ``tol_s``)
-    one of the other loop's ``spans`` ``(deadline, late)``, ``[deadline, deadline + late]``
-    (its cycles sent more than 2 ms late: a stall that starts during a spray cycle's work
-    reaches the reference, asleep then, only as a late wake at the next deadline)."""
-    if not spans:
-        return 0
-    o = np.array(spans, np.float64)
+def _overlaps(missed_at, spans, tol_s: float) -> np.ndarray:
+    """For each of ``missed_at``'s late spans ``[sent - late, sent]``, whether it overlaps
+    (within ``tol_s``) one of the other loop's ``spans`` ``(deadline, late)``,
+    ``[deadline, deadline + late]`` (its cycles sent more than 2 ms late: a stall that starts
+    during a spray cycle's work reaches the reference, asleep then, only as a late wake at the
+    next deadline). (n,) bool."""
+    o = np.array(spans or [(math.inf, 0.0)], np.float64)
     o_start, o_end = o[:, 0], o[:, 0] + o[:, 1]
-    n = 0
-    for t_sent, late_s in missed_at:
-        n += bool(np.any((o_start - tol_s <= t_sent) & (t_sent - late_s <= o_end + tol_s)))
-    return n
+    return np.array([bool(np.any((o_start - tol_s <= t_sent) & (t_sent - late_s <= o_end + tol_s)))
+                     for t_sent, late_s in missed_at], bool)
+
+
+def _coincide(missed_at, spans, tol_s: float) -> int:
+    """How many of ``missed_at``'s late spans overlap one of ``spans`` (:func:`_overlaps`)."""
+    return int(np.count_nonzero(_overlaps(missed_at, spans, tol_s)))
 
 
 def _own(missed_at, spans, tol_s: float, t_start: float) -> list[tuple[float, float]]:
-    """``missed_at``'s late cycles that overlap none of ``spans`` (:func:`_coincide`'s rule):
+    """``missed_at``'s late cycles that overlap none of ``spans`` (:func:`_overlaps`):
     (s from the first deadline to the missed deadline, ms from it to the send)."""
-    o = np.array(spans or [(math.inf, 0.0)], np.float64)
-    o_start, o_end = o[:, 0], o[:, 0] + o[:, 1]
+    hit = _overlaps(missed_at, spans, tol_s)
     return [(round(t_sent - late_s - t_start, 2), round(1e3 * late_s, 1))
-            for t_sent, late_s in missed_at
-            if not np.any((o_start - tol_s <= t_sent) & (t_sent - late_s <= o_end + tol_s))]
+            for (t_sent, late_s), h in zip(missed_at, hit, strict=True) if not h]
 
 
 def _tail(t: dict) -> str:
