@@ -208,6 +208,9 @@ def run_demo(
             append_to_report(ev["report"], doc, {k: Path(v) for k, v in doc["figures"].items()})
         rx = {k: doc[k] for k in ("sprayer", "dose", "volume_l", "uniform_volume_l",
                                   "saving_pct", "canopy_covered_pct", "volume_into_empty_pct")}
+        check = doc.get("dose_check") or {}
+        rx["dose_within_80_120_pct"] = check.get("within_80_120_pct")
+        rx["dose_warnings"] = check.get("warnings", [])
         step_done("prescribe")
     for k, v in side_cpu.items():
         cpu[k] += v
@@ -241,9 +244,15 @@ def _timed(fn, *args, **kwargs):
     return fn(*args, **kwargs), time.process_time() - c0
 
 
+#: The demo's sprayer: a tower for its 4 m high-spindle pears with PWM valves, which can
+#: follow the volume dose (``tower-airblast``'s on/off valves spray their full flow for any
+#: canopy: 2.3x the dose on this orchard, 4 % of the canopy within 80-120 %).
+SPRAYER = "tower-pwm"
+
+
 def _prescribe(map_path, rx_dir, report: bool) -> dict:
     """The demo's last step: the tower sprayer's volume prescription from the 0.1 m map (its
     nozzle maps drawn when ``report``, for the report)."""
     from orchardmap.prescribe import prescribe
 
-    return prescribe(map_path, "tower-airblast", rx_dir, dose="volume", report=report)
+    return prescribe(map_path, SPRAYER, rx_dir, dose="volume", report=report)

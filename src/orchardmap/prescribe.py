@@ -46,7 +46,8 @@ import numpy as np
 from orchardmap.errors import InputError
 from orchardmap.sprayer import Sprayer
 
-__all__ = ["DOSES", "Block", "Plan", "canopy_cells", "fit_block", "ground_model", "make_plan"]
+__all__ = ["DOSES", "DOSE_LINE_PCT", "Block", "Plan", "canopy_cells", "dose_check", "fit_block",
+           "ground_model", "make_plan"]
 
 DOSES = ("on-off", "volume", "leaf-area")
 
@@ -176,6 +177,11 @@ class Cells:
     step_m: float
     density_source: str | None = None
     observed_source: str = ""
+    #: the map's canopy (above ``min_canopy_m``, in the rows) in all, and the part of it
+    #: wholly above the highest band or below the lowest (m³): what no nozzle faces
+    canopy_m3: float = 0.0
+    above_bands_m3: float = 0.0
+    below_bands_m3: float = 0.0
 
     @property
     def n_stations(self) -> int:
@@ -322,7 +328,11 @@ def canopy_cells(vmap, block: Block, sprayer: Sprayer, ground, *,
         pad = np.einsum("sj,ahjn->ahsn", weights, p_sum) / np.einsum(
             "sj,ahjn->ahsn", weights, p_vol)
     observed, osrc = _observed(vmap, block, ground, lo, hi, y0, step, n_st)
-    return Cells(depth, vol, pad, observed, near, y0, step, dsrc, osrc)
+    vox = v ** 3
+    return Cells(depth, vol, pad, observed, near, y0, step, dsrc, osrc,
+                 canopy_m3=float(sel.size * vox),
+                 above_bands_m3=float(np.count_nonzero(p_lo >= hi.max()) * vox),
+                 below_bands_m3=float(np.count_nonzero(p_hi <= lo.min()) * vox))
 
 
 def _filled_heights(vmap, sel: np.ndarray, zag_centre: np.ndarray, v: float,
@@ -439,6 +449,11 @@ class Plan:
     half_rate_l_min: np.ndarray
     half_on: np.ndarray
     info: dict = field(default_factory=dict)
+    #: (A, 2, W, N) the flow the dose asks for at the planned speed before the nozzles'
+    #: range and valves are applied (L/min; 0 without canopy); None for the on-off dose
+    want_l_min: np.ndarray | None = None
+    #: :func:`dose_check`'s figures and warnings (None for the on-off dose)
+    dose_check: dict | None = None
 
     @property
     def n_stations(self) -> int:
@@ -463,11 +478,13 @@ class Plan:
 
 
 def _flows(sprayer: Sprayer, dose: str, cells: Cells, ref_pad: float | None
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """Flow (L/min) and on-state per cell (A, 2, S, N) for the dose."""
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Flow (L/min), on-state and the flow the dose asks for (None for on-off) per cell
+    (A, 2, S, N)."""
     vmax = sprayer.column("flow_max_l_min")
     vmin = sprayer.min_flow_l_min()
     has = cells.near
+    asked = None
     if dose == "on-off":
         want = np.where(has, vmax, 0.0)
     else:
@@ -478,6 +495,7 @@ def _flows(sprayer: Sprayer, dose: str, cells: Cells, ref_pad: float | None
             want = want * factor
         # canopy only at the band's margin asks for the least the nozzle gives
         want = np.where(has, np.maximum(want, 1e-6), 0.0)
+        asked = want
     if sprayer.valve.kind == "on-off":
         # an on/off valve cannot modulate: any canopy gets the full flow (never underdosed)
         on = want > 0
@@ -490,7 +508,163 @@ def _flows(sprayer: Sprayer, dose: str, cells: Cells, ref_pad: float | None
     # what the map did not see is sprayed at the uniform rate
     rate = np.where(cells.observed, rate, vmax)
     on = on | ~cells.observed
-    return rate, on
+    return rate, on, asked
+
+
+#: The delivered-dose line a modulated plan is checked against (docs/spray.md): this share of
+#: the canopy volume dosed within 80–120 % of the target.
+DOSE_LINE_PCT = 90.0
+#: The speeds a volume dose should hold over (a drive's speed changes), m/s.
+SPEED_RANGE_M_S = (0.8, 2.0)
+_SPEED_SCAN_M_S = tuple(round(0.4 + 0.1 * i, 1) for i in range(27))  # 0.4 … 3.0 m/s
+
+
+def _unit_doses(plan: Plan, speed_m_s: float, unit_m: float
+                ) -> tuple[np.ndarray, np.ndarray, float]:
+    """The dose the plan delivers at ``speed_m_s`` over the dose it asks for, and the canopy
+    volume (m³), per unit: alley × half × ``unit_m`` of row × nozzle band (flattened); and
+    the litres delivered over the litres asked in all.
+
+    The flows are the controller's at that speed (a modulated plan scaled by speed / planned
+    speed within the nozzles' range at the pressure the speed allows; on/off valves as
+    planned), in litres per metre of row (flow / speed) against what the dose asks at the
+    planned speed."""
+    from orchardmap.prescription import scale_flows
+
+    sp = plan.sprayer
+    f = speed_m_s / sp.planned_speed_m_s
+    rate = plan.half_rate_l_min
+    if plan.dose != "on-off" and sp.valve.kind == "pwm":
+        rate = scale_flows(rate, f, sp.min_flow_l_min(), sp.column("flow_max_l_min"),
+                           sp.flow_scale_max, sp.below_min)
+    per_unit = max(1, int(round(unit_m / plan.cells.step_m)))
+    starts = np.arange(0, rate.shape[2], per_unit)
+    got = np.add.reduceat(rate / f, starts, axis=2)
+    asked = np.add.reduceat(plan.want_l_min, starts, axis=2)
+    vol = np.add.reduceat(plan.cells.volume_m3, starts, axis=2)
+    ok = (asked > 0) & (vol > 0)
+    return np.where(ok, got / np.where(ok, asked, 1.0), np.nan).ravel(), \
+        np.where(ok, vol, 0.0).ravel(), float(got[ok].sum() / asked[ok].sum()) if ok.any() \
+        else float("nan")
+
+
+def _within_pct(ratio: np.ndarray, vol: np.ndarray) -> float:
+    total = vol.sum()
+    inside = (ratio >= 0.8) & (ratio <= 1.2)
+    return float(100 * vol[inside].sum() / total) if total > 0 else float("nan")
+
+
+def _span(values: np.ndarray, digits: int = 2) -> str:
+    lo, hi = float(np.min(values)), float(np.max(values))
+    return f"{lo:.{digits}f}" if round(lo, digits) == round(hi, digits) else \
+        f"{lo:.{digits}f}–{hi:.{digits}f}"
+
+
+def dose_check(plan: Plan, unit_m: float = 1.0) -> dict:
+    """Can this sprayer deliver the plan's dose on this map's canopy? Figures and warnings.
+
+    From the map alone (the plan's cells, not a simulator's truth): per ``unit_m`` of row
+    (about a tree's side), alley half and nozzle band, the dose the plan's flows deliver
+    against the dose asked — the flow the dose asks for, ``60·v·h·d·k`` at the planned speed,
+    against the flow the valves and nozzles give (an on/off valve its full flow for any canopy;
+    a PWM valve within its range, scaled with the speed as the controller does). The figures,
+    each the share of the map's canopy volume in the bands: ``within_80_120_pct`` at the
+    planned speed and at every speed of a scan, ``meets_m_s`` the speeds around the planned one
+    at which at least :data:`DOSE_LINE_PCT` % is within 80–120 %, ``asks_above_max_pct`` /
+    ``asks_below_min_pct`` the canopy whose flow lies past the nozzles' largest / under their
+    least at the planned speed, ``canopy_above_bands_pct`` the map's canopy above the highest
+    band (no nozzle faces it). ``warnings``: one line each, with the figures, where the line
+    cannot be met (on/off valves under a modulated dose, nozzles too small or too large for the
+    canopy, a speed range narrower than :data:`SPEED_RANGE_M_S`, canopy out of the bands).
+    """
+    sp, cells = plan.sprayer, plan.cells
+    v_plan, k = sp.planned_speed_m_s, sp.dose_l_m3
+    h = sp.column("band_high_m") - sp.column("band_low_m")
+    fmax, fmin = sp.column("flow_max_l_min"), sp.min_flow_l_min()
+    pwm = sp.valve.kind == "pwm"
+    scan = {}
+    for v in _SPEED_SCAN_M_S + (v_plan,):
+        ratio, vol, _ = _unit_doses(plan, v, unit_m)
+        scan[round(float(v), 2)] = round(_within_pct(ratio, vol), 2)
+    ratio, vol, mean_ratio = _unit_doses(plan, v_plan, unit_m)
+    total = vol.sum()
+    within = scan[round(v_plan, 2)]
+    cv = cells.volume_m3
+    asked = plan.want_l_min
+    has = cv > 0
+    cv_tot = float(cv[has].sum())
+    above = float(cv[has & (asked > fmax)].sum() / cv_tot * 100) if cv_tot else 0.0
+    below = float(cv[has & (asked < fmin)].sum() / cv_tot * 100) if (cv_tot and pwm) else 0.0
+    d_map = float((cells.depth_m * cv)[has].sum() / cv_tot) if cv_tot else 0.0
+    d_full = fmax / (60.0 * v_plan * h * k)
+    d_least = fmin / (60.0 * v_plan * h * k)
+    met = [v for v in sorted(scan) if scan[v] >= DOSE_LINE_PCT]
+    lo_m = hi_m = None
+    if within >= DOSE_LINE_PCT:
+        speeds = sorted(scan)
+        i = speeds.index(round(v_plan, 2))
+        j0 = j1 = i
+        while j0 > 0 and scan[speeds[j0 - 1]] >= DOSE_LINE_PCT:
+            j0 -= 1
+        while j1 < len(speeds) - 1 and scan[speeds[j1 + 1]] >= DOSE_LINE_PCT:
+            j1 += 1
+        lo_m, hi_m = speeds[j0], speeds[j1]
+    canopy = cells.canopy_m3
+    above_bands = 100 * cells.above_bands_m3 / canopy if canopy > 0 else 0.0
+    below_bands = 100 * cells.below_bands_m3 / canopy if canopy > 0 else 0.0
+    v_lo, v_hi = SPEED_RANGE_M_S
+    at_lo, at_hi = (scan[min(scan, key=lambda s, t=t: abs(s - t))] for t in (v_lo, v_hi))
+    warnings = []
+    line = f"the line: ≥ {DOSE_LINE_PCT:g} % of the canopy within 80–120 % of {k:g} L/m³"
+    if not pwm:
+        warnings.append(
+            f"{sp.name}: on/off valves cannot follow the {plan.dose} dose. A nozzle sprays its "
+            f"full {_span(fmax)} L/min wherever its band holds canopy, which is {k:g} L/m³ at "
+            f"{v_plan:g} m/s only for canopy {_span(d_full)} m deep in its band; this map's "
+            f"canopy is {d_map:.2f} m deep on average. At {v_plan:g} m/s the plan doses "
+            f"{mean_ratio:.2f}× the target, {within:.1f} % of the canopy within 80–120 % "
+            f"({line}); at other speeds the dose changes as {v_plan:g} m/s ÷ speed "
+            f"({at_lo:.1f} % within at {v_lo:g} m/s). For this dose use a sprayer with PWM "
+            f"valves (the shipped tower-pwm or low-6), or prescribe --dose on-off.")
+    elif within < DOSE_LINE_PCT:
+        warnings.append(
+            f"{sp.name}, {plan.dose} dose at {v_plan:g} m/s: the plan doses {within:.1f} % of "
+            f"this map's canopy within 80–120 % ({line}; {mean_ratio:.2f}× the target on "
+            f"average): {above:.1f} % of the canopy asks for more than the nozzles' largest "
+            f"flow ({_span(fmax)} L/min: canopy deeper than {_span(d_full)} m), {below:.1f} % "
+            f"for less than their least ({_span(fmin)} L/min: shallower than "
+            f"{_span(d_least)} m). Nozzles sized for this canopy, or another planned speed, "
+            f"are needed to meet the dose.")
+    elif lo_m is not None and (lo_m > v_lo or hi_m < v_hi):
+        warnings.append(
+            f"{sp.name}, {plan.dose} dose: on this map the dose holds (≥ {DOSE_LINE_PCT:g} % "
+            f"of the canopy within 80–120 %) from {lo_m:g} to {hi_m:g} m/s only ({at_lo:.1f} % "
+            f"at {v_lo:g} m/s, {at_hi:.1f} % at {v_hi:g} m/s): past that the nozzles' range "
+            f"(with the boom pressure's) cannot follow the speed.")
+    if above_bands > 5.0:
+        warnings.append(
+            f"{sp.name}: {above_bands:.1f} % of this map's canopy lies above its highest band "
+            f"({float(sp.column('band_high_m').max()):g} m): no nozzle faces it and the dose "
+            f"figures leave it out.")
+    return {
+        "line_pct": DOSE_LINE_PCT, "unit_m": unit_m, "speed_m_s": v_plan,
+        "within_80_120_pct": within, "dose_ratio": round(mean_ratio, 3),
+        "under_80_pct": round(float(100 * vol[ratio < 0.8].sum() / total), 2) if total else None,
+        "over_120_pct": round(float(100 * vol[ratio > 1.2].sum() / total), 2) if total else None,
+        "asks_above_max_pct": round(above, 2), "asks_below_min_pct": round(below, 2),
+        "canopy_depth_m": round(d_map, 3),
+        "full_flow_depth_m": [round(float(x), 3) for x in d_full],
+        "least_flow_depth_m": [round(float(x), 3) for x in d_least],
+        "meets_m_s": [lo_m, hi_m] if lo_m is not None else None,
+        "within_80_120_pct_by_speed": {f"{v:g}": scan[v] for v in sorted(scan)},
+        "speeds_meeting_m_s": met,
+        "canopy_above_bands_pct": round(above_bands, 2),
+        "canopy_below_bands_pct": round(below_bands, 2),
+        "warnings": warnings,
+        "note": (f"from the map: per {unit_m:g} m of row, alley half and nozzle band, the "
+                 "plan's flows as the controller gives them at each speed against the flow "
+                 "the dose asks for; shares of the map's canopy volume in the bands"),
+    }
 
 
 def make_plan(vmap, sprayer: Sprayer, dose: str = "volume", *, directions=(1, -1),
@@ -528,7 +702,7 @@ def make_plan(vmap, sprayer: Sprayer, dose: str = "volume", *, directions=(1, -1
     if dose == "leaf-area" and ref_pad is None:
         finite = cells.pad[np.isfinite(cells.pad)]
         ref_pad = float(np.percentile(finite, 90)) if finite.size else 1.0
-    rate, on = _flows(sprayer, dose, cells, ref_pad)
+    rate, on, asked = _flows(sprayer, dose, cells, ref_pad)
     n_alleys, _, n_st, n_noz = rate.shape
     nd = len(directions)
     n_sec = sprayer.n_sections
@@ -539,7 +713,8 @@ def make_plan(vmap, sprayer: Sprayer, dose: str = "volume", *, directions=(1, -1
                 info={"ground": gsrc, "density": cells.density_source,
                       "observed": cells.observed_source, "reference_pad_m2_m3": ref_pad,
                       "min_canopy_m": min_canopy_m, "band_margin_m": margin,
-                      "unobserved_cells_pct": round(100 * float(1 - cells.observed.mean()), 3)})
+                      "unobserved_cells_pct": round(100 * float(1 - cells.observed.mean()), 3)},
+                want_l_min=asked)
     for d in range(nd):
         w = plan.window_index(d)
         halves = plan.section_half(d)
@@ -547,6 +722,8 @@ def make_plan(vmap, sprayer: Sprayer, dose: str = "volume", *, directions=(1, -1
             nz = si % n_noz
             out_rate[:, d, :, si] = rate[:, hv, w, nz]
             out_on[:, d, :, si] = on[:, hv, w, nz]
+    if asked is not None:
+        plan.dose_check = dose_check(plan)
     return plan
 
 

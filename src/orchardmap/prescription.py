@@ -30,7 +30,7 @@ import numpy as np
 
 from orchardmap.errors import InputError
 
-__all__ = ["Prescription"]
+__all__ = ["Prescription", "scale_flows"]
 
 _HEADING_TOL_DEG = 30.0
 _MIN_SPEED_M_S = 0.05
@@ -179,13 +179,8 @@ class Prescription:
         return np.clip(np.asarray(speed_m_s, np.float64) / self.v_plan, 1.0, self.flow_scale_max)
 
     def _scale(self, rate: np.ndarray, factor) -> np.ndarray:
-        g = np.clip(factor, 1.0, self.flow_scale_max)
-        fmax, fmin = self.fmax * g, self.fmin * g
-        q = np.minimum(rate * factor, fmax)
-        low = (q > 0) & (q < fmin)
-        if self.below_min == "min":
-            return np.where(low, fmin, q)
-        return np.where(low, 0.0, q)
+        return scale_flows(rate, factor, self.fmin, self.fmax, self.flow_scale_max,
+                           self.below_min)
 
     def _rates_one(self, lat: float, lon: float, hdg: float, v: float, hold_s: float
                    ) -> np.ndarray:
@@ -275,6 +270,21 @@ class Prescription:
         return cls(grid, meta)
 
 
+def scale_flows(rate_l_min, factor, fmin_l_min, fmax_l_min, flow_scale_max: float = 1.0,
+                below_min: str = "off") -> np.ndarray:
+    """A modulated plan's flows (L/min, ``(..., S)`` with the sections' ``fmin``/``fmax``
+    last) at ``factor`` = speed / planned speed: the same litres per m³ at any speed, within
+    the nozzles' range at the boom pressure that speed allows (it rises past the planned
+    speed, up to ``flow_scale_max``); under the least flow off, or the least flow."""
+    g = np.clip(factor, 1.0, flow_scale_max)
+    fmax, fmin = np.asarray(fmax_l_min) * g, np.asarray(fmin_l_min) * g
+    q = np.minimum(np.asarray(rate_l_min) * factor, fmax)
+    low = (q > 0) & (q < fmin)
+    if below_min == "min":
+        return np.where(low, fmin, q)
+    return np.where(low, 0.0, q)
+
+
 def prescription_meta(plan, vmap) -> dict:
     """The geometry and sprayer facts :class:`Prescription` needs, as JSON types."""
     sp = plan.sprayer
@@ -294,4 +304,5 @@ def prescription_meta(plan, vmap) -> dict:
         "flow_scale_max": sp.flow_scale_max,
         "sections": [f"{side} {n + 1}" for side in sp.sides for n in range(sp.n_nozzles)],
         "sprayer": sp.model_dump(mode="json"),
+        "dose_check": getattr(plan, "dose_check", None),
     }

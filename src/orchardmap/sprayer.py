@@ -24,9 +24,10 @@ A file (TOML)::
     flow_max_l_min = 1.2
 
 Every bad field is reported on its own line naming the field and the value given
-(:class:`~orchardmap.errors.ConfigError`). Two examples ship in ``orchardmap/data/sprayers``
-(:data:`EXAMPLES`): ``tower-airblast`` (4 m high-spindle trees) and ``low-6`` (6 nozzles a side,
-0.3–1.8 m); ``load_sprayer("low-6")`` reads one by name.
+(:class:`~orchardmap.errors.ConfigError`). Three examples ship in ``orchardmap/data/sprayers``
+(:data:`EXAMPLES`): ``tower-airblast`` (4 m high-spindle trees, on/off valves: the on-off dose),
+``tower-pwm`` (the same tower with PWM valves and nozzles sized along it for the volume dose)
+and ``low-6`` (6 nozzles a side, 0.3–1.8 m, PWM); ``load_sprayer("low-6")`` reads one by name.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ __all__ = ["EXAMPLES", "Nozzle", "Sprayer", "Valve", "load_sprayer"]
 
 EXAMPLES_DIR = Path(__file__).parent / "data" / "sprayers"
 EXAMPLES = {"tower-airblast": EXAMPLES_DIR / "tower-airblast.toml",
+            "tower-pwm": EXAMPLES_DIR / "tower-pwm.toml",
             "low-6": EXAMPLES_DIR / "low-6.toml"}
 """The shipped sprayer files by name."""
 

@@ -114,7 +114,11 @@ def _print(s: dict, report, cloud=None) -> None:
     rx = s.get("prescription")
     if rx:
         con.print(f"prescription ({rx['sprayer']}, {rx['dose']}): {f(rx['volume_l'])} L against "
-                  f"{f(rx['uniform_volume_l'])} L uniform, saving {f(rx['saving_pct'])} %")
+                  f"{f(rx['uniform_volume_l'])} L uniform, saving {f(rx['saving_pct'])} %"
+                  + (f"; dose check {f(rx['dose_within_80_120_pct'])} % of the canopy within "
+                     f"80-120 %" if rx.get("dose_within_80_120_pct") is not None else ""))
+        for msg in rx.get("dose_warnings") or []:
+            con.print(f"[yellow]warning: {msg}[/yellow]")
     tm = s["timing_s"]
     d = s.get("drive") or {}
     if d.get("rows"):

@@ -17,7 +17,7 @@ Examples:
 
   orchardmap prescribe map_0.10.parquet --sprayer low-6 --dose leaf-area --isoxml-version 3 -o rx/
 
-Doses: on-off (spray where the band holds canopy), volume (tree-row-volume: q = 60·v·h·d·k L/min, k = dose_l_m3 of the sprayer file, default 0.094), leaf-area (the volume dose scaled by plant area density; needs a map with ray counts). --sprayer takes a TOML/YAML file or a shipped example: tower-airblast, low-6.
+Doses: on-off (spray where the band holds canopy), volume (tree-row-volume: q = 60·v·h·d·k L/min, k = dose_l_m3 of the sprayer file, default 0.094), leaf-area (the volume dose scaled by plant area density; needs a map with ray counts). --sprayer takes a TOML/YAML file or a shipped example: tower-airblast (on/off valves: the on-off dose), tower-pwm, low-6. For the volume and leaf-area doses the plan is checked against the canopy of the map (per metre of row, side and nozzle band: the flow the valves and nozzles give against the flow the dose asks, at the planned speed and over a scan of speeds); where the sprayer cannot meet the dose line (>= 90 % of the canopy within 80-120 %) a warning gives the figures (summary.json "dose_check").
 
 Writes plan.parquet + plan.csv, TASKDATA/ (ISOXML v4.3 grid, one layer per nozzle section) + isoxml.zip, shapefile.zip (Rx/ folder), prescription.gpkg, summary.json, and report.html with a nozzle map per alley (station × nozzle height, per side). The controller lookup: orchardmap.prescription.Prescription.load("rx/").rates_at(lat, lon, heading_deg, speed_m_s).
 """
@@ -32,7 +32,7 @@ def register(app: typer.Typer) -> None:
 def prescribe_cmd(
     map_path: Path = typer.Argument(..., metavar="MAP", help="Voxel map (.parquet) from build."),
     sprayer: str = typer.Option(..., "--sprayer", help="Sprayer file (TOML/YAML) or a shipped "
-                                "example name (tower-airblast, low-6)."),
+                                "example name (tower-airblast, tower-pwm, low-6)."),
     dose: str = typer.Option("volume", "--dose", help="on-off | volume | leaf-area"),
     outdir: Path = typer.Option(Path("rx"), "-o", "--output", help="Output folder."),
     direction: str = typer.Option("both", "--direction", help="up (along the row bearing) | "
@@ -60,6 +60,9 @@ def prescribe_cmd(
                         directions=_DIRECTIONS[direction], isoxml_version=isoxml_version,
                         grid_m=grid_m, min_canopy_m=min_canopy,
                         antenna_height_m=antenna_height, report=report)
+        check = doc.get("dose_check") or {}
+        for msg in check.get("warnings", []):
+            typer.secho(f"warning: {msg}", fg=typer.colors.YELLOW, err=True)
         if as_json:
             typer.echo(json.dumps(doc, indent=2))
             return
@@ -70,6 +73,13 @@ def prescribe_cmd(
                    f"{doc['uniform_volume_l']:.2f} L: saving {doc['saving_pct']:.1f} %")
         typer.echo(f"canopy under an on command: {doc['canopy_covered_pct']:.2f} %; volume into "
                    f"cells without canopy: {doc['volume_into_empty_pct']:.2f} %")
+        if check:
+            meets = check.get("meets_m_s")
+            typer.echo(f"dose check (map): {check['within_80_120_pct']:.1f} % of the canopy "
+                       f"within 80-120 % of the dose at {check['speed_m_s']:g} m/s "
+                       f"({check['dose_ratio']:.2f}x the target in all); "
+                       + (f"met from {meets[0]:g} to {meets[1]:g} m/s" if meets else
+                          f"not met (the line: >= {check['line_pct']:g} %)"))
         for key in ("ground", "density", "observed"):
             if doc["sources"].get(key):
                 typer.echo(f"{key}: {doc['sources'][key]}")

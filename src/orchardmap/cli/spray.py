@@ -161,6 +161,9 @@ def _spray_loop(rx_dir, gnss, valves, baud, valve_format, rate_hz, log_path, hol
         colour = typer.colors.YELLOW if level == "warning" else None
         printer.put(f"{'warning' if level == 'warning' else 'info'}: {message}", colour)
 
+    # the prescription's own check: a sprayer that cannot deliver its dose on this canopy
+    for msg in (rx.meta.get("dose_check") or {}).get("warnings", []):
+        event("warning", f"prescription: {msg}")
     feed = ReceiverFeed(on_event=event)
     ctrl = Controller(rx, rate_hz=rate_hz, hold_s=hold_s, min_speed_m_s=min_speed,
                       jump_m=jump_m, on_event=event)

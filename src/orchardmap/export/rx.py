@@ -141,6 +141,8 @@ def summary(plan, vmap) -> dict:
         "per_alley": per_alley, "sources": dict(plan.info),
         "planned_speed_m_s": sp.planned_speed_m_s, "latency_s": sp.latency_s,
         "lead_m": round(sp.planned_speed_m_s * sp.latency_s, 3),
+        # can the sprayer deliver the dose on this canopy (prescribe.dose_check; None on-off)
+        "dose_check": plan.dose_check,
     }
 
 
