@@ -84,3 +84,17 @@ def test_canopy_above_the_bands_and_the_cli_warning(vmap, tmp_path):
     # the on-off dose has nothing to check
     assert make_plan(vmap, load_sprayer("tower-airblast"), "on-off").dose_check is None
     assert set(EXAMPLES) == {"tower-airblast", "tower-pwm", "low-6"}
+
+
+def test_controller_warns_once_per_speed_outside_the_checked_range(vmap):
+    from orchardmap.spray.controller import Controller
+
+    rx = Prescription.from_plan(make_plan(vmap, load_sprayer("tower-pwm"), "volume"), vmap)
+    rx.meta["dose_check"] = dict(rx.meta["dose_check"], meets_m_s=[0.9, 2.5])
+    events = []
+    ctrl = Controller(rx, on_event=lambda level, msg: events.append((level, msg)))
+    for v in (1.2, 0.8, 0.7, 0.88, 1.0, 2.6, 2.7):
+        ctrl._check_dose_speed(v)
+    assert [lv for lv, _ in events] == ["warning", "info", "warning"]
+    assert events[0][1].startswith("speed 0.80 m/s: the nozzles hold the dose from 0.9 to 2.5")
+    assert "% of the map's canopy within 80–120 % at 0.8 m/s" in events[0][1]

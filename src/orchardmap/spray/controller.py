@@ -182,6 +182,13 @@ class Controller:
             raise ValueError(f"safe_l_min needs {n} flows, got {safe.shape}")
         self._safe = safe
         self.period_s = 1.0 / float(self.rate_hz)
+        # the speeds at which the prescription's check found the dose met (None: not checked,
+        # or not met at any speed, which the start of `spray` already warns about)
+        check = (getattr(self.rx, "meta", None) or {}).get("dose_check") or {}
+        meets = check.get("meets_m_s")
+        self._dose_m_s = (float(meets[0]), float(meets[1])) if meets else None
+        self._dose_by_speed = check.get("within_80_120_pct_by_speed") or {}
+        self._dose_out = False
 
     # ------------------------------------------------------------------ conditions
     def _flag(self, name: str, active: bool, message: str = "") -> None:
@@ -275,10 +282,27 @@ class Controller:
         else:
             cmd.flow_l_min = self._held_flows(cmd.heading_deg, cmd.speed_m_s)
         cmd.on = bool(np.any(cmd.flow_l_min > 0.0))
+        if self._dose_m_s is not None and cmd.on:
+            self._check_dose_speed(cmd.speed_m_s)
         if not cmd.on and not cmd.reason:
             cmd.reason = "plan"
         self.counts[cmd.reason or "plan"] += 0 if cmd.on else 1
         return cmd
+
+    def _check_dose_speed(self, v: float) -> None:
+        """Once per excursion (0.05 m/s past the range, back when inside it): spraying at a
+        speed at which the prescription's nozzles cannot hold the dose."""
+        lo, hi = self._dose_m_s
+        if not self._dose_out and (v < lo - 0.05 or v > hi + 0.05):
+            self._dose_out = True
+            near = min(self._dose_by_speed, key=lambda k: abs(float(k) - v), default=None)
+            got = (f" ({self._dose_by_speed[near]:.1f} % of the map's canopy within 80–120 % "
+                   f"at {near} m/s)") if near is not None else ""
+            self.on_event("warning", f"speed {v:.2f} m/s: the nozzles hold the dose from "
+                          f"{lo:g} to {hi:g} m/s only{got}")
+        elif self._dose_out and lo <= v <= hi:
+            self._dose_out = False
+            self.on_event("info", f"speed {v:.2f} m/s: back where the nozzles hold the dose")
 
     def _held_flows(self, heading_deg: float, v: float) -> np.ndarray:
         """Flows for the canopy the nozzles pass while this command is held (one period): the
