@@ -71,7 +71,8 @@ def simulate_spray(rx_dir, sim_dir, *, speeds: str = "constant", alleys: int | N
         loop_s = score_drive(drive, loop_q, rx, truth, canopy=canopy, fault_s=fault)
         plan_s = score_drive(drive, ref_q, rx, truth, canopy=canopy, fault_s=fault)
         # the loop against the plan, unit by unit (what the loop alone changes)
-        ratio = loop_s["_unit_dose"] / plan_s["_unit_dose"]
+        with np.errstate(invalid="ignore", divide="ignore"):  # units the plan left undosed
+            ratio = loop_s["_unit_dose"] / plan_s["_unit_dose"]
         vol = loop_s["_unit_volume"]
         ok_u = np.isfinite(ratio) & ~loop_s["_unit_fault"]
         loop_vs_plan = {
