@@ -638,10 +638,15 @@ def dose_check(plan: Plan, unit_m: float = 1.0) -> dict:
     elif lo_m is not None and (lo_m > v_lo or hi_m < v_hi):
         warnings.append(
             f"{sp.name}, {plan.dose} dose: on this map the dose holds (≥ {DOSE_LINE_PCT:g} % "
-            f"of the canopy within 80–120 %) from {lo_m:g} to {hi_m:g} m/s"
-            f"{' or more' if hi_m >= _SPEED_SCAN_M_S[-1] else ''} only ({at_lo:.1f} % at "
-            f"{v_lo:g} m/s, {at_hi:.1f} % at {v_hi:g} m/s): outside that the nozzles' flow "
-            f"range (with the boom pressure's) cannot follow the speed.")
+            f"of the canopy within 80–120 %) "
+            + (f"from {lo_m:g} m/s up" if hi_m >= _SPEED_SCAN_M_S[-1] else
+               f"from {lo_m:g} to {hi_m:g} m/s") + f" only ({at_lo:.1f} % at "
+            f"{v_lo:g} m/s, {at_hi:.1f} % at {v_hi:g} m/s): "
+            + "; ".join(([f"slower, the nozzles' least flow ({_span(fmin)} L/min) is more than "
+                          "thin canopy asks"] if lo_m > v_lo else [])
+                        + ([f"faster, their largest flow (×{sp.flow_scale_max:.2f} at most with "
+                            "the boom pressure) is less than deep canopy asks"]
+                           if hi_m < v_hi else [])) + ".")
     if above_bands > 5.0:
         warnings.append(
             f"{sp.name}: {above_bands:.1f} % of this map's canopy lies above its highest band "
