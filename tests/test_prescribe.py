@@ -593,3 +593,29 @@ def test_unobserved_canopy_sprayed_at_uniform_rate(low6):
     w2 = int((TREES_Y[2] - c.y0_m) // c.step_m)
     vol = make_plan(m, low6, "volume")
     np.testing.assert_allclose(plan.half_rate_l_min[0, 0, w2], vol.half_rate_l_min[0, 0, w2])
+
+
+def test_depth_of_a_narrowing_crown_top_counts_each_layer_full():
+    """Above 2.8 m the crowns narrow by a voxel a layer (a stepped dome); the points fill each
+    voxel 2 cm short of its bottom and top. Each layer's outermost voxel has no voxel over it
+    though the crown goes on above, further in: the layer is still filled through its top,
+    so the band's depth is the mean of its layers' extents (0.55 … 0.15 m: 0.35 m). The old
+    rule cut those voxels at their highest point (0.08 of 0.1 m: 0.28 m)."""
+    m = synthetic_map()
+    zag = m.k * V - GROUND_Z  # voxel bottom above the ground
+    x = (m.i + 0.5) * V
+    dx = np.abs(x - np.asarray(ROWS_X)[np.argmin(np.abs(x[:, None] - np.asarray(ROWS_X)), 1)])
+    layer = np.round((zag - 2.8) / V).astype(int)
+    width = np.where(zag >= 3.3 - 1e-9, 0.05, 0.55 - V * layer)  # centre extent kept
+    keep = (zag < 2.8 - 1e-9) | (dx <= width + 1e-9)
+    sel = np.flatnonzero(keep)
+    m2 = VoxelMap(V, m.i[sel], m.j[sel], m.k[sel], m.count[sel], m.mean_intensity[sel],
+                  m.frames[sel], m.passes[sel], m.z_min_m[sel] + 0.02, m.z_max_m[sel] - 0.02,
+                  origin=m.origin, row_angle_deg=m.row_angle_deg, build_summary=m.build_summary)
+    sp = load_sprayer("tower-pwm")
+    lo = sp.column("band_low_m")
+    n = int(np.flatnonzero(np.isclose(lo, 2.8))[0])
+    c = make_plan(m2, sp, "volume").cells
+    w = int((TREES_Y[2] - c.y0_m) // c.step_m)
+    np.testing.assert_allclose(c.depth_m[0, :, w, n], 0.35, atol=1e-6)
+    np.testing.assert_allclose(c.depth_m[0, :, w, n - 1], 0.55, atol=1e-6)  # the full box

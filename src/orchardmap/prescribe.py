@@ -9,8 +9,9 @@ above the ground comes from the map alone:
 - its *depth* ``d``: the envelope of the canopy from the row centre towards the alley, averaged
   over the band's layers and the step's slices (m). The envelope of a layer ends at the centre
   of its outermost voxel (the canopy's surface lies somewhere inside it); a layer counts the
-  part of the band its canopy fills, which at a crown's base or top (no occupied voxel below or
-  above) ends at the voxel's lowest or highest point (``z_min_m``/``z_max_m``);
+  part of the band its canopy fills: the whole layer, except at the crown's base or top in
+  that slice (no canopy in the layer below or above, anywhere across the half), where it ends
+  at the voxel's lowest or highest point (``z_min_m``/``z_max_m``);
 - its *volume*: occupied voxel volume in the cell (m³), for the coverage and waste figures;
 - its *density*: the mean plant-area density of the cell's voxels (``leaf-area`` dose only).
 
@@ -274,7 +275,7 @@ def canopy_cells(vmap, block: Block, sprayer: Sprayer, ground, *,
     pad_sel = None if pad_all is None else pad_all[sel]
     zs = zag[sel]
     p_lo, p_hi = _point_heights(vmap, sel, zs, v)
-    f_lo, f_hi = _filled_heights(vmap, sel, zs, v, p_lo, p_hi)
+    f_lo, f_hi = _filled_heights((a * 2 + h) * n_j + jsel, k, zs, v, p_lo, p_hi)
     for n in range(n_noz):  # a handful of nozzles; every voxel of the band at once
         # a voxel is in a band where its points are: voxels straddle band edges, and at a
         # crown's base or top the points often fill only part of the outer voxel
@@ -335,30 +336,33 @@ def canopy_cells(vmap, block: Block, sprayer: Sprayer, ground, *,
                  below_bands_m3=float(np.count_nonzero(p_hi <= lo.min()) * vox))
 
 
-def _filled_heights(vmap, sel: np.ndarray, zag_centre: np.ndarray, v: float,
+def _filled_heights(cell: np.ndarray, k: np.ndarray, zag_centre: np.ndarray, v: float,
                     p_lo: np.ndarray, p_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Bottom and top of the canopy inside each selected voxel above the ground (m).
 
-    Where the voxel above (below) is occupied too, the canopy goes on through the voxel's top
-    (bottom); where it is not, the voxel is the crown's top (base) in its column and the
-    canopy ends at its highest (lowest) point. (Inside a crown the points' own span is a little
-    short of the voxel: the extremes of a few dozen points, not the foliage's.)
+    ``cell`` (P,): the voxel's (alley, half, slice) index, ``k`` (P,) its layer. Where the
+    slice's canopy goes on in the layer above (below), anywhere across the half, the voxel's
+    layer is filled through its top (bottom); where it does not, the layer is the crown's top
+    (base) in that slice and the canopy ends at the voxel's highest (lowest) point.
+
+    The layer, not the voxel's own column, decides: above its widest level a crown narrows,
+    so the outermost voxel of each layer (the one the envelope takes) has no voxel over it
+    though the crown goes on above, further in. Cutting that voxel at its highest point took
+    a quarter to a half of the depth off the crown's upper layers (the envelope's volume
+    0.84, 0.74, 0.60 of the true canopy in the demo's three top bands); per layer, the
+    envelope is the midpoint rule of the crown's section across the row.
     """
-    i = vmap.i.astype(np.int64)
-    j = vmap.j.astype(np.int64)
-    k = vmap.k.astype(np.int64)
-    if i.size == 0:
+    if cell.size == 0:
         return p_lo, p_hi
-    n_k = int(k.max() - k.min()) + 3  # a free layer above and below: no wrap to the next column
-    n_jj = int(j.max() - j.min()) + 1
-    key = ((i - i.min()) * n_jj + (j - j.min())) * n_k + (k - k.min() + 1)
-    ks = np.sort(key)
+    n_k = int(k.max()) + 3  # a free layer above and below: no wrap to the next slice
+    key = cell.astype(np.int64) * n_k + (k.astype(np.int64) + 1)
+    ks = np.unique(key)
 
     def has(q):
         pos = np.clip(np.searchsorted(ks, q), 0, ks.size - 1)
         return ks[pos] == q
 
-    above, below = has(key[sel] + 1), has(key[sel] - 1)
+    above, below = has(key + 1), has(key - 1)
     return (np.where(below, zag_centre - v / 2, p_lo),
             np.where(above, zag_centre + v / 2, p_hi))
 
