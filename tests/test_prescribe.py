@@ -619,3 +619,44 @@ def test_depth_of_a_narrowing_crown_top_counts_each_layer_full():
     w = int((TREES_Y[2] - c.y0_m) // c.step_m)
     np.testing.assert_allclose(c.depth_m[0, :, w, n], 0.35, atol=1e-6)
     np.testing.assert_allclose(c.depth_m[0, :, w, n - 1], 0.55, atol=1e-6)  # the full box
+
+
+def _subset(m: VoxelMap, keep: np.ndarray) -> VoxelMap:
+    s = np.flatnonzero(keep)
+    return VoxelMap(V, m.i[s], m.j[s], m.k[s], m.count[s], m.mean_intensity[s], m.frames[s],
+                    m.passes[s], m.z_min_m[s], m.z_max_m[s], origin=m.origin,
+                    row_angle_deg=m.row_angle_deg, build_summary=m.build_summary)
+
+
+def test_row_lines_from_the_crowns_extent_off_the_voxel_grid_and_seen_from_one_side():
+    """Row 1's crowns reach one voxel further east in their lower half (their extent's
+    midpoint 0.025 m east of the row, a median of voxel centres lands on the grid); rows 0
+    and 2, seen from the block's alleys only, lack the two voxel columns of their far side
+    (the midpoint would be 0.1 m towards the alley): their line is their seen edge, the inner
+    row's half-width in."""
+    from orchardmap.prescribe import fit_block, ground_model
+
+    m = synthetic_map()
+    x = (m.i + 0.5) * V
+    far0 = (np.abs(x - ROWS_X[0]) < 1.0) & (x < ROWS_X[0] - 0.35)
+    far2 = (np.abs(x - ROWS_X[2]) < 1.0) & (x > ROWS_X[2] + 0.35)
+    m = _subset(m, ~(far0 | far2))
+    # row 1: one more voxel column at +0.65 m in the lower half of the crowns' layers
+    one = np.abs((m.i + 0.5) * V - ROWS_X[1] - 0.55) < 1e-6
+    k_mid = (m.k.min() + m.k.max()) / 2
+    add = np.flatnonzero(one & (m.k < k_mid))
+    grown = VoxelMap(V, np.r_[m.i, m.i[add] + 1], np.r_[m.j, m.j[add]], np.r_[m.k, m.k[add]],
+                     np.r_[m.count, m.count[add]], np.r_[m.mean_intensity, m.mean_intensity[add]],
+                     np.r_[m.frames, m.frames[add]], np.r_[m.passes, m.passes[add]],
+                     np.r_[m.z_min_m, m.z_min_m[add]], np.r_[m.z_max_m, m.z_max_m[add]],
+                     origin=m.origin, row_angle_deg=m.row_angle_deg,
+                     build_summary=m.build_summary)
+    g, _ = ground_model(grown)
+    rows = fit_block(grown, g).rows_x_m
+    n_low = np.unique(m.k[m.k < k_mid]).size / np.unique(m.k).size
+    np.testing.assert_allclose(rows[1], ROWS_X[1] + 0.05 * n_low, atol=1e-9)
+    # the inner row's half-width per layer is 0.55 m, 0.6 m in its lower half; the outer rows'
+    # seen edge is 0.55 m out: their lines 0.05 m off the row in the lower half, none above
+    # (the old median of voxel centres: 0.1 m towards the alley)
+    np.testing.assert_allclose(rows[[0, 2]], np.array([ROWS_X[0], ROWS_X[2]])
+                               + np.array([-1, 1]) * 0.05 * n_low, atol=1e-9)

@@ -135,7 +135,8 @@ def _path_plane(vmap, antenna_height_m: float):
 
 def fit_block(vmap, ground, *, min_canopy_m: float = 0.5, gap_m: float = 1.0) -> Block:
     """Rows from the canopy's voxels: clusters of occupied x columns separated by ≥ ``gap_m``
-    of empty ones; each row's centre line is its voxels' median x (the rows run along y).
+    of empty ones; each row's centre line from its crowns' extent across the row
+    (:func:`_row_lines`; the rows run along y).
 
     Raises
     ------
@@ -156,8 +157,66 @@ def fit_block(vmap, ground, *, min_canopy_m: float = 0.5, gap_m: float = 1.0) ->
     if rows.size < 2:
         raise InputError(f"found {rows.size} tree row(s) in the map; a prescription needs two "
                          f"or more (an alley between them)")
+    zl = np.floor((z - ground(x, y)) / v).astype(np.int64)
+    rows = _row_lines(x[canopy], vmap.j[canopy].astype(np.int64), zl[canopy], rows, v)
     yc = y[canopy]
     return Block(rows, float(yc.min() - v / 2), float(yc.max() + v / 2))
+
+
+def _row_lines(x: np.ndarray, j: np.ndarray, layer: np.ndarray, rough_x_m: np.ndarray,
+               v: float, one_sided_m: float | None = None) -> np.ndarray:
+    """Each row's centre line (x, m) from its canopy voxels' extent across the row.
+
+    ``x`` (P,) voxel centres (m), ``j`` (P,) their slice along the row, ``layer`` (P,) their
+    0.1 m layer above the ground, ``rough_x_m`` (R,) the rows' first estimate (the voxels'
+    median x). Per slice and layer the crown spans ``lo``…``hi`` (outermost voxel centres);
+    the line is the mean of ``(lo + hi) / 2``, a continuous estimate (a median of voxel
+    centres sits on the voxel grid, up to half a voxel off).
+
+    A row the drive saw from one side only (the block's first or last row when the alley
+    outside it was not driven: its crowns narrower than the inner rows' by more than
+    ``one_sided_m``, default half a voxel, their far side in their own shadow) takes its line from
+    its seen edge, one crown half-width in (the inner rows' mean half-width of the same layer).
+    The depth the sprayer doses is measured from the line: on the demo, the outer rows' lines
+    from the midpoint were 6–8 cm towards the alley, a quarter of the depth at the crown's top.
+    """
+    one_sided_m = v / 2.0 if one_sided_m is None else one_sided_m
+    n = rough_x_m.size
+    bounds = (rough_x_m[1:] + rough_x_m[:-1]) / 2.0
+    r = np.searchsorted(bounds, x)
+    spacing = float(np.median(np.diff(rough_x_m)))
+    near = np.abs(x - rough_x_m[r]) <= spacing / 2.0
+    r, x, j, layer = r[near], x[near], j[near], layer[near]
+    key = (r * (int(j.max() - j.min()) + 1) + (j - j.min())) * (int(layer.max() - layer.min()) + 1
+                                                                ) + (layer - layer.min())
+    order = np.lexsort((x, key))
+    ks = key[order]
+    start = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    lo = x[order][start]
+    hi = x[order][np.r_[start[1:], ks.size] - 1]
+    row_of, lay_of = r[order][start], layer[order][start]
+    lines = rough_x_m.astype(np.float64).copy()
+    width = np.full(n, np.nan)
+    for q in range(n):
+        m = row_of == q
+        if m.any():
+            lines[q] = float(np.mean((lo[m] + hi[m]) / 2.0))
+            width[q] = float(np.mean(hi[m] - lo[m]))
+    if n < 3:
+        return lines
+    inner = (row_of > 0) & (row_of < n - 1)
+    lays = np.unique(lay_of[inner])
+    half_w = np.bincount(np.searchsorted(lays, lay_of[inner]),
+                         weights=(hi[inner] - lo[inner]) / 2.0, minlength=lays.size) / np.maximum(
+        np.bincount(np.searchsorted(lays, lay_of[inner]), minlength=lays.size), 1)
+    inner_w = float(np.nanmedian(width[1:-1]))
+    for q, seen_hi in ((0, True), (n - 1, False)):
+        m = (row_of == q) & np.isin(lay_of, lays)
+        if not m.any() or not width[q] < inner_w - one_sided_m:
+            continue
+        hw = half_w[np.searchsorted(lays, lay_of[m])]
+        lines[q] = float(np.mean(hi[m] - hw)) if seen_hi else float(np.mean(lo[m] + hw))
+    return lines
 
 
 @dataclass
