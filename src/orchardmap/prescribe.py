@@ -147,7 +147,8 @@ def fit_block(vmap, ground, *, min_canopy_m: float = 0.5, gap_m: float = 1.0) ->
     x = (vmap.i.astype(np.float64) + 0.5) * v
     y = (vmap.j.astype(np.float64) + 0.5) * v
     z = (vmap.k.astype(np.float64) + 0.5) * v
-    canopy = z - ground(x, y) >= min_canopy_m
+    zag = z - ground(x, y)
+    canopy = zag >= min_canopy_m
     if not canopy.any():
         raise InputError(f"the map holds no canopy {min_canopy_m} m or more above the ground")
     xc = np.sort(x[canopy])
@@ -157,8 +158,8 @@ def fit_block(vmap, ground, *, min_canopy_m: float = 0.5, gap_m: float = 1.0) ->
     if rows.size < 2:
         raise InputError(f"found {rows.size} tree row(s) in the map; a prescription needs two "
                          f"or more (an alley between them)")
-    zl = np.floor((z - ground(x, y)) / v).astype(np.int64)
-    rows = _row_lines(x[canopy], vmap.j[canopy].astype(np.int64), zl[canopy], rows, v)
+    layer = np.floor(zag[canopy] / v).astype(np.int64)
+    rows = _row_lines(x[canopy], vmap.j[canopy].astype(np.int64), layer, rows, v)
     yc = y[canopy]
     return Block(rows, float(yc.min() - v / 2), float(yc.max() + v / 2))
 
@@ -209,6 +210,8 @@ def _row_lines(x: np.ndarray, j: np.ndarray, layer: np.ndarray, rough_x_m: np.nd
     half_w = np.bincount(np.searchsorted(lays, lay_of[inner]),
                          weights=(hi[inner] - lo[inner]) / 2.0, minlength=lays.size) / np.maximum(
         np.bincount(np.searchsorted(lays, lay_of[inner]), minlength=lays.size), 1)
+    if np.isnan(width[1:-1]).all():
+        return lines
     inner_w = float(np.nanmedian(width[1:-1]))
     for q, seen_hi in ((0, True), (n - 1, False)):
         m = (row_of == q) & np.isin(lay_of, lays)
