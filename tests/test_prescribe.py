@@ -651,7 +651,7 @@ def test_row_lines_from_the_crowns_extent_off_the_voxel_grid_and_seen_from_one_s
                      np.r_[m.z_min_m, m.z_min_m[add]], np.r_[m.z_max_m, m.z_max_m[add]],
                      origin=m.origin, row_angle_deg=m.row_angle_deg,
                      build_summary=m.build_summary)
-    g, _ = ground_model(grown)
+    g, _, _ = ground_model(grown)
     rows = fit_block(grown, g).rows_x_m
     n_low = np.unique(m.k[m.k < k_mid]).size / np.unique(m.k).size
     np.testing.assert_allclose(rows[1], ROWS_X[1] + 0.05 * n_low, atol=1e-9)
@@ -660,3 +660,50 @@ def test_row_lines_from_the_crowns_extent_off_the_voxel_grid_and_seen_from_one_s
     # (the old median of voxel centres: 0.1 m towards the alley)
     np.testing.assert_allclose(rows[[0, 2]], np.array([ROWS_X[0], ROWS_X[2]])
                                + np.array([-1, 1]) * 0.05 * n_low, atol=1e-9)
+
+
+def _grass_map(grass_m: float) -> VoxelMap:
+    """The synthetic map with a terrain grid from ground returns on a sward ``grass_m`` over
+    the soil (at ``GROUND_Z``) and the antenna path of a vehicle driving the two alleys with
+    its antenna 2 m over the soil."""
+    from orchardmap.terrain import TerrainAccumulator
+
+    m = synthetic_map()
+    gx, gy = np.meshgrid(np.arange(-3.0, 12.0, 0.1), np.arange(-3.0, 14.0, 0.1), indexing="ij")
+    acc = TerrainAccumulator()
+    acc.add(np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, GROUND_Z + grass_m)]))
+    m.terrain = acc.finish()
+    y = np.arange(-1.0, 12.0, 0.5)
+    m.build_summary = dict(m.build_summary, path={
+        "every_s": 0.5, "x_m": np.repeat([2.25, 6.75], y.size).tolist(),
+        "y_m": np.tile(y, 2).tolist(), "z_m": np.full(2 * y.size, GROUND_Z + 2.0).tolist()})
+    return m
+
+
+def test_ground_lowered_from_the_grass_top_to_the_soil_under_the_wheels(low6):
+    """The terrain grid is the grass top (5 cm over the soil); the antenna path less its 2 m
+    is the soil: the plan's bands stand on the soil, as the plane-ground map's do (band
+    0.75-1.05 m holds canopy from the crown base at 0.8 m). On the grass top the crown base
+    would be 0.75 m up and the band full."""
+    from orchardmap.prescribe import ground_model
+
+    m = _grass_map(0.05)
+    g, desc, rec = ground_model(m)
+    assert rec["samples"] == 52 and rec["warning"] is None
+    grid = m.ground_z_at(np.array([2.25]), np.array([5.0]))[0]
+    np.testing.assert_allclose(rec["offset_m"], grid - GROUND_Z, atol=1e-12)
+    assert 0.04 <= rec["offset_m"] <= 0.06
+    np.testing.assert_allclose(g(np.array([2.25, 4.5]), np.array([5.0, 3.0])), GROUND_Z,
+                               atol=1e-9)
+    assert desc.startswith("the map's terrain grid lowered by ")
+    sp = low6.model_copy(update={"band_margin_m": 0.0})
+    plan = make_plan(m, sp, "volume")
+    c = plan.cells
+    w = int((TREES_Y[2] - c.y0_m) // c.step_m)
+    depth = CROWN["half_x"] - V / 2
+    np.testing.assert_allclose(c.depth_m[0, :, w, 2], depth * 0.25 / 0.3, atol=1e-6)
+    assert plan.info["ground_offset_m"] == round(rec["offset_m"], 4)
+    # an antenna height that puts the wheels 0.95 m under the grid: warned, grid kept
+    g3, desc3, rec3 = ground_model(m, antenna_height_m=3.0)
+    assert rec3["offset_m"] == 0.0 and "outside 0-30 cm" in rec3["warning"]
+    np.testing.assert_allclose(g3(np.array([2.25]), np.array([5.0])), grid, atol=1e-12)

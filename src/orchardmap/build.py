@@ -31,7 +31,7 @@ from orchardmap import __version__
 from orchardmap.attitude import AttitudeSmoother, attitude_from_plane, expected_ground_normal_lidar
 from orchardmap.config import BuildConfig
 from orchardmap.errors import InputError, NoFixError, TimeRangeError
-from orchardmap.geo.frames import frame_definitions, mount_rotation
+from orchardmap.geo.frames import enu2row, frame_definitions, mount_rotation
 from orchardmap.geo.rowangle import (
     RowAngle,
     axial_difference_deg,
@@ -340,6 +340,21 @@ class Geometry:
     lever_arm_m: np.ndarray
     expected_normal: np.ndarray
     row_alternative: RowAngle | None = None
+
+
+def antenna_path_summary(traj: Trajectory, row_angle_deg: float, every_s: float = 0.5) -> dict:
+    """The RTK antenna's path in the map's row frame, one fixed epoch per ``every_s``:
+    ``x_m``, ``y_m``, ``z_m`` (lists, cm rounded; z = 0 at the first fix). The mapping
+    vehicle's wheels stand on the soil an antenna height below it, which ``prescribe`` sets
+    against the terrain grid (the top of the ground returns: the grass)."""
+    t = np.asarray(traj.time_s, np.float64)
+    if t.size == 0:
+        return {"every_s": every_s, "x_m": [], "y_m": [], "z_m": []}
+    _, first = np.unique(np.floor((t - t[0]) / every_s), return_index=True)
+    e, n, u = np.asarray(traj.enu_m, np.float64)[first].T
+    x, y, z = enu2row(e, n, u, row_angle_deg)
+    return {"every_s": every_s, **{k: np.round(np.asarray(a, np.float64), 2).tolist()
+                                   for k, a in (("x_m", x), ("y_m", y), ("z_m", z))}}
 
 
 def make_trajectory(track, cfg: BuildConfig) -> Trajectory:
@@ -1594,6 +1609,7 @@ def accumulate_drive(
         "row_angle_deg": row_angle,
         "origin": {"lat": traj.origin[0], "lon": traj.origin[1], "h": traj.origin[2]},
         "passes": passes.summary(),
+        "path": antenna_path_summary(traj, row_angle),
         "gnss": dict(traj.stats, heading_source=traj.heading_source),
         "lidar_time_range_s": [float(x) for x in lidar_range]
         if np.isfinite(lidar_range[0])

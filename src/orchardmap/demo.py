@@ -188,7 +188,8 @@ def run_demo(
         if report_dir is not None:
             figs = pool.submit(_timed, draw_map_figures, report_dir, paths[0.25], trees_csv,
                                maps=maps, scan_path=scan, truth_dir=sim_dir)
-        rx_job = pool.submit(_timed, _prescribe, paths[0.1], out / "rx", report)
+        rx_job = pool.submit(_timed, _prescribe, paths[0.1], out / "rx", report,
+                             _antenna_height_m(sim_dir))
 
         def predrawn():
             d, side_cpu["evaluate_and_report"] = figs.result()
@@ -250,9 +251,23 @@ def _timed(fn, *args, **kwargs):
 SPRAYER = "tower-pwm"
 
 
-def _prescribe(map_path, rx_dir, report: bool) -> dict:
+def _prescribe(map_path, rx_dir, report: bool, antenna_height_m: float = 2.0) -> dict:
     """The demo's last step: the tower sprayer's volume prescription from the 0.1 m map (its
-    nozzle maps drawn when ``report``, for the report)."""
+    nozzle maps drawn when ``report``, for the report), with the simulated vehicle's antenna
+    height over the soil."""
     from orchardmap.prescribe import prescribe
 
-    return prescribe(map_path, SPRAYER, rx_dir, dose="volume", report=report)
+    return prescribe(map_path, SPRAYER, rx_dir, dose="volume", report=report,
+                     antenna_height_m=antenna_height_m)
+
+
+def _antenna_height_m(sim_dir) -> float:
+    """The simulated vehicle's antenna height over the soil (m), from the drive's truth.json
+    (the simulator's default when the file does not say)."""
+    from orchardmap.simulate.vehicle import VehicleParams
+
+    try:
+        doc = json.loads((Path(sim_dir) / "truth.json").read_text())
+        return float(doc["config"]["vehicle"]["antenna_height_m"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return float(VehicleParams().antenna_height_m)

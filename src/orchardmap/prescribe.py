@@ -84,18 +84,30 @@ class Block:
         return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
 
 
+#: the plausible height of the ground cover over the soil (m): the terrain grid under the
+#: mapping vehicle's path less its wheels' level; outside it the grid is used as it is
+GRASS_RANGE_M = (0.0, 0.3)
+
+
 def ground_model(vmap, antenna_height_m: float = 2.0):
     """The ground height ``z(x_row, y_row)`` (m, row frame) under the map, and where it is from.
 
-    The map's own terrain grid (``VoxelMap.ground_z_at``) when it has one. Otherwise the plane
-    the RTK path drove on, lowered by the antenna's height above the ground: the map's origin is
-    its first fix (z = 0 at the antenna) and the build's ``attitude.terrain_gradient`` gives the
-    plane's slope (dz/dx, dz/dy in the row frame).
+    The map's own terrain grid (``VoxelMap.ground_z_at``) when it has one: the top of the
+    ground returns, i.e. the grass. The sprayer's nozzle heights are above the soil its wheels
+    stand on, so the grid is lowered by the grass height the map measures where the mapping
+    vehicle drove: the median over the build's antenna path (``build_summary["path"]``) of the
+    grid under it less the wheels' level (the antenna less ``antenna_height_m``). An offset
+    outside :data:`GRASS_RANGE_M` is not applied (a wrong antenna height, most likely) and
+    warned about. Without a terrain grid, the plane the RTK path drove on, lowered by the
+    antenna's height: the map's origin is its first fix (z = 0 at the antenna) and the
+    build's ``attitude.terrain_gradient`` gives the plane's slope.
 
     Returns
     -------
-    (callable, str)
-        ``z_ground(x, y) -> ndarray`` (broadcast shape) and a one-line description.
+    (callable, str, dict)
+        ``z_ground(x, y) -> ndarray`` (broadcast shape), a one-line description, and the
+        offset's record: ``offset_m`` (applied, m; 0 when none), ``measured_m`` (or None),
+        ``samples``, ``source``, ``warning`` (or None).
     """
     fn = getattr(vmap, "ground_z_at", None)
     if callable(fn):
@@ -104,17 +116,66 @@ def ground_model(vmap, antenna_height_m: float = 2.0):
         except InputError:
             probe = None
         if probe is not None and probe.shape == (1,):
-            def z_map(xq, yq, _fn=fn):
+            def z_grid(xq, yq, _fn=fn):
                 z = np.asarray(_fn(xq, yq), np.float64)
                 if np.isnan(z).any():  # outside the grid's filled extent: nearest plane value
                     z = np.where(np.isnan(z), _plane(xq, yq), z)
                 return z
 
             _plane = _path_plane(vmap, antenna_height_m)
-            return z_map, "the map's terrain grid"
+            rec = _grass_offset(vmap, fn, antenna_height_m)
+            off = rec["offset_m"]
+            if off == 0.0:
+                desc = "the map's terrain grid" + (
+                    f" (not lowered: {rec['warning']})" if rec["warning"] else
+                    f" (not lowered: {rec['source']})")
+                return z_grid, desc, rec
+
+            def z_soil(xq, yq, _off=off):
+                return z_grid(xq, yq) - _off
+
+            return z_soil, (
+                f"the map's terrain grid lowered by {100 * off:.1f} cm to the soil: "
+                f"{rec['source']}"), rec
+    rec = {"offset_m": 0.0, "measured_m": None, "samples": 0, "warning": None,
+           "source": "no terrain grid"}
     return _path_plane(vmap, antenna_height_m), (
         f"no terrain grid in the map: the RTK path's plane {antenna_height_m:g} m below the "
-        f"antenna")
+        f"antenna"), rec
+
+
+def _grass_offset(vmap, grid_z_at, antenna_height_m: float) -> dict:
+    """The terrain grid's height over the mapping vehicle's wheels along its path (m)."""
+    path = (vmap.build_summary or {}).get("path") or {}
+    try:
+        xyz = np.array([path.get("x_m") or [], path.get("y_m") or [], path.get("z_m") or []],
+                       np.float64)
+    except (TypeError, ValueError):
+        xyz = np.zeros((3, 0))
+    rec = {"offset_m": 0.0, "measured_m": None, "samples": 0, "warning": None,
+           "source": "the map holds no antenna path (built before it was kept, or merged)"}
+    if xyz.ndim != 2 or xyz.shape[1] == 0:
+        return rec
+    zg = np.asarray(grid_z_at(xyz[0], xyz[1]), np.float64)
+    d = zg - (xyz[2] - antenna_height_m)
+    d = d[np.isfinite(d)]
+    rec["samples"] = int(d.size)
+    if d.size == 0:
+        rec["source"] = "the antenna path lies outside the terrain grid"
+        return rec
+    med = float(np.median(d))
+    rec["measured_m"] = round(med, 4)
+    src = (f"the grid {100 * med:.1f} cm above the mapping vehicle's wheels (median over "
+           f"{d.size} samples of its RTK path less the antenna's {antenna_height_m:g} m)")
+    lo, hi = GRASS_RANGE_M
+    if not lo <= med <= hi:
+        rec["warning"] = (f"{src}, outside {100 * lo:g}-{100 * hi:g} cm: is the antenna height "
+                          f"({antenna_height_m:g} m, --antenna-height) right? the grid is used "
+                          f"as it is")
+        rec["source"] = src
+        return rec
+    rec["offset_m"], rec["source"] = med, src
+    return rec
 
 
 def _path_plane(vmap, antenna_height_m: float):
@@ -751,7 +812,8 @@ def make_plan(vmap, sprayer: Sprayer, dose: str = "volume", *, directions=(1, -1
     min_canopy_m : float
         Voxels lower than this above the ground are not canopy (trunks, weeds, grass).
     antenna_height_m : float
-        The mapping vehicle's antenna above the ground (only for a map without terrain grid).
+        The mapping vehicle's antenna above the soil its wheels stand on: the terrain grid's
+        grass height from the build's antenna path, or the RTK plane without a grid.
 
     Raises
     ------
@@ -763,11 +825,11 @@ def make_plan(vmap, sprayer: Sprayer, dose: str = "volume", *, directions=(1, -1
     directions = tuple(int(d) for d in directions)
     if not directions or any(d not in (1, -1) for d in directions):
         raise InputError(f"directions must be +1 and/or -1; got {directions}")
-    ground, gsrc = ground_model(vmap, antenna_height_m)
+    ground, gsrc, grec = ground_model(vmap, antenna_height_m)
     block = fit_block(vmap, ground, min_canopy_m=min_canopy_m)
     margin = sprayer.band_margin_m
     if margin is None:  # the RTK plane's ground is a few cm off: let the bands overlap
-        margin = 0.0 if gsrc == "the map's terrain grid" else 0.1
+        margin = 0.0 if gsrc.startswith("the map's terrain grid") else 0.1
     cells = canopy_cells(vmap, block, sprayer, ground, min_canopy_m=min_canopy_m,
                          need_density=dose == "leaf-area", band_margin_m=margin)
     ref_pad = sprayer.reference_pad_m2_m3
@@ -782,7 +844,8 @@ def make_plan(vmap, sprayer: Sprayer, dose: str = "volume", *, directions=(1, -1
     out_on = np.zeros((n_alleys, nd, n_st, n_sec), bool)
     plan = Plan(sprayer, dose, block, cells, directions, out_rate, out_on,
                 np.tile(sprayer.column("flow_max_l_min"), len(sprayer.sides)), rate, on,
-                info={"ground": gsrc, "density": cells.density_source,
+                info={"ground": gsrc, "ground_offset_m": round(grec["offset_m"], 4),
+                      "ground_offset": grec, "density": cells.density_source,
                       "observed": cells.observed_source, "reference_pad_m2_m3": ref_pad,
                       "min_canopy_m": min_canopy_m, "band_margin_m": margin,
                       "unobserved_cells_pct": round(100 * float(1 - cells.observed.mean()), 3)},

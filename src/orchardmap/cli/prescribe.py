@@ -43,7 +43,8 @@ def prescribe_cmd(
     min_canopy: float = typer.Option(0.5, "--min-canopy", help="Canopy starts this far above "
                                      "the ground, m (lower: trunks, weeds)."),
     antenna_height: float = typer.Option(2.0, "--antenna-height", help="Mapping antenna above "
-                                         "the ground, m (only for a map without terrain grid)."),
+                                         "the soil its wheels stand on, m (the terrain grid's grass height from the map's antenna "
+                                         "path; the RTK plane without a grid)."),
     report: bool = typer.Option(True, "--report/--no-report", help="Nozzle maps per alley and "
                                 "report.html."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -61,7 +62,8 @@ def prescribe_cmd(
                         grid_m=grid_m, min_canopy_m=min_canopy,
                         antenna_height_m=antenna_height, report=report)
         check = doc.get("dose_check") or {}
-        for msg in check.get("warnings", []):
+        gwarn = ((doc.get("sources") or {}).get("ground_offset") or {}).get("warning")
+        for msg in ([gwarn] if gwarn else []) + check.get("warnings", []):
             typer.secho(f"warning: {msg}", fg=typer.colors.YELLOW, err=True)
         if as_json:
             typer.echo(json.dumps(doc, indent=2))
