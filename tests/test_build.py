@@ -461,3 +461,21 @@ def test_range_filter_in_the_decoder_changes_nothing(sim_small, monkeypatch, win
         assert a["frames"]["skipped"]["empty"] > 0
     for v in cropped.maps:
         pd.testing.assert_frame_equal(cropped.maps[v].to_pandas(), plain.maps[v].to_pandas())
+
+
+def test_antenna_path_kept_and_the_grass_height_under_it(built):
+    """The build keeps the RTK antenna's path (row frame, one fix per 0.5 s) in the map; the
+    terrain grid under it less the wheels' level (antenna − the simulated vehicle's 2 m) is
+    the simulator's 4 cm grass, which ``prescribe`` takes off the grid."""
+    from orchardmap.prescribe import ground_model
+
+    res, _, _ = built
+    path = res.summary["path"]
+    n = len(path["x_m"])
+    assert n == len(path["y_m"]) == len(path["z_m"]) > 20
+    for v in (0.1, 0.25):
+        assert res.maps[v].build_summary["path"] == path  # in the map file, round trip
+    _, desc, rec = ground_model(res.maps[0.1], antenna_height_m=2.0)
+    assert rec["samples"] == n and rec["warning"] is None
+    assert rec["offset_m"] == pytest.approx(0.04, abs=0.015)
+    assert desc.startswith("the map's terrain grid lowered by ")

@@ -703,7 +703,7 @@ def test_ground_lowered_from_the_grass_top_to_the_soil_under_the_wheels(low6):
     depth = CROWN["half_x"] - V / 2
     np.testing.assert_allclose(c.depth_m[0, :, w, 2], depth * 0.25 / 0.3, atol=1e-6)
     assert plan.info["ground_offset_m"] == round(rec["offset_m"], 4)
-    # an antenna height that puts the wheels 0.95 m under the grid: warned, grid kept
+    # an antenna height that puts the wheels 1.05 m under the grid: warned, grid kept
     g3, desc3, rec3 = ground_model(m, antenna_height_m=3.0)
     assert rec3["offset_m"] == 0.0 and "outside 0-30 cm" in rec3["warning"]
     np.testing.assert_allclose(g3(np.array([2.25]), np.array([5.0])), grid, atol=1e-12)
