@@ -401,3 +401,12 @@ def test_a_lost_dask_worker_is_replaced_and_its_chunk_retried(tmp_path):
             distributed.Client(cluster) as client:
         out = dict(run_tasks(_die_once, tasks, scheduler=client))
     assert out == {0: 0, 1: 10, 2: 20, 3: 30}
+
+
+def test_chunked_build_keeps_the_antenna_path(small_chunked):
+    """A time-chunked build's map keeps the whole drive's antenna path, as one build does
+    (``prescribe`` measures the grass height under it)."""
+    res, _ = small_chunked
+    path = res.summary["path"]
+    assert len(path["x_m"]) == len(path["z_m"]) > 20
+    assert path["every_s"] == 0.5

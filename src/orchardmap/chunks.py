@@ -124,6 +124,7 @@ def plan_drive(scan_path, config: BuildConfig | None = None, *, nmea_path=None,
     from orchardmap import __version__
     from orchardmap.build import (
         _check_grid_extent,
+        antenna_path_summary,
         input_sha256,
         make_trajectory,
         prepare_geometry,
@@ -149,6 +150,7 @@ def plan_drive(scan_path, config: BuildConfig | None = None, *, nmea_path=None,
         "row_angle_deg": float(geo.row.row_angle_deg),
         "origin": {"lat": o[0], "lon": o[1], "h": o[2]},
         "passes": geo.passes.summary(),
+        "path": antenna_path_summary(geo.traj, float(geo.row.row_angle_deg)),
         "gnss": dict(traj.stats, heading_source=traj.heading_source),
     }
     sha = input_sha256(scan_path)
