@@ -617,3 +617,27 @@ def test_a_longer_neighbouring_row_is_no_tree_beyond_this_rows_end():
     assert _crowned_positions(tv, [], 0.0, u, w, h, 0.3, 1.0, p, 0.45 * 1.8) == ([], [])
     # looked for across the whole crown_half_width_m, the neighbours' crowns pass for trees
     assert len(_crowned_positions(tv, [], 0.0, u, w, h, 0.3, 1.0, p)[0]) > 0
+
+
+def test_block_bearing_runs_through_every_tree_it_reports():
+    from orchardmap.inventory import _rotate, common_direction
+
+    # a tree whose trunk does not show (hidden in the band, its crown there) is found under
+    # its crown after the rows' first direction fit; the block's bearing is that of the rows
+    # through every tree reported, not of the trunks seen first
+    trees = block_trees(12.75, rows=3, per_row=10, seed=5)
+    pts = points_of(trees)
+    hide = 14  # row 2, fifth tree
+    d = np.hypot(pts[:, 0] - trees["e"][hide], pts[:, 1] - trees["n"][hide])
+    pts = pts[~((d < 0.1) & (pts[:, 2] - GROUND_U < 0.75))]
+    inv = find_inventory(voxel_map(pts, 13.0))
+    t, f, pres, match = _found_vs_true(inv, trees)
+    assert np.all(match >= 0) and not t["missing"].any()
+    (blk,) = inv.blocks
+    u, v = _rotate(t["e"], t["n"], blk.bearing_deg)
+    rows = [(u[t["row"] == r], v[t["row"] == r]) for r in np.unique(t["row"])]
+    assert common_direction(rows)[0] == pytest.approx(0.0, abs=1e-9)
+    assert all(r["block_bearing_deg"] == blk.bearing_deg for r in inv.rows)
+    for r in inv.rows:  # each row's place across, the mean of its trunks in the block's frame
+        k = t["row"] == r["row"]
+        assert r["u_m"] == pytest.approx(float(np.mean(u[k])), abs=0.05)

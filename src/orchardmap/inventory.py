@@ -892,6 +892,32 @@ def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]
     return float(ang), masks
 
 
+def _refit_to_reported(block: Block, reported, bearing_deg: float) -> None:
+    """The block's bearing fitted again (:func:`common_direction`) through the trees it
+    reports, where it reports them; its rows' ``block_bearing_deg``, ``u_m`` and
+    ``v_start_m``/``v_end_m`` re-expressed in it (the trees' own places do not change). In
+    place.
+
+    ``reported``: per row of ``block.rows``, ``(u, v, tu, tv)``: the row's reported trees and
+    its trunks found (metres, the frame at ``bearing_deg``). The first fit is made before
+    every tree is placed: a tree found under its crown (on its trunk's ring) or a find moved
+    back onto its row's lattice joins its row only afterwards, and the rows planted run
+    through every one of their trees."""
+    if not any(u.size >= 2 for u, _, _, _ in reported):
+        return
+    ang, _ = common_direction([(u, v) for u, v, _, _ in reported])
+    new = float(_fold180(bearing_deg + math.degrees(ang)))
+    block.bearing_deg = new
+    for row, (u, v, tu, tv) in zip(block.rows, reported, strict=True):
+        row["block_bearing_deg"] = new
+        row["u_m"] = float(np.mean(_rotate(*_unrotate(tu, tv, bearing_deg), new)[0]))
+        if v.size:
+            v_new = _rotate(*_unrotate(u, v, bearing_deg), new)[1]
+            row["v_start_m"] = float(v_new.min() - (v.min() - row["v_start_m"]))
+            row["v_end_m"] = float(v_new.max() + (row["v_end_m"] - v.max()))
+            row["length_m"] = row["v_end_m"] - row["v_start_m"]
+
+
 def _pairwise_angle(rows, min_apart_m: float = 1.0) -> float:
     """A robust shared direction of several rows (radians, from +v towards +u): the median of
     the directions between every two points of one row at least ``min_apart_m`` apart along
@@ -1313,6 +1339,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     block = Block(b, bearing2, row_spacing, plant_spacing, frame_bearing_deg=frame_bearing)
     out_trees: list[dict] = []
     out_gaps: list[dict] = []
+    reported: list[tuple] = []
     for tu, tv, band_lo in rows:
         tu, tv, _ = _recentre_off_lattice(tu, tv, u_all, w_all, h_all, band_lo, plant_spacing,
                                           p)
@@ -1350,6 +1377,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                                            h_all, c_all, p)[:2]
             all_u[is_crowned], all_v[is_crowned] = ring_u, ring_v
         row_id = len(block.rows) + 1
+        reported.append((all_u[~is_miss], all_v[~is_miss], tu, tv))
         # tree cells: half-way to each neighbour along the row, crown_half_width across
         mid = (all_v[1:] + all_v[:-1]) / 2
         half = plant_spacing / 2 if math.isfinite(plant_spacing) else 0.75
@@ -1429,6 +1457,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             "rms_residual_m": float(np.sqrt(np.mean(
                 ((tu - cu) * math.cos(ang) - (tv - cv) * math.sin(ang)) ** 2))),
         })
+    _refit_to_reported(block, reported, bearing2)
     return block, out_trees, out_gaps
 
 
