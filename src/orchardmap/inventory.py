@@ -22,7 +22,8 @@ Everything is found from the map's occupied voxels (no field sheet):
 5. **Row lines**: a total-least-squares line through each row's trunks; the block bearing is
    the direction all its rows share, fitted by total least squares of every row at once (one
    angle, an offset per row, trunks off their row's line left out):
-   :func:`common_direction`.
+   :func:`common_direction`; once the trees are all placed (those found under their crowns,
+   finds moved back onto their row's lattice), fitted again through every tree reported.
 6. **Per tree**: height above the ground at the trunk (the highest voxel top in the tree's
    cell: half-way to each neighbour along the row and ``crown_half_width_m`` across), crown
    width across and length along the row (extent of the cell's crown voxels), volume (occupied
