@@ -617,3 +617,109 @@ def test_a_longer_neighbouring_row_is_no_tree_beyond_this_rows_end():
     assert _crowned_positions(tv, [], 0.0, u, w, h, 0.3, 1.0, p, 0.45 * 1.8) == ([], [])
     # looked for across the whole crown_half_width_m, the neighbours' crowns pass for trees
     assert len(_crowned_positions(tv, [], 0.0, u, w, h, 0.3, 1.0, p)[0]) > 0
+
+
+def _weedy_thin_row_map(trees, weed_side, seed=4):
+    """A voxel map with ray sums of thin trunks (radius 5 cm, 0-0.7 m) under porous crowns
+    from 0.45 m, with a dense weed clump (radius 0.12 m, 0.05-0.4 m, as many returns as the
+    trunk, centred 0.17 m across: touching it) beside the trunks where ``weed_side`` is +1
+    or -1. Each return stands for one ray ended there: a ray entering a voxel the trunk
+    passes through ends on it as often as the trunk's part in it shadows the voxel's width
+    along the row, one entering weeds a fifth, crown an eighth of the time (hits over
+    pulses)."""
+    from orchardmap.geo.frames import enu2row
+    from orchardmap.voxels import COLUMNS, RAY_COLUMNS, SUM_COLUMNS
+
+    rng = np.random.default_rng(seed)
+    t = math.radians(trees["bearing_deg"])
+    across = np.array([math.cos(t), -math.sin(t)])
+    pts, stop = [], []
+    for e, n, h, side in zip(trees["e"], trees["n"], trees["height_m"], weed_side,
+                             strict=True):
+        a = rng.uniform(0, 2 * np.pi, 1400)
+        pts.append(np.column_stack([e + 0.05 * np.cos(a), n + 0.05 * np.sin(a),
+                                    rng.uniform(0.0, 0.7, a.size)]))
+        # a ray from the alley (across the row) that enters a voxel column the trunk passes
+        # through ends on it with the share of the column's width along the row that the
+        # trunk's part in it shadows (map frame, 0.1 m voxels)
+        r = 0.05 * np.sqrt(rng.uniform(0, 1, 20000))
+        b = rng.uniform(0, 2 * np.pi, r.size)
+        dx, dy, _ = enu2row(e + r * np.cos(b), n + r * np.sin(b), 0.0 * r, 13.0)
+        col, ci = np.unique(np.floor(np.column_stack([dx, dy]) / 0.1).astype(np.int64),
+                            axis=0, return_inverse=True)
+        _, along = _rotate_en({"e": e + r * np.cos(b), "n": n + r * np.sin(b),
+                               "row": np.ones(r.size), "bearing_deg": trees["bearing_deg"]}, 1)
+        lo = np.full(col.shape[0], np.inf)
+        hi = np.full(col.shape[0], -np.inf)
+        np.minimum.at(lo, ci.ravel(), along)
+        np.maximum.at(hi, ci.ravel(), along)
+        fill = np.clip((hi - lo) / 0.1, 0.05, 1.0)
+        sx, sy, _ = enu2row(pts[-1][:, 0], pts[-1][:, 1], pts[-1][:, 2], 13.0)
+        pc = np.floor(np.column_stack([sx, sy]) / 0.1).astype(np.int64)
+        hit = (pc[:, None, :] == col[None, :, :]).all(axis=2)
+        stop.append(np.where(hit.any(axis=1), (hit * fill[None, :]).sum(axis=1), 0.02))
+        p = rng.normal(size=(8000, 3))
+        p /= np.linalg.norm(p, axis=1)[:, None]
+        p *= rng.uniform(0.5, 1.0, p.shape[0])[:, None] ** (1 / 3)
+        pts.append(np.column_stack([e + 0.6 * p[:, 0], n + 0.6 * p[:, 1],
+                                    (0.45 + h) / 2 + (h - 0.45) / 2 * p[:, 2]]))
+        stop.append(np.full(p.shape[0], 0.12))
+        if side:
+            c = np.array([e, n]) + side * 0.17 * across
+            r = 0.12 * np.sqrt(rng.uniform(0, 1, 1200))
+            b = rng.uniform(0, 2 * np.pi, r.size)
+            pts.append(np.column_stack([c[0] + r * np.cos(b), c[1] + r * np.sin(b),
+                                        rng.uniform(0.05, 0.4, r.size)]))
+            stop.append(np.full(r.size, 0.2))
+    pts, stop = np.vstack(pts), np.concatenate(stop)
+    pts[:, 2] += GROUND_U
+    vmap = voxel_map(pts, 13.0)
+    x, y, z = enu2row(pts[:, 0], pts[:, 1], pts[:, 2], 13.0)
+    ijk = np.floor(np.column_stack([x, y, z]) / vmap.voxel_m).astype(np.int64)
+    keys, inv = np.unique(ijk, axis=0, return_inverse=True)
+    pulses = np.bincount(inv.ravel(), weights=1.0 / stop)
+    # voxel_map keeps every voxel, in the same sorted order as np.unique
+    assert np.array_equal(keys[:, 0], vmap.i) and np.array_equal(keys[:, 2], vmap.k)
+    vmap.hits = np.asarray(vmap.count, np.uint32)
+    vmap.pulses = np.round(pulses).astype(np.uint32)
+    vmap.path_m = vmap.pulses * vmap.voxel_m
+    vmap.path_hit_m = vmap.hits * vmap.voxel_m * 0.5
+    names = list(COLUMNS) + list(SUM_COLUMNS) + list(RAY_COLUMNS)
+    vmap.free = {n: np.asarray(getattr(vmap, n))[:0] for n in names}  # no free voxels
+    vmap.ray_params = {"leaf_projection_g": 0.5, "pad_max_m2_m3": 5.0, "min_pulses": 5}
+    return vmap
+
+
+def test_thin_trunks_in_weeds_placed_at_their_solid_column_keep_the_bearing():
+    """Dense weeds beside the first trunks of every row on one side and beside the last ones
+    on the other (a farm block's thin trunks in weeds): the trunk band's count-weighted
+    centroids lean 7-10 cm towards them and turn the rows; each trunk's solid column, layer by
+    layer up into the crown, stays on its axis."""
+    from orchardmap.inventory import common_direction
+
+    trees = block_trees(12.75, rows=3, per_row=12, spacing_m=1.5, row_spacing_m=4.5, seed=8)
+    k = np.tile(np.arange(12), 3)
+    side = np.where(k < 3, 1, np.where(k >= 9, -1, 0))
+    vmap = _weedy_thin_row_map(trees, side)
+    inv = find_inventory(vmap)
+    t, f, pres, match = _found_vs_true(inv, trees)
+    assert np.count_nonzero(f) == 36 and np.all(match >= 0)
+    # the truth: the same fit through the planted trunks (one direction, an offset per row)
+    rows = [(*np.array(_rotate_en(trees, r)),) for r in (1, 2, 3)]
+    ang, _ = common_direction(rows, iterations=1)
+    true_bearing = 12.75 + math.degrees(ang)
+    err = abs(inv.rows[0]["block_bearing_deg"] - true_bearing)
+    assert err < 0.05, err  # 0.64 deg from the trunk band's centroids
+    # every base within 2 cm of its trunk across the row, the weedy ones too
+    a = math.radians(true_bearing)
+    du = ((t["e"][f][match] - trees["e"]) * math.cos(a) - (t["n"][f][match] - trees["n"])
+          * math.sin(a))
+    assert np.max(np.abs(du)) < 0.03, np.round(du * 100, 1)  # 7-10 cm from the centroids
+
+
+def _rotate_en(trees, row):
+    """(across, along) metres of one row's true trunks in the frame of the block's bearing."""
+    t = math.radians(trees["bearing_deg"])
+    s = trees["row"] == row
+    e, n = trees["e"][s], trees["n"][s]
+    return e * math.cos(t) - n * math.sin(t), e * math.sin(t) + n * math.cos(t)
