@@ -658,7 +658,7 @@ def _weedy_thin_row_map(trees, weed_side, seed=4):
         pc = np.floor(np.column_stack([sx, sy]) / 0.1).astype(np.int64)
         hit = (pc[:, None, :] == col[None, :, :]).all(axis=2)
         stop.append(np.where(hit.any(axis=1), (hit * fill[None, :]).sum(axis=1), 0.02))
-        p = rng.normal(size=(8000, 3))
+        p = rng.normal(size=(4000, 3))
         p /= np.linalg.norm(p, axis=1)[:, None]
         p *= rng.uniform(0.5, 1.0, p.shape[0])[:, None] ** (1 / 3)
         pts.append(np.column_stack([e + 0.6 * p[:, 0], n + 0.6 * p[:, 1],
@@ -693,11 +693,12 @@ def _weedy_thin_row_map(trees, weed_side, seed=4):
 def test_thin_trunks_in_weeds_placed_at_their_solid_column_keep_the_bearing():
     """Dense weeds beside the first trunks of every row on one side and beside the last ones
     on the other (a farm block's thin trunks in weeds): the trunk band's count-weighted
-    centroids lean 7-10 cm towards them and turn the rows; each trunk's solid column, layer by
+    centroids lean 8-9 cm towards them and turn the rows; each trunk's solid column, layer by
     layer up into the crown, stays on its axis."""
     from orchardmap.inventory import common_direction
 
-    trees = block_trees(12.75, rows=3, per_row=12, spacing_m=1.5, row_spacing_m=4.5, seed=8)
+    trees = block_trees(12.75, rows=3, per_row=12, spacing_m=1.5, row_spacing_m=4.5, seed=8,
+                        height_m=(2.2, 2.6))
     k = np.tile(np.arange(12), 3)
     side = np.where(k < 3, 1, np.where(k >= 9, -1, 0))
     vmap = _weedy_thin_row_map(trees, side)
@@ -714,7 +715,7 @@ def test_thin_trunks_in_weeds_placed_at_their_solid_column_keep_the_bearing():
     a = math.radians(true_bearing)
     du = ((t["e"][f][match] - trees["e"]) * math.cos(a) - (t["n"][f][match] - trees["n"])
           * math.sin(a))
-    assert np.max(np.abs(du)) < 0.03, np.round(du * 100, 1)  # 7-10 cm from the centroids
+    assert np.max(np.abs(du)) < 0.03, np.round(du * 100, 1)  # 8-9 cm from the centroids
 
 
 def _rotate_en(trees, row):
