@@ -98,7 +98,7 @@ class InventoryParams:
     grounded_band_m: tuple[float, float] = (0.05, 0.3)
     recentre_min_dev: float = 0.2
     column_band_m: tuple[float, float] = (0.05, 1.0)
-    column_half_along_m: float = 0.1
+    column_half_along_m: float = 0.2
     column_half_across_m: float = 0.25
     column_prominence: float = 2.0
     column_min_layers: int = 3
