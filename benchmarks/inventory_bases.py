@@ -1,7 +1,8 @@
 """Across-row residuals of the trunk bases that set each block's bearing, against the
 simulator's true trunks: the bases handed to the block's last ``common_direction`` (the
-rows' lines), each matched to its nearest true trunk, in the frame the block was analysed
-in. Median, RMS and largest absolute residual (cm), and the block's bearing error, per drive.
+fit through every tree the block reports, ``_refit_to_reported``), each matched to its
+nearest true trunk, in the frame of that fit. Median, RMS and largest absolute residual
+(cm), and the block's bearing error, per drive.
 
     python benchmarks/inventory_bases.py SIMDIR:MAP.parquet [SIMDIR:MAP.parquet ...]
     python benchmarks/inventory_bases.py --without-columns SIMDIR:MAP.parquet   # thin trunks
@@ -28,19 +29,27 @@ def residuals(sim: Path, mp: Path, columns: bool = True) -> dict:
     from orchardmap.voxels import VoxelMap
 
     rec: dict = {}
-    saved = inv.common_direction, inv._analyse_block, inv._column_centres
+    saved = (inv.common_direction, inv._analyse_block, inv._column_centres,
+             inv._refit_to_reported)
 
     def direction(rows, *a, **k):
         rec["rows"] = [(np.array(u), np.array(v)) for u, v in rows]
         return saved[0](rows, *a, **k)
 
+    def refit(block, reported, bearing_deg):
+        # the last fit runs in the block's refined frame, not the one it was analysed in
+        rec["frame"] = bearing_deg
+        return saved[3](block, reported, bearing_deg)
+
     def block(b, bearing, *a, **k):
+        rec["frame"] = bearing
         out = saved[1](b, bearing, *a, **k)
         if out is not None:
-            rec["last"] = (bearing, rec["rows"], out[0].bearing_deg)
+            rec["last"] = (rec["frame"], rec["rows"], out[0].bearing_deg)
         return out
 
     inv.common_direction, inv._analyse_block = direction, block
+    inv._refit_to_reported = refit
     if not columns:
         inv._column_centres = lambda tu, tv, *a, **k: (np.array(tu, np.float64),
                                                        np.zeros(len(tv), bool))
@@ -48,7 +57,8 @@ def residuals(sim: Path, mp: Path, columns: bool = True) -> dict:
         vmap = VoxelMap.load(mp)
         inv.find_inventory(vmap)
     finally:
-        inv.common_direction, inv._analyse_block, inv._column_centres = saved
+        (inv.common_direction, inv._analyse_block, inv._column_centres,
+         inv._refit_to_reported) = saved
     truth = json.loads((sim / "truth.json").read_text())
     trees = [t for t in truth["trees"] if t["present"]]
     tx, ty, _ = vmap.geodetic2row(np.array([t["lat"] for t in trees]),
