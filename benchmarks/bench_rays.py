@@ -4,14 +4,23 @@ Drive: ``ORCHARDMAP_BENCH_RAYS_SIM`` (an ``orchardmap simulate`` folder), else t
 preset with 12 trees per row (a 46 s drive: on the preset's 22 s, numba's once-per-process
 start-up was a quarter of what the rays cost) simulated into a temporary folder. Each build is
 ``run_build`` with its defaults (the ray walk on a thread of its own, as ``orchardmap build``
-builds a chunk) in a fresh subprocess (its peak RSS is its own), alternating rays off / on
-twice; each figure is the best of the two. Speed ratio = CPU without rays / CPU with rays
-(target ≥ 0.5: CPU seconds are what a machine whose cores all build chunks pays, and they
-mean something on a loaded machine); the wall-clock ratio of the same builds is given beside
-it (there the walk may get a second core), as is the part of the difference paid once per
-build (numba and its cached walk). Memory: peak RSS of the build with rays on the first half of
-the drive against the whole drive (flat in drive length = 1; the map itself grows with the
-area driven, reported beside it).
+builds a chunk) in a fresh subprocess (its peak RSS is its own): the whole drive and its
+first half, each with and without rays, twice, alternating; each figure is the best of the
+two. Target ≥ 0.5 in CPU (CPU seconds are what a machine whose cores all build chunks pays,
+and they mean something on a loaded machine), given two ways:
+
+- marginal, per second of driving: ``(cpu_off_whole − cpu_off_half) / (cpu_on_whole −
+  cpu_on_half)``. What a drive of any real length pays: the one-off start-up (imports,
+  numba's set-up, the map's write) cancels out of the differences. A real hectare is about
+  30 minutes of driving, where the one-off start-up is nothing.
+- per build: CPU without rays / CPU with rays of the whole drive, start-up included, with
+  the one-off start-up of numba and its cached walk measured apart beside it.
+
+The wall-clock ratio of the same builds is given beside (there the walk may get a second
+core). Memory: peak RSS of the build with rays while it drives (up to where the maps are made
+from the sums) less the map's accumulators (which grow with the area driven, as the map
+must), the whole drive against its first half and the half against the first quarter (flat
+in drive length = 1); the whole build's peaks and the accumulators beside.
 Run: ``python benchmarks/run.py rays``.
 """
 
@@ -28,8 +37,17 @@ TARGET_SPEED_RATIO = 0.5
 
 _CHILD = r"""
 import json, resource, sys, time
+import orchardmap.build as B
 from orchardmap.build import run_build
 from orchardmap.config import BuildConfig, merge_overrides
+# the peak RSS of the drive's pass alone, before the maps are made from the sums (whose
+# temporaries scale with the map, that is with the area driven)
+stream_kb = []
+_finish_maps = B.finish_maps
+def _finish(*a, **k):
+    stream_kb.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    return _finish_maps(*a, **k)
+B.finish_maps = _finish
 cfg = merge_overrides(BuildConfig(), {"voxels": {"rays": sys.argv[3] == "1"}})
 cpu0, wall0 = time.process_time(), time.perf_counter()
 res = run_build(sys.argv[1], config=cfg, map_paths={0.25: sys.argv[2]})
@@ -37,7 +55,7 @@ cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
 ru = resource.getrusage(resource.RUSAGE_SELF)
 s = res.summary
 print(json.dumps({"cpu_s": cpu, "wall_s": wall, "drive_s": s["time"]["drive_seconds"],
-                  "maxrss_kb": ru.ru_maxrss,
+                  "maxrss_kb": ru.ru_maxrss, "stream_kb": stream_kb[0],
                   "acc_bytes": sum(v["accumulator_bytes"] for v in s["voxels"].values()),
                   "rays": s.get("rays", {})}))
 """
@@ -88,30 +106,72 @@ def _drive(tmp: Path) -> tuple[str, Path]:
     return f"small preset, {TREES_PER_ROW} trees per row", tmp / "sim" / "scan.pcap"
 
 
+def _best(runs: list[dict]) -> dict:
+    return min(runs, key=lambda r: r["cpu_s"])
+
+
 def rows() -> list[dict]:
     from bench_build import cut_pcap
 
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         name, scan = _drive(tmp)
-        runs: dict[bool, list[dict]] = {True: [], False: []}
-        for rays in (False, True, False, True):
-            runs[rays].append(_run(scan, tmp / "map.parquet", rays))
-        on = min(runs[True], key=lambda r: r["cpu_s"])
-        off = min(runs[False], key=lambda r: r["cpu_s"])
-        wall_on = min(r["wall_s"] for r in runs[True])
-        wall_off = min(r["wall_s"] for r in runs[False])
-        drive_s = on["drive_s"]
-        half = tmp / "half.pcap"
-        cut_pcap(scan, half, drive_s / 2)
-        h = _run(half, tmp / "half.parquet", True)
+        runs: dict[tuple[str, bool], list[dict]] = {}
+
+        def build(part: str, src: Path, rays: bool) -> dict:
+            r = _run(src, tmp / f"{part}.parquet", rays)
+            runs.setdefault((part, rays), []).append(r)
+            return r
+
+        first = build("whole", scan, False)
+        drive_s = first["drive_s"]
+        cuts = {"whole": scan}
+        for part, frac in (("half", 0.5), ("quarter", 0.25)):
+            cuts[part] = tmp / f"{part}.pcap"
+            cut_pcap(scan, cuts[part], drive_s * frac)
+        # alternating, so load drifting during the run falls on both sides alike
+        for order in ((("whole", True), ("half", False), ("half", True)),
+                      (("whole", False), ("whole", True), ("half", False), ("half", True))):
+            for part, rays in order:
+                build(part, cuts[part], rays)
+        build("quarter", cuts["quarter"], True)
     start_s = min(_start_cpu_s() for _ in range(2))
+    on, off = _best(runs["whole", True]), _best(runs["whole", False])
+    h_on, h_off = _best(runs["half", True]), _best(runs["half", False])
+    q_on = _best(runs["quarter", True])
+    wall_on = min(r["wall_s"] for r in runs["whole", True])
+    wall_off = min(r["wall_s"] for r in runs["whole", False])
     ratio = off["cpu_s"] / on["cpu_s"]
+    # the CPU one more second of driving costs: what a drive of any length pays, the one-off
+    # start-up (imports, numba's set-up, the map's write) cancelled out of the difference
+    half_s = drive_s - h_on["drive_s"]
+    d_on = (on["cpu_s"] - h_on["cpu_s"]) / half_s
+    d_off = (off["cpu_s"] - h_off["cpu_s"]) / half_s
+    marginal = d_off / d_on if d_on > 0 else float("nan")
     steps = on["rays"].get("by_voxel_size", {}).get("0.25", {}).get("voxel_steps", 0)
+
+    def rest_mb(r: dict) -> float:
+        return (r["stream_kb"] * 1024 - r["acc_bytes"]) / 2**20
+
     return [
         {
-            "figure": f"build speed with rays / without, one core (CPU), {name} "
-                      f"({drive_s:.0f} s drive)",
+            "figure": f"build speed with rays / without per second of driving, one core "
+                      f"(marginal CPU: whole minus first half), {name} ({drive_s:.0f} s drive)",
+            "value": round(marginal, 3),
+            "unit": "x",
+            "reference": TARGET_SPEED_RATIO,
+            "ratio": round(marginal / TARGET_SPEED_RATIO, 3),
+        },
+        {
+            "figure": "  CPU per second of driving with rays / without",
+            "value": round(d_on, 4),
+            "unit": "s/s",
+            "reference": round(d_off, 4),
+            "ratio": round(d_on / d_off, 3) if d_off > 0 else "",
+        },
+        {
+            "figure": f"build speed with rays / without per build (CPU, one-off start-up "
+                      f"included), {drive_s:.0f} s drive",
             "value": round(ratio, 3),
             "unit": "x",
             "reference": TARGET_SPEED_RATIO,
@@ -125,11 +185,18 @@ def rows() -> list[dict]:
             "ratio": "",
         },
         {
-            "figure": "  build CPU with rays / without",
+            "figure": "  build CPU with rays / without, whole drive",
             "value": round(on["cpu_s"], 2),
             "unit": "s",
             "reference": round(off["cpu_s"], 2),
             "ratio": round(on["cpu_s"] / off["cpu_s"], 3),
+        },
+        {
+            "figure": "  build CPU with rays / without, first half",
+            "value": round(h_on["cpu_s"], 2),
+            "unit": "s",
+            "reference": round(h_off["cpu_s"], 2),
+            "ratio": round(h_on["cpu_s"] / h_off["cpu_s"], 3),
         },
         {
             "figure": "  ray-walk voxel steps per CPU second added",
@@ -139,31 +206,49 @@ def rows() -> list[dict]:
             "ratio": "",
         },
         {
-            "figure": "  of which once per build: import numba, load the cached walk (CPU)",
+            "figure": "  one-off start-up per build with rays: import numba, load the cached "
+                      "walk (CPU; against what the rays add to the whole drive)",
             "value": round(start_s, 2),
             "unit": "s",
             "reference": round(on["cpu_s"] - off["cpu_s"], 2),
             "ratio": round(start_s / max(on["cpu_s"] - off["cpu_s"], 1e-9), 3),
         },
         {
-            "figure": "build peak RSS with rays, whole drive vs first half (flat = 1)",
+            "figure": "build peak RSS with rays while driving (before the maps are made), "
+                      "less the map accumulators, whole drive vs first half (flat = 1)",
+            "value": round(rest_mb(on), 1),
+            "unit": "MB",
+            "reference": round(rest_mb(h_on), 1),
+            "ratio": round(rest_mb(on) / rest_mb(h_on), 3),
+        },
+        {
+            "figure": "  the same, first half vs first quarter",
+            "value": round(rest_mb(h_on), 1),
+            "unit": "MB",
+            "reference": round(rest_mb(q_on), 1),
+            "ratio": round(rest_mb(h_on) / rest_mb(q_on), 3),
+        },
+        {
+            "figure": "  build peak RSS with rays, making the maps included (their "
+                      "temporaries scale with the map), whole vs half",
             "value": round(on["maxrss_kb"] / 1024, 1),
             "unit": "MB",
-            "reference": round(h["maxrss_kb"] / 1024, 1),
-            "ratio": round(on["maxrss_kb"] / h["maxrss_kb"], 3),
+            "reference": round(h_on["maxrss_kb"] / 1024, 1),
+            "ratio": round(on["maxrss_kb"] / h_on["maxrss_kb"], 3),
         },
         {
             "figure": "  map accumulators (grow with the area driven), whole vs half",
             "value": round(on["acc_bytes"] / 2**20, 2),
             "unit": "MB",
-            "reference": round(h["acc_bytes"] / 2**20, 2),
-            "ratio": round(on["acc_bytes"] / max(h["acc_bytes"], 1), 3),
+            "reference": round(h_on["acc_bytes"] / 2**20, 2),
+            "ratio": round(on["acc_bytes"] / max(h_on["acc_bytes"], 1), 3),
         },
         {
-            "figure": "  build peak RSS without rays (numba/LLVM and the ray window apart)",
-            "value": round(off["maxrss_kb"] / 1024, 1),
+            "figure": "  build peak RSS without rays while driving, less its accumulators, "
+                      "whole vs half",
+            "value": round(rest_mb(off), 1),
             "unit": "MB",
-            "reference": "",
-            "ratio": "",
+            "reference": round(rest_mb(h_off), 1),
+            "ratio": round(rest_mb(off) / rest_mb(h_off), 3),
         },
     ]
