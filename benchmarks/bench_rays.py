@@ -13,6 +13,9 @@ and they mean something on a loaded machine), given two ways:
   cpu_on_half)``. What a drive of any real length pays: the one-off start-up (imports,
   numba's set-up, the map's write) cancels out of the differences. A real hectare is about
   30 minutes of driving, where the one-off start-up is nothing.
+- the same inside each build of the whole drive: CPU of the drive pass's second half (from
+  its middle frame to where the maps are made), without rays / with rays. It needs no half
+  builds, so one build's load does not enter it twice.
 - per build: CPU without rays / CPU with rays of the whole drive, start-up included, with
   the one-off start-up of numba and its cached walk measured apart beside it.
 
@@ -46,16 +49,24 @@ stream_kb = []
 _finish_maps = B.finish_maps
 def _finish(*a, **k):
     stream_kb.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    stream_cpu.append(time.process_time() - cpu0)
     return _finish_maps(*a, **k)
 B.finish_maps = _finish
+# CPU (all threads) after every 10th frame: the second half of the drive's pass alone, inside
+# one build, has neither the start-up nor the maps' making in it
+stream_cpu, at_frame = [], {}
+def _progress(frames, _):
+    if frames % 10 == 0:
+        at_frame[frames] = time.process_time() - cpu0
 cfg = merge_overrides(BuildConfig(), {"voxels": {"rays": sys.argv[3] == "1"}})
 cpu0, wall0 = time.process_time(), time.perf_counter()
-res = run_build(sys.argv[1], config=cfg, map_paths={0.25: sys.argv[2]})
+res = run_build(sys.argv[1], config=cfg, map_paths={0.25: sys.argv[2]}, progress=_progress)
 cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
 ru = resource.getrusage(resource.RUSAGE_SELF)
 s = res.summary
 print(json.dumps({"cpu_s": cpu, "wall_s": wall, "drive_s": s["time"]["drive_seconds"],
                   "maxrss_kb": ru.ru_maxrss, "stream_kb": stream_kb[0],
+                  "stream_cpu_s": stream_cpu[0], "at_frame": at_frame,
                   "acc_bytes": sum(v["accumulator_bytes"] for v in s["voxels"].values()),
                   "rays": s.get("rays", {})}))
 """
@@ -148,6 +159,15 @@ def rows() -> list[dict]:
     d_on = (on["cpu_s"] - h_on["cpu_s"]) / half_s
     d_off = (off["cpu_s"] - h_off["cpu_s"]) / half_s
     marginal = d_off / d_on if d_on > 0 else float("nan")
+
+    def second_half(r: dict) -> float:
+        # CPU of the drive pass's second half (frames from the middle one to the end)
+        frames = sorted(int(f) for f in r["at_frame"])
+        mid = frames[len(frames) // 2]
+        return r["stream_cpu_s"] - r["at_frame"][str(mid)]
+
+    sh_on = min(second_half(r) for r in runs["whole", True])
+    sh_off = min(second_half(r) for r in runs["whole", False])
     steps = on["rays"].get("by_voxel_size", {}).get("0.25", {}).get("voxel_steps", 0)
 
     def rest_mb(r: dict) -> float:
@@ -168,6 +188,14 @@ def rows() -> list[dict]:
             "unit": "s/s",
             "reference": round(d_off, 4),
             "ratio": round(d_on / d_off, 3) if d_off > 0 else "",
+        },
+        {
+            "figure": "  the same within each build: CPU of the drive pass's second half "
+                      "(no start-up, no map making), without / with rays",
+            "value": round(sh_off / sh_on, 3) if sh_on > 0 else float("nan"),
+            "unit": "x",
+            "reference": f"{sh_on:.2f} s with rays, {sh_off:.2f} s without",
+            "ratio": round(sh_off / sh_on / TARGET_SPEED_RATIO, 3) if sh_on > 0 else "",
         },
         {
             "figure": f"build speed with rays / without per build (CPU, one-off start-up "
