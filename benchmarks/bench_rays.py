@@ -5,9 +5,10 @@ preset with 12 trees per row (a 46 s drive: on the preset's 22 s, numba's once-p
 start-up was a quarter of what the rays cost) simulated into a temporary folder. Each build is
 ``run_build`` with its defaults (the ray walk on a thread of its own, as ``orchardmap build``
 builds a chunk) in a fresh subprocess (its peak RSS is its own): the whole drive and its
-first half, each with and without rays, twice, alternating; each figure is the best of the
+first half, each with and without rays, twice, alternating (and the first quarter once with
+rays, for memory); each figure is the best of the
 two. Target ≥ 0.5 in CPU (CPU seconds are what a machine whose cores all build chunks pays,
-and they mean something on a loaded machine), given two ways:
+and they mean something on a loaded machine), given three ways:
 
 - marginal, per second of driving: ``(cpu_off_whole − cpu_off_half) / (cpu_on_whole −
   cpu_on_half)``. What a drive of any real length pays: the one-off start-up (imports,
