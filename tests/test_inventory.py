@@ -748,3 +748,31 @@ def _rotate_en(trees, row):
     s = trees["row"] == row
     e, n = trees["e"][s], trees["n"][s]
     return e * math.cos(t) - n * math.sin(t), e * math.sin(t) + n * math.cos(t)
+
+
+def test_a_thick_trunk_seen_from_one_side_only_is_told_from_ones_seen_from_both():
+    """The rays entering a thick trunk's ring band on each side across the row: a trunk
+    seen from both alleys has about as many on either side, one seen from one alley only
+    far fewer on its far side; only that one is flagged (it stays a tree)."""
+    from orchardmap.inventory import InventoryParams, _one_sided
+
+    p = InventoryParams()
+    v_m = 0.1
+    # three trunks 3 m apart on a row along +w, centres at u = 0; ring-band voxel centres
+    # within 0.25 m of each
+    g = np.arange(-0.25, 0.26, v_m)
+    gu, gw = np.meshgrid(g, g)
+    us, ws, hs, ps = [], [], [], []
+    far_side = [1.0, 0.5, 0.1]  # the share of the -u side's rays against the +u side's
+    for k, share in enumerate(far_side):
+        for z in (0.1, 0.2, 0.3):
+            us.append(gu.ravel())
+            ws.append(gw.ravel() + 3.0 * k)
+            hs.append(np.full(gu.size, z))
+            ps.append(np.where(gu.ravel() < 0, 40.0 * share, 40.0))
+    u, w, h, pulses = (np.concatenate(x) for x in (us, ws, hs, ps))
+    tu = np.array([0.004, -0.006, 0.0])
+    tv = np.array([0.0, 3.0, 6.0])
+    assert _one_sided(tu, tv, u, w, h, pulses, p).tolist() == [False, False, True]
+    # a voxel grid seen only above the ring band tells nothing: no trunk is flagged
+    assert not _one_sided(tu, tv, u, w, h + 1.0, pulses, p).any()

@@ -95,6 +95,9 @@ class InventoryParams:
     ring_max_shift_m: float = 0.2
     ring_min_columns: float = 5.0
     ring_solid_min_fraction: float = 0.2
+    ring_min_side_fraction: float = 0.2
+    ring_side_radius_m: float = 0.2
+    ring_side_gap_m: float = 0.03
     grounded_radius_m: float = 0.15
     grounded_band_m: tuple[float, float] = (0.05, 0.3)
     recentre_min_dev: float = 0.2
@@ -351,7 +354,8 @@ def find_inventory(vmap, params: InventoryParams | None = None, ground_fn=None,
         for _ in range(3):
             said = []
             nxt = _analyse_block(b, bearing, idx_b, e, n, hz, z_top, counts, ground_fn,
-                                 float(vmap.row_angle_deg), density, v, p, said, solid=solid)
+                                 float(vmap.row_angle_deg), density, v, p, said, solid=solid,
+                                 pulses=getattr(vmap, "pulses", None))
             if nxt is None:
                 break
             blk = nxt
@@ -644,6 +648,36 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3,
             tu[t], tv[t] = u0, v0
             moved[t] = True
     return tu, tv, moved, ncols
+
+
+def _one_sided(tu, tv, u, w, h, pulses, p: InventoryParams):
+    """Which thick trunks ``(tu, tv)`` (metres, the block frame, at their rings' centres) were
+    seen from one side only: (n,) bool. The rays entering the ring band's voxels (``pulses``
+    per voxel, ``(u, w, h)`` their centres) within ``ring_side_radius_m`` of the centre and
+    more than ``ring_side_gap_m`` from it across the row are summed on each side; a trunk is
+    one-sided where the side seen less got under ``ring_min_side_fraction`` of the other's.
+    Such a ring is half a ring, its far face barely solid, and its centre drawn towards the
+    side seen by up to the trunk's radius (a row's end near where a drive starts, an outer
+    row's far side)."""
+    tu = np.asarray(tu, np.float64)
+    tv = np.asarray(tv, np.float64)
+    out = np.zeros(tv.size, bool)
+    m = (h >= p.ring_band_m[0]) & (h < p.ring_band_m[1])
+    if tv.size == 0 or not m.any():
+        return out
+    order = np.argsort(w[m])
+    ws, us, ps = w[m][order], u[m][order], np.asarray(pulses, np.float64)[m][order]
+    r = p.ring_side_radius_m
+    edge = p.ring_side_gap_m
+    for t in range(tv.size):  # a few dozen trees per row
+        a, b = np.searchsorted(ws, [tv[t] - r, tv[t] + r])
+        du, dw = us[a:b] - tu[t], ws[a:b] - tv[t]
+        near = du * du + dw * dw <= r * r
+        neg = float(ps[a:b][near & (du < -edge)].sum())
+        pos = float(ps[a:b][near & (du > edge)].sum())
+        big = max(neg, pos)
+        out[t] = big > 0 and min(neg, pos) < p.ring_min_side_fraction * big
+    return out
 
 
 def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams):
@@ -975,17 +1009,19 @@ def _refit_to_reported(block: Block, reported, bearing_deg: float) -> None:
     ``v_start_m``/``v_end_m`` re-expressed in it (the trees' own places do not change). In
     place.
 
-    ``reported``: per row of ``block.rows``, ``(u, v, tu, tv)``: the row's reported trees and
-    its trunks found (metres, the frame at ``bearing_deg``). The first fit is made before
+    ``reported``: per row of ``block.rows``, ``(u, v, tu, tv, fit)``: the row's reported trees,
+    its trunks found (metres, the frame at ``bearing_deg``) and which reported trees the fit
+    uses (bool, as ``u``; a thick trunk seen from one side only is left out,
+    :func:`_one_sided`). The first fit is made before
     every tree is placed: a tree found under its crown (on its trunk's ring) or a find moved
     back onto its row's lattice joins its row only afterwards, and the rows planted run
     through every one of their trees."""
-    if not any(u.size >= 2 for u, _, _, _ in reported):
+    if not any(u.size >= 2 for u, _, _, _, _ in reported):
         return
-    ang, _ = common_direction([(u, v) for u, v, _, _ in reported])
+    ang, _ = common_direction([(u[f], v[f]) for u, v, _, _, f in reported])
     new = float(_fold180(bearing_deg + math.degrees(ang)))
     block.bearing_deg = new
-    for row, (u, v, tu, tv) in zip(block.rows, reported, strict=True):
+    for row, (u, v, tu, tv, _) in zip(block.rows, reported, strict=True):
         row["block_bearing_deg"] = new
         row["u_m"] = float(np.mean(_rotate(*_unrotate(tu, tv, bearing_deg), new)[0]))
         if v.size:
@@ -1208,7 +1244,7 @@ def _grid_scatter(rows, spacing_m) -> float:
 
 
 def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angle, density,
-                   v_m, p: InventoryParams, messages, solid=None):
+                   v_m, p: InventoryParams, messages, solid=None, pulses=None):
     from orchardmap.geo.frames import enu2row
 
     u_all, w_all = _rotate(e[idx], n[idx], bearing)
@@ -1275,6 +1311,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                         "crowns' period")
         spacing0 = _planting_spacing(trunks_per_row, p.min_spacing_fraction * period)
     thick_trunks = False
+    one_sided = None
     if math.isfinite(spacing0):
         cleaned = []
         rings = []
@@ -1394,7 +1431,18 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         keep_rows = [(ru, *_ring_centres(tu, tv, u_all, w_all, h_all, s_all, p,
                                          min_fraction=p.ring_solid_min_fraction)[:2], band_lo)
                      for ru, tu, tv, band_lo in keep_rows]
-        ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
+        if pulses is not None:
+            # a trunk seen from one side only stays a tree but is left out of the direction
+            pu_all = np.asarray(pulses)[idx]
+            one_sided = [_one_sided(t[1], t[2], u_all, w_all, h_all, pu_all, p)
+                         for t in keep_rows]
+            if any(o.any() for o in one_sided):
+                messages.append(f"block {b}: {sum(int(o.sum()) for o in one_sided)} trunk(s) "
+                                "seen from one side only, left out of the block's direction")
+            ang_b, _ = common_direction([_on_lattice(t[1][~o], t[2][~o], spacing0)
+                                         for t, o in zip(keep_rows, one_sided, strict=True)])
+        else:
+            ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
     elif solid is not None:
         # thin trunks: each base across the row where its solid column stands, layer by layer
         s_all = solid[idx]
@@ -1408,11 +1456,12 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     # re-express the block in the refined bearing
     u_all, w_all = _rotate(e[idx], n[idx], bearing2)
     rows = []
-    for _ru, tu, tv, band_lo in keep_rows:
+    for k, (_ru, tu, tv, band_lo) in enumerate(keep_rows):
         te, tn = _unrotate(tu, tv, bearing)
         tu2, tv2 = _rotate(te, tn, bearing2)
         order = np.argsort(tv2)
-        rows.append((tu2[order], tv2[order], band_lo))
+        out_fit = one_sided[k] if one_sided is not None else np.zeros(tv.size, bool)
+        rows.append((tu2[order], tv2[order], band_lo, out_fit[order]))
     rows.sort(key=lambda r: float(np.median(r[0])))
     sp = [np.diff(r[1]) for r in rows if r[1].size >= 2]
     plant_spacing = float(np.median(np.concatenate(sp))) if sp else math.nan
@@ -1423,7 +1472,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     out_trees: list[dict] = []
     out_gaps: list[dict] = []
     reported: list[tuple] = []
-    for tu, tv, band_lo in rows:
+    for tu, tv, band_lo, out_fit in rows:
         tu, tv, _ = _recentre_off_lattice(tu, tv, u_all, w_all, h_all, band_lo, plant_spacing,
                                           p)
         # per-row TLS line
@@ -1460,7 +1509,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                                            h_all, c_all, p)[:2]
             all_u[is_crowned], all_v[is_crowned] = ring_u, ring_v
         row_id = len(block.rows) + 1
-        reported.append((all_u[~is_miss], all_v[~is_miss], tu, tv))
+        fit = np.ones(all_v.size, bool)
+        fit[~(is_miss | is_crowned)] = ~out_fit
+        reported.append((all_u[~is_miss], all_v[~is_miss], tu, tv, fit[~is_miss]))
         # tree cells: half-way to each neighbour along the row, crown_half_width across
         mid = (all_v[1:] + all_v[:-1]) / 2
         half = plant_spacing / 2 if math.isfinite(plant_spacing) else 0.75
