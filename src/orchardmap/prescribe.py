@@ -646,11 +646,22 @@ SPEED_RANGE_M_S = (0.8, 2.0)
 _SPEED_SCAN_M_S = tuple(round(0.4 + 0.1 * i, 1) for i in range(27))  # 0.4 … 3.0 m/s
 
 
-def _unit_doses(plan: Plan, speed_m_s: float, unit_m: float
+def _units(plan: Plan, unit_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The plan's units, alley × half × ``unit_m`` of row × nozzle band: where each starts
+    along the stations, the flow the dose asks (L/min at the planned speed) and the canopy
+    volume (m³) per unit; the same at every speed."""
+    per_unit = max(1, int(round(unit_m / plan.cells.step_m)))
+    starts = np.arange(0, plan.half_rate_l_min.shape[2], per_unit)
+    asked = np.add.reduceat(plan.want_l_min, starts, axis=2)
+    vol = np.add.reduceat(plan.cells.volume_m3, starts, axis=2)
+    return starts, asked, vol
+
+
+def _unit_doses(plan: Plan, speed_m_s: float, units
                 ) -> tuple[np.ndarray, np.ndarray, float]:
     """The dose the plan delivers at ``speed_m_s`` over the dose it asks for, and the canopy
-    volume (m³), per unit: alley × half × ``unit_m`` of row × nozzle band (flattened); and
-    the litres delivered over the litres asked in all.
+    volume (m³), per unit (:func:`_units`, flattened); and the litres delivered over the
+    litres asked in all.
 
     The flows are the controller's at that speed (a modulated plan scaled by speed / planned
     speed within the nozzles' range at the pressure the speed allows; on/off valves as
@@ -659,16 +670,13 @@ def _unit_doses(plan: Plan, speed_m_s: float, unit_m: float
     from orchardmap.prescription import scale_flows
 
     sp = plan.sprayer
+    starts, asked, vol = units
     f = speed_m_s / sp.planned_speed_m_s
     rate = plan.half_rate_l_min
     if plan.dose != "on-off" and sp.valve.kind == "pwm":
         rate = scale_flows(rate, f, sp.min_flow_l_min(), sp.column("flow_max_l_min"),
                            sp.flow_scale_max, sp.below_min)
-    per_unit = max(1, int(round(unit_m / plan.cells.step_m)))
-    starts = np.arange(0, rate.shape[2], per_unit)
     got = np.add.reduceat(rate / f, starts, axis=2)
-    asked = np.add.reduceat(plan.want_l_min, starts, axis=2)
-    vol = np.add.reduceat(plan.cells.volume_m3, starts, axis=2)
     ok = (asked > 0) & (vol > 0)
     return np.where(ok, got / np.where(ok, asked, 1.0), np.nan).ravel(), \
         np.where(ok, vol, 0.0).ravel(), float(got[ok].sum() / asked[ok].sum()) if ok.any() \
@@ -709,11 +717,13 @@ def dose_check(plan: Plan, unit_m: float = 1.0) -> dict:
     h = sp.column("band_high_m") - sp.column("band_low_m")
     fmax, fmin = sp.column("flow_max_l_min"), sp.min_flow_l_min()
     pwm = sp.valve.kind == "pwm"
+    units = _units(plan, unit_m)
     scan = {}
-    for v in _SPEED_SCAN_M_S + (v_plan,):
-        ratio, vol, _ = _unit_doses(plan, v, unit_m)
-        scan[round(float(v), 2)] = round(_within_pct(ratio, vol), 2)
-    ratio, vol, mean_ratio = _unit_doses(plan, v_plan, unit_m)
+    for v in _SPEED_SCAN_M_S:
+        r, w, _ = _unit_doses(plan, v, units)
+        scan[round(float(v), 2)] = round(_within_pct(r, w), 2)
+    ratio, vol, mean_ratio = _unit_doses(plan, v_plan, units)
+    scan[round(float(v_plan), 2)] = round(_within_pct(ratio, vol), 2)
     total = vol.sum()
     within = scan[round(v_plan, 2)]
     cv = cells.volume_m3
