@@ -29,7 +29,9 @@ from orchardmap.spray import protocol
 from orchardmap.spray.loop import ReceiverFeed, parse_receiver_spec, parse_valve_spec
 from orchardmap.sprayer import load_sprayer
 
-SPEED = 2.0
+# 0.095 m a 20 Hz cycle, not a whole share of the plan's step: the commands fall at every
+# phase of the steps, not all at one that may lie within 2 mm of their edges
+SPEED = 1.9
 NMEA_HZ = 10
 Y0, Y1 = -4.0, 12.0  # antenna along the first alley, +y
 T0 = 1.75e9
