@@ -4,11 +4,14 @@ Drive: ``ORCHARDMAP_BENCH_RAYS_SIM`` (an ``orchardmap simulate`` folder), else t
 preset with 12 trees per row (a 46 s drive: on the preset's 22 s, numba's once-per-process
 start-up was a quarter of what the rays cost) simulated into a temporary folder. Each build is
 ``run_build`` with its defaults (the ray walk on a thread of its own, as ``orchardmap build``
-builds a chunk) in a fresh subprocess (its peak RSS is its own): the whole drive and its
-first half, each with and without rays, twice, alternating (and the first quarter once with
-rays, for memory); each figure is the best of the
-two. Target ≥ 0.5 in CPU (CPU seconds are what a machine whose cores all build chunks pays,
-and they mean something on a loaded machine), given three ways:
+builds a chunk) in a fresh subprocess (its peak RSS is its own): the whole drive with and
+without rays in ``ORCHARDMAP_BENCH_RAYS_ROUNDS`` (5) alternating rounds, its first half with
+and without rays twice, alternating (and the first quarter once with rays, for memory).
+``ORCHARDMAP_BENCH_RAYS_ALT`` (a JSON of config overrides, e.g.
+``{"voxels": {"ray_above_m": 5.0}}``) adds a third build with rays to every round, so another
+setting is measured against the default in the same run. Target ≥ 0.5 in CPU (CPU seconds
+are what a machine whose cores all build chunks pays, and they mean something on a loaded
+machine), given three ways:
 
 - marginal, per second of driving: ``(cpu_off_whole − cpu_off_half) / (cpu_on_whole −
   cpu_on_half)``. What a drive of any real length pays: the one-off start-up (imports,
@@ -17,8 +20,11 @@ and they mean something on a loaded machine), given three ways:
 - the same inside each build of the whole drive: CPU of the drive pass's second half (from
   its middle frame to where the maps are made), without rays / with rays. It needs no half
   builds, so one build's load does not enter it twice.
-- per build: CPU without rays / CPU with rays of the whole drive, start-up included, with
-  the one-off start-up of numba and its cached walk measured apart beside it.
+- per build: CPU without rays / CPU with rays of the whole drive, start-up included, the
+  median of the rounds' ratios (each round's two builds ran next to each other) with their
+  range and the machine (CPU model, cores, load average), and the one-off start-up of numba
+  and its cached walk measured apart beside it. The marginal and memory figures take the
+  best of the builds of each kind.
 
 The wall-clock ratio of the same builds is given beside (there the walk may get a second
 core). Memory: peak RSS of the build with rays while it drives (up to where the maps are made
@@ -32,6 +38,7 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -60,6 +67,8 @@ def _progress(frames, _):
     if frames % 10 == 0:
         at_frame[frames] = time.process_time() - cpu0
 cfg = merge_overrides(BuildConfig(), {"voxels": {"rays": sys.argv[3] == "1"}})
+if len(sys.argv) > 4:
+    cfg = merge_overrides(cfg, json.loads(sys.argv[4]))
 cpu0, wall0 = time.process_time(), time.perf_counter()
 res = run_build(sys.argv[1], config=cfg, map_paths={0.25: sys.argv[2]}, progress=_progress)
 cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
@@ -96,10 +105,31 @@ def _start_cpu_s() -> float:
     return float(json.loads(out.stdout.strip().splitlines()[-1])["cpu_s"])
 
 
-def _run(scan: Path, out_map: Path, rays: bool) -> dict:
-    out = subprocess.run([sys.executable, "-c", _CHILD, str(scan), str(out_map),
-                          "1" if rays else "0"], check=True, capture_output=True, text=True)
+def _run(scan: Path, out_map: Path, rays: bool, overrides: str | None = None) -> dict:
+    args = [sys.executable, "-c", _CHILD, str(scan), str(out_map), "1" if rays else "0"]
+    out = subprocess.run(args + ([overrides] if overrides else []), check=True,
+                         capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _machine() -> str:
+    """CPU model and cores of the machine the builds ran on."""
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model or 'CPU'}, {os.cpu_count()} cores"
+
+
+def _load() -> float:
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return float("nan")
 
 
 TREES_PER_ROW = 12
@@ -129,12 +159,17 @@ def rows() -> list[dict]:
         tmp = Path(tmp_name)
         name, scan = _drive(tmp)
         runs: dict[tuple[str, bool], list[dict]] = {}
+        alt = os.environ.get("ORCHARDMAP_BENCH_RAYS_ALT") or None
+        n_rounds = max(1, int(os.environ.get("ORCHARDMAP_BENCH_RAYS_ROUNDS", "5")))
 
-        def build(part: str, src: Path, rays: bool) -> dict:
-            r = _run(src, tmp / f"{part}.parquet", rays)
+        def build(part: str, src: Path, rays: bool | str) -> dict:
+            r = _run(src, tmp / f"{part}.parquet", rays is not False,
+                     alt if rays == "alt" else None)
             runs.setdefault((part, rays), []).append(r)
             return r
 
+        load0 = _load()
+        rounds = []  # (without, with, alt) CPU seconds of the whole drive, one round each
         first = build("whole", scan, False)
         drive_s = first["drive_s"]
         cuts = {"whole": scan}
@@ -142,18 +177,26 @@ def rows() -> list[dict]:
             cuts[part] = tmp / f"{part}.pcap"
             cut_pcap(scan, cuts[part], drive_s * frac)
         # alternating, so load drifting during the run falls on both sides alike
-        for order in ((("whole", True), ("half", False), ("half", True)),
-                      (("whole", False), ("whole", True), ("half", False), ("half", True))):
-            for part, rays in order:
-                build(part, cuts[part], rays)
+        arms = [True, "alt"] if alt else [True]
+        for n in range(n_rounds):
+            order = [False] + arms if n % 2 == 0 else arms[::-1] + [False]
+            got = {a: first if (n == 0 and a is False) else build("whole", scan, a)
+                   for a in order}
+            rounds.append({a: got[a]["cpu_s"] for a in order})
+            if n < 2:  # the half drive twice each, alternating
+                for rays in (False, True) if n == 0 else (True, False):
+                    build("half", cuts["half"], rays)
         build("quarter", cuts["quarter"], True)
+        load1 = _load()
     start_s = min(_start_cpu_s() for _ in range(2))
     on, off = _best(runs["whole", True]), _best(runs["whole", False])
     h_on, h_off = _best(runs["half", True]), _best(runs["half", False])
     q_on = _best(runs["quarter", True])
     wall_on = min(r["wall_s"] for r in runs["whole", True])
     wall_off = min(r["wall_s"] for r in runs["whole", False])
-    ratio = off["cpu_s"] / on["cpu_s"]
+    # per build: each round's ratio (its builds ran side by side), the median over the rounds
+    per_round = sorted(r[False] / r[True] for r in rounds)
+    ratio = float(statistics.median(per_round))
     # the CPU one more second of driving costs: what a drive of any length pays, the one-off
     # start-up (imports, numba's set-up, the map's write) cancelled out of the difference
     half_s = drive_s - h_on["drive_s"]
@@ -174,7 +217,7 @@ def rows() -> list[dict]:
     def rest_mb(r: dict) -> float:
         return (r["stream_kb"] * 1024 - r["acc_bytes"]) / 2**20
 
-    return [
+    out = [
         {
             "figure": f"build speed with rays / without per second of driving, one core "
                       f"(marginal CPU: whole minus first half), {name} ({drive_s:.0f} s drive)",
@@ -200,11 +243,20 @@ def rows() -> list[dict]:
         },
         {
             "figure": f"build speed with rays / without per build (CPU, one-off start-up "
-                      f"included), {drive_s:.0f} s drive",
+                      f"included), {drive_s:.0f} s drive: median of {len(rounds)} rounds",
             "value": round(ratio, 3),
             "unit": "x",
             "reference": TARGET_SPEED_RATIO,
             "ratio": round(ratio / TARGET_SPEED_RATIO, 3),
+        },
+        {
+            "figure": f"  the rounds' ratios (range {per_round[0]:.3f}-{per_round[-1]:.3f}); "
+                      f"{_machine()}, load average {load0:.1f} at the start, {load1:.1f} "
+                      "at the end",
+            "value": ", ".join(f"{r[False] / r[True]:.3f}" for r in rounds),
+            "unit": "x",
+            "reference": "",
+            "ratio": "",
         },
         {
             "figure": "  the same builds' speed ratio in wall-clock time (shared machine)",
@@ -281,3 +333,23 @@ def rows() -> list[dict]:
             "ratio": round(rest_mb(off) / rest_mb(h_off), 3),
         },
     ]
+    if alt:
+        per_alt = [r[False] / r["alt"] for r in rounds]
+        rel = [r["alt"] / r[True] for r in rounds]
+        out.append({
+            "figure": f"  the same per build with {alt} (median of the rounds; each round's "
+                      f"ratios: {', '.join(f'{x:.3f}' for x in per_alt)}); reference: the "
+                      "default's median",
+            "value": round(float(statistics.median(per_alt)), 3),
+            "unit": "x",
+            "reference": round(ratio, 3),
+            "ratio": round(float(statistics.median(per_alt)) / ratio, 3),
+        })
+        out.append({
+            "figure": f"  build CPU with {alt} / the default, same round (median; range)",
+            "value": round(float(statistics.median(rel)), 3),
+            "unit": "x",
+            "reference": f"{min(rel):.3f}-{max(rel):.3f}",
+            "ratio": "",
+        })
+    return out
