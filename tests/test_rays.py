@@ -502,3 +502,43 @@ def test_decoder_hands_out_no_return_firings():
     # without the option nothing rides along
     plain, _ = decode(dist_nr)
     assert sum(f.no_return_time_s.size for f in plain) == 0
+
+
+def test_default_slab_keeps_every_plant_voxel_and_counts_canopy_above_it(sim_small, caplog):
+    """The default slab (rays walked to 3.5 m over the LiDAR) clips by geometry: on the small
+    drive (trees to 4.5 m, LiDAR 1.5 m up) every voxel with a hit at 5 m gets the same sums
+    to the bit, and only voxels above the crowns drop out. A slab below the crowns leaves
+    occupied voxels without rays: the summary counts them and the build warns."""
+    import logging
+
+    from orchardmap.build import run_build
+    from orchardmap.config import BuildConfig, merge_overrides
+    from orchardmap.voxels import pack_keys
+
+    assert BuildConfig().voxels.ray_above_m == 3.5
+
+    def build(above_m):
+        cfg = merge_overrides(BuildConfig(), {"voxels": {"ray_above_m": above_m}})
+        res = run_build(sim_small / "scan.pcap", config=cfg, max_frames=70)
+        ((_, vm),) = res.maps.items()
+        return res.summary, vm
+
+    s35, m35 = build(3.5)
+    s50, m50 = build(5.0)
+    t35, t50 = m35.ray_voxels(), m50.ray_voxels()
+    k35 = pack_keys(t35["i"], t35["j"], t35["k"])
+    k50 = pack_keys(t50["i"], t50["j"], t50["k"])
+    hit = t50["hits"] > 0
+    pos = np.searchsorted(k35, k50[hit])
+    assert np.array_equal(k35[pos], k50[hit])
+    for c in ("hits", "pulses", "path_m", "path_hit_m"):
+        assert t35[c][pos].tobytes() == t50[c][hit].tobytes(), c
+    assert 0.6 * k50.size < k35.size < 0.95 * k50.size  # the voxels over the crowns are gone
+    assert s35["voxels"]["0.25"]["occupied_unobserved"] == s50["voxels"]["0.25"][
+        "occupied_unobserved"] == int(np.count_nonzero(m35.pulses < 5))
+    with caplog.at_level(logging.WARNING, logger="orchardmap.build"):
+        s05, m05 = build(0.5)  # rays walked to 0.5 m over the LiDAR only: crowns cut
+    n = s05["voxels"]["0.25"]["occupied_unobserved"]
+    assert n == int(np.count_nonzero(m05.pulses < 5)) > 0.05 * len(m05)
+    assert any("occupied voxels" in r.getMessage() and "ray_above_m" in r.getMessage()
+               for r in caplog.records)

@@ -1771,12 +1771,30 @@ def finish_maps(sums: DriveSums, cfg: BuildConfig, *, input_sha256: str | None,
             "voxel_m": v,
             "accumulator_bytes": acc_bytes[v],
             "path": str(paths.get(v)) if v in paths else None,
+            **_occupied_unobserved(m, cfg),
         }
         for v, m in maps.items()
     }
     if sums.points_file is not None:
         summary["points_file"] = sums.points_file
     return BuildResult(maps, summary, paths)
+
+
+def _occupied_unobserved(vm, cfg: BuildConfig) -> dict:
+    """The occupied voxels (points) of a map with rays that too few rays entered: canopy
+    above the ray slab (``voxels.ray_above_m`` over the LiDAR) or beyond its reach has points
+    but no density. Warned about from 1 % of the occupied voxels."""
+    if getattr(vm, "pulses", None) is None or not len(vm):
+        return {}
+    n = int(np.count_nonzero(np.asarray(vm.pulses) < cfg.voxels.min_pulses))
+    if n >= 0.01 * len(vm):
+        logger.warning(
+            "%d of %d occupied voxels at %g m got fewer than %d rays and have no density: "
+            "canopy above the ray slab (%g m over the LiDAR) or beyond its reach (%g m)? "
+            "Raise voxels.ray_above_m / ray_reach_m for taller or wider trees",
+            n, len(vm), vm.voxel_m, cfg.voxels.min_pulses, cfg.voxels.ray_above_m,
+            cfg.voxels.ray_reach_m)
+    return {"occupied_unobserved": n}
 
 
 def _windows_array(time_windows_s) -> np.ndarray | None:
