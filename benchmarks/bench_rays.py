@@ -78,6 +78,7 @@ print(json.dumps({"cpu_s": cpu, "wall_s": wall, "drive_s": s["time"]["drive_seco
                   "maxrss_kb": ru.ru_maxrss, "stream_kb": stream_kb[0],
                   "stream_cpu_s": stream_cpu[0], "at_frame": at_frame,
                   "acc_bytes": sum(v["accumulator_bytes"] for v in s["voxels"].values()),
+                  "ray_thread_cpu_s": s["time"].get("thread_cpu_seconds", {}).get("rays"),
                   "rays": s.get("rays", {})}))
 """
 
@@ -170,6 +171,7 @@ def rows() -> list[dict]:
 
         load0 = _load()
         rounds = []  # (without, with, alt) CPU seconds of the whole drive, one round each
+        ray_cpu = []  # the ray walk's thread CPU seconds of the builds with rays
         first = build("whole", scan, False)
         drive_s = first["drive_s"]
         cuts = {"whole": scan}
@@ -183,6 +185,7 @@ def rows() -> list[dict]:
             got = {a: first if (n == 0 and a is False) else build("whole", scan, a)
                    for a in order}
             rounds.append({a: got[a]["cpu_s"] for a in order})
+            ray_cpu.append({a: got[a].get("ray_thread_cpu_s") for a in arms})
             if n < 2:  # the half drive twice each, alternating
                 for rays in (False, True) if n == 0 else (True, False):
                     build("half", cuts["half"], rays)
@@ -345,6 +348,16 @@ def rows() -> list[dict]:
             "reference": round(ratio, 3),
             "ratio": round(float(statistics.median(per_alt)) / ratio, 3),
         })
+        thr = [r["alt"] / r[True] for r in ray_cpu if r.get("alt") and r.get(True)]
+        if thr:
+            out.append({
+                "figure": f"  the ray walk's thread CPU with {alt} / the default, same round "
+                          "(median; range)",
+                "value": round(float(statistics.median(thr)), 3),
+                "unit": "x",
+                "reference": f"{min(thr):.3f}-{max(thr):.3f}",
+                "ratio": "",
+            })
         out.append({
             "figure": f"  build CPU with {alt} / the default, same round (median; range)",
             "value": round(float(statistics.median(rel)), 3),
