@@ -217,7 +217,7 @@ class VoxelConfig(_Stage):
     leaf_projection_g: float = Field(0.5, gt=0, le=1, description="G of PAD = attenuation / G")
     ray_below_m: float = Field(3.0, gt=0, description="Rays walked to this far below the LiDAR")
     # 3.5 m: every plant voxel of the simulated orchards (trees to 4.5 m, LiDAR 1.5 m up, the
-    # slope preset's uphill rows) stays observed, and the walk is 0.8x as long
+    # slope preset's uphill rows) stays observed, with 0.87x the voxel steps of 5 m
     # (docs/voxel-rays.md); raise it for trees taller than the LiDAR's height + 3.5 m
     ray_above_m: float = Field(3.5, gt=0, description="Rays walked to this far above the LiDAR")
     ray_reach_m: float = Field(10.0, gt=0, description="Rays walked to this horizontal distance")
