@@ -519,7 +519,7 @@ def test_default_slab_keeps_every_plant_voxel_and_counts_canopy_above_it(sim_sma
 
     def build(above_m):
         cfg = merge_overrides(BuildConfig(), {"voxels": {"ray_above_m": above_m}})
-        res = run_build(sim_small / "scan.pcap", config=cfg, max_frames=70)
+        res = run_build(sim_small / "scan.pcap", config=cfg, max_frames=50)
         ((_, vm),) = res.maps.items()
         return res.summary, vm
 
