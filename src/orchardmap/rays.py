@@ -32,6 +32,7 @@ import math
 import numpy as np
 
 from orchardmap.errors import InputError
+from orchardmap.sparse_sums import SparseSums
 
 __all__ = [
     "G_SPHERICAL",
@@ -410,11 +411,8 @@ class RaySums:
         self.reach_m = float(reach_m)
         self.window_m = float(window_m)
         self._grid = None  # (lo (3,) int64, shape (3,) int64, anchor (3,), arrays)
-        self._keys = np.zeros(0, np.int64)
-        self._vals = [np.zeros(0, np.uint32), np.zeros(0, np.uint32),
-                      np.zeros(0, np.float64), np.zeros(0, np.float64)]
-        self._pending: list[tuple] = []
-        self._pending_n = 0
+        # hits, pulses, path_m, path_hit_m per voxel: sorted blocks, added to in place
+        self._sums = SparseSums((np.uint32, np.uint32, np.float64, np.float64))
         self.stats = {"rays": 0, "rays_hit": 0, "rays_cut": 0, "voxel_steps": 0,
                       "rays_skipped_out_of_range": 0, "flushes": 0}
 
@@ -519,37 +517,16 @@ class RaySums:
         pp, hh = acc_pp[nzi], acc_hh[nzi]
         vals = (hh[:, 0].astype(np.uint32), pp[:, 0].astype(np.uint32),
                 pp[:, 1].astype(np.float64), hh[:, 1].astype(np.float64))
-        self._pending.append((keys, *vals))  # keys ascending: C order of the grid
-        self._pending_n += keys.size
-        if self._pending_n >= max(1 << 18, 2 * self._keys.size):
-            self._merge()
-
-    def _merge(self) -> None:
-        if not self._pending:
-            return
-        keys = np.concatenate([self._keys] + [p[0] for p in self._pending])
-        order = np.argsort(keys, kind="stable")
-        keys = keys[order]
-        first = np.empty(keys.size, bool)
-        first[0] = True
-        np.not_equal(keys[1:], keys[:-1], out=first[1:])
-        starts = np.flatnonzero(first)
-        out = []
-        for c in range(4):
-            col = np.concatenate([self._vals[c]] + [p[1 + c] for p in self._pending])[order]
-            s = np.add.reduceat(col.astype(np.float64 if c >= 2 else np.int64), starts)
-            out.append(s.astype(np.uint32) if c < 2 else s)
-        self._keys = keys[starts]
-        self._vals = out
-        self._pending = []
-        self._pending_n = 0
+        # keys ascending (C order of the grid) and distinct: added in place where held, no
+        # pending copies of the window (a voxel is in a dozen windows) and no merge of the
+        # whole map (orchardmap.sparse_sums)
+        self._sums.add(keys, vals)
 
     # ------------------------------------------------------------------ output
     @property
     def memory_bytes(self) -> int:
         """Bytes of the sparse sums and the dense window."""
-        n = self._keys.nbytes + sum(a.nbytes for a in self._vals)
-        n += sum(sum(a.nbytes for a in p) for p in self._pending)
+        n = self._sums.nbytes
         if self._grid is not None:
             n += sum(a.nbytes for a in self._grid[3])
         return int(n)
@@ -558,8 +535,13 @@ class RaySums:
         """Packed voxel keys (sorted, int64, as :func:`orchardmap.voxels.pack_keys`) and
         ``[hits, pulses, path_m, path_hit_m]``, everything so far."""
         self.flush()
-        self._merge()
-        return self._keys, self._vals
+        return self._sums.arrays()
+
+    def set_sparse(self, keys: np.ndarray, vals) -> None:
+        """Hold exactly these sums (``keys`` sorted and distinct; values as :meth:`sparse`),
+        after flushing the window."""
+        self.flush()
+        self._sums.set(keys, vals)
 
     def result(self) -> dict:
         """The sums as columns (see :func:`walk_rays`)."""

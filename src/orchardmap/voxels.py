@@ -751,10 +751,9 @@ class VoxelAccumulator:
         r = self.rays
         rk, vals = r.sparse()
         keys, ia, ib = _union_sorted(rk, np.asarray(sums["ray_keys"], np.int64))
-        r._keys = keys
-        r._vals = [_add_at(keys.size, ia, v, ib, sums[name], self.RAY_SUMS[name])
-                   for v, name in zip(vals, ("hits", "pulses", "path_m", "path_hit_m"),
-                                      strict=True)]
+        r.set_sparse(keys, [_add_at(keys.size, ia, v, ib, sums[name], self.RAY_SUMS[name])
+                            for v, name in zip(vals, ("hits", "pulses", "path_m", "path_hit_m"),
+                                               strict=True)])
 
     def finish(self, min_points: int = 5, **metadata) -> VoxelMap:
         """The map of voxels holding at least ``min_points`` points.

@@ -1,0 +1,179 @@
+"""Per-voxel sums in sorted blocks: what a streaming map accumulator holds, with bounded
+temporaries.
+
+A map's accumulator holds one row of sums per voxel it has seen, keyed by a sorted int64
+key. Its sums arrive in sorted runs of distinct keys (a flush of the ray window, a frame's
+terrain bins), most of them keys it already holds. :class:`SparseSums` adds a run's values
+to the keys it holds in place, and gathers the keys it does not hold in a small sorted run
+of its own (the young run). When the young run is full, its keys are inserted into the
+blocks whose key range they fall in: disjoint keys, so nothing is added there, only moved.
+A block that grows past twice its size is split in two.
+
+Memory: the sums themselves (a row per key), the young run (at most ``young`` keys) and the
+temporaries of rebuilding one block or the young run at a time: all bounded by the block
+size, none by the number of keys held. A concatenate-and-sort merge of pending runs into one
+sorted table (the earlier accumulators) needs temporaries of several times the table, and
+the runs waiting for it repeat most keys (a voxel is in a dozen windows of a drive).
+
+Each key's values are added in the order of the runs, one run at a time (a sequential sum),
+whatever the blocks' state: the sums do not depend on the block and young sizes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["SparseSums"]
+
+
+class SparseSums:
+    """Sorted, distinct int64 keys with one sum per key and column.
+
+    Parameters
+    ----------
+    dtypes : sequence of dtype
+        The columns' dtypes (sums are added in them: integer sums wrap at their limit).
+    block : int
+        Keys per block (a block is split when it passes twice this).
+    young : int
+        Keys the young run holds before they go into the blocks.
+    """
+
+    def __init__(self, dtypes, *, block: int = 1 << 17, young: int = 1 << 15) -> None:
+        self.dtypes = tuple(np.dtype(d) for d in dtypes)
+        self.block = max(int(block), 1)
+        self.young_cap = max(int(young), 1)
+        self._blocks: list[list[np.ndarray]] = []  # [keys, *columns], key ranges in order
+        self._fences = np.zeros(0, np.int64)  # the first key of each block but the first
+        self._young = self._empty()
+        self.stats = {"runs": 0, "settles": 0, "splits": 0}
+
+    def _empty(self) -> list[np.ndarray]:
+        return [np.zeros(0, np.int64)] + [np.zeros(0, d) for d in self.dtypes]
+
+    def __len__(self) -> int:
+        return int(sum(b[0].size for b in self._blocks) + self._young[0].size)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the keys and sums held (blocks and young run)."""
+        return int(sum(a.nbytes for b in (*self._blocks, self._young) for a in b))
+
+    # ------------------------------------------------------------------ input
+    @staticmethod
+    def _add_found(part: list[np.ndarray], keys: np.ndarray, vals: list[np.ndarray]):
+        """Add the values of ``keys`` that ``part`` holds in place; the mask of those held."""
+        pk = part[0]
+        if pk.size == 0:
+            return np.zeros(keys.size, bool)
+        pos = np.searchsorted(pk, keys)
+        np.minimum(pos, pk.size - 1, out=pos)
+        found = pk[pos] == keys
+        if found.all():
+            for col, v in zip(part[1:], vals, strict=True):
+                col[pos] += v
+        elif found.any():
+            p = pos[found]
+            for col, v in zip(part[1:], vals, strict=True):
+                col[p] += v[found]
+        return found
+
+    def add(self, keys: np.ndarray, vals) -> None:
+        """Add a run: ``keys`` (M,) int64, sorted and distinct, and one (M,) array of values
+        per column (cast to the column's dtype)."""
+        keys = np.asarray(keys, np.int64)
+        if keys.size == 0:
+            return
+        vals = [np.asarray(v, d) for v, d in zip(vals, self.dtypes, strict=True)]
+        self.stats["runs"] += 1
+        held = np.zeros(keys.size, bool)
+        if self._blocks:
+            bounds = np.r_[0, np.searchsorted(keys, self._fences), keys.size]
+            for b, blk in enumerate(self._blocks):
+                s, e = int(bounds[b]), int(bounds[b + 1])
+                if s < e:
+                    held[s:e] = self._add_found(blk, keys[s:e], [v[s:e] for v in vals])
+        if held.all():
+            return
+        if held.any():
+            miss = ~held
+            keys, vals = keys[miss], [v[miss] for v in vals]
+        found = self._add_found(self._young, keys, vals)
+        if found.any():
+            new = ~found
+            keys, vals = keys[new], [v[new] for v in vals]
+        if keys.size:
+            at = np.searchsorted(self._young[0], keys)
+            self._young = [np.insert(a, at, x) for a, x in zip(self._young, [keys, *vals],
+                                                                strict=True)]
+            if self._young[0].size >= self.young_cap:
+                self._settle()
+
+    def _split(self, part: list[np.ndarray]) -> list[list[np.ndarray]]:
+        n = part[0].size
+        if n <= 2 * self.block:
+            return [part]
+        self.stats["splits"] += 1
+        pieces = -(-n // self.block)
+        edges = np.linspace(0, n, pieces + 1).astype(np.int64)
+        return [[a[s:e].copy() for a in part] for s, e in zip(edges[:-1], edges[1:],
+                                                             strict=True)]
+
+    def _settle(self) -> None:
+        """Insert the young run's keys into the blocks (disjoint keys: only moved)."""
+        young = self._young
+        yk = young[0]
+        if yk.size == 0:
+            return
+        self.stats["settles"] += 1
+        self._young = self._empty()
+        if not self._blocks:
+            blocks = self._split(young)
+        else:
+            bounds = np.r_[0, np.searchsorted(yk, self._fences), yk.size]
+            blocks = []
+            for b, blk in enumerate(self._blocks):
+                s, e = int(bounds[b]), int(bounds[b + 1])
+                if s == e:
+                    blocks.append(blk)
+                    continue
+                at = np.searchsorted(blk[0], yk[s:e])
+                merged = [np.insert(a, at, y[s:e]) for a, y in zip(blk, young, strict=True)]
+                self._blocks[b] = None  # the old block's memory goes before the next is made
+                del blk
+                blocks.extend(self._split(merged))
+        self._blocks = blocks
+        self._fences = np.array([b[0][0] for b in blocks[1:]], np.int64)
+
+    # ------------------------------------------------------------------ output
+    def arrays(self) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Every key (sorted) and each column's sums, as whole arrays. The blocks become
+        views of them: adding more afterwards changes them (read them, or add more, not
+        both)."""
+        self._settle()
+        if not self._blocks:
+            e = self._empty()
+            return e[0], e[1:]
+        if len(self._blocks) == 1:
+            out = self._blocks[0]
+        else:
+            out = [np.concatenate([b[c] for b in self._blocks])
+                   for c in range(len(self.dtypes) + 1)]
+        self.set(out[0], out[1:])
+        return out[0], out[1:]
+
+    def set(self, keys: np.ndarray, vals) -> None:
+        """Hold exactly these sums (``keys`` sorted and distinct), as blocks viewing them
+        (no copy: a block rebuilt later gets arrays of its own, and the given arrays are
+        freed once no block views them)."""
+        keys = np.asarray(keys, np.int64)
+        cols = [keys] + [np.asarray(v, d) for v, d in zip(vals, self.dtypes, strict=True)]
+        self._young = self._empty()
+        n = keys.size
+        if n == 0:
+            self._blocks, self._fences = [], np.zeros(0, np.int64)
+            return
+        edges = list(range(0, n, self.block)) + [n]
+        self._blocks = [[a[s:e] for a in cols] for s, e in zip(edges[:-1], edges[1:],
+                                                               strict=True)]
+        self._fences = np.array([b[0][0] for b in self._blocks[1:]], np.int64)
