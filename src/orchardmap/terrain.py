@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from orchardmap.errors import InputError
+from orchardmap.sparse_sums import SparseSums
 
 __all__ = ["TerrainAccumulator", "TerrainGrid", "TerrainSurface", "TERRAIN_META_KEY"]
 
@@ -86,15 +87,15 @@ class TerrainAccumulator:
     """
 
     def __init__(self, cell_m: float = 0.25, bin_m: float = 0.05,
-                 buffer_points: int = 1 << 20) -> None:
+                 buffer_points: int = 1 << 18) -> None:
         self.buffer_points = int(buffer_points)
         self.cell_m = float(cell_m)
         self.bin_m = float(bin_m)
         if not (self.cell_m > 0 and self.bin_m > 0 and math.isfinite(self.cell_m + self.bin_m)):
             raise InputError(f"terrain cell_m and bin_m must be positive; got {cell_m}, {bin_m}")
-        self._keys = np.zeros(0, np.int64)
-        self._count = np.zeros(0, np.int64)
-        self._sum = np.zeros(0, np.int64)
+        # count and µm sum per bin, in sorted blocks (orchardmap.sparse_sums): a buffer's
+        # bins are added in place, with no merge of the whole grid and its temporaries
+        self._sums = SparseSums((np.int64, np.int64))
         self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._pending_n = 0
         self.points = 0
@@ -145,18 +146,20 @@ class TerrainAccumulator:
     def _merge(self) -> None:
         if not self._pending:
             return
-        parts = [(self._keys, self._count, self._sum), *self._pending]
-        self._keys, self._count, self._sum = _reduce(
+        parts = self._pending
+        keys, count, sums = _reduce(
             np.concatenate([a[0] for a in parts]), np.concatenate([a[1] for a in parts]),
             np.concatenate([a[2] for a in parts]))
-        self._pending.clear()
+        self._pending = []
         self._pending_n = 0
+        self._sums.add(keys, [count, sums])
 
     def finish(self) -> TerrainGrid:
         """The terrain grid of everything added."""
         self._merge()
-        gi, gj, gk = _unpack(self._keys)
-        return TerrainGrid(self.cell_m, self.bin_m, gi, gj, gk, self._count, self._sum,
+        keys, (count, sums) = self._sums.arrays()
+        gi, gj, gk = _unpack(keys)
+        return TerrainGrid(self.cell_m, self.bin_m, gi, gj, gk, count.copy(), sums.copy(),
                            stats={"points": self.points, "dropped": self.dropped})
 
 
