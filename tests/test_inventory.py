@@ -776,3 +776,68 @@ def test_a_thick_trunk_seen_from_one_side_only_is_told_from_ones_seen_from_both(
     assert _one_sided(tu, tv, u, w, h, pulses, p).tolist() == [False, False, True]
     # a voxel grid seen only above the ring band tells nothing: no trunk is flagged
     assert not _one_sided(tu, tv, u, w, h + 1.0, pulses, p).any()
+
+
+def _weedy_block(seed, weeds=True):
+    """Three rows of 24 trunks 1 m apart, planted 4 cm about their lines (the truth is the
+    line through them), their bases found 1 cm off each and 0-3 cm from their rings' most
+    solid columns; with ``weeds``, the two end trunks of two rows have a weed beside them that
+    pulls the ring's centre 10-13 cm towards it (the base 85 % of that off its trunk), each
+    so as to turn the block the same way (V-trellis 123's trees 26, 31, 54, 73)."""
+    rng = np.random.default_rng(seed)
+    a0 = math.radians(0.2)
+    planted, bases, pulls = [], [], []
+    for r in range(3):
+        v = np.arange(24.0)
+        u = 5.0 * r + v * math.tan(a0) + rng.normal(0, 0.04, v.size)
+        pull = rng.uniform(-0.03, 0.03, v.size)
+        err = rng.normal(0, 0.01, v.size)
+        if weeds and r < 2:
+            for k, sgn in ((0, -1.0), (23, 1.0)):
+                pull[k] = sgn * rng.uniform(0.10, 0.13)
+                err[k] = 0.85 * pull[k]
+        planted.append((u, v))
+        bases.append((u + err, v))
+        pulls.append(pull)
+    return planted, bases, pulls
+
+
+def test_common_direction_weights_bases_their_rings_say_are_pulled_off():
+    """Bases pulled off their trunks by weeds in their rings hide among trunks planted 4 cm
+    about their line (their residuals are no larger than a planted trunk's), so the trimmed
+    fit keeps them; weighted by their own pulls, the block's direction through every seed's
+    trunks is held to half the error (RMS over 10 blocks: 0.062 -> 0.031 degrees). Where the
+    pulls do not lean with the residuals (a thick trunk's ring, its most solid column a
+    radius off its centre in any direction), the fit is the plain one, to the bit."""
+    from orchardmap.inventory import common_direction
+
+    plain, weighted, same = [], [], 0
+    for seed in range(10):
+        planted, bases, pulls = _weedy_block(seed)
+        truth = common_direction(planted, iterations=1)[0]
+        plain.append(math.degrees(common_direction(bases)[0] - truth))
+        weighted.append(math.degrees(common_direction(bases, pulls=pulls)[0] - truth))
+        _, bases, pulls = _weedy_block(seed, weeds=False)
+        same += common_direction(bases, pulls=pulls)[0] == common_direction(bases)[0]
+    rms_plain = math.sqrt(np.mean(np.square(plain)))
+    rms_weighted = math.sqrt(np.mean(np.square(weighted)))
+    assert rms_plain > 0.05
+    assert rms_weighted < 0.55 * rms_plain
+    assert same >= 8  # the slope test's 5 % level: one block of 10 passes it by chance
+
+
+def test_ring_pull_is_the_rings_centre_off_its_most_solid_column():
+    """A thin trunk (one column of solidity 0.9 per level) with a weed beside it (columns of
+    0.5 one and two columns off across the row): a base at the ring's centre 8 cm towards
+    the weed is pulled -0.08 m; one on its trunk 0; nothing in the ring band, 0."""
+    from orchardmap.inventory import InventoryParams, _ring_pull
+
+    p = InventoryParams()
+    cu = np.array([0.05, -0.05, -0.15, -0.05, -0.15])
+    cw = np.array([0.05, 0.05, 0.05, -0.05, -0.05])
+    cs = np.array([0.9, 0.5, 0.5, 0.5, 0.5])
+    u, w = np.tile(cu, 2), np.tile(cw, 2)
+    h, s = np.repeat([0.25, 0.35], cu.size), np.tile(cs, 2)
+    pull = _ring_pull(np.array([-0.03, 0.05]), np.array([0.05, 0.05]), u, w, h, s, p)
+    assert pull == pytest.approx([-0.08, 0.0], abs=1e-12)
+    assert not _ring_pull(np.array([-0.03]), np.array([0.05]), u, w, h + 1.0, s, p).any()

@@ -680,6 +680,42 @@ def _one_sided(tu, tv, u, w, h, pulses, p: InventoryParams):
     return out
 
 
+def _ring_pull(tu, tv, u, w, h, s, p: InventoryParams):
+    """How far each base ``(tu, tv)`` (metres, the block frame, at its ring's centre) stands
+    across the row from the most solid voxel column of its ring band (``ring_band_m``,
+    solidity ``s`` of the voxels ``(u, w, h)`` summed per column) within ``ring_radius_m`` of
+    it: ``tu`` minus that column's across place (metres, (n,), signed; 0 where no column).
+
+    A ring's centre and its most solid column are two estimates of one trunk's axis. Round
+    a thick trunk seen from both alleys they differ by up to its radius (the most solid
+    column is one of the ring's), in no direction of its error. Where weeds or a V-trellis'
+    leader bases fill the band beside a thin trunk (columns of solidity 0.4-0.6 against the
+    trunk's own 0.8-0.9 summed over the band), the ring's centre is drawn towards them by up
+    to 10 cm while the trunk stays the band's most solid column: the centre then stands off
+    the trunk by about its pull (V-trellis 123: the bases 10.7, 9.6, 8.9 and 7.5 cm off their
+    trunks pulled 12.9, 12.2, 4.9 and 9.9 cm, each towards its error).
+    :func:`_direction_weights` tells the two cases apart by the block's residuals."""
+    tu = np.asarray(tu, np.float64)
+    tv = np.asarray(tv, np.float64)
+    out = np.zeros(tv.size)
+    m = (h >= p.ring_band_m[0]) & (h < p.ring_band_m[1])
+    if tv.size == 0 or not m.any():
+        return out
+    cols, inv = np.unique(np.column_stack([u[m], w[m]]), axis=0, return_inverse=True)
+    csum = np.bincount(inv.ravel(), weights=np.asarray(s, np.float64)[m],
+                       minlength=cols.shape[0])
+    order = np.argsort(cols[:, 1])
+    cw, cu, cs = cols[order, 1], cols[order, 0], csum[order]
+    r = p.ring_radius_m
+    for t in range(tv.size):  # a few dozen trees per row; each touches a few dozen columns
+        a, b = np.searchsorted(cw, [tv[t] - r, tv[t] + r])
+        du, dw = cu[a:b] - tu[t], cw[a:b] - tv[t]
+        near = np.flatnonzero(du * du + dw * dw <= r * r)
+        if near.size and cs[a:b][near].max() > 0:
+            out[t] = -float(du[near[int(np.argmax(cs[a:b][near]))]])
+    return out
+
+
 def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams):
     """Each thin trunk ``(tu, tv)`` (metres, the block frame) moved across the row to the
     median over height layers of where its solid column stands in each: a trunk is one
@@ -943,7 +979,8 @@ def _robust_sigma(r) -> float:
 _DIRECTION_MIN_SIGMA_M = 0.04
 
 
-def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]]:
+def common_direction(rows, iterations: int = 4,
+                     pulls=None) -> tuple[float, list[np.ndarray]]:
     """The one direction shared by several rows' lines: total least squares of all rows
     together, each row through its own centroid (one offset per row, one angle for all).
 
@@ -956,6 +993,15 @@ def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]
     median of within-row pair directions), and the fit repeated (``iterations`` fits in all;
     1: plain TLS, nothing left out). Rows with fewer than
     2 points count for nothing.
+
+    ``pulls``: per row, each point's signed across-row offset from a second estimate of it
+    (metres, as ``u``; :func:`_ring_pull`; None: all points alike). Where the block's residuals
+    lean with them, a point counts by ``1 / (s0² + pull²)`` (:func:`_direction_weights`):
+    weighted total least squares, each base by its own uncertainty, so that a base its own
+    voxels say may be 10 cm off turns the line by a fraction of what a well-found one does,
+    whatever its residual (among trunks planted 4 cm about their line, a base 10 cm off does
+    not stand out by its residual; the fit is to the planted trunks' line, so no residual
+    alone tells a misplaced base from a trunk planted off the line).
 
     Returns the angle (radians, from +v towards +u) and each row's inlier mask; 0.0 with no
     usable row."""
@@ -974,18 +1020,25 @@ def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]
         # one trunk 10 cm off at a row's end turns a short row's TLS line enough to hide
         # itself inside 3 sigmas of residuals that tilt has widened
         good = _inliers(uu, vv, rid, nr, _pairwise_angle(rows))
+    wt = np.ones(uu.size)
+    if pulls is not None and iterations > 1:
+        pl = np.concatenate([np.broadcast_to(np.asarray(q, np.float64), u.shape)
+                             for q, (u, _) in zip(pulls, rows, strict=True)])
+        wt = _direction_weights(uu, vv, rid, nr, _pairwise_angle(rows), good, pl)
     for it in range(max(iterations, 1)):
         n = np.bincount(rid[good], minlength=nr).astype(np.float64)
         use = good & (n[rid] >= 2)
         if not use.any():
             break
-        nu = np.maximum(n, 1.0)
-        cu = np.bincount(rid[use], weights=uu[use], minlength=nr) / nu
-        cv = np.bincount(rid[use], weights=vv[use], minlength=nr) / nu
+        # the weighted centroid of each row (all weights 1: the plain one, to the bit)
+        sw = np.bincount(rid[use], weights=wt[use], minlength=nr)
+        nu = np.where(sw > 0, sw, 1.0)
+        cu = np.bincount(rid[use], weights=wt[use] * uu[use], minlength=nr) / nu
+        cv = np.bincount(rid[use], weights=wt[use] * vv[use], minlength=nr) / nu
         du, dv = uu - cu[rid], vv - cv[rid]
-        suu = float(np.sum(du[use] ** 2))
-        svv = float(np.sum(dv[use] ** 2))
-        suv = float(np.sum(du[use] * dv[use]))
+        suu = float(np.sum(wt[use] * du[use] ** 2))
+        svv = float(np.sum(wt[use] * dv[use] ** 2))
+        suv = float(np.sum(wt[use] * du[use] * dv[use]))
         ang = 0.5 * math.atan2(2.0 * suv, svv - suu)
         if it == iterations - 1:
             break
@@ -1003,25 +1056,80 @@ def common_direction(rows, iterations: int = 4) -> tuple[float, list[np.ndarray]
     return float(ang), masks
 
 
+#: the significance (standard errors of the slope) at which a block's residuals are taken to
+#: lean with its bases' pulls (:func:`_direction_weights`): the usual two-sided 5 % level
+#: (t >= 2); below it the pulls are not shown to say anything about the bases' errors (on
+#: citrus and vase rings they do not: slopes -0.35..0.32 at |t| <= 2.7 over 17 drives, while
+#: every V-trellis block's is 0.30-0.50 at t 2.5-4.7)
+_PULL_MIN_T = 2.0
+
+
+def _direction_weights(uu, vv, rid, nr, ang, good, pull) -> np.ndarray:
+    """Each point's weight in :func:`common_direction`'s fit, from ``pull`` (n,) metres: the
+    signed across-row offset of each point from a second estimate of it (:func:`_ring_pull`).
+
+    The residuals about the rows' lines at ``ang`` (through each row's median; ``good``
+    points) are regressed on the pulls. Where they lean with them (slope positive at
+    ``_PULL_MIN_T`` standard errors or more), the pulls hold the bases' errors: a point's
+    pull beyond the block's typical one (``pull² - median(pull²)``, at least 0: every ring's
+    most solid column stands a trunk's radius or a column or two off its centre) is its own
+    error variance, and it counts by ``1 / (s0² + that)``, its total across-row variance
+    about its line, with ``s0`` the scatter every point has (the residuals' robust sigma, at
+    least ``_DIRECTION_MIN_SIGMA_M``: the planted trunks' own scatter, which the truth keeps).
+    A base pulled 13 cm off by a weed among pulls of 3 cm counts about 1/9 of a well-found
+    one (``s0`` 4.5 cm), whatever its residual (among trunks planted 4 cm about their line
+    it does not stand out by its residual), while the well-found ones keep equal weights.
+    Elsewhere every point counts alike (weights 1: where the pulls do not show in the
+    residuals, as round a thick trunk's ring, they say nothing of the errors, and weighting
+    by them would only turn the line away from the one through the trunks). Scaled so that
+    the median weight is 1."""
+    wt = np.ones(uu.size)
+    pull = np.where(np.isfinite(pull), pull, 0.0)
+    if np.count_nonzero(good) < 4:
+        return wt
+    r = uu * math.cos(ang) - vv * math.sin(ang)
+    med = np.array([float(np.median(r[good & (rid == k)])) if np.any(good & (rid == k))
+                    else 0.0 for k in range(nr)])  # a loop over rows, not points
+    r = (r - med[rid])[good]
+    x = pull[good] - float(np.mean(pull[good]))
+    sxx = float(np.sum(x * x))
+    if not sxx > 0:
+        return wt
+    y = r - float(np.mean(r))
+    slope = float(np.sum(x * y)) / sxx
+    se = math.sqrt(float(np.sum((y - slope * x) ** 2)) / (x.size - 2) / sxx)
+    if not (slope > 0 and slope >= _PULL_MIN_T * se):
+        return wt
+    s0 = max(_robust_sigma(r), _DIRECTION_MIN_SIGMA_M)
+    excess = np.maximum(pull * pull - float(np.median(pull[good] ** 2)), 0.0)
+    wt = 1.0 / (s0 * s0 + excess)
+    return wt / float(np.median(wt))
+
+
 def _refit_to_reported(block: Block, reported, bearing_deg: float) -> None:
     """The block's bearing fitted again (:func:`common_direction`) through the trees it
     reports, where it reports them; its rows' ``block_bearing_deg``, ``u_m`` and
     ``v_start_m``/``v_end_m`` re-expressed in it (the trees' own places do not change). In
     place.
 
-    ``reported``: per row of ``block.rows``, ``(u, v, tu, tv, fit)``: the row's reported trees,
-    its trunks found (metres, the frame at ``bearing_deg``) and which reported trees the fit
-    uses (bool, as ``u``; a thick trunk seen from one side only is left out,
-    :func:`_one_sided`). The first fit is made before
+    ``reported``: per row of ``block.rows``, ``(u, v, tu, tv, fit, pull)``: the row's reported
+    trees, its trunks found (metres, the frame at ``bearing_deg``), which reported trees the
+    fit uses (bool, as ``u``; a thick trunk seen from one side only is left out,
+    :func:`_one_sided`) and each reported tree's pull (metres, as ``u``, :func:`_ring_pull`;
+    None: all alike, in :func:`common_direction`). The first fit is made before
     every tree is placed: a tree found under its crown (on its trunk's ring) or a find moved
     back onto its row's lattice joins its row only afterwards, and the rows planted run
     through every one of their trees."""
-    if not any(u.size >= 2 for u, _, _, _, _ in reported):
+    if not any(u.size >= 2 for u, *_ in reported):
         return
-    ang, _ = common_direction([(u[f], v[f]) for u, v, _, _, f in reported])
+    pulls = None
+    if any(r[5] is not None for r in reported):
+        pulls = [np.zeros(u.size)[f] if q is None else np.asarray(q, np.float64)[f]
+                 for u, _, _, _, f, q in reported]
+    ang, _ = common_direction([(u[f], v[f]) for u, v, _, _, f, _ in reported], pulls=pulls)
     new = float(_fold180(bearing_deg + math.degrees(ang)))
     block.bearing_deg = new
-    for row, (u, v, tu, tv, _) in zip(block.rows, reported, strict=True):
+    for row, (u, v, tu, tv, *_) in zip(block.rows, reported, strict=True):
         row["block_bearing_deg"] = new
         row["u_m"] = float(np.mean(_rotate(*_unrotate(tu, tv, bearing_deg), new)[0]))
         if v.size:
@@ -1439,8 +1547,11 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             if any(o.any() for o in one_sided):
                 messages.append(f"block {b}: {sum(int(o.sum()) for o in one_sided)} trunk(s) "
                                 "seen from one side only, left out of the block's direction")
-            ang_b, _ = common_direction([_on_lattice(t[1][~o], t[2][~o], spacing0)
-                                         for t, o in zip(keep_rows, one_sided, strict=True)])
+            fit_rows = [_on_lattice(t[1][~o], t[2][~o], spacing0)
+                        for t, o in zip(keep_rows, one_sided, strict=True)]
+            # each base by its own uncertainty (weeds beside a thin trunk in its ring)
+            ang_b, _ = common_direction(fit_rows, pulls=[
+                _ring_pull(fu, fv, u_all, w_all, h_all, s_all, p) for fu, fv in fit_rows])
         else:
             ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
     elif solid is not None:
@@ -1511,7 +1622,12 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         row_id = len(block.rows) + 1
         fit = np.ones(all_v.size, bool)
         fit[~(is_miss | is_crowned)] = ~out_fit
-        reported.append((all_u[~is_miss], all_v[~is_miss], tu, tv, fit[~is_miss]))
+        pull = None
+        if thick_trunks and solid is not None and pulses is not None:
+            # each base's pull by weeds in its ring: its own uncertainty in the last fit
+            pull = _ring_pull(all_u[~is_miss], all_v[~is_miss], u_all, w_all, h_all,
+                              solid[idx], p)
+        reported.append((all_u[~is_miss], all_v[~is_miss], tu, tv, fit[~is_miss], pull))
         # tree cells: half-way to each neighbour along the row, crown_half_width across
         mid = (all_v[1:] + all_v[:-1]) / 2
         half = plant_spacing / 2 if math.isfinite(plant_spacing) else 0.75
