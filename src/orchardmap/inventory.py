@@ -692,8 +692,9 @@ def _ring_pull(tu, tv, u, w, h, s, p: InventoryParams):
     leader bases fill the band beside a thin trunk (columns of solidity 0.4-0.6 against the
     trunk's own 0.8-0.9 summed over the band), the ring's centre is drawn towards them by up
     to 10 cm while the trunk stays the band's most solid column: the centre then stands off
-    the trunk by about its pull (V-trellis 123: the bases 10.7, 9.6, 8.9 and 7.5 cm off their
-    trunks pulled 12.9, 12.2, 4.9 and 9.9 cm, each towards its error).
+    the trunk by about its pull (V-trellis 123: the bases 10.7, 9.6, 8.9 and 5.4 cm off their
+    trunks are pulled 12.9, 12.2, 4.9 and 8.6 cm, each on the side of its error; one 7.5 cm
+    off only 0.5 cm, its weed's column as solid as its trunk's).
     :func:`_direction_weights` tells the two cases apart by the block's residuals."""
     tu = np.asarray(tu, np.float64)
     tv = np.asarray(tv, np.float64)
@@ -1058,9 +1059,10 @@ def common_direction(rows, iterations: int = 4,
 
 #: the significance (standard errors of the slope) at which a block's residuals are taken to
 #: lean with its bases' pulls (:func:`_direction_weights`): the usual two-sided 5 % level
-#: (t >= 2); below it the pulls are not shown to say anything about the bases' errors (on
-#: citrus and vase rings they do not: slopes -0.35..0.32 at |t| <= 2.7 over 17 drives, while
-#: every V-trellis block's is 0.30-0.50 at t 2.5-4.7)
+#: (t >= 2); below it the pulls are not shown to say anything about the bases' errors. On
+#: citrus and vase rings they do not (slopes -0.35..0.32 over 17 drives, one of them past
+#: the test by chance: citrus 123, 0.31 at t 2.2), while every V-trellis block's slope is
+#: 0.30-0.50 at t 2.5-4.7 (6 drives)
 _PULL_MIN_T = 2.0
 
 
