@@ -997,12 +997,13 @@ def common_direction(rows, iterations: int = 4,
 
     ``pulls``: per row, each point's signed across-row offset from a second estimate of it
     (metres, as ``u``; :func:`_ring_pull`; None: all points alike). Where the block's residuals
-    lean with them, a point counts by ``1 / (s0² + pull²)`` (:func:`_direction_weights`):
-    weighted total least squares, each base by its own uncertainty, so that a base its own
-    voxels say may be 10 cm off turns the line by a fraction of what a well-found one does,
-    whatever its residual (among trunks planted 4 cm about their line, a base 10 cm off does
-    not stand out by its residual; the fit is to the planted trunks' line, so no residual
-    alone tells a misplaced base from a trunk planted off the line).
+    lean with them, a point counts by ``1 / (s0² + max(pull² - median pull², 0))``
+    (:func:`_direction_weights`): weighted total least squares, each base by its own
+    uncertainty, so that a base its own voxels say may be 10 cm off turns the line by a fraction
+    of what a well-found one does, whatever its residual (among trunks planted 4 cm about their
+    line, a base 10 cm off does not stand out by its residual; the fit is to the planted trunks'
+    line, so no residual alone tells a misplaced base from a trunk planted off the line). Not
+    used with ``iterations`` 1 (the plain TLS).
 
     Returns the angle (radians, from +v towards +u) and each row's inlier mask; 0.0 with no
     usable row."""
