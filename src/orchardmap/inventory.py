@@ -997,8 +997,8 @@ def common_direction(rows, iterations: int = 4,
 
     ``pulls``: per row, each point's signed across-row offset from a second estimate of it
     (metres, as ``u``; :func:`_ring_pull`; None: all points alike). Where the block's residuals
-    lean with them, a point counts by ``1 / (s0² + max(pull² - median pull², 0))``
-    (:func:`_direction_weights`): weighted total least squares, each base by its own
+    lean with them, a point counts by ``1 / (s0² + pull²)`` (:func:`_direction_weights`):
+    weighted total least squares, each base by its own
     uncertainty, so that a base its own voxels say may be 10 cm off turns the line by a fraction
     of what a well-found one does, whatever its residual (among trunks planted 4 cm about their
     line, a base 10 cm off does not stand out by its residual; the fit is to the planted trunks'
@@ -1074,18 +1074,16 @@ def _direction_weights(uu, vv, rid, nr, ang, good, pull) -> np.ndarray:
     The residuals about the rows' lines at ``ang`` (through each row's median; ``good``
     points) are regressed on the pulls. Where they lean with them (slope positive at
     ``_PULL_MIN_T`` standard errors or more), the pulls hold the bases' errors: a point's
-    pull beyond the block's typical one (``pull² - median(pull²)``, at least 0: every ring's
-    most solid column stands a trunk's radius or a column or two off its centre) is its own
-    error variance, and it counts by ``1 / (s0² + that)``, its total across-row variance
-    about its line, with ``s0`` the scatter every point has (the residuals' robust sigma, at
-    least ``_DIRECTION_MIN_SIGMA_M``: the planted trunks' own scatter, which the truth keeps).
-    A base pulled 13 cm off by a weed among pulls of 3 cm counts about 1/9 of a well-found
-    one (``s0`` 4.5 cm), whatever its residual (among trunks planted 4 cm about their line
-    it does not stand out by its residual), while the well-found ones keep equal weights.
-    Elsewhere every point counts alike (weights 1: where the pulls do not show in the
-    residuals, as round a thick trunk's ring, they say nothing of the errors, and weighting
-    by them would only turn the line away from the one through the trunks). Scaled so that
-    the median weight is 1."""
+    pull is its own error scale, and it counts by ``1 / (s0² + pull²)``, its total
+    across-row variance about its line, with ``s0`` the scatter every point has (the
+    residuals' robust sigma, at least ``_DIRECTION_MIN_SIGMA_M``: the planted trunks' own
+    scatter, which the truth keeps). A base pulled 13 cm off by a weed counts about 1/9 of
+    a well-found one pulled 1 cm (``s0`` 4.5 cm), whatever its residual (among trunks
+    planted 4 cm about their line it does not stand out by its residual). Elsewhere every
+    point counts alike (weights 1: where the pulls do not show in the residuals, as round a
+    thick trunk's ring, they say nothing of the errors, and weighting by them would only
+    turn the line away from the one through the trunks). Scaled so that the median weight
+    is 1."""
     wt = np.ones(uu.size)
     pull = np.where(np.isfinite(pull), pull, 0.0)
     if np.count_nonzero(good) < 4:
@@ -1104,8 +1102,7 @@ def _direction_weights(uu, vv, rid, nr, ang, good, pull) -> np.ndarray:
     if not (slope > 0 and slope >= _PULL_MIN_T * se):
         return wt
     s0 = max(_robust_sigma(r), _DIRECTION_MIN_SIGMA_M)
-    excess = np.maximum(pull * pull - float(np.median(pull[good] ** 2)), 0.0)
-    wt = 1.0 / (s0 * s0 + excess)
+    wt = 1.0 / (s0 * s0 + pull * pull)
     return wt / float(np.median(wt))
 
 
