@@ -25,7 +25,6 @@ Run: ``python benchmarks/run.py memory``.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -83,9 +82,6 @@ out["drive_s"] = res.summary["time"]["drive_seconds"]
 print(json.dumps(out))
 """
 
-TREES_PER_ROW = 12
-
-
 def _run(scan: Path, out_map: Path) -> dict:
     out = subprocess.run([sys.executable, "-c", _CHILD, str(scan), str(out_map)], check=True,
                          capture_output=True, text=True)
@@ -93,16 +89,10 @@ def _run(scan: Path, out_map: Path) -> dict:
 
 
 def _drive(tmp: Path) -> tuple[str, Path]:
-    env = os.environ.get("ORCHARDMAP_BENCH_MEMORY_SIM")
-    if env:
-        return Path(env).name, Path(env) / "scan.pcap"
-    from orchardmap.simulate.drive import simulate_drive
-    from orchardmap.simulate.presets import preset
+    """bench_rays' drive (``ORCHARDMAP_BENCH_MEMORY_SIM`` names another)."""
+    from bench_rays import _drive as rays_drive
 
-    cfg = preset("small")
-    cfg.orchard.trees_per_row = TREES_PER_ROW
-    simulate_drive(tmp / "sim", cfg)
-    return f"small preset, {TREES_PER_ROW} trees per row", tmp / "sim" / "scan.pcap"
+    return rays_drive(tmp, "ORCHARDMAP_BENCH_MEMORY_SIM")
 
 
 def measure(scan: Path, tmp: Path) -> dict[str, dict]:

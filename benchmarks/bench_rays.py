@@ -115,15 +115,10 @@ def _run(scan: Path, out_map: Path, rays: bool, overrides: str | None = None) ->
 
 def _machine() -> str:
     """CPU model and cores of the machine the builds ran on."""
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{model or 'CPU'}, {os.cpu_count()} cores"
+    from yardstick import machine
+
+    m = machine()
+    return f"{m['cpu'] or 'CPU'}, {m['cpus']} cores"
 
 
 def _load() -> float:
@@ -136,8 +131,11 @@ def _load() -> float:
 TREES_PER_ROW = 12
 
 
-def _drive(tmp: Path) -> tuple[str, Path]:
-    env = os.environ.get("ORCHARDMAP_BENCH_RAYS_SIM")
+def _drive(tmp: Path, env_name: str = "ORCHARDMAP_BENCH_RAYS_SIM") -> tuple[str, Path]:
+    """The drive to build: the simulated drive named by the environment variable
+    ``env_name``, else the small preset with ``TREES_PER_ROW`` trees per row simulated into
+    ``tmp``. Its name and its scan.pcap."""
+    env = os.environ.get(env_name)
     if env:
         return Path(env).name, Path(env) / "scan.pcap"
     from orchardmap.simulate.drive import simulate_drive
