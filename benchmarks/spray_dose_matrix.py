@@ -4,7 +4,7 @@ saving, constant and varied speeds, beside the prescription's own dose check fro
 
     PYTHONPATH=src python benchmarks/spray_dose_matrix.py OUT \\
         demo=out/demo/sim:out/demo/build/map_0.10.parquet \\
-        s1=/work/notes/sims/paper-s1:/work/notes/sims/builds-10ground/s1/map_0.10.parquet
+        s1=sims/paper-s1:sims/s1/map_0.10.parquet
 
 Each ``NAME=SIMDIR:MAP`` is a simulated drive (its ``truth.json``) and a map built from it;
 ``--sprayers`` (default every :data:`orchardmap.sprayer.EXAMPLES`). The prescriptions are
