@@ -39,7 +39,12 @@ from orchardmap.geo.rowangle import (
     row_angle_from_passes,
 )
 from orchardmap.geo.trajectory import Passes, Trajectory, find_passes
-from orchardmap.georef import georeference_points, knot_times, knot_transforms
+from orchardmap.georef import (
+    georeference_on_knots,
+    georeference_points,
+    knot_times,
+    knot_transforms,
+)
 
 _NO_TIMES = np.empty(0, np.float64)
 
@@ -1214,24 +1219,48 @@ class _Accumulate:
             else:
                 sel = np.flatnonzero(nr_keep)
                 t_nr, d = p.nr_time_s[sel], p.nr_dir[sel] * np.float32(self.rmax)
-            e_nr, v_nr = georeference_points(
-                d, t_nr, self.traj, mount_rotation=self.geo.r_mount,
+        else:
+            t_nr = None
+        if t_nr is not None and t_nr.shape[0]:
+            # the no-return firings' knots and the origins' knots (which span every ray's
+            # time, the no-return ones included while all of them have a pose) are posed in one
+            # knot_transforms call: per frame its cost is the calls, not the ~20 knots
+            lo, hi = float(t_nr.min()), float(t_nr.max())
+            knots_nr = knot_times(np.array([lo, hi]))  # knot_times(t_nr): only its ends decide
+            t_ret = parts[0][0]
+            if t_ret.shape[0]:
+                lo, hi = min(lo, float(t_ret.min())), max(hi, float(t_ret.max()))
+            t_span = np.array([lo, hi])
+            knots_o = knot_times(t_span)
+            m, b, kval = knot_transforms(
+                np.concatenate([knots_nr, knots_o]), self.traj, mount_rotation=self.geo.r_mount,
                 lever_arm_m=self.geo.lever_arm_m, row_angle_deg=self.row_angle, attitude=fn,
             )
+            n1 = knots_nr.size
+            e_nr, v_nr = georeference_on_knots(d, t_nr, knots_nr, m[:n1], b[:n1], kval[:n1])
             n_nr = int(np.count_nonzero(v_nr))
             self.ray_counts["no_return"] += n_nr
             self.ray_counts["skipped_unknown_pose"] += v_nr.shape[0] - n_nr
             if n_nr < v_nr.shape[0]:
                 e_nr, t_nr = e_nr[v_nr], t_nr[v_nr]
+                origins = None  # the span may shrink to the firings with a pose: posed again
+            else:
+                dt = float(knots_o[1] - knots_o[0]) if knots_o.size > 1 else 1.0
+                origins = (float(knots_o[0]), dt, b[n1:])
             if n_nr:
                 parts.append((t_nr, e_nr, np.zeros(n_nr, bool)))
+        else:
+            origins = None
         parts = [q for q in parts if q[0].shape[0]]
         if not parts:
             return
-        # the knots span every ray's time: only the first and last time decide them
-        t_span = np.array([min(float(q[0].min()) for q in parts),
-                           max(float(q[0].max()) for q in parts)])
-        k0, kdt, kb = _lidar_origin_knots(t_span, self.traj, self.geo, self.row_angle, fn)
+        if origins is not None:
+            k0, kdt, kb = origins
+        else:
+            # the knots span every ray's time: only the first and last time decide them
+            t_span = np.array([min(float(q[0].min()) for q in parts),
+                               max(float(q[0].max()) for q in parts)])
+            k0, kdt, kb = _lidar_origin_knots(t_span, self.traj, self.geo, self.row_angle, fn)
         for size, acc in self.accs.items():
             if acc.rays is None:
                 continue

@@ -22,7 +22,10 @@ import numpy as np
 
 from orchardmap.geo.frames import rot_z, vehicle_to_enu_rotation
 
-__all__ = ["knot_times", "knot_transforms", "apply_transforms", "georeference_points"]
+__all__ = [
+    "knot_times", "knot_transforms", "apply_transforms", "georeference_points",
+    "georeference_on_knots",
+]
 
 AttitudeFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -213,6 +216,25 @@ def georeference_points(
         row_angle_deg=row_angle_deg,
         attitude=attitude,
     )
+    return georeference_on_knots(xyz, time_s, knots, m, b, kvalid, index=index)
+
+
+def georeference_on_knots(
+    xyz: np.ndarray,
+    time_s: np.ndarray,
+    knots: np.ndarray,
+    m: np.ndarray,
+    b: np.ndarray,
+    kvalid: np.ndarray,
+    index: np.ndarray | None = None,
+):
+    """:func:`georeference_points` on knots and transforms already made: ``knots`` must be
+    ``knot_times(time_s, ...)`` and ``m, b, kvalid`` its :func:`knot_transforms` (a caller
+    that needs other knots too gets them all from one :func:`knot_transforms` call). Same
+    arguments otherwise, same results to the bit."""
+    n = xyz.shape[0]
+    if n == 0:
+        return np.empty((0, 3)), np.zeros(0, bool)
     t = np.asarray(time_s, np.float64)
     spread = knots.size > 1 and knots[-1] > knots[0]
     k = _knot_interval(t, knots)[1] if spread and (index is not None or not kvalid.all()) else None
