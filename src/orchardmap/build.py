@@ -562,6 +562,9 @@ class _Pending:
     # ground tracker and the attitude smoother)
     win: np.ndarray | None = None
     counted: bool = True
+    # with rays: the no-return firings' knots and transforms and the ray origins' knots,
+    # posed with the frame's own knots in one knot_transforms call (``_Accumulate._poses``)
+    ray_poses: tuple | None = None
 
 
 class _Worker:
@@ -1098,16 +1101,7 @@ class _Accumulate:
             if tmask is not None:
                 need |= tmask
         idx = np.flatnonzero(need)
-        xyz_sel, valid = georeference_points(
-            p.xyz,
-            p.time_s,
-            self.traj,
-            mount_rotation=self.geo.r_mount,
-            lever_arm_m=self.geo.lever_arm_m,
-            row_angle_deg=self.row_angle,
-            attitude=fn,
-            index=idx,
-        )
+        xyz_sel, valid = self._poses(p, idx, fn)
         if fn is not None and self.use_ground and p.counted:
             a = fn(np.array([p.t_mid]))
             pa, ro = float(a[0][0]), float(a[1][0])
@@ -1189,6 +1183,41 @@ class _Accumulate:
                 band = keep & ~p.is_ground & (p.height_m > 0.25) & (p.height_m < 0.55)
             self.tcent.add(np.compress(band[idx], xyz_sel[:, :2], axis=0))
 
+    def _poses(self, p: _Pending, idx, fn):
+        """The frame's points at ``idx`` georeferenced (``georeference_points``). With rays,
+        the no-return firings' knots and the ray origins' knots are posed in the same
+        knot_transforms call and kept in ``p.ray_poses`` for the walk: per frame that call
+        costs its overhead, not its ~30 knots. Same arithmetic as posing each apart."""
+        t_nr = None
+        if self.use_rays and p.nr_time_s is not None and p.nr_time_s.size and p.xyz.shape[0]:
+            t_nr = p.nr_time_s if p.nr_keep.all() else p.nr_time_s[p.nr_keep]
+        if t_nr is None or not t_nr.shape[0]:
+            return georeference_points(
+                p.xyz, p.time_s, self.traj, mount_rotation=self.geo.r_mount,
+                lever_arm_m=self.geo.lever_arm_m, row_angle_deg=self.row_angle,
+                attitude=fn, index=idx,
+            )
+        knots_f = knot_times(p.time_s)
+        lo, hi = float(t_nr.min()), float(t_nr.max())
+        knots_nr = knot_times(np.array([lo, hi]))  # knot_times(t_nr): only its ends decide
+        # the origins' knots span every ray's time: the kept returns' (all of them while the
+        # frame's knots all have a pose, checked in _walk) and the no-return firings'
+        if p.keep.any():
+            tk = p.time_s[p.keep]
+            lo, hi = min(lo, float(tk.min())), max(hi, float(tk.max()))
+        knots_o = knot_times(np.array([lo, hi]))
+        m, b, kv = knot_transforms(
+            np.concatenate([knots_f, knots_nr, knots_o]), self.traj,
+            mount_rotation=self.geo.r_mount, lever_arm_m=self.geo.lever_arm_m,
+            row_angle_deg=self.row_angle, attitude=fn,
+        )
+        nf, n1 = knots_f.size, knots_f.size + knots_nr.size
+        dt = float(knots_o[1] - knots_o[0]) if knots_o.size > 1 else 1.0
+        p.ray_poses = (knots_nr, m[nf:n1], b[nf:n1], kv[nf:n1],
+                       (float(knots_o[0]), dt, b[n1:]) if kv[:nf].all() else None)
+        return georeference_on_knots(p.xyz, p.time_s, knots_f, m[:nf], b[:nf], kv[:nf],
+                                     index=idx)
+
     def _write_points(self, *args) -> None:
         c0 = time.perf_counter()
         self.writer.write(*args)
@@ -1221,7 +1250,19 @@ class _Accumulate:
                 t_nr, d = p.nr_time_s[sel], p.nr_dir[sel] * np.float32(self.rmax)
         else:
             t_nr = None
-        if t_nr is not None and t_nr.shape[0]:
+        if t_nr is not None and t_nr.shape[0] and p.ray_poses is not None:
+            # posed by _poses with the frame's knots
+            knots_nr, m_nr, b_nr, kv_nr, origins = p.ray_poses
+            e_nr, v_nr = georeference_on_knots(d, t_nr, knots_nr, m_nr, b_nr, kv_nr)
+            n_nr = int(np.count_nonzero(v_nr))
+            self.ray_counts["no_return"] += n_nr
+            self.ray_counts["skipped_unknown_pose"] += v_nr.shape[0] - n_nr
+            if n_nr < v_nr.shape[0]:
+                e_nr, t_nr = e_nr[v_nr], t_nr[v_nr]
+                origins = None  # the span may shrink to the firings with a pose: posed again
+            if n_nr:
+                parts.append((t_nr, e_nr, np.zeros(n_nr, bool)))
+        elif t_nr is not None and t_nr.shape[0]:
             # the no-return firings' knots and the origins' knots (which span every ray's
             # time, the no-return ones included while all of them have a pose) are posed in one
             # knot_transforms call: per frame its cost is the calls, not the ~20 knots
