@@ -1250,10 +1250,18 @@ class _Accumulate:
                 t_nr, d = p.nr_time_s[sel], p.nr_dir[sel] * np.float32(self.rmax)
         else:
             t_nr = None
-        if t_nr is not None and t_nr.shape[0] and p.ray_poses is not None:
-            # posed by _poses with the frame's knots
-            knots_nr, m_nr, b_nr, kv_nr, origins = p.ray_poses
-            e_nr, v_nr = georeference_on_knots(d, t_nr, knots_nr, m_nr, b_nr, kv_nr)
+        origins = None
+        if t_nr is not None and t_nr.shape[0]:
+            if p.ray_poses is not None:
+                # posed by _poses in the frame's own knot_transforms call
+                knots_nr, m_nr, b_nr, kv_nr, origins = p.ray_poses
+                e_nr, v_nr = georeference_on_knots(d, t_nr, knots_nr, m_nr, b_nr, kv_nr)
+            else:  # a frame of no-return firings only
+                e_nr, v_nr = georeference_points(
+                    d, t_nr, self.traj, mount_rotation=self.geo.r_mount,
+                    lever_arm_m=self.geo.lever_arm_m, row_angle_deg=self.row_angle,
+                    attitude=fn,
+                )
             n_nr = int(np.count_nonzero(v_nr))
             self.ray_counts["no_return"] += n_nr
             self.ray_counts["skipped_unknown_pose"] += v_nr.shape[0] - n_nr
@@ -1262,36 +1270,6 @@ class _Accumulate:
                 origins = None  # the span may shrink to the firings with a pose: posed again
             if n_nr:
                 parts.append((t_nr, e_nr, np.zeros(n_nr, bool)))
-        elif t_nr is not None and t_nr.shape[0]:
-            # the no-return firings' knots and the origins' knots (which span every ray's
-            # time, the no-return ones included while all of them have a pose) are posed in one
-            # knot_transforms call: per frame its cost is the calls, not the ~20 knots
-            lo, hi = float(t_nr.min()), float(t_nr.max())
-            knots_nr = knot_times(np.array([lo, hi]))  # knot_times(t_nr): only its ends decide
-            t_ret = parts[0][0]
-            if t_ret.shape[0]:
-                lo, hi = min(lo, float(t_ret.min())), max(hi, float(t_ret.max()))
-            t_span = np.array([lo, hi])
-            knots_o = knot_times(t_span)
-            m, b, kval = knot_transforms(
-                np.concatenate([knots_nr, knots_o]), self.traj, mount_rotation=self.geo.r_mount,
-                lever_arm_m=self.geo.lever_arm_m, row_angle_deg=self.row_angle, attitude=fn,
-            )
-            n1 = knots_nr.size
-            e_nr, v_nr = georeference_on_knots(d, t_nr, knots_nr, m[:n1], b[:n1], kval[:n1])
-            n_nr = int(np.count_nonzero(v_nr))
-            self.ray_counts["no_return"] += n_nr
-            self.ray_counts["skipped_unknown_pose"] += v_nr.shape[0] - n_nr
-            if n_nr < v_nr.shape[0]:
-                e_nr, t_nr = e_nr[v_nr], t_nr[v_nr]
-                origins = None  # the span may shrink to the firings with a pose: posed again
-            else:
-                dt = float(knots_o[1] - knots_o[0]) if knots_o.size > 1 else 1.0
-                origins = (float(knots_o[0]), dt, b[n1:])
-            if n_nr:
-                parts.append((t_nr, e_nr, np.zeros(n_nr, bool)))
-        else:
-            origins = None
         parts = [q for q in parts if q[0].shape[0]]
         if not parts:
             return
