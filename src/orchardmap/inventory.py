@@ -696,17 +696,32 @@ def _ring_pull(tu, tv, u, w, h, s, p: InventoryParams):
     trunks are pulled 12.9, 12.2, 4.9 and 8.6 cm, each on the side of its error; one 7.5 cm
     off only 0.5 cm, its weed's column as solid as its trunk's).
     :func:`_direction_weights` tells the two cases apart by the block's residuals."""
-    tu = np.asarray(tu, np.float64)
-    tv = np.asarray(tv, np.float64)
-    out = np.zeros(tv.size)
+    return _pull_from_columns(tu, tv, _ring_columns(u, w, h, s, p), p)
+
+
+def _ring_columns(u, w, h, s, p: InventoryParams):
+    """The ring band's voxel columns of a block in one frame (``ring_band_m`` over the
+    ground; voxels ``(u, w, h)`` metres, solidity ``s``): ``(w, u, solidity summed)`` per
+    column, sorted by ``w`` (along the row); None with no voxel in the band. Made once per
+    frame of the block for every :func:`_pull_from_columns` of its rows."""
     m = (h >= p.ring_band_m[0]) & (h < p.ring_band_m[1])
-    if tv.size == 0 or not m.any():
-        return out
+    if not m.any():
+        return None
     cols, inv = np.unique(np.column_stack([u[m], w[m]]), axis=0, return_inverse=True)
     csum = np.bincount(inv.ravel(), weights=np.asarray(s, np.float64)[m],
                        minlength=cols.shape[0])
     order = np.argsort(cols[:, 1])
-    cw, cu, cs = cols[order, 1], cols[order, 0], csum[order]
+    return cols[order, 1], cols[order, 0], csum[order]
+
+
+def _pull_from_columns(tu, tv, columns, p: InventoryParams):
+    """:func:`_ring_pull` of the bases ``(tu, tv)`` on :func:`_ring_columns` of their frame."""
+    tu = np.asarray(tu, np.float64)
+    tv = np.asarray(tv, np.float64)
+    out = np.zeros(tv.size)
+    if tv.size == 0 or columns is None:
+        return out
+    cw, cu, cs = columns
     r = p.ring_radius_m
     for t in range(tv.size):  # a few dozen trees per row; each touches a few dozen columns
         a, b = np.searchsorted(cw, [tv[t] - r, tv[t] + r])
@@ -1550,8 +1565,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             fit_rows = [_on_lattice(t[1][~o], t[2][~o], spacing0)
                         for t, o in zip(keep_rows, one_sided, strict=True)]
             # each base by its own uncertainty (weeds beside a thin trunk in its ring)
+            cols_b = _ring_columns(u_all, w_all, h_all, s_all, p)  # this frame's, once
             ang_b, _ = common_direction(fit_rows, pulls=[
-                _ring_pull(fu, fv, u_all, w_all, h_all, s_all, p) for fu, fv in fit_rows])
+                _pull_from_columns(fu, fv, cols_b, p) for fu, fv in fit_rows])
         else:
             ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
     elif solid is not None:
@@ -1566,6 +1582,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                         "from its own trunks)")
     # re-express the block in the refined bearing
     u_all, w_all = _rotate(e[idx], n[idx], bearing2)
+    cols_2 = None  # the ring band's columns in it, once for every row's pulls
+    if thick_trunks and solid is not None and pulses is not None:
+        cols_2 = _ring_columns(u_all, w_all, h_all, solid[idx], p)
     rows = []
     for k, (_ru, tu, tv, band_lo) in enumerate(keep_rows):
         te, tn = _unrotate(tu, tv, bearing)
@@ -1625,8 +1644,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         pull = None
         if thick_trunks and solid is not None and pulses is not None:
             # each base's pull by weeds in its ring: its own uncertainty in the last fit
-            pull = _ring_pull(all_u[~is_miss], all_v[~is_miss], u_all, w_all, h_all,
-                              solid[idx], p)
+            pull = _pull_from_columns(all_u[~is_miss], all_v[~is_miss], cols_2, p)
         reported.append((all_u[~is_miss], all_v[~is_miss], tu, tv, fit[~is_miss], pull))
         # tree cells: half-way to each neighbour along the row, crown_half_width across
         mid = (all_v[1:] + all_v[:-1]) / 2
