@@ -31,8 +31,10 @@ import tempfile
 from pathlib import Path
 
 _CHILD = r"""
-import json, resource, sys, threading, time
+import json, os, resource, sys, threading, time
 import orchardmap.build as B
+# frames between hand-backs of the heap's free pages (orchardmap.heap): the build's unless set
+B._TRIM_EVERY_FRAMES = int(os.environ.get("ORCHARDMAP_BENCH_TRIM_FRAMES", B._TRIM_EVERY_FRAMES))
 import orchardmap.terrain as T
 from orchardmap.config import BuildConfig
 
@@ -77,6 +79,8 @@ cpu0 = time.process_time()
 res = B.run_build(sys.argv[1], config=BuildConfig(), map_paths={0.25: sys.argv[2]})
 done.set()
 out["cpu_s"] = time.process_time() - cpu0
+ru = resource.getrusage(resource.RUSAGE_SELF)
+out["minflt"], out["stime_s"] = ru.ru_minflt, ru.ru_stime
 out["maxrss_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 out["drive_s"] = res.summary["time"]["drive_seconds"]
 print(json.dumps(out))
@@ -177,6 +181,21 @@ def rows() -> list[dict]:
             "unit": "MB",
             "reference": _mb(q["sums_bytes"]),
             "ratio": round(h["sums_bytes"] / max(q["sums_bytes"], 1), 3),
+        },
+        {
+            "figure": "  minor page faults of the build (the hand-backs' cost shows here), "
+                      "whole vs half",
+            "value": w.get("minflt"),
+            "unit": "",
+            "reference": h.get("minflt"),
+            "ratio": round(w["minflt"] / h["minflt"], 3) if h.get("minflt") else None,
+        },
+        {
+            "figure": f"  the build's CPU (quarter {q['cpu_s']:.1f} s), whole vs half",
+            "value": round(w["cpu_s"], 1),
+            "unit": "s",
+            "reference": round(h["cpu_s"], 1),
+            "ratio": round(w["cpu_s"] / h["cpu_s"], 3),
         },
         {
             "figure": "  whole build's peak RSS (making the maps included: their "

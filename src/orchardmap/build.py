@@ -45,6 +45,7 @@ from orchardmap.georef import (
     knot_times,
     knot_transforms,
 )
+from orchardmap.heap import release_free_memory
 
 _NO_TIMES = np.empty(0, np.float64)
 
@@ -1391,6 +1392,10 @@ def run_build(
                            map_paths=map_paths)
 
 
+#: decoded frames between two hand-backs of the allocator's free pages (orchardmap.heap); 0: never
+_TRIM_EVERY_FRAMES = 300
+
+
 def accumulate_drive(
     scan_path: str | os.PathLike[str],
     *,
@@ -1606,6 +1611,8 @@ def accumulate_drive(
             seq += 1
             for q in queue.ready():
                 sink.frame(q, queue.fn_for(q))
+        if _TRIM_EVERY_FRAMES and decoded % _TRIM_EVERY_FRAMES == 0:
+            release_free_memory()  # the heap's freed pages back: RSS flat in drive length
         if progress:
             progress(decoded, 0)
     for q in queue.finish():

@@ -1,0 +1,117 @@
+"""The heap's state along one build (glibc only): where does RSS less the map grow?
+
+Builds one scan with ``run_build``'s defaults (0.25 m, rays) and, every ``--every`` decoded
+frames, logs the frame, RssAnon / RssFile (``/proc/self/status``), glibc's ``mallinfo2``
+(bytes in use, free bytes the heap keeps, bytes in mmapped blocks: every arena), the map's
+sums and the samplers' points. The last line is the peak of each.
+
+Run: ``python benchmarks/diag_memory_heap.py SCAN.pcap [--every 200]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import resource
+import sys
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+        "fordblks", "keepcost")]
+
+
+def _status() -> dict:
+    out = {}
+    with open("/proc/self/status") as f:
+        for line in f:
+            key = line.split(":")[0]
+            if key in ("RssAnon", "RssFile", "VmRSS", "VmHWM"):
+                out[key] = int(line.split()[1]) / 1024
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("scan")
+    ap.add_argument("--every", type=int, default=200)
+    ap.add_argument("--out", default="/tmp/diag_memory_heap.parquet")
+    ap.add_argument("--trim-every", type=int, default=None,
+                    help="frames between malloc_trim calls (0: never; default: the build's)")
+    ap.add_argument("--release-mib", type=float, default=None,
+                    help="recording MiB walked between page hand-backs (default: the reader's)")
+    a = ap.parse_args()
+    if a.release_mib is not None:
+        import orchardmap.io.packets as P
+        P._RELEASE_BYTES = int(a.release_mib * 2**20)
+    import time
+
+    import orchardmap.build as B
+    if a.trim_every is not None:
+        B._TRIM_EVERY_FRAMES = a.trim_every
+    from orchardmap.config import BuildConfig
+
+    libc = ctypes.CDLL("libc.so.6")
+    libc.mallinfo2.restype = _MallInfo2
+    state: dict = {}
+    orig_init = B.TileSampler.__init__
+
+    def init(self, *x, **k):
+        orig_init(self, *x, **k)
+        state.setdefault("samplers", []).append(self)
+    B.TileSampler.__init__ = init
+    peak: dict = {}
+
+    def log(frame):
+        m = libc.mallinfo2()
+        row = {"frame": frame, **_status(),
+               "heap_in_use": (m.uordblks) / 2**20, "heap_free_kept": m.fordblks / 2**20,
+               "mmapped": m.hblkhd / 2**20, "arena": m.arena / 2**20,
+               "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+               "sampled_pts": sum(s._n for s in state.get("samplers", []))}
+        for k, v in row.items():
+            peak[k] = max(peak.get(k, 0), v)
+        print(json.dumps({k: round(v, 1) for k, v in row.items()}), flush=True)
+
+    def progress(decoded, _total):
+        if decoded % a.every == 0:
+            log(decoded)
+    import threading
+
+    hwm = {"VmHWM": 0.0, "frame": 0}
+    cur = {"frame": 0}
+    done = threading.Event()
+
+    def sample():
+        # where the high-water mark rises: the frame and what was resident then
+        while not done.is_set():
+            st = _status()
+            if st["VmRSS"] > hwm.get("VmRSS", 0):
+                hwm.update(st, frame=cur["frame"])
+            done.wait(0.01)
+    threading.Thread(target=sample, daemon=True).start()
+    orig_progress = progress
+
+    def progress(decoded, _total):  # noqa: F811
+        cur["frame"] = decoded
+        orig_progress(decoded, _total)
+    orig_fin = B.finish_maps
+
+    def fin(*x, **k):
+        done.set()
+        print(json.dumps({"rss_peak_while_driving": hwm}), flush=True)
+        return orig_fin(*x, **k)
+    B.finish_maps = fin
+    cpu0 = time.process_time()
+    B.run_build(a.scan, config=BuildConfig(), map_paths={0.25: a.out}, progress=progress)
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    print(json.dumps({"peak": {k: round(v, 1) for k, v in peak.items()},
+                      "cpu_s": round(time.process_time() - cpu0, 2), "utime_s": ru.ru_utime,
+                      "stime_s": ru.ru_stime, "minflt": ru.ru_minflt,
+                      "trim_every": B._TRIM_EVERY_FRAMES}), flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
