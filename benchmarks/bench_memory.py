@@ -31,10 +31,8 @@ import tempfile
 from pathlib import Path
 
 _CHILD = r"""
-import json, os, resource, sys, threading, time
+import json, resource, sys, threading, time
 import orchardmap.build as B
-# frames between hand-backs of the heap's free pages (orchardmap.heap): the build's unless set
-B._TRIM_EVERY_FRAMES = int(os.environ.get("ORCHARDMAP_BENCH_TRIM_FRAMES", B._TRIM_EVERY_FRAMES))
 import orchardmap.terrain as T
 from orchardmap.config import BuildConfig
 
@@ -183,7 +181,8 @@ def rows() -> list[dict]:
             "ratio": round(h["sums_bytes"] / max(q["sums_bytes"], 1), 3),
         },
         {
-            "figure": "  minor page faults of the build (the hand-backs' cost shows here), "
+            "figure": "  minor page faults of the build (pages handed back and used again show "
+                      "here), "
                       "whole vs half",
             "value": w.get("minflt"),
             "unit": "",

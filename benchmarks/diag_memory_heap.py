@@ -1,11 +1,14 @@
 """The heap's state along one build (glibc only): where does RSS less the map grow?
 
 Builds one scan with ``run_build``'s defaults (0.25 m, rays) and, every ``--every`` decoded
-frames, logs the frame, RssAnon / RssFile (``/proc/self/status``), glibc's ``mallinfo2``
-(bytes in use, free bytes the heap keeps, bytes in mmapped blocks: every arena), the map's
-sums and the samplers' points. The last line is the peak of each.
+frames, logs the frame, VmHWM / VmRSS / RssAnon / RssFile (``/proc/self/status``), glibc's
+``mallinfo2`` (bytes in use, free bytes the heap keeps, bytes in mmapped blocks: every
+arena) and the self-checks' sampled points. A thread sampling every 10 ms gives the frame
+where the peak while driving was set and what was resident then; the steps after the frame
+loop (the sink's close, the self-checks, the terrain's finish) log what is resident on
+entering and leaving. The last line is the peak of each, CPU and minor page faults.
 
-Run: ``python benchmarks/diag_memory_heap.py SCAN.pcap [--every 200]``.
+Run: ``python benchmarks/diag_memory_heap.py SCAN.pcap [--every 200] [--release-mib 32]``.
 """
 
 from __future__ import annotations
@@ -37,9 +40,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("scan")
     ap.add_argument("--every", type=int, default=200)
+    ap.add_argument("--from-frame", type=int, default=0, help="log only from this frame on")
     ap.add_argument("--out", default="/tmp/diag_memory_heap.parquet")
-    ap.add_argument("--trim-every", type=int, default=None,
-                    help="frames between malloc_trim calls (0: never; default: the build's)")
     ap.add_argument("--release-mib", type=float, default=None,
                     help="recording MiB walked between page hand-backs (default: the reader's)")
     a = ap.parse_args()
@@ -49,8 +51,6 @@ def main() -> None:
     import time
 
     import orchardmap.build as B
-    if a.trim_every is not None:
-        B._TRIM_EVERY_FRAMES = a.trim_every
     from orchardmap.config import BuildConfig
 
     libc = ctypes.CDLL("libc.so.6")
@@ -76,7 +76,7 @@ def main() -> None:
         print(json.dumps({k: round(v, 1) for k, v in row.items()}), flush=True)
 
     def progress(decoded, _total):
-        if decoded % a.every == 0:
+        if decoded % a.every == 0 and decoded >= a.from_frame:
             log(decoded)
     import threading
 
@@ -104,13 +104,28 @@ def main() -> None:
         print(json.dumps({"rss_peak_while_driving": hwm}), flush=True)
         return orig_fin(*x, **k)
     B.finish_maps = fin
+    import orchardmap.terrain as T
+
+    def traced(owner, name):
+        # the high-water mark and what is resident on entering and leaving a step after the
+        # frame loop
+        fn = getattr(owner, name)
+
+        def wrap(*x, **k):
+            print(json.dumps({"enter": name, **_status()}), flush=True)
+            r = fn(*x, **k)
+            print(json.dumps({"leave": name, **_status()}), flush=True)
+            return r
+        setattr(owner, name, wrap)
+    traced(B._Accumulate, "close")
+    traced(B, "two_pass_check")
+    traced(T.TerrainAccumulator, "finish")
     cpu0 = time.process_time()
     B.run_build(a.scan, config=BuildConfig(), map_paths={0.25: a.out}, progress=progress)
     ru = resource.getrusage(resource.RUSAGE_SELF)
     print(json.dumps({"peak": {k: round(v, 1) for k, v in peak.items()},
                       "cpu_s": round(time.process_time() - cpu0, 2), "utime_s": ru.ru_utime,
-                      "stime_s": ru.ru_stime, "minflt": ru.ru_minflt,
-                      "trim_every": B._TRIM_EVERY_FRAMES}), flush=True)
+                      "stime_s": ru.ru_stime, "minflt": ru.ru_minflt}), flush=True)
 
 
 if __name__ == "__main__":

@@ -1392,10 +1392,6 @@ def run_build(
                            map_paths=map_paths)
 
 
-#: decoded frames between two hand-backs of the allocator's free pages (orchardmap.heap); 0: never
-_TRIM_EVERY_FRAMES = 300
-
-
 def accumulate_drive(
     scan_path: str | os.PathLike[str],
     *,
@@ -1611,13 +1607,14 @@ def accumulate_drive(
             seq += 1
             for q in queue.ready():
                 sink.frame(q, queue.fn_for(q))
-        if _TRIM_EVERY_FRAMES and decoded % _TRIM_EVERY_FRAMES == 0:
-            release_free_memory()  # the heap's freed pages back: RSS flat in drive length
         if progress:
             progress(decoded, 0)
     for q in queue.finish():
         sink.frame(q, queue.fn_for(q))
     sink.close()
+    # the frames' freed pages back before the self-checks' and the terrain's temporaries, so
+    # those add to what is live, not to what the heap kept
+    release_free_memory()
     clock = intake.clock
     if writer is not None:
         writer.close()

@@ -2,14 +2,14 @@
 
 A build's frames make and free many temporaries of 1–6 MB (decoded firings, georeferenced
 points, the ray window's flushes). glibc's allocator keeps what is freed inside its heaps for
-the next request. Between longer-lived blocks (the map's sums, the samplers) those freed
-chunks fragment the heap, so its free part grows with the drive (about 20 MB after 10 s of
-the paper drive, 65 MB after 186 s) and stays resident: the process's peak RSS then grows
-with the drive's length although what is live does not. ``malloc_trim(0)`` returns the
-free pages of every heap (``MADV_DONTNEED``; the chunks stay the allocator's, and a later
-use maps zeroed pages again). Called every few seconds of driving, it keeps the free part
-bounded by what one stretch of frames frees, at the price of one call and of the page faults
-of the pages used again.
+the next request: on the paper drive 50–70 MB of free heap stay resident while driving.
+``malloc_trim(0)`` returns the free pages of every heap (``MADV_DONTNEED``; the chunks stay
+the allocator's, and a later use maps zeroed pages again). The build calls it once, when the
+frame loop is over: the self-checks' and the terrain's temporaries then come on top of what
+is live, not on top of the kept free heap as well (that sum set the peak of a long drive,
+and it grew with the map). Calling it between frames does not lower the peak (the frames use
+the free heap again within a few seconds) and costs page faults (2.3× as many every 300
+frames).
 
 Only glibc on Linux has it: elsewhere (musl, macOS, Windows) :func:`release_free_memory`
 does nothing and returns 0.
