@@ -148,10 +148,6 @@ class BottomKSampler:
         return self._pts[0][order]
 
 
-#: points a sampler's buffer holds past its 2 k (a frame's worth at once; more grows it)
-_TILE_SAMPLER_SLACK = 1 << 16
-
-
 class TileSampler:
     """All points of a random subset of ``tile_m`` × ``tile_m`` columns, at most ~``k`` points.
 
@@ -166,27 +162,10 @@ class TileSampler:
         self.tile_m = float(tile_m)
         self.salt = np.uint64(salt & 0xFFFFFFFFFFFFFFFF)
         self.threshold = 1.0
-        # the kept points and their hashes in one buffer at its cap (2 k and a frame's worth),
-        # written through from the start: a short drive and a long one hold the same, and no
-        # small block per frame stays alive between the frames' temporaries in the heap
-        cap = 2 * self.k + _TILE_SAMPLER_SLACK
-        self._p = np.empty((cap, 3), np.float32)
-        self._hh = np.empty(cap, np.float64)
-        self._p.fill(0.0)
-        self._hh.fill(0.0)
+        self._pts: list[np.ndarray] = []
+        self._h: list[np.ndarray] = []
         self._n = 0
         self.seen = 0
-
-    def _put(self, pts: np.ndarray, h: np.ndarray) -> None:
-        """Append points (M, 3) and their hashes (M,) after the kept ones."""
-        n, m = self._n, h.shape[0]
-        if n + m > self._hh.shape[0]:  # more than a frame's worth at once: a bigger buffer
-            cap = n + m + _TILE_SAMPLER_SLACK
-            self._p = np.concatenate([self._p[:n], np.zeros((cap - n, 3), np.float32)])
-            self._hh = np.concatenate([self._hh[:n], np.zeros(cap - n)])
-        self._p[n:n + m] = pts
-        self._hh[n:n + m] = h
-        self._n = n + m
 
     def _hash_tiles(self, ij: np.ndarray) -> np.ndarray:
         """Hash of integer tile indices (M, 2) to [0, 1)."""
@@ -231,29 +210,32 @@ class TileSampler:
             h = self._hash_tiles(np.stack([tx, ty], axis=1).astype(np.int64))
         sel = h < self.threshold
         if sel.any():
-            self._put(np.compress(sel, xyz, axis=0), h[sel])
+            self._pts.append(np.compress(sel, xyz, axis=0).astype(np.float32, copy=False))
+            self._h.append(h[sel])
+            self._n += int(sel.sum())
             if self._n > 2 * self.k:
                 self.shrink(self.k)
 
     def shrink(self, k: int) -> None:
         """Lower the threshold until at most about ``k`` points are kept."""
-        n = self._n
-        h = self._hh[:n]
-        if n > k:
+        if not self._pts:
+            return
+        h = np.concatenate(self._h)
+        pts = np.concatenate(self._pts)
+        if h.size > k:
             u, cnt = np.unique(h, return_counts=True)
             cum = np.cumsum(cnt)
             j = int(np.searchsorted(cum, k, side="right"))
             self.threshold = float(u[j]) if j < u.size else self.threshold
             keep = h < self.threshold
-            m = int(np.count_nonzero(keep))
-            self._p[:m] = self._p[:n][keep]
-            self._hh[:m] = h[keep]
-            self._n = m
+            h, pts = h[keep], pts[keep]
+        self._pts, self._h, self._n = [pts], [h], h.size
 
     def points(self) -> np.ndarray:
-        """The kept points, (N, 3) float32 (a copy), in arrival order."""
+        if not self._pts:
+            return np.zeros((0, 3), np.float32)
         self.shrink(self.k)
-        return self._p[:self._n].copy()
+        return self._pts[0]
 
     def tiles_below(self, threshold: float, xyz: np.ndarray) -> np.ndarray:
         """Mask of the points whose tile is below ``threshold`` (to align two samplers)."""
@@ -262,24 +244,20 @@ class TileSampler:
     def sample(self) -> tuple[np.ndarray, np.ndarray, float]:
         """What is kept: points (N, 3) float32, their tiles' hashes (N,) and the threshold
         (every point seen whose tile hashes below it is in)."""
+        if not self._pts:
+            return np.zeros((0, 3), np.float32), np.zeros(0), self.threshold
         self.shrink(self.k)
-        return self._p[:self._n].copy(), self._hh[:self._n].copy(), self.threshold
+        return self._pts[0], self._h[0], self.threshold
 
     def add_sample(self, pts: np.ndarray, h: np.ndarray, threshold: float) -> None:
         """Take in another sampler's :meth:`sample` (same ``tile_m`` and ``salt``, other
         points: a time chunk): the points of both whose tiles hash below both thresholds."""
         self.threshold = min(self.threshold, float(threshold))
         self.seen += int(h.shape[0])
-        h = np.asarray(h, np.float64)
-        pts = np.asarray(pts, np.float32).reshape(-1, 3)
-        n = self._n
-        own = self._hh[:n] < self.threshold
-        m = int(np.count_nonzero(own))
-        self._p[:m] = self._p[:n][own]
-        self._hh[:m] = self._hh[:n][own]
-        self._n = m
-        keep = h < self.threshold
-        self._put(pts[keep], h[keep])
+        hh = np.concatenate(self._h + [np.asarray(h, np.float64)])
+        pp = np.concatenate(self._pts + [np.asarray(pts, np.float32).reshape(-1, 3)])
+        keep = hh < self.threshold
+        self._pts, self._h, self._n = [pp[keep]], [hh[keep]], int(np.count_nonzero(keep))
         if self._n > 2 * self.k:
             self.shrink(self.k)
 
