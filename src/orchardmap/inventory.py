@@ -614,18 +614,13 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3,
     ncols = np.zeros(tv.size, np.int64)
     if tv.size == 0:
         return tu, tv, moved, ncols
-    m = (h >= p.ring_band_m[0]) & (h < p.ring_band_m[1])
     r = p.ring_radius_m
-    m &= (u >= tu.min() - 2 * r) & (u <= tu.max() + 2 * r)
-    uu, ww, cc = u[m], w[m], c[m]
-    if uu.size == 0:
-        return tu, tv, moved, ncols
+    near_rows = (u >= tu.min() - 2 * r) & (u <= tu.max() + 2 * r)
     # one entry per voxel column (every voxel of a column has the same centre (u, w))
-    cols, inv = np.unique(np.column_stack([uu, ww]), axis=0, return_inverse=True)
-    inv = inv.ravel()
-    csum = np.bincount(inv, weights=cc, minlength=cols.shape[0])
-    order = np.argsort(cols[:, 1])
-    cw, cu, cs = cols[order, 1], cols[order, 0], csum[order]
+    columns = _ring_columns(u[near_rows], w[near_rows], h[near_rows], c[near_rows], p)
+    if columns is None:
+        return tu, tv, moved, ncols
+    cw, cu, cs = columns
     for t in range(tv.size):  # a few dozen trees per row; each touches a few dozen columns
         u0, v0 = tu[t], tv[t]
         ok = False
@@ -701,9 +696,10 @@ def _ring_pull(tu, tv, u, w, h, s, p: InventoryParams):
 
 def _ring_columns(u, w, h, s, p: InventoryParams):
     """The ring band's voxel columns of a block in one frame (``ring_band_m`` over the
-    ground; voxels ``(u, w, h)`` metres, solidity ``s``): ``(w, u, solidity summed)`` per
-    column, sorted by ``w`` (along the row); None with no voxel in the band. Made once per
-    frame of the block for every :func:`_pull_from_columns` of its rows."""
+    ground; voxels ``(u, w, h)`` metres, weight ``s``: solidity, or a point count):
+    ``(w, u, weight summed)`` per column, sorted by ``w`` (along the row); None with no voxel
+    in the band. Made once per frame of the block for every :func:`_pull_from_columns` of its
+    rows; :func:`_ring_centres` makes its own from the voxels near its trees."""
     m = (h >= p.ring_band_m[0]) & (h < p.ring_band_m[1])
     if not m.any():
         return None
@@ -1582,9 +1578,10 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
                         "from its own trunks)")
     # re-express the block in the refined bearing
     u_all, w_all = _rotate(e[idx], n[idx], bearing2)
-    cols_2 = None  # the ring band's columns in it, once for every row's pulls
-    if thick_trunks and solid is not None and pulses is not None:
-        cols_2 = _ring_columns(u_all, w_all, h_all, solid[idx], p)
+    # each thick-trunk base's pull by weeds in its ring (its own uncertainty in the last fit),
+    # from the ring band's columns in this frame, made once for every row
+    pulled = thick_trunks and solid is not None and pulses is not None
+    cols_2 = _ring_columns(u_all, w_all, h_all, solid[idx], p) if pulled else None
     rows = []
     for k, (_ru, tu, tv, band_lo) in enumerate(keep_rows):
         te, tn = _unrotate(tu, tv, bearing)
@@ -1641,10 +1638,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         row_id = len(block.rows) + 1
         fit = np.ones(all_v.size, bool)
         fit[~(is_miss | is_crowned)] = ~out_fit
-        pull = None
-        if thick_trunks and solid is not None and pulses is not None:
-            # each base's pull by weeds in its ring: its own uncertainty in the last fit
-            pull = _pull_from_columns(all_u[~is_miss], all_v[~is_miss], cols_2, p)
+        pull = _pull_from_columns(all_u[~is_miss], all_v[~is_miss], cols_2, p) if pulled else None
         reported.append((all_u[~is_miss], all_v[~is_miss], tu, tv, fit[~is_miss], pull))
         # tree cells: half-way to each neighbour along the row, crown_half_width across
         mid = (all_v[1:] + all_v[:-1]) / 2
