@@ -1184,6 +1184,12 @@ class _Accumulate:
                 band = keep & ~p.is_ground & (p.height_m > 0.25) & (p.height_m < 0.55)
             self.tcent.add(np.compress(band[idx], xyz_sel[:, :2], axis=0))
 
+    def _pose_args(self, fn) -> dict:
+        """The georeferencing's keyword arguments of this drive (mount, lever arm, row frame)
+        with the attitude function ``fn``."""
+        return {"mount_rotation": self.geo.r_mount, "lever_arm_m": self.geo.lever_arm_m,
+                "row_angle_deg": self.row_angle, "attitude": fn}
+
     def _poses(self, p: _Pending, idx, fn):
         """The frame's points at ``idx`` georeferenced (``georeference_points``). With rays,
         the no-return firings' knots and the ray origins' knots are posed in the same
@@ -1193,11 +1199,8 @@ class _Accumulate:
         if self.use_rays and p.nr_time_s is not None and p.nr_time_s.size and p.xyz.shape[0]:
             t_nr = p.nr_time_s if p.nr_keep.all() else p.nr_time_s[p.nr_keep]
         if t_nr is None or not t_nr.shape[0]:
-            return georeference_points(
-                p.xyz, p.time_s, self.traj, mount_rotation=self.geo.r_mount,
-                lever_arm_m=self.geo.lever_arm_m, row_angle_deg=self.row_angle,
-                attitude=fn, index=idx,
-            )
+            return georeference_points(p.xyz, p.time_s, self.traj, index=idx,
+                                       **self._pose_args(fn))
         knots_f = knot_times(p.time_s)
         lo, hi = float(t_nr.min()), float(t_nr.max())
         knots_nr = knot_times(np.array([lo, hi]))  # knot_times(t_nr): only its ends decide
@@ -1207,11 +1210,8 @@ class _Accumulate:
             tk = p.time_s[p.keep]
             lo, hi = min(lo, float(tk.min())), max(hi, float(tk.max()))
         knots_o = knot_times(np.array([lo, hi]))
-        m, b, kv = knot_transforms(
-            np.concatenate([knots_f, knots_nr, knots_o]), self.traj,
-            mount_rotation=self.geo.r_mount, lever_arm_m=self.geo.lever_arm_m,
-            row_angle_deg=self.row_angle, attitude=fn,
-        )
+        m, b, kv = knot_transforms(np.concatenate([knots_f, knots_nr, knots_o]), self.traj,
+                                   **self._pose_args(fn))
         nf, n1 = knots_f.size, knots_f.size + knots_nr.size
         dt = float(knots_o[1] - knots_o[0]) if knots_o.size > 1 else 1.0
         p.ray_poses = (knots_nr, m[nf:n1], b[nf:n1], kv[nf:n1],
@@ -1258,11 +1258,7 @@ class _Accumulate:
                 knots_nr, m_nr, b_nr, kv_nr, origins = p.ray_poses
                 e_nr, v_nr = georeference_on_knots(d, t_nr, knots_nr, m_nr, b_nr, kv_nr)
             else:  # a frame of no-return firings only
-                e_nr, v_nr = georeference_points(
-                    d, t_nr, self.traj, mount_rotation=self.geo.r_mount,
-                    lever_arm_m=self.geo.lever_arm_m, row_angle_deg=self.row_angle,
-                    attitude=fn,
-                )
+                e_nr, v_nr = georeference_points(d, t_nr, self.traj, **self._pose_args(fn))
             n_nr = int(np.count_nonzero(v_nr))
             self.ray_counts["no_return"] += n_nr
             self.ray_counts["skipped_unknown_pose"] += v_nr.shape[0] - n_nr
