@@ -96,19 +96,28 @@ def load(path: Path) -> tuple[dict, list]:
 
 
 # ---------------------------------------------------------------------- replay
-def reference_module(ref: str = REF):
-    """The reference commit's ``orchardmap/rays.py`` as a module of its own (its numba cache
-    beside it in the temporary folder, so it compiles once per machine)."""
-    src = subprocess.run(["git", "show", f"{ref}:src/orchardmap/rays.py"], cwd=HERE,
-                         check=True, capture_output=True, text=True).stdout
-    path = Path(tempfile.gettempdir()) / f"orchardmap_rays_ref_{ref}.py"
+def commit_source(ref: str = REF) -> str:
+    """``src/orchardmap/rays.py`` as commit ``ref`` has it."""
+    return subprocess.run(["git", "show", f"{ref}:src/orchardmap/rays.py"], cwd=HERE,
+                          check=True, capture_output=True, text=True).stdout
+
+
+def module_from_source(name: str, src: str):
+    """``src`` (a version of ``orchardmap/rays.py``) as a module ``name`` of its own, its file
+    and numba cache in the temporary folder (so it compiles once per machine)."""
+    path = Path(tempfile.gettempdir()) / f"{name}.py"
     if not path.exists() or path.read_text() != src:
         path.write_text(src)
-    spec = importlib.util.spec_from_file_location(f"orchardmap_rays_ref_{ref}", path)
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # numba's cache finds the module by name
     spec.loader.exec_module(mod)
     return mod
+
+
+def reference_module(ref: str = REF):
+    """The reference commit's ``orchardmap/rays.py`` as a module of its own."""
+    return module_from_source(f"orchardmap_rays_ref_{ref}", commit_source(ref))
 
 
 def replay(mod, params: dict, batches: list) -> dict:

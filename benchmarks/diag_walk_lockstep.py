@@ -15,12 +15,9 @@ the first batches; ``ORCHARDMAP_BENCH_WALK_ROUNDS``, default 3).
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -152,18 +149,9 @@ def _lockstep(L: int) -> str:
 
 
 def variant_module(lanes: int, ref: str = bench_walk.REF):
-    src = subprocess.run(["git", "show", f"{ref}:src/orchardmap/rays.py"], cwd=HERE,
-                         check=True, capture_output=True, text=True).stdout
-    name = f"orchardmap_rays_lockstep{lanes}_{ref}"
-    path = Path(tempfile.gettempdir()) / f"{name}.py"
-    text = variant_source(src, lanes)
-    if not path.exists() or path.read_text() != text:
-        path.write_text(text)
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    """The lockstep variant of commit ``ref``'s walk as a module of its own."""
+    return bench_walk.module_from_source(f"orchardmap_rays_lockstep{lanes}_{ref}",
+                                         variant_source(bench_walk.commit_source(ref), lanes))
 
 
 if __name__ == "__main__":
