@@ -1,0 +1,453 @@
+/* The ray walk of orchardmap.rays in C: ``walk`` is ``rays._walk_py`` operation for operation.
+ *
+ * Same arguments, same return (voxel steps, rays cut, rays skipped, hits), same clip, same tie
+ * rules (x before y before z) and the same IEEE double operations in the same order, so every
+ * float32 sum is the same bits as the numba walk's (tests/test_rays.py compares them). It is
+ * compiled with -O3 -ffp-contract=off -fwrapv (setup.py): no fused multiply-adds, no fast-math,
+ * and int64 arithmetic that wraps as numba's does. The accumulators are float32 and every add
+ * is done in double and rounded once, as numba types ``float32 += float64``.
+ *
+ * Arrays come through the buffer protocol: the ends (N, 3) in any strides (the georeferencing
+ * gives them column-major; no copy), the others contiguous. The walk runs without the GIL (the
+ * build walks rays on a thread of its own).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+#ifdef __SSE2__
+#include <emmintrin.h>
+#endif
+
+/* numba's ``int(math.floor(x))`` for x in [-2**63, 2**63) (the caller checks): x86-64's
+ * truncating conversion of the floor. With SSE4.1 (the AVX2 build) floor() is one rounding instruction;
+ * without it, a libm call per coordinate, so the floor is taken from the truncation. */
+static inline __attribute__((always_inline)) int64_t floor_i64(double x, int sse41)
+{
+    if (sse41) {
+        return (int64_t)floor(x);
+    }
+    const int64_t i = (int64_t)x;
+    return i - ((double)i > x);
+}
+
+/* in the range where floor_i64 holds; out of it (NaN included) numba's conversion gives
+ * INT64_MIN, which puts a cell outside any grid (|lo| < 2**20) as a huge index does */
+static inline int in_range(double x)
+{
+    return x > -4611686018427387904.0 && x < 4611686018427387904.0;
+}
+
+static inline double load_f64(const char *p)
+{
+    double v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+
+/* ``0 if seg < 0 else seg`` (NaN and -0.0 kept) without a branch: SSE2's max returns its
+ * second operand unless the first is greater, which is this exactly (gcc emits a branch) */
+static inline double clamp0(double seg)
+{
+#ifdef __SSE2__
+    return _mm_cvtsd_f64(_mm_max_sd(_mm_setzero_pd(), _mm_set_sd(seg)));
+#else
+    return seg < 0.0 ? 0.0 : seg;
+#endif
+}
+
+/* acc[0] += 1, acc[1] += seg, each in double rounded once to float32 */
+static inline void add_pair(float *acc, double seg)
+{
+    acc[0] = (float)((double)acc[0] + 1.0);
+    acc[1] = (float)((double)acc[1] + seg);
+}
+
+typedef struct {
+    const double *time_s;
+    double k0, kdt;
+    const double *kb; /* (nk, 3) C order */
+    int64_t nk;
+    const char *end; /* (n, 3) doubles at byte strides es0, es1 */
+    Py_ssize_t es0, es1;
+    int64_t n;
+    const unsigned char *hit;
+    double below_m, above_m, reach_m, voxel_m, lim_m;
+    int64_t lo[3], shape[3];
+    float *acc_pp, *acc_hh;
+} walk_args;
+
+/* One voxel step along an axis: the segment up to face time ``TM`` into the current cell,
+ * then the cell index moves by ``DC``, or the ray leaves the grid (``NL``: the steps left on
+ * this axis before it does). Counting down the steps left instead of bound-testing the
+ * axis's index (_walk_py's ``np.uint64(cx) >= unx``, the same test) keeps every value of the
+ * loop in a register. */
+#define STEP(TM, TD, NL, DC)                                        \
+    do {                                                            \
+        tn = (TM);                                                  \
+        if (tn >= t1 || cell == end_cell) {                         \
+            goto done;                                              \
+        }                                                           \
+        add_pair(acc_pp + 2 * (uint64_t)cell, clamp0((tn - t) * length)); \
+        t = tn;                                                     \
+        if (--(NL) < 0) {                                           \
+            inside = 0;                                             \
+            goto done;                                              \
+        }                                                           \
+        cell += (DC);                                               \
+        (TM) += (TD);                                               \
+    } while (0)
+
+/* One axis's DDA start, _walk_py's three branches on the sign of the ray's ``d``: the first
+ * face time ``TM``, the time between faces ``TD``, the cell step ``DC`` (``STRIDE``: one cell
+ * of this axis) and the steps ``NL`` the ray can take from cell index ``C`` (of ``N``) before
+ * it leaves the grid; no step for a zero ``d`` (its index step is -1 as in _walk_py, never
+ * taken: a face time of 1e300 is never before t1) */
+#define AXIS_START(D, O, I, C, N, STRIDE, TM, TD, DC, NL)           \
+    do {                                                            \
+        if ((D) > 0.0) {                                            \
+            TD = voxel_m / fabs(D);                                 \
+            TM = ((double)((I) + 1) * voxel_m - (O)) / (D);         \
+            DC = (STRIDE);                                          \
+            NL = (N) - 1 - (C);                                     \
+        } else if ((D) < 0.0) {                                     \
+            TD = voxel_m / fabs(D);                                 \
+            TM = ((double)(I) * voxel_m - (O)) / (D);               \
+            DC = -(STRIDE);                                         \
+            NL = (C);                                               \
+        } else {                                                    \
+            TD = big;                                               \
+            TM = big;                                               \
+            DC = -(STRIDE);                                         \
+            NL = (C);                                               \
+        }                                                           \
+    } while (0)
+
+/* t1 = min(t1, q) as Python's min: q replaces it only when strictly less */
+#define MIN_INTO(T1, Q)                                             \
+    do {                                                            \
+        const double q_ = (Q);                                      \
+        T1 = q_ < T1 ? q_ : T1;                                     \
+    } while (0)
+
+/* The walk of _walk_py, ``sse41`` a constant of each build below. */
+static inline __attribute__((always_inline)) void walk_body(const walk_args *a, int64_t out[4],
+                                                            int sse41)
+{
+    const double voxel_m = a->voxel_m, lim_m = a->lim_m;
+    const double inv = 1.0 / voxel_m;
+    const int64_t nx = a->shape[0], ny = a->shape[1], nz = a->shape[2];
+    const int64_t lx = a->lo[0], ly = a->lo[1], lz = a->lo[2];
+    const double bx0 = (double)lx * voxel_m, by0 = (double)ly * voxel_m,
+                 bz0 = (double)lz * voxel_m;
+    const double bx1 = (double)(lx + nx) * voxel_m, by1 = (double)(ly + ny) * voxel_m,
+                 bz1 = (double)(lz + nz) * voxel_m;
+    const int64_t syz = ny * nz;
+    const double big = 1e300;
+    float *const acc_pp = a->acc_pp, *const acc_hh = a->acc_hh;
+    int64_t steps = 0, cut = 0, skipped = 0, hits = 0;
+
+    for (int64_t r = 0; r < a->n; r++) {
+        const char *e = a->end + r * a->es0;
+        const double exr = load_f64(e), eyr = load_f64(e + a->es1),
+                     ezr = load_f64(e + 2 * a->es1);
+        const double tr = a->time_s[r];
+        if (!(fabs(exr) < lim_m && fabs(eyr) < lim_m && fabs(ezr) < lim_m && isfinite(tr))) {
+            skipped++;
+            continue;
+        }
+        const int hr = a->hit[r] != 0;
+        hits += hr;
+        const double u = (tr - a->k0) / a->kdt;
+        int64_t ki = u >= -9223372036854775808.0 && u < 9223372036854775808.0
+                         ? floor_i64(u, sse41)
+                         : INT64_MIN;
+        if (ki < 0) {
+            ki = 0;
+        }
+        if (ki > a->nk - 2) {
+            ki = a->nk - 2;
+        }
+        double ox, oy, oz;
+        if (ki < 0) {
+            ox = a->kb[0];
+            oy = a->kb[1];
+            oz = a->kb[2];
+        } else {
+            const double f = u - (double)ki;
+            const double *k = a->kb + 3 * ki;
+            ox = k[0] + f * (k[3] - k[0]);
+            oy = k[1] + f * (k[4] - k[1]);
+            oz = k[2] + f * (k[5] - k[2]);
+        }
+        const double z_lo = oz - a->below_m;
+        const double z_hi = oz + a->above_m;
+        const double dx = exr - ox, dy = eyr - oy, dz = ezr - oz;
+        const double length = sqrt(dx * dx + dy * dy + dz * dz);
+        if (!(length > 0.0)) {
+            continue;
+        }
+        double t1 = 1.0;
+        if (dz > 0.0) {
+            MIN_INTO(t1, (z_hi - oz) / dz);
+            MIN_INTO(t1, (bz1 - oz) / dz);
+        } else if (dz < 0.0) {
+            MIN_INTO(t1, (z_lo - oz) / dz);
+            MIN_INTO(t1, (bz0 - oz) / dz);
+        }
+        const double h = sqrt(dx * dx + dy * dy);
+        if (h * t1 > a->reach_m) {
+            t1 = a->reach_m / h;
+        }
+        if (dx > 0.0) {
+            MIN_INTO(t1, (bx1 - ox) / dx);
+        } else if (dx < 0.0) {
+            MIN_INTO(t1, (bx0 - ox) / dx);
+        }
+        if (dy > 0.0) {
+            MIN_INTO(t1, (by1 - oy) / dy);
+        } else if (dy < 0.0) {
+            MIN_INTO(t1, (by0 - oy) / dy);
+        }
+        if (!(t1 > 0.0)) {
+            continue;
+        }
+        const int clipped = t1 < 1.0;
+        cut += clipped;
+        const double fx = ox * inv, fy = oy * inv, fz = oz * inv;
+        if (!(in_range(fx) && in_range(fy) && in_range(fz))) {
+            continue; /* numba: INT64_MIN, a start outside the grid */
+        }
+        const int64_t ix = floor_i64(fx, sse41), iy = floor_i64(fy, sse41),
+                      iz = floor_i64(fz, sse41);
+        int64_t cx = ix - lx, cy = iy - ly, cz = iz - lz;
+        if (cx < 0 || cy < 0 || cz < 0 || cx >= nx || cy >= ny || cz >= nz) {
+            continue;
+        }
+        /* the end voxel's cell (-1 when outside the grid, or when the ray is clipped) */
+        int64_t end_cell = -1;
+        if (!clipped) {
+            const double gx = exr * inv, gy = eyr * inv, gz = ezr * inv;
+            if (in_range(gx) && in_range(gy) && in_range(gz)) {
+                const int64_t ex = floor_i64(gx, sse41) - lx, ey = floor_i64(gy, sse41) - ly,
+                              ez = floor_i64(gz, sse41) - lz;
+                if (0 <= ex && ex < nx && 0 <= ey && ey < ny && 0 <= ez && ez < nz) {
+                    end_cell = (ex * ny + ey) * nz + ez;
+                }
+            }
+        }
+        double tdx, tmx, tdy, tmy, tdz, tmz;
+        int64_t dcx, dcy, dcz, nlx, nly, nlz;
+        AXIS_START(dx, ox, ix, cx, nx, syz, tmx, tdx, dcx, nlx);
+        AXIS_START(dy, oy, iy, cy, ny, nz, tmy, tdy, dcy, nly);
+        AXIS_START(dz, oz, iz, cz, nz, 1, tmz, tdz, dcz, nlz);
+        const int64_t nl0 = nlx + nly + nlz;
+        int64_t cell = (cx * ny + cy) * nz + cz;
+        double t = 0.0, tn;
+        int inside = 1;
+        /* the decision tree of _walk_py: z if strictly first, else y if strictly before x */
+        for (;;) {
+            if (tmy < tmx) {
+                if (tmz < tmy) {
+                    STEP(tmz, tdz, nlz, dcz);
+                } else {
+                    STEP(tmy, tdy, nly, dcy);
+                }
+            } else {
+                if (tmz < tmx) {
+                    STEP(tmz, tdz, nlz, dcz);
+                } else {
+                    STEP(tmx, tdx, nlx, dcx);
+                }
+            }
+        }
+    done:
+        if (inside) {
+            const double seg = clamp0((t1 - t) * length);
+            const uint64_t uc = 2 * (uint64_t)cell;
+            add_pair(acc_pp + uc, seg);
+            if (hr && !clipped) {
+                add_pair(acc_hh + uc, seg);
+            }
+        }
+        /* the cell moves (the one out of the grid included) and the last voxel */
+        steps += nl0 - (nlx + nly + nlz) + inside;
+    }
+    out[0] = steps;
+    out[1] = cut;
+    out[2] = skipped;
+    out[3] = hits;
+}
+
+static void walk_baseline(const walk_args *a, int64_t out[4])
+{
+    walk_body(a, out, 0);
+}
+
+#if defined(__x86_64__) && defined(__GNUC__)
+#define HAVE_AVX2_BUILD 1
+/* the same walk for AVX2 machines (SSE4.1's rounding for the floors, VEX encoding); no FMA
+ * (not in the target, and -ffp-contract=off), so the same bits */
+__attribute__((target("avx2"))) static void walk_avx2(const walk_args *a, int64_t out[4])
+{
+    walk_body(a, out, 1);
+}
+#endif
+
+static void walk_scalar(const walk_args *a, int64_t out[4])
+{
+#ifdef HAVE_AVX2_BUILD
+    if (__builtin_cpu_supports("avx2")) {
+        walk_avx2(a, out);
+        return;
+    }
+#endif
+    walk_baseline(a, out);
+}
+
+/* ------------------------------------------------------------------ arguments */
+
+/* ``fmt`` is the buffer's format for one item of ``code`` (native byte order) */
+static int format_is(const char *fmt, char code)
+{
+    if (fmt == NULL) {
+        return code == 'B';
+    }
+    if (fmt[0] == '@' || fmt[0] == '=') {
+        fmt++;
+    }
+#if PY_LITTLE_ENDIAN
+    else if (fmt[0] == '<') {
+        fmt++;
+    }
+#endif
+    if (code == 'q') { /* int64: numpy says 'l' where long is 64 bits */
+        return (fmt[0] == 'q' || (fmt[0] == 'l' && sizeof(long) == 8)) && fmt[1] == '\0';
+    }
+    return fmt[0] == code && fmt[1] == '\0';
+}
+
+/* Get ``obj``'s buffer as ``ndim`` dimensions of ``code`` items, the last of them ``cols``
+ * long when ``cols`` > 0; C-contiguous unless ``strided``. 0 on success, -1 with an error set
+ * (the view is then released). */
+static int get_view(PyObject *obj, Py_buffer *view, const char *name, char code, Py_ssize_t size,
+                    int ndim, Py_ssize_t cols, int strided, int writable)
+{
+    int flags = PyBUF_STRIDES | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0) {
+        return -1;
+    }
+    if (view->ndim != ndim || view->itemsize != size || !format_is(view->format, code)
+        || (cols > 0 && view->shape[ndim - 1] != cols)
+        || (!strided && !PyBuffer_IsContiguous(view, 'C'))) {
+        PyErr_Format(PyExc_TypeError,
+                     "%s: expected a %s%d-D array of '%c' (%zd-byte items)%s, got %d-D '%s'",
+                     name, strided ? "" : "contiguous ", ndim, code, size,
+                     cols > 0 ? " with 3 columns" : "", view->ndim,
+                     view->format ? view->format : "B");
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+PyDoc_STRVAR(walk_doc,
+"walk(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, lim_m, lo, shape,\n"
+"     acc_pp, acc_hh) -> (steps, cut, skipped, hits)\n\n"
+"The DDA walk of orchardmap.rays._walk_py (same arguments and sums, to the bit).\n"
+"time_s (N,) float64, kb (K, 3) float64, hit (N,) bool, lo and shape (3,) int64 and\n"
+"acc_pp, acc_hh (2 * prod(shape),) float32 are contiguous; end (N, 3) float64 in any\n"
+"strides. Adds to acc_pp and acc_hh in place.");
+
+static PyObject *walk(PyObject *self, PyObject *args)
+{
+    (void)self;
+    PyObject *o_time, *o_kb, *o_end, *o_hit, *o_lo, *o_shape, *o_pp, *o_hh;
+    walk_args w;
+    if (!PyArg_ParseTuple(args, "OddOOOdddddOOOO:walk", &o_time, &w.k0, &w.kdt, &o_kb, &o_end,
+                          &o_hit, &w.below_m, &w.above_m, &w.reach_m, &w.voxel_m, &w.lim_m,
+                          &o_lo, &o_shape, &o_pp, &o_hh)) {
+        return NULL;
+    }
+    Py_buffer v[8];
+    int got = 0;
+    PyObject *res = NULL;
+#define GET(OBJ, NAME, CODE, SIZE, NDIM, COLS, STRIDED, WRITABLE)                           \
+    if (get_view(OBJ, &v[got], NAME, CODE, SIZE, NDIM, COLS, STRIDED, WRITABLE) < 0) {     \
+        goto release;                                                                     \
+    }                                                                                     \
+    got++;
+    GET(o_time, "time_s", 'd', 8, 1, 0, 0, 0)
+    GET(o_kb, "kb", 'd', 8, 2, 3, 0, 0)
+    GET(o_end, "end", 'd', 8, 2, 3, 1, 0)
+    GET(o_hit, "hit", '?', 1, 1, 0, 0, 0)
+    GET(o_lo, "lo", 'q', 8, 1, 3, 0, 0)
+    GET(o_shape, "shape", 'q', 8, 1, 3, 0, 0)
+    GET(o_pp, "acc_pp", 'f', 4, 1, 0, 0, 1)
+    GET(o_hh, "acc_hh", 'f', 4, 1, 0, 0, 1)
+#undef GET
+    w.time_s = v[0].buf;
+    w.kb = v[1].buf;
+    w.nk = v[1].shape[0];
+    w.end = v[2].buf;
+    w.n = v[2].shape[0];
+    w.es0 = v[2].strides[0];
+    w.es1 = v[2].strides[1];
+    w.hit = v[3].buf;
+    memcpy(w.lo, v[4].buf, sizeof w.lo);
+    memcpy(w.shape, v[5].buf, sizeof w.shape);
+    w.acc_pp = v[6].buf;
+    w.acc_hh = v[7].buf;
+    if (v[0].shape[0] != w.n || v[3].shape[0] != w.n) {
+        PyErr_Format(PyExc_ValueError, "%zd times and %zd hit flags for %zd rays",
+                     v[0].shape[0], v[3].shape[0], (Py_ssize_t)w.n);
+        goto release;
+    }
+    if (w.nk < 1) {
+        PyErr_SetString(PyExc_ValueError, "kb: no knots");
+        goto release;
+    }
+    /* the cells: 2 floats each, every one of them inside both accumulators */
+    uint64_t cells = 1;
+    for (int i = 0; i < 3; i++) {
+        if (w.shape[i] < 1 || (uint64_t)w.shape[i] > ((uint64_t)1 << 40) / cells) {
+            PyErr_SetString(PyExc_ValueError, "shape: every axis must be 1 .. 2**40 cells");
+            goto release;
+        }
+        cells *= (uint64_t)w.shape[i];
+    }
+    if ((uint64_t)v[6].shape[0] < 2 * cells || (uint64_t)v[7].shape[0] < 2 * cells) {
+        PyErr_Format(PyExc_ValueError, "acc_pp, acc_hh: %zd and %zd floats for %llu cells",
+                     v[6].shape[0], v[7].shape[0], (unsigned long long)cells);
+        goto release;
+    }
+    int64_t out[4];
+    Py_BEGIN_ALLOW_THREADS
+    walk_scalar(&w, out);
+    Py_END_ALLOW_THREADS
+    res = Py_BuildValue("(LLLL)", (long long)out[0], (long long)out[1], (long long)out[2],
+                        (long long)out[3]);
+release:
+    for (int i = 0; i < got; i++) {
+        PyBuffer_Release(&v[i]);
+    }
+    return res;
+}
+
+static PyMethodDef methods[] = {
+    {"walk", walk, METH_VARARGS, walk_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "orchardmap._walk",
+    "The ray walk through the voxels (orchardmap.rays._walk_py in C), built at install.", -1,
+    methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__walk(void)
+{
+    return PyModule_Create(&module);
+}
