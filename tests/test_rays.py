@@ -199,6 +199,125 @@ def test_compiled_walk_equals_the_walk_run_as_python_to_the_bit():
     assert out[0][1] == out[1][1] and out[0][2] == out[1][2]
 
 
+@pytest.fixture(scope="module")
+def c_walk():
+    """The C walk (``orchardmap._walk``, built at install); under ``CI=true`` it must be there."""
+    from conftest import require_module
+
+    return require_module("orchardmap._walk").walk
+
+
+def _walk_cases(rng, n=4000):
+    """Argument tuples of the walk (without the accumulators) for every kind of ray: clipped by
+    the slab, the reach and the grid box, leaving the grid, starting outside it, ending in it,
+    on voxel faces, along axes, of zero length, past ``lim_m``, with non-finite ends or times,
+    times outside the knots, ends in C, Fortran and strided layouts, one knot."""
+    v = 0.25
+    lo, shape = np.array([-8, -9, -2], np.int64), np.array([17, 18, 14], np.int64)
+    cases = []
+    for k in range(12):
+        nk = 1 if k == 5 else 7
+        kdt = 1.0 if k % 3 == 0 else 0.01
+        kb = np.array([0.3, 0.2, 1.5]) + np.cumsum(rng.normal(scale=0.08, size=(nk, 3)), axis=0)
+        t = np.sort(rng.uniform(-0.3, nk + 0.3, n) * kdt)
+        d = rng.normal(size=(n, 3))
+        d[: n // 8, rng.integers(0, 3)] = 0.0  # in a plane of two axes
+        d[n // 8: n // 6, :2] = 0.0  # vertical
+        dist = rng.uniform(0.0, 7.0, n) if k % 2 else rng.exponential(1.5, n)
+        e = kb[min(2, nk - 1)] + d / np.linalg.norm(d, axis=1)[:, None] * dist[:, None]
+        e[n // 6: n // 5] = np.round(e[n // 6: n // 5] / v) * v  # on voxel faces
+        if kdt == 1.0:  # integer times: the origin is a knot exactly, the end on it
+            i = rng.integers(0, nk, 40)
+            t[:40] = i
+            e[:40] = kb[i]
+        bad = rng.choice(n, 30, replace=False)
+        e[bad[:8], rng.integers(0, 3)] = np.nan
+        e[bad[8:14], 0] = 40.0  # past lim_m below
+        t[bad[14:20]] = np.nan
+        t[bad[20:24]] = np.inf
+        t[bad[24:30]] = -np.inf
+        hit = rng.random(n) < 0.6
+        layout = k % 3
+        if layout == 1:
+            e = np.asfortranarray(e)
+        elif layout == 2:
+            wide = np.zeros((n, 5))
+            wide[:, 1:4] = e
+            e = wide[:, 1:4]  # rows 40 bytes apart
+        below, above, reach = ((1.0, 1.5, 2.0), (3.0, 3.5, 10.0), (1e9, 1e9, 1e9))[k % 3]
+        cases.append((t, 0.0, kdt, kb, e, hit, below, above, reach, v, 30.0, lo, shape))
+    return cases
+
+
+def test_c_walk_equals_the_numba_walk_to_the_bit(c_walk):
+    """The C walk against numba's compilation of ``_walk_py``: every count returned and every
+    byte of both float32 accumulators equal, batch by batch into the same accumulators."""
+    from orchardmap import rays
+
+    numba_walk = rays._numba_kernel()
+    cases = _walk_cases(np.random.default_rng(11))
+    shape = cases[0][-1]
+    acc = {w: (np.zeros(2 * int(np.prod(shape)), np.float32),
+               np.zeros(2 * int(np.prod(shape)), np.float32)) for w in (c_walk, numba_walk)}
+    totals = np.zeros(4, np.int64)
+    for args in cases:
+        got = {w: tuple(int(x) for x in w(*args, *acc[w])) for w in acc}
+        assert got[c_walk] == got[numba_walk]
+        totals += got[c_walk]
+        assert acc[c_walk][0].tobytes() == acc[numba_walk][0].tobytes()
+        assert acc[c_walk][1].tobytes() == acc[numba_walk][1].tobytes()
+    steps, cut, skipped, hits = totals.tolist()
+    assert skipped == 30 * len(cases) and cut > 5000 and hits > 10000 and steps > 100_000
+    pp, hh = acc[c_walk]
+    assert np.count_nonzero(hh[0::2]) > 1000 and hh[0::2].sum() <= pp[0::2].sum()
+
+
+def test_c_walk_refuses_arrays_it_cannot_read(c_walk):
+    t, k0, kdt, kb, e, hit, *rest, lo, shape = _walk_cases(np.random.default_rng(0), 50)[1]
+    pp = np.zeros(2 * int(np.prod(shape)), np.float32)
+    hh = np.zeros_like(pp)
+    assert c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, pp, hh)[0] > 0
+    with pytest.raises(TypeError, match="acc_pp"):
+        c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, pp.astype(np.float64), hh)
+    with pytest.raises(TypeError, match="end"):
+        c_walk(t, k0, kdt, kb, e[:, :2], hit, *rest, lo, shape, pp, hh)
+    with pytest.raises(TypeError, match="kb"):
+        c_walk(t, k0, kdt, np.asfortranarray(kb), e, hit, *rest, lo, shape, pp, hh)
+    with pytest.raises(TypeError, match="lo"):
+        c_walk(t, k0, kdt, kb, e, hit, *rest, lo.astype(np.int32), shape, pp, hh)
+    with pytest.raises(ValueError, match="hit flags"):
+        c_walk(t, k0, kdt, kb, e, hit[:-1], *rest, lo, shape, pp, hh)
+    with pytest.raises(ValueError, match="cells"):
+        c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, pp, hh[:-1])
+    with pytest.raises(ValueError, match="knots"):
+        c_walk(t, k0, kdt, kb[:0], e, hit, *rest, lo, shape, pp, hh)
+    ro = pp.copy()
+    ro.flags.writeable = False
+    with pytest.raises((TypeError, ValueError, BufferError)):
+        c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, ro, hh)
+
+
+def test_a_build_with_rays_walks_in_c_and_imports_no_numba(c_walk, sim_small, tmp_path):
+    """The first frames of the default build (rays on), in a fresh process: the C walk walked
+    them and numba was never imported (its start-up is what the C walk spares a build)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import orchardmap
+
+    code = ("import sys; from orchardmap.build import run_build; from orchardmap import rays; "
+            f"r = run_build({str(sim_small / 'scan.pcap')!r}, max_frames=40, "
+            f"map_paths={{0.25: {str(tmp_path / 'map.parquet')!r}}}); "
+            "print(r.summary['rays']['by_voxel_size']['0.25']['voxel_steps'] > 0, "
+            "rays._walk.__module__, 'numba' in sys.modules, 'llvmlite' in sys.modules)")
+    env = dict(os.environ, PYTHONPATH=str(Path(orchardmap.__file__).resolve().parents[1]))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env=env)
+    assert out.stdout.split() == ["True", "orchardmap._walk", "False", "False"]
+
+
 def test_walk_skips_bad_rays_and_reads_ends_in_any_layout():
     """Rays with a NaN or past-the-key-limit end or a NaN time are skipped and counted by the
     walk itself, leaving exactly the sums of the good rays; column-major ends (what the

@@ -14,9 +14,11 @@ attenuation of Pimont et al. (2018) as AMAPVox computes it, :func:`pad_m2_m3` th
 density ``λ / G`` and :func:`transmittance` the fraction of entering rays that left the voxel.
 
 The walk is the expensive part of a build with rays (tens of voxels per firing, hundreds of
-thousands of firings a second of driving), so it is compiled (numba) and clipped to the region
-that can hold canopy: a height slab around the LiDAR (``below_m`` under it, ``above_m`` over
-it) and a horizontal reach from it. Clipping is geometric, never by outcome, so it removes
+thousands of firings a second of driving), so it is compiled: :func:`_walk_py` in C
+(``orchardmap/_walk.c``, built at install; the same sums to the bit, and no numba start-up for
+a build), or numba's compilation of it where the extension was not built. It is clipped to the
+region that can hold canopy: a height slab around the LiDAR (``below_m`` under it, ``above_m``
+over it) and a horizontal reach from it. Clipping is geometric, never by outcome, so it removes
 observations but biases no estimate; a ray clipped before its return does not count the hit.
 
 Rays are summed in a dense grid around the vehicle (a window a few metres long, flat memory),
@@ -50,6 +52,7 @@ G_SPHERICAL = 0.5
 _BITS = 21
 _OFF = 1 << (_BITS - 1)
 
+_walk = None  # the walk add_timed calls (:func:`_kernel`)
 _numba_walk = None
 
 
@@ -84,7 +87,20 @@ _WALK_SIGNATURE = ("UniTuple(int64, 4)(float64[::1], float64, float64, float64[:
 
 
 def _kernel():
-    """The compiled walk (numba, cached on disk); compiled or loaded on first use.
+    """The compiled walk :meth:`RaySums.add_timed` calls: the C extension's
+    (``orchardmap._walk.walk``) where it was built, else numba's (:func:`_numba_kernel`)."""
+    global _walk
+    if _walk is None:
+        try:
+            from orchardmap._walk import walk
+        except ImportError:
+            walk = _numba_kernel()
+        _walk = walk
+    return _walk
+
+
+def _numba_kernel():
+    """The walk compiled by numba (cached on disk); compiled or loaded on first use.
 
     The first compiled function of a process sets up numba's typing and target (and loads the
     walk from the disk cache). It is made here, for the one signature :meth:`RaySums.add_timed`
@@ -104,13 +120,17 @@ def _kernel():
 
 
 def warm_up() -> None:
-    """Load the compiled walk now (numba's start-up), e.g. before a build starts its threads."""
+    """Load the compiled walk now (without the C extension: numba's start-up), e.g. before a
+    build starts its threads."""
     _kernel()
 
 
 def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, lim_m, lo,
              shape, acc_pp, acc_hh):  # pragma: no cover - compiled by numba
     """DDA walk of rays ``org[r] → end[r]`` into the dense grid ``lo + [0, shape)``.
+
+    ``orchardmap/_walk.c`` is this function in C, operation for operation: a change here is a
+    change there (tests/test_rays.py compares their sums bit for bit).
 
     The origin of ray r is ``kb`` (K, 3) interpolated linearly at ``time_s[r]`` on the uniform
     knots ``k0 + kdt * [0, K)`` (the LiDAR origin of the georeferencing); end: (N, 3) float64
