@@ -1,18 +1,19 @@
-"""The compiled ray walk alone: this tree's kernel against a reference commit's, same process.
+"""The compiled ray walk alone: this tree's kernel against a reference, same process.
 
 The ray batches of one build (``RaySums.add_timed``'s arguments, in the order the build gave
 them, the ends in the layout it gave them) are recorded once, then replayed into a fresh
-:class:`orchardmap.rays.RaySums` with this tree's walk and into the reference commit's own
-``RaySums`` (its ``src/orchardmap/rays.py`` loaded from git under another module name), in
-alternating rounds. Per replay: the CPU of the walk's calls alone (the window's placements and
-flushes apart) and of the whole replay. Every sum and count of the two replays is compared bit
-for bit.
+:class:`orchardmap.rays.RaySums` with this tree's walk (the C extension's where it is built)
+and into a reference's own ``RaySums``, in alternating rounds. The reference is this tree's
+walk compiled by numba (``numba``), or a commit's (its ``src/orchardmap/rays.py`` loaded from
+git under another module name). Per replay: the CPU of the walk's calls alone (the window's
+placements and flushes apart) and of the whole replay. Every sum and count of the two replays
+is compared bit for bit.
 
 Drive: ``ORCHARDMAP_BENCH_WALK_BATCHES`` (an ``.npz`` written by ``record``), else
 ``ORCHARDMAP_BENCH_RAYS_SIM`` or the ``small`` preset with 12 trees per row (bench_rays'
-drive), built once with rays to record it. Reference: ``ORCHARDMAP_BENCH_WALK_REF``
-(default ``f0544a9``, main before the walk's rewrite). Rounds: ``ORCHARDMAP_BENCH_WALK_ROUNDS``
-(5).
+drive), built once with rays to record it. Reference: ``ORCHARDMAP_BENCH_WALK_REF`` (default
+``f0544a9``, main before the walk's rewrite; ``numba`` for this tree's walk compiled by
+numba). Rounds: ``ORCHARDMAP_BENCH_WALK_ROUNDS`` (5).
 
 Run: ``python benchmarks/run.py walk``, or
 ``python benchmarks/bench_walk.py record SCAN.pcap OUT.npz`` and
@@ -116,14 +117,22 @@ def module_from_source(name: str, src: str):
 
 
 def reference_module(ref: str = REF):
-    """The reference commit's ``orchardmap/rays.py`` as a module of its own."""
-    return module_from_source(f"orchardmap_rays_ref_{ref}", commit_source(ref))
+    """The reference's ``orchardmap/rays.py`` as a module of its own: a commit's, or for
+    ``numba`` this tree's with its numba walk."""
+    if ref != "numba":
+        return module_from_source(f"orchardmap_rays_ref_{ref}", commit_source(ref))
+    from orchardmap import rays
+
+    mod = module_from_source("orchardmap_rays_numba", Path(rays.__file__).read_text())
+    mod._walk = mod._numba_kernel()
+    return mod
 
 
 def replay(mod, params: dict, batches: list) -> dict:
     """Replay the batches into ``mod.RaySums``: its sums, stats and CPU seconds (the walk's
     calls alone, and the whole replay)."""
-    kernel = mod._kernel()
+    own = mod._kernel
+    kernel = own()
     spent = [0.0]
 
     def timed(*args):
@@ -132,7 +141,7 @@ def replay(mod, params: dict, batches: list) -> dict:
         spent[0] += time.thread_time() - c0
         return r
 
-    mod._numba_walk = timed
+    mod._kernel = lambda: timed
     try:
         s = mod.RaySums(params["voxel_m"], below_m=params["below_m"],
                         above_m=params["above_m"], reach_m=params["reach_m"],
@@ -143,7 +152,7 @@ def replay(mod, params: dict, batches: list) -> dict:
         keys, vals = s.sparse()
         total = time.thread_time() - c0
     finally:
-        mod._numba_walk = kernel
+        mod._kernel = own
     return {"keys": keys, "vals": vals, "stats": dict(s.stats), "walk_s": spent[0],
             "total_s": total}
 
@@ -218,6 +227,8 @@ def rows() -> list[dict]:
     rounds = max(1, int(os.environ.get("ORCHARDMAP_BENCH_WALK_ROUNDS", "5")))
     r = compare(params, batches, rounds)
     ref = f"{REF}'s walk, same process, alternating"
+    if REF == "numba":
+        ref = "numba's compilation of the same walk, same process, alternating"
     lo, hi = r["walk_ratio_range"]
     return [
         {"figure": f"ray walk alone, {len(batches)} recorded batches, {r['rays']:,} rays, "
