@@ -22,8 +22,8 @@
 #endif
 
 /* numba's ``int(math.floor(x))`` for x in [-2**63, 2**63) (the caller checks): x86-64's
- * truncating conversion of the floor. With SSE4.1 (the AVX2 build) floor() is one rounding instruction;
- * without it, a libm call per coordinate, so the floor is taken from the truncation. */
+ * truncating conversion of the floor. With SSE4.1 (the AVX2 build) floor() is one rounding
+ * instruction; without it, a libm call per coordinate, so the floor comes from the truncation. */
 static inline __attribute__((always_inline)) int64_t floor_i64(double x, int sse41)
 {
     if (sse41) {
@@ -79,6 +79,204 @@ typedef struct {
     float *acc_pp, *acc_hh;
 } walk_args;
 
+/* What the walk of every ray reads: the grid, its box and the clip. */
+typedef struct {
+    double voxel_m, inv, lim_m, big;
+    int64_t nx, ny, nz, lx, ly, lz, syz;
+    double bx0, by0, bz0, bx1, by1, bz1;
+} grid;
+
+static inline grid grid_of(const walk_args *a)
+{
+    grid g;
+    g.voxel_m = a->voxel_m;
+    g.inv = 1.0 / a->voxel_m;
+    g.lim_m = a->lim_m;
+    g.big = 1e300;
+    g.nx = a->shape[0];
+    g.ny = a->shape[1];
+    g.nz = a->shape[2];
+    g.lx = a->lo[0];
+    g.ly = a->lo[1];
+    g.lz = a->lo[2];
+    g.syz = g.ny * g.nz;
+    g.bx0 = (double)g.lx * g.voxel_m;
+    g.by0 = (double)g.ly * g.voxel_m;
+    g.bz0 = (double)g.lz * g.voxel_m;
+    g.bx1 = (double)(g.lx + g.nx) * g.voxel_m;
+    g.by1 = (double)(g.ly + g.ny) * g.voxel_m;
+    g.bz1 = (double)(g.lz + g.nz) * g.voxel_m;
+    return g;
+}
+
+/* One ray ready to step through the voxels, axes x, y, z: the next face times ``tm``, the
+ * time between faces ``td``, the cell steps ``dc`` and the steps ``nl`` it can take before it
+ * leaves the grid (``nl0``: their sum at the start), its clipped end ``t1``, its length, the
+ * cell it starts in and the one its end is in (-1: none, or clipped), and whether it adds a
+ * hit in its last voxel (a plant return, not clipped). */
+typedef struct {
+    double tm[3], td[3], t1, length;
+    int64_t dc[3], nl[3], nl0, cell, end_cell;
+    int hit;
+} ray_dda;
+
+/* t1 = min(t1, q) as Python's min: q replaces it only when strictly less */
+#define MIN_INTO(T1, Q)                                             \
+    do {                                                            \
+        const double q_ = (Q);                                      \
+        T1 = q_ < T1 ? q_ : T1;                                     \
+    } while (0)
+
+/* One axis's DDA start, _walk_py's three branches on the sign of the ray's ``d``; ``c`` the
+ * start cell's index on this axis (of ``n``), ``stride`` one cell of this axis. A zero ``d``
+ * never steps (its face time 1e300 is never before t1). */
+static inline __attribute__((always_inline)) void axis_start(const grid *g, ray_dda *d, int k,
+                                                            double dk, double o, int64_t i,
+                                                            int64_t c, int64_t n,
+                                                            int64_t stride)
+{
+    if (dk > 0.0) {
+        d->td[k] = g->voxel_m / fabs(dk);
+        d->tm[k] = ((double)(i + 1) * g->voxel_m - o) / dk;
+        d->dc[k] = stride;
+        d->nl[k] = n - 1 - c;
+    } else if (dk < 0.0) {
+        d->td[k] = g->voxel_m / fabs(dk);
+        d->tm[k] = ((double)i * g->voxel_m - o) / dk;
+        d->dc[k] = -stride;
+        d->nl[k] = c;
+    } else {
+        d->td[k] = g->big;
+        d->tm[k] = g->big;
+        d->dc[k] = -stride;
+        d->nl[k] = c;
+    }
+}
+
+/* Ray r up to its first voxel step (_walk_py's ray loop before its ``while True``): counts it
+ * in ``cnt`` (cut, skipped, hits: out[1..3]) and returns 1 with ``d`` set when it has voxels
+ * to walk, 0 when not (skipped, zero length, clipped away, starting outside the grid). */
+static inline __attribute__((always_inline)) int ray_start(const walk_args *a, const grid *g,
+                                                          int64_t r, ray_dda *d,
+                                                          int64_t cnt[4], int sse41)
+{
+    const char *e = a->end + r * a->es0;
+    const double exr = load_f64(e), eyr = load_f64(e + a->es1), ezr = load_f64(e + 2 * a->es1);
+    const double tr = a->time_s[r];
+    const double lim_m = g->lim_m, inv = g->inv;
+    if (!(fabs(exr) < lim_m && fabs(eyr) < lim_m && fabs(ezr) < lim_m && isfinite(tr))) {
+        cnt[2]++;
+        return 0;
+    }
+    const int hr = a->hit[r] != 0;
+    cnt[3] += hr;
+    const double u = (tr - a->k0) / a->kdt;
+    int64_t ki = u >= -9223372036854775808.0 && u < 9223372036854775808.0
+                     ? floor_i64(u, sse41)
+                     : INT64_MIN;
+    if (ki < 0) {
+        ki = 0;
+    }
+    if (ki > a->nk - 2) {
+        ki = a->nk - 2;
+    }
+    double ox, oy, oz;
+    if (ki < 0) {
+        ox = a->kb[0];
+        oy = a->kb[1];
+        oz = a->kb[2];
+    } else {
+        const double f = u - (double)ki;
+        const double *k = a->kb + 3 * ki;
+        ox = k[0] + f * (k[3] - k[0]);
+        oy = k[1] + f * (k[4] - k[1]);
+        oz = k[2] + f * (k[5] - k[2]);
+    }
+    const double z_lo = oz - a->below_m;
+    const double z_hi = oz + a->above_m;
+    const double dx = exr - ox, dy = eyr - oy, dz = ezr - oz;
+    const double length = sqrt(dx * dx + dy * dy + dz * dz);
+    if (!(length > 0.0)) {
+        return 0;
+    }
+    double t1 = 1.0;
+    if (dz > 0.0) {
+        MIN_INTO(t1, (z_hi - oz) / dz);
+        MIN_INTO(t1, (g->bz1 - oz) / dz);
+    } else if (dz < 0.0) {
+        MIN_INTO(t1, (z_lo - oz) / dz);
+        MIN_INTO(t1, (g->bz0 - oz) / dz);
+    }
+    const double h = sqrt(dx * dx + dy * dy);
+    if (h * t1 > a->reach_m) {
+        t1 = a->reach_m / h;
+    }
+    if (dx > 0.0) {
+        MIN_INTO(t1, (g->bx1 - ox) / dx);
+    } else if (dx < 0.0) {
+        MIN_INTO(t1, (g->bx0 - ox) / dx);
+    }
+    if (dy > 0.0) {
+        MIN_INTO(t1, (g->by1 - oy) / dy);
+    } else if (dy < 0.0) {
+        MIN_INTO(t1, (g->by0 - oy) / dy);
+    }
+    if (!(t1 > 0.0)) {
+        return 0;
+    }
+    const int clipped = t1 < 1.0;
+    cnt[1] += clipped;
+    const double fx = ox * inv, fy = oy * inv, fz = oz * inv;
+    if (!(in_range(fx) && in_range(fy) && in_range(fz))) {
+        return 0; /* numba: INT64_MIN, a start outside the grid */
+    }
+    const int64_t ix = floor_i64(fx, sse41), iy = floor_i64(fy, sse41), iz = floor_i64(fz, sse41);
+    const int64_t nx = g->nx, ny = g->ny, nz = g->nz;
+    const int64_t cx = ix - g->lx, cy = iy - g->ly, cz = iz - g->lz;
+    if (cx < 0 || cy < 0 || cz < 0 || cx >= nx || cy >= ny || cz >= nz) {
+        return 0;
+    }
+    /* the end voxel's cell (-1 when outside the grid, or when the ray is clipped) */
+    d->end_cell = -1;
+    if (!clipped) {
+        const double gx = exr * inv, gy = eyr * inv, gz = ezr * inv;
+        if (in_range(gx) && in_range(gy) && in_range(gz)) {
+            const int64_t ex = floor_i64(gx, sse41) - g->lx, ey = floor_i64(gy, sse41) - g->ly,
+                          ez = floor_i64(gz, sse41) - g->lz;
+            if (0 <= ex && ex < nx && 0 <= ey && ey < ny && 0 <= ez && ez < nz) {
+                d->end_cell = (ex * ny + ey) * nz + ez;
+            }
+        }
+    }
+    axis_start(g, d, 0, dx, ox, ix, cx, nx, g->syz);
+    axis_start(g, d, 1, dy, oy, iy, cy, ny, nz);
+    axis_start(g, d, 2, dz, oz, iz, cz, nz, 1);
+    d->nl0 = d->nl[0] + d->nl[1] + d->nl[2];
+    d->cell = (cx * ny + cy) * nz + cz;
+    d->t1 = t1;
+    d->length = length;
+    d->hit = hr && !clipped;
+    return 1;
+}
+
+/* The end of a ray's walk at time ``t`` in ``cell`` with ``nl`` steps left per axis (one of
+ * them -1: it left the grid): its last voxel's segment and hit, and its voxel steps (the cell
+ * moves, the one out of the grid included, and the last voxel). */
+static inline int64_t ray_finish(const ray_dda *d, double t, int64_t cell, int64_t nlx,
+                                 int64_t nly, int64_t nlz, float *acc_pp, float *acc_hh)
+{
+    const int inside = (nlx | nly | nlz) >= 0;
+    if (inside) {
+        const double seg = clamp0((d->t1 - t) * d->length);
+        const uint64_t uc = 2 * (uint64_t)cell;
+        add_pair(acc_pp + uc, seg);
+        if (d->hit) {
+            add_pair(acc_hh + uc, seg);
+        }
+    }
+    return d->nl0 - (nlx + nly + nlz) + inside;
+}
+
 /* One voxel step along an axis: the segment up to face time ``TM`` into the current cell,
  * then the cell index moves by ``DC``, or the ray leaves the grid (``NL``: the steps left on
  * this axis before it does). Counting down the steps left instead of bound-testing the
@@ -93,192 +291,56 @@ typedef struct {
         add_pair(acc_pp + 2 * (uint64_t)cell, clamp0((tn - t) * length)); \
         t = tn;                                                     \
         if (--(NL) < 0) {                                           \
-            inside = 0;                                             \
             goto done;                                              \
         }                                                           \
         cell += (DC);                                               \
         (TM) += (TD);                                               \
     } while (0)
 
-/* One axis's DDA start, _walk_py's three branches on the sign of the ray's ``d``: the first
- * face time ``TM``, the time between faces ``TD``, the cell step ``DC`` (``STRIDE``: one cell
- * of this axis) and the steps ``NL`` the ray can take from cell index ``C`` (of ``N``) before
- * it leaves the grid; no step for a zero ``d`` (its index step is -1 as in _walk_py, never
- * taken: a face time of 1e300 is never before t1) */
-#define AXIS_START(D, O, I, C, N, STRIDE, TM, TD, DC, NL)           \
-    do {                                                            \
-        if ((D) > 0.0) {                                            \
-            TD = voxel_m / fabs(D);                                 \
-            TM = ((double)((I) + 1) * voxel_m - (O)) / (D);         \
-            DC = (STRIDE);                                          \
-            NL = (N) - 1 - (C);                                     \
-        } else if ((D) < 0.0) {                                     \
-            TD = voxel_m / fabs(D);                                 \
-            TM = ((double)(I) * voxel_m - (O)) / (D);               \
-            DC = -(STRIDE);                                         \
-            NL = (C);                                               \
-        } else {                                                    \
-            TD = big;                                               \
-            TM = big;                                               \
-            DC = -(STRIDE);                                         \
-            NL = (C);                                               \
-        }                                                           \
-    } while (0)
+/* The voxel steps of one ray (_walk_py's ``while True``) from time ``t`` in ``d->cell`` and
+ * its end; returns its steps. */
+static inline __attribute__((always_inline)) int64_t walk_one(const ray_dda *d, double t,
+                                                             float *acc_pp, float *acc_hh)
+{
+    double tmx = d->tm[0], tmy = d->tm[1], tmz = d->tm[2];
+    const double tdx = d->td[0], tdy = d->td[1], tdz = d->td[2], t1 = d->t1,
+                 length = d->length;
+    const int64_t dcx = d->dc[0], dcy = d->dc[1], dcz = d->dc[2], end_cell = d->end_cell;
+    int64_t nlx = d->nl[0], nly = d->nl[1], nlz = d->nl[2], cell = d->cell;
+    double tn;
+    /* the decision tree of _walk_py: z if strictly first, else y if strictly before x */
+    for (;;) {
+        if (tmy < tmx) {
+            if (tmz < tmy) {
+                STEP(tmz, tdz, nlz, dcz);
+            } else {
+                STEP(tmy, tdy, nly, dcy);
+            }
+        } else {
+            if (tmz < tmx) {
+                STEP(tmz, tdz, nlz, dcz);
+            } else {
+                STEP(tmx, tdx, nlx, dcx);
+            }
+        }
+    }
+done:
+    return ray_finish(d, t, cell, nlx, nly, nlz, acc_pp, acc_hh);
+}
 
-/* t1 = min(t1, q) as Python's min: q replaces it only when strictly less */
-#define MIN_INTO(T1, Q)                                             \
-    do {                                                            \
-        const double q_ = (Q);                                      \
-        T1 = q_ < T1 ? q_ : T1;                                     \
-    } while (0)
-
-/* The walk of _walk_py, ``sse41`` a constant of each build below. */
+/* The walk of _walk_py, one ray after the other; ``sse41`` a constant of each build below. */
 static inline __attribute__((always_inline)) void walk_body(const walk_args *a, int64_t out[4],
                                                             int sse41)
 {
-    const double voxel_m = a->voxel_m, lim_m = a->lim_m;
-    const double inv = 1.0 / voxel_m;
-    const int64_t nx = a->shape[0], ny = a->shape[1], nz = a->shape[2];
-    const int64_t lx = a->lo[0], ly = a->lo[1], lz = a->lo[2];
-    const double bx0 = (double)lx * voxel_m, by0 = (double)ly * voxel_m,
-                 bz0 = (double)lz * voxel_m;
-    const double bx1 = (double)(lx + nx) * voxel_m, by1 = (double)(ly + ny) * voxel_m,
-                 bz1 = (double)(lz + nz) * voxel_m;
-    const int64_t syz = ny * nz;
-    const double big = 1e300;
-    float *const acc_pp = a->acc_pp, *const acc_hh = a->acc_hh;
-    int64_t steps = 0, cut = 0, skipped = 0, hits = 0;
-
+    const grid g = grid_of(a);
+    int64_t cnt[4] = {0, 0, 0, 0};
+    ray_dda d;
     for (int64_t r = 0; r < a->n; r++) {
-        const char *e = a->end + r * a->es0;
-        const double exr = load_f64(e), eyr = load_f64(e + a->es1),
-                     ezr = load_f64(e + 2 * a->es1);
-        const double tr = a->time_s[r];
-        if (!(fabs(exr) < lim_m && fabs(eyr) < lim_m && fabs(ezr) < lim_m && isfinite(tr))) {
-            skipped++;
-            continue;
+        if (ray_start(a, &g, r, &d, cnt, sse41)) {
+            cnt[0] += walk_one(&d, 0.0, a->acc_pp, a->acc_hh);
         }
-        const int hr = a->hit[r] != 0;
-        hits += hr;
-        const double u = (tr - a->k0) / a->kdt;
-        int64_t ki = u >= -9223372036854775808.0 && u < 9223372036854775808.0
-                         ? floor_i64(u, sse41)
-                         : INT64_MIN;
-        if (ki < 0) {
-            ki = 0;
-        }
-        if (ki > a->nk - 2) {
-            ki = a->nk - 2;
-        }
-        double ox, oy, oz;
-        if (ki < 0) {
-            ox = a->kb[0];
-            oy = a->kb[1];
-            oz = a->kb[2];
-        } else {
-            const double f = u - (double)ki;
-            const double *k = a->kb + 3 * ki;
-            ox = k[0] + f * (k[3] - k[0]);
-            oy = k[1] + f * (k[4] - k[1]);
-            oz = k[2] + f * (k[5] - k[2]);
-        }
-        const double z_lo = oz - a->below_m;
-        const double z_hi = oz + a->above_m;
-        const double dx = exr - ox, dy = eyr - oy, dz = ezr - oz;
-        const double length = sqrt(dx * dx + dy * dy + dz * dz);
-        if (!(length > 0.0)) {
-            continue;
-        }
-        double t1 = 1.0;
-        if (dz > 0.0) {
-            MIN_INTO(t1, (z_hi - oz) / dz);
-            MIN_INTO(t1, (bz1 - oz) / dz);
-        } else if (dz < 0.0) {
-            MIN_INTO(t1, (z_lo - oz) / dz);
-            MIN_INTO(t1, (bz0 - oz) / dz);
-        }
-        const double h = sqrt(dx * dx + dy * dy);
-        if (h * t1 > a->reach_m) {
-            t1 = a->reach_m / h;
-        }
-        if (dx > 0.0) {
-            MIN_INTO(t1, (bx1 - ox) / dx);
-        } else if (dx < 0.0) {
-            MIN_INTO(t1, (bx0 - ox) / dx);
-        }
-        if (dy > 0.0) {
-            MIN_INTO(t1, (by1 - oy) / dy);
-        } else if (dy < 0.0) {
-            MIN_INTO(t1, (by0 - oy) / dy);
-        }
-        if (!(t1 > 0.0)) {
-            continue;
-        }
-        const int clipped = t1 < 1.0;
-        cut += clipped;
-        const double fx = ox * inv, fy = oy * inv, fz = oz * inv;
-        if (!(in_range(fx) && in_range(fy) && in_range(fz))) {
-            continue; /* numba: INT64_MIN, a start outside the grid */
-        }
-        const int64_t ix = floor_i64(fx, sse41), iy = floor_i64(fy, sse41),
-                      iz = floor_i64(fz, sse41);
-        int64_t cx = ix - lx, cy = iy - ly, cz = iz - lz;
-        if (cx < 0 || cy < 0 || cz < 0 || cx >= nx || cy >= ny || cz >= nz) {
-            continue;
-        }
-        /* the end voxel's cell (-1 when outside the grid, or when the ray is clipped) */
-        int64_t end_cell = -1;
-        if (!clipped) {
-            const double gx = exr * inv, gy = eyr * inv, gz = ezr * inv;
-            if (in_range(gx) && in_range(gy) && in_range(gz)) {
-                const int64_t ex = floor_i64(gx, sse41) - lx, ey = floor_i64(gy, sse41) - ly,
-                              ez = floor_i64(gz, sse41) - lz;
-                if (0 <= ex && ex < nx && 0 <= ey && ey < ny && 0 <= ez && ez < nz) {
-                    end_cell = (ex * ny + ey) * nz + ez;
-                }
-            }
-        }
-        double tdx, tmx, tdy, tmy, tdz, tmz;
-        int64_t dcx, dcy, dcz, nlx, nly, nlz;
-        AXIS_START(dx, ox, ix, cx, nx, syz, tmx, tdx, dcx, nlx);
-        AXIS_START(dy, oy, iy, cy, ny, nz, tmy, tdy, dcy, nly);
-        AXIS_START(dz, oz, iz, cz, nz, 1, tmz, tdz, dcz, nlz);
-        const int64_t nl0 = nlx + nly + nlz;
-        int64_t cell = (cx * ny + cy) * nz + cz;
-        double t = 0.0, tn;
-        int inside = 1;
-        /* the decision tree of _walk_py: z if strictly first, else y if strictly before x */
-        for (;;) {
-            if (tmy < tmx) {
-                if (tmz < tmy) {
-                    STEP(tmz, tdz, nlz, dcz);
-                } else {
-                    STEP(tmy, tdy, nly, dcy);
-                }
-            } else {
-                if (tmz < tmx) {
-                    STEP(tmz, tdz, nlz, dcz);
-                } else {
-                    STEP(tmx, tdx, nlx, dcx);
-                }
-            }
-        }
-    done:
-        if (inside) {
-            const double seg = clamp0((t1 - t) * length);
-            const uint64_t uc = 2 * (uint64_t)cell;
-            add_pair(acc_pp + uc, seg);
-            if (hr && !clipped) {
-                add_pair(acc_hh + uc, seg);
-            }
-        }
-        /* the cell moves (the one out of the grid included) and the last voxel */
-        steps += nl0 - (nlx + nly + nlz) + inside;
     }
-    out[0] = steps;
-    out[1] = cut;
-    out[2] = skipped;
-    out[3] = hits;
+    memcpy(out, cnt, sizeof cnt);
 }
 
 static void walk_baseline(const walk_args *a, int64_t out[4])
@@ -293,6 +355,170 @@ static void walk_baseline(const walk_args *a, int64_t out[4])
 __attribute__((target("avx2"))) static void walk_avx2(const walk_args *a, int64_t out[4])
 {
     walk_body(a, out, 1);
+}
+#endif
+
+#ifdef HAVE_AVX2_BUILD
+#include <immintrin.h>
+
+/* The next ray from ``*r`` on with voxels to walk, into ``d``; 0 when the batch is done. */
+static inline __attribute__((always_inline)) int next_ray(const walk_args *a, const grid *g,
+                                                         int64_t *r, ray_dda *d,
+                                                         int64_t cnt[4])
+{
+    while (*r < a->n) {
+        if (ray_start(a, g, (*r)++, d, cnt, 1)) {
+            return 1;
+        }
+    }
+    return 0;
+}
+
+/* The walk in four lanes of AVX2: four rays step together, each lane's axis chosen as the
+ * one-ray walk chooses it (one compare and blend for the four rays' face times), a lane whose
+ * ray ends taking the next ray of the batch. Every ray visits the voxels it visits alone and
+ * adds the same segments, but two lanes adding to one voxel do so in another order than
+ * ray after ray, so a voxel's float32 path sums may differ in their last bits. */
+__attribute__((target("avx2"))) static void walk_lanes(const walk_args *a, int64_t out[4])
+{
+    const grid g = grid_of(a);
+    int64_t cnt[4] = {0, 0, 0, 0};
+    float *const acc_pp = a->acc_pp, *const acc_hh = a->acc_hh;
+    ray_dda ray[4];
+    int64_t r = 0;
+    int filled = 0;
+    while (filled < 4 && next_ray(a, &g, &r, &ray[filled], cnt)) {
+        filled++;
+    }
+    if (filled < 4) {
+        for (int i = 0; i < filled; i++) {
+            cnt[0] += walk_one(&ray[i], 0.0, acc_pp, acc_hh);
+        }
+        memcpy(out, cnt, sizeof cnt);
+        return;
+    }
+    const __m256d zero = _mm256_setzero_pd();
+    const __m256i izero = _mm256_setzero_si256();
+    const __m256i ones = _mm256_cmpeq_epi64(izero, izero);
+    const __m256i lane_no = _mm256_set_epi64x(3, 2, 1, 0);
+#define DV(F) _mm256_set_pd(ray[3].F, ray[2].F, ray[1].F, ray[0].F)
+#define IV(F) _mm256_set_epi64x(ray[3].F, ray[2].F, ray[1].F, ray[0].F)
+    __m256d tmx = DV(tm[0]), tmy = DV(tm[1]), tmz = DV(tm[2]);
+    __m256d tdx = DV(td[0]), tdy = DV(td[1]), tdz = DV(td[2]);
+    __m256d t = zero, t1 = DV(t1), len = DV(length);
+    __m256i dcx = IV(dc[0]), dcy = IV(dc[1]), dcz = IV(dc[2]);
+    __m256i nlx = IV(nl[0]), nly = IV(nl[1]), nlz = IV(nl[2]);
+    __m256i cell = IV(cell), endc = IV(end_cell);
+#undef DV
+#undef IV
+    for (;;) {
+        /* z if strictly first, else y if strictly before x */
+        const __m256d yx = _mm256_cmp_pd(tmy, tmx, _CMP_LT_OQ);
+        const __m256d tmm = _mm256_blendv_pd(tmx, tmy, yx);
+        const __m256d zf = _mm256_cmp_pd(tmz, tmm, _CMP_LT_OQ);
+        const __m256d tn = _mm256_blendv_pd(tmm, tmz, zf);
+        /* a lane's ray ends: past t1, in its end cell, or out of the grid (a step ago) */
+        const __m256i left = _mm256_cmpgt_epi64(
+            izero, _mm256_or_si256(_mm256_or_si256(nlx, nly), nlz));
+        const __m256d end = _mm256_or_pd(
+            _mm256_cmp_pd(tn, t1, _CMP_GE_OQ),
+            _mm256_castsi256_pd(_mm256_or_si256(_mm256_cmpeq_epi64(cell, endc), left)));
+        int stop = _mm256_movemask_pd(end);
+        if (__builtin_expect(stop != 0, 0)) {
+            double tt[4], tm[3][4];
+            int64_t cc[4], nn[3][4];
+            _mm256_storeu_pd(tt, t);
+            _mm256_storeu_si256((__m256i *)cc, cell);
+            _mm256_storeu_si256((__m256i *)nn[0], nlx);
+            _mm256_storeu_si256((__m256i *)nn[1], nly);
+            _mm256_storeu_si256((__m256i *)nn[2], nlz);
+            for (int i = 0; i < 4; i++) {
+                if (!(stop >> i & 1)) {
+                    continue;
+                }
+                cnt[0] += ray_finish(&ray[i], tt[i], cc[i], nn[0][i], nn[1][i], nn[2][i],
+                                     acc_pp, acc_hh);
+                if (next_ray(a, &g, &r, &ray[i], cnt)) {
+                    /* the new ray into lane i, in registers (no store and reload of lanes) */
+                    const ray_dda *d = &ray[i];
+                    const __m256i m = _mm256_cmpeq_epi64(lane_no, _mm256_set1_epi64x(i));
+                    const __m256d md = _mm256_castsi256_pd(m);
+#define PUTD(V, X) V = _mm256_blendv_pd(V, _mm256_set1_pd(X), md)
+#define PUTI(V, X) V = _mm256_blendv_epi8(V, _mm256_set1_epi64x(X), m)
+                    PUTD(tmx, d->tm[0]);
+                    PUTD(tmy, d->tm[1]);
+                    PUTD(tmz, d->tm[2]);
+                    PUTD(tdx, d->td[0]);
+                    PUTD(tdy, d->td[1]);
+                    PUTD(tdz, d->td[2]);
+                    PUTD(t, 0.0);
+                    PUTD(t1, d->t1);
+                    PUTD(len, d->length);
+                    PUTI(dcx, d->dc[0]);
+                    PUTI(dcy, d->dc[1]);
+                    PUTI(dcz, d->dc[2]);
+                    PUTI(nlx, d->nl[0]);
+                    PUTI(nly, d->nl[1]);
+                    PUTI(nlz, d->nl[2]);
+                    PUTI(cell, d->cell);
+                    PUTI(endc, d->end_cell);
+#undef PUTD
+#undef PUTI
+                    continue;
+                }
+                /* the batch is done: lanes ended now are finished, the others walk on one
+                 * by one (a lane refilled above from the start of its new ray) */
+                _mm256_storeu_pd(tm[0], tmx);
+                _mm256_storeu_pd(tm[1], tmy);
+                _mm256_storeu_pd(tm[2], tmz);
+                for (int j = 0; j < 4; j++) {
+                    if (j == i) {
+                        continue;
+                    }
+                    if (j < i && (stop >> j & 1)) {
+                        cnt[0] += walk_one(&ray[j], 0.0, acc_pp, acc_hh);
+                    } else if (j > i && (stop >> j & 1)) {
+                        cnt[0] += ray_finish(&ray[j], tt[j], cc[j], nn[0][j], nn[1][j],
+                                             nn[2][j], acc_pp, acc_hh);
+                    } else {
+                        for (int k = 0; k < 3; k++) {
+                            ray[j].tm[k] = tm[k][j];
+                            ray[j].nl[k] = nn[k][j];
+                        }
+                        ray[j].cell = cc[j];
+                        cnt[0] += walk_one(&ray[j], tt[j], acc_pp, acc_hh);
+                    }
+                }
+                memcpy(out, cnt, sizeof cnt);
+                return;
+            }
+            continue;
+        }
+        const __m256d seg = _mm256_max_pd(zero, _mm256_mul_pd(_mm256_sub_pd(tn, t), len));
+        int64_t c[4];
+        double sg[4];
+        _mm256_storeu_si256((__m256i *)c, cell);
+        _mm256_storeu_pd(sg, seg);
+        add_pair(acc_pp + 2 * (uint64_t)c[0], sg[0]);
+        add_pair(acc_pp + 2 * (uint64_t)c[1], sg[1]);
+        add_pair(acc_pp + 2 * (uint64_t)c[2], sg[2]);
+        add_pair(acc_pp + 2 * (uint64_t)c[3], sg[3]);
+        t = tn;
+        const __m256i sz = _mm256_castpd_si256(zf);
+        const __m256i sy = _mm256_castpd_si256(_mm256_andnot_pd(zf, yx));
+        const __m256i sx = _mm256_andnot_si256(_mm256_castpd_si256(_mm256_or_pd(zf, yx)), ones);
+        /* the chosen axis's steps left down by one (its mask is -1), its cell step taken */
+        nlx = _mm256_add_epi64(nlx, sx);
+        nly = _mm256_add_epi64(nly, sy);
+        nlz = _mm256_add_epi64(nlz, sz);
+        cell = _mm256_add_epi64(
+            cell, _mm256_or_si256(_mm256_or_si256(_mm256_and_si256(sx, dcx),
+                                                  _mm256_and_si256(sy, dcy)),
+                                  _mm256_and_si256(sz, dcz)));
+        tmx = _mm256_blendv_pd(tmx, _mm256_add_pd(tmx, tdx), _mm256_castsi256_pd(sx));
+        tmy = _mm256_blendv_pd(tmy, _mm256_add_pd(tmy, tdy), _mm256_castsi256_pd(sy));
+        tmz = _mm256_blendv_pd(tmz, _mm256_add_pd(tmz, tdz), zf);
+    }
 }
 #endif
 
@@ -361,9 +587,8 @@ PyDoc_STRVAR(walk_doc,
 "acc_pp, acc_hh (2 * prod(shape),) float32 are contiguous; end (N, 3) float64 in any\n"
 "strides. Adds to acc_pp and acc_hh in place.");
 
-static PyObject *walk(PyObject *self, PyObject *args)
+static PyObject *walk_with(PyObject *args, void (*fn)(const walk_args *, int64_t[4]))
 {
-    (void)self;
     PyObject *o_time, *o_kb, *o_end, *o_hit, *o_lo, *o_shape, *o_pp, *o_hh;
     walk_args w;
     if (!PyArg_ParseTuple(args, "OddOOOdddddOOOO:walk", &o_time, &w.k0, &w.kdt, &o_kb, &o_end,
@@ -425,7 +650,7 @@ static PyObject *walk(PyObject *self, PyObject *args)
     }
     int64_t out[4];
     Py_BEGIN_ALLOW_THREADS
-    walk_scalar(&w, out);
+    fn(&w, out);
     Py_END_ALLOW_THREADS
     res = Py_BuildValue("(LLLL)", (long long)out[0], (long long)out[1], (long long)out[2],
                         (long long)out[3]);
@@ -436,8 +661,30 @@ release:
     return res;
 }
 
+static PyObject *walk(PyObject *self, PyObject *args)
+{
+    (void)self;
+    return walk_with(args, walk_scalar);
+}
+
+#ifdef HAVE_AVX2_BUILD
+static PyObject *walk4(PyObject *self, PyObject *args)
+{
+    (void)self;
+    if (!__builtin_cpu_supports("avx2")) {
+        PyErr_SetString(PyExc_RuntimeError, "walk4: this CPU has no AVX2");
+        return NULL;
+    }
+    return walk_with(args, walk_lanes);
+}
+#endif
+
 static PyMethodDef methods[] = {
     {"walk", walk, METH_VARARGS, walk_doc},
+#ifdef HAVE_AVX2_BUILD
+    {"walk4", walk4, METH_VARARGS, "walk4(...): walk in four AVX2 lanes (path sums may differ "
+                                   "in their last bits)."},
+#endif
     {NULL, NULL, 0, NULL},
 };
 
