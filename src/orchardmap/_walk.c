@@ -358,170 +358,6 @@ __attribute__((target("avx2"))) static void walk_avx2(const walk_args *a, int64_
 }
 #endif
 
-#ifdef HAVE_AVX2_BUILD
-#include <immintrin.h>
-
-/* The next ray from ``*r`` on with voxels to walk, into ``d``; 0 when the batch is done. */
-static inline __attribute__((always_inline)) int next_ray(const walk_args *a, const grid *g,
-                                                         int64_t *r, ray_dda *d,
-                                                         int64_t cnt[4])
-{
-    while (*r < a->n) {
-        if (ray_start(a, g, (*r)++, d, cnt, 1)) {
-            return 1;
-        }
-    }
-    return 0;
-}
-
-/* The walk in four lanes of AVX2: four rays step together, each lane's axis chosen as the
- * one-ray walk chooses it (one compare and blend for the four rays' face times), a lane whose
- * ray ends taking the next ray of the batch. Every ray visits the voxels it visits alone and
- * adds the same segments, but two lanes adding to one voxel do so in another order than
- * ray after ray, so a voxel's float32 path sums may differ in their last bits. */
-__attribute__((target("avx2"))) static void walk_lanes(const walk_args *a, int64_t out[4])
-{
-    const grid g = grid_of(a);
-    int64_t cnt[4] = {0, 0, 0, 0};
-    float *const acc_pp = a->acc_pp, *const acc_hh = a->acc_hh;
-    ray_dda ray[4];
-    int64_t r = 0;
-    int filled = 0;
-    while (filled < 4 && next_ray(a, &g, &r, &ray[filled], cnt)) {
-        filled++;
-    }
-    if (filled < 4) {
-        for (int i = 0; i < filled; i++) {
-            cnt[0] += walk_one(&ray[i], 0.0, acc_pp, acc_hh);
-        }
-        memcpy(out, cnt, sizeof cnt);
-        return;
-    }
-    const __m256d zero = _mm256_setzero_pd();
-    const __m256i izero = _mm256_setzero_si256();
-    const __m256i ones = _mm256_cmpeq_epi64(izero, izero);
-    const __m256i lane_no = _mm256_set_epi64x(3, 2, 1, 0);
-#define DV(F) _mm256_set_pd(ray[3].F, ray[2].F, ray[1].F, ray[0].F)
-#define IV(F) _mm256_set_epi64x(ray[3].F, ray[2].F, ray[1].F, ray[0].F)
-    __m256d tmx = DV(tm[0]), tmy = DV(tm[1]), tmz = DV(tm[2]);
-    __m256d tdx = DV(td[0]), tdy = DV(td[1]), tdz = DV(td[2]);
-    __m256d t = zero, t1 = DV(t1), len = DV(length);
-    __m256i dcx = IV(dc[0]), dcy = IV(dc[1]), dcz = IV(dc[2]);
-    __m256i nlx = IV(nl[0]), nly = IV(nl[1]), nlz = IV(nl[2]);
-    __m256i cell = IV(cell), endc = IV(end_cell);
-#undef DV
-#undef IV
-    for (;;) {
-        /* z if strictly first, else y if strictly before x */
-        const __m256d yx = _mm256_cmp_pd(tmy, tmx, _CMP_LT_OQ);
-        const __m256d tmm = _mm256_blendv_pd(tmx, tmy, yx);
-        const __m256d zf = _mm256_cmp_pd(tmz, tmm, _CMP_LT_OQ);
-        const __m256d tn = _mm256_blendv_pd(tmm, tmz, zf);
-        /* a lane's ray ends: past t1, in its end cell, or out of the grid (a step ago) */
-        const __m256i left = _mm256_cmpgt_epi64(
-            izero, _mm256_or_si256(_mm256_or_si256(nlx, nly), nlz));
-        const __m256d end = _mm256_or_pd(
-            _mm256_cmp_pd(tn, t1, _CMP_GE_OQ),
-            _mm256_castsi256_pd(_mm256_or_si256(_mm256_cmpeq_epi64(cell, endc), left)));
-        int stop = _mm256_movemask_pd(end);
-        if (__builtin_expect(stop != 0, 0)) {
-            double tt[4], tm[3][4];
-            int64_t cc[4], nn[3][4];
-            _mm256_storeu_pd(tt, t);
-            _mm256_storeu_si256((__m256i *)cc, cell);
-            _mm256_storeu_si256((__m256i *)nn[0], nlx);
-            _mm256_storeu_si256((__m256i *)nn[1], nly);
-            _mm256_storeu_si256((__m256i *)nn[2], nlz);
-            for (int i = 0; i < 4; i++) {
-                if (!(stop >> i & 1)) {
-                    continue;
-                }
-                cnt[0] += ray_finish(&ray[i], tt[i], cc[i], nn[0][i], nn[1][i], nn[2][i],
-                                     acc_pp, acc_hh);
-                if (next_ray(a, &g, &r, &ray[i], cnt)) {
-                    /* the new ray into lane i, in registers (no store and reload of lanes) */
-                    const ray_dda *d = &ray[i];
-                    const __m256i m = _mm256_cmpeq_epi64(lane_no, _mm256_set1_epi64x(i));
-                    const __m256d md = _mm256_castsi256_pd(m);
-#define PUTD(V, X) V = _mm256_blendv_pd(V, _mm256_set1_pd(X), md)
-#define PUTI(V, X) V = _mm256_blendv_epi8(V, _mm256_set1_epi64x(X), m)
-                    PUTD(tmx, d->tm[0]);
-                    PUTD(tmy, d->tm[1]);
-                    PUTD(tmz, d->tm[2]);
-                    PUTD(tdx, d->td[0]);
-                    PUTD(tdy, d->td[1]);
-                    PUTD(tdz, d->td[2]);
-                    PUTD(t, 0.0);
-                    PUTD(t1, d->t1);
-                    PUTD(len, d->length);
-                    PUTI(dcx, d->dc[0]);
-                    PUTI(dcy, d->dc[1]);
-                    PUTI(dcz, d->dc[2]);
-                    PUTI(nlx, d->nl[0]);
-                    PUTI(nly, d->nl[1]);
-                    PUTI(nlz, d->nl[2]);
-                    PUTI(cell, d->cell);
-                    PUTI(endc, d->end_cell);
-#undef PUTD
-#undef PUTI
-                    continue;
-                }
-                /* the batch is done: lanes ended now are finished, the others walk on one
-                 * by one (a lane refilled above from the start of its new ray) */
-                _mm256_storeu_pd(tm[0], tmx);
-                _mm256_storeu_pd(tm[1], tmy);
-                _mm256_storeu_pd(tm[2], tmz);
-                for (int j = 0; j < 4; j++) {
-                    if (j == i) {
-                        continue;
-                    }
-                    if (j < i && (stop >> j & 1)) {
-                        cnt[0] += walk_one(&ray[j], 0.0, acc_pp, acc_hh);
-                    } else if (j > i && (stop >> j & 1)) {
-                        cnt[0] += ray_finish(&ray[j], tt[j], cc[j], nn[0][j], nn[1][j],
-                                             nn[2][j], acc_pp, acc_hh);
-                    } else {
-                        for (int k = 0; k < 3; k++) {
-                            ray[j].tm[k] = tm[k][j];
-                            ray[j].nl[k] = nn[k][j];
-                        }
-                        ray[j].cell = cc[j];
-                        cnt[0] += walk_one(&ray[j], tt[j], acc_pp, acc_hh);
-                    }
-                }
-                memcpy(out, cnt, sizeof cnt);
-                return;
-            }
-            continue;
-        }
-        const __m256d seg = _mm256_max_pd(zero, _mm256_mul_pd(_mm256_sub_pd(tn, t), len));
-        int64_t c[4];
-        double sg[4];
-        _mm256_storeu_si256((__m256i *)c, cell);
-        _mm256_storeu_pd(sg, seg);
-        add_pair(acc_pp + 2 * (uint64_t)c[0], sg[0]);
-        add_pair(acc_pp + 2 * (uint64_t)c[1], sg[1]);
-        add_pair(acc_pp + 2 * (uint64_t)c[2], sg[2]);
-        add_pair(acc_pp + 2 * (uint64_t)c[3], sg[3]);
-        t = tn;
-        const __m256i sz = _mm256_castpd_si256(zf);
-        const __m256i sy = _mm256_castpd_si256(_mm256_andnot_pd(zf, yx));
-        const __m256i sx = _mm256_andnot_si256(_mm256_castpd_si256(_mm256_or_pd(zf, yx)), ones);
-        /* the chosen axis's steps left down by one (its mask is -1), its cell step taken */
-        nlx = _mm256_add_epi64(nlx, sx);
-        nly = _mm256_add_epi64(nly, sy);
-        nlz = _mm256_add_epi64(nlz, sz);
-        cell = _mm256_add_epi64(
-            cell, _mm256_or_si256(_mm256_or_si256(_mm256_and_si256(sx, dcx),
-                                                  _mm256_and_si256(sy, dcy)),
-                                  _mm256_and_si256(sz, dcz)));
-        tmx = _mm256_blendv_pd(tmx, _mm256_add_pd(tmx, tdx), _mm256_castsi256_pd(sx));
-        tmy = _mm256_blendv_pd(tmy, _mm256_add_pd(tmy, tdy), _mm256_castsi256_pd(sy));
-        tmz = _mm256_blendv_pd(tmz, _mm256_add_pd(tmz, tdz), zf);
-    }
-}
-#endif
-
 static void walk_scalar(const walk_args *a, int64_t out[4])
 {
 #ifdef HAVE_AVX2_BUILD
@@ -587,8 +423,9 @@ PyDoc_STRVAR(walk_doc,
 "acc_pp, acc_hh (2 * prod(shape),) float32 are contiguous; end (N, 3) float64 in any\n"
 "strides. Adds to acc_pp and acc_hh in place.");
 
-static PyObject *walk_with(PyObject *args, void (*fn)(const walk_args *, int64_t[4]))
+static PyObject *walk(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o_time, *o_kb, *o_end, *o_hit, *o_lo, *o_shape, *o_pp, *o_hh;
     walk_args w;
     if (!PyArg_ParseTuple(args, "OddOOOdddddOOOO:walk", &o_time, &w.k0, &w.kdt, &o_kb, &o_end,
@@ -650,7 +487,7 @@ static PyObject *walk_with(PyObject *args, void (*fn)(const walk_args *, int64_t
     }
     int64_t out[4];
     Py_BEGIN_ALLOW_THREADS
-    fn(&w, out);
+    walk_scalar(&w, out);
     Py_END_ALLOW_THREADS
     res = Py_BuildValue("(LLLL)", (long long)out[0], (long long)out[1], (long long)out[2],
                         (long long)out[3]);
@@ -661,30 +498,8 @@ release:
     return res;
 }
 
-static PyObject *walk(PyObject *self, PyObject *args)
-{
-    (void)self;
-    return walk_with(args, walk_scalar);
-}
-
-#ifdef HAVE_AVX2_BUILD
-static PyObject *walk4(PyObject *self, PyObject *args)
-{
-    (void)self;
-    if (!__builtin_cpu_supports("avx2")) {
-        PyErr_SetString(PyExc_RuntimeError, "walk4: this CPU has no AVX2");
-        return NULL;
-    }
-    return walk_with(args, walk_lanes);
-}
-#endif
-
 static PyMethodDef methods[] = {
     {"walk", walk, METH_VARARGS, walk_doc},
-#ifdef HAVE_AVX2_BUILD
-    {"walk4", walk4, METH_VARARGS, "walk4(...): walk in four AVX2 lanes (path sums may differ "
-                                   "in their last bits)."},
-#endif
     {NULL, NULL, 0, NULL},
 };
 
