@@ -14,17 +14,18 @@ are what a machine whose cores all build chunks pays, and they mean something on
 machine), given three ways:
 
 - marginal, per second of driving: ``(cpu_off_whole − cpu_off_half) / (cpu_on_whole −
-  cpu_on_half)``. What a drive of any real length pays: the one-off start-up (imports,
-  numba's set-up, the map's write) cancels out of the differences. A real hectare is about
+  cpu_on_half)``. What a drive of any real length pays: the one-off start-up (imports, the
+  walk's loading, the map's write) cancels out of the differences. A real hectare is about
   30 minutes of driving, where the one-off start-up is nothing.
 - the same inside each build of the whole drive: CPU of the drive pass's second half (from
   its middle frame to where the maps are made), without rays / with rays. It needs no half
   builds, so one build's load does not enter it twice.
 - per build: CPU without rays / CPU with rays of the whole drive, start-up included, the
   median of the rounds' ratios (each round's two builds ran next to each other) with their
-  range and the machine (CPU model, cores, load average), and the one-off start-up of numba
-  and its cached walk measured apart beside it. The marginal and memory figures take the
-  best of the builds of each kind.
+  range and the machine (CPU model, cores, load average), and the one-off start-up of the
+  compiled walk (the C extension's import; without it numba's import and its cached walk)
+  measured apart beside it. The marginal and memory figures take the best of the builds of
+  each kind.
 
 The wall-clock ratio of the same builds is given beside (there the walk may get a second
 core). Memory: peak RSS of the build with rays while it drives (up to where the maps are made
@@ -83,9 +84,9 @@ print(json.dumps({"cpu_s": cpu, "wall_s": wall, "drive_s": s["time"]["drive_seco
 """
 
 
-# CPU of what a build with rays pays once, whatever the drive's length: importing numba and
-# loading the cached compiled walk (numba sets up its typing and target registries on the first
-# call of any compiled function)
+# CPU of what a build with rays pays once, whatever the drive's length: loading the compiled
+# walk (the C extension; where it was not built, importing numba and loading its cached walk:
+# numba sets up its typing and target registries on the first call of any compiled function)
 _START = r"""
 import resource, json
 def cpu():
@@ -288,8 +289,9 @@ def rows() -> list[dict]:
             "ratio": "",
         },
         {
-            "figure": "  one-off start-up per build with rays: import numba, load the cached "
-                      "walk (CPU; against what the rays add to the whole drive)",
+            "figure": "  one-off start-up per build with rays: load the compiled walk (C; "
+                      "numba's import and cached walk without it) (CPU; against what the rays "
+                      "add to the whole drive)",
             "value": round(start_s, 2),
             "unit": "s",
             "reference": round(on["cpu_s"] - off["cpu_s"], 2),
