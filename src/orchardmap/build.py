@@ -1508,8 +1508,9 @@ def accumulate_drive(
         if any(a.rays is not None for a in accs.values()):
             from orchardmap.rays import warm_up
 
-            # numba's start-up here, on this thread, before the ray walk gets a thread of
-            # its own: it hides scipy from imports while it runs (orchardmap.rays._scipy_hidden)
+            # the walk loaded here, on this thread, before the ray walk gets a thread of its
+            # own (without the C walk, numba's start-up: it hides scipy from imports while it
+            # runs, orchardmap.rays._scipy_hidden)
             warm_up()
     # each size's own voxel work, so the voxel-size study can tell sizes apart (the rest is shared)
     voxel_s = dict.fromkeys(accs, 0.0)
