@@ -36,6 +36,47 @@ def _status() -> dict:
     return out
 
 
+def _arenas(libc) -> list[dict]:
+    """Each glibc arena's size, free bytes and free bytes in chunks of 256 KiB or more
+    (``malloc_info``'s XML), MB."""
+    import os
+    import tempfile
+    import xml.etree.ElementTree as ET
+
+    fd, path = tempfile.mkstemp(suffix=".xml")
+    os.close(fd)
+    try:
+        fp = libc.fopen(path.encode(), b"w")
+        libc.malloc_info(0, fp)
+        libc.fclose(fp)
+        root = ET.parse(path).getroot()
+    finally:
+        os.unlink(path)
+    out = []
+    for heap in root.findall("heap"):
+        tot = {t.get("type"): int(t.get("size")) for t in heap.findall("total")}
+        sysm = {t.get("type"): int(t.get("size")) for t in heap.findall("system")}
+        # free chunks in the bins by size (the top chunk, the heap's unused end, is apart)
+        edges = (1 << 16, 1 << 18, 1 << 20, 1 << 22)
+        binned = [0.0] * (len(edges) + 1)
+        for sz in heap.iter("size"):
+            binned[sum(int(sz.get("from")) >= e for e in edges)] += int(sz.get("total"))
+        free = tot.get("fast", 0) + tot.get("rest", 0)
+        out.append({"nr": int(heap.get("nr")), "size": round(sysm.get("current", 0) / 2**20, 1),
+                    "free": round(free / 2**20, 1),
+                    "top": round((free - sum(binned)) / 2**20, 1),
+                    "binned_lt64k_256k_1m_4m_more": [round(b / 2**20, 1) for b in binned]})
+    return out
+
+
+def _anon_huge_mb() -> float:
+    with open("/proc/self/smaps_rollup") as f:
+        for line in f:
+            if line.startswith("AnonHugePages:"):
+                return int(line.split()[1]) / 1024
+    return 0.0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("scan")
@@ -44,6 +85,8 @@ def main() -> None:
     ap.add_argument("--out", default="/tmp/diag_memory_heap.parquet")
     ap.add_argument("--release-mib", type=float, default=None,
                     help="recording MiB walked between page hand-backs (default: the reader's)")
+    ap.add_argument("--arenas", action="store_true",
+                    help="log every arena's size and free bytes (malloc_info) at each line")
     a = ap.parse_args()
     if a.release_mib is not None:
         import orchardmap.io.packets as P
@@ -55,6 +98,10 @@ def main() -> None:
 
     libc = ctypes.CDLL("libc.so.6")
     libc.mallinfo2.restype = _MallInfo2
+    libc.fopen.restype = ctypes.c_void_p
+    libc.fopen.argtypes = [ctypes.c_char_p, ctypes.c_char_p]
+    libc.fclose.argtypes = [ctypes.c_void_p]
+    libc.malloc_info.argtypes = [ctypes.c_int, ctypes.c_void_p]
     state: dict = {}
     orig_init = B.TileSampler.__init__
 
@@ -69,11 +116,16 @@ def main() -> None:
         row = {"frame": frame, **_status(),
                "heap_in_use": (m.uordblks) / 2**20, "heap_free_kept": m.fordblks / 2**20,
                "mmapped": m.hblkhd / 2**20, "arena": m.arena / 2**20,
+               "main_top": m.keepcost / 2**20,
                "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                "sampled_pts": sum(s._n for s in state.get("samplers", []))}
+        row["anon_huge"] = _anon_huge_mb()
         for k, v in row.items():
             peak[k] = max(peak.get(k, 0), v)
-        print(json.dumps({k: round(v, 1) for k, v in row.items()}), flush=True)
+        line = {k: round(v, 1) for k, v in row.items()}
+        if a.arenas:
+            line["arenas"] = _arenas(libc)
+        print(json.dumps(line), flush=True)
 
     def progress(decoded, _total):
         if decoded % a.every == 0 and decoded >= a.from_frame:

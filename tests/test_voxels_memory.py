@@ -136,3 +136,130 @@ def test_sparse_sums_empty_and_one_run(n_runs):
     assert keys.tolist() == ([5, 9] if n_runs else [])
     if n_runs:
         assert vals[1].tolist() == [3, 4] and vals[2].tolist() == [0.5, 0.25]
+
+
+def _earlier_point_merge(chunks):
+    """The earlier point accumulator's merge of reduced chunks ``(keys, count, isum, zmin,
+    zmax, frame_id, pass_id)``: every chunk concatenated in arrival order, stable-sorted, and
+    per voxel the counts and intensity sums added (cumulative sums), the z extremes taken,
+    and a frame (pass) counted at each entry whose id is not the entry's before it."""
+    keys = np.concatenate([c[0] for c in chunks])
+    order = np.argsort(keys, kind="stable")
+    ks = keys[order]
+    first = np.r_[True, ks[1:] != ks[:-1]]
+    starts = np.flatnonzero(first)
+    ends = np.r_[starts[1:], ks.size] - 1
+
+    def group_sums(v):
+        cs = np.cumsum(v, dtype=np.int64 if v.dtype.kind in "biu" else np.float64)
+        return np.diff(np.r_[cs.dtype.type(0), cs[ends]])
+
+    def cat(c):
+        return np.concatenate([ch[c] for ch in chunks])[order]
+
+    out = {"keys": ks[starts], "count": group_sums(cat(1)).astype(np.uint32),
+           "isum": group_sums(cat(2)),
+           "zmin": np.minimum.reduceat(cat(3), starts), "zmax": np.maximum.reduceat(cat(4), starts)}
+    sizes = [c[0].size for c in chunks]
+    for name, c in (("frames", 5), ("passes", 6)):
+        ids = np.repeat([ch[c] for ch in chunks], sizes)[order]
+        contrib = np.ones(ks.size, np.uint32)
+        contrib[1:][(ids[1:] == ids[:-1]) & ~first[1:]] = 0
+        out[name] = group_sums(contrib).astype(np.uint32)
+    return out
+
+
+def _point_chunks(seed=5, frames=300):
+    """Reduced chunks as a drive gives them: a moving patch of voxels, two chunks a frame,
+    passes of 60 frames, and a frame that comes back after others."""
+    rng = np.random.default_rng(seed)
+    chunks = []
+    for f in range(frames):
+        fid = f if f != 200 else 150
+        for _ in range(2):
+            lo = 40 * f
+            k = np.unique(rng.integers(lo, lo + 3000, int(rng.integers(1, 400))))
+            z0 = rng.normal(1.5, 1.0, k.size).astype(np.float32)
+            chunks.append((k, rng.integers(1, 9, k.size).astype(np.uint32),
+                           rng.integers(0, 2000, k.size).astype(np.float64), z0,
+                           z0 + rng.uniform(0, 0.25, k.size).astype(np.float32), fid,
+                           f // 60))
+    return chunks
+
+
+@pytest.mark.parametrize(("young", "block"), [(1 << 11, 1 << 15), (64, 256)])
+def test_point_sums_equal_the_earlier_merge(monkeypatch, young, block):
+    """The point accumulator's sorted blocks give every column the earlier merge gave, to
+    the bit, through young-run settles and block splits, and with a read in between."""
+    import orchardmap.voxels as vx
+
+    monkeypatch.setattr(vx, "_MERGE_MIN", young)
+    monkeypatch.setattr(vx, "_POINT_BLOCK", block)
+    chunks = _point_chunks()
+    acc = vx.VoxelAccumulator(0.25)
+    for n, c in enumerate(chunks):
+        acc._accumulate(*c)
+        if n == 301:
+            mid, ref = acc.sums(), _earlier_point_merge(chunks[:302])
+            for name in ref:
+                np.testing.assert_array_equal(mid[name], ref[name], err_msg=name)
+    got, ref = acc.sums(), _earlier_point_merge(chunks)
+    assert len(acc) == ref["keys"].size
+    for name in ref:
+        assert got[name].dtype == np.dtype(vx.VoxelAccumulator.POINT_SUMS[name]), name
+        np.testing.assert_array_equal(got[name], ref[name], err_msg=name)
+    assert acc.stats["merges"] == acc._pts.stats["settles"] > (10 if young < 100 else 0)
+    if block < 1000:
+        assert acc._pts.stats["splits"] > 5
+
+
+def test_point_sums_temporaries_bounded():
+    """Adding a drive's chunks to a large point table allocates a block's worth at most,
+    never the table (the earlier merge copied the table and every chunk waiting for it)."""
+    import orchardmap.voxels as vx
+
+    acc = vx.VoxelAccumulator(0.25)
+    n = 300_000
+    keys = np.arange(n, dtype=np.int64) * 3
+    for part in np.array_split(keys, 30):
+        m = part.size
+        acc._accumulate(part, np.ones(m, np.uint32), np.ones(m), np.zeros(m, np.float32),
+                        np.ones(m, np.float32), 0, 0)
+    chunks = _point_chunks(seed=9, frames=200)
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        for k, *rest in chunks:
+            acc._accumulate(k * 7 % (3 * n), *rest)
+        now, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    table_bytes = acc._pts.nbytes
+    assert acc._pts.stats["settles"] >= 3
+    assert peak - base < table_bytes / 4, (peak - base, table_bytes)
+    per_key = 8 + 4 + 8 + 4 + 4 + 4 + 4 + 8 + 8
+    assert peak - now < 5 * vx._POINT_BLOCK * per_key
+    assert int(acc.sums()["count"].sum()) == n + sum(int(c[1].sum()) for c in chunks)
+
+
+def test_young_run_buffers_made_once():
+    """The young run takes new keys in place, in buffers made once: the same arrays from the
+    first run with new keys to the last, through settles, and the sums as a fresh table's."""
+    s = SparseSums(DTYPES, block=500, young=300)
+    rng = np.random.default_rng(11)
+    runs, bufs = [], None
+    for _ in range(200):
+        k = np.unique(rng.integers(0, 20_000, 25))
+        v = [np.ones(k.size), np.arange(k.size), k / 8.0, np.ones(k.size)]
+        runs.append((k, v))
+        s.add(k, v)
+        if bufs is None:
+            bufs = [id(a) for a in s._ybuf]
+        assert [id(a) for a in s._ybuf] == bufs
+    assert s.stats["settles"] > 10
+    ref_k, ref_v = _sorted_merge(runs)
+    keys, vals = s.arrays()
+    np.testing.assert_array_equal(keys, ref_k)
+    for a, b in zip(vals, ref_v, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -45,7 +45,7 @@ from orchardmap.georef import (
     knot_times,
     knot_transforms,
 )
-from orchardmap.heap import release_free_memory
+from orchardmap.heap import RowBuffer, one_arena, release_free_memory
 
 _NO_TIMES = np.empty(0, np.float64)
 
@@ -162,8 +162,9 @@ class TileSampler:
         self.tile_m = float(tile_m)
         self.salt = np.uint64(salt & 0xFFFFFFFFFFFFFFFF)
         self.threshold = 1.0
-        self._pts: list[np.ndarray] = []
-        self._h: list[np.ndarray] = []
+        # the kept points and their tiles' hashes: one buffer each (orchardmap.heap.RowBuffer)
+        self._pts = RowBuffer((3,), np.float32)
+        self._h = RowBuffer((), np.float64)
         self._n = 0
         self.seen = 0
 
@@ -210,32 +211,28 @@ class TileSampler:
             h = self._hash_tiles(np.stack([tx, ty], axis=1).astype(np.int64))
         sel = h < self.threshold
         if sel.any():
-            self._pts.append(np.compress(sel, xyz, axis=0).astype(np.float32, copy=False))
+            self._pts.append(np.compress(sel, xyz, axis=0))
             self._h.append(h[sel])
-            self._n += int(sel.sum())
+            self._n = len(self._h)
             if self._n > 2 * self.k:
                 self.shrink(self.k)
 
     def shrink(self, k: int) -> None:
         """Lower the threshold until at most about ``k`` points are kept."""
-        if not self._pts:
-            return
-        h = np.concatenate(self._h)
-        pts = np.concatenate(self._pts)
+        h = self._h.view()
         if h.size > k:
             u, cnt = np.unique(h, return_counts=True)
             cum = np.cumsum(cnt)
             j = int(np.searchsorted(cum, k, side="right"))
             self.threshold = float(u[j]) if j < u.size else self.threshold
             keep = h < self.threshold
-            h, pts = h[keep], pts[keep]
-        self._pts, self._h, self._n = [pts], [h], h.size
+            self._pts.keep(keep)
+            self._h.keep(keep)
+        self._n = len(self._h)
 
     def points(self) -> np.ndarray:
-        if not self._pts:
-            return np.zeros((0, 3), np.float32)
         self.shrink(self.k)
-        return self._pts[0]
+        return self._pts.view().copy()
 
     def tiles_below(self, threshold: float, xyz: np.ndarray) -> np.ndarray:
         """Mask of the points whose tile is below ``threshold`` (to align two samplers)."""
@@ -244,20 +241,20 @@ class TileSampler:
     def sample(self) -> tuple[np.ndarray, np.ndarray, float]:
         """What is kept: points (N, 3) float32, their tiles' hashes (N,) and the threshold
         (every point seen whose tile hashes below it is in)."""
-        if not self._pts:
-            return np.zeros((0, 3), np.float32), np.zeros(0), self.threshold
         self.shrink(self.k)
-        return self._pts[0], self._h[0], self.threshold
+        return self._pts.view().copy(), self._h.view().copy(), self.threshold
 
     def add_sample(self, pts: np.ndarray, h: np.ndarray, threshold: float) -> None:
         """Take in another sampler's :meth:`sample` (same ``tile_m`` and ``salt``, other
         points: a time chunk): the points of both whose tiles hash below both thresholds."""
         self.threshold = min(self.threshold, float(threshold))
         self.seen += int(h.shape[0])
-        hh = np.concatenate(self._h + [np.asarray(h, np.float64)])
-        pp = np.concatenate(self._pts + [np.asarray(pts, np.float32).reshape(-1, 3)])
-        keep = hh < self.threshold
-        self._pts, self._h, self._n = [pp[keep]], [hh[keep]], int(np.count_nonzero(keep))
+        self._h.append(np.asarray(h, np.float64).reshape(-1))
+        self._pts.append(np.asarray(pts, np.float32).reshape(-1, 3))
+        keep = self._h.view() < self.threshold
+        self._pts.keep(keep)
+        self._h.keep(keep)
+        self._n = len(self._h)
         if self._n > 2 * self.k:
             self.shrink(self.k)
 
@@ -1564,6 +1561,10 @@ def accumulate_drive(
     queue = _AttitudeQueue(traj, att_cfg, use_ground=use_ground, use_receiver=use_receiver,
                            receiver_pitch=receiver_pitch, receiver_roll=receiver_roll)
     smoother = queue.smoother
+    if overlap:
+        # the walk's and the points file's threads take from the frames' heap, not each keep
+        # a working set of freed buffers of its own (orchardmap.heap.one_arena)
+        one_arena()
     sink = _Accumulate(
         cfg, geo=geo, row_angle=row_angle, accs=accs, terrain_acc=terrain_acc,
         samplers=samplers, writer=writer if point_sink is None else point_sink,

@@ -23,7 +23,12 @@ import functools
 import os
 import sys
 
-__all__ = ["release_free_memory", "resident_anon_bytes"]
+import numpy as np
+
+__all__ = ["RowBuffer", "one_arena", "release_free_memory", "resident_anon_bytes"]
+
+#: glibc's ``mallopt`` parameter for the most arenas (malloc.h)
+_M_ARENA_MAX = -8
 
 
 @functools.cache
@@ -39,6 +44,31 @@ def _malloc_trim():
     fn.argtypes = [ctypes.c_size_t]
     fn.restype = ctypes.c_int
     return fn
+
+
+@functools.cache
+def _mallopt():
+    """glibc's ``mallopt`` or None (not Linux, or not glibc)."""
+    if _malloc_trim() is None:
+        return None
+    fn = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
+    fn.argtypes = [ctypes.c_int, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+def one_arena() -> bool:
+    """Let the threads started from now on allocate from the main heap (glibc's
+    ``mallopt(M_ARENA_MAX, 1)``), not each from an arena of its own.
+
+    A thread's arena keeps its own free memory for its own next requests: the ray walk's
+    thread and the frames' thread each held a working set of freed buffers (16–24 MB and
+    40–50 MB on the paper drive). In one heap, either thread's freed buffers serve the other.
+    Threads already given an arena keep it. Returns True when set; False (nothing done)
+    without glibc.
+    """
+    fn = _mallopt()
+    return fn is not None and bool(fn(_M_ARENA_MAX, 1))
 
 
 def resident_anon_bytes() -> int:
@@ -68,3 +98,50 @@ def release_free_memory(*, measure: bool = False) -> int:
     before = resident_anon_bytes()
     fn(0)
     return max(before - resident_anon_bytes(), 0)
+
+
+class RowBuffer:
+    """Rows appended in place to one array whose capacity doubles, and thinned in place.
+
+    What a build keeps for long from each frame (the self-checks' sampled points) held as a
+    list of per-frame arrays puts hundreds of small blocks among the frames' temporaries,
+    each living for hundreds of frames: the heap's freed buffers around them are cut into
+    pieces the next frames' buffers do not fit, and the heap grows. One buffer is one block,
+    made again only when its capacity doubles.
+
+    Parameters
+    ----------
+    row_shape : tuple of int
+        Shape of a row (``()`` for scalars, ``(3,)`` for points).
+    dtype : dtype
+        The rows' dtype (appended rows are cast to it).
+    """
+
+    def __init__(self, row_shape: tuple[int, ...], dtype, *, capacity: int = 1024) -> None:
+        self._buf = np.empty((max(int(capacity), 1), *row_shape), dtype)
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, rows: np.ndarray) -> None:
+        """Append rows (M, *row_shape)."""
+        m = rows.shape[0]
+        n = self._n + m
+        if n > self._buf.shape[0]:
+            grown = np.empty((max(2 * self._buf.shape[0], n), *self._buf.shape[1:]),
+                             self._buf.dtype)
+            grown[:self._n] = self._buf[:self._n]
+            self._buf = grown
+        self._buf[self._n:n] = rows
+        self._n = n
+
+    def view(self) -> np.ndarray:
+        """The rows held (a view: appending or thinning changes it)."""
+        return self._buf[:self._n]
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Keep the rows where ``mask`` (len(self),) is True, in their order."""
+        kept = self._buf[:self._n][mask]
+        self._n = kept.shape[0]
+        self._buf[:self._n] = kept

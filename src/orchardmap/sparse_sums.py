@@ -26,6 +26,12 @@ import numpy as np
 __all__ = ["SparseSums"]
 
 
+def _add_columns(cols: list[np.ndarray], pos: np.ndarray, vals: list[np.ndarray]) -> None:
+    """The default combine: each column's values added at ``pos`` (distinct positions)."""
+    for col, v in zip(cols, vals, strict=True):
+        col[pos] += v
+
+
 class SparseSums:
     """Sorted, distinct int64 keys with one sum per key and column.
 
@@ -37,32 +43,50 @@ class SparseSums:
         Keys per block (a block is split when it passes twice this).
     young : int
         Keys the young run holds before they go into the blocks.
+    combine : callable, optional
+        ``combine(columns, pos, vals)`` folds a run's values for keys already held into the
+        held ``columns`` (each an array, changed in place) at the distinct positions ``pos``;
+        ``vals`` are the run's columns for those keys, in order. Default: every column
+        added. A key not held yet is kept with its run's values as they are.
     """
 
-    def __init__(self, dtypes, *, block: int = 1 << 17, young: int = 1 << 15) -> None:
+    def __init__(self, dtypes, *, block: int = 1 << 17, young: int = 1 << 15,
+                 combine=None) -> None:
         self.dtypes = tuple(np.dtype(d) for d in dtypes)
         self.block = max(int(block), 1)
         self.young_cap = max(int(young), 1)
+        self._combine = _add_columns if combine is None else combine
         self._blocks: list[list[np.ndarray]] = []  # [keys, *columns], key ranges in order
         self._fences = np.zeros(0, np.int64)  # the first key of each block but the first
-        self._young = self._empty()
+        # the young run lives in buffers of its capacity, made once: rebuilt at every run
+        # with new keys, new arrays each time would sit among the caller's temporaries
+        self._ybuf: list[np.ndarray] | None = None
+        self._yn = 0
         self.stats = {"runs": 0, "settles": 0, "splits": 0}
 
     def _empty(self) -> list[np.ndarray]:
         return [np.zeros(0, np.int64)] + [np.zeros(0, d) for d in self.dtypes]
 
+    @property
+    def _young(self) -> list[np.ndarray]:
+        """The young run's keys and columns (views of its buffers)."""
+        if self._ybuf is None:
+            return self._empty()
+        return [a[:self._yn] for a in self._ybuf]
+
     def __len__(self) -> int:
-        return int(sum(b[0].size for b in self._blocks) + self._young[0].size)
+        return int(sum(b[0].size for b in self._blocks) + self._yn)
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the keys and sums held (blocks and young run)."""
+        """Bytes of the keys and sums held (blocks and young run; not the young run's
+        buffers' spare capacity, a fixed size)."""
         return int(sum(a.nbytes for b in (*self._blocks, self._young) for a in b))
 
     # ------------------------------------------------------------------ input
-    @staticmethod
-    def _add_found(part: list[np.ndarray], keys: np.ndarray, vals: list[np.ndarray]):
-        """Add the values of ``keys`` that ``part`` holds in place; the mask of those held."""
+    def _add_found(self, part: list[np.ndarray], keys: np.ndarray, vals: list[np.ndarray]):
+        """Combine the values of ``keys`` that ``part`` holds into it in place; the mask of
+        those held."""
         pk = part[0]
         if pk.size == 0:
             return np.zeros(keys.size, bool)
@@ -70,12 +94,9 @@ class SparseSums:
         np.minimum(pos, pk.size - 1, out=pos)
         found = pk[pos] == keys
         if found.all():
-            for col, v in zip(part[1:], vals, strict=True):
-                col[pos] += v
+            self._combine(part[1:], pos, vals)
         elif found.any():
-            p = pos[found]
-            for col, v in zip(part[1:], vals, strict=True):
-                col[p] += v[found]
+            self._combine(part[1:], pos[found], [v[found] for v in vals])
         return found
 
     def add(self, keys: np.ndarray, vals) -> None:
@@ -86,28 +107,48 @@ class SparseSums:
             return
         vals = [np.asarray(v, d) for v, d in zip(vals, self.dtypes, strict=True)]
         self.stats["runs"] += 1
-        held = np.zeros(keys.size, bool)
-        if self._blocks:
-            bounds = np.r_[0, np.searchsorted(keys, self._fences), keys.size]
-            for b, blk in enumerate(self._blocks):
-                s, e = int(bounds[b]), int(bounds[b + 1])
+        if not self._blocks:
+            held = np.zeros(keys.size, bool)
+        elif len(self._blocks) == 1:
+            held = self._add_found(self._blocks[0], keys, vals)
+        else:
+            held = np.zeros(keys.size, bool)
+            bounds = np.searchsorted(keys, self._fences).tolist()
+            for blk, s, e in zip(self._blocks, [0, *bounds], [*bounds, keys.size], strict=True):
                 if s < e:
                     held[s:e] = self._add_found(blk, keys[s:e], [v[s:e] for v in vals])
-        if held.all():
-            return
         if held.any():
             miss = ~held
+            if not miss.any():
+                return
             keys, vals = keys[miss], [v[miss] for v in vals]
-        found = self._add_found(self._young, keys, vals)
-        if found.any():
-            new = ~found
-            keys, vals = keys[new], [v[new] for v in vals]
-        if keys.size:
-            at = np.searchsorted(self._young[0], keys)
-            self._young = [np.insert(a, at, x) for a, x in zip(self._young, [keys, *vals],
-                                                                strict=True)]
-            if self._young[0].size >= self.young_cap:
-                self._settle()
+        if self._yn:
+            found = self._add_found(self._young, keys, vals)
+            if found.any():
+                new = ~found
+                if not new.any():
+                    return
+                keys, vals = keys[new], [v[new] for v in vals]
+        young = self._young
+        at = np.searchsorted(young[0], keys)
+        n_old = self._yn
+        n = n_old + keys.size
+        if n >= self.young_cap:
+            self._settle([np.insert(a, at, x) for a, x in zip(young, [keys, *vals],
+                                                              strict=True)])
+            return
+        if self._ybuf is None:
+            self._ybuf = [np.empty(self.young_cap, a.dtype) for a in young]
+        # in place: the young run's rows from the first new key on move up past the new
+        # keys before them, and the new rows go into the gaps
+        dest = at + np.arange(keys.size)
+        first = int(at[0])
+        moved = np.arange(first, n_old)
+        moved += np.searchsorted(at, moved, side="right")
+        for buf, x in zip(self._ybuf, [keys, *vals], strict=True):
+            buf[moved] = buf[first:n_old].copy()  # the source overlaps where it goes
+            buf[dest] = x
+        self._yn = n
 
     def _split(self, part: list[np.ndarray]) -> list[list[np.ndarray]]:
         n = part[0].size
@@ -119,14 +160,17 @@ class SparseSums:
         return [[a[s:e].copy() for a in part] for s, e in zip(edges[:-1], edges[1:],
                                                              strict=True)]
 
-    def _settle(self) -> None:
-        """Insert the young run's keys into the blocks (disjoint keys: only moved)."""
-        young = self._young
+    def _settle(self, young: list[np.ndarray] | None = None) -> None:
+        """Insert the young run's keys (or those of ``young``, a sorted run of keys the
+        blocks do not hold, the young run's among them) into the blocks (disjoint keys: only
+        moved)."""
+        if young is None:  # copied out of its buffers, which take the next keys
+            young = [a.copy() for a in self._young]
         yk = young[0]
+        self._yn = 0
         if yk.size == 0:
             return
         self.stats["settles"] += 1
-        self._young = self._empty()
         if not self._blocks:
             blocks = self._split(young)
         else:
@@ -168,7 +212,7 @@ class SparseSums:
         freed once no block views them)."""
         keys = np.asarray(keys, np.int64)
         cols = [keys] + [np.asarray(v, d) for v, d in zip(vals, self.dtypes, strict=True)]
-        self._young = self._empty()
+        self._yn = 0
         n = keys.size
         if n == 0:
             self._blocks, self._fences = [], np.zeros(0, np.int64)

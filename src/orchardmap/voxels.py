@@ -31,6 +31,7 @@ import numpy as np
 
 from orchardmap import __version__
 from orchardmap.errors import InputError
+from orchardmap.sparse_sums import SparseSums
 
 __all__ = [
     "FORMAT_VERSION",
@@ -57,7 +58,12 @@ _MASK = (1 << _BITS) - 1
 KEY_LIMIT = _OFF
 """Voxel indices must lie in ``[-KEY_LIMIT, KEY_LIMIT)`` (±1 048 576 voxels per axis)."""
 
-_MERGE_MIN = 1 << 16
+#: the point sums' young run: voxels not in their blocks yet, inserted into them when full
+_MERGE_MIN = 1 << 11
+#: the point sums' block: voxels per block (split at twice this)
+_POINT_BLOCK = 1 << 15
+#: pending pass-through voxels before a merge of :meth:`VoxelAccumulator.add_rays`' counts
+_RAY_MERGE_MIN = 1 << 16
 _META_FIELDS = {"origin", "row_angle_deg", "frame_definitions", "config", "version",
                 "input_sha256", "build_summary", "extra", "ray_params"}
 
@@ -305,6 +311,28 @@ def _add_at(n: int, ia: np.ndarray, a: np.ndarray, ib: np.ndarray, b: np.ndarray
     return out.astype(dtype, copy=False)
 
 
+def _combine_points(cols: list[np.ndarray], pos: np.ndarray, vals: list[np.ndarray]) -> None:
+    """A chunk's statistics folded into the held voxels at ``pos`` (distinct positions):
+    :data:`_POINT_COLUMNS` order. Counts and intensity sums added, z extremes kept, and a
+    frame or pass counted when it is not the voxel's last one (then it is)."""
+    count, isum, zmin, zmax, frames, passes, last_frame, last_pass = cols
+    v_count, v_isum, v_zmin, v_zmax, _, _, v_frame, v_pass = vals
+    count[pos] += v_count
+    isum[pos] += v_isum
+    zmin[pos] = np.minimum(zmin[pos], v_zmin)
+    zmax[pos] = np.maximum(zmax[pos], v_zmax)
+    frames[pos] += last_frame[pos] != v_frame
+    last_frame[pos] = v_frame
+    passes[pos] += last_pass[pos] != v_pass
+    last_pass[pos] = v_pass
+
+
+#: the point sums' columns (after the int64 key), as the accumulator's sorted blocks hold them
+_POINT_COLUMNS = {"count": np.uint32, "isum": np.float64, "zmin": np.float32,
+                  "zmax": np.float32, "frames": np.uint32, "passes": np.uint32,
+                  "last_frame": np.int64, "last_pass": np.int64}
+
+
 class VoxelAccumulator:
     """Streaming voxel statistics of row-frame points.
 
@@ -322,9 +350,11 @@ class VoxelAccumulator:
     comes back to a voxel after another pass saw it (only possible in the one frame where
     two passes meet) is counted again too.
 
-    Memory: about 52 bytes per occupied voxel, plus the reduced chunks not merged yet (at
-    most twice the map), plus 12 bytes per voxel any ray crossed when :meth:`add_rays` is
-    used (free space included, so that is the large part).
+    Memory: 52 bytes per occupied voxel, held in sorted blocks (:class:`SparseSums`): a
+    chunk's voxels already held are updated in place, new ones wait in a young run of at most
+    ``_MERGE_MIN`` voxels (in buffers made once), and temporaries are bounded by a block, not
+    by the map. Plus 12 bytes per voxel any ray crossed when :meth:`add_rays` is used (free
+    space included, so that is the large part).
 
     >>> acc = VoxelAccumulator(0.5)
     >>> acc.add(np.array([[0.1, 0.1, 0.1], [0.2, 0.3, 0.4], [1.1, 0, 0]]), [10, 20, 30], 0, 0)
@@ -341,17 +371,8 @@ class VoxelAccumulator:
         if not (voxel_m > 0 and math.isfinite(voxel_m)):
             raise InputError(f"voxel_m must be a positive number; got {voxel_m}")
         self.voxel_m = voxel_m
-        self._keys = np.zeros(0, np.int64)
-        self._count = np.zeros(0, np.uint32)
-        self._isum = np.zeros(0, np.float64)
-        self._zmin = np.zeros(0, np.float32)
-        self._zmax = np.zeros(0, np.float32)
-        self._frames = np.zeros(0, np.uint32)
-        self._passes = np.zeros(0, np.uint32)
-        self._last_frame = np.zeros(0, np.int64)
-        self._last_pass = np.zeros(0, np.int64)
-        self._pending: list[tuple[np.ndarray, ...]] = []
-        self._pending_n = 0
+        self._pts = SparseSums(tuple(_POINT_COLUMNS.values()), block=_POINT_BLOCK,
+                               young=_MERGE_MIN, combine=_combine_points)
         self._ray_keys = np.zeros(0, np.int64)
         self._ray_count = np.zeros(0, np.uint32)
         self._ray_pending: list[tuple[np.ndarray, np.ndarray]] = []
@@ -425,45 +446,22 @@ class VoxelAccumulator:
         self.stats["chunks"] += 1
         return m
 
-    def _update(self, pos, counts, isum, zmin, zmax, frame_id: int, pass_id: int) -> None:
-        """Add a chunk's statistics to the table voxels at ``pos`` (distinct positions)."""
-        self._count[pos] += counts
-        self._isum[pos] += isum
-        self._zmin[pos] = np.minimum(self._zmin[pos], zmin)
-        self._zmax[pos] = np.maximum(self._zmax[pos], zmax)
-        self._frames[pos] += self._last_frame[pos] != frame_id
-        self._last_frame[pos] = frame_id
-        self._passes[pos] += self._last_pass[pos] != pass_id
-        self._last_pass[pos] = pass_id
-
     def _accumulate(self, u, counts, isum, zmin, zmax, frame_id: int, pass_id: int) -> None:
-        """Fold one chunk's distinct voxels (sorted keys ``u``) into the map.
+        """Fold one chunk's distinct voxels (sorted keys ``u``) into the map: voxels held are
+        updated in place, in arrival order (:func:`_combine_points`); a new voxel starts with
+        the chunk's statistics, one frame and one pass."""
+        n = u.shape[0]
+        one = np.ones(n, np.uint32)
+        self._pts.add(u, [counts, isum, zmin, zmax, one, one, np.full(n, frame_id, np.int64),
+                          np.full(n, pass_id, np.int64)])
+        self.stats["merges"] = self._pts.stats["settles"]
 
-        Voxels already in the sorted key table are updated in place; the others wait in
-        ``_pending`` for the next merge (so the table changes only there, and a voxel's
-        entries stay in arrival order).
-        """
-        nk = self._keys.shape[0]
-        if nk:
-            pos = np.searchsorted(self._keys, u)
-            np.minimum(pos, nk - 1, out=pos)
-            found = self._keys[pos] == u
-            every = bool(found.all())
-            if not every:
-                pos = pos[found]
-                new = ~found
-                old = (u[found], counts[found], isum[found], zmin[found], zmax[found])
-                u, counts, isum, zmin, zmax = u[new], counts[new], isum[new], zmin[new], zmax[new]
-            else:
-                old = (u, counts, isum, zmin, zmax)
-            if pos.shape[0]:
-                self._update(pos, *old[1:], frame_id, pass_id)
-            if every:
-                return
-        self._pending.append((u, counts, isum, zmin, zmax, frame_id, pass_id))
-        self._pending_n += u.shape[0]
-        if self._pending_n >= max(_MERGE_MIN, 2 * self._keys.shape[0]):
-            self._merge()
+    def _table(self) -> dict[str, np.ndarray]:
+        """The point sums as whole arrays (``keys`` sorted, then :data:`_POINT_COLUMNS`): the
+        blocks' own, so read them, or add more, not both."""
+        keys, cols = self._pts.arrays()
+        self.stats["merges"] = self._pts.stats["settles"]
+        return {"keys": keys, **dict(zip(_POINT_COLUMNS, cols, strict=True))}
 
     def add_rays(self, origin_row, xyz_row, *, max_crossings: int = 1 << 21) -> int:
         """Count the voxels each ray passes through before it stops (free-space traversal).
@@ -526,7 +524,7 @@ class VoxelAccumulator:
                 total += self._traverse(org[lo:hi], d[lo:hi], i0[lo:hi], n_ax[lo:hi])
             lo = hi
         self.stats["ray_samples"] += total
-        if self._ray_pending_n >= max(_MERGE_MIN, 2 * self._ray_keys.shape[0]):
+        if self._ray_pending_n >= max(_RAY_MERGE_MIN, 2 * self._ray_keys.shape[0]):
             self._merge_rays()
         return total
 
@@ -626,65 +624,16 @@ class VoxelAccumulator:
             self._current_frame = frame_id
             self._seen_frames_max = max(self._seen_frames_max, frame_id)
 
-    def _merge(self) -> None:
-        if not self._pending:
-            return
-        self.stats["merges"] += 1
-        pend = self._pending
-        sizes = np.array([p[0].shape[0] for p in pend])
-        n_new = int(sizes.sum())
-        keys = np.concatenate([self._keys] + [p[0] for p in pend])
-        # Stable: within a voxel, entries stay in arrival order with the old state first; the
-        # input is a concatenation of sorted runs, which the stable sort (timsort) merges fast.
-        order = np.argsort(keys, kind="stable")
-        keys = keys[order]
-        n = keys.shape[0]
-        first, starts = _group_starts(keys)
-        ends = np.r_[starts[1:], n] - 1
-
-        def distinct(last_old: np.ndarray, ids: list[int], seen_old: np.ndarray) -> tuple:
-            # Old entries lead their group and bring their count; a new entry adds one unless
-            # the entry before it in the group has the same id.
-            last = np.concatenate([last_old, np.repeat(ids, sizes)])[order]
-            contrib = np.concatenate([seen_old, np.ones(n_new, np.uint32)])[order]
-            dup = np.zeros(n, bool)
-            np.equal(last[1:], last[:-1], out=dup[1:])
-            dup &= ~first
-            contrib[dup] = 0
-            return _group_sums(contrib, ends).astype(np.uint32), last[ends]
-
-        self._frames, self._last_frame = distinct(self._last_frame, [p[5] for p in pend],
-                                                  self._frames)
-        self._passes, self._last_pass = distinct(self._last_pass, [p[6] for p in pend],
-                                                 self._passes)
-        count = np.concatenate([self._count] + [p[1] for p in pend])[order]
-        self._count = _group_sums(count, ends).astype(np.uint32)
-        self._isum = _group_sums(np.concatenate([self._isum] + [p[2] for p in pend])[order], ends)
-        gs = np.cumsum(first) - 1
-        zmin = np.concatenate([self._zmin] + [p[3] for p in pend])[order]
-        zmax = np.concatenate([self._zmax] + [p[4] for p in pend])[order]
-        self._zmin = np.full(starts.shape[0], np.inf, np.float32)
-        self._zmax = np.full(starts.shape[0], -np.inf, np.float32)
-        np.minimum.at(self._zmin, gs, zmin)
-        np.maximum.at(self._zmax, gs, zmax)
-        self._keys = keys[starts]
-        self._pending = []
-        self._pending_n = 0
-
     # ------------------------------------------------------------------ output
     def __len__(self) -> int:
-        self._merge()
-        return int(self._keys.shape[0])
+        return len(self._pts)
 
     @property
     def memory_bytes(self) -> int:
-        """Bytes held by the per-voxel arrays (after merging what is pending)."""
-        self._merge()
+        """Bytes held by the per-voxel arrays (after merging what :meth:`add_rays` left
+        pending)."""
         self._merge_rays()
-        return sum(a.nbytes for a in (self._keys, self._count, self._isum, self._zmin,
-                                      self._zmax, self._frames, self._passes,
-                                      self._last_frame, self._last_pass, self._ray_keys,
-                                      self._ray_count)) + (
+        return self._pts.nbytes + self._ray_keys.nbytes + self._ray_count.nbytes + (
             0 if self.rays is None else self.rays.memory_bytes)
 
     # ------------------------------------------------------------------ sums (chunks, merges)
@@ -702,10 +651,8 @@ class VoxelAccumulator:
         The arrays are the accumulator's own (contiguous, not copied): read them, or add
         more to the accumulator, not both.
         """
-        self._merge()
-        cols = {"keys": self._keys, "count": self._count, "isum": self._isum,
-                "zmin": self._zmin, "zmax": self._zmax, "frames": self._frames,
-                "passes": self._passes}
+        t = self._table()
+        cols = {name: t[name] for name in self.POINT_SUMS}
         if self.rays is not None:
             rk, (h, p, pm, ph) = self.rays.sparse()
             cols.update(ray_keys=rk, hits=h, pulses=p, path_m=pm, path_hit_m=ph)
@@ -725,23 +672,20 @@ class VoxelAccumulator:
         """Add another accumulator's :meth:`sums` to these, voxel by voxel: counts and sums
         added (this one's first, so a fixed order of calls gives the same bits), extremes
         combined. :class:`InputError` when a count would pass its dtype's limit."""
-        self._merge()
-        keys, ia, ib = _union_sorted(self._keys, np.asarray(sums["keys"], np.int64))
-        old = {"count": self._count, "isum": self._isum, "frames": self._frames,
-               "passes": self._passes}
-        out = {name: _add_at(keys.size, ia, old[name], ib, sums[name], self.POINT_SUMS[name])
-               for name in old}
+        t = self._table()
+        keys, ia, ib = _union_sorted(t["keys"], np.asarray(sums["keys"], np.int64))
+        out = {name: _add_at(keys.size, ia, t[name], ib, sums[name], self.POINT_SUMS[name])
+               for name in ("count", "isum", "frames", "passes")}
         zmin = np.full(keys.size, np.inf, np.float32)
         zmax = np.full(keys.size, -np.inf, np.float32)
-        zmin[ia], zmax[ia] = self._zmin, self._zmax
+        zmin[ia], zmax[ia] = t["zmin"], t["zmax"]
         zmin[ib] = np.minimum(zmin[ib], np.asarray(sums["zmin"], np.float32))
         zmax[ib] = np.maximum(zmax[ib], np.asarray(sums["zmax"], np.float32))
-        self._keys, self._zmin, self._zmax = keys, zmin, zmax
-        self._count, self._isum = out["count"], out["isum"]
-        self._frames, self._passes = out["frames"], out["passes"]
+        del t
         # the frames and passes of the added sums are not these: a later add starts anew
-        self._last_frame = np.full(keys.size, -1, np.int64)
-        self._last_pass = np.full(keys.size, -1, np.int64)
+        never = np.full(keys.size, -1, np.int64)
+        self._pts.set(keys, [out["count"], out["isum"], zmin, zmax, out["frames"],
+                             out["passes"], never, never.copy()])
         if "ray_keys" not in sums:
             return
         if self.rays is None:
@@ -778,16 +722,16 @@ class VoxelAccumulator:
         if unknown:
             raise InputError(f"unknown voxel map metadata {sorted(unknown)}; "
                              f"use {', '.join(sorted(_META_FIELDS))}")
-        self._merge()
-        keep = self._count >= int(min_points)
-        i, j, k = unpack_keys(self._keys[keep])
-        cnt = self._count[keep]
-        mean_i = (self._isum[keep] / np.maximum(cnt, 1)).astype(np.float32)
-        passes = np.minimum(self._passes[keep], np.iinfo(np.uint16).max).astype(np.uint16)
+        t = self._table()
+        keep = t["count"] >= int(min_points)
+        i, j, k = unpack_keys(t["keys"][keep])
+        cnt = t["count"][keep]
+        mean_i = (t["isum"][keep] / np.maximum(cnt, 1)).astype(np.float32)
+        passes = np.minimum(t["passes"][keep], np.iinfo(np.uint16).max).astype(np.uint16)
         rays_through = None
         if self._rays_seen:
             self._merge_rays()
-            kk = self._keys[keep]
+            kk = t["keys"][keep]
             pos = np.minimum(np.searchsorted(self._ray_keys, kk), max(len(self._ray_keys) - 1, 0))
             rays_through = np.zeros(kk.shape[0], np.uint32)
             if len(self._ray_keys):
@@ -795,27 +739,28 @@ class VoxelAccumulator:
                 rays_through[found] = self._ray_count[pos[found]]
         summary = dict(metadata.pop("build_summary", None) or {})
         ray_params = dict(metadata.pop("ray_params", None) or {})
-        stats = dict(self.stats, voxels_total=int(self._keys.shape[0]),
+        stats = dict(self.stats, voxels_total=int(t["keys"].shape[0]),
                      ray_voxels=int(self._ray_keys.shape[0]),
                      voxels_kept=int(np.count_nonzero(keep)), min_points=int(min_points))
-        ray_cols, free = ({}, None) if self.rays is None else self._finish_rays(keep)
+        ray_cols, free = ({}, None) if self.rays is None else self._finish_rays(t, keep)
         if self.rays is not None:
             ray_params = dict(ray_params, min_points=int(min_points),
                               stats=dict(self.rays.stats))
         return VoxelMap(
             voxel_m=self.voxel_m, i=i, j=j, k=k, count=cnt, mean_intensity=mean_i,
-            intensity_sum=self._isum[keep].copy(), frames=self._frames[keep].copy(), passes=passes,
-            z_min_m=self._zmin[keep].copy(), z_max_m=self._zmax[keep].copy(),
+            intensity_sum=t["isum"][keep], frames=t["frames"][keep], passes=passes,
+            z_min_m=t["zmin"][keep], z_max_m=t["zmax"][keep],
             rays_through=rays_through, build_summary=summary, voxel_stats=stats,
             free=free, ray_params=ray_params if self.rays is not None else None,
             **ray_cols, **metadata,
         )
 
-    def _finish_rays(self, keep: np.ndarray) -> tuple[dict, dict]:
-        """Ray sums of the kept (occupied) voxels, and every other voxel a ray entered with
-        its sums and point statistics (count 0 where no point fell)."""
+    def _finish_rays(self, t: dict, keep: np.ndarray) -> tuple[dict, dict]:
+        """Ray sums of the kept (occupied) voxels of the point sums ``t`` (:meth:`_table`),
+        and every other voxel a ray entered with its sums and point statistics (count 0
+        where no point fell)."""
         rkeys, (rh, rp, rpm, rph) = self.rays.sparse()
-        okeys = self._keys[keep]
+        okeys = t["keys"][keep]
         # occupied voxels: their ray sums (0 where no ray was walked through them)
         pos = np.searchsorted(rkeys, okeys)
         posc = np.minimum(pos, max(rkeys.size - 1, 0))
@@ -829,22 +774,23 @@ class VoxelAccumulator:
         rest = np.ones(rkeys.size, bool)
         rest[posc[found]] = False
         fk = rkeys[rest]
-        pp = np.searchsorted(self._keys, fk)
-        ppc = np.minimum(pp, max(self._keys.size - 1, 0))
-        pf = (self._keys[ppc] == fk) if self._keys.size else np.zeros(fk.size, bool)
+        pkeys = t["keys"]
+        pp = np.searchsorted(pkeys, fk)
+        ppc = np.minimum(pp, max(pkeys.size - 1, 0))
+        pf = (pkeys[ppc] == fk) if pkeys.size else np.zeros(fk.size, bool)
         n = fk.size
         cnt = np.zeros(n, np.uint32)
-        cnt[pf] = self._count[ppc[pf]]
+        cnt[pf] = t["count"][ppc[pf]]
         isum = np.zeros(n)
-        isum[pf] = self._isum[ppc[pf]]
+        isum[pf] = t["isum"][ppc[pf]]
         zmin = np.full(n, np.nan, np.float32)
         zmax = np.full(n, np.nan, np.float32)
-        zmin[pf] = self._zmin[ppc[pf]]
-        zmax[pf] = self._zmax[ppc[pf]]
+        zmin[pf] = t["zmin"][ppc[pf]]
+        zmax[pf] = t["zmax"][ppc[pf]]
         frames = np.zeros(n, np.uint32)
-        frames[pf] = self._frames[ppc[pf]]
+        frames[pf] = t["frames"][ppc[pf]]
         passes = np.zeros(n, np.uint16)
-        passes[pf] = np.minimum(self._passes[ppc[pf]], np.iinfo(np.uint16).max)
+        passes[pf] = np.minimum(t["passes"][ppc[pf]], np.iinfo(np.uint16).max)
         fi, fj, fkk = unpack_keys(fk)
         free = {"i": fi, "j": fj, "k": fkk, "count": cnt,
                 "mean_intensity": (isum / np.maximum(cnt, 1)).astype(np.float32),
