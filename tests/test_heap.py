@@ -78,3 +78,67 @@ def test_one_arena_new_threads_take_the_main_heap():
         t.join()
     assert len(kept) == 3 and all(float(a.sum()) == 1000 for a in kept[2])
     assert _arenas() == before
+
+
+def test_row_buffer_appends_and_thins_in_one_array():
+    """Rows appended and thinned hold what a list of per-frame arrays held, in order, in
+    one array made again only when its capacity doubles."""
+    rng = np.random.default_rng(4)
+    buf = heap.RowBuffer((3,), np.float32, capacity=16)
+    ref = np.zeros((0, 3), np.float32)
+    arrays, total = {id(buf._buf)}, 0
+    for step in range(300):
+        rows = rng.normal(size=(int(rng.integers(0, 200)), 3))
+        buf.append(rows)
+        total += rows.shape[0]
+        ref = np.concatenate([ref, rows.astype(np.float32)])
+        arrays.add(id(buf._buf))
+        if step % 40 == 39:
+            mask = rng.random(len(buf)) < 0.3
+            buf.keep(mask)
+            ref = ref[mask]
+        assert len(buf) == ref.shape[0]
+    np.testing.assert_array_equal(buf.view(), ref)
+    assert buf.view().dtype == np.float32
+    assert len(arrays) <= int(np.log2(total / 16)) + 2, len(arrays)
+    scalars = heap.RowBuffer((), np.float64)
+    scalars.append(np.arange(5.0))
+    scalars.keep(np.array([True, False, True, False, True]))
+    assert scalars.view().tolist() == [0.0, 2.0, 4.0]
+
+
+def test_tile_sampler_keeps_what_per_frame_lists_kept():
+    """The self-checks' sampler in one buffer keeps the points, hashes and threshold the
+    earlier per-frame lists kept (the same sample, to the bit)."""
+    from orchardmap.build import TileSampler
+
+    k = 3000
+    s = TileSampler(k, tile_m=0.5)
+    rng = np.random.default_rng(8)
+    pts, hs, thr = [], [], 1.0
+    for f in range(120):
+        xyz = rng.uniform(0, 1, (int(rng.integers(50, 900)), 3)) * [20, 4, 3] + [0.3 * f, 0, 0]
+        s.add(xyz)
+        # the earlier sampler: each frame's kept points appended to lists, concatenated at
+        # a shrink
+        h = s._hash(xyz[:, :2])
+        sel = h < thr
+        pts.append(xyz[sel].astype(np.float32))
+        hs.append(h[sel])
+        if sum(a.size for a in hs) > 2 * k:
+            hh, pp = np.concatenate(hs), np.concatenate(pts)
+            u, cnt = np.unique(hh, return_counts=True)
+            j = int(np.searchsorted(np.cumsum(cnt), k, side="right"))
+            thr = float(u[j]) if j < u.size else thr
+            keep = hh < thr
+            pts, hs = [pp[keep]], [hh[keep]]
+        assert s.threshold == thr
+    got_p, got_h, got_t = s.sample()
+    hh, pp = np.concatenate(hs), np.concatenate(pts)
+    u, cnt = np.unique(hh, return_counts=True)
+    j = int(np.searchsorted(np.cumsum(cnt), k, side="right"))
+    thr = float(u[j]) if j < u.size else thr
+    keep = hh < thr
+    assert got_t == thr < 1.0
+    np.testing.assert_array_equal(got_h, hh[keep])
+    np.testing.assert_array_equal(got_p, pp[keep])

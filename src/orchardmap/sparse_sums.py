@@ -9,14 +9,17 @@ of its own (the young run). When the young run is full, its keys are inserted in
 blocks whose key range they fall in: disjoint keys, so nothing is added there, only moved.
 A block that grows past twice its size is split in two.
 
-Memory: the sums themselves (a row per key), the young run (at most ``young`` keys) and the
-temporaries of rebuilding one block or the young run at a time: all bounded by the block
-size, none by the number of keys held. A concatenate-and-sort merge of pending runs into one
-sorted table (the earlier accumulators) needs temporaries of several times the table, and
-the runs waiting for it repeat most keys (a voxel is in a dozen windows of a drive).
+Memory: the sums themselves (a row per key), the young run (at most ``young`` keys, in
+buffers made once and filled in place) and the temporaries of rebuilding one block or of
+moving the young run's rows: all bounded by the block size, none by the number of keys
+held. A concatenate-and-sort merge of pending runs into one sorted table (the earlier
+accumulators) needs temporaries of several times the table, and the runs waiting for it
+repeat most keys (a voxel is in a dozen windows of a drive).
 
 Each key's values are added in the order of the runs, one run at a time (a sequential sum),
-whatever the blocks' state: the sums do not depend on the block and young sizes.
+whatever the blocks' state: the sums do not depend on the block and young sizes. A
+``combine`` other than adding (the point sums' z extremes and distinct frames) is applied
+the same way, run by run.
 """
 
 from __future__ import annotations
