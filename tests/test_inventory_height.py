@@ -144,24 +144,3 @@ def test_a_branch_going_on_past_the_window_is_left_out():
     out = _tops_without_branches(cell, tree_v, u, w, z, V, top, np.zeros(3, bool), p,
                                  reach=reach)
     assert out[1] == z.max()
-
-
-def test_an_overhang_cut_is_no_deeper_than_a_branch():
-    # tree 0's find stands 0.3 m off its trunk, away from its taller neighbour: its own apex
-    # (3.1 m) fills the window's end towards tree 1 and its crown's low flank (2.0 m) the
-    # rest. A branch resting on a crown is at most branch_max_thickness_m thick, so the apex
-    # stays; a step of 0.4 m at the same place is a resting branch and is cut
-    p = InventoryParams()
-    tree_v = np.array([0.0, 1.5])
-    window = 0.45
-    w = (np.arange(-4, 5) + 0.5) * V
-    cell = np.zeros(w.size, np.int64)
-    miss = np.zeros(2, bool)
-    for low, cut_expected in ((2.0, False), (2.7, True)):
-        z = np.where(w > 0.15, 3.1, low)
-        top = np.array([3.1, 4.0])
-        out = _tops_without_overhang(cell, tree_v, w, z, V, top, miss, window, p)
-        if cut_expected:
-            assert out[0] == low and 3.1 - low <= p.branch_max_thickness_m
-        else:
-            np.testing.assert_array_equal(out, top)

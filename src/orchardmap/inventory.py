@@ -1892,10 +1892,7 @@ def _tops_without_overhang(cell, tree_v, w, ztop, v_m, top, is_miss, window_m,
     the taller neighbour and stays high from there, then drops by more than
     ``overhang_step_m`` from one slice to the next; the tree's own top is the highest slice
     beyond that drop. Not from a side where the tree's crown ``reach`` ``(lo, hi)`` goes past
-    the window (the canopy dips between the two trees), and never deeper than
-    ``branch_max_thickness_m`` (a branch lying on a crown is no thicker; a deeper step is the
-    tree's own apex at the window's end, where a find beside its trunk puts it). One pass per
-    tree."""
+    the window (the canopy dips between the two trees). One pass per tree."""
     out = top.copy()
     order = np.argsort(cell, kind="stable")
     bounds = np.searchsorted(cell[order], np.arange(tree_v.size + 1))
@@ -1928,10 +1925,7 @@ def _tops_without_overhang(cell, tree_v, w, ztop, v_m, top, is_miss, window_m,
         steps = np.flatnonzero(seq[:-1] - seq[1:] > p.overhang_step_m)
         if steps.size == 0 or seq.size - steps[0] - 1 < 2:
             continue
-        own = float(np.max(seq[steps[0] + 1:]))
-        if top[c] - own > p.branch_max_thickness_m:
-            continue  # more than a branch's thickness over the rest: the tree's own crown
-        out[c] = own
+        out[c] = float(np.max(seq[steps[0] + 1:]))
     return out
 
 
