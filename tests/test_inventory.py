@@ -841,3 +841,90 @@ def test_ring_pull_is_the_rings_centre_off_its_most_solid_column():
     pull = _ring_pull(np.array([-0.03, 0.05]), np.array([0.05, 0.05]), u, w, h, s, p)
     assert pull == pytest.approx([-0.08, 0.0], abs=1e-12)
     assert not _ring_pull(np.array([-0.03]), np.array([0.05]), u, w, h + 1.0, s, p).any()
+
+
+def test_line_scatter_is_the_rms_distance_from_each_rows_line():
+    from orchardmap.inventory import _line_scatter
+
+    ang = math.radians(0.4)
+    d = 0.02
+    rows = []
+    for k in range(3):
+        t = np.arange(4) * 3.5 + 0.7 * k  # along the rows
+        # off their line by +d, -d, -d, +d: no lean along it, so the shared line is exact
+        off = 6.0 * k + d * np.array([1, -1, -1, 1])
+        rows.append((t * math.sin(ang) + off * math.cos(ang),
+                     t * math.cos(ang) - off * math.sin(ang)))
+    assert _line_scatter(rows) == pytest.approx(d, abs=1e-12)
+    assert _line_scatter([(np.array([1.0]), np.array([0.0]))]) == math.inf
+
+
+def _voxel_block(thick: bool, seed: int = 0):
+    """Voxels ``(u, w, h, solidity)`` of 3 rows of 8 trunks 1 m apart, 5 m between rows, each
+    trunk on a voxel column's centre (0.1 m grid) planted up to 4 cm off its row's line, and
+    the trunks ``(u, v)``; voxel centres 0.15 m and up above the ground. Thin (``thick``
+    False): one column of solidity 0.9 up to 0.8 m with a weed two voxels long (solidity
+    0.5, up to 0.4 m) 0.15-0.25 m to one side across. Thick: a ring of radius 0.1 m (up to
+    0.4 m), the faces towards the alleys the most solid (0.9 and 0.7, on a side drawn at
+    random), the rest 0.3."""
+    rng = np.random.default_rng(seed)
+    vu, vw, vh, vs, trunks = [], [], [], [], []
+    for r in range(3):
+        for k in range(8):
+            cu = round((5.0 * r + rng.uniform(-0.04, 0.04)) / 0.1) * 0.1 + 0.05
+            cv = k * 1.0 + 0.05
+            trunks.append((cu, cv))
+            if thick:
+                near = 0.9 if rng.random() < 0.5 else 0.7
+                cols = [(-0.1, 0.0, near), (0.1, 0.0, 1.6 - near), (0.0, -0.1, 0.3),
+                        (0.0, 0.1, 0.3), (-0.1, -0.1, 0.3), (-0.1, 0.1, 0.3),
+                        (0.1, -0.1, 0.3), (0.1, 0.1, 0.3)]
+                levels = (0.15, 0.25, 0.35)
+            else:
+                side = 1.0 if rng.random() < 0.5 else -1.0
+                cols = [(0.0, 0.0, 0.9)] + [(side * du, dw, 0.5) for du in (0.2,)
+                                             for dw in (0.0, 0.1)]
+                levels = (0.15, 0.25, 0.35, 0.45, 0.55, 0.65, 0.75)
+            for du, dw, s in cols:
+                for h in levels:
+                    if s == 0.5 and h > 0.4:
+                        continue
+                    vu.append(cu + du)
+                    vw.append(cv + dw)
+                    vh.append(h)
+                    vs.append(s)
+    return (np.array(vu), np.array(vw), np.array(vh), np.array(vs)), np.array(trunks)
+
+
+@pytest.mark.parametrize("thick", [False, True])
+def test_bases_from_rings_or_solid_columns_whichever_line_up_straighter(thick):
+    """A thin trunk in weeds: the ring's centre is drawn towards the weed, the solid column
+    stays on the trunk, and the columns are taken. A thick trunk: the most solid column is
+    the ring's face nearer an alley, the ring's centre its axis, and the rings are taken."""
+    from orchardmap.inventory import (
+        InventoryParams,
+        _column_centres,
+        _ring_centres,
+        _straighter_bases,
+    )
+
+    p = InventoryParams()
+    (u, w, h, s), trunks = _voxel_block(thick)
+    ring_rows, col_rows = [], []
+    for r in range(3):
+        tu, tv = trunks[r * 8:(r + 1) * 8].T
+        su, sv = _ring_centres(tu + 0.03, tv, u, w, h, s, p,
+                               min_fraction=p.ring_solid_min_fraction)[:2]
+        ring_rows.append((5.0 * r, su, sv, 0.3))
+        col_rows.append((5.0 * r, _column_centres(su, sv, u, w, h, s, 0.1, p)[0], sv, 0.3))
+    rows, columns, rms_ring, rms_col = _straighter_bases(ring_rows, col_rows, 1.0)
+    ring_off = np.concatenate([t[1] for t in ring_rows]) - trunks[:, 0]
+    col_off = np.concatenate([t[1] for t in col_rows]) - trunks[:, 0]
+    assert columns is not thick
+    assert rows is (ring_rows if thick else col_rows)
+    if thick:
+        assert np.abs(ring_off).max() < 0.01 and np.abs(col_off).min() > 0.05
+        assert rms_ring < rms_col
+    else:
+        assert np.abs(col_off).max() < 0.01 and np.abs(ring_off).min() > 0.05
+        assert rms_col < rms_ring

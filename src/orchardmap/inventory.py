@@ -1150,6 +1150,44 @@ def _refit_to_reported(block: Block, reported, bearing_deg: float) -> None:
             row["length_m"] = row["v_end_m"] - row["v_start_m"]
 
 
+def _straighter_bases(ring_rows, column_rows, spacing_m, left_out=None):
+    """Of two sets of bases for the same trees, per row ``(ru, tu, tv, band_lo)`` (metres, the
+    block frame; the same trees in the same order, ``tv`` alike): the rings' centres
+    (:func:`_ring_centres`) and the solid columns' (:func:`_column_centres`), the one whose
+    trees on their rows' planting lattice (:func:`_on_lattice`) stand closer to their rows'
+    lines (:func:`_line_scatter`), those ``left_out`` of the direction (per row, bool as
+    ``tv``: trunks seen from one side only, :func:`_one_sided`) not counted. Returns
+    ``(rows, columns_chosen, rms_rings_m, rms_columns_m)``; the rings' on a tie.
+
+    Both sets share the trunks' planting scatter about their lines; what differs is each
+    estimate's own error, and the one with the smaller mean square off the lines has the
+    smaller error variance (with independent errors, ``E[r_ring² - r_col²] = var(e_ring) -
+    var(e_col)``). Round a thick trunk seen from both alleys the most solid column is one of
+    the ring's faces, a trunk's radius across from its axis (8-12 cm on citrus and vase); a
+    thin trunk among weeds and low leaders (a V-trellis': 4-6 cm) fills a ring as wide,
+    whose centre they draw off the trunk by up to 15 cm, while the trunk stays the layers'
+    most solid column."""
+    if left_out is None:
+        left_out = [np.zeros(t[2].size, bool) for t in ring_rows]
+    sc_ring, sc_col = (_line_scatter([_on_lattice(t[1][~o], t[2][~o], spacing_m)
+                                      for t, o in zip(rows, left_out, strict=True)])
+                       for rows in (ring_rows, column_rows))
+    if sc_col < sc_ring:
+        return column_rows, True, sc_ring, sc_col
+    return ring_rows, False, sc_ring, sc_col
+
+
+def _line_scatter(rows) -> float:
+    """RMS distance (metres) of the points ``rows`` (``(u, v)`` per row) from their rows' lines
+    at :func:`common_direction`'s shared angle, each line through its row's centroid; inf
+    with no row of 2 points or more."""
+    ang, _ = common_direction(rows)
+    r = [u * math.cos(ang) - v * math.sin(ang) for u, v in rows if u.size >= 2]
+    if not r:
+        return math.inf
+    return float(np.sqrt(np.mean(np.concatenate([x - np.mean(x) for x in r]) ** 2)))
+
+
 def _pairwise_angle(rows, min_apart_m: float = 1.0) -> float:
     """A robust shared direction of several rows (radians, from +v towards +u): the median of
     the directions between every two points of one row at least ``min_apart_m`` apart along
@@ -1543,6 +1581,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     # across-row position is no better: it is left out of the direction)
     ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
     frame_bearing = float(_fold180(bearing + math.degrees(ang_b)))
+    columns = False  # thick-looking rings whose bases go to their solid columns
     if thick_trunks and solid is not None:
         # the trees are chosen; their bases, and the rows' lines through them, from the rings
         # weighted by how solid each voxel is (not by how often it was seen)
@@ -1558,14 +1597,32 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             if any(o.any() for o in one_sided):
                 messages.append(f"block {b}: {sum(int(o.sum()) for o in one_sided)} trunk(s) "
                                 "seen from one side only, left out of the block's direction")
-            fit_rows = [_on_lattice(t[1][~o], t[2][~o], spacing0)
-                        for t, o in zip(keep_rows, one_sided, strict=True)]
+        out = one_sided if one_sided is not None else [np.zeros(t[2].size, bool)
+                                                       for t in keep_rows]
+        # a thin trunk among weeds and low leaders (a V-trellis') shows a ring as wide as a
+        # thick one's, whose centre those draw off the trunk, and its solid column is the
+        # trunk; round a thick trunk the solid column is the ring's most solid face. The
+        # bases of the two that line up along straighter rows are taken
+        col_rows = [(ru, _column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p)[0], tv,
+                     band_lo) for ru, tu, tv, band_lo in keep_rows]
+        keep_rows, columns, sc_ring, sc_col = _straighter_bases(keep_rows, col_rows, spacing0,
+                                                                out)
+        log.debug("block %d: bases about their rows' lines: rings %.4f m, solid columns "
+                  "%.4f m (RMS)", b, sc_ring, sc_col)
+        fit_rows = [_on_lattice(t[1][~o], t[2][~o], spacing0)
+                    for t, o in zip(keep_rows, out, strict=True)]
+        if columns:
+            messages.append(f"block {b}: each base at its trunk's solid column (they stand "
+                            f"{sc_col * 100:.1f} cm about their rows' lines, the rings' centres "
+                            f"{sc_ring * 100:.1f} cm)")
+            ang_b, _ = common_direction(fit_rows)
+        elif pulses is not None:
             # each base by its own uncertainty (weeds beside a thin trunk in its ring)
             cols_b = _ring_columns(u_all, w_all, h_all, s_all, p)  # this frame's, once
             ang_b, _ = common_direction(fit_rows, pulls=[
                 _pull_from_columns(fu, fv, cols_b, p) for fu, fv in fit_rows])
         else:
-            ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
+            ang_b, _ = common_direction(fit_rows)
     elif solid is not None:
         # thin trunks: each base across the row where its solid column stands, layer by layer
         s_all = solid[idx]
@@ -1580,7 +1637,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     u_all, w_all = _rotate(e[idx], n[idx], bearing2)
     # each thick-trunk base's pull by weeds in its ring (its own uncertainty in the last fit),
     # from the ring band's columns in this frame, made once for every row
-    pulled = thick_trunks and solid is not None and pulses is not None
+    pulled = thick_trunks and solid is not None and pulses is not None and not columns
     cols_2 = _ring_columns(u_all, w_all, h_all, solid[idx], p) if pulled else None
     rows = []
     for k, (_ru, tu, tv, band_lo) in enumerate(keep_rows):
