@@ -17,8 +17,9 @@ Everything is found from the map's occupied voxels (no field sheet):
    The planting spacing is the median trunk spacing; a gap of about ``k`` spacings holds
    ``k − 1`` missing trees (empty planting positions). Thick trunks (a vase's, a citrus's:
    rings of ``ring_min_columns`` voxel columns or more in the lowest ``ring_band_m``) are
-   placed at their rings' centres (:func:`_ring_centres`); a find with no voxel at all near
-   it down by the ground (``grounded_band_m``) is no tree.
+   placed at their rings' centres (:func:`_ring_centres`), or at their solid columns where
+   those bases line up straighter (:func:`_straighter_bases`: thin trunks in weeds); a find
+   with no voxel at all near it down by the ground (``grounded_band_m``) is no tree.
 5. **Row lines**: a total-least-squares line through each row's trunks; the block bearing is
    the direction all its rows share, fitted by total least squares of every row at once (one
    angle, an offset per row, trunks off their row's line left out):
