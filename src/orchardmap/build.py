@@ -165,7 +165,6 @@ class TileSampler:
         # the kept points and their tiles' hashes: one buffer each (orchardmap.heap.RowBuffer)
         self._pts = RowBuffer((3,), np.float32)
         self._h = RowBuffer((), np.float64)
-        self._n = 0
         self.seen = 0
 
     def _hash_tiles(self, ij: np.ndarray) -> np.ndarray:
@@ -213,8 +212,7 @@ class TileSampler:
         if sel.any():
             self._pts.append(np.compress(sel, xyz, axis=0))
             self._h.append(h[sel])
-            self._n = len(self._h)
-            if self._n > 2 * self.k:
+            if len(self._h) > 2 * self.k:
                 self.shrink(self.k)
 
     def shrink(self, k: int) -> None:
@@ -228,7 +226,6 @@ class TileSampler:
             keep = h < self.threshold
             self._pts.keep(keep)
             self._h.keep(keep)
-        self._n = len(self._h)
 
     def points(self) -> np.ndarray:
         self.shrink(self.k)
@@ -254,8 +251,7 @@ class TileSampler:
         keep = self._h.view() < self.threshold
         self._pts.keep(keep)
         self._h.keep(keep)
-        self._n = len(self._h)
-        if self._n > 2 * self.k:
+        if len(self._h) > 2 * self.k:
             self.shrink(self.k)
 
 
