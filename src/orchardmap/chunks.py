@@ -294,9 +294,9 @@ def build_chunk(task: dict) -> ChunkSums:
 
 def warm_up() -> None:
     """Import what building a chunk imports and load the ray walk's compiled kernel (the C
-    extension, or numba's disk cache without it), so that a worker process's first chunk costs what its others do (a local
-    pool's fork server calls it once, before it forks the workers). Best effort: whatever
-    fails here is loaded by the first chunk, as without it."""
+    extension, or numba's disk cache without it), so that a worker process's first chunk
+    costs what its others do (a local pool's fork server calls it once, before it forks the
+    workers). Best effort: whatever fails here is loaded by the first chunk, as without it."""
     import importlib
 
     try:
