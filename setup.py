@@ -12,8 +12,11 @@ setup(
             "orchardmap._walk",
             ["src/orchardmap/_walk.c"],
             # the numba walk's IEEE arithmetic to the bit: no fused multiply-adds, no
-            # fast-math, int64 arithmetic that wraps
-            extra_compile_args=["-O3", "-ffp-contract=off", "-fwrapv"],
+            # fast-math, int64 arithmetic that wraps; neither errno nor the floating-point
+            # exception flags are read, so the ray set-up's square roots and branch-free
+            # selects may be vectorised (these two change no value)
+            extra_compile_args=["-O3", "-ffp-contract=off", "-fwrapv", "-fno-math-errno",
+                                "-fno-trapping-math"],
             optional=True,
         )
     ]

@@ -5,7 +5,9 @@ them, the ends in the layout it gave them) are recorded once, then replayed into
 :class:`orchardmap.rays.RaySums` with this tree's walk (the C extension's where it is built)
 and into a reference's own ``RaySums``, in alternating rounds. The reference is this tree's
 walk compiled by numba (``numba``), or a commit's (its ``src/orchardmap/rays.py`` loaded from
-git under another module name). Per replay: the CPU of the walk's calls alone (the window's
+git under another module name), or a commit's C walk (``c:COMMIT``: its ``_walk.c`` compiled
+as its ``setup.py`` compiles it, under another module name, walking for this tree's
+``RaySums``). Per replay: the CPU of the walk's calls alone (the window's
 placements and flushes apart) and of the whole replay. Every sum and count of the two replays
 is compared bit for bit.
 
@@ -13,7 +15,7 @@ Drive: ``ORCHARDMAP_BENCH_WALK_BATCHES`` (an ``.npz`` written by ``record``), el
 ``ORCHARDMAP_BENCH_RAYS_SIM`` or the ``small`` preset with 12 trees per row (bench_rays'
 drive), built once with rays to record it. Reference: ``ORCHARDMAP_BENCH_WALK_REF`` (default
 ``f0544a9``, main before the walk's rewrite; ``numba`` for this tree's walk compiled by
-numba). Rounds: ``ORCHARDMAP_BENCH_WALK_ROUNDS`` (5).
+numba; ``c:COMMIT`` for a commit's C walk). Rounds: ``ORCHARDMAP_BENCH_WALK_ROUNDS`` (5).
 
 Run: ``python benchmarks/run.py walk``, or
 ``python benchmarks/bench_walk.py record SCAN.pcap OUT.npz`` and
@@ -97,10 +99,46 @@ def load(path: Path) -> tuple[dict, list]:
 
 
 # ---------------------------------------------------------------------- replay
-def commit_source(ref: str = REF) -> str:
-    """``src/orchardmap/rays.py`` as commit ``ref`` has it."""
-    return subprocess.run(["git", "show", f"{ref}:src/orchardmap/rays.py"], cwd=HERE,
+def commit_source(ref: str = REF, path: str = "src/orchardmap/rays.py") -> str:
+    """``path`` (default ``src/orchardmap/rays.py``) as commit ``ref`` has it."""
+    return subprocess.run(["git", "show", f"{ref}:{path}"], cwd=HERE,
                           check=True, capture_output=True, text=True).stdout
+
+
+def commit_c_walk(ref: str):
+    """Commit ``ref``'s C walk (``src/orchardmap/_walk.c``) compiled with the arguments its
+    ``setup.py`` gives the extension, as a module of its own in the temporary folder (built
+    once per commit); returns its ``walk``."""
+    import setuptools
+
+    sha = subprocess.run(["git", "rev-parse", "--short=12", ref], cwd=HERE, check=True,
+                         capture_output=True, text=True).stdout.strip()
+    name = f"orchardmap_walk_ref_{sha}"
+    out = Path(tempfile.gettempdir()) / name
+    if not list(out.glob(f"{name}*.so")):
+        out.mkdir(exist_ok=True)
+        c = out / f"{name}.c"
+        c.write_text(commit_source(sha, "src/orchardmap/_walk.c")
+                     .replace('"orchardmap._walk"', f'"{name}"')
+                     .replace("PyInit__walk(", f"PyInit_{name}("))
+        given: dict = {}
+        setup_py = commit_source(sha, "setup.py")
+        real, setuptools.setup = setuptools.setup, lambda **kw: given.update(kw)
+        try:
+            exec(compile(setup_py, "setup.py", "exec"), {"__name__": "__main__"})
+        finally:
+            setuptools.setup = real
+        (ext,) = given["ext_modules"]
+        setuptools.setup(
+            name=name, script_args=["-q", "build_ext", "--build-lib", str(out), "--build-temp",
+                                    str(out / "build")],
+            ext_modules=[setuptools.Extension(name, [str(c)],
+                                              extra_compile_args=ext.extra_compile_args)])
+    sys.path.insert(0, str(out))
+    try:
+        return importlib.import_module(name).walk
+    finally:
+        sys.path.remove(str(out))
 
 
 def module_from_source(name: str, src: str):
@@ -118,13 +156,15 @@ def module_from_source(name: str, src: str):
 
 def reference_module(ref: str = REF):
     """The reference's ``orchardmap/rays.py`` as a module of its own: a commit's, or for
-    ``numba`` this tree's with its numba walk."""
-    if ref != "numba":
+    ``numba`` this tree's with its numba walk, or for ``c:COMMIT`` this tree's with that
+    commit's C walk."""
+    if ref != "numba" and not ref.startswith("c:"):
         return module_from_source(f"orchardmap_rays_ref_{ref}", commit_source(ref))
     from orchardmap import rays
 
-    mod = module_from_source("orchardmap_rays_numba", Path(rays.__file__).read_text())
-    mod._walk = mod._numba_kernel()
+    name = "orchardmap_rays_numba" if ref == "numba" else f"orchardmap_rays_c_{ref[2:]}"
+    mod = module_from_source(name, Path(rays.__file__).read_text())
+    mod._walk = mod._numba_kernel() if ref == "numba" else commit_c_walk(ref[2:])
     return mod
 
 
@@ -229,6 +269,8 @@ def rows() -> list[dict]:
     ref = f"{REF}'s walk, same process, alternating"
     if REF == "numba":
         ref = "numba's compilation of the same walk, same process, alternating"
+    elif REF.startswith("c:"):
+        ref = f"{REF[2:]}'s C walk, same process, alternating"
     lo, hi = r["walk_ratio_range"]
     return [
         {"figure": f"ray walk alone, {len(batches)} recorded batches, {r['rays']:,} rays, "

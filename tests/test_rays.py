@@ -272,6 +272,47 @@ def test_c_walk_equals_the_numba_walk_to_the_bit(c_walk):
     assert np.count_nonzero(hh[0::2]) > 1000 and hh[0::2].sum() <= pp[0::2].sum()
 
 
+def test_c_walk_in_blocks_equals_the_numba_walk_to_the_bit(c_walk):
+    """The C walk sets rays up a block at a time: batches of every length around the block
+    (none, one, a block less one, a block, a block and one, more blocks and a part), a block
+    whose rays are all skipped, one whose rays are all walked, and batches whose grid holds no
+    origin (nothing walked, every ray counted): every count and accumulator byte equal to
+    numba's walk."""
+    from conftest import require_module
+
+    from orchardmap import rays
+
+    block = require_module("orchardmap._walk").BLOCK
+    numba_walk = rays._numba_kernel()
+    rng = np.random.default_rng(5)
+    cases = []
+    for k, args in enumerate(_walk_cases(rng, 3 * block + 5)):
+        t, k0, kdt, kb, e, hit, *rest, lo, shape = args
+        lengths = (0, 1, block - 1, block, block + 1, 3 * block + 5)
+        n = lengths[k] if k < 6 else lengths[-1] if k < 8 else lengths[k - 7]
+        if k == 6:  # the second block all skipped, the third all walked (ends near origins)
+            t, e = t.copy(), np.array(e)
+            e[block:2 * block, 1] = np.nan
+            t[2 * block:3 * block] = np.linspace(kdt, 2 * kdt, block)
+            e[2 * block:3 * block] = kb[1] + rng.normal(scale=0.3, size=(block, 3))
+        if k == 7:  # the grid far from every origin
+            lo = lo + np.array([100, 0, 0])
+        cases.append((t[:n], k0, kdt, kb, e[:n], hit[:n], *rest, lo, shape))
+    shape = cases[0][-1]
+    acc = {w: (np.zeros(2 * int(np.prod(shape)), np.float32),
+               np.zeros(2 * int(np.prod(shape)), np.float32)) for w in (c_walk, numba_walk)}
+    walked = []
+    for args in cases:
+        got = {w: tuple(int(x) for x in w(*args, *acc[w])) for w in acc}
+        assert got[c_walk] == got[numba_walk]
+        assert acc[c_walk][0].tobytes() == acc[numba_walk][0].tobytes()
+        assert acc[c_walk][1].tobytes() == acc[numba_walk][1].tobytes()
+        walked.append(got[c_walk])
+    assert walked[0] == (0, 0, 0, 0) and walked[6][2] >= block and walked[6][0] > 4 * block
+    assert walked[7][0] == 0 and walked[7][1] > 0 and walked[7][3] > 0
+    assert walked[5][0] > 10 * block and sum(w[0] for w in walked[8:]) > block
+
+
 def test_c_walk_refuses_arrays_it_cannot_read(c_walk):
     t, k0, kdt, kb, e, hit, *rest, lo, shape = _walk_cases(np.random.default_rng(0), 50)[1]
     pp = np.zeros(2 * int(np.prod(shape)), np.float32)
@@ -291,6 +332,8 @@ def test_c_walk_refuses_arrays_it_cannot_read(c_walk):
         c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, pp, hh[:-1])
     with pytest.raises(ValueError, match="knots"):
         c_walk(t, k0, kdt, kb[:0], e, hit, *rest, lo, shape, pp, hh)
+    with pytest.raises(ValueError, match="lo"):
+        c_walk(t, k0, kdt, kb, e, hit, *rest, lo + 2**51, shape, pp, hh)
     ro = pp.copy()
     ro.flags.writeable = False
     with pytest.raises((TypeError, ValueError, BufferError)):

@@ -4,8 +4,12 @@
  * rules (x before y before z) and the same IEEE double operations in the same order, so every
  * float32 sum is the same bits as the numba walk's (tests/test_rays.py compares them). It is
  * compiled with -O3 -ffp-contract=off -fwrapv (setup.py): no fused multiply-adds, no fast-math,
- * and int64 arithmetic that wraps as numba's does. The accumulators are float32 and every add
- * is done in double and rounded once, as numba types ``float32 += float64``.
+ * and int64 arithmetic that wraps as numba's does; -fno-math-errno -fno-trapping-math let the
+ * rays' set-up be vectorised and change no value (errno and the exception flags are not read).
+ * The accumulators are float32 and every add is done in double and rounded once, as numba
+ * types ``float32 += float64``. The set-up of a ray (origin, clip, DDA start) is _walk_py's
+ * with its branches as selects, a block of rays at a time (block_start); every operation of
+ * the branch _walk_py takes is done, in the same order, and the others' results are not used.
  *
  * Arrays come through the buffer protocol: the ends (N, 3) in any strides (the georeferencing
  * gives them column-major; no copy), the others contiguous. The walk runs without the GIL (the
@@ -120,143 +124,170 @@ typedef struct {
     int hit;
 } ray_dda;
 
-/* t1 = min(t1, q) as Python's min: q replaces it only when strictly less */
-#define MIN_INTO(T1, Q)                                             \
-    do {                                                            \
-        const double q_ = (Q);                                      \
-        T1 = q_ < T1 ? q_ : T1;                                     \
-    } while (0)
+/* The rays are set up a block at a time, in structure-of-arrays form and without a branch per
+ * ray, so that the AVX2 build's compiler walks four rays of the block per instruction through
+ * the divisions, square roots and clips (the set-up of one ray after the other, with its
+ * branches on the signs of d and its chain of divisions, was about 55 ns a ray, a third of
+ * the walk). Then the block's rays are walked one after the other, in their order. */
+#define BLOCK 128
 
-/* One axis's DDA start, _walk_py's three branches on the sign of the ray's ``d``; ``c`` the
- * start cell's index on this axis (of ``n``), ``stride`` one cell of this axis. A zero ``d``
- * never steps (its face time 1e300 is never before t1). */
-static inline __attribute__((always_inline)) void axis_start(const grid *g, ray_dda *d, int k,
-                                                            double dk, double o, int64_t i,
-                                                            int64_t c, int64_t n,
-                                                            int64_t stride)
+/* floor(x) as a double that is numba's ``int(math.floor(x))`` converted back, for x in the
+ * range where that conversion holds (|x| < 2**62; -0.0 becomes 0.0, as through the integer);
+ * out of it (NaN included) a value outside every grid's cells, as INT64_MIN is */
+static inline __attribute__((always_inline)) double floor_f64(double x, int sse41)
 {
-    if (dk > 0.0) {
-        d->td[k] = g->voxel_m / fabs(dk);
-        d->tm[k] = ((double)(i + 1) * g->voxel_m - o) / dk;
-        d->dc[k] = stride;
-        d->nl[k] = n - 1 - c;
-    } else if (dk < 0.0) {
-        d->td[k] = g->voxel_m / fabs(dk);
-        d->tm[k] = ((double)i * g->voxel_m - o) / dk;
-        d->dc[k] = -stride;
-        d->nl[k] = c;
-    } else {
-        d->td[k] = g->big;
-        d->tm[k] = g->big;
-        d->dc[k] = -stride;
-        d->nl[k] = c;
+    if (sse41) {
+        return floor(x) + 0.0;
+    }
+    return in_range(x) ? (double)floor_i64(x, 0) : x;
+}
+
+/* ``flags`` of a set-up ray: not skipped, cut before its end (counted), walked, clipped, and
+ * its steps positive on x, y, z */
+enum { RAY_KEPT = 1, RAY_CUT = 2, RAY_WALKED = 4, RAY_CLIPPED = 8, RAY_PX = 16, RAY_PY = 32,
+       RAY_PZ = 64 };
+
+/* A block of set-up rays, axes x, y, z: ``ray_dda``'s fields (the cells and steps left as
+ * doubles, exact integers below 2**40) and the inputs they are made from. */
+typedef struct {
+    double u[BLOCK], ki[BLOCK];                    /* knot coordinate, knot index */
+    double ex[BLOCK], ey[BLOCK], ez[BLOCK];        /* ends */
+    double ox[BLOCK], oy[BLOCK], oz[BLOCK];        /* origins */
+    double tm[3][BLOCK], td[3][BLOCK], t1[BLOCK], length[BLOCK];
+    double cell[BLOCK], end_cell[BLOCK], nl[3][BLOCK];
+    int64_t flags[BLOCK];
+} ray_block;
+
+/* The grid's extent in cells as doubles (|lo| <= 2**50, checked: exact, and so is every
+ * comparison of a floored coordinate with them). */
+typedef struct {
+    double lx, ly, lz, hx, hy, hz, nx, ny, nz;
+} grid_f64;
+
+/* The knot index of rays r0 .. r0 + m - 1: ``u = (t - k0) / kdt`` and ``int(floor(u))``
+ * clamped to [0, nk - 2] (a u out of int64's range converts to INT64_MIN, so 0). */
+static inline __attribute__((always_inline)) void block_knots(const walk_args *a, int64_t r0,
+                                                             int m, ray_block *b, int sse41)
+{
+    const double *restrict tr = a->time_s + r0;
+    double *restrict u = b->u, *restrict ki = b->ki;
+    const double k0 = a->k0, kdt = a->kdt, last = (double)(a->nk - 2);
+    for (int j = 0; j < m; j++) {
+        const double uj = (tr[j] - k0) / kdt;
+        const double fl = floor_f64(uj, sse41);
+        const double kj = fl > last ? last : fl;
+        u[j] = uj;
+        ki[j] = uj >= 0.0 && uj < 9223372036854775808.0 ? kj : 0.0;
     }
 }
 
-/* Ray r up to its first voxel step (_walk_py's ray loop before its ``while True``): counts it
- * in ``cnt`` (cut, skipped, hits: out[1..3]) and returns 1 with ``d`` set when it has voxels
- * to walk, 0 when not (skipped, zero length, clipped away, starting outside the grid). */
-static inline __attribute__((always_inline)) int ray_start(const walk_args *a, const grid *g,
-                                                          int64_t r, ray_dda *d,
-                                                          int64_t cnt[4], int sse41)
+/* The ends and origins of the block's rays (the origin interpolated between its two knots,
+ * or the one knot) into the block's arrays. */
+static inline void block_points(const walk_args *a, int64_t r0, int m, ray_block *b)
 {
-    const char *e = a->end + r * a->es0;
-    const double exr = load_f64(e), eyr = load_f64(e + a->es1), ezr = load_f64(e + 2 * a->es1);
-    const double tr = a->time_s[r];
-    const double lim_m = g->lim_m, inv = g->inv;
-    if (!(fabs(exr) < lim_m && fabs(eyr) < lim_m && fabs(ezr) < lim_m && isfinite(tr))) {
-        cnt[2]++;
-        return 0;
+    const char *e = a->end + r0 * a->es0;
+    const Py_ssize_t es0 = a->es0, es1 = a->es1;
+    for (int j = 0; j < m; j++, e += es0) {
+        b->ex[j] = load_f64(e);
+        b->ey[j] = load_f64(e + es1);
+        b->ez[j] = load_f64(e + 2 * es1);
     }
-    const int hr = a->hit[r] != 0;
-    cnt[3] += hr;
-    const double u = (tr - a->k0) / a->kdt;
-    int64_t ki = u >= -9223372036854775808.0 && u < 9223372036854775808.0
-                     ? floor_i64(u, sse41)
-                     : INT64_MIN;
-    if (ki < 0) {
-        ki = 0;
-    }
-    if (ki > a->nk - 2) {
-        ki = a->nk - 2;
-    }
-    double ox, oy, oz;
-    if (ki < 0) {
-        ox = a->kb[0];
-        oy = a->kb[1];
-        oz = a->kb[2];
-    } else {
-        const double f = u - (double)ki;
-        const double *k = a->kb + 3 * ki;
-        ox = k[0] + f * (k[3] - k[0]);
-        oy = k[1] + f * (k[4] - k[1]);
-        oz = k[2] + f * (k[5] - k[2]);
-    }
-    const double z_lo = oz - a->below_m;
-    const double z_hi = oz + a->above_m;
-    const double dx = exr - ox, dy = eyr - oy, dz = ezr - oz;
-    const double length = sqrt(dx * dx + dy * dy + dz * dz);
-    if (!(length > 0.0)) {
-        return 0;
-    }
-    double t1 = 1.0;
-    if (dz > 0.0) {
-        MIN_INTO(t1, (z_hi - oz) / dz);
-        MIN_INTO(t1, (g->bz1 - oz) / dz);
-    } else if (dz < 0.0) {
-        MIN_INTO(t1, (z_lo - oz) / dz);
-        MIN_INTO(t1, (g->bz0 - oz) / dz);
-    }
-    const double h = sqrt(dx * dx + dy * dy);
-    if (h * t1 > a->reach_m) {
-        t1 = a->reach_m / h;
-    }
-    if (dx > 0.0) {
-        MIN_INTO(t1, (g->bx1 - ox) / dx);
-    } else if (dx < 0.0) {
-        MIN_INTO(t1, (g->bx0 - ox) / dx);
-    }
-    if (dy > 0.0) {
-        MIN_INTO(t1, (g->by1 - oy) / dy);
-    } else if (dy < 0.0) {
-        MIN_INTO(t1, (g->by0 - oy) / dy);
-    }
-    if (!(t1 > 0.0)) {
-        return 0;
-    }
-    const int clipped = t1 < 1.0;
-    cnt[1] += clipped;
-    const double fx = ox * inv, fy = oy * inv, fz = oz * inv;
-    if (!(in_range(fx) && in_range(fy) && in_range(fz))) {
-        return 0; /* numba: INT64_MIN, a start outside the grid */
-    }
-    const int64_t ix = floor_i64(fx, sse41), iy = floor_i64(fy, sse41), iz = floor_i64(fz, sse41);
-    const int64_t nx = g->nx, ny = g->ny, nz = g->nz;
-    const int64_t cx = ix - g->lx, cy = iy - g->ly, cz = iz - g->lz;
-    if (cx < 0 || cy < 0 || cz < 0 || cx >= nx || cy >= ny || cz >= nz) {
-        return 0;
-    }
-    /* the end voxel's cell (-1 when outside the grid, or when the ray is clipped) */
-    d->end_cell = -1;
-    if (!clipped) {
-        const double gx = exr * inv, gy = eyr * inv, gz = ezr * inv;
-        if (in_range(gx) && in_range(gy) && in_range(gz)) {
-            const int64_t ex = floor_i64(gx, sse41) - g->lx, ey = floor_i64(gy, sse41) - g->ly,
-                          ez = floor_i64(gz, sse41) - g->lz;
-            if (0 <= ex && ex < nx && 0 <= ey && ey < ny && 0 <= ez && ez < nz) {
-                d->end_cell = (ex * ny + ey) * nz + ez;
-            }
+    if (a->nk < 2) {
+        for (int j = 0; j < m; j++) {
+            b->ox[j] = a->kb[0];
+            b->oy[j] = a->kb[1];
+            b->oz[j] = a->kb[2];
         }
+        return;
     }
-    axis_start(g, d, 0, dx, ox, ix, cx, nx, g->syz);
-    axis_start(g, d, 1, dy, oy, iy, cy, ny, nz);
-    axis_start(g, d, 2, dz, oz, iz, cz, nz, 1);
-    d->nl0 = d->nl[0] + d->nl[1] + d->nl[2];
-    d->cell = (cx * ny + cy) * nz + cz;
-    d->t1 = t1;
-    d->length = length;
-    d->hit = hr && !clipped;
-    return 1;
+    for (int j = 0; j < m; j++) {
+        const int64_t ki = (int64_t)b->ki[j];
+        const double f = b->u[j] - (double)ki;
+        const double *k = a->kb + 3 * ki;
+        b->ox[j] = k[0] + f * (k[3] - k[0]);
+        b->oy[j] = k[1] + f * (k[4] - k[1]);
+        b->oz[j] = k[2] + f * (k[5] - k[2]);
+    }
+}
+
+/* One axis's DDA start, _walk_py's three branches on the sign of the ray's ``d`` as selects:
+ * ``f`` the start cell's floored coordinate on this axis, ``c`` its index (of ``n``). A zero
+ * ``d`` never steps (its face time 1e300 is never before t1). */
+#define AXIS_START(K, D, O, F, C, N)                                                        \
+    do {                                                                                    \
+        const int pos_ = (D) > 0.0, act_ = pos_ | ((D) < 0.0);                              \
+        const double td_ = voxel_m / fabs(D);                                               \
+        const double tm_ = (((F) + (pos_ ? 1.0 : 0.0)) * voxel_m - (O)) / (D);             \
+        b->td[K][j] = act_ ? td_ : big;                                                     \
+        b->tm[K][j] = act_ ? tm_ : big;                                                     \
+        b->nl[K][j] = pos_ ? (N) - 1.0 - (C) : (C);                                         \
+        flags |= (int64_t)pos_ << (4 + (K));                                                \
+    } while (0)
+
+/* t1 = min(t1, q) as Python's min (q replaces it only when strictly less) where ``ACT`` (the
+ * ray's d is not zero on the axis) */
+#define MIN_WHERE(T1, ACT, Q)                                                               \
+    do {                                                                                    \
+        const double q_ = (Q);                                                              \
+        T1 = (ACT) & (q_ < T1) ? q_ : T1;                                                   \
+    } while (0)
+
+/* The block's rays up to their first voxel step (_walk_py's ray loop before its ``while
+ * True``), every ray through every operation, the branches of _walk_py as selects: what a
+ * ray skipped, of zero length, clipped away or starting outside the grid computes is not
+ * used (its flags say so). */
+static inline __attribute__((always_inline)) void block_start(const walk_args *a, const grid *g,
+                                                             const grid_f64 *gf, int64_t r0,
+                                                             int m, ray_block *restrict b,
+                                                             int sse41)
+{
+    const double *restrict tr = a->time_s + r0;
+    const double lim_m = g->lim_m, inv = g->inv, voxel_m = g->voxel_m, big = g->big;
+    const double below_m = a->below_m, above_m = a->above_m, reach_m = a->reach_m;
+    for (int j = 0; j < m; j++) {
+        const double exr = b->ex[j], eyr = b->ey[j], ezr = b->ez[j];
+        const double ox = b->ox[j], oy = b->oy[j], oz = b->oz[j];
+        const int kept = (fabs(exr) < lim_m) & (fabs(eyr) < lim_m) & (fabs(ezr) < lim_m)
+                         & (fabs(tr[j]) < INFINITY);
+        const double dx = exr - ox, dy = eyr - oy, dz = ezr - oz;
+        const double length = sqrt(dx * dx + dy * dy + dz * dz);
+        const int px = dx > 0.0, py = dy > 0.0, pz = dz > 0.0;
+        const int ax = px | (dx < 0.0), ay = py | (dy < 0.0), az = pz | (dz < 0.0);
+        double t1 = 1.0;
+        /* the slab's end z_hi = oz + above_m or z_lo = oz - below_m (the same bits as
+         * oz + -below_m), one add after the select so that it is not made conditional */
+        MIN_WHERE(t1, az, ((oz + (pz ? above_m : -below_m)) - oz) / dz);
+        MIN_WHERE(t1, az, ((pz ? g->bz1 : g->bz0) - oz) / dz);
+        const double h = sqrt(dx * dx + dy * dy);
+        const double tr_m = reach_m / h;
+        t1 = h * t1 > reach_m ? tr_m : t1;
+        MIN_WHERE(t1, ax, ((px ? g->bx1 : g->bx0) - ox) / dx);
+        MIN_WHERE(t1, ay, ((py ? g->by1 : g->by0) - oy) / dy);
+        const int started = kept & (length > 0.0) & (t1 > 0.0);
+        const int clipped = t1 < 1.0;
+        /* the start cell (numba's INT64_MIN out of range: outside the grid) */
+        const double fx = floor_f64(ox * inv, sse41), fy = floor_f64(oy * inv, sse41),
+                     fz = floor_f64(oz * inv, sse41);
+        const int inside = (fx >= gf->lx) & (fx < gf->hx) & (fy >= gf->ly) & (fy < gf->hy)
+                           & (fz >= gf->lz) & (fz < gf->hz);
+        const double cx = fx - gf->lx, cy = fy - gf->ly, cz = fz - gf->lz;
+        /* the end voxel's cell (-1 when outside the grid, or when the ray is clipped) */
+        const double gx = floor_f64(exr * inv, sse41), gy = floor_f64(eyr * inv, sse41),
+                     gz = floor_f64(ezr * inv, sse41);
+        const int end_in = (!clipped) & (gx >= gf->lx) & (gx < gf->hx) & (gy >= gf->ly)
+                           & (gy < gf->hy) & (gz >= gf->lz) & (gz < gf->hz);
+        const double end_cell = ((gx - gf->lx) * gf->ny + (gy - gf->ly)) * gf->nz + (gz - gf->lz);
+        int64_t flags = (int64_t)kept | (int64_t)(started & clipped) << 1
+                        | (int64_t)(started & inside) << 2 | (int64_t)clipped << 3;
+        AXIS_START(0, dx, ox, fx, cx, gf->nx);
+        AXIS_START(1, dy, oy, fy, cy, gf->ny);
+        AXIS_START(2, dz, oz, fz, cz, gf->nz);
+        b->flags[j] = flags;
+        b->end_cell[j] = end_in ? end_cell : -1.0;
+        b->cell[j] = (cx * gf->ny + cy) * gf->nz + cz;
+        b->t1[j] = t1;
+        b->length[j] = length;
+    }
 }
 
 /* The end of a ray's walk at time ``t`` in ``cell`` with ``nl`` steps left per axis (one of
@@ -328,15 +359,47 @@ done:
     return ray_finish(d, t, cell, nlx, nly, nlz, acc_pp, acc_hh);
 }
 
-/* The walk of _walk_py, one ray after the other; ``sse41`` a constant of each build below. */
+/* The walk of _walk_py, a block of rays at a time: their set-up (block_knots, block_points,
+ * block_start), then their counts and voxel steps one ray after the other; ``sse41`` a
+ * constant of each build below. */
 static inline __attribute__((always_inline)) void walk_body(const walk_args *a, int64_t out[4],
                                                             int sse41)
 {
     const grid g = grid_of(a);
+    const grid_f64 gf = {
+        (double)g.lx, (double)g.ly, (double)g.lz, (double)(g.lx + g.nx), (double)(g.ly + g.ny),
+        (double)(g.lz + g.nz), (double)g.nx, (double)g.ny, (double)g.nz,
+    };
+    const int64_t stride[3] = {g.syz, g.nz, 1};
     int64_t cnt[4] = {0, 0, 0, 0};
+    ray_block b;
     ray_dda d;
-    for (int64_t r = 0; r < a->n; r++) {
-        if (ray_start(a, &g, r, &d, cnt, sse41)) {
+    for (int64_t r0 = 0; r0 < a->n; r0 += BLOCK) {
+        const int m = a->n - r0 < BLOCK ? (int)(a->n - r0) : BLOCK;
+        block_knots(a, r0, m, &b, sse41);
+        block_points(a, r0, m, &b);
+        block_start(a, &g, &gf, r0, m, &b, sse41);
+        for (int j = 0; j < m; j++) {
+            const int64_t flags = b.flags[j];
+            const int kept = flags & RAY_KEPT, hr = a->hit[r0 + j] != 0;
+            cnt[1] += (flags & RAY_CUT) != 0;
+            cnt[2] += !kept;
+            cnt[3] += kept & hr;
+            if (!(flags & RAY_WALKED)) {
+                continue;
+            }
+            for (int k = 0; k < 3; k++) {
+                d.tm[k] = b.tm[k][j];
+                d.td[k] = b.td[k][j];
+                d.nl[k] = (int64_t)b.nl[k][j];
+                d.dc[k] = flags & (RAY_PX << k) ? stride[k] : -stride[k];
+            }
+            d.nl0 = d.nl[0] + d.nl[1] + d.nl[2];
+            d.cell = (int64_t)b.cell[j];
+            d.end_cell = (int64_t)b.end_cell[j];
+            d.t1 = b.t1[j];
+            d.length = b.length[j];
+            d.hit = hr && !(flags & RAY_CLIPPED);
             cnt[0] += walk_one(&d, 0.0, a->acc_pp, a->acc_hh);
         }
     }
@@ -471,6 +534,12 @@ static PyObject *walk(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "kb: no knots");
         goto release;
     }
+    for (int i = 0; i < 3; i++) {
+        if (w.lo[i] < -((int64_t)1 << 50) || w.lo[i] > ((int64_t)1 << 50)) {
+            PyErr_SetString(PyExc_ValueError, "lo: every axis must be within +-2**50 cells");
+            goto release;
+        }
+    }
     /* the cells: 2 floats each, every one of them inside both accumulators */
     uint64_t cells = 1;
     for (int i = 0; i < 3; i++) {
@@ -511,5 +580,11 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC PyInit__walk(void)
 {
-    return PyModule_Create(&module);
+    PyObject *m = PyModule_Create(&module);
+    /* the rays set up together (tests/test_rays.py walks batches around this length) */
+    if (m != NULL && PyModule_AddIntConstant(m, "BLOCK", BLOCK) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
 }
