@@ -118,7 +118,7 @@ def main() -> None:
                "mmapped": m.hblkhd / 2**20, "arena": m.arena / 2**20,
                "main_top": m.keepcost / 2**20,
                "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-               "sampled_pts": sum(s._n for s in state.get("samplers", []))}
+               "sampled_pts": sum(len(s._h) for s in state.get("samplers", []))}
         row["anon_huge"] = _anon_huge_mb()
         for k, v in row.items():
             peak[k] = max(peak.get(k, 0), v)
