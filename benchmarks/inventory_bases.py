@@ -52,6 +52,7 @@ def residuals(sim: Path, mp: Path, columns: bool = True) -> dict:
     inv._refit_to_reported = refit
     if not columns:
         inv._column_centres = lambda tu, tv, *a, **k: (np.array(tu, np.float64),
+                                                       np.array(tv, np.float64),
                                                        np.zeros(len(tv), bool))
     try:
         vmap = VoxelMap.load(mp)

@@ -928,3 +928,61 @@ def test_bases_from_rings_or_solid_columns_whichever_line_up_straighter(thick):
     else:
         assert np.abs(col_off).max() < 0.01 and np.abs(ring_off).min() > 0.05
         assert rms_col < rms_ring
+
+
+def _trunk_and_weed_along(trunk_w, weed_w, split=False):
+    """Voxels ``(u, w, h, solidity)`` of one thin trunk at ``trunk_w`` along the row (u 0.05,
+    solidity 0.9 from 0.15 m up to 0.75 m; ``split``: straddling two voxel columns, 0.6
+    each, the trunk between them) under a porous skirt (0.2, 0.65-0.95 m, 0.5 m along
+    either way), and a wide porous weed (0.3, up to 0.35 m, three columns along and three
+    across) centred at ``weed_w``: the weed has more voxels in the trunk band than the
+    trunk."""
+    vu, vw, vh, vs = [], [], [], []
+
+    def add(u, w, h, s):
+        vu.append(u)
+        vw.append(w)
+        vh.append(h)
+        vs.append(s)
+
+    cols = [(trunk_w - 0.05, 0.6), (trunk_w + 0.05, 0.6)] if split else [(trunk_w, 0.9)]
+    for cw, s in cols:
+        for h in (0.15, 0.25, 0.35, 0.45, 0.55, 0.65, 0.75):
+            add(0.05, cw, h, s)
+    for dw in np.arange(-0.5, 0.51, 0.1):
+        for du in (-0.15, -0.05, 0.05, 0.15, 0.25):
+            for h in (0.65, 0.75, 0.85, 0.95):
+                if not (du == 0.05 and any(abs(trunk_w + dw - c) < 1e-6 for c, _ in cols)):
+                    add(du, trunk_w + dw, h, 0.2)
+    for dw in (-0.1, 0.0, 0.1):
+        for du in (-0.05, 0.05, 0.15):
+            for h in (0.15, 0.25, 0.35):
+                add(du, weed_w + dw, h, 0.3)
+    return np.array(vu), np.array(vw), np.array(vh), np.array(vs)
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_thin_trunk_base_moves_along_the_row_off_a_weed_to_its_solid_column(split):
+    """The trunk band's peak on a weed 0.25-0.3 m along the row from a thin trunk (the weed
+    has more voxels in the band): with the planting spacing given, the base moves along the
+    row to the trunk's solid column (between its two columns where it straddles them);
+    without it (the thick-trunk blocks' call), or with a spacing whose window (0.3 spacings,
+    at most 0.4 m) stops short of the trunk, it stays where it was found; a weed alone, with
+    no solid column, moves nothing."""
+    from orchardmap.inventory import InventoryParams, _column_centres
+
+    p = InventoryParams()
+    trunk_w = 2.10 if split else 2.15
+    u, w, h, s = _trunk_and_weed_along(trunk_w, 2.40, split=split)
+    tu, tv = np.array([0.05]), np.array([2.40])
+    cu, cv, moved = _column_centres(tu, tv, u, w, h, s, 0.1, p, spacing_m=1.5)
+    assert cv[0] == pytest.approx(trunk_w, abs=1e-9)
+    assert cu[0] == pytest.approx(0.05, abs=1e-9) and moved[0]
+    assert tv[0] == 2.40  # the caller's array is not changed
+    for kw in ({"spacing_m": 0.7}, {}):  # a 0.21 m window; no window at all
+        cu2, cv2, _ = _column_centres(tu, tv, u, w, h, s, 0.1, p, **kw)
+        assert cv2[0] == 2.40 and cu2[0] == pytest.approx(0.05, abs=1e-9)
+    weed = w > 2.3
+    _, cv_weed, moved_weed = _column_centres(tu, tv, u[weed], w[weed], h[weed], s[weed], 0.1,
+                                             p, spacing_m=1.5)
+    assert cv_weed[0] == 2.40 and not moved_weed[0]

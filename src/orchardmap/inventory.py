@@ -108,6 +108,8 @@ class InventoryParams:
     column_prominence: float = 2.0
     column_min_layers: int = 3
     column_max_shift_m: float = 0.15
+    column_search_along_m: float = 0.4
+    column_search_fraction: float = 0.3
 
 
 @dataclass
@@ -729,26 +731,73 @@ def _pull_from_columns(tu, tv, columns, p: InventoryParams):
     return out
 
 
-def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams):
-    """Each thin trunk ``(tu, tv)`` (metres, the block frame) moved across the row to the
-    median over height layers of where its solid column stands in each: a trunk is one
-    column of voxels that stop most of the rays entering them (solidity ``s``, hits over
-    pulses, :func:`_solidity`) through every layer from the ground up into the crown's base;
-    weeds at its foot are shorter and more porous, a crown's skirt is porous and wide. In each
-    layer of ``column_band_m`` above the ground, of the voxels ``(u, w, h)`` within
-    ``column_half_along_m`` along and ``column_half_across_m`` across the estimate, the most
-    solid one is the layer's peak; it counts where it stands out (solidity at least
-    ``column_prominence`` times the median of the layer's voxels more than a voxel across
-    from it, the background), and the layer's centre is the mean across position of the
-    voxels within a voxel across of the peak, weighted by their solidity above the
-    background. Where at least ``column_min_layers`` layers count and the median of their
-    centres is within ``column_max_shift_m``, the trunk moves there across the row (its
-    along-row place stays). Returns ``tu`` (n,) and which trees moved (n,) bool."""
+def _layer_column_centre(uu, ww, ll, sv, reach_m, p: InventoryParams, along: bool) -> float:
+    """Where one trunk's solid column stands: the median over height layers of each layer's
+    centre, across the row (``along`` False) or along it (metres, the block frame; nan where
+    fewer than ``column_min_layers`` layers count). ``(uu, ww, ll, sv)``: the voxels of its
+    search window (across, along, layer index from 0, solidity). A layer's peak is its most
+    solid voxel; it counts where that stands out (at least ``column_prominence`` times the
+    median solidity of the layer's voxels away from it, the background), and the layer's
+    centre is the mean place of the voxels near the peak (within ``reach_m`` across; along,
+    within ``reach_m`` both ways: the trunk's own column, not a crown's skirt level with
+    it), weighted by their solidity above the background."""
+    nl = int(ll.max()) + 1
+    o = np.lexsort((-sv, ll))
+    first = np.r_[True, ll[o][1:] != ll[o][:-1]]
+    pk_l = ll[o][first]
+    peak_u = np.full(nl, np.nan)
+    peak_w = np.full(nl, np.nan)
+    peak_s = np.zeros(nl)
+    peak_u[pk_l], peak_w[pk_l], peak_s[pk_l] = uu[o][first], ww[o][first], sv[o][first]
+    near = np.abs(uu - peak_u[ll]) <= reach_m
+    if along:
+        near &= np.abs(ww - peak_w[ll]) <= reach_m
+    # background: the layer's median solidity away from its peak (0 where nothing else)
+    bg = np.zeros(nl)
+    far = ~near
+    if far.any():
+        fo = np.lexsort((sv[far], ll[far]))
+        fl, fs = ll[far][fo], sv[far][fo]
+        starts = np.searchsorted(fl, np.arange(nl))
+        ends = np.searchsorted(fl, np.arange(nl), side="right")
+        has = ends > starts
+        mid = (starts + ends - 1) // 2
+        mid2 = (starts + ends) // 2
+        bg[has] = 0.5 * (fs[np.minimum(mid[has], fs.size - 1)]
+                         + fs[np.minimum(mid2[has], fs.size - 1)])
+    stands = (peak_s > 0) & (peak_s >= p.column_prominence * bg)
+    x = ww if along else uu
+    wgt = np.where(near, np.maximum(sv - bg[ll], 0.0), 0.0)
+    sw = np.bincount(ll, weights=wgt, minlength=nl)
+    sx = np.bincount(ll, weights=wgt * x, minlength=nl)
+    good = stands & (sw > 0)
+    if np.count_nonzero(good) < p.column_min_layers:
+        return math.nan
+    return float(np.median(sx[good] / sw[good]))
+
+
+def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: float | None = None):
+    """Each thin trunk ``(tu, tv)`` (metres, the block frame) moved to where its solid column
+    stands: a trunk is one column of voxels that stop most of the rays entering them
+    (solidity ``s``, hits over pulses, :func:`_solidity`) through every layer from the ground
+    up into the crown's base; weeds at its foot are shorter and more porous, a crown's skirt
+    is porous and wide. The layers are those of ``column_band_m`` above the ground, and each
+    place is the median of the layers' centres (:func:`_layer_column_centre`).
+
+    With ``spacing_m`` (the planting spacing) given, the trunk first moves along the row to
+    its column among the voxels ``(u, w, h)`` within ``column_half_across_m`` across and
+    ``min(column_search_along_m, column_search_fraction * spacing_m)`` along it: the
+    estimate is the trunk band's peak, which a weed beside a thin trunk (wider, so more
+    voxels in the band) draws off it along the row as well as across; the window stays
+    short of the neighbouring trunks a spacing away. Then, from the voxels within
+    ``column_half_along_m`` along and ``column_half_across_m`` across it, across the row,
+    where the median is within ``column_max_shift_m``. Returns ``tu`` (n,), ``tv`` (n,) and
+    which trees moved across (n,) bool."""
     tu = np.array(tu, np.float64)
-    tv = np.asarray(tv, np.float64)
+    tv = np.array(tv, np.float64)
     moved = np.zeros(tv.size, bool)
     if tv.size == 0:
-        return tu, moved
+        return tu, tv, moved
     lo_h, hi_h = p.column_band_m
     m = (h >= lo_h) & (h < hi_h) & (s > 0)
     m &= (u >= tu.min() - 1.0) & (u <= tu.max() + 1.0)
@@ -756,47 +805,30 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams):
     ws, us, ss = w[m][order], u[m][order], s[m][order]
     ls = np.floor(h[m][order] / v_m).astype(np.int64)
     reach = v_m * 1.05
-    for t in range(tv.size):  # a few dozen trees per row; each touches a few dozen voxels
-        a, b = np.searchsorted(ws, [tv[t] - p.column_half_along_m, tv[t] + p.column_half_along_m])
+    along_m = (min(p.column_search_along_m, p.column_search_fraction * spacing_m)
+               if spacing_m is not None and math.isfinite(spacing_m) else 0.0)
+
+    def window(t, half_along_m):
+        a, b = np.searchsorted(ws, [tv[t] - half_along_m, tv[t] + half_along_m])
         sel = np.abs(us[a:b] - tu[t]) <= p.column_half_across_m
-        uu, ll, sv = us[a:b][sel], ls[a:b][sel], ss[a:b][sel]
+        ll = ls[a:b][sel]
+        return us[a:b][sel], ws[a:b][sel], ll - (ll.min() if ll.size else 0), ss[a:b][sel]
+
+    for t in range(tv.size):  # a few dozen trees per row; each touches a few dozen voxels
+        if along_m > 0:
+            uu, ww, ll, sv = window(t, along_m)
+            if uu.size:
+                c = _layer_column_centre(uu, ww, ll, sv, reach, p, along=True)
+                if math.isfinite(c):
+                    tv[t] = c
+        uu, ww, ll, sv = window(t, p.column_half_along_m)
         if uu.size == 0:
             continue
-        ll = ll - ll.min()
-        nl = int(ll.max()) + 1
-        # the most solid voxel of each layer
-        o = np.lexsort((-sv, ll))
-        first = np.r_[True, ll[o][1:] != ll[o][:-1]]
-        pk_l, pk_u, pk_s = ll[o][first], uu[o][first], sv[o][first]
-        peak_u = np.full(nl, np.nan)
-        peak_s = np.zeros(nl)
-        peak_u[pk_l], peak_s[pk_l] = pk_u, pk_s
-        near = np.abs(uu - peak_u[ll]) <= reach
-        # background: the layer's median solidity away from its peak (0 where nothing else)
-        bg = np.zeros(nl)
-        far = ~near
-        if far.any():
-            fo = np.lexsort((sv[far], ll[far]))
-            fl, fs = ll[far][fo], sv[far][fo]
-            starts = np.searchsorted(fl, np.arange(nl))
-            ends = np.searchsorted(fl, np.arange(nl), side="right")
-            has = ends > starts
-            mid = (starts + ends - 1) // 2
-            mid2 = (starts + ends) // 2
-            bg[has] = 0.5 * (fs[np.minimum(mid[has], fs.size - 1)]
-                             + fs[np.minimum(mid2[has], fs.size - 1)])
-        stands = (peak_s > 0) & (peak_s >= p.column_prominence * bg)
-        wgt = np.where(near, np.maximum(sv - bg[ll], 0.0), 0.0)
-        sw = np.bincount(ll, weights=wgt, minlength=nl)
-        su = np.bincount(ll, weights=wgt * uu, minlength=nl)
-        good = stands & (sw > 0)
-        if np.count_nonzero(good) < p.column_min_layers:
-            continue
-        c = float(np.median(su[good] / sw[good]))
-        if abs(c - tu[t]) <= p.column_max_shift_m:
+        c = _layer_column_centre(uu, ww, ll, sv, reach, p, along=False)
+        if math.isfinite(c) and abs(c - tu[t]) <= p.column_max_shift_m:
             tu[t] = c
             moved[t] = True
-    return tu, moved
+    return tu, tv, moved
 
 
 def _grounded(rows, u, w, h, p: InventoryParams, messages, b):
@@ -1625,10 +1657,12 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         else:
             ang_b, _ = common_direction(fit_rows)
     elif solid is not None:
-        # thin trunks: each base across the row where its solid column stands, layer by layer
+        # thin trunks: each base where its solid column stands, layer by layer, along the row
+        # (off the weed that drew the band's peak) and then across it
         s_all = solid[idx]
-        keep_rows = [(ru, _column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p)[0], tv,
-                      band_lo) for ru, tu, tv, band_lo in keep_rows]
+        keep_rows = [(ru, *_column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p,
+                                           spacing_m=spacing0)[:2], band_lo)
+                     for ru, tu, tv, band_lo in keep_rows]
         ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
     bearing2 = float(_fold180(bearing + math.degrees(ang_b)))
     if len(keep_rows) == 1:
