@@ -144,3 +144,28 @@ def test_a_branch_going_on_past_the_window_is_left_out():
     out = _tops_without_branches(cell, tree_v, u, w, z, V, top, np.zeros(3, bool), p,
                                  reach=reach)
     assert out[1] == z.max()
+
+
+def test_a_branch_column_with_nothing_under_it_is_part_of_the_branch():
+    # the branch of the taller right neighbour goes on past the short tree's crown: in the
+    # window's last column it stands alone at its levels, no crown below it in the cell (not
+    # floating over anything); it is the branch's end, not the tree's top
+    p = InventoryParams()
+    u, w, z = _spindle_with_branch_on_its_apex()
+    lev = np.arange(33, 37)
+    u = np.r_[u, np.full(lev.size, 0.5 * V)]
+    w = np.r_[w, np.full(lev.size, 3.5 * V)]
+    z = np.r_[z, lev * V]
+    tree_v = np.array([-1.0, 0.0, 1.0])
+    cell = np.ones(w.size, np.int64)
+    top = np.array([3.3, z.max(), 3.7])
+    out = _tops_without_branches(cell, tree_v, u, w, z, V, top, np.zeros(3, bool), p)
+    assert out[1] == 3.2  # the apex under the branch (was the branch's end, 3.6 m)
+    # a column of the tree's own crown reaching down from those levels is no branch's end
+    lev2 = np.arange(15, 37)
+    u2 = np.r_[u, np.full(lev2.size, 0.5 * V)]
+    w2 = np.r_[w, np.full(lev2.size, -3.5 * V)]
+    z2 = np.r_[z, lev2 * V]
+    out = _tops_without_branches(np.ones(w2.size, np.int64), tree_v, u2, w2, z2, V, top,
+                                 np.zeros(3, bool), p)
+    assert out[1] == 3.6

@@ -1924,7 +1924,14 @@ def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: Inven
             continue
         # the branch: what floats from its lowest level up
         lowest = lev[cluster].min()
-        drop = floating & (lev >= lowest)
+        # and a column standing wholly at the branch's levels, nothing under it in the cell
+        # (the branch's end over the window's edge, past the tree's crown): no crown of the
+        # tree's own comes up to it from below
+        bottom = np.full(run.max() + 1, np.iinfo(np.int64).max)
+        np.minimum.at(bottom, run, ls)
+        hanging = np.zeros(sel.size, bool)
+        hanging[o] = bottom[run] >= lowest
+        drop = (floating | hanging) & (lev >= lowest)
         if not np.any(~drop):
             continue
         own = float(np.max(ztop[sel][~drop]))
