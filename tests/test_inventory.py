@@ -580,6 +580,31 @@ def test_crowned_planting_positions_hold_trees_not_missing_ones():
     assert crowned == [] and missing == [4.0]
 
 
+def test_a_crowned_position_of_thin_trunks_needs_a_solid_column():
+    """Touching crowns put a tree's crown mass over an empty planting position (a hedgerow's);
+    on a map with ray sums a tree the band missed still stands on a solid column: only the
+    positions where one stands are trees; the others stay missing, and beyond the row's end
+    none is added."""
+    from orchardmap.inventory import InventoryParams, _crowned_positions
+
+    u, w, h = _crown_row(list(range(10)))  # a crown over every position
+    tv = np.array([0.0, 1.0, 2.0, 3.0, 5.0, 6.0, 8.0])
+    asked = []
+
+    def trunk_at(pos):
+        asked.extend(np.round(pos, 6).tolist())
+        return np.isclose(pos, 7.0)  # a solid column under position 7 only
+
+    crowned, missing = _crowned_positions(tv, [4.0, 7.0], 0.0, u, w, h, 0.3, 1.0,
+                                          InventoryParams(), trunk_at=trunk_at)
+    assert missing == [4.0]
+    assert np.round(crowned, 2).tolist() == [7.0]
+    assert sorted(asked) == [4.0, 7.0, 9.0]  # only where a crown stands (none at -1)
+    crowned, missing = _crowned_positions(tv, [4.0, 7.0], 0.0, u, w, h, 0.3, 1.0,
+                                          InventoryParams())
+    assert missing == [] and sorted(np.round(crowned, 2).tolist()) == [4.0, 7.0, 9.0]
+
+
 def test_row_end_find_off_the_lattice_moves_onto_it_where_its_crown_says_so():
     from orchardmap.inventory import InventoryParams, _recentre_off_lattice
 
@@ -975,14 +1000,15 @@ def test_thin_trunk_base_moves_along_the_row_off_a_weed_to_its_solid_column(spli
     trunk_w = 2.10 if split else 2.15
     u, w, h, s = _trunk_and_weed_along(trunk_w, 2.40, split=split)
     tu, tv = np.array([0.05]), np.array([2.40])
-    cu, cv, moved = _column_centres(tu, tv, u, w, h, s, 0.1, p, spacing_m=1.5)
+    cu, cv, moved, columned = _column_centres(tu, tv, u, w, h, s, 0.1, p, spacing_m=1.5)
     assert cv[0] == pytest.approx(trunk_w, abs=1e-9)
-    assert cu[0] == pytest.approx(0.05, abs=1e-9) and moved[0]
+    assert cu[0] == pytest.approx(0.05, abs=1e-9) and moved[0] and columned[0]
     assert tv[0] == 2.40  # the caller's array is not changed
     for kw in ({"spacing_m": 0.7}, {}):  # a 0.21 m window; no window at all
-        cu2, cv2, _ = _column_centres(tu, tv, u, w, h, s, 0.1, p, **kw)
+        cu2, cv2, _, columned2 = _column_centres(tu, tv, u, w, h, s, 0.1, p, **kw)
         assert cv2[0] == 2.40 and cu2[0] == pytest.approx(0.05, abs=1e-9)
+        assert not columned2[0]
     weed = w > 2.3
-    _, cv_weed, moved_weed = _column_centres(tu, tv, u[weed], w[weed], h[weed], s[weed], 0.1,
-                                             p, spacing_m=1.5)
-    assert cv_weed[0] == 2.40 and not moved_weed[0]
+    _, cv_weed, moved_weed, col_weed = _column_centres(tu, tv, u[weed], w[weed], h[weed],
+                                                       s[weed], 0.1, p, spacing_m=1.5)
+    assert cv_weed[0] == 2.40 and not moved_weed[0] and not col_weed[0]  # no tree there

@@ -791,13 +791,15 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: floa
     voxels in the band) draws off it along the row as well as across; the window stays
     short of the neighbouring trunks a spacing away. Then, from the voxels within
     ``column_half_along_m`` along and ``column_half_across_m`` across it, across the row,
-    where the median is within ``column_max_shift_m``. Returns ``tu`` (n,), ``tv`` (n,) and
-    which trees moved across (n,) bool."""
+    where the median is within ``column_max_shift_m``. Returns ``tu`` (n,), ``tv`` (n,),
+    which trees moved across (n,) bool and, with ``spacing_m``, which stand on a solid column
+    in their along-row window (n,) bool (all False without it)."""
     tu = np.array(tu, np.float64)
     tv = np.array(tv, np.float64)
     moved = np.zeros(tv.size, bool)
+    columned = np.zeros(tv.size, bool)
     if tv.size == 0:
-        return tu, tv, moved
+        return tu, tv, moved, columned
     lo_h, hi_h = p.column_band_m
     m = (h >= lo_h) & (h < hi_h) & (s > 0)
     m &= (u >= tu.min() - 1.0) & (u <= tu.max() + 1.0)
@@ -821,6 +823,7 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: floa
                 c = _layer_column_centre(uu, ww, ll, sv, reach, p, along=True)
                 if math.isfinite(c):
                     tv[t] = c
+                    columned[t] = True
         uu, ww, ll, sv = window(t, p.column_half_along_m)
         if uu.size == 0:
             continue
@@ -828,7 +831,7 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: floa
         if math.isfinite(c) and abs(c - tu[t]) <= p.column_max_shift_m:
             tu[t] = c
             moved[t] = True
-    return tu, tv, moved
+    return tu, tv, moved, columned
 
 
 def _grounded(rows, u, w, h, p: InventoryParams, messages, b):
@@ -1328,7 +1331,8 @@ def _recentre_off_lattice(tu, tv, u_all, w_all, h_all, band_lo, spacing_m,
 
 
 def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
-                       p: InventoryParams, half_width_m: float | None = None, max_end: int = 3):
+                       p: InventoryParams, half_width_m: float | None = None, max_end: int = 3,
+                       trunk_at=None):
     """Planting positions of one row that hold a tree although no trunk was found there:
     ``(crowned, still_missing)``, lists of along-row positions (metres, the block frame).
 
@@ -1343,7 +1347,11 @@ def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
     between its neighbours), kept within a quarter spacing of the planting position. Crowns
     are looked for within ``half_width_m`` of the row line (default ``crown_half_width_m``;
     less than half the row spacing, so that a longer neighbouring row's crowns are not taken
-    for trees beyond this row's end)."""
+    for trees beyond this row's end). With ``trunk_at`` given (a function of along-row
+    positions (n,) giving (n,) bool: a solid column stands there, :func:`_column_centres`), a
+    position needs one as well: a thin trunk hidden in weeds is still the solid column the
+    band missed, while touching crowns (a hedgerow's) can put a tree's crown mass over an
+    empty position."""
     hw = p.crown_half_width_m if half_width_m is None else half_width_m
     if not math.isfinite(spacing_m) or tv.size < 2:
         return [], list(miss_v)
@@ -1354,7 +1362,10 @@ def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
 
     def crowned(pos):
         pos = np.atleast_1d(np.asarray(pos, np.float64))
-        return _mass_near(crown_v, pos, spacing_m) >= p.crown_mass_fraction * ref
+        out = _mass_near(crown_v, pos, spacing_m) >= p.crown_mass_fraction * ref
+        if trunk_at is not None and out.any():
+            out[out] = trunk_at(pos[out])
+        return out
 
     miss = np.asarray(miss_v, np.float64)
     has = crowned(miss) if miss.size else np.zeros(0, bool)
@@ -1660,9 +1671,19 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         # thin trunks: each base where its solid column stands, layer by layer, along the row
         # (off the weed that drew the band's peak) and then across it
         s_all = solid[idx]
-        keep_rows = [(ru, *_column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p,
-                                           spacing_m=spacing0)[:2], band_lo)
-                     for ru, tu, tv, band_lo in keep_rows]
+        placed = [(ru, _column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p,
+                                       spacing_m=spacing0), band_lo)
+                  for ru, tu, tv, band_lo in keep_rows]
+        # a find with no solid column at all near it (a porous weed under the neighbours'
+        # touching crowns, in an empty planting position) is no trunk
+        n_bare = sum(int(np.count_nonzero(~c[3])) for _, c, _ in placed)
+        if n_bare:
+            messages.append(f"block {b}: {n_bare} find(s) with no solid column in the trunk's "
+                            "layers are no trees")
+        keep_rows = [(ru, c[0][c[3]], c[1][c[3]], band_lo) for ru, c, band_lo in placed]
+        keep_rows = [t for t in keep_rows if t[1].size >= p.row_min_trees]
+        if not keep_rows:
+            return None
         ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
     bearing2 = float(_fold180(bearing + math.degrees(ang_b)))
     if len(keep_rows) == 1:
@@ -1674,6 +1695,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     # from the ring band's columns in this frame, made once for every row
     pulled = thick_trunks and solid is not None and pulses is not None and not columns
     cols_2 = _ring_columns(u_all, w_all, h_all, solid[idx], p) if pulled else None
+    # thin trunks on a map with ray sums: every tree stands on a solid column
+    thin_columns = solid is not None and not thick_trunks
+    s_2 = solid[idx] if thin_columns else None
     rows = []
     for k, (_ru, tu, tv, band_lo) in enumerate(keep_rows):
         te, tn = _unrotate(tu, tv, bearing)
@@ -1712,8 +1736,13 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         # candidate dropped): no missing tree there, a tree at its crown's centre
         reach = (min(p.crown_half_width_m, 0.45 * row_spacing) if math.isfinite(row_spacing)
                  else p.crown_half_width_m)
+        trunk_at = None
+        if thin_columns:
+            def trunk_at(pos, a_r=a_r):
+                return _column_centres(np.full(pos.size, a_r), pos, u_all, w_all, h_all, s_2,
+                                       v_m, p, spacing_m=plant_spacing)[3]
         crowned_v, miss_v = _crowned_positions(tv, miss_v, a_r, u_all, w_all, h_all, band_lo,
-                                               plant_spacing, p, reach)
+                                               plant_spacing, p, reach, trunk_at=trunk_at)
         pos_v += crowned_v
         all_v = np.array(sorted(pos_v + miss_v))
         is_miss = np.isin(all_v, np.array(miss_v)) if miss_v else np.zeros(all_v.size, bool)
