@@ -986,29 +986,31 @@ def _trunk_and_weed_along(trunk_w, weed_w, split=False):
     return np.array(vu), np.array(vw), np.array(vh), np.array(vs)
 
 
-@pytest.mark.parametrize("split", [False, True])
-def test_thin_trunk_base_moves_along_the_row_off_a_weed_to_its_solid_column(split):
+@pytest.mark.parametrize(("split", "off_across_m"), [(False, 0.0), (True, 0.0), (False, 0.17)])
+def test_thin_trunk_base_moves_along_the_row_off_a_weed_to_its_solid_column(split, off_across_m):
     """The trunk band's peak on a weed 0.25-0.3 m along the row from a thin trunk (the weed
     has more voxels in the band): with the planting spacing given, the base moves along the
     row to the trunk's solid column (between its two columns where it straddles them);
     without it (the thick-trunk blocks' call), or with a spacing whose window (0.3 spacings,
     at most 0.4 m) stops short of the trunk, it stays where it was found; a weed alone, with
-    no solid column, moves nothing."""
+    no solid column, moves nothing. A find off across as well (by more than the across
+    step's ``column_max_shift_m``) goes to the column's across place too."""
     from orchardmap.inventory import InventoryParams, _column_centres
 
     p = InventoryParams()
     trunk_w = 2.10 if split else 2.15
     u, w, h, s = _trunk_and_weed_along(trunk_w, 2.40, split=split)
-    tu, tv = np.array([0.05]), np.array([2.40])
+    tu, tv = np.array([0.05 + off_across_m]), np.array([2.40])
     cu, cv, moved, columned = _column_centres(tu, tv, u, w, h, s, 0.1, p, spacing_m=1.5)
     assert cv[0] == pytest.approx(trunk_w, abs=1e-9)
     assert cu[0] == pytest.approx(0.05, abs=1e-9) and moved[0] and columned[0]
     assert tv[0] == 2.40  # the caller's array is not changed
     for kw in ({"spacing_m": 0.7}, {}):  # a 0.21 m window; no window at all
         cu2, cv2, _, columned2 = _column_centres(tu, tv, u, w, h, s, 0.1, p, **kw)
-        assert cv2[0] == 2.40 and cu2[0] == pytest.approx(0.05, abs=1e-9)
-        assert not columned2[0]
+        assert cv2[0] == 2.40 and not columned2[0]
+        if not off_across_m:
+            assert cu2[0] == pytest.approx(0.05, abs=1e-9)
     weed = w > 2.3
-    _, cv_weed, moved_weed, col_weed = _column_centres(tu, tv, u[weed], w[weed], h[weed],
-                                                       s[weed], 0.1, p, spacing_m=1.5)
+    _, cv_weed, moved_weed, col_weed = _column_centres(np.array([0.05]), tv, u[weed], w[weed],
+                                                       h[weed], s[weed], 0.1, p, spacing_m=1.5)
     assert cv_weed[0] == 2.40 and not moved_weed[0] and not col_weed[0]  # no tree there

@@ -731,16 +731,18 @@ def _pull_from_columns(tu, tv, columns, p: InventoryParams):
     return out
 
 
-def _layer_column_centre(uu, ww, ll, sv, reach_m, p: InventoryParams, along: bool) -> float:
-    """Where one trunk's solid column stands: the median over height layers of each layer's
-    centre, across the row (``along`` False) or along it (metres, the block frame; nan where
-    fewer than ``column_min_layers`` layers count). ``(uu, ww, ll, sv)``: the voxels of its
+def _layer_column_centre(uu, ww, ll, sv, reach_m, p: InventoryParams,
+                         along: bool) -> tuple[float, float]:
+    """Where one trunk's solid column stands: ``(across, along)``, the medians over height
+    layers of each layer's centre (metres, the block frame; nan where fewer than
+    ``column_min_layers`` layers count). ``(uu, ww, ll, sv)``: the voxels of its
     search window (across, along, layer index from 0, solidity). A layer's peak is its most
     solid voxel; it counts where that stands out (at least ``column_prominence`` times the
     median solidity of the layer's voxels away from it, the background), and the layer's
-    centre is the mean place of the voxels near the peak (within ``reach_m`` across; along,
-    within ``reach_m`` both ways: the trunk's own column, not a crown's skirt level with
-    it), weighted by their solidity above the background."""
+    centre is the mean place of the voxels near the peak, weighted by their solidity above
+    the background: near is within ``reach_m`` across (``along`` False: the across place of
+    a window already short along the row), or within ``reach_m`` both ways (``along`` True:
+    the trunk's own column, not a crown's skirt level with it)."""
     nl = int(ll.max()) + 1
     o = np.lexsort((-sv, ll))
     first = np.r_[True, ll[o][1:] != ll[o][:-1]]
@@ -766,14 +768,14 @@ def _layer_column_centre(uu, ww, ll, sv, reach_m, p: InventoryParams, along: boo
         bg[has] = 0.5 * (fs[np.minimum(mid[has], fs.size - 1)]
                          + fs[np.minimum(mid2[has], fs.size - 1)])
     stands = (peak_s > 0) & (peak_s >= p.column_prominence * bg)
-    x = ww if along else uu
     wgt = np.where(near, np.maximum(sv - bg[ll], 0.0), 0.0)
     sw = np.bincount(ll, weights=wgt, minlength=nl)
-    sx = np.bincount(ll, weights=wgt * x, minlength=nl)
+    su = np.bincount(ll, weights=wgt * uu, minlength=nl)
+    sx = np.bincount(ll, weights=wgt * ww, minlength=nl)
     good = stands & (sw > 0)
     if np.count_nonzero(good) < p.column_min_layers:
-        return math.nan
-    return float(np.median(sx[good] / sw[good]))
+        return math.nan, math.nan
+    return float(np.median(su[good] / sw[good])), float(np.median(sx[good] / sw[good]))
 
 
 def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: float | None = None):
@@ -784,16 +786,16 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: floa
     is porous and wide. The layers are those of ``column_band_m`` above the ground, and each
     place is the median of the layers' centres (:func:`_layer_column_centre`).
 
-    With ``spacing_m`` (the planting spacing) given, the trunk first moves along the row to
-    its column among the voxels ``(u, w, h)`` within ``column_half_across_m`` across and
-    ``min(column_search_along_m, column_search_fraction * spacing_m)`` along it: the
-    estimate is the trunk band's peak, which a weed beside a thin trunk (wider, so more
-    voxels in the band) draws off it along the row as well as across; the window stays
-    short of the neighbouring trunks a spacing away. Then, from the voxels within
-    ``column_half_along_m`` along and ``column_half_across_m`` across it, across the row,
-    where the median is within ``column_max_shift_m``. Returns ``tu`` (n,), ``tv`` (n,),
-    which trees moved across (n,) bool and, with ``spacing_m``, which stand on a solid column
-    in their along-row window (n,) bool (all False without it)."""
+    With ``spacing_m`` (the planting spacing) given, the trunk first moves to its column
+    (along the row and across it) among the voxels ``(u, w, h)`` within
+    ``column_half_across_m`` across and ``min(column_search_along_m, column_search_fraction
+    * spacing_m)`` along it: the estimate is the trunk band's peak, which a weed beside a
+    thin trunk (wider, so more voxels in the band) draws off it along the row as well as
+    across; the window stays short of the neighbouring trunks a spacing away. Then, from the
+    voxels within ``column_half_along_m`` along and ``column_half_across_m`` across it,
+    across the row, where the median is within ``column_max_shift_m``. Returns ``tu`` (n,),
+    ``tv`` (n,), which trees moved (n,) bool and, with ``spacing_m``, which stand on a solid
+    column in their window (n,) bool (all False without it)."""
     tu = np.array(tu, np.float64)
     tv = np.array(tv, np.float64)
     moved = np.zeros(tv.size, bool)
@@ -820,14 +822,15 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: floa
         if along_m > 0:
             uu, ww, ll, sv = window(t, along_m)
             if uu.size:
-                c = _layer_column_centre(uu, ww, ll, sv, reach, p, along=True)
-                if math.isfinite(c):
-                    tv[t] = c
-                    columned[t] = True
+                cu, cv = _layer_column_centre(uu, ww, ll, sv, reach, p, along=True)
+                if math.isfinite(cv):
+                    # the column's own across place is where the across step starts from
+                    tu[t], tv[t] = cu, cv
+                    columned[t] = moved[t] = True
         uu, ww, ll, sv = window(t, p.column_half_along_m)
         if uu.size == 0:
             continue
-        c = _layer_column_centre(uu, ww, ll, sv, reach, p, along=False)
+        c = _layer_column_centre(uu, ww, ll, sv, reach, p, along=False)[0]
         if math.isfinite(c) and abs(c - tu[t]) <= p.column_max_shift_m:
             tu[t] = c
             moved[t] = True
