@@ -6,7 +6,7 @@ nearest true trunk, in the frame of that fit. Median, RMS and largest absolute r
 
     python benchmarks/inventory_bases.py SIMDIR:MAP.parquet [SIMDIR:MAP.parquet ...]
     python benchmarks/inventory_bases.py --without-columns SIMDIR:MAP.parquet   # thin trunks
-        at the trunk band's centroid, as before the solid columns
+        at the trunk band's peak and centroid, as before the solid columns
 
 Long (a map and an inventory per drive): not part of ``benchmarks/run.py``.
 """
@@ -51,9 +51,11 @@ def residuals(sim: Path, mp: Path, columns: bool = True) -> dict:
     inv.common_direction, inv._analyse_block = direction, block
     inv._refit_to_reported = refit
     if not columns:
+        # every find kept where it was found (no move, none taken for a bare weed)
         inv._column_centres = lambda tu, tv, *a, **k: (np.array(tu, np.float64),
                                                        np.array(tv, np.float64),
-                                                       np.zeros(len(tv), bool))
+                                                       np.zeros(len(tv), bool),
+                                                       np.ones(len(tv), bool))
     try:
         vmap = VoxelMap.load(mp)
         inv.find_inventory(vmap)
