@@ -580,6 +580,31 @@ def test_crowned_planting_positions_hold_trees_not_missing_ones():
     assert crowned == [] and missing == [4.0]
 
 
+def test_a_crowned_position_of_thin_trunks_needs_a_solid_column():
+    """Touching crowns put a tree's crown mass over an empty planting position (a hedgerow's);
+    on a map with ray sums a tree the band missed still stands on a solid column: only the
+    positions where one stands are trees; the others stay missing, and beyond the row's end
+    none is added."""
+    from orchardmap.inventory import InventoryParams, _crowned_positions
+
+    u, w, h = _crown_row(list(range(10)))  # a crown over every position
+    tv = np.array([0.0, 1.0, 2.0, 3.0, 5.0, 6.0, 8.0])
+    asked = []
+
+    def trunk_at(pos):
+        asked.extend(np.round(pos, 6).tolist())
+        return np.isclose(pos, 7.0)  # a solid column under position 7 only
+
+    crowned, missing = _crowned_positions(tv, [4.0, 7.0], 0.0, u, w, h, 0.3, 1.0,
+                                          InventoryParams(), trunk_at=trunk_at)
+    assert missing == [4.0]
+    assert np.round(crowned, 2).tolist() == [7.0]
+    assert sorted(asked) == [4.0, 7.0, 9.0]  # only where a crown stands (none at -1)
+    crowned, missing = _crowned_positions(tv, [4.0, 7.0], 0.0, u, w, h, 0.3, 1.0,
+                                          InventoryParams())
+    assert missing == [] and sorted(np.round(crowned, 2).tolist()) == [4.0, 7.0, 9.0]
+
+
 def test_row_end_find_off_the_lattice_moves_onto_it_where_its_crown_says_so():
     from orchardmap.inventory import InventoryParams, _recentre_off_lattice
 
@@ -928,3 +953,64 @@ def test_bases_from_rings_or_solid_columns_whichever_line_up_straighter(thick):
     else:
         assert np.abs(col_off).max() < 0.01 and np.abs(ring_off).min() > 0.05
         assert rms_col < rms_ring
+
+
+def _trunk_and_weed_along(trunk_w, weed_w, split=False):
+    """Voxels ``(u, w, h, solidity)`` of one thin trunk at ``trunk_w`` along the row (u 0.05,
+    solidity 0.9 from 0.15 m up to 0.75 m; ``split``: straddling two voxel columns, 0.6
+    each, the trunk between them) under a porous skirt (0.2, 0.65-0.95 m, 0.5 m along
+    either way), and a wide porous weed (0.3, up to 0.35 m, three columns along and three
+    across) centred at ``weed_w``: the weed has more voxels in the trunk band than the
+    trunk."""
+    vu, vw, vh, vs = [], [], [], []
+
+    def add(u, w, h, s):
+        vu.append(u)
+        vw.append(w)
+        vh.append(h)
+        vs.append(s)
+
+    cols = [(trunk_w - 0.05, 0.6), (trunk_w + 0.05, 0.6)] if split else [(trunk_w, 0.9)]
+    for cw, s in cols:
+        for h in (0.15, 0.25, 0.35, 0.45, 0.55, 0.65, 0.75):
+            add(0.05, cw, h, s)
+    for dw in np.arange(-0.5, 0.51, 0.1):
+        for du in (-0.15, -0.05, 0.05, 0.15, 0.25):
+            for h in (0.65, 0.75, 0.85, 0.95):
+                if not (du == 0.05 and any(abs(trunk_w + dw - c) < 1e-6 for c, _ in cols)):
+                    add(du, trunk_w + dw, h, 0.2)
+    for dw in (-0.1, 0.0, 0.1):
+        for du in (-0.05, 0.05, 0.15):
+            for h in (0.15, 0.25, 0.35):
+                add(du, weed_w + dw, h, 0.3)
+    return np.array(vu), np.array(vw), np.array(vh), np.array(vs)
+
+
+@pytest.mark.parametrize(("split", "off_across_m"), [(False, 0.0), (True, 0.0), (False, 0.17)])
+def test_thin_trunk_base_moves_along_the_row_off_a_weed_to_its_solid_column(split, off_across_m):
+    """The trunk band's peak on a weed 0.25-0.3 m along the row from a thin trunk (the weed
+    has more voxels in the band): with the planting spacing given, the base moves along the
+    row to the trunk's solid column (between its two columns where it straddles them);
+    without it (the thick-trunk blocks' call), or with a spacing whose window (0.3 spacings,
+    at most 0.4 m) stops short of the trunk, it stays where it was found; a weed alone, with
+    no solid column, moves nothing. A find off across as well (by more than the across
+    step's ``column_max_shift_m``) goes to the column's across place too."""
+    from orchardmap.inventory import InventoryParams, _column_centres
+
+    p = InventoryParams()
+    trunk_w = 2.10 if split else 2.15
+    u, w, h, s = _trunk_and_weed_along(trunk_w, 2.40, split=split)
+    tu, tv = np.array([0.05 + off_across_m]), np.array([2.40])
+    cu, cv, moved, columned = _column_centres(tu, tv, u, w, h, s, 0.1, p, spacing_m=1.5)
+    assert cv[0] == pytest.approx(trunk_w, abs=1e-9)
+    assert cu[0] == pytest.approx(0.05, abs=1e-9) and moved[0] and columned[0]
+    assert tv[0] == 2.40  # the caller's array is not changed
+    for kw in ({"spacing_m": 0.7}, {}):  # a 0.21 m window; no window at all
+        cu2, cv2, _, columned2 = _column_centres(tu, tv, u, w, h, s, 0.1, p, **kw)
+        assert cv2[0] == 2.40 and not columned2[0]
+        if not off_across_m:
+            assert cu2[0] == pytest.approx(0.05, abs=1e-9)
+    weed = w > 2.3
+    _, cv_weed, moved_weed, col_weed = _column_centres(np.array([0.05]), tv, u[weed], w[weed],
+                                                       h[weed], s[weed], 0.1, p, spacing_m=1.5)
+    assert cv_weed[0] == 2.40 and not moved_weed[0] and not col_weed[0]  # no tree there

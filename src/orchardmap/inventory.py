@@ -108,6 +108,8 @@ class InventoryParams:
     column_prominence: float = 2.0
     column_min_layers: int = 3
     column_max_shift_m: float = 0.15
+    column_search_along_m: float = 0.4
+    column_search_fraction: float = 0.3
 
 
 @dataclass
@@ -729,26 +731,77 @@ def _pull_from_columns(tu, tv, columns, p: InventoryParams):
     return out
 
 
-def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams):
-    """Each thin trunk ``(tu, tv)`` (metres, the block frame) moved across the row to the
-    median over height layers of where its solid column stands in each: a trunk is one
-    column of voxels that stop most of the rays entering them (solidity ``s``, hits over
-    pulses, :func:`_solidity`) through every layer from the ground up into the crown's base;
-    weeds at its foot are shorter and more porous, a crown's skirt is porous and wide. In each
-    layer of ``column_band_m`` above the ground, of the voxels ``(u, w, h)`` within
-    ``column_half_along_m`` along and ``column_half_across_m`` across the estimate, the most
-    solid one is the layer's peak; it counts where it stands out (solidity at least
-    ``column_prominence`` times the median of the layer's voxels more than a voxel across
-    from it, the background), and the layer's centre is the mean across position of the
-    voxels within a voxel across of the peak, weighted by their solidity above the
-    background. Where at least ``column_min_layers`` layers count and the median of their
-    centres is within ``column_max_shift_m``, the trunk moves there across the row (its
-    along-row place stays). Returns ``tu`` (n,) and which trees moved (n,) bool."""
+def _layer_column_centre(uu, ww, ll, sv, reach_m, p: InventoryParams,
+                         along: bool) -> tuple[float, float]:
+    """Where one trunk's solid column stands: ``(across, along)``, the medians over height
+    layers of each layer's centre (metres, the block frame; nan where fewer than
+    ``column_min_layers`` layers count). ``(uu, ww, ll, sv)``: the voxels of its
+    search window (across, along, layer index from 0, solidity). A layer's peak is its most
+    solid voxel; it counts where that stands out (at least ``column_prominence`` times the
+    median solidity of the layer's voxels away from it, the background), and the layer's
+    centre is the mean place of the voxels near the peak, weighted by their solidity above
+    the background: near is within ``reach_m`` across (``along`` False: the across place of
+    a window already short along the row), or within ``reach_m`` both ways (``along`` True:
+    the trunk's own column, not a crown's skirt level with it)."""
+    nl = int(ll.max()) + 1
+    o = np.lexsort((-sv, ll))
+    first = np.r_[True, ll[o][1:] != ll[o][:-1]]
+    pk_l = ll[o][first]
+    peak_u = np.full(nl, np.nan)
+    peak_w = np.full(nl, np.nan)
+    peak_s = np.zeros(nl)
+    peak_u[pk_l], peak_w[pk_l], peak_s[pk_l] = uu[o][first], ww[o][first], sv[o][first]
+    near = np.abs(uu - peak_u[ll]) <= reach_m
+    if along:
+        near &= np.abs(ww - peak_w[ll]) <= reach_m
+    # background: the layer's median solidity away from its peak (0 where nothing else)
+    bg = np.zeros(nl)
+    far = ~near
+    if far.any():
+        fo = np.lexsort((sv[far], ll[far]))
+        fl, fs = ll[far][fo], sv[far][fo]
+        starts = np.searchsorted(fl, np.arange(nl))
+        ends = np.searchsorted(fl, np.arange(nl), side="right")
+        has = ends > starts
+        mid = (starts + ends - 1) // 2
+        mid2 = (starts + ends) // 2
+        bg[has] = 0.5 * (fs[np.minimum(mid[has], fs.size - 1)]
+                         + fs[np.minimum(mid2[has], fs.size - 1)])
+    stands = (peak_s > 0) & (peak_s >= p.column_prominence * bg)
+    wgt = np.where(near, np.maximum(sv - bg[ll], 0.0), 0.0)
+    sw = np.bincount(ll, weights=wgt, minlength=nl)
+    su = np.bincount(ll, weights=wgt * uu, minlength=nl)
+    sx = np.bincount(ll, weights=wgt * ww, minlength=nl)
+    good = stands & (sw > 0)
+    if np.count_nonzero(good) < p.column_min_layers:
+        return math.nan, math.nan
+    return float(np.median(su[good] / sw[good])), float(np.median(sx[good] / sw[good]))
+
+
+def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: float | None = None):
+    """Each thin trunk ``(tu, tv)`` (metres, the block frame) moved to where its solid column
+    stands: a trunk is one column of voxels that stop most of the rays entering them
+    (solidity ``s``, hits over pulses, :func:`_solidity`) through every layer from the ground
+    up into the crown's base; weeds at its foot are shorter and more porous, a crown's skirt
+    is porous and wide. The layers are those of ``column_band_m`` above the ground, and each
+    place is the median of the layers' centres (:func:`_layer_column_centre`).
+
+    With ``spacing_m`` (the planting spacing) given, the trunk first moves to its column
+    (along the row and across it) among the voxels ``(u, w, h)`` within
+    ``column_half_across_m`` across and ``min(column_search_along_m, column_search_fraction
+    * spacing_m)`` along it: the estimate is the trunk band's peak, which a weed beside a
+    thin trunk (wider, so more voxels in the band) draws off it along the row as well as
+    across; the window stays short of the neighbouring trunks a spacing away. Then, from the
+    voxels within ``column_half_along_m`` along and ``column_half_across_m`` across it,
+    across the row, where the median is within ``column_max_shift_m``. Returns ``tu`` (n,),
+    ``tv`` (n,), which trees moved (n,) bool and, with ``spacing_m``, which stand on a solid
+    column in their window (n,) bool (all False without it)."""
     tu = np.array(tu, np.float64)
-    tv = np.asarray(tv, np.float64)
+    tv = np.array(tv, np.float64)
     moved = np.zeros(tv.size, bool)
+    columned = np.zeros(tv.size, bool)
     if tv.size == 0:
-        return tu, moved
+        return tu, tv, moved, columned
     lo_h, hi_h = p.column_band_m
     m = (h >= lo_h) & (h < hi_h) & (s > 0)
     m &= (u >= tu.min() - 1.0) & (u <= tu.max() + 1.0)
@@ -756,47 +809,32 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams):
     ws, us, ss = w[m][order], u[m][order], s[m][order]
     ls = np.floor(h[m][order] / v_m).astype(np.int64)
     reach = v_m * 1.05
-    for t in range(tv.size):  # a few dozen trees per row; each touches a few dozen voxels
-        a, b = np.searchsorted(ws, [tv[t] - p.column_half_along_m, tv[t] + p.column_half_along_m])
+    along_m = (min(p.column_search_along_m, p.column_search_fraction * spacing_m)
+               if spacing_m is not None and math.isfinite(spacing_m) else 0.0)
+
+    def window(t, half_along_m):
+        a, b = np.searchsorted(ws, [tv[t] - half_along_m, tv[t] + half_along_m])
         sel = np.abs(us[a:b] - tu[t]) <= p.column_half_across_m
-        uu, ll, sv = us[a:b][sel], ls[a:b][sel], ss[a:b][sel]
+        ll = ls[a:b][sel]
+        return us[a:b][sel], ws[a:b][sel], ll - (ll.min() if ll.size else 0), ss[a:b][sel]
+
+    for t in range(tv.size):  # a few dozen trees per row; each touches a few dozen voxels
+        if along_m > 0:
+            uu, ww, ll, sv = window(t, along_m)
+            if uu.size:
+                cu, cv = _layer_column_centre(uu, ww, ll, sv, reach, p, along=True)
+                if math.isfinite(cv):
+                    # the column's own across place is where the across step starts from
+                    tu[t], tv[t] = cu, cv
+                    columned[t] = moved[t] = True
+        uu, ww, ll, sv = window(t, p.column_half_along_m)
         if uu.size == 0:
             continue
-        ll = ll - ll.min()
-        nl = int(ll.max()) + 1
-        # the most solid voxel of each layer
-        o = np.lexsort((-sv, ll))
-        first = np.r_[True, ll[o][1:] != ll[o][:-1]]
-        pk_l, pk_u, pk_s = ll[o][first], uu[o][first], sv[o][first]
-        peak_u = np.full(nl, np.nan)
-        peak_s = np.zeros(nl)
-        peak_u[pk_l], peak_s[pk_l] = pk_u, pk_s
-        near = np.abs(uu - peak_u[ll]) <= reach
-        # background: the layer's median solidity away from its peak (0 where nothing else)
-        bg = np.zeros(nl)
-        far = ~near
-        if far.any():
-            fo = np.lexsort((sv[far], ll[far]))
-            fl, fs = ll[far][fo], sv[far][fo]
-            starts = np.searchsorted(fl, np.arange(nl))
-            ends = np.searchsorted(fl, np.arange(nl), side="right")
-            has = ends > starts
-            mid = (starts + ends - 1) // 2
-            mid2 = (starts + ends) // 2
-            bg[has] = 0.5 * (fs[np.minimum(mid[has], fs.size - 1)]
-                             + fs[np.minimum(mid2[has], fs.size - 1)])
-        stands = (peak_s > 0) & (peak_s >= p.column_prominence * bg)
-        wgt = np.where(near, np.maximum(sv - bg[ll], 0.0), 0.0)
-        sw = np.bincount(ll, weights=wgt, minlength=nl)
-        su = np.bincount(ll, weights=wgt * uu, minlength=nl)
-        good = stands & (sw > 0)
-        if np.count_nonzero(good) < p.column_min_layers:
-            continue
-        c = float(np.median(su[good] / sw[good]))
-        if abs(c - tu[t]) <= p.column_max_shift_m:
+        c = _layer_column_centre(uu, ww, ll, sv, reach, p, along=False)[0]
+        if math.isfinite(c) and abs(c - tu[t]) <= p.column_max_shift_m:
             tu[t] = c
             moved[t] = True
-    return tu, moved
+    return tu, tv, moved, columned
 
 
 def _grounded(rows, u, w, h, p: InventoryParams, messages, b):
@@ -1296,7 +1334,8 @@ def _recentre_off_lattice(tu, tv, u_all, w_all, h_all, band_lo, spacing_m,
 
 
 def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
-                       p: InventoryParams, half_width_m: float | None = None, max_end: int = 3):
+                       p: InventoryParams, half_width_m: float | None = None, max_end: int = 3,
+                       trunk_at=None):
     """Planting positions of one row that hold a tree although no trunk was found there:
     ``(crowned, still_missing)``, lists of along-row positions (metres, the block frame).
 
@@ -1311,7 +1350,11 @@ def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
     between its neighbours), kept within a quarter spacing of the planting position. Crowns
     are looked for within ``half_width_m`` of the row line (default ``crown_half_width_m``;
     less than half the row spacing, so that a longer neighbouring row's crowns are not taken
-    for trees beyond this row's end)."""
+    for trees beyond this row's end). With ``trunk_at`` given (a function of along-row
+    positions (n,) giving (n,) bool: a solid column stands there, :func:`_column_centres`), a
+    position needs one as well: a thin trunk hidden in weeds is still the solid column the
+    band missed, while touching crowns (a hedgerow's) can put a tree's crown mass over an
+    empty position."""
     hw = p.crown_half_width_m if half_width_m is None else half_width_m
     if not math.isfinite(spacing_m) or tv.size < 2:
         return [], list(miss_v)
@@ -1322,7 +1365,10 @@ def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
 
     def crowned(pos):
         pos = np.atleast_1d(np.asarray(pos, np.float64))
-        return _mass_near(crown_v, pos, spacing_m) >= p.crown_mass_fraction * ref
+        out = _mass_near(crown_v, pos, spacing_m) >= p.crown_mass_fraction * ref
+        if trunk_at is not None and out.any():
+            out[out] = trunk_at(pos[out])
+        return out
 
     miss = np.asarray(miss_v, np.float64)
     has = crowned(miss) if miss.size else np.zeros(0, bool)
@@ -1625,10 +1671,22 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         else:
             ang_b, _ = common_direction(fit_rows)
     elif solid is not None:
-        # thin trunks: each base across the row where its solid column stands, layer by layer
+        # thin trunks: each base where its solid column stands, layer by layer, along the row
+        # (off the weed that drew the band's peak) and then across it
         s_all = solid[idx]
-        keep_rows = [(ru, _column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p)[0], tv,
-                      band_lo) for ru, tu, tv, band_lo in keep_rows]
+        placed = [(ru, _column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p,
+                                       spacing_m=spacing0), band_lo)
+                  for ru, tu, tv, band_lo in keep_rows]
+        # a find with no solid column at all near it (a porous weed under the neighbours'
+        # touching crowns, in an empty planting position) is no trunk
+        n_bare = sum(int(np.count_nonzero(~c[3])) for _, c, _ in placed)
+        if n_bare:
+            messages.append(f"block {b}: {n_bare} find(s) with no solid column in the trunk's "
+                            "layers are no trees")
+        keep_rows = [(ru, c[0][c[3]], c[1][c[3]], band_lo) for ru, c, band_lo in placed]
+        keep_rows = [t for t in keep_rows if t[1].size >= p.row_min_trees]
+        if not keep_rows:
+            return None
         ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
     bearing2 = float(_fold180(bearing + math.degrees(ang_b)))
     if len(keep_rows) == 1:
@@ -1640,6 +1698,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
     # from the ring band's columns in this frame, made once for every row
     pulled = thick_trunks and solid is not None and pulses is not None and not columns
     cols_2 = _ring_columns(u_all, w_all, h_all, solid[idx], p) if pulled else None
+    # thin trunks on a map with ray sums: every tree stands on a solid column
+    thin_columns = solid is not None and not thick_trunks
+    s_2 = solid[idx] if thin_columns else None
     rows = []
     for k, (_ru, tu, tv, band_lo) in enumerate(keep_rows):
         te, tn = _unrotate(tu, tv, bearing)
@@ -1678,8 +1739,13 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         # candidate dropped): no missing tree there, a tree at its crown's centre
         reach = (min(p.crown_half_width_m, 0.45 * row_spacing) if math.isfinite(row_spacing)
                  else p.crown_half_width_m)
+        trunk_at = None
+        if thin_columns:
+            def trunk_at(pos, a_r=a_r):
+                return _column_centres(np.full(pos.size, a_r), pos, u_all, w_all, h_all, s_2,
+                                       v_m, p, spacing_m=plant_spacing)[3]
         crowned_v, miss_v = _crowned_positions(tv, miss_v, a_r, u_all, w_all, h_all, band_lo,
-                                               plant_spacing, p, reach)
+                                               plant_spacing, p, reach, trunk_at=trunk_at)
         pos_v += crowned_v
         all_v = np.array(sorted(pos_v + miss_v))
         is_miss = np.isin(all_v, np.array(miss_v)) if miss_v else np.zeros(all_v.size, bool)
@@ -1890,7 +1956,14 @@ def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: Inven
             continue
         # the branch: what floats from its lowest level up
         lowest = lev[cluster].min()
-        drop = floating & (lev >= lowest)
+        # and a column standing wholly at the branch's levels, nothing under it in the cell
+        # (the branch's end over the window's edge, past the tree's crown): no crown of the
+        # tree's own comes up to it from below
+        bottom = np.full(run.max() + 1, np.iinfo(np.int64).max)
+        np.minimum.at(bottom, run, ls)
+        hanging = np.zeros(sel.size, bool)
+        hanging[o] = bottom[run] >= lowest
+        drop = (floating | hanging) & (lev >= lowest)
         if not np.any(~drop):
             continue
         own = float(np.max(ztop[sel][~drop]))
