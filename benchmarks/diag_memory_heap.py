@@ -109,6 +109,26 @@ def main() -> None:
         orig_init(self, *x, **k)
         state.setdefault("samplers", []).append(self)
     B.TileSampler.__init__ = init
+    orig_acc_init = B._Accumulate.__init__
+
+    def acc_init(self, *x, **k):
+        orig_acc_init(self, *x, **k)
+        state["acc"] = self
+    B._Accumulate.__init__ = acc_init
+
+    def sums_mb() -> float:
+        # the map's sums as bench_memory counts them: the accumulators less the ray window,
+        # and the terrain's bins (key, count and µm sum)
+        acc = state.get("acc")
+        if acc is None:
+            return 0.0
+        held = 0
+        for a_ in acc.accs.values():
+            held += a_.memory_bytes
+            if a_.rays is not None and a_.rays._grid is not None:
+                held -= sum(x.nbytes for x in a_.rays._grid[3])
+        t = acc.terrain_acc
+        return (held + (0 if t is None else 24 * len(t._sums))) / 2**20
     peak: dict = {}
 
     def log(frame):
@@ -118,7 +138,9 @@ def main() -> None:
                "mmapped": m.hblkhd / 2**20, "arena": m.arena / 2**20,
                "main_top": m.keepcost / 2**20,
                "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-               "sampled_pts": sum(len(s._h) for s in state.get("samplers", []))}
+               "sampled_pts": sum(len(s._h) for s in state.get("samplers", [])),
+               "sums": sums_mb()}
+        row["in_use_less_sums"] = row["heap_in_use"] - row["sums"]
         row["anon_huge"] = _anon_huge_mb()
         for k, v in row.items():
             peak[k] = max(peak.get(k, 0), v)
