@@ -207,6 +207,39 @@ def c_walk():
     return require_module("orchardmap._walk").walk
 
 
+@pytest.fixture(scope="module")
+def c_walks(c_walk):
+    """Both builds of the C walk: the one the processor picks (AVX2 where it has it) and the
+    baseline build, which a machine with AVX2 would otherwise never run."""
+    from orchardmap import _walk
+
+    return c_walk, _walk.walk_baseline
+
+
+def _compare_walks(c_walks, cases):
+    """Walk every case (an argument tuple without the accumulators) with numba's walk and each
+    C build, batch after batch into accumulators of their own per grid size; after every batch
+    the counts returned and every byte of both accumulators must be numba's. Returns numba's
+    counts per case and its accumulators {2 * cells: (acc_pp, acc_hh)}."""
+    from orchardmap import rays
+
+    walks = (rays._numba_kernel(), *c_walks)
+    acc = {}
+    counts = []
+    for i, args in enumerate(cases):
+        size = 2 * int(np.prod(args[-1]))
+        got = []
+        for w in walks:
+            pp, hh = acc.setdefault((w, size), (np.zeros(size, np.float32),
+                                                np.zeros(size, np.float32)))
+            got.append((tuple(int(x) for x in w(*args, pp, hh)), pp.tobytes(), hh.tobytes()))
+        for build, g in zip(("walk", "walk_baseline"), got[1:], strict=True):
+            assert g[0] == got[0][0], (i, build)
+            assert g[1] == got[0][1] and g[2] == got[0][2], (i, build)
+        counts.append(got[0][0])
+    return counts, {size: a for (w, size), a in acc.items() if w is walks[0]}
+
+
 def _walk_cases(rng, n=4000):
     """Argument tuples of the walk (without the accumulators) for every kind of ray: clipped by
     the slab, the reach and the grid box, leaving the grid, starting outside it, ending in it,
@@ -249,95 +282,207 @@ def _walk_cases(rng, n=4000):
     return cases
 
 
-def test_c_walk_equals_the_numba_walk_to_the_bit(c_walk):
-    """The C walk against numba's compilation of ``_walk_py``: every count returned and every
-    byte of both float32 accumulators equal, batch by batch into the same accumulators."""
-    from orchardmap import rays
+def _pathological_walk_cases(rng, n=3 * 128 + 7):
+    """Argument tuples of the walk for inputs a build never gives it, named by what they hold:
+    signed zeros, coordinates past int64's range in cells, non-finite knots, knot coordinates
+    past int64's range or NaN, non-finite or negative clips, grids at ±2**50 cells, origins in
+    and out of the grid in one block."""
+    v = 0.25
+    lo, shape = np.array([-8, -9, -2], np.int64), np.array([17, 18, 14], np.int64)
+    inf, nan = np.inf, np.nan
+    base = np.array([0.3, 0.2, 1.5])
+    kb7 = base + np.cumsum(rng.normal(scale=0.08, size=(7, 3)), axis=0)
+    t7 = np.sort(rng.uniform(-0.3, 7.3, n) * 0.01)
+    hit = rng.random(n) < 0.6
 
-    numba_walk = rays._numba_kernel()
+    def ends(origin, scale=2.0):
+        return origin + rng.normal(size=(n, 3)) * scale
+
+    clip = (1.0, 1.5, 2.0, v, 30.0)
+    cases = {}
+    # -0.0: origins exactly -0.0 (one knot; the first of two at time 0, its step down), ends
+    # of -0.0, 0.0 and face coordinates per axis
+    pick = np.array([-0.0, 0.0, -v, v, 0.1, -0.3, -0.0, -0.0])
+    zero_e = pick[rng.integers(0, len(pick), (n, 3))]
+    for name, kb, t in (("-0.0 one knot", np.full((1, 3), -0.0), t7),
+                        ("-0.0 two knots", np.array([[-0.0, -0.0, -0.0], [-0.5, -0.5, -0.5]]),
+                         np.where(rng.random(n) < 0.5, 0.0, t7))):
+        cases[name] = (t, 0.0, 0.01, kb, zero_e, hit, *clip, lo, shape)
+    # |x / voxel| >= 2**62 (and about it): past floor's int64 range, on both signs
+    huge = v * np.array([2.0**62, -(2.0**62), 2.0**62 - 1024, -(2.0**62) + 1024, 2.0**63,
+                         -(2.0**63), 1.5 * 2.0**63, 1e30, -1e300, 2.0**61])
+    huge_e = ends(kb7[2])
+    ax = rng.integers(0, 3, n)
+    sel = rng.random(n) < 0.6
+    huge_e[sel, ax[sel]] = huge[rng.integers(0, len(huge), sel.sum())]
+    cases["huge ends"] = (t7, 0.0, 0.01, kb7, huge_e, hit, 1e300, 1e300, 1e300, v, inf, lo,
+                          shape)
+    huge_kb = np.repeat(kb7, 2, axis=0)[:7]
+    huge_kb[1::2, [0, 2]] = huge[[0, 5]]
+    huge_kb[4, 1] = huge[3]
+    cases["huge knots"] = (t7, 0.0, 0.01, huge_kb, ends(kb7[2]), hit, 1e300, 1e300, 1e300, v,
+                           inf, lo, shape)
+    # inf and NaN knots, between finite ones
+    bad_kb = kb7.copy()
+    bad_kb[1, 0], bad_kb[4, 1], bad_kb[5, 2], bad_kb[6] = inf, nan, -inf, [nan, inf, -inf]
+    cases["non-finite knots"] = (t7, 0.0, 0.01, bad_kb, ends(kb7[2]), hit, *clip, lo, shape)
+    # knot coordinates u = (t - k0) / kdt past int64's range (tiny kdt), about 2**62.5, NaN
+    # (kdt 0 at t = k0, NaN k0 or kdt), infinite (kdt 0) and -0.0 (infinite kdt)
+    for name, t, k0, kdt in (("u past int64", t7, 0.0, 1e-300),
+                             ("u about 2**62.5", np.abs(t7) + 0.01, 0.0, 0.01 / 2**62.5),
+                             ("u NaN, inf: kdt 0", np.where(sel, 0.02, t7), 0.02, 0.0),
+                             ("u NaN: k0 NaN", t7, nan, 0.01),
+                             ("u NaN: kdt NaN", t7, 0.0, nan),
+                             ("u -0.0: kdt inf", t7, 0.03, inf),
+                             ("u: kdt negative", t7, 0.0, -0.01)):
+        cases[name] = (t, k0, kdt, kb7, ends(kb7[2]), hit, *clip, lo, shape)
+    # the clips non-finite, negative or zero
+    for below, above, reach, lim in ((nan, 1.5, 2.0, 30.0), (1.0, nan, 2.0, 30.0),
+                                     (1.0, 1.5, nan, 30.0), (-1.0, 1.5, 2.0, 30.0),
+                                     (1.0, -1.0, 2.0, 30.0), (1.0, 1.5, -2.0, 30.0),
+                                     (inf, inf, inf, inf), (-inf, -inf, -inf, 30.0),
+                                     (1.0, 1.5, 0.0, 30.0), (0.0, 0.0, 2.0, 30.0),
+                                     (1.0, 1.5, 2.0, nan), (1.0, 1.5, 2.0, -inf),
+                                     (1.0, 1.5, 2.0, 0.0)):
+        cases[f"clips {below} {above} {reach} {lim}"] = (
+            t7, 0.0, 0.01, kb7, ends(kb7[2], 4.0), hit, below, above, reach, v, lim, lo, shape)
+    # grids at exactly +-2**50 cells (the most the C walk takes), origins inside them
+    for corner in ((2**50, 2**50, 2**50), (-(2**50), -(2**50), -(2**50)), (2**50, -(2**50), 0)):
+        far_lo = np.array(corner, np.int64)
+        kb = (far_lo + shape / 2) * v + rng.normal(scale=0.08, size=(7, 3))
+        cases[f"lo {corner}"] = (t7, 0.0, 0.01, kb, ends(kb[2]), hit, 3.0, 3.5, 10.0, v, inf,
+                                 far_lo, shape)
+    # one knot a ray: origins in and out of the grid (past it on one axis) mixed in each block
+    org = ends(base, 1.0)
+    out = rng.random(n) < 0.5
+    org[out, ax[out]] += np.where(rng.random(out.sum()) < 0.5, -6.0, 6.0)
+    cases["origins in and out"] = (np.arange(n, dtype=np.float64), 0.0, 1.0, org,
+                                   org + rng.normal(size=(n, 3)) * 2.0, hit, 3.0, 3.5, 10.0, v,
+                                   30.0, lo, shape)
+    return cases
+
+
+def test_c_walk_equals_the_numba_walk_to_the_bit(c_walks):
+    """Both C builds against numba's compilation of ``_walk_py``: every count returned and
+    every byte of both float32 accumulators equal, batch by batch into the same accumulators."""
     cases = _walk_cases(np.random.default_rng(11))
-    shape = cases[0][-1]
-    acc = {w: (np.zeros(2 * int(np.prod(shape)), np.float32),
-               np.zeros(2 * int(np.prod(shape)), np.float32)) for w in (c_walk, numba_walk)}
-    totals = np.zeros(4, np.int64)
-    for args in cases:
-        got = {w: tuple(int(x) for x in w(*args, *acc[w])) for w in acc}
-        assert got[c_walk] == got[numba_walk]
-        totals += got[c_walk]
-        assert acc[c_walk][0].tobytes() == acc[numba_walk][0].tobytes()
-        assert acc[c_walk][1].tobytes() == acc[numba_walk][1].tobytes()
-    steps, cut, skipped, hits = totals.tolist()
+    counts, acc = _compare_walks(c_walks, cases)
+    steps, cut, skipped, hits = np.sum(counts, axis=0).tolist()
     assert skipped == 30 * len(cases) and cut > 5000 and hits > 10000 and steps > 100_000
-    pp, hh = acc[c_walk]
+    pp, hh = acc[2 * int(np.prod(cases[0][-1]))]
     assert np.count_nonzero(hh[0::2]) > 1000 and hh[0::2].sum() <= pp[0::2].sum()
 
 
-def test_c_walk_in_blocks_equals_the_numba_walk_to_the_bit(c_walk):
+def test_c_walk_equals_the_numba_walk_on_pathological_input(c_walks):
+    """Both C builds against numba's walk on what no build gives the walk (signed zeros,
+    coordinates past int64's range in cells, non-finite knots and clips, NaN or huge knot
+    coordinates, grids at ±2**50 cells, origins in and out of the grid in one block): every
+    count and accumulator byte equal, and each kind of case reaching the code it is for."""
+    cases = _pathological_walk_cases(np.random.default_rng(3))
+    counts = dict(zip(cases, _compare_walks(c_walks, list(cases.values()))[0], strict=True))
+    n = len(cases["-0.0 one knot"][0])
+    for name in ("-0.0 one knot", "-0.0 two knots", "huge ends", "lo (1125899906842624, "
+                 "1125899906842624, 1125899906842624)", "origins in and out", "clips inf inf "
+                 "inf inf", "clips 1.0 1.5 nan 30.0", "clips nan 1.5 2.0 30.0"):
+        assert counts[name][0] > n, name  # walked
+    assert counts["huge ends"][1] > n // 2  # the huge ends cut at the grid box
+    for name in ("u past int64", "u NaN: k0 NaN", "u NaN: kdt NaN", "clips 1.0 1.5 2.0 nan",
+                 "clips 1.0 1.5 2.0 -inf", "clips 1.0 1.5 2.0 0.0"):
+        assert counts[name][0] == 0, name  # nothing walked
+    for name in ("clips 1.0 1.5 2.0 nan", "clips 1.0 1.5 2.0 -inf", "clips 1.0 1.5 2.0 0.0"):
+        assert counts[name][2] == n, name  # every ray skipped
+    # cut at the grid box, then not walked: their origins are outside every grid
+    assert counts["huge knots"][0] == 0 and counts["huge knots"][1] > 0
+    assert 0 < counts["non-finite knots"][0] and counts["origins in and out"][2] == 0
+
+
+def test_c_walk_in_blocks_equals_the_numba_walk_to_the_bit(c_walks):
     """The C walk sets rays up a block at a time: batches of every length around the block
-    (none, one, a block less one, a block, a block and one, more blocks and a part), a block
-    whose rays are all skipped, one whose rays are all walked, and batches whose grid holds no
-    origin (nothing walked, every ray counted): every count and accumulator byte equal to
-    numba's walk."""
+    (none, one, a block less one, a block, a block and one, more blocks and a part), with and
+    without bad rays at a block's edges and at the batch's last ray, a block whose rays are
+    all skipped, one whose rays are all walked, and batches whose grid holds no origin
+    (nothing walked, every ray counted): every count and accumulator byte of both builds equal
+    to numba's walk."""
     from conftest import require_module
 
     from orchardmap import rays
 
     block = require_module("orchardmap._walk").BLOCK
-    numba_walk = rays._numba_kernel()
     rng = np.random.default_rng(5)
     cases = []
     for k, args in enumerate(_walk_cases(rng, 3 * block + 5)):
         t, k0, kdt, kb, e, hit, *rest, lo, shape = args
         lengths = (0, 1, block - 1, block, block + 1, 3 * block + 5)
         n = lengths[k] if k < 6 else lengths[-1] if k < 8 else lengths[k - 7]
+        t, e = t[:n].copy(), np.array(e[:n])
+        if k == 5 or k >= 8:  # bad rays at the edges of the blocks and last in the batch
+            at = [i for i in (block - 1, block, 2 * block - 1, n - 1) if i < n]
+            for kind, i in enumerate(at, start=k):
+                if kind % 3 == 0:
+                    e[i, kind % 2] = np.nan
+                elif kind % 3 == 1:
+                    t[i] = np.inf if kind % 2 else np.nan
+                else:
+                    e[i, 2] = 40.0  # past lim_m
         if k == 6:  # the second block all skipped, the third all walked (ends near origins)
-            t, e = t.copy(), np.array(e)
             e[block:2 * block, 1] = np.nan
             t[2 * block:3 * block] = np.linspace(kdt, 2 * kdt, block)
             e[2 * block:3 * block] = kb[1] + rng.normal(scale=0.3, size=(block, 3))
         if k == 7:  # the grid far from every origin
             lo = lo + np.array([100, 0, 0])
-        cases.append((t[:n], k0, kdt, kb, e[:n], hit[:n], *rest, lo, shape))
-    shape = cases[0][-1]
-    acc = {w: (np.zeros(2 * int(np.prod(shape)), np.float32),
-               np.zeros(2 * int(np.prod(shape)), np.float32)) for w in (c_walk, numba_walk)}
-    walked = []
-    for args in cases:
-        got = {w: tuple(int(x) for x in w(*args, *acc[w])) for w in acc}
-        assert got[c_walk] == got[numba_walk]
-        assert acc[c_walk][0].tobytes() == acc[numba_walk][0].tobytes()
-        assert acc[c_walk][1].tobytes() == acc[numba_walk][1].tobytes()
-        walked.append(got[c_walk])
+        cases.append((t, k0, kdt, kb, e, hit[:n], *rest, lo, shape))
+    walked, _ = _compare_walks(c_walks, cases)
     assert walked[0] == (0, 0, 0, 0) and walked[6][2] >= block and walked[6][0] > 4 * block
     assert walked[7][0] == 0 and walked[7][1] > 0 and walked[7][3] > 0
     assert walked[5][0] > 10 * block and sum(w[0] for w in walked[8:]) > block
+    # the bad rays, those placed at the blocks' edges included, skipped and counted
+    lim_m = cases[0][10]
+    assert [w[2] for w in walked] == [
+        int(np.count_nonzero(~(np.all(np.abs(c[4]) < lim_m, axis=1) & np.isfinite(c[0]))))
+        for c in cases]
+    assert walked[8][2] == 1 and walked[11][2] >= 2 and walked[5][2] >= 4
+    # of case 6, the second block skipped whole, and each ray of the third walked (a ray is
+    # walked when it takes a voxel step: one ray at a time)
+    t, k0, kdt, kb, e, hit, *rest, lo, shape = cases[6]
+    numba_walk = rays._numba_kernel()
+    acc = np.zeros(2 * int(np.prod(shape)), np.float32)
+    part = slice(block, 2 * block)
+    assert numba_walk(t[part], k0, kdt, kb, e[part], hit[part], *rest, lo, shape, acc,
+                      acc.copy())[2] == block
+    for i in range(2 * block, 3 * block):
+        assert numba_walk(t[i:i + 1], k0, kdt, kb, e[i:i + 1], hit[i:i + 1], *rest, lo, shape,
+                          acc, acc.copy())[0] > 0, i
 
 
-def test_c_walk_refuses_arrays_it_cannot_read(c_walk):
+def test_c_walk_refuses_arrays_it_cannot_read(c_walks):
     t, k0, kdt, kb, e, hit, *rest, lo, shape = _walk_cases(np.random.default_rng(0), 50)[1]
     pp = np.zeros(2 * int(np.prod(shape)), np.float32)
     hh = np.zeros_like(pp)
-    assert c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, pp, hh)[0] > 0
-    with pytest.raises(TypeError, match="acc_pp"):
-        c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, pp.astype(np.float64), hh)
-    with pytest.raises(TypeError, match="end"):
-        c_walk(t, k0, kdt, kb, e[:, :2], hit, *rest, lo, shape, pp, hh)
-    with pytest.raises(TypeError, match="kb"):
-        c_walk(t, k0, kdt, np.asfortranarray(kb), e, hit, *rest, lo, shape, pp, hh)
-    with pytest.raises(TypeError, match="lo"):
-        c_walk(t, k0, kdt, kb, e, hit, *rest, lo.astype(np.int32), shape, pp, hh)
-    with pytest.raises(ValueError, match="hit flags"):
-        c_walk(t, k0, kdt, kb, e, hit[:-1], *rest, lo, shape, pp, hh)
-    with pytest.raises(ValueError, match="cells"):
-        c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, pp, hh[:-1])
-    with pytest.raises(ValueError, match="knots"):
-        c_walk(t, k0, kdt, kb[:0], e, hit, *rest, lo, shape, pp, hh)
-    with pytest.raises(ValueError, match="lo"):
-        c_walk(t, k0, kdt, kb, e, hit, *rest, lo + 2**51, shape, pp, hh)
-    ro = pp.copy()
-    ro.flags.writeable = False
-    with pytest.raises((TypeError, ValueError, BufferError)):
-        c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, ro, hh)
+    for c_walk in c_walks:
+        assert c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, pp, hh)[0] > 0
+        with pytest.raises(TypeError, match="acc_pp"):
+            c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, pp.astype(np.float64), hh)
+        with pytest.raises(TypeError, match="end"):
+            c_walk(t, k0, kdt, kb, e[:, :2], hit, *rest, lo, shape, pp, hh)
+        with pytest.raises(TypeError, match="kb"):
+            c_walk(t, k0, kdt, np.asfortranarray(kb), e, hit, *rest, lo, shape, pp, hh)
+        with pytest.raises(TypeError, match="lo"):
+            c_walk(t, k0, kdt, kb, e, hit, *rest, lo.astype(np.int32), shape, pp, hh)
+        with pytest.raises(ValueError, match="hit flags"):
+            c_walk(t, k0, kdt, kb, e, hit[:-1], *rest, lo, shape, pp, hh)
+        with pytest.raises(ValueError, match="cells"):
+            c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, pp, hh[:-1])
+        with pytest.raises(ValueError, match="knots"):
+            c_walk(t, k0, kdt, kb[:0], e, hit, *rest, lo, shape, pp, hh)
+        for past in (2**50 + 1, -(2**50) - 1, 2**51):  # +-2**50 walks (the pathological test)
+            far_lo = lo.copy()
+            far_lo[1] = past
+            with pytest.raises(ValueError, match="lo"):
+                c_walk(t, k0, kdt, kb, e, hit, *rest, far_lo, shape, pp, hh)
+        ro = pp.copy()
+        ro.flags.writeable = False
+        with pytest.raises((TypeError, ValueError, BufferError)):
+            c_walk(t, k0, kdt, kb, e, hit, *rest, lo, shape, ro, hh)
 
 
 def test_a_build_with_rays_walks_in_c_and_imports_no_numba(c_walk, sim_small, tmp_path):

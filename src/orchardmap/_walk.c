@@ -25,9 +25,10 @@
 #include <emmintrin.h>
 #endif
 
-/* numba's ``int(math.floor(x))`` for x in [-2**63, 2**63) (the caller checks): x86-64's
- * truncating conversion of the floor. With SSE4.1 (the AVX2 build) floor() is one rounding
- * instruction; without it, a libm call per coordinate, so the floor comes from the truncation. */
+/* numba's ``int(math.floor(x))`` for |x| < 2**62 (floor_f64 calls it only there, in_range):
+ * x86-64's truncating conversion of the floor. With SSE4.1 (the AVX2 build) floor() is one
+ * rounding instruction; without it, a libm call per coordinate, so the floor comes from the
+ * truncation. */
 static inline __attribute__((always_inline)) int64_t floor_i64(double x, int sse41)
 {
     if (sse41) {
@@ -37,8 +38,9 @@ static inline __attribute__((always_inline)) int64_t floor_i64(double x, int sse
     return i - ((double)i > x);
 }
 
-/* in the range where floor_i64 holds; out of it (NaN included) numba's conversion gives
- * INT64_MIN, which puts a cell outside any grid (|lo| < 2**20) as a huge index does */
+/* |x| < 2**62, where floor_f64 takes floor_i64's value. Out of it numba's conversion gives
+ * the floor itself below 2**63 and INT64_MIN beyond it (NaN included): a cell outside every
+ * grid the walk accepts (|lo| <= 2**50, checked; shape at most 2**40 cells), as x is. */
 static inline int in_range(double x)
 {
     return x > -4611686018427387904.0 && x < 4611686018427387904.0;
@@ -481,14 +483,20 @@ static int get_view(PyObject *obj, Py_buffer *view, const char *name, char code,
 PyDoc_STRVAR(walk_doc,
 "walk(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, lim_m, lo, shape,\n"
 "     acc_pp, acc_hh) -> (steps, cut, skipped, hits)\n\n"
-"The DDA walk of orchardmap.rays._walk_py (same arguments and sums, to the bit).\n"
+"The DDA walk of orchardmap.rays._walk_py (same arguments and sums, to the bit, for the\n"
+"arguments it accepts).\n"
 "time_s (N,) float64, kb (K, 3) float64, hit (N,) bool, lo and shape (3,) int64 and\n"
 "acc_pp, acc_hh (2 * prod(shape),) float32 are contiguous; end (N, 3) float64 in any\n"
-"strides. Adds to acc_pp and acc_hh in place.");
+"strides. Adds to acc_pp and acc_hh in place.\n\n"
+"Limits _walk_py does not have: at least one knot, every axis of lo within +-2**50 cells\n"
+"and shape 1 .. 2**40 cells per axis and in all, else ValueError (numba's walk walks any\n"
+"lo and shape). RaySums never passes one: RaySums._place clamps lo and lo + shape to\n"
+"+-2**20 cells. The processor picks the build (AVX2 where it has it); walk_baseline is\n"
+"the other one.");
 
-static PyObject *walk(PyObject *self, PyObject *args)
+/* the arguments of ``walk`` read and checked, then walked by ``body`` without the GIL */
+static PyObject *walk_with(PyObject *args, void (*body)(const walk_args *, int64_t[4]))
 {
-    (void)self;
     PyObject *o_time, *o_kb, *o_end, *o_hit, *o_lo, *o_shape, *o_pp, *o_hh;
     walk_args w;
     if (!PyArg_ParseTuple(args, "OddOOOdddddOOOO:walk", &o_time, &w.k0, &w.kdt, &o_kb, &o_end,
@@ -556,7 +564,7 @@ static PyObject *walk(PyObject *self, PyObject *args)
     }
     int64_t out[4];
     Py_BEGIN_ALLOW_THREADS
-    walk_scalar(&w, out);
+    body(&w, out);
     Py_END_ALLOW_THREADS
     res = Py_BuildValue("(LLLL)", (long long)out[0], (long long)out[1], (long long)out[2],
                         (long long)out[3]);
@@ -567,8 +575,28 @@ release:
     return res;
 }
 
+static PyObject *walk(PyObject *self, PyObject *args)
+{
+    (void)self;
+    return walk_with(args, walk_scalar);
+}
+
+PyDoc_STRVAR(walk_baseline_doc,
+"walk_baseline(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, lim_m, lo,\n"
+"              shape, acc_pp, acc_hh) -> (steps, cut, skipped, hits)\n\n"
+"walk, always by its baseline build (the one a machine without AVX2 runs; walk picks the\n"
+"AVX2 build where the processor has it). The same arguments, checks and sums, to the bit;\n"
+"for tests, so that both builds are compared on any machine.");
+
+static PyObject *walk_baseline_py(PyObject *self, PyObject *args)
+{
+    (void)self;
+    return walk_with(args, walk_baseline);
+}
+
 static PyMethodDef methods[] = {
     {"walk", walk, METH_VARARGS, walk_doc},
+    {"walk_baseline", walk_baseline_py, METH_VARARGS, walk_baseline_doc},
     {NULL, NULL, 0, NULL},
 };
 

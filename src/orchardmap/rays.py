@@ -130,7 +130,10 @@ def _walk_py(time_s, k0, kdt, kb, end, hit, below_m, above_m, reach_m, voxel_m, 
     """DDA walk of rays ``org[r] → end[r]`` into the dense grid ``lo + [0, shape)``.
 
     ``orchardmap/_walk.c`` is this function in C, operation for operation: a change here is a
-    change there (tests/test_rays.py compares their sums bit for bit).
+    change there (tests/test_rays.py compares their sums bit for bit, both of its builds). It
+    refuses (ValueError) a grid this function walks: ``lo`` beyond ±2**50 cells on an axis
+    (and no knot, or ``shape`` beyond 2**40 cells); :meth:`RaySums._place` keeps ``lo`` and
+    ``lo + shape`` within ±2**20 cells, so a build never meets those limits.
 
     The origin of ray r is ``kb`` (K, 3) interpolated linearly at ``time_s[r]`` on the uniform
     knots ``k0 + kdt * [0, K)`` (the LiDAR origin of the georeferencing); end: (N, 3) float64
