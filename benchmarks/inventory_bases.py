@@ -51,11 +51,11 @@ def residuals(sim: Path, mp: Path, columns: bool = True) -> dict:
     inv.common_direction, inv._analyse_block = direction, block
     inv._refit_to_reported = refit
     if not columns:
-        # every find kept where it was found (no move, none taken for a bare weed)
-        inv._column_centres = lambda tu, tv, *a, **k: (np.array(tu, np.float64),
-                                                       np.array(tv, np.float64),
-                                                       np.zeros(len(tv), bool),
-                                                       np.ones(len(tv), bool))
+        # every find kept where it was found (no move; no column looked for, so none taken
+        # for a bare weed)
+        inv._column_centres = lambda tu, tv, *a, **k: inv.ColumnCentres(
+            np.array(tu, np.float64), np.array(tv, np.float64), np.zeros(len(tv), bool),
+            np.zeros(len(tv), bool), False)
     try:
         vmap = VoxelMap.load(mp)
         inv.find_inventory(vmap)

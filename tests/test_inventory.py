@@ -668,14 +668,15 @@ def test_block_bearing_runs_through_every_tree_it_reports():
         assert r["u_m"] == pytest.approx(float(np.mean(u[k])), abs=0.05)
 
 
-def _weedy_thin_row_map(trees, weed_side, seed=4):
-    """A voxel map with ray sums of thin trunks (radius 5 cm, 0-0.7 m) under porous crowns
-    from 0.45 m, with a dense weed clump (radius 0.12 m, 0.05-0.4 m, as many returns as the
-    trunk, centred 0.17 m across: touching it) beside the trunks where ``weed_side`` is +1
-    or -1. Each return stands for one ray ended there: a ray entering a voxel the trunk
-    passes through ends on it as often as the trunk's part in it shadows the voxel's width
-    along the row, one entering weeds a fifth, crown an eighth of the time (hits over
-    pulses)."""
+def _weedy_thin_row_map(trees, weed_side, seed=4, voxel_m=0.1):
+    """A voxel map (``voxel_m`` edges) with ray sums of thin trunks (radius 5 cm, 0-0.7 m)
+    under porous crowns from 0.45 m, with a dense weed clump (radius 0.12 m, 0.05-0.4 m, as
+    many returns as the trunk, centred 0.17 m across: touching it) beside the trunks where
+    ``weed_side`` is +1 or -1. Each return stands for one ray ended there: a ray entering a
+    voxel the trunk passes through ends on it as often as the trunk's part in it shadows the
+    voxel's width along the row, one entering weeds a fifth, crown an eighth of the time
+    (hits over pulses). A tree not ``present`` has no trunk: its crown (the neighbours'
+    meeting over its planting position) and its weed only."""
     from orchardmap.geo.frames import enu2row
     from orchardmap.voxels import COLUMNS, RAY_COLUMNS, SUM_COLUMNS
 
@@ -683,18 +684,18 @@ def _weedy_thin_row_map(trees, weed_side, seed=4):
     t = math.radians(trees["bearing_deg"])
     across = np.array([math.cos(t), -math.sin(t)])
     pts, stop = [], []
-    for e, n, h, side in zip(trees["e"], trees["n"], trees["height_m"], weed_side,
-                             strict=True):
+    for e, n, h, side, present in zip(trees["e"], trees["n"], trees["height_m"], weed_side,
+                                      trees["present"], strict=True):
         a = rng.uniform(0, 2 * np.pi, 1400)
         pts.append(np.column_stack([e + 0.05 * np.cos(a), n + 0.05 * np.sin(a),
                                     rng.uniform(0.0, 0.7, a.size)]))
         # a ray from the alley (across the row) that enters a voxel column the trunk passes
         # through ends on it with the share of the column's width along the row that the
-        # trunk's part in it shadows (map frame, 0.1 m voxels)
+        # trunk's part in it shadows (map frame, the map's voxels)
         r = 0.05 * np.sqrt(rng.uniform(0, 1, 20000))
         b = rng.uniform(0, 2 * np.pi, r.size)
         dx, dy, _ = enu2row(e + r * np.cos(b), n + r * np.sin(b), 0.0 * r, 13.0)
-        col, ci = np.unique(np.floor(np.column_stack([dx, dy]) / 0.1).astype(np.int64),
+        col, ci = np.unique(np.floor(np.column_stack([dx, dy]) / voxel_m).astype(np.int64),
                             axis=0, return_inverse=True)
         _, along = _rotate_en({"e": e + r * np.cos(b), "n": n + r * np.sin(b),
                                "row": np.ones(r.size), "bearing_deg": trees["bearing_deg"]}, 1)
@@ -702,11 +703,14 @@ def _weedy_thin_row_map(trees, weed_side, seed=4):
         hi = np.full(col.shape[0], -np.inf)
         np.minimum.at(lo, ci.ravel(), along)
         np.maximum.at(hi, ci.ravel(), along)
-        fill = np.clip((hi - lo) / 0.1, 0.05, 1.0)
+        fill = np.clip((hi - lo) / voxel_m, 0.05, 1.0)
         sx, sy, _ = enu2row(pts[-1][:, 0], pts[-1][:, 1], pts[-1][:, 2], 13.0)
-        pc = np.floor(np.column_stack([sx, sy]) / 0.1).astype(np.int64)
+        pc = np.floor(np.column_stack([sx, sy]) / voxel_m).astype(np.int64)
         hit = (pc[:, None, :] == col[None, :, :]).all(axis=2)
         stop.append(np.where(hit.any(axis=1), (hit * fill[None, :]).sum(axis=1), 0.02))
+        if not present:
+            pts.pop()
+            stop.pop()
         p = rng.normal(size=(4000, 3))
         p /= np.linalg.norm(p, axis=1)[:, None]
         p *= rng.uniform(0.5, 1.0, p.shape[0])[:, None] ** (1 / 3)
@@ -722,7 +726,7 @@ def _weedy_thin_row_map(trees, weed_side, seed=4):
             stop.append(np.full(r.size, 0.2))
     pts, stop = np.vstack(pts), np.concatenate(stop)
     pts[:, 2] += GROUND_U
-    vmap = voxel_map(pts, 13.0)
+    vmap = voxel_map(pts, 13.0, voxel_m=voxel_m)
     x, y, z = enu2row(pts[:, 0], pts[:, 1], pts[:, 2], 13.0)
     ijk = np.floor(np.column_stack([x, y, z]) / vmap.voxel_m).astype(np.int64)
     keys, inv = np.unique(ijk, axis=0, return_inverse=True)
@@ -941,7 +945,7 @@ def test_bases_from_rings_or_solid_columns_whichever_line_up_straighter(thick):
         su, sv = _ring_centres(tu + 0.03, tv, u, w, h, s, p,
                                min_fraction=p.ring_solid_min_fraction)[:2]
         ring_rows.append((5.0 * r, su, sv, 0.3))
-        col_rows.append((5.0 * r, _column_centres(su, sv, u, w, h, s, 0.1, p)[0], sv, 0.3))
+        col_rows.append((5.0 * r, _column_centres(su, sv, u, w, h, s, 0.1, p).u, sv, 0.3))
     rows, columns, rms_ring, rms_col = _straighter_bases(ring_rows, col_rows, 1.0)
     ring_off = np.concatenate([t[1] for t in ring_rows]) - trunks[:, 0]
     col_off = np.concatenate([t[1] for t in col_rows]) - trunks[:, 0]
@@ -1001,16 +1005,132 @@ def test_thin_trunk_base_moves_along_the_row_off_a_weed_to_its_solid_column(spli
     trunk_w = 2.10 if split else 2.15
     u, w, h, s = _trunk_and_weed_along(trunk_w, 2.40, split=split)
     tu, tv = np.array([0.05 + off_across_m]), np.array([2.40])
-    cu, cv, moved, columned = _column_centres(tu, tv, u, w, h, s, 0.1, p, spacing_m=1.5)
+    cu, cv, moved, columned, searched = _column_centres(tu, tv, u, w, h, s, 0.1, p,
+                                                        spacing_m=1.5)
+    assert searched
     assert cv[0] == pytest.approx(trunk_w, abs=1e-9)
     assert cu[0] == pytest.approx(0.05, abs=1e-9) and moved[0] and columned[0]
     assert tv[0] == 2.40  # the caller's array is not changed
     for kw in ({"spacing_m": 0.7}, {}):  # a 0.21 m window; no window at all
-        cu2, cv2, _, columned2 = _column_centres(tu, tv, u, w, h, s, 0.1, p, **kw)
-        assert cv2[0] == 2.40 and not columned2[0]
+        cu2, cv2, _, columned2, searched2 = _column_centres(tu, tv, u, w, h, s, 0.1, p, **kw)
+        assert cv2[0] == 2.40 and not columned2[0] and searched2 == bool(kw)
         if not off_across_m:
             assert cu2[0] == pytest.approx(0.05, abs=1e-9)
     weed = w > 2.3
-    _, cv_weed, moved_weed, col_weed = _column_centres(np.array([0.05]), tv, u[weed], w[weed],
+    _, cv_weed, moved_weed, col_weed, _ = _column_centres(np.array([0.05]), tv, u[weed], w[weed],
                                                        h[weed], s[weed], 0.1, p, spacing_m=1.5)
     assert cv_weed[0] == 2.40 and not moved_weed[0] and not col_weed[0]  # no tree there
+
+
+def _weedy_thin_block(missing=()):
+    """Three rows of twelve thin trunks (1.5 m apart) in weeds (:func:`_weedy_thin_row_map`:
+    beside the first three of each row on one side, the last three on the other, and at
+    each ``missing`` planting position, which has no trunk)."""
+    trees = block_trees(12.75, rows=3, per_row=12, spacing_m=1.5, row_spacing_m=4.5, seed=8,
+                        height_m=(2.2, 2.6), missing=missing)
+    k = np.tile(np.arange(12), 3)
+    side = np.where(k < 3, 1, np.where(k >= 9, -1, 0))
+    side[list(missing)] = 1
+    return trees, _weedy_thin_row_map(trees, side)
+
+
+def test_a_bare_weed_in_an_empty_thin_trunk_position_stays_missing():
+    """Row 2's sixth planting position is empty: a weed clump there (which the trunk band
+    finds) and the neighbours' crowns over it, but no trunk. The find has no solid column
+    and is no tree, and the crown over the gap is no tree either (it stands on no column):
+    the position is the one missing tree."""
+    trees, vmap = _weedy_thin_block(missing=(17,))
+    inv = find_inventory(vmap)
+    t, f, pres, match = _found_vs_true(inv, trees)
+    assert np.count_nonzero(f) == 35 and np.all(match >= 0)
+    gap = t["missing"]
+    assert np.count_nonzero(gap) == 1
+    d = np.hypot(t["e"][gap] - trees["e"][17], t["n"][gap] - trees["n"][17])
+    assert d[0] < 0.3, d
+    assert any("1 find(s) with no solid column" in m for m in inv.messages), inv.messages
+
+
+@pytest.mark.parametrize("how", ["no spacing", "no along window", "too few layers"])
+def test_thin_trunks_are_kept_where_no_solid_column_was_looked_for(how, monkeypatch):
+    """Where the along-row search for a thin trunk's solid column does not run (no planting
+    spacing from the candidates, a window of 0, or a trunk band of fewer voxel layers than
+    ``column_min_layers``, as on a coarse map), no find is dropped for standing on no
+    column: every tree is still found."""
+    import orchardmap.inventory as inventory
+    from orchardmap.inventory import InventoryParams
+
+    trees, vmap = _weedy_thin_block()
+    p = InventoryParams()
+    if how == "no spacing":
+        monkeypatch.setattr(inventory, "_planting_spacing", lambda *a, **k: math.nan)
+    elif how == "no along window":
+        p = InventoryParams(column_search_along_m=0.0)
+    else:
+        p = InventoryParams(column_min_layers=10)  # the band holds 9.5 layers of 0.1 m
+    inv = find_inventory(vmap, p)
+    t, f, pres, match = _found_vs_true(inv, trees)
+    assert np.count_nonzero(f) == 36 and np.all(match >= 0)
+    assert not any("no solid column" in m for m in inv.messages), inv.messages
+
+
+def test_column_search_window_and_coarse_voxels():
+    from orchardmap.inventory import InventoryParams, _column_centres, _column_search_m
+
+    p = InventoryParams()
+    assert _column_search_m(1.5, 0.1, p) == pytest.approx(0.4)
+    assert _column_search_m(1.0, 0.25, p) == pytest.approx(0.3)  # 3.8 layers of 0.25 m
+    for spacing_m, v_m in ((1.5, 0.35), (1.5, 0.5), (math.nan, 0.1), (None, 0.1)):
+        assert _column_search_m(spacing_m, v_m, p) == 0.0
+    u, w, h, s = _trunk_and_weed_along(2.15, 2.40)
+    c = _column_centres(np.array([0.05]), np.array([2.40]), u, w, h, s, 0.5, p, spacing_m=1.5)
+    assert not c.searched and not c.columned[0] and c.v[0] == 2.40
+
+
+def test_finds_moved_onto_one_solid_column_are_one_tree():
+    """A trunk's find and a weed's beside it (0.55 m apart, more than the spacing's
+    ``min_spacing_fraction`` when chosen) both move to the trunk's solid column: one tree
+    stays there. A row left with fewer than ``row_min_trees`` trunks so is no row, and says
+    so."""
+    from orchardmap.inventory import InventoryParams, _column_centres, _on_solid_columns
+
+    p = InventoryParams()
+    u, w, h, s = _trunk_and_weed_along(2.15, 2.40)
+    u2, w2, h2, s2 = _trunk_and_weed_along(3.65, 10.0)  # a second trunk; its weed far off
+    u, w, h, s = np.r_[u, u2], np.r_[w, w2], np.r_[h, h2], np.r_[s, s2]
+    finds = [np.array([1.85, 2.40, 3.65]), np.array([1.85, 2.40])]
+    placed = [(0.05, _column_centres(np.full(v.size, 0.05), v, u, w, h, s, 0.1, p,
+                                     spacing_m=1.5), 0.3) for v in finds]
+    assert placed[0][1].v.tolist() == [2.15, 2.15, 3.65]  # both moved onto one column
+    messages: list[str] = []
+    rows = _on_solid_columns(placed, 1.5, p, messages, 0)
+    assert len(rows) == 1
+    assert rows[0][2].tolist() == [2.15, 3.65]
+    np.testing.assert_allclose(rows[0][1], [0.05, 0.05], atol=1e-9)
+    assert messages == [
+        "block 0: 2 find(s) moved onto a solid column another find stands on are no second "
+        "tree",
+        "block 0: 1 row(s) left with fewer than 2 trunks on solid columns are no rows"]
+    # not searched (a coarse map): every find kept where it was placed
+    coarse = [(0.05, _column_centres(np.full(v.size, 0.05), v, u, w, h, s, 0.5, p,
+                                     spacing_m=1.5), 0.3) for v in finds]
+    messages = []
+    rows = _on_solid_columns(coarse, 1.5, p, messages, 0)
+    assert [r[2].tolist() for r in rows] == [f.tolist() for f in finds] and messages == []
+
+
+def test_a_crowned_position_is_asked_for_its_column_on_the_rows_line():
+    """A row standing 6 degrees off the block frame's direction: its trunks' solid columns
+    are 0.1 m further across per metre along. The column under a planting position is looked
+    for on the row's line there, where a tree found there is placed, not at the row's mean
+    across place (0.45 m off it at the row's ends)."""
+    from orchardmap.inventory import InventoryParams, _solid_column_on_line
+
+    p = InventoryParams()
+    pos = np.arange(0.0, 10.0, 1.5)
+    vox = [_trunk_and_weed_along(v, 50.0) for v in pos]
+    u = np.concatenate([x[0] + 0.1 * v for x, v in zip(vox, pos, strict=True)])
+    w, h, s = (np.concatenate([x[k] for x in vox]) for k in (1, 2, 3))
+    a_r, cv = 0.05 + 0.1 * float(np.mean(pos)), float(np.mean(pos))
+    trunk_at = _solid_column_on_line(a_r, cv, math.atan(0.1), u, w, h, s, 0.1, p, 1.5)
+    assert trunk_at(pos).all()
+    assert not trunk_at(pos + 0.75).any()  # half-way between the trunks: no column

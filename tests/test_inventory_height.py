@@ -6,6 +6,7 @@ on a short tree's apex."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from orchardmap.inventory import (
     InventoryParams,
@@ -169,3 +170,23 @@ def test_a_branch_column_with_nothing_under_it_is_part_of_the_branch():
     out = _tops_without_branches(np.ones(w2.size, np.int64), tree_v, u2, w2, z2, V, top,
                                  np.zeros(3, bool), p)
     assert out[1] == 3.6
+
+
+@pytest.mark.parametrize("leader_top_lev", [33, 34, 35])
+def test_a_leader_leaning_away_from_the_taller_neighbour_is_the_trees_own_top(leader_top_lev):
+    # the taller right neighbour's branch over the short tree's apex, as above, and the
+    # tree's own leader leaning out to the left (away from that neighbour): in the window its
+    # top stands alone from the branch's lowest level up, nothing under it in the cell, on
+    # the far side of the trunk from the branch. It is the tree's top, not the branch's end;
+    # nor does it make the branch, which rests on the apex, any less touching there
+    p = InventoryParams()
+    u, w, z = _spindle_with_branch_on_its_apex()
+    lev = np.arange(33, leader_top_lev + 1)
+    u = np.r_[u, np.full(lev.size, 0.5 * V)]
+    w = np.r_[w, np.full(lev.size, -3.5 * V)]
+    z = np.r_[z, lev * V]
+    tree_v = np.array([-1.0, 0.0, 1.0])
+    top = np.array([3.3, 3.6, 3.7])
+    out = _tops_without_branches(np.ones(w.size, np.int64), tree_v, u, w, z, V, top,
+                                 np.zeros(3, bool), p)
+    assert out[1] == pytest.approx(leader_top_lev * V, abs=1e-9)  # was 3.2 m, the apex

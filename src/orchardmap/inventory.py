@@ -40,6 +40,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -778,7 +779,35 @@ def _layer_column_centre(uu, ww, ll, sv, reach_m, p: InventoryParams,
     return float(np.median(su[good] / sw[good])), float(np.median(sx[good] / sw[good]))
 
 
-def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: float | None = None):
+class ColumnCentres(NamedTuple):
+    """Thin trunks at their solid columns (:func:`_column_centres`): ``u``, ``v`` (n,)
+    (metres, the block frame), which ``moved`` (n,) bool, which stand on a solid column in
+    their along-row window (``columned``, (n,) bool) and whether that window was searched at
+    all (``searched``: a planting spacing given, a window longer than 0, and a trunk band
+    holding ``column_min_layers`` voxel layers); where it was not, ``columned`` is all False
+    and says nothing of the finds."""
+
+    u: np.ndarray
+    v: np.ndarray
+    moved: np.ndarray
+    columned: np.ndarray
+    searched: bool
+
+
+def _column_search_m(spacing_m: float | None, v_m: float, p: InventoryParams) -> float:
+    """Half the along-row window (metres) a thin trunk's solid column is looked for in: 0
+    (no search) without a finite planting spacing, or where the trunk's layers
+    (``column_band_m``) are fewer than ``column_min_layers`` voxels (a coarse map: no find
+    could count as a column there)."""
+    lo_h, hi_h = p.column_band_m
+    if spacing_m is None or not math.isfinite(spacing_m) \
+            or (hi_h - lo_h) / v_m < p.column_min_layers:
+        return 0.0
+    return max(min(p.column_search_along_m, p.column_search_fraction * spacing_m), 0.0)
+
+
+def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams,
+                    spacing_m: float | None = None) -> ColumnCentres:
     """Each thin trunk ``(tu, tv)`` (metres, the block frame) moved to where its solid column
     stands: a trunk is one column of voxels that stop most of the rays entering them
     (solidity ``s``, hits over pulses, :func:`_solidity`) through every layer from the ground
@@ -793,15 +822,15 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: floa
     thin trunk (wider, so more voxels in the band) draws off it along the row as well as
     across; the window stays short of the neighbouring trunks a spacing away. Then, from the
     voxels within ``column_half_along_m`` along and ``column_half_across_m`` across it,
-    across the row, where the median is within ``column_max_shift_m``. Returns ``tu`` (n,),
-    ``tv`` (n,), which trees moved (n,) bool and, with ``spacing_m``, which stand on a solid
-    column in their window (n,) bool (all False without it)."""
+    across the row, where the median is within ``column_max_shift_m``. The along step runs
+    only where :func:`_column_search_m` gives a window (``searched``)."""
     tu = np.array(tu, np.float64)
     tv = np.array(tv, np.float64)
     moved = np.zeros(tv.size, bool)
     columned = np.zeros(tv.size, bool)
+    along_m = _column_search_m(spacing_m, v_m, p)
     if tv.size == 0:
-        return tu, tv, moved, columned
+        return ColumnCentres(tu, tv, moved, columned, along_m > 0)
     lo_h, hi_h = p.column_band_m
     m = (h >= lo_h) & (h < hi_h) & (s > 0)
     m &= (u >= tu.min() - 1.0) & (u <= tu.max() + 1.0)
@@ -809,8 +838,6 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: floa
     ws, us, ss = w[m][order], u[m][order], s[m][order]
     ls = np.floor(h[m][order] / v_m).astype(np.int64)
     reach = v_m * 1.05
-    along_m = (min(p.column_search_along_m, p.column_search_fraction * spacing_m)
-               if spacing_m is not None and math.isfinite(spacing_m) else 0.0)
 
     def window(t, half_along_m):
         a, b = np.searchsorted(ws, [tv[t] - half_along_m, tv[t] + half_along_m])
@@ -834,7 +861,40 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: floa
         if math.isfinite(c) and abs(c - tu[t]) <= p.column_max_shift_m:
             tu[t] = c
             moved[t] = True
-    return tu, tv, moved, columned
+    return ColumnCentres(tu, tv, moved, columned, along_m > 0)
+
+
+def _on_solid_columns(placed, spacing_m, p: InventoryParams, messages, b):
+    """Rows ``(ru, tu, tv, band_lo)`` of thin trunks from ``placed``, rows ``(ru,
+    ColumnCentres, band_lo)``: where the along-row window was searched, a find with no solid
+    column at all near it (a porous weed under the neighbours' touching crowns, in an empty
+    planting position) is no trunk, and of finds moved onto one column (a weed and its
+    trunk's own find) one stays: the kept are ``min_spacing_fraction`` spacings apart. Rows
+    left with fewer than ``row_min_trees`` trunks are no rows. Where no window was searched
+    (no planting spacing, a coarse map) every find is kept where it was placed."""
+    out, n_bare, n_twin, n_rows = [], 0, 0, 0
+    for ru, c, band_lo in placed:
+        if not c.searched:
+            out.append((ru, c.u, c.v, band_lo))
+            continue
+        n_bare += int(np.count_nonzero(~c.columned))
+        k = np.flatnonzero(c.columned)
+        k = k[_best_apart(c.v[k], np.ones(k.size), p.min_spacing_fraction * spacing_m)]
+        n_twin += int(np.count_nonzero(c.columned)) - k.size
+        if k.size < p.row_min_trees:
+            n_rows += 1
+            continue
+        out.append((ru, c.u[k], c.v[k], band_lo))
+    if n_bare:
+        messages.append(f"block {b}: {n_bare} find(s) with no solid column in the trunk's "
+                        "layers are no trees")
+    if n_twin:
+        messages.append(f"block {b}: {n_twin} find(s) moved onto a solid column another find "
+                        "stands on are no second tree")
+    if n_rows:
+        messages.append(f"block {b}: {n_rows} row(s) left with fewer than {p.row_min_trees} "
+                        "trunks on solid columns are no rows")
+    return out
 
 
 def _grounded(rows, u, w, h, p: InventoryParams, messages, b):
@@ -1392,6 +1452,19 @@ def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
     return out, list(miss[~has])
 
 
+def _solid_column_on_line(a_r, cv, ang, u, w, h, s, v_m, p: InventoryParams, spacing_m):
+    """The ``trunk_at`` of :func:`_crowned_positions` for a row of thin trunks: a function of
+    along-row positions ``pos`` (n,) giving (n,) bool, a solid column stands there
+    (:func:`_column_centres`) on the row's line, across at ``a_r + (pos - cv) * tan(ang)``
+    (the row's mean across ``a_r`` at ``cv`` along, its direction ``ang`` radians off the
+    block frame's), where a tree found there is placed."""
+    def trunk_at(pos):
+        pos = np.asarray(pos, np.float64)
+        on_line = a_r + (pos - cv) * math.tan(ang)
+        return _column_centres(on_line, pos, u, w, h, s, v_m, p, spacing_m=spacing_m).columned
+    return trunk_at
+
+
 def _crown_centres(tu, tv, u_all, w_all, h_all, from_h_m, half_width_m, spacing_m):
     """Each tree's crown centre ``(u, v)`` (metres, the block frame): the middle of its crown
     voxels' extent (2nd to 98th percentile) across and along the row, in the cell half-way to
@@ -1650,7 +1723,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         # thick one's, whose centre those draw off the trunk, and its solid column is the
         # trunk; round a thick trunk the solid column is the ring's most solid face. The
         # bases of the two that line up along straighter rows are taken
-        col_rows = [(ru, _column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p)[0], tv,
+        col_rows = [(ru, _column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p).u, tv,
                      band_lo) for ru, tu, tv, band_lo in keep_rows]
         keep_rows, columns, sc_ring, sc_col = _straighter_bases(keep_rows, col_rows, spacing0,
                                                                 out)
@@ -1677,14 +1750,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         placed = [(ru, _column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p,
                                        spacing_m=spacing0), band_lo)
                   for ru, tu, tv, band_lo in keep_rows]
-        # a find with no solid column at all near it (a porous weed under the neighbours'
-        # touching crowns, in an empty planting position) is no trunk
-        n_bare = sum(int(np.count_nonzero(~c[3])) for _, c, _ in placed)
-        if n_bare:
-            messages.append(f"block {b}: {n_bare} find(s) with no solid column in the trunk's "
-                            "layers are no trees")
-        keep_rows = [(ru, c[0][c[3]], c[1][c[3]], band_lo) for ru, c, band_lo in placed]
-        keep_rows = [t for t in keep_rows if t[1].size >= p.row_min_trees]
+        keep_rows = _on_solid_columns(placed, spacing0, p, messages, b)
         if not keep_rows:
             return None
         ang_b, _ = common_direction([_on_lattice(t[1], t[2], spacing0) for t in keep_rows])
@@ -1740,10 +1806,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         reach = (min(p.crown_half_width_m, 0.45 * row_spacing) if math.isfinite(row_spacing)
                  else p.crown_half_width_m)
         trunk_at = None
-        if thin_columns:
-            def trunk_at(pos, a_r=a_r):
-                return _column_centres(np.full(pos.size, a_r), pos, u_all, w_all, h_all, s_2,
-                                       v_m, p, spacing_m=plant_spacing)[3]
+        if thin_columns and _column_search_m(plant_spacing, v_m, p) > 0:
+            trunk_at = _solid_column_on_line(a_r, cv, ang, u_all, w_all, h_all, s_2, v_m, p,
+                                             plant_spacing)
         crowned_v, miss_v = _crowned_positions(tv, miss_v, a_r, u_all, w_all, h_all, band_lo,
                                                plant_spacing, p, reach, trunk_at=trunk_at)
         pos_v += crowned_v
@@ -1956,19 +2021,38 @@ def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: Inven
             continue
         # the branch: what floats from its lowest level up
         lowest = lev[cluster].min()
-        # and a column standing wholly at the branch's levels, nothing under it in the cell
-        # (the branch's end over the window's edge, past the tree's crown): no crown of the
-        # tree's own comes up to it from below
+        # and a column standing wholly at the branch's levels, nothing under it in the cell,
+        # on the branch's side of the tree next to the floating part or out past the tree's
+        # own crown at those levels (the branch's end over the window's edge): no crown of
+        # the tree's own comes up to it from below. One on the far side is the tree's own
+        # (a leader leaning away from the neighbour)
         bottom = np.full(run.max() + 1, np.iinfo(np.int64).max)
         np.minimum.at(bottom, run, ls)
         hanging = np.zeros(sel.size, bool)
         hanging[o] = bottom[run] >= lowest
+        out_w = (w[sel] - float(tree_v[c])) * (1.0 if offset > 0 else -1.0)
+        hanging &= out_w > 0
+        if hanging.any():
+            ci = np.floor(u[sel] / v_m).astype(np.int64)
+            cj = np.floor(w[sel] / v_m).astype(np.int64)
+            fl = floating & (lev >= lowest)
+            d = np.arange(-1, 2)
+            around = ((ci[fl][:, None, None] + d[None, :, None]) * 1_000_003
+                      + cj[fl][:, None, None] + d[None, None, :])
+            next_to = np.isin(ci * 1_000_003 + cj, around.ravel())
+            own_there = ~floating & ~hanging & (lev >= lowest) & (out_w > 0)
+            beyond = out_w > float(np.max(out_w[own_there], initial=0.0))
+            hanging &= next_to | beyond
         drop = (floating | hanging) & (lev >= lowest)
         if not np.any(~drop):
             continue
         own = float(np.max(ztop[sel][~drop]))
         at = lev >= lowest
-        touching = round(own / v_m) >= lowest and np.mean(~drop[at]) < p.branch_touch_fraction
+        # the share that touches is of the voxels under the branch (the along-row reach of
+        # its floating part), not of the tree's own crown elsewhere at those levels
+        cw = w[sel][cluster]
+        under = at & (w[sel] >= cw.min() - v_m) & (w[sel] <= cw.max() + v_m)
+        touching = round(own / v_m) >= lowest and np.mean(~drop[under]) < p.branch_touch_fraction
         # a branch resting on the apex lies over it, one going on past the window's end is cut
         # there: the part of either in the window is centred nearer the trunk than that of
         # one floating beside the apex
