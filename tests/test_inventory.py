@@ -99,6 +99,15 @@ def test_single_row_and_bare_field():
     assert len(inv.trees["tree_id"]) == 0
 
 
+def test_a_coarse_map_says_trunks_need_fine_voxels():
+    pts = points_of(block_trees(12.75, rows=2))
+    fine = find_inventory(voxel_map(pts, 13.0, voxel_m=0.1))
+    coarse = find_inventory(voxel_map(pts, 13.0, voxel_m=0.25))
+    assert not any("need voxels of" in m for m in fine.messages)
+    assert any("voxels are 0.25 m" in m and "need voxels of 0.15 m or finer" in m
+               and "--voxel 0.1" in m for m in coarse.messages)
+
+
 def test_match_trees_one_to_one():
     true = np.array([[0.0, 0.0], [1.5, 0.0], [3.0, 0.0]])
     found = np.array([[0.1, 0.0], [0.2, 0.0], [3.05, 0.0], [9.0, 0.0]])

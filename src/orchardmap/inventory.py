@@ -52,6 +52,10 @@ __all__ = ["InventoryParams", "Inventory", "Block", "common_direction", "find_in
 log = logging.getLogger(__name__)
 
 
+#: voxels coarser than this (m) do not show trunks one by one (find_inventory says so)
+COARSE_FOR_TRUNKS_M = 0.15
+
+
 @dataclass
 class InventoryParams:
     """Tunables of :func:`find_inventory` (metres, degrees)."""
@@ -319,6 +323,12 @@ def find_inventory(vmap, params: InventoryParams | None = None, ground_fn=None,
     density = _plant_area_density(vmap, xr, yr, z_mid)
     solid = _solidity(vmap)
     messages: list[str] = []
+    if v > COARSE_FOR_TRUNKS_M:
+        # trunks 5-15 cm thick are one voxel column at 0.1 m; at 0.25 m and coarser a trunk
+        # and the weeds and skirt around it fall in the same voxels, and rows may not be found
+        messages.append(f"this map's voxels are {v:g} m: trees are found by their trunks, which "
+                        f"need voxels of {COARSE_FOR_TRUNKS_M:g} m or finer; build a 0.1 m map "
+                        "for the inventory (orchardmap build ... --voxel 0.1)")
     blocks: list[Block] = []
     trees: list[dict] = []
     rows_out: list[dict] = []

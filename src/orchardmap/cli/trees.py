@@ -15,7 +15,7 @@ Examples:
 
   orchardmap trees map_0.10.parquet -o trees.gpkg --csv trees.csv --json
 
-Trees are found by their trunks (the thinnest height band of each row), rows as lines through the trunks, empty planting positions as missing trees. Per tree: tree_id, row, block, lat, lon, x, y (trunk base; x, y in the map's row frame), height_m above the ground, crown_width_m (across the row), crown_length_m (along it), volume_m3, plant_area_m2 (maps with ray counts), missing, small (below 60 % of its row's median height). trees.gpkg holds the layers trees, rows (fitted lines with bearing, tree count, gaps) and gaps. A 0.1 m map finds trunks best. A map with several blocks at different bearings is handled block by block.
+Trees are found by their trunks (the thinnest height band of each row), rows as lines through the trunks, empty planting positions as missing trees. Per tree: tree_id, row, block, lat, lon, x, y (trunk base; x, y in the map's row frame), height_m above the ground, crown_width_m (across the row), crown_length_m (along it), volume_m3, plant_area_m2 (maps with ray counts), missing, small (below 60 % of its row's median height). trees.gpkg holds the layers trees, rows (fitted lines with bearing, tree count, gaps) and gaps. Trunks need a 0.1 m map (on a map of voxels coarser than 0.15 m the command says so, and rows may not be found). A map with several blocks at different bearings is handled block by block.
 """  # noqa: E501
 
 
