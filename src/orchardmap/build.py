@@ -1425,6 +1425,9 @@ def accumulate_drive(
     scan = open_scan(scan_path, nmea_path=nmea_path, sensor=cfg.decode.sensor, **dec_opts)
     track = scan.read_track() if gnss_track is None else gnss_track
     traj0 = make_trajectory(track, cfg)
+    # parsing the whole drive's NMEA leaves freed temporaries in proportion to its length
+    # (17 MB at the peak on a 22-minute drive): their pages go back before the frames come
+    release_free_memory()
     if pose_offsets is not None:
         traj0 = pose_offsets.apply(traj0)
     # GNSS − host clock, from NMEA sentences captured with host times

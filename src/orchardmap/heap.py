@@ -4,10 +4,12 @@ A build's frames make and free many temporaries of 1–6 MB (decoded firings, ge
 points, the ray window's flushes). glibc's allocator keeps what is freed inside its heaps for
 the next request: on the paper drive 50–70 MB of free heap stay resident while driving.
 ``malloc_trim(0)`` returns the free pages of every heap (``MADV_DONTNEED``; the chunks stay
-the allocator's, and a later use maps zeroed pages again). The build calls it once, when the
-frame loop is over: the self-checks' and the terrain's temporaries then come on top of what
-is live, not on top of the kept free heap as well (that sum set the peak of a long drive,
-and it grew with the map). Calling it between frames does not lower the peak (the frames use
+the allocator's, and a later use maps zeroed pages again). The build calls it twice: once
+when the drive's NMEA track is read (parsing it frees temporaries in proportion to the drive's
+length, which the frames would otherwise work among), and once when the frame loop is over:
+the self-checks' and the terrain's temporaries then come on top of what is live, not on top
+of the kept free heap as well (that sum set the peak of a long drive, and it grew with the
+map). Calling it between frames does not lower the peak (the frames use
 the free heap again within a few seconds) and costs page faults (2.3× as many every 300
 frames).
 
