@@ -25,20 +25,7 @@
 #include <emmintrin.h>
 #endif
 
-/* numba's ``int(math.floor(x))`` for |x| < 2**62 (floor_f64 calls it only there, in_range):
- * x86-64's truncating conversion of the floor. With SSE4.1 (the AVX2 build) floor() is one
- * rounding instruction; without it, a libm call per coordinate, so the floor comes from the
- * truncation. */
-static inline __attribute__((always_inline)) int64_t floor_i64(double x, int sse41)
-{
-    if (sse41) {
-        return (int64_t)floor(x);
-    }
-    const int64_t i = (int64_t)x;
-    return i - ((double)i > x);
-}
-
-/* |x| < 2**62, where floor_f64 takes floor_i64's value. Out of it numba's conversion gives
+/* |x| < 2**62, where floor_f64 takes the truncation's floor. Out of it numba's conversion gives
  * the floor itself below 2**63 and INT64_MIN beyond it (NaN included): a cell outside every
  * grid the walk accepts (|lo| <= 2**50, checked; shape at most 2**40 cells), as x is. */
 static inline int in_range(double x)
@@ -135,13 +122,19 @@ typedef struct {
 
 /* floor(x) as a double that is numba's ``int(math.floor(x))`` converted back, for x in the
  * range where that conversion holds (|x| < 2**62; -0.0 becomes 0.0, as through the integer);
- * out of it (NaN included) a value outside every grid's cells, as INT64_MIN is */
+ * out of it (NaN included) a value outside every grid's cells, as INT64_MIN is. With SSE4.1
+ * (the AVX2 build) floor() is one rounding instruction; without it, a libm call per
+ * coordinate, so the floor comes from x86-64's truncating conversion instead. */
 static inline __attribute__((always_inline)) double floor_f64(double x, int sse41)
 {
     if (sse41) {
         return floor(x) + 0.0;
     }
-    return in_range(x) ? (double)floor_i64(x, 0) : x;
+    if (!in_range(x)) {
+        return x;
+    }
+    const int64_t i = (int64_t)x;
+    return (double)(i - ((double)i > x));
 }
 
 /* ``flags`` of a set-up ray: not skipped, cut before its end (counted), walked, clipped, and
