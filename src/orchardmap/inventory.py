@@ -2002,8 +2002,9 @@ def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: Inven
         if sel.size < 5:
             continue
         lev = np.round(ztop[sel] / v_m).astype(np.int64)
-        col = (np.floor(u[sel] / v_m).astype(np.int64) * 1_000_003
-               + np.floor(w[sel] / v_m).astype(np.int64))
+        ci = np.floor(u[sel] / v_m).astype(np.int64)
+        cj = np.floor(w[sel] / v_m).astype(np.int64)
+        col = ci * 1_000_003 + cj
         o = np.lexsort((-lev, col))
         cs, ls = col[o], lev[o]
         first = np.r_[True, cs[1:] != cs[:-1]]
@@ -2043,13 +2044,11 @@ def _tops_without_branches(cell, tree_v, u, w, ztop, v_m, top, is_miss, p: Inven
         out_w = (w[sel] - float(tree_v[c])) * (1.0 if offset > 0 else -1.0)
         hanging &= out_w > 0
         if hanging.any():
-            ci = np.floor(u[sel] / v_m).astype(np.int64)
-            cj = np.floor(w[sel] / v_m).astype(np.int64)
             fl = floating & (lev >= lowest)
             d = np.arange(-1, 2)
             around = ((ci[fl][:, None, None] + d[None, :, None]) * 1_000_003
                       + cj[fl][:, None, None] + d[None, None, :])
-            next_to = np.isin(ci * 1_000_003 + cj, around.ravel())
+            next_to = np.isin(col, around.ravel())
             own_there = ~floating & ~hanging & (lev >= lowest) & (out_w > 0)
             beyond = out_w > float(np.max(out_w[own_there], initial=0.0))
             hanging &= next_to | beyond
