@@ -163,7 +163,16 @@ def main() -> None:
         while not done.is_set():
             st = _status()
             if st["VmRSS"] > hwm.get("VmRSS", 0):
-                hwm.update(st, frame=cur["frame"])
+                # what the resident memory was made of then: the heap's bytes in use less the
+                # map's sums, its free bytes kept, its mmapped blocks, and the self-checks'
+                # sampled points' bytes (float32 xyz and a float64 hash each)
+                m = libc.mallinfo2()
+                sums = sums_mb()
+                hwm.update(st, frame=cur["frame"], sums=sums,
+                           in_use_less_sums=m.uordblks / 2**20 - sums,
+                           heap_free_kept=m.fordblks / 2**20, mmapped=m.hblkhd / 2**20,
+                           sampled_mb=20 * sum(len(s._h) for s in state.get("samplers", []))
+                           / 2**20)
             done.wait(0.01)
     threading.Thread(target=sample, daemon=True).start()
     orig_progress = progress

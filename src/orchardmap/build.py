@@ -148,13 +148,20 @@ class BottomKSampler:
         return self._pts[0][order]
 
 
+#: a :class:`TileSampler` lowers its threshold once it holds more than this many times ``k``
+#: points. What it holds, and so the pages its buffers have touched, stays within 1.25 k: at
+#: 2 k the two samplers of a build went on filling their buffers to 16 MB over a drive's first
+#: minutes, so a short drive's build peaked lower than a long one's
+TILE_SAMPLER_SLACK = 1.25
+
+
 class TileSampler:
     """All points of a random subset of ``tile_m`` × ``tile_m`` columns, at most ~``k`` points.
 
     A tile is kept when a hash of its index falls below a threshold that is lowered (dropping
-    tiles) whenever the kept points exceed ``2 k``: the kept tiles keep their full point
-    density, so nearest-neighbour distances inside them are not inflated by subsampling, and
-    two samplers with the same ``tile_m`` and ``salt`` keep the same tiles.
+    tiles) whenever the kept points exceed :data:`TILE_SAMPLER_SLACK` × ``k``: the kept tiles
+    keep their full point density, so nearest-neighbour distances inside them are not inflated
+    by subsampling, and two samplers with the same ``tile_m`` and ``salt`` keep the same tiles.
     """
 
     def __init__(self, k: int, tile_m: float = 1.0, salt: int = 0x9E3779B97F4A7C15) -> None:
@@ -162,6 +169,7 @@ class TileSampler:
         self.tile_m = float(tile_m)
         self.salt = np.uint64(salt & 0xFFFFFFFFFFFFFFFF)
         self.threshold = 1.0
+        self._limit = int(TILE_SAMPLER_SLACK * self.k)
         # the kept points and their tiles' hashes: one buffer each (orchardmap.heap.RowBuffer)
         self._pts = RowBuffer((3,), np.float32)
         self._h = RowBuffer((), np.float64)
@@ -212,7 +220,7 @@ class TileSampler:
         if sel.any():
             self._pts.append(np.compress(sel, xyz, axis=0))
             self._h.append(h[sel])
-            if len(self._h) > 2 * self.k:
+            if len(self._h) > self._limit:
                 self.shrink(self.k)
 
     def shrink(self, k: int) -> None:
@@ -251,7 +259,7 @@ class TileSampler:
         keep = self._h.view() < self.threshold
         self._pts.keep(keep)
         self._h.keep(keep)
-        if len(self._h) > 2 * self.k:
+        if len(self._h) > self._limit:
             self.shrink(self.k)
 
 
@@ -1289,7 +1297,7 @@ def run_build(
     truth_dir: str | os.PathLike[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
     max_frames: int | None = None,
-    two_pass_sample: int = 200_000,
+    two_pass_sample: int = 100_000,
     time_windows_s: Sequence[tuple[float, float]] | None = None,
     gnss_track: Any = None,
     overlap: bool = True,
@@ -1390,7 +1398,7 @@ def accumulate_drive(
     truth_dir: str | os.PathLike[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
     max_frames: int | None = None,
-    two_pass_sample: int = 200_000,
+    two_pass_sample: int = 100_000,
     time_windows_s: Sequence[tuple[float, float]] | None = None,
     gnss_track: Any = None,
     overlap: bool = False,

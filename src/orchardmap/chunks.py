@@ -50,7 +50,7 @@ __all__ = [
 #: default chunk length, seconds of GNSS time (independent of the number of workers)
 CHUNK_S = 60.0
 #: points each pass direction's self-check sampler keeps (run_build's ``two_pass_sample``)
-TWO_PASS_SAMPLE = 200_000
+TWO_PASS_SAMPLE = 100_000
 
 # counters of a chunk's summary that add up to the drive's
 _SUM_KEYS = {

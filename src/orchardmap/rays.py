@@ -51,6 +51,9 @@ G_SPHERICAL = 0.5
 
 _BITS = 21
 _OFF = 1 << (_BITS - 1)
+#: touched voxels of the ray window moved into the sparse sums at a time (their keys and
+#: values, about 70 bytes each: 2.3 MB; a whole window's at once were 8-9 MB)
+_FLUSH_VOXELS = 1 << 15
 
 _walk = None  # the walk add_timed calls (:func:`_kernel`)
 _numba_walk = None
@@ -531,19 +534,20 @@ class RaySums:
         self._grid = None
         nzi = np.flatnonzero(acc_pp[:, 0])
         self.stats["flushes"] += 1
-        if nzi.size == 0:
-            return
-        rest, ck = np.divmod(nzi, shape[2])
-        ci, cj = np.divmod(rest, shape[1])
-        keys = (((ci + lo[0] + _OFF) << (2 * _BITS)) | ((cj + lo[1] + _OFF) << _BITS)
-                | (ck + lo[2] + _OFF))
-        pp, hh = acc_pp[nzi], acc_hh[nzi]
-        vals = (hh[:, 0].astype(np.uint32), pp[:, 0].astype(np.uint32),
-                pp[:, 1].astype(np.float64), hh[:, 1].astype(np.float64))
         # keys ascending (C order of the grid) and distinct: added in place where held, no
         # pending copies of the window (a voxel is in a dozen windows) and no merge of the
-        # whole map (orchardmap.sparse_sums)
-        self._sums.add(keys, vals)
+        # whole map (orchardmap.sparse_sums). In pieces of _FLUSH_VOXELS: each key is in one
+        # piece, so the sums are the same, and the temporaries are a piece's, not the window's
+        for s in range(0, nzi.size, _FLUSH_VOXELS):
+            part = nzi[s:s + _FLUSH_VOXELS]
+            rest, ck = np.divmod(part, shape[2])
+            ci, cj = np.divmod(rest, shape[1])
+            keys = (((ci + lo[0] + _OFF) << (2 * _BITS)) | ((cj + lo[1] + _OFF) << _BITS)
+                    | (ck + lo[2] + _OFF))
+            pp, hh = acc_pp[part], acc_hh[part]
+            vals = (hh[:, 0].astype(np.uint32), pp[:, 0].astype(np.uint32),
+                    pp[:, 1].astype(np.float64), hh[:, 1].astype(np.float64))
+            self._sums.add(keys, vals)
 
     # ------------------------------------------------------------------ output
     @property

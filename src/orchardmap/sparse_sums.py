@@ -28,6 +28,11 @@ import numpy as np
 
 __all__ = ["SparseSums"]
 
+#: bytes of a block's keys and sums (its default size): rebuilding and splitting a block makes
+#: temporaries of up to about four blocks on top of the sums, and a map of a few hundred MB is
+#: still a few hundred blocks
+BLOCK_BYTES = 1 << 20
+
 
 def _add_columns(cols: list[np.ndarray], pos: np.ndarray, vals: list[np.ndarray]) -> None:
     """The default combine: each column's values added at ``pos`` (distinct positions)."""
@@ -42,8 +47,9 @@ class SparseSums:
     ----------
     dtypes : sequence of dtype
         The columns' dtypes (sums are added in them: integer sums wrap at their limit).
-    block : int
-        Keys per block (a block is split when it passes twice this).
+    block : int, optional
+        Keys per block (a block is split when it passes twice this). Default: as many as
+        make :data:`BLOCK_BYTES` with the key and the columns.
     young : int
         Keys the young run holds before they go into the blocks.
     combine : callable, optional
@@ -53,9 +59,11 @@ class SparseSums:
         added. A key not held yet is kept with its run's values as they are.
     """
 
-    def __init__(self, dtypes, *, block: int = 1 << 17, young: int = 1 << 15,
+    def __init__(self, dtypes, *, block: int | None = None, young: int = 1 << 15,
                  combine=None) -> None:
         self.dtypes = tuple(np.dtype(d) for d in dtypes)
+        if block is None:
+            block = BLOCK_BYTES // (8 + sum(d.itemsize for d in self.dtypes))
         self.block = max(int(block), 1)
         self.young_cap = max(int(young), 1)
         self._combine = _add_columns if combine is None else combine

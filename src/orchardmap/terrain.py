@@ -83,11 +83,13 @@ class TerrainAccumulator:
     bin_m : float
         Height slice, metres.
     buffer_points : int
-        Returns buffered before they are summed into the bins (bounds the memory).
+        Returns (or a frame's bins) buffered before they are summed into the bins: the
+        summing's temporaries are about 56 bytes each (at 2**16, 3.5 MB; at 2**18 they were
+        14 MB, and where they fell on a ray flush they set a long drive's peak).
     """
 
     def __init__(self, cell_m: float = 0.25, bin_m: float = 0.05,
-                 buffer_points: int = 1 << 18) -> None:
+                 buffer_points: int = 1 << 16) -> None:
         self.buffer_points = int(buffer_points)
         self.cell_m = float(cell_m)
         self.bin_m = float(bin_m)
