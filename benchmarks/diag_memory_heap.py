@@ -167,7 +167,10 @@ def main() -> None:
                 # map's sums, its free bytes kept, its mmapped blocks, and the self-checks'
                 # sampled points' bytes (float32 xyz and a float64 hash each)
                 m = libc.mallinfo2()
-                sums = sums_mb()
+                try:
+                    sums = sums_mb()
+                except (TypeError, RuntimeError):  # a block being rebuilt by the walk thread
+                    sums = float("nan")
                 hwm.update(st, frame=cur["frame"], sums=sums,
                            in_use_less_sums=m.uordblks / 2**20 - sums,
                            heap_free_kept=m.fordblks / 2**20, mmapped=m.hblkhd / 2**20,
