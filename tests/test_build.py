@@ -479,3 +479,19 @@ def test_antenna_path_kept_and_the_grass_height_under_it(built):
     assert rec["samples"] == n and rec["warning"] is None
     assert rec["offset_m"] == pytest.approx(0.04, abs=0.015)
     assert desc.startswith("the map's terrain grid lowered by ")
+
+
+def test_tile_sampler_holds_at_most_its_slack_over_k():
+    """After every add the sampler holds at most TILE_SAMPLER_SLACK × k points (the pages of
+    its buffers then stop growing early in a drive; at 2 k they filled for minutes)."""
+    from orchardmap.build import TILE_SAMPLER_SLACK
+
+    g = np.random.default_rng(6)
+    k = 5_000
+    s = TileSampler(k, tile_m=0.5)
+    most = 0
+    for x0 in np.arange(0, 200, 0.5):
+        s.add(g.normal([x0, 0.0, 2.0], [1.0, 3.0, 1.0], (2000, 3)))
+        most = max(most, len(s._h))
+    assert s.threshold < 0.2
+    assert k < most <= TILE_SAMPLER_SLACK * k

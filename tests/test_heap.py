@@ -110,7 +110,7 @@ def test_row_buffer_appends_and_thins_in_one_array():
 def test_tile_sampler_keeps_what_per_frame_lists_kept():
     """The self-checks' sampler in one buffer keeps the points, hashes and threshold the
     earlier per-frame lists kept (the same sample, to the bit)."""
-    from orchardmap.build import TileSampler
+    from orchardmap.build import TILE_SAMPLER_SLACK, TileSampler
 
     k = 3000
     s = TileSampler(k, tile_m=0.5)
@@ -125,7 +125,7 @@ def test_tile_sampler_keeps_what_per_frame_lists_kept():
         sel = h < thr
         pts.append(xyz[sel].astype(np.float32))
         hs.append(h[sel])
-        if sum(a.size for a in hs) > 2 * k:
+        if sum(a.size for a in hs) > int(TILE_SAMPLER_SLACK * k):
             hh, pp = np.concatenate(hs), np.concatenate(pts)
             u, cnt = np.unique(hh, return_counts=True)
             j = int(np.searchsorted(np.cumsum(cnt), k, side="right"))

@@ -263,3 +263,98 @@ def test_young_run_buffers_made_once():
     np.testing.assert_array_equal(keys, ref_k)
     for a, b in zip(vals, ref_v, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_default_blocks_are_a_megabyte_whatever_the_columns():
+    """A block's keys and sums are about BLOCK_BYTES: the ray sums' (32 bytes a key) and the
+    terrain's (24) as the point sums' (52). Rebuilding and splitting a block makes temporaries
+    of a few blocks, so a block of 4 MB (the ray sums' 2**17 keys) put 17 MB on a build's peak."""
+    from orchardmap.sparse_sums import BLOCK_BYTES
+    from orchardmap.terrain import TerrainAccumulator
+
+    for s in (RaySums(0.25)._sums, TerrainAccumulator()._sums, SparseSums(DTYPES)):
+        row = 8 + sum(d.itemsize for d in s.dtypes)
+        assert BLOCK_BYTES // 2 < s.block * row <= BLOCK_BYTES
+
+
+def test_ray_sums_split_temporaries_bounded_by_the_default_block():
+    """Filling the ray sums through many settles and splits with the default block: what the
+    adds allocate on top of the sums stays under 8 MB (at 2**17 keys a block, 18 MB)."""
+    s = RaySums(0.25)._sums
+    rng = np.random.default_rng(1)
+    ones = np.ones(5000)
+    tracemalloc.start()
+    try:
+        worst = 0
+        for step in range(300):
+            k = np.unique(rng.integers(0, 4_000_000, 5000)) * 3 + step % 3
+            tracemalloc.reset_peak()
+            now0 = tracemalloc.get_traced_memory()[0]
+            s.add(k, [ones[:k.size]] * 4)
+            now1, peak = tracemalloc.get_traced_memory()
+            # above what is held before and after: the sums' own growth is not a temporary
+            worst = max(worst, peak - max(now0, now1))
+    finally:
+        tracemalloc.stop()
+    assert s.stats["splits"] > 10 and s.nbytes > 40 * 2**20
+    assert worst < 8 * 2**20, worst
+
+
+def test_ray_flush_in_pieces_gives_the_same_sums(monkeypatch):
+    """The ray window moved into the sums in pieces: the same keys and sums, to the bit, as
+    the whole window at once, and the flush's temporaries a piece's."""
+    import orchardmap.rays as rays
+
+    def drive(piece):
+        monkeypatch.setattr(rays, "_FLUSH_VOXELS", piece)
+        rng = np.random.default_rng(4)
+        r = RaySums(0.1, below_m=2.0, above_m=3.0, reach_m=6.0, window_m=0.5)
+        peaks = []
+        for step in range(12):
+            org = np.array([[0.4 * step, 0.0, 1.5]]).repeat(20_000, axis=0)
+            d = rng.normal(0, 1, (20_000, 3))
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            end = org + d * rng.uniform(0.5, 6.0, (20_000, 1))
+            r.add(org, end, rng.random(20_000) < 0.5)
+            if r._grid is not None and step % 3 == 2:
+                tracemalloc.start()
+                try:
+                    r.flush()
+                    now, peak = tracemalloc.get_traced_memory()
+                    peaks.append(peak - now)  # above the sums the flush added
+                finally:
+                    tracemalloc.stop()
+        return r.sparse(), max(peaks), r.stats["flushes"]
+
+    (k1, v1), peak_whole, f1 = drive(1 << 30)
+    (k2, v2), peak_pieces, f2 = drive(1 << 12)
+    assert f1 == f2 > 6 and k1.size > 100_000
+    np.testing.assert_array_equal(k1, k2)
+    for a, b in zip(v1, v2, strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
+    assert peak_pieces < peak_whole / 3, (peak_pieces, peak_whole)
+
+
+def test_terrain_buffer_temporaries_bounded():
+    """A drive's ground returns summed into the terrain's bins: what an add allocates above
+    what is held stays under 7 MB (4.6 MB here; a buffer of 2**18 made 13.8 MB)."""
+    from orchardmap.terrain import TerrainAccumulator
+
+    t = TerrainAccumulator(0.25)
+    rng = np.random.default_rng(2)
+    tracemalloc.start()
+    try:
+        worst = 0
+        for f in range(1500):
+            # a frame's ground returns: a 6 x 20 m patch moving along the drive
+            p = rng.uniform(0, 1, (20_000, 3)) * [6, 20, 0.05] + [0.1 * f, 0, 0]
+            tracemalloc.reset_peak()
+            now0 = tracemalloc.get_traced_memory()[0]
+            t.add(p)
+            now1, peak = tracemalloc.get_traced_memory()
+            worst = max(worst, peak - max(now0, now1))
+    finally:
+        tracemalloc.stop()
+    assert t.points == 1500 * 20_000 and t._sums.stats["runs"] > 20
+    assert worst < 7 * 2**20, worst
