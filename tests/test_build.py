@@ -494,4 +494,25 @@ def test_tile_sampler_holds_at_most_its_slack_over_k():
         s.add(g.normal([x0, 0.0, 2.0], [1.0, 3.0, 1.0], (2000, 3)))
         most = max(most, len(s._h))
     assert s.threshold < 0.2
-    assert k < most <= TILE_SAMPLER_SLACK * k
+    assert TILE_SAMPLER_SLACK == 1.25 and k < most <= 1.25 * k
+    # what its buffers touched: at 2 k they grew to twice this
+    assert s._h._buf.shape[0] <= 8192
+
+
+def test_tile_sampler_slack_does_not_change_the_sample(monkeypatch):
+    """When the sampler thins changes nothing it keeps: every thinning keeps all points of the
+    tiles hashing below its threshold, and the last one sets the threshold for k."""
+    import orchardmap.build as b
+
+    def sample(slack):
+        monkeypatch.setattr(b, "TILE_SAMPLER_SLACK", slack)
+        g = np.random.default_rng(6)
+        s = TileSampler(5_000, tile_m=0.5)
+        for x0 in np.arange(0, 120, 0.5):
+            s.add(g.normal([x0, 0.0, 2.0], [1.0, 3.0, 1.0], (2000, 3)))
+        return s.sample()
+
+    (p1, h1, t1), (p2, h2, t2) = sample(1.25), sample(2.0)
+    assert t1 == t2 < 0.3
+    np.testing.assert_array_equal(p1, p2)
+    np.testing.assert_array_equal(h1, h2)

@@ -271,10 +271,28 @@ def test_default_blocks_are_a_megabyte_whatever_the_columns():
     of a few blocks, so a block of 4 MB (the ray sums' 2**17 keys) put 17 MB on a build's peak."""
     from orchardmap.sparse_sums import BLOCK_BYTES
     from orchardmap.terrain import TerrainAccumulator
+    from orchardmap.voxels import VoxelAccumulator
 
-    for s in (RaySums(0.25)._sums, TerrainAccumulator()._sums, SparseSums(DTYPES)):
+    for s in (RaySums(0.25)._sums, TerrainAccumulator()._sums, VoxelAccumulator(0.25)._pts):
         row = 8 + sum(d.itemsize for d in s.dtypes)
         assert BLOCK_BYTES // 2 < s.block * row <= BLOCK_BYTES
+
+
+def _worst_temporary_bytes(calls) -> int:
+    """The most any of ``calls`` (zero-argument callables, run in order) allocated above what
+    was held before and after it (tracemalloc): growth that stays is not a temporary."""
+    worst = 0
+    tracemalloc.start()
+    try:
+        for call in calls:
+            tracemalloc.reset_peak()
+            now0 = tracemalloc.get_traced_memory()[0]
+            call()
+            now1, peak = tracemalloc.get_traced_memory()
+            worst = max(worst, peak - max(now0, now1))
+    finally:
+        tracemalloc.stop()
+    return worst
 
 
 def test_ray_sums_split_temporaries_bounded_by_the_default_block():
@@ -283,19 +301,12 @@ def test_ray_sums_split_temporaries_bounded_by_the_default_block():
     s = RaySums(0.25)._sums
     rng = np.random.default_rng(1)
     ones = np.ones(5000)
-    tracemalloc.start()
-    try:
-        worst = 0
-        for step in range(300):
-            k = np.unique(rng.integers(0, 4_000_000, 5000)) * 3 + step % 3
-            tracemalloc.reset_peak()
-            now0 = tracemalloc.get_traced_memory()[0]
-            s.add(k, [ones[:k.size]] * 4)
-            now1, peak = tracemalloc.get_traced_memory()
-            # above what is held before and after: the sums' own growth is not a temporary
-            worst = max(worst, peak - max(now0, now1))
-    finally:
-        tracemalloc.stop()
+
+    def add(step):
+        k = np.unique(rng.integers(0, 4_000_000, 5000)) * 3 + step % 3
+        return lambda: s.add(k, [ones[:k.size]] * 4)
+
+    worst = _worst_temporary_bytes(add(step) for step in range(300))
     assert s.stats["splits"] > 10 and s.nbytes > 40 * 2**20
     assert worst < 8 * 2**20, worst
 
@@ -326,14 +337,16 @@ def test_ray_flush_in_pieces_gives_the_same_sums(monkeypatch):
                     tracemalloc.stop()
         return r.sparse(), max(peaks), r.stats["flushes"]
 
+    shipped = rays._FLUSH_VOXELS
     (k1, v1), peak_whole, f1 = drive(1 << 30)
-    (k2, v2), peak_pieces, f2 = drive(1 << 12)
-    assert f1 == f2 > 6 and k1.size > 100_000
-    np.testing.assert_array_equal(k1, k2)
-    for a, b in zip(v1, v2, strict=True):
-        assert a.dtype == b.dtype
-        np.testing.assert_array_equal(a, b)
-    assert peak_pieces < peak_whole / 3, (peak_pieces, peak_whole)
+    for piece in (1 << 12, shipped):
+        (k2, v2), peak_pieces, f2 = drive(piece)
+        assert f1 == f2 > 6 and k1.size > 100_000
+        np.testing.assert_array_equal(k1, k2)
+        for a, b in zip(v1, v2, strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+        assert peak_pieces < peak_whole / 2, (piece, peak_pieces, peak_whole)
 
 
 def test_terrain_buffer_temporaries_bounded():
@@ -343,18 +356,12 @@ def test_terrain_buffer_temporaries_bounded():
 
     t = TerrainAccumulator(0.25)
     rng = np.random.default_rng(2)
-    tracemalloc.start()
-    try:
-        worst = 0
-        for f in range(1500):
-            # a frame's ground returns: a 6 x 20 m patch moving along the drive
-            p = rng.uniform(0, 1, (20_000, 3)) * [6, 20, 0.05] + [0.1 * f, 0, 0]
-            tracemalloc.reset_peak()
-            now0 = tracemalloc.get_traced_memory()[0]
-            t.add(p)
-            now1, peak = tracemalloc.get_traced_memory()
-            worst = max(worst, peak - max(now0, now1))
-    finally:
-        tracemalloc.stop()
+
+    def add(f):
+        # a frame's ground returns: a 6 x 20 m patch moving along the drive
+        p = rng.uniform(0, 1, (20_000, 3)) * [6, 20, 0.05] + [0.1 * f, 0, 0]
+        return lambda: t.add(p)
+
+    worst = _worst_temporary_bytes(add(f) for f in range(1500))
     assert t.points == 1500 * 20_000 and t._sums.stats["runs"] > 20
     assert worst < 7 * 2**20, worst

@@ -29,6 +29,7 @@ import numpy as np
 
 from orchardmap import __version__
 from orchardmap.attitude import AttitudeSmoother, attitude_from_plane, expected_ground_normal_lidar
+from orchardmap.chunks import TWO_PASS_SAMPLE
 from orchardmap.config import BuildConfig
 from orchardmap.errors import InputError, NoFixError, TimeRangeError
 from orchardmap.geo.frames import enu2row, frame_definitions, mount_rotation
@@ -1297,7 +1298,7 @@ def run_build(
     truth_dir: str | os.PathLike[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
     max_frames: int | None = None,
-    two_pass_sample: int = 100_000,
+    two_pass_sample: int = TWO_PASS_SAMPLE,
     time_windows_s: Sequence[tuple[float, float]] | None = None,
     gnss_track: Any = None,
     overlap: bool = True,
@@ -1398,7 +1399,7 @@ def accumulate_drive(
     truth_dir: str | os.PathLike[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
     max_frames: int | None = None,
-    two_pass_sample: int = 100_000,
+    two_pass_sample: int = TWO_PASS_SAMPLE,
     time_windows_s: Sequence[tuple[float, float]] | None = None,
     gnss_track: Any = None,
     overlap: bool = False,

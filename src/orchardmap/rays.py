@@ -51,8 +51,9 @@ G_SPHERICAL = 0.5
 
 _BITS = 21
 _OFF = 1 << (_BITS - 1)
-#: touched voxels of the ray window moved into the sparse sums at a time (their keys and
-#: values, about 70 bytes each: 2.3 MB; a whole window's at once were 8-9 MB)
+#: voxels of the ray window scanned at a time when it goes into the sparse sums: the touched
+#: ones among them (keys and values, about 70 bytes each) and the scan's index, 2.3 MB at most;
+#: a whole window at once was 8-9 MB at 0.25 m and 17 MB of index alone at 0.1 m
 _FLUSH_VOXELS = 1 << 15
 
 _walk = None  # the walk add_timed calls (:func:`_kernel`)
@@ -532,14 +533,18 @@ class RaySums:
             return
         lo, shape, _, (acc_pp, acc_hh) = self._grid
         self._grid = None
-        nzi = np.flatnonzero(acc_pp[:, 0])
         self.stats["flushes"] += 1
         # keys ascending (C order of the grid) and distinct: added in place where held, no
         # pending copies of the window (a voxel is in a dozen windows) and no merge of the
-        # whole map (orchardmap.sparse_sums). In pieces of _FLUSH_VOXELS: each key is in one
-        # piece, so the sums are the same, and the temporaries are a piece's, not the window's
-        for s in range(0, nzi.size, _FLUSH_VOXELS):
-            part = nzi[s:s + _FLUSH_VOXELS]
+        # whole map (orchardmap.sparse_sums). The window is scanned in slices of
+        # _FLUSH_VOXELS voxels and its touched voxels added slice by slice: each key is in one
+        # slice, so the sums are the same, and the temporaries are a slice's, not the window's
+        n = acc_pp.shape[0]
+        for s in range(0, n, _FLUSH_VOXELS):
+            part = np.flatnonzero(acc_pp[s:s + _FLUSH_VOXELS, 0])
+            if part.size == 0:
+                continue
+            part += s
             rest, ck = np.divmod(part, shape[2])
             ci, cj = np.divmod(rest, shape[1])
             keys = (((ci + lo[0] + _OFF) << (2 * _BITS)) | ((cj + lo[1] + _OFF) << _BITS)

@@ -7,7 +7,7 @@ terrain bins), most of them keys it already holds. :class:`SparseSums` adds a ru
 to the keys it holds in place, and gathers the keys it does not hold in a small sorted run
 of its own (the young run). When the young run is full, its keys are inserted into the
 blocks whose key range they fall in: disjoint keys, so nothing is added there, only moved.
-A block that grows past twice its size is split in two.
+A block that grows past twice its size is split into pieces of about its size.
 
 Memory: the sums themselves (a row per key), the young run (at most ``young`` keys, in
 buffers made once and filled in place) and the temporaries of rebuilding one block or of

@@ -136,7 +136,7 @@ class TerrainAccumulator:
             keys = _pack(li + lo[0], lj + lo[1], lk + lo[2])
             self._pending.append((keys, cnt[nz].astype(np.int64), sums))
         else:
-            # raw returns wait in a bounded buffer: one sort per ~million returns
+            # raw returns wait in a bounded buffer: one sort per buffer_points returns
             keys = _pack(gi, gj, gk)
             self._pending.append((keys, np.ones(keys.size, np.int64), dz_um))
         self._pending_n += keys.size

@@ -31,7 +31,7 @@ import numpy as np
 
 from orchardmap import __version__
 from orchardmap.errors import InputError
-from orchardmap.sparse_sums import SparseSums
+from orchardmap.sparse_sums import BLOCK_BYTES, SparseSums
 
 __all__ = [
     "FORMAT_VERSION",
@@ -60,8 +60,6 @@ KEY_LIMIT = _OFF
 
 #: the point sums' young run: voxels not in their blocks yet, inserted into them when full
 _MERGE_MIN = 1 << 11
-#: the point sums' block: voxels per block (split at twice this)
-_POINT_BLOCK = 1 << 15
 #: pending pass-through voxels before a merge of :meth:`VoxelAccumulator.add_rays`' counts
 _RAY_MERGE_MIN = 1 << 16
 _META_FIELDS = {"origin", "row_angle_deg", "frame_definitions", "config", "version",
@@ -331,6 +329,8 @@ def _combine_points(cols: list[np.ndarray], pos: np.ndarray, vals: list[np.ndarr
 _POINT_COLUMNS = {"count": np.uint32, "isum": np.float64, "zmin": np.float32,
                   "zmax": np.float32, "frames": np.uint32, "passes": np.uint32,
                   "last_frame": np.int64, "last_pass": np.int64}
+#: the point sums' block: voxels per block (split at twice this), about BLOCK_BYTES
+_POINT_BLOCK = BLOCK_BYTES // (8 + sum(np.dtype(d).itemsize for d in _POINT_COLUMNS.values()))
 
 
 class VoxelAccumulator:
