@@ -104,6 +104,9 @@ class InventoryParams:
     ring_min_side_fraction: float = 0.2
     ring_side_radius_m: float = 0.2
     ring_side_gap_m: float = 0.03
+    ring_core_m: float = 0.15
+    ring_layer_max_outer: float = 0.5
+    ring_layer_min_core: float = 0.5
     grounded_radius_m: float = 0.15
     grounded_band_m: tuple[float, float] = (0.05, 0.3)
     recentre_min_dev: float = 0.2
@@ -369,7 +372,8 @@ def find_inventory(vmap, params: InventoryParams | None = None, ground_fn=None,
             said = []
             nxt = _analyse_block(b, bearing, idx_b, e, n, hz, z_top, counts, ground_fn,
                                  float(vmap.row_angle_deg), density, v, p, said, solid=solid,
-                                 pulses=getattr(vmap, "pulses", None))
+                                 pulses=getattr(vmap, "pulses", None),
+                                 layer=np.asarray(vmap.k) if len(vmap) else None)
             if nxt is None:
                 break
             blk = nxt
@@ -600,7 +604,7 @@ def _solidity(vmap) -> np.ndarray | None:
 
 
 def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3,
-                  min_fraction: float | None = None):
+                  min_fraction: float | None = None, band_m: tuple[float, float] | None = None):
     """Each trunk ``(tu, tv)`` (metres, the block frame) at the centre of its trunk's ring
     in the lowest voxels: a trunk is a solid column from the ground up, and the scanner, seen
     from both alleys, fills a ring of voxel columns around its (hollow) axis. The voxels
@@ -618,7 +622,9 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3,
     their rings) the centre may move as far as the ring's search radius ``ring_radius_m``:
     the estimate it starts from is the count-weighted centre, which a weed at the trunk's foot
     or the side seen more often has already drawn up to ``ring_max_shift_m`` off the axis,
-    and a centre within the search radius is that of the ring the estimate stands on."""
+    and a centre within the search radius is that of the ring the estimate stands on.
+
+    ``band_m``: the heights above the ground summed (metres; ``ring_band_m`` when None)."""
     frac = p.ring_min_fraction if min_fraction is None else min_fraction
     max_shift = p.ring_max_shift_m if min_fraction is None else max(p.ring_max_shift_m,
                                                                     p.ring_radius_m)
@@ -631,7 +637,8 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3,
     r = p.ring_radius_m
     near_rows = (u >= tu.min() - 2 * r) & (u <= tu.max() + 2 * r)
     # one entry per voxel column (every voxel of a column has the same centre (u, w))
-    columns = _ring_columns(u[near_rows], w[near_rows], h[near_rows], c[near_rows], p)
+    columns = _ring_columns(u[near_rows], w[near_rows], h[near_rows], c[near_rows], p,
+                            band_m=band_m)
     if columns is None:
         return tu, tv, moved, ncols
     cw, cu, cs = columns
@@ -657,6 +664,94 @@ def _ring_centres(tu, tv, u, w, h, c, p: InventoryParams, iterations: int = 3,
             tu[t], tv[t] = u0, v0
             moved[t] = True
     return tu, tv, moved, ncols
+
+
+def _trunk_layers(r, lev, hh, ss, p: InventoryParams, top_m: float) -> np.ndarray:
+    """Which voxels round one thick trunk lie in its trunk's own layers: (n,) bool.
+
+    ``r``: each voxel's distance from the trunk's ring centre (metres, within
+    ``ring_radius_m``), ``lev`` its voxel layer (int), ``hh`` its height above the ground
+    (metres), ``ss`` its solidity. A layer counts as a whole (its voxels' median height from
+    ``ring_band_m``'s foot up to ``top_m``): it is the trunk's own where the solidity within
+    ``ring_core_m`` of the centre (the trunk's reach) is at least ``ring_layer_min_core`` of
+    the most solid such layer's and the solidity farther out, to ``ring_radius_m``, at most
+    ``ring_layer_max_outer`` of it; the trunk's layers are the run of such layers from the
+    lowest one up to the first layer above it that is not (the crown's skirt). Below them a
+    weed at the trunk's foot, above them the skirt, fill the outer ring; a faint lowest
+    layer (the trunk's foot in the grass) is not the trunk's shape either."""
+    out = np.zeros(r.size, bool)
+    if r.size == 0:
+        return out
+    levels, li = np.unique(lev, return_inverse=True)
+    li = li.ravel()
+    nl = levels.size
+    order = np.lexsort((hh, li))
+    cnt = np.bincount(li, minlength=nl)
+    start = np.r_[0, np.cumsum(cnt)[:-1]]
+    med_h = 0.5 * (hh[order][start + (cnt - 1) // 2] + hh[order][start + cnt // 2])
+    core = np.bincount(li, weights=np.where(r <= p.ring_core_m, ss, 0.0), minlength=nl)
+    outer = np.bincount(li, weights=np.where(r > p.ring_core_m, ss, 0.0), minlength=nl)
+    inside = (med_h >= p.ring_band_m[0]) & (med_h < top_m)
+    if not inside.any() or core[inside].max() <= 0:
+        return out
+    own = (inside & (core > 0) & (core >= p.ring_layer_min_core * core[inside].max())
+           & (outer <= p.ring_layer_max_outer * core))
+    # the run from the lowest such layer up to the first layer within the band that is not
+    # (layers are whole voxel layers, consecutive indices; a layer with no voxel near the
+    # trunk is no trunk layer and ends the run)
+    idx = np.flatnonzero(inside)
+    full = np.zeros(int(levels[idx].max() - levels[idx].min()) + 1, bool)
+    full[(levels[own] - levels[idx].min()).astype(np.int64)] = True
+    if not full.any():
+        return out
+    first = int(np.argmax(full))
+    stop = np.flatnonzero(~full[first:])
+    last = first + (int(stop[0]) if stop.size else full.size - first)
+    keep_lev = levels[idx].min() + np.arange(first, last)
+    return np.isin(lev, keep_lev)
+
+
+def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams):
+    """Each thick trunk ``(tu, tv)`` (metres, the block frame, at its ring's centre weighted
+    by solidity, :func:`_ring_centres`) at the centre of its ring in its own layers
+    (:func:`_trunk_layers`) from ``ring_band_m``'s foot up to ``column_band_m``'s top, where
+    it has such layers: the voxels ``(u, w, h)`` (across, along, height above the ground,
+    metres), solidity ``s`` and voxel layer ``lev`` (int). Returns ``(u, v)`` (n,).
+
+    A fixed band above the map's ground (``ring_band_m``) holds 3-4 voxel layers of a thick
+    trunk, the lowest of them often in the grass and the top one in a low crown's skirt or a
+    weed; each pass's vertical receiver error (a few centimetres, drifting along the row)
+    moves the ground and the skirt against the voxel layers, so the skirt's voxels come into
+    the band or leave it tree by tree, whole or in part, and each ring's centre moves with
+    them by up to a few centimetres, across the row as well (citrus 0 with the vertical
+    error alone: +0.032 deg, against +0.012 deg with true fixes). The trunk's own layers are
+    a solid core with nothing round it, which a shift of a few centimetres does not change;
+    a layer is in or out as a whole."""
+    tu = np.array(tu, np.float64)
+    tv = np.array(tv, np.float64)
+    if tv.size == 0:
+        return tu, tv
+    r0 = p.ring_radius_m
+    top = p.column_band_m[1]
+    m = (u >= tu.min() - r0) & (u <= tu.max() + r0) & (h < top + p.ring_band_m[1])
+    order = np.argsort(w[m])
+    ws, us, hs, ss = w[m][order], u[m][order], h[m][order], np.asarray(s, np.float64)[m][order]
+    ls = np.asarray(lev)[m][order]
+    for t in range(tv.size):  # a few dozen trees per row
+        a, b = np.searchsorted(ws, [tv[t] - r0, tv[t] + r0])
+        r = np.hypot(us[a:b] - tu[t], ws[a:b] - tv[t])
+        near = np.flatnonzero(r <= r0)
+        own = _trunk_layers(r[near], ls[a:b][near], hs[a:b][near], ss[a:b][near], p, top)
+        if not own.any():
+            continue
+        k = near[own]
+        cu, cv, moved, _ = _ring_centres(tu[t:t + 1], tv[t:t + 1], us[a:b][k], ws[a:b][k],
+                                         hs[a:b][k], ss[a:b][k], p,
+                                         min_fraction=p.ring_solid_min_fraction,
+                                         band_m=(-math.inf, math.inf))
+        if moved[0]:
+            tu[t], tv[t] = cu[0], cv[0]
+    return tu, tv
 
 
 def _one_sided(tu, tv, u, w, h, pulses, p: InventoryParams):
@@ -708,13 +803,15 @@ def _ring_pull(tu, tv, u, w, h, s, p: InventoryParams):
     return _pull_from_columns(tu, tv, _ring_columns(u, w, h, s, p), p)
 
 
-def _ring_columns(u, w, h, s, p: InventoryParams):
+def _ring_columns(u, w, h, s, p: InventoryParams, band_m: tuple[float, float] | None = None):
     """The ring band's voxel columns of a block in one frame (``ring_band_m`` over the
-    ground; voxels ``(u, w, h)`` metres, weight ``s``: solidity, or a point count):
-    ``(w, u, weight summed)`` per column, sorted by ``w`` (along the row); None with no voxel
-    in the band. Made once per frame of the block for every :func:`_pull_from_columns` of its
-    rows; :func:`_ring_centres` makes its own from the voxels near its trees."""
-    m = (h >= p.ring_band_m[0]) & (h < p.ring_band_m[1])
+    ground, or ``band_m``; voxels ``(u, w, h)`` metres, weight ``s``: solidity, or a point
+    count): ``(w, u, weight summed)`` per column, sorted by ``w`` (along the row); None with
+    no voxel in the band. Made once per frame of the block for every
+    :func:`_pull_from_columns` of its rows; :func:`_ring_centres` makes its own from the
+    voxels near its trees."""
+    lo, hi = p.ring_band_m if band_m is None else band_m
+    m = (h >= lo) & (h < hi)
     if not m.any():
         return None
     cols, inv = np.unique(np.column_stack([u[m], w[m]]), axis=0, return_inverse=True)
@@ -1531,7 +1628,7 @@ def _grid_scatter(rows, spacing_m) -> float:
 
 
 def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angle, density,
-                   v_m, p: InventoryParams, messages, solid=None, pulses=None):
+                   v_m, p: InventoryParams, messages, solid=None, pulses=None, layer=None):
     from orchardmap.geo.frames import enu2row
 
     u_all, w_all = _rotate(e[idx], n[idx], bearing)
@@ -1719,6 +1816,12 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         keep_rows = [(ru, *_ring_centres(tu, tv, u_all, w_all, h_all, s_all, p,
                                          min_fraction=p.ring_solid_min_fraction)[:2], band_lo)
                      for ru, tu, tv, band_lo in keep_rows]
+        if layer is not None:
+            # each ring again in its trunk's own voxel layers (not the skirt, weeds at its foot)
+            lev_all = np.asarray(layer)[idx]
+            keep_rows = [(ru, *_trunk_layer_centres(tu, tv, u_all, w_all, h_all, s_all,
+                                                    lev_all, p), band_lo)
+                         for ru, tu, tv, band_lo in keep_rows]
         if pulses is not None:
             # a trunk seen from one side only stays a tree but is left out of the direction
             pu_all = np.asarray(pulses)[idx]
