@@ -7,8 +7,7 @@ import math
 
 import numpy as np
 
-from orchardmap.inventory import (InventoryParams, _ring_centres, _trunk_layer_centres,
-                                  _trunk_layers)
+from orchardmap.inventory import InventoryParams, _ring_centres, _trunk_layer_centres, _trunk_layers
 
 V_M = 0.1
 
