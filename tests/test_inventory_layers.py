@@ -46,7 +46,7 @@ def _old_and_new(axis, parts, start=(0.0, 0.0)):
     u, w, h, s, lev = _scene(parts)
     tu, tv = np.array([start[0]]), np.array([start[1]])
     ou, ov, _, _ = _ring_centres(tu, tv, u, w, h, s, p, min_fraction=p.ring_solid_min_fraction)
-    nu, nv = _trunk_layer_centres(ou, ov, u, w, h, s, lev, p)
+    nu, nv = _trunk_layer_centres(ou, ov, u, w, h, s, lev, p, voxel_m=V_M)
     return (math.hypot(ou[0] - axis[0], ov[0] - axis[1]),
             math.hypot(nu[0] - axis[0], nv[0] - axis[1]))
 
@@ -93,5 +93,21 @@ def test_trunk_layers_run_from_the_lowest_clean_one_to_the_skirt():
     sk = _scene([_side_layer(0.15, -0.3, 0.3, 0.4), _side_layer(0.25, -0.3, 0.3, 0.4)])
     r2 = np.hypot(sk[0], sk[1])
     assert not _trunk_layers(r2, sk[4], sk[2], sk[3], p, p.column_band_m[1]).any()
-    tu, tv = _trunk_layer_centres(np.array([0.01]), np.array([0.0]), *sk[:4], sk[4], p)
+    tu, tv = _trunk_layer_centres(np.array([0.01]), np.array([0.0]), *sk[:4], sk[4], p,
+                                  voxel_m=V_M)
     assert (tu[0], tv[0]) == (0.01, 0.0)
+
+
+def test_coarse_maps_leave_the_rings_as_they_were():
+    """On voxels coarser than COARSE_FOR_TRUNKS_M the trunk's core holds one column at most:
+    the rings stay where the band put them (the same scene moves them at 0.1 m)."""
+    p = InventoryParams()
+    axis = (0.02, -0.01)
+    u, w, h, s, lev = _scene([_disc_layer(axis, 0.15), _disc_layer(axis, 0.25),
+                              _side_layer(0.35, 0.1, 0.3, 0.45)])
+    ou, ov, _, _ = _ring_centres(np.array([0.0]), np.array([0.0]), u, w, h, s, p,
+                                 min_fraction=p.ring_solid_min_fraction)
+    fine = _trunk_layer_centres(ou, ov, u, w, h, s, lev, p, voxel_m=V_M)
+    coarse = _trunk_layer_centres(ou, ov, u, w, h, s, lev, p, voxel_m=0.25)
+    assert abs(fine[0][0] - ou[0]) > 0.02
+    assert (coarse[0][0], coarse[1][0]) == (ou[0], ov[0])

@@ -17,7 +17,8 @@ Everything is found from the map's occupied voxels (no field sheet):
    The planting spacing is the median trunk spacing; a gap of about ``k`` spacings holds
    ``k − 1`` missing trees (empty planting positions). Thick trunks (a vase's, a citrus's:
    rings of ``ring_min_columns`` voxel columns or more in the lowest ``ring_band_m``) are
-   placed at their rings' centres (:func:`_ring_centres`), or at their solid columns where
+   placed at their rings' centres (:func:`_ring_centres`), then in their own voxel layers
+   where the map is fine enough (:func:`_trunk_layer_centres`), or at their solid columns where
    those bases line up straighter (:func:`_straighter_bases`: thin trunks in weeds); a find
    with no voxel at all near it down by the ground (``grounded_band_m``) is no tree.
 5. **Row lines**: a total-least-squares line through each row's trunks; the block bearing is
@@ -711,7 +712,7 @@ def _trunk_layers(r, lev, hh, ss, p: InventoryParams, top_m: float) -> np.ndarra
     return np.isin(lev, keep_lev)
 
 
-def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams):
+def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m: float):
     """Each thick trunk ``(tu, tv)`` (metres, the block frame, at its ring's centre weighted
     by solidity, :func:`_ring_centres`) at the centre of its ring in its own layers
     (:func:`_trunk_layers`) from ``ring_band_m``'s foot up to ``column_band_m``'s top, where
@@ -726,10 +727,14 @@ def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams):
     them by up to a few centimetres, across the row as well (citrus 0 with the vertical
     error alone: +0.032 deg, against +0.012 deg with true fixes). The trunk's own layers are
     a solid core with nothing round it, which a shift of a few centimetres does not change;
-    a layer is in or out as a whole."""
+    a layer is in or out as a whole.
+
+    ``voxel_m``: the map's voxel edge (metres). Coarser than ``COARSE_FOR_TRUNKS_M`` nothing
+    moves: a trunk's core (``ring_core_m``) then holds one voxel column at most, and a weed at
+    its foot can pass for its only layer."""
     tu = np.array(tu, np.float64)
     tv = np.array(tv, np.float64)
-    if tv.size == 0:
+    if tv.size == 0 or voxel_m > COARSE_FOR_TRUNKS_M:
         return tu, tv
     r0 = p.ring_radius_m
     top = p.column_band_m[1]
@@ -1820,7 +1825,7 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             # each ring again in its trunk's own voxel layers (not the skirt, weeds at its foot)
             lev_all = np.asarray(layer)[idx]
             keep_rows = [(ru, *_trunk_layer_centres(tu, tv, u_all, w_all, h_all, s_all,
-                                                    lev_all, p), band_lo)
+                                                    lev_all, p, voxel_m=v_m), band_lo)
                          for ru, tu, tv, band_lo in keep_rows]
         if pulses is not None:
             # a trunk seen from one side only stays a tree but is left out of the direction
