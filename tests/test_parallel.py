@@ -157,8 +157,9 @@ def test_two_worker_processes_give_the_same_map(small_chunked, sim_small, tmp_pa
         assert 0 < r["begin_s"] < r["end_s"] <= r["arrived_s"] + 0.05
         first.setdefault(r["pid"], r)
     assert all(r["cpu_before_s"] < 0.2 for r in first.values()), tl
+    # the summary rounds to 0.01 s, the timeline's begin_s to 0.001 s: 0.006 apart at most
     assert timeline_summary(tl)["serial_before_s"] == pytest.approx(
-        min(r["begin_s"] for r in tl["chunks"]), abs=0.005)
+        min(r["begin_s"] for r in tl["chunks"]), abs=0.006)
     assert_same_map(_only(small_chunked[0]), VoxelMap.load(out))
 
 
