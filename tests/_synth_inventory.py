@@ -96,3 +96,18 @@ def voxel_map(points_enu, row_angle_deg, voxel_m=0.1, min_points=1) -> VoxelMap:
 
 def true_ground(x, y):
     return np.full(np.broadcast(np.asarray(x), np.asarray(y)).shape, GROUND_U)
+
+
+def disc_footprint(axis_uv, radius_m=0.1, v_m=0.1):
+    """The voxel columns (centres on a ``v_m`` grid, 0.9 m square about the origin) a solid
+    trunk of ``radius_m`` at ``axis_uv`` (metres, across and along) reaches, and the share of
+    each column's footprint it fills (10 x 10 samples per footprint): ``(cu, cw, fill)``."""
+    g = np.arange(-0.45, 0.46, v_m) + 0.05
+    cu, cw = [a.ravel() for a in np.meshgrid(g, g, indexing="ij")]
+    s = (np.arange(10) + 0.5) / 10 * v_m - v_m / 2
+    su, sw = [a.ravel() for a in np.meshgrid(s, s, indexing="ij")]
+    inside = ((cu[:, None] + su[None, :] - axis_uv[0]) ** 2
+              + (cw[:, None] + sw[None, :] - axis_uv[1]) ** 2) <= radius_m ** 2
+    fill = inside.mean(axis=1)
+    keep = fill > 0
+    return cu[keep], cw[keep], fill[keep]

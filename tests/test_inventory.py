@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _synth_inventory import GROUND_U, block_trees, points_of, voxel_map
+from _synth_inventory import GROUND_U, block_trees, disc_footprint, points_of, voxel_map
 
 from orchardmap.inventory import find_inventory, match_trees
 
@@ -476,15 +476,7 @@ def _disc_columns(axis_uv, radius_m=0.1, v_m=0.1):
     trunk of ``radius_m`` at ``axis_uv``: each voxel's solidity is the share of its footprint
     the trunk fills; its point count that share times the rays it got, five times as many on
     the +u side (the nearer alley) as on the -u side."""
-    g = np.arange(-0.45, 0.46, v_m)
-    cu, cw = [a.ravel() for a in np.meshgrid(g + 0.05, g + 0.05, indexing="ij")]
-    s = (np.arange(10) + 0.5) / 10 * v_m - v_m / 2  # 10 x 10 samples per footprint
-    su, sw = [a.ravel() for a in np.meshgrid(s, s, indexing="ij")]
-    inside = ((cu[:, None] + su[None, :] - axis_uv[0]) ** 2
-              + (cw[:, None] + sw[None, :] - axis_uv[1]) ** 2) <= radius_m ** 2
-    fill = inside.mean(axis=1)
-    keep = fill > 0
-    cu, cw, fill = cu[keep], cw[keep], fill[keep]
+    cu, cw, fill = disc_footprint(axis_uv, radius_m, v_m)
     rays = np.where(cu > axis_uv[0], 500.0, 100.0)
     hs = np.array([0.1, 0.2, 0.3])
     u, w = np.repeat(cu, hs.size), np.repeat(cw, hs.size)

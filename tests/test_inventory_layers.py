@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from _synth_inventory import disc_footprint
 
 from orchardmap.inventory import InventoryParams, _ring_centres, _trunk_layer_centres, _trunk_layers
 
@@ -15,15 +16,8 @@ V_M = 0.1
 def _disc_layer(axis_uv, h_m, radius_m=0.1):
     """One voxel layer (0.1 m columns) of a solid trunk of ``radius_m`` at ``axis_uv``: each
     voxel's solidity is the share of its footprint the trunk fills. ``(u, w, h, s)``."""
-    g = np.arange(-0.45, 0.46, V_M) + 0.05
-    cu, cw = [a.ravel() for a in np.meshgrid(g, g, indexing="ij")]
-    s = (np.arange(10) + 0.5) / 10 * V_M - V_M / 2  # 10 x 10 samples per footprint
-    su, sw = [a.ravel() for a in np.meshgrid(s, s, indexing="ij")]
-    inside = ((cu[:, None] + su[None, :] - axis_uv[0]) ** 2
-              + (cw[:, None] + sw[None, :] - axis_uv[1]) ** 2) <= radius_m ** 2
-    fill = inside.mean(axis=1)
-    keep = fill > 0
-    return cu[keep], cw[keep], np.full(keep.sum(), h_m), fill[keep]
+    cu, cw, fill = disc_footprint(axis_uv, radius_m, V_M)
+    return cu, cw, np.full(cu.size, h_m), fill
 
 
 def _side_layer(h_m, u_lo, u_hi, solidity):
