@@ -693,23 +693,25 @@ def _trunk_layers(r, lev, hh, ss, p: InventoryParams, top_m: float) -> np.ndarra
     core = np.bincount(li, weights=np.where(r <= p.ring_core_m, ss, 0.0), minlength=nl)
     outer = np.bincount(li, weights=np.where(r > p.ring_core_m, ss, 0.0), minlength=nl)
     inside = (med_h >= p.ring_band_m[0]) & (med_h < top_m)
-    if not inside.any() or core[inside].max() <= 0:
+    if not inside.any():
         return out
-    own = (inside & (core > 0) & (core >= p.ring_layer_min_core * core[inside].max())
+    core_ref = core[inside].max()
+    if core_ref <= 0:
+        return out
+    own = (inside & (core > 0) & (core >= p.ring_layer_min_core * core_ref)
            & (outer <= p.ring_layer_max_outer * core))
     # the run from the lowest such layer up to the first layer within the band that is not
     # (layers are whole voxel layers, consecutive indices; a layer with no voxel near the
     # trunk is no trunk layer and ends the run)
-    idx = np.flatnonzero(inside)
-    full = np.zeros(int(levels[idx].max() - levels[idx].min()) + 1, bool)
-    full[(levels[own] - levels[idx].min()).astype(np.int64)] = True
+    lo = levels[inside].min()
+    full = np.zeros(int(levels[inside].max() - lo) + 1, bool)
+    full[(levels[own] - lo).astype(np.int64)] = True
     if not full.any():
         return out
     first = int(np.argmax(full))
     stop = np.flatnonzero(~full[first:])
     last = first + (int(stop[0]) if stop.size else full.size - first)
-    keep_lev = levels[idx].min() + np.arange(first, last)
-    return np.isin(lev, keep_lev)
+    return np.isin(lev, lo + np.arange(first, last))
 
 
 def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m: float):
