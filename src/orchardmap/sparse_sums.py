@@ -26,12 +26,17 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SparseSums"]
+__all__ = ["BLOCK_BYTES", "SparseSums", "block_keys"]
 
 #: bytes of a block's keys and sums (its default size): rebuilding and splitting a block makes
 #: temporaries of up to about four blocks on top of the sums, and a map of a few hundred MB is
 #: still a few hundred blocks
 BLOCK_BYTES = 1 << 20
+
+
+def block_keys(dtypes) -> int:
+    """Keys per block of :data:`BLOCK_BYTES` with an int64 key and these columns' dtypes."""
+    return BLOCK_BYTES // (8 + sum(np.dtype(d).itemsize for d in dtypes))
 
 
 def _add_columns(cols: list[np.ndarray], pos: np.ndarray, vals: list[np.ndarray]) -> None:
@@ -63,7 +68,7 @@ class SparseSums:
                  combine=None) -> None:
         self.dtypes = tuple(np.dtype(d) for d in dtypes)
         if block is None:
-            block = BLOCK_BYTES // (8 + sum(d.itemsize for d in self.dtypes))
+            block = block_keys(self.dtypes)
         self.block = max(int(block), 1)
         self.young_cap = max(int(young), 1)
         self._combine = _add_columns if combine is None else combine

@@ -31,7 +31,7 @@ import numpy as np
 
 from orchardmap import __version__
 from orchardmap.errors import InputError
-from orchardmap.sparse_sums import BLOCK_BYTES, SparseSums
+from orchardmap.sparse_sums import SparseSums, block_keys
 
 __all__ = [
     "FORMAT_VERSION",
@@ -330,7 +330,7 @@ _POINT_COLUMNS = {"count": np.uint32, "isum": np.float64, "zmin": np.float32,
                   "zmax": np.float32, "frames": np.uint32, "passes": np.uint32,
                   "last_frame": np.int64, "last_pass": np.int64}
 #: the point sums' block: voxels per block (split at twice this), about BLOCK_BYTES
-_POINT_BLOCK = BLOCK_BYTES // (8 + sum(np.dtype(d).itemsize for d in _POINT_COLUMNS.values()))
+_POINT_BLOCK = block_keys(_POINT_COLUMNS.values())
 
 
 class VoxelAccumulator:
