@@ -821,6 +821,9 @@ def _rmc_as_epoch(v: dict[str, Any]) -> dict[str, Any]:
 #: when the epoch interval is not known yet.
 _BURST_S = 0.05
 
+#: values per epoch of each cycle-attached (timeless) sentence kind
+_SLOT_WIDTH = {"HDT": 1, "THS": 1, "VTG": 2}
+
 
 def _wrap_day(dt: float) -> float:
     return (dt + _HALF_DAY_S) % _DAY_S - _HALF_DAY_S
@@ -919,8 +922,13 @@ class TrackBuilder:
         self._sats = array("h")
         self._hdop = array("d")
         self._host = array("d")
-        # cycle-attached (timeless) values: kind -> {epoch index: value}
-        self._slots: dict[str, dict[int, tuple[float, ...]]] = {"HDT": {}, "THS": {}, "VTG": {}}
+        # cycle-attached (timeless) values, at most one per epoch and kind, in epoch order:
+        # kind -> (epoch indices, values flat, _SLOT_WIDTH per epoch). Typed arrays, not a dict
+        # of tuples: those were five Python objects per epoch, freed together at the end among
+        # the parse's longer-lived objects, which then held pymalloc's arenas in proportion to
+        # the drive's length for the rest of the build (4 MiB on a 22-minute drive)
+        self._slots: dict[str, tuple[array, array]] = {
+            k: (array("q"), array("d")) for k in _SLOT_WIDTH}
         self._slot_last: dict[str, int] = {}
         self._pending: dict[str, tuple[tuple[float, ...], float]] = {}
         # timed samples, flat rows: (t_rel, heading, pitch, roll), (t_rel, heading),
@@ -1125,8 +1133,7 @@ class TrackBuilder:
                 if index == 0 and (math.isnan(host) or host - sent > _BURST_S):
                     self.stats["unattached"] += 1  # the tail of a cycle before the log began
                     continue
-                self._slots[kind][index] = value
-                self._slot_last[kind] = index
+                self._put_slot(kind, index, value)
             self._pending.clear()
 
     def _slot(self, kind: str, value: tuple[float, ...], host_time_s: float | None) -> None:
@@ -1149,8 +1156,14 @@ class TrackBuilder:
         if self._slot_last.get(kind) == current:
             self.stats["repeated_in_epoch"] += 1  # keep the first of the epoch
             return
-        self._slots[kind][current] = value
-        self._slot_last[kind] = current
+        self._put_slot(kind, current, value)
+
+    def _put_slot(self, kind: str, index: int, value: tuple[float, ...]) -> None:
+        """Attach ``value`` to epoch ``index`` (the latest: indices only grow)."""
+        idx, val = self._slots[kind]
+        idx.append(index)
+        val.extend(value)
+        self._slot_last[kind] = index
 
     # ---- output ----------------------------------------------------------------------------
 
@@ -1263,10 +1276,8 @@ class TrackBuilder:
             interp_p = _interp(att[:, 0], att[:, 2], trel, self.max_interp_gap_s)
             interp_r = _interp(att[:, 0], att[:, 3], trel, self.max_interp_gap_s)
         for code, kind in ((2, "HDT"), (3, "THS")):
-            slot = self._slots[kind]
-            if slot:
-                idx = np.fromiter(slot.keys(), dtype=np.int64, count=len(slot))
-                val = np.fromiter((x[0] for x in slot.values()), dtype=np.float64, count=len(slot))
+            idx, val = self._slot_arrays(kind)
+            if idx.size:
                 take = np.isnan(heading[idx]) & ~np.isnan(val)
                 heading[idx[take]] = val[take] % 360.0
                 source[idx[take]] = code
@@ -1300,6 +1311,14 @@ class TrackBuilder:
             counts["attitude_sentences"] = dict(self._att_sources)
         return heading, pitch, roll, counts
 
+    def _slot_arrays(self, kind: str) -> tuple[np.ndarray, np.ndarray]:
+        """A cycle-attached kind's epoch indices (M,) int64 and values (M,) float64 (HDT,
+        THS: heading, degrees) or (M, 2) (VTG: speed m/s, course degrees)."""
+        idx, val = self._slots[kind]
+        vals = np.array(val, dtype=np.float64)
+        return (np.array(idx, dtype=np.int64),
+                vals if _SLOT_WIDTH[kind] == 1 else vals.reshape(-1, _SLOT_WIDTH[kind]))
+
     def _motion(self, trel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = len(trel)
         speed = np.full(n, np.nan)
@@ -1310,10 +1329,8 @@ class TrackBuilder:
             i, ok = _exact_match(rmc[:, 0], trel)
             speed[ok] = rmc[i[ok], 1]
             course[ok] = rmc[i[ok], 2]
-        slot = self._slots["VTG"]
-        if slot:
-            idx = np.fromiter(slot.keys(), dtype=np.int64, count=len(slot))
-            val = np.array(list(slot.values()), dtype=np.float64).reshape(-1, 2)
+        idx, val = self._slot_arrays("VTG")
+        if idx.size:
             take = np.isnan(speed[idx]) & ~np.isnan(val[:, 0])
             speed[idx[take]] = val[take, 0]
             take_c = np.isnan(course[idx]) & ~np.isnan(val[:, 1])
