@@ -516,3 +516,26 @@ def test_tile_sampler_slack_does_not_change_the_sample(monkeypatch):
     assert t1 == t2 < 0.3
     np.testing.assert_array_equal(p1, p2)
     np.testing.assert_array_equal(h1, h2)
+
+
+def test_the_gnss_track_is_not_held_through_the_frames(sim_small, monkeypatch):
+    # the trajectory is what the frames need; the track read from the recording (its size in
+    # proportion to the drive's length) is let go before the first frame
+    import weakref
+
+    from orchardmap.build import accumulate_drive
+    from orchardmap.io.scan import Scan
+
+    read = Scan.read_track
+    refs = []
+
+    def read_track(self, **kw):
+        track = read(self, **kw)
+        refs.append(weakref.ref(track))
+        return track
+
+    monkeypatch.setattr(Scan, "read_track", read_track)
+    alive = []
+    accumulate_drive(sim_small / "scan.pcap", max_frames=20,
+                     progress=lambda n, _b: alive.append(refs[0]() is not None))
+    assert refs and alive and not any(alive)

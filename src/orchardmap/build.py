@@ -1434,9 +1434,6 @@ def accumulate_drive(
     scan = open_scan(scan_path, nmea_path=nmea_path, sensor=cfg.decode.sensor, **dec_opts)
     track = scan.read_track() if gnss_track is None else gnss_track
     traj0 = make_trajectory(track, cfg)
-    # parsing the whole drive's NMEA leaves freed temporaries in proportion to its length
-    # (17 MB at the peak on a 22-minute drive): their pages go back before the frames come
-    release_free_memory()
     if pose_offsets is not None:
         traj0 = pose_offsets.apply(traj0)
     # GNSS − host clock, from NMEA sentences captured with host times
@@ -1445,6 +1442,13 @@ def accumulate_drive(
     gnss_minus_host = (
         float(np.median(np.asarray(track.time_s)[okh] - host[okh])) if okh.any() else None
     )
+    # the track is not read again (the trajectory holds what the frames need): held through
+    # the frames, it would be memory in proportion to the drive's length (1.2 MB on a
+    # 22-minute drive)
+    del track, host, okh
+    # parsing the whole drive's NMEA leaves freed temporaries in proportion to its length
+    # (17 MB at the peak on a 22-minute drive): their pages go back before the frames come
+    release_free_memory()
     # the decoder hands the build only the columns it reads (no packed point records); the
     # points file writes whole records
     want_cols = None
