@@ -18,6 +18,9 @@ What is measured, per build:
 - the anonymous and file-backed resident memory's peaks (sampled every 50 ms): the
   file-backed part is the libraries and the recording's mapped pages (released as read).
 
+Each recording's pages are dropped from the page cache before its build (``_evict``), so the
+whole drive and its cuts are read alike, from the disk.
+
 Ratios only (whole / half, half / quarter); no timed assertion.
 Run: ``python benchmarks/run.py memory``.
 """
@@ -25,6 +28,7 @@ Run: ``python benchmarks/run.py memory``.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -84,7 +88,27 @@ out["drive_s"] = res.summary["time"]["drive_seconds"]
 print(json.dumps(out))
 """
 
+def _evict(path: Path) -> None:
+    """Drop the recording's pages from the page cache (where the system allows), so every
+    build reads its recording the same way, from the disk. A file read from the disk comes
+    into the page cache in large folios, which the build's memory map takes in 2 MB at a
+    time, where a file just written (the cut quarter and half) comes in small pages: the
+    recording's mapped pages then peaked 2-3 MB higher in the whole drive's build than in
+    the cuts' builds, a difference of how the files came into the cache, not of the build."""
+    if not hasattr(os, "posix_fadvise"):
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)  # written pages must be clean to be dropped
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 def _run(scan: Path, out_map: Path) -> dict:
+    _evict(scan)
     out = subprocess.run([sys.executable, "-c", _CHILD, str(scan), str(out_map)], check=True,
                          capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
