@@ -525,3 +525,49 @@ def test_gzip_compressed_captures(tmp_path):
     assert any("gzip stream damaged" in str(w.message) for w in caught)
     with pytest.raises(UnknownFormatError, match="gzip"):
         detect_container(write(tmp_path, "text.gz", gzip.compress(b"hello")))
+
+
+def test_mapped_recording_resident_pages_stay_few(tmp_path):
+    # the walk hands the mapped file's pages back as it goes: whether the file is in the
+    # page cache in small pages (just written) or in large folios (read from the disk, mapped
+    # 2 MiB a fault), its resident part stays within a few MB however long the file
+    import os
+    import sys
+
+    from orchardmap.io.packets import ReadStats, _iter_raw
+
+    if not sys.platform.startswith("linux") or not hasattr(os, "posix_fadvise"):
+        pytest.skip("resident pages of a mapping are read from /proc/self/smaps")
+    path = tmp_path / "long.pcap"
+    with PcapWriter(path) as w:
+        for i in range(40_000):  # 51 MB, an NMEA sentence every 100 records as in a drive
+            w.write_lidar(T0 + i * 1_332_000, MSOP)
+            if i % 100 == 99:
+                w.write_nmea(T0 + i * 1_332_000 + 1000, NMEA)
+            if i % 750 == 749:  # a DIFOP a second ends a run of data records
+                w.write_lidar(T0 + i * 1_332_000 + 2000, DIFOP, port=7788)
+    os.utime(path, (1e9, 1e9))  # a settled recording: mapped, not read
+
+    def resident_mb() -> float:
+        kb, here = 0, False
+        with open("/proc/self/smaps") as f:
+            for line in f:
+                if line[0] in "0123456789abcdef" and " " in line and "-" in line.split()[0]:
+                    here = line.rstrip().endswith(str(path))
+                elif here and line.startswith("Rss:"):
+                    kb += int(line.split()[1])
+        return kb / 1024
+
+    for evict in (False, True):
+        if evict:  # read from the disk: large folios where the file system has them
+            fd = os.open(path, os.O_RDONLY)
+            os.fsync(fd)
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+            os.close(fd)
+        most = n = 0
+        for i, d in enumerate(_iter_raw(path, ReadStats(), runs=True)):
+            n += len(d) if hasattr(d, "payloads") else 1
+            if i % 4 == 0:
+                most = max(most, resident_mb())
+        assert n == 40_453
+        assert 0 < most <= 4.5, (evict, most)  # at 4 MiB a hand-back: 4.9 MB just written

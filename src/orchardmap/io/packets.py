@@ -990,10 +990,12 @@ def _lidar_run(buf, pos: int, stats: ReadStats, parse, rec, u4: np.dtype, frac_m
 
 #: walked bytes of a mapped file after which its pages are handed back to the kernel: the
 #: process's resident memory then stays flat however long the file (the pages remain in the
-#: page cache; a view into them still reads the same bytes). 4 MiB: the resident part of the
-#: recording then swings by 4 MiB, not 32, so the build's peak RSS does not depend on where
-#: in that swing the frames' own peak falls (the madvise calls cost nothing measurable)
-_RELEASE_BYTES = 1 << 22
+#: page cache; a view into them still reads the same bytes). 1 MiB: the resident part of the
+#: recording then swings by a few MiB, so the build's peak RSS does not depend on where in
+#: that swing the frames' own peak falls (the madvise calls cost nothing measurable). A file
+#: read from the disk is in the page cache in large folios, which a fault maps whole (2 MiB):
+#: at 4 MiB the resident part swung between 2 and 8 MB, at 1 MiB between 1 and 4 MB
+_RELEASE_BYTES = 1 << 20
 
 
 def _release_pages(mapped: mmap.mmap, start: int, pos: int) -> int:
