@@ -539,3 +539,29 @@ def test_the_gnss_track_is_not_held_through_the_frames(sim_small, monkeypatch):
     accumulate_drive(sim_small / "scan.pcap", max_frames=20,
                      progress=lambda n, _b: alive.append(refs[0]() is not None))
     assert refs and alive and not any(alive)
+
+
+def test_background_worker_holds_at_most_two_waiting_calls():
+    # every call waiting holds a frame: the queue's bound is what the frames cost at most
+    import threading
+
+    from orchardmap.build import _Worker
+
+    gate = threading.Event()
+    w = _Worker("test-worker")
+    taken = []
+
+    def fill():
+        for i in range(6):
+            w.submit(gate.wait)
+            taken.append(i)
+
+    t = threading.Thread(target=fill, daemon=True)
+    t.start()
+    t.join(0.5)
+    held = len(taken)
+    gate.set()
+    t.join(5)
+    w.join()
+    assert held <= 3, held  # one running, two waiting
+    assert len(taken) == 6

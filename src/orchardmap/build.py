@@ -576,9 +576,13 @@ class _Worker:
     decode/ground/voxel stream: their compiled kernel and PROJ transform release the GIL, so a
     one-stream build uses a second core. Every call runs in submission order on one thread,
     so the sums and the file are the same bytes as when run inline. An exception in a call is
-    raised again by the next :meth:`submit` or by :meth:`join`."""
+    raised again by the next :meth:`submit` or by :meth:`join`.
 
-    def __init__(self, name: str, depth: int = 4) -> None:
+    ``depth`` 2: a waiting call holds its frame (1–3 MB with its georeferenced points), and
+    the queue is full whenever the walk falls behind (a busy machine): at 4, the frames waiting
+    added up to 8 MB to the build's peak at those moments, more often the longer the drive."""
+
+    def __init__(self, name: str, depth: int = 2) -> None:
         import queue
         import threading
 
