@@ -576,9 +576,13 @@ class _Worker:
     decode/ground/voxel stream: their compiled kernel and PROJ transform release the GIL, so a
     one-stream build uses a second core. Every call runs in submission order on one thread,
     so the sums and the file are the same bytes as when run inline. An exception in a call is
-    raised again by the next :meth:`submit` or by :meth:`join`."""
+    raised again by the next :meth:`submit` or by :meth:`join`.
 
-    def __init__(self, name: str, depth: int = 4) -> None:
+    ``depth`` 2: a waiting call holds its frame (1–3 MB with its georeferenced points), and
+    the queue is full whenever the walk falls behind (a busy machine): at 4, the frames waiting
+    added up to 8 MB to the build's peak at those moments, more often the longer the drive."""
+
+    def __init__(self, name: str, depth: int = 2) -> None:
         import queue
         import threading
 
@@ -1434,9 +1438,6 @@ def accumulate_drive(
     scan = open_scan(scan_path, nmea_path=nmea_path, sensor=cfg.decode.sensor, **dec_opts)
     track = scan.read_track() if gnss_track is None else gnss_track
     traj0 = make_trajectory(track, cfg)
-    # parsing the whole drive's NMEA leaves freed temporaries in proportion to its length
-    # (17 MB at the peak on a 22-minute drive): their pages go back before the frames come
-    release_free_memory()
     if pose_offsets is not None:
         traj0 = pose_offsets.apply(traj0)
     # GNSS − host clock, from NMEA sentences captured with host times
@@ -1445,6 +1446,13 @@ def accumulate_drive(
     gnss_minus_host = (
         float(np.median(np.asarray(track.time_s)[okh] - host[okh])) if okh.any() else None
     )
+    # the track is not read again (the trajectory holds what the frames need): held through
+    # the frames, it would be memory in proportion to the drive's length (1.2 MB on a
+    # 22-minute drive)
+    del track, host, okh
+    # parsing the whole drive's NMEA leaves freed temporaries in proportion to its length
+    # (17 MB at the peak on a 22-minute drive): their pages go back before the frames come
+    release_free_memory()
     # the decoder hands the build only the columns it reads (no packed point records); the
     # points file writes whole records
     want_cols = None
