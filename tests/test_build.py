@@ -563,5 +563,5 @@ def test_background_worker_holds_at_most_two_waiting_calls():
     gate.set()
     t.join(5)
     w.join()
-    assert held <= 3, held  # one running, two waiting
+    assert 2 <= held <= 3, held  # one running, two waiting (the first may not be taken yet)
     assert len(taken) == 6

@@ -834,13 +834,15 @@ def test_stream_parser_without_verification_and_feed_many():
 
 
 def test_track_builder_holds_no_python_objects_per_epoch():
-    # HDT and VTG attach to their epoch in typed arrays: a long drive's parse leaves no
-    # objects per epoch, which pymalloc's arenas would keep after they are freed
+    # HDT and VTG attach to their epoch, and RMC's dates anchor it, in typed arrays: a long
+    # drive's parse leaves no objects per epoch, which pymalloc's arenas would keep after
+    # they are freed
     import gc
     import sys
 
     lines = [[w.gga(T0 + 0.1 * k, 48.1 + k * 1e-6, 11.2, 500.0, 47.5, 4, 20, 0.6, 1.0, 7),
-              w.hdt(100.0 + k % 200), w.vtg(45.0, 1.5)] for k in range(3000)]
+              w.hdt(100.0 + k % 200), w.vtg(45.0, 1.5),
+              w.rmc(T0 + 0.1 * k, 48.1 + k * 1e-6, 11.2, 1.5, 45.0)] for k in range(3000)]
     b = TrackBuilder()
     for group in lines[:1000]:
         for line in group:
@@ -860,4 +862,5 @@ def test_track_builder_holds_no_python_objects_per_epoch():
     np.testing.assert_allclose(tr.heading_deg, 100.0 + np.arange(3000) % 200)
     np.testing.assert_allclose(tr.speed_m_s, 1.5, atol=1e-3)
     np.testing.assert_allclose(tr.course_deg, 45.0)
-    assert grown < 500, grown  # per-epoch tuples, floats and ints: about 10 000
+    assert grown < 500, grown  # per-epoch tuples, floats and ints: about 14 000, and 8 000
+    # more with the RMC dates

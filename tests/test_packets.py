@@ -534,6 +534,7 @@ def test_mapped_recording_resident_pages_stay_few(tmp_path):
     import os
     import sys
 
+    from orchardmap.io import packets
     from orchardmap.io.packets import ReadStats, _iter_raw
 
     if not sys.platform.startswith("linux") or not hasattr(os, "posix_fadvise"):
@@ -570,4 +571,8 @@ def test_mapped_recording_resident_pages_stay_few(tmp_path):
             if i % 4 == 0:
                 most = max(most, resident_mb())
         assert n == 40_453
-        assert 0 < most <= 4.5, (evict, most)  # at 4 MiB a hand-back: 4.9 MB just written
+        # what is walked since the last hand-back, and up to a 2 MiB folio mapped whole on
+        # either side of it: 4.0 MB measured (ext4) both ways, 4.9 MB just written when the
+        # pages went back every 4 MiB
+        assert 0 < most <= packets._RELEASE_BYTES / 2**20 + 4.0 + 0.5, (evict, most)
+    assert packets._RELEASE_BYTES <= 1 << 20

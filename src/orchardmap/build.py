@@ -1448,7 +1448,8 @@ def accumulate_drive(
     )
     # the track is not read again (the trajectory holds what the frames need): held through
     # the frames, it would be memory in proportion to the drive's length (1.2 MB on a
-    # 22-minute drive)
+    # 22-minute drive). A track passed in (``gnss_track``: a chunk of a parallel build) stays
+    # with its caller
     del track, host, okh
     # parsing the whole drive's NMEA leaves freed temporaries in proportion to its length
     # (17 MB at the peak on a 22-minute drive): their pages go back before the frames come

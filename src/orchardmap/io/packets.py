@@ -168,7 +168,9 @@ class DatagramRun:
     opens with the same magic bytes, so :func:`classify` gives all of them one kind. The
     payloads are a read-only view into the reader's buffer (the memory-mapped file or a chunk
     read from it) when the run is one stretch of records, and a writable copy when NMEA
-    sentences captured between its records split it into stretches.
+    sentences captured between its records split it into stretches. A view is read before
+    the next item is asked for: the reader hands the pages behind it back to the kernel as it
+    walks on (a view kept and read later faults them in again, and they stay resident).
 
     Attributes
     ----------
