@@ -1023,6 +1023,24 @@ def test_thin_trunk_base_moves_along_the_row_off_a_weed_to_its_solid_column(spli
     assert cv_weed[0] == 2.40 and not moved_weed[0] and not col_weed[0]  # no tree there
 
 
+def test_solid_columns_of_a_thick_looking_block_placed_along_the_row_too():
+    """A thin trunk whose ring looked thick (a V-trellis' in weeds and low leaders): where
+    its solid column is taken, the base moves along the row to it as a thin trunk's does
+    (the ring's centre and the trunk band's peak sit on the weed 0.25 m along), so that it
+    is not left off its planting lattice; two finds moved onto one column (the weed's and
+    the trunk's own) each keep their place along the row, so no tree is lost or doubled."""
+    from orchardmap.inventory import InventoryParams, _columns_along
+
+    p = InventoryParams()
+    u, w, h, s = _trunk_and_weed_along(2.15, 2.40)
+    cu, cv = _columns_along(np.array([0.05]), np.array([2.40]), u, w, h, s, 0.1, p, 1.5)
+    assert cv[0] == pytest.approx(2.15, abs=1e-9) and cu[0] == pytest.approx(0.05, abs=1e-9)
+    cu2, cv2 = _columns_along(np.array([0.05, 0.05]), np.array([2.15, 2.40]), u, w, h, s,
+                              0.1, p, 1.5)
+    assert cv2.tolist() == [2.15, 2.40]
+    assert cu2 == pytest.approx([0.05, 0.05], abs=1e-9)
+
+
 def _weedy_thin_block(missing=()):
     """Three rows of twelve thin trunks (1.5 m apart) in weeds (:func:`_weedy_thin_row_map`:
     beside the first three of each row on one side, the last three on the other, and at

@@ -978,6 +978,27 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams,
     return ColumnCentres(tu, tv, moved, columned, along_m > 0)
 
 
+def _columns_along(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: float):
+    """One row's trunks ``(tu, tv)`` (metres, the block frame) at their solid columns along the
+    row and across it (:func:`_column_centres` with the planting spacing): ``(u, v)``, the same
+    trees in the same order. A find moved along onto the column another find of the row also
+    moved to (within ``min_spacing_fraction`` spacings: a weed and its trunk's own find) keeps
+    its place, and so does that other: every tree stays, one per find."""
+    tu, tv = np.asarray(tu, np.float64), np.asarray(tv, np.float64)
+    c = _column_centres(tu, tv, u, w, h, s, v_m, p, spacing_m=spacing_m)
+    cu, cv = np.array(c.u), np.array(c.v)
+    if cv.size >= 2:
+        order = np.argsort(cv, kind="stable")
+        close = np.diff(cv[order]) < p.min_spacing_fraction * spacing_m
+        twin = np.zeros(cv.size, bool)
+        twin[order[1:][close]] = twin[order[:-1][close]] = True
+        if twin.any():
+            # the across step alone for those (from the find's own along place)
+            c1 = _column_centres(tu[twin], tv[twin], u, w, h, s, v_m, p)
+            cu[twin], cv[twin] = c1.u, c1.v
+    return cu, cv
+
+
 def _on_solid_columns(placed, spacing_m, p: InventoryParams, messages, b):
     """Rows ``(ru, tu, tv, band_lo)`` of thin trunks from ``placed``, rows ``(ru,
     ColumnCentres, band_lo)``: where the along-row window was searched, a find with no solid
@@ -1834,21 +1855,28 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             pu_all = np.asarray(pulses)[idx]
             one_sided = [_one_sided(t[1], t[2], u_all, w_all, h_all, pu_all, p)
                          for t in keep_rows]
-            if any(o.any() for o in one_sided):
-                messages.append(f"block {b}: {sum(int(o.sum()) for o in one_sided)} trunk(s) "
-                                "seen from one side only, left out of the block's direction")
         out = one_sided if one_sided is not None else [np.zeros(t[2].size, bool)
                                                        for t in keep_rows]
         # a thin trunk among weeds and low leaders (a V-trellis') shows a ring as wide as a
         # thick one's, whose centre those draw off the trunk, and its solid column is the
         # trunk; round a thick trunk the solid column is the ring's most solid face. The
         # bases of the two that line up along straighter rows are taken
-        col_rows = [(ru, _column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p).u, tv,
-                     band_lo) for ru, tu, tv, band_lo in keep_rows]
+        col_rows = [(ru, *_columns_along(tu, tv, u_all, w_all, h_all, s_all, v_m, p,
+                                         spacing0), band_lo)
+                    for ru, tu, tv, band_lo in keep_rows]
         keep_rows, columns, sc_ring, sc_col = _straighter_bases(keep_rows, col_rows, spacing0,
                                                                 out)
         log.debug("block %d: bases about their rows' lines: rings %.4f m, solid columns "
                   "%.4f m (RMS)", b, sc_ring, sc_col)
+        if columns and one_sided is not None:
+            # seen from one side or both where the base now stands (a ring's centre drawn
+            # into the weeds can look one-sided where its trunk's column is not)
+            one_sided = [_one_sided(t[1], t[2], u_all, w_all, h_all, pu_all, p)
+                         for t in keep_rows]
+            out = one_sided
+        if one_sided is not None and any(o.any() for o in one_sided):
+            messages.append(f"block {b}: {sum(int(o.sum()) for o in one_sided)} trunk(s) "
+                            "seen from one side only, left out of the block's direction")
         fit_rows = [_on_lattice(t[1][~o], t[2][~o], spacing0)
                     for t, o in zip(keep_rows, out, strict=True)]
         if columns:
