@@ -745,15 +745,36 @@ def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m
     ws, us, hs, ss = w[m][order], u[m][order], h[m][order], np.asarray(s, np.float64)[m][order]
     ls = np.asarray(lev)[m][order]
     for t in range(tv.size):  # a few dozen trees per row
-        a, b = np.searchsorted(ws, [tv[t] - r0, tv[t] + r0])
-        r = np.hypot(us[a:b] - tu[t], ws[a:b] - tv[t])
-        near = np.flatnonzero(r <= r0)
-        own = _trunk_layers(r[near], ls[a:b][near], hs[a:b][near], ss[a:b][near], p, top)
-        if not own.any():
+        a, b = np.searchsorted(ws, [tv[t] - 2 * r0, tv[t] + 2 * r0])
+        wu, ww, wh, wsol, wl = us[a:b], ws[a:b], hs[a:b], ss[a:b], ls[a:b]
+
+        def layers_at(cu, cv):
+            r = np.hypot(wu - cu, ww - cv)
+            near = np.flatnonzero(r <= r0)
+            return near[_trunk_layers(r[near], wl[near], wh[near], wsol[near], p, top)]
+
+        c0 = (tu[t], tv[t])
+        k = layers_at(*c0)
+        if k.size == 0:
+            # no layer of the trunk's shape round the estimate: weeds on one side drew the
+            # ring's centre towards them, and the trunk's far face is out of the core. The
+            # voxel columns within ring_core_m of it are tried as the centre instead, and the
+            # one whose layers hold the most solid core taken (the trunk's own column)
+            cand = np.unique(np.column_stack([wu, ww])[
+                np.hypot(wu - c0[0], ww - c0[1]) <= p.ring_core_m], axis=0)
+            best = -1.0
+            for cu_, cv_ in cand:  # a dozen columns or so
+                kk = layers_at(cu_, cv_)
+                if kk.size == 0:
+                    continue
+                core = float(np.sum(wsol[kk][np.hypot(wu[kk] - cu_, ww[kk] - cv_)
+                                             <= p.ring_core_m]))
+                if core > best:
+                    best, k, c0 = core, kk, (cu_, cv_)
+        if k.size == 0:
             continue
-        k = near[own]
-        cu, cv, moved, _ = _ring_centres(tu[t:t + 1], tv[t:t + 1], us[a:b][k], ws[a:b][k],
-                                         hs[a:b][k], ss[a:b][k], p,
+        cu, cv, moved, _ = _ring_centres(np.array([c0[0]]), np.array([c0[1]]), wu[k], ww[k],
+                                         wh[k], wsol[k], p,
                                          min_fraction=p.ring_solid_min_fraction,
                                          band_m=(-math.inf, math.inf))
         if moved[0]:
@@ -1971,6 +1992,17 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             # a thick trunk under the crown shows its ring even where its band peak was lost
             ring_u, ring_v = _ring_centres(all_u[is_crowned], all_v[is_crowned], u_all, w_all,
                                            h_all, c_all, p)[:2]
+            if solid is not None:
+                # then, as every other thick trunk's, weighted by how solid each voxel is and
+                # in the trunk's own layers (the count-weighted centre leans to the side seen
+                # more often)
+                s_all = solid[idx]
+                ring_u, ring_v = _ring_centres(ring_u, ring_v, u_all, w_all, h_all, s_all, p,
+                                               min_fraction=p.ring_solid_min_fraction)[:2]
+                if layer is not None:
+                    ring_u, ring_v = _trunk_layer_centres(ring_u, ring_v, u_all, w_all, h_all,
+                                                          s_all, np.asarray(layer)[idx], p,
+                                                          voxel_m=v_m)
             all_u[is_crowned], all_v[is_crowned] = ring_u, ring_v
         row_id = len(block.rows) + 1
         fit = np.ones(all_v.size, bool)
