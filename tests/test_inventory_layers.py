@@ -105,3 +105,47 @@ def test_coarse_maps_leave_the_rings_as_they_were():
     coarse = _trunk_layer_centres(ou, ov, u, w, h, s, lev, p, voxel_m=0.25)
     assert abs(fine[0][0] - ou[0]) > 0.02
     assert (coarse[0][0], coarse[1][0]) == (ou[0], ov[0])
+
+
+def test_ring_drawn_into_weeds_finds_the_trunks_layers_beside_it():
+    """Weeds on one side of a thick trunk (0.15-0.35 m, solidity 0.35), as solid summed over
+    the ring band as the trunk's faces, draw the ring's centre 12 cm towards them (vase 200's
+    first tree): round that centre no layer has the trunk's shape (its far face is out of the
+    core), and the step used to leave it there. The columns near it are tried as the centre
+    and the trunk's own layers found round its axis."""
+    p = InventoryParams()
+    axis = (0.0, 0.0)
+    parts = [_disc_layer(axis, 0.05 + 0.1 * k) for k in range(1, 6)]  # 0.15-0.55 m
+    parts += [_side_layer(h, 0.15, 0.35, 0.35) for h in (0.15, 0.25, 0.35)]
+    parts += [_side_layer(0.65, -0.3, 0.3, 0.4)]  # the crown's skirt
+    u, w, h, s, lev = _scene(parts)
+    ou, ov, _, _ = _ring_centres(np.array([0.05]), np.array([0.0]), u, w, h, s, p,
+                                 min_fraction=p.ring_solid_min_fraction)
+    assert math.hypot(ou[0] - axis[0], ov[0] - axis[1]) > 0.1
+    r = np.hypot(u - ou[0], w - ov[0])
+    near = r <= p.ring_radius_m
+    assert not _trunk_layers(r[near], lev[near], h[near], s[near], p, p.column_band_m[1]).any()
+    nu, nv = _trunk_layer_centres(ou, ov, u, w, h, s, lev, p, voxel_m=V_M)
+    assert math.hypot(nu[0] - axis[0], nv[0] - axis[1]) < 0.05
+
+
+def test_trunk_found_under_its_crown_is_placed_as_every_thick_trunk():
+    """A thick trunk found under its crown (its band peak lost) was placed at its ring's
+    count-weighted centre only, which leans to the side seen more often (here the face
+    towards one alley, seen three times as often); it now takes the solidity-weighted ring
+    in its own layers, as every other thick trunk of the block, and stands on its axis."""
+    from orchardmap.inventory import _crowned_thick_bases
+
+    p = InventoryParams()
+    axis = (0.01, -0.02)
+    parts = [_disc_layer(axis, 0.05 + 0.1 * k) for k in range(1, 6)]
+    u, w, h, s, lev = _scene(parts)
+    counts = 100.0 * s * np.where(u > axis[0], 3.0, 1.0)
+    tu, tv = np.array([0.06]), np.array([0.0])
+    cu, cv = _ring_centres(tu, tv, u, w, h, counts, p)[:2]
+    assert math.hypot(cu[0] - axis[0], cv[0] - axis[1]) > 0.015
+    nu, nv = _crowned_thick_bases(tu, tv, u, w, h, counts, s, lev, p, V_M)
+    assert math.hypot(nu[0] - axis[0], nv[0] - axis[1]) < 0.005
+    # a map without ray sums: the count-weighted ring, as before
+    ou, ov = _crowned_thick_bases(tu, tv, u, w, h, counts, None, None, p, V_M)
+    assert (ou[0], ov[0]) == (cu[0], cv[0])

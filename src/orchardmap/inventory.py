@@ -782,6 +782,22 @@ def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m
     return tu, tv
 
 
+def _crowned_thick_bases(tu, tv, u, w, h, counts, s, lev, p: InventoryParams, v_m: float):
+    """Thick trunks found under their crowns ``(tu, tv)`` (metres, the block frame, on their
+    rows' lines) at their rings' centres as every other thick trunk's: the count-weighted
+    ring (:func:`_ring_centres`), then, with solidity ``s`` (None: a map without ray sums),
+    the ring weighted by how solid each voxel is and, with voxel layers ``lev``, in the
+    trunk's own layers (:func:`_trunk_layer_centres`). The count-weighted centre alone leans
+    to the side seen more often, by up to the trunk's radius. Returns ``(u, v)`` (n,)."""
+    ru, rv = _ring_centres(tu, tv, u, w, h, counts, p)[:2]
+    if s is None:
+        return ru, rv
+    ru, rv = _ring_centres(ru, rv, u, w, h, s, p, min_fraction=p.ring_solid_min_fraction)[:2]
+    if lev is None:
+        return ru, rv
+    return _trunk_layer_centres(ru, rv, u, w, h, s, lev, p, voxel_m=v_m)
+
+
 def _one_sided(tu, tv, u, w, h, pulses, p: InventoryParams):
     """Which thick trunks ``(tu, tv)`` (metres, the block frame, at their rings' centres) were
     seen from one side only: (n,) bool. The rays entering the ring band's voxels (``pulses``
@@ -1990,19 +2006,10 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         all_u[~(is_miss | is_crowned)] = tu
         if crowned_v and thick_trunks:
             # a thick trunk under the crown shows its ring even where its band peak was lost
-            ring_u, ring_v = _ring_centres(all_u[is_crowned], all_v[is_crowned], u_all, w_all,
-                                           h_all, c_all, p)[:2]
-            if solid is not None:
-                # then, as every other thick trunk's, weighted by how solid each voxel is and
-                # in the trunk's own layers (the count-weighted centre leans to the side seen
-                # more often)
-                s_all = solid[idx]
-                ring_u, ring_v = _ring_centres(ring_u, ring_v, u_all, w_all, h_all, s_all, p,
-                                               min_fraction=p.ring_solid_min_fraction)[:2]
-                if layer is not None:
-                    ring_u, ring_v = _trunk_layer_centres(ring_u, ring_v, u_all, w_all, h_all,
-                                                          s_all, np.asarray(layer)[idx], p,
-                                                          voxel_m=v_m)
+            ring_u, ring_v = _crowned_thick_bases(
+                all_u[is_crowned], all_v[is_crowned], u_all, w_all, h_all, c_all,
+                None if solid is None else solid[idx],
+                None if layer is None else np.asarray(layer)[idx], p, v_m)
             all_u[is_crowned], all_v[is_crowned] = ring_u, ring_v
         row_id = len(block.rows) + 1
         fit = np.ones(all_v.size, bool)
