@@ -516,11 +516,11 @@ def test_common_direction_rejects_row_end_trunks_that_tilt_a_short_row():
         v = np.arange(6) * 3.5 + 0.02 * np.cos(np.arange(6) + k)
         u = 6.0 * k + v * math.tan(ang) + scatter[k]
         rows.append((u, v))
-    # two misplaced finds (a ring on a weed) 16 cm off to either side at one row's ends: they
-    # turn its least squares line so far that neither stands out of the residuals that turn
-    # has widened
-    rows[0][0][0] += 0.16
-    rows[0][0][-1] -= 0.16
+    # two misplaced finds (a ring on a weed) 20 cm off to either side at one row's ends
+    # (beyond the 16 cm cut): they turn its least squares line so far that neither stands out
+    # of the residuals that turn has widened
+    rows[0][0][0] += 0.20
+    rows[0][0][-1] -= 0.20
     clean = [(rows[0][0][1:-1], rows[0][1][1:-1]), rows[1]]
     want, _ = common_direction(clean, iterations=1)
     got, masks = common_direction(rows)
@@ -529,6 +529,28 @@ def test_common_direction_rejects_row_end_trunks_that_tilt_a_short_row():
     assert got == pytest.approx(want, abs=1e-12)
     assert abs(math.degrees(plain - want)) > 0.1
     assert abs(math.degrees(got - ang)) < 0.05
+
+
+def test_common_direction_keeps_a_trunk_planted_off_its_short_rows_line():
+    """A trunk found 13 cm off its row's line at the row's end (citrus 303's: planted 11 cm
+    off, and 2 cm of base error), among trunks a few centimetres about their lines: the line
+    to find runs through it, so it stays in the fit (the 12 cm cut, 3 sigmas at the 4 cm
+    floor, left it out and turned that block's direction by 0.07 deg)."""
+    from orchardmap.inventory import common_direction
+
+    ang = math.radians(0.3)
+    scatter = np.array([[0.0, -0.02, 0.01, 0.025, -0.015, 0.0, -0.01],
+                        [-0.015, 0.02, -0.025, 0.0, 0.03, -0.02, 0.01]])  # metres, across
+    rows = []
+    for k in range(2):  # two rows of seven trunks 3.5 m apart
+        v = np.arange(7) * 3.5
+        u = 6.0 * k + v * math.tan(ang) + scatter[k]
+        rows.append((u, v))
+    rows[0][0][0] += 0.13
+    plain, _ = common_direction(rows, iterations=1)
+    got, masks = common_direction(rows)
+    assert all(m.all() for m in masks)
+    assert got == pytest.approx(plain, abs=1e-12)
 
 
 def test_solid_ring_pass_brings_back_a_find_drawn_off_by_a_weed():

@@ -1256,10 +1256,18 @@ def _robust_sigma(r) -> float:
 
 #: the least robust sigma of the trunks' residuals about their rows' lines (metres) below
 #: which no trunk is an outlier of the direction: the lines to find are those of the planted
-#: trunks, which stand ~4 cm about them, so a residual within 3x that is a trunk where it was
-#: planted, not a misplaced find (a tighter cut drops real trunks and turns the line: vase-21
-#: 0.012 -> 0.102 deg at a 5 mm floor)
+#: trunks, which stand ~4 cm about them, so a residual within a few times that is a trunk
+#: where it was planted, not a misplaced find (a tighter cut drops real trunks and turns the
+#: line: vase-21 0.012 -> 0.102 deg at a 5 mm floor)
 _DIRECTION_MIN_SIGMA_M = 0.04
+
+#: how many robust sigmas (at least ``_DIRECTION_MIN_SIGMA_M``) off its row's line a trunk is
+#: left out of the direction: 4, a 16 cm cut. At 3 (12 cm) true trunks planted 9-11 cm off
+#: their short rows' lines were cut (citrus 303: 0.058 deg, vase 200: 0.061 deg, 0.016 and
+#: 0.008 deg with them kept), and a trunk at a row's end turns a short row most; the misplaced
+#: finds the cut was for (bases 8-13 cm off in weeds) are now placed on their trunks' solid
+#: columns or own layers, and over 50 drives the bearing's RMS went 0.024 -> 0.021 deg
+_DIRECTION_CUT_SIGMAS = 4.0
 
 
 def common_direction(rows, iterations: int = 4,
@@ -1271,11 +1279,11 @@ def common_direction(rows, iterations: int = 4,
     scatter of every row's points about its centroid gives the direction (its principal
     axis), so each row counts by its points' spread along it (a long row more than a short
     one) and neither coordinate is privileged (no regression of ``u`` on ``v``). Points more
-    than 3 robust sigmas (at least ``_DIRECTION_MIN_SIGMA_M``) of the pooled perpendicular
-    residuals off their row's line are left out, first about a robust line (the weighted
-    median of within-row pair directions), and the fit repeated (``iterations`` fits in all;
-    1: plain TLS, nothing left out). Rows with fewer than
-    2 points count for nothing.
+    than ``_DIRECTION_CUT_SIGMAS`` robust sigmas (at least ``_DIRECTION_MIN_SIGMA_M``) of the
+    pooled perpendicular residuals off their row's line are left out, first about a robust
+    line (the weighted median of within-row pair directions), and the fit repeated
+    (``iterations`` fits in all; 1: plain TLS, nothing left out). Rows with fewer than 2
+    points count for nothing.
 
     ``pulls``: per row, each point's signed across-row offset from a second estimate of it
     (metres, as ``u``; :func:`_ring_pull`; None: all points alike). Where the block's residuals
@@ -1331,7 +1339,8 @@ def common_direction(rows, iterations: int = 4,
         med = np.array([float(np.median(r[use & (rid == k)])) if n[k] >= 2 else 0.0
                         for k in range(nr)])  # a loop over rows, not points
         r = r - med[rid]
-        nxt = np.abs(r) <= 3.0 * max(_robust_sigma(r[use]), _DIRECTION_MIN_SIGMA_M)
+        cut_m = _DIRECTION_CUT_SIGMAS * max(_robust_sigma(r[use]), _DIRECTION_MIN_SIGMA_M)
+        nxt = np.abs(r) <= cut_m
         if np.array_equal(nxt, good):
             break
         good = nxt
@@ -1483,14 +1492,14 @@ def _pairwise_angle(rows, min_apart_m: float = 1.0) -> float:
 
 
 def _inliers(uu, vv, rid, nr, ang) -> np.ndarray:
-    """Points within 3 robust sigmas of their row's line at ``ang`` through the row's median
-    (the pooled residuals' sigma, at least ``_DIRECTION_MIN_SIGMA_M``); rows given by ``rid``
-    (0..nr-1)."""
+    """Points within ``_DIRECTION_CUT_SIGMAS`` robust sigmas of their row's line at ``ang``
+    through the row's median (the pooled residuals' sigma, at least
+    ``_DIRECTION_MIN_SIGMA_M``); rows given by ``rid`` (0..nr-1)."""
     r = uu * math.cos(ang) - vv * math.sin(ang)
     med = np.array([float(np.median(r[rid == k])) if np.any(rid == k) else 0.0
                     for k in range(nr)])  # a loop over rows, not points
     r = r - med[rid]
-    return np.abs(r) <= 3.0 * max(_robust_sigma(r), _DIRECTION_MIN_SIGMA_M)
+    return np.abs(r) <= _DIRECTION_CUT_SIGMAS * max(_robust_sigma(r), _DIRECTION_MIN_SIGMA_M)
 
 
 def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams,
