@@ -982,6 +982,29 @@ def test_bases_from_rings_or_solid_columns_whichever_line_up_straighter(thick):
         assert rms_col < rms_ring
 
 
+def test_one_ring_on_a_weed_does_not_decide_rings_against_solid_columns():
+    """Thick trunks whose rings' centres stand ~1 cm from their axes but one of them, drawn
+    30 cm off into weeds (citrus 314's), against solid columns each a face off its axis
+    (~3 cm about the lines): the rings stand closer to their lines once that one base, which
+    the direction leaves out, is left out of the comparison as well (its 30 cm alone made the
+    rings' RMS 6 cm, and the faces were taken for every tree)."""
+    from orchardmap.inventory import _straighter_bases
+
+    rng = np.random.default_rng(3)
+    ring_rows, col_rows = [], []
+    for r in range(3):
+        v = np.arange(8) * 3.5
+        ring_u = 5.0 * r + rng.normal(0.0, 0.01, v.size)
+        col_u = 5.0 * r + rng.choice([-0.03, 0.03], v.size) + rng.normal(0.0, 0.005, v.size)
+        if r == 1:
+            ring_u[0] -= 0.30
+        ring_rows.append((5.0 * r, ring_u, v, 0.3))
+        col_rows.append((5.0 * r, col_u, v, 0.3))
+    rows, columns, sc_ring, sc_col = _straighter_bases(ring_rows, col_rows, 3.5)
+    assert not columns and rows is ring_rows
+    assert sc_ring < 0.015 < sc_col
+
+
 def _trunk_and_weed_along(trunk_w, weed_w, split=False):
     """Voxels ``(u, w, h, solidity)`` of one thin trunk at ``trunk_w`` along the row (u 0.05,
     solidity 0.9 from 0.15 m up to 0.75 m; ``split``: straddling two voxel columns, 0.6

@@ -128,24 +128,3 @@ def test_ring_drawn_into_weeds_finds_the_trunks_layers_beside_it():
     nu, nv = _trunk_layer_centres(ou, ov, u, w, h, s, lev, p, voxel_m=V_M)
     assert math.hypot(nu[0] - axis[0], nv[0] - axis[1]) < 0.05
 
-
-def test_trunk_found_under_its_crown_is_placed_as_every_thick_trunk():
-    """A thick trunk found under its crown (its band peak lost) was placed at its ring's
-    count-weighted centre only, which leans to the side seen more often (here the face
-    towards one alley, seen three times as often); it now takes the solidity-weighted ring
-    in its own layers, as every other thick trunk of the block, and stands on its axis."""
-    from orchardmap.inventory import _crowned_thick_bases
-
-    p = InventoryParams()
-    axis = (0.01, -0.02)
-    parts = [_disc_layer(axis, 0.05 + 0.1 * k) for k in range(1, 6)]
-    u, w, h, s, lev = _scene(parts)
-    counts = 100.0 * s * np.where(u > axis[0], 3.0, 1.0)
-    tu, tv = np.array([0.06]), np.array([0.0])
-    cu, cv = _ring_centres(tu, tv, u, w, h, counts, p)[:2]
-    assert math.hypot(cu[0] - axis[0], cv[0] - axis[1]) > 0.015
-    nu, nv = _crowned_thick_bases(tu, tv, u, w, h, counts, s, lev, p, V_M)
-    assert math.hypot(nu[0] - axis[0], nv[0] - axis[1]) < 0.005
-    # a map without ray sums: the count-weighted ring, as before
-    ou, ov = _crowned_thick_bases(tu, tv, u, w, h, counts, None, None, p, V_M)
-    assert (ou[0], ov[0]) == (cu[0], cv[0])

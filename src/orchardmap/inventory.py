@@ -782,22 +782,6 @@ def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m
     return tu, tv
 
 
-def _crowned_thick_bases(tu, tv, u, w, h, counts, s, lev, p: InventoryParams, v_m: float):
-    """Thick trunks found under their crowns ``(tu, tv)`` (metres, the block frame, on their
-    rows' lines) at their rings' centres as every other thick trunk's: the count-weighted
-    ring (:func:`_ring_centres`), then, with solidity ``s`` (None: a map without ray sums),
-    the ring weighted by how solid each voxel is and, with voxel layers ``lev``, in the
-    trunk's own layers (:func:`_trunk_layer_centres`). The count-weighted centre alone leans
-    to the side seen more often, by up to the trunk's radius. Returns ``(u, v)`` (n,)."""
-    ru, rv = _ring_centres(tu, tv, u, w, h, counts, p)[:2]
-    if s is None:
-        return ru, rv
-    ru, rv = _ring_centres(ru, rv, u, w, h, s, p, min_fraction=p.ring_solid_min_fraction)[:2]
-    if lev is None:
-        return ru, rv
-    return _trunk_layer_centres(ru, rv, u, w, h, s, lev, p, voxel_m=v_m)
-
-
 def _one_sided(tu, tv, u, w, h, pulses, p: InventoryParams):
     """Which thick trunks ``(tu, tv)`` (metres, the block frame, at their rings' centres) were
     seen from one side only: (n,) bool. The rays entering the ring band's voxels (``pulses``
@@ -1450,18 +1434,23 @@ def _straighter_bases(ring_rows, column_rows, spacing_m, left_out=None):
     if left_out is None:
         left_out = [np.zeros(t[2].size, bool) for t in ring_rows]
     sc_ring, sc_col = (_line_scatter([_on_lattice(t[1][~o], t[2][~o], spacing_m)
-                                      for t, o in zip(rows, left_out, strict=True)])
+                                      for t, o in zip(rows, left_out, strict=True)],
+                                     robust=True)
                        for rows in (ring_rows, column_rows))
     if sc_col < sc_ring:
         return column_rows, True, sc_ring, sc_col
     return ring_rows, False, sc_ring, sc_col
 
 
-def _line_scatter(rows) -> float:
+def _line_scatter(rows, robust: bool = False) -> float:
     """RMS distance (metres) of the points ``rows`` (``(u, v)`` per row) from their rows' lines
     at :func:`common_direction`'s shared angle, each line through its row's centroid; inf
-    with no row of 2 points or more."""
-    ang, _ = common_direction(rows)
+    with no row of 2 points or more. ``robust``: the pooled residuals' robust sigma
+    (1.4826 MAD) about each row's median line instead, which one base 20-30 cm off (a ring on
+    a weed) does not decide."""
+    ang, masks = common_direction(rows)
+    if robust:
+        rows = [(u[m], v[m]) for (u, v), m in zip(rows, masks, strict=True)]
     r = [u * math.cos(ang) - v * math.sin(ang) for u, v in rows if u.size >= 2]
     if not r:
         return math.inf
@@ -1906,12 +1895,19 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         # a thin trunk among weeds and low leaders (a V-trellis') shows a ring as wide as a
         # thick one's, whose centre those draw off the trunk, and its solid column is the
         # trunk; round a thick trunk the solid column is the ring's most solid face. The
-        # bases of the two that line up along straighter rows are taken
-        col_rows = [(ru, *_columns_along(tu, tv, u_all, w_all, h_all, s_all, v_m, p,
-                                         spacing0), band_lo)
-                    for ru, tu, tv, band_lo in keep_rows]
+        # bases of the two that line up along straighter rows are taken (compared across the
+        # row only, both at the rings' places along it); solid columns taken are then placed
+        # along the row as well, as thin trunks are (the ring's centre, drawn along by a weed,
+        # left the base off its planting lattice)
+        col_rows = [(ru, _column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p).u, tv,
+                     band_lo) for ru, tu, tv, band_lo in keep_rows]
+        ring_rows = keep_rows
         keep_rows, columns, sc_ring, sc_col = _straighter_bases(keep_rows, col_rows, spacing0,
                                                                 out)
+        if columns:
+            keep_rows = [(ru, *_columns_along(tu, tv, u_all, w_all, h_all, s_all, v_m, p,
+                                              spacing0), band_lo)
+                         for ru, tu, tv, band_lo in ring_rows]
         log.debug("block %d: bases about their rows' lines: rings %.4f m, solid columns "
                   "%.4f m (RMS)", b, sc_ring, sc_col)
         if columns and one_sided is not None:
@@ -2015,10 +2011,8 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         all_u[~(is_miss | is_crowned)] = tu
         if crowned_v and thick_trunks:
             # a thick trunk under the crown shows its ring even where its band peak was lost
-            ring_u, ring_v = _crowned_thick_bases(
-                all_u[is_crowned], all_v[is_crowned], u_all, w_all, h_all, c_all,
-                None if solid is None else solid[idx],
-                None if layer is None else np.asarray(layer)[idx], p, v_m)
+            ring_u, ring_v = _ring_centres(all_u[is_crowned], all_v[is_crowned], u_all, w_all,
+                                           h_all, c_all, p)[:2]
             all_u[is_crowned], all_v[is_crowned] = ring_u, ring_v
         row_id = len(block.rows) + 1
         fit = np.ones(all_v.size, bool)
