@@ -516,11 +516,11 @@ def test_common_direction_rejects_row_end_trunks_that_tilt_a_short_row():
         v = np.arange(6) * 3.5 + 0.02 * np.cos(np.arange(6) + k)
         u = 6.0 * k + v * math.tan(ang) + scatter[k]
         rows.append((u, v))
-    # two misplaced finds (a ring on a weed) 16 cm off to either side at one row's ends: they
-    # turn its least squares line so far that neither stands out of the residuals that turn
-    # has widened
-    rows[0][0][0] += 0.16
-    rows[0][0][-1] -= 0.16
+    # two misplaced finds (a ring on a weed) 20 cm off to either side at one row's ends
+    # (beyond the 16 cm cut): they turn its least squares line so far that neither stands out
+    # of the residuals that turn has widened
+    rows[0][0][0] += 0.20
+    rows[0][0][-1] -= 0.20
     clean = [(rows[0][0][1:-1], rows[0][1][1:-1]), rows[1]]
     want, _ = common_direction(clean, iterations=1)
     got, masks = common_direction(rows)
@@ -529,6 +529,28 @@ def test_common_direction_rejects_row_end_trunks_that_tilt_a_short_row():
     assert got == pytest.approx(want, abs=1e-12)
     assert abs(math.degrees(plain - want)) > 0.1
     assert abs(math.degrees(got - ang)) < 0.05
+
+
+def test_common_direction_keeps_a_trunk_planted_off_its_short_rows_line():
+    """A trunk found 13 cm off its row's line at the row's end (citrus 303's: planted 11 cm
+    off, and 2 cm of base error), among trunks a few centimetres about their lines: the line
+    to find runs through it, so it stays in the fit (the 12 cm cut, 3 sigmas at the 4 cm
+    floor, left it out and turned that block's direction by 0.07 deg)."""
+    from orchardmap.inventory import common_direction
+
+    ang = math.radians(0.3)
+    scatter = np.array([[0.0, -0.02, 0.01, 0.025, -0.015, 0.0, -0.01],
+                        [-0.015, 0.02, -0.025, 0.0, 0.03, -0.02, 0.01]])  # metres, across
+    rows = []
+    for k in range(2):  # two rows of seven trunks 3.5 m apart
+        v = np.arange(7) * 3.5
+        u = 6.0 * k + v * math.tan(ang) + scatter[k]
+        rows.append((u, v))
+    rows[0][0][0] += 0.13
+    plain, _ = common_direction(rows, iterations=1)
+    got, masks = common_direction(rows)
+    assert all(m.all() for m in masks)
+    assert got == pytest.approx(plain, abs=1e-12)
 
 
 def test_solid_ring_pass_brings_back_a_find_drawn_off_by_a_weed():
@@ -960,6 +982,29 @@ def test_bases_from_rings_or_solid_columns_whichever_line_up_straighter(thick):
         assert rms_col < rms_ring
 
 
+def test_one_ring_on_a_weed_does_not_decide_rings_against_solid_columns():
+    """Thick trunks whose rings' centres stand ~1 cm from their axes but one of them, drawn
+    30 cm off into weeds (citrus 314's), against solid columns each a face off its axis
+    (~3 cm about the lines): the rings stand closer to their lines once that one base, which
+    the direction leaves out, is left out of the comparison as well (its 30 cm alone made the
+    rings' RMS 6 cm, and the faces were taken for every tree)."""
+    from orchardmap.inventory import _straighter_bases
+
+    rng = np.random.default_rng(3)
+    ring_rows, col_rows = [], []
+    for r in range(3):
+        v = np.arange(8) * 3.5
+        ring_u = 5.0 * r + rng.normal(0.0, 0.01, v.size)
+        col_u = 5.0 * r + rng.choice([-0.03, 0.03], v.size) + rng.normal(0.0, 0.005, v.size)
+        if r == 1:
+            ring_u[0] -= 0.30
+        ring_rows.append((5.0 * r, ring_u, v, 0.3))
+        col_rows.append((5.0 * r, col_u, v, 0.3))
+    rows, columns, sc_ring, sc_col = _straighter_bases(ring_rows, col_rows, 3.5)
+    assert not columns and rows is ring_rows
+    assert sc_ring < 0.015 < sc_col
+
+
 def _trunk_and_weed_along(trunk_w, weed_w, split=False):
     """Voxels ``(u, w, h, solidity)`` of one thin trunk at ``trunk_w`` along the row (u 0.05,
     solidity 0.9 from 0.15 m up to 0.75 m; ``split``: straddling two voxel columns, 0.6
@@ -1021,6 +1066,24 @@ def test_thin_trunk_base_moves_along_the_row_off_a_weed_to_its_solid_column(spli
     _, cv_weed, moved_weed, col_weed, _ = _column_centres(np.array([0.05]), tv, u[weed], w[weed],
                                                        h[weed], s[weed], 0.1, p, spacing_m=1.5)
     assert cv_weed[0] == 2.40 and not moved_weed[0] and not col_weed[0]  # no tree there
+
+
+def test_solid_columns_of_a_thick_looking_block_placed_along_the_row_too():
+    """A thin trunk whose ring looked thick (a V-trellis' in weeds and low leaders): where
+    its solid column is taken, the base moves along the row to it as a thin trunk's does
+    (the ring's centre and the trunk band's peak sit on the weed 0.25 m along), so that it
+    is not left off its planting lattice; two finds moved onto one column (the weed's and
+    the trunk's own) each keep their place along the row, so no tree is lost or doubled."""
+    from orchardmap.inventory import InventoryParams, _columns_along
+
+    p = InventoryParams()
+    u, w, h, s = _trunk_and_weed_along(2.15, 2.40)
+    cu, cv = _columns_along(np.array([0.05]), np.array([2.40]), u, w, h, s, 0.1, p, 1.5)
+    assert cv[0] == pytest.approx(2.15, abs=1e-9) and cu[0] == pytest.approx(0.05, abs=1e-9)
+    cu2, cv2 = _columns_along(np.array([0.05, 0.05]), np.array([2.15, 2.40]), u, w, h, s,
+                              0.1, p, 1.5)
+    assert cv2.tolist() == [2.15, 2.40]
+    assert cu2 == pytest.approx([0.05, 0.05], abs=1e-9)
 
 
 def _weedy_thin_block(missing=()):

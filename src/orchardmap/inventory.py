@@ -745,15 +745,36 @@ def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m
     ws, us, hs, ss = w[m][order], u[m][order], h[m][order], np.asarray(s, np.float64)[m][order]
     ls = np.asarray(lev)[m][order]
     for t in range(tv.size):  # a few dozen trees per row
-        a, b = np.searchsorted(ws, [tv[t] - r0, tv[t] + r0])
-        r = np.hypot(us[a:b] - tu[t], ws[a:b] - tv[t])
-        near = np.flatnonzero(r <= r0)
-        own = _trunk_layers(r[near], ls[a:b][near], hs[a:b][near], ss[a:b][near], p, top)
-        if not own.any():
+        a, b = np.searchsorted(ws, [tv[t] - 2 * r0, tv[t] + 2 * r0])
+        wu, ww, wh, wsol, wl = us[a:b], ws[a:b], hs[a:b], ss[a:b], ls[a:b]
+
+        def layers_at(cu, cv):
+            r = np.hypot(wu - cu, ww - cv)
+            near = np.flatnonzero(r <= r0)
+            return near[_trunk_layers(r[near], wl[near], wh[near], wsol[near], p, top)]
+
+        c0 = (tu[t], tv[t])
+        k = layers_at(*c0)
+        if k.size == 0:
+            # no layer of the trunk's shape round the estimate: weeds on one side drew the
+            # ring's centre towards them, and the trunk's far face is out of the core. The
+            # voxel columns within ring_core_m of it are tried as the centre instead, and the
+            # one whose layers hold the most solid core taken (the trunk's own column)
+            cand = np.unique(np.column_stack([wu, ww])[
+                np.hypot(wu - c0[0], ww - c0[1]) <= p.ring_core_m], axis=0)
+            best = -1.0
+            for cu_, cv_ in cand:  # a dozen columns or so
+                kk = layers_at(cu_, cv_)
+                if kk.size == 0:
+                    continue
+                core = float(np.sum(wsol[kk][np.hypot(wu[kk] - cu_, ww[kk] - cv_)
+                                             <= p.ring_core_m]))
+                if core > best:
+                    best, k, c0 = core, kk, (cu_, cv_)
+        if k.size == 0:
             continue
-        k = near[own]
-        cu, cv, moved, _ = _ring_centres(tu[t:t + 1], tv[t:t + 1], us[a:b][k], ws[a:b][k],
-                                         hs[a:b][k], ss[a:b][k], p,
+        cu, cv, moved, _ = _ring_centres(np.array([c0[0]]), np.array([c0[1]]), wu[k], ww[k],
+                                         wh[k], wsol[k], p,
                                          min_fraction=p.ring_solid_min_fraction,
                                          band_m=(-math.inf, math.inf))
         if moved[0]:
@@ -978,6 +999,27 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams,
     return ColumnCentres(tu, tv, moved, columned, along_m > 0)
 
 
+def _columns_along(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: float):
+    """One row's trunks ``(tu, tv)`` (metres, the block frame) at their solid columns along the
+    row and across it (:func:`_column_centres` with the planting spacing): ``(u, v)``, the same
+    trees in the same order. A find moved along onto the column another find of the row also
+    moved to (within ``min_spacing_fraction`` spacings: a weed and its trunk's own find) keeps
+    its place, and so does that other: every tree stays, one per find."""
+    tu, tv = np.asarray(tu, np.float64), np.asarray(tv, np.float64)
+    c = _column_centres(tu, tv, u, w, h, s, v_m, p, spacing_m=spacing_m)
+    cu, cv = np.array(c.u), np.array(c.v)
+    if cv.size >= 2:
+        order = np.argsort(cv, kind="stable")
+        close = np.diff(cv[order]) < p.min_spacing_fraction * spacing_m
+        twin = np.zeros(cv.size, bool)
+        twin[order[1:][close]] = twin[order[:-1][close]] = True
+        if twin.any():
+            # the across step alone for those (from the find's own along place)
+            c1 = _column_centres(tu[twin], tv[twin], u, w, h, s, v_m, p)
+            cu[twin], cv[twin] = c1.u, c1.v
+    return cu, cv
+
+
 def _on_solid_columns(placed, spacing_m, p: InventoryParams, messages, b):
     """Rows ``(ru, tu, tv, band_lo)`` of thin trunks from ``placed``, rows ``(ru,
     ColumnCentres, band_lo)``: where the along-row window was searched, a find with no solid
@@ -1198,10 +1240,18 @@ def _robust_sigma(r) -> float:
 
 #: the least robust sigma of the trunks' residuals about their rows' lines (metres) below
 #: which no trunk is an outlier of the direction: the lines to find are those of the planted
-#: trunks, which stand ~4 cm about them, so a residual within 3x that is a trunk where it was
-#: planted, not a misplaced find (a tighter cut drops real trunks and turns the line: vase-21
-#: 0.012 -> 0.102 deg at a 5 mm floor)
+#: trunks, which stand ~4 cm about them, so a residual within a few times that is a trunk
+#: where it was planted, not a misplaced find (a tighter cut drops real trunks and turns the
+#: line: vase-21 0.012 -> 0.102 deg at a 5 mm floor)
 _DIRECTION_MIN_SIGMA_M = 0.04
+
+#: how many robust sigmas (at least ``_DIRECTION_MIN_SIGMA_M``) off its row's line a trunk is
+#: left out of the direction: 4, a 16 cm cut. At 3 (12 cm) true trunks planted 9-11 cm off
+#: their short rows' lines were cut (citrus 303: 0.058 deg, vase 200: 0.061 deg, 0.016 and
+#: 0.008 deg with them kept), and a trunk at a row's end turns a short row most; the misplaced
+#: finds the cut was for (bases 8-13 cm off in weeds) are now placed on their trunks' solid
+#: columns or own layers, and over 50 drives the bearing's RMS went 0.024 -> 0.021 deg
+_DIRECTION_CUT_SIGMAS = 4.0
 
 
 def common_direction(rows, iterations: int = 4,
@@ -1213,11 +1263,11 @@ def common_direction(rows, iterations: int = 4,
     scatter of every row's points about its centroid gives the direction (its principal
     axis), so each row counts by its points' spread along it (a long row more than a short
     one) and neither coordinate is privileged (no regression of ``u`` on ``v``). Points more
-    than 3 robust sigmas (at least ``_DIRECTION_MIN_SIGMA_M``) of the pooled perpendicular
-    residuals off their row's line are left out, first about a robust line (the weighted
-    median of within-row pair directions), and the fit repeated (``iterations`` fits in all;
-    1: plain TLS, nothing left out). Rows with fewer than
-    2 points count for nothing.
+    than ``_DIRECTION_CUT_SIGMAS`` robust sigmas (at least ``_DIRECTION_MIN_SIGMA_M``) of the
+    pooled perpendicular residuals off their row's line are left out, first about a robust
+    line (the weighted median of within-row pair directions), and the fit repeated
+    (``iterations`` fits in all; 1: plain TLS, nothing left out). Rows with fewer than 2
+    points count for nothing.
 
     ``pulls``: per row, each point's signed across-row offset from a second estimate of it
     (metres, as ``u``; :func:`_ring_pull`; None: all points alike). Where the block's residuals
@@ -1273,7 +1323,8 @@ def common_direction(rows, iterations: int = 4,
         med = np.array([float(np.median(r[use & (rid == k)])) if n[k] >= 2 else 0.0
                         for k in range(nr)])  # a loop over rows, not points
         r = r - med[rid]
-        nxt = np.abs(r) <= 3.0 * max(_robust_sigma(r[use]), _DIRECTION_MIN_SIGMA_M)
+        cut_m = _DIRECTION_CUT_SIGMAS * max(_robust_sigma(r[use]), _DIRECTION_MIN_SIGMA_M)
+        nxt = np.abs(r) <= cut_m
         if np.array_equal(nxt, good):
             break
         good = nxt
@@ -1383,18 +1434,23 @@ def _straighter_bases(ring_rows, column_rows, spacing_m, left_out=None):
     if left_out is None:
         left_out = [np.zeros(t[2].size, bool) for t in ring_rows]
     sc_ring, sc_col = (_line_scatter([_on_lattice(t[1][~o], t[2][~o], spacing_m)
-                                      for t, o in zip(rows, left_out, strict=True)])
+                                      for t, o in zip(rows, left_out, strict=True)],
+                                     robust=True)
                        for rows in (ring_rows, column_rows))
     if sc_col < sc_ring:
         return column_rows, True, sc_ring, sc_col
     return ring_rows, False, sc_ring, sc_col
 
 
-def _line_scatter(rows) -> float:
+def _line_scatter(rows, robust: bool = False) -> float:
     """RMS distance (metres) of the points ``rows`` (``(u, v)`` per row) from their rows' lines
     at :func:`common_direction`'s shared angle, each line through its row's centroid; inf
-    with no row of 2 points or more."""
-    ang, _ = common_direction(rows)
+    with no row of 2 points or more. ``robust``: the pooled residuals' robust sigma
+    (1.4826 MAD) about each row's median line instead, which one base 20-30 cm off (a ring on
+    a weed) does not decide."""
+    ang, masks = common_direction(rows)
+    if robust:
+        rows = [(u[m], v[m]) for (u, v), m in zip(rows, masks, strict=True)]
     r = [u * math.cos(ang) - v * math.sin(ang) for u, v in rows if u.size >= 2]
     if not r:
         return math.inf
@@ -1425,14 +1481,14 @@ def _pairwise_angle(rows, min_apart_m: float = 1.0) -> float:
 
 
 def _inliers(uu, vv, rid, nr, ang) -> np.ndarray:
-    """Points within 3 robust sigmas of their row's line at ``ang`` through the row's median
-    (the pooled residuals' sigma, at least ``_DIRECTION_MIN_SIGMA_M``); rows given by ``rid``
-    (0..nr-1)."""
+    """Points within ``_DIRECTION_CUT_SIGMAS`` robust sigmas of their row's line at ``ang``
+    through the row's median (the pooled residuals' sigma, at least
+    ``_DIRECTION_MIN_SIGMA_M``); rows given by ``rid`` (0..nr-1)."""
     r = uu * math.cos(ang) - vv * math.sin(ang)
     med = np.array([float(np.median(r[rid == k])) if np.any(rid == k) else 0.0
                     for k in range(nr)])  # a loop over rows, not points
     r = r - med[rid]
-    return np.abs(r) <= 3.0 * max(_robust_sigma(r), _DIRECTION_MIN_SIGMA_M)
+    return np.abs(r) <= _DIRECTION_CUT_SIGMAS * max(_robust_sigma(r), _DIRECTION_MIN_SIGMA_M)
 
 
 def _crown_mass(tv, ru, u_all, w_all, h_all, band_lo, spacing_m, p: InventoryParams,
@@ -1834,21 +1890,35 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
             pu_all = np.asarray(pulses)[idx]
             one_sided = [_one_sided(t[1], t[2], u_all, w_all, h_all, pu_all, p)
                          for t in keep_rows]
-            if any(o.any() for o in one_sided):
-                messages.append(f"block {b}: {sum(int(o.sum()) for o in one_sided)} trunk(s) "
-                                "seen from one side only, left out of the block's direction")
         out = one_sided if one_sided is not None else [np.zeros(t[2].size, bool)
                                                        for t in keep_rows]
         # a thin trunk among weeds and low leaders (a V-trellis') shows a ring as wide as a
         # thick one's, whose centre those draw off the trunk, and its solid column is the
         # trunk; round a thick trunk the solid column is the ring's most solid face. The
-        # bases of the two that line up along straighter rows are taken
+        # bases of the two that line up along straighter rows are taken (compared across the
+        # row only, both at the rings' places along it); solid columns taken are then placed
+        # along the row as well, as thin trunks are (the ring's centre, drawn along by a weed,
+        # left the base off its planting lattice)
         col_rows = [(ru, _column_centres(tu, tv, u_all, w_all, h_all, s_all, v_m, p).u, tv,
                      band_lo) for ru, tu, tv, band_lo in keep_rows]
+        ring_rows = keep_rows
         keep_rows, columns, sc_ring, sc_col = _straighter_bases(keep_rows, col_rows, spacing0,
                                                                 out)
+        if columns:
+            keep_rows = [(ru, *_columns_along(tu, tv, u_all, w_all, h_all, s_all, v_m, p,
+                                              spacing0), band_lo)
+                         for ru, tu, tv, band_lo in ring_rows]
         log.debug("block %d: bases about their rows' lines: rings %.4f m, solid columns "
                   "%.4f m (RMS)", b, sc_ring, sc_col)
+        if columns and one_sided is not None:
+            # seen from one side or both where the base now stands (a ring's centre drawn
+            # into the weeds can look one-sided where its trunk's column is not)
+            one_sided = [_one_sided(t[1], t[2], u_all, w_all, h_all, pu_all, p)
+                         for t in keep_rows]
+            out = one_sided
+        if one_sided is not None and any(o.any() for o in one_sided):
+            messages.append(f"block {b}: {sum(int(o.sum()) for o in one_sided)} trunk(s) "
+                            "seen from one side only, left out of the block's direction")
         fit_rows = [_on_lattice(t[1][~o], t[2][~o], spacing0)
                     for t, o in zip(keep_rows, out, strict=True)]
         if columns:
