@@ -714,6 +714,16 @@ def _trunk_layers(r, lev, hh, ss, p: InventoryParams, top_m: float) -> np.ndarra
     return np.isin(lev, lo + np.arange(first, last))
 
 
+def _own_layer_voxels(centre_uv, u, w, h, s, lev, p: InventoryParams, top_m: float):
+    """Indices into the window's voxels ``(u, w, h, s, lev)`` (across, along, height above the
+    ground, solidity, voxel layer) of the trunk's own layers (:func:`_trunk_layers`) round
+    ``centre_uv`` (metres, the block frame), within ``ring_radius_m`` of it; empty where no
+    layer has the trunk's shape."""
+    r = np.hypot(u - centre_uv[0], w - centre_uv[1])
+    near = np.flatnonzero(r <= p.ring_radius_m)
+    return near[_trunk_layers(r[near], lev[near], h[near], s[near], p, top_m)]
+
+
 def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m: float):
     """Each thick trunk ``(tu, tv)`` (metres, the block frame, at its ring's centre weighted
     by solidity, :func:`_ring_centres`) at the centre of its ring in its own layers
@@ -731,6 +741,13 @@ def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m
     a solid core with nothing round it, which a shift of a few centimetres does not change;
     a layer is in or out as a whole.
 
+    Where no layer round the estimate has the trunk's shape (weeds on one side drew the ring's
+    centre towards them, and the trunk's far face falls outside the core), the voxel columns
+    within ``ring_core_m`` of it are tried as the centre and the one whose own layers hold the
+    most solid core is taken: the base may then move by up to ``ring_core_m`` plus the ring's
+    search radius. Where the estimate has such layers the centre is what it was before that
+    fallback, to the bit.
+
     ``voxel_m``: the map's voxel edge (metres). Coarser than ``COARSE_FOR_TRUNKS_M`` nothing
     moves: a trunk's core (``ring_core_m``) then holds one voxel column at most, and a weed at
     its foot can pass for its only layer."""
@@ -745,34 +762,33 @@ def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m
     ws, us, hs, ss = w[m][order], u[m][order], h[m][order], np.asarray(s, np.float64)[m][order]
     ls = np.asarray(lev)[m][order]
     for t in range(tv.size):  # a few dozen trees per row
-        a, b = np.searchsorted(ws, [tv[t] - 2 * r0, tv[t] + 2 * r0])
-        wu, ww, wh, wsol, wl = us[a:b], ws[a:b], hs[a:b], ss[a:b], ls[a:b]
-
-        def layers_at(cu, cv):
-            r = np.hypot(wu - cu, ww - cv)
-            near = np.flatnonzero(r <= r0)
-            return near[_trunk_layers(r[near], wl[near], wh[near], wsol[near], p, top)]
-
+        # the first try over the voxels within r0 along (as the window always was)
+        a, b = np.searchsorted(ws, [tv[t] - r0, tv[t] + r0])
+        win = (us[a:b], ws[a:b], hs[a:b], ss[a:b], ls[a:b])
         c0 = (tu[t], tv[t])
-        k = layers_at(*c0)
+        k = _own_layer_voxels(c0, *win, p, top)
         if k.size == 0:
             # no layer of the trunk's shape round the estimate: weeds on one side drew the
             # ring's centre towards them, and the trunk's far face is out of the core. The
             # voxel columns within ring_core_m of it are tried as the centre instead, and the
             # one whose layers hold the most solid core taken (the trunk's own column)
+            a, b = np.searchsorted(ws, [tv[t] - 2 * r0, tv[t] + 2 * r0])
+            win = (us[a:b], ws[a:b], hs[a:b], ss[a:b], ls[a:b])
+            wu, ww, wsol = win[0], win[1], win[3]
             cand = np.unique(np.column_stack([wu, ww])[
                 np.hypot(wu - c0[0], ww - c0[1]) <= p.ring_core_m], axis=0)
             best = -1.0
-            for cu_, cv_ in cand:  # a dozen columns or so
-                kk = layers_at(cu_, cv_)
+            for cand_uv in cand:  # the columns within 0.15 m: 9 at 0.1 m voxels
+                kk = _own_layer_voxels(cand_uv, *win, p, top)
                 if kk.size == 0:
                     continue
-                core = float(np.sum(wsol[kk][np.hypot(wu[kk] - cu_, ww[kk] - cv_)
+                core = float(np.sum(wsol[kk][np.hypot(wu[kk] - cand_uv[0], ww[kk] - cand_uv[1])
                                              <= p.ring_core_m]))
                 if core > best:
-                    best, k, c0 = core, kk, (cu_, cv_)
+                    best, k, c0 = core, kk, (cand_uv[0], cand_uv[1])
         if k.size == 0:
             continue
+        wu, ww, wh, wsol, _ = win
         cu, cv, moved, _ = _ring_centres(np.array([c0[0]]), np.array([c0[1]]), wu[k], ww[k],
                                          wh[k], wsol[k], p,
                                          min_fraction=p.ring_solid_min_fraction,
@@ -1002,21 +1018,26 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams,
 def _columns_along(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: float):
     """One row's trunks ``(tu, tv)`` (metres, the block frame) at their solid columns along the
     row and across it (:func:`_column_centres` with the planting spacing): ``(u, v)``, the same
-    trees in the same order. A find moved along onto the column another find of the row also
-    moved to (within ``min_spacing_fraction`` spacings: a weed and its trunk's own find) keeps
-    its place, and so does that other: every tree stays, one per find."""
+    trees in the same order. Finds placed within ``min_spacing_fraction`` spacings of each
+    other (a weed's find and its trunk's own moved onto one column) are placed across the row
+    only, from their own places along it, until no two are that close: every tree stays, one
+    per find."""
     tu, tv = np.asarray(tu, np.float64), np.asarray(tv, np.float64)
     c = _column_centres(tu, tv, u, w, h, s, v_m, p, spacing_m=spacing_m)
     cu, cv = np.array(c.u), np.array(c.v)
-    if cv.size >= 2:
+    reverted = np.zeros(cv.size, bool)
+    for _ in range(cv.size):  # a pass or two: finds start that far apart
         order = np.argsort(cv, kind="stable")
         close = np.diff(cv[order]) < p.min_spacing_fraction * spacing_m
         twin = np.zeros(cv.size, bool)
         twin[order[1:][close]] = twin[order[:-1][close]] = True
-        if twin.any():
-            # the across step alone for those (from the find's own along place)
-            c1 = _column_centres(tu[twin], tv[twin], u, w, h, s, v_m, p)
-            cu[twin], cv[twin] = c1.u, c1.v
+        twin &= ~reverted
+        if not twin.any():
+            break
+        # the across step alone for those (from the find's own along place)
+        c1 = _column_centres(tu[twin], tv[twin], u, w, h, s, v_m, p)
+        cu[twin], cv[twin] = c1.u, c1.v
+        reverted |= twin
     return cu, cv
 
 
@@ -1250,7 +1271,7 @@ _DIRECTION_MIN_SIGMA_M = 0.04
 #: their short rows' lines were cut (citrus 303: 0.058 deg, vase 200: 0.061 deg, 0.016 and
 #: 0.008 deg with them kept), and a trunk at a row's end turns a short row most; the misplaced
 #: finds the cut was for (bases 8-13 cm off in weeds) are now placed on their trunks' solid
-#: columns or own layers, and over 50 drives the bearing's RMS went 0.024 -> 0.021 deg
+#: columns or own layers (docs/inventory-accuracy.md: 50 drives, misses 2 -> 0 with the cut)
 _DIRECTION_CUT_SIGMAS = 4.0
 
 
@@ -1294,7 +1315,7 @@ def common_direction(rows, iterations: int = 4,
     if iterations > 1:
         # the first outliers from a robust line, not from the least squares one they tilt:
         # one trunk 10 cm off at a row's end turns a short row's TLS line enough to hide
-        # itself inside 3 sigmas of residuals that tilt has widened
+        # itself inside the cut's sigmas of residuals that tilt has widened
         good = _inliers(uu, vv, rid, nr, _pairwise_angle(rows))
     wt = np.ones(uu.size)
     if pulls is not None and iterations > 1:
@@ -1419,8 +1440,9 @@ def _straighter_bases(ring_rows, column_rows, spacing_m, left_out=None):
     block frame; the same trees in the same order, ``tv`` alike): the rings' centres
     (:func:`_ring_centres`) and the solid columns' (:func:`_column_centres`), the one whose
     trees on their rows' planting lattice (:func:`_on_lattice`) stand closer to their rows'
-    lines (:func:`_line_scatter`), those ``left_out`` of the direction (per row, bool as
-    ``tv``: trunks seen from one side only, :func:`_one_sided`) not counted. Returns
+    lines (:func:`_line_scatter` over each set's inliers of the direction), those
+    ``left_out`` of the direction (per row, bool as ``tv``: trunks seen from one side only,
+    :func:`_one_sided`) not counted. Returns
     ``(rows, columns_chosen, rms_rings_m, rms_columns_m)``; the rings' on a tie.
 
     Both sets share the trunks' planting scatter about their lines; what differs is each
@@ -1445,9 +1467,9 @@ def _straighter_bases(ring_rows, column_rows, spacing_m, left_out=None):
 def _line_scatter(rows, robust: bool = False) -> float:
     """RMS distance (metres) of the points ``rows`` (``(u, v)`` per row) from their rows' lines
     at :func:`common_direction`'s shared angle, each line through its row's centroid; inf
-    with no row of 2 points or more. ``robust``: the pooled residuals' robust sigma
-    (1.4826 MAD) about each row's median line instead, which one base 20-30 cm off (a ring on
-    a weed) does not decide."""
+    with no row of 2 points or more. ``robust``: over :func:`common_direction`'s inliers
+    only (the RMS about each row's inlier centroid), which one base 20-30 cm off (a ring on a
+    weed), left out of the direction, does not decide."""
     ang, masks = common_direction(rows)
     if robust:
         rows = [(u[m], v[m]) for (u, v), m in zip(rows, masks, strict=True)]
@@ -1922,9 +1944,9 @@ def _analyse_block(b, bearing, idx, e, n, hz, z_top, counts, ground_fn, map_angl
         fit_rows = [_on_lattice(t[1][~o], t[2][~o], spacing0)
                     for t, o in zip(keep_rows, out, strict=True)]
         if columns:
-            messages.append(f"block {b}: each base at its trunk's solid column (they stand "
-                            f"{sc_col * 100:.1f} cm about their rows' lines, the rings' centres "
-                            f"{sc_ring * 100:.1f} cm)")
+            messages.append(f"block {b}: each base at its trunk's solid column (across the "
+                            f"row they stand {sc_col * 100:.1f} cm about their rows' lines, the "
+                            f"rings' centres {sc_ring * 100:.1f} cm)")
             ang_b, _ = common_direction(fit_rows)
         elif pulses is not None:
             # each base by its own uncertainty (weeds beside a thin trunk in its ring)
