@@ -925,12 +925,11 @@ class TrackBuilder:
         # cycle-attached (timeless) values, at most one per epoch and kind, in epoch order:
         # kind -> (epoch indices, values flat, _SLOT_WIDTH per epoch). Typed arrays, not a dict
         # of tuples: those were about seven Python objects per epoch (key, tuple and floats),
-        # freed together at the end among
-        # the parse's longer-lived objects, which then held pymalloc's arenas in proportion to
-        # the drive's length for the rest of the build (4 MiB on a 22-minute drive)
+        # freed together at the end among the parse's longer-lived objects, which then held
+        # pymalloc's arenas in proportion to the drive's length for the rest of the build
+        # (4 MiB on a 22-minute drive)
         self._slots: dict[str, tuple[array, array]] = {
             k: (array("q"), array("d")) for k in _SLOT_WIDTH}
-        self._slot_last: dict[str, int] = {}
         self._pending: dict[str, tuple[tuple[float, ...], float]] = {}
         # timed samples, flat rows: (t_rel, heading, pitch, roll), (t_rel, heading),
         # (t_rel, speed, course), (t_rel, speed, course)
@@ -939,11 +938,9 @@ class TrackBuilder:
         self._rmc = array("d")
         self._p030 = array("d")
         self._att_sources: dict[str, int] = {}
-        # date anchors (an RMC or ZDA every epoch on most receivers): epochs so far, t_rel,
-        # day number; typed arrays, as the slots
-        self._anchor_epochs = array("q")
-        self._anchor_trel = array("d")
-        self._anchor_day = array("d")
+        # date anchors (an RMC or ZDA every epoch on most receivers), flat rows as the timed
+        # samples: (epochs so far, t_rel, day number)
+        self._anchors = array("d")
         self._ref: tuple[float, float] | None = None  # (time of day, t_rel) of the last GGA
         self._rollovers = 0
 
@@ -1082,9 +1079,7 @@ class TrackBuilder:
             if kind == "RMC" and not v["valid"]:
                 day = None  # receivers print placeholder dates (060180 …) before a fix
             if day is not None:
-                self._anchor_epochs.append(len(self._trel))
-                self._anchor_trel.append(trel)
-                self._anchor_day.append(int(day))
+                self._anchors.extend((len(self._trel), trel, int(day)))
                 if self._ref is None:  # a date sentence before any GGA sets the time reference
                     self._ref = (tod, trel)
             if kind == "RMC":
@@ -1159,7 +1154,8 @@ class TrackBuilder:
         elif current < 0:
             self.stats["unattached"] += 1
             return
-        if self._slot_last.get(kind) == current:
+        held = self._slots[kind][0]
+        if held and held[-1] == current:
             self.stats["repeated_in_epoch"] += 1  # keep the first of the epoch
             return
         self._put_slot(kind, current, value)
@@ -1169,7 +1165,6 @@ class TrackBuilder:
         idx, val = self._slots[kind]
         idx.append(index)
         val.extend(value)
-        self._slot_last[kind] = index
 
     # ---- output ----------------------------------------------------------------------------
 
@@ -1232,10 +1227,10 @@ class TrackBuilder:
     def _day_base(self, trel: np.ndarray) -> tuple[np.ndarray | float, str]:
         """Seconds to add to t_rel (per epoch) for UTC POSIX time, and where the date came from."""
         n = len(trel)
-        if self._anchor_epochs:
-            a_epochs = np.array(self._anchor_epochs, dtype=np.int64)
-            a_trel = np.array(self._anchor_trel, dtype=np.float64)
-            a_day = np.array(self._anchor_day, dtype=np.float64)
+        if self._anchors:
+            anchors = np.array(self._anchors, dtype=np.float64).reshape(-1, 3)
+            a_epochs = anchors[:, 0].astype(np.int64)
+            a_trel, a_day = anchors[:, 1], anchors[:, 2]
             # anchor time of day = t_rel mod day; a whole number of days separates t_rel and UTC
             a_base_days = np.round((a_day * _DAY_S + np.mod(a_trel, _DAY_S) - a_trel) / _DAY_S)
             if n == 0:
