@@ -717,11 +717,12 @@ def _trunk_layers(r, lev, hh, ss, p: InventoryParams, top_m: float) -> np.ndarra
 def _own_layer_voxels(centre_uv, u, w, h, s, lev, p: InventoryParams, top_m: float):
     """Indices into the window's voxels ``(u, w, h, s, lev)`` (across, along, height above the
     ground, solidity, voxel layer) of the trunk's own layers (:func:`_trunk_layers`) round
-    ``centre_uv`` (metres, the block frame), within ``ring_radius_m`` of it; empty where no
-    layer has the trunk's shape."""
+    ``centre_uv`` (metres, the block frame), within ``ring_radius_m`` of it (empty where no
+    layer has the trunk's shape), and those voxels' distances from it (metres)."""
     r = np.hypot(u - centre_uv[0], w - centre_uv[1])
     near = np.flatnonzero(r <= p.ring_radius_m)
-    return near[_trunk_layers(r[near], lev[near], h[near], s[near], p, top_m)]
+    k = near[_trunk_layers(r[near], lev[near], h[near], s[near], p, top_m)]
+    return k, r[k]
 
 
 def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m: float):
@@ -766,7 +767,7 @@ def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m
         a, b = np.searchsorted(ws, [tv[t] - r0, tv[t] + r0])
         win = (us[a:b], ws[a:b], hs[a:b], ss[a:b], ls[a:b])
         c0 = (tu[t], tv[t])
-        k = _own_layer_voxels(c0, *win, p, top)
+        k, _ = _own_layer_voxels(c0, *win, p, top)
         if k.size == 0:
             # no layer of the trunk's shape round the estimate: weeds on one side drew the
             # ring's centre towards them, and the trunk's far face is out of the core. The
@@ -779,11 +780,10 @@ def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m
                 np.hypot(wu - c0[0], ww - c0[1]) <= p.ring_core_m], axis=0)
             best = -1.0
             for cand_uv in cand:  # the columns within 0.15 m: 9 at 0.1 m voxels
-                kk = _own_layer_voxels(cand_uv, *win, p, top)
+                kk, rk = _own_layer_voxels(cand_uv, *win, p, top)
                 if kk.size == 0:
                     continue
-                core = float(np.sum(wsol[kk][np.hypot(wu[kk] - cand_uv[0], ww[kk] - cand_uv[1])
-                                             <= p.ring_core_m]))
+                core = float(np.sum(wsol[kk][rk <= p.ring_core_m]))
                 if core > best:
                     best, k, c0 = core, kk, (cand_uv[0], cand_uv[1])
         if k.size == 0:
