@@ -1456,23 +1456,20 @@ def _straighter_bases(ring_rows, column_rows, spacing_m, left_out=None):
     if left_out is None:
         left_out = [np.zeros(t[2].size, bool) for t in ring_rows]
     sc_ring, sc_col = (_line_scatter([_on_lattice(t[1][~o], t[2][~o], spacing_m)
-                                      for t, o in zip(rows, left_out, strict=True)],
-                                     robust=True)
+                                      for t, o in zip(rows, left_out, strict=True)])
                        for rows in (ring_rows, column_rows))
     if sc_col < sc_ring:
         return column_rows, True, sc_ring, sc_col
     return ring_rows, False, sc_ring, sc_col
 
 
-def _line_scatter(rows, robust: bool = False) -> float:
-    """RMS distance (metres) of the points ``rows`` (``(u, v)`` per row) from their rows' lines
-    at :func:`common_direction`'s shared angle, each line through its row's centroid; inf
-    with no row of 2 points or more. ``robust``: over :func:`common_direction`'s inliers
-    only (the RMS about each row's inlier centroid), which one base 20-30 cm off (a ring on a
-    weed), left out of the direction, does not decide."""
+def _line_scatter(rows) -> float:
+    """RMS distance (metres) of the points ``rows`` (``(u, v)`` per row) that
+    :func:`common_direction` keeps from their rows' lines at its shared angle, each line
+    through its row's inliers' centroid (one base 20-30 cm off, a ring on a weed, left out of
+    the direction, does not decide it); inf with no row of 2 points or more."""
     ang, masks = common_direction(rows)
-    if robust:
-        rows = [(u[m], v[m]) for (u, v), m in zip(rows, masks, strict=True)]
+    rows = [(u[m], v[m]) for (u, v), m in zip(rows, masks, strict=True)]
     r = [u * math.cos(ang) - v * math.sin(ang) for u, v in rows if u.size >= 2]
     if not r:
         return math.inf
