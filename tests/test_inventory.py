@@ -1150,6 +1150,66 @@ def test_column_search_window_and_coarse_voxels():
     assert not c.searched and not c.columned[0] and c.v[0] == 2.40
 
 
+def _column_under_skirt(top_m, gap_solidity):
+    """Voxels ``(u, w, h, solidity)`` of a planting position at 0.75 m along the row (u 0.05):
+    one voxel column (0.3) from 0.15 m up to ``top_m`` in a porous tuft (0.1, three columns
+    along and three across, up to 0.35 m), its 0.5-0.6 m layer ``gap_solidity`` instead,
+    under the porous skirt (0.2, 0.65-0.95 m, 0.5 m along either way) of the neighbours'
+    touching crowns."""
+    vu, vw, vh, vs = [], [], [], []
+    for h in np.arange(0.15, top_m + 1e-6, 0.1):
+        vu.append(0.05)
+        vw.append(0.75)
+        vh.append(h)
+        vs.append(gap_solidity if abs(h - 0.55) < 1e-6 else 0.3)
+    if top_m < 0.55:  # the column stops below the layer: a faint voxel there all the same
+        vu.append(0.05)
+        vw.append(0.75)
+        vh.append(0.55)
+        vs.append(gap_solidity)
+    for dw in (-0.1, 0.0, 0.1):
+        for du in (-0.05, 0.05, 0.15):
+            for h in (0.15, 0.25, 0.35):
+                if du != 0.05 or dw != 0.0:
+                    vu.append(du)
+                    vw.append(0.75 + dw)
+                    vh.append(h)
+                    vs.append(0.1)
+    for dw in np.arange(-0.5, 0.51, 0.1):
+        for du in (-0.15, -0.05, 0.05, 0.15, 0.25):
+            for h in (0.65, 0.75, 0.85, 0.95):
+                if not (du == 0.05 and abs(dw) < 1e-6 and h <= top_m + 1e-6):
+                    vu.append(du)
+                    vw.append(0.75 + dw)
+                    vh.append(h)
+                    vs.append(0.2)
+    return np.array(vu), np.array(vw), np.array(vh), np.array(vs)
+
+
+@pytest.mark.parametrize(("top_m", "gap_solidity", "trunk"), [
+    (0.45, 0.05, False),  # a weed: solid in its own layers, open air above it
+    (0.95, 0.3, True),  # a trunk: solid from the ground into the crown
+    (0.95, 0.07, False),  # a layer in the band below column_min_solidity: broken
+    (0.95, 0.09, True),  # just above it
+])
+def test_a_solid_column_is_a_trunk_only_unbroken_into_the_crown(top_m, gap_solidity, trunk):
+    """At an empty planting position under touching crowns (a hedgerow), a weed's tuft holds
+    a solid voxel column through 4 layers that stand out of their background: it is a trunk
+    only where the column stops at least ``column_min_solidity`` of the rays in every layer
+    of ``column_unbroken_band_m`` (0.3-0.6 m), up to where the crowns start."""
+    from orchardmap.inventory import InventoryParams, _column_centres
+
+    p = InventoryParams()
+    assert p.column_unbroken_band_m == (0.3, 0.6) and p.column_min_solidity == 0.08
+    u, w, h, s = _column_under_skirt(top_m, gap_solidity)
+    c = _column_centres(np.array([0.05]), np.array([0.85]), u, w, h, s, 0.1, p, spacing_m=1.5)
+    assert c.searched and bool(c.columned[0]) == trunk
+    if trunk:
+        assert c.v[0] == pytest.approx(0.75, abs=1e-9)
+    else:
+        assert c.v[0] == 0.85  # not moved along the row either
+
+
 def test_finds_moved_onto_one_solid_column_are_one_tree():
     """A trunk's find and a weed's beside it (0.55 m apart, more than the spacing's
     ``min_spacing_fraction`` when chosen) both move to the trunk's solid column: one tree

@@ -119,6 +119,8 @@ class InventoryParams:
     column_max_shift_m: float = 0.15
     column_search_along_m: float = 0.4
     column_search_fraction: float = 0.3
+    column_unbroken_band_m: tuple[float, float] = (0.3, 0.6)
+    column_min_solidity: float = 0.08
 
 
 @dataclass
@@ -945,6 +947,25 @@ class ColumnCentres(NamedTuple):
     searched: bool
 
 
+def _unbroken(cu, cv, us, ws, ls, ss, reach_m, v_m, p: InventoryParams) -> bool:
+    """Whether the solid column at ``(cu, cv)`` (metres, the block frame) is a trunk's, unbroken
+    from the ground into the crown: in every voxel layer of ``column_unbroken_band_m`` above
+    the ground, a voxel within ``reach_m`` of it both ways stops at least
+    ``column_min_solidity`` of the rays entering it. ``(us, ws, ls, ss)``: the trunk layers'
+    voxels sorted along the row (across, along, layer index ``floor(h / v_m)``, solidity). A
+    weed in an empty planting position under its neighbours' touching crowns is solid in
+    its own layers and has open air between its top and the crowns' skirts."""
+    a, b = np.searchsorted(ws, [cv - reach_m, cv + reach_m])
+    near = np.abs(us[a:b] - cu) <= reach_m
+    lo = int(math.floor(p.column_unbroken_band_m[0] / v_m + 1e-9))
+    hi = int(math.ceil(p.column_unbroken_band_m[1] / v_m - 1e-9))
+    ll, sv = ls[a:b][near], ss[a:b][near]
+    inside = (ll >= lo) & (ll < hi)
+    peak = np.zeros(max(hi - lo, 0))
+    np.maximum.at(peak, ll[inside] - lo, sv[inside])
+    return bool(np.all(peak >= p.column_min_solidity))
+
+
 def _column_search_m(spacing_m: float | None, v_m: float, p: InventoryParams) -> float:
     """Half the along-row window (metres) a thin trunk's solid column is looked for in: 0
     (no search) without a finite planting spacing, or where the trunk's layers
@@ -971,7 +992,10 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams,
     ``column_half_across_m`` across and ``min(column_search_along_m, column_search_fraction
     * spacing_m)`` along it: the estimate is the trunk band's peak, which a weed beside a
     thin trunk (wider, so more voxels in the band) draws off it along the row as well as
-    across; the window stays short of the neighbouring trunks a spacing away. Then, from the
+    across; the window stays short of the neighbouring trunks a spacing away. A column found
+    there counts (``columned``) only where it is unbroken into the crown
+    (:func:`_unbroken`): a weed's tuft alone in an empty planting position is solid too, in
+    its own layers. Then, from the
     voxels within ``column_half_along_m`` along and ``column_half_across_m`` across it,
     across the row, where the median is within ``column_max_shift_m``. The along step runs
     only where :func:`_column_search_m` gives a window (``searched``)."""
@@ -1001,7 +1025,7 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams,
             uu, ww, ll, sv = window(t, along_m)
             if uu.size:
                 cu, cv = _layer_column_centre(uu, ww, ll, sv, reach, p, along=True)
-                if math.isfinite(cv):
+                if math.isfinite(cv) and _unbroken(cu, cv, us, ws, ls, ss, reach, v_m, p):
                     # the column's own across place is where the across step starts from
                     tu[t], tv[t] = cu, cv
                     columned[t] = moved[t] = True
