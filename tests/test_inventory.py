@@ -691,7 +691,7 @@ def test_block_bearing_runs_through_every_tree_it_reports():
         assert r["u_m"] == pytest.approx(float(np.mean(u[k])), abs=0.05)
 
 
-def _weedy_thin_row_map(trees, weed_side, seed=4, voxel_m=0.1):
+def _weedy_thin_row_map(trees, weed_side, seed=4, voxel_m=0.1, tuft=False):
     """A voxel map (``voxel_m`` edges) with ray sums of thin trunks (radius 5 cm, 0-0.7 m)
     under porous crowns from 0.45 m, with a dense weed clump (radius 0.12 m, 0.05-0.4 m, as
     many returns as the trunk, centred 0.17 m across: touching it) beside the trunks where
@@ -699,7 +699,9 @@ def _weedy_thin_row_map(trees, weed_side, seed=4, voxel_m=0.1):
     voxel the trunk passes through ends on it as often as the trunk's part in it shadows the
     voxel's width along the row, one entering weeds a fifth, crown an eighth of the time
     (hits over pulses). A tree not ``present`` has no trunk: its crown (the neighbours'
-    meeting over its planting position) and its weed only."""
+    meeting over its planting position) and its weed only. With ``tuft``, that weed has a
+    solid core (radius 4 cm, 0.05-0.3 m, stopping 0.35 of the rays) and the crowns over the
+    empty position start at 0.7 m (the neighbours' edges, above their bases)."""
     from orchardmap.geo.frames import enu2row
     from orchardmap.voxels import COLUMNS, RAY_COLUMNS, SUM_COLUMNS
 
@@ -737,8 +739,9 @@ def _weedy_thin_row_map(trees, weed_side, seed=4, voxel_m=0.1):
         p = rng.normal(size=(4000, 3))
         p /= np.linalg.norm(p, axis=1)[:, None]
         p *= rng.uniform(0.5, 1.0, p.shape[0])[:, None] ** (1 / 3)
+        base = 0.7 if tuft and not present else 0.45
         pts.append(np.column_stack([e + 0.6 * p[:, 0], n + 0.6 * p[:, 1],
-                                    (0.45 + h) / 2 + (h - 0.45) / 2 * p[:, 2]]))
+                                    (base + h) / 2 + (h - base) / 2 * p[:, 2]]))
         stop.append(np.full(p.shape[0], 0.12))
         if side:
             c = np.array([e, n]) + side * 0.17 * across
@@ -747,6 +750,12 @@ def _weedy_thin_row_map(trees, weed_side, seed=4, voxel_m=0.1):
             pts.append(np.column_stack([c[0] + r * np.cos(b), c[1] + r * np.sin(b),
                                         rng.uniform(0.05, 0.4, r.size)]))
             stop.append(np.full(r.size, 0.2))
+        if tuft and not present:
+            r = 0.04 * np.sqrt(rng.uniform(0, 1, 1400))
+            b = rng.uniform(0, 2 * np.pi, r.size)
+            pts.append(np.column_stack([e + r * np.cos(b), n + r * np.sin(b),
+                                        rng.uniform(0.05, 0.3, r.size)]))
+            stop.append(np.full(r.size, 0.35))
     pts, stop = np.vstack(pts), np.concatenate(stop)
     pts[:, 2] += GROUND_U
     vmap = voxel_map(pts, 13.0, voxel_m=voxel_m)
@@ -1086,7 +1095,7 @@ def test_solid_columns_of_a_thick_looking_block_placed_along_the_row_too():
     assert cu2 == pytest.approx([0.05, 0.05], abs=1e-9)
 
 
-def _weedy_thin_block(missing=()):
+def _weedy_thin_block(missing=(), tuft=False):
     """Three rows of twelve thin trunks (1.5 m apart) in weeds (:func:`_weedy_thin_row_map`:
     beside the first three of each row on one side, the last three on the other, and at
     each ``missing`` planting position, which has no trunk)."""
@@ -1094,16 +1103,19 @@ def _weedy_thin_block(missing=()):
                         height_m=(2.2, 2.6), missing=missing)
     k = np.tile(np.arange(12), 3)
     side = np.where(k < 3, 1, np.where(k >= 9, -1, 0))
-    side[list(missing)] = 1
-    return trees, _weedy_thin_row_map(trees, side)
+    side[list(missing)] = 0 if tuft else 1
+    return trees, _weedy_thin_row_map(trees, side, tuft=tuft)
 
 
-def test_a_bare_weed_in_an_empty_thin_trunk_position_stays_missing():
+@pytest.mark.parametrize("tuft", [False, True])
+def test_a_bare_weed_in_an_empty_thin_trunk_position_stays_missing(tuft):
     """Row 2's sixth planting position is empty: a weed clump there (which the trunk band
     finds) and the neighbours' crowns over it, but no trunk. The find has no solid column
     and is no tree, and the crown over the gap is no tree either (it stands on no column):
-    the position is the one missing tree."""
-    trees, vmap = _weedy_thin_block(missing=(17,))
+    the position is the one missing tree. With a ``tuft`` (hedgerow 313's weed) instead,
+    a solid column through its own three layers with air above it under the crowns, the
+    crown over the gap stands on no trunk either: the column is not unbroken into it."""
+    trees, vmap = _weedy_thin_block(missing=(17,), tuft=tuft)
     inv = find_inventory(vmap)
     t, f, pres, match = _found_vs_true(inv, trees)
     assert np.count_nonzero(f) == 35 and np.all(match >= 0)
@@ -1111,7 +1123,8 @@ def test_a_bare_weed_in_an_empty_thin_trunk_position_stays_missing():
     assert np.count_nonzero(gap) == 1
     d = np.hypot(t["e"][gap] - trees["e"][17], t["n"][gap] - trees["n"][17])
     assert d[0] < 0.3, d
-    assert any("1 find(s) with no solid column" in m for m in inv.messages), inv.messages
+    if not tuft:  # the tuft is too small for the trunk band: only the crown over it is asked
+        assert any("1 find(s) with no solid column" in m for m in inv.messages), inv.messages
 
 
 @pytest.mark.parametrize("how", ["no spacing", "no along window", "too few layers"])
