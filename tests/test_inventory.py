@@ -1060,19 +1060,20 @@ def test_thin_trunk_base_moves_along_the_row_off_a_weed_to_its_solid_column(spli
     trunk_w = 2.10 if split else 2.15
     u, w, h, s = _trunk_and_weed_along(trunk_w, 2.40, split=split)
     tu, tv = np.array([0.05 + off_across_m]), np.array([2.40])
-    cu, cv, moved, columned, searched = _column_centres(tu, tv, u, w, h, s, 0.1, p,
+    cu, cv, moved, columned, searched, _ = _column_centres(tu, tv, u, w, h, s, 0.1, p,
                                                         spacing_m=1.5)
     assert searched
     assert cv[0] == pytest.approx(trunk_w, abs=1e-9)
     assert cu[0] == pytest.approx(0.05, abs=1e-9) and moved[0] and columned[0]
     assert tv[0] == 2.40  # the caller's array is not changed
     for kw in ({"spacing_m": 0.7}, {}):  # a 0.21 m window; no window at all
-        cu2, cv2, _, columned2, searched2 = _column_centres(tu, tv, u, w, h, s, 0.1, p, **kw)
+        cu2, cv2, _, columned2, searched2, _ = _column_centres(tu, tv, u, w, h, s, 0.1, p,
+                                                               **kw)
         assert cv2[0] == 2.40 and not columned2[0] and searched2 == bool(kw)
         if not off_across_m:
             assert cu2[0] == pytest.approx(0.05, abs=1e-9)
     weed = w > 2.3
-    _, cv_weed, moved_weed, col_weed, _ = _column_centres(np.array([0.05]), tv, u[weed], w[weed],
+    _, cv_weed, moved_weed, col_weed, _, _ = _column_centres(np.array([0.05]), tv, u[weed], w[weed],
                                                        h[weed], s[weed], 0.1, p, spacing_m=1.5)
     assert cv_weed[0] == 2.40 and not moved_weed[0] and not col_weed[0]  # no tree there
 
@@ -1210,17 +1211,33 @@ def test_a_solid_column_is_a_trunk_only_unbroken_into_the_crown(top_m, gap_solid
     a solid voxel column through 4 layers that stand out of their background: it is a trunk
     only where the column stops at least ``column_min_solidity`` of the rays in every layer
     of ``column_unbroken_band_m`` (0.3-0.6 m), up to where the crowns start."""
-    from orchardmap.inventory import InventoryParams, _column_centres
+    from dataclasses import replace
+
+    from orchardmap.inventory import InventoryParams, _column_centres, _on_solid_columns
 
     p = InventoryParams()
     assert p.column_unbroken_band_m == (0.3, 0.6) and p.column_min_solidity == 0.08
     u, w, h, s = _column_under_skirt(top_m, gap_solidity)
     c = _column_centres(np.array([0.05]), np.array([0.85]), u, w, h, s, 0.1, p, spacing_m=1.5)
-    assert c.searched and bool(c.columned[0]) == trunk
-    if trunk:
-        assert c.v[0] == pytest.approx(0.75, abs=1e-9)
-    else:
-        assert c.v[0] == 0.85  # not moved along the row either
+    # a solid column is found either way, and the find placed at it; a trunk's only unbroken
+    assert c.searched and c.columned[0] and c.v[0] == pytest.approx(0.75, abs=1e-9)
+    assert bool(c.trunk[0]) == trunk
+    messages: list[str] = []
+    rows = _on_solid_columns([(0.05, c, 0.3)], 1.5, replace(p, row_min_trees=1), messages, 0)
+    assert len(rows) == int(trunk)
+    assert messages == ([] if trunk else [
+        "block 0: 1 find(s) with no solid column unbroken through the trunk's layers are no "
+        "trees", "block 0: 1 row(s) left with fewer than 1 trunks on solid columns are no rows"])
+
+
+def test_the_unbroken_band_lies_within_the_trunk_layers():
+    """Outside ``column_band_m`` no voxel reaches the test and every find would fail it."""
+    from orchardmap.inventory import InventoryParams
+
+    for band in ((0.3, 1.2), (0.0, 0.6), (0.6, 0.3), (0.4, 0.4)):
+        with pytest.raises(ValueError, match="within column_band_m"):
+            InventoryParams(column_unbroken_band_m=band)
+    InventoryParams(column_unbroken_band_m=(0.05, 1.0))
 
 
 def test_finds_moved_onto_one_solid_column_are_one_tree():

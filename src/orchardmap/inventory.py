@@ -122,6 +122,12 @@ class InventoryParams:
     column_unbroken_band_m: tuple[float, float] = (0.3, 0.6)
     column_min_solidity: float = 0.08
 
+    def __post_init__(self):
+        lo, hi = self.column_unbroken_band_m
+        if not self.column_band_m[0] <= lo < hi <= self.column_band_m[1]:
+            raise ValueError(f"column_unbroken_band_m {self.column_unbroken_band_m} must be a "
+                             f"band within column_band_m {self.column_band_m}")
+
 
 @dataclass
 class Block:
@@ -938,23 +944,28 @@ class ColumnCentres(NamedTuple):
     their along-row window (``columned``, (n,) bool) and whether that window was searched at
     all (``searched``: a planting spacing given, a window longer than 0, and a trunk band
     holding ``column_min_layers`` voxel layers); where it was not, ``columned`` is all False
-    and says nothing of the finds."""
+    and says nothing of the finds. ``trunk`` (n,) bool: which of the columned stand on a
+    column unbroken through ``column_unbroken_band_m`` (:func:`_column_unbroken`), a
+    trunk's and not a weed's tuft."""
 
     u: np.ndarray
     v: np.ndarray
     moved: np.ndarray
     columned: np.ndarray
     searched: bool
+    trunk: np.ndarray
 
 
-def _unbroken(cu, cv, us, ws, ls, ss, reach_m, v_m, p: InventoryParams) -> bool:
-    """Whether the solid column at ``(cu, cv)`` (metres, the block frame) is a trunk's, unbroken
-    from the ground into the crown: in every voxel layer of ``column_unbroken_band_m`` above
-    the ground, a voxel within ``reach_m`` of it both ways stops at least
+def _column_unbroken(cu, cv, us, ws, ls, ss, reach_m, v_m, p: InventoryParams) -> bool:
+    """Whether the solid column at ``(cu, cv)`` (metres, the block frame) is unbroken, as a
+    trunk's is from the ground up into its crown: in every voxel layer of
+    ``column_unbroken_band_m`` above the ground (0.3-0.6 m: the layers a weed's top leaves
+    open under the crowns over an empty planting position, whose edges stand above the
+    crowns' bases), a voxel within ``reach_m`` of it both ways stops at least
     ``column_min_solidity`` of the rays entering it. ``(us, ws, ls, ss)``: the trunk layers'
-    voxels sorted along the row (across, along, layer index ``floor(h / v_m)``, solidity). A
-    weed in an empty planting position under its neighbours' touching crowns is solid in
-    its own layers and has open air between its top and the crowns' skirts."""
+    voxels sorted along the row (across, along, layer index ``floor(h / v_m)``, solidity).
+    A weed taller than the band passes; the band lies within ``column_band_m``
+    (:class:`InventoryParams` checks it), whose voxels are the ones given."""
     a, b = np.searchsorted(ws, [cv - reach_m, cv + reach_m])
     near = np.abs(us[a:b] - cu) <= reach_m
     lo = int(math.floor(p.column_unbroken_band_m[0] / v_m + 1e-9))
@@ -992,10 +1003,10 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams,
     ``column_half_across_m`` across and ``min(column_search_along_m, column_search_fraction
     * spacing_m)`` along it: the estimate is the trunk band's peak, which a weed beside a
     thin trunk (wider, so more voxels in the band) draws off it along the row as well as
-    across; the window stays short of the neighbouring trunks a spacing away. A column found
-    there counts (``columned``) only where it is unbroken into the crown
-    (:func:`_unbroken`): a weed's tuft alone in an empty planting position is solid too, in
-    its own layers. Then, from the
+    across; the window stays short of the neighbouring trunks a spacing away; whether the
+    column found there is a trunk's (``trunk``) is judged by :func:`_column_unbroken` (a
+    weed's tuft alone in an empty planting position is solid too, in its own layers). Then,
+    from the
     voxels within ``column_half_along_m`` along and ``column_half_across_m`` across it,
     across the row, where the median is within ``column_max_shift_m``. The along step runs
     only where :func:`_column_search_m` gives a window (``searched``)."""
@@ -1003,9 +1014,10 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams,
     tv = np.array(tv, np.float64)
     moved = np.zeros(tv.size, bool)
     columned = np.zeros(tv.size, bool)
+    trunk = np.zeros(tv.size, bool)
     along_m = _column_search_m(spacing_m, v_m, p)
     if tv.size == 0:
-        return ColumnCentres(tu, tv, moved, columned, along_m > 0)
+        return ColumnCentres(tu, tv, moved, columned, along_m > 0, trunk)
     lo_h, hi_h = p.column_band_m
     m = (h >= lo_h) & (h < hi_h) & (s > 0)
     m &= (u >= tu.min() - 1.0) & (u <= tu.max() + 1.0)
@@ -1025,10 +1037,11 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams,
             uu, ww, ll, sv = window(t, along_m)
             if uu.size:
                 cu, cv = _layer_column_centre(uu, ww, ll, sv, reach, p, along=True)
-                if math.isfinite(cv) and _unbroken(cu, cv, us, ws, ls, ss, reach, v_m, p):
+                if math.isfinite(cv):
                     # the column's own across place is where the across step starts from
                     tu[t], tv[t] = cu, cv
                     columned[t] = moved[t] = True
+                    trunk[t] = _column_unbroken(cu, cv, us, ws, ls, ss, reach, v_m, p)
         uu, ww, ll, sv = window(t, p.column_half_along_m)
         if uu.size == 0:
             continue
@@ -1036,7 +1049,7 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams,
         if math.isfinite(c) and abs(c - tu[t]) <= p.column_max_shift_m:
             tu[t] = c
             moved[t] = True
-    return ColumnCentres(tu, tv, moved, columned, along_m > 0)
+    return ColumnCentres(tu, tv, moved, columned, along_m > 0, trunk)
 
 
 def _columns_along(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: float):
@@ -1067,28 +1080,29 @@ def _columns_along(tu, tv, u, w, h, s, v_m, p: InventoryParams, spacing_m: float
 
 def _on_solid_columns(placed, spacing_m, p: InventoryParams, messages, b):
     """Rows ``(ru, tu, tv, band_lo)`` of thin trunks from ``placed``, rows ``(ru,
-    ColumnCentres, band_lo)``: where the along-row window was searched, a find with no solid
-    column at all near it (a porous weed under the neighbours' touching crowns, in an empty
-    planting position) is no trunk, and of finds moved onto one column (a weed and its
-    trunk's own find) one stays: the kept are ``min_spacing_fraction`` spacings apart. Rows
-    left with fewer than ``row_min_trees`` trunks are no rows. Where no window was searched
-    (no planting spacing, a coarse map) every find is kept where it was placed."""
+    ColumnCentres, band_lo)``: where the along-row window was searched, a find with no trunk's
+    solid column near it (``trunk``: a porous weed under the neighbours' touching crowns, in
+    an empty planting position, or a weed's tuft solid in its own layers only) is no trunk,
+    and of finds moved onto one column (a weed and its trunk's own find) one stays: the kept
+    are ``min_spacing_fraction`` spacings apart. Rows left with fewer than ``row_min_trees``
+    trunks are no rows. Where no window was searched (no planting spacing, a coarse map)
+    every find is kept where it was placed."""
     out, n_bare, n_twin, n_rows = [], 0, 0, 0
     for ru, c, band_lo in placed:
         if not c.searched:
             out.append((ru, c.u, c.v, band_lo))
             continue
-        n_bare += int(np.count_nonzero(~c.columned))
-        k = np.flatnonzero(c.columned)
+        n_bare += int(np.count_nonzero(~c.trunk))
+        k = np.flatnonzero(c.trunk)
         k = k[_best_apart(c.v[k], np.ones(k.size), p.min_spacing_fraction * spacing_m)]
-        n_twin += int(np.count_nonzero(c.columned)) - k.size
+        n_twin += int(np.count_nonzero(c.trunk)) - k.size
         if k.size < p.row_min_trees:
             n_rows += 1
             continue
         out.append((ru, c.u[k], c.v[k], band_lo))
     if n_bare:
-        messages.append(f"block {b}: {n_bare} find(s) with no solid column in the trunk's "
-                        "layers are no trees")
+        messages.append(f"block {b}: {n_bare} find(s) with no solid column unbroken through "
+                        "the trunk's layers are no trees")
     if n_twin:
         messages.append(f"block {b}: {n_twin} find(s) moved onto a solid column another find "
                         "stands on are no second tree")
@@ -1667,14 +1681,14 @@ def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
 
 def _solid_column_on_line(a_r, cv, ang, u, w, h, s, v_m, p: InventoryParams, spacing_m):
     """The ``trunk_at`` of :func:`_crowned_positions` for a row of thin trunks: a function of
-    along-row positions ``pos`` (n,) giving (n,) bool, a solid column stands there
-    (:func:`_column_centres`) on the row's line, across at ``a_r + (pos - cv) * tan(ang)``
-    (the row's mean across ``a_r`` at ``cv`` along, its direction ``ang`` radians off the
-    block frame's), where a tree found there is placed."""
+    along-row positions ``pos`` (n,) giving (n,) bool, a trunk's solid column stands there
+    (:func:`_column_centres`' ``trunk``) on the row's line, across at ``a_r + (pos - cv) *
+    tan(ang)`` (the row's mean across ``a_r`` at ``cv`` along, its direction ``ang`` radians
+    off the block frame's), where a tree found there is placed."""
     def trunk_at(pos):
         pos = np.asarray(pos, np.float64)
         on_line = a_r + (pos - cv) * math.tan(ang)
-        return _column_centres(on_line, pos, u, w, h, s, v_m, p, spacing_m=spacing_m).columned
+        return _column_centres(on_line, pos, u, w, h, s, v_m, p, spacing_m=spacing_m).trunk
     return trunk_at
 
 
