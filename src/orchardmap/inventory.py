@@ -1480,9 +1480,8 @@ def _straighter_bases(ring_rows, column_rows, spacing_m, left_out=None):
     trees on their rows' planting lattice (:func:`_on_lattice`) stand closer to their rows'
     lines (:func:`_line_scatter` over each set's inliers of the direction), those
     ``left_out`` of the direction (per row, bool as ``tv``: trunks seen from one side only,
-    :func:`_one_sided`) not counted. The columns are taken only where they stand closer by
-    at least ``_COLUMNS_MIN_T`` standard errors (:func:`_columns_straighter_t`), the rings
-    otherwise. Returns ``(rows, columns_chosen, rms_rings_m, rms_columns_m)``.
+    :func:`_one_sided`) not counted. Returns
+    ``(rows, columns_chosen, rms_rings_m, rms_columns_m)``; the rings' on a tie.
 
     Both sets share the trunks' planting scatter about their lines; what differs is each
     estimate's own error, and the one with the smaller mean square off the lines has the
@@ -1497,45 +1496,9 @@ def _straighter_bases(ring_rows, column_rows, spacing_m, left_out=None):
     sc_ring, sc_col = (_line_scatter([_on_lattice(t[1][~o], t[2][~o], spacing_m)
                                       for t, o in zip(rows, left_out, strict=True)])
                        for rows in (ring_rows, column_rows))
-    if _columns_straighter_t(ring_rows, column_rows, left_out) >= _COLUMNS_MIN_T:
+    if sc_col < sc_ring:
         return column_rows, True, sc_ring, sc_col
     return ring_rows, False, sc_ring, sc_col
-
-
-#: how many standard errors the solid columns must line up straighter by to be taken over the
-#: rings (:func:`_columns_straighter_t`): on 3 rows of 24 m, citrus and vase blocks whose
-#: columns a plain comparison took wrongly (the rings nearer their trunks) reach 0.83 at most,
-#: V-trellis blocks 0.75-3.7 (one under 1.0, its rings then 3 cm about their trunks)
-_COLUMNS_MIN_T = 1.0
-
-
-def _columns_straighter_t(ring_rows, column_rows, left_out) -> float:
-    """Paired t statistic of how much closer the solid columns' bases stand to their rows'
-    lines than the rings' (rows ``(ru, tu, tv, band_lo)``, the block frame; the same trees in
-    the same order): per tree not ``left_out`` and kept by :func:`common_direction` in both
-    sets, its squared distance from its row's line (each set's lines through its own inliers)
-    with the rings less that with the columns; the mean over its standard error. Both sets
-    share the trunks' planting scatter about the lines, 4-5 cm, which puts noise of that size
-    into the plain difference of their RMS; the pairing measures that noise, so a difference
-    of a few millimetres over 20 trees decides nothing. -inf with fewer than 3 such trees."""
-    res, keep = [], []
-    for rows in (ring_rows, column_rows):
-        ang, masks = common_direction([(t[1], t[2]) for t in rows])
-        r_rows = []
-        for t, m in zip(rows, masks, strict=True):
-            r = t[1] * math.cos(ang) - t[2] * math.sin(ang)
-            r_rows.append(r - (np.mean(r[m]) if m.any() else 0.0))
-        res.append(np.concatenate(r_rows))
-        keep.append(np.concatenate(masks))
-    k = keep[0] & keep[1] & ~np.concatenate(left_out)
-    x = res[0][k] ** 2 - res[1][k] ** 2
-    if x.size < 3:
-        return -math.inf
-    se = float(np.std(x, ddof=1)) / math.sqrt(x.size)
-    m = float(np.mean(x))
-    if se == 0.0:
-        return math.copysign(math.inf, m) if m else 0.0
-    return m / se
 
 
 def _line_scatter(rows) -> float:
