@@ -55,7 +55,7 @@ def residuals(sim: Path, mp: Path, columns: bool = True) -> dict:
         # for a bare weed)
         inv._column_centres = lambda tu, tv, *a, **k: inv.ColumnCentres(
             np.array(tu, np.float64), np.array(tv, np.float64), np.zeros(len(tv), bool),
-            np.zeros(len(tv), bool), False)
+            np.zeros(len(tv), bool), False, np.zeros(len(tv), bool))
     try:
         vmap = VoxelMap.load(mp)
         inv.find_inventory(vmap)

@@ -1073,8 +1073,8 @@ def test_thin_trunk_base_moves_along_the_row_off_a_weed_to_its_solid_column(spli
         if not off_across_m:
             assert cu2[0] == pytest.approx(0.05, abs=1e-9)
     weed = w > 2.3
-    _, cv_weed, moved_weed, col_weed, _, _ = _column_centres(np.array([0.05]), tv, u[weed], w[weed],
-                                                       h[weed], s[weed], 0.1, p, spacing_m=1.5)
+    _, cv_weed, moved_weed, col_weed, _, _ = _column_centres(
+        np.array([0.05]), tv, u[weed], w[weed], h[weed], s[weed], 0.1, p, spacing_m=1.5)
     assert cv_weed[0] == 2.40 and not moved_weed[0] and not col_weed[0]  # no tree there
 
 
@@ -1230,11 +1230,24 @@ def test_a_solid_column_is_a_trunk_only_unbroken_into_the_crown(top_m, gap_solid
         "trees", "block 0: 1 row(s) left with fewer than 1 trunks on solid columns are no rows"])
 
 
+def test_solid_columns_of_a_thick_looking_block_are_placed_whether_unbroken_or_not():
+    """On a thick-looking block the solid columns only place the bases (the trees are
+    chosen): a column broken in the 0.3-0.6 m layers (a trunk inside a low crown gets no rays
+    there) still takes its find along the row, as a whole one does."""
+    from orchardmap.inventory import InventoryParams, _columns_along
+
+    p = InventoryParams()
+    for top_m, gap_solidity in ((0.45, 0.05), (0.95, 0.3)):
+        u, w, h, s = _column_under_skirt(top_m, gap_solidity)
+        cu, cv = _columns_along(np.array([0.05]), np.array([0.85]), u, w, h, s, 0.1, p, 1.5)
+        assert cv[0] == pytest.approx(0.75, abs=1e-9) and cu[0] == pytest.approx(0.05, abs=1e-9)
+
+
 def test_the_unbroken_band_lies_within_the_trunk_layers():
     """Outside ``column_band_m`` no voxel reaches the test and every find would fail it."""
     from orchardmap.inventory import InventoryParams
 
-    for band in ((0.3, 1.2), (0.0, 0.6), (0.6, 0.3), (0.4, 0.4)):
+    for band in ((0.3, 1.2), (0.0, 0.6), (0.6, 0.3), (0.4, 0.4), (0.3, 0.4, 0.6)):
         with pytest.raises(ValueError, match="within column_band_m"):
             InventoryParams(column_unbroken_band_m=band)
     InventoryParams(column_unbroken_band_m=(0.05, 1.0))

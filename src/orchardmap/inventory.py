@@ -123,8 +123,9 @@ class InventoryParams:
     column_min_solidity: float = 0.08
 
     def __post_init__(self):
-        lo, hi = self.column_unbroken_band_m
-        if not self.column_band_m[0] <= lo < hi <= self.column_band_m[1]:
+        band = tuple(self.column_unbroken_band_m)
+        if len(band) != 2 or not self.column_band_m[0] <= band[0] < band[1] \
+                <= self.column_band_m[1]:
             raise ValueError(f"column_unbroken_band_m {self.column_unbroken_band_m} must be a "
                              f"band within column_band_m {self.column_band_m}")
 
@@ -1006,9 +1007,8 @@ def _column_centres(tu, tv, u, w, h, s, v_m, p: InventoryParams,
     across; the window stays short of the neighbouring trunks a spacing away; whether the
     column found there is a trunk's (``trunk``) is judged by :func:`_column_unbroken` (a
     weed's tuft alone in an empty planting position is solid too, in its own layers). Then,
-    from the
-    voxels within ``column_half_along_m`` along and ``column_half_across_m`` across it,
-    across the row, where the median is within ``column_max_shift_m``. The along step runs
+    from the voxels within ``column_half_along_m`` along and ``column_half_across_m`` across
+    it, across the row, where the median is within ``column_max_shift_m``. The along step runs
     only where :func:`_column_search_m` gives a window (``searched``)."""
     tu = np.array(tu, np.float64)
     tv = np.array(tv, np.float64)
@@ -1638,10 +1638,10 @@ def _crowned_positions(tv, miss_v, ru, u_all, w_all, h_all, band_lo, spacing_m,
     are looked for within ``half_width_m`` of the row line (default ``crown_half_width_m``;
     less than half the row spacing, so that a longer neighbouring row's crowns are not taken
     for trees beyond this row's end). With ``trunk_at`` given (a function of along-row
-    positions (n,) giving (n,) bool: a solid column stands there, :func:`_column_centres`), a
-    position needs one as well: a thin trunk hidden in weeds is still the solid column the
-    band missed, while touching crowns (a hedgerow's) can put a tree's crown mass over an
-    empty position."""
+    positions (n,) giving (n,) bool: a trunk's solid column stands there, unbroken through
+    its layers, :func:`_solid_column_on_line`), a position needs one as well: a thin trunk
+    hidden in weeds is still the solid column the band missed, while touching crowns (a
+    hedgerow's) can put a tree's crown mass over an empty position."""
     hw = p.crown_half_width_m if half_width_m is None else half_width_m
     if not math.isfinite(spacing_m) or tv.size < 2:
         return [], list(miss_v)
