@@ -1014,6 +1014,18 @@ def test_one_ring_on_a_weed_does_not_decide_rings_against_solid_columns():
     assert sc_ring < 0.015 < sc_col
 
 
+def _voxel_lists():
+    """``(add, voxels)``: ``add(u, w, h, s)`` appends one voxel, ``voxels()`` gives the four
+    arrays ``(u, w, h, solidity)`` so far."""
+    cols: tuple[list, list, list, list] = ([], [], [], [])
+
+    def add(u, w, h, s):
+        for c, x in zip(cols, (u, w, h, s), strict=True):
+            c.append(x)
+
+    return add, lambda: tuple(np.array(c) for c in cols)
+
+
 def _trunk_and_weed_along(trunk_w, weed_w, split=False):
     """Voxels ``(u, w, h, solidity)`` of one thin trunk at ``trunk_w`` along the row (u 0.05,
     solidity 0.9 from 0.15 m up to 0.75 m; ``split``: straddling two voxel columns, 0.6
@@ -1021,13 +1033,7 @@ def _trunk_and_weed_along(trunk_w, weed_w, split=False):
     either way), and a wide porous weed (0.3, up to 0.35 m, three columns along and three
     across) centred at ``weed_w``: the weed has more voxels in the trunk band than the
     trunk."""
-    vu, vw, vh, vs = [], [], [], []
-
-    def add(u, w, h, s):
-        vu.append(u)
-        vw.append(w)
-        vh.append(h)
-        vs.append(s)
+    add, voxels = _voxel_lists()
 
     cols = [(trunk_w - 0.05, 0.6), (trunk_w + 0.05, 0.6)] if split else [(trunk_w, 0.9)]
     for cw, s in cols:
@@ -1042,7 +1048,7 @@ def _trunk_and_weed_along(trunk_w, weed_w, split=False):
         for du in (-0.05, 0.05, 0.15):
             for h in (0.15, 0.25, 0.35):
                 add(du, weed_w + dw, h, 0.3)
-    return np.array(vu), np.array(vw), np.array(vh), np.array(vs)
+    return voxels()
 
 
 @pytest.mark.parametrize(("split", "off_across_m"), [(False, 0.0), (True, 0.0), (False, 0.17)])
@@ -1170,34 +1176,23 @@ def _column_under_skirt(top_m, gap_solidity):
     along and three across, up to 0.35 m), its 0.5-0.6 m layer ``gap_solidity`` instead,
     under the porous skirt (0.2, 0.65-0.95 m, 0.5 m along either way) of the neighbours'
     touching crowns."""
-    vu, vw, vh, vs = [], [], [], []
+    add, voxels = _voxel_lists()
+
     for h in np.arange(0.15, top_m + 1e-6, 0.1):
-        vu.append(0.05)
-        vw.append(0.75)
-        vh.append(h)
-        vs.append(gap_solidity if abs(h - 0.55) < 1e-6 else 0.3)
+        add(0.05, 0.75, h, gap_solidity if abs(h - 0.55) < 1e-6 else 0.3)
     if top_m < 0.55:  # the column stops below the layer: a faint voxel there all the same
-        vu.append(0.05)
-        vw.append(0.75)
-        vh.append(0.55)
-        vs.append(gap_solidity)
+        add(0.05, 0.75, 0.55, gap_solidity)
     for dw in (-0.1, 0.0, 0.1):
         for du in (-0.05, 0.05, 0.15):
             for h in (0.15, 0.25, 0.35):
                 if du != 0.05 or dw != 0.0:
-                    vu.append(du)
-                    vw.append(0.75 + dw)
-                    vh.append(h)
-                    vs.append(0.1)
+                    add(du, 0.75 + dw, h, 0.1)
     for dw in np.arange(-0.5, 0.51, 0.1):
         for du in (-0.15, -0.05, 0.05, 0.15, 0.25):
             for h in (0.65, 0.75, 0.85, 0.95):
                 if not (du == 0.05 and abs(dw) < 1e-6 and h <= top_m + 1e-6):
-                    vu.append(du)
-                    vw.append(0.75 + dw)
-                    vh.append(h)
-                    vs.append(0.2)
-    return np.array(vu), np.array(vw), np.array(vh), np.array(vs)
+                    add(du, 0.75 + dw, h, 0.2)
+    return voxels()
 
 
 @pytest.mark.parametrize(("top_m", "gap_solidity", "trunk"), [

@@ -734,6 +734,27 @@ def _own_layer_voxels(centre_uv, u, w, h, s, lev, p: InventoryParams, top_m: flo
     return k, r[k]
 
 
+def _most_solid_core_column(centre_uv, win, p: InventoryParams, top_m: float):
+    """Of the voxel columns within ``ring_core_m`` of ``centre_uv`` (metres, the block frame)
+    in the window ``win`` (across, along, height above the ground, solidity, voxel layer:
+    the voxels of :func:`_own_layer_voxels`), the one whose own layers hold the most solid
+    core (solidity summed within ``ring_core_m``), the trunk's own column: ``(indices of its
+    own-layer voxels into win, its (across, along))``; no indices and ``centre_uv`` where no
+    column has such layers."""
+    wu, ww, wsol = win[0], win[1], win[3]
+    cand = np.unique(np.column_stack([wu, ww])[
+        np.hypot(wu - centre_uv[0], ww - centre_uv[1]) <= p.ring_core_m], axis=0)
+    best, k, c0 = -1.0, np.zeros(0, np.int64), centre_uv
+    for cand_uv in cand:  # the columns within 0.15 m: 9 at 0.1 m voxels
+        kk, rk = _own_layer_voxels(cand_uv, *win, p, top_m)
+        if kk.size == 0:
+            continue
+        core = float(np.sum(wsol[kk][rk <= p.ring_core_m]))
+        if core > best:
+            best, k, c0 = core, kk, (cand_uv[0], cand_uv[1])
+    return k, c0
+
+
 def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m: float):
     """Each thick trunk ``(tu, tv)`` (metres, the block frame, at its ring's centre weighted
     by solidity, :func:`_ring_centres`) at the centre of its ring in its own layers
@@ -771,30 +792,21 @@ def _trunk_layer_centres(tu, tv, u, w, h, s, lev, p: InventoryParams, *, voxel_m
     order = np.argsort(w[m])
     ws, us, hs, ss = w[m][order], u[m][order], h[m][order], np.asarray(s, np.float64)[m][order]
     ls = np.asarray(lev)[m][order]
+
+    def window(t, half_along_m):
+        a, b = np.searchsorted(ws, [tv[t] - half_along_m, tv[t] + half_along_m])
+        return us[a:b], ws[a:b], hs[a:b], ss[a:b], ls[a:b]
+
     for t in range(tv.size):  # a few dozen trees per row
         # the first try over the voxels within r0 along (as the window always was)
-        a, b = np.searchsorted(ws, [tv[t] - r0, tv[t] + r0])
-        win = (us[a:b], ws[a:b], hs[a:b], ss[a:b], ls[a:b])
+        win = window(t, r0)
         c0 = (tu[t], tv[t])
         k, _ = _own_layer_voxels(c0, *win, p, top)
         if k.size == 0:
             # no layer of the trunk's shape round the estimate: weeds on one side drew the
-            # ring's centre towards them, and the trunk's far face is out of the core. The
-            # voxel columns within ring_core_m of it are tried as the centre instead, and the
-            # one whose layers hold the most solid core taken (the trunk's own column)
-            a, b = np.searchsorted(ws, [tv[t] - 2 * r0, tv[t] + 2 * r0])
-            win = (us[a:b], ws[a:b], hs[a:b], ss[a:b], ls[a:b])
-            wu, ww, wsol = win[0], win[1], win[3]
-            cand = np.unique(np.column_stack([wu, ww])[
-                np.hypot(wu - c0[0], ww - c0[1]) <= p.ring_core_m], axis=0)
-            best = -1.0
-            for cand_uv in cand:  # the columns within 0.15 m: 9 at 0.1 m voxels
-                kk, rk = _own_layer_voxels(cand_uv, *win, p, top)
-                if kk.size == 0:
-                    continue
-                core = float(np.sum(wsol[kk][rk <= p.ring_core_m]))
-                if core > best:
-                    best, k, c0 = core, kk, (cand_uv[0], cand_uv[1])
+            # ring's centre towards them, and the trunk's far face is out of the core
+            win = window(t, 2 * r0)
+            k, c0 = _most_solid_core_column(c0, win, p, top)
         if k.size == 0:
             continue
         wu, ww, wh, wsol, _ = win
