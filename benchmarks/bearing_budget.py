@@ -49,11 +49,9 @@ def _signed_deg(a: float) -> float:
 
 def pass_errors(sim: Path, row_angle_deg: float, min_speed_m_s: float = 0.5,
                 min_s: float = 5.0) -> list[tuple[float, np.ndarray, np.ndarray]]:
-    """The RTK track's across-row position error along every pass of a simulated drive:
-    ``(x_m, y_m, err_m)`` per pass (``x_m`` the pass's median across position, ``y_m`` its
-    along positions sorted, ``err_m`` the measured minus true across position there; row frame
-    at ``row_angle_deg``, metres). Passes are the stretches driven along the rows at
-    ``min_speed_m_s`` or faster for ``min_s`` or longer. Empty without scan.pcap/poses.npy."""
+    """The RTK track's across-row position error along every pass of a simulated drive (the
+    NMEA in ``sim/scan.pcap`` against the simulator's ``poses.npy``), as
+    :func:`track_passes`. Empty without scan.pcap/poses.npy."""
     from orchardmap.geo import frames
     from orchardmap.io.scan import open_scan
 
@@ -70,8 +68,23 @@ def pass_errors(sim: Path, row_angle_deg: float, min_speed_m_s: float = 0.5,
     t = np.asarray(track.time_s, np.float64)
     te = np.interp(t, poses["time_s"], poses["e"])
     tn = np.interp(t, poses["time_s"], poses["n"])
-    ex, _, _ = frames.enu2row(e - te, n - tn, np.zeros_like(t), row_angle_deg)
-    x, y, _ = frames.enu2row(te, tn, np.zeros_like(t), row_angle_deg)
+    return track_passes(t, e, n, te, tn, row_angle_deg, min_speed_m_s, min_s)
+
+
+def track_passes(t, e, n, true_e, true_n, row_angle_deg: float, min_speed_m_s: float = 0.5,
+                 min_s: float = 5.0) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """The across-row position error of a track along every pass: ``(x_m, y_m, err_m)`` per
+    pass (``x_m`` the pass's median across position, ``y_m`` its along positions sorted,
+    ``err_m`` the measured minus true across position there; row frame at
+    ``row_angle_deg``, metres). ``t`` (s), ``e, n`` measured and ``true_e, true_n`` true ENU
+    positions (m), shape (n,). Passes are the stretches driven along the rows at
+    ``min_speed_m_s`` or faster for ``min_s`` or longer."""
+    from orchardmap.geo import frames
+
+    t = np.asarray(t, np.float64)
+    ex, _, _ = frames.enu2row(np.asarray(e) - true_e, np.asarray(n) - true_n,
+                              np.zeros_like(t), row_angle_deg)
+    x, y, _ = frames.enu2row(true_e, true_n, np.zeros_like(t), row_angle_deg)
     along = np.abs(np.gradient(y, t)) >= min_speed_m_s
     seg = np.cumsum(np.r_[0, np.diff(along.astype(np.int64)) != 0])
     out = []
