@@ -1,6 +1,7 @@
-"""The row bearing an ideal trunk finder gets from a map: every true trunk where the receiver's
-drift puts it, over many simulated drives. No LiDAR is simulated (hundreds of drives a
-minute), so it shows how often a block of a given size can meet a bearing target at all.
+"""The row bearing a trunk finder with no error of its own gets from a map: every true trunk
+where the receiver's horizontal drift puts it, over many simulated drives. No LiDAR is
+simulated (hundreds of drives a minute), so it shows how often the drift alone leans a block
+of a given size past a bearing target.
 
     python benchmarks/bearing_floor.py --seeds 300
     python benchmarks/bearing_floor.py --shapes citrus hedgerow --lengths-m 24 40 100 --rows 3 4
@@ -11,10 +12,12 @@ the row by the RTK position error of those passes at its place along the row (th
 nearest pass on either side, :func:`bearing_budget.rtk_shift`). The error drifts
 (Gauss-Markov: 1.2 cm, 3 s in the simulator, ``GnssParams``), so a pass of 24 s leans by a few
 hundredths of a degree and nothing in the map tells that lean from the trunks' own. The
-direction through the moved trunks (plain total least squares, one line per row) less the
-direction through the true ones is the bearing error of a finder that places every trunk
-exactly: what no method working from the map can beat. ``bearing_budget.py`` gives the same
-figure (``rtk_deg``) for a drive simulated in full, from its NMEA.
+direction through the moved trunks (plain total least squares: one direction shared by the
+rows, an offset per row) less the direction through the true ones is the bearing error of a
+finder that places every trunk where its passes put it. It counts the horizontal drift only
+(the receiver's vertical and heading errors move bases too) and is a floor in RMS over many
+drives: on one drive other errors may cancel part of it. ``bearing_budget.py`` gives the same
+figure (``rtk_deg``) for a drive simulated in full, from its decoded NMEA.
 
 Each drive is a shape preset's orchard (``--shapes``) with ``--rows`` rows about
 ``--lengths-m`` long, seeds ``--first-seed`` on, each at a row bearing drawn from the seed
@@ -41,9 +44,9 @@ SHAPES = ("pear", "apple", "v-trellis", "vase", "citrus", "hedgerow", "vineyard"
 
 
 def floor_deg(cfg, min_s: float = 5.0) -> dict:
-    """The ideal finder's block bearing error of the drive ``cfg`` describes (signed degrees,
-    clockwise positive), with the drive's passes (driven along the rows for ``min_s`` or
-    longer) and present trees."""
+    """The drift-only block bearing error of the drive ``cfg`` (a ``SimConfig``) describes:
+    ``{"floor_deg": signed degrees, clockwise positive (NaN without a pass), "passes": the
+    passes driven along the rows for ``min_s`` or longer, "trees": present trees}``."""
     from orchardmap.simulate.drive import build_scene
     from orchardmap.simulate.frames import row2enu
     from orchardmap.simulate.gnss import make_epochs
@@ -67,6 +70,10 @@ def floor_deg(cfg, min_s: float = 5.0) -> dict:
 
 def _config(shape: str, seed: int, rows: int | None, length_m: float | None,
             sigma_h_m: float | None, tau_s: float | None):
+    """The shape preset's ``SimConfig`` with ``seed``, a row bearing drawn from it (degrees,
+    uniform in [0, 180)), ``rows`` rows about ``length_m`` long (the preset's where None, as
+    ``inventory_accuracy.py --rows --length-m``) and the receiver's drift (σ per horizontal
+    axis, metres; correlation time, seconds) where given."""
     from orchardmap.simulate import preset
     from orchardmap.simulate.presets import trees_for_length
 
@@ -85,11 +92,24 @@ def _config(shape: str, seed: int, rows: int | None, length_m: float | None,
 
 
 def summarise(errors_deg, target_deg: float) -> dict:
-    """RMS, 95th percentile and largest of ``|errors_deg|`` and the share above ``target_deg``."""
+    """RMS, 95th percentile and largest of ``|errors_deg|`` (degrees) and the share above
+    ``target_deg``, over the drives with a figure (``drives``); ``no_pass`` counts the NaN
+    ones (no pass long enough)."""
     a = np.abs(np.asarray(errors_deg, np.float64))
-    return {"drives": int(a.size), "rms_deg": float(np.sqrt(np.mean(a ** 2))),
+    no_pass = int(np.count_nonzero(~np.isfinite(a)))
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {"drives": 0, "no_pass": no_pass, "rms_deg": math.nan, "p95_deg": math.nan,
+                "max_deg": math.nan, "above_target": math.nan}
+    return {"drives": int(a.size), "no_pass": no_pass, "rms_deg": float(np.sqrt(np.mean(a ** 2))),
             "p95_deg": float(np.percentile(a, 95)), "max_deg": float(a.max()),
             "above_target": float(np.mean(a > target_deg))}
+
+
+def _table_line(label: str, rows: int, length_m: float, s: dict) -> str:
+    line = (f"{label} | {rows} x {length_m:g} m | {s['drives']} | {s['rms_deg']:.4f} | "
+            f"{s['p95_deg']:.4f} | {s['max_deg']:.4f} | {100 * s['above_target']:.1f} %")
+    return line + (f" ({s['no_pass']} without a pass)" if s["no_pass"] else "")
 
 
 def main(argv=None) -> int:
@@ -100,9 +120,10 @@ def main(argv=None) -> int:
     ap.add_argument("--rows", nargs="*", type=int, default=[3])
     ap.add_argument("--lengths-m", nargs="*", type=float, default=[24.0, 40.0, 100.0])
     ap.add_argument("--sigma-h-m", type=float, default=None,
-                    help="receiver's horizontal error σ per axis (simulator: 0.012)")
+                    help="σ of the receiver's drifting horizontal error per axis, metres "
+                         "(simulator: 0.012; its 3 mm white part stays)")
     ap.add_argument("--tau-s", type=float, default=None,
-                    help="its correlation time (simulator: 3)")
+                    help="the drift's correlation time, seconds (simulator: 3)")
     ap.add_argument("--target-deg", type=float, default=0.05)
     ap.add_argument("--jsonl", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -124,14 +145,10 @@ def main(argv=None) -> int:
                                               "length_m": length,
                                               "row_angle_deg": cfg.row_angle_deg, **r}) + "\n")
                 every += errs
-                s = summarise(errs, args.target_deg)
-                print(f"{shape} | {rows} x {length:g} m | {s['drives']} | {s['rms_deg']:.4f} | "
-                      f"{s['p95_deg']:.4f} | {s['max_deg']:.4f} | {100 * s['above_target']:.1f} %",
+                print(_table_line(shape, rows, length, summarise(errs, args.target_deg)),
                       flush=True)
             if len(args.shapes) > 1:
-                s = summarise(every, args.target_deg)
-                print(f"all | {rows} x {length:g} m | {s['drives']} | {s['rms_deg']:.4f} | "
-                      f"{s['p95_deg']:.4f} | {s['max_deg']:.4f} | {100 * s['above_target']:.1f} %",
+                print(_table_line("all", rows, length, summarise(every, args.target_deg)),
                       flush=True)
     if out:
         out.close()

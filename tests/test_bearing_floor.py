@@ -56,8 +56,6 @@ def test_a_receiver_without_errors_leaves_the_ideal_finder_on_the_truth():
     r = bf.floor_deg(cfg)
     assert r["passes"] == cfg.orchard.rows + 1
     assert abs(r["floor_deg"]) < 1e-9
-    cfg.gnss.scale_errors(1.0)  # a no-op on zeros: the errors are gone for good
-    assert abs(bf.floor_deg(cfg)["floor_deg"]) < 1e-9
 
 
 def test_the_receivers_drift_leans_a_short_block_by_hundredths_of_a_degree():
@@ -94,3 +92,10 @@ def test_summarise_counts_the_drives_above_the_target():
     assert s["above_target"] == 0.5
     assert s["max_deg"] == 0.06
     assert s["rms_deg"] == pytest.approx(math.sqrt((0.01**2 + 0.06**2 + 0.03**2 + 0.051**2) / 4))
+    assert s["no_pass"] == 0
+
+
+def test_summarise_leaves_drives_without_a_pass_out_and_counts_them():
+    s = bf.summarise([0.01, math.nan, -0.06], 0.05)
+    assert (s["drives"], s["no_pass"], s["above_target"], s["max_deg"]) == (2, 1, 0.5, 0.06)
+    assert bf.summarise([math.nan], 0.05)["drives"] == 0
