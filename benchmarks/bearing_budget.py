@@ -42,7 +42,7 @@ import inventory_accuracy as ia  # noqa: E402
 MATCH_RADIUS_M = ia.MATCH_RADIUS_M
 
 
-def _signed_deg(a: float) -> float:
+def signed_deg(a: float) -> float:
     """``a`` degrees folded to a line's direction: (-90, 90]."""
     return -(((-a + 90.0) % 180.0) - 90.0)
 
@@ -117,7 +117,10 @@ def rtk_shift(x, y, passes) -> np.ndarray:
     return np.where(n_sides > 0, (lv + rv) / np.maximum(n_sides, 1.0), np.nan)
 
 
-def _direction(x, y, row) -> float:
+def line_direction(x, y, row) -> float:
+    """The rows' shared direction through the points ``(x, y)`` (metres; ``row`` their row
+    numbers, (n,)): plain total least squares, an offset per row (radians from +y towards
+    +x)."""
     from orchardmap.inventory import common_direction
 
     ids = np.unique(row)
@@ -139,10 +142,10 @@ def budget(sim: Path, mp: Path) -> dict:
     row = np.array([t["row"] for t in trees])
     tx, ty, _ = vmap.geodetic2row(lat, lon, h)
     map_angle = float(vmap.row_angle_deg)
-    ang_t = _direction(tx, ty, row)
+    ang_t = line_direction(tx, ty, row)
     true_bearing = map_angle + math.degrees(ang_t)
     bearings = [r["block_bearing_deg"] for r in inv.rows]
-    actual = _signed_deg(float(np.mean(bearings)) - true_bearing) if bearings else math.nan
+    actual = signed_deg(float(np.mean(bearings)) - true_bearing) if bearings else math.nan
     found = ~inv.trees["missing"]
     fx, fy = inv.trees["x"][found], inv.trees["y"][found]
     m = match_trees(np.column_stack([tx, ty]), np.column_stack([fx, fy]), MATCH_RADIUS_M)
@@ -151,7 +154,7 @@ def budget(sim: Path, mp: Path) -> dict:
     # found minus true, across the true direction (metres)
     eu = np.full(tx.size, np.nan)
     eu[ok] = (fx[m[ok]] - tx[ok]) * ca - (fy[m[ok]] - ty[ok]) * sa
-    bases = math.degrees(_direction(fx[m[ok]], fy[m[ok]], row[ok]) - ang_t) if ok.any() \
+    bases = math.degrees(line_direction(fx[m[ok]], fy[m[ok]], row[ok]) - ang_t) if ok.any() \
         else math.nan
     # the row frame of the simulator's truth (poses, passes) is at its own row angle
     sim_angle = float(truth["row_angle_deg"])
@@ -164,7 +167,7 @@ def budget(sim: Path, mp: Path) -> dict:
         d = math.radians(map_angle - sim_angle)
         rx = tx + shift * math.cos(d)
         ry = ty + shift * math.sin(d)
-        rtk = math.degrees(_direction(rx, ry, row) - ang_t)
+        rtk = math.degrees(line_direction(rx, ry, row) - ang_t)
     else:
         rtk = math.nan
     # the block's direction fit (trimming and all) through every tree the inventory reports,

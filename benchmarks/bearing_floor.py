@@ -48,7 +48,6 @@ def floor_deg(cfg, min_s: float = 5.0) -> dict:
     ``{"floor_deg": signed degrees, clockwise positive (NaN without a pass), "passes": the
     passes driven along the rows for ``min_s`` or longer, "trees": present trees}``."""
     from orchardmap.simulate.drive import build_scene
-    from orchardmap.simulate.frames import row2enu
     from orchardmap.simulate.gnss import make_epochs
 
     scene = build_scene(cfg)
@@ -61,29 +60,21 @@ def floor_deg(cfg, min_s: float = 5.0) -> dict:
     m = o.present
     x, y, row = o.base_x[m], o.base_y[m], o.row[m]
     shift = bb.rtk_shift(x, y, passes)
-    # the fit in ENU, as a map's frame would hold it (its own rotation changes nothing)
-    e0, n0, _ = row2enu(x, y, np.zeros_like(x), cfg.row_angle_deg)
-    e1, n1, _ = row2enu(x + shift, y, np.zeros_like(x), cfg.row_angle_deg)
-    err = math.degrees(bb._direction(e1, n1, row) - bb._direction(e0, n0, row))
-    return {"floor_deg": bb._signed_deg(err), "passes": len(passes), "trees": int(m.sum())}
+    # in the simulator's row frame: a direction fitted in any other turns with it
+    err = math.degrees(bb.line_direction(x + shift, y, row) - bb.line_direction(x, y, row))
+    return {"floor_deg": bb.signed_deg(err), "passes": len(passes), "trees": int(m.sum())}
 
 
 def _config(shape: str, seed: int, rows: int | None, length_m: float | None,
             sigma_h_m: float | None, tau_s: float | None):
-    """The shape preset's ``SimConfig`` with ``seed``, a row bearing drawn from it (degrees,
-    uniform in [0, 180)), ``rows`` rows about ``length_m`` long (the preset's where None, as
-    ``inventory_accuracy.py --rows --length-m``) and the receiver's drift (σ per horizontal
-    axis, metres; correlation time, seconds) where given."""
+    """The shape preset's ``SimConfig`` with ``seed``, ``rows`` rows about ``length_m`` long
+    (the preset's where None, as ``inventory_accuracy.py --rows --length-m``), a row bearing
+    drawn from the seed (degrees, uniform in [0, 180)) and the receiver's drift (σ per
+    horizontal axis, metres; correlation time, seconds) where given."""
     from orchardmap.simulate import preset
-    from orchardmap.simulate.presets import trees_for_length
 
-    cfg = preset(shape)
-    cfg.seed = seed
+    cfg = preset(shape, seed=seed, rows=rows, length_m=length_m)
     cfg.row_angle_deg = float(np.random.default_rng([seed, 99]).uniform(0.0, 180.0))
-    if rows is not None:
-        cfg.orchard.rows = rows
-    if length_m is not None:
-        cfg.orchard.trees_per_row = trees_for_length(cfg, length_m)
     if sigma_h_m is not None:
         cfg.gnss.sigma_h_m = sigma_h_m
     if tau_s is not None:

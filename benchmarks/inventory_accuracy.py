@@ -212,19 +212,13 @@ def main(argv=None) -> int:
     for shape in args.shapes:
         for seed in args.seeds:
             from orchardmap.simulate import preset, simulate_drive
-            from orchardmap.simulate.presets import trees_for_length
 
             size = "" if args.rows is None and args.length_m is None else \
                 f"-r{args.rows or 'p'}-l{args.length_m or 'p'}"
             d = args.out / f"{shape}-{seed}{size}"
             if not (d / "truth.json").is_file():
-                cfg = preset(shape)
-                cfg.seed = seed
-                if args.rows is not None:
-                    cfg.orchard.rows = args.rows
-                if args.length_m is not None:
-                    cfg.orchard.trees_per_row = trees_for_length(cfg, args.length_m)
-                simulate_drive(d, cfg)
+                simulate_drive(d, preset(shape, seed=seed, rows=args.rows,
+                                         length_m=args.length_m))
             jobs.append((d, d / "map.parquet"))
     rows = []
     for sim, mp in jobs:

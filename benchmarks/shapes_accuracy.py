@@ -30,17 +30,11 @@ def run_one(out: Path, shape: str, seed: int, workers: int = 1, rows: int | None
     from orchardmap.config import load_config
     from orchardmap.evaluate import evaluate
     from orchardmap.simulate import load_truth, preset, simulate_drive
-    from orchardmap.simulate.presets import trees_for_length
 
     sim = out / "sim"
     if not (sim / "truth.json").is_file():
-        cfg = preset(shape)
-        cfg.seed = seed
-        if rows is not None:
-            cfg.orchard.rows = rows
-        if length_m is not None:
-            cfg.orchard.trees_per_row = trees_for_length(cfg, length_m)
-        simulate_drive(sim, cfg, workers=workers)
+        simulate_drive(sim, preset(shape, seed=seed, rows=rows, length_m=length_m),
+                       workers=workers)
     mp, cloud = out / "map_0.25.parquet", out / "cloud.laz"
     if not (mp.is_file() and cloud.is_file()):
         run_build(sim / "scan.pcap", config=load_config(None, {"voxels": {"voxel_m": [0.25]}}),

@@ -45,7 +45,7 @@ def test_a_drift_growing_along_the_row_leans_the_trunks_line_by_its_slope(row_an
     shift = bb.rtk_shift(tx, ty, passes)
     np.testing.assert_allclose(shift, lean * ty, atol=1e-9)
     row = np.zeros(ty.size, np.int64)
-    deg = math.degrees(bb._direction(tx + shift, ty, row) - bb._direction(tx, ty, row))
+    deg = math.degrees(bb.line_direction(tx + shift, ty, row) - bb.line_direction(tx, ty, row))
     assert deg == pytest.approx(math.degrees(math.atan(lean)), abs=1e-9)
 
 
@@ -79,11 +79,11 @@ def test_the_floor_is_the_drives_own_receiver(sim_small):
     passes = bb.pass_errors(sim_small, truth["row_angle_deg"], min_s=2.0)
     assert passes
     shift = bb.rtk_shift(x, y, passes)
-    nmea = math.degrees(bb._direction(x + shift, y, row) - bb._direction(x, y, row))
+    nmea = math.degrees(bb.line_direction(x + shift, y, row) - bb.line_direction(x, y, row))
     cfg = preset("small")
     ours = bf.floor_deg(cfg, min_s=2.0)
     assert ours["passes"] == len(passes)
-    assert ours["floor_deg"] == pytest.approx(bb._signed_deg(nmea), abs=2e-4)
+    assert ours["floor_deg"] == pytest.approx(bb.signed_deg(nmea), abs=2e-4)
 
 
 def test_summarise_counts_the_drives_above_the_target():

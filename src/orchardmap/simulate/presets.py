@@ -174,13 +174,26 @@ def _demo() -> SimConfig:
 PRESETS["demo"] = _demo
 
 
-def preset(name: str) -> SimConfig:
-    """A fresh configuration for a named preset.
+def preset(name: str, *, seed: int | None = None, rows: int | None = None,
+           length_m: float | None = None) -> SimConfig:
+    """A fresh configuration for a named preset; ``seed``, ``rows`` and rows about
+    ``length_m`` metres long (trees per row from :func:`trees_for_length`) replace the
+    preset's where given.
 
     >>> preset("small").orchard.rows
     3
+    >>> c = preset("citrus", seed=7, rows=4, length_m=40.0)
+    >>> c.seed, c.orchard.rows, c.orchard.trees_per_row
+    (7, 4, 12)
     """
     try:
-        return PRESETS[name]()
+        cfg = PRESETS[name]()
     except KeyError:
         raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}") from None
+    if seed is not None:
+        cfg.seed = seed
+    if rows is not None:
+        cfg.orchard.rows = rows
+    if length_m is not None:
+        cfg.orchard.trees_per_row = trees_for_length(cfg, length_m)
+    return cfg
